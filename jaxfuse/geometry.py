@@ -1,0 +1,268 @@
+"""Camera and rigid-body geometry, pure JAX.
+
+Conventions
+-----------
+* Units are metres and radians.
+* ``T_b_a`` is a ``(4, 4)`` homogeneous matrix mapping coordinates in frame ``a``
+  into frame ``b``: ``p_b = T_b_a @ p_a``.
+* Camera frame: x right, y down, z forward (OpenCV / KITTI rectified camera).
+* An SE(3) tangent is a 6-vector ``(v, w)``: translation part ``v`` first, rotation
+  part ``w`` (axis times angle) second, as in jaxlie.
+
+Every function works on one item; batch with ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "PinholeCamera",
+    "Projection",
+    "azimuth",
+    "compose",
+    "elevation",
+    "invert",
+    "pixel_rays",
+    "project",
+    "safe_norm",
+    "se3_exp",
+    "se3_log",
+    "so3_exp",
+    "transform_points",
+    "unproject",
+]
+
+_EPS = 1e-6
+
+
+def safe_norm(x: jax.Array, *, axis: int = -1, eps: float = 1e-12) -> jax.Array:
+    """Euclidean norm with a finite gradient at zero (safe-``where`` pattern)."""
+    sq = jnp.sum(x * x, axis=axis)
+    nonzero = sq > eps
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
+class PinholeCamera(eqx.Module):
+    """An undistorted pinhole camera.
+
+    ``fx, fy, cx, cy`` are scalar arrays (pixels) so they can be differentiated or
+    batched; ``width`` and ``height`` (pixels) are static Python ints.
+    """
+
+    fx: jax.Array
+    fy: jax.Array
+    cx: jax.Array
+    cy: jax.Array
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+
+    def __init__(self, *, fx, fy, cx, cy, width: int, height: int):
+        self.fx = jnp.asarray(fx, dtype=jnp.float32)
+        self.fy = jnp.asarray(fy, dtype=jnp.float32)
+        self.cx = jnp.asarray(cx, dtype=jnp.float32)
+        self.cy = jnp.asarray(cy, dtype=jnp.float32)
+        self.width = int(width)
+        self.height = int(height)
+
+    @classmethod
+    def from_matrix(cls, K, *, width: int, height: int) -> "PinholeCamera":
+        """From a ``(3, 3)`` intrinsic matrix (skew must be zero)."""
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+        if abs(K[0, 1]) > 1e-9:
+            raise ValueError("K has a non-zero skew term K[0, 1]; PinholeCamera assumes none")
+        return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
+
+    @classmethod
+    def from_projection(cls, P, *, width: int, height: int) -> "PinholeCamera":
+        """From a KITTI-style ``(3, 4)`` rectified projection matrix ``P = K [I | t]``.
+
+        The translation column is not part of the camera; see
+        :func:`jaxfuse.io.KittiCalib.T_cam_velo` for the transform that includes it.
+        """
+        P = np.asarray(P, dtype=np.float64)
+        if P.shape != (3, 4):
+            raise ValueError(f"P must have shape (3, 4), got {P.shape}")
+        return cls.from_matrix(P[:, :3], width=width, height=height)
+
+    @property
+    def K(self) -> jax.Array:
+        """The ``(3, 3)`` intrinsic matrix."""
+        zero = jnp.zeros_like(self.fx)
+        one = jnp.ones_like(self.fx)
+        return jnp.stack(
+            [
+                jnp.stack([self.fx, zero, self.cx]),
+                jnp.stack([zero, self.fy, self.cy]),
+                jnp.stack([zero, zero, one]),
+            ]
+        )
+
+
+class Projection(NamedTuple):
+    """Result of :func:`project`.
+
+    uv: ``(N, 2)`` pixel coordinates (x right, y down; pixel centres at integers).
+    depth: ``(N,)`` z in the camera frame (metres).
+    valid: ``(N,)`` bool, in front of the camera and inside the image.
+    """
+
+    uv: jax.Array
+    depth: jax.Array
+    valid: jax.Array
+
+
+def project(points_cam: jax.Array, camera: PinholeCamera, *, min_depth: float = 0.05) -> Projection:
+    """Project ``(N, 3)`` camera-frame points to pixels.
+
+    Points with ``z <= min_depth`` get ``valid=False`` and finite (meaningless) pixel
+    coordinates; gradients stay finite everywhere.
+    """
+    _check_points(points_cam, "points_cam")
+    x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
+    front = z > min_depth
+    z_safe = jnp.where(front, z, 1.0)
+    u = camera.fx * x / z_safe + camera.cx
+    v = camera.fy * y / z_safe + camera.cy
+    inside = (u >= -0.5) & (u <= camera.width - 0.5) & (v >= -0.5) & (v <= camera.height - 0.5)
+    return Projection(jnp.stack([u, v], axis=-1), z, front & inside)
+
+
+def pixel_rays(camera: PinholeCamera) -> jax.Array:
+    """``(H, W, 3)`` ray directions with ``z = 1`` through every pixel centre."""
+    u = jnp.arange(camera.width, dtype=jnp.float32)
+    v = jnp.arange(camera.height, dtype=jnp.float32)
+    uu, vv = jnp.meshgrid(u, v)
+    return jnp.stack(
+        [(uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy, jnp.ones_like(uu)], axis=-1
+    )
+
+
+def unproject(depth: jax.Array, camera: PinholeCamera) -> tuple[jax.Array, jax.Array]:
+    """Back-project an ``(H, W)`` z-depth map (metres).
+
+    Returns ``(H, W, 3)`` camera-frame points and an ``(H, W)`` mask of pixels with a
+    finite, positive depth. Invalid pixels hold zeros.
+    """
+    if depth.shape != (camera.height, camera.width):
+        raise ValueError(
+            f"depth has shape {depth.shape}, camera expects ({camera.height}, {camera.width})"
+        )
+    valid = jnp.isfinite(depth) & (depth > 0)
+    d = jnp.where(valid, depth, 0.0)
+    return pixel_rays(camera) * d[..., None], valid
+
+
+def azimuth(points: jax.Array) -> jax.Array:
+    """Azimuth ``atan2(y, x)`` in ``(-pi, pi]`` of ``(..., 3)`` points (lidar frame)."""
+    x, y = points[..., 0], points[..., 1]
+    origin = (x == 0) & (y == 0)
+    return jnp.where(origin, 0.0, jnp.arctan2(y, jnp.where(origin, 1.0, x)))
+
+
+def elevation(points: jax.Array) -> jax.Array:
+    """Elevation ``atan2(z, hypot(x, y))`` of ``(..., 3)`` points (lidar frame)."""
+    rho = safe_norm(points[..., :2])
+    z = points[..., 2]
+    origin = (rho == 0) & (z == 0)
+    return jnp.where(origin, 0.0, jnp.arctan2(z, jnp.where(origin, 1.0, rho)))
+
+
+# --------------------------------------------------------------------------- SE(3)
+
+
+def _hat(w: jax.Array) -> jax.Array:
+    zero = jnp.zeros_like(w[0])
+    return jnp.stack(
+        [
+            jnp.stack([zero, -w[2], w[1]]),
+            jnp.stack([w[2], zero, -w[0]]),
+            jnp.stack([-w[1], w[0], zero]),
+        ]
+    )
+
+
+def _rotation_coefficients(theta_sq: jax.Array):
+    """``sin(t)/t, (1-cos t)/t^2, (t - sin t)/t^3`` with Taylor series near zero."""
+    small = theta_sq < 1e-4
+    ts = jnp.where(small, 1.0, theta_sq)
+    t = jnp.sqrt(ts)
+    a = jnp.where(small, 1.0 - theta_sq / 6.0, jnp.sin(t) / t)
+    b = jnp.where(small, 0.5 - theta_sq / 24.0, (1.0 - jnp.cos(t)) / ts)
+    c = jnp.where(small, 1.0 / 6.0 - theta_sq / 120.0, (t - jnp.sin(t)) / (ts * t))
+    return a, b, c
+
+
+def so3_exp(w: jax.Array) -> jax.Array:
+    """Rotation matrix ``(3, 3)`` from an axis-angle 3-vector (Rodrigues)."""
+    W = _hat(w)
+    a, b, _ = _rotation_coefficients(jnp.sum(w * w))
+    return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
+
+
+def se3_exp(tangent: jax.Array) -> jax.Array:
+    """``(4, 4)`` rigid transform from a 6-vector tangent ``(v, w)``.
+
+    Gradients are finite at (and near) zero rotation.
+    """
+    tangent = jnp.asarray(tangent)
+    if tangent.shape != (6,):
+        raise ValueError(f"tangent must have shape (6,), got {tangent.shape}")
+    v, w = tangent[:3], tangent[3:]
+    W = _hat(w)
+    a, b, c = _rotation_coefficients(jnp.sum(w * w))
+    eye = jnp.eye(3, dtype=tangent.dtype)
+    R = eye + a * W + b * (W @ W)
+    V = eye + b * W + c * (W @ W)
+    top = jnp.concatenate([R, (V @ v)[:, None]], axis=1)
+    bottom = jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype=tangent.dtype)
+    return jnp.concatenate([top, bottom], axis=0)
+
+
+def se3_log(T: jax.Array) -> jax.Array:
+    """6-vector tangent ``(v, w)`` of a ``(4, 4)`` rigid transform (inverse of
+    :func:`se3_exp` for rotation angles below pi)."""
+    R, t = T[:3, :3], T[:3, 3]
+    cos = jnp.clip((jnp.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    theta = jnp.arccos(cos)
+    small = theta < 1e-3
+    sin = jnp.where(small, 1.0, jnp.sin(theta))
+    scale = jnp.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * sin))
+    w = scale * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    W = _hat(w)
+    theta_sq = jnp.sum(w * w)
+    a, b, _ = _rotation_coefficients(theta_sq)
+    ts = jnp.where(small, 1.0, theta_sq)
+    d = jnp.where(small, 1.0 / 12.0 + theta_sq / 720.0, (1.0 - a / (2.0 * b)) / ts)
+    V_inv = jnp.eye(3, dtype=T.dtype) - 0.5 * W + d * (W @ W)
+    return jnp.concatenate([V_inv @ t, w])
+
+
+def compose(T_c_b: jax.Array, T_b_a: jax.Array) -> jax.Array:
+    """``T_c_a = T_c_b @ T_b_a``."""
+    return T_c_b @ T_b_a
+
+
+def invert(T_b_a: jax.Array) -> jax.Array:
+    """Inverse of a rigid ``(4, 4)`` transform, using ``R^T`` (no general inverse)."""
+    R, t = T_b_a[:3, :3], T_b_a[:3, 3]
+    top = jnp.concatenate([R.T, (-R.T @ t)[:, None]], axis=1)
+    return jnp.concatenate([top, T_b_a[3:4]], axis=0)
+
+
+def transform_points(T_b_a: jax.Array, points_a: jax.Array) -> jax.Array:
+    """Apply a ``(4, 4)`` transform to ``(N, 3)`` points."""
+    _check_points(points_a, "points_a")
+    return points_a @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+
+
+def _check_points(points, name: str) -> None:
+    if points.ndim < 1 or points.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")

@@ -1,0 +1,155 @@
+"""KITTI object-benchmark layout: calibration, images, velodyne scans, ring ids.
+
+Layout: ``ROOT/image_2/ID.png`` (left colour), ``ROOT/image_3/ID.png`` (right),
+``ROOT/velodyne/ID.bin`` (float32 x, y, z, reflectance), ``ROOT/calib/ID.txt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ._common import read_image, require_file
+
+__all__ = ["KittiCalib", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
+           "read_velodyne_bin", "recover_rings"]
+
+_CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
+                 "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
+
+
+def _homogeneous(M: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[: M.shape[0], : M.shape[1]] = M
+    return out
+
+
+@dataclass(frozen=True)
+class KittiCalib:
+    """One frame's calibration (float64 numpy).
+
+    ``P2``/``P3`` project rectified-camera-0 coordinates into the left/right colour
+    images; ``Tr_velo_to_cam`` maps velodyne into (unrectified) camera 0.
+    """
+
+    P0: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    P3: np.ndarray
+    R0_rect: np.ndarray
+    Tr_velo_to_cam: np.ndarray
+    extra: dict
+
+    @property
+    def K(self) -> np.ndarray:
+        """``(3, 3)`` intrinsics of the left colour camera (camera 2)."""
+        return self.P2[:, :3].copy()
+
+    def T_cam_velo(self, camera: int = 2) -> np.ndarray:
+        """``(4, 4)`` velodyne -> rectified camera ``camera`` (2 = left, 3 = right).
+
+        Includes the camera's offset from camera 0 (``K^-1 P[:, 3]``), so that
+        ``K @ (T_cam_velo @ X)[:3]`` equals KITTI's ``P @ R0_rect @ Tr_velo_to_cam @ X``.
+        """
+        P = {0: self.P0, 1: self.P1, 2: self.P2, 3: self.P3}[camera]
+        offset = np.linalg.solve(P[:, :3], P[:, 3])
+        T_camk_rect = np.eye(4)
+        T_camk_rect[:3, 3] = offset
+        return T_camk_rect @ _homogeneous(self.R0_rect) @ _homogeneous(self.Tr_velo_to_cam)
+
+    @property
+    def baseline(self) -> float:
+        """Left-right stereo baseline in metres, ``(P2[0,3] - P3[0,3]) / P2[0,0]``."""
+        return float((self.P2[0, 3] - self.P3[0, 3]) / self.P2[0, 0])
+
+
+def read_kitti_calib(path) -> KittiCalib:
+    """Parse a KITTI object calib file (``KEY: v1 v2 ...`` per line)."""
+    path = require_file(path, "KITTI calib file")
+    values: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        key, sep, rest = line.partition(":")
+        if not sep:
+            raise ValueError(f"{path}:{lineno}: expected 'KEY: numbers', got {line[:40]!r}")
+        try:
+            values[key.strip()] = np.array(rest.split(), dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: non-numeric value for {key.strip()}") from None
+    fields = {}
+    for key, shape in _CALIB_SHAPES.items():
+        if key not in values:
+            raise ValueError(f"{path}: missing required key {key!r} in KITTI calib file")
+        if values[key].size != shape[0] * shape[1]:
+            raise ValueError(f"{path}: {key} has {values[key].size} values, expected "
+                             f"{shape[0] * shape[1]}")
+        fields[key] = values[key].reshape(shape)
+    extra = {k: v for k, v in values.items() if k not in _CALIB_SHAPES}
+    return KittiCalib(**fields, extra=extra)
+
+
+def read_velodyne_bin(path) -> np.ndarray:
+    """Read a KITTI velodyne ``.bin`` as ``(N, 4)`` float32 (x, y, z, reflectance)."""
+    path = require_file(path, "velodyne scan")
+    size = path.stat().st_size
+    if size == 0:
+        raise ValueError(f"{path}: empty velodyne scan")
+    if size % 16:
+        raise ValueError(f"{path}: size {size} bytes is not a multiple of 16 "
+                         "(4 float32 per point); the file is truncated or not a KITTI .bin")
+    points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    if not np.isfinite(points).all():
+        raise ValueError(f"{path}: contains NaN or infinite values")
+    return points
+
+
+def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
+    """Ring (laser) index of each point of a KITTI scan, from scan order.
+
+    KITTI stores points ring by ring, top laser first; a new ring starts where the
+    azimuth wraps from +pi to -pi. A short tail after the last wrap is merged into
+    the last ring. Returns ``(N,)`` int32 in ``[0, n_rings)``, 0 = highest laser.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
+        raise ValueError(f"points must have shape (N, 3+) with N > 0, got {points.shape}")
+    az = np.arctan2(points[:, 1], points[:, 0])
+    wraps = np.diff(az) < -np.pi
+    ring = np.concatenate([[0], np.cumsum(wraps)])
+    return np.minimum(ring, n_rings - 1).astype(np.int32)
+
+
+@dataclass(frozen=True)
+class KittiFrame:
+    """One frame: left/right RGB images (``(H, W, 3)`` uint8, ``right`` may be None),
+    velodyne points ``(N, 4)``, ring ids ``(N,)`` and calibration."""
+
+    frame_id: str
+    left: np.ndarray
+    right: np.ndarray | None
+    velodyne: np.ndarray
+    rings: np.ndarray
+    calib: KittiCalib
+
+
+def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
+    """Load one frame of a KITTI object-layout folder. ``frame_id`` as int or ``'000000'``."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"KITTI folder not found: {root}")
+    fid = f"{int(frame_id):06d}" if str(frame_id).isdigit() else str(frame_id)
+    calib = read_kitti_calib(root / "calib" / f"{fid}.txt")
+    left = read_image(root / "image_2" / f"{fid}.png")
+    right_path = root / "image_3" / f"{fid}.png"
+    if need_right or right_path.exists():
+        right = read_image(right_path)
+        if right.shape != left.shape:
+            raise ValueError(f"{right_path}: shape {right.shape} differs from the left image "
+                             f"{left.shape}")
+    else:
+        right = None
+    velodyne = read_velodyne_bin(root / "velodyne" / f"{fid}.bin")
+    return KittiFrame(fid, left, right, velodyne, recover_rings(velodyne), calib)
