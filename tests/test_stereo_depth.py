@@ -1,0 +1,73 @@
+"""SGBM front end: a known shift, depth conversion, bad input, the real KITTI pair."""
+
+import numpy as np
+import pytest
+
+from jaxfuse import stereo
+
+
+def _textured_pair(shift=8, h=120, w=200, seed=0):
+    rng = np.random.default_rng(seed)
+    left = (rng.uniform(0, 255, size=(h, w + shift))).astype(np.uint8)
+    left = np.repeat(np.repeat(left, 1, 0), 1, 1)
+    right = left[:, shift:]
+    return left[:, :w].copy(), right[:, :w].copy()
+
+
+def test_constant_shift_gives_constant_disparity():
+    left, right = _textured_pair(shift=8)
+    disp = stereo.compute_disparity(left, right, stereo.SGBMParams(num_disparities=32))
+    core = disp[20:-20, 50:-20]
+    assert np.nanmedian(core) == pytest.approx(8.0, abs=0.1)
+    assert np.isfinite(core).mean() > 0.9
+
+
+def test_disparity_to_depth():
+    disp = np.array([[10.0, np.nan, 0.0, 5.0]], dtype=np.float32)
+    depth, valid = stereo.disparity_to_depth(disp, focal=700.0, baseline=0.5)
+    assert valid.tolist() == [[True, False, False, True]]
+    np.testing.assert_allclose(depth[0, [0, 3]], [35.0, 70.0])
+    assert np.isnan(depth[0, 1]) and np.isnan(depth[0, 2])
+    depth, valid = stereo.disparity_to_depth(disp, focal=700.0, baseline=0.5, max_depth=50)
+    assert valid.tolist() == [[True, False, False, False]]
+
+
+def test_depth_to_points():
+    depth = np.array([[2.0, np.nan]], dtype=np.float32)
+    K = np.array([[100.0, 0, 1], [0, 100, 0], [0, 0, 1]])
+    points, valid = stereo.depth_to_points(depth, K)
+    np.testing.assert_allclose(points[0, 0], [-0.02, 0.0, 2.0])
+    assert valid.tolist() == [[True, False]] and np.isnan(points[0, 1]).all()
+
+
+def test_bad_input():
+    left, right = _textured_pair()
+    with pytest.raises(ValueError, match="differ in shape"):
+        stereo.compute_disparity(left, right[:, :-1])
+    with pytest.raises(ValueError, match="uint8"):
+        stereo.compute_disparity(left.astype(np.float32), right)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        stereo.SGBMParams(num_disparities=100)
+    with pytest.raises(ValueError, match="positive"):
+        stereo.disparity_to_depth(np.ones((2, 2)), focal=700.0, baseline=0.0)
+
+
+def test_kitti_sgbm_depth_against_lidar(kitti_root):
+    """SGBM depth on the real pair scored against the 64-beam cloud (0-60 m)."""
+    from jaxfuse.io import load_kitti_frame
+
+    frame = load_kitti_frame(kitti_root, 0)
+    disp = stereo.compute_disparity(frame.left, frame.right)
+    depth, _ = stereo.disparity_to_depth(disp, focal=frame.calib.P2[0, 0],
+                                         baseline=frame.calib.baseline)
+    X = frame.velodyne[:, :3] @ frame.calib.T_cam_velo()[:3, :3].T + frame.calib.T_cam_velo()[:3, 3]
+    uvw = X @ frame.calib.K.T
+    front = (X[:, 2] > 0.5) & (X[:, 2] < 60)
+    uv = np.round(uvw[front, :2] / uvw[front, 2:]).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < 1242) & (uv[:, 1] >= 0) & (uv[:, 1] < 375)
+    z_stereo = depth[uv[inside, 1], uv[inside, 0]]
+    z_lidar = X[front][inside, 2]
+    ok = np.isfinite(z_stereo)
+    err = np.abs(z_stereo[ok] - z_lidar[ok])
+    assert ok.mean() > 0.7
+    assert 0.15 < np.median(err) < 0.3
