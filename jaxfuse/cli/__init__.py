@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
+    "correct": ("jaxfuse.cli.correct", "correct KITTI stereo depth with a planar lidar scan"),
 }
 
 

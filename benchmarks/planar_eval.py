@@ -1,0 +1,116 @@
+"""Real-data evaluation of the planar lidar + stereo correction (KITTI).
+
+Scores the SGBM stereo depth and its corrections (``method="paper"`` and
+``"robust"``) against the full 64-beam cloud projected into the left image
+(0-60 m, nearest pixel): median and mean absolute depth error over the lidar points
+that land on a valid stereo pixel. Cases: clean stereo, the right image shifted by
+±1 px (a disparity offset), the calibrated baseline scaled by 0.95 and 1.05.
+
+    python benchmarks/planar_eval.py [--root ../shared/data/kitti/training]
+        [--frame 000000] [--scan-elevation 0] [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from jaxfuse import PinholeCamera  # noqa: E402
+from jaxfuse.cli.correct import kitti_planar_inputs  # noqa: E402
+from jaxfuse.planar import correct_depth  # noqa: E402
+
+CASES = [("clean", 0.0, 1.0), ("right +1 px", 1.0, 1.0), ("right -1 px", -1.0, 1.0),
+         ("baseline x0.95", 0.0, 0.95), ("baseline x1.05", 0.0, 1.05)]
+
+
+def lidar_truth(cloud_cam, K, shape, *, max_depth=60.0):
+    """Pixel rows/cols and depths of the cloud points in the image, 0 < z <= max_depth."""
+    z = cloud_cam[:, 2]
+    front = (z > 0.1) & (z <= max_depth)
+    uv = cloud_cam[front] @ K.T
+    u = np.rint(uv[:, 0] / uv[:, 2]).astype(int)
+    v = np.rint(uv[:, 1] / uv[:, 2]).astype(int)
+    inside = (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
+    return v[inside], u[inside], z[front][inside]
+
+
+def score(depth, truth):
+    v, u, z = truth
+    d = depth[v, u]
+    ok = np.isfinite(d)
+    err = np.abs(d[ok] - z[ok])
+    return {"median": float(np.median(err)), "mean": float(np.mean(err)), "n": int(ok.sum())}
+
+
+def evaluate(root, frame, *, scan_elevation=0.0):
+    rows = []
+    fns = {m: jax.jit(lambda d, c, s, v, m=m: correct_depth(d, c, s, v, method=m))
+           for m in ("paper", "robust")}
+    for name, shift, scale in CASES:
+        inp = kitti_planar_inputs(root, frame, scan_elevation=scan_elevation,
+                                  right_shift_px=shift, baseline_scale=scale)
+        h, w = inp.depth.shape
+        camera = PinholeCamera.from_matrix(inp.K, width=w, height=h)
+        truth = lidar_truth(inp.cloud_cam, inp.K, (h, w))
+        row = {"case": name, "ring": inp.ring, "stereo": score(inp.depth, truth)}
+        valid = np.isfinite(inp.depth)
+        for method, fn in fns.items():
+            res = fn(inp.depth, camera, inp.scan_cam, np.ones(len(inp.scan_cam), bool))
+            out = np.asarray(res.depth)
+            row[method] = score(out, truth) | {
+                "status": int(res.model.status), "pairs": int(res.model.n_pairs),
+                "coeffs": np.asarray(res.model.coeffs).round(6).tolist(),
+                "lost_pixels": int((valid & ~np.isfinite(out)).sum()),
+                "new_pixels": int((~valid & np.isfinite(out)).sum())}
+        rows.append(row)
+    return rows
+
+
+def table(rows) -> str:
+    clean = rows[0]["stereo"]["median"]
+    lines = ["| case | stereo median / mean (m) | paper median / mean | robust median / mean |"
+             " robust median vs clean stereo | robust pairs |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = [f"{r[k]['median']:.3f} / {r[k]['mean']:.3f}" for k in ("stereo", "paper",
+                                                                         "robust")]
+        ratio = r["robust"]["median"] / clean
+        lines.append(f"| {r['case']} | " + " | ".join(cells)
+                     + f" | {100 * (ratio - 1):+.1f} % | {r['robust']['pairs']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    default_root = Path(os.environ.get("JAXFUSE_DATA", REPO.parent / "shared" / "data"))
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--root", type=Path, default=default_root / "kitti" / "training")
+    p.add_argument("--frame", default="000000")
+    p.add_argument("--scan-elevation", type=float, default=0.0)
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    rows = evaluate(args.root, args.frame, scan_elevation=args.scan_elevation)
+    print(f"frame {args.frame}, scan = ring {rows[0]['ring']} "
+          f"(elevation nearest {args.scan_elevation} deg)")
+    print(table(rows))
+    for r in rows:
+        for m in ("paper", "robust"):
+            if r[m]["lost_pixels"] or r[m]["new_pixels"]:
+                print(f"WARNING {r['case']} {m}: lost {r[m]['lost_pixels']} valid pixels, "
+                      f"gained {r[m]['new_pixels']}")
+    if args.json:
+        from jaxfuse._atomic import write_json
+        write_json(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,195 @@
+"""Vectorized numpy implementation of the planar correction steps.
+
+The reference for the tests (``tests/test_planar*.py``) and the baseline of the speed
+benchmark (``benchmarks/planar_speed.py``). It follows the same rules as
+``jaxfuse.planar`` (same windows, candidates, fallbacks, IRLS schedule) in float64
+numpy, written independently of the JAX code.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def unproject(depth, fx, fy, cx, cy):
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    valid = np.isfinite(depth) & (depth > 0)
+    d = np.where(valid, depth, 0.0)
+    return np.stack([(u - cx) / fx * d, (v - cy) / fy * d, d], axis=-1), valid
+
+
+def fit_plane(points, valid):
+    p = points[valid]
+    c = p.mean(axis=0)
+    _, vecs = np.linalg.eigh((p - c).T @ (p - c) / len(p))
+    n = vecs[:, 0]
+    n = -n if n[1] > 0 else n
+    return n, float(n @ c)
+
+
+def angular_step(points, valid):
+    b = np.sort(np.arctan2(points[valid, 0], points[valid, 2]))
+    g = np.diff(b)
+    g = np.sort(g[g > 0])
+    return float(g[(len(g) - 1) // 2]) if len(g) else 0.0
+
+
+def window_match(depth, cam, points, valid, *, band=0.1, step=None, max_candidates=64):
+    """The paper's step (a). Returns camera_x, camera_depth, matched (N,)."""
+    cloud, cvalid = unproject(depth, *cam)
+    n, off = fit_plane(points, valid)
+    sl = cvalid & (np.abs(cloud @ n - off) <= band)
+    sp = cloud[sl]
+    order = np.argsort(sp[:, 0], kind="stable")
+    sx, sz = sp[order, 0], sp[order, 2]
+    a, b = points[:, 0], points[:, 2]
+    step = angular_step(points, valid) if step is None else step
+    half = np.hypot(a, b) * step
+    lo = np.searchsorted(sx, a - half, side="left")
+    hi = np.searchsorted(sx, a + half, side="right")
+    k = max_candidates
+    stride = np.maximum(1, -(-(hi - lo) // k))
+    cand = lo[:, None] + stride[:, None] * np.arange(k)
+    ok = cand < hi[:, None]
+    cand = np.minimum(cand, max(len(sx) - 1, 0))
+    if len(sx) == 0:
+        return np.zeros(len(a)), np.zeros(len(a)), np.zeros(len(a), bool)
+    d2 = np.where(ok, (sx[cand] - a[:, None]) ** 2 + (sz[cand] - b[:, None]) ** 2, np.inf)
+    best = np.argmin(d2, axis=1)
+    rows = np.arange(len(a))
+    matched = valid & ok[:, 0]
+    return (np.where(matched, sx[cand][rows, best], 0.0),
+            np.where(matched, sz[cand][rows, best], 0.0), matched)
+
+
+def fill_missing(lidar_x, lidar_depth, camera_x, camera_depth, matched, valid, *,
+                 min_separation=1e-3):
+    """The paper's step (b). Returns filled camera_x, camera_depth and filled mask."""
+    idx = np.flatnonzero(matched)
+    filled = valid & ~matched & (len(idx) >= 3)
+    cx, cz = camera_x.copy(), camera_depth.copy()
+    if not filled.any():
+        return cx, cz, filled
+    q = np.flatnonzero(filled)
+    # three nearest matched depths: brute force over the matched set, vectorized
+    gap = np.abs(lidar_depth[idx][None, :] - lidar_depth[q][:, None])
+    near = idx[np.argsort(gap, axis=1, kind="stable")[:, :3]]
+    xs, zs, x = camera_x[near], camera_depth[near], lidar_x[q]
+    sep = np.abs(xs[:, [0, 0, 1]] - xs[:, [1, 2, 2]]).min(axis=1)
+    distinct = sep >= min_separation
+    parabola = np.zeros(len(q))
+    for k in range(3):  # Lagrange form
+        i, j = [m for m in range(3) if m != k]
+        den = np.where(distinct, (xs[:, k] - xs[:, i]) * (xs[:, k] - xs[:, j]), 1.0)
+        parabola += zs[:, k] * (x - xs[:, i]) * (x - xs[:, j]) / den
+    value = np.where(distinct, parabola, zs.mean(axis=1))
+    cx[q], cz[q] = x, value
+    return cx, cz, filled
+
+
+def sample_depth(depth, uv):
+    h, w = depth.shape
+    u0, v0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    fu, fv = uv[:, 0] - u0, uv[:, 1] - v0
+    inside = (u0 >= 0) & (u0 + 1 < w) & (v0 >= 0) & (v0 + 1 < h)
+    i0, j0 = np.clip(v0, 0, h - 2), np.clip(u0, 0, w - 2)
+    c = np.stack([depth[i0, j0], depth[i0, j0 + 1], depth[i0 + 1, j0], depth[i0 + 1, j0 + 1]], 1)
+    good = np.isfinite(c) & (c > 0)
+    inv = np.where(good, 1.0 / np.where(good, c, 1.0), 0.0)
+    s = (inv[:, 0] * (1 - fu) + inv[:, 1] * fu) * (1 - fv) + (inv[:, 2] * (1 - fu) + inv[:, 3] * fu) * fv
+    ok = inside & good.all(axis=1) & (s > 0)
+    return 1.0 / np.where(ok, s, 1.0), ok
+
+
+def projection_match(depth, cam, points, valid, *, max_rel_diff=0.3, min_depth=1.0,
+                     max_depth=80.0):
+    fx, fy, cx, cy = cam
+    h, w = depth.shape
+    z = points[:, 2]
+    front = z > 0.05
+    zs = np.where(front, z, 1.0)
+    uv = np.stack([fx * points[:, 0] / zs + cx, fy * points[:, 1] / zs + cy], axis=1)
+    in_img = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) \
+        & (uv[:, 1] <= h - 0.5)
+    d, ok = sample_depth(depth, uv)
+    matched = valid & in_img & ok & (z >= min_depth) & (z <= max_depth) \
+        & (np.abs(d / zs - 1) <= max_rel_diff)
+    return d, z, matched
+
+
+# ----------------------------------------------------------------------------- fit
+
+MODELS = {
+    # name: (features(d), target(z), base(d), identity coefficients)
+    "quadratic": (lambda d: np.stack([d * d, d, np.ones_like(d)], 1), lambda z: z,
+                  lambda d: 0.0 * d, np.array([0.0, 1.0, 0.0])),
+    "affine_inverse": (lambda d: np.stack([1 / d, np.ones_like(d)], 1), lambda z: 1 / z,
+                       lambda d: 0.0 * d, np.array([1.0, 0.0])),
+    "inverse_offset": (lambda d: np.ones_like(d)[:, None], lambda z: 1 / z, lambda d: 1 / d,
+                       np.array([0.0])),
+}
+
+
+def _weight(loss, u):
+    if loss == "l2":
+        return np.ones_like(u)
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (u / 2.3849) ** 2)
+    if loss == "huber":
+        a = np.abs(u)
+        return np.where(a <= 1.345, 1.0, 1.345 / np.maximum(a, 1.345))
+    raise ValueError(loss)
+
+
+def fit(camera_depth, lidar_depth, mask, *, model="affine_inverse", loss="cauchy",
+        iterations=10, min_pairs=20):
+    """IRLS as in ``jaxfuse.planar.fit_depth_error``: returns (coeffs, status, scale)."""
+    features, target, base, identity = MODELS[model]
+    m = mask & np.isfinite(camera_depth) & np.isfinite(lidar_depth) & (camera_depth > 0) \
+        & (lidar_depth > 0)
+    d, z = camera_depth[m].astype(np.float64), lidar_depth[m].astype(np.float64)
+    if len(d) < min_pairs:
+        return identity, 1, 0.0
+    F, y = features(d), target(z) - base(d)
+    floor = 1e-4 * np.sort(np.abs(y))[(len(y) - 1) // 2] + 1e-12
+
+    def scale(r):
+        return max(1.4826 * np.sort(np.abs(r))[(len(r) - 1) // 2], floor)
+
+    r = y - (target(d) - base(d))
+    a = identity
+    for _ in range(iterations):
+        w = _weight(loss, r / scale(r))
+        A = (F * w[:, None]).T @ F
+        a = np.linalg.solve(A, (F * w[:, None]).T @ y)
+        r = y - F @ a
+    return a, 0, scale(r)
+
+
+def apply(depth, coeffs, *, model="affine_inverse"):
+    valid = np.isfinite(depth) & (depth > 0)
+    d = np.where(valid, depth, 1.0)
+    if model == "quadratic":
+        out = np.maximum(coeffs[0] * d * d + coeffs[1] * d + coeffs[2], 1e-3)
+    elif model == "affine_inverse":
+        out = 1.0 / np.maximum(coeffs[0] / d + coeffs[1], 1e-6)
+    else:
+        out = 1.0 / np.maximum(1.0 / d + coeffs[0], 1e-6)
+    return np.where(valid, out, np.nan)
+
+
+def correct_depth(depth, cam, points, valid, *, method="robust"):
+    """The composed correction (numpy). Returns (corrected depth, coeffs, status)."""
+    if method == "robust":
+        d, z, matched = projection_match(depth, cam, points, valid)
+        coeffs, status, _ = fit(d, z, matched, iterations=6)
+        model = "affine_inverse"
+    else:
+        cx, cz, matched = window_match(depth, cam, points, valid)
+        cx, cz, filled = fill_missing(points[:, 0], points[:, 2], cx, cz, matched, valid)
+        coeffs, status, _ = fit(cz, points[:, 2], matched | filled, model="quadratic",
+                                loss="l2", iterations=1, min_pairs=3)
+        model = "quadratic"
+    out = apply(depth, coeffs, model=model) if status == 0 else depth.copy()
+    return out, coeffs, status

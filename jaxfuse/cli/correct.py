@@ -1,0 +1,117 @@
+"""``jaxfuse correct``: planar-lidar correction of KITTI stereo depth.
+
+The planar scan is one velodyne ring (the one whose median elevation is nearest
+``--scan-elevation``), mapped into the left rectified camera with the frame's
+calibration; stereo depth is SGBM on ``image_2``/``image_3``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["KittiPlanarInputs", "add_arguments", "kitti_planar_inputs", "ring_nearest",
+           "run"]
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("root", type=Path, help="KITTI object-layout folder (e.g. "
+                        "../shared/data/kitti/training)")
+    parser.add_argument("--frame", action="append", required=True, metavar="ID",
+                        help="frame id (repeatable), e.g. 000000")
+    parser.add_argument("--out", type=Path, required=True, help="output .npz")
+    parser.add_argument("--method", choices=("robust", "paper"), default="robust")
+    parser.add_argument("--scan-elevation", type=float, default=0.0, metavar="DEG",
+                        help="use the velodyne ring whose median elevation is nearest DEG "
+                        "(default 0)")
+
+
+def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) -> int:
+    """Ring id whose median elevation (degrees) is nearest ``elevation_deg``."""
+    elev = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    ids = np.unique(rings)
+    medians = np.array([np.median(elev[rings == r]) for r in ids])
+    return int(ids[np.argmin(np.abs(medians - elevation_deg))])
+
+
+@dataclass(frozen=True)
+class KittiPlanarInputs:
+    """numpy inputs of one frame: stereo depth ``(H, W)`` (NaN invalid), the planar scan
+    in the left camera ``(N, 3)``, the full cloud in the camera ``(M, 3)``, K, baseline."""
+
+    frame_id: str
+    depth: np.ndarray
+    scan_cam: np.ndarray
+    cloud_cam: np.ndarray
+    K: np.ndarray
+    baseline: float
+    ring: int
+    left: np.ndarray
+
+
+def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
+                        right_shift_px: float = 0.0, baseline_scale: float = 1.0
+                        ) -> KittiPlanarInputs:
+    """Load a KITTI frame and build stereo depth + planar scan. ``right_shift_px``
+    shifts the right image horizontally (a disparity offset), ``baseline_scale``
+    scales the calibrated baseline used for depth (injected errors for evaluation)."""
+    import cv2
+
+    from ..io import load_kitti_frame
+    from ..stereo import compute_disparity, disparity_to_depth
+
+    frame = load_kitti_frame(root, frame_id, need_right=True)
+    right = frame.right
+    if right_shift_px:
+        M = np.float32([[1, 0, right_shift_px], [0, 1, 0]])
+        right = cv2.warpAffine(right, M, (right.shape[1], right.shape[0]),
+                               borderMode=cv2.BORDER_REPLICATE)
+    K = frame.calib.K
+    baseline = frame.calib.baseline * baseline_scale
+    depth, _ = disparity_to_depth(compute_disparity(frame.left, right), focal=K[0, 0],
+                                  baseline=baseline)
+    xyz = frame.velodyne[:, :3].astype(np.float64)
+    T = frame.calib.T_cam_velo()
+    cloud = xyz @ T[:3, :3].T + T[:3, 3]
+    ring = ring_nearest(xyz, frame.rings, scan_elevation)
+    return KittiPlanarInputs(frame.frame_id, depth, cloud[frame.rings == ring].astype(np.float32),
+                             cloud.astype(np.float32), K, baseline, ring, frame.left)
+
+
+def run(args) -> int:
+    import jax
+
+    from .. import PinholeCamera
+    from .._atomic import write_npz
+    from ..planar import correct_depth
+    from . import CLIError
+
+    if args.out.suffix != ".npz":
+        raise CLIError(f"--out must end in .npz, got {args.out}")
+    if not args.root.is_dir():
+        raise FileNotFoundError(f"KITTI folder not found: {args.root}")
+    fn = jax.jit(lambda d, cam, s, v: correct_depth(d, cam, s, v, method=args.method))
+    frames, stereo, corrected, coeffs, status = [], [], [], [], []
+    for i, fid in enumerate(args.frame, 1):
+        inp = kitti_planar_inputs(args.root, fid, scan_elevation=args.scan_elevation)
+        h, w = inp.depth.shape
+        camera = PinholeCamera.from_matrix(inp.K, width=w, height=h)
+        if stereo and stereo[0].shape != inp.depth.shape:
+            raise CLIError(f"frame {fid}: image size {w}x{h} differs from the first frame's")
+        res = fn(inp.depth, camera, inp.scan_cam, np.ones(len(inp.scan_cam), bool))
+        frames.append(inp.frame_id)
+        stereo.append(inp.depth)
+        corrected.append(np.asarray(res.depth, dtype=np.float32))
+        coeffs.append(np.asarray(res.model.coeffs))
+        status.append(int(res.model.status))
+        print(f"[{i}/{len(args.frame)}] frame {inp.frame_id}: ring {inp.ring}, "
+              f"{int(res.model.n_pairs)} pairs, status {status[-1]}, "
+              f"coeffs {np.round(coeffs[-1], 5).tolist()}", file=sys.stderr)
+    write_npz(args.out, frames=np.array(frames), depth_stereo=np.stack(stereo),
+              depth=np.stack(corrected), coeffs=np.stack(coeffs), status=np.array(status),
+              method=np.array(args.method))
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0

@@ -1,0 +1,137 @@
+"""The composed correction: match, fit, apply, for one frame or a sequence."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+
+from ..geometry import PinholeCamera
+from ._fit import (AffineInverseDepth, Cauchy, DepthCorrection, LeastSquares,
+                   QuadraticDepth, apply_correction, fit_depth_error)
+from ._match import Matches, ProjectionMatcher, WindowMatcher
+from ._scan import LidarPlane, _check_scan, scan_to_camera
+
+__all__ = ["CorrectionResult", "correct_depth", "correct_depth_from_lidar",
+           "correct_sequence", "method_parts"]
+
+
+class CorrectionResult(eqx.Module):
+    """Result of :func:`correct_depth` (leading ``T`` axis from :func:`correct_sequence`).
+
+    depth: ``(H, W)`` corrected depth (metres), NaN exactly where the input was invalid.
+    model: the fitted :class:`DepthCorrection`.
+    matched: ``(N,)`` bool, lidar points paired with a stereo depth by the matcher.
+    matches: the :class:`Matches` (pairs used by the fit: ``matches.paired``).
+    """
+
+    depth: jax.Array
+    model: DepthCorrection
+    matched: jax.Array
+    matches: Matches
+
+
+# method -> (matcher, error model, loss, iterations, min_pairs)
+_METHODS = {
+    "paper": (WindowMatcher(), QuadraticDepth(), LeastSquares(), 1, 3),
+    "robust": (ProjectionMatcher(), AffineInverseDepth(), Cauchy(), 6, 20),
+}
+
+
+def method_parts(method: str) -> dict:
+    """The parts a ``method`` name stands for (matcher, model, loss, iterations,
+    min_pairs); any of them can be overridden by keyword in :func:`correct_depth`."""
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {sorted(_METHODS)}, got {method!r}")
+    return dict(zip(("matcher", "model", "loss", "iterations", "min_pairs"),
+                    _METHODS[method]))
+
+
+def _parts(method, overrides):
+    parts = method_parts(method)
+    parts.update({k: v for k, v in overrides.items() if v is not None})
+    return parts
+
+
+def _check_depth(depth, camera: PinholeCamera) -> None:
+    if depth.ndim != 2 or depth.shape != (camera.height, camera.width):
+        raise ValueError(f"depth must have shape ({camera.height}, {camera.width}) to match the "
+                         f"camera, got {depth.shape}")
+
+
+def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.Array,
+                  scan_valid: jax.Array, *, method: str = "robust",
+                  plane: LidarPlane | None = None, matcher: eqx.Module | None = None,
+                  model: eqx.Module | None = None, loss: eqx.Module | None = None,
+                  iterations: int | None = None, min_pairs: int | None = None
+                  ) -> CorrectionResult:
+    """Correct a stereo depth map with a planar lidar scan (one frame).
+
+    depth: ``(H, W)`` stereo depth in metres (NaN or <= 0 invalid).
+    camera: the left camera of the stereo pair.
+    scan_points_cam: ``(N, 3)`` scan points in the camera frame (metres);
+        scan_valid: ``(N,)`` bool. Pad ragged scans with invalid points.
+    method: ``"robust"`` (default): lidar points in view, paired with the stereo
+        depth where they project, Cauchy-weighted fit of ``1/Z = α/D + β``.
+        ``"paper"``: slice + x-window matching + fill-in + least-squares quadratic.
+    plane: the scan plane (used by the window matcher), default fitted to the scan.
+    matcher, model, loss, iterations, min_pairs: override the method's parts.
+
+    When fewer than ``min_pairs`` pairs remain (or they are degenerate), the depth is
+    returned unchanged and ``result.model.status`` says why. jit with the keyword
+    options static; vmap over ``(depth, scan_points_cam, scan_valid)``.
+    """
+    _check_depth(depth, camera)
+    _check_scan(scan_points_cam, scan_valid)
+    p = _parts(method, dict(matcher=matcher, model=model, loss=loss, iterations=iterations,
+                            min_pairs=min_pairs))
+    matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane)
+    fit = fit_depth_error(matches.camera_depth, matches.lidar_depth, matches.paired,
+                          model=p["model"], loss=p["loss"], iterations=p["iterations"],
+                          min_pairs=p["min_pairs"])
+    return CorrectionResult(apply_correction(depth, fit), fit, matches.matched, matches)
+
+
+def correct_depth_from_lidar(depth: jax.Array, camera: PinholeCamera,
+                             scan_points_lidar: jax.Array, scan_valid: jax.Array,
+                             T_cam_lidar: jax.Array, **options) -> CorrectionResult:
+    """:func:`correct_depth` for a scan in the lidar frame, mapped with ``T_cam_lidar``
+    ``(4, 4)``; differentiable with respect to ``T_cam_lidar`` (through the lidar
+    depths and, in robust mode, the projected pixels). Options as in
+    :func:`correct_depth`."""
+    scan = scan_to_camera(scan_points_lidar, scan_valid, T_cam_lidar)
+    return correct_depth(depth, camera, scan.points, scan.valid, plane=scan.plane, **options)
+
+
+def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: jax.Array,
+                     scan_valid: jax.Array, *, pooled: bool = False, method: str = "robust",
+                     matcher: eqx.Module | None = None, model: eqx.Module | None = None,
+                     loss: eqx.Module | None = None, iterations: int | None = None,
+                     min_pairs: int | None = None) -> CorrectionResult:
+    """Correct a stack of frames, vectorized with ``jax.vmap`` (no Python loop).
+
+    depths: ``(T, H, W)``; scan_points_cam: ``(T, N, 3)``; scan_valid: ``(T, N)``.
+    pooled=False fits each frame on its own pairs; pooled=True fits one model to the
+    pairs of all frames (for a rig whose error does not change over the sequence),
+    then applies it to every frame. The result has a leading ``T`` axis on ``depth``,
+    ``matched`` and ``matches``; ``model`` has one too unless pooled.
+    """
+    if depths.ndim != 3 or depths.shape[1:] != (camera.height, camera.width):
+        raise ValueError(f"depths must have shape (T, {camera.height}, {camera.width}), got "
+                         f"{depths.shape}")
+    if scan_points_cam.ndim != 3 or scan_points_cam.shape[0] != depths.shape[0]:
+        raise ValueError(f"scan_points_cam must have shape ({depths.shape[0]}, N, 3), got "
+                         f"{scan_points_cam.shape}")
+    options = dict(method=method, matcher=matcher, model=model, loss=loss,
+                   iterations=iterations, min_pairs=min_pairs)
+    if not pooled:
+        return jax.vmap(lambda d, s, v: correct_depth(d, camera, s, v, **options))(
+            depths, scan_points_cam, scan_valid)
+    _check_scan(scan_points_cam[0], scan_valid[0])
+    p = _parts(method, {k: v for k, v in options.items() if k != "method"})
+    matches = jax.vmap(lambda d, s, v: p["matcher"](d, camera, s, v, None))(
+        depths, scan_points_cam, scan_valid)
+    fit = fit_depth_error(matches.camera_depth.reshape(-1), matches.lidar_depth.reshape(-1),
+                          matches.paired.reshape(-1), model=p["model"], loss=p["loss"],
+                          iterations=p["iterations"], min_pairs=p["min_pairs"])
+    corrected = jax.vmap(lambda d: apply_correction(d, fit))(depths)
+    return CorrectionResult(corrected, fit, matches.matched, matches)

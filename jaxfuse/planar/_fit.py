@@ -1,0 +1,321 @@
+"""Depth-error models, robust losses and the closed-form (IRLS) fit of one to pairs.
+
+A *pair* is the stereo depth ``D`` of a camera point and the lidar depth ``Z`` of the
+lidar point it was matched to (metres, camera z). An error model maps ``D`` to a
+corrected depth; it is fitted by weighted linear least squares in its own target space,
+iterated with the weights of a robust loss (iteratively reweighted least squares).
+Each solve is closed form, so the whole fit is jit/vmap/grad-safe.
+
+Models and losses are small immutable pytrees: swap ``QuadraticDepth`` for
+``AffineInverseDepth`` or ``Cauchy`` for ``Huber`` without changing other code.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+__all__ = [
+    "AffineInverseDepth", "Cauchy", "DepthCorrection", "Huber", "InverseDepthOffset",
+    "LeastSquares",
+    "QuadraticDepth", "Status", "apply_correction", "fit_depth_error",
+]
+
+
+class Status:
+    """Values of :attr:`DepthCorrection.status`."""
+
+    OK = 0
+    TOO_FEW_PAIRS = 1  # fewer than ``min_pairs`` pairs: depth returned unchanged
+    ILL_CONDITIONED = 2  # the pairs do not determine the model (e.g. one depth): unchanged
+
+
+# --------------------------------------------------------------------------- models
+
+
+class QuadraticDepth(eqx.Module):
+    """The paper's model ``Z = c·D² + d·D + e``; coefficients ``(c, d, e)``.
+
+    Fitted in the centred variable ``t = D/ref - 1`` (``ref`` the mean pair depth)
+    for conditioning in float32, then converted to ``(c, d, e)``.
+    """
+
+    min_depth: float = eqx.field(static=True, default=1e-3)  # output floor (metres)
+
+    n_coeffs = 3
+
+    def identity(self, dtype=jnp.float32) -> jax.Array:
+        return jnp.array([0.0, 1.0, 0.0], dtype=dtype)
+
+    def target(self, z):
+        return z
+
+    def features(self, d, ref):
+        t = d / ref - 1.0
+        return jnp.stack([t * t, t, jnp.ones_like(t)], axis=-1)
+
+    def physical(self, a, ref):
+        """``(c, d, e)`` from the coefficients of :meth:`features`."""
+        return jnp.stack([a[0] / ref**2, (a[1] - 2.0 * a[0]) / ref, a[0] - a[1] + a[2]])
+
+    def base(self, d):
+        return jnp.zeros_like(d)
+
+    def predict(self, coeffs, d):
+        """Corrected depth of positive depths ``d`` (any shape)."""
+        z = (coeffs[0] * d + coeffs[1]) * d + coeffs[2]
+        return jnp.maximum(z, self.min_depth)
+
+
+class AffineInverseDepth(eqx.Module):
+    """``1/Z = α/D + β``; coefficients ``(α, β)``.
+
+    Exact for a disparity offset δ (``α = 1``, ``β = δ/(f·B)``) and for a baseline
+    scale ``s`` (``α = s``, ``β = 0``); residuals are in inverse depth (1/m), where
+    stereo noise is roughly uniform.
+    """
+
+    min_inverse_depth: float = eqx.field(static=True, default=1e-6)  # output cap 1e6 m
+
+    n_coeffs = 2
+
+    def identity(self, dtype=jnp.float32) -> jax.Array:
+        return jnp.array([1.0, 0.0], dtype=dtype)
+
+    def target(self, z):
+        return 1.0 / z
+
+    def features(self, d, ref):
+        t = ref / d - 1.0
+        return jnp.stack([t, jnp.ones_like(t)], axis=-1)
+
+    def physical(self, a, ref):
+        return jnp.stack([a[0] * ref, a[1] - a[0]])
+
+    def base(self, d):
+        return jnp.zeros_like(d)
+
+    def predict(self, coeffs, d):
+        inv = jnp.maximum(coeffs[0] / d + coeffs[1], self.min_inverse_depth)
+        return 1.0 / inv
+
+
+class InverseDepthOffset(eqx.Module):
+    """``1/Z = 1/D + β`` (a pure disparity offset, ``β = δ/(f·B)``); coefficients ``(β,)``.
+
+    One parameter: the safest model when the pairs span a narrow depth range, but a
+    baseline error is only approximated.
+    """
+
+    min_inverse_depth: float = eqx.field(static=True, default=1e-6)
+
+    n_coeffs = 1
+
+    def identity(self, dtype=jnp.float32) -> jax.Array:
+        return jnp.array([0.0], dtype=dtype)
+
+    def target(self, z):
+        return 1.0 / z
+
+    def features(self, d, ref):
+        return jnp.ones_like(d)[..., None]
+
+    def physical(self, a, ref):
+        return a
+
+    def base(self, d):
+        return 1.0 / d
+
+    def predict(self, coeffs, d):
+        return 1.0 / jnp.maximum(1.0 / d + coeffs[0], self.min_inverse_depth)
+
+
+# --------------------------------------------------------------------------- losses
+
+
+class LeastSquares(eqx.Module):
+    """Plain squared loss: every pair has weight 1 (the paper's fit)."""
+
+    def weight(self, u):
+        return jnp.ones_like(u)
+
+
+class Huber(eqx.Module):
+    """Huber loss; ``k`` in units of the residual scale (1.345: 95 % efficiency)."""
+
+    k: float = eqx.field(static=True, default=1.345)
+
+    def weight(self, u):
+        a = jnp.abs(u)
+        return jnp.where(a <= self.k, 1.0, self.k / jnp.where(a <= self.k, 1.0, a))
+
+
+class Cauchy(eqx.Module):
+    """Cauchy (Lorentzian) loss; ``c`` in units of the residual scale."""
+
+    c: float = eqx.field(static=True, default=2.3849)
+
+    def weight(self, u):
+        return 1.0 / (1.0 + (u / self.c) ** 2)
+
+
+# --------------------------------------------------------------------------- fit
+
+
+class DepthCorrection(eqx.Module):
+    """A fitted depth-error model (one frame, or pooled over frames).
+
+    form: the error model (``QuadraticDepth`` or ``AffineInverseDepth``).
+    coeffs: ``(k,)`` its coefficients (identity when ``status != OK``).
+    n_pairs: int32, pairs that entered the fit.
+    n_inliers: int32, pairs with ``|residual| <= 3·residual_scale``.
+    residual_scale: robust scale (1.4826·median |residual|) in the model's target
+        units: metres for ``QuadraticDepth``, 1/m for ``AffineInverseDepth``.
+    status: int32, a :class:`Status` value.
+    """
+
+    form: eqx.Module
+    coeffs: jax.Array
+    n_pairs: jax.Array
+    n_inliers: jax.Array
+    residual_scale: jax.Array
+    status: jax.Array
+
+    def __call__(self, depth: jax.Array) -> jax.Array:
+        """Corrected depth for an array of depths; see :func:`apply_correction`."""
+        return apply_correction(depth, self)
+
+
+def _masked_median(x, mask, *, bins: int = 32, decades: float = 8.0):
+    """Lower median of the non-negative ``x[mask]`` to about 2 % (0 when empty).
+
+    Two passes of a log-spaced histogram (``decades`` below the maximum, ``bins``
+    bins each) instead of a sort: XLA's CPU sort costs more than the whole rest of an
+    IRLS step. Its value moves with ``max(x)`` (the bin edges do), and so does its
+    gradient.
+    """
+    n = jnp.sum(mask)
+    k = (n - 1) // 2 + 1  # rank of the lower median
+    top = jnp.max(jnp.where(mask, x, 0.0))
+    top = jnp.where(top > 0, top, 1.0)
+    log_x = jnp.log(jnp.maximum(x, top * 10.0 ** (-decades)))
+    hi = jnp.log(top)
+    lo = hi - decades * jnp.log(10.0)
+    steps = jnp.arange(1, bins + 1, dtype=x.dtype) / bins
+    for _ in range(2):
+        edges = lo + (hi - lo) * steps
+        below = jnp.sum(mask[:, None] & (log_x[:, None] <= edges[None, :]), axis=0)
+        j = jnp.argmax(below >= k)
+        lo, hi = jnp.where(j > 0, edges[jnp.maximum(j - 1, 0)], lo), edges[j]
+    return jnp.where(n > 0, jnp.exp(hi), 0.0)
+
+
+def _det(A):
+    k = A.shape[0]
+    if k == 1:
+        return A[0, 0]
+    if k == 2:
+        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+            - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+            + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
+
+
+def _solve_small(A, b):
+    """Cramer's rule for the 1x1 to 3x3 normal equations: no LAPACK call per
+    iteration (much faster than ``jnp.linalg.solve`` at this size on CPU)."""
+    det = _det(A)
+    cols = [_det(A.at[:, i].set(b)) for i in range(A.shape[0])]
+    return jnp.stack(cols) / det
+
+
+def _solve_weighted(F, y, w, k):
+    """Weighted least squares ``min Σ w (y - F a)²`` via normal equations; returns
+    ``(a, ok)`` with ``ok`` False (and ``a`` = zeros) when the system is singular.
+
+    The columns of ``F`` are of order one (see the models' ``features``), so the
+    Hadamard ratio ``det(A) / Π diag(A)`` (1 for orthogonal columns, 0 for dependent
+    ones) is a scale-free conditioning test.
+    """
+    sw = jnp.sum(w)
+    sw_safe = jnp.where(sw > 0, sw, 1.0)
+    A = (F * w[:, None]).T @ F / sw_safe
+    b = (F * w[:, None]).T @ y / sw_safe
+    diag = jnp.prod(jnp.diagonal(A))
+    ratio = jax.lax.stop_gradient(_det(A) / jnp.where(diag > 0, diag, 1.0))
+    ok = (sw > 0) & (diag > 1e-20) & (ratio > 1e-6)
+    eye = jnp.eye(k, dtype=A.dtype)
+    return _solve_small(jnp.where(ok, A, eye), jnp.where(ok, b, 0.0)), ok
+
+
+def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.Array, *,
+                    model: eqx.Module | None = None, loss: eqx.Module | None = None,
+                    iterations: int = 6, min_pairs: int = 20) -> DepthCorrection:
+    """Fit ``lidar_depth ≈ model(camera_depth)`` over the pairs where ``mask`` is True.
+
+    camera_depth, lidar_depth: ``(N,)`` metres (entries outside ``mask`` are ignored and
+        may be anything, NaN included). mask: ``(N,)`` bool.
+    model: error model (default :class:`AffineInverseDepth`). loss: robust loss
+        (default :class:`Cauchy`); the residual scale is re-estimated each iteration.
+    iterations: static number of reweighting rounds (1 = a single least-squares fit).
+    min_pairs: fewer pairs give ``Status.TOO_FEW_PAIRS`` and identity coefficients.
+
+    One set of pairs; pool frames by flattening their pairs, or ``jax.vmap`` per frame.
+    """
+    model = AffineInverseDepth() if model is None else model
+    loss = Cauchy() if loss is None else loss
+    if camera_depth.ndim != 1 or camera_depth.shape != lidar_depth.shape \
+            or mask.shape != camera_depth.shape:
+        raise ValueError(f"camera_depth, lidar_depth and mask must be (N,) arrays of one shape; "
+                         f"got {camera_depth.shape}, {lidar_depth.shape}, {mask.shape}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    mask = mask & jnp.isfinite(camera_depth) & jnp.isfinite(lidar_depth) \
+        & (camera_depth > 0) & (lidar_depth > 0)
+    d = jnp.where(mask, camera_depth, 1.0)
+    z = jnp.where(mask, lidar_depth, 1.0)
+    n = jnp.sum(mask)
+    ref = jax.lax.stop_gradient(jnp.sum(jnp.where(mask, d, 0.0)) / jnp.maximum(n, 1))
+    ref = jnp.where(n > 0, ref, 1.0)
+    F = model.features(d, ref)
+    y = model.target(z) - model.base(d)
+    k = model.n_coeffs
+    maskf = mask.astype(F.dtype)
+    floor = 1e-4 * jax.lax.stop_gradient(_masked_median(jnp.abs(y), mask)) + 1e-12
+
+    def scale_of(r):
+        return jnp.maximum(1.4826 * _masked_median(jnp.abs(r), mask), floor)
+
+    def step(_, carry):
+        r, _a, _ok = carry
+        w = maskf * loss.weight(r / scale_of(r))
+        a, ok = _solve_weighted(F, y, w, k)
+        return y - F @ a, a, ok
+
+    # The first weights come from the residuals of "no correction" (Z = D), so gross
+    # outliers never get the pull they would have in an unweighted first fit.
+    r0 = y - (model.target(d) - model.base(d))
+    r, a, ok = jax.lax.fori_loop(0, iterations, step,
+                                 (r0, jnp.zeros(k, F.dtype), jnp.array(False)))
+    s = scale_of(r)
+    status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS,
+                       jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)).astype(jnp.int32)
+    good = status == Status.OK
+    coeffs = jnp.where(good, model.physical(a, ref), model.identity(F.dtype))
+    n_inliers = jnp.sum(mask & (jnp.abs(r) <= 3.0 * s)).astype(jnp.int32)
+    return DepthCorrection(model, coeffs, n.astype(jnp.int32), n_inliers,
+                           jnp.where(n > 0, s, 0.0), status)
+
+
+def apply_correction(depth: jax.Array, correction: DepthCorrection) -> jax.Array:
+    """Correct every valid (finite, positive) entry of ``depth`` (any shape, metres).
+
+    Invalid entries stay NaN; nothing valid is lost (model outputs are floored to a
+    positive depth). Entries are returned unchanged when ``correction.status != OK``.
+    """
+    valid = jnp.isfinite(depth) & (depth > 0)
+    d = jnp.where(valid, depth, 1.0)
+    corrected = correction.form.predict(correction.coeffs, d)
+    corrected = jnp.where(correction.status == Status.OK, corrected, d)
+    return jnp.where(valid, corrected, jnp.nan)

@@ -1,0 +1,209 @@
+"""Pairing lidar points with stereo depth: the paper's window matcher, a projection
+matcher for real data, and the paper's fill-in of unmatched lidar points.
+
+Both matchers are small immutable pytrees with the same call,
+``matcher(depth, camera, points_cam, valid, plane=None) -> Matches``, so
+:func:`jaxfuse.planar.correct_depth` takes either.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..geometry import PinholeCamera, project, unproject
+from ._scan import LidarPlane, fit_plane, slice_cloud
+
+__all__ = ["Matches", "ProjectionMatcher", "WindowMatcher", "estimate_angular_step",
+           "fill_missing", "sample_depth"]
+
+
+class Matches(NamedTuple):
+    """Lidar points and their stereo partners, ``(N,)`` each (camera frame, metres).
+
+    lidar_x, lidar_depth: horizontal coordinate ``x`` and depth ``z`` of each lidar
+        point (the paper's ``A_i``, ``B_i``).
+    camera_x, camera_depth: the same of its partner camera point; meaningless where
+        neither ``matched`` nor ``filled``.
+    matched: bool, a partner was found (the paper's set E).
+    filled: bool, unmatched (set F) but given a partner by :func:`fill_missing`.
+    """
+
+    lidar_x: jax.Array
+    lidar_depth: jax.Array
+    camera_x: jax.Array
+    camera_depth: jax.Array
+    matched: jax.Array
+    filled: jax.Array
+
+    @property
+    def paired(self) -> jax.Array:
+        """``(N,)`` bool: pairs that enter the fit."""
+        return self.matched | self.filled
+
+
+def estimate_angular_step(points: jax.Array, valid: jax.Array) -> jax.Array:
+    """Median bearing step (radians) between neighbouring valid scan points, bearings
+    ``atan2(x, z)`` in the camera frame. 0 with fewer than two valid points."""
+    bearing = jnp.arctan2(points[:, 0], jnp.where(valid, points[:, 2], 1.0))
+    s = jnp.sort(jnp.where(valid, bearing, jnp.inf))
+    gaps = jnp.diff(s)
+    ok = jnp.isfinite(gaps) & (gaps > 0)
+    n = jnp.sum(ok)
+    g = jnp.sort(jnp.where(ok, gaps, jnp.inf))
+    return jnp.where(n > 0, g[jnp.maximum((n - 1) // 2, 0)], 0.0)
+
+
+class WindowMatcher(eqx.Module):
+    """The paper's step (a): slice, then nearest camera point in an x window.
+
+    The stereo cloud is cut to the points within ``band`` metres of the scan plane.
+    Each lidar point ``(A_i, B_i)`` takes, among the slice points with
+    ``|x - A_i| <= Δ_i`` (``Δ_i = r_i·Δθ``, ``r_i = hypot(A_i, B_i)``), the one
+    nearest in ``(x, z)``. Scalable: slice points are sorted by ``x`` once and each
+    window is found by binary search. At most ``max_candidates`` points of a window
+    are examined (evenly strided when it holds more); at most ``capacity`` slice
+    points are kept (raster order). With ``fill`` the paper's step (b) follows.
+
+    band: metres. angular_step: Δθ in radians; None estimates it from the scan.
+    """
+
+    band: float = eqx.field(static=True, default=0.1)
+    angular_step: float | None = eqx.field(static=True, default=None)
+    max_candidates: int = eqx.field(static=True, default=64)
+    capacity: int = eqx.field(static=True, default=65536)
+    fill: bool = eqx.field(static=True, default=True)
+
+    def __call__(self, depth: jax.Array, camera: PinholeCamera, points: jax.Array,
+                 valid: jax.Array, plane: LidarPlane | None = None) -> Matches:
+        plane = fit_plane(points, valid) if plane is None else plane
+        cloud, cloud_valid = unproject(depth, camera)
+        in_slice = slice_cloud(cloud, cloud_valid, plane, band=self.band).reshape(-1)
+        flat = cloud.reshape(-1, 3)
+        cap = min(self.capacity, flat.shape[0])
+        (idx,) = jnp.nonzero(in_slice, size=cap, fill_value=0)
+        kept = jnp.arange(cap) < jnp.sum(in_slice)
+        sx = jnp.where(kept, flat[idx, 0], jnp.inf)
+        order = jnp.argsort(sx)
+        sx, sz = sx[order], flat[idx, 2][order]
+
+        a, b = points[:, 0], points[:, 2]
+        step = estimate_angular_step(points, valid) if self.angular_step is None \
+            else self.angular_step
+        half = jnp.hypot(a, b) * step
+        lo = jnp.searchsorted(sx, a - half, side="left")
+        hi = jnp.searchsorted(sx, a + half, side="right")
+        count = hi - lo
+        k = self.max_candidates
+        stride = jnp.maximum(1, (count + k - 1) // k)
+        cand = lo[:, None] + stride[:, None] * jnp.arange(k)
+        ok = cand < hi[:, None]
+        cand = jnp.minimum(cand, cap - 1)
+        cx, cz = sx[cand], sz[cand]
+        d2 = jnp.where(ok, (cx - a[:, None]) ** 2 + (cz - b[:, None]) ** 2, jnp.inf)
+        best = jnp.argmin(d2, axis=1)
+        rows = jnp.arange(points.shape[0])
+        matched = valid & ok[:, 0]
+        m = Matches(a, b, jnp.where(matched, cx[rows, best], 0.0),
+                    jnp.where(matched, cz[rows, best], 0.0), matched,
+                    jnp.zeros_like(matched))
+        return fill_missing(m, valid=valid) if self.fill else m
+
+
+def fill_missing(matches: Matches, *, valid: jax.Array, min_separation: float = 1e-3
+                 ) -> Matches:
+    """The paper's step (b): give each unmatched valid lidar point a stereo depth.
+
+    The three matched lidar points nearest to it in depth are taken; the parabola
+    ``z = a x² + b x + c`` through their camera points ``(x, z)`` is evaluated at the
+    lidar point's ``x``. Fallbacks: when two of the three camera ``x`` lie within
+    ``min_separation`` metres, the mean of their depths is used; with fewer than three
+    matches in total nothing is filled. ``valid``: ``(N,)`` lidar mask.
+    """
+    key = jnp.where(matches.matched, matches.lidar_depth, jnp.inf)
+    order = jnp.argsort(key)
+    sorted_depth = key[order]
+    n_matched = jnp.sum(matches.matched)
+    pos = jnp.searchsorted(sorted_depth, matches.lidar_depth)
+    cand = pos[:, None] + jnp.arange(-3, 3)
+    in_range = (cand >= 0) & (cand < n_matched)
+    cand = jnp.clip(cand, 0, sorted_depth.shape[0] - 1)
+    dist = jnp.where(in_range, jnp.abs(sorted_depth[cand] - matches.lidar_depth[:, None]),
+                     jnp.inf)
+    _, nearest = jax.lax.top_k(-dist, 3)
+    j = order[jnp.take_along_axis(cand, nearest, axis=1)]  # (N, 3) matched lidar indices
+    xs, zs = matches.camera_x[j], matches.camera_depth[j]
+    x = matches.lidar_x[:, None]
+
+    # Lagrange form of the parabola through the three points, safe when x repeat.
+    diff = xs[:, :, None] - xs[:, None, :]
+    distinct = jnp.all(jnp.abs(diff) + 2.0 * min_separation * jnp.eye(3) >= min_separation,
+                       axis=(1, 2))
+    diff_safe = jnp.where(jnp.eye(3, dtype=bool), 1.0, jnp.where(distinct[:, None, None],
+                                                                   diff, 1.0))
+    num = jnp.where(jnp.eye(3, dtype=bool), 1.0, x[:, :, None] - xs[:, None, :])
+    basis = jnp.prod(num / diff_safe, axis=2)
+    parabola = jnp.sum(basis * zs, axis=1)
+    depth = jnp.where(distinct, parabola, jnp.mean(zs, axis=1))
+
+    filled = valid & ~matches.matched & (n_matched >= 3)
+    return matches._replace(
+        camera_x=jnp.where(filled, matches.lidar_x, matches.camera_x),
+        camera_depth=jnp.where(filled, depth, matches.camera_depth),
+        filled=filled)
+
+
+def sample_depth(depth: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Bilinear sample of inverse depth at ``(N, 2)`` pixels (centres at integers).
+
+    depth: ``(H, W)`` metres, NaN/<=0 invalid. Returns ``(N,)`` depth (1 where not
+    ok) and ``(N,)`` ok: all four neighbours valid and inside. Differentiable in
+    ``uv``.
+    """
+    h, w = depth.shape
+    u0 = jnp.floor(uv[:, 0])
+    v0 = jnp.floor(uv[:, 1])
+    fu, fv = uv[:, 0] - u0, uv[:, 1] - v0
+    u0, v0 = u0.astype(jnp.int32), v0.astype(jnp.int32)
+    inside = (u0 >= 0) & (u0 + 1 < w) & (v0 >= 0) & (v0 + 1 < h)
+    i0, j0 = jnp.clip(v0, 0, h - 2), jnp.clip(u0, 0, w - 2)
+    corners = jnp.stack([depth[i0, j0], depth[i0, j0 + 1], depth[i0 + 1, j0],
+                         depth[i0 + 1, j0 + 1]], axis=-1)  # (N, 4), only N x 4 reads
+    good = jnp.isfinite(corners) & (corners > 0)
+    inv = jnp.where(good, 1.0 / jnp.where(good, corners, 1.0), 0.0)
+    top = inv[:, 0] * (1 - fu) + inv[:, 1] * fu
+    bottom = inv[:, 2] * (1 - fu) + inv[:, 3] * fu
+    s = top * (1 - fv) + bottom * fv
+    ok = inside & jnp.all(good, axis=-1) & (s > 0)
+    return 1.0 / jnp.where(ok, s, 1.0), ok
+
+
+class ProjectionMatcher(eqx.Module):
+    """Pairs each lidar point with the stereo depth where it projects (robust mode).
+
+    Only lidar points in the camera's view with depth in ``[min_depth, max_depth]``
+    metres are used; the stereo depth is sampled bilinearly (in inverse depth) at
+    the projected pixel and the pair is kept when ``|D/Z - 1| <= max_rel_diff``.
+    There is no choice among candidates, which would bias towards "no correction";
+    the robust loss of the fit rejects the remaining outliers.
+    """
+
+    max_rel_diff: float = eqx.field(static=True, default=0.3)
+    min_depth: float = eqx.field(static=True, default=1.0)
+    max_depth: float = eqx.field(static=True, default=80.0)
+
+    def __call__(self, depth: jax.Array, camera: PinholeCamera, points: jax.Array,
+                 valid: jax.Array, plane: LidarPlane | None = None) -> Matches:
+        del plane  # not needed: the projection decides
+        proj = project(points, camera)
+        z = proj.depth
+        sampled, ok = sample_depth(depth, proj.uv)
+        z_safe = jnp.where(proj.valid, z, 1.0)
+        matched = valid & proj.valid & ok & (z >= self.min_depth) & (z <= self.max_depth) \
+            & (jnp.abs(sampled / z_safe - 1.0) <= self.max_rel_diff)
+        x = points[:, 0]
+        return Matches(x, z, jnp.where(matched, x * sampled / z_safe, 0.0),
+                       jnp.where(matched, sampled, 1.0), matched, jnp.zeros_like(matched))

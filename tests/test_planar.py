@@ -1,0 +1,440 @@
+"""jaxfuse.planar kernels against the numpy reference, under jit and vmap, with
+gradients, degenerate cases and bad input (small synthetic scenes: fast)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import planar_numpy as ref
+from jaxfuse import PinholeCamera
+from jaxfuse import geometry as g
+from jaxfuse import planar as P
+
+W, H = 96, 64
+CAM = PinholeCamera(fx=80.0, fy=80.0, cx=47.5, cy=31.5, width=W, height=H)
+CAM_TUPLE = (80.0, 80.0, 47.5, 31.5)
+
+
+_correct = jax.jit(P.correct_depth, static_argnames=("method",))
+_fit = jax.jit(P.fit_depth_error, static_argnames=("model", "loss", "iterations", "min_pairs"))
+
+
+def true_depth_of_column(u):
+    """Vertical structures: depth (m) as a smooth function of the image column."""
+    return 6.0 + 2.5 * np.sin(u / 9.0) + 0.02 * u
+
+
+def scene(*, disparity_offset=0.0, baseline_scale=1.0, n_scan=150, seed=0, fb=40.0):
+    """True depth map (H, W), distorted "stereo" depth, and a scan on row cy in the
+    camera frame lying on the true surface (beyond the image too: half in view)."""
+    u = np.arange(W, dtype=np.float64)
+    z = np.tile(true_depth_of_column(u), (H, 1))
+    # stereo: disparity f·B/Z shifted by an offset, depth with a wrong baseline
+    stereo = baseline_scale * fb / (fb / z + disparity_offset)
+    rng = np.random.default_rng(seed)
+    us = np.sort(rng.uniform(-W / 2, 1.5 * W, n_scan))
+    zs = true_depth_of_column(us)
+    xs = (us - CAM_TUPLE[2]) / CAM_TUPLE[0] * zs
+    scan = np.stack([xs, np.zeros_like(xs), zs], axis=1)
+    return z.astype(np.float32), stereo.astype(np.float32), scan.astype(np.float32)
+
+
+def _cauchy_outliers(stereo, frac=0.05, seed=1):
+    rng = np.random.default_rng(seed)
+    out = stereo.copy()
+    mask = rng.random(out.shape) < frac
+    out[mask] *= rng.uniform(0.5, 2.0, mask.sum())
+    return out
+
+
+# ------------------------------------------------------------------------ fit
+
+
+class TestFit:
+    def _pairs(self, n=300, seed=0):
+        rng = np.random.default_rng(seed)
+        z = rng.uniform(3.0, 40.0, n)
+        d = 1.0 / (1.0 / z * 1.04 - 0.002) + rng.normal(0, 0.01, n)  # D from Z
+        return d.astype(np.float32), z.astype(np.float32)
+
+    def test_affine_inverse_recovers_and_matches_numpy(self):
+        d, z = self._pairs()
+        d_out = d.copy()
+        d_out[::10] *= 1.5  # 10 % gross outliers
+        mask = np.ones(len(d), bool)
+        fit = _fit(jnp.asarray(d_out), jnp.asarray(z), jnp.asarray(mask))
+        assert int(fit.status) == P.Status.OK and int(fit.n_pairs) == len(d)
+        # truth: 1/Z = (1/D + 0.002) / 1.04
+        np.testing.assert_allclose(np.asarray(fit.coeffs), [1 / 1.04, 0.002 / 1.04], rtol=0.01,
+                                   atol=2e-4)
+        a, status, _ = ref.fit(d_out.astype(np.float64), z.astype(np.float64), mask,
+                               iterations=6)
+        assert status == 0
+        np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=2e-3, atol=1e-5)
+
+    def test_least_squares_quadratic_is_polyfit(self):
+        rng = np.random.default_rng(3)
+        d = rng.uniform(2, 30, 200).astype(np.float32)
+        z = (0.003 * d**2 + 0.9 * d + 0.4 + rng.normal(0, 0.2, 200)).astype(np.float32)
+        mask = rng.random(200) > 0.2
+        fit = _fit(jnp.asarray(d), jnp.asarray(z), jnp.asarray(mask),
+                                model=P.QuadraticDepth(), loss=P.LeastSquares(), iterations=1)
+        expect = np.polyfit(d[mask].astype(np.float64), z[mask].astype(np.float64), 2)
+        np.testing.assert_allclose(np.asarray(fit.coeffs), expect, rtol=2e-3, atol=2e-3)
+
+    @pytest.mark.parametrize("loss", [P.Cauchy(), P.Huber(), P.LeastSquares()])
+    def test_losses_exact_data(self, loss):
+        d, z = self._pairs()
+        z_exact = (1.0 / (1.0 / d.astype(np.float64) * 0.97 + 0.001)).astype(np.float32)
+        fit = _fit(jnp.asarray(d), jnp.asarray(z_exact), jnp.ones(len(d), bool),
+                                loss=loss)
+        np.testing.assert_allclose(np.asarray(fit.coeffs), [0.97, 0.001], rtol=1e-3, atol=1e-5)
+
+    def test_offset_model(self):
+        d, z = self._pairs()
+        z_exact = 1.0 / (1.0 / d.astype(np.float64) + 0.003)
+        fit = _fit(jnp.asarray(d), jnp.asarray(z_exact, jnp.float32),
+                                jnp.ones(len(d), bool), model=P.InverseDepthOffset())
+        np.testing.assert_allclose(np.asarray(fit.coeffs), [0.003], rtol=1e-3)
+        a, status, _ = ref.fit(d.astype(np.float64), z_exact, np.ones(len(d), bool),
+                               model="inverse_offset", iterations=6)
+        np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=1e-3)
+
+    def test_too_few_pairs_leaves_depth_unchanged(self):
+        d, z = self._pairs(n=50)
+        mask = np.zeros(50, bool)
+        mask[:2] = True  # fewer than 3
+        for model, min_pairs in [(P.AffineInverseDepth(), 20), (P.QuadraticDepth(), 3)]:
+            fit = _fit(jnp.asarray(d), jnp.asarray(z), jnp.asarray(mask),
+                                    model=model, min_pairs=min_pairs)
+            assert int(fit.status) == P.Status.TOO_FEW_PAIRS
+            np.testing.assert_array_equal(np.asarray(fit.coeffs), np.asarray(model.identity()))
+            depth = jnp.asarray([[1.0, np.nan], [5.0, -1.0]])
+            out = np.asarray(P.apply_correction(depth, fit))
+            np.testing.assert_array_equal(out, [[1.0, np.nan], [5.0, np.nan]])
+
+    def test_repeated_depth_is_ill_conditioned(self):
+        d = np.full(40, 7.0, np.float32)
+        z = np.full(40, 7.5, np.float32)
+        fit = _fit(jnp.asarray(d), jnp.asarray(z), jnp.ones(40, bool))
+        assert int(fit.status) == P.Status.ILL_CONDITIONED
+        np.testing.assert_array_equal(np.asarray(fit.coeffs), [1.0, 0.0])
+        # the one-parameter model is determined by a single depth
+        fit1 = _fit(jnp.asarray(d), jnp.asarray(z), jnp.ones(40, bool),
+                                 model=P.InverseDepthOffset())
+        assert int(fit1.status) == P.Status.OK
+
+    def test_nan_pairs_outside_mask_are_ignored(self):
+        d, z = self._pairs()
+        mask = np.ones(len(d), bool)
+        d2 = d.copy()
+        d2[:5] = np.nan
+        mask[:5] = False
+        a = _fit(jnp.asarray(d2), jnp.asarray(z), jnp.asarray(mask))
+        b = _fit(jnp.asarray(d[5:]), jnp.asarray(z[5:]), jnp.ones(len(d) - 5, bool))
+        np.testing.assert_allclose(np.asarray(a.coeffs), np.asarray(b.coeffs), rtol=1e-5)
+        assert np.all(np.isfinite(np.asarray(a.coeffs)))
+
+    def test_apply_keeps_every_valid_pixel(self):
+        # a wild fit (negative offset) must not turn valid pixels into NaN or inf
+        fit = P.DepthCorrection(P.AffineInverseDepth(), jnp.array([1.0, -0.5]),
+                                jnp.int32(10), jnp.int32(10), jnp.float32(0.1), jnp.int32(0))
+        depth = jnp.asarray([[1.0, 5.0, 100.0, np.nan]])
+        out = np.asarray(P.apply_correction(depth, fit))
+        assert np.isfinite(out[0, :3]).all() and (out[0, :3] > 0).all() and np.isnan(out[0, 3])
+
+    def test_bad_shapes(self):
+        with pytest.raises(ValueError, match="one shape"):
+            P.fit_depth_error(jnp.ones(3), jnp.ones(4), jnp.ones(3, bool))
+        with pytest.raises(ValueError, match="iterations"):
+            P.fit_depth_error(jnp.ones(3), jnp.ones(3), jnp.ones(3, bool), iterations=0)
+
+
+# ------------------------------------------------------------------------ scan + match
+
+
+class TestScan:
+    def test_polar_and_to_camera(self):
+        angles = jnp.array([0.0, np.pi / 2, 1.0, 0.3])
+        ranges = jnp.array([2.0, 3.0, np.nan, -1.0])
+        pts, ok = P.scan_from_polar(angles, ranges)
+        np.testing.assert_allclose(np.asarray(pts[:2]), [[2, 0, 0], [0, 3, 0]], atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(ok), [True, True, False, False])
+        # lidar x forward, y left, z up -> camera x right, y down, z forward, 0.3 m above
+        T = np.array([[0, -1, 0, 0], [0, 0, -1, -0.3], [1, 0, 0, 0], [0, 0, 0, 1]], float)
+        scan = P.scan_to_camera(pts, ok, jnp.asarray(T))
+        np.testing.assert_allclose(np.asarray(scan.points[0]), [0, -0.3, 2], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(scan.plane.normal), [0, -1, 0], atol=1e-6)
+        np.testing.assert_allclose(float(scan.plane.offset), 0.3, atol=1e-6)
+        fitted = P.fit_plane(scan.points[:2], jnp.array([True, True]))  # 2 points: a line
+        assert np.isfinite(np.asarray(fitted.normal)).all()
+
+    def test_slice(self):
+        pts = jnp.asarray([[[0, -0.05, 3], [0, 0.5, 3]]], jnp.float32)
+        plane = P.LidarPlane(jnp.array([0.0, -1.0, 0.0]), jnp.array(0.0))
+        m = P.slice_cloud(pts, jnp.array([[True, True]]), plane, band=0.1)
+        np.testing.assert_array_equal(np.asarray(m), [[True, False]])
+
+    def test_bad_scan_input(self):
+        depth = jnp.ones((H, W))
+        with pytest.raises(ValueError, match=r"\(N, 3\)"):
+            P.correct_depth(depth, CAM, jnp.ones((5, 2)), jnp.ones(5, bool))
+        with pytest.raises(ValueError, match="boolean"):
+            P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5))
+        with pytest.raises(ValueError, match=r"\(5,\)"):
+            P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(4, bool))
+        with pytest.raises(ValueError, match="camera"):
+            P.correct_depth(jnp.ones((H, W + 1)), CAM, jnp.ones((5, 3)), jnp.ones(5, bool))
+        with pytest.raises(ValueError, match="method must be one of"):
+            P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool), method="fast")
+        with pytest.raises(ValueError, match=r"\(4, 4\)"):
+            P.scan_to_camera(jnp.ones((5, 3)), jnp.ones(5, bool), jnp.eye(3))
+
+
+class TestMatch:
+    def test_sample_depth_vs_numpy(self):
+        rng = np.random.default_rng(0)
+        depth = rng.uniform(2, 20, (H, W)).astype(np.float32)
+        depth[rng.random((H, W)) < 0.1] = np.nan
+        uv = rng.uniform(-2, W + 1, (500, 2)).astype(np.float32)
+        uv[:, 1] = rng.uniform(-2, H + 1, 500)
+        d, ok = P.sample_depth(jnp.asarray(depth), jnp.asarray(uv))
+        d_ref, ok_ref = ref.sample_depth(depth.astype(np.float64), uv.astype(np.float64))
+        np.testing.assert_array_equal(np.asarray(ok), ok_ref)
+        np.testing.assert_allclose(np.asarray(d)[ok_ref], d_ref[ok_ref], rtol=1e-4)
+        # exact at pixel centres
+        d0, ok0 = P.sample_depth(jnp.asarray(depth), jnp.array([[3.0, 4.0]]))
+        if bool(ok0[0]):
+            np.testing.assert_allclose(float(d0[0]), depth[4, 3], rtol=1e-6)
+
+    def test_projection_matcher_vs_numpy(self):
+        _, stereo, scan = scene(disparity_offset=0.5)
+        m = jax.jit(P.ProjectionMatcher())(jnp.asarray(stereo), CAM, jnp.asarray(scan),
+                                           jnp.ones(len(scan), bool))
+        d, z, matched = ref.projection_match(stereo.astype(np.float64), CAM_TUPLE,
+                                             scan.astype(np.float64), np.ones(len(scan), bool))
+        np.testing.assert_array_equal(np.asarray(m.matched), matched)
+        assert 0.3 * len(scan) < matched.sum() < 0.8 * len(scan)  # about half in view
+        np.testing.assert_allclose(np.asarray(m.camera_depth)[matched], d[matched], rtol=1e-4)
+
+    def test_window_matcher_vs_numpy_and_brute_force(self):
+        _, stereo, scan = scene(disparity_offset=0.5)
+        valid = np.ones(len(scan), bool)
+        valid[::7] = False
+        m = jax.jit(P.WindowMatcher(fill=False))(jnp.asarray(stereo), CAM, jnp.asarray(scan),
+                                                 jnp.asarray(valid))
+        cx, cz, matched = ref.window_match(stereo.astype(np.float64), CAM_TUPLE,
+                                           scan.astype(np.float64), valid)
+        np.testing.assert_array_equal(np.asarray(m.matched), matched)
+        np.testing.assert_allclose(np.asarray(m.camera_depth)[matched], cz[matched], rtol=1e-4)
+        # brute force: smallest distance among all slice points in the window
+        cloud, cvalid = ref.unproject(stereo.astype(np.float64), *CAM_TUPLE)
+        n, off = ref.fit_plane(scan.astype(np.float64), valid)
+        sl = cloud[cvalid & (np.abs(cloud @ n - off) <= 0.1)]
+        step = ref.angular_step(scan.astype(np.float64), valid)
+        for i in np.flatnonzero(matched)[:40]:
+            a, b = scan[i, 0], scan[i, 2]
+            inside = np.abs(sl[:, 0] - a) <= np.hypot(a, b) * step
+            if inside.sum() <= 64:  # exact when the window holds <= max_candidates
+                j = np.argmin((sl[inside, 0] - a) ** 2 + (sl[inside, 2] - b) ** 2)
+                np.testing.assert_allclose(float(m.camera_depth[i]), sl[inside][j, 2], rtol=1e-4)
+
+    def test_fill_missing_vs_numpy(self):
+        rng = np.random.default_rng(2)
+        n = 60
+        lx = rng.uniform(-3, 3, n)
+        lz = rng.uniform(2, 10, n)
+        cx = lx + rng.normal(0, 0.05, n)
+        cz = lz + rng.normal(0, 0.1, n)
+        matched = rng.random(n) < 0.6
+        valid = rng.random(n) < 0.95
+        matched &= valid
+        m = P.Matches(*(jnp.asarray(a, jnp.float32) for a in (lx, lz, cx, cz)),
+                      jnp.asarray(matched), jnp.zeros(n, bool))
+        out = P.fill_missing(m, valid=jnp.asarray(valid))
+        rx, rz, filled = ref.fill_missing(lx, lz, cx, cz, matched, valid)
+        np.testing.assert_array_equal(np.asarray(out.filled), filled)
+        np.testing.assert_allclose(np.asarray(out.camera_depth)[filled], rz[filled], rtol=1e-3,
+                                   atol=1e-3)
+        np.testing.assert_allclose(np.asarray(out.camera_depth)[matched], cz[matched], rtol=1e-6)
+
+    def test_fill_missing_degenerate(self):
+        # repeated x among the three nearest: mean of their depths
+        lx = np.array([0.0, 0.0, 0.0, 1.0])
+        lz = np.array([5.0, 5.1, 5.2, 5.05])
+        cz = np.array([4.0, 5.0, 6.0, 0.0])
+        matched = np.array([True, True, True, False])
+        m = P.Matches(*(jnp.asarray(a, jnp.float32) for a in (lx, lz, lx, cz)),
+                      jnp.asarray(matched), jnp.zeros(4, bool))
+        out = P.fill_missing(m, valid=jnp.ones(4, bool))
+        assert bool(out.filled[3])
+        np.testing.assert_allclose(float(out.camera_depth[3]), 5.0, rtol=1e-6)
+        # fewer than three matches: nothing filled
+        m2 = m._replace(matched=jnp.array([True, True, False, False]))
+        out2 = P.fill_missing(m2, valid=jnp.ones(4, bool))
+        assert not np.asarray(out2.filled).any()
+        # a true parabola through three distinct points is reproduced
+        lx3 = np.array([-1.0, 0.0, 1.0, 0.5])
+        cz3 = 2 * lx3**2 + 3 * lx3 + 4
+        m3 = P.Matches(*(jnp.asarray(a, jnp.float32) for a in (lx3, lz, lx3, cz3)),
+                       jnp.asarray(matched), jnp.zeros(4, bool))
+        out3 = P.fill_missing(m3, valid=jnp.ones(4, bool))
+        np.testing.assert_allclose(float(out3.camera_depth[3]), 2 * 0.25 + 1.5 + 4, rtol=1e-5)
+
+
+# ------------------------------------------------------------------------ composed
+
+
+class TestCorrectDepth:
+    @pytest.mark.parametrize("offset,scale", [(0.5, 1.0), (-0.5, 1.0), (0.0, 0.95),
+                                              (0.0, 1.05)])
+    def test_robust_removes_injected_error(self, offset, scale):
+        truth, stereo, scan = scene(disparity_offset=offset, baseline_scale=scale)
+        noisy = _cauchy_outliers(stereo)
+        res = _correct(jnp.asarray(noisy), CAM, jnp.asarray(scan),
+                              jnp.ones(len(scan), bool))
+        assert int(res.model.status) == P.Status.OK
+        clean = np.abs(noisy - truth) < 0.5 * truth  # pixels that are not outliers
+        before = np.median(np.abs(noisy - truth)[clean])
+        after = np.median(np.abs(np.asarray(res.depth) - truth)[clean])
+        assert before > 0.1 and after < 0.05 * before
+        np.testing.assert_array_equal(np.isnan(np.asarray(res.depth)), np.isnan(noisy))
+
+    def test_paper_works_where_its_assumptions_hold(self):
+        # every scan point in view, vertical structures: the literal method is fine
+        truth, stereo, scan = scene(disparity_offset=0.5)
+        proj = g.project(jnp.asarray(scan), CAM)
+        keep = np.asarray(proj.valid)
+        res = _correct(jnp.asarray(stereo), CAM, jnp.asarray(scan[keep]),
+                              jnp.ones(keep.sum(), bool), method="paper")
+        assert int(res.model.status) == P.Status.OK
+        before = np.median(np.abs(stereo - truth))
+        after = np.median(np.abs(np.asarray(res.depth) - truth))
+        assert after < 0.5 * before  # partial: choosing the nearest candidate biases to D
+
+    @pytest.mark.parametrize("method", ["robust", "paper"])
+    def test_vs_numpy(self, method):
+        _, stereo, scan = scene(disparity_offset=0.5, baseline_scale=0.97)
+        valid = np.ones(len(scan), bool)
+        res = _correct(jnp.asarray(stereo), CAM, jnp.asarray(scan), jnp.asarray(valid),
+                              method=method)
+        out, coeffs, status = ref.correct_depth(stereo.astype(np.float64), CAM_TUPLE,
+                                                scan.astype(np.float64), valid, method=method)
+        assert status == int(res.model.status) == 0
+        np.testing.assert_allclose(np.asarray(res.model.coeffs), coeffs, rtol=5e-3, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(res.depth), out, rtol=5e-3)
+
+    @pytest.mark.parametrize("method", ["robust"])  # eager is slow; paper is jit-tested
+    def test_jit_equals_eager(self, method):
+        _, stereo, scan = scene(disparity_offset=0.5)
+        args = (jnp.asarray(stereo), CAM, jnp.asarray(scan), jnp.ones(len(scan), bool))
+        eager = P.correct_depth(*args, method=method)
+        jitted = jax.jit(lambda d, c, s, v: P.correct_depth(d, c, s, v, method=method))(*args)
+        np.testing.assert_allclose(np.asarray(jitted.depth), np.asarray(eager.depth), rtol=1e-5)
+        np.testing.assert_array_equal(np.asarray(jitted.matched), np.asarray(eager.matched))
+
+    def test_too_few_matches_returns_input(self):
+        _, stereo, scan = scene()
+        behind = scan * np.array([1, 1, -1], np.float32)  # every point behind the camera
+        for method in ("robust", "paper"):
+            res = _correct(jnp.asarray(stereo), CAM, jnp.asarray(behind),
+                                  jnp.ones(len(scan), bool), method=method)
+            assert int(res.model.status) == P.Status.TOO_FEW_PAIRS
+            np.testing.assert_array_equal(np.asarray(res.depth), stereo)
+
+    def test_all_invalid_scan(self):
+        _, stereo, scan = scene()
+        res = _correct(jnp.asarray(stereo), CAM, jnp.asarray(scan),
+                              jnp.zeros(len(scan), bool), method="paper")
+        assert int(res.model.status) == P.Status.TOO_FEW_PAIRS
+        assert not np.asarray(res.matched).any()
+
+
+class TestSequence:
+    def _stack(self):
+        frames = [scene(disparity_offset=o, seed=i) for i, o in enumerate([0.3, 0.5, 0.7])]
+        depth = np.stack([f[1] for f in frames])
+        scans = np.stack([f[2] for f in frames])
+        return depth, scans, np.ones(scans.shape[:2], bool)
+
+    def test_vmap_equals_loop(self):
+        depth, scans, valid = self._stack()
+        seq = P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans), jnp.asarray(valid))
+        for t in range(len(depth)):
+            one = _correct(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]),
+                                  jnp.asarray(valid[t]))
+            np.testing.assert_allclose(np.asarray(seq.depth[t]), np.asarray(one.depth), rtol=1e-5)
+            np.testing.assert_allclose(np.asarray(seq.model.coeffs[t]),
+                                       np.asarray(one.model.coeffs), rtol=1e-5, atol=1e-6)
+
+    def test_pooled_is_one_fit_over_all_pairs(self):
+        depth, scans, valid = self._stack()
+        seq = P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans), jnp.asarray(valid),
+                                 pooled=True)
+        assert seq.model.coeffs.shape == (2,) and seq.depth.shape == depth.shape
+        matcher = jax.jit(P.ProjectionMatcher())
+        m = [matcher(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]), jnp.asarray(valid[t]))
+             for t in range(3)]
+        fit = _fit(jnp.concatenate([x.camera_depth for x in m]),
+                                jnp.concatenate([x.lidar_depth for x in m]),
+                                jnp.concatenate([x.matched for x in m]))
+        np.testing.assert_allclose(np.asarray(seq.model.coeffs), np.asarray(fit.coeffs),
+                                   rtol=1e-5, atol=1e-6)
+        assert int(seq.model.n_pairs) == sum(int(x.matched.sum()) for x in m)
+
+    def test_bad_stack(self):
+        depth, scans, valid = self._stack()
+        with pytest.raises(ValueError, match=r"\(T, 64, 96\)"):
+            P.correct_sequence(jnp.asarray(depth[0]), CAM, jnp.asarray(scans), jnp.asarray(valid))
+        with pytest.raises(ValueError, match="scan_points_cam"):
+            P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans[:2]),
+                               jnp.asarray(valid[:2]))
+
+
+class TestGradient:
+    @staticmethod
+    @jax.jit
+    def _loss_robust(tangent, depth, scan_lidar, T0, reference):
+        return TestGradient._loss(tangent, depth, scan_lidar, T0, reference, "robust")
+
+    @staticmethod
+    @jax.jit
+    def _loss_paper(tangent, depth, scan_lidar, T0, reference):
+        return TestGradient._loss(tangent, depth, scan_lidar, T0, reference, "paper")
+
+    @staticmethod
+    def _loss(tangent, depth, scan_lidar, T0, reference, method):
+        T = g.se3_exp(tangent) @ T0
+        res = P.correct_depth_from_lidar(depth, CAM, scan_lidar, jnp.ones(len(scan_lidar), bool),
+                                         T, method=method)
+        err = jnp.where(jnp.isfinite(res.depth), res.depth - reference, 0.0)
+        return jnp.mean(err**2)
+
+    @pytest.mark.parametrize("method", ["robust", "paper"])
+    def test_grad_wrt_extrinsic_matches_finite_differences(self, method):
+        with jax.enable_x64(True):
+            truth, stereo, scan_cam = scene(disparity_offset=0.5)
+            # lidar frame = camera frame rotated (x fwd, y left, z up), 0.3 m above
+            T0 = np.array([[0, -1, 0, 0.02], [0, 0, -1, -0.3], [1, 0, 0, -0.05], [0, 0, 0, 1.0]])
+            inv = np.linalg.inv(T0)
+            scan_lidar = scan_cam.astype(np.float64) @ inv[:3, :3].T + inv[:3, 3]
+            args = (jnp.asarray(stereo, jnp.float64), jnp.asarray(scan_lidar), jnp.asarray(T0),
+                    jnp.asarray(truth, jnp.float64))
+            loss = self._loss_robust if method == "robust" else self._loss_paper
+            x0 = jnp.asarray([0.01, -0.005, 0.02, 0.002, -0.003, 0.001])
+            grad = jax.jit(jax.grad(loss))(x0, *args)
+            assert np.isfinite(np.asarray(grad)).all() and np.abs(np.asarray(grad)).max() > 0
+            eps = 1e-6
+            for i in range(6):
+                e = jnp.zeros(6).at[i].set(eps)
+                fd = (loss(x0 + e, *args) - loss(x0 - e, *args)) / (2 * eps)
+                np.testing.assert_allclose(float(grad[i]), float(fd), rtol=2e-3,
+                                           atol=1e-6 * float(np.abs(grad).max()) + 1e-9)
+
+    def test_grad_finite_when_nothing_matches(self):
+        _, stereo, scan_cam = scene()
+        T0 = jnp.eye(4).at[2, 2].set(-1.0).at[0, 0].set(-1.0)  # scan flipped behind
+        grad = jax.grad(self._loss_robust)(jnp.zeros(6), jnp.asarray(stereo),
+                                           jnp.asarray(scan_cam), T0, jnp.asarray(stereo))
+        assert np.isfinite(np.asarray(grad)).all()
