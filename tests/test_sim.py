@@ -120,6 +120,18 @@ def test_true_ranges_scores_points_against_the_surface(frame):
     assert np.abs(np.linalg.norm(mb.points, axis=1) - truth).max() < 0.1  # 10 sigma
 
 
+def test_open_room_gives_missing_returns_and_infinite_depth():
+    scene = sim.indoor_scene(0, ceiling=False)
+    T = _translation(0.0, 0.0, 1.3)
+    mb = sim.scan_multibeam(scene, T, sim.MultiBeamLidar.vlp16(azimuth_step=np.deg2rad(1.0)))
+    hit = mb.range_image > 0
+    assert not hit[0].all() and hit[-1].all()           # top ring sees sky, bottom the floor
+    assert len(mb.points) == hit.sum()
+    pair = sim.render_stereo(scene, sim.Rig(stereo=SMALL).T_rig_cam, SMALL)
+    assert np.isinf(pair.depth[0]).all() and np.isfinite(pair.depth[-1]).all()
+    assert pair.left[0].max() < 10                      # black sky, up to image noise
+
+
 # --------------------------------------------------------------------------- multi-beam
 
 
@@ -250,7 +262,8 @@ def test_lidar_points_project_onto_the_exact_depth(frame):
 
 def test_extrinsic_offset_is_applied_on_the_right_and_moves_projections(frame):
     offset = np.array([0.0, 0.1, 0.0, 0.0, 0.0, 0.02])
-    f = sim.simulate(1, seed=0, rig=_rig(), errors=sim.Errors(extrinsic_offset=tuple(offset)))[0]
+    f = sim.simulate(1, seed=0, rig=_rig(multibeam=None),
+                     errors=sim.Errors(extrinsic_offset=tuple(offset)))[0]
     delta = np.asarray(se3_exp(offset.astype(np.float32)), dtype=np.float64)
     for reported, true in [(f.T_cam_planar, f.truth.T_cam_planar),
                            (f.T_cam_multibeam, f.truth.T_cam_multibeam)]:

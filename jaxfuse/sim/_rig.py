@@ -115,7 +115,7 @@ class Errors:
         return T_cam_lidar @ delta
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Truth:
     """Exact ground truth of a frame (metres, ``(4, 4)`` transforms)."""
 
@@ -129,7 +129,7 @@ class Truth:
     T_world_multibeam: np.ndarray
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame:
     """Everything the rig records at one time step, as a user would receive it.
 

@@ -28,7 +28,7 @@ class Box:
                              "on every axis")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Hit:
     """Result of :meth:`Scene.raycast` for ``N`` rays.
 
@@ -160,7 +160,7 @@ class Scene:
         return np.where(r > 0, out, np.nan)
 
 
-def indoor_scene(seed: int = 0) -> Scene:
+def indoor_scene(seed: int = 0, *, ceiling: bool = True) -> Scene:
     """The built-in room, in the spirit of the planar-lidar-and-stereo paper.
 
     A closed room (inside ``x`` in [-2, 10], ``y`` in [-4, 4], ``z`` in [0, 2.8] m)
@@ -170,11 +170,12 @@ def indoor_scene(seed: int = 0) -> Scene:
     positions and sizes are jittered by ``seed`` (one of them lower than the lidar
     plane, so only the cameras and the multi-beam lidar see it). Table and arch do
     not depend on the seed. The seed also keys the surface textures.
+    ``ceiling=False`` opens the room to the sky: upward rays then hit nothing (lidar
+    returns missing, camera depth ``inf``, black pixels).
     """
     rng = np.random.default_rng([seed, 1])
     boxes = [
         Box("floor", (-2.2, -4.2, -0.2), (10.2, 4.2, 0.0)),
-        Box("ceiling", (-2.2, -4.2, 2.8), (10.2, 4.2, 3.0)),
         Box("wall_back", (-2.2, -4.2, 0.0), (-2.0, 4.2, 2.8)),
         Box("wall_front", (10.0, -4.2, 0.0), (10.2, 4.2, 2.8)),
         Box("wall_left", (-2.0, 4.0, 0.0), (10.0, 4.2, 2.8)),
@@ -199,4 +200,6 @@ def indoor_scene(seed: int = 0) -> Scene:
             h = min(h, 0.35)  # stays below the planar lidar
         boxes.append(Box(f"crate_{i}", (cx - sx / 2, cy - sy / 2, 0.0),
                          (cx + sx / 2, cy + sy / 2, h)))
+    if ceiling:
+        boxes.append(Box("ceiling", (-2.2, -4.2, 2.8), (10.2, 4.2, 3.0)))
     return Scene(tuple(boxes), seed=seed)

@@ -73,7 +73,7 @@ class PlanarLidar:
         return -self.field_of_view / 2 + self.angular_step * np.arange(n)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlanarScan:
     """One planar scan of ``N`` beams (lidar frame).
 
@@ -165,7 +165,7 @@ class MultiBeamLidar:
         return -np.pi + self.azimuth_step * np.arange(int(round(2 * np.pi / self.azimuth_step)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MultiBeamScan:
     """One multi-beam scan (lidar frame), returns only, ordered ring by ring (ring 0 =
     top) and by ascending azimuth within a ring, like a KITTI ``.bin``.
@@ -250,7 +250,7 @@ class StereoCamera:
         return PinholeCamera.from_matrix(self.K, width=self.width, height=self.height)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StereoPair:
     """A rendered rectified pair.
 

@@ -8,6 +8,8 @@ scales from 3 cm to 0.8 m.
 
 from __future__ import annotations
 
+import colorsys
+
 import numpy as np
 
 from ._scene import Hit, Scene
@@ -45,8 +47,12 @@ def _value_noise(u: np.ndarray, v: np.ndarray, key: np.ndarray) -> np.ndarray:
 
 
 def _base_colours(scene: Scene) -> np.ndarray:
+    """``(M, 3)`` RGB per box: hues spread by the golden ratio, so neighbours differ."""
     rng = np.random.default_rng([scene.seed, 2])
-    return rng.uniform(0.35, 1.0, size=(len(scene.boxes), 3))
+    m = len(scene.boxes)
+    hue = (rng.uniform() + 0.618034 * np.arange(m)) % 1.0
+    sat, val = rng.uniform(0.3, 0.7, m), rng.uniform(0.65, 1.0, m)
+    return np.array([colorsys.hsv_to_rgb(*c) for c in zip(hue, sat, val)])
 
 
 def shade(scene: Scene, points_world: np.ndarray, hit: Hit) -> np.ndarray:
