@@ -65,6 +65,9 @@ def test_raycast_single_box_exact():
     assert np.isinf(hit.t[3]) and hit.box[3] == -1          # passes above the box
     np.testing.assert_array_equal(hit.face[[0, 1, 2, 4]], [0, 0, 3, 5])  # -x, -x, +y, +z
     np.testing.assert_array_equal(hit.normal[[0, 2, 4]], [[-1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    seen = scene.visible_from(np.array([0.0, 0.0, 1.0]),
+                              np.array([[3.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.5, 0.0, 1.0]]))
+    np.testing.assert_array_equal(seen, [False, True, True])
 
 
 def test_planar_beams_hit_walls_at_known_distance():
@@ -238,26 +241,41 @@ def test_extrinsics_follow_the_axis_conventions(frame):
     np.testing.assert_allclose(R, [[0, -1, 0], [0, 0, -1], [1, 0, 0]], atol=1e-12)
     # The planar lidar sits 0.5 m below and 0.05 m ahead of the left camera, 0.06 m to its right.
     np.testing.assert_allclose(frame.truth.T_cam_planar[:3, 3], [0.06, 0.5, 0.05], atol=1e-12)
+    # Pitching the camera down turns the lidar's forward axis up in the image (-y).
+    pitched = sim.Rig(camera_pitch=np.deg2rad(10.0)).T_cam_planar[:3, :3]
+    np.testing.assert_allclose(pitched[:, 0], [0, -np.sin(np.deg2rad(10)), np.cos(np.deg2rad(10))],
+                               atol=1e-12)
     np.testing.assert_array_equal(frame.T_cam_planar, frame.truth.T_cam_planar)
 
 
-def test_lidar_points_project_onto_the_exact_depth(frame):
+@pytest.mark.parametrize("pitch_deg", [0.0, 8.0])
+def test_lidar_points_project_onto_the_exact_depth(pitch_deg):
     """Noise-free lidar points, moved into the camera with the true extrinsic, have the
-    camera depth of the pixel they land on (away from depth edges)."""
-    for scan, T in [(frame.planar, frame.truth.T_cam_planar),
-                    (frame.multibeam, frame.truth.T_cam_multibeam)]:
+    camera's exact depth at the pixel they land on when the camera sees them, and lie
+    behind it when something occludes them."""
+    rig = _rig(camera_pitch=np.deg2rad(pitch_deg))
+    frame = sim.simulate(1, seed=0, rig=rig)[0]
+    scene = sim.indoor_scene(0)
+    h, w = frame.depth.shape
+    for scan, T, T_world in [
+            (frame.planar, frame.truth.T_cam_planar, frame.truth.T_world_planar),
+            (frame.multibeam, frame.truth.T_cam_multibeam, frame.truth.T_world_multibeam)]:
         ranges = np.linalg.norm(scan.points, axis=1)
-        points = scan.points[ranges > 0] / ranges[ranges > 0, None] * scan.true_ranges[
-            ranges > 0, None]
-        cam = _to_cam(T, points.astype(np.float64))
-        front = cam[:, 2] > 0.1
-        uv = np.rint(_project(frame.K, cam[front])).astype(int)
-        h, w = frame.depth.shape
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        z = cam[front][inside, 2]
+        keep = ranges > 0
+        points = (scan.points[keep] / ranges[keep, None] * scan.true_ranges[keep, None]
+                  ).astype(np.float64)
+        cam = _to_cam(T, points)
+        uv = np.rint(_project(frame.K, cam)).astype(int)
+        inside = ((cam[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0)
+                  & (uv[:, 1] < h))
+        z = cam[inside, 2]
         depth = frame.depth[uv[inside, 1], uv[inside, 0]]
-        assert inside.sum() > 50
-        assert np.median(np.abs(depth - z) / z) < 0.01
+        world = points[inside] @ T_world[:3, :3].T + T_world[:3, 3]
+        seen = scene.visible_from(frame.truth.T_world_cam[:3, 3], world)
+        assert seen.sum() > 50
+        assert np.median(np.abs(depth[seen] - z[seen]) / z[seen]) < 0.01
+        if (~seen).sum() > 10:                           # occluded: something is in front
+            assert np.median(z[~seen] - depth[~seen]) > 0.05
 
 
 def test_extrinsic_offset_is_applied_on_the_right_and_moves_projections(frame):

@@ -140,6 +140,21 @@ class Scene:
         face = np.where(ok, 2 * axis + side, -1)
         return Hit(t, box, face)
 
+    def visible_from(self, origin, points_world, *, tolerance: float = 0.05) -> np.ndarray:
+        """``(N,)`` bool: nothing blocks the segment from ``origin`` ``(3,)`` to each of
+        ``points_world`` ``(N, 3)``. A surface point (e.g. a lidar return) counts as
+        visible when the first hit lies at most ``tolerance`` metres before it: keep
+        it above the points' noise (the default suits 1 cm range noise). The ground
+        truth for occlusion handling (z-buffering) when colouring lidar points."""
+        o = np.asarray(origin, dtype=np.float64)
+        p = np.asarray(points_world, dtype=np.float64)
+        if o.shape != (3,) or p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"need origin (3,) and points_world (N, 3), got {o.shape}, {p.shape}")
+        seg = p - o
+        length = np.linalg.norm(seg, axis=1)
+        t = self.raycast(o, seg / np.where(length > 0, length, 1.0)[:, None]).t
+        return t >= length - tolerance
+
     def true_ranges(self, T_world_sensor, points_sensor) -> np.ndarray:
         """Exact range (metres) to the scene along the direction of each point.
 
