@@ -11,9 +11,12 @@ import numpy as np
 from .. import sim
 from .._atomic import write_png
 from ..geometry import project, transform_points
-from ..stereo import compute_disparity, disparity_to_depth
+from ..stereo import SGBMParams, compute_disparity, disparity_to_depth
 
 _MAX_DEPTH = 10.0  # metres: colour scale of the depth figures
+# 64 disparities cover depths from f·B/64 = 0.7 m and leave fewer invalid columns at the
+# left edge of a 640-pixel image than the KITTI-sized default of 128.
+SGBM = SGBMParams(num_disparities=64)
 
 
 def _colour_depth(depth: np.ndarray) -> np.ndarray:
@@ -82,7 +85,7 @@ def run(out: Path) -> dict:
     scene = sim.indoor_scene(0)
     frame = sim.render_frame(scene, sim.trajectory(1)[0], seed=0)
 
-    disparity = compute_disparity(frame.left, frame.right)
+    disparity = compute_disparity(frame.left, frame.right, SGBM)
     stereo_depth, valid = disparity_to_depth(disparity, focal=frame.focal,
                                              baseline=frame.baseline)
     both = valid & np.isfinite(frame.depth)
