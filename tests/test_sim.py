@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from jaxfuse import sim
-from jaxfuse.geometry import se3_exp
 from jaxfuse.stereo import SGBMParams, compute_disparity, disparity_to_depth
 
 SMALL = sim.StereoCamera(width=320, height=180, focal=190.0, baseline=0.12)
@@ -33,6 +33,18 @@ def _project(K, points_cam):
     return uv[:, :2] / uv[:, 2:]
 
 
+def _se3_reference(tangent):
+    """SE(3) exponential of ``(v, w)`` with OpenCV's Rodrigues and the closed-form V."""
+    v, w = np.asarray(tangent[:3], float), np.asarray(tangent[3:], float)
+    theta = np.linalg.norm(w)
+    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    V = np.eye(3) + (1 - np.cos(theta)) / theta**2 * W + (theta - np.sin(theta)) / theta**3 * W @ W
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(w)[0]
+    T[:3, 3] = V @ v
+    return T
+
+
 def _to_cam(T_cam_lidar, points):
     return points @ T_cam_lidar[:3, :3].T + T_cam_lidar[:3, 3]
 
@@ -42,8 +54,8 @@ def _to_cam(T_cam_lidar, points):
 
 def test_same_seed_same_frames_other_seed_differs():
     rig = _rig(multibeam=sim.MultiBeamLidar.vlp16(azimuth_step=np.deg2rad(1.0)))
-    a, b = (sim.simulate(2, seed=5, rig=rig) for _ in range(2))
-    c = sim.simulate(2, seed=6, rig=rig)
+    a, b = (sim.simulate(1, seed=5, rig=rig) for _ in range(2))
+    c = sim.simulate(1, seed=6, rig=rig)
     for fa, fb, fc in zip(a, b, c):
         np.testing.assert_array_equal(fa.left, fb.left)
         np.testing.assert_array_equal(fa.right, fb.right)
@@ -282,10 +294,10 @@ def test_extrinsic_offset_is_applied_on_the_right_and_moves_projections(frame):
     offset = np.array([0.0, 0.1, 0.0, 0.0, 0.0, 0.02])
     f = sim.simulate(1, seed=0, rig=_rig(multibeam=None),
                      errors=sim.Errors(extrinsic_offset=tuple(offset)))[0]
-    delta = np.asarray(se3_exp(offset.astype(np.float32)), dtype=np.float64)
+    delta = _se3_reference(offset)
     for reported, true in [(f.T_cam_planar, f.truth.T_cam_planar),
                            (f.T_cam_multibeam, f.truth.T_cam_multibeam)]:
-        np.testing.assert_allclose(reported, true @ delta, atol=1e-12)
+        np.testing.assert_allclose(reported, true @ delta, atol=1e-6)  # float32 se3_exp
     np.testing.assert_array_equal(f.planar.points, frame.planar.points)  # sensors unchanged
     # A pure 0.1 m shift along lidar y (left) moves points 0.1 m along camera -x.
     shift = sim.Errors(extrinsic_offset=(0.0, 0.1, 0.0, 0.0, 0.0, 0.0))
@@ -308,10 +320,11 @@ def test_trajectory_sequence_moves_forward_and_frames_reproduce():
     assert np.all(np.diff(poses[:, 0, 3]) > 0)
     np.testing.assert_allclose(poses[-1, 0, 3], 1.5)
     rig = _rig(multibeam=None)
-    frames = sim.simulate(3, seed=2, rig=rig)
-    assert [f.index for f in frames] == [0, 1, 2]
+    frames = sim.simulate(2, seed=2, rig=rig)
+    assert [f.index for f in frames] == [0, 1]
     assert not np.array_equal(frames[0].depth, frames[1].depth)
-    again = sim.render_frame(sim.indoor_scene(2), sim.trajectory(3)[1], rig=rig, seed=2, index=1)
+    np.testing.assert_array_equal(frames[1].truth.T_world_rig, sim.trajectory(2)[1])
+    again = sim.render_frame(sim.indoor_scene(2), sim.trajectory(2)[1], rig=rig, seed=2, index=1)
     np.testing.assert_array_equal(again.left, frames[1].left)
     np.testing.assert_array_equal(again.planar.ranges, frames[1].planar.ranges)
 

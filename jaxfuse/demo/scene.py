@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -56,9 +57,8 @@ def _top_view(scene: sim.Scene, frame: sim.Frame, *, px_per_m: float = 50.0) -> 
         cv2.rectangle(img, (int(c0), int(r0)), (int(c1), int(r1)),
                       (90, 90, 90) if crosses else (170, 170, 170), -1 if crosses else 1)
     scan = frame.planar
-    world = transform_points(jnp.asarray(frame.truth.T_world_planar, jnp.float32),
-                             jnp.asarray(scan.points[scan.valid]))
-    world = np.asarray(world)
+    T = frame.truth.T_world_planar
+    world = scan.points[scan.valid] @ T[:3, :3].T + T[:3, 3]
     cols, rows = to_px(world[:, 0], world[:, 1])
     for c, r in zip(cols, rows):
         cv2.circle(img, (int(c), int(r)), 2, (220, 30, 30), -1)
@@ -67,12 +67,17 @@ def _top_view(scene: sim.Scene, frame: sim.Frame, *, px_per_m: float = 50.0) -> 
     return img
 
 
+@jax.jit
+def _lidar_to_pixels(T_cam_lidar, points_lidar, camera):
+    return project(transform_points(T_cam_lidar, points_lidar), camera)
+
+
 def _overlay(frame: sim.Frame, points_lidar: np.ndarray, T_cam_lidar: np.ndarray,
              image: np.ndarray, *, radius: int, colour=None) -> tuple[np.ndarray, int]:
     """Draw lidar points (coloured by depth unless ``colour`` is given) into
     ``image``; returns it and the number of points in view."""
-    cam = transform_points(jnp.asarray(T_cam_lidar, jnp.float32), jnp.asarray(points_lidar))
-    proj = project(cam, frame.camera)
+    proj = _lidar_to_pixels(jnp.asarray(T_cam_lidar, jnp.float32), jnp.asarray(points_lidar),
+                            frame.camera)
     uv, depth, valid = (np.asarray(a) for a in proj)
     colours = (_colour_depth(depth[valid][None, :])[0] if colour is None
                else np.tile(colour, (int(valid.sum()), 1)))

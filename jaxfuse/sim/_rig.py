@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -19,6 +20,8 @@ from ._sensors import (MultiBeamLidar, MultiBeamScan, PlanarLidar, PlanarScan, S
                        render_stereo, scan_multibeam, scan_planar)
 
 __all__ = ["Errors", "Frame", "Rig", "Truth", "render_frame", "simulate", "trajectory"]
+
+_se3_exp = jax.jit(se3_exp)  # one compiled program: faster to first use than eager ops
 
 
 def _translation(x, y, z) -> np.ndarray:
@@ -111,7 +114,7 @@ class Errors:
         offset = np.asarray(self.extrinsic_offset, dtype=np.float64)
         if not offset.any():
             return np.array(T_cam_lidar, dtype=np.float64)
-        delta = np.asarray(se3_exp(jnp.asarray(offset, dtype=jnp.float32)), dtype=np.float64)
+        delta = np.asarray(_se3_exp(jnp.asarray(offset, dtype=jnp.float32)), dtype=np.float64)
         return T_cam_lidar @ delta
 
 
