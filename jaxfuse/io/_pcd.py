@@ -1,0 +1,275 @@
+"""PCD (Point Cloud Library) files in all three encodings, and binary PLY output.
+
+Reading is plain numpy: the header gives a structured dtype; ``ascii`` is parsed as
+text, ``binary`` is the packed row-major records, ``binary_compressed`` is one LZF
+block holding the fields column by column (needs the ``lzf`` module, installed with
+``pip install "jaxfuse[io]"``).
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .._atomic import atomic_path
+from ._common import require_file
+
+__all__ = ["PointCloud", "read_pcd", "write_pcd", "write_ply"]
+
+_HEADER_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT",
+                "VIEWPOINT", "POINTS", "DATA")
+_ENCODINGS = ("ascii", "binary", "binary_compressed")
+_MAX_HEADER_BYTES = 64 * 1024
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """A point cloud read from a file, NaN points removed.
+
+    Attributes:
+        points: ``(N, 3)`` float32 x, y, z in the file's frame (metres).
+        fields: every field of the file by name, ``(N,)`` or ``(N, count)``, in the
+            file's dtype (x, y, z included; padding fields ``_`` dropped).
+        ring: ``(N,)`` int32 laser index from a ``ring`` or ``channel`` field, else None.
+        intensity: ``(N,)`` float32 from an ``intensity`` field, else None.
+        index: ``(N,)`` int64 position of each kept point in the file's row-major
+            ``(height, width)`` grid, so organized clouds can be rebuilt.
+        shape: ``(height, width)`` as stored in the file.
+    """
+
+    points: np.ndarray
+    fields: dict
+    ring: np.ndarray | None
+    intensity: np.ndarray | None
+    index: np.ndarray
+    shape: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _field_dtype(path, name: str, size: int, kind: str) -> np.dtype:
+    kinds = {"F": "f", "U": "u", "I": "i"}
+    if kind not in kinds or size not in ((4, 8) if kind == "F" else (1, 2, 4, 8)):
+        raise ValueError(f"{path}: field {name!r} has unsupported TYPE {kind} SIZE {size}")
+    return np.dtype(f"<{kinds[kind]}{size}")
+
+
+def _parse_header(path: Path, blob: bytes) -> tuple[dict, int]:
+    """Return (header dict, byte offset of the data) from the start of a PCD file."""
+    header: dict[str, list[str]] = {}
+    offset = 0
+    while True:
+        end = blob.find(b"\n", offset)
+        if end < 0 or end > _MAX_HEADER_BYTES:
+            raise ValueError(f"{path}: not a PCD file (no DATA line in the header)")
+        line = blob[offset:end].decode("ascii", errors="replace").strip()
+        offset = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        if key not in _HEADER_KEYS:
+            raise ValueError(f"{path}: not a PCD file (unexpected header line {line[:40]!r})")
+        header[key] = values
+        if key == "DATA":
+            return header, offset
+
+
+def _layout(path: Path, header: dict) -> tuple[np.dtype, int, tuple[int, int]]:
+    for key in ("FIELDS", "SIZE", "TYPE", "DATA"):
+        if key not in header:
+            raise ValueError(f"{path}: PCD header has no {key} line")
+    names, sizes, types = header["FIELDS"], header["SIZE"], header["TYPE"]
+    counts = header.get("COUNT", ["1"] * len(names))
+    if not (len(names) == len(sizes) == len(types) == len(counts)):
+        raise ValueError(f"{path}: PCD header FIELDS/SIZE/TYPE/COUNT lengths differ")
+    try:
+        width = int(header.get("WIDTH", ["0"])[0])
+        height = int(header.get("HEIGHT", ["1"])[0])
+        n = int(header["POINTS"][0]) if "POINTS" in header else width * height
+        sizes, counts = [int(s) for s in sizes], [int(c) for c in counts]
+    except (ValueError, IndexError):
+        raise ValueError(f"{path}: PCD header has a non-integer WIDTH/HEIGHT/POINTS/SIZE/COUNT") from None
+    if width * height != n:
+        raise ValueError(f"{path}: PCD header WIDTH x HEIGHT = {width * height} but POINTS = {n}")
+    entries = []
+    for i, (name, size, kind, count) in enumerate(zip(names, sizes, types, counts)):
+        dt = _field_dtype(path, name, size, kind)
+        # Padding fields may repeat; give them unique names, dropped after reading.
+        key = f"_pad{i}" if name == "_" else name
+        entries.append((key, dt, (count,)) if count > 1 else (key, dt))
+    return np.dtype(entries), n, (height, width)
+
+
+def _read_ascii(path, body: bytes, dtype: np.dtype, n: int) -> np.ndarray:
+    try:
+        records = np.loadtxt(io.BytesIO(body), dtype=dtype, ndmin=1, comments=None)
+    except ValueError as err:
+        raise ValueError(f"{path}: corrupt ascii PCD data ({err})") from None
+    if len(records) != n:
+        raise ValueError(f"{path}: ascii PCD has {len(records)} points, header says {n} "
+                         "(truncated file?)")
+    return records
+
+
+def _read_binary(path, body: bytes, dtype: np.dtype, n: int) -> np.ndarray:
+    need = n * dtype.itemsize
+    if len(body) < need:
+        raise ValueError(f"{path}: binary PCD data has {len(body)} bytes, expected {need} "
+                         f"for {n} points (truncated file)")
+    return np.frombuffer(body, dtype=dtype, count=n).copy()
+
+
+def _read_compressed(path, body: bytes, dtype: np.dtype, n: int) -> np.ndarray:
+    try:
+        import lzf
+    except ImportError:
+        raise ImportError(f"{path}: reading binary_compressed PCD needs the 'lzf' module: "
+                          'pip install "jaxfuse[io]"') from None
+    if len(body) < 8:
+        raise ValueError(f"{path}: binary_compressed PCD is truncated (no size words)")
+    packed, unpacked = struct.unpack("<II", body[:8])
+    if unpacked != n * dtype.itemsize:
+        raise ValueError(f"{path}: binary_compressed PCD holds {unpacked} bytes, expected "
+                         f"{n * dtype.itemsize} for {n} points (corrupt header or data)")
+    if len(body) < 8 + packed:
+        raise ValueError(f"{path}: binary_compressed PCD data has {len(body) - 8} bytes, "
+                         f"expected {packed} (truncated file)")
+    try:
+        raw = lzf.decompress(body[8:8 + packed], unpacked) if unpacked else b""
+    except ValueError:
+        raw = None
+    if raw is None or len(raw) != unpacked:
+        raise ValueError(f"{path}: binary_compressed PCD data does not decompress (corrupt file)")
+    # Column-major: all values of field 0, then all of field 1, ...
+    records = np.empty(n, dtype=dtype)
+    start = 0
+    for name in dtype.names:
+        sub = dtype.fields[name][0]
+        nbytes = n * sub.itemsize
+        column = np.frombuffer(raw, dtype=sub.base, count=n * max(1, int(np.prod(sub.shape))),
+                               offset=start)
+        records[name] = column.reshape((n, *sub.shape))
+        start += nbytes
+    return records
+
+
+def read_pcd(path) -> PointCloud:
+    """Read a PCD file (``ascii``, ``binary`` or ``binary_compressed``).
+
+    Points whose x, y or z is not finite (the holes of organized clouds) are dropped
+    together with their other fields; ``index`` keeps where each survivor came from.
+    ``ring`` comes from a field named ``ring`` or, failing that, ``channel``.
+    """
+    path = require_file(path, "PCD file")
+    blob = path.read_bytes()
+    header, offset = _parse_header(path, blob)
+    dtype, n, shape = _layout(path, header)
+    for axis in "xyz":
+        if axis not in dtype.names:
+            raise ValueError(f"{path}: PCD has no {axis!r} field (fields: {', '.join(dtype.names)})")
+    encoding = header["DATA"][0].lower() if header["DATA"] else ""
+    readers = {"ascii": _read_ascii, "binary": _read_binary,
+               "binary_compressed": _read_compressed}
+    if encoding not in readers:
+        raise ValueError(f"{path}: unknown PCD encoding {encoding!r} (expected one of "
+                         f"{', '.join(_ENCODINGS)})")
+    records = readers[encoding](path, blob[offset:], dtype, n)
+
+    xyz = np.stack([records[a] for a in "xyz"], axis=1).astype(np.float32)
+    keep = np.isfinite(xyz).all(axis=1)
+    index = np.flatnonzero(keep)
+    fields = {name: np.ascontiguousarray(records[name][keep]) for name in dtype.names
+              if not name.startswith("_pad")}
+    ring_name = next((k for k in ("ring", "channel") if k in fields), None)
+    ring = fields[ring_name].astype(np.int32) if ring_name else None
+    intensity = fields["intensity"].astype(np.float32) if "intensity" in fields else None
+    return PointCloud(xyz[keep], fields, ring, intensity, index, shape)
+
+
+def _pcd_type(dt: np.dtype) -> tuple[str, int]:
+    kind = {"f": "F", "u": "U", "i": "I", "b": "U"}.get(dt.kind)
+    if kind is None:
+        raise ValueError(f"cannot store dtype {dt} in a PCD file")
+    return kind, dt.itemsize
+
+
+def write_pcd(path, points, fields: dict | None = None) -> None:
+    """Write a binary PCD atomically.
+
+    Args:
+        path: output file.
+        points: ``(N, 3)`` x, y, z, stored as float32.
+        fields: optional extra per-point arrays by name, ``(N,)`` or ``(N, count)``,
+            stored in their own dtype (e.g. ``{"intensity": f32, "ring": u16}``).
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    columns = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
+    columns = {k: v.astype(np.float32) for k, v in columns.items()}
+    for name, values in (fields or {}).items():
+        values = np.asarray(values)
+        if name in columns or not name.isidentifier():
+            raise ValueError(f"bad PCD field name {name!r} (duplicate or not an identifier)")
+        if values.dtype == np.bool_:
+            values = values.astype(np.uint8)
+        if values.shape[:1] != (len(points),) or values.ndim > 2:
+            raise ValueError(f"field {name!r} has shape {values.shape}, expected "
+                             f"({len(points)},) or ({len(points)}, count)")
+        columns[name] = values
+    entries = [(k, v.dtype.newbyteorder("<"), v.shape[1:]) for k, v in columns.items()]
+    records = np.empty(len(points), dtype=entries)
+    for name, values in columns.items():
+        records[name] = values
+    types = [_pcd_type(v.dtype) for v in columns.values()]
+    counts = [int(np.prod(v.shape[1:])) for v in columns.values()]
+    header = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+        f"FIELDS {' '.join(columns)}\n"
+        f"SIZE {' '.join(str(s) for _, s in types)}\n"
+        f"TYPE {' '.join(t for t, _ in types)}\n"
+        f"COUNT {' '.join(str(c) for c in counts)}\n"
+        f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+        f"POINTS {len(points)}\nDATA binary\n"
+    )
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(header.encode("ascii") + records.tobytes())
+
+
+def write_ply(path, points, colors=None) -> None:
+    """Write a binary little-endian PLY atomically.
+
+    Args:
+        path: output file.
+        points: ``(N, 3)`` x, y, z, stored as float32.
+        colors: optional ``(N, 3)`` uint8 RGB (floats in [0, 1] are scaled by 255).
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    entries = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    props = "property float x\nproperty float y\nproperty float z\n"
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.shape != points.shape:
+            raise ValueError(f"colors must have shape {points.shape}, got {colors.shape}")
+        if colors.dtype.kind == "f":
+            colors = np.round(np.clip(colors, 0.0, 1.0) * 255.0)
+        colors = colors.astype(np.uint8)
+        entries += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        props += "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+    records = np.empty(len(points), dtype=entries)
+    for i, axis in enumerate("xyz"):
+        records[axis] = points[:, i]
+    if colors is not None:
+        for i, channel in enumerate(("red", "green", "blue")):
+            records[channel] = colors[:, i]
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
+              f"{props}end_header\n")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(header.encode("ascii") + records.tobytes())

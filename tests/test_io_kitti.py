@@ -1,0 +1,109 @@
+"""KITTI object-layout reader: the shared frame, and bad input."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from jaxfuse import geometry
+from jaxfuse.io import load_kitti_frame, read_image, read_kitti_calib, read_velodyne_bin, recover_rings
+
+
+@pytest.fixture(scope="module")
+def frame(kitti_root):
+    return load_kitti_frame(kitti_root, 0)
+
+
+def test_shared_frame_shapes(frame):
+    assert frame.frame_id == "000000"
+    assert frame.velodyne.shape == (103_344, 4) and frame.velodyne.dtype == np.float32
+    assert frame.left.shape == (375, 1242, 3) and frame.left.dtype == np.uint8
+    assert frame.right is not None and frame.right.shape == frame.left.shape
+    assert frame.calib.baseline == pytest.approx(0.533, abs=0.005)
+
+
+def test_rings_fall_monotonically(frame):
+    rings, xyz = frame.rings, frame.velodyne[:, :3]
+    assert rings.min() == 0 and rings.max() == 63 and np.all(np.diff(rings) >= 0)
+    elev = np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
+    median = np.array([np.median(elev[rings == r]) for r in range(64)])
+    assert np.all(np.diff(median) < 0)
+    # HDL-64E spans about +2 to -24.8 degrees.
+    assert np.degrees(median[0]) == pytest.approx(2.0, abs=1.5)
+    assert np.degrees(median[-1]) == pytest.approx(-24.0, abs=1.5)
+
+
+def test_projection_into_left_image(frame):
+    calib = frame.calib
+    points_cam = np.asarray(geometry.transform_points(calib.T_cam_velo(2), frame.velodyne[:, :3]))
+    h, w = frame.left.shape[:2]
+    proj = geometry.project(points_cam, geometry.PinholeCamera.from_matrix(calib.K, width=w, height=h))
+    n_in = int(np.asarray(proj.valid).sum())
+    assert 17_500 <= n_in <= 18_100, n_in
+    # Same pixels as KITTI's own chain P2 @ R0_rect @ Tr_velo_to_cam.
+    R0 = np.eye(4); R0[:3, :3] = calib.R0_rect
+    Tr = np.eye(4); Tr[:3] = calib.Tr_velo_to_cam
+    X = np.c_[frame.velodyne[:, :3], np.ones(len(frame.velodyne))].astype(np.float64)
+    uvw = (calib.P2 @ R0 @ Tr @ X.T).T
+    valid = np.asarray(proj.valid)
+    np.testing.assert_allclose(np.asarray(proj.uv)[valid], uvw[valid, :2] / uvw[valid, 2:], atol=0.05)
+
+
+def test_recover_rings_synthetic():
+    az = np.linspace(-np.pi + 0.01, np.pi - 0.01, 100)
+    ring_pts = [np.c_[np.cos(az), np.sin(az), np.full_like(az, -0.01 * k)] for k in range(3)]
+    rings = recover_rings(np.concatenate(ring_pts), n_rings=3)
+    np.testing.assert_array_equal(rings, np.repeat([0, 1, 2], 100))
+    with pytest.raises(ValueError, match="shape"):
+        recover_rings(np.zeros((0, 4)))
+
+
+def _one_line(excinfo):
+    message = str(excinfo.value)
+    assert "\n" not in message
+    return message
+
+
+def test_missing_files(tmp_path):
+    with pytest.raises(FileNotFoundError) as e:
+        load_kitti_frame(tmp_path / "nope", 0)
+    assert "nope" in _one_line(e)
+    (tmp_path / "calib").mkdir()
+    with pytest.raises(FileNotFoundError) as e:
+        load_kitti_frame(tmp_path, 0)
+    assert "000000.txt" in _one_line(e)
+
+
+def test_bin_size_not_multiple_of_16(tmp_path):
+    path = tmp_path / "scan.bin"
+    np.zeros(10, np.float32).tofile(path)  # 40 bytes
+    with pytest.raises(ValueError) as e:
+        read_velodyne_bin(path)
+    assert "scan.bin" in _one_line(e) and "multiple of 16" in str(e.value)
+    path.write_bytes(b"")
+    with pytest.raises(ValueError, match="empty"):
+        read_velodyne_bin(path)
+
+
+def test_calib_missing_key(tmp_path, kitti_root):
+    lines = (kitti_root / "calib" / "000000.txt").read_text().splitlines()
+    path = tmp_path / "calib.txt"
+    path.write_text("\n".join(l for l in lines if not l.startswith("R0_rect")) + "\n")
+    with pytest.raises(ValueError) as e:
+        read_kitti_calib(path)
+    assert "calib.txt" in _one_line(e) and "R0_rect" in str(e.value)
+    path.write_text("P0: 1 2 three\n")
+    with pytest.raises(ValueError, match="non-numeric"):
+        read_kitti_calib(path)
+
+
+def test_undecodable_image(tmp_path, kitti_root):
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_root / "calib", root / "calib")
+    (root / "image_2").mkdir()
+    (root / "image_2" / "000000.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    with pytest.raises(ValueError) as e:
+        load_kitti_frame(root, 0)
+    assert "000000.png" in _one_line(e) and "decode" in str(e.value)
+    with pytest.raises(ValueError, match="decode"):
+        read_image(root / "image_2" / "000000.png")

@@ -1,0 +1,149 @@
+"""PCD reader/writer and PLY writer: encodings, round trips, real files, bad input."""
+
+import numpy as np
+import pytest
+
+from jaxfuse.io import read_pcd, write_pcd, write_ply
+
+pypcd4 = pytest.importorskip("pypcd4")
+
+
+def _cloud(n=40, seed=0):
+    """Few distinct values, so that LZF compresses them (pypcd4 silently writes
+    ``binary`` when compression does not pay)."""
+    rng = np.random.default_rng(seed)
+    return (rng.integers(-8, 8, (n, 3)) / 4).astype(np.float32), \
+        rng.integers(0, 4, n).astype(np.float32) * 10, rng.integers(0, 16, n).astype(np.uint16)
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
+def test_reads_pypcd4_files_in_every_encoding(tmp_path, encoding):
+    xyz, intensity, ring = _cloud()
+    cloud = pypcd4.PointCloud.from_points([xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity, ring],
+                                          ("x", "y", "z", "intensity", "ring"),
+                                          (np.float32, np.float32, np.float32, np.float32, np.uint16))
+    path = tmp_path / f"{encoding}.pcd"
+    cloud.save(path, encoding=pypcd4.Encoding(encoding))
+    assert f"DATA {encoding}\n".encode() in path.read_bytes()
+    pc = read_pcd(path)
+    np.testing.assert_allclose(pc.points, xyz, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(pc.intensity, intensity, rtol=1e-6)
+    np.testing.assert_array_equal(pc.ring, ring)
+    assert pc.ring.dtype == np.int32 and pc.fields["ring"].dtype == np.uint16
+    assert pc.shape == (1, 40) and len(pc) == 40
+
+
+def test_write_pcd_round_trip_and_pypcd4_agrees(tmp_path):
+    xyz, intensity, ring = _cloud(seed=1)
+    normals = np.random.default_rng(2).normal(size=(len(xyz), 3)).astype(np.float64)
+    path = tmp_path / "out.pcd"
+    write_pcd(path, xyz, fields={"intensity": intensity, "channel": ring, "normal": normals})
+    pc = read_pcd(path)
+    np.testing.assert_array_equal(pc.points, xyz)
+    np.testing.assert_array_equal(pc.ring, ring)
+    np.testing.assert_array_equal(pc.fields["normal"], normals)
+    assert pc.fields["normal"].shape == (len(xyz), 3)
+    ref = pypcd4.PointCloud.from_path(path).pc_data
+    np.testing.assert_array_equal(ref["x"], xyz[:, 0])
+    np.testing.assert_array_equal(ref["channel"], ring)
+    assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
+
+
+def test_organized_cloud_drops_nan_points(tmp_path):
+    grid = np.arange(2 * 3 * 3, dtype=np.float32).reshape(6, 3)
+    grid[[1, 4]] = np.nan
+    body = "\n".join(" ".join(f"{v}" for v in row) for row in grid)
+    path = tmp_path / "organized.pcd"
+    path.write_text("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+                    "WIDTH 3\nHEIGHT 2\nPOINTS 6\nDATA ascii\n" + body + "\n")
+    pc = read_pcd(path)
+    assert pc.shape == (2, 3) and len(pc) == 4
+    np.testing.assert_array_equal(pc.index, [0, 2, 3, 5])
+    np.testing.assert_array_equal(pc.points, grid[[0, 2, 3, 5]])
+    assert pc.ring is None and pc.intensity is None
+
+
+def test_write_ply_binary_little_endian(tmp_path):
+    xyz, _, _ = _cloud(seed=3)
+    colors = np.random.default_rng(4).integers(0, 256, (len(xyz), 3)).astype(np.uint8)
+    path = tmp_path / "cloud.ply"
+    write_ply(path, xyz, colors)
+    blob = path.read_bytes()
+    head, body = blob.split(b"end_header\n", 1)
+    assert b"format binary_little_endian 1.0" in head and f"element vertex {len(xyz)}".encode() in head
+    assert head.count(b"property uchar") == 3
+    rec = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                     ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    np.testing.assert_array_equal(np.c_[rec["x"], rec["y"], rec["z"]], xyz)
+    np.testing.assert_array_equal(np.c_[rec["r"], rec["g"], rec["b"]], colors)
+    write_ply(path, xyz)
+    assert len(path.read_bytes().split(b"end_header\n", 1)[1]) == 12 * len(xyz)
+    with pytest.raises(ValueError, match="colors"):
+        write_ply(path, xyz, colors[:3])
+
+
+def test_real_opencalib_pcd(data_root):
+    pc = read_pcd(data_root / "opencalib" / "auto_calib" / "calib.pcd")
+    assert pc.points.shape == (85_546, 3) and pc.points.dtype == np.float32
+    assert set(pc.fields) == {"x", "y", "z", "intensity", "ring", "timestamp"}
+    np.testing.assert_array_equal(np.unique(pc.ring), np.arange(64))
+    assert pc.intensity.shape == (85_546,)
+    ref = pypcd4.PointCloud.from_path(data_root / "opencalib" / "auto_calib" / "calib.pcd").pc_data
+    np.testing.assert_array_equal(ref["ring"], pc.fields["ring"])
+    np.testing.assert_array_equal(ref["z"], pc.points[:, 2])
+
+
+def test_real_vlp16_pcd(data_root):
+    pc = read_pcd(data_root / "velodyne_vlp16" / "1673400472138016708.pcd")
+    assert len(pc) == 14_831
+    assert pc.ring.min() >= 0 and pc.ring.max() == 15
+    # The file numbers channels by elevation: channel c sits at -15 + 2c degrees.
+    elev = np.degrees(np.arcsin(pc.points[:, 2] / pc.fields["distance"]))
+    for c in np.unique(pc.ring):
+        assert np.median(elev[pc.ring == c]) == pytest.approx(-15 + 2 * c, abs=0.05)
+
+
+def _one_line_error(path, match, exc=ValueError):
+    with pytest.raises(exc) as e:
+        read_pcd(path)
+    message = str(e.value)
+    assert "\n" not in message and path.name in message and match in message, message
+
+
+def _binary_pcd(tmp_path, encoding="binary"):
+    path = tmp_path / "good.pcd"
+    xyz, intensity, ring = _cloud()
+    write_pcd(path, xyz, fields={"intensity": intensity})
+    if encoding != "binary":
+        path = tmp_path / f"good_{encoding}.pcd"
+        pypcd4.PointCloud.from_path(tmp_path / "good.pcd").save(path, encoding=pypcd4.Encoding(encoding))
+    blob = path.read_bytes()
+    assert f"DATA {encoding}\n".encode() in blob
+    return blob
+
+
+def test_bad_pcd_files(tmp_path):
+    _one_line_error(tmp_path / "missing.pcd", "not found", FileNotFoundError)
+    good = _binary_pcd(tmp_path)
+    (tmp_path / "short.pcd").write_bytes(good[:-7])
+    _one_line_error(tmp_path / "short.pcd", "truncated")
+    (tmp_path / "enc.pcd").write_bytes(good.replace(b"DATA binary", b"DATA binary_lz4"))
+    _one_line_error(tmp_path / "enc.pcd", "unknown PCD encoding")
+    (tmp_path / "junk.pcd").write_bytes(b"\x00\x01garbage" * 100)
+    _one_line_error(tmp_path / "junk.pcd", "not a PCD file")
+    (tmp_path / "nox.pcd").write_text("FIELDS a y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+                                      "WIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n1 2 3\n")
+    _one_line_error(tmp_path / "nox.pcd", "no 'x' field")
+    (tmp_path / "asc.pcd").write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+                                      "WIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n1 2 3\n4 5 6\n")
+    _one_line_error(tmp_path / "asc.pcd", "truncated")
+
+
+def test_bad_compressed_pcd(tmp_path):
+    good = _binary_pcd(tmp_path, "binary_compressed")
+    (tmp_path / "short.pcd").write_bytes(good[:-10])
+    _one_line_error(tmp_path / "short.pcd", "truncated")
+    head, body = good.split(b"DATA binary_compressed\n", 1)
+    corrupt = body[:8] + bytes([255]) * (len(body) - 8)
+    (tmp_path / "corrupt.pcd").write_bytes(head + b"DATA binary_compressed\n" + corrupt)
+    _one_line_error(tmp_path / "corrupt.pcd", "corrupt")
