@@ -147,3 +147,18 @@ def test_bad_compressed_pcd(tmp_path):
     corrupt = body[:8] + bytes([255]) * (len(body) - 8)
     (tmp_path / "corrupt.pcd").write_bytes(head + b"DATA binary_compressed\n" + corrupt)
     _one_line_error(tmp_path / "corrupt.pcd", "corrupt")
+
+
+def test_compressed_multi_count_field_uses_pcl_layout(tmp_path):
+    """PCL stores one plane per field, each point's ``count`` values together
+    (pypcd4 splits such fields per element; we follow PCL)."""
+    lzf = pytest.importorskip("lzf")
+    xyz = np.zeros((4, 3), np.float32)
+    normal = np.arange(12, dtype=np.float32).reshape(4, 3)
+    raw = b"".join(np.ascontiguousarray(a).tobytes() for a in (*xyz.T, normal))
+    packed = lzf.compress(raw)
+    head = ("FIELDS x y z normal\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 3\nWIDTH 4\nHEIGHT 1\n"
+            "POINTS 4\nDATA binary_compressed\n").encode()
+    path = tmp_path / "normals.pcd"
+    path.write_bytes(head + np.array([len(packed), len(raw)], "<u4").tobytes() + packed)
+    np.testing.assert_array_equal(read_pcd(path).fields["normal"], normal)

@@ -2,7 +2,7 @@
 
 Reading is plain numpy: the header gives a structured dtype; ``ascii`` is parsed as
 text, ``binary`` is the packed row-major records, ``binary_compressed`` is one LZF
-block holding the fields column by column (needs the ``lzf`` module, installed with
+block holding one plane per field, as PCL writes it (needs the ``lzf`` module, installed with
 ``pip install "jaxfuse[io]"``).
 """
 
