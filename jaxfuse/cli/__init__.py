@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)
-    except (CLIError, ValueError, FileNotFoundError, OSError) as err:
+    except (CLIError, ValueError, ImportError, OSError) as err:
         print(f"jaxfuse {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
