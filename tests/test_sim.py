@@ -342,3 +342,40 @@ def test_bad_input_is_rejected_with_a_message():
         sim.render_frame(sim.indoor_scene(0), np.eye(3))
     with pytest.raises(ValueError, match="num_frames"):
         sim.trajectory(0)
+
+
+# --------------------------------------------------------------------------- real sensors
+
+
+def _elevations_deg(points):
+    p = np.asarray(points, dtype=np.float64)
+    return np.rad2deg(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
+
+
+def test_vlp16_layout_matches_a_real_vlp16_scan(data_root):
+    """The real scan's ``channel`` c has elevation -15 + 2c degrees: channel = 15 - ring."""
+    from jaxfuse.io import read_pcd
+
+    path = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
+    if not path.exists():
+        pytest.skip(f"VLP-16 sample not found: {path}")
+    cloud = read_pcd(path)
+    elevation = _elevations_deg(cloud.points)
+    ours = np.rad2deg(sim.MultiBeamLidar.vlp16().ring_elevations)
+    channels = np.unique(cloud.ring)
+    assert len(channels) >= 12
+    real = [np.median(elevation[cloud.ring == c]) for c in channels]
+    np.testing.assert_allclose(real, ours[15 - channels.astype(int)], atol=0.01)
+
+
+def test_hdl64_layout_has_the_block_spacing_of_a_real_kitti_scan(kitti_root):
+    from jaxfuse.io import load_kitti_frame
+
+    frame = load_kitti_frame(kitti_root, 0)
+    elevation = _elevations_deg(frame.velodyne[:, :3])
+    real = np.array([np.median(elevation[frame.rings == r]) for r in range(64)])
+    ours = np.rad2deg(sim.MultiBeamLidar.hdl64().ring_elevations)
+    for gaps in (-np.diff(real), -np.diff(ours)):
+        assert np.all(gaps > 0)
+    for block in (slice(0, 31), slice(32, 63)):
+        assert abs(np.median(-np.diff(real)[block]) - np.median(-np.diff(ours)[block])) < 0.05
