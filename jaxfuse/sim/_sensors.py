@@ -126,8 +126,9 @@ class MultiBeamLidar:
 
     elevations: beam elevation angles (radians), any order; rings are numbered by
     descending elevation, **ring 0 = highest beam** (as KITTI scans are ordered and as
-    range-image rows run). azimuth_step (radians) sets the columns; max_range and
-    range_sigma (Gaussian range noise) in metres. Use :meth:`vlp16` or :meth:`hdl64`.
+    range-image rows run; a real VLP-16's ``channel`` counts from the bottom beam, so
+    there ``channel = 15 - ring``). azimuth_step (radians) sets the columns; max_range
+    and range_sigma (Gaussian range noise) in metres. Use :meth:`vlp16` or :meth:`hdl64`.
     """
 
     elevations: tuple[float, ...]
