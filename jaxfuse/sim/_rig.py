@@ -108,6 +108,8 @@ class Errors:
         if np.shape(self.extrinsic_offset) != (6,):
             raise ValueError("extrinsic_offset must be a 6-vector (v, w), got shape "
                              f"{np.shape(self.extrinsic_offset)}")
+        object.__setattr__(self, "extrinsic_offset",
+                           tuple(float(x) for x in np.asarray(self.extrinsic_offset)))
 
     def perturb(self, T_cam_lidar: np.ndarray) -> np.ndarray:
         """The reported extrinsic for a true ``(4, 4)`` ``T_cam_lidar``."""
