@@ -83,7 +83,9 @@ def fill_missing(lidar_x, lidar_depth, camera_x, camera_depth, matched, valid, *
         i, j = [m for m in range(3) if m != k]
         den = np.where(distinct, (xs[:, k] - xs[:, i]) * (xs[:, k] - xs[:, j]), 1.0)
         parabola += zs[:, k] * (x - xs[:, i]) * (x - xs[:, j]) / den
-    value = np.where(distinct, parabola, zs.mean(axis=1))
+    span = zs.max(axis=1) - zs.min(axis=1)
+    sane = distinct & (parabola >= zs.min(axis=1) - span) & (parabola <= zs.max(axis=1) + span)
+    value = np.where(sane, parabola, zs.mean(axis=1))
     cx[q], cz[q] = x, value
     return cx, cz, filled
 

@@ -120,8 +120,10 @@ def fill_missing(matches: Matches, *, valid: jax.Array, min_separation: float = 
     The three matched lidar points nearest to it in depth are taken; the parabola
     ``z = a x² + b x + c`` through their camera points ``(x, z)`` is evaluated at the
     lidar point's ``x``. Fallbacks: when two of the three camera ``x`` lie within
-    ``min_separation`` metres, the mean of their depths is used; with fewer than three
-    matches in total nothing is filled. ``valid``: ``(N,)`` lidar mask.
+    ``min_separation`` metres, or the parabola leaves the band ``[z_min - s, z_max + s]``
+    of the three depths (``s = z_max - z_min``; extrapolating far from close points),
+    the mean of their depths is used; with fewer than three matches in total nothing
+    is filled. ``valid``: ``(N,)`` lidar mask.
     """
     key = jnp.where(matches.matched, matches.lidar_depth, jnp.inf)
     order = jnp.argsort(key)
@@ -147,7 +149,10 @@ def fill_missing(matches: Matches, *, valid: jax.Array, min_separation: float = 
     num = jnp.where(jnp.eye(3, dtype=bool), 1.0, x[:, :, None] - xs[:, None, :])
     basis = jnp.prod(num / diff_safe, axis=2)
     parabola = jnp.sum(basis * zs, axis=1)
-    depth = jnp.where(distinct, parabola, jnp.mean(zs, axis=1))
+    z_lo, z_hi = jnp.min(zs, axis=1), jnp.max(zs, axis=1)
+    span = z_hi - z_lo
+    sane = distinct & (parabola >= z_lo - span) & (parabola <= z_hi + span)
+    depth = jnp.where(sane, parabola, jnp.mean(zs, axis=1))
 
     filled = valid & ~matches.matched & (n_matched >= 3)
     return matches._replace(
