@@ -145,7 +145,7 @@ def _weight(loss, u):
 
 
 def fit(camera_depth, lidar_depth, mask, *, model="affine_inverse", loss="cauchy",
-        iterations=10, min_pairs=20):
+        iterations=8, min_pairs=20):
     """IRLS as in ``jaxfuse.planar.fit_depth_error``: returns (coeffs, status, scale)."""
     features, target, base, identity = MODELS[model]
     m = mask & np.isfinite(camera_depth) & np.isfinite(lidar_depth) & (camera_depth > 0) \
@@ -154,15 +154,18 @@ def fit(camera_depth, lidar_depth, mask, *, model="affine_inverse", loss="cauchy
     if len(d) < min_pairs:
         return identity, 1, 0.0
     F, y = features(d), target(z) - base(d)
-    floor = 1e-4 * np.sort(np.abs(y))[(len(y) - 1) // 2] + 1e-12
+    floor = 1e-4 * np.abs(y).mean() + 1e-12
 
     def scale(r):
-        return max(1.4826 * np.sort(np.abs(r))[(len(r) - 1) // 2], floor)
+        return max(1.4826 * np.median(np.abs(r)), floor)
 
     r = y - (target(d) - base(d))
     a = identity
-    for _ in range(iterations):
-        w = _weight(loss, r / scale(r))
+    s = scale(r)
+    for it in range(iterations):
+        if it < 2:  # re-estimated for the first two solves, then held
+            s = scale(r)
+        w = _weight(loss, r / s)
         A = (F * w[:, None]).T @ F
         a = np.linalg.solve(A, (F * w[:, None]).T @ y)
         r = y - F @ a
@@ -185,7 +188,7 @@ def correct_depth(depth, cam, points, valid, *, method="robust"):
     """The composed correction (numpy). Returns (corrected depth, coeffs, status)."""
     if method == "robust":
         d, z, matched = projection_match(depth, cam, points, valid)
-        coeffs, status, _ = fit(d, z, matched, iterations=6)
+        coeffs, status, _ = fit(d, z, matched)
         model = "affine_inverse"
     else:
         cx, cz, matched = window_match(depth, cam, points, valid)

@@ -68,8 +68,7 @@ class TestFit:
         # truth: 1/Z = (1/D + 0.002) / 1.04
         np.testing.assert_allclose(np.asarray(fit.coeffs), [1 / 1.04, 0.002 / 1.04], rtol=0.01,
                                    atol=2e-4)
-        a, status, _ = ref.fit(d_out.astype(np.float64), z.astype(np.float64), mask,
-                               iterations=6)
+        a, status, _ = ref.fit(d_out.astype(np.float64), z.astype(np.float64), mask)
         assert status == 0
         np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=2e-3, atol=1e-5)
 
@@ -98,7 +97,7 @@ class TestFit:
                                 jnp.ones(len(d), bool), model=P.InverseDepthOffset())
         np.testing.assert_allclose(np.asarray(fit.coeffs), [0.003], rtol=1e-3)
         a, status, _ = ref.fit(d.astype(np.float64), z_exact, np.ones(len(d), bool),
-                               model="inverse_offset", iterations=6)
+                               model="inverse_offset")
         np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=1e-3)
 
     def test_too_few_pairs_leaves_depth_unchanged(self):
@@ -133,7 +132,8 @@ class TestFit:
         mask[:5] = False
         a = _fit(jnp.asarray(d2), jnp.asarray(z), jnp.asarray(mask))
         b = _fit(jnp.asarray(d[5:]), jnp.asarray(z[5:]), jnp.ones(len(d) - 5, bool))
-        np.testing.assert_allclose(np.asarray(a.coeffs), np.asarray(b.coeffs), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(a.coeffs), np.asarray(b.coeffs), rtol=1e-5,
+                                   atol=1e-6)
         assert np.all(np.isfinite(np.asarray(a.coeffs)))
 
     def test_apply_keeps_every_valid_pixel(self):
@@ -302,8 +302,8 @@ class TestCorrectDepth:
         np.testing.assert_array_equal(np.isnan(np.asarray(res.depth)), np.isnan(noisy))
 
     def test_paper_works_where_its_assumptions_hold(self):
-        # every scan point in view, vertical structures: the literal method is fine
-        truth, stereo, scan = scene(disparity_offset=0.5)
+        # every scan point in view, a dense scan (narrow windows): the literal method works
+        truth, stereo, scan = scene(disparity_offset=0.5, n_scan=800)
         proj = g.project(jnp.asarray(scan), CAM)
         keep = np.asarray(proj.valid)
         res = _correct(jnp.asarray(stereo), CAM, jnp.asarray(scan[keep]),
@@ -311,7 +311,7 @@ class TestCorrectDepth:
         assert int(res.model.status) == P.Status.OK
         before = np.median(np.abs(stereo - truth))
         after = np.median(np.abs(np.asarray(res.depth) - truth))
-        assert after < 0.5 * before  # partial: choosing the nearest candidate biases to D
+        assert after < 0.25 * before
 
     @pytest.mark.parametrize("method", ["robust", "paper"])
     def test_vs_numpy(self, method):

@@ -33,7 +33,7 @@ class CorrectionResult(eqx.Module):
 # method -> (matcher, error model, loss, iterations, min_pairs)
 _METHODS = {
     "paper": (WindowMatcher(), QuadraticDepth(), LeastSquares(), 1, 3),
-    "robust": (ProjectionMatcher(), AffineInverseDepth(), Cauchy(), 6, 20),
+    "robust": (ProjectionMatcher(), AffineInverseDepth(), Cauchy(), 8, 20),
 }
 
 

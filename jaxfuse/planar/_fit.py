@@ -251,13 +251,14 @@ def _solve_weighted(F, y, w, k):
 
 def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.Array, *,
                     model: eqx.Module | None = None, loss: eqx.Module | None = None,
-                    iterations: int = 6, min_pairs: int = 20) -> DepthCorrection:
+                    iterations: int = 8, min_pairs: int = 20) -> DepthCorrection:
     """Fit ``lidar_depth ≈ model(camera_depth)`` over the pairs where ``mask`` is True.
 
     camera_depth, lidar_depth: ``(N,)`` metres (entries outside ``mask`` are ignored and
         may be anything, NaN included). mask: ``(N,)`` bool.
     model: error model (default :class:`AffineInverseDepth`). loss: robust loss
-        (default :class:`Cauchy`); the residual scale is re-estimated each iteration.
+        (default :class:`Cauchy`); the residual scale (1.4826·median |residual|) is
+        re-estimated for the first two solves, then held.
     iterations: static number of reweighting rounds (1 = a single least-squares fit).
     min_pairs: fewer pairs give ``Status.TOO_FEW_PAIRS`` and identity coefficients.
 
@@ -282,22 +283,32 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     y = model.target(z) - model.base(d)
     k = model.n_coeffs
     maskf = mask.astype(F.dtype)
-    floor = 1e-4 * jax.lax.stop_gradient(_masked_median(jnp.abs(y), mask)) + 1e-12
+    # scale floor, relative to the size of the targets (units differ between models)
+    mean_abs_y = jnp.sum(jnp.abs(y) * maskf) / jnp.maximum(n, 1)
+    floor = 1e-4 * jax.lax.stop_gradient(mean_abs_y) + 1e-12
 
     def scale_of(r):
         return jnp.maximum(1.4826 * _masked_median(jnp.abs(r), mask), floor)
 
-    def step(_, carry):
-        r, _a, _ok = carry
-        w = maskf * loss.weight(r / scale_of(r))
+    def solve(r, scale):
+        w = maskf * loss.weight(r / scale)
         a, ok = _solve_weighted(F, y, w, k)
         return y - F @ a, a, ok
 
+    def rescaled_step(_, carry):
+        r, _a, _ok = carry
+        return solve(r, scale_of(r))
+
     # The first weights come from the residuals of "no correction" (Z = D), so gross
-    # outliers never get the pull they would have in an unweighted first fit.
+    # outliers never get the pull they would have in an unweighted first fit. The
+    # scale is re-estimated for the first ``rescaled`` solves, then held (a median
+    # per step would cost more than the rest of the fit).
     r0 = y - (model.target(d) - model.base(d))
-    r, a, ok = jax.lax.fori_loop(0, iterations, step,
-                                 (r0, jnp.zeros(k, F.dtype), jnp.array(False)))
+    rescaled = min(iterations, 2)
+    carry = jax.lax.fori_loop(0, rescaled, rescaled_step,
+                              (r0, jnp.zeros(k, F.dtype), jnp.array(False)))
+    held = scale_of(carry[0])
+    r, a, ok = jax.lax.fori_loop(rescaled, iterations, lambda _, c: solve(c[0], held), carry)
     s = scale_of(r)
     status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS,
                        jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)).astype(jnp.int32)

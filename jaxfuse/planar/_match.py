@@ -66,7 +66,8 @@ class WindowMatcher(eqx.Module):
     nearest in ``(x, z)``. Scalable: slice points are sorted by ``x`` once and each
     window is found by binary search. At most ``max_candidates`` points of a window
     are examined (evenly strided when it holds more); at most ``capacity`` slice
-    points are kept (raster order). With ``fill`` the paper's step (b) follows.
+    points are kept (the first in raster order; the KITTI frame's ±0.1 m slice holds
+    about 7,000, a ±0.2 m one 16,000). With ``fill`` the paper's step (b) follows.
 
     band: metres. angular_step: Δθ in radians; None estimates it from the scan.
     """
@@ -74,7 +75,7 @@ class WindowMatcher(eqx.Module):
     band: float = eqx.field(static=True, default=0.1)
     angular_step: float | None = eqx.field(static=True, default=None)
     max_candidates: int = eqx.field(static=True, default=64)
-    capacity: int = eqx.field(static=True, default=65536)
+    capacity: int = eqx.field(static=True, default=16384)
     fill: bool = eqx.field(static=True, default=True)
 
     def __call__(self, depth: jax.Array, camera: PinholeCamera, points: jax.Array,

@@ -1,0 +1,90 @@
+"""``jaxfuse correct`` end to end on the real KITTI frame, and on bad input; the
+robust correction on real data with an injected disparity offset."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxfuse.cli import main
+
+
+def test_correct_real_frame(kitti_root, tmp_path, capsys):
+    out = tmp_path / "c.npz"
+    assert main(["correct", str(kitti_root), "--frame", "000000", "--out", str(out)]) == 0
+    assert "[1/1] frame 000000" in capsys.readouterr().err
+    with np.load(out) as z:
+        assert z["frames"].tolist() == ["000000"]
+        stereo, depth = z["depth_stereo"], z["depth"]
+        assert stereo.shape == depth.shape == (1, 375, 1242) and depth.dtype == np.float32
+        np.testing.assert_array_equal(np.isnan(depth), np.isnan(stereo))
+        assert z["coeffs"].shape == (1, 2) and z["status"].tolist() == [0]
+        alpha, beta = z["coeffs"][0]
+        assert abs(alpha - 1) < 0.05 and abs(beta) < 0.01  # clean stereo: a small correction
+
+
+def test_robust_removes_injected_offset_on_real_frame(kitti_root):
+    import jax
+
+    from jaxfuse import PinholeCamera
+    from jaxfuse.cli.correct import kitti_planar_inputs
+    from jaxfuse.planar import correct_depth
+
+    inp = kitti_planar_inputs(kitti_root, 0, right_shift_px=1.0)
+    h, w = inp.depth.shape
+    cam = PinholeCamera.from_matrix(inp.K, width=w, height=h)
+    res = jax.jit(correct_depth)(inp.depth, cam, inp.scan_cam, np.ones(len(inp.scan_cam), bool))
+    # score against the full 64-beam cloud at the nearest pixel, 0-60 m
+    z = inp.cloud_cam[:, 2]
+    keep = (z > 0.1) & (z <= 60)
+    uv = inp.cloud_cam[keep] @ inp.K.T
+    u = np.rint(uv[:, 0] / uv[:, 2]).astype(int)
+    v = np.rint(uv[:, 1] / uv[:, 2]).astype(int)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    truth, u, v = z[keep][inside], u[inside], v[inside]
+
+    def median_error(depth):
+        d = depth[v, u]
+        ok = np.isfinite(d)
+        return np.median(np.abs(d[ok] - truth[ok]))
+
+    before, after = median_error(inp.depth), median_error(np.asarray(res.depth))
+    assert after < 0.5 * before
+    assert not (np.isfinite(inp.depth) & ~np.isfinite(np.asarray(res.depth))).any()
+
+
+def test_ring_selection(kitti_root):
+    from jaxfuse.cli.correct import ring_nearest
+    from jaxfuse.io import load_kitti_frame
+
+    frame = load_kitti_frame(kitti_root, 0)
+    xyz = frame.velodyne[:, :3]
+    ring = ring_nearest(xyz, frame.rings, 0.0)
+    sel = xyz[frame.rings == ring]
+    elev = np.degrees(np.arctan2(sel[:, 2], np.hypot(sel[:, 0], sel[:, 1])))
+    assert abs(np.median(elev)) < 0.3
+    assert ring_nearest(xyz, frame.rings, -2.0) > ring
+
+
+@pytest.mark.parametrize("args,message", [
+    (["/nonexistent/kitti", "--frame", "0"], "not found"),
+    (["{root}", "--frame", "999999"], "not found"),
+    (["{root}", "--frame", "0", "--bad-out"], "must end in .npz"),
+])
+def test_bad_input(tmp_path, args, message, capsys, request):
+    root = tmp_path / "kitti"
+    (root / "calib").mkdir(parents=True)
+    out = tmp_path / ("c.txt" if "--bad-out" in args else "c.npz")
+    argv = ["correct"] + [a.format(root=root) for a in args if a != "--bad-out"]
+    assert main(argv + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_bad_method_is_argparse_error(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "jaxfuse.cli", "correct", str(tmp_path),
+                           "--frame", "0", "--out", str(tmp_path / "c.npz"), "--method", "x"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "invalid choice" in proc.stderr
