@@ -7,7 +7,11 @@ that land on a valid stereo pixel. Cases: clean stereo, the right image shifted 
 ±1 px (a disparity offset), the calibrated baseline scaled by 0.95 and 1.05.
 
     python benchmarks/planar_eval.py [--root ../shared/data/kitti/training]
-        [--frame 000000] [--scan-elevation 0] [--json OUT.json]
+        [--frame 000000] [--scan-elevation 0 [DEG ...]] [--model offset] [--json OUT.json]
+
+Several ``--scan-elevation`` values evaluate other rings as the planar scan, one table
+each (a check of generality on the one shared frame). ``--model`` swaps the robust
+method's error model (``affine-inverse`` default, ``offset``, ``quadratic``).
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from jaxfuse import PinholeCamera  # noqa: E402
-from jaxfuse.cli.correct import kitti_planar_inputs  # noqa: E402
+from jaxfuse import planar  # noqa: E402
+from jaxfuse.cli.correct import MODELS, kitti_planar_inputs  # noqa: E402
 from jaxfuse.planar import correct_depth  # noqa: E402
 
 CASES = [("clean", 0.0, 1.0), ("right +1 px", 1.0, 1.0), ("right -1 px", -1.0, 1.0),
@@ -51,10 +56,12 @@ def score(depth, truth):
     return {"median": float(np.median(err)), "mean": float(np.mean(err)), "n": int(ok.sum())}
 
 
-def evaluate(root, frame, *, scan_elevation=0.0):
+def evaluate(root, frame, *, scan_elevation=0.0, model=None):
     rows = []
-    fns = {m: jax.jit(lambda d, c, s, v, m=m: correct_depth(d, c, s, v, method=m))
-           for m in ("paper", "robust")}
+    robust_model = None if model is None else getattr(planar, MODELS[model])()
+    fns = {"paper": jax.jit(lambda d, c, s, v: correct_depth(d, c, s, v, method="paper")),
+           "robust": jax.jit(lambda d, c, s, v: correct_depth(d, c, s, v, method="robust",
+                                                              model=robust_model))}
     for name, shift, scale in CASES:
         inp = kitti_planar_inputs(root, frame, scan_elevation=scan_elevation,
                                   right_shift_px=shift, baseline_scale=scale)
@@ -94,21 +101,25 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--root", type=Path, default=default_root / "kitti" / "training")
     p.add_argument("--frame", default="000000")
-    p.add_argument("--scan-elevation", type=float, default=0.0)
+    p.add_argument("--scan-elevation", type=float, nargs="+", default=[0.0], metavar="DEG")
+    p.add_argument("--model", choices=tuple(MODELS), default=None)
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
-    rows = evaluate(args.root, args.frame, scan_elevation=args.scan_elevation)
-    print(f"frame {args.frame}, scan = ring {rows[0]['ring']} "
-          f"(elevation nearest {args.scan_elevation} deg)")
-    print(table(rows))
-    for r in rows:
-        for m in ("paper", "robust"):
-            if r[m]["lost_pixels"] or r[m]["new_pixels"]:
-                print(f"WARNING {r['case']} {m}: lost {r[m]['lost_pixels']} valid pixels, "
-                      f"gained {r[m]['new_pixels']}")
+    everything = {}
+    for elevation in args.scan_elevation:
+        rows = evaluate(args.root, args.frame, scan_elevation=elevation, model=args.model)
+        everything[str(elevation)] = rows
+        print(f"\nframe {args.frame}, scan = ring {rows[0]['ring']} (elevation nearest "
+              f"{elevation:g} deg), robust model: {args.model or 'affine-inverse'}")
+        print(table(rows))
+        for r in rows:
+            for m in ("paper", "robust"):
+                if r[m]["lost_pixels"] or r[m]["new_pixels"]:
+                    print(f"WARNING {r['case']} {m}: lost {r[m]['lost_pixels']} valid pixels, "
+                          f"gained {r[m]['new_pixels']}")
     if args.json:
         from jaxfuse._atomic import write_json
-        write_json(args.json, rows)
+        write_json(args.json, everything)
     return 0
 
 

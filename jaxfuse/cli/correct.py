@@ -13,8 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["KittiPlanarInputs", "add_arguments", "kitti_planar_inputs", "ring_nearest",
-           "run"]
+__all__ = ["KittiPlanarInputs", "MODELS", "add_arguments", "kitti_planar_inputs",
+           "ring_nearest", "run"]
+
+# --model name -> error model class name in jaxfuse.planar
+MODELS = {"affine-inverse": "AffineInverseDepth", "offset": "InverseDepthOffset",
+          "quadratic": "QuadraticDepth"}
 
 
 def add_arguments(parser) -> None:
@@ -24,6 +28,9 @@ def add_arguments(parser) -> None:
                         help="frame id (repeatable), e.g. 000000")
     parser.add_argument("--out", type=Path, required=True, help="output .npz")
     parser.add_argument("--method", choices=("robust", "paper"), default="robust")
+    parser.add_argument("--model", choices=tuple(MODELS), default=None,
+                        help="error model (default: the method's own: affine-inverse for "
+                        "robust, quadratic for paper); offset = disparity offset only")
     parser.add_argument("--scan-elevation", type=float, default=0.0, metavar="DEG",
                         help="use the velodyne ring whose median elevation is nearest DEG "
                         "(default 0)")
@@ -84,16 +91,17 @@ def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
 def run(args) -> int:
     import jax
 
-    from .. import PinholeCamera
+    from .. import PinholeCamera, planar
     from .._atomic import write_npz
-    from ..planar import correct_depth
     from . import CLIError
 
     if args.out.suffix != ".npz":
         raise CLIError(f"--out must end in .npz, got {args.out}")
     if not args.root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {args.root}")
-    fn = jax.jit(lambda d, cam, s, v: correct_depth(d, cam, s, v, method=args.method))
+    model = None if args.model is None else getattr(planar, MODELS[args.model])()
+    fn = jax.jit(lambda d, cam, s, v: planar.correct_depth(d, cam, s, v, method=args.method,
+                                                           model=model))
     frames, stereo, corrected, coeffs, status = [], [], [], [], []
     for i, fid in enumerate(args.frame, 1):
         inp = kitti_planar_inputs(args.root, fid, scan_elevation=args.scan_elevation)
@@ -105,7 +113,7 @@ def run(args) -> int:
         frames.append(inp.frame_id)
         stereo.append(inp.depth)
         corrected.append(np.asarray(res.depth, dtype=np.float32))
-        coeffs.append(np.asarray(res.model.coeffs))
+        coeffs.append(np.asarray(res.model.coeffs, dtype=np.float64))
         status.append(int(res.model.status))
         print(f"[{i}/{len(args.frame)}] frame {inp.frame_id}: ring {inp.ring}, "
               f"{int(res.model.n_pairs)} pairs, status {status[-1]}, "
