@@ -16,3 +16,7 @@ from ._pcd import PointCloud as PointCloud
 from ._pcd import read_pcd as read_pcd
 from ._pcd import write_pcd as write_pcd
 from ._pcd import write_ply as write_ply
+from ._kitti_raw import KittiRawDrive as KittiRawDrive
+from ._kitti_raw import KittiRawFrame as KittiRawFrame
+from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib
+from ._kitti_raw import read_kitti_timestamps as read_kitti_timestamps

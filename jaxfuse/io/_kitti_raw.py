@@ -1,0 +1,166 @@
+"""KITTI raw-drive layout (the synced+rectified ``*_sync`` drives).
+
+Layout::
+
+    DATE/calib_cam_to_cam.txt, calib_velo_to_cam.txt
+    DATE/DATE_drive_NNNN_sync/image_02/data/0000000000.png  (+ image_02/timestamps.txt)
+                              image_03/data/...             (right colour camera)
+                              velodyne_points/data/0000000000.bin (+ timestamps.txt)
+
+The calibration is returned as a :class:`KittiCalib`, so ``T_cam_velo``, ``K`` and
+``baseline`` mean the same as for the object-benchmark layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ._common import read_image, require_file
+from ._kitti import KittiCalib, KittiFrame, read_velodyne_bin, recover_rings
+
+__all__ = ["KittiRawDrive", "KittiRawFrame", "read_kitti_raw_calib", "read_kitti_timestamps"]
+
+_TEXT_KEYS = ("calib_time",)
+_STREAMS = {"left": "image_02", "right": "image_03", "velodyne": "velodyne_points"}
+
+
+def _read_key_values(path: Path) -> dict[str, np.ndarray]:
+    values = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        key, sep, rest = line.partition(":")
+        key = key.strip()
+        if not line.strip() or key in _TEXT_KEYS:
+            continue
+        if not sep:
+            raise ValueError(f"{path}:{lineno}: expected 'KEY: numbers', got {line[:40]!r}")
+        try:
+            values[key] = np.array(rest.split(), dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: non-numeric value for {key}") from None
+    return values
+
+
+def _take(path: Path, values: dict, key: str, shape: tuple[int, int]) -> np.ndarray:
+    if key not in values:
+        raise ValueError(f"{path}: missing required key {key!r}")
+    if values[key].size != shape[0] * shape[1]:
+        raise ValueError(f"{path}: {key} has {values[key].size} values, expected "
+                         f"{shape[0] * shape[1]}")
+    return values[key].reshape(shape)
+
+
+def read_kitti_raw_calib(cam_to_cam, velo_to_cam) -> KittiCalib:
+    """Read a raw drive's ``calib_cam_to_cam.txt`` and ``calib_velo_to_cam.txt``.
+
+    ``P0..P3`` are ``P_rect_00..03``, ``R0_rect`` is ``R_rect_00`` and
+    ``Tr_velo_to_cam`` is ``[R | T]`` of the velodyne file; every other entry
+    (``K_xx``, ``D_xx``, ``S_rect_xx``, ...) is kept in ``extra``.
+    """
+    cam_path = require_file(cam_to_cam, "KITTI calib_cam_to_cam file")
+    velo_path = require_file(velo_to_cam, "KITTI calib_velo_to_cam file")
+    cam, velo = _read_key_values(cam_path), _read_key_values(velo_path)
+    fields = {f"P{i}": _take(cam_path, cam, f"P_rect_0{i}", (3, 4)) for i in range(4)}
+    fields["R0_rect"] = _take(cam_path, cam, "R_rect_00", (3, 3))
+    R = _take(velo_path, velo, "R", (3, 3))
+    T = _take(velo_path, velo, "T", (3, 1))
+    fields["Tr_velo_to_cam"] = np.hstack([R, T])
+    extra = {k: v for k, v in cam.items() if not k.startswith(("P_rect_0", "R_rect_00"))}
+    extra.update({f"velo_{k}": v for k, v in velo.items()})
+    return KittiCalib(**fields, extra=extra)
+
+
+def read_kitti_timestamps(path) -> np.ndarray:
+    """Read a KITTI ``timestamps.txt`` (``YYYY-MM-DD HH:MM:SS.fffffffff`` per line)
+    as ``(N,)`` int64 nanoseconds since the Unix epoch."""
+    path = require_file(path, "KITTI timestamps file")
+    lines = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    try:
+        stamps = np.array([np.datetime64(line.replace(" ", "T"), "ns") for line in lines])
+    except ValueError as err:
+        raise ValueError(f"{path}: bad timestamp ({err})") from None
+    return stamps.astype(np.int64)
+
+
+@dataclass(frozen=True)
+class KittiRawFrame(KittiFrame):
+    """A :class:`KittiFrame` of a raw drive, with its position and time stamps (ns)."""
+
+    index: int
+    stamp_ns: int
+    velodyne_stamp_ns: int
+
+
+class KittiRawDrive:
+    """A KITTI raw ``*_sync`` drive as a sequence of frames.
+
+    Args:
+        drive: the drive folder (``..._drive_NNNN_sync``).
+        calib_dir: folder with the two calib files; default: the drive folder if it
+            holds them, else its parent (the date folder).
+        need_right: require ``image_03`` for every frame.
+
+    ``len(drive)`` counts the frames present in every required stream; frames
+    missing from one of them are left out and listed in :attr:`report`.
+    """
+
+    def __init__(self, drive, *, calib_dir=None, need_right: bool = False):
+        self.root = Path(drive)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"KITTI raw drive not found: {self.root}")
+        if calib_dir is None:
+            in_drive = (self.root / "calib_cam_to_cam.txt").is_file()
+            calib_dir = self.root if in_drive else self.root.parent
+        calib_dir = Path(calib_dir)
+        self.calib = read_kitti_raw_calib(calib_dir / "calib_cam_to_cam.txt",
+                                          calib_dir / "calib_velo_to_cam.txt")
+        streams = ["left", "velodyne"] + (["right"] if need_right else [])
+        ids: dict[str, set[str]] = {}
+        for name in streams:
+            folder = self.root / _STREAMS[name] / "data"
+            if not folder.is_dir():
+                raise FileNotFoundError(f"{self.root}: missing {_STREAMS[name]}/data "
+                                        f"({name} stream)")
+            suffix = ".bin" if name == "velodyne" else ".png"
+            ids[name] = {p.stem for p in folder.iterdir() if p.suffix == suffix}
+            if name == "velodyne" and not ids[name] and any(folder.glob("*.txt")):
+                raise ValueError(f"{folder}: holds .txt scans (unsynced 'extract' data); "
+                                 "use the '_sync' drive with .bin scans")
+        every = set.union(*ids.values())
+        self.frame_ids = sorted(set.intersection(*ids.values()))
+        self.report = [f"{_STREAMS[n]}: {len(every - ids[n])} of {len(every)} frames missing "
+                       f"(first {min(every - ids[n])}); those frames are skipped"
+                       for n in streams if every - ids[n]]
+        if not self.frame_ids:
+            raise ValueError(f"{self.root}: no frame has both an image_02 image and a "
+                             "velodyne scan")
+        self._stamps = {name: self._timestamps(name) for name in ("left", "velodyne")}
+
+    def _timestamps(self, name: str) -> np.ndarray:
+        path = self.root / _STREAMS[name] / "timestamps.txt"
+        stamps = read_kitti_timestamps(path)
+        last = max(self.frame_ids)
+        if len(stamps) <= int(last):
+            raise ValueError(f"{path}: {len(stamps)} timestamps, but frame {last} exists")
+        return stamps
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def __getitem__(self, i: int) -> KittiRawFrame:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"frame {i} out of range for a drive of {len(self)} frames")
+        i = i % len(self)
+        fid = self.frame_ids[i]
+        left = read_image(self.root / "image_02" / "data" / f"{fid}.png")
+        right_path = self.root / "image_03" / "data" / f"{fid}.png"
+        right = read_image(right_path) if right_path.is_file() else None
+        if right is not None and right.shape != left.shape:
+            raise ValueError(f"{right_path}: shape {right.shape} differs from the left image "
+                             f"{left.shape}")
+        velodyne = read_velodyne_bin(self.root / "velodyne_points" / "data" / f"{fid}.bin")
+        return KittiRawFrame(fid, left, right, velodyne, recover_rings(velodyne), self.calib,
+                             i, int(self._stamps["left"][int(fid)]),
+                             int(self._stamps["velodyne"][int(fid)]))
