@@ -3,11 +3,11 @@ against the PCD that TIER IV's nebula driver made of its last rotation."""
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree  # scipy comes with jax
 
 from jaxfuse.io import (Vlp16Calibration, decode_vlp16_packets, read_pcd, read_vlp16_bag,
                         read_vlp16_calibration, split_rotations)
 
-cKDTree = pytest.importorskip("scipy.spatial").cKDTree
 
 
 def _packet(azimuths_cdeg, raw_distance, reflectivity=7, mode=0x37):
