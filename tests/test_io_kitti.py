@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from jaxfuse import geometry
-from jaxfuse.io import load_kitti_frame, read_image, read_kitti_calib, read_velodyne_bin, recover_rings
+from jaxfuse.io import (load_kitti_frame, read_image, read_kitti_calib, read_velodyne_bin,
+                        recover_rings)
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,8 @@ def test_projection_into_left_image(frame):
     calib = frame.calib
     points_cam = np.asarray(geometry.transform_points(calib.T_cam_velo(2), frame.velodyne[:, :3]))
     h, w = frame.left.shape[:2]
-    proj = geometry.project(points_cam, geometry.PinholeCamera.from_matrix(calib.K, width=w, height=h))
+    camera = geometry.PinholeCamera.from_matrix(calib.K, width=w, height=h)
+    proj = geometry.project(points_cam, camera)
     n_in = int(np.asarray(proj.valid).sum())
     assert 17_500 <= n_in <= 18_100, n_in
     # Same pixels as KITTI's own chain P2 @ R0_rect @ Tr_velo_to_cam.
@@ -46,7 +48,8 @@ def test_projection_into_left_image(frame):
     X = np.c_[frame.velodyne[:, :3], np.ones(len(frame.velodyne))].astype(np.float64)
     uvw = (calib.P2 @ R0 @ Tr @ X.T).T
     valid = np.asarray(proj.valid)
-    np.testing.assert_allclose(np.asarray(proj.uv)[valid], uvw[valid, :2] / uvw[valid, 2:], atol=0.05)
+    np.testing.assert_allclose(np.asarray(proj.uv)[valid], uvw[valid, :2] / uvw[valid, 2:],
+                               atol=0.05)
 
 
 def test_recover_rings_synthetic():

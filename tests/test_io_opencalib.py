@@ -34,7 +34,8 @@ def test_real_folder_loads_and_projects(auto_calib):
     assert frame.points.shape == (85_546, 3) and frame.ring.shape == (85_546,)
     assert frame.image.shape == (1200, 1920, 3) and frame.image_size == (1920, 1200)
     assert frame.K[0, 0] == pytest.approx(2117.31) and frame.K[1, 2] == pytest.approx(656.457)
-    np.testing.assert_allclose(frame.dist, [-0.102933, -0.040925, 0.00057951, -0.00419933, 0.429959])
+    np.testing.assert_allclose(frame.dist,
+                               [-0.102933, -0.040925, 0.00057951, -0.00419933, 0.429959])
     assert frame.T_cam_lidar[2, 0] == pytest.approx(0.999905)  # lidar x = camera forward
 
     T = frame.T_cam_lidar

@@ -21,7 +21,7 @@ def test_reads_pypcd4_files_in_every_encoding(tmp_path, encoding):
     xyz, intensity, ring = _cloud()
     cloud = pypcd4.PointCloud.from_points([xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity, ring],
                                           ("x", "y", "z", "intensity", "ring"),
-                                          (np.float32, np.float32, np.float32, np.float32, np.uint16))
+                                          (*[np.float32] * 4, np.uint16))
     path = tmp_path / f"{encoding}.pcd"
     cloud.save(path, encoding=pypcd4.Encoding(encoding))
     assert f"DATA {encoding}\n".encode() in path.read_bytes()
@@ -70,7 +70,8 @@ def test_write_ply_binary_little_endian(tmp_path):
     write_ply(path, xyz, colors)
     blob = path.read_bytes()
     head, body = blob.split(b"end_header\n", 1)
-    assert b"format binary_little_endian 1.0" in head and f"element vertex {len(xyz)}".encode() in head
+    assert b"format binary_little_endian 1.0" in head
+    assert f"element vertex {len(xyz)}".encode() in head
     assert head.count(b"property uchar") == 3
     rec = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                                      ("r", "u1"), ("g", "u1"), ("b", "u1")])
@@ -116,7 +117,8 @@ def _binary_pcd(tmp_path, encoding="binary"):
     write_pcd(path, xyz, fields={"intensity": intensity})
     if encoding != "binary":
         path = tmp_path / f"good_{encoding}.pcd"
-        pypcd4.PointCloud.from_path(tmp_path / "good.pcd").save(path, encoding=pypcd4.Encoding(encoding))
+        cloud = pypcd4.PointCloud.from_path(tmp_path / "good.pcd")
+        cloud.save(path, encoding=pypcd4.Encoding(encoding))
     blob = path.read_bytes()
     assert f"DATA {encoding}\n".encode() in blob
     return blob

@@ -28,8 +28,8 @@ class Msgs:
     def header(self, stamp, frame="base"):
         Time = self.t["builtin_interfaces/msg/Time"]
         kw = {"seq": 0} if self.ros1 else {}
-        return self.t["std_msgs/msg/Header"](**kw, stamp=Time(sec=stamp // 10**9,
-                                                              nanosec=stamp % 10**9), frame_id=frame)
+        time = Time(sec=stamp // 10**9, nanosec=stamp % 10**9)
+        return self.t["std_msgs/msg/Header"](**kw, stamp=time, frame_id=frame)
 
     def scan(self, stamp, ranges):
         return self.t["sensor_msgs/msg/LaserScan"](
@@ -219,7 +219,8 @@ def test_image_encodings():
     np.testing.assert_array_equal(image_to_numpy(mono), [[0, 1, 2], [3, 4, 5]])
     # Bayer RGGB of a flat colour demosaics back to that colour (away from borders).
     mosaic = np.zeros((8, 8), np.uint8)
-    mosaic[0::2, 0::2], mosaic[0::2, 1::2], mosaic[1::2, 0::2], mosaic[1::2, 1::2] = 200, 100, 100, 30
+    mosaic[0::2, 0::2], mosaic[1::2, 1::2] = 200, 30  # R, B
+    mosaic[0::2, 1::2] = mosaic[1::2, 0::2] = 100  # G
     bayer = m.t["sensor_msgs/msg/Image"](header=m.header(0), height=8, width=8,
                                          encoding="bayer_rggb8", is_bigendian=0, step=8,
                                          data=mosaic.reshape(-1))

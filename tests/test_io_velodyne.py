@@ -9,7 +9,6 @@ from jaxfuse.io import (Vlp16Calibration, decode_vlp16_packets, read_pcd, read_v
                         read_vlp16_calibration, split_rotations)
 
 
-
 def _packet(azimuths_cdeg, raw_distance, reflectivity=7, mode=0x37):
     """One packet: 12 block azimuths, one raw distance for all 32 slots of each block."""
     buf = bytearray(1206)

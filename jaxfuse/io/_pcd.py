@@ -93,7 +93,8 @@ def _layout(path: Path, header: dict) -> tuple[np.dtype, int, tuple[int, int]]:
         n = int(header["POINTS"][0]) if "POINTS" in header else width * height
         sizes, counts = [int(s) for s in sizes], [int(c) for c in counts]
     except (ValueError, IndexError):
-        raise ValueError(f"{path}: PCD header has a non-integer WIDTH/HEIGHT/POINTS/SIZE/COUNT") from None
+        raise ValueError(f"{path}: PCD header has a non-integer "
+                         "WIDTH/HEIGHT/POINTS/SIZE/COUNT") from None
     if width * height != n:
         raise ValueError(f"{path}: PCD header WIDTH x HEIGHT = {width * height} but POINTS = {n}")
     entries = []
@@ -171,7 +172,8 @@ def read_pcd(path) -> PointCloud:
     dtype, n, shape = _layout(path, header)
     for axis in "xyz":
         if axis not in dtype.names:
-            raise ValueError(f"{path}: PCD has no {axis!r} field (fields: {', '.join(dtype.names)})")
+            raise ValueError(f"{path}: PCD has no {axis!r} field "
+                             f"(fields: {', '.join(dtype.names)})")
     encoding = header["DATA"][0].lower() if header["DATA"] else ""
     readers = {"ascii": _read_ascii, "binary": _read_binary,
                "binary_compressed": _read_compressed}

@@ -134,7 +134,8 @@ def compressed_image_to_numpy(msg) -> np.ndarray:
     if image is None:
         raise ValueError(f"CompressedImage ({msg.format!r}) cannot be decoded")
     if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+        code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
+        image = cv2.cvtColor(image, code)
     return image
 
 
@@ -160,7 +161,8 @@ def camera_info_to_numpy(msg) -> CameraInfo:
         return np.asarray(getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.lower()),
                           dtype=np.float64)
 
-    K, D, R, P = get("K").reshape(3, 3), get("D").ravel(), get("R").reshape(3, 3), get("P").reshape(3, 4)
+    K, D = get("K").reshape(3, 3), get("D").ravel()
+    R, P = get("R").reshape(3, 3), get("P").reshape(3, 4)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise ValueError(f"CameraInfo on {msg.header.frame_id!r} has no calibration (K is zero)")
     return CameraInfo(stamp_ns(msg.header), msg.header.frame_id, int(msg.width), int(msg.height),

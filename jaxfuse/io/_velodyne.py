@@ -12,7 +12,6 @@ clockwise seen from above, so ``x = d cos(e) cos(a)``, ``y = -d cos(e) sin(a)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
