@@ -248,3 +248,11 @@ def test_organized_pointcloud2_drops_nan():
     np.testing.assert_array_equal(cloud.index, [0, 2, 3, 5])
     np.testing.assert_array_equal(cloud.ring, [0, 2, 3, 5])
     np.testing.assert_array_equal(cloud.intensity, 5.0)
+
+
+def test_ros2_bag_without_metadata_is_read_directly(tmp_path):
+    bag = write_bag(tmp_path / "rec", False, _recording(False))
+    (bag / "metadata.yaml").unlink()  # what a killed recorder leaves behind
+    with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
+        assert len(src) == 8 and "without metadata.yaml" in src.report.problem
+        np.testing.assert_array_equal(src[0]["png"], _rgb(100))

@@ -13,6 +13,7 @@ sequential scan of its records, so the messages before the damage are still used
 from __future__ import annotations
 
 import bz2
+import sqlite3
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -149,6 +150,32 @@ class _Truncated(Exception):
     pass
 
 
+class _Ros2Sqlite:
+    """Direct reader of ROS 2 sqlite3 files whose ``metadata.yaml`` is missing (a
+    recorder that was killed before closing the bag)."""
+
+    def __init__(self, path: Path):
+        files = [path] if path.is_file() else sorted(path.glob("*.db3"))
+        self.connections: dict[str, tuple[str, str, str]] = {}
+        self.messages: list[tuple[str, int, bytes]] = []
+        for db in files:
+            try:
+                con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+                try:
+                    names = {}
+                    for tid, name, msgtype in con.execute("SELECT id, name, type FROM topics"):
+                        names[tid] = name
+                        self.connections[name] = (name, msgtype, "")
+                    rows = con.execute("SELECT topic_id, timestamp, data FROM messages")
+                    self.messages += [(names[tid], t, bytes(raw)) for tid, t, raw in rows]
+                finally:
+                    con.close()
+            except sqlite3.Error as err:
+                raise ValueError(f"{db}: cannot read ROS 2 sqlite file ({err})") from None
+        self.problem = (f"ROS 2 bag without metadata.yaml (recording not closed cleanly); read "
+                        f"{len(self.messages)} messages from {len(files)} .db3 file(s) directly")
+
+
 class _Bag:
     """One open bag: topic table, raw iteration, raw random access, deserialisation."""
 
@@ -165,22 +192,36 @@ class _Bag:
         try:
             self._reader = highlevel.AnyReader([self.path], default_typestore=_typestore(False))
             self._reader.open()
-        except highlevel.AnyReaderError as err:
-            if not (self.path.is_file() and self.path.read_bytes()[:13] == b"#ROSBAG V2.0\n"):
-                raise ValueError(f"{self.path}: cannot open bag ({err})") from None
-            self._salvage = _Ros1Salvage(self.path)
-            self.problem = f"damaged ROS 1 bag ({self._salvage.problem}); read " \
-                           f"{len(self._salvage.messages)} messages sequentially"
-        self.ros1 = self._salvage is not None or not self._reader.is2
+        except (highlevel.AnyReaderError, FileNotFoundError) as err:
+            self._salvage = self._fallback(err)
+            self.problem = self._salvage.problem
         if self._salvage is None:
+            self.ros1 = not self._reader.is2
             self.topics = {c.topic: c.msgtype for c in self._reader.connections}
         else:
-            self.typestore = _typestore(True)
+            self.ros1 = isinstance(self._salvage, _Ros1Salvage)
+            self.typestore = _typestore(self.ros1)
             self.topics = {t: m for t, m, _ in self._salvage.connections.values()}
             typesys = _rosbags().typesys
             for _, msgtype, msgdef in self._salvage.connections.values():
                 if msgtype not in self.typestore.types and msgdef:
                     self.typestore.register(typesys.get_types_from_msg(msgdef, msgtype))
+
+    def _fallback(self, err):
+        """A reader for the bags rosbags refuses: ROS 1 without index, ROS 2 without
+        metadata.yaml; anything else is a one-line error."""
+        path = self.path
+        if path.is_file():
+            with path.open("rb") as f:
+                if f.read(13) == b"#ROSBAG V2.0\n":
+                    salvage = _Ros1Salvage(path)
+                    salvage.problem = (f"damaged ROS 1 bag ({salvage.problem}); read "
+                                       f"{len(salvage.messages)} messages sequentially")
+                    return salvage
+        folder = path if path.is_dir() else path.parent
+        if not (folder / "metadata.yaml").exists() and (path.suffix == ".db3" or (path.is_dir() and any(path.glob("*.db3")))):
+            return _Ros2Sqlite(path)
+        raise ValueError(f"{path}: cannot open bag ({err})") from None
 
     def close(self) -> None:
         if self._salvage is None:
@@ -217,9 +258,11 @@ class _Bag:
         return hits[ordinal]
 
     def deserialize(self, raw: bytes, msgtype: str):
-        if self._salvage is not None:
+        if self._salvage is None:
+            return self._reader.deserialize(raw, msgtype)
+        if self.ros1:
             return self.typestore.deserialize_ros1(raw, msgtype)
-        return self._reader.deserialize(raw, msgtype)
+        return self.typestore.deserialize_cdr(raw, msgtype)
 
     def header_stamp(self, raw: bytes) -> int:
         """Stamp of the ``std_msgs/Header`` that starts every supported message."""
