@@ -7,7 +7,9 @@ and decodes one frame per ``source[i]``. What could not be paired, and where a
 damaged bag ends, is listed in ``source.report``.
 
 A ROS 1 bag whose index is missing (recording killed, file truncated) is read by a
-sequential scan of its records, so the messages before the damage are still used.
+sequential scan of its records, so the messages before the damage are still used; a
+ROS 2 sqlite bag without ``metadata.yaml`` is read from its ``.db3`` files directly.
+A physically truncated ``.db3`` cannot be read (sqlite refuses it): a one-line error.
 """
 
 from __future__ import annotations
@@ -219,7 +221,8 @@ class _Bag:
                                        f"{len(salvage.messages)} messages sequentially")
                     return salvage
         folder = path if path.is_dir() else path.parent
-        if not (folder / "metadata.yaml").exists() and (path.suffix == ".db3" or (path.is_dir() and any(path.glob("*.db3")))):
+        has_db3 = path.suffix == ".db3" or (path.is_dir() and any(path.glob("*.db3")))
+        if has_db3 and not (folder / "metadata.yaml").exists():
             return _Ros2Sqlite(path)
         raise ValueError(f"{path}: cannot open bag ({err})") from None
 
