@@ -86,10 +86,14 @@ class Msgs:
         return self.store.serialize_cdr(msg, msg.__msgtype__)
 
 
-def write_bag(path, ros1, messages):
+def write_bag(path, ros1, messages, *, compression=None, chunk_bytes=None):
     """``messages``: list of ``(topic, bag_time_ns, msg)``."""
     m = Msgs(ros1)
     writer = Writer1(path) if ros1 else Writer2(path, version=9)
+    if compression:
+        writer.set_compression(getattr(Writer1.CompressionFormat, compression))
+    if chunk_bytes:
+        writer.chunk_threshold = chunk_bytes
     with writer as w:
         conns = {}
         for topic, t, msg in messages:
@@ -174,9 +178,12 @@ def test_missing_topic_and_no_frames(tmp_path):
         RosbagSource(tmp_path / "nope.bag", {"scan": "/scan"})
 
 
-def test_truncated_ros1_bag_keeps_good_frames(tmp_path):
+@pytest.mark.parametrize("compression,chunk_bytes", [(None, None), ("BZ2", 4000),
+                                                     ("LZ4", 4000)])
+def test_truncated_ros1_bag_keeps_good_frames(tmp_path, compression, chunk_bytes):
     messages = _recording(True, n=60, missing_images=())
-    bag = write_bag(tmp_path / "full.bag", True, messages)
+    bag = write_bag(tmp_path / "full.bag", True, messages, compression=compression,
+                    chunk_bytes=chunk_bytes)
     with RosbagSource(bag, TOPICS) as src:
         assert len(src) == 60
     cut = tmp_path / "cut.bag"

@@ -74,7 +74,6 @@ class _Ros1Salvage:
     """Sequential reader of a ROS 1 bag without a usable index (v2.0 record format)."""
 
     def __init__(self, path: Path):
-        self.path = path
         blob = path.read_bytes()
         if not blob.startswith(b"#ROSBAG V2.0\n"):
             raise ValueError(f"{path}: not a ROS 1 bag (no '#ROSBAG V2.0' magic)")
@@ -82,20 +81,21 @@ class _Ros1Salvage:
         self.messages: list[tuple[int, int, bytes]] = []
         self.problem = None
         try:
-            self._records(memoryview(blob)[13:])
+            self._records(memoryview(blob)[13:], base=13)
         except _Truncated as err:
             self.problem = str(err)
         if self.problem is None:
             self.problem = "bag index missing"
 
-    def _records(self, buf: memoryview) -> None:
+    def _records(self, buf: memoryview, *, base: int) -> None:
+        """Parse the records in ``buf`` (which starts at file byte ``base``)."""
         pos = 0
         while pos < len(buf):
             if pos + 4 > len(buf):
-                raise _Truncated(f"file ends inside a record header at byte {pos}")
+                raise _Truncated(f"file ends inside a record header at byte {base + pos}")
             (hlen,) = struct.unpack_from("<I", buf, pos)
             if pos + 8 + hlen > len(buf):
-                raise _Truncated(f"file ends inside a record header at byte {pos}")
+                raise _Truncated(f"file ends inside a record header at byte {base + pos}")
             header = self._header(buf[pos + 4:pos + 4 + hlen])
             (dlen,) = struct.unpack_from("<I", buf, pos + 4 + hlen)
             start = pos + 8 + hlen
@@ -103,7 +103,7 @@ class _Ros1Salvage:
             complete = start + dlen <= len(buf)
             op = header.get("op", b"\x00")[0]
             if op == 0x05:  # chunk
-                self._chunk(header, data, complete)
+                self._chunk(header, data, complete, base=base + start)
             elif op == 0x07 and complete:  # connection
                 fields = self._header(data)
                 (conn,) = struct.unpack("<I", header["conn"])
@@ -115,24 +115,28 @@ class _Ros1Salvage:
                 sec, nsec = struct.unpack("<II", header["time"])
                 self.messages.append((conn, sec * 1_000_000_000 + nsec, bytes(data)))
             if not complete:
-                raise _Truncated(f"file ends inside a {'chunk' if op == 5 else 'record'} at "
-                                 f"byte {pos}")
+                raise _Truncated(f"file ends inside a {'chunk' if op == 5 else 'record'} "
+                                 f"starting at byte {base + pos}")
             pos = start + dlen
 
-    def _chunk(self, header: dict, data: memoryview, complete: bool) -> None:
+    def _chunk(self, header: dict, data: memoryview, complete: bool, *, base: int) -> None:
+        """Parse a chunk's records; a truncated last chunk yields what it holds."""
         kind = header.get("compression", b"none").decode()
-        if kind == "none":
-            body = data
-        elif kind == "bz2":
-            body = memoryview(bz2.BZ2Decompressor().decompress(bytes(data)))
-        elif kind == "lz4":
-            import lz4.frame
-
-            body = memoryview(lz4.frame.LZ4FrameDecompressor().decompress(bytes(data)))
-        else:
-            raise _Truncated(f"unknown chunk compression {kind!r}")
         try:
-            self._records(body)
+            if kind == "none":
+                body = data
+            elif kind == "bz2":
+                body = memoryview(bz2.BZ2Decompressor().decompress(bytes(data)))
+            elif kind == "lz4":
+                import lz4.frame
+
+                body = memoryview(lz4.frame.LZ4FrameDecompressor().decompress(bytes(data)))
+            else:
+                raise _Truncated(f"unknown chunk compression {kind!r} at byte {base}")
+        except (OSError, EOFError, RuntimeError, ValueError):
+            raise _Truncated(f"{kind} chunk at byte {base} does not decompress") from None
+        try:
+            self._records(body, base=base)
         except _Truncated:
             if complete:
                 raise
