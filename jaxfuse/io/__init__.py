@@ -1,4 +1,15 @@
-"""Readers for real sensor data. Everything returns validated numpy arrays."""
+"""Readers for real sensor data. Everything returns validated numpy arrays.
+
+* KITTI object benchmark (:func:`load_kitti_frame`) and raw drives (:class:`KittiRawDrive`).
+* PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`).
+* OpenCalib calibration JSON and sample folders (:func:`load_opencalib`).
+* ROS 1/2 bags (:class:`RosbagSource`: LaserScan, PointCloud2, Image, CompressedImage,
+  CameraInfo, VelodyneScan), synchronised by nearest stamp with a drop report.
+* Raw VLP-16 packets (:func:`decode_vlp16_packets`, :func:`read_vlp16_bag`).
+
+Bad input raises ``FileNotFoundError`` / ``ValueError`` with a one-line message naming
+the file and the problem.
+"""
 
 from ._common import read_image as read_image
 from ._kitti import KittiCalib as KittiCalib

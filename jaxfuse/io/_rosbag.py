@@ -212,6 +212,11 @@ class _Bag:
             for _, msgtype, msgdef in self._salvage.connections.values():
                 if msgtype not in self.typestore.types and msgdef:
                     self.typestore.register(typesys.get_types_from_msg(msgdef, msgtype))
+            conns = self._salvage.connections
+            self._salvage.messages.sort(key=lambda m: m[1])
+            self._by_time: dict[tuple[str, int], list[bytes]] = {}
+            for conn, t, raw in self._salvage.messages:
+                self._by_time.setdefault((conns[conn][0], t), []).append(raw)
 
     def _fallback(self, err):
         """A reader for the bags rosbags refuses: ROS 1 without index, ROS 2 without
@@ -239,7 +244,7 @@ class _Bag:
         ``self.problem``) at the first unreadable message."""
         if self._salvage is not None:
             conns = self._salvage.connections
-            for conn, t, raw in sorted(self._salvage.messages, key=lambda m: m[1]):
+            for conn, t, raw in self._salvage.messages:
                 if conns[conn][0] in topics:
                     yield conns[conn][0], t, raw
             return
@@ -255,9 +260,7 @@ class _Bag:
 
     def read_raw(self, topic: str, bag_ns: int, ordinal: int) -> bytes:
         if self._salvage is not None:
-            conns = self._salvage.connections
-            hits = [raw for c, t, raw in self._salvage.messages
-                    if t == bag_ns and conns[c][0] == topic]
+            hits = self._by_time[(topic, bag_ns)]
         else:
             wanted = [c for c in self._reader.connections if c.topic == topic]
             hits = [raw for _, _, raw in self._reader.messages(wanted, start=bag_ns,

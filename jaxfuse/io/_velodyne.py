@@ -136,6 +136,11 @@ def decode_vlp16_packets(packets, calibration: Vlp16Calibration | None = None, *
         return, or both dual returns identical; 1 the last return; 2 the other dual
         return) and ``time`` (int64 ns). ``index`` points into the ``(12 P, 32)`` grid
         of (block, firing) slots.
+
+    Each firing's azimuth is interpolated between its block's azimuth and the next
+    block's, by firing time (VLP-16 manual). TIER IV's nebula driver skips this for
+    the second-to-last block of each dual-return packet and gives the strongest-return
+    blocks the next pair's azimuth; its clouds differ from ours there by up to 0.4 deg.
     """
     calib = calibration if calibration is not None else Vlp16Calibration.default()
     packets = _check_packets(packets)
@@ -167,7 +172,8 @@ def decode_vlp16_packets(packets, calibration: Vlp16Calibration | None = None, *
     if packet_stamps_ns is not None:
         stamps = np.asarray(packet_stamps_ns, dtype=np.int64).reshape(-1)
         if stamps.shape != (n_packets,):
-            raise ValueError(f"packet_stamps_ns must have shape ({n_packets},), got {stamps.shape}")
+            raise ValueError(f"packet_stamps_ns must have shape ({n_packets},), got "
+                             f"{stamps.shape}")
         time_ns = time_ns + np.repeat(stamps, 12)[:, None]
 
     raw = raw.reshape(-1, 32)
