@@ -1,9 +1,11 @@
 """PCD reader/writer and PLY writer: encodings, round trips, real files, bad input."""
 
+import sys
+
 import numpy as np
 import pytest
 
-from jaxfuse.io import read_pcd, write_pcd, write_ply
+from jaxfuse.io import PointCloud, read_pcd, write_pcd, write_ply
 
 pypcd4 = pytest.importorskip("pypcd4")
 
@@ -164,3 +166,18 @@ def test_compressed_multi_count_field_uses_pcl_layout(tmp_path):
     path = tmp_path / "normals.pcd"
     path.write_bytes(head + np.array([len(packed), len(raw)], "<u4").tobytes() + packed)
     np.testing.assert_array_equal(read_pcd(path).fields["normal"], normal)
+
+
+def test_pointcloud_defaults():
+    pc = PointCloud(np.zeros((3, 3), np.float32), {})
+    np.testing.assert_array_equal(pc.index, [0, 1, 2])
+    assert pc.shape == (1, 3) and pc.ring is None and len(pc) == 3
+
+
+def test_missing_lzf_is_a_one_line_install_hint(tmp_path, monkeypatch):
+    xyz, _, _ = _cloud()
+    path = tmp_path / "c.pcd"
+    pypcd4.PointCloud.from_xyz_points(xyz).save(path, encoding=pypcd4.Encoding.BINARY_COMPRESSED)
+    monkeypatch.setitem(sys.modules, "lzf", None)
+    with pytest.raises(ImportError, match=r'c\.pcd: .*pip install "jaxfuse\[io\]"'):
+        read_pcd(path)

@@ -1,6 +1,8 @@
 """ROS 1 / ROS 2 bags: message conversion, nearest-stamp frame assembly, drop reports,
 missing topics and damaged recordings. The bags are written with rosbags in tmp_path."""
 
+import sys
+
 import cv2
 import numpy as np
 import pytest
@@ -263,3 +265,11 @@ def test_ros2_bag_without_metadata_is_read_directly(tmp_path):
     with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
         assert len(src) == 8 and "without metadata.yaml" in src.report.problem
         np.testing.assert_array_equal(src[0]["png"], _rgb(100))
+
+
+def test_missing_rosbags_is_a_one_line_install_hint(tmp_path, monkeypatch):
+    bag = write_bag(tmp_path / "rec.bag", True, _recording(True, n=2))
+    for name in ("rosbags", "rosbags.highlevel", "rosbags.typesys"):
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(ImportError, match=r'needs the rosbags package: pip install "jaxfuse\[io\]"'):
+        RosbagSource(bag, {"scan": "/scan"})

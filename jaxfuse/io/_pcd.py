@@ -37,16 +37,23 @@ class PointCloud:
         ring: ``(N,)`` int32 laser index from a ``ring`` or ``channel`` field, else None.
         intensity: ``(N,)`` float32 from an ``intensity`` field, else None.
         index: ``(N,)`` int64 position of each kept point in the file's row-major
-            ``(height, width)`` grid, so organized clouds can be rebuilt.
-        shape: ``(height, width)`` as stored in the file.
+            ``(height, width)`` grid, so organized clouds can be rebuilt
+            (default ``arange(N)``).
+        shape: ``(height, width)`` as stored in the file (default ``(1, N)``).
     """
 
     points: np.ndarray
     fields: dict
-    ring: np.ndarray | None
-    intensity: np.ndarray | None
-    index: np.ndarray
-    shape: tuple[int, int]
+    ring: np.ndarray | None = None
+    intensity: np.ndarray | None = None
+    index: np.ndarray | None = None
+    shape: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        if self.index is None:
+            object.__setattr__(self, "index", np.arange(len(self.points)))
+        if self.shape is None:
+            object.__setattr__(self, "shape", (1, len(self.points)))
 
     def __len__(self) -> int:
         return len(self.points)
