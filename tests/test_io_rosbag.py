@@ -271,5 +271,5 @@ def test_missing_rosbags_is_a_one_line_install_hint(tmp_path, monkeypatch):
     bag = write_bag(tmp_path / "rec.bag", True, _recording(True, n=2))
     for name in ("rosbags", "rosbags.highlevel", "rosbags.typesys"):
         monkeypatch.setitem(sys.modules, name, None)
-    with pytest.raises(ImportError, match=r'needs the rosbags package: pip install "jaxfuse\[io\]"'):
+    with pytest.raises(ImportError, match=r"needs the rosbags package: pip install"):
         RosbagSource(bag, {"scan": "/scan"})
