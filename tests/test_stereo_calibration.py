@@ -1,0 +1,458 @@
+"""Chessboard stereo calibration: real OpenCV chessboard set, synthetic rigs, files, CLI."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxfuse import stereo
+from jaxfuse.cli import main
+
+BOARD = stereo.Chessboard(9, 6, square=1.0)
+
+
+# ---------------------------------------------------------------- real data fixtures
+
+@pytest.fixture(scope="module")
+def board_dir(data_root) -> Path:
+    path = data_root / "chessboard_stereo"
+    if not path.is_dir():
+        pytest.skip(f"chessboard_stereo not found under {data_root}")
+    return path
+
+
+def _pairs(board_dir):
+    lefts = sorted((board_dir / "left").glob("*.jpg"))
+    rights = sorted((board_dir / "right").glob("*.jpg"))
+    return lefts, rights
+
+
+@pytest.fixture(scope="module")
+def detections(board_dir):
+    return stereo.detect_chessboard_pairs(*_pairs(board_dir), BOARD)
+
+
+@pytest.fixture(scope="module")
+def calib(detections):
+    return stereo.calibrate_stereo(detections, BOARD)
+
+
+def _rectified_corners(detections, calib):
+    left = [stereo.rectify_points(d.corners_left, calib, side="left") for d in detections]
+    right = [stereo.rectify_points(d.corners_right, calib, side="right") for d in detections]
+    return np.concatenate(left), np.concatenate(right)
+
+
+# ---------------------------------------------------------------- the issue's checks
+
+def test_every_image_yields_corners(detections):
+    assert len(detections) == 13
+    assert [d.reason for d in detections] == [""] * 13
+    for d in detections:
+        assert d.corners_left.shape == d.corners_right.shape == (54, 2)
+        assert d.image_size == (640, 480)
+
+
+def test_reprojection_rms(calib):
+    # The issue expects 0.4-0.5 px per camera with OpenCV's sample settings; the
+    # adaptive sub-pixel window does better (about 0.18-0.2 px), see the next test.
+    assert 0.05 < calib.rms_left < 0.5
+    assert 0.05 < calib.rms_right < 0.5
+    assert 0.05 < calib.rms_stereo < 0.6
+    assert calib.view_rms.shape == (13, 2) and calib.view_rms.max() < 0.6
+
+
+def test_fixed_opencv_window_reproduces_classic_rms_and_adaptive_beats_it(board_dir, calib):
+    fixed = stereo.calibrate_stereo(
+        stereo.detect_chessboard_pairs(*_pairs(board_dir), BOARD, subpix_window=11), BOARD)
+    assert 0.35 < fixed.rms_left < 0.5 and 0.35 < fixed.rms_right < 0.5
+    assert 0.35 < fixed.rms_stereo < 0.6
+    assert calib.rms_stereo < 0.7 * fixed.rms_stereo
+    assert fixed.baseline == pytest.approx(calib.baseline, rel=0.01)
+
+
+def test_baseline_in_squares(calib):
+    assert calib.baseline / BOARD.square == pytest.approx(3.3, abs=0.1)
+    assert calib.baseline == pytest.approx(np.linalg.norm(calib.t_right_left), rel=1e-9)
+    # The right camera sits to the right: negative x in OpenCV's T.
+    assert calib.t_right_left[0] < 0
+
+
+def test_rectified_corners_share_rows(detections, calib):
+    left, right = _rectified_corners(detections, calib)
+    dy = np.abs(left[:, 1] - right[:, 1])
+    assert np.median(dy) < 0.5
+    assert np.percentile(dy, 95) < 1.0
+    # Before rectification the rows disagree by several pixels.
+    raw = np.abs(np.concatenate([d.corners_left[:, 1] - d.corners_right[:, 1]
+                                 for d in detections]))
+    assert np.median(raw) > 3 * np.median(dy)
+
+
+def test_rectify_pair_images_align_rows(board_dir, calib):
+    """Corners found again in the remapped images lie on the same rows."""
+    maps = stereo.rectification_maps(calib)
+    lefts, rights = _pairs(board_dir)
+    dys = []
+    for i in (0, 5, 12):
+        left = cv2.imread(str(lefts[i]), cv2.IMREAD_GRAYSCALE)
+        right = cv2.imread(str(rights[i]), cv2.IMREAD_GRAYSCALE)
+        rect_l, rect_r = stereo.rectify_pair(left, right, calib, maps=maps)
+        assert rect_l.shape == left.shape and rect_l.dtype == np.uint8
+        cl, cr = (stereo.find_chessboard(im, BOARD) for im in (rect_l, rect_r))
+        assert cl is not None and cr is not None
+        dys.append(np.abs(cl[:, 1] - cr[:, 1]))
+        # The same result without precomputed maps.
+        np.testing.assert_array_equal(stereo.rectify_pair(left, right, calib)[0], rect_l)
+    assert np.median(np.concatenate(dys)) < 0.5
+
+
+def test_rectified_focal_and_baseline_give_board_depth(detections, calib):
+    """Depth from disparity (f·B/d) against the board's pose seen by the left camera."""
+    left, right = _rectified_corners(detections, calib)
+    disparity = (left[:, 0] - right[:, 0]).astype(np.float32)
+    depth, valid = stereo.disparity_to_depth(disparity, focal=calib.focal,
+                                             baseline=calib.baseline)
+    assert valid.all()
+    board_depth = []
+    for d in detections:
+        ok, rvec, tvec = cv2.solvePnP(BOARD.object_points(), d.corners_left,
+                                      calib.K_left, calib.dist_left)
+        assert ok
+        R, _ = cv2.Rodrigues(rvec)
+        points_cam = BOARD.object_points() @ R.T + tvec.ravel()
+        board_depth.append((points_cam @ calib.rect_left.T)[:, 2])
+    board_depth = np.concatenate(board_depth)
+    relative = np.abs(depth - board_depth) / board_depth
+    assert np.median(relative) < 0.01
+    assert relative.max() < 0.05
+    # Q (cv2.reprojectImageTo3D's matrix) gives the same depth.
+    homog = np.stack([left[:, 0], left[:, 1], disparity, np.ones_like(disparity)], 1) @ calib.Q.T
+    np.testing.assert_allclose(homog[:, 2] / homog[:, 3], depth, rtol=1e-4)
+    camera = calib.rectified_camera()
+    assert float(camera.fx) == pytest.approx(calib.focal)
+    assert camera.width == 640 and camera.height == 480
+
+
+def test_q_matches_opencv(calib):
+    *_, Q, _, _ = cv2.stereoRectify(calib.K_left, calib.dist_left, calib.K_right,
+                                    calib.dist_right, calib.image_size, calib.R_right_left,
+                                    calib.t_right_left.reshape(3, 1),
+                                    flags=cv2.CALIB_ZERO_DISPARITY, alpha=0.0)
+    np.testing.assert_allclose(calib.Q, Q, rtol=1e-9, atol=1e-9)
+
+
+# ---------------------------------------------------------------- synthetic rigs
+
+def _synthetic_rig():
+    K = np.array([[600.0, 0, 330], [0, 605.0, 235], [0, 0, 1]])
+    dist = np.array([-0.2, 0.05, 0.001, -0.0005, 0.0])
+    R, _ = cv2.Rodrigues(np.array([0.01, -0.02, 0.005]))
+    T = np.array([-0.12, 0.003, 0.002])
+    return K, dist, R, T
+
+
+def _synthetic_calibration():
+    K, dist, R, T = _synthetic_rig()
+    K2 = K + np.array([[4.0, 0, -6], [0, 3, 5], [0, 0, 0]])
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(K, dist, K2, dist * 0.9, (640, 480), R,
+                                           T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY,
+                                           alpha=0.0)
+    return stereo.StereoCalibration(
+        image_size=(640, 480), K_left=K, dist_left=dist, K_right=K2, dist_right=dist * 0.9,
+        R_right_left=R, t_right_left=T, rect_left=R1, rect_right=R2, P_left=P1,
+        P_right=P2, rms_left=0.21, rms_right=0.23, rms_stereo=0.25)
+
+
+def test_calibrate_recovers_a_known_rig_from_projected_corners():
+    """Exact corners of a board at 12 known poses (plus 0.1 px noise): rig comes back."""
+    K, dist, R, T = _synthetic_rig()
+    board = stereo.Chessboard(9, 6, square=0.04)
+    rng = np.random.default_rng(0)
+    detections = []
+    for i in range(12):
+        rvec = rng.uniform(-0.5, 0.5, 3)
+        tvec = np.array([rng.uniform(-0.25, 0.05), rng.uniform(-0.15, 0.0),
+                         rng.uniform(0.6, 1.2)])
+        # The board in the right camera: x_right = R (R_board x + t_board) + T.
+        rvec_r = cv2.Rodrigues(R @ cv2.Rodrigues(rvec)[0])[0]
+        tvec_r = R @ tvec + T
+        corners = []
+        for rv, tv in ((rvec, tvec), (rvec_r, tvec_r)):
+            uv, _ = cv2.projectPoints(board.object_points(), rv, tv, K, dist)
+            corners.append((uv.reshape(-1, 2) + rng.normal(0, 0.1, (54, 2))).astype(np.float32))
+        detections.append(stereo.PairDetection(f"l{i}", f"r{i}", *corners,
+                                               image_size=(640, 480)))
+    calib = stereo.calibrate_stereo(detections, board)
+    assert calib.rms_stereo < 0.2
+    assert calib.baseline == pytest.approx(np.linalg.norm(T), rel=0.01)
+    np.testing.assert_allclose(calib.t_right_left, T, atol=0.001)
+    np.testing.assert_allclose(calib.K_left, K, rtol=0.01, atol=2.0)
+    angle = np.linalg.norm(cv2.Rodrigues(calib.R_right_left @ R.T)[0])
+    assert np.degrees(angle) < 0.2
+    # Keeping the per-camera intrinsics fixed can only fit the pair worse.
+    fixed = stereo.calibrate_stereo(detections, board, fix_intrinsics=True)
+    assert fixed.rms_stereo >= calib.rms_stereo - 1e-9
+    assert fixed.rms_left == calib.rms_left
+
+
+def test_chessboard_object_points_and_parse():
+    board = stereo.Chessboard.parse("9x6", square=0.025)
+    points = board.object_points()
+    assert points.shape == (54, 3) and points.dtype == np.float32
+    np.testing.assert_allclose(points[1], [0.025, 0, 0])
+    np.testing.assert_allclose(points[9], [0, 0.025, 0])
+    for text in ("9by6", "9x", "x6", "9x6x2"):
+        with pytest.raises(ValueError, match="COLSxROWS"):
+            stereo.Chessboard.parse(text)
+    with pytest.raises(ValueError, match="rotated"):
+        stereo.Chessboard(7, 7)
+    with pytest.raises(ValueError, match="positive"):
+        stereo.Chessboard(9, 6, square=0.0)
+    with pytest.raises(ValueError, match="2x2"):
+        stereo.Chessboard(1, 6)
+
+
+def test_calibration_rejects_vertical_or_unequal_rectification():
+    c = _synthetic_calibration()
+    fields = {k: getattr(c, k) for k in ("image_size", "K_left", "dist_left", "K_right",
+                                         "dist_right", "R_right_left", "t_right_left",
+                                         "rect_left", "rect_right", "P_left", "P_right")}
+    vertical = fields["P_right"].copy()
+    vertical[0, 3], vertical[1, 3] = 0.0, -50.0
+    with pytest.raises(ValueError, match="horizontal"):
+        stereo.StereoCalibration(**{**fields, "P_right": vertical})
+    shifted = fields["P_right"].copy()
+    shifted[0, 2] += 10.0
+    with pytest.raises(ValueError, match="ZERO_DISPARITY"):
+        stereo.StereoCalibration(**{**fields, "P_right": shifted})
+    with pytest.raises(ValueError, match="K_left"):
+        stereo.StereoCalibration(**{**fields, "K_left": np.eye(2)})
+
+
+def test_rectify_bad_input():
+    c = _synthetic_calibration()
+    image = np.zeros((480, 640), np.uint8)
+    with pytest.raises(ValueError, match="640x480"):
+        stereo.rectify_pair(image[:, :320], image, c)
+    with pytest.raises(ValueError, match="side"):
+        stereo.rectify_points(np.zeros((3, 2)), c, side="middle")
+    with pytest.raises(ValueError, match=r"\(N, 2\)"):
+        stereo.rectify_points(np.zeros((3, 3)), c)
+
+
+# ---------------------------------------------------------------- files
+
+def _assert_same_rig(a, b, *, rms=True, atol=0.0):
+    assert a.image_size == b.image_size
+    for name in ("K_left", "dist_left", "K_right", "dist_right", "rect_left", "rect_right",
+                 "P_left", "P_right", "R_right_left", "t_right_left"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=atol,
+                                   err_msg=name)
+    if rms:
+        assert (a.rms_left, a.rms_right, a.rms_stereo) == (b.rms_left, b.rms_right,
+                                                           b.rms_stereo)
+
+
+def test_opencv_yaml_round_trip(tmp_path):
+    c = _synthetic_calibration()
+    path = tmp_path / "calib.yaml"
+    stereo.save_stereo_calibration(path, c)
+    loaded = stereo.load_stereo_calibration(path)
+    _assert_same_rig(c, loaded)
+    assert loaded.baseline == c.baseline and loaded.focal == c.focal
+    # Plain OpenCV reads the file with the names of its stereo_calib sample.
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    np.testing.assert_array_equal(fs.getNode("M1").mat(), c.K_left)
+    np.testing.assert_array_equal(fs.getNode("T").mat().ravel(), c.t_right_left)
+    np.testing.assert_array_equal(fs.getNode("Q").mat(), c.Q)
+    assert fs.getNode("image_width").real() == 640
+    fs.release()
+    assert [p.name for p in tmp_path.iterdir()] == ["calib.yaml"]  # no temporary left
+
+
+def test_ros_camera_info_round_trip(tmp_path):
+    c = _synthetic_calibration()
+    left, right = tmp_path / "left.yaml", tmp_path / "right.yaml"
+    stereo.save_ros_camera_info(c, left, right, right_name="stereo/right")
+    text = right.read_text()
+    assert "camera_name: stereo/right" in text and "distortion_model: plumb_bob" in text
+    loaded = stereo.load_ros_camera_info(left, right)
+    _assert_same_rig(c, loaded, rms=False, atol=1e-12)
+    assert np.isnan(loaded.rms_stereo)
+    # The ROS files alone rebuild the rig; rectifying with either gives the same image.
+    image = (np.indices((480, 640)).sum(0) % 255).astype(np.uint8)
+    np.testing.assert_array_equal(stereo.rectify_pair(image, image, c)[1],
+                                  stereo.rectify_pair(image, image, loaded)[1])
+    with pytest.raises(ValueError, match="load_ros_camera_info"):
+        stereo.load_stereo_calibration(left)
+
+
+def test_reads_ros_file_in_the_ros_tools_layout(tmp_path):
+    """A hand-written file laid out as ROS's camera_calibration writes it."""
+    c = _synthetic_calibration()
+
+    def block(name, m):
+        return (f"{name}:\n  rows: {m.shape[0]}\n  cols: {m.shape[1]}\n  data: ["
+                + ", ".join(f"{v:.12f}" for v in m.ravel()) + "]\n")
+
+    for side, K, D, R, P in (("left", c.K_left, c.dist_left, c.rect_left, c.P_left),
+                             ("right", c.K_right, c.dist_right, c.rect_right, c.P_right)):
+        (tmp_path / f"{side}.yaml").write_text(
+            "image_width: 640\nimage_height: 480\n"
+            f"camera_name: narrow_stereo/{side}\n" + block("camera_matrix", K)
+            + "distortion_model: plumb_bob\n" + block("distortion_coefficients", D[None])
+            + block("rectification_matrix", R) + block("projection_matrix", P))
+    loaded = stereo.load_ros_camera_info(tmp_path / "left.yaml", tmp_path / "right.yaml")
+    _assert_same_rig(c, loaded, rms=False, atol=1e-9)
+    with pytest.raises(ValueError, match="right camera's file second"):
+        stereo.load_ros_camera_info(tmp_path / "left.yaml", tmp_path / "left.yaml")
+
+
+@pytest.mark.parametrize("text, match", [
+    ("image_width: 640\nimage_height: 480\n", "missing 'M1'"),
+    ("this is not: [yaml\n", "cannot parse"),
+    ("- 1\n- 2\n", "YAML map"),
+])
+def test_load_stereo_calibration_bad_files(tmp_path, text, match):
+    path = tmp_path / "calib.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        stereo.load_stereo_calibration(path)
+
+
+def test_load_stereo_calibration_bad_entries(tmp_path):
+    c = _synthetic_calibration()
+    path = tmp_path / "calib.yaml"
+    stereo.save_stereo_calibration(path, c)
+    good = path.read_text()
+    path.write_text(good.replace("image_width: 640", "image_width: -640"))
+    with pytest.raises(ValueError, match="image_width"):
+        stereo.load_stereo_calibration(path)
+    path.write_text(good.replace("rows: 1\n   cols: 5", "rows: 1\n   cols: 4", 1))
+    with pytest.raises(ValueError, match="D1"):
+        stereo.load_stereo_calibration(path)
+    with pytest.raises(FileNotFoundError, match="stereo calibration"):
+        stereo.load_stereo_calibration(tmp_path / "missing.yaml")
+    with pytest.raises(ValueError, match=r"\*\.yaml"):
+        stereo.save_stereo_calibration(tmp_path / "calib.txt", c)
+
+
+# ---------------------------------------------------------------- detection bad input
+
+def test_detection_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="2 left images but 1 right"):
+        stereo.detect_chessboard_pairs(["a.png", "b.png"], ["c.png"], BOARD)
+    with pytest.raises(ValueError, match="no image pairs"):
+        stereo.detect_chessboard_pairs([], [], BOARD)
+    garbage = tmp_path / "broken.jpg"
+    garbage.write_bytes(b"not a jpeg")
+    blank = np.full((480, 640), 128, np.uint8)
+    small = np.zeros((240, 320), np.uint8)
+    found = stereo.detect_chessboard_pairs(
+        [garbage, tmp_path / "missing.jpg", blank, blank],
+        [garbage, blank, small, blank], BOARD)
+    assert "left image unreadable" in found[0].reason
+    assert "right image unreadable" in found[0].reason
+    assert "not found" in found[1].reason
+    assert "320x240" in found[2].reason
+    assert "no 9x6 chessboard found in left and right image" == found[3].reason
+    assert not any(d.ok for d in found)
+    with pytest.raises(ValueError, match="only 0 of 4 image pairs"):
+        stereo.calibrate_stereo(found, BOARD)
+    with pytest.raises(ValueError, match="uint8"):
+        stereo.find_chessboard(blank.astype(np.float32), BOARD)
+
+
+def test_too_few_boards(detections):
+    with pytest.raises(ValueError, match="only 4 of 4 .* need at least 5"):
+        stereo.calibrate_stereo(detections[:4], BOARD)
+    # Zhang's method needs three views whatever min_pairs says.
+    with pytest.raises(ValueError, match="need at least 3"):
+        stereo.calibrate_stereo(detections[:2], BOARD, min_pairs=1)
+
+
+def test_mismatched_image_sizes_between_pairs(board_dir, detections):
+    lefts, rights = _pairs(board_dir)
+    left = cv2.imread(str(lefts[1]), cv2.IMREAD_GRAYSCALE)
+    right = cv2.imread(str(rights[1]), cv2.IMREAD_GRAYSCALE)
+    half = [cv2.resize(im, (320, 240)) for im in (left, right)]
+    found = stereo.detect_chessboard_pairs([lefts[0], half[0]], [rights[0], half[1]], BOARD)
+    assert found[0].ok and "the first pair 640x480" in found[1].reason
+
+
+# ---------------------------------------------------------------- CLI
+
+def _cli(capsys, *argv):
+    code = main(["calibrate-stereo", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_calibrates_the_real_set(board_dir, calib, tmp_path, capsys):
+    out_file = tmp_path / "calib.yaml"
+    code, out, err = _cli(capsys, board_dir / "left" / "*.jpg", board_dir / "right" / "*.jpg",
+                          "--board", "9x6", "--square", "1", "--out", out_file,
+                          "--ros-out", tmp_path / "ros")
+    assert code == 0, err
+    assert out.count("  ok") == 13
+    assert f"stereo {calib.rms_stereo:.3f} px" in out
+    assert f"{calib.baseline:.4f} m" in out
+    _assert_same_rig(stereo.load_stereo_calibration(out_file), calib, atol=1e-12)
+    _assert_same_rig(stereo.load_ros_camera_info(tmp_path / "ros" / "left.yaml",
+                                                 tmp_path / "ros" / "right.yaml"),
+                     calib, rms=False, atol=1e-9)
+
+
+def _assert_one_line_error(code, err, match, out_file):
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert lines[-1].startswith("jaxfuse calibrate-stereo: error:") and match in lines[-1]
+    assert "Traceback" not in err
+    assert not out_file.exists()
+
+
+def test_cli_too_few_boards(board_dir, tmp_path, capsys):
+    out_file = tmp_path / "calib.yaml"
+    code, out, err = _cli(capsys, board_dir / "left" / "left0[1-3].jpg",
+                          board_dir / "right" / "right0[1-3].jpg", "--board", "9x6",
+                          "--square", "0.025", "--out", out_file)
+    _assert_one_line_error(code, err, "only 3 of 3 image pairs", out_file)
+    assert out.count("  ok") == 3
+
+
+def test_cli_wrong_board_size_reports_rejections(board_dir, tmp_path, capsys):
+    out_file = tmp_path / "calib.yaml"
+    code, out, err = _cli(capsys, board_dir / "left" / "left0[1-2].jpg",
+                          board_dir / "right" / "right0[1-2].jpg", "--board", "10x7",
+                          "--square", "0.025", "--out", out_file)
+    _assert_one_line_error(code, err, "no 10x7 chessboard found", out_file)
+    assert out.count("rejected: no 10x7 chessboard") == 2
+
+
+def test_cli_unreadable_images(tmp_path, capsys):
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+        for i in range(6):
+            (tmp_path / side / f"{side}{i}.jpg").write_bytes(b"\x00broken")
+    out_file = tmp_path / "calib.yaml"
+    code, out, err = _cli(capsys, tmp_path / "left" / "*.jpg", tmp_path / "right" / "*.jpg",
+                          "--board", "9x6", "--square", "0.025", "--out", out_file)
+    _assert_one_line_error(code, err, "unreadable", out_file)
+
+
+def test_cli_mismatched_counts_and_globs(board_dir, tmp_path, capsys):
+    out_file = tmp_path / "calib.yaml"
+    common = ("--board", "9x6", "--square", "0.025", "--out", out_file)
+    code, _, err = _cli(capsys, board_dir / "left" / "*.jpg",
+                        board_dir / "right" / "right0*.jpg", *common)
+    _assert_one_line_error(code, err, "13 left images but 9 right images", out_file)
+    code, _, err = _cli(capsys, board_dir / "left" / "*.png", board_dir / "right" / "*.jpg",
+                        *common)
+    _assert_one_line_error(code, err, "no left images match", out_file)
+    code, _, err = _cli(capsys, *sorted((board_dir / "left").glob("*.jpg"))[:3], *common)
+    _assert_one_line_error(code, err, "quote the patterns", out_file)
+    code, _, err = _cli(capsys, "l/*.jpg", "r/*.jpg", "--board", "9x6", "--square", "1",
+                        "--out", tmp_path / "calib.txt")
+    _assert_one_line_error(code, err, "*.yaml", tmp_path / "calib.txt")
