@@ -103,8 +103,12 @@ def test_rectify_pair_images_align_rows(board_dir, calib):
         cl, cr = (stereo.find_chessboard(im, BOARD) for im in (rect_l, rect_r))
         assert cl is not None and cr is not None
         dys.append(np.abs(cl[:, 1] - cr[:, 1]))
-        # The same result without precomputed maps.
+        # The same result without precomputed maps, and per channel for colour images.
         np.testing.assert_array_equal(stereo.rectify_pair(left, right, calib)[0], rect_l)
+        colour = np.dstack([left, left // 2, right])
+        rect_colour = stereo.rectify_pair(colour, colour, calib, maps=maps)[0]
+        assert rect_colour.shape == colour.shape
+        np.testing.assert_array_equal(rect_colour[..., 0], rect_l)
     assert np.median(np.concatenate(dys)) < 0.5
 
 
@@ -133,6 +137,26 @@ def test_rectified_focal_and_baseline_give_board_depth(detections, calib):
     camera = calib.rectified_camera()
     assert float(camera.fx) == pytest.approx(calib.focal)
     assert camera.width == 640 and camera.height == 480
+
+
+def test_dense_sgbm_depth_on_a_rectified_pair(board_dir, detections, calib):
+    """SGBM on a real rectified pair, depth with the rectified focal and baseline."""
+    lefts, rights = _pairs(board_dir)
+    i = 5
+    left, right = (cv2.imread(str(p[i]), cv2.IMREAD_GRAYSCALE) for p in (lefts, rights))
+    rect_l, rect_r = stereo.rectify_pair(left, right, calib)
+    disparity = stereo.compute_disparity(rect_l, rect_r, stereo.SGBMParams(num_disparities=256))
+    depth, valid = stereo.disparity_to_depth(disparity, focal=calib.focal,
+                                             baseline=calib.baseline)
+    corners = stereo.rectify_points(detections[i].corners_left, calib, side="left")
+    u, v = np.round(corners).astype(int).T
+    _, rvec, tvec = cv2.solvePnP(BOARD.object_points(), detections[i].corners_left,
+                                 calib.K_left, calib.dist_left)
+    points_cam = BOARD.object_points() @ cv2.Rodrigues(rvec)[0].T + tvec.ravel()
+    board_depth = (points_cam @ calib.rect_left.T)[:, 2]
+    hit = valid[v, u]
+    assert hit.mean() > 0.8
+    assert np.median(np.abs(depth[v, u][hit] - board_depth[hit]) / board_depth[hit]) < 0.01
 
 
 def test_q_matches_opencv(calib):
@@ -379,7 +403,7 @@ def test_mismatched_image_sizes_between_pairs(board_dir, detections):
     right = cv2.imread(str(rights[1]), cv2.IMREAD_GRAYSCALE)
     half = [cv2.resize(im, (320, 240)) for im in (left, right)]
     found = stereo.detect_chessboard_pairs([lefts[0], half[0]], [rights[0], half[1]], BOARD)
-    assert found[0].ok and "the first pair 640x480" in found[1].reason
+    assert found[0].ok and "the first usable pair 640x480" in found[1].reason
 
 
 # ---------------------------------------------------------------- CLI

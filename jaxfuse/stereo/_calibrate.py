@@ -180,17 +180,13 @@ def detect_chessboard_pairs(left_images, right_images, board: Chessboard, *,
         raise ValueError("no image pairs given")
     detections, size = [], None
     for i, (left_item, right_item) in enumerate(zip(left_images, right_images)):
-        (lname, lgrey, lwhy), (rname, rgrey, rwhy) = (_load_grey(left_item, "left", i),
-                                                    _load_grey(right_item, "right", i))
+        lname, lgrey, lwhy = _load_grey(left_item, "left", i)
+        rname, rgrey, rwhy = _load_grey(right_item, "right", i)
         reason = "; ".join(r for r in (lwhy, rwhy) if r)
-        corners = (None, None)
         pair_size = None if lgrey is None else (lgrey.shape[1], lgrey.shape[0])
-        if not reason and lgrey.shape != rgrey.shape:
-            reason = (f"left is {lgrey.shape[1]}x{lgrey.shape[0]} but right is "
-                      f"{rgrey.shape[1]}x{rgrey.shape[0]}")
-        if not reason and size is not None and pair_size != size:
-            reason = (f"images are {pair_size[0]}x{pair_size[1]}, the first pair "
-                      f"{size[0]}x{size[1]}")
+        if not reason:
+            reason = _size_mismatch(lgrey, rgrey, size)
+        corners = (None, None)
         if not reason:
             corners = tuple(find_chessboard(g, board, subpix_window=subpix_window)
                             for g in (lgrey, rgrey))
@@ -203,6 +199,16 @@ def detect_chessboard_pairs(left_images, right_images, board: Chessboard, *,
         detections.append(PairDetection(lname, rname, *corners, image_size=pair_size,
                                         reason=reason))
     return detections
+
+
+def _size_mismatch(left: np.ndarray, right: np.ndarray, size) -> str:
+    """Why a pair cannot join the others because of its image size ('' if it can)."""
+    (lh, lw), (rh, rw) = left.shape, right.shape
+    if (lh, lw) != (rh, rw):
+        return f"left is {lw}x{lh} but right is {rw}x{rh}"
+    if size is not None and (lw, lh) != size:
+        return f"images are {lw}x{lh}, the first usable pair {size[0]}x{size[1]}"
+    return ""
 
 
 def _as_float(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
