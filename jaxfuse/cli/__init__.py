@@ -14,7 +14,7 @@ import sys
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
-    "calibrate-stereo": ("jaxfuse.cli.calibrate_stereo", "calibrate a stereo rig from chessboard image pairs"),
+    "calibrate-stereo": ("jaxfuse.cli.calibrate_stereo", "calibrate a stereo rig from chessboards"),
 }
 
 

@@ -330,7 +330,7 @@ def _too_few_message(detections, usable: int, min_pairs: int) -> str:
     summary = "; ".join(f"{n} x {why}" for why, n in reasons.most_common(3))
     return (f"only {usable} of {len(detections)} image pairs show the board in both images, "
             f"need at least {min_pairs}" + (f" (rejected: {summary})" if summary else "")
-            + "; check --board (inner corners, e.g. 9x6) and add more views")
+            + "; check the board size (inner corners, e.g. 9x6) and add more views")
 
 
 def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
@@ -341,10 +341,11 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     give ``rms_left``/``rms_right``), then ``cv2.stereoCalibrate`` fits the rig's
     extrinsics and, starting from those intrinsics, refines them jointly (``rms_stereo``);
     ``fix_intrinsics=True`` keeps the per-camera intrinsics instead (with 0.1 px corner
-    noise on a synthetic rig, joint refinement cut the rotation error from 0.26° to 0.1°). ``alpha`` is
-    ``cv2.stereoRectify``'s free scaling: 0 (default) zooms so every rectified pixel
-    is valid, 1 keeps every source pixel. Raises ``ValueError`` when fewer than
-    ``min_pairs`` pairs are usable, naming the rejection reasons.
+    noise on a synthetic rig, joint refinement cut the rotation error from 0.26° to
+    0.1°). ``alpha`` is ``cv2.stereoRectify``'s free scaling: 0 (default) zooms so
+    every rectified pixel is valid, 1 keeps every source pixel. Raises ``ValueError``
+    when fewer than ``min_pairs`` (at least 3) pairs are usable, naming the rejection
+    reasons.
     """
     used = [d for d in detections if d.ok]
     if len(used) < max(int(min_pairs), 3):
