@@ -16,3 +16,5 @@ from ._pcd import PointCloud as PointCloud
 from ._pcd import read_pcd as read_pcd
 from ._pcd import write_pcd as write_pcd
 from ._pcd import write_ply as write_ply
+from ._planar_scan import read_planar_scan as read_planar_scan
+from ._transform_yaml import read_transform_yaml as read_transform_yaml
