@@ -15,6 +15,9 @@ import numpy as np
 
 __all__ = ["atomic_path", "write_json", "write_npz", "write_png", "write_text"]
 
+_UMASK = os.umask(0o022)  # read once at import (os.umask is the only way to read it) ...
+os.umask(_UMASK)  # ... and put back at once, before any thread writes files
+
 
 @contextlib.contextmanager
 def atomic_path(path, *, suffix: str | None = None):
@@ -26,18 +29,12 @@ def atomic_path(path, *, suffix: str | None = None):
     os.close(fd)
     try:
         yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual mode
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual mode
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def write_npz(path, **arrays) -> None:
