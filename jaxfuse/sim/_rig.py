@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -19,6 +20,8 @@ from ._sensors import (MultiBeamLidar, MultiBeamScan, PlanarLidar, PlanarScan, S
                        render_stereo, scan_multibeam, scan_planar)
 
 __all__ = ["Errors", "Frame", "Rig", "Truth", "render_frame", "simulate", "trajectory"]
+
+_se3_exp = jax.jit(se3_exp)  # one compiled program: faster to first use than eager ops
 
 
 def _translation(x, y, z) -> np.ndarray:
@@ -105,17 +108,19 @@ class Errors:
         if np.shape(self.extrinsic_offset) != (6,):
             raise ValueError("extrinsic_offset must be a 6-vector (v, w), got shape "
                              f"{np.shape(self.extrinsic_offset)}")
+        object.__setattr__(self, "extrinsic_offset",
+                           tuple(float(x) for x in np.asarray(self.extrinsic_offset)))
 
     def perturb(self, T_cam_lidar: np.ndarray) -> np.ndarray:
         """The reported extrinsic for a true ``(4, 4)`` ``T_cam_lidar``."""
         offset = np.asarray(self.extrinsic_offset, dtype=np.float64)
         if not offset.any():
             return np.array(T_cam_lidar, dtype=np.float64)
-        delta = np.asarray(se3_exp(jnp.asarray(offset, dtype=jnp.float32)), dtype=np.float64)
+        delta = np.asarray(_se3_exp(jnp.asarray(offset, dtype=jnp.float32)), dtype=np.float64)
         return T_cam_lidar @ delta
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Truth:
     """Exact ground truth of a frame (metres, ``(4, 4)`` transforms)."""
 
@@ -129,7 +134,7 @@ class Truth:
     T_world_multibeam: np.ndarray
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame:
     """Everything the rig records at one time step, as a user would receive it.
 

@@ -28,7 +28,7 @@ class Box:
                              "on every axis")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Hit:
     """Result of :meth:`Scene.raycast` for ``N`` rays.
 
@@ -140,6 +140,21 @@ class Scene:
         face = np.where(ok, 2 * axis + side, -1)
         return Hit(t, box, face)
 
+    def visible_from(self, origin, points_world, *, tolerance: float = 0.05) -> np.ndarray:
+        """``(N,)`` bool: nothing blocks the segment from ``origin`` ``(3,)`` to each of
+        ``points_world`` ``(N, 3)``. A surface point (e.g. a lidar return) counts as
+        visible when the first hit lies at most ``tolerance`` metres before it: keep
+        it above the points' noise (the default suits 1 cm range noise). The ground
+        truth for occlusion handling (z-buffering) when colouring lidar points."""
+        o = np.asarray(origin, dtype=np.float64)
+        p = np.asarray(points_world, dtype=np.float64)
+        if o.shape != (3,) or p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"need origin (3,) and points_world (N, 3), got {o.shape}, {p.shape}")
+        seg = p - o
+        length = np.linalg.norm(seg, axis=1)
+        t = self.raycast(o, seg / np.where(length > 0, length, 1.0)[:, None]).t
+        return t >= length - tolerance
+
     def true_ranges(self, T_world_sensor, points_sensor) -> np.ndarray:
         """Exact range (metres) to the scene along the direction of each point.
 
@@ -160,7 +175,7 @@ class Scene:
         return np.where(r > 0, out, np.nan)
 
 
-def indoor_scene(seed: int = 0) -> Scene:
+def indoor_scene(seed: int = 0, *, ceiling: bool = True) -> Scene:
     """The built-in room, in the spirit of the planar-lidar-and-stereo paper.
 
     A closed room (inside ``x`` in [-2, 10], ``y`` in [-4, 4], ``z`` in [0, 2.8] m)
@@ -170,11 +185,12 @@ def indoor_scene(seed: int = 0) -> Scene:
     positions and sizes are jittered by ``seed`` (one of them lower than the lidar
     plane, so only the cameras and the multi-beam lidar see it). Table and arch do
     not depend on the seed. The seed also keys the surface textures.
+    ``ceiling=False`` opens the room to the sky: upward rays then hit nothing (lidar
+    returns missing, camera depth ``inf``, black pixels).
     """
     rng = np.random.default_rng([seed, 1])
     boxes = [
         Box("floor", (-2.2, -4.2, -0.2), (10.2, 4.2, 0.0)),
-        Box("ceiling", (-2.2, -4.2, 2.8), (10.2, 4.2, 3.0)),
         Box("wall_back", (-2.2, -4.2, 0.0), (-2.0, 4.2, 2.8)),
         Box("wall_front", (10.0, -4.2, 0.0), (10.2, 4.2, 2.8)),
         Box("wall_left", (-2.0, 4.0, 0.0), (10.0, 4.2, 2.8)),
@@ -199,4 +215,6 @@ def indoor_scene(seed: int = 0) -> Scene:
             h = min(h, 0.35)  # stays below the planar lidar
         boxes.append(Box(f"crate_{i}", (cx - sx / 2, cy - sy / 2, 0.0),
                          (cx + sx / 2, cy + sy / 2, h)))
+    if ceiling:
+        boxes.append(Box("ceiling", (-2.2, -4.2, 2.8), (10.2, 4.2, 3.0)))
     return Scene(tuple(boxes), seed=seed)
