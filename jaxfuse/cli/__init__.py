@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
+    "calibrate-stereo": ("jaxfuse.cli.calibrate_stereo", "calibrate a stereo rig from chessboards"),
 }
 
 
@@ -36,7 +37,7 @@ def main(argv=None) -> int:
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)
-    except (CLIError, ValueError, FileNotFoundError, OSError) as err:
+    except (CLIError, ValueError, ImportError, OSError) as err:
         print(f"jaxfuse {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
