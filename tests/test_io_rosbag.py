@@ -135,10 +135,10 @@ def test_frames_assembled_with_drops_reported(tmp_path, ros1):
     bag = write_bag(tmp_path / ("rec.bag" if ros1 else "rec"), ros1, _recording(ros1))
     with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
         assert len(src) == 8
-        lines = src.report.lines()
+        lines = src.report
         assert lines[0] == "8 of 10 'scan' frames assembled (2 dropped)"
         assert "'image': 2 of 10 frames have no message within 30 ms" in lines[1]
-        assert len(lines) == 2 and src.report.problem is None
+        assert len(lines) == 2 and src.sync.problem is None
         frame = src[3]  # scan 4: frames 3 and 7 lack an image
         assert frame.stamp_ns == T0 + 400 * MS
         scan = frame["scan"]
@@ -193,7 +193,7 @@ def test_truncated_ros1_bag_keeps_good_frames(tmp_path, compression, chunk_bytes
     cut.write_bytes(blob[: int(len(blob) * 0.6)])  # index and last messages lost
     with RosbagSource(cut, TOPICS) as src:
         assert 20 < len(src) < 60
-        assert "damaged ROS 1 bag" in str(src.report) and "file ends inside" in str(src.report)
+        assert "damaged ROS 1 bag" in src.sync.problem and "file ends inside" in src.report[-1]
         np.testing.assert_array_equal(src[5]["image"], _rgb(5))
         assert src[-1]["scan"].stamp_ns == T0 + (len(src) - 1) * 100 * MS
 
@@ -263,7 +263,7 @@ def test_ros2_bag_without_metadata_is_read_directly(tmp_path):
     bag = write_bag(tmp_path / "rec", False, _recording(False))
     (bag / "metadata.yaml").unlink()  # what a killed recorder leaves behind
     with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
-        assert len(src) == 8 and "without metadata.yaml" in src.report.problem
+        assert len(src) == 8 and "without metadata.yaml" in src.sync.problem
         np.testing.assert_array_equal(src[0]["png"], _rgb(100))
 
 

@@ -143,3 +143,15 @@ def test_bag_without_velodyne_topic(tmp_path):
     with pytest.raises(ValueError, match="expected one velodyne_msgs/msg/VelodyneScan topic, "
                                          "found 0"):
         read_vlp16_bag(tmp_path / "bag")
+
+
+def test_real_bag_as_frame_source(data_root):
+    from jaxfuse.io import RosbagSource
+
+    bag = data_root / "velodyne_vlp16" / "1673400471837873222"
+    with RosbagSource(bag, {"lidar": "/velodyne_packets"}) as src:
+        assert len(src) == 4 and src.report == ["4 of 4 'lidar' frames assembled"]
+        frame = src[3]
+        # One cloud per message (not cut at azimuth 0): the header stamp is its first packet.
+        assert frame.stamp_ns == 1673400472038354158
+        assert 14_000 < len(frame["lidar"]) < 15_500 and frame["lidar"].ring.max() == 15

@@ -4,7 +4,8 @@
 names, it indexes the bag once (time stamps only), pairs every message of the
 reference topic with the nearest message of each other topic within a tolerance,
 and decodes one frame per ``source[i]``. What could not be paired, and where a
-damaged bag ends, is listed in ``source.report``.
+damaged bag ends, is listed in ``source.report`` (lines of text, as for the other
+sources; the numbers are in ``source.sync``).
 
 A ROS 1 bag whose index is missing (recording killed, file truncated) is read by a
 sequential scan of its records, so the messages before the damage are still used; a
@@ -370,7 +371,11 @@ class RosbagSource:
             the time the recorder received the message.
         velodyne_calibration: per-laser table for VelodyneScan topics.
 
-    Use as a context manager or call :meth:`close`.
+    Attributes: ``report`` (list of lines: frames assembled, frames dropped per
+    topic, damage), ``sync`` (:class:`SyncReport`, the same as numbers). Raises a
+    one-line ``ValueError`` for a topic missing from the bag (listing the topics it
+    has) or when no frame can be assembled. Use as a context manager or call
+    :meth:`close`.
     """
 
     def __init__(self, path, topics: dict[str, str], *, reference: str | None = None,
@@ -429,10 +434,11 @@ class RosbagSource:
             unpaired[name] = int((~good).sum())
             ok &= good
         self._frames = np.flatnonzero(ok)
-        self.report = SyncReport(self.reference, len(self._frames), counts, unpaired, tolerance,
-                                 bag.problem)
+        self.sync = SyncReport(self.reference, len(self._frames), counts, unpaired, tolerance,
+                               bag.problem)
+        self.report = self.sync.lines()
         if len(self._frames) == 0:
-            raise ValueError(f"{bag.path}: no frame could be assembled: " + str(self.report))
+            raise ValueError(f"{bag.path}: no frame could be assembled: " + str(self.sync))
 
     def __len__(self) -> int:
         return len(self._frames)
