@@ -114,6 +114,8 @@ def _layout(path: Path, header: dict) -> tuple[np.dtype, int, tuple[int, int]]:
 
 
 def _read_ascii(path, body: bytes, dtype: np.dtype, n: int) -> np.ndarray:
+    if n == 0:
+        return np.empty(0, dtype=dtype)
     try:
         records = np.loadtxt(io.BytesIO(body), dtype=dtype, ndmin=1, comments=None)
     except ValueError as err:
