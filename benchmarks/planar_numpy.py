@@ -99,7 +99,8 @@ def sample_depth(depth, uv):
     c = np.stack([depth[i0, j0], depth[i0, j0 + 1], depth[i0 + 1, j0], depth[i0 + 1, j0 + 1]], 1)
     good = np.isfinite(c) & (c > 0)
     inv = np.where(good, 1.0 / np.where(good, c, 1.0), 0.0)
-    s = (inv[:, 0] * (1 - fu) + inv[:, 1] * fu) * (1 - fv) + (inv[:, 2] * (1 - fu) + inv[:, 3] * fu) * fv
+    s = (inv[:, 0] * (1 - fu) + inv[:, 1] * fu) * (1 - fv) \
+        + (inv[:, 2] * (1 - fu) + inv[:, 3] * fu) * fv
     ok = inside & good.all(axis=1) & (s > 0)
     return 1.0 / np.where(ok, s, 1.0), ok
 

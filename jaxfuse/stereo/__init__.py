@@ -18,3 +18,5 @@ from ._stereo_yaml import load_ros_camera_info as load_ros_camera_info
 from ._stereo_yaml import load_stereo_calibration as load_stereo_calibration
 from ._stereo_yaml import save_ros_camera_info as save_ros_camera_info
 from ._stereo_yaml import save_stereo_calibration as save_stereo_calibration
+from ._rectify import rectified_depth as rectified_depth
+from ._rectify import stereo_rectify as stereo_rectify
