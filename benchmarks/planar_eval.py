@@ -17,7 +17,6 @@ method's error model (``affine-inverse`` default, ``offset``, ``quadratic``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
