@@ -431,10 +431,7 @@ class TestGradient:
                 fd = (loss(x0 + e, *args) - loss(x0 - e, *args)) / (2 * eps)
                 np.testing.assert_allclose(float(grad[i]), float(fd), rtol=2e-3,
                                            atol=1e-6 * float(np.abs(grad).max()) + 1e-9)
-
-    def test_grad_finite_when_nothing_matches(self):
-        _, stereo, scan_cam = scene()
-        T0 = jnp.eye(4).at[2, 2].set(-1.0).at[0, 0].set(-1.0)  # scan flipped behind
-        grad = jax.grad(self._loss_robust)(jnp.zeros(6), jnp.asarray(stereo),
-                                           jnp.asarray(scan_cam), T0, jnp.asarray(stereo))
-        assert np.isfinite(np.asarray(grad)).all()
+            # nothing in view (the scan turned behind the camera): still finite, zero
+            flip = jnp.asarray(np.diag([-1.0, 1.0, -1.0, 1.0]) @ T0)
+            grad0 = jax.jit(jax.grad(loss))(x0, args[0], args[1], flip, args[3])
+            np.testing.assert_array_equal(np.asarray(grad0), 0.0)
