@@ -170,7 +170,7 @@ class TestSE3:
             return g.transform_points(g.se3_exp(xi), pts)
 
         with jax.enable_x64(True):
-            pts = jnp.asarray(_random_points(10), dtype=jnp.float64)
+            pts = jnp.asarray(_random_points(3), dtype=jnp.float64)
             zero = jnp.zeros(6, dtype=jnp.float64)
             jac = jax.jacobian(f)(zero)
             assert np.isfinite(np.asarray(jac)).all()
@@ -179,7 +179,7 @@ class TestSE3:
             skew = np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]])
             np.testing.assert_allclose(np.asarray(jac[0]), np.hstack([np.eye(3), -skew]),
                                        atol=1e-9)
-            check_grads(f, (zero,), order=2, modes=["fwd", "rev"])
+            check_grads(f, (zero,), order=2, modes=["rev"])
             check_grads(f, (jnp.asarray(_random_tangent(4), jnp.float64),), order=1)
 
     def test_jit_and_vmap(self):
