@@ -1,0 +1,22 @@
+"""Whole sequences: padding ragged frames, chunked vmap, device sharding, pipelining,
+and resumable output folders.
+
+Kernels in jaxfuse take one frame; this module runs them over many::
+
+    padded = pad_points(scans)                         # (T, C, 3) + (T, C) mask
+    run = sharded_map(kernel, chunk_size=16)           # all local devices
+    out = run(padded.values, padded.mask)              # numpy, frames in order
+
+See :mod:`jaxfuse.batch._sharding` for running the same code on many hosts.
+"""
+
+from ._chunked import map_chunked as map_chunked
+from ._padding import Padded as Padded
+from ._padding import choose_capacity as choose_capacity
+from ._padding import pad_points as pad_points
+from ._pipeline import FrameError as FrameError
+from ._pipeline import pipeline as pipeline
+from ._pipeline import prefetch as prefetch
+from ._sharding import FRAMES as FRAMES
+from ._sharding import frame_mesh as frame_mesh
+from ._sharding import sharded_map as sharded_map

@@ -1,0 +1,66 @@
+"""Map a one-frame kernel over a sequence in fixed-size chunks.
+
+``vmap`` over a whole sequence materialises every intermediate for every frame at
+once; ``lax.map`` over chunks of ``vmap`` keeps only one chunk's intermediates
+alive, so peak memory follows ``chunk_size``, not the sequence length.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["frame_count", "map_chunked", "pad_frames_to"]
+
+
+def frame_count(*args) -> int:
+    """The common leading (frame) axis length of every array leaf in ``args``."""
+    lengths = {jnp.shape(leaf)[0] if jnp.ndim(leaf) else None
+               for leaf in jax.tree_util.tree_leaves(args)}
+    if not lengths:
+        raise ValueError("no arrays given: pass per-frame inputs stacked on a leading axis")
+    if None in lengths or len(lengths) != 1:
+        raise ValueError(f"every input leaf needs the same leading frame axis; got lengths "
+                         f"{sorted(map(str, lengths))}")
+    return lengths.pop()
+
+
+def pad_frames_to(tree, length: int):
+    """Pad every leaf's leading axis to ``length`` by repeating its last frame.
+
+    Repeating a real frame (rather than zeros) keeps padded frames valid input, so a
+    kernel never sees a degenerate frame (and never produces NaN in its gradients).
+    """
+    def pad(leaf):
+        missing = length - leaf.shape[0]
+        if missing == 0:
+            return leaf
+        xp = np if isinstance(leaf, np.ndarray) else jnp  # numpy stays on the host
+        tail = xp.broadcast_to(leaf[-1:], (missing, *leaf.shape[1:]))
+        return xp.concatenate([leaf, tail], axis=0)
+
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def map_chunked(fn, *args, chunk_size: int):
+    """``jax.vmap(fn)(*args)``, computed ``chunk_size`` frames at a time.
+
+    ``fn`` is a pure one-frame kernel taking and returning pytrees; every array leaf
+    of ``args`` has the frame axis first (length ``T``). Bind per-sequence constants
+    (a camera, a calibration) with a closure or ``functools.partial``. The last chunk
+    is padded by repeating the final frame and the padding is sliced off the result,
+    so ``T`` need not divide by ``chunk_size``. Traceable: use it inside ``jit``.
+    """
+    chunk_size = int(chunk_size)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    n = frame_count(*args)
+    chunk_size = min(chunk_size, n)
+    chunks = -(-n // chunk_size)
+    padded = pad_frames_to(args, chunks * chunk_size)
+    stacked = jax.tree_util.tree_map(
+        lambda leaf: leaf.reshape(chunks, chunk_size, *leaf.shape[1:]), padded)
+    out = jax.lax.map(lambda chunk: jax.vmap(fn)(*chunk), stacked)
+    return jax.tree_util.tree_map(
+        lambda leaf: leaf.reshape(chunks * chunk_size, *leaf.shape[2:])[:n], out)

@@ -1,0 +1,43 @@
+"""Run by tests/test_batch.py in a subprocess with two forced CPU devices (XLA flags
+must be set before JAX starts). Saves the one-frame-at-a-time, chunked and sharded
+results of a real kernel to the .npz named on the command line."""
+
+import sys
+
+import jax
+import numpy as np
+
+from jaxfuse.batch import map_chunked, pad_points, sharded_map
+from jaxfuse.geometry import PinholeCamera, project
+
+CAMERA = PinholeCamera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)
+
+
+def kernel(points, mask):
+    """Project a padded scan; padding rows come back invalid."""
+    proj = project(points, CAMERA)
+    return {"uv": proj.uv, "depth": proj.depth, "valid": proj.valid & mask}
+
+
+def main(out_path):
+    rng = np.random.default_rng(3)
+    scans = [(rng.normal(size=(int(n), 3)) * [8, 2, 8] + [0, 0, 12]).astype(np.float32)
+             for n in rng.integers(40, 200, size=7)]  # 7 frames: odd, so 2 devices need padding
+    padded = pad_points(scans, multiple=64)
+    single = jax.jit(kernel)
+    loop = [single(padded.values[t], padded.mask[t]) for t in range(len(scans))]
+    loop = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *loop)
+    chunked = jax.jit(lambda p, m: map_chunked(kernel, p, m, chunk_size=3))(
+        padded.values, padded.mask)
+    sharded = sharded_map(kernel, chunk_size=2)(padded.values, padded.mask)
+    short = sharded_map(kernel, chunk_size=2, pad_to=8)(padded.values[:5], padded.mask[:5])
+    arrays = {"devices": np.array(len(jax.devices()))}
+    for name, tree in {"loop": loop, "chunked": chunked, "sharded": sharded,
+                       "short": short}.items():
+        for key, value in tree.items():
+            arrays[f"{name}_{key}"] = np.asarray(value)
+    np.savez(out_path, **arrays)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])

@@ -1,0 +1,229 @@
+"""jaxfuse.batch: padding, chunked vmap, two-device sharding, the producer pipeline."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfuse.batch import (FrameError, choose_capacity, map_chunked, pad_points, pipeline,
+                           prefetch, sharded_map)
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+# --- padding -----------------------------------------------------------------------------
+
+def _scans(counts, k=3, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.normal(size=(n, k)).astype(np.float32) for n in counts]
+
+
+def test_pad_points_values_and_masks():
+    scans = _scans([5, 0, 9])
+    values, mask, dropped = pad_points(scans, capacity=12, fill=-1.0)
+    assert values.shape == (3, 12, 3) and mask.shape == (3, 12) and values.dtype == np.float32
+    for t, scan in enumerate(scans):
+        n = len(scan)
+        np.testing.assert_array_equal(values[t, :n], scan)
+        assert (values[t, n:] == -1.0).all()
+        np.testing.assert_array_equal(mask[t], np.arange(12) < n)
+    np.testing.assert_array_equal(dropped, 0)
+
+
+def test_capacity_chosen_once_rounded_up():
+    assert choose_capacity([5, 300, 17], multiple=256) == 512
+    assert choose_capacity([256], multiple=256) == 256
+    assert pad_points(_scans([5, 300]), multiple=100).values.shape == (2, 300, 3)
+    rings = [np.arange(n) for n in (4, 7)]  # (N,) fields pad the same way
+    assert pad_points(rings, capacity=8).values.shape == (2, 8)
+
+
+def test_capacity_overflow_raises_naming_the_frame():
+    with pytest.raises(ValueError, match=r"frame 1 has 20 points, more than capacity 10"):
+        pad_points(_scans([3, 20, 15]), capacity=10)
+
+
+def test_truncate_keeps_first_rows_and_reports_count():
+    scans = _scans([3, 20, 15])
+    values, mask, dropped = pad_points(scans, capacity=10, overflow="truncate")
+    np.testing.assert_array_equal(dropped, [0, 10, 5])
+    np.testing.assert_array_equal(values[1], scans[1][:10])
+    assert mask[1].all() and mask[0].sum() == 3
+
+
+@pytest.mark.parametrize("bad, message", [
+    ([], "no frames"),
+    ([np.zeros((3, 3)), np.zeros((3, 2))], "frame 1 has shape"),
+])
+def test_pad_points_bad_input(bad, message):
+    with pytest.raises(ValueError, match=message):
+        pad_points(bad)
+
+
+def _close(a, b):
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+
+
+# --- chunked map -------------------------------------------------------------------------
+
+def _kernel(frame, weights):
+    """A small per-frame kernel with pytree input and output."""
+    points, mask = frame["points"], frame["mask"]
+    r = jnp.sqrt(jnp.sum(points**2, axis=-1)) * weights
+    mean = jnp.sum(jnp.where(mask, r, 0.0)) / jnp.maximum(mask.sum(), 1)
+    return {"mean": mean, "centred": jnp.where(mask, r - mean, 0.0)}, mask.sum()
+
+
+@pytest.mark.parametrize("chunk_size", [1, 3, 7, 50])
+def test_map_chunked_equals_vmap_and_loop(chunk_size):
+    padded = pad_points(_scans([4, 9, 1, 6, 8, 3, 5]), capacity=10)
+    frames = {"points": jnp.asarray(padded.values), "mask": jnp.asarray(padded.mask)}
+    weights = jnp.linspace(0.5, 1.5, 7)
+    chunked = jax.jit(lambda f, w: map_chunked(_kernel, f, w, chunk_size=chunk_size))(
+        frames, weights)
+    batched = jax.vmap(_kernel)(frames, weights)
+    loop = [_kernel(jax.tree_util.tree_map(lambda x: x[t], frames), weights[t])
+            for t in range(7)]
+    loop = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *loop)
+    for result in (batched, loop):  # reductions may reorder: float32 rounding only
+        jax.tree_util.tree_map(_close, chunked, result)
+    assert chunked[0]["centred"].shape == (7, 10)
+
+
+def test_map_chunked_gradient_matches_vmap():
+    padded = pad_points(_scans([4, 9, 6]), capacity=10)
+    frames = {"points": jnp.asarray(padded.values), "mask": jnp.asarray(padded.mask)}
+
+    def loss(w, mapper):
+        out, _ = mapper(frames, w)
+        return jnp.sum(out["mean"] ** 2)
+
+    w = jnp.array([0.5, 1.0, 2.0])
+    g_chunked = jax.grad(loss)(w, lambda f, w: map_chunked(_kernel, f, w, chunk_size=2))
+    g_vmap = jax.grad(loss)(w, jax.vmap(_kernel))
+    np.testing.assert_allclose(g_chunked, g_vmap, rtol=1e-6)
+    assert np.isfinite(g_chunked).all()
+
+
+def test_map_chunked_bad_input():
+    with pytest.raises(ValueError, match="chunk_size must be >= 1"):
+        map_chunked(_kernel, {"points": jnp.zeros((2, 3, 3))}, jnp.ones(2), chunk_size=0)
+    with pytest.raises(ValueError, match="same leading frame axis"):
+        map_chunked(_kernel, {"points": jnp.zeros((2, 3, 3))}, jnp.ones(3), chunk_size=1)
+
+
+def test_sharded_map_single_device_matches_vmap():
+    padded = pad_points(_scans([4, 9, 6]), capacity=10)
+    frames = {"points": padded.values, "mask": padded.mask}
+    weights = np.array([0.5, 1.0, 2.0], dtype=np.float32)
+    out = sharded_map(_kernel, chunk_size=2)(frames, weights)
+    ref = jax.jit(jax.vmap(_kernel))(frames, weights)
+    jax.tree_util.tree_map(_close, out, jax.device_get(ref))
+    assert isinstance(out[0]["mean"], np.ndarray)
+
+
+# --- two CPU devices (a subprocess: XLA flags must precede JAX's start) --------------------
+
+def test_two_devices_sharded_equals_chunked_equals_loop(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    out = tmp_path / "results.npz"
+    proc = subprocess.run([sys.executable, str(REPO / "tests" / "_sharded_worker.py"), str(out)],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = np.load(out)
+    assert int(res["devices"]) == 2
+    assert res["loop_valid"].shape[0] == 7 and res["loop_valid"].any()
+    for key in ("uv", "depth", "valid"):
+        np.testing.assert_array_equal(res[f"chunked_{key}"], res[f"loop_{key}"])
+        np.testing.assert_array_equal(res[f"sharded_{key}"], res[f"loop_{key}"])
+        np.testing.assert_array_equal(res[f"short_{key}"], res[f"loop_{key}"][:5])
+
+
+# --- pipeline ----------------------------------------------------------------------------
+
+def test_prefetch_keeps_input_order_and_bounds_pending():
+    running, peak, lock = [0], [0], threading.Lock()
+    rng = np.random.default_rng(1)
+    delays = rng.uniform(0, 0.01, size=30)
+
+    def produce(i):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(delays[i])
+        with lock:
+            running[0] -= 1
+        return i * i
+
+    assert list(prefetch(produce, range(30), workers=3, max_pending=4)) == \
+        [i * i for i in range(30)]
+    assert 1 <= peak[0] <= 3
+
+
+def test_prefetch_error_surfaces_once_with_frame_index():
+    started = []
+
+    def produce(i):
+        started.append(i)
+        if i == 4:
+            raise OSError("disk gone")
+        return i
+
+    seen = []
+    with pytest.raises(FrameError, match=r"frame 4 .*OSError: disk gone") as info:
+        for value in prefetch(produce, range(100), workers=2, max_pending=3):
+            seen.append(value)
+    assert seen == [0, 1, 2, 3]
+    assert info.value.index == 4 and isinstance(info.value.__cause__, OSError)
+    assert max(started) < 4 + 3  # nothing submitted beyond the bounded queue
+
+
+def test_prefetch_early_close_cancels_unstarted_work():
+    started = []
+
+    def produce(i):
+        started.append(i)
+        time.sleep(0.002)
+        return i
+
+    gen = prefetch(produce, range(1000), workers=2, max_pending=4)
+    assert [next(gen) for _ in range(3)] == [0, 1, 2]
+    gen.close()
+    count = len(started)
+    time.sleep(0.02)
+    assert len(started) == count <= 3 + 4
+
+
+def test_pipeline_batches_in_order():
+    batches = list(pipeline(lambda i: np.full(2, i), lambda b: np.stack(b).sum(axis=1),
+                            range(7), batch_size=3, workers=2))
+    assert [b.tolist() for b in batches] == [[0, 2, 4], [6, 8, 10], [12]]
+
+
+def test_pipeline_produces_next_batch_while_consuming():
+    """The consumer of batch 0 waits until a producer has finished a frame of batch 1:
+    without overlap this would never happen (the wait times out and the test fails)."""
+    next_batch_ready = threading.Event()
+
+    def produce(i):
+        if i == 3:
+            next_batch_ready.set()
+        return i
+
+    def consume(batch):
+        if batch[0] == 0:
+            assert next_batch_ready.wait(timeout=10), "producer idle while consumer ran"
+        return batch
+
+    out = [i for b in pipeline(produce, consume, range(6), batch_size=3, workers=1) for i in b]
+    assert out == list(range(6))
