@@ -17,6 +17,8 @@ from ._padding import pad_points as pad_points
 from ._pipeline import FrameError as FrameError
 from ._pipeline import pipeline as pipeline
 from ._pipeline import prefetch as prefetch
+from ._resume import RunFolder as RunFolder
+from ._resume import run_sequence as run_sequence
 from ._sharding import FRAMES as FRAMES
 from ._sharding import frame_mesh as frame_mesh
 from ._sharding import sharded_map as sharded_map

@@ -1,0 +1,59 @@
+"""A sequence command for tests/test_resume.py to kill and resume: synthetic scans
+(deterministic per frame id, a delay standing in for disk and stereo), projected
+in batches over the requested devices, stored through jaxfuse.cli._sequence."""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    from jaxfuse.cli import _sequence
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--delay", type=float, default=0.0)
+    _sequence.add_sequence_arguments(parser)
+    args = parser.parse_args(argv)
+    _sequence.request_devices(args.devices)
+
+    from jaxfuse.batch import pad_points, sharded_map
+    from jaxfuse.geometry import PinholeCamera, project
+
+    camera = PinholeCamera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)
+
+    def kernel(points, mask):
+        proj = project(points, camera)
+        return proj.uv, proj.valid & mask
+
+    run = sharded_map(kernel, chunk_size=2, mesh=_sequence.frame_mesh_for(args.devices),
+                      pad_to=args.batch_size)
+
+    def produce(key):
+        time.sleep(args.delay)
+        rng = np.random.default_rng(int(key))
+        n = int(rng.integers(50, 120))
+        return (rng.normal(size=(n, 3)) * [8, 2, 8] + [0, 0, 12]).astype(np.float32)
+
+    def consume(scans):
+        padded = pad_points(scans, capacity=128)
+        uv, valid = run(padded.values, padded.mask)
+        return [{"uv": uv[t], "valid": valid[t]} for t in range(len(scans))]
+
+    keys = [f"{i:06d}" for i in range(args.frames)]
+    config = {"frames": args.frames, "batch_size": args.batch_size}
+    try:
+        _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
+                             consume=consume)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
