@@ -19,18 +19,24 @@ def kernel(points, mask):
     return {"uv": proj.uv, "depth": proj.depth, "valid": proj.valid & mask}
 
 
-def main(out_path):
+def sequence():
+    """7 padded scans (odd, so two devices need a padding frame): values, mask."""
     rng = np.random.default_rng(3)
     scans = [(rng.normal(size=(int(n), 3)) * [8, 2, 8] + [0, 0, 12]).astype(np.float32)
-             for n in rng.integers(40, 200, size=7)]  # 7 frames: odd, so 2 devices need padding
+             for n in rng.integers(40, 200, size=7)]
     padded = pad_points(scans, multiple=64)
+    return padded.values, padded.mask
+
+
+def main(out_path):
+    values, mask = sequence()
     single = jax.jit(kernel)
-    loop = [single(padded.values[t], padded.mask[t]) for t in range(len(scans))]
+    loop = [single(values[t], mask[t]) for t in range(len(values))]
     loop = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *loop)
     chunked = jax.jit(lambda p, m: map_chunked(kernel, p, m, chunk_size=3))(
-        padded.values, padded.mask)
-    sharded = sharded_map(kernel, chunk_size=2)(padded.values, padded.mask)
-    short = sharded_map(kernel, chunk_size=2, pad_to=8)(padded.values[:5], padded.mask[:5])
+        values, mask)
+    sharded = sharded_map(kernel, chunk_size=2)(values, mask)
+    short = sharded_map(kernel, chunk_size=2, pad_to=8)(values[:5], mask[:5])
     arrays = {"devices": np.array(len(jax.devices()))}
     for name, tree in {"loop": loop, "chunked": chunked, "sharded": sharded,
                        "short": short}.items():

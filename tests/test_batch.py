@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -147,6 +148,43 @@ def test_two_devices_sharded_equals_chunked_equals_loop(tmp_path):
         np.testing.assert_array_equal(res[f"chunked_{key}"], res[f"loop_{key}"])
         np.testing.assert_array_equal(res[f"sharded_{key}"], res[f"loop_{key}"])
         np.testing.assert_array_equal(res[f"short_{key}"], res[f"loop_{key}"][:5])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_multihost_sharded_equals_loop(tmp_path):
+    """Two JAX processes (one CPU device each) under jax.distributed: each passes its
+    own frames and gets their results back, equal to the one-frame-at-a-time loop."""
+    sys.path.insert(0, str(REPO / "tests"))
+    try:
+        from _sharded_worker import kernel, sequence
+    finally:
+        sys.path.pop(0)
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
+    env.pop("XLA_FLAGS", None)
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, str(REPO / "tests" / "_multihost_worker.py"),
+                               str(i), str(port), str(tmp_path / f"p{i}.npz")],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    for proc in procs:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-3000:]
+    values, mask = sequence()
+    single = jax.jit(kernel)
+    for i in range(2):
+        res = np.load(tmp_path / f"p{i}.npz")
+        assert int(res["processes"]) == 2 and int(res["devices"]) == 2
+        frames = range(i, len(values), 2)
+        for j, t in enumerate(frames):
+            ref = single(values[t], mask[t])
+            for key in ("uv", "depth", "valid"):
+                np.testing.assert_array_equal(res[key][j], ref[key], err_msg=f"{i}:{t}:{key}")
 
 
 # --- pipeline ----------------------------------------------------------------------------
