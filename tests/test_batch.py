@@ -122,6 +122,16 @@ def test_map_chunked_bad_input():
         map_chunked(_kernel, {"points": jnp.zeros((2, 3, 3))}, jnp.ones(3), chunk_size=1)
 
 
+def test_sharded_map_accepts_loops_with_constant_carries():
+    """A one-frame kernel may start a lax loop from a constant (the planar fit does);
+    inside shard_map that must not be a 'varying manual axes' type error."""
+    def kernel(x):
+        return jax.lax.fori_loop(0, 3, lambda i, c: c + jnp.sum(x), jnp.zeros(()))
+
+    x = np.arange(12, dtype=np.float32).reshape(4, 3)
+    np.testing.assert_allclose(sharded_map(kernel, chunk_size=2)(x), 3 * x.sum(axis=1))
+
+
 def test_sharded_map_single_device_matches_vmap():
     padded = pad_points(_scans([4, 9, 6]), capacity=10)
     frames = {"points": padded.values, "mask": padded.mask}

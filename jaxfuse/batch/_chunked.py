@@ -50,13 +50,18 @@ def map_chunked(fn, *args, chunk_size: int):
     of ``args`` has the frame axis first (length ``T``). Bind per-sequence constants
     (a camera, a calibration) with a closure or ``functools.partial``. The last chunk
     is padded by repeating the final frame and the padding is sliced off the result,
-    so ``T`` need not divide by ``chunk_size``. Traceable: use it inside ``jit``.
+    so ``T`` need not divide by ``chunk_size``. ``chunk_size=1`` runs the kernel
+    unbatched, frame after frame, in one program: on a CPU, memory-bound kernels
+    (large per-frame outputs) can run faster so than vmapped. Traceable: use it
+    inside ``jit``.
     """
     chunk_size = int(chunk_size)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     n = frame_count(*args)
     chunk_size = min(chunk_size, n)
+    if chunk_size == 1:  # one frame per step: the kernel as written, no batch dimension
+        return jax.lax.map(lambda frame: fn(*frame), args)
     chunks = -(-n // chunk_size)
     padded = pad_frames_to(args, chunks * chunk_size)
     stacked = jax.tree_util.tree_map(

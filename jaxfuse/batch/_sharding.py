@@ -70,8 +70,11 @@ def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None, pad_to: int | 
     def per_device(*shard):
         return map_chunked(fn, *shard, chunk_size=chunk_size)
 
+    # check_vma=False: kernels are written for one frame and may start a loop carry
+    # from a constant (lax.fori_loop); under the varying-axis check that would be a
+    # type error. Frames never communicate, so there is nothing for it to check.
     compiled = jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=PartitionSpec(FRAMES),
-                                     out_specs=PartitionSpec(FRAMES)))
+                                     out_specs=PartitionSpec(FRAMES), check_vma=False))
 
     def run(*args):
         n = frame_count(*args)
