@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Callable, Hashable, Sequence
 
 from ._progress import Progress
 
-__all__ = ["add_sequence_arguments", "frame_mesh_for", "request_devices", "run_frames"]
+__all__ = ["KittiSequence", "add_sequence_arguments", "frame_mesh_for", "open_kitti_sequence",
+           "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
@@ -58,6 +60,51 @@ def frame_mesh_for(count: int | None):
         raise ValueError(f"--devices {count} asked for, but JAX sees {len(devices)} "
                          f"({devices[0].platform}); use --devices {len(devices)} or fewer")
     return frame_mesh(devices[:count])
+
+
+@dataclass(frozen=True)
+class KittiSequence:
+    """The frames of a KITTI folder: ``keys`` (frame ids, in order), ``load(key)`` ->
+    :class:`jaxfuse.io.KittiFrame`, and ``report``: lines about frames left out."""
+
+    keys: list
+    load: Callable
+    layout: str
+    report: list = field(default_factory=list)
+
+
+def open_kitti_sequence(path, *, need_right: bool = False) -> KittiSequence:
+    """A KITTI object-layout folder (``image_2/``, ``velodyne/``, ``calib/``) or a raw
+    ``*_sync`` drive (``image_02/data/``, ...) as a sequence of frames."""
+    from .. import io
+
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"input folder not found: {path}")
+    if (path / "image_2").is_dir():
+        streams = {"image_2": ".png", "velodyne": ".bin", "calib": ".txt"}
+        if need_right:
+            streams["image_3"] = ".png"
+        ids = {name: {p.stem for p in (path / name).glob(f"*{suffix}")}
+               for name, suffix in streams.items()}
+        every = set.union(*ids.values())
+        keys = sorted(set.intersection(*ids.values()))
+        report = [f"{name}: {len(every - have)} of {len(every)} frames missing (first "
+                  f"{min(every - have)}); those frames are skipped"
+                  for name, have in ids.items() if every - have]
+        return KittiSequence(keys, lambda key: io.load_kitti_frame(path, key,
+                                                                   need_right=need_right),
+                             "object", report)
+    if (path / "image_02" / "data").is_dir():
+        if not hasattr(io, "KittiRawDrive"):
+            raise ValueError(f"{path} is a KITTI raw drive, but this jaxfuse has no raw-drive "
+                             "reader (jaxfuse.io.KittiRawDrive)")
+        drive = io.KittiRawDrive(path, need_right=need_right)
+        position = {fid: i for i, fid in enumerate(drive.frame_ids)}
+        return KittiSequence(list(drive.frame_ids), lambda key: drive[position[key]], "raw",
+                             list(drive.report))
+    raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
+                     "nor a raw drive (image_02/data/, velodyne_points/data/)")
 
 
 def _check_batch_flags(args) -> None:

@@ -1,0 +1,100 @@
+"""``jaxfuse correct`` on a whole sequence: a KITTI object folder or raw drive in, one
+``<frame>.npz`` per frame out (corrected depth, coefficients, status), batched over
+devices and resumable. Called by :mod:`jaxfuse.cli.correct` when ``--out`` is a folder.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import _sequence
+
+__all__ = ["run_correct_sequence"]
+
+_CANVAS = 32  # depth maps are padded (NaN) to a multiple of this, so that slightly
+# different image sizes (KITTI object frames: 1224-1242 x 370-376) share one shape
+
+
+def _canvas(h: int, w: int) -> tuple[int, int]:
+    return math.ceil(h / _CANVAS) * _CANVAS, math.ceil(w / _CANVAS) * _CANVAS
+
+
+def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
+    """Correct every frame of ``args.root`` (frames ``args.frame`` if given) into the
+    folder ``args.out``; uses ``args.method``, ``args.scan_elevation`` and the
+    sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
+    _sequence.request_devices(args.devices)
+    import jax
+
+    from .. import PinholeCamera
+    from ..batch import pad_points, sharded_map
+    from ..planar import correct_depth
+    from ..stereo import compute_disparity, disparity_to_depth
+    from .correct import ring_nearest
+
+    seq = _sequence.open_kitti_sequence(args.root, need_right=True)
+    keys = seq.keys
+    if args.frame:
+        unknown = sorted(set(args.frame) - set(keys))
+        if unknown:
+            raise ValueError(f"frame(s) {', '.join(unknown[:5])} not in {args.root} "
+                             f"(it has {len(keys)} complete frames)")
+        keys = [k for k in keys if k in set(args.frame)]
+    for line in seq.report:
+        print(f"jaxfuse correct: {line}", file=sys.stderr)
+    if not keys:
+        raise ValueError(f"{args.root}: no frame has left and right images, a scan and "
+                         "calibration")
+    first = seq.load(keys[0])
+    canvas_h, canvas_w = _canvas(*first.left.shape[:2])
+    mesh = _sequence.frame_mesh_for(args.devices)
+    chunk = -(-args.batch_size // mesh.devices.size)
+
+    def kernel(depth, intrinsics, scan, valid):
+        camera = PinholeCamera(fx=intrinsics[0], fy=intrinsics[1], cx=intrinsics[2],
+                               cy=intrinsics[3], width=canvas_w, height=canvas_h)
+        res = correct_depth(depth, camera, scan, valid, method=args.method)
+        return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs
+
+    run = sharded_map(kernel, chunk_size=chunk, mesh=mesh, pad_to=args.batch_size)
+
+    def produce(key):
+        frame = seq.load(key)
+        h, w = frame.left.shape[:2]
+        if h > canvas_h or w > canvas_w:
+            raise ValueError(f"image is {w}x{h}, larger than the {canvas_w}x{canvas_h} "
+                             f"canvas set by the first frame {keys[0]}")
+        K = frame.calib.K
+        depth, _ = disparity_to_depth(compute_disparity(frame.left, frame.right),
+                                      focal=float(K[0, 0]), baseline=frame.calib.baseline)
+        padded = np.full((canvas_h, canvas_w), np.nan, np.float32)
+        padded[:h, :w] = depth
+        xyz = frame.velodyne[:, :3].astype(np.float64)
+        ring = ring_nearest(xyz, frame.rings, args.scan_elevation)
+        T = frame.calib.T_cam_velo()
+        scan = (xyz[frame.rings == ring] @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
+        return padded, intrinsics, scan, (h, w), ring
+
+    def consume(frames):
+        depth, intrinsics, scans, sizes, rings = zip(*frames)
+        scan = pad_points(scans, capacity=scan_capacity, overflow="truncate")
+        corrected, coeffs, status, n_pairs = run(np.stack(depth), np.stack(intrinsics),
+                                                 scan.values, scan.mask)
+        return [{"depth": corrected[t, :h, :w], "coeffs": coeffs[t], "status": status[t],
+                 "n_pairs": n_pairs[t], "ring": np.int32(rings[t]),
+                 "scan_dropped": np.int64(scan.dropped[t]), "method": np.array(args.method)}
+                for t, (h, w) in enumerate(sizes)]
+
+    config = {"command": "correct", "input": str(Path(args.root).resolve()),
+              "method": args.method, "scan_elevation": args.scan_elevation,
+              "scan_capacity": scan_capacity, "frames": keys}
+    computed = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
+                                    produce=produce, consume=consume, label="correct")
+    print(f"jaxfuse correct: {len(keys)} frames in {args.out}/ ({computed} computed now, "
+          f"{mesh.devices.size} {jax.devices()[0].platform} device(s))", file=sys.stderr)
+    return 0

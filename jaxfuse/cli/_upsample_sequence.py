@@ -1,0 +1,79 @@
+"""``jaxfuse upsample`` on a whole sequence: a KITTI object folder or raw drive in, one
+``<frame>.npz`` per frame out (``points (M, 3)`` float32, ``interpolated (M,)`` bool,
+as the single-scan command writes), batched over devices and resumable. Called by
+:mod:`jaxfuse.cli.upsample` when the input is a folder.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import _sequence
+
+__all__ = ["run_upsample_sequence"]
+
+
+def run_upsample_sequence(args) -> int:
+    """Upsample every scan of the folder ``args.input`` into the folder ``args.out``;
+    uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols`` and the
+    sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
+    _sequence.request_devices(args.devices)
+    import jax
+
+    import jaxfuse.range_image as ri
+
+    from ..batch import choose_capacity, pad_points, sharded_map
+
+    if args.out.suffix:
+        raise ValueError(f"with a folder as input, --out must be a folder, got {args.out}")
+    seq = _sequence.open_kitti_sequence(args.input)
+    for line in seq.report:
+        print(f"jaxfuse upsample: {line}", file=sys.stderr)
+    keys = seq.keys
+    first = seq.load(keys[0])
+    _, rows = ri.sort_rings(first.velodyne[:, :3], first.rings)
+    if rows < 2:
+        raise ValueError(f"frame {keys[0]}: only {rows} ring; need at least 2 to interpolate")
+    # one capacity for the whole run: the first scan's size with 25 % headroom
+    capacity = choose_capacity([int(len(first.velodyne) * 1.25)], multiple=4096)
+    mesh = _sequence.frame_mesh_for(args.devices)
+    chunk = -(-args.batch_size // mesh.devices.size)
+
+    def kernel(points, row, valid):
+        image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=args.cols)
+        dense = ri.upsample(image, factor=args.factor, max_std=args.max_std,
+                            method=args.method)
+        out, mask = ri.to_points(dense)
+        return out, mask, dense.measured.reshape(-1)
+
+    run = sharded_map(kernel, chunk_size=chunk, mesh=mesh, pad_to=args.batch_size)
+
+    def produce(key):
+        frame = seq.load(key)
+        points = np.ascontiguousarray(frame.velodyne[:, :3], dtype=np.float32)
+        row, n = ri.sort_rings(points, frame.rings)
+        if n != rows:
+            raise ValueError(f"scan has {n} rings, the first frame {keys[0]} {rows}")
+        if len(points) > capacity:
+            raise ValueError(f"scan has {len(points)} points, more than the run's capacity "
+                             f"{capacity} (set from the first frame {keys[0]})")
+        return points, row
+
+    def consume(frames):
+        points, row = zip(*frames)
+        p, r = pad_points(points, capacity=capacity), pad_points(row, capacity=capacity)
+        out, mask, measured = run(p.values, r.values, p.mask)
+        return [{"points": out[t][mask[t]], "interpolated": ~measured[t][mask[t]]}
+                for t in range(len(frames))]
+
+    config = {"command": "upsample", "input": str(Path(args.input).resolve()),
+              "factor": args.factor, "method": args.method, "max_std": args.max_std,
+              "cols": args.cols, "frames": keys}
+    computed = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
+                                    produce=produce, consume=consume, label="upsample")
+    print(f"jaxfuse upsample: {len(keys)} frames in {args.out}/ ({computed} computed now, "
+          f"{mesh.devices.size} {jax.devices()[0].platform} device(s))", file=sys.stderr)
+    return 0
