@@ -1,0 +1,179 @@
+"""The spherical range image of one lidar scan: build it from points, read points back.
+
+Conventions
+-----------
+* Row 0 is the highest beam; rows follow the beams' elevation downwards. Rows come
+  from ring (laser) ids or from a per-beam elevation table, never from rounding the
+  elevation of each point onto a uniform grid (uneven beams such as the HDL-64's would
+  alias: two rings in one row, one of them silently lost).
+* Column ``c`` covers azimuths ``(pi - (c + 1) * 2pi / cols, pi - c * 2pi / cols]``:
+  column 0 starts at ``+pi`` and azimuth decreases to ``-pi`` (the paper's order).
+* Each pixel stores the full 3D point, so measured points keep their measured
+  coordinates exactly; elevation and azimuth are derived from it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import azimuth as _azimuth
+from ..geometry import elevation as _elevation
+from ..geometry import safe_norm
+
+__all__ = ["RangeImage", "column_azimuths", "from_points", "to_points"]
+
+
+class RangeImage(eqx.Module):
+    """A range image of one scan (all arrays ``(rows, cols)`` unless noted).
+
+    points: ``(rows, cols, 3)`` float32 lidar-frame point of each pixel (metres); zeros
+        where ``mask`` is False.
+    range: distance of that point from the sensor origin (metres); 0 where masked.
+    mask: the pixel holds a point (measured or interpolated).
+    measured: the pixel holds a measured return (a subset of ``mask``); False for
+        pixels created by :func:`jaxfuse.range_image.upsample`.
+
+    Batch with ``jax.vmap``: a stacked ``RangeImage`` has a leading axis on every field.
+    """
+
+    points: jax.Array
+    range: jax.Array
+    mask: jax.Array
+    measured: jax.Array
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(rows, cols)``."""
+        return self.range.shape[-2:]
+
+    @property
+    def elevation(self) -> jax.Array:
+        """Elevation of each pixel's point (radians; 0 where masked)."""
+        return jnp.where(self.mask, _elevation(self.points), 0.0)
+
+    @property
+    def azimuth(self) -> jax.Array:
+        """Azimuth ``atan2(y, x)`` of each pixel's point (radians; 0 where masked)."""
+        return jnp.where(self.mask, _azimuth(self.points), 0.0)
+
+
+def column_azimuths(cols: int) -> np.ndarray:
+    """``(cols,)`` azimuth of each column centre: ``pi - (c + 0.5) * 2pi / cols``."""
+    return (math.pi - (np.arange(cols) + 0.5) * (2 * math.pi / cols)).astype(np.float32)
+
+
+def _check_shape_options(rows, cols) -> None:
+    for name, value in (("rows", rows), ("cols", cols)):
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name} must be a positive Python int (static), got {value!r}")
+    if rows < 2:
+        raise ValueError(f"rows must be at least 2 to form a range image, got {rows}")
+
+
+def _ring_rows(ring, el, valid, rows, elevations):
+    """Row of each point from its ring id: rings sorted by elevation, highest first."""
+    ring = jnp.asarray(ring)
+    if ring.shape != el.shape:
+        raise ValueError(f"ring must have shape {el.shape} (one id per point), got {ring.shape}")
+    if not jnp.issubdtype(ring.dtype, jnp.integer):
+        raise ValueError(f"ring must hold integer laser ids, got dtype {ring.dtype}")
+    ring = ring.astype(jnp.int32)
+    valid = valid & (ring >= 0) & (ring < rows)
+    ring_safe = jnp.where(valid, ring, 0)
+    if elevations is not None:
+        table = jnp.asarray(elevations, dtype=jnp.float32)
+        if table.shape != (rows,):
+            raise ValueError(f"elevations must have shape ({rows},) (one angle per ring id, "
+                             f"radians), got {table.shape}")
+    else:
+        # Mean elevation of each ring from its own points; empty rings sort last.
+        w = valid.astype(jnp.float32)
+        total = jax.ops.segment_sum(w * el, ring_safe, num_segments=rows)
+        count = jax.ops.segment_sum(w, ring_safe, num_segments=rows)
+        table = jnp.where(count > 0, total / jnp.maximum(count, 1.0), -jnp.inf)
+    table = jax.lax.stop_gradient(table)
+    order = jnp.argsort(-table, stable=True)           # row -> ring id
+    row_of_ring = jnp.zeros(rows, jnp.int32).at[order].set(jnp.arange(rows, dtype=jnp.int32))
+    return row_of_ring[ring_safe], valid
+
+
+def _table_rows(el, elevations, rows):
+    """Row of each point: the nearest beam of a per-row elevation table."""
+    table = jnp.asarray(elevations, dtype=jnp.float32)
+    if table.shape != (rows,):
+        raise ValueError(f"elevations must have shape ({rows},) (one angle per beam, radians) "
+                         f"when ring is None, got {table.shape}")
+    table = jnp.sort(jax.lax.stop_gradient(table))[::-1]  # row 0 = highest beam
+    return jnp.argmin(jnp.abs(jax.lax.stop_gradient(el)[:, None] - table[None, :]), axis=1)
+
+
+def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
+                valid=None, min_range: float = 1e-3, max_range: float = math.inf) -> RangeImage:
+    """Build the range image of one scan; the nearest return wins each pixel.
+
+    points: ``(N, 3)`` lidar-frame points (metres).
+    ring: optional ``(N,)`` integer laser id in ``[0, rows)``; rows are the rings sorted
+        by elevation (from ``elevations[ring]`` when given, else each ring's mean point
+        elevation), highest first. Points with an id outside ``[0, rows)`` are ignored.
+    elevations: ``(rows,)`` radians; with ``ring``, the elevation of each ring id; without
+        ``ring``, the beam table: each point goes to the beam nearest its elevation.
+    rows, cols: static image size. valid: optional ``(N,)`` bool (padding mask).
+    min_range, max_range: returns outside ``[min_range, max_range]`` metres are ignored.
+
+    Pure and jit-able (``rows``/``cols`` static); batch with ``jax.vmap``. The z-buffer
+    is a scatter-min (no sort): ties keep the lowest point index. Gradients flow to the
+    winning points' coordinates.
+    """
+    _check_shape_options(rows, cols)
+    points = jnp.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if not jnp.issubdtype(points.dtype, jnp.floating):
+        raise ValueError(f"points must be floating point, got dtype {points.dtype}")
+    if ring is None and elevations is None:
+        raise ValueError("give ring= (laser id per point) or elevations= (beam table, "
+                         "radians) so that rows follow the beams")
+    n = points.shape[0]
+    r = safe_norm(points)
+    finite = jnp.all(jnp.isfinite(points), axis=1)
+    ok = finite & (r >= min_range) & (r <= max_range)
+    if valid is not None:
+        valid = jnp.asarray(valid)
+        if valid.shape != (n,):
+            raise ValueError(f"valid must have shape ({n},), got {valid.shape}")
+        ok = ok & valid.astype(bool)
+    points = jnp.where(ok[:, None], points, 0.0)
+    el = _elevation(points)
+    if ring is not None:
+        row, ok = _ring_rows(ring, el, ok, rows, elevations)
+    else:
+        row = _table_rows(el, elevations, rows)
+    az = jax.lax.stop_gradient(_azimuth(points))
+    col = jnp.floor((math.pi - az) * (cols / (2 * math.pi))).astype(jnp.int32)
+    col = jnp.clip(col, 0, cols - 1)
+    npix = rows * cols
+    pix = jnp.where(ok, row * cols + col, npix)        # invalid points go to a spare slot
+    r_key = jnp.where(ok, jax.lax.stop_gradient(r), jnp.inf)
+    nearest = jax.ops.segment_min(r_key, pix, num_segments=npix + 1)
+    index = jnp.arange(n, dtype=jnp.int32)
+    is_min = ok & (r_key <= nearest[pix])
+    winner = jax.ops.segment_min(jnp.where(is_min, index, n), pix, num_segments=npix + 1)[:npix]
+    mask = winner < n
+    safe = jnp.where(mask, winner, 0)
+    pts = jnp.where(mask[:, None], points[safe], 0.0).reshape(rows, cols, 3)
+    rng = jnp.where(mask, r[safe], 0.0).reshape(rows, cols)
+    mask = mask.reshape(rows, cols)
+    return RangeImage(points=pts, range=rng, mask=mask, measured=mask)
+
+
+def to_points(image: RangeImage) -> tuple[jax.Array, jax.Array]:
+    """Points of a range image: ``(rows * cols, 3)`` (row-major) and a ``(rows * cols,)``
+    mask. Measured pixels return their measured coordinates unchanged; masked pixels
+    are zeros. Batch with ``jax.vmap``."""
+    rows, cols = image.shape
+    return image.points.reshape(rows * cols, 3), image.mask.reshape(rows * cols)

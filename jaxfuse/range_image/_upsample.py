@@ -1,0 +1,285 @@
+"""New rows between the rings of a range image: the paper's method and a robust one.
+
+``method="paper"`` reproduces Velasco-Sanchez et al.'s ``interpolated_lidar`` node
+(ROS package ``lidar-camera-fusion``) step by step, for a factor ``k``:
+
+1. Linear interpolation down each column (their ``arma::interp2`` with unchanged
+   columns): ``(rows - 1) * k + 1`` rows; new row ``j*k + s`` is
+   ``(1 - s/k) R[j] + (s/k) R[j+1]``, for range and for ``z``. Empty pixels enter as 0.
+2. Every output row within ``+-k`` rows of an empty input pixel is zeroed (so a new row
+   is dropped when either of its rings is empty, and a measured ring is dropped when
+   it or a ring next to it is empty).
+3. Standard-deviation filter (``max_std``, metres; their launch files use 5 and 100, the
+   code default is 50): for each column and each block of the ``k`` rows
+   ``j*k .. j*k + k - 1`` (measured ring ``j`` and the new rows below it), the
+   population standard deviation of range (``sqrt(sum (r - mean)^2 / k)``, zeros
+   included) above ``max_std`` drops the whole block, measured ring included. The
+   last ring belongs to no block. (Their ``lidar_camera_node`` variant forgets the
+   square root and the division by ``k``; we follow ``interpolated_lidar``.)
+4. Back-projection of new pixels: ``x = sqrt(r^2 - z^2) cos w``, ``y = sqrt(r^2 - z^2)
+   sin w``, ``z`` interpolated, ``w`` the column centre azimuth (``pi`` to ``-pi``).
+
+Deliberate differences: rows come from ring ids (see :func:`from_points`), measured
+pixels keep their measured coordinates (their node recomputes them from pixel centres),
+and three loop-bound quirks of their code are not copied (no zeroing near the image's
+top/bottom border, the filter skipping the last 5 columns, the last ``k`` rows never
+back-projected), nor the fixed 0.6 degree pitch correction of their robot.
+
+``method="robust"`` (default) differs in three ways, each measured on held-out rings
+(``benchmarks/range_eval.py``):
+
+* Planar-exact interpolation: a new pixel is the intersection of its ray (the
+  normalised blend of the two ring directions) with the chord between the two ring
+  points, ``p = ((1-w) r1 p0 + w r0 p1) / ((1-w) r1 + w r0)``. For any plane through
+  both points (ground, walls) this is exact; it is linear in ``1/r``, not in ``r``.
+* Edge test from four rings instead of a range threshold: the block between rings
+  ``j`` and ``j+1`` is a surface when the line through rings ``j-1, j`` meets ring
+  ``j+1``'s ray within ``planar_tol`` (relative range), or the line through
+  ``j+2, j+1`` meets ring ``j``'s ray. A block failing both is kept only when its
+  range step is small: ``|r1 - r0| / sqrt(12)`` (the population standard deviation
+  of a linear ramp between the two rings, the paper's statistic for large ``k``) at
+  most ``max_std`` metres (default 0.3 m). So far ground seen at grazing angles is
+  kept however large its range step, and small steps are kept at any range.
+* What a rejected block removes: its new rows, and the two returns bordering it (a
+  return next to a depth edge or an empty pixel is often a mixed return, and the
+  directions just beside it are as likely to lie on the other side of the edge).
+  Nothing else: unlike the paper, one empty pixel does not remove ``2k + 1`` rows,
+  and a block's filter never removes a ring that borders only accepted blocks.
+
+``method="linear"`` (linear in range, no filter) and ``method="nearest"`` (copy the
+nearer ring's range) are the baselines of the evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._image import RangeImage, column_azimuths
+
+__all__ = ["upsample"]
+
+METHODS = ("robust", "paper", "linear", "nearest")
+_SQRT12 = math.sqrt(12.0)
+ROBUST_MAX_STD = 0.3  # metres; default of method="robust" (benchmarks/range_eval.py)
+
+
+def _factor_rows(rows: int, k: int):
+    """Static ``lo`` ring and weight ``w`` of each of the ``(rows-1)*k+1`` output rows."""
+    m = np.arange((rows - 1) * k + 1)
+    lo = np.minimum(m // k, rows - 2)
+    w = (m - lo * k) / k
+    return lo.astype(np.int32), w.astype(np.float32)
+
+
+def _target_rows(image: RangeImage, elevations):
+    """``lo`` and per-column weight for a target beam table (radians)."""
+    target = jnp.sort(jnp.asarray(elevations, dtype=jnp.float32))[::-1]
+    el = jax.lax.stop_gradient(image.elevation)
+    valid = image.mask
+    count = jnp.sum(valid, axis=1)
+    ring_el = jnp.sum(jnp.where(valid, el, 0.0), axis=1) / jnp.maximum(count, 1)
+    ring_el = jnp.where(count > 0, ring_el, jnp.nan)
+    rows = image.shape[0]
+    above = jnp.sum(ring_el[None, :] >= target[:, None], axis=1)  # rings at or above
+    inside = (above >= 1) & (above <= rows - 1) | (target == ring_el[rows - 1])
+    lo = jnp.clip(above - 1, 0, rows - 2).astype(jnp.int32)
+    # Per-column weight, so that each new point lands on the target elevation.
+    e0, e1 = el[lo], el[lo + 1]
+    fallback0, fallback1 = ring_el[lo][:, None], ring_el[lo + 1][:, None]
+    e0 = jnp.where(valid[lo], e0, fallback0)
+    e1 = jnp.where(valid[lo + 1], e1, fallback1)
+    span = e0 - e1
+    ok = jnp.abs(span) > 1e-7
+    w = jnp.where(ok, (e0 - target[:, None]) / jnp.where(ok, span, 1.0), 0.0)
+    w = jnp.clip(jnp.nan_to_num(w), 0.0, 1.0)
+    return lo, w, inside[:, None]
+
+
+def _unit(points, r):
+    ok = r > 0
+    return points / jnp.where(ok, r, 1.0)[..., None]
+
+
+def _blend_direction(u0, u1, w):
+    """Normalised blend of two unit directions (``(..., 3)``)."""
+    u = (1.0 - w)[..., None] * u0 + w[..., None] * u1
+    n = jnp.sqrt(jnp.maximum(jnp.sum(u * u, axis=-1), 1e-20))
+    return u / n[..., None]
+
+
+def _chord(p0, r0, p1, r1, w):
+    """Intersection of the blended ray with the chord p0-p1 (exact for planes)."""
+    a = (1.0 - w) * r1
+    b = w * r0
+    den = a + b
+    ok = den > 0
+    den = jnp.where(ok, den, 1.0)
+    return (a[..., None] * p0 + b[..., None] * p1) / den[..., None]
+
+
+def _line_hits_ray(a, b, c):
+    """Relative range residual ``|lambda - 1|`` where ``lambda * c`` lies on the line
+    through ``a`` and ``b``; all ``(..., 2)`` points in a column's (rho, z) plane."""
+    d = b - a
+    num = a[..., 0] * d[..., 1] - a[..., 1] * d[..., 0]
+    den = c[..., 0] * d[..., 1] - c[..., 1] * d[..., 0]
+    ok = jnp.abs(den) > 1e-9 * (jnp.abs(num) + 1e-9)
+    lam = num / jnp.where(ok, den, 1.0)
+    return jnp.where(ok & (lam > 0), jnp.abs(lam - 1.0), jnp.inf)
+
+
+def _planar_blocks(image: RangeImage, planar_tol: float):
+    """``(rows-1, cols)`` bool: the chord between rings j and j+1 follows a surface
+    seen by three rings (j-1, j, j+1 or j, j+1, j+2)."""
+    p = jax.lax.stop_gradient(image.points)
+    m = image.mask
+    rz = jnp.stack([jnp.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2), p[..., 2]], axis=-1)
+    pad = jnp.zeros_like(rz[:1])
+    mpad = jnp.zeros_like(m[:1])
+    rzp = jnp.concatenate([pad, rz, pad])          # index i+1 <-> ring i
+    mp = jnp.concatenate([mpad, m, mpad])
+    a, b, c, d = rzp[:-3], rzp[1:-2], rzp[2:-1], rzp[3:]   # rings j-1, j, j+1, j+2
+    ma, mb, mc, md = mp[:-3], mp[1:-2], mp[2:-1], mp[3:]
+    down = jnp.where(ma & mb & mc, _line_hits_ray(a, b, c), jnp.inf)
+    up = jnp.where(mb & mc & md, _line_hits_ray(d, c, b), jnp.inf)
+    return jnp.minimum(down, up) <= planar_tol
+
+
+def _check_options(image, factor, elevations, max_std, method, planar_tol):
+    if not isinstance(image, RangeImage):
+        raise ValueError(f"image must be a RangeImage (from from_points), got {type(image)}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if (factor is None) == (elevations is None):
+        raise ValueError("give exactly one of factor= (int >= 1) or elevations= "
+                         "(target beam table, radians)")
+    if factor is not None and (not isinstance(factor, (int, np.integer))
+                               or isinstance(factor, bool) or factor < 1):
+        raise ValueError(f"factor must be a Python int >= 1 (static), got {factor!r}")
+    if elevations is not None and method == "paper":
+        raise ValueError("method='paper' is defined for a uniform factor only; use "
+                         "factor= or method='robust' for a target beam table")
+    if max_std is not None and not (isinstance(max_std, (int, float)) and max_std >= 0):
+        raise ValueError(f"max_std must be a non-negative number of metres or None, "
+                         f"got {max_std!r}")
+    if not planar_tol > 0:
+        raise ValueError(f"planar_tol must be positive, got {planar_tol!r}")
+    if image.points.ndim != 3:
+        raise ValueError("upsample takes one range image; batch with jax.vmap")
+    if image.shape[0] < 2:
+        raise ValueError(f"need at least 2 rows to interpolate, got {image.shape[0]}")
+
+
+def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
+             max_std: float | None = None, method: str = "robust",
+             planar_tol: float = 0.03) -> RangeImage:
+    """Interpolate new rows between the rings of a range image.
+
+    image: from :func:`from_points`, ``(rows, cols)``.
+    factor: static int ``k``: output has ``(rows - 1) * k + 1`` rows, ring ``j`` at row
+        ``j * k`` (measured), ``k - 1`` new rows between consecutive rings.
+    elevations: instead of ``factor``, a target beam table ``(M,)`` (radians, e.g. a
+        64-beam sensor's angles for a 16-beam scan): ``M`` output rows, highest first,
+        all interpolated; beams outside the scan's rings are masked.
+    max_std: threshold in metres (semantics per method in the module docstring);
+        ``None``: paper = no filter (their ``filter_output_pc: false``), robust = 0.3 m.
+    method: ``"robust"`` (default), ``"paper"``, or the baselines ``"linear"``,
+        ``"nearest"``. planar_tol: relative residual of the robust edge test.
+
+    Returns a :class:`RangeImage` whose ``measured`` tells measured from interpolated
+    pixels. Pure and jit-able (options static); batch with ``jax.vmap``. Gradients of
+    the output points with respect to the input points are finite.
+    """
+    _check_options(image, factor, elevations, max_std, method, planar_tol)
+    if method == "paper":
+        return _paper(image, factor, max_std)
+    rows, cols = image.shape
+    if factor is not None:
+        lo, w = _factor_rows(rows, factor)
+        w = jnp.broadcast_to(jnp.asarray(w)[:, None], (len(lo), cols))
+        inside = True
+    else:
+        lo, w, inside = _target_rows(image, elevations)
+    hi = lo + 1
+    p0, p1 = image.points[lo], image.points[hi]
+    r0, r1 = image.range[lo], image.range[hi]
+    m0, m1 = image.mask[lo], image.mask[hi]
+    both = m0 & m1
+    both_rings = image.mask[1:] & image.mask[:-1]
+    ring_ok = image.mask
+    if method == "robust":
+        max_std = ROBUST_MAX_STD if max_std is None else max_std
+        step = jnp.abs(image.range[1:] - image.range[:-1]) / _SQRT12
+        keep = both_rings & (_planar_blocks(image, planar_tol) | (step <= max_std))
+        # A return bordering an edge block (or an empty pixel) is dropped too.
+        edge = ~keep & (image.mask[1:] | image.mask[:-1])
+        none = jnp.zeros_like(edge[:1])
+        ring_ok = ring_ok & ~(jnp.concatenate([edge, none]) | jnp.concatenate([none, edge]))
+        both = keep[lo]
+        new = _chord(p0, r0, p1, r1, w)
+    else:
+        u = _blend_direction(_unit(p0, r0), _unit(p1, r1), w)
+        if method == "linear":
+            r = (1.0 - w) * r0 + w * r1
+        else:
+            r = jnp.where(w <= 0.5, r0, r1)
+        new = u * r[..., None]
+    at0, at1 = w == 0.0, w == 1.0
+    mask = jnp.where(at0, ring_ok[lo], jnp.where(at1, ring_ok[hi], both)) & inside
+    points = jnp.where(at0[..., None], p0, jnp.where(at1[..., None], p1, new))
+    points = jnp.where(mask[..., None], points, 0.0)
+    rng = jnp.where(at0, r0, jnp.where(at1, r1, _norm(new)))
+    measured = (at0 & image.measured[lo]) | (at1 & image.measured[hi])
+    if factor is None:
+        measured = jnp.zeros_like(mask)
+    return RangeImage(points=points, range=jnp.where(mask, rng, 0.0), mask=mask,
+                      measured=measured & mask)
+
+
+def _norm(p):
+    sq = jnp.sum(p * p, axis=-1)
+    ok = sq > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def _paper(image: RangeImage, k: int, max_std: float | None) -> RangeImage:
+    """The paper's steps 1-4 (module docstring), vectorised over the whole image."""
+    rows, cols = image.shape
+    lo, w = _factor_rows(rows, k)
+    hi = lo + 1
+    wj = jnp.asarray(w)[:, None]
+    R = jnp.where(image.mask, image.range, 0.0)
+    Z = jnp.where(image.mask, image.points[..., 2], 0.0)
+    r = (1.0 - wj) * R[lo] + wj * R[hi]                    # step 1
+    z = (1.0 - wj) * Z[lo] + wj * Z[hi]
+    empty = ~image.mask                                    # step 2
+    near = empty | jnp.concatenate([empty[1:], empty[-1:]]) | jnp.concatenate(
+        [empty[:1], empty[:-1]])                           # ring or a neighbour empty
+    at_ring = np.asarray(w) == 0.0
+    at_ring[-1] = True                                     # the last ring (w == 1)
+    ring_of_row = np.where(w == 1.0, hi, lo)
+    zero = jnp.where(at_ring[:, None], near[ring_of_row], empty[lo] | empty[hi])
+    r = jnp.where(zero, 0.0, r)
+    keep = ~zero
+    if max_std is not None:                                # step 3
+        blocks = r[: (rows - 1) * k].reshape(rows - 1, k, cols)
+        std = jnp.sqrt(jnp.mean((blocks - jnp.mean(blocks, axis=1, keepdims=True)) ** 2,
+                                axis=1))
+        drop = jnp.repeat(std > max_std, k, axis=0)
+        drop = jnp.concatenate([drop, jnp.zeros((1, cols), bool)])
+        keep = keep & ~drop
+    omega = jnp.asarray(column_azimuths(cols))             # step 4
+    rho_sq = r * r - z * z
+    pos = rho_sq > 0
+    rho = jnp.where(pos, jnp.sqrt(jnp.where(pos, rho_sq, 1.0)), 0.0)
+    new = jnp.stack([rho * jnp.cos(omega), rho * jnp.sin(omega), z], axis=-1)
+    measured_pts = image.points[ring_of_row]
+    points = jnp.where(at_ring[:, None, None], measured_pts, new)
+    points = jnp.where(keep[..., None], points, 0.0)
+    measured = jnp.asarray(at_ring)[:, None] & image.measured[ring_of_row] & keep
+    return RangeImage(points=points, range=jnp.where(keep, r, 0.0), mask=keep,
+                      measured=measured)
