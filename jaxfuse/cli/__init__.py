@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
+    "upsample": ("jaxfuse.cli.upsample", "densify a multi-beam lidar scan on its range image"),
 }
 
 

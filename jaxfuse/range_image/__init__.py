@@ -15,5 +15,6 @@ from ._image import RangeImage as RangeImage
 from ._image import column_azimuths as column_azimuths
 from ._image import from_points as from_points
 from ._image import to_points as to_points
+from ._rings import sort_rings as sort_rings
 from ._upsample import METHODS as METHODS
 from ._upsample import upsample as upsample

@@ -1,0 +1,92 @@
+"""``jaxfuse upsample INPUT --factor K --out OUT.npz|OUT.pcd``: densify a lidar scan."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import CLIError
+
+_SUFFIXES = (".npz", ".pcd")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("input", type=Path,
+                        help="KITTI velodyne .bin (rings from scan order) or a .pcd with a "
+                             "'ring' or 'channel' field")
+    parser.add_argument("--factor", type=int, required=True,
+                        help="new rows per ring gap: (rings - 1) * K + 1 rows out")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="OUT.npz (points (M, 3) float32, interpolated (M,) bool) or "
+                             "OUT.pcd (x y z + interpolated field)")
+    parser.add_argument("--method", choices=("robust", "paper"), default="robust",
+                        help="robust (default): planar-exact, edge-aware; paper: the "
+                             "published bilinear + std filter")
+    parser.add_argument("--max-std", type=float, default=None,
+                        help="filter threshold in metres (paper default: no filter; "
+                             "robust default: 0.3)")
+    parser.add_argument("--cols", type=int, default=2048,
+                        help="range-image columns (azimuth bins over 360 degrees)")
+
+
+def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(points (N, 3) float32, ring (N,) int)`` from a KITTI .bin or a PCD with rings."""
+    from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings
+
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        scan = read_velodyne_bin(path)
+        return np.ascontiguousarray(scan[:, :3]), recover_rings(scan)
+    if suffix == ".pcd":
+        cloud = read_pcd(path)
+        if cloud.ring is None:
+            raise CLIError(f"{path}: the PCD has no 'ring' or 'channel' field; rows of the "
+                           "range image need a laser id per point")
+        if len(cloud) == 0:
+            raise CLIError(f"{path}: the PCD holds no finite points")
+        return cloud.points, cloud.ring
+    raise CLIError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin or a .pcd")
+
+
+def run(args) -> int:
+    import jax
+
+    import jaxfuse.range_image as ri
+
+    out_suffix = args.out.suffix.lower()
+    if out_suffix not in _SUFFIXES:
+        raise CLIError(f"--out must end in .npz or .pcd, got {args.out.name!r}")
+    if args.factor < 1:
+        raise CLIError(f"--factor must be >= 1, got {args.factor}")
+    if args.cols < 8:
+        raise CLIError(f"--cols must be >= 8, got {args.cols}")
+    if args.max_std is not None and not args.max_std >= 0:
+        raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
+    points, ring = load_scan(args.input)
+    row, rows = ri.sort_rings(points, ring)
+    if rows < 2:
+        raise CLIError(f"{args.input}: only {rows} ring found; need at least 2 to interpolate")
+
+    @jax.jit
+    def densify(p, r):
+        image = ri.from_points(p, ring=r, rows=rows, cols=args.cols)
+        dense = ri.upsample(image, factor=args.factor, max_std=args.max_std,
+                            method=args.method)
+        out, mask = ri.to_points(dense)
+        return out, mask, dense.measured.reshape(-1)
+
+    out, mask, measured = (np.asarray(a) for a in densify(points, row))
+    pts, interpolated = out[mask], ~measured[mask]
+    if out_suffix == ".npz":
+        from jaxfuse._atomic import write_npz
+
+        write_npz(args.out, points=pts.astype(np.float32), interpolated=interpolated)
+    else:
+        from jaxfuse.io import write_pcd
+
+        write_pcd(args.out, pts, fields={"interpolated": interpolated.astype(np.uint8)})
+    print(f"{args.input.name}: {len(points)} points, {rows} rings -> {len(pts)} points "
+          f"({int(interpolated.sum())} interpolated, x{args.factor}, {args.method}) "
+          f"-> {args.out}")
+    return 0

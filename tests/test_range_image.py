@@ -1,0 +1,362 @@
+"""Range-image kernels: numpy reference, jit/vmap, gradients, exactness, bad input, CLI."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxfuse.range_image as ri
+from benchmarks import numpy_range_image as nref
+
+VLP16_DEG = np.arange(-15.0, 16.0, 2.0)
+
+# Jitted entry points: eager op-by-op dispatch is slow; jit == eager is tested below.
+_from_points = jax.jit(ri.from_points, static_argnames=("rows", "cols"))
+_upsample = jax.jit(ri.upsample, static_argnames=("factor", "max_std", "method"))
+
+
+def _scan(elev_deg=VLP16_DEG, n_az=360, *, planes, seed=0, noise=0.0, jitter=True):
+    """Multi-beam scan of a set of planes ``(normal, d)`` (``n . p = d``), nearest hit.
+
+    Returns points (N, 3) float32, ring ids (N,) (0 = lowest beam, like VLP-16 pcds).
+    """
+    rng = np.random.default_rng(seed)
+    el = np.radians(np.asarray(elev_deg))[:, None]
+    az = np.linspace(math.pi, -math.pi, n_az, endpoint=False)[None, :]
+    if jitter:
+        az = az - rng.uniform(0.1, 0.9, size=(len(el), 1)) * (2 * math.pi / n_az)
+    u = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
+                                     np.sin(el)), -1)
+    best = np.full(u.shape[:2], np.inf)
+    for normal, d in planes:
+        normal = np.asarray(normal, float) / np.linalg.norm(normal)
+        den = u @ normal
+        with np.errstate(divide="ignore"):
+            t = np.where(den * d > 1e-9, d / den, np.inf)
+        best = np.minimum(best, t)
+    hit = np.isfinite(best) & (best < 200)
+    r = best + noise * rng.standard_normal(best.shape)
+    pts = (u * r[..., None])[hit].astype(np.float32)
+    ring = np.broadcast_to(np.arange(len(el))[:, None], hit.shape)[hit].astype(np.int32)
+    return pts, ring
+
+
+GROUND = ((0.0, 0.0, -1.0), 1.7)                 # z = -1.7
+WALL = ((1.0, 0.3, 0.0), 9.0)                    # a wall in front
+SLAB = ((0.4, -0.2, 1.0), 6.0)                   # a tilted ceiling
+
+
+@pytest.fixture(scope="module")
+def scene_scan():
+    return _scan(planes=[GROUND, WALL, SLAB], noise=0.01, seed=1)
+
+
+# --------------------------------------------------------------------------- from_points
+
+
+def test_from_points_matches_numpy_and_zbuffer(scene_scan):
+    pts, ring = scene_scan
+    # add a farther duplicate behind every 7th point: the z-buffer must keep the nearer
+    extra = pts[::7] * 1.5
+    allp = np.concatenate([pts, extra])
+    allr = np.concatenate([ring, ring[::7]])
+    img = _from_points(allp, ring=allr, rows=16, cols=256)
+    ref = nref.from_points(allp, allr, 16, 256)
+    np.testing.assert_array_equal(np.asarray(img.mask), ref["mask"])
+    np.testing.assert_array_equal(np.asarray(img.points), ref["points"])
+    kept = np.asarray(img.points)[np.asarray(img.mask)]
+    far = {tuple(p) for p in extra}
+    assert not any(tuple(p) in far for p in kept)
+    assert np.asarray(img.measured).sum() == np.asarray(img.mask).sum()
+
+
+def test_rows_sorted_by_elevation_for_any_ring_numbering(scene_scan):
+    pts, ring = scene_scan
+    perm = np.random.default_rng(3).permutation(16)   # VLP-16-like firing order ids
+    a = _from_points(pts, ring=ring, rows=16, cols=128)
+    b = _from_points(pts, ring=perm[ring], rows=16, cols=128)
+    np.testing.assert_array_equal(np.asarray(a.points), np.asarray(b.points))
+    el = np.asarray(a.elevation)
+    mean = np.array([el[i][np.asarray(a.mask)[i]].mean() for i in range(16)])
+    assert np.all(np.diff(mean) < 0), "row 0 must be the highest beam"
+    # the same from an elevation table instead of ring ids
+    c = _from_points(pts, elevations=np.radians(VLP16_DEG), rows=16, cols=128)
+    np.testing.assert_array_equal(np.asarray(a.mask), np.asarray(c.mask))
+    # and sort_rings renumbers a subset of rings to 0..n-1, highest first
+    row, n = ri.sort_rings(pts, perm[ring])
+    assert n == 16 and np.array_equal(row, 15 - ring)
+
+
+def test_to_points_keeps_measured_coordinates(scene_scan):
+    pts, ring = scene_scan
+    img = _from_points(pts, ring=ring, rows=16, cols=1024)
+    for method in ri.METHODS:
+        up = _upsample(img, factor=3, method=method, max_std=1.0)
+        out, mask = ri.to_points(up)
+        meas = np.asarray(up.measured).reshape(-1)
+        got = {tuple(p) for p in np.asarray(out)[meas]}
+        assert got <= {tuple(p) for p in pts}
+        assert np.asarray(mask)[meas].all()
+
+
+# --------------------------------------------------------------------------- upsample
+
+
+@pytest.mark.parametrize("max_std", [None, 1.0])
+@pytest.mark.parametrize("k", [1, 4])
+def test_paper_matches_numpy_reference(scene_scan, k, max_std):
+    pts, ring = scene_scan
+    img = _from_points(pts, ring=ring, rows=16, cols=200)
+    ref = nref.upsample_paper(nref.from_points(pts, ring, 16, 200), k, max_std)
+    up = _upsample(img, factor=k, max_std=max_std, method="paper")
+    assert up.shape == (15 * k + 1, 200)
+    np.testing.assert_array_equal(np.asarray(up.mask), ref["mask"])
+    np.testing.assert_allclose(np.asarray(up.points), ref["points"], atol=2e-5)
+
+
+@pytest.mark.parametrize("max_std", [0.0, 0.3, 5.0])
+def test_robust_matches_numpy_reference(scene_scan, max_std):
+    pts, ring = scene_scan
+    img = _from_points(pts, ring=ring, rows=16, cols=200)
+    ref = nref.upsample_robust(nref.from_points(pts, ring, 16, 200), 5, max_std)
+    up = _upsample(img, factor=5, max_std=max_std, method="robust")
+    np.testing.assert_array_equal(np.asarray(up.mask), ref["mask"])
+    np.testing.assert_allclose(np.asarray(up.points), ref["points"], atol=2e-5)
+
+
+def _paper_loops(R, Z, mask, k, max_std):
+    """The paper's node as literal loops (small images only), for the semantics test."""
+    rows, cols = R.shape
+    n = (rows - 1) * k + 1
+    R0, Z0 = np.where(mask, R, 0.0), np.where(mask, Z, 0.0)
+    ZI = np.zeros((n, cols))
+    for i in range(n):
+        j, s = min(i // k, rows - 2), i - min(i // k, rows - 2) * k
+        ZI[i] = (1 - s / k) * R0[j] + (s / k) * R0[j + 1]
+    out = ZI.copy()
+    for i in range(n):
+        for c in range(cols):
+            if ZI[i, c] == 0:
+                for d in range(1, k + 1):
+                    if i + d < n:
+                        out[i + d, c] = 0
+                    if i - d >= 0:
+                        out[i - d, c] = 0
+    ZI = out.copy()
+    if max_std is not None:
+        for b in range(rows - 1):
+            for c in range(cols):
+                block = ZI[b * k:b * k + k, c]
+                if np.sqrt(np.mean((block - block.mean()) ** 2)) > max_std:
+                    out[b * k:b * k + k, c] = 0
+    return out
+
+
+def test_paper_semantics_by_literal_loops():
+    rng = np.random.default_rng(0)
+    rows, cols, k = 5, 6, 3
+    R = rng.uniform(5, 15, (rows, cols)).astype(np.float32)
+    R[:, 0] = [10, 10, 30, 10, 10]                      # a step: std filter drops blocks
+    mask = np.ones((rows, cols), bool)
+    mask[2, 3] = False                                  # an empty pixel zeroes +-k rows
+    mask[0, 5] = False
+    el = np.radians(np.linspace(4, -4, rows))[:, None]
+    az = ri.column_azimuths(cols)[None, :]
+    u = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
+                                     np.sin(el)), -1)
+    pts = (u * R[..., None]).astype(np.float32)
+    img = ri.RangeImage(points=jnp.where(mask[..., None], pts, 0), range=jnp.where(mask, R, 0),
+                        mask=jnp.asarray(mask), measured=jnp.asarray(mask))
+    for max_std in (None, 2.0):
+        want = _paper_loops(R, pts[..., 2], mask, k, max_std)
+        up = _upsample(img, factor=k, max_std=max_std, method="paper")
+        np.testing.assert_array_equal(np.asarray(up.mask), want != 0)
+        np.testing.assert_allclose(np.asarray(up.range), want, rtol=1e-5)
+    assert not np.asarray(up.mask)[3:9, 0].any(), "the measured ring of a dropped block goes"
+    assert np.asarray(up.mask)[0:3, 0].all() and np.asarray(up.mask)[9, 0]
+
+
+def test_robust_is_exact_on_planes():
+    # Two planes seen by all beams of one half; blocks spanning one plane are exact.
+    for plane in (GROUND, SLAB, WALL):
+        pts, ring = _scan(planes=[plane], n_az=720, jitter=True)
+        img = _from_points(pts, ring=ring, rows=16, cols=720)
+        up = _upsample(img, factor=10, method="robust", max_std=0.0)
+        out, mask = (np.asarray(a) for a in ri.to_points(up))
+        normal = np.asarray(plane[0]) / np.linalg.norm(plane[0])
+        inter = mask & ~np.asarray(up.measured).reshape(-1)
+        assert inter.sum() > 0.5 * 9 * np.asarray(img.mask).sum() / 1.5
+        resid = np.abs(out[inter] @ normal - plane[1])
+        assert resid.max() < 2e-5 * np.linalg.norm(out[inter], axis=1).max()
+        # linear-in-range interpolation is not exact on the same planes
+        lin = _upsample(img, factor=10, method="linear")
+        lo, lm = (np.asarray(a) for a in ri.to_points(lin))
+        li = lm & ~np.asarray(lin.measured).reshape(-1)
+        assert np.abs(lo[li] @ normal - plane[1]).max() > 10 * resid.max()
+
+
+def test_target_beam_layout_lands_on_target_elevations():
+    pts, ring = _scan(planes=[GROUND, WALL], n_az=360)
+    img = _from_points(pts, ring=ring, rows=16, cols=360)
+    target = np.radians(np.linspace(-14.5, 14.5, 64))
+    up = _upsample(img, elevations=target, method="robust", max_std=1.0)
+    assert up.shape == (64, 360)
+    el, m = np.asarray(up.elevation), np.asarray(up.mask)
+    assert m.sum() > 0.3 * m.size
+    want = np.sort(target)[::-1][:, None] * np.ones((1, 360))
+    assert np.abs(el - want)[m].max() < np.radians(0.01)
+    assert not np.asarray(up.measured).any()
+    with pytest.raises(ValueError, match="uniform factor"):
+        ri.upsample(img, elevations=target, method="paper")
+
+
+def test_robust_keeps_more_than_paper_on_grazing_ground():
+    pts, ring = _scan(elev_deg=np.arange(-15.0, -1.0, 1.0), planes=[GROUND], n_az=360)
+    img = _from_points(pts, ring=ring, rows=14, cols=360)
+    paper = _upsample(img, factor=5, max_std=1.0, method="paper")
+    robust = _upsample(img, factor=5, max_std=1.0, method="robust")
+    assert np.asarray(robust.mask).sum() == robust.mask.size      # continuous: all kept
+    assert np.asarray(paper.mask).sum() < 0.9 * paper.mask.size     # far ground dropped
+
+
+# --------------------------------------------------------------------------- JAX transforms
+
+
+def _pipeline(pts, ring, method, k=4):
+    img = ri.from_points(pts, ring=ring, rows=16, cols=128)
+    return ri.to_points(ri.upsample(img, factor=k, max_std=1.0, method=method))
+
+
+@pytest.mark.parametrize("method", ri.METHODS)
+def test_jit_equals_eager(scene_scan, method):
+    pts, ring = scene_scan
+    eager = _pipeline(pts, ring, method)
+    jitted = jax.jit(_pipeline, static_argnums=2)(pts, ring, method)
+    np.testing.assert_array_equal(np.asarray(eager[1]), np.asarray(jitted[1]))
+    np.testing.assert_allclose(np.asarray(eager[0]), np.asarray(jitted[0]), atol=1e-5)
+
+
+def test_vmap_equals_loop():
+    scans = [_scan(planes=[GROUND, WALL, SLAB], noise=0.02, seed=s) for s in range(3)]
+    n = min(len(p) for p, _ in scans)
+    P = np.stack([p[:n] for p, _ in scans])
+    R = np.stack([r[:n] for _, r in scans])
+    batched = jax.jit(jax.vmap(lambda p, r: _pipeline(p, r, "robust")))(P, R)
+    for i in range(3):
+        one = jax.jit(_pipeline, static_argnums=2)(P[i], R[i], "robust")
+        np.testing.assert_array_equal(np.asarray(batched[1][i]), np.asarray(one[1]))
+        np.testing.assert_allclose(np.asarray(batched[0][i]), np.asarray(one[0]), atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ri.METHODS)
+def test_gradients_finite(scene_scan, method):
+    pts, ring = scene_scan
+    pts = pts.copy()
+    pts[0] = 0.0                                          # a point at the origin (ignored)
+
+    def loss(p):
+        out, mask = _pipeline(p, ring, method)
+        return jnp.sum(jnp.where(mask[:, None], out, 0.0) ** 2)
+
+    g = jax.jit(jax.grad(loss))(jnp.asarray(pts))
+    assert np.isfinite(np.asarray(g)).all()
+    assert np.abs(np.asarray(g)).sum() > 0
+
+
+def test_gradient_matches_finite_differences():
+    # A smooth case: a slanted plane, every block planar, so the kept set is stable.
+    pts, ring = _scan(planes=[SLAB], n_az=60)          # jittered: no point on a seam
+    w = np.random.default_rng(0).standard_normal((15 * 3 + 1) * 64 * 3)
+    with jax.enable_x64(True):
+        P = jnp.asarray(pts, dtype=jnp.float64)
+
+        @jax.jit
+        def f(p):
+            img = ri.from_points(p, ring=ring, rows=16, cols=64)
+            out, mask = ri.to_points(ri.upsample(img, factor=3, max_std=0.0))
+            return jnp.sum(jnp.where(mask[:, None], out, 0.0).reshape(-1) * w)
+
+        g = np.asarray(jax.jit(jax.grad(f))(P))
+        rng = np.random.default_rng(1)
+        for _ in range(4):
+            d = rng.standard_normal(P.shape) * 1e-4
+            fd = (f(P + d) - f(P - d)) / 2
+            assert abs(fd - np.sum(g * d)) < 1e-6 * (abs(fd) + 1e-3)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_input(scene_scan):
+    pts, ring = scene_scan
+    img = ri.from_points(pts, ring=ring, rows=16, cols=64)
+    cases = [
+        (lambda: ri.from_points(pts[:, :2], ring=ring, rows=16, cols=64), "shape"),
+        (lambda: ri.from_points(pts, rows=16, cols=64), "ring="),
+        (lambda: ri.from_points(pts, ring=ring[:-1], rows=16, cols=64), "ring must"),
+        (lambda: ri.from_points(pts, ring=ring.astype(float), rows=16, cols=64), "integer"),
+        (lambda: ri.from_points(pts, ring=ring, rows=16.0, cols=64), "rows"),
+        (lambda: ri.from_points(pts, ring=ring, rows=1, cols=64), "at least 2"),
+        (lambda: ri.from_points(pts, elevations=np.zeros(3), rows=16, cols=64), "elevations"),
+        (lambda: ri.upsample(img, factor=0), "factor"),
+        (lambda: ri.upsample(img, factor=2.0), "factor"),
+        (lambda: ri.upsample(img), "exactly one"),
+        (lambda: ri.upsample(img, factor=2, method="cubic"), "method"),
+        (lambda: ri.upsample(img, factor=2, max_std=-1.0), "max_std"),
+        (lambda: ri.upsample(pts, factor=2), "RangeImage"),
+        (lambda: ri.sort_rings(pts, ring[:3]), "ring must"),
+    ]
+    for call, match in cases:
+        with pytest.raises(ValueError, match=match):
+            call()
+    # out-of-range ring ids are ignored inside jit, not an error from XLA
+    bad = ring.copy()
+    bad[:10] = 99
+    img2 = ri.from_points(pts, ring=bad, rows=16, cols=64)
+    assert np.asarray(img2.mask).sum() <= np.asarray(img.mask).sum()
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "jaxfuse.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path):
+    out = tmp_path / "up.npz"
+    res = _cli("upsample", kitti_root / "velodyne" / "000000.bin", "--factor", 2,
+               "--out", out)
+    assert res.returncode == 0, res.stderr
+    z = np.load(out)
+    assert z["points"].dtype == np.float32 and z["points"].shape[1] == 3
+    assert z["interpolated"].dtype == bool and len(z["interpolated"]) == len(z["points"])
+    assert 0.2 < z["interpolated"].mean() < 0.7
+    pcd = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
+    out2 = tmp_path / "up.pcd"
+    res = _cli("upsample", pcd, "--factor", 3, "--method", "paper", "--max-std", 1,
+               "--out", out2)
+    assert res.returncode == 0, res.stderr
+    from jaxfuse.io import read_pcd
+    cloud = read_pcd(out2)
+    assert "interpolated" in cloud.fields and len(cloud) > 14831 * 0.5
+
+
+def test_cli_upsample_bad_input(tmp_path):
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"\0" * 10)
+    for args in ([tmp_path / "missing.bin", "--factor", 2, "--out", tmp_path / "o.npz"],
+                 [bad, "--factor", 2, "--out", tmp_path / "o.npz"],
+                 [bad, "--factor", 0, "--out", tmp_path / "o.npz"],
+                 [bad, "--factor", 2, "--out", tmp_path / "o.txt"]):
+        res = _cli("upsample", *args)
+        assert res.returncode == 2, res.stderr
+        assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "o.npz").exists()
