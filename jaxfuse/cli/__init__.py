@@ -15,6 +15,7 @@ import sys
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
     "calibrate-stereo": ("jaxfuse.cli.calibrate_stereo", "calibrate a stereo rig from chessboards"),
+    "upsample": ("jaxfuse.cli.upsample", "densify a multi-beam lidar scan on its range image"),
 }
 
 
