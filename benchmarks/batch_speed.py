@@ -1,17 +1,19 @@
 """Sequence throughput of jaxfuse.batch: ``correct`` and ``upsample`` x10, many frames.
 
     python benchmarks/batch_speed.py [--frames 500] [--pool 6] [--batch-size 32]
-                                     [--chunk-size 8] [--json results.json]
+                                     [--chunk-sizes 1,8] [--json results.json]
 
 Every measurement runs in its own process, because XLA's device count
 (``--xla_force_host_platform_device_count``) is fixed when JAX starts:
 
-* JAX stage alone: frames/s of the batched kernel (``sharded_map`` over 1 and 2
-  devices, ``--batch-size`` frames per call, ``--chunk-size`` per vmap) against a
-  plain Python loop calling the jitted one-frame kernel. Compile time separately.
-* End to end: the host stage (OpenCV SGBM stereo for ``correct``; padding the scan
-  for ``upsample``) overlapped with the JAX stage by ``jaxfuse.batch.pipeline``,
-  against the serial loop (host stage, then the one-frame kernel, frame by frame).
+* JAX stage alone (fastest of 3 passes): frames/s of the batched kernel (``sharded_map`` over 1 and 2
+  devices, ``--batch-size`` frames per call, each of ``--chunk-sizes`` frames per
+  vmap step) against a plain Python loop calling the jitted one-frame kernel.
+  Compile time separately.
+* End to end, with the fastest chunk size of the JAX stage: the host stage (OpenCV
+  SGBM stereo for ``correct``; padding the scan for ``upsample``) overlapped with the
+  JAX stage by ``jaxfuse.batch.pipeline``, against the serial loop (host stage, then
+  the one-frame kernel, frame by frame); and the host stage alone.
 * Memory: peak RSS of a streaming run of 100 and of 500 frames, and XLA's temporary
   buffer size of one jitted ``map_chunked`` program over 100 and 500 stacked frames.
 
@@ -129,35 +131,44 @@ def _materialise(tree) -> float:
                      for leaf in jax.tree_util.tree_leaves(tree)))
 
 
+def _best_rate(step, frames: int, repeats: int = 3) -> float:
+    """Frames/s of the fastest of ``repeats`` passes over the sequence: on a shared
+    machine the fastest pass is the one least disturbed by other work."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    return frames / min(times)
+
+
 # --- workers (one process each) -----------------------------------------------------------
 
-def worker_jax_stage(w: Workload, *, frames: int, batch: int, chunk: int, loop: bool) -> dict:
+def worker_jax_stage(w: Workload, *, frames: int, batch: int, chunks: list[int],
+                     loop: bool) -> dict:
     """Host outputs precomputed for the pool; time only the JAX stage."""
     import jax
 
     from jaxfuse.batch import sharded_map
 
     host = [w.host(i) for i in range(w.size)]
-    run = sharded_map(w.kernel, chunk_size=chunk, pad_to=batch)
     batches = [_stack([host[i % w.size] for i in range(s, min(s + batch, frames))])
                for s in range(0, frames, batch)]  # a pool's worth of inputs, cycled
-    t = time.perf_counter()
-    _materialise(run(*batches[0]))
-    compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    for b in batches:
-        _materialise(run(*b))
-    out = {"devices": len(jax.devices()), "compile_s": compile_s,
-           "batched_fps": frames / (time.perf_counter() - t)}
+    out = {"devices": len(jax.devices())}
+    for chunk in chunks:
+        run = sharded_map(w.kernel, chunk_size=chunk, pad_to=batch)
+        t = time.perf_counter()
+        _materialise(run(*batches[0]))
+        out[f"chunk{chunk}_compile_s"] = time.perf_counter() - t
+        out[f"chunk{chunk}_fps"] = _best_rate(lambda: [_materialise(run(*b)) for b in batches],
+                                              frames)
     if loop:
         single = jax.jit(w.kernel)
         t = time.perf_counter()
         _materialise(single(*host[0]))
         out["loop_compile_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        for i in range(frames):
-            _materialise(single(*host[i % w.size]))
-        out["loop_fps"] = frames / (time.perf_counter() - t)
+        out["loop_fps"] = _best_rate(
+            lambda: [_materialise(single(*host[i % w.size])) for i in range(frames)], frames)
     return out
 
 
@@ -167,13 +178,19 @@ def worker_end_to_end(w: Workload, *, frames: int, batch: int, chunk: int, loop:
 
     from jaxfuse.batch import pipeline, sharded_map
 
+    host_frames = min(frames, 4 * batch)
+    t = time.perf_counter()
+    for i in range(host_frames):
+        w.host(i)
+    host_fps = host_frames / (time.perf_counter() - t)
     run = sharded_map(w.kernel, chunk_size=chunk, pad_to=batch)
     _materialise(run(*_stack([w.host(0)])))  # compile outside the timing
     t = time.perf_counter()
     for result in pipeline(w.host, lambda b: run(*_stack(b)), range(frames),
                            batch_size=batch, workers=workers):
         _materialise(result)
-    out = {"devices": len(jax.devices()), "pipelined_fps": frames / (time.perf_counter() - t)}
+    out = {"devices": len(jax.devices()), "pipelined_fps": frames / (time.perf_counter() - t),
+           "host_stage_alone_fps": host_fps, "host_stage_frames": host_frames}
     if loop:
         single = jax.jit(w.kernel)
         _materialise(single(*w.host(0)))
@@ -211,7 +228,9 @@ def _spawn(task: str, workload: str, devices: int, pool: Path, args, **extra) ->
                XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     cmd = [sys.executable, __file__, "--worker", task, "--workload", workload,
            "--pool-file", str(pool), "--frames", str(extra.get("frames", args.frames)),
-           "--batch-size", str(args.batch_size), "--chunk-size", str(args.chunk_size),
+           "--batch-size", str(args.batch_size),
+           "--chunk-size", str(extra.get("chunk", args.chunk_size)),
+           "--chunk-sizes", args.chunk_sizes,
            "--workers", str(args.workers)] + (["--loop"] if extra.get("loop") else [])
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if proc.returncode:
@@ -224,7 +243,10 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=500)
     p.add_argument("--pool", type=int, default=6, help="distinct synthetic frames (cycled)")
     p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--chunk-size", type=int, default=8)
+    p.add_argument("--chunk-size", type=int, default=8,
+                   help="frames per vmap step (end to end, memory)")
+    p.add_argument("--chunk-sizes", default="1,8",
+                   help="comma list of chunk sizes timed for the JAX stage alone")
     p.add_argument("--workers", type=int, default=2, help="host-stage threads")
     p.add_argument("--workloads", default="correct,upsample")
     p.add_argument("--json", type=Path, help="also write the results here")
@@ -238,7 +260,9 @@ def main(argv=None) -> int:
         w = Workload(args.workload, args.pool_file)
         common = dict(frames=args.frames, batch=args.batch_size, chunk=args.chunk_size)
         if args.worker == "jax":
-            res = worker_jax_stage(w, loop=args.loop, **common)
+            chunks = [int(c) for c in args.chunk_sizes.split(",")]
+            res = worker_jax_stage(w, loop=args.loop, frames=args.frames,
+                                   batch=args.batch_size, chunks=chunks)
         elif args.worker == "e2e":
             res = worker_end_to_end(w, loop=args.loop, workers=args.workers, **common)
         else:
@@ -247,7 +271,8 @@ def main(argv=None) -> int:
         return 0
 
     results = {"settings": {k: getattr(args, k) for k in
-                            ("frames", "pool", "batch_size", "chunk_size", "workers")},
+                            ("frames", "pool", "batch_size", "chunk_size", "chunk_sizes",
+                             "workers")},
                "cpu_count": os.cpu_count(), "load_average_start": os.getloadavg()}
     with tempfile.TemporaryDirectory() as tmp:
         pool = Path(tmp) / "pool.npz"
@@ -255,15 +280,20 @@ def main(argv=None) -> int:
         for name in args.workloads.split(","):
             r = results[name] = {}
             for devices in (1, 2):
-                r[f"jax_{devices}dev"] = _spawn("jax", name, devices, pool, args,
-                                                loop=devices == 1)
-                r[f"e2e_{devices}dev"] = _spawn("e2e", name, devices, pool, args,
+                jax_stage = r[f"jax_{devices}dev"] = _spawn("jax", name, devices, pool, args,
+                                                            loop=devices == 1)
+                best = max(args.chunk_sizes.split(","),
+                           key=lambda c: jax_stage[f"chunk{c}_fps"])
+                r[f"best_chunk_{devices}dev"] = int(best)
+                r[f"e2e_{devices}dev"] = _spawn("e2e", name, devices, pool, args, chunk=best,
                                                 loop=devices == 1)
             for frames in (100, 500):
-                r[f"memory_{frames}"] = _spawn("memory", name, 1, pool, args, frames=frames)
-            r["jax_speedup_vs_loop"] = r["jax_1dev"]["batched_fps"] / r["jax_1dev"]["loop_fps"]
-            r["jax_speedup_2dev_vs_loop"] = (r["jax_2dev"]["batched_fps"]
-                                             / r["jax_1dev"]["loop_fps"])
+                r[f"memory_{frames}"] = _spawn("memory", name, 1, pool, args, frames=frames,
+                                               chunk=r["best_chunk_1dev"])
+            loop_fps = r["jax_1dev"]["loop_fps"]
+            r["jax_speedup_vs_loop"] = {
+                f"{d}dev_chunk{c}": r[f"jax_{d}dev"][f"chunk{c}_fps"] / loop_fps
+                for d in (1, 2) for c in args.chunk_sizes.split(",")}
             r["e2e_speedup_vs_loop"] = (max(r["e2e_1dev"]["pipelined_fps"],
                                             r["e2e_2dev"]["pipelined_fps"])
                                         / r["e2e_1dev"]["loop_fps"])

@@ -142,3 +142,56 @@ def test_damaged_or_unrecorded_results_are_recomputed(tmp_path):
 def test_bad_frame_keys(tmp_path, key):
     with pytest.raises(ValueError, match="cannot be a file name"):
         RunFolder(tmp_path, config={}).path(key)
+
+
+# --- the real commands on a KITTI sequence (the shared frame, linked N times) ----------
+
+def _kitti_sequence(kitti_root, folder, frames):
+    for stream, suffix in (("image_2", "png"), ("image_3", "png"), ("velodyne", "bin"),
+                           ("calib", "txt")):
+        (folder / stream).mkdir(parents=True)
+        for i in range(frames):
+            (folder / stream / f"{i:06d}.{suffix}").symlink_to(
+                kitti_root / stream / f"000000.{suffix}")
+    return folder
+
+
+def _cli(*args):
+    env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    return subprocess.Popen([sys.executable, "-m", "jaxfuse.cli", *map(str, args)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path):
+    """Kill `jaxfuse upsample FOLDER` midway, resume: every frame (the same scan) equals
+    the single-scan command's output, and nothing finished was recomputed."""
+    frames = 12
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
+    options = ["--factor", "2", "--cols", "1024"]
+    single = tmp_path / "single.npz"
+    code, err = _finish(_cli("upsample", kitti_root / "velodyne" / "000000.bin", "--out",
+                             single, *options))
+    assert code == 0, err[-2000:]
+    out = tmp_path / "out"
+    sequence = ["upsample", seq, "--out", out, *options, "--batch-size", "1", "--devices", "2"]
+    proc = _cli(*sequence)
+    _wait_for(out, proc, 2)
+    proc.send_signal(signal.SIGKILL)
+    _finish(proc)
+    before = _done(out)
+    assert 2 <= len(before) < frames, "the run was not interrupted midway"
+    stamps = {k: (out / v["file"]).stat().st_mtime_ns for k, v in before.items()}
+    code, err = _finish(_cli(*sequence))
+    assert code == 2 and "pass --resume" in err  # refuses to start over silently
+    code, err = _finish(_cli(*sequence, "--resume"))
+    assert code == 0, err[-2000:]
+    assert f"({len(before)} already done, resuming)" in err and "ETA" in err
+    for key, stamp in stamps.items():
+        assert (out / before[key]["file"]).stat().st_mtime_ns == stamp
+    results = _results(out)
+    assert len(results) == frames and not list(out.glob(".*"))
+    with np.load(single) as ref:
+        for key, arrays in results.items():
+            np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
+            np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from . import CLIError
+from ._sequence import add_sequence_arguments
 
 _SUFFIXES = (".npz", ".pcd")
 
@@ -14,12 +15,14 @@ _SUFFIXES = (".npz", ".pcd")
 def add_arguments(parser) -> None:
     parser.add_argument("input", type=Path,
                         help="KITTI velodyne .bin (rings from scan order) or a .pcd with a "
-                             "'ring' or 'channel' field")
+                             "'ring' or 'channel' field; or a KITTI object folder / raw "
+                             "drive for every scan in it")
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,
                         help="OUT.npz (points (M, 3) float32, interpolated (M,) bool) or "
-                             "OUT.pcd (x y z + interpolated field)")
+                             "OUT.pcd (x y z + interpolated field); with a folder input, a "
+                             "folder of FRAME.npz")
     parser.add_argument("--method", choices=("robust", "paper"), default="robust",
                         help="robust (default): planar-exact, edge-aware; paper: the "
                              "published bilinear + std filter")
@@ -28,6 +31,7 @@ def add_arguments(parser) -> None:
                              "robust default: 0.3)")
     parser.add_argument("--cols", type=int, default=2048,
                         help="range-image columns (azimuth bins over 360 degrees)")
+    add_sequence_arguments(parser)  # a folder in: --batch-size, --devices, --resume, ...
 
 
 def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -50,6 +54,15 @@ def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run(args) -> int:
+    if args.factor < 1:
+        raise CLIError(f"--factor must be >= 1, got {args.factor}")
+    if args.cols < 8:
+        raise CLIError(f"--cols must be >= 8, got {args.cols}")
+    if args.max_std is not None and not args.max_std >= 0:
+        raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
+    if args.input.is_dir():  # a KITTI folder or raw drive: every frame, one .npz each
+        from ._upsample_sequence import run_upsample_sequence
+        return run_upsample_sequence(args)
     import jax
 
     import jaxfuse.range_image as ri
@@ -57,12 +70,6 @@ def run(args) -> int:
     out_suffix = args.out.suffix.lower()
     if out_suffix not in _SUFFIXES:
         raise CLIError(f"--out must end in .npz or .pcd, got {args.out.name!r}")
-    if args.factor < 1:
-        raise CLIError(f"--factor must be >= 1, got {args.factor}")
-    if args.cols < 8:
-        raise CLIError(f"--cols must be >= 8, got {args.cols}")
-    if args.max_std is not None and not args.max_std >= 0:
-        raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
     points, ring = load_scan(args.input)
     row, rows = ri.sort_rings(points, ring)
     if rows < 2:
