@@ -1,9 +1,11 @@
 """PCD reader/writer and PLY writer: encodings, round trips, real files, bad input."""
 
+import sys
+
 import numpy as np
 import pytest
 
-from jaxfuse.io import read_pcd, write_pcd, write_ply
+from jaxfuse.io import PointCloud, read_pcd, write_pcd, write_ply
 
 pypcd4 = pytest.importorskip("pypcd4")
 
@@ -21,7 +23,7 @@ def test_reads_pypcd4_files_in_every_encoding(tmp_path, encoding):
     xyz, intensity, ring = _cloud()
     cloud = pypcd4.PointCloud.from_points([xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity, ring],
                                           ("x", "y", "z", "intensity", "ring"),
-                                          (np.float32, np.float32, np.float32, np.float32, np.uint16))
+                                          (*[np.float32] * 4, np.uint16))
     path = tmp_path / f"{encoding}.pcd"
     cloud.save(path, encoding=pypcd4.Encoding(encoding))
     assert f"DATA {encoding}\n".encode() in path.read_bytes()
@@ -70,7 +72,8 @@ def test_write_ply_binary_little_endian(tmp_path):
     write_ply(path, xyz, colors)
     blob = path.read_bytes()
     head, body = blob.split(b"end_header\n", 1)
-    assert b"format binary_little_endian 1.0" in head and f"element vertex {len(xyz)}".encode() in head
+    assert b"format binary_little_endian 1.0" in head
+    assert f"element vertex {len(xyz)}".encode() in head
     assert head.count(b"property uchar") == 3
     rec = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                                      ("r", "u1"), ("g", "u1"), ("b", "u1")])
@@ -116,7 +119,8 @@ def _binary_pcd(tmp_path, encoding="binary"):
     write_pcd(path, xyz, fields={"intensity": intensity})
     if encoding != "binary":
         path = tmp_path / f"good_{encoding}.pcd"
-        pypcd4.PointCloud.from_path(tmp_path / "good.pcd").save(path, encoding=pypcd4.Encoding(encoding))
+        cloud = pypcd4.PointCloud.from_path(tmp_path / "good.pcd")
+        cloud.save(path, encoding=pypcd4.Encoding(encoding))
     blob = path.read_bytes()
     assert f"DATA {encoding}\n".encode() in blob
     return blob
@@ -162,3 +166,18 @@ def test_compressed_multi_count_field_uses_pcl_layout(tmp_path):
     path = tmp_path / "normals.pcd"
     path.write_bytes(head + np.array([len(packed), len(raw)], "<u4").tobytes() + packed)
     np.testing.assert_array_equal(read_pcd(path).fields["normal"], normal)
+
+
+def test_pointcloud_defaults():
+    pc = PointCloud(np.zeros((3, 3), np.float32), {})
+    np.testing.assert_array_equal(pc.index, [0, 1, 2])
+    assert pc.shape == (1, 3) and pc.ring is None and len(pc) == 3
+
+
+def test_missing_lzf_is_a_one_line_install_hint(tmp_path, monkeypatch):
+    xyz, _, _ = _cloud()
+    path = tmp_path / "c.pcd"
+    pypcd4.PointCloud.from_xyz_points(xyz).save(path, encoding=pypcd4.Encoding.BINARY_COMPRESSED)
+    monkeypatch.setitem(sys.modules, "lzf", None)
+    with pytest.raises(ImportError, match=r'c\.pcd: .*pip install "jaxfuse\[io\]"'):
+        read_pcd(path)

@@ -5,15 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import sim
 from .._atomic import write_png
 from ..geometry import project, transform_points
-from ..stereo import compute_disparity, disparity_to_depth
+from ..stereo import SGBMParams, compute_disparity, disparity_to_depth
 
 _MAX_DEPTH = 10.0  # metres: colour scale of the depth figures
+# 64 disparities cover depths from f·B/64 = 0.7 m and leave fewer invalid columns at the
+# left edge of a 640-pixel image than the KITTI-sized default of 128.
+SGBM = SGBMParams(num_disparities=64)
 
 
 def _colour_depth(depth: np.ndarray) -> np.ndarray:
@@ -53,9 +57,8 @@ def _top_view(scene: sim.Scene, frame: sim.Frame, *, px_per_m: float = 50.0) -> 
         cv2.rectangle(img, (int(c0), int(r0)), (int(c1), int(r1)),
                       (90, 90, 90) if crosses else (170, 170, 170), -1 if crosses else 1)
     scan = frame.planar
-    world = transform_points(jnp.asarray(frame.truth.T_world_planar, jnp.float32),
-                             jnp.asarray(scan.points[scan.valid]))
-    world = np.asarray(world)
+    T = frame.truth.T_world_planar
+    world = scan.points[scan.valid] @ T[:3, :3].T + T[:3, 3]
     cols, rows = to_px(world[:, 0], world[:, 1])
     for c, r in zip(cols, rows):
         cv2.circle(img, (int(c), int(r)), 2, (220, 30, 30), -1)
@@ -64,12 +67,17 @@ def _top_view(scene: sim.Scene, frame: sim.Frame, *, px_per_m: float = 50.0) -> 
     return img
 
 
+@jax.jit
+def _lidar_to_pixels(T_cam_lidar, points_lidar, camera):
+    return project(transform_points(T_cam_lidar, points_lidar), camera)
+
+
 def _overlay(frame: sim.Frame, points_lidar: np.ndarray, T_cam_lidar: np.ndarray,
              image: np.ndarray, *, radius: int, colour=None) -> tuple[np.ndarray, int]:
     """Draw lidar points (coloured by depth unless ``colour`` is given) into
     ``image``; returns it and the number of points in view."""
-    cam = transform_points(jnp.asarray(T_cam_lidar, jnp.float32), jnp.asarray(points_lidar))
-    proj = project(cam, frame.camera)
+    proj = _lidar_to_pixels(jnp.asarray(T_cam_lidar, jnp.float32), jnp.asarray(points_lidar),
+                            frame.camera)
     uv, depth, valid = (np.asarray(a) for a in proj)
     colours = (_colour_depth(depth[valid][None, :])[0] if colour is None
                else np.tile(colour, (int(valid.sum()), 1)))
@@ -82,7 +90,7 @@ def run(out: Path) -> dict:
     scene = sim.indoor_scene(0)
     frame = sim.render_frame(scene, sim.trajectory(1)[0], seed=0)
 
-    disparity = compute_disparity(frame.left, frame.right)
+    disparity = compute_disparity(frame.left, frame.right, SGBM)
     stereo_depth, valid = disparity_to_depth(disparity, focal=frame.focal,
                                              baseline=frame.baseline)
     both = valid & np.isfinite(frame.depth)

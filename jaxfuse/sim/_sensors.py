@@ -73,7 +73,7 @@ class PlanarLidar:
         return -self.field_of_view / 2 + self.angular_step * np.arange(n)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlanarScan:
     """One planar scan of ``N`` beams (lidar frame).
 
@@ -126,8 +126,9 @@ class MultiBeamLidar:
 
     elevations: beam elevation angles (radians), any order; rings are numbered by
     descending elevation, **ring 0 = highest beam** (as KITTI scans are ordered and as
-    range-image rows run). azimuth_step (radians) sets the columns; max_range and
-    range_sigma (Gaussian range noise) in metres. Use :meth:`vlp16` or :meth:`hdl64`.
+    range-image rows run; a real VLP-16's ``channel`` counts from the bottom beam, so
+    there ``channel = 15 - ring``). azimuth_step (radians) sets the columns; max_range
+    and range_sigma (Gaussian range noise) in metres. Use :meth:`vlp16` or :meth:`hdl64`.
     """
 
     elevations: tuple[float, ...]
@@ -165,7 +166,7 @@ class MultiBeamLidar:
         return -np.pi + self.azimuth_step * np.arange(int(round(2 * np.pi / self.azimuth_step)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MultiBeamScan:
     """One multi-beam scan (lidar frame), returns only, ordered ring by ring (ring 0 =
     top) and by ascending azimuth within a ring, like a KITTI ``.bin``.
@@ -250,7 +251,7 @@ class StereoCamera:
         return PinholeCamera.from_matrix(self.K, width=self.width, height=self.height)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StereoPair:
     """A rendered rectified pair.
 
