@@ -195,3 +195,58 @@ def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path):
         for key, arrays in results.items():
             np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
             np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
+
+
+def _kitti_raw_drive(kitti_root, data_root, folder, frames):
+    """A raw-drive layout (date folder with the real raw calib files) whose frames are
+    the shared object-benchmark frame, linked ``frames`` times."""
+    date = folder / "2011_09_26"
+    drive = date / "2011_09_26_drive_0001_sync"
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
+        (date / name).parent.mkdir(parents=True, exist_ok=True)
+        (date / name).symlink_to(data_root / "kitti" / "raw_calib_2011_09_26" / name)
+    for stream, source, suffix in (("image_02", "image_2", "png"), ("image_03", "image_3", "png"),
+                                   ("velodyne_points", "velodyne", "bin")):
+        (drive / stream / "data").mkdir(parents=True)
+        (drive / stream / "timestamps.txt").write_text("".join(
+            f"2011-09-26 13:02:25.{i:09d}\n" for i in range(frames)))
+        for i in range(frames):
+            (drive / stream / "data" / f"{i:010d}.{suffix}").symlink_to(
+                kitti_root / source / f"000000.{suffix}")
+    return drive
+
+
+def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path):
+    """Sequence inputs besides KITTI object folders: a raw drive, and the real VLP-16
+    packet bag (cut into full rotations). Each frame equals the single-scan command on
+    the same scan (the rotation written to a PCD with its rings)."""
+    from jaxfuse.io import read_vlp16_bag, write_pcd
+
+    drive = _kitti_raw_drive(kitti_root, data_root, tmp_path / "raw", 2)
+    options = ["--factor", "2", "--cols", "1024"]
+    code, err = _finish(_cli("upsample", drive, "--out", tmp_path / "raw_out", *options))
+    assert code == 0, err[-2000:]
+    code, err = _finish(_cli("upsample", kitti_root / "velodyne" / "000000.bin", "--out",
+                             tmp_path / "single.npz", *options))
+    assert code == 0, err[-2000:]
+    with np.load(tmp_path / "single.npz") as ref:
+        for key, arrays in _results(tmp_path / "raw_out").items():
+            np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
+
+    bag = data_root / "velodyne_vlp16" / "1673400471837873222"
+    options = ["--factor", "4", "--cols", "1800"]
+    code, err = _finish(_cli("upsample", bag, "--out", tmp_path / "bag_out", *options))
+    assert code == 0, err[-2000:]
+    assert "full rotations" in err  # the decoder's report is passed on
+    results = _results(tmp_path / "bag_out")
+    scans = read_vlp16_bag(bag).scans
+    assert len(results) == len(scans) >= 2
+    last = f"{len(scans) - 1:06d}"
+    write_pcd(tmp_path / "last.pcd", scans[-1].points, fields={"ring": scans[-1].ring})
+    code, err = _finish(_cli("upsample", tmp_path / "last.pcd", "--out",
+                             tmp_path / "last.npz", *options))
+    assert code == 0, err[-2000:]
+    with np.load(tmp_path / "last.npz") as ref:
+        np.testing.assert_array_equal(results[last]["points"], ref["points"])
+        np.testing.assert_array_equal(results[last]["interpolated"], ref["interpolated"])
+        assert ref["interpolated"].sum() > len(scans[-1].points)  # x4: mostly new points

@@ -10,16 +10,25 @@ from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Callable, Hashable, Sequence
 
+import numpy as np
+
 from ._progress import Progress
 
-__all__ = ["KittiSequence", "add_sequence_arguments", "frame_mesh_for", "open_kitti_sequence",
-           "request_devices", "run_frames"]
+__all__ = ["KittiSequence", "ScanSequence", "add_sequence_arguments", "frame_mesh_for",
+           "is_sequence_input", "open_kitti_sequence", "open_scan_sequence", "request_devices",
+           "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
 
-def add_sequence_arguments(parser) -> None:
+def add_sequence_arguments(parser, *, bags: bool = False) -> None:
+    """The batch flags; ``bags=True`` adds ``--topic`` for ROS bag input."""
     group = parser.add_argument_group("sequences")
+    if bags:
+        group.add_argument("--topic", default=None,
+                           help="bag input: the PointCloud2 (with a ring/channel field) or "
+                                "velodyne_msgs/VelodyneScan topic (default: the bag's only "
+                                "VelodyneScan topic, cut into full rotations)")
     group.add_argument("--batch-size", type=int, default=8, metavar="N",
                        help="frames per batched JAX call (default 8)")
     group.add_argument("--devices", type=int, default=None, metavar="N",
@@ -105,6 +114,73 @@ def open_kitti_sequence(path, *, need_right: bool = False) -> KittiSequence:
                              list(drive.report))
     raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
+
+
+def _is_bag(path: Path) -> bool:
+    return (path.suffix == ".bag" and path.is_file()) or (path.is_dir() and (
+        (path / "metadata.yaml").is_file() or any(path.glob("*.db3"))
+        or any(path.glob("*.mcap"))))
+
+
+def is_sequence_input(path) -> bool:
+    """True for inputs of many frames: a folder (KITTI layout, ROS 2 bag) or a ROS 1 bag."""
+    path = Path(path)
+    return path.is_dir() or _is_bag(path)
+
+
+@dataclass(frozen=True)
+class ScanSequence:
+    """Lidar scans of a sequence: ``keys``, ``load(key) -> (points (N, 3) float32,
+    ring (N,) int)``, and ``report`` lines (frames dropped, damage)."""
+
+    keys: list
+    load: Callable
+    layout: str
+    report: list = field(default_factory=list)
+
+
+def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
+    """The multi-beam scans of a KITTI folder / raw drive (rings from scan order) or
+    of a ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full
+    rotations; a named topic is read per message (PointCloud2 with ``ring`` or
+    ``channel``, or VelodyneScan)."""
+    import threading
+
+    from .. import io
+
+    path = Path(path)
+    if not _is_bag(path):
+        if topic is not None:
+            raise ValueError(f"--topic is for bag input, but {path} is not a ROS bag")
+        kitti = open_kitti_sequence(path)
+
+        def load_kitti(key):
+            frame = kitti.load(key)
+            return np.ascontiguousarray(frame.velodyne[:, :3], np.float32), frame.rings
+
+        return ScanSequence(kitti.keys, load_kitti, kitti.layout, kitti.report)
+    if topic is None:
+        recording = io.read_vlp16_bag(path)
+        keys = [f"{i:06d}" for i in range(len(recording.scans))]
+
+        def load_rotation(key):
+            cloud = recording.scans[int(key)]
+            return cloud.points.astype(np.float32), cloud.ring
+
+        return ScanSequence(keys, load_rotation, "bag", list(recording.report))
+    source = io.RosbagSource(path, {"cloud": topic})
+    lock = threading.Lock()  # a bag reader is one file handle: one frame at a time
+
+    def load_message(key):
+        with lock:
+            cloud = source[int(key)]["cloud"]
+        if cloud.ring is None:
+            raise ValueError(f"topic {topic} has no 'ring' or 'channel' field; rows of the "
+                             "range image need a laser id per point")
+        return cloud.points.astype(np.float32), cloud.ring
+
+    return ScanSequence([f"{i:06d}" for i in range(len(source))], load_message, "bag",
+                        list(source.report))
 
 
 def _check_batch_flags(args) -> None:

@@ -1,7 +1,7 @@
-"""``jaxfuse upsample`` on a whole sequence: a KITTI object folder or raw drive in, one
+"""``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive or ROS bag in, one
 ``<frame>.npz`` per frame out (``points (M, 3)`` float32, ``interpolated (M,)`` bool,
 as the single-scan command writes), batched over devices and resumable. Called by
-:mod:`jaxfuse.cli.upsample` when the input is a folder.
+:mod:`jaxfuse.cli.upsample` when the input is a folder or a bag.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ __all__ = ["run_upsample_sequence"]
 
 
 def run_upsample_sequence(args) -> int:
-    """Upsample every scan of the folder ``args.input`` into the folder ``args.out``;
-    uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols`` and the
+    """Upsample every scan of ``args.input`` (folder or bag) into the folder ``args.out``;
+    uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``, ``args.topic`` and the
     sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
     _sequence.request_devices(args.devices)
     import jax
@@ -28,17 +28,17 @@ def run_upsample_sequence(args) -> int:
     from ..batch import choose_capacity, pad_points, sharded_map
 
     if args.out.suffix:
-        raise ValueError(f"with a folder as input, --out must be a folder, got {args.out}")
-    seq = _sequence.open_kitti_sequence(args.input)
+        raise ValueError(f"with a sequence as input, --out must be a folder, got {args.out}")
+    seq = _sequence.open_scan_sequence(args.input, topic=args.topic)
     for line in seq.report:
         print(f"jaxfuse upsample: {line}", file=sys.stderr)
     keys = seq.keys
-    first = seq.load(keys[0])
-    _, rows = ri.sort_rings(first.velodyne[:, :3], first.rings)
+    first_points, first_rings = seq.load(keys[0])
+    _, rows = ri.sort_rings(first_points, first_rings)
     if rows < 2:
         raise ValueError(f"frame {keys[0]}: only {rows} ring; need at least 2 to interpolate")
     # one capacity for the whole run: the first scan's size with 25 % headroom
-    capacity = choose_capacity([int(len(first.velodyne) * 1.25)], multiple=4096)
+    capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)
     chunk = -(-args.batch_size // mesh.devices.size)
 
@@ -52,9 +52,8 @@ def run_upsample_sequence(args) -> int:
     run = sharded_map(kernel, chunk_size=chunk, mesh=mesh, pad_to=args.batch_size)
 
     def produce(key):
-        frame = seq.load(key)
-        points = np.ascontiguousarray(frame.velodyne[:, :3], dtype=np.float32)
-        row, n = ri.sort_rings(points, frame.rings)
+        points, rings = seq.load(key)
+        row, n = ri.sort_rings(points, rings)
         if n != rows:
             raise ValueError(f"scan has {n} rings, the first frame {keys[0]} {rows}")
         if len(points) > capacity:
@@ -71,7 +70,7 @@ def run_upsample_sequence(args) -> int:
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
-              "cols": args.cols, "frames": keys}
+              "cols": args.cols, "topic": args.topic, "frames": keys}
     computed = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
                                     produce=produce, consume=consume, label="upsample")
     print(f"jaxfuse upsample: {len(keys)} frames in {args.out}/ ({computed} computed now, "

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from . import CLIError
-from ._sequence import add_sequence_arguments
+from ._sequence import add_sequence_arguments, is_sequence_input
 
 _SUFFIXES = (".npz", ".pcd")
 
@@ -16,7 +16,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("input", type=Path,
                         help="KITTI velodyne .bin (rings from scan order) or a .pcd with a "
                              "'ring' or 'channel' field; or a KITTI object folder / raw "
-                             "drive for every scan in it")
+                             "drive / ROS bag for every scan in it")
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,
@@ -31,7 +31,7 @@ def add_arguments(parser) -> None:
                              "robust default: 0.3)")
     parser.add_argument("--cols", type=int, default=2048,
                         help="range-image columns (azimuth bins over 360 degrees)")
-    add_sequence_arguments(parser)  # a folder in: --batch-size, --devices, --resume, ...
+    add_sequence_arguments(parser, bags=True)  # a sequence in: --batch-size, --resume, ...
 
 
 def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -60,7 +60,7 @@ def run(args) -> int:
         raise CLIError(f"--cols must be >= 8, got {args.cols}")
     if args.max_std is not None and not args.max_std >= 0:
         raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
-    if args.input.is_dir():  # a KITTI folder or raw drive: every frame, one .npz each
+    if is_sequence_input(args.input):  # KITTI folder/drive or bag: one .npz per frame
         from ._upsample_sequence import run_upsample_sequence
         return run_upsample_sequence(args)
     import jax
