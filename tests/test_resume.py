@@ -163,18 +163,27 @@ def _cli(*args):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path):
+UPSAMPLE = ["--factor", "2", "--cols", "1024"]
+
+
+@pytest.fixture(scope="module")
+def single_scan_upsampled(kitti_root, tmp_path_factory):
+    """`jaxfuse upsample` of the shared KITTI scan file (the one-frame command)."""
+    single = tmp_path_factory.mktemp("single") / "single.npz"
+    code, err = _finish(_cli("upsample", kitti_root / "velodyne" / "000000.bin", "--out",
+                             single, *UPSAMPLE))
+    assert code == 0, err[-2000:]
+    with np.load(single) as data:
+        return dict(data)
+
+
+def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path, single_scan_upsampled):
     """Kill `jaxfuse upsample FOLDER` midway, resume: every frame (the same scan) equals
     the single-scan command's output, and nothing finished was recomputed."""
     frames = 12
     seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
-    options = ["--factor", "2", "--cols", "1024"]
-    single = tmp_path / "single.npz"
-    code, err = _finish(_cli("upsample", kitti_root / "velodyne" / "000000.bin", "--out",
-                             single, *options))
-    assert code == 0, err[-2000:]
     out = tmp_path / "out"
-    sequence = ["upsample", seq, "--out", out, *options, "--batch-size", "1", "--devices", "2"]
+    sequence = ["upsample", seq, "--out", out, *UPSAMPLE, "--batch-size", "1", "--devices", "2"]
     proc = _cli(*sequence)
     _wait_for(out, proc, 2)
     proc.send_signal(signal.SIGKILL)
@@ -191,10 +200,10 @@ def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path):
         assert (out / before[key]["file"]).stat().st_mtime_ns == stamp
     results = _results(out)
     assert len(results) == frames and not list(out.glob(".*"))
-    with np.load(single) as ref:
-        for key, arrays in results.items():
-            np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
-            np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
+    ref = single_scan_upsampled
+    for key, arrays in results.items():
+        np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
+        np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
 
 
 def _kitti_raw_drive(kitti_root, data_root, folder, frames):
@@ -216,22 +225,21 @@ def _kitti_raw_drive(kitti_root, data_root, folder, frames):
     return drive
 
 
-def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path):
+def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
+                                        single_scan_upsampled):
     """Sequence inputs besides KITTI object folders: a raw drive, and the real VLP-16
     packet bag (cut into full rotations). Each frame equals the single-scan command on
     the same scan (the rotation written to a PCD with its rings)."""
     from jaxfuse.io import read_vlp16_bag, write_pcd
 
     drive = _kitti_raw_drive(kitti_root, data_root, tmp_path / "raw", 2)
-    options = ["--factor", "2", "--cols", "1024"]
-    code, err = _finish(_cli("upsample", drive, "--out", tmp_path / "raw_out", *options))
+    code, err = _finish(_cli("upsample", drive, "--out", tmp_path / "raw_out", *UPSAMPLE))
     assert code == 0, err[-2000:]
-    code, err = _finish(_cli("upsample", kitti_root / "velodyne" / "000000.bin", "--out",
-                             tmp_path / "single.npz", *options))
-    assert code == 0, err[-2000:]
-    with np.load(tmp_path / "single.npz") as ref:
-        for key, arrays in _results(tmp_path / "raw_out").items():
-            np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
+    raw = _results(tmp_path / "raw_out")
+    assert sorted(raw) == ["0000000000", "0000000001"]
+    for key, arrays in raw.items():
+        np.testing.assert_array_equal(arrays["points"], single_scan_upsampled["points"],
+                                      err_msg=key)
 
     bag = data_root / "velodyne_vlp16" / "1673400471837873222"
     options = ["--factor", "4", "--cols", "1800"]

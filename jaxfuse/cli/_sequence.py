@@ -6,8 +6,8 @@ frame) and ``consume`` (the batched JAX stage) and calls :func:`run_frames`."""
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Hashable, Sequence
 
 import numpy as np
