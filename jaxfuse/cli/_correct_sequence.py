@@ -1,4 +1,4 @@
-"""``jaxfuse correct`` on a whole sequence: a KITTI object folder or raw drive in, one
+"""``jaxfuse correct`` on a whole sequence: a KITTI object folder, raw drive or ROS bag in, one
 ``<frame>.npz`` per frame out (corrected depth, coefficients, status), batched over
 devices and resumable. Called by :mod:`jaxfuse.cli.correct` when ``--out`` is a folder.
 """
@@ -34,9 +34,10 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     from ..batch import pad_points, sharded_map
     from ..planar import correct_depth
     from ..stereo import compute_disparity, disparity_to_depth
-    from .correct import ring_nearest
 
-    seq = _sequence.open_kitti_sequence(args.root, need_right=True)
+    seq = _sequence.open_stereo_sequence(args.root, scan_elevation=args.scan_elevation,
+                                         topics=args.topics,
+                                         lidar_to_camera=args.lidar_to_camera)
     keys = seq.keys
     if args.frame:
         unknown = sorted(set(args.frame) - set(keys))
@@ -49,8 +50,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     if not keys:
         raise ValueError(f"{args.root}: no frame has left and right images, a scan and "
                          "calibration")
-    first = seq.load(keys[0])
-    canvas_h, canvas_w = _canvas(*first.left.shape[:2])
+    canvas_h, canvas_w = _canvas(*seq.load(keys[0]).left.shape[:2])
     mesh = _sequence.frame_mesh_for(args.devices)
     chunk = -(-args.batch_size // mesh.devices.size)
 
@@ -68,30 +68,28 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         if h > canvas_h or w > canvas_w:
             raise ValueError(f"image is {w}x{h}, larger than the {canvas_w}x{canvas_h} "
                              f"canvas set by the first frame {keys[0]}")
-        K = frame.calib.K
+        K = frame.K
         depth, _ = disparity_to_depth(compute_disparity(frame.left, frame.right),
-                                      focal=float(K[0, 0]), baseline=frame.calib.baseline)
+                                      focal=float(K[0, 0]), baseline=frame.baseline)
         padded = np.full((canvas_h, canvas_w), np.nan, np.float32)
         padded[:h, :w] = depth
-        xyz = frame.velodyne[:, :3].astype(np.float64)
-        ring = ring_nearest(xyz, frame.rings, args.scan_elevation)
-        T = frame.calib.T_cam_velo()
-        scan = (xyz[frame.rings == ring] @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
-        return padded, intrinsics, scan, (h, w), ring
+        return padded, intrinsics, frame.scan_cam, frame.scan_valid, (h, w), frame.note
 
     def consume(frames):
-        depth, intrinsics, scans, sizes, rings = zip(*frames)
+        depth, intrinsics, scans, valids, sizes, notes = zip(*frames)
         scan = pad_points(scans, capacity=scan_capacity, overflow="truncate")
+        valid = pad_points(valids, capacity=scan_capacity, overflow="truncate").values
         corrected, coeffs, status, n_pairs = run(np.stack(depth), np.stack(intrinsics),
-                                                 scan.values, scan.mask)
+                                                 scan.values, scan.mask & valid)
         return [{"depth": corrected[t, :h, :w], "coeffs": coeffs[t], "status": status[t],
-                 "n_pairs": n_pairs[t], "ring": np.int32(rings[t]),
+                 "n_pairs": n_pairs[t], "scan": np.array(notes[t]),
                  "scan_dropped": np.int64(scan.dropped[t]), "method": np.array(args.method)}
                 for t, (h, w) in enumerate(sizes)]
 
     config = {"command": "correct", "input": str(Path(args.root).resolve()),
               "method": args.method, "scan_elevation": args.scan_elevation,
+              "topics": args.topics, "lidar_to_camera": str(args.lidar_to_camera),
               "scan_capacity": scan_capacity, "frames": keys}
     computed = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
                                     produce=produce, consume=consume, label="correct")

@@ -14,21 +14,31 @@ import numpy as np
 
 from ._progress import Progress
 
-__all__ = ["KittiSequence", "ScanSequence", "add_sequence_arguments", "frame_mesh_for",
-           "is_sequence_input", "open_kitti_sequence", "open_scan_sequence", "request_devices",
-           "run_frames"]
+__all__ = ["KittiSequence", "ScanSequence", "StereoFrame", "add_sequence_arguments",
+           "frame_mesh_for", "is_sequence_input", "open_kitti_sequence", "open_scan_sequence",
+           "open_stereo_sequence", "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
 
-def add_sequence_arguments(parser, *, bags: bool = False) -> None:
-    """The batch flags; ``bags=True`` adds ``--topic`` for ROS bag input."""
+def add_sequence_arguments(parser, *, bags: str | None = None) -> None:
+    """The batch flags, plus the bag-input flags for ``bags="scan"`` (``--topic``, a
+    multi-beam cloud) or ``bags="stereo"`` (``--topics``, ``--lidar-to-camera``)."""
     group = parser.add_argument_group("sequences")
-    if bags:
+    if bags == "scan":
         group.add_argument("--topic", default=None,
                            help="bag input: the PointCloud2 (with a ring/channel field) or "
                                 "velodyne_msgs/VelodyneScan topic (default: the bag's only "
                                 "VelodyneScan topic, cut into full rotations)")
+    elif bags == "stereo":
+        group.add_argument("--topics", default=None, metavar="NAME=TOPIC,...",
+                           help="bag input: topics of the rectified pair, their camera "
+                                "infos and the planar scan, e.g. left=/stereo/left/image,"
+                                "right=/stereo/right/image,left_info=/stereo/left/info,"
+                                "right_info=/stereo/right/info,scan=/scan")
+        group.add_argument("--lidar-to-camera", type=Path, default=None, metavar="YAML",
+                           help="bag input: T_cam_lidar (planar scanner -> left camera) "
+                                "as a YAML matrix")
     group.add_argument("--batch-size", type=int, default=8, metavar="N",
                        help="frames per batched JAX call (default 8)")
     group.add_argument("--devices", type=int, default=None, metavar="N",
@@ -181,6 +191,104 @@ def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
 
     return ScanSequence([f"{i:06d}" for i in range(len(source))], load_message, "bag",
                         list(source.report))
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """What the planar correction needs of one frame (numpy): the rectified RGB pair,
+    the left camera's ``K`` ``(3, 3)``, the baseline (m), the planar scan in the left
+    camera frame ``(N, 3)`` float32 with its ``(N,)`` mask, and a note (ring used)."""
+
+    left: np.ndarray
+    right: np.ndarray
+    K: np.ndarray
+    baseline: float
+    scan_cam: np.ndarray
+    scan_valid: np.ndarray
+    note: str = ""
+
+
+_STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
+
+
+def _parse_topics(text: str | None) -> dict:
+    if not text:
+        raise ValueError("a bag needs --topics " + ",".join(f"{n}=TOPIC" for n in _STEREO_TOPICS))
+    topics = {}
+    for item in text.split(","):
+        name, sep, topic = item.partition("=")
+        if not sep or not topic:
+            raise ValueError(f"--topics: expected NAME=TOPIC, got {item!r}")
+        topics[name.strip()] = topic.strip()
+    missing = [n for n in _STEREO_TOPICS if n not in topics]
+    unknown = sorted(set(topics) - set(_STEREO_TOPICS))
+    if missing or unknown:
+        raise ValueError(f"--topics needs exactly {', '.join(_STEREO_TOPICS)}"
+                         + (f"; missing {', '.join(missing)}" if missing else "")
+                         + (f"; unknown {', '.join(unknown)}" if unknown else ""))
+    return topics
+
+
+def _to_camera(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return (points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+def open_stereo_sequence(path, *, scan_elevation: float = 0.0, topics: str | None = None,
+                         lidar_to_camera=None) -> KittiSequence:
+    """Stereo pairs + planar scans of a sequence; ``load(key) ->`` :class:`StereoFrame`.
+
+    KITTI folders and raw drives: the planar scan is the velodyne ring whose median
+    elevation is nearest ``scan_elevation`` degrees. ROS bags: ``topics`` names the
+    pair, both camera infos (``K`` from the left ``P``, the baseline from the right
+    ``P[0, 3] = -fx·B``) and a LaserScan mapped with the ``lidar_to_camera`` YAML;
+    frames follow the left image, partners paired by nearest stamp.
+    """
+    import threading
+
+    from .. import io
+
+    path = Path(path)
+    if not _is_bag(path):
+        if topics is not None or lidar_to_camera is not None:
+            raise ValueError(f"--topics and --lidar-to-camera are for bag input, but {path} "
+                             "is not a ROS bag")
+        from .correct import ring_nearest
+
+        kitti = open_kitti_sequence(path, need_right=True)
+
+        def load_kitti(key):
+            frame = kitti.load(key)
+            xyz = frame.velodyne[:, :3].astype(np.float64)
+            ring = ring_nearest(xyz, frame.rings, scan_elevation)
+            scan = _to_camera(xyz[frame.rings == ring], frame.calib.T_cam_velo())
+            return StereoFrame(frame.left, frame.right, frame.calib.K, frame.calib.baseline,
+                               scan, np.ones(len(scan), bool), f"ring {ring}")
+
+        return KittiSequence(kitti.keys, load_kitti, kitti.layout, kitti.report)
+    names = _parse_topics(topics)
+    if lidar_to_camera is None:
+        raise ValueError("a bag needs --lidar-to-camera YAML (the planar scanner -> left "
+                         "camera transform)")
+    T = io.read_transform_yaml(lidar_to_camera)
+    source = io.RosbagSource(path, {n: names[n] for n in _STEREO_TOPICS}, reference="left")
+    lock = threading.Lock()  # a bag reader is one file handle: one frame at a time
+
+    def load_bag(key):
+        with lock:
+            frame = source[int(key)]
+        left_info, right_info = frame["left_info"], frame["right_info"]
+        baseline = -float(right_info.P[0, 3]) / float(right_info.P[0, 0])
+        if not baseline > 0:
+            raise ValueError(f"{names['right_info']}: P[0, 3] = {right_info.P[0, 3]} gives no "
+                             "positive baseline (expected -fx·B for the right camera)")
+        scan = frame["scan"]
+        xy = np.nan_to_num(scan.points, nan=0.0)
+        scan_cam = _to_camera(np.c_[xy, np.zeros(len(xy))].astype(np.float64), T)
+        return StereoFrame(frame["left"], frame["right"], np.asarray(left_info.P[:, :3]),
+                           baseline, scan_cam, np.asarray(scan.valid, bool))
+
+    return KittiSequence([f"{i:06d}" for i in range(len(source))], load_bag, "bag",
+                         list(source.report))
 
 
 def _check_batch_flags(args) -> None:

@@ -1,5 +1,5 @@
-"""``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive or ROS bag in, one
-``<frame>.npz`` per frame out (``points (M, 3)`` float32, ``interpolated (M,)`` bool,
+"""``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive or ROS bag
+in, one ``<frame>.npz`` per frame out (``points (M, 3)`` float32, ``interpolated (M,)`` bool,
 as the single-scan command writes), batched over devices and resumable. Called by
 :mod:`jaxfuse.cli.upsample` when the input is a folder or a bag.
 """
@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-
-import numpy as np
 
 from . import _sequence
 

@@ -31,7 +31,7 @@ def add_arguments(parser) -> None:
                              "robust default: 0.3)")
     parser.add_argument("--cols", type=int, default=2048,
                         help="range-image columns (azimuth bins over 360 degrees)")
-    add_sequence_arguments(parser, bags=True)  # a sequence in: --batch-size, --resume, ...
+    add_sequence_arguments(parser, bags="scan")  # a sequence in: --batch-size, --resume, ...
 
 
 def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:

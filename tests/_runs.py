@@ -1,0 +1,38 @@
+"""Helpers of the tests that run, interrupt and resume sequence commands in subprocesses."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+
+def finish(proc, timeout=240):
+    _, err = proc.communicate(timeout=timeout)
+    return proc.returncode, err
+
+
+def done_frames(out) -> dict:
+    try:
+        return json.loads((out / "manifest.json").read_text())["done"]
+    except (FileNotFoundError, json.JSONDecodeError, KeyError):
+        return {}
+
+
+def wait_for(out, proc, count, timeout=120):
+    start = time.monotonic()
+    while len(done_frames(out)) < count:
+        if proc.poll() is not None:
+            raise AssertionError("the run ended before it could be interrupted: "
+                                 + proc.stderr.read()[-2000:])
+        assert time.monotonic() - start < timeout, "the run made no progress"
+        time.sleep(0.02)
+
+
+def read_results(out) -> dict:
+    results = {}
+    for path in sorted(out.glob("*.npz")):
+        with np.load(path) as data:  # every visible file must be a complete archive
+            results[path.stem] = {k: data[k] for k in data.files}
+    return results
