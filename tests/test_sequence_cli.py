@@ -132,3 +132,121 @@ def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
         np.testing.assert_array_equal(results[last]["points"], ref["points"])
         np.testing.assert_array_equal(results[last]["interpolated"], ref["interpolated"])
         assert ref["interpolated"].sum() > len(scans[-1].points)  # x4: mostly new points
+
+
+def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
+    """Ctrl-C `jaxfuse correct FOLDER --out DIR` midway (exit 130), resume: every frame
+    (the same KITTI frame) is identical, and matches the one-frame command."""
+    frames = 6
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
+    out = tmp_path / "out"
+    command = ["correct", seq, "--out", out, "--batch-size", "2", "--devices", "2"]
+    proc = _cli(*command)
+    wait_for(out, proc, 2)
+    proc.send_signal(signal.SIGINT)
+    code, err = finish(proc)
+    assert code == 130 and "interrupted" in err, err[-2000:]
+    before = done_frames(out)
+    assert 2 <= len(before) < frames, "the run was not interrupted midway"
+    assert not list(out.glob(".*"))  # Ctrl-C removes its temporary files
+    code, err = finish(_cli(*command, "--resume"))
+    assert code == 0, err[-2000:]
+    assert f"({len(before)} already done, resuming)" in err
+    results = read_results(out)
+    assert len(results) == frames
+    first = results["000000"]
+    for key, arrays in results.items():
+        for name in ("depth", "coeffs", "status", "n_pairs"):
+            np.testing.assert_array_equal(arrays[name], first[name], err_msg=f"{key}/{name}")
+    assert int(first["status"]) == 0 and int(first["n_pairs"]) > 100
+
+    code, err = finish(_cli("correct", kitti_root, "--frame", "000000", "--out",
+                            tmp_path / "single.npz"))
+    assert code == 0, err[-2000:]
+    with np.load(tmp_path / "single.npz") as single:  # float32 rounding of another program
+        np.testing.assert_allclose(first["coeffs"], single["coeffs"][0], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(first["depth"], single["depth"][0], rtol=1e-4, atol=1e-3)
+
+
+def _stereo_bag(path, frames, disparity_offset):
+    """A ROS 2 bag of simulated frames: rectified pair, camera infos, planar LaserScan."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from jaxfuse import sim
+
+    store = get_typestore(Stores.LATEST)
+    t = store.types
+    rig = sim.Rig(stereo=sim.StereoCamera(width=320, height=180, focal=190.0), multibeam=None)
+    shots = sim.simulate(frames, rig=rig, errors=sim.Errors(disparity_offset_px=disparity_offset))
+
+    def header(ns, frame):
+        return t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+            frame_id=frame)
+
+    def image(ns, rgb):
+        h, w = rgb.shape[:2]
+        return t["sensor_msgs/msg/Image"](header=header(ns, "cam"), height=h, width=w,
+                                          encoding="rgb8", is_bigendian=0, step=3 * w,
+                                          data=rgb.reshape(-1))
+
+    def info(ns, K, tx):
+        P = np.c_[K, [tx, 0.0, 0.0]]
+        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                    do_rectify=False)
+        return t["sensor_msgs/msg/CameraInfo"](
+            header=header(ns, "cam"), height=rig.stereo.height, width=rig.stereo.width,
+            distortion_model="plumb_bob", d=np.zeros(5), k=K.ravel(), r=np.eye(3).ravel(),
+            p=P.ravel(), binning_x=0, binning_y=0, roi=roi)
+
+    def scan(ns, s):
+        step = float(np.median(np.diff(s.angles)))
+        ranges = np.where(s.valid, s.ranges, np.inf).astype(np.float32)
+        return t["sensor_msgs/msg/LaserScan"](
+            header=header(ns, "laser"), angle_min=float(s.angles[0]),
+            angle_max=float(s.angles[-1]), angle_increment=step, time_increment=0.0,
+            scan_time=0.1, range_min=0.05, range_max=100.0, ranges=ranges,
+            intensities=np.zeros(0, np.float32))
+
+    with Writer(path, version=9) as writer:
+        conns = {}
+        for i, f in enumerate(shots):
+            ns = 10**18 + i * 10**8
+            for topic, msg in (("/left", image(ns, f.left)), ("/right", image(ns, f.right)),
+                               ("/left_info", info(ns, f.K, 0.0)),
+                               ("/right_info", info(ns, f.K, -f.focal * f.baseline)),
+                               ("/scan", scan(ns, f.planar))):
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msg.__msgtype__, typestore=store)
+                writer.write(conns[topic], ns, store.serialize_cdr(msg, msg.__msgtype__))
+    return shots
+
+
+def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
+    """`jaxfuse correct BAG --topics ... --lidar-to-camera T.yaml --out DIR` gives, per
+    frame, what correct_depth gives on the same simulated pair and scan."""
+    from jaxfuse.planar import correct_depth
+    from jaxfuse.stereo import compute_disparity, disparity_to_depth
+
+    shots = _stereo_bag(tmp_path / "bag", 3, disparity_offset=1.0)
+    rows = "\n".join(f"  - [{', '.join(f'{v:.17g}' for v in row)}]"
+                     for row in shots[0].T_cam_planar)
+    (tmp_path / "T.yaml").write_text(f"T_cam_lidar:\n{rows}\n")
+    topics = "left=/left,right=/right,left_info=/left_info,right_info=/right_info,scan=/scan"
+    code, err = finish(_cli("correct", tmp_path / "bag", "--topics", topics,
+                            "--lidar-to-camera", tmp_path / "T.yaml", "--out",
+                            tmp_path / "out", "--batch-size", "2"))
+    assert code == 0, err[-2000:]
+    results = read_results(tmp_path / "out")
+    assert sorted(results) == ["000000", "000001", "000002"]
+    for i, shot in enumerate(shots):
+        depth, _ = disparity_to_depth(compute_disparity(shot.left, shot.right),
+                                      focal=shot.focal, baseline=shot.baseline)
+        T = shot.T_cam_planar
+        scan = (shot.planar.points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        ref = correct_depth(depth, shot.camera, scan, shot.planar.valid)
+        got = results[f"{i:06d}"]
+        assert int(got["status"]) == int(ref.model.status) == 0
+        # the bag's LaserScan carries float32 ranges and angles as min + i * increment
+        np.testing.assert_allclose(got["coeffs"], ref.model.coeffs, rtol=2e-3)

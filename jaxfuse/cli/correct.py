@@ -13,20 +13,26 @@ from pathlib import Path
 
 import numpy as np
 
+from ._sequence import add_sequence_arguments
+
 __all__ = ["KittiPlanarInputs", "add_arguments", "kitti_planar_inputs", "ring_nearest",
            "run"]
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("root", type=Path, help="KITTI object-layout folder (e.g. "
-                        "../shared/data/kitti/training)")
-    parser.add_argument("--frame", action="append", required=True, metavar="ID",
-                        help="frame id (repeatable), e.g. 000000")
-    parser.add_argument("--out", type=Path, required=True, help="output .npz")
+                        "../shared/data/kitti/training); with a folder --out also a KITTI "
+                        "raw drive or a ROS bag")
+    parser.add_argument("--frame", action="append", metavar="ID",
+                        help="frame id (repeatable), e.g. 000000; with a folder --out the "
+                             "default is every frame")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="output .npz, or a folder for one FRAME.npz per frame")
     parser.add_argument("--method", choices=("robust", "paper"), default="robust")
     parser.add_argument("--scan-elevation", type=float, default=0.0, metavar="DEG",
                         help="use the velodyne ring whose median elevation is nearest DEG "
                         "(default 0)")
+    add_sequence_arguments(parser, bags="stereo")  # --batch-size, --devices, --resume, ...
 
 
 def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) -> int:
@@ -82,6 +88,12 @@ def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
 
 
 def run(args) -> int:
+    if args.out.suffix != ".npz":  # a folder: the whole sequence, batched, resumable
+        from ._correct_sequence import run_correct_sequence
+        return run_correct_sequence(args)
+    if not args.frame:
+        raise ValueError("give --frame ID with an .npz --out (or a folder --out for every "
+                         "frame)")
     import jax
 
     from .. import PinholeCamera
