@@ -47,12 +47,11 @@ def main(argv=None) -> int:
     keys = [f"{i:06d}" for i in range(args.frames)]
     config = {"frames": args.frames, "batch_size": args.batch_size}
     try:
-        _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
-                             consume=consume)
+        return _sequence.run_frames(args, out=args.out, keys=keys, config=config,
+                                    produce=produce, consume=consume)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    return 0
 
 
 if __name__ == "__main__":

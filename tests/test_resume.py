@@ -113,3 +113,34 @@ def test_damaged_or_unrecorded_results_are_recomputed(tmp_path):
 def test_bad_frame_keys(tmp_path, key):
     with pytest.raises(ValueError, match="cannot be a file name"):
         RunFolder(tmp_path, config={}).path(key)
+
+
+def test_failed_frames_are_skipped_recorded_and_retried(tmp_path):
+    from jaxfuse.batch import FrameError, run_sequence
+
+    broken = {"000002"}
+
+    def produce(key):
+        if key in broken:
+            raise OSError(f"cannot read {key}.png")
+        return np.full(3, int(key), np.float32)
+
+    def consume(frames):
+        return [{"x": f * 2} for f in frames]
+
+    keys = [f"{i:06d}" for i in range(5)]
+    run = RunFolder(tmp_path, config={})
+    with pytest.raises(FrameError, match=r"frame 2 .*cannot read 000002.png"):
+        run_sequence(run, keys, produce=produce, consume=consume, batch_size=2)
+    reported = []
+    computed = run_sequence(run, keys, produce=produce, consume=consume, batch_size=2,
+                            skip_failed=True, on_failure=lambda k, why: reported.append(k))
+    assert run.pending(keys) == ["000002"] and reported == ["000002"]
+    assert "OSError: cannot read 000002.png" in RunFolder(tmp_path, config={}, resume=True
+                                                          ).failed["000002"]
+    assert computed == 2  # frames 3, 4: frames 0, 1 were stored before the first run stopped
+    broken.clear()
+    again = RunFolder(tmp_path, config={}, resume=True)
+    assert run_sequence(again, keys, produce=produce, consume=consume, batch_size=2) == 1
+    assert again.failed == {} and again.pending(keys) == []
+    np.testing.assert_array_equal(again.load("000002")["x"], [4, 4, 4])

@@ -80,6 +80,28 @@ def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path, single_
         np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
 
 
+def test_cli_damaged_frame_is_skipped_then_retried(kitti_root, tmp_path,
+                                                   single_scan_upsampled):
+    """One unreadable scan in a sequence: that frame is reported and skipped (exit 1),
+    the others are stored; once the file is repaired, --resume computes just it."""
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 3)
+    damaged = seq / "velodyne" / "000001.bin"
+    damaged.unlink()
+    damaged.write_bytes(b"\0" * 10)  # not a whole number of float32 x, y, z, r records
+    out = tmp_path / "out"
+    code, err = finish(_cli("upsample", seq, "--out", out, *UPSAMPLE, "--batch-size", "2"))
+    assert code == 1, err[-2000:]
+    assert "frame 000001 skipped" in err and "1 failed (first 000001)" in err
+    assert sorted(read_results(out)) == ["000000", "000002"]
+    damaged.unlink()
+    damaged.symlink_to(kitti_root / "velodyne" / "000000.bin")
+    code, err = finish(_cli("upsample", seq, "--out", out, *UPSAMPLE, "--resume"))
+    assert code == 0, err[-2000:]
+    assert "1 of 3 to compute" in err
+    np.testing.assert_array_equal(read_results(out)["000001"]["points"],
+                                  single_scan_upsampled["points"])
+
+
 def _kitti_raw_drive(kitti_root, data_root, folder, frames):
     """A raw-drive layout (date folder with the real raw calib files) whose frames are
     the shared object-benchmark frame, linked ``frames`` times."""

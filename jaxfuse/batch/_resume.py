@@ -55,11 +55,13 @@ class RunFolder:
                                  f"(differs in: {', '.join(changed)}); resume with the same "
                                  "options or choose a new output folder")
             self._done = {k: v for k, v in stored.get("done", {}).items() if self._intact(v)}
+            self.failed = dict(stored.get("failed", {}))
         elif self.folder.is_dir() and any(self.folder.iterdir()):
             raise ValueError(f"{self.folder} is not empty and holds no {MANIFEST}; "
                              "choose a new or empty output folder")
         else:
             self._done = {}
+            self.failed: dict[str, str] = {}  # key -> why its host stage failed
         self._remove_stale_temporaries()
         self._write_manifest()
 
@@ -76,7 +78,7 @@ class RunFolder:
 
     def _write_manifest(self) -> None:
         _atomic.write_json(self.folder / MANIFEST, {"version": _VERSION, "config": self.config,
-                                                    "done": self._done})
+                                                    "done": self._done, "failed": self.failed})
 
     @staticmethod
     def _key(key: Hashable) -> str:
@@ -96,13 +98,17 @@ class RunFolder:
         """The keys whose result is not yet stored, in the given order."""
         return [k for k in keys if not self.is_done(k)]
 
-    def save(self, results: dict) -> None:
-        """Store ``{key: {name: array}}`` (one or more frames), then record them."""
+    def save(self, results: dict, failed: dict | None = None) -> None:
+        """Store ``{key: {name: array}}`` (one or more frames), then record them, with
+        ``failed`` (``{key: reason}``) for frames that could not be computed. Failed
+        frames stay pending: a resumed run tries them again."""
         for key, arrays in results.items():
             path = self.path(key)
             _atomic.write_npz(path, **{n: np.asarray(a) for n, a in arrays.items()})
             self._done[self._key(key)] = {"file": path.name, "bytes": path.stat().st_size,
                                           "time": round(time.time(), 3)}
+            self.failed.pop(self._key(key), None)
+        self.failed.update({self._key(k): str(why) for k, why in (failed or {}).items()})
         self._write_manifest()
 
     def load(self, key: Hashable) -> dict:
@@ -115,31 +121,50 @@ class RunFolder:
 
 def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
                  consume: Callable[[list], list], batch_size: int, workers: int = 2,
-                 on_batch: Callable[[int, int], None] | None = None) -> int:
+                 skip_failed: bool = False,
+                 on_batch: Callable[[int, int], None] | None = None,
+                 on_failure: Callable[[Hashable, str], None] | None = None) -> int:
     """Compute and store every frame of ``keys`` that ``run`` does not hold yet.
 
     ``produce(key)`` loads one frame on the host (threads, e.g. reading + OpenCV);
     ``consume(list_of_produced)`` is the batched JAX stage and returns one
     ``{name: array}`` per frame. Each batch is stored before the next is taken, so
     an interruption loses at most the batch in flight. ``on_batch(done, total)``
-    is called after each stored batch (for a progress line). Returns the number
-    of frames computed in this call.
+    is called after each stored batch (for a progress line).
+
+    A ``produce`` error stops the run with a :class:`FrameError` naming the frame,
+    unless ``skip_failed``: then the frame is recorded in ``run.failed`` (and passed
+    to ``on_failure(key, reason)``), the other frames go on, and a later resumed
+    run tries it again. Returns the number of frames computed in this call.
     """
     todo = run.pending(keys)
     total, done = len(keys), len(keys) - len(todo)
 
-    def consume_keyed(batch):
-        frame_keys = [k for k, _ in batch]
-        results = consume([frame for _, frame in batch])
-        if len(results) != len(frame_keys):
-            raise ValueError(f"consume returned {len(results)} results for "
-                             f"{len(frame_keys)} frames")
-        return dict(zip(frame_keys, results))
+    def produce_keyed(key):
+        try:
+            return key, produce(key), None
+        except Exception as err:
+            if not skip_failed:
+                raise
+            return key, None, f"{type(err).__name__}: {err}"
 
-    for stored in pipeline(lambda k: (k, produce(k)), consume_keyed, todo,
-                           batch_size=batch_size, workers=workers):
-        run.save(stored)
+    def consume_keyed(batch):
+        good = [(k, frame) for k, frame, why in batch if why is None]
+        failed = {k: why for k, _, why in batch if why is not None}
+        results = consume([frame for _, frame in good]) if good else []
+        if len(results) != len(good):
+            raise ValueError(f"consume returned {len(results)} results for {len(good)} frames")
+        return dict(zip((k for k, _ in good), results)), failed
+
+    computed = 0
+    for stored, failed in pipeline(produce_keyed, consume_keyed, todo, batch_size=batch_size,
+                                   workers=workers):
+        run.save(stored, failed)
         done += len(stored)
+        computed += len(stored)
+        for key, why in failed.items():
+            if on_failure is not None:
+                on_failure(key, why)
         if on_batch is not None:
             on_batch(done, total)
-    return len(todo)
+    return computed

@@ -91,8 +91,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
               "method": args.method, "scan_elevation": args.scan_elevation,
               "topics": args.topics, "lidar_to_camera": str(args.lidar_to_camera),
               "scan_capacity": scan_capacity, "frames": keys}
-    computed = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
-                                    produce=produce, consume=consume, label="correct")
-    print(f"jaxfuse correct: {len(keys)} frames in {args.out}/ ({computed} computed now, "
-          f"{mesh.devices.size} {jax.devices()[0].platform} device(s))", file=sys.stderr)
-    return 0
+    print(f"correct: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
+          f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
+    return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
+                                consume=consume, label="correct")

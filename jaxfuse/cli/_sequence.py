@@ -303,17 +303,30 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
                label: str = "frames", stream=None) -> int:
     """Compute every frame of ``keys`` not yet in ``out`` and store one ``.npz`` each.
 
-    Returns the number of frames computed now. Interrupting (Ctrl-C, kill) loses
-    at most the batch in flight; run again with ``--resume`` to continue.
+    A frame whose input cannot be read or processed on the host is reported (one
+    line) and skipped; the others go on. Returns the exit status: 0, or 1 when some
+    frames failed (run again with ``--resume`` to retry just those). Interrupting
+    (Ctrl-C, kill) loses at most the batch in flight.
     """
+    import sys
+
     from ..batch import RunFolder, run_sequence
 
     _check_batch_flags(args)
     if not keys:
         raise ValueError("the input holds no frames")
+    stream = sys.stderr if stream is None else stream
     run = RunFolder(out, config=config, resume=args.resume)
     progress = Progress(label=label, stream=stream)
     progress.start(len(keys) - len(run.pending(keys)), len(keys))
-    return run_sequence(run, keys, produce=produce, consume=consume,
-                        batch_size=args.batch_size, workers=args.workers,
-                        on_batch=progress.update)
+    computed = run_sequence(
+        run, keys, produce=produce, consume=consume, batch_size=args.batch_size,
+        workers=args.workers, skip_failed=True, on_batch=progress.update,
+        on_failure=lambda key, why: print(f"{label}: frame {key} skipped: {why}",
+                                          file=stream, flush=True))
+    failed = [k for k in keys if str(k) in run.failed]
+    print(f"{label}: {len(keys) - len(run.pending(keys))} of {len(keys)} frames in {out}/ "
+          f"({computed} computed now)"
+          + (f"; {len(failed)} failed (first {failed[0]}), see {out}/manifest.json, retry "
+             "with --resume" if failed else ""), file=stream, flush=True)
+    return 1 if failed else 0

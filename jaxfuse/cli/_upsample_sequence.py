@@ -69,8 +69,7 @@ def run_upsample_sequence(args) -> int:
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
               "cols": args.cols, "topic": args.topic, "frames": keys}
-    computed = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
-                                    produce=produce, consume=consume, label="upsample")
-    print(f"jaxfuse upsample: {len(keys)} frames in {args.out}/ ({computed} computed now, "
-          f"{mesh.devices.size} {jax.devices()[0].platform} device(s))", file=sys.stderr)
-    return 0
+    print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
+          f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
+    return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
+                                consume=consume, label="upsample")
