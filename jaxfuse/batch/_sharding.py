@@ -81,13 +81,18 @@ def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None, pad_to: int | 
         length = max(n, pad_to or 0)
         padded = pad_frames_to(jax.tree_util.tree_map(np.asarray, args),
                                -(-length // local_devices) * local_devices)
-        global_args = jax.tree_util.tree_map(
-            lambda leaf: jax.make_array_from_process_local_data(sharding, np.asarray(leaf)),
-            padded)
+        global_args = jax.tree_util.tree_map(lambda leaf: _to_global(leaf, sharding), padded)
         out = compiled(*global_args)
         return jax.tree_util.tree_map(lambda leaf: _process_local(leaf)[:n], out)
 
     return run
+
+
+def _to_global(local: np.ndarray, sharding: NamedSharding) -> jax.Array:
+    """This process's frames as its part of one frame-sharded global array."""
+    if jax.process_count() == 1:  # about 4x faster than the general path on CPU
+        return jax.device_put(local, sharding)
+    return jax.make_array_from_process_local_data(sharding, np.asarray(local))
 
 
 def _process_local(array: jax.Array) -> np.ndarray:
