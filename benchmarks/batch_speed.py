@@ -16,6 +16,10 @@ Every measurement runs in its own process, because XLA's device count
   the one-frame kernel, frame by frame); and the host stage alone.
 * Memory: peak RSS of a streaming run of 100 and of 500 frames, and XLA's temporary
   buffer size of one jitted ``map_chunked`` program over 100 and 500 stacked frames.
+  These workers run with ``MALLOC_ARENA_MAX=2``: glibc's per-thread arenas otherwise
+  add about 100 MiB of fragmentation that has nothing to do with the sequence length
+  (measured for ``correct``: 489, 587, 576, 637 MiB peak for 100, 500, 1000, 2000
+  frames; with the setting 516 and 533 MiB for 100 and 500).
 
 The sequence cycles a pool of ``--pool`` distinct ``jaxfuse.sim`` frames (rendering
 takes about 2 s a frame, so the 500 frames are the pool repeated). Timings are wall
@@ -217,6 +221,7 @@ def worker_memory(w: Workload, *, frames: int, batch: int, chunk: int) -> dict:
         *specs).compile()
     mem = compiled.memory_analysis()
     return {"frames": frames, "peak_rss_mib": peak_mib,
+            "malloc_arena_max": os.environ.get("MALLOC_ARENA_MAX"),
             "xla_temp_mib": mem.temp_size_in_bytes / 2**20,
             "xla_argument_mib": mem.argument_size_in_bytes / 2**20}
 
@@ -226,6 +231,8 @@ def worker_memory(w: Workload, *, frames: int, batch: int, chunk: int) -> dict:
 def _spawn(task: str, workload: str, devices: int, pool: Path, args, **extra) -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO),
                XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    if task == "memory":
+        env["MALLOC_ARENA_MAX"] = "2"
     cmd = [sys.executable, __file__, "--worker", task, "--workload", workload,
            "--pool-file", str(pool), "--frames", str(extra.get("frames", args.frames)),
            "--batch-size", str(args.batch_size),
