@@ -6,10 +6,12 @@
 Every measurement runs in its own process, because XLA's device count
 (``--xla_force_host_platform_device_count``) is fixed when JAX starts:
 
-* JAX stage alone (fastest of 3 passes): frames/s of the batched kernel (``sharded_map`` over 1 and 2
-  devices, ``--batch-size`` frames per call, each of ``--chunk-sizes`` frames per
-  vmap step) against a plain Python loop calling the jitted one-frame kernel.
-  Compile time separately.
+* JAX stage alone (fastest of 3 passes): frames/s of the batched kernel
+  (``sharded_map`` over 1 and 2 devices, ``--batch-size`` frames per call, each of
+  ``--chunk-sizes`` frames per vmap step) against a Python loop calling the
+  one-frame functions: jitted once (the careful baseline), and as they are, op by
+  op (what a loop over ``correct_depth(...)`` does without ``jax.jit``). Compile
+  time separately.
 * End to end, with the fastest chunk size of the JAX stage: the host stage (OpenCV
   SGBM stereo for ``correct``; padding the scan for ``upsample``) overlapped with the
   JAX stage by ``jaxfuse.batch.pipeline``, against the serial loop (host stage, then
@@ -173,6 +175,12 @@ def worker_jax_stage(w: Workload, *, frames: int, batch: int, chunks: list[int],
         out["loop_compile_s"] = time.perf_counter() - t
         out["loop_fps"] = _best_rate(
             lambda: [_materialise(single(*host[i % w.size])) for i in range(frames)], frames)
+        eager_frames = min(frames, 2 * w.size)  # op by op is slow: a few frames suffice
+        _materialise(w.kernel(*host[0]))  # warm the per-primitive caches
+        out["eager_loop_frames"] = eager_frames
+        out["eager_loop_fps"] = _best_rate(
+            lambda: [_materialise(w.kernel(*host[i % w.size])) for i in range(eager_frames)],
+            eager_frames, repeats=1)
     return out
 
 
@@ -297,10 +305,11 @@ def main(argv=None) -> int:
             for frames in (100, 500):
                 r[f"memory_{frames}"] = _spawn("memory", name, 1, pool, args, frames=frames,
                                                chunk=r["best_chunk_1dev"])
-            loop_fps = r["jax_1dev"]["loop_fps"]
-            r["jax_speedup_vs_loop"] = {
-                f"{d}dev_chunk{c}": r[f"jax_{d}dev"][f"chunk{c}_fps"] / loop_fps
-                for d in (1, 2) for c in args.chunk_sizes.split(",")}
+            for baseline in ("loop", "eager_loop"):
+                base_fps = r["jax_1dev"][f"{baseline}_fps"]
+                r[f"jax_speedup_vs_{baseline}"] = {
+                    f"{d}dev_chunk{c}": r[f"jax_{d}dev"][f"chunk{c}_fps"] / base_fps
+                    for d in (1, 2) for c in args.chunk_sizes.split(",")}
             r["e2e_speedup_vs_loop"] = (max(r["e2e_1dev"]["pipelined_fps"],
                                             r["e2e_2dev"]["pipelined_fps"])
                                         / r["e2e_1dev"]["loop_fps"])
