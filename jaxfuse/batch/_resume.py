@@ -4,7 +4,8 @@ Each frame's result is written atomically (temporary file, then rename), and onl
 then recorded in ``manifest.json`` (also rewritten atomically). A run killed at any
 moment therefore leaves finished frames listed, never a half-written result; on
 resume a frame counts as done only if the manifest lists it *and* its file is
-there with the recorded size. Anything else is computed again.
+there with the recorded size. Anything else is computed again. Frames that could
+not be computed are listed under ``failed`` with the reason, and retried on resume.
 """
 
 from __future__ import annotations
