@@ -48,24 +48,39 @@ def map_chunked(fn, *args, chunk_size: int):
 
     ``fn`` is a pure one-frame kernel taking and returning pytrees; every array leaf
     of ``args`` has the frame axis first (length ``T``). Bind per-sequence constants
-    (a camera, a calibration) with a closure or ``functools.partial``. The last chunk
-    is padded by repeating the final frame and the padding is sliced off the result,
-    so ``T`` need not divide by ``chunk_size``. ``chunk_size=1`` runs the kernel
-    unbatched, frame after frame, in one program: on a CPU, memory-bound kernels
-    (large per-frame outputs) can run faster so than vmapped. Traceable: use it
-    inside ``jit``.
+    (a camera, a calibration) with a closure or ``functools.partial``. ``T`` need
+    not divide by ``chunk_size``: the last chunk is moved back to end at frame ``T``
+    and recomputes a few frames of the one before (same inputs, same results).
+
+    Memory: a loop over chunks reads each chunk straight from the inputs and writes
+    its results in place into the output, so besides the inputs and outputs
+    themselves only one chunk's intermediates are alive; nothing is copied per
+    sequence. ``chunk_size=1`` runs the kernel unbatched, frame after frame, in one
+    program: on a CPU, memory-bound kernels (large per-frame outputs) can run
+    faster so than vmapped. Traceable: use it inside ``jit``.
     """
     chunk_size = int(chunk_size)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     n = frame_count(*args)
-    chunk_size = min(chunk_size, n)
-    if chunk_size == 1:  # one frame per step: the kernel as written, no batch dimension
-        return jax.lax.map(lambda frame: fn(*frame), args)
-    chunks = -(-n // chunk_size)
-    padded = pad_frames_to(args, chunks * chunk_size)
-    stacked = jax.tree_util.tree_map(
-        lambda leaf: leaf.reshape(chunks, chunk_size, *leaf.shape[1:]), padded)
-    out = jax.lax.map(lambda chunk: jax.vmap(fn)(*chunk), stacked)
-    return jax.tree_util.tree_map(
-        lambda leaf: leaf.reshape(chunks * chunk_size, *leaf.shape[2:])[:n], out)
+    chunk = min(chunk_size, n)
+    starts = jnp.asarray([min(i * chunk, n - chunk) for i in range(-(-n // chunk))], jnp.int32)
+
+    def step(start):
+        if chunk == 1:  # the kernel as written, no batch dimension
+            frame = jax.tree_util.tree_map(
+                lambda leaf: jax.lax.dynamic_index_in_dim(leaf, start, 0, keepdims=False), args)
+            return jax.tree_util.tree_map(lambda r: r[None], fn(*frame))
+        block = jax.tree_util.tree_map(
+            lambda leaf: jax.lax.dynamic_slice_in_dim(leaf, start, chunk, 0), args)
+        return jax.vmap(fn)(*block)
+
+    shapes = jax.eval_shape(step, starts[0])
+    out = jax.tree_util.tree_map(lambda s: jnp.zeros((n, *s.shape[1:]), s.dtype), shapes)
+
+    def body(i, out):
+        start = starts[i]
+        return jax.tree_util.tree_map(
+            lambda o, r: jax.lax.dynamic_update_slice_in_dim(o, r, start, 0), out, step(start))
+
+    return jax.lax.fori_loop(0, len(starts), body, out)
