@@ -16,6 +16,7 @@ COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
     "calibrate-stereo": ("jaxfuse.cli.calibrate_stereo", "calibrate a stereo rig from chessboards"),
     "correct": ("jaxfuse.cli.correct", "correct KITTI stereo depth with a planar lidar scan"),
+    "upsample": ("jaxfuse.cli.upsample", "densify a multi-beam lidar scan on its range image"),
 }
 
 

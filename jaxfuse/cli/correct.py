@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["KittiPlanarInputs", "MODELS", "add_arguments", "kitti_planar_inputs",
+from ._sequence import add_sequence_arguments
+
+__all__ = ["KittiPlanarInputs", "MODELS", "add_arguments", "error_model", "kitti_planar_inputs",
            "ring_nearest", "run"]
 
 # --model name -> error model class name in jaxfuse.planar
@@ -23,10 +25,13 @@ MODELS = {"affine-inverse": "AffineInverseDepth", "offset": "InverseDepthOffset"
 
 def add_arguments(parser) -> None:
     parser.add_argument("root", type=Path, help="KITTI object-layout folder (e.g. "
-                        "../shared/data/kitti/training)")
-    parser.add_argument("--frame", action="append", required=True, metavar="ID",
-                        help="frame id (repeatable), e.g. 000000")
-    parser.add_argument("--out", type=Path, required=True, help="output .npz")
+                        "../shared/data/kitti/training); with a folder --out also a KITTI "
+                        "raw drive or a ROS bag")
+    parser.add_argument("--frame", action="append", metavar="ID",
+                        help="frame id (repeatable), e.g. 000000; with a folder --out the "
+                             "default is every frame")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="output .npz, or a folder for one FRAME.npz per frame")
     parser.add_argument("--method", choices=("robust", "paper"), default="robust")
     parser.add_argument("--model", choices=tuple(MODELS), default=None,
                         help="error model (default: the method's own: affine-inverse for "
@@ -34,6 +39,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scan-elevation", type=float, default=0.0, metavar="DEG",
                         help="use the velodyne ring whose median elevation is nearest DEG "
                         "(default 0)")
+    add_sequence_arguments(parser, bags="stereo")  # --batch-size, --devices, --resume, ...
 
 
 def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) -> int:
@@ -88,18 +94,29 @@ def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
                              cloud.astype(np.float32), K, baseline, ring, frame.left)
 
 
+def error_model(name):
+    """The error model for ``--model NAME``, or None for the method's own."""
+    from .. import planar
+
+    return None if name is None else getattr(planar, MODELS[name])()
+
+
 def run(args) -> int:
+    if args.out.suffix != ".npz":  # a folder: the whole sequence, batched, resumable
+        from ._correct_sequence import run_correct_sequence
+        return run_correct_sequence(args)
+    if not args.frame:
+        raise ValueError("give --frame ID with an .npz --out (or a folder --out for every "
+                         "frame)")
     import jax
 
     from .. import PinholeCamera, planar
     from .._atomic import write_npz
     from . import CLIError
 
-    if args.out.suffix != ".npz":
-        raise CLIError(f"--out must end in .npz, got {args.out}")
     if not args.root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {args.root}")
-    model = None if args.model is None else getattr(planar, MODELS[args.model])()
+    model = error_model(args.model)
     fn = jax.jit(lambda d, cam, s, v: planar.correct_depth(d, cam, s, v, method=args.method,
                                                            model=model))
     frames, stereo, corrected, coeffs, status = [], [], [], [], []

@@ -1,0 +1,146 @@
+"""Resumable runs: kill a real sequence command midway, resume, compare with an
+uninterrupted run. Plus the RunFolder rules (refusals, damaged files, temporaries)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _runs import done_frames, finish, read_results, wait_for
+from jaxfuse.batch import RunFolder
+
+REPO = Path(__file__).resolve().parent.parent
+WORKER = REPO / "tests" / "_resume_worker.py"
+FRAMES = 24
+
+
+def _start(out, *extra, delay=0.0):
+    env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    return subprocess.Popen([sys.executable, str(WORKER), str(out), "--frames", str(FRAMES),
+                             "--delay", str(delay), "--batch-size", "4", "--devices", "2",
+                             *extra],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reference") / "run"
+    code, err = finish(_start(out))
+    assert code == 0, err[-2000:]
+    results = read_results(out)
+    assert sorted(results) == [f"{i:06d}" for i in range(FRAMES)]
+    return results
+
+
+def _assert_same(results, reference):
+    assert sorted(results) == sorted(reference)
+    for key, arrays in reference.items():
+        for name, value in arrays.items():
+            np.testing.assert_array_equal(results[key][name], value, err_msg=f"{key}/{name}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_interrupted_run_resumes_without_loss(tmp_path, reference, sig):
+    out = tmp_path / "run"
+    proc = _start(out, delay=0.08)
+    wait_for(out, proc, 8)
+    proc.send_signal(sig)
+    code, err = finish(proc)
+    assert code == (-signal.SIGKILL if sig == signal.SIGKILL else 130), err[-2000:]
+    before = done_frames(out)
+    assert 8 <= len(before) < FRAMES, "the run was not interrupted midway"
+    read_results(out)  # no half-written visible file
+    if sig == signal.SIGINT:  # Ctrl-C cleans its temporaries itself
+        assert not [p.name for p in out.glob(".*")]
+    stamps = {k: (out / v["file"]).stat().st_mtime_ns for k, v in before.items()}
+
+    code, err = finish(_start(out, "--resume"))
+    assert code == 0, err[-2000:]
+    assert f"({len(before)} already done, resuming)" in err
+    assert "frames/s" in err and "ETA" in err
+    after = done_frames(out)
+    assert len(after) == FRAMES
+    for key, stamp in stamps.items():  # finished frames were kept, not recomputed
+        assert (out / after[key]["file"]).stat().st_mtime_ns == stamp
+    assert not [p.name for p in out.glob(".*")]
+    _assert_same(read_results(out), reference)
+
+
+def test_without_resume_an_existing_run_is_refused(tmp_path, reference):
+    out = tmp_path / "run"
+    RunFolder(out, config={"frames": FRAMES, "batch_size": 4})
+    code, err = finish(_start(out))
+    assert code != 0 and "pass --resume" in err
+
+
+# --- RunFolder rules, in process ---------------------------------------------------------
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    RunFolder(tmp_path / "r", config={"method": "robust", "batch": 4})
+    with pytest.raises(ValueError, match=r"other settings \(differs in: method\)"):
+        RunFolder(tmp_path / "r", config={"method": "paper", "batch": 4}, resume=True)
+
+
+def test_non_empty_folder_without_manifest_is_refused(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not empty and holds no manifest.json"):
+        RunFolder(tmp_path, config={})
+
+
+def test_damaged_or_unrecorded_results_are_recomputed(tmp_path):
+    run = RunFolder(tmp_path, config={"a": 1})
+    run.save({"000000": {"x": np.arange(5)}, "000001": {"x": np.arange(6)}})
+    (tmp_path / "000001.npz").write_bytes(b"trunc")  # damaged after the fact
+    (tmp_path / "000002.npz").write_bytes(b"never recorded")
+    (tmp_path / ".000003.npz.abc123.npz").write_bytes(b"temporary of a killed run")
+    again = RunFolder(tmp_path, config={"a": 1}, resume=True)
+    assert again.pending(["000000", "000001", "000002", "000003"]) == \
+        ["000001", "000002", "000003"]
+    np.testing.assert_array_equal(again.load("000000")["x"], np.arange(5))
+    assert not list(tmp_path.glob(".*"))
+    with pytest.raises(FileNotFoundError, match="000001"):
+        again.load("000001")
+
+
+@pytest.mark.parametrize("key", ["", "a/b", ".hidden", "manifest"])
+def test_bad_frame_keys(tmp_path, key):
+    with pytest.raises(ValueError, match="cannot be a file name"):
+        RunFolder(tmp_path, config={}).path(key)
+
+
+def test_failed_frames_are_skipped_recorded_and_retried(tmp_path):
+    from jaxfuse.batch import FrameError, run_sequence
+
+    broken = {"000002"}
+
+    def produce(key):
+        if key in broken:
+            raise OSError(f"cannot read {key}.png")
+        return np.full(3, int(key), np.float32)
+
+    def consume(frames):
+        return [{"x": f * 2} for f in frames]
+
+    keys = [f"{i:06d}" for i in range(5)]
+    run = RunFolder(tmp_path, config={})
+    with pytest.raises(FrameError, match=r"frame 2 .*cannot read 000002.png"):
+        run_sequence(run, keys, produce=produce, consume=consume, batch_size=2)
+    reported = []
+    computed = run_sequence(run, keys, produce=produce, consume=consume, batch_size=2,
+                            skip_failed=True, on_failure=lambda k, why: reported.append(k))
+    assert run.pending(keys) == ["000002"] and reported == ["000002"]
+    assert "OSError: cannot read 000002.png" in RunFolder(tmp_path, config={}, resume=True
+                                                          ).failed["000002"]
+    assert computed == 2  # frames 3, 4: frames 0, 1 were stored before the first run stopped
+    broken.clear()
+    again = RunFolder(tmp_path, config={}, resume=True)
+    assert run_sequence(again, keys, produce=produce, consume=consume, batch_size=2) == 1
+    assert again.failed == {} and again.pending(keys) == []
+    np.testing.assert_array_equal(again.load("000002")["x"], [4, 4, 4])

@@ -1,0 +1,274 @@
+"""The sequence modes of the real commands (`jaxfuse upsample`, `jaxfuse correct` with a
+folder or bag as input): killed midway and resumed, KITTI raw drives, ROS bags. Each
+sequence frame is compared with the one-frame command on the same input."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _runs import done_frames, finish, read_results, wait_for
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+# --- the real commands on a KITTI sequence (the shared frame, linked N times) ----------
+
+def _kitti_sequence(kitti_root, folder, frames):
+    for stream, suffix in (("image_2", "png"), ("image_3", "png"), ("velodyne", "bin"),
+                           ("calib", "txt")):
+        (folder / stream).mkdir(parents=True)
+        for i in range(frames):
+            (folder / stream / f"{i:06d}.{suffix}").symlink_to(
+                kitti_root / stream / f"000000.{suffix}")
+    return folder
+
+
+def _cli(*args):
+    env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    return subprocess.Popen([sys.executable, "-m", "jaxfuse.cli", *map(str, args)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+UPSAMPLE = ["--factor", "2", "--cols", "1024"]
+
+
+@pytest.fixture(scope="module")
+def single_scan_upsampled(kitti_root, tmp_path_factory):
+    """`jaxfuse upsample` of the shared KITTI scan file (the one-frame command)."""
+    single = tmp_path_factory.mktemp("single") / "single.npz"
+    code, err = finish(_cli("upsample", kitti_root / "velodyne" / "000000.bin", "--out",
+                             single, *UPSAMPLE))
+    assert code == 0, err[-2000:]
+    with np.load(single) as data:
+        return dict(data)
+
+
+def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path, single_scan_upsampled):
+    """Kill `jaxfuse upsample FOLDER` midway, resume: every frame (the same scan) equals
+    the single-scan command's output, and nothing finished was recomputed."""
+    frames = 12
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
+    out = tmp_path / "out"
+    sequence = ["upsample", seq, "--out", out, *UPSAMPLE, "--batch-size", "1", "--devices", "2"]
+    proc = _cli(*sequence)
+    wait_for(out, proc, 2)
+    proc.send_signal(signal.SIGKILL)
+    finish(proc)
+    before = done_frames(out)
+    assert 2 <= len(before) < frames, "the run was not interrupted midway"
+    stamps = {k: (out / v["file"]).stat().st_mtime_ns for k, v in before.items()}
+    code, err = finish(_cli(*sequence))
+    assert code == 2 and "pass --resume" in err  # refuses to start over silently
+    code, err = finish(_cli(*sequence, "--resume"))
+    assert code == 0, err[-2000:]
+    assert f"({len(before)} already done, resuming)" in err and "ETA" in err
+    for key, stamp in stamps.items():
+        assert (out / before[key]["file"]).stat().st_mtime_ns == stamp
+    results = read_results(out)
+    assert len(results) == frames and not list(out.glob(".*"))
+    ref = single_scan_upsampled
+    for key, arrays in results.items():
+        np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
+        np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
+
+
+def test_cli_damaged_frame_is_skipped_then_retried(kitti_root, tmp_path,
+                                                   single_scan_upsampled):
+    """One unreadable scan in a sequence: that frame is reported and skipped (exit 1),
+    the others are stored; once the file is repaired, --resume computes just it."""
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 3)
+    damaged = seq / "velodyne" / "000001.bin"
+    damaged.unlink()
+    damaged.write_bytes(b"\0" * 10)  # not a whole number of float32 x, y, z, r records
+    out = tmp_path / "out"
+    code, err = finish(_cli("upsample", seq, "--out", out, *UPSAMPLE, "--batch-size", "2"))
+    assert code == 1, err[-2000:]
+    assert "frame 000001 skipped" in err and "1 failed (first 000001)" in err
+    assert sorted(read_results(out)) == ["000000", "000002"]
+    damaged.unlink()
+    damaged.symlink_to(kitti_root / "velodyne" / "000000.bin")
+    code, err = finish(_cli("upsample", seq, "--out", out, *UPSAMPLE, "--resume"))
+    assert code == 0, err[-2000:]
+    assert "1 of 3 to compute" in err
+    np.testing.assert_array_equal(read_results(out)["000001"]["points"],
+                                  single_scan_upsampled["points"])
+
+
+def _kitti_raw_drive(kitti_root, data_root, folder, frames):
+    """A raw-drive layout (date folder with the real raw calib files) whose frames are
+    the shared object-benchmark frame, linked ``frames`` times."""
+    date = folder / "2011_09_26"
+    drive = date / "2011_09_26_drive_0001_sync"
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
+        (date / name).parent.mkdir(parents=True, exist_ok=True)
+        (date / name).symlink_to(data_root / "kitti" / "raw_calib_2011_09_26" / name)
+    for stream, source, suffix in (("image_02", "image_2", "png"), ("image_03", "image_3", "png"),
+                                   ("velodyne_points", "velodyne", "bin")):
+        (drive / stream / "data").mkdir(parents=True)
+        (drive / stream / "timestamps.txt").write_text("".join(
+            f"2011-09-26 13:02:25.{i:09d}\n" for i in range(frames)))
+        for i in range(frames):
+            (drive / stream / "data" / f"{i:010d}.{suffix}").symlink_to(
+                kitti_root / source / f"000000.{suffix}")
+    return drive
+
+
+def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
+                                        single_scan_upsampled):
+    """Sequence inputs besides KITTI object folders: a raw drive, and the real VLP-16
+    packet bag (cut into full rotations). Each frame equals the single-scan command on
+    the same scan (the rotation written to a PCD with its rings)."""
+    from jaxfuse.io import read_vlp16_bag, write_pcd
+
+    drive = _kitti_raw_drive(kitti_root, data_root, tmp_path / "raw", 2)
+    code, err = finish(_cli("upsample", drive, "--out", tmp_path / "raw_out", *UPSAMPLE))
+    assert code == 0, err[-2000:]
+    raw = read_results(tmp_path / "raw_out")
+    assert sorted(raw) == ["0000000000", "0000000001"]
+    for key, arrays in raw.items():
+        np.testing.assert_array_equal(arrays["points"], single_scan_upsampled["points"],
+                                      err_msg=key)
+
+    bag = data_root / "velodyne_vlp16" / "1673400471837873222"
+    options = ["--factor", "4", "--cols", "1800"]
+    code, err = finish(_cli("upsample", bag, "--out", tmp_path / "bag_out", *options))
+    assert code == 0, err[-2000:]
+    assert "full rotations" in err  # the decoder's report is passed on
+    results = read_results(tmp_path / "bag_out")
+    scans = read_vlp16_bag(bag).scans
+    assert len(results) == len(scans) >= 2
+    last = f"{len(scans) - 1:06d}"
+    write_pcd(tmp_path / "last.pcd", scans[-1].points, fields={"ring": scans[-1].ring})
+    code, err = finish(_cli("upsample", tmp_path / "last.pcd", "--out",
+                             tmp_path / "last.npz", *options))
+    assert code == 0, err[-2000:]
+    with np.load(tmp_path / "last.npz") as ref:
+        np.testing.assert_array_equal(results[last]["points"], ref["points"])
+        np.testing.assert_array_equal(results[last]["interpolated"], ref["interpolated"])
+        assert ref["interpolated"].sum() > len(scans[-1].points)  # x4: mostly new points
+
+
+def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
+    """Ctrl-C `jaxfuse correct FOLDER --out DIR` midway (exit 130), resume: every frame
+    (the same KITTI frame) is identical, and matches the one-frame command."""
+    frames = 6
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
+    out = tmp_path / "out"
+    command = ["correct", seq, "--out", out, "--batch-size", "2", "--devices", "2"]
+    proc = _cli(*command)
+    wait_for(out, proc, 2)
+    proc.send_signal(signal.SIGINT)
+    code, err = finish(proc)
+    assert code == 130 and "interrupted" in err, err[-2000:]
+    before = done_frames(out)
+    assert 2 <= len(before) < frames, "the run was not interrupted midway"
+    assert not list(out.glob(".*"))  # Ctrl-C removes its temporary files
+    code, err = finish(_cli(*command, "--resume"))
+    assert code == 0, err[-2000:]
+    assert f"({len(before)} already done, resuming)" in err
+    results = read_results(out)
+    assert len(results) == frames
+    first = results["000000"]
+    for key, arrays in results.items():
+        for name in ("depth", "coeffs", "status", "n_pairs"):
+            np.testing.assert_array_equal(arrays[name], first[name], err_msg=f"{key}/{name}")
+    assert int(first["status"]) == 0 and int(first["n_pairs"]) > 100
+
+    code, err = finish(_cli("correct", kitti_root, "--frame", "000000", "--out",
+                            tmp_path / "single.npz"))
+    assert code == 0, err[-2000:]
+    with np.load(tmp_path / "single.npz") as single:  # float32 rounding of another program
+        np.testing.assert_allclose(first["coeffs"], single["coeffs"][0], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(first["depth"], single["depth"][0], rtol=1e-4, atol=1e-3)
+
+
+def _stereo_bag(path, frames, disparity_offset):
+    """A ROS 2 bag of simulated frames: rectified pair, camera infos, planar LaserScan."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from jaxfuse import sim
+
+    store = get_typestore(Stores.LATEST)
+    t = store.types
+    rig = sim.Rig(stereo=sim.StereoCamera(width=320, height=180, focal=190.0), multibeam=None)
+    shots = sim.simulate(frames, rig=rig, errors=sim.Errors(disparity_offset_px=disparity_offset))
+
+    def header(ns, frame):
+        return t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+            frame_id=frame)
+
+    def image(ns, rgb):
+        h, w = rgb.shape[:2]
+        return t["sensor_msgs/msg/Image"](header=header(ns, "cam"), height=h, width=w,
+                                          encoding="rgb8", is_bigendian=0, step=3 * w,
+                                          data=rgb.reshape(-1))
+
+    def info(ns, K, tx):
+        P = np.c_[K, [tx, 0.0, 0.0]]
+        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                    do_rectify=False)
+        return t["sensor_msgs/msg/CameraInfo"](
+            header=header(ns, "cam"), height=rig.stereo.height, width=rig.stereo.width,
+            distortion_model="plumb_bob", d=np.zeros(5), k=K.ravel(), r=np.eye(3).ravel(),
+            p=P.ravel(), binning_x=0, binning_y=0, roi=roi)
+
+    def scan(ns, s):
+        step = float(np.median(np.diff(s.angles)))
+        ranges = np.where(s.valid, s.ranges, np.inf).astype(np.float32)
+        return t["sensor_msgs/msg/LaserScan"](
+            header=header(ns, "laser"), angle_min=float(s.angles[0]),
+            angle_max=float(s.angles[-1]), angle_increment=step, time_increment=0.0,
+            scan_time=0.1, range_min=0.05, range_max=100.0, ranges=ranges,
+            intensities=np.zeros(0, np.float32))
+
+    with Writer(path, version=9) as writer:
+        conns = {}
+        for i, f in enumerate(shots):
+            ns = 10**18 + i * 10**8
+            for topic, msg in (("/left", image(ns, f.left)), ("/right", image(ns, f.right)),
+                               ("/left_info", info(ns, f.K, 0.0)),
+                               ("/right_info", info(ns, f.K, -f.focal * f.baseline)),
+                               ("/scan", scan(ns, f.planar))):
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msg.__msgtype__, typestore=store)
+                writer.write(conns[topic], ns, store.serialize_cdr(msg, msg.__msgtype__))
+    return shots
+
+
+def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
+    """`jaxfuse correct BAG --topics ... --lidar-to-camera T.yaml --out DIR` gives, per
+    frame, what correct_depth gives on the same simulated pair and scan."""
+    from jaxfuse.planar import correct_depth
+    from jaxfuse.stereo import compute_disparity, disparity_to_depth
+
+    shots = _stereo_bag(tmp_path / "bag", 3, disparity_offset=1.0)
+    rows = "\n".join(f"  - [{', '.join(f'{v:.17g}' for v in row)}]"
+                     for row in shots[0].T_cam_planar)
+    (tmp_path / "T.yaml").write_text(f"T_cam_lidar:\n{rows}\n")
+    topics = "left=/left,right=/right,left_info=/left_info,right_info=/right_info,scan=/scan"
+    code, err = finish(_cli("correct", tmp_path / "bag", "--topics", topics,
+                            "--lidar-to-camera", tmp_path / "T.yaml", "--out",
+                            tmp_path / "out", "--batch-size", "2"))
+    assert code == 0, err[-2000:]
+    results = read_results(tmp_path / "out")
+    assert sorted(results) == ["000000", "000001", "000002"]
+    for i, shot in enumerate(shots):
+        depth, _ = disparity_to_depth(compute_disparity(shot.left, shot.right),
+                                      focal=shot.focal, baseline=shot.baseline)
+        T = shot.T_cam_planar
+        scan = (shot.planar.points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        ref = correct_depth(depth, shot.camera, scan, shot.planar.valid)
+        got = results[f"{i:06d}"]
+        assert int(got["status"]) == int(ref.model.status) == 0
+        # the bag's LaserScan carries float32 ranges and angles as min + i * increment
+        np.testing.assert_allclose(got["coeffs"], ref.model.coeffs, rtol=2e-3)
