@@ -102,9 +102,11 @@ def error_model(name):
 
 
 def run(args) -> int:
-    if args.out.suffix != ".npz":  # a folder: the whole sequence, batched, resumable
+    if args.out.is_dir() or not args.out.suffix:  # a folder: batched, resumable
         from ._correct_sequence import run_correct_sequence
         return run_correct_sequence(args)
+    if args.out.suffix != ".npz":
+        raise ValueError(f"--out must end in .npz (one file) or name a folder, got {args.out}")
     if not args.frame:
         raise ValueError("give --frame ID with an .npz --out (or a folder --out for every "
                          "frame)")
