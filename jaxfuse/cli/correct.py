@@ -24,9 +24,9 @@ MODELS = {"affine-inverse": "AffineInverseDepth", "offset": "InverseDepthOffset"
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("root", type=Path, help="KITTI object-layout folder (e.g. "
+    parser.add_argument("root", type=Path, nargs="?", help="KITTI object-layout folder (e.g. "
                         "../shared/data/kitti/training); with a folder --out also a KITTI "
-                        "raw drive or a ROS bag")
+                        "raw drive or a ROS bag; omit it with --stereo-calib")
     parser.add_argument("--frame", action="append", metavar="ID",
                         help="frame id (repeatable), e.g. 000000; with a folder --out the "
                              "default is every frame")
@@ -40,6 +40,19 @@ def add_arguments(parser) -> None:
                         help="use the velodyne ring whose median elevation is nearest DEG "
                         "(default 0)")
     add_sequence_arguments(parser, bags="stereo")  # --batch-size, --devices, --resume, ...
+    pair = parser.add_argument_group(
+        "your own rig", "one unrectified pair: --stereo-calib CALIB.yaml (from `jaxfuse "
+        "calibrate-stereo`) --left L --right R --scan SCAN --lidar-to-camera T.yaml, where T "
+        "maps the scanner into the raw left camera")
+    pair.add_argument("--stereo-calib", type=Path, default=None, metavar="CALIB.yaml")
+    pair.add_argument("--left", type=Path, default=None, help="raw left image")
+    pair.add_argument("--right", type=Path, default=None, help="raw right image")
+    pair.add_argument("--scan", type=Path, default=None, metavar="SCAN",
+                      help="planar scan: text with one 'angle range' pair per line (radians, "
+                           "metres) or .npz with 'angles' and 'ranges'")
+    pair.add_argument("--num-disparities", type=int, default=128, metavar="N",
+                      help="SGBM disparity range for --stereo-calib (multiple of 16, "
+                           "default 128)")
 
 
 def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) -> int:
@@ -102,6 +115,12 @@ def error_model(name):
 
 
 def run(args) -> int:
+    if args.stereo_calib is not None:  # a user's own rig: one unrectified pair
+        from ._correct_pair import run_correct_pair
+        return run_correct_pair(args)
+    if args.root is None:
+        raise ValueError("give a KITTI ROOT folder, or --stereo-calib with --left/--right/"
+                         "--scan/--lidar-to-camera")
     if args.out.is_dir() or not args.out.suffix:  # a folder: batched, resumable
         from ._correct_sequence import run_correct_sequence
         return run_correct_sequence(args)

@@ -1,0 +1,57 @@
+"""``jaxfuse correct --stereo-calib``: one unrectified pair from a user's own rig.
+
+The pair is rectified with the saved chessboard calibration, SGBM depth is computed
+in the rectified left camera, and the planar scan (a text or ``.npz`` file of
+angles and ranges) is mapped into that camera with ``--lidar-to-camera``, which
+maps the scanner's frame into the *raw* left camera.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from . import CLIError
+
+_REQUIRED = ("left", "right", "scan", "lidar_to_camera")
+
+
+def run_correct_pair(args) -> int:
+    import jax
+
+    from .. import geometry, io, planar, stereo
+    from .._atomic import write_npz
+    from .correct import error_model
+
+    missing = [f"--{name.replace('_', '-')}" for name in _REQUIRED if getattr(args, name) is None]
+    if missing:
+        raise CLIError(f"--stereo-calib needs {', '.join(missing)} as well")
+    if args.root is not None:
+        raise CLIError("give either a KITTI ROOT or --stereo-calib with --left/--right, not both")
+    if args.out.suffix != ".npz":
+        raise CLIError(f"--out must end in .npz for one pair, got {args.out}")
+    calib = stereo.load_stereo_calibration(args.stereo_calib)
+    left, right = io.read_image(args.left), io.read_image(args.right)
+    if left.shape[:2][::-1] != tuple(calib.image_size):
+        raise CLIError(f"{args.left}: image is {left.shape[1]}x{left.shape[0]}, the calibration "
+                       f"is for {calib.image_size[0]}x{calib.image_size[1]}")
+    params = stereo.SGBMParams(num_disparities=args.num_disparities)
+    depth, _ = stereo.rectified_depth(left, right, calib, params=params)
+    angles, ranges = io.read_planar_scan(args.scan)
+    T_rect_lidar = calib.T_rect_left @ io.read_transform_yaml(args.lidar_to_camera)
+
+    camera = calib.rectified_camera()
+    points, valid = planar.scan_from_polar(angles, ranges)
+    points_cam = geometry.transform_points(np.asarray(T_rect_lidar, np.float32), points)
+    model = error_model(args.model)
+    res = jax.jit(lambda d, s, v: planar.correct_depth(d, camera, s, v, method=args.method,
+                                                       model=model))(depth, points_cam, valid)
+    coeffs = np.asarray(res.model.coeffs, dtype=np.float64)
+    print(f"{int(valid.sum())} scan points, {int(res.model.n_pairs)} pairs, status "
+          f"{int(res.model.status)}, coeffs {np.round(coeffs, 5).tolist()}", file=sys.stderr)
+    write_npz(args.out, frames=np.array([0]), depth_stereo=depth[None],
+              depth=np.asarray(res.depth, dtype=np.float32)[None], coeffs=coeffs[None],
+              status=np.array([int(res.model.status)]), method=np.array(args.method))
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0

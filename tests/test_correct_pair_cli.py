@@ -1,0 +1,87 @@
+"""``jaxfuse correct --stereo-calib``: a user's own rig, end to end on a simulated pair."""
+
+import numpy as np
+import pytest
+
+from jaxfuse import sim, stereo
+from jaxfuse.cli import main
+
+
+@pytest.fixture(scope="module")
+def rig_files(tmp_path_factory):
+    """A simulated rig with a +1 px disparity error, saved as a user would have it."""
+    frame, = sim.simulate(1, seed=0, errors=sim.Errors(disparity_offset_px=1.0))
+    h, w = frame.depth.shape
+    d = tmp_path_factory.mktemp("rig")
+    # The simulated pair is already rectified: its calibration is the identity rig.
+    calib = stereo.stereo_rectify(frame.K, None, frame.K, None, np.eye(3),
+                                  np.array([-frame.baseline, 0.0, 0.0]), (w, h))
+    stereo.save_stereo_calibration(d / "calib.yaml", calib)
+    from jaxfuse._atomic import write_png
+    write_png(d / "left.png", frame.left)
+    write_png(d / "right.png", frame.right)
+    scan = frame.planar
+    lines = [f"{a:.6f} {r:.4f}" if v else f"{a:.6f} nan"
+             for a, r, v in zip(scan.angles, scan.ranges, scan.valid)]
+    (d / "scan.txt").write_text("# angle range\n" + "\n".join(lines) + "\n")
+    rows = "\n".join(f"  - [{', '.join(f'{x:.9f}' for x in row)}]" for row in frame.T_cam_planar)
+    (d / "T.yaml").write_text(f"T_cam_lidar:\n{rows}\n")
+    return d, frame
+
+
+def _argv(d, out, **over):
+    args = {"--stereo-calib": d / "calib.yaml", "--left": d / "left.png",
+            "--right": d / "right.png", "--scan": d / "scan.txt",
+            "--lidar-to-camera": d / "T.yaml", "--num-disparities": "64"}
+    args.update(over)
+    argv = ["correct", "--out", str(out)]
+    for k, v in args.items():
+        if v is not None:
+            argv += [k, str(v)]
+    return argv
+
+
+def test_pair_is_corrected(rig_files, tmp_path):
+    d, frame = rig_files
+    out = tmp_path / "pair.npz"
+    assert main(_argv(d, out)) == 0
+    res = np.load(out)
+    assert res["depth"].shape == (1, *frame.depth.shape)
+    assert int(res["status"][0]) == 0
+    assert (np.isnan(res["depth"]) == np.isnan(res["depth_stereo"])).all()
+    truth = frame.depth
+    ok = np.isfinite(res["depth_stereo"][0]) & np.isfinite(truth) & (truth < 8)
+    before = np.median(np.abs(res["depth_stereo"][0][ok] - truth[ok]))
+    after = np.median(np.abs(res["depth"][0][ok] - truth[ok]))
+    assert after < 0.3 * before  # the +1 px offset is mostly removed (0.46 -> 0.05 m)
+
+
+@pytest.mark.parametrize("drop,message", [
+    ("--scan", "needs --scan"),
+    ("--lidar-to-camera", "needs --lidar-to-camera"),
+])
+def test_missing_option(rig_files, tmp_path, capsys, drop, message):
+    d, _ = rig_files
+    out = tmp_path / "x.npz"
+    assert main(_argv(d, out, **{drop: None})) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_bad_scan_file(rig_files, tmp_path, capsys):
+    d, _ = rig_files
+    bad = tmp_path / "scan.txt"
+    bad.write_text("0.1 2.0\nnot numbers\n")
+    out = tmp_path / "x.npz"
+    assert main(_argv(d, out, **{"--scan": bad})) == 2
+    err = capsys.readouterr().err
+    assert "scan.txt" in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_image_size_must_match_calibration(rig_files, tmp_path, capsys):
+    d, frame = rig_files
+    from jaxfuse._atomic import write_png
+    small = tmp_path / "small.png"
+    write_png(small, frame.left[::2, ::2])
+    assert main(_argv(d, tmp_path / "x.npz", **{"--left": small})) == 2
+    assert "calibration is for" in capsys.readouterr().err
