@@ -15,6 +15,7 @@ import sys
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
     "upsample": ("jaxfuse.cli.upsample", "densify a multi-beam lidar scan on its range image"),
+    "colorize": ("jaxfuse.cli.colorize", "colour a lidar scan from a calibrated camera image"),
 }
 
 

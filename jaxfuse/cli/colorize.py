@@ -1,0 +1,90 @@
+"""``jaxfuse colorize SOURCE --out CLOUD.ply|.pcd [--overlay OVERLAY.png]``: colour a scan."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import CLIError
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("source", type=Path,
+                        help="a KITTI object-layout folder (velodyne/, image_2/, calib/) "
+                             "or an OpenCalib sample folder (.pcd, image, two JSON files)")
+    parser.add_argument("--frame", default="0", help="KITTI frame id (default 0)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="coloured cloud: .ply (binary, RGB) or .pcd (x y z r g b)")
+    parser.add_argument("--overlay", type=Path, default=None,
+                        help="PNG of the coloured points on the image, coloured by depth")
+    parser.add_argument("--factor", type=int, default=1,
+                        help="upsample the scan x K on its range image first (default 1: no)")
+    parser.add_argument("--method", choices=("robust", "paper"), default="robust")
+    parser.add_argument("--max-std", type=float, default=None,
+                        help="upsampling filter threshold in metres (see jaxfuse upsample)")
+    parser.add_argument("--cols", type=int, default=2048, help="range-image columns")
+    parser.add_argument("--radius", type=int, default=1,
+                        help="z-buffer neighbourhood in pixels (default 1: 3x3)")
+
+
+def _load(args):
+    """``(points, ring, image RGB, K, dist or None, T_cam_lidar)``."""
+    from jaxfuse.io import load_kitti_frame, load_opencalib
+
+    src = args.source
+    if not src.is_dir():
+        raise FileNotFoundError(f"source folder not found: {src}")
+    if (src / "velodyne").is_dir():
+        frame = load_kitti_frame(src, args.frame)
+        return (np.ascontiguousarray(frame.velodyne[:, :3]), frame.rings, frame.left,
+                frame.calib.K, None, frame.calib.T_cam_velo(2))
+    if any(src.glob("*.pcd")):
+        f = load_opencalib(src)
+        return f.points, f.ring, f.image, f.K, f.dist, f.T_cam_lidar
+    raise CLIError(f"{src}: neither a KITTI folder (no velodyne/) nor an OpenCalib folder "
+                   "(no .pcd)")
+
+
+def run(args) -> int:
+    import jax
+
+    import jaxfuse.range_image as ri
+    from jaxfuse._atomic import write_png
+    from jaxfuse.colorize import colorize, render_overlay
+    from jaxfuse.geometry import PinholeCamera
+    from jaxfuse.io import write_pcd, write_ply
+
+    suffix = args.out.suffix.lower()
+    if suffix not in (".ply", ".pcd"):
+        raise CLIError(f"--out must end in .ply or .pcd, got {args.out.name!r}")
+    if args.overlay is not None and args.overlay.suffix.lower() != ".png":
+        raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
+    if args.factor < 1 or args.radius < 0 or args.cols < 8:
+        raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
+    points, ring, image, K, dist, T = _load(args)
+    h, w = image.shape[:2]
+    camera = PinholeCamera.from_matrix(K, width=w, height=h)
+    valid = np.ones(len(points), bool)
+    if args.factor > 1:
+        if ring is None:
+            raise CLIError(f"{args.source}: the scan has no ring ids; cannot upsample")
+        row, rows = ri.sort_rings(points, ring)
+        dense = jax.jit(lambda p, r: ri.to_points(ri.upsample(
+            ri.from_points(p, ring=r, rows=rows, cols=args.cols), factor=args.factor,
+            max_std=args.max_std, method=args.method)))
+        points, valid = (np.asarray(a) for a in dense(points, row))
+    colors = jax.jit(lambda p, m: colorize(p, image, T, camera, dist=dist, valid=m,
+                                           radius=args.radius))(points, valid)
+    mask = np.asarray(colors.mask)
+    pts = points[mask]
+    rgb = np.clip(np.round(np.asarray(colors.rgb)[mask]), 0, 255).astype(np.uint8)
+    if suffix == ".ply":
+        write_ply(args.out, pts, rgb)
+    else:
+        write_pcd(args.out, pts, fields={"r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2]})
+    if args.overlay is not None:
+        write_png(args.overlay, render_overlay(image, colors.uv, colors.depth, mask))
+    print(f"{args.source}: coloured {len(pts)} of {int(valid.sum())} points -> {args.out}"
+          + (f", overlay {args.overlay}" if args.overlay else ""))
+    return 0

@@ -1,0 +1,210 @@
+"""Colour lidar points from a calibrated camera, with lens distortion and occlusion.
+
+Pipeline for one scan and one image (batch with ``jax.vmap``):
+
+1. :func:`project_points`: lidar points -> camera frame (``T_cam_lidar``) -> pinhole
+   with OpenCV's radial-tangential distortion (``dist = k1, k2, p1, p2, k3``). A point
+   is valid when it is in front of the camera (``z > min_depth``), inside the image,
+   and where the distortion polynomial is still monotonic (beyond that, points far
+   outside the field of view fold back into the image).
+2. :func:`depth_image`: a sparse depth image, the nearest projected point per pixel.
+3. :func:`visible`: z-buffer test: a point is hidden when a point nearer than
+   ``depth / (1 + tolerance)`` projects within ``radius`` pixels of it.
+4. :func:`sample_bilinear`: the colour under each visible point.
+
+:func:`colorize` runs all four. Unlike the paper's node (nearest pixel, no occlusion
+or in-front test), background points seen through a foreground object's silhouette
+are not painted with the object's colour, and points behind the camera are never
+coloured. Colours are differentiable with respect to the points and the extrinsic
+(through ``uv``); the masks are not.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .geometry import PinholeCamera, Projection, transform_points
+
+__all__ = ["Colors", "colorize", "depth_image", "distort", "project_points",
+           "render_overlay", "sample_bilinear", "visible"]
+
+
+def _check_dist(dist) -> jax.Array:
+    dist = jnp.asarray(dist, dtype=jnp.float32)
+    if dist.shape not in ((4,), (5,)):
+        raise ValueError(f"dist must hold 5 coefficients (k1, k2, p1, p2, k3; OpenCV order) "
+                         f"or 4 (k3 = 0), got shape {dist.shape}")
+    return jnp.pad(dist, (0, 5 - dist.shape[0]))
+
+
+def distort(xy: jax.Array, dist) -> tuple[jax.Array, jax.Array]:
+    """OpenCV radial-tangential distortion of ``(N, 2)`` normalised coordinates.
+
+    Returns the distorted ``(N, 2)`` coordinates and an ``(N,)`` mask of points where
+    the radial factor is positive and increasing with radius (the model's valid zone).
+    """
+    k1, k2, p1, p2, k3 = _check_dist(dist)
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    slope = 1.0 + r2 * (3.0 * k1 + r2 * (5.0 * k2 + r2 * 7.0 * k3))  # d(r * radial)/dr
+    return jnp.stack([xd, yd], axis=-1), (radial > 0) & (slope > 0)
+
+
+def project_points(points, T_cam_points, camera: PinholeCamera, *, dist=None,
+                   min_depth: float = 0.1) -> Projection:
+    """Project ``(N, 3)`` points (e.g. lidar frame) into a camera.
+
+    T_cam_points: ``(4, 4)`` maps the points' frame into the camera frame (x right,
+    y down, z forward). dist: optional ``(5,)`` OpenCV coefficients. Returns
+    :class:`jaxfuse.geometry.Projection` (``uv`` pixels with centres at integers,
+    ``depth`` = camera z in metres, ``valid``).
+    """
+    points = jnp.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    T = jnp.asarray(T_cam_points)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_cam_points must have shape (4, 4), got {T.shape}")
+    pc = transform_points(T.astype(points.dtype), points)
+    z = pc[:, 2]
+    front = z > min_depth
+    zs = jnp.where(front, z, 1.0)
+    xy = pc[:, :2] / zs[:, None]
+    ok = front
+    if dist is not None:
+        xy, zone = distort(xy, dist)
+        ok = ok & zone
+    u = camera.fx * xy[:, 0] + camera.cx
+    v = camera.fy * xy[:, 1] + camera.cy
+    inside = (u >= -0.5) & (u <= camera.width - 0.5) & (v >= -0.5) & (v <= camera.height - 0.5)
+    return Projection(jnp.stack([u, v], axis=-1), z, ok & inside)
+
+
+def _pixel_index(proj: Projection, camera: PinholeCamera):
+    col = jnp.clip(jnp.round(proj.uv[:, 0]).astype(jnp.int32), 0, camera.width - 1)
+    row = jnp.clip(jnp.round(proj.uv[:, 1]).astype(jnp.int32), 0, camera.height - 1)
+    return row, col
+
+
+def depth_image(proj: Projection, camera: PinholeCamera) -> tuple[jax.Array, jax.Array]:
+    """Sparse ``(H, W)`` depth image (metres) of the nearest valid point per pixel, and
+    its mask; empty pixels hold 0."""
+    row, col = _pixel_index(proj, camera)
+    npix = camera.height * camera.width
+    pix = jnp.where(proj.valid, row * camera.width + col, npix)
+    depth = jax.lax.stop_gradient(jnp.where(proj.valid, proj.depth, jnp.inf))
+    zbuf = jax.ops.segment_min(depth, pix, num_segments=npix + 1)[:npix]
+    zbuf = zbuf.reshape(camera.height, camera.width)
+    mask = jnp.isfinite(zbuf)
+    return jnp.where(mask, zbuf, 0.0), mask
+
+
+def visible(proj: Projection, camera: PinholeCamera, *, radius: int = 1,
+            tolerance: float = 0.05) -> jax.Array:
+    """``(N,)`` bool: valid and not hidden, i.e. no point with depth below
+    ``depth / (1 + tolerance)`` projects within ``radius`` pixels (a square window)."""
+    if not isinstance(radius, (int, np.integer)) or radius < 0:
+        raise ValueError(f"radius must be a non-negative int (pixels), got {radius!r}")
+    depth, mask = depth_image(proj, camera)
+    zbuf = jnp.where(mask, depth, jnp.inf)
+    size = 2 * radius + 1
+    nearest = jax.lax.reduce_window(zbuf, jnp.inf, jax.lax.min, (size, size), (1, 1), "SAME")
+    row, col = _pixel_index(proj, camera)
+    own = jax.lax.stop_gradient(proj.depth)
+    return proj.valid & (own <= nearest[row, col] * (1.0 + tolerance))
+
+
+def sample_bilinear(image, uv) -> jax.Array:
+    """Bilinear samples ``(N, C)`` float32 of an ``(H, W, C)`` (or ``(H, W)``) image at
+    ``(N, 2)`` pixel coordinates (centres at integers; clamped at the border)."""
+    img = jnp.asarray(image, dtype=jnp.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3:
+        raise ValueError(f"image must have shape (H, W) or (H, W, C), got {img.shape}")
+    h, w = img.shape[:2]
+    u = jnp.clip(uv[:, 0], 0.0, w - 1.0)
+    v = jnp.clip(uv[:, 1], 0.0, h - 1.0)
+    u0 = jnp.clip(jnp.floor(u), 0, max(w - 2, 0)).astype(jnp.int32)
+    v0 = jnp.clip(jnp.floor(v), 0, max(h - 2, 0)).astype(jnp.int32)
+    u1 = jnp.minimum(u0 + 1, w - 1)
+    v1 = jnp.minimum(v0 + 1, h - 1)
+    a = (u - u0)[:, None]
+    b = (v - v0)[:, None]
+    top = (1 - a) * img[v0, u0] + a * img[v0, u1]
+    bottom = (1 - a) * img[v1, u0] + a * img[v1, u1]
+    return (1 - b) * top + b * bottom
+
+
+class Colors(NamedTuple):
+    """Result of :func:`colorize`.
+
+    rgb: ``(N, C)`` float32 colour in the image's units (0-255 for uint8); 0 where
+        ``mask`` is False. mask: ``(N,)`` bool, the point was coloured.
+    uv, depth: the projection (pixels, metres), for overlays.
+    """
+
+    rgb: jax.Array
+    mask: jax.Array
+    uv: jax.Array
+    depth: jax.Array
+
+
+def colorize(points, image, T_cam_points, camera: PinholeCamera, *, dist=None,
+             valid=None, radius: int = 1, tolerance: float = 0.05,
+             min_depth: float = 0.1) -> Colors:
+    """Colour ``(N, 3)`` points from an ``(H, W, C)`` image of a calibrated camera.
+
+    Projection with distortion (:func:`project_points`), a z-buffer occlusion test
+    (:func:`visible`, ``radius`` pixels, relative ``tolerance``), bilinear colours.
+    valid: optional ``(N,)`` mask of real points (e.g. ``to_points``'s mask). The image
+    must match ``camera.height, camera.width``.
+    """
+    image = jnp.asarray(image)
+    if image.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f"image has shape {image.shape[:2]}, camera expects "
+                         f"({camera.height}, {camera.width})")
+    proj = project_points(points, T_cam_points, camera, dist=dist, min_depth=min_depth)
+    if valid is not None:
+        valid = jnp.asarray(valid, dtype=bool)
+        if valid.shape != proj.valid.shape:
+            raise ValueError(f"valid must have shape {proj.valid.shape}, got {valid.shape}")
+        proj = proj._replace(valid=proj.valid & valid)
+    seen = visible(proj, camera, radius=radius, tolerance=tolerance)
+    rgb = jnp.where(seen[:, None], sample_bilinear(image, proj.uv), 0.0)
+    return Colors(rgb, seen, proj.uv, proj.depth)
+
+
+def render_overlay(image, uv, depth, mask, *, max_depth: float | None = None,
+                   dot: int = 2) -> np.ndarray:
+    """Numpy figure helper: ``image`` (``(H, W, 3)`` uint8 RGB) darkened, with each masked
+    point drawn as a ``dot``-pixel square coloured by depth (near = red, far = blue).
+    Returns a new ``(H, W, 3)`` uint8 RGB image."""
+    import cv2
+
+    out = (np.asarray(image, dtype=np.float32) * 0.5).astype(np.uint8)
+    if out.ndim == 2:
+        out = np.repeat(out[..., None], 3, axis=2)
+    mask = np.asarray(mask, bool)
+    uv = np.round(np.asarray(uv)[mask]).astype(np.int64)
+    d = np.asarray(depth, dtype=np.float32)[mask]
+    if len(d) == 0:
+        return out
+    top = float(max_depth) if max_depth else float(np.percentile(d, 95))
+    level = np.clip(255.0 * (1.0 - d / max(top, 1e-6)), 0, 255).astype(np.uint8)
+    colours = cv2.applyColorMap(level[:, None], cv2.COLORMAP_JET)[:, 0, ::-1]  # BGR -> RGB
+    order = np.argsort(-d)                                   # near points drawn last
+    h, w = out.shape[:2]
+    for dy in range(dot):
+        for dx in range(dot):
+            x = np.clip(uv[order, 0] + dx - dot // 2, 0, w - 1)
+            y = np.clip(uv[order, 1] + dy - dot // 2, 0, h - 1)
+            out[y, x] = colours[order]
+    return out

@@ -1,0 +1,151 @@
+"""Colouring: distortion vs OpenCV, z-buffer occlusion, bilinear sampling, jit/vmap, CLI."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfuse import colorize as cz
+from jaxfuse.geometry import PinholeCamera
+
+K = np.array([[500.0, 0, 160], [0, 480.0, 120], [0, 0, 1]])
+CAM = PinholeCamera.from_matrix(K, width=320, height=240)
+DIST = np.array([-0.102933, -0.040925, 0.00057951, -0.00419933, 0.429959])  # OpenCalib's
+T_CAM_LIDAR = np.array([[0.0, -1, 0, 0.05], [0, 0, -1, -0.1], [1, 0, 0, -0.2], [0, 0, 0, 1]])
+_colorize = jax.jit(cz.colorize, static_argnames=("radius",))
+
+
+def _image():
+    y, x = np.mgrid[0:240, 0:320]
+    return np.stack([x % 256, y % 256, (x + y) % 256], -1).astype(np.uint8)
+
+
+def test_projection_matches_opencv_with_distortion():
+    rng = np.random.default_rng(0)
+    pts = np.stack([rng.uniform(2, 30, 2000), rng.uniform(-8, 8, 2000),
+                    rng.uniform(-3, 3, 2000)], 1).astype(np.float32)
+    proj = cz.project_points(pts, T_CAM_LIDAR, CAM, dist=DIST)
+    v = np.asarray(proj.valid)
+    assert 200 < v.sum() < 2000
+    rvec, _ = cv2.Rodrigues(T_CAM_LIDAR[:3, :3])
+    uv, _ = cv2.projectPoints(pts[v].astype(np.float64), rvec, T_CAM_LIDAR[:3, 3], K, DIST)
+    np.testing.assert_allclose(np.asarray(proj.uv)[v], uv[:, 0], atol=2e-3)
+    # without distortion: geometry.project's pinhole
+    plain = cz.project_points(pts, T_CAM_LIDAR, CAM)
+    uv0, _ = cv2.projectPoints(pts.astype(np.float64), rvec, T_CAM_LIDAR[:3, 3], K, None)
+    pv = np.asarray(plain.valid)
+    np.testing.assert_allclose(np.asarray(plain.uv)[pv], uv0[pv, 0], atol=2e-3)
+
+
+def test_behind_camera_and_fold_back_points_are_invalid():
+    # a point behind the camera whose pinhole projection lands inside the image
+    pts = np.array([[-5.0, 0.0, 0.0], [5.0, 0.0, 0.0]], np.float32)
+    proj = cz.project_points(pts, T_CAM_LIDAR, CAM, dist=DIST)
+    assert np.asarray(proj.valid).tolist() == [False, True]
+    # strong barrel distortion: far off-axis points fold back into the image; masked
+    xy = jnp.array([[0.1, 0.0], [3.0, 0.0]])
+    _, zone = cz.distort(xy, np.array([-0.5, 0.0, 0.0, 0.0, 0.0]))
+    assert np.asarray(zone).tolist() == [True, False]
+
+
+def test_occluded_points_are_not_coloured():
+    # a near square patch in front of a far wall; the wall behind it is hidden
+    ys, zs = np.meshgrid(np.linspace(-2, 2, 81), np.linspace(-1.5, 1.5, 61))
+    wall = np.stack([np.full(ys.size, 20.0), ys.ravel() * 5, zs.ravel() * 5], 1)
+    yp, zp = np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(-0.5, 0.5, 41))
+    patch = np.stack([np.full(yp.size, 5.0), yp.ravel(), zp.ravel()], 1)
+    pts = np.concatenate([wall, patch]).astype(np.float32)
+    T = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    out = _colorize(pts, _image(), T, CAM, radius=1)
+    mask = np.asarray(out.mask)
+    proj = cz.project_points(pts, T, CAM)
+    uv = np.asarray(proj.uv)
+    patch_uv = uv[len(wall):]
+    lo, hi = patch_uv.min(0) + 2, patch_uv.max(0) - 2
+    behind = np.all((uv[: len(wall)] > lo) & (uv[: len(wall)] < hi), axis=1)
+    assert behind.sum() > 10
+    assert not mask[: len(wall)][behind].any(), "wall points behind the patch got colour"
+    assert mask[len(wall):].all(), "every patch point is visible"
+    assert mask[: len(wall)][~behind & np.asarray(proj.valid)[: len(wall)]].mean() > 0.95
+
+
+def test_bilinear_sampling_and_depth_image():
+    img = _image().astype(np.float32)
+    uv = jnp.array([[10.25, 20.5], [0.0, 0.0], [319.0, 239.0]])
+    got = np.asarray(cz.sample_bilinear(img, uv))
+    want = np.array([[10.25, 20.5, 30.75], img[0, 0], img[239, 319]])
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    T = T_CAM_LIDAR.copy()
+    T[:3, 3] = 0.0                                  # two points on one ray, one beside
+    proj = cz.project_points(np.array([[6.0, 0, 0], [5.0, 0, 0], [7, 1, 0]], np.float32),
+                             T, CAM)
+    depth, mask = cz.depth_image(proj, CAM)
+    assert np.asarray(mask).sum() == 2
+    assert np.asarray(depth)[120, 160] == 5.0       # the nearer one wins the pixel
+
+
+def test_jit_vmap_and_gradients():
+    rng = np.random.default_rng(1)
+    pts = np.stack([rng.uniform(3, 10, (2, 300)), rng.uniform(-3, 3, (2, 300)),
+                    rng.uniform(-1, 1, (2, 300))], -1).astype(np.float32)
+    img = _image()
+    batched = jax.jit(jax.vmap(lambda p: cz.colorize(p, img, T_CAM_LIDAR, CAM, dist=DIST)))(pts)
+    for i in range(2):
+        eager = cz.colorize(pts[i], img, T_CAM_LIDAR, CAM, dist=DIST)
+        np.testing.assert_array_equal(np.asarray(batched.mask[i]), np.asarray(eager.mask))
+        np.testing.assert_allclose(np.asarray(batched.rgb[i]), np.asarray(eager.rgb), atol=1e-3)
+
+    def loss(p):
+        return jnp.sum(cz.colorize(p, img, T_CAM_LIDAR, CAM, dist=DIST).rgb)
+
+    g = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(pts[0])))
+    assert np.isfinite(g).all() and np.abs(g).sum() > 0
+
+
+def test_bad_input():
+    pts = np.zeros((5, 3), np.float32)
+    with pytest.raises(ValueError, match="points"):
+        cz.project_points(pts[:, :2], T_CAM_LIDAR, CAM)
+    with pytest.raises(ValueError, match="T_cam_points"):
+        cz.project_points(pts, np.eye(3), CAM)
+    with pytest.raises(ValueError, match="dist"):
+        cz.project_points(pts, T_CAM_LIDAR, CAM, dist=np.zeros(3))
+    with pytest.raises(ValueError, match="camera expects"):
+        cz.colorize(pts, np.zeros((10, 10, 3), np.uint8), T_CAM_LIDAR, CAM)
+    with pytest.raises(ValueError, match="radius"):
+        cz.visible(cz.project_points(pts, T_CAM_LIDAR, CAM), CAM, radius=-1)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "jaxfuse.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path):
+    from jaxfuse.io import read_pcd
+
+    folder = data_root / "opencalib" / "auto_calib"
+    res = _cli("colorize", folder, "--out", tmp_path / "c.pcd", "--overlay", tmp_path / "o.png")
+    assert res.returncode == 0, res.stderr
+    cloud = read_pcd(tmp_path / "c.pcd")
+    assert len(cloud) > 5000 and {"r", "g", "b"} <= set(cloud.fields)
+    overlay = cv2.imread(str(tmp_path / "o.png"))
+    assert overlay.shape == (1200, 1920, 3)
+    res = _cli("colorize", kitti_root, "--factor", 2, "--out", tmp_path / "k.ply")
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "k.ply").read_bytes().startswith(b"ply")
+
+
+def test_cli_colorize_bad_input(tmp_path):
+    for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
+                 [tmp_path, "--out", tmp_path / "c.ply"],
+                 [tmp_path, "--out", tmp_path / "c.txt"]):
+        res = _cli("colorize", *args)
+        assert res.returncode == 2, res.stderr
+        assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
