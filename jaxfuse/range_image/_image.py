@@ -168,6 +168,9 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     pts = jnp.where(mask[:, None], points[safe], 0.0).reshape(rows, cols, 3)
     rng = jnp.where(mask, r[safe], 0.0).reshape(rows, cols)
     mask = mask.reshape(rows, cols)
+    # Materialise the image: otherwise XLA fuses the gathers above into every pixel
+    # of a later upsample (measured: 4x slower at x20).
+    pts, rng, mask = jax.lax.optimization_barrier((pts, rng, mask))
     return RangeImage(points=pts, range=rng, mask=mask, measured=mask)
 
 

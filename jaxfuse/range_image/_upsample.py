@@ -67,14 +67,6 @@ _SQRT12 = math.sqrt(12.0)
 ROBUST_MAX_STD = 0.3  # metres; default of method="robust" (benchmarks/range_eval.py)
 
 
-def _factor_rows(rows: int, k: int):
-    """Static ``lo`` ring and weight ``w`` of each of the ``(rows-1)*k+1`` output rows."""
-    m = np.arange((rows - 1) * k + 1)
-    lo = np.minimum(m // k, rows - 2)
-    w = (m - lo * k) / k
-    return lo.astype(np.int32), w.astype(np.float32)
-
-
 def _target_rows(image: RangeImage, elevations):
     """``lo`` and per-column weight for a target beam table (radians)."""
     target = jnp.sort(jnp.asarray(elevations, dtype=jnp.float32))[::-1]
@@ -195,49 +187,73 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
     the output points with respect to the input points are finite.
     """
     _check_options(image, factor, elevations, max_std, method, planar_tol)
+    if method == "robust" and max_std is None:
+        max_std = ROBUST_MAX_STD
     if method == "paper":
         return _paper(image, factor, max_std)
-    rows, cols = image.shape
+    keep, ring_ok = _block_decisions(image, method, max_std, planar_tol)
     if factor is not None:
-        lo, w = _factor_rows(rows, factor)
-        w = jnp.broadcast_to(jnp.asarray(w)[:, None], (len(lo), cols))
-        inside = True
-    else:
-        lo, w, inside = _target_rows(image, elevations)
+        return _by_factor(image, factor, method, keep, ring_ok)
+    return _to_beams(image, elevations, method, keep)
+
+
+def _block_decisions(image: RangeImage, method: str, max_std, planar_tol):
+    """``keep (rows-1, cols)``: interpolate block j; ``ring_ok (rows, cols)``: keep the
+    measured return."""
+    both = image.mask[1:] & image.mask[:-1]
+    if method != "robust":
+        return both, image.mask
+    step = jnp.abs(image.range[1:] - image.range[:-1]) / _SQRT12
+    keep = both & (_planar_blocks(image, planar_tol) | (step <= max_std))
+    edge = ~keep & (image.mask[1:] | image.mask[:-1])
+    none = jnp.zeros_like(edge[:1])
+    ring_ok = image.mask & ~(jnp.concatenate([edge, none]) | jnp.concatenate([none, edge]))
+    return keep, ring_ok
+
+
+def _new_points(method, p0, r0, p1, r1, w):
+    """Interpolated points between rings (arrays broadcast together)."""
+    if method == "robust":
+        return _chord(p0, r0, p1, r1, w)
+    u = _blend_direction(_unit(p0, r0), _unit(p1, r1), w)
+    r = (1.0 - w) * r0 + w * r1 if method == "linear" else jnp.where(w <= 0.5, r0, r1)
+    return u * r[..., None]
+
+
+def _stack_blocks(blocks, last):
+    """``(rows-1, k, cols, ...)`` blocks + the last ring ``(cols, ...)`` -> output rows.
+
+    (A concatenate fuses into the producers; padding the last ring to a whole block
+    and slicing measured 3x slower under ``vmap``.)"""
+    n, k = blocks.shape[:2]
+    return jnp.concatenate([blocks.reshape(n * k, *blocks.shape[2:]), last[None]])
+
+
+def _by_factor(image, k, method, keep, ring_ok) -> RangeImage:
+    P, R = image.points, image.range
+    w = jnp.asarray(np.arange(k) / k, dtype=P.dtype)[None, :, None]      # (1, k, 1)
+    new = _new_points(method, P[:-1, None], R[:-1, None], P[1:, None], R[1:, None], w)
+    first = (np.arange(k) == 0)[None, :, None]
+    mask = jnp.where(first, ring_ok[:-1, None], keep[:, None])
+    pts = jnp.where(first[..., None], P[:-1, None], new)
+    pts = jnp.where(mask[..., None], pts, 0.0)
+    measured = first & image.measured[:-1, None] & mask
+    mask = _stack_blocks(mask, ring_ok[-1])
+    pts = _stack_blocks(pts, jnp.where(ring_ok[-1][:, None], P[-1], 0.0))
+    measured = _stack_blocks(measured, image.measured[-1] & ring_ok[-1])
+    return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=measured)
+
+
+def _to_beams(image, elevations, method, keep) -> RangeImage:
+    lo, w, inside = _target_rows(image, elevations)
     hi = lo + 1
     p0, p1 = image.points[lo], image.points[hi]
     r0, r1 = image.range[lo], image.range[hi]
-    m0, m1 = image.mask[lo], image.mask[hi]
-    both = m0 & m1
-    both_rings = image.mask[1:] & image.mask[:-1]
-    ring_ok = image.mask
-    if method == "robust":
-        max_std = ROBUST_MAX_STD if max_std is None else max_std
-        step = jnp.abs(image.range[1:] - image.range[:-1]) / _SQRT12
-        keep = both_rings & (_planar_blocks(image, planar_tol) | (step <= max_std))
-        # A return bordering an edge block (or an empty pixel) is dropped too.
-        edge = ~keep & (image.mask[1:] | image.mask[:-1])
-        none = jnp.zeros_like(edge[:1])
-        ring_ok = ring_ok & ~(jnp.concatenate([edge, none]) | jnp.concatenate([none, edge]))
-        both = keep[lo]
-        new = _chord(p0, r0, p1, r1, w)
-    else:
-        u = _blend_direction(_unit(p0, r0), _unit(p1, r1), w)
-        if method == "linear":
-            r = (1.0 - w) * r0 + w * r1
-        else:
-            r = jnp.where(w <= 0.5, r0, r1)
-        new = u * r[..., None]
-    at0, at1 = w == 0.0, w == 1.0
-    mask = jnp.where(at0, ring_ok[lo], jnp.where(at1, ring_ok[hi], both)) & inside
-    points = jnp.where(at0[..., None], p0, jnp.where(at1[..., None], p1, new))
-    points = jnp.where(mask[..., None], points, 0.0)
-    rng = jnp.where(at0, r0, jnp.where(at1, r1, _norm(new)))
-    measured = (at0 & image.measured[lo]) | (at1 & image.measured[hi])
-    if factor is None:
-        measured = jnp.zeros_like(mask)
-    return RangeImage(points=points, range=jnp.where(mask, rng, 0.0), mask=mask,
-                      measured=measured & mask)
+    new = _new_points(method, p0, r0, p1, r1, w)
+    mask = jnp.where(w == 0.0, image.mask[lo], jnp.where(w == 1.0, image.mask[hi], keep[lo]))
+    mask = mask & inside
+    pts = jnp.where(mask[..., None], new, 0.0)
+    return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=jnp.zeros_like(mask))
 
 
 def _norm(p):
@@ -246,40 +262,51 @@ def _norm(p):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def _paper_drop(R, a0_zero, both, k: int, max_std: float):
+    """Closed-form population std of each block's ``k`` range values (step 3).
+
+    Block j holds ``v_0`` (ring j, or 0 when zeroed in step 2) and the linear values
+    ``R_j + s (R_{j+1} - R_j) / k``, ``s = 1..k-1``; centred on ``R_j`` for precision.
+    """
+    d = R[1:] - R[:-1]
+    v0 = jnp.where(a0_zero, -R[:-1], 0.0)
+    s1 = v0 + d * ((k - 1) / 2.0)
+    s2 = v0 * v0 + d * d * ((k - 1) * (2 * k - 1) / (6.0 * k))
+    var = s2 / k - (s1 / k) ** 2
+    return both & (var > max_std * max_std)
+
+
 def _paper(image: RangeImage, k: int, max_std: float | None) -> RangeImage:
-    """The paper's steps 1-4 (module docstring), vectorised over the whole image."""
-    rows, cols = image.shape
-    lo, w = _factor_rows(rows, k)
-    hi = lo + 1
-    wj = jnp.asarray(w)[:, None]
-    R = jnp.where(image.mask, image.range, 0.0)
-    Z = jnp.where(image.mask, image.points[..., 2], 0.0)
-    r = (1.0 - wj) * R[lo] + wj * R[hi]                    # step 1
-    z = (1.0 - wj) * Z[lo] + wj * Z[hi]
-    empty = ~image.mask                                    # step 2
+    """The paper's steps 1-4 (module docstring), in blocks of ``k`` rows."""
+    P, M = image.points, image.mask
+    R = jnp.where(M, image.range, 0.0)
+    Z = jnp.where(M, P[..., 2], 0.0)
+    empty = ~M
     near = empty | jnp.concatenate([empty[1:], empty[-1:]]) | jnp.concatenate(
         [empty[:1], empty[:-1]])                           # ring or a neighbour empty
-    at_ring = np.asarray(w) == 0.0
-    at_ring[-1] = True                                     # the last ring (w == 1)
-    ring_of_row = np.where(w == 1.0, hi, lo)
-    zero = jnp.where(at_ring[:, None], near[ring_of_row], empty[lo] | empty[hi])
-    r = jnp.where(zero, 0.0, r)
-    keep = ~zero
+    both = M[1:] & M[:-1]
+    keep = both                                            # step 2: new rows
     if max_std is not None:                                # step 3
-        blocks = r[: (rows - 1) * k].reshape(rows - 1, k, cols)
-        std = jnp.sqrt(jnp.mean((blocks - jnp.mean(blocks, axis=1, keepdims=True)) ** 2,
-                                axis=1))
-        drop = jnp.repeat(std > max_std, k, axis=0)
-        drop = jnp.concatenate([drop, jnp.zeros((1, cols), bool)])
-        keep = keep & ~drop
-    omega = jnp.asarray(column_azimuths(cols))             # step 4
-    rho_sq = r * r - z * z
+        keep = keep & ~_paper_drop(R, near[:-1], both, k, max_std)
+        ring_keep = ~near[:-1] & ~_paper_drop(R, near[:-1], both, k, max_std)
+    else:
+        ring_keep = ~near[:-1]
+    w = jnp.asarray(np.arange(k) / k, dtype=R.dtype)[None, :, None]
+    r = (1.0 - w) * R[:-1, None] + w * R[1:, None]       # step 1
+    z = (1.0 - w) * Z[:-1, None] + w * Z[1:, None]
+    rho_sq = r * r - z * z                                 # step 4
     pos = rho_sq > 0
     rho = jnp.where(pos, jnp.sqrt(jnp.where(pos, rho_sq, 1.0)), 0.0)
-    new = jnp.stack([rho * jnp.cos(omega), rho * jnp.sin(omega), z], axis=-1)
-    measured_pts = image.points[ring_of_row]
-    points = jnp.where(at_ring[:, None, None], measured_pts, new)
-    points = jnp.where(keep[..., None], points, 0.0)
-    measured = jnp.asarray(at_ring)[:, None] & image.measured[ring_of_row] & keep
-    return RangeImage(points=points, range=jnp.where(keep, r, 0.0), mask=keep,
-                      measured=measured)
+    omega = column_azimuths(image.shape[1])
+    new = jnp.stack([rho * np.cos(omega), rho * np.sin(omega), z], axis=-1)
+    first = (np.arange(k) == 0)[None, :, None]
+    mask = jnp.where(first, ring_keep[:, None], keep[:, None])
+    pts = jnp.where(first[..., None], P[:-1, None], new)
+    pts = jnp.where(mask[..., None], pts, 0.0)
+    rng = jnp.where(mask, r, 0.0)
+    measured = first & image.measured[:-1, None] & mask
+    last = ~near[-1]
+    return RangeImage(points=_stack_blocks(pts, jnp.where(last[:, None], P[-1], 0.0)),
+                      range=_stack_blocks(rng, jnp.where(last, R[-1], 0.0)),
+                      mask=_stack_blocks(mask, last),
+                      measured=_stack_blocks(measured, image.measured[-1] & last))

@@ -1,0 +1,109 @@
+"""Speed: points -> range image (16 x 2048) -> upsample xK with the filter -> points.
+
+One process, side by side, on the shared KITTI scan reduced to 16 rings (every 4th):
+jaxfuse under one ``jax.jit`` (compile time reported separately), the same steps in
+vectorised numpy (``benchmarks/numpy_range_image.py``), and a ``jax.vmap``-ed batch.
+
+    python benchmarks/range_speed.py [--data ../shared/data] [--repeat 30] [--batch 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import jaxfuse.range_image as ri  # noqa: E402
+from benchmarks import numpy_range_image as nref  # noqa: E402
+from jaxfuse.io import read_velodyne_bin, recover_rings  # noqa: E402
+
+ROWS, COLS = 16, 2048
+
+
+def _time(fn, repeat):
+    best = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        best.append(time.perf_counter() - t)
+    return float(np.median(best))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path,
+                    default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")))
+    ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--batch", default="2,8", help="vmapped batch sizes, comma-separated")
+    ap.add_argument("--method", default="paper", choices=("paper", "robust"))
+    ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = ap.parse_args(argv)
+
+    scan = read_velodyne_bin(args.data / "kitti/training/velodyne/000000.bin")
+    ring64 = recover_rings(scan)
+    keep = ring64 % 4 == 0
+    xyz = np.ascontiguousarray(scan[keep, :3])
+    ring, rows = ri.sort_rings(xyz, ring64[keep])
+    assert rows == ROWS
+    print(f"# KITTI 000000 reduced to {rows} rings: {len(xyz)} points; image {ROWS}x{COLS}; "
+          f"method={args.method}, max_std=1.0; device {jax.devices()[0].platform}, "
+          f"{os.cpu_count()} CPUs; median of {args.repeat}")
+    results = []
+    for k in (5, 10, 20):
+        def pipeline(p, r, k=k):
+            image = ri.from_points(p, ring=r, rows=ROWS, cols=COLS)
+            dense = ri.upsample(image, factor=k, max_std=1.0, method=args.method)
+            return ri.to_points(dense)
+
+        f = jax.jit(pipeline)
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(xyz, ring))
+        compile_s = time.perf_counter() - t0
+        t_jax = _time(lambda: jax.block_until_ready(f(xyz, ring)), args.repeat)
+
+        up = nref.upsample_paper if args.method == "paper" else nref.upsample_robust
+
+        def numpy_pipeline():
+            return nref.to_points(up(nref.from_points(xyz, ring, ROWS, COLS), k, 1.0))
+
+        t_np = _time(numpy_pipeline, max(3, args.repeat // 3))
+        pts_np, mask_np = numpy_pipeline()
+        pts_jx, mask_jx = (np.asarray(a) for a in f(xyz, ring))
+        agree = float((mask_np == mask_jx).mean())
+
+        rng = np.random.default_rng(0)
+        batch_ms = {}
+        fb = jax.jit(jax.vmap(pipeline))
+        for b in (int(x) for x in args.batch.split(",")):
+            P = np.stack([xyz + rng.normal(0, 0.005, xyz.shape).astype(np.float32)
+                          for _ in range(b)])
+            R = np.ascontiguousarray(np.broadcast_to(ring, (b, len(ring))))
+            jax.block_until_ready(fb(P, R))
+            t_b = _time(lambda: jax.block_until_ready(fb(P, R)), max(3, args.repeat // 3))
+            batch_ms[b] = 1e3 * t_b / b
+        row = {"factor": k, "rows_out": (ROWS - 1) * k + 1, "points_out": int(mask_jx.sum()),
+               "jax_ms": 1e3 * t_jax, "jax_fps": 1 / t_jax, "compile_s": compile_s,
+               "numpy_ms": 1e3 * t_np, "speedup_vs_numpy": t_np / t_jax,
+               "vmap_ms_per_frame": batch_ms, "mask_agreement_with_numpy": agree}
+        results.append(row)
+        vm = "  ".join(f"B={b}: {t:5.2f}" for b, t in batch_ms.items())
+        print(f"x{k:<3d} rows {row['rows_out']:4d}  jax {row['jax_ms']:6.2f} ms "
+              f"({row['jax_fps']:6.1f} fps, compile {compile_s:4.1f} s)  numpy "
+              f"{row['numpy_ms']:6.2f} ms  numpy/jax {row['speedup_vs_numpy']:5.2f}x  "
+              f"vmap ms/frame {vm}  mask agreement {agree:.4f}")
+    if args.json:
+        from jaxfuse._atomic import write_json
+        write_json(args.json, results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
