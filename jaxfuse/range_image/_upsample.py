@@ -25,7 +25,7 @@ and three loop-bound quirks of their code are not copied (no zeroing near the im
 top/bottom border, the filter skipping the last 5 columns, the last ``k`` rows never
 back-projected), nor the fixed 0.6 degree pitch correction of their robot.
 
-``method="robust"`` (default) differs in three ways, each measured on held-out rings
+``method="robust"`` (default) differs in four ways, each measured on held-out rings
 (``benchmarks/range_eval.py``):
 
 * Planar-exact interpolation: a new pixel is the intersection of its ray (the
@@ -35,16 +35,19 @@ back-projected), nor the fixed 0.6 degree pitch correction of their robot.
 * Edge test from four rings instead of a range threshold: the block between rings
   ``j`` and ``j+1`` is a surface when the line through rings ``j-1, j`` meets ring
   ``j+1``'s ray within ``planar_tol`` (relative range), or the line through
-  ``j+2, j+1`` meets ring ``j``'s ray. A block failing both is kept only when its
+  ``j+2, j+1`` meets ring ``j``'s ray. A block failing both is accepted only when its
   range step is small: ``|r1 - r0| / sqrt(12)`` (the population standard deviation
   of a linear ramp between the two rings, the paper's statistic for large ``k``) at
-  most ``max_std`` metres (default 0.3 m). So far ground seen at grazing angles is
+  most ``max_std`` metres (default 0.7 m). So far ground seen at grazing angles is
   kept however large its range step, and small steps are kept at any range.
-* What a rejected block removes: its new rows, and the two returns bordering it (a
+* Horizontal context: an accepted block whose left and right neighbours (same ring
+  pair, columns ``c - 1`` and ``c + 1``) are both rejected lies on a thin structure or
+  at a vertical edge; its new rows are dropped.
+* What a rejected block removes: its new rows, and the returns bordering it (a
   return next to a depth edge or an empty pixel is often a mixed return, and the
   directions just beside it are as likely to lie on the other side of the edge).
   Nothing else: unlike the paper, one empty pixel does not remove ``2k + 1`` rows,
-  and a block's filter never removes a ring that borders only accepted blocks.
+  and a ring bordering only accepted blocks is never removed.
 
 ``method="linear"`` (linear in range, no filter) and ``method="nearest"`` (copy the
 nearer ring's range) are the baselines of the evaluation.
@@ -64,7 +67,7 @@ __all__ = ["upsample"]
 
 METHODS = ("robust", "paper", "linear", "nearest")
 _SQRT12 = math.sqrt(12.0)
-ROBUST_MAX_STD = 0.3  # metres; default of method="robust" (benchmarks/range_eval.py)
+ROBUST_MAX_STD = 0.7  # metres; default of method="robust" (benchmarks/range_eval.py)
 
 
 def _target_rows(image: RangeImage, elevations):
@@ -178,7 +181,7 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         64-beam sensor's angles for a 16-beam scan): ``M`` output rows, highest first,
         all interpolated; beams outside the scan's rings are masked.
     max_std: threshold in metres (semantics per method in the module docstring);
-        ``None``: paper = no filter (their ``filter_output_pc: false``), robust = 0.3 m.
+        ``None``: paper = no filter (their ``filter_output_pc: false``), robust = 0.7 m.
     method: ``"robust"`` (default), ``"paper"``, or the baselines ``"linear"``,
         ``"nearest"``. planar_tol: relative residual of the robust edge test.
 
@@ -204,8 +207,11 @@ def _block_decisions(image: RangeImage, method: str, max_std, planar_tol):
     if method != "robust":
         return both, image.mask
     step = jnp.abs(image.range[1:] - image.range[:-1]) / _SQRT12
-    keep = both & (_planar_blocks(image, planar_tol) | (step <= max_std))
-    edge = ~keep & (image.mask[1:] | image.mask[:-1])
+    accepted = both & (_planar_blocks(image, planar_tol) | (step <= max_std))
+    # An accepted block between two rejected ones (left and right) is a thin structure
+    # or a vertical edge: its new rows are dropped too; its returns are kept.
+    keep = accepted & (jnp.roll(accepted, 1, axis=1) | jnp.roll(accepted, -1, axis=1))
+    edge = ~accepted & (image.mask[1:] | image.mask[:-1])
     none = jnp.zeros_like(edge[:1])
     ring_ok = image.mask & ~(jnp.concatenate([edge, none]) | jnp.concatenate([none, edge]))
     return keep, ring_ok

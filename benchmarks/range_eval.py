@@ -1,0 +1,143 @@
+"""Held-out-ring evaluation of range-image upsampling on the shared real scans.
+
+Keep every ``n``-th ring of a scan (rings sorted by elevation), upsample x``n`` on the
+range image, and score against the real points of the removed rings: for each
+held-out point, the output point nearest in direction (within 0.25 degrees) gives
+the range error. Reported: MAE, median, p90 (metres) and coverage (share of held-out
+points that got a prediction), for copying the nearest ring, linear interpolation,
+the paper's method (no filter, and its std filter at 1 m), and the robust method;
+then the accuracy/coverage curve over the threshold for paper and robust.
+
+Scans: KITTI HDL-64 ``.bin`` (rings from scan order) and the OpenCalib 64-beam
+``.pcd``: 64 -> 16 -> x4; Ouster OS1-32: 32 -> 16 -> x2; VLP-16 ``.pcd``: 16 -> 8 -> x2.
+
+    python benchmarks/range_eval.py [--data ../shared/data] [--cols 1024] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import jaxfuse.range_image as ri  # noqa: E402
+from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings  # noqa: E402
+
+MATCH_DEG = 0.25
+THRESHOLDS = (0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
+# (label, method, max_std); robust's default threshold is 0.3 m
+TABLE = (("nearest ring", "nearest", None), ("linear", "linear", None),
+         ("paper, no filter", "paper", None), ("paper, std 1 m", "paper", 1.0),
+         ("robust (default)", "robust", None), ("robust, std 1 m", "robust", 1.0))
+
+
+def load_scans(data: Path) -> dict:
+    """name -> (points (N, 3) float32, ring ids (N,), keep every n-th ring)."""
+    scans = {}
+    kitti = data / "kitti/training/velodyne/000000.bin"
+    if kitti.exists():
+        scan = read_velodyne_bin(kitti)
+        scans["KITTI HDL-64"] = (np.ascontiguousarray(scan[:, :3]), recover_rings(scan), 4)
+    opencalib = data / "opencalib/auto_calib/calib.pcd"
+    if opencalib.exists():
+        cloud = read_pcd(opencalib)
+        scans["OpenCalib 64-beam"] = (cloud.points, cloud.ring, 4)
+    ouster = data / "ouster_os1_32/OS-1-32-G_v2.1.1_1024x10.npz"
+    if ouster.exists():
+        xyz = np.load(ouster)["xyz"].astype(np.float32)           # (32, 1024, 3)
+        ring = np.broadcast_to(np.arange(xyz.shape[0])[:, None], xyz.shape[:2])
+        ok = np.linalg.norm(xyz, axis=-1) > 0.1
+        scans["Ouster OS1-32"] = (xyz[ok], ring[ok].astype(np.int32), 2)
+    vlp = data / "velodyne_vlp16/1673400472138016708.pcd"
+    if vlp.exists():
+        cloud = read_pcd(vlp)
+        scans["VLP-16"] = (cloud.points, cloud.ring, 2)
+    return scans
+
+
+def hold_out(points, ring, every: int):
+    """Keep rings ``0, every, 2*every, ...`` (by elevation). Returns kept points, their
+    row ids, the number of kept rings and the held-out points."""
+    row, _ = ri.sort_rings(points, ring)
+    keep = row % every == 0
+    return points[keep], (row[keep] // every).astype(np.int32), int(row.max() // every + 1), \
+        points[~keep]
+
+
+def score(points, mask, held) -> dict:
+    """Range error of the output point nearest in direction to each held-out point."""
+    out = np.asarray(points)[np.asarray(mask)]
+    r_out = np.linalg.norm(out, axis=1)
+    tree = cKDTree(out / r_out[:, None])
+    r_held = np.linalg.norm(held, axis=1)
+    chord = 2 * math.sin(math.radians(MATCH_DEG) / 2)
+    dist, idx = tree.query(held / r_held[:, None], distance_upper_bound=chord)
+    hit = np.isfinite(dist)
+    err = np.abs(r_out[idx[hit]] - r_held[hit])
+    return {"mae": float(err.mean()), "median": float(np.median(err)),
+            "p90": float(np.percentile(err, 90)), "coverage": float(hit.mean()),
+            "held_out": int(len(held))}
+
+
+def evaluate(points, ring, every: int, cols: int) -> dict:
+    kept, row, rows, held = hold_out(points, ring, every)
+    image = jax.jit(lambda p, r: ri.from_points(p, ring=r, rows=rows, cols=cols))(kept, row)
+    run = jax.jit(lambda im, method, max_std: ri.to_points(
+        ri.upsample(im, factor=every, max_std=max_std, method=method)), static_argnums=(1, 2))
+    table = {label: score(*run(image, m, s), held) for label, m, s in TABLE}
+    curves = {m: [dict(max_std=s, **score(*run(image, m, s), held)) for s in THRESHOLDS]
+              for m in ("paper", "robust")}
+    return {"table": table, "curves": curves, "kept_rings": rows, "factor": every,
+            "cols": cols}
+
+
+def _fmt_table(name, res) -> str:
+    lines = [f"\n{name}: keep every {res['factor']}th ring ({res['kept_rings']} rings), "
+             f"x{res['factor']}, {res['cols']} columns, "
+             f"{next(iter(res['table'].values()))['held_out']} held-out points",
+             "| method | MAE m | median m | p90 m | coverage |", "|---|---|---|---|---|"]
+    for label, s in res["table"].items():
+        lines.append(f"| {label} | {s['mae']:.3f} | {s['median']:.3f} | {s['p90']:.3f} | "
+                     f"{s['coverage']:.3f} |")
+    paper, robust = res["table"]["paper, std 1 m"], res["table"]["robust (default)"]
+    lines.append(f"robust/paper(std 1 m) MAE ratio {robust['mae'] / paper['mae']:.2f} at "
+                 f"coverage {robust['coverage']:.3f} vs {paper['coverage']:.3f}")
+    lines.append("threshold curve (max_std m: MAE / coverage): " + "; ".join(
+        f"{m} " + ", ".join(f"{c['max_std']:g}: {c['mae']:.3f}/{c['coverage']:.3f}"
+                            for c in res["curves"][m]) for m in ("paper", "robust")))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path,
+                    default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")))
+    ap.add_argument("--cols", default="1024", help="range-image columns, comma-separated")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    scans = load_scans(args.data)
+    if not scans:
+        print(f"no scans found under {args.data}", file=sys.stderr)
+        return 2
+    results = {}
+    for cols in (int(c) for c in args.cols.split(",")):
+        for name, (points, ring, every) in scans.items():
+            res = evaluate(points, ring, every, cols)
+            results[f"{name} @ {cols}"] = res
+            print(_fmt_table(name, res), flush=True)
+    if args.json:
+        from jaxfuse._atomic import write_json
+        write_json(args.json, results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
