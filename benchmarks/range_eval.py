@@ -75,6 +75,9 @@ def hold_out(points, ring, every: int):
 def score(points, mask, held) -> dict:
     """Range error of the output point nearest in direction to each held-out point."""
     out = np.asarray(points)[np.asarray(mask)]
+    if len(out) == 0:
+        nan = float("nan")
+        return {"mae": nan, "median": nan, "p90": nan, "coverage": 0.0, "held_out": len(held)}
     r_out = np.linalg.norm(out, axis=1)
     tree = cKDTree(out / r_out[:, None])
     r_held = np.linalg.norm(held, axis=1)
@@ -82,6 +85,8 @@ def score(points, mask, held) -> dict:
     dist, idx = tree.query(held / r_held[:, None], distance_upper_bound=chord)
     hit = np.isfinite(dist)
     err = np.abs(r_out[idx[hit]] - r_held[hit])
+    if len(err) == 0:
+        err = np.array([np.nan])
     return {"mae": float(err.mean()), "median": float(np.median(err)),
             "p90": float(np.percentile(err, 90)), "coverage": float(hit.mean()),
             "held_out": int(len(held))}

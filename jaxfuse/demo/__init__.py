@@ -13,7 +13,7 @@ from pathlib import Path
 
 from .._atomic import write_json
 
-SECTIONS = ["jaxfuse.demo.scene"]
+SECTIONS = ["jaxfuse.demo.scene", "jaxfuse.demo.upsampling"]
 
 
 def run_demo(out_dir, *, log=print) -> dict:
