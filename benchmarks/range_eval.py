@@ -92,13 +92,13 @@ def score(points, mask, held) -> dict:
             "held_out": int(len(held))}
 
 
-def evaluate(points, ring, every: int, cols: int) -> dict:
+def evaluate(points, ring, every: int, cols: int, *, thresholds=THRESHOLDS) -> dict:
     kept, row, rows, held = hold_out(points, ring, every)
     image = jax.jit(lambda p, r: ri.from_points(p, ring=r, rows=rows, cols=cols))(kept, row)
     run = jax.jit(lambda im, method, max_std: ri.to_points(
         ri.upsample(im, factor=every, max_std=max_std, method=method)), static_argnums=(1, 2))
     table = {label: score(*run(image, m, s), held) for label, m, s in TABLE}
-    curves = {m: [dict(max_std=s, **score(*run(image, m, s), held)) for s in THRESHOLDS]
+    curves = {m: [dict(max_std=s, **score(*run(image, m, s), held)) for s in thresholds]
               for m in ("paper", "robust")}
     return {"table": table, "curves": curves, "kept_rings": rows, "factor": every,
             "cols": cols}
