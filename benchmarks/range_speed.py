@@ -10,7 +10,6 @@ vectorised numpy (``benchmarks/numpy_range_image.py``), and a ``jax.vmap``-ed ba
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
