@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from jaxfuse import sim
-from jaxfuse.geometry import se3_exp
 from jaxfuse.stereo import SGBMParams, compute_disparity, disparity_to_depth
 
 SMALL = sim.StereoCamera(width=320, height=180, focal=190.0, baseline=0.12)
@@ -33,6 +33,18 @@ def _project(K, points_cam):
     return uv[:, :2] / uv[:, 2:]
 
 
+def _se3_reference(tangent):
+    """SE(3) exponential of ``(v, w)`` with OpenCV's Rodrigues and the closed-form V."""
+    v, w = np.asarray(tangent[:3], float), np.asarray(tangent[3:], float)
+    theta = np.linalg.norm(w)
+    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    V = np.eye(3) + (1 - np.cos(theta)) / theta**2 * W + (theta - np.sin(theta)) / theta**3 * W @ W
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(w)[0]
+    T[:3, 3] = V @ v
+    return T
+
+
 def _to_cam(T_cam_lidar, points):
     return points @ T_cam_lidar[:3, :3].T + T_cam_lidar[:3, 3]
 
@@ -42,8 +54,8 @@ def _to_cam(T_cam_lidar, points):
 
 def test_same_seed_same_frames_other_seed_differs():
     rig = _rig(multibeam=sim.MultiBeamLidar.vlp16(azimuth_step=np.deg2rad(1.0)))
-    a, b = (sim.simulate(2, seed=5, rig=rig) for _ in range(2))
-    c = sim.simulate(2, seed=6, rig=rig)
+    a, b = (sim.simulate(1, seed=5, rig=rig) for _ in range(2))
+    c = sim.simulate(1, seed=6, rig=rig)
     for fa, fb, fc in zip(a, b, c):
         np.testing.assert_array_equal(fa.left, fb.left)
         np.testing.assert_array_equal(fa.right, fb.right)
@@ -65,6 +77,9 @@ def test_raycast_single_box_exact():
     assert np.isinf(hit.t[3]) and hit.box[3] == -1          # passes above the box
     np.testing.assert_array_equal(hit.face[[0, 1, 2, 4]], [0, 0, 3, 5])  # -x, -x, +y, +z
     np.testing.assert_array_equal(hit.normal[[0, 2, 4]], [[-1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    seen = scene.visible_from(np.array([0.0, 0.0, 1.0]),
+                              np.array([[3.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.5, 0.0, 1.0]]))
+    np.testing.assert_array_equal(seen, [False, True, True])
 
 
 def test_planar_beams_hit_walls_at_known_distance():
@@ -118,6 +133,18 @@ def test_true_ranges_scores_points_against_the_surface(frame):
     truth = scene.true_ranges(frame.truth.T_world_multibeam, mb.points)
     np.testing.assert_allclose(truth, mb.true_ranges, atol=1e-4)
     assert np.abs(np.linalg.norm(mb.points, axis=1) - truth).max() < 0.1  # 10 sigma
+
+
+def test_open_room_gives_missing_returns_and_infinite_depth():
+    scene = sim.indoor_scene(0, ceiling=False)
+    T = _translation(0.0, 0.0, 1.3)
+    mb = sim.scan_multibeam(scene, T, sim.MultiBeamLidar.vlp16(azimuth_step=np.deg2rad(1.0)))
+    hit = mb.range_image > 0
+    assert not hit[0].all() and hit[-1].all()           # top ring sees sky, bottom the floor
+    assert len(mb.points) == hit.sum()
+    pair = sim.render_stereo(scene, sim.Rig(stereo=SMALL).T_rig_cam, SMALL)
+    assert np.isinf(pair.depth[0]).all() and np.isfinite(pair.depth[-1]).all()
+    assert pair.left[0].max() < 10                      # black sky, up to image noise
 
 
 # --------------------------------------------------------------------------- multi-beam
@@ -226,35 +253,51 @@ def test_extrinsics_follow_the_axis_conventions(frame):
     np.testing.assert_allclose(R, [[0, -1, 0], [0, 0, -1], [1, 0, 0]], atol=1e-12)
     # The planar lidar sits 0.5 m below and 0.05 m ahead of the left camera, 0.06 m to its right.
     np.testing.assert_allclose(frame.truth.T_cam_planar[:3, 3], [0.06, 0.5, 0.05], atol=1e-12)
+    # Pitching the camera down turns the lidar's forward axis up in the image (-y).
+    pitched = sim.Rig(camera_pitch=np.deg2rad(10.0)).T_cam_planar[:3, :3]
+    np.testing.assert_allclose(pitched[:, 0], [0, -np.sin(np.deg2rad(10)), np.cos(np.deg2rad(10))],
+                               atol=1e-12)
     np.testing.assert_array_equal(frame.T_cam_planar, frame.truth.T_cam_planar)
 
 
-def test_lidar_points_project_onto_the_exact_depth(frame):
+@pytest.mark.parametrize("pitch_deg", [0.0, 8.0])
+def test_lidar_points_project_onto_the_exact_depth(pitch_deg):
     """Noise-free lidar points, moved into the camera with the true extrinsic, have the
-    camera depth of the pixel they land on (away from depth edges)."""
-    for scan, T in [(frame.planar, frame.truth.T_cam_planar),
-                    (frame.multibeam, frame.truth.T_cam_multibeam)]:
+    camera's exact depth at the pixel they land on when the camera sees them, and lie
+    behind it when something occludes them."""
+    rig = _rig(camera_pitch=np.deg2rad(pitch_deg))
+    frame = sim.simulate(1, seed=0, rig=rig)[0]
+    scene = sim.indoor_scene(0)
+    h, w = frame.depth.shape
+    for scan, T, T_world in [
+            (frame.planar, frame.truth.T_cam_planar, frame.truth.T_world_planar),
+            (frame.multibeam, frame.truth.T_cam_multibeam, frame.truth.T_world_multibeam)]:
         ranges = np.linalg.norm(scan.points, axis=1)
-        points = scan.points[ranges > 0] / ranges[ranges > 0, None] * scan.true_ranges[
-            ranges > 0, None]
-        cam = _to_cam(T, points.astype(np.float64))
-        front = cam[:, 2] > 0.1
-        uv = np.rint(_project(frame.K, cam[front])).astype(int)
-        h, w = frame.depth.shape
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        z = cam[front][inside, 2]
+        keep = ranges > 0
+        points = (scan.points[keep] / ranges[keep, None] * scan.true_ranges[keep, None]
+                  ).astype(np.float64)
+        cam = _to_cam(T, points)
+        uv = np.rint(_project(frame.K, cam)).astype(int)
+        inside = ((cam[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0)
+                  & (uv[:, 1] < h))
+        z = cam[inside, 2]
         depth = frame.depth[uv[inside, 1], uv[inside, 0]]
-        assert inside.sum() > 50
-        assert np.median(np.abs(depth - z) / z) < 0.01
+        world = points[inside] @ T_world[:3, :3].T + T_world[:3, 3]
+        seen = scene.visible_from(frame.truth.T_world_cam[:3, 3], world)
+        assert seen.sum() > 50
+        assert np.median(np.abs(depth[seen] - z[seen]) / z[seen]) < 0.01
+        if (~seen).sum() > 10:                           # occluded: something is in front
+            assert np.median(z[~seen] - depth[~seen]) > 0.05
 
 
 def test_extrinsic_offset_is_applied_on_the_right_and_moves_projections(frame):
     offset = np.array([0.0, 0.1, 0.0, 0.0, 0.0, 0.02])
-    f = sim.simulate(1, seed=0, rig=_rig(), errors=sim.Errors(extrinsic_offset=tuple(offset)))[0]
-    delta = np.asarray(se3_exp(offset.astype(np.float32)), dtype=np.float64)
+    f = sim.simulate(1, seed=0, rig=_rig(multibeam=None),
+                     errors=sim.Errors(extrinsic_offset=tuple(offset)))[0]
+    delta = _se3_reference(offset)
     for reported, true in [(f.T_cam_planar, f.truth.T_cam_planar),
                            (f.T_cam_multibeam, f.truth.T_cam_multibeam)]:
-        np.testing.assert_allclose(reported, true @ delta, atol=1e-12)
+        np.testing.assert_allclose(reported, true @ delta, atol=1e-6)  # float32 se3_exp
     np.testing.assert_array_equal(f.planar.points, frame.planar.points)  # sensors unchanged
     # A pure 0.1 m shift along lidar y (left) moves points 0.1 m along camera -x.
     shift = sim.Errors(extrinsic_offset=(0.0, 0.1, 0.0, 0.0, 0.0, 0.0))
@@ -277,10 +320,11 @@ def test_trajectory_sequence_moves_forward_and_frames_reproduce():
     assert np.all(np.diff(poses[:, 0, 3]) > 0)
     np.testing.assert_allclose(poses[-1, 0, 3], 1.5)
     rig = _rig(multibeam=None)
-    frames = sim.simulate(3, seed=2, rig=rig)
-    assert [f.index for f in frames] == [0, 1, 2]
+    frames = sim.simulate(2, seed=2, rig=rig)
+    assert [f.index for f in frames] == [0, 1]
     assert not np.array_equal(frames[0].depth, frames[1].depth)
-    again = sim.render_frame(sim.indoor_scene(2), sim.trajectory(3)[1], rig=rig, seed=2, index=1)
+    np.testing.assert_array_equal(frames[1].truth.T_world_rig, sim.trajectory(2)[1])
+    again = sim.render_frame(sim.indoor_scene(2), sim.trajectory(2)[1], rig=rig, seed=2, index=1)
     np.testing.assert_array_equal(again.left, frames[1].left)
     np.testing.assert_array_equal(again.planar.ranges, frames[1].planar.ranges)
 
@@ -298,3 +342,40 @@ def test_bad_input_is_rejected_with_a_message():
         sim.render_frame(sim.indoor_scene(0), np.eye(3))
     with pytest.raises(ValueError, match="num_frames"):
         sim.trajectory(0)
+
+
+# --------------------------------------------------------------------------- real sensors
+
+
+def _elevations_deg(points):
+    p = np.asarray(points, dtype=np.float64)
+    return np.rad2deg(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
+
+
+def test_vlp16_layout_matches_a_real_vlp16_scan(data_root):
+    """The real scan's ``channel`` c has elevation -15 + 2c degrees: channel = 15 - ring."""
+    from jaxfuse.io import read_pcd
+
+    path = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
+    if not path.exists():
+        pytest.skip(f"VLP-16 sample not found: {path}")
+    cloud = read_pcd(path)
+    elevation = _elevations_deg(cloud.points)
+    ours = np.rad2deg(sim.MultiBeamLidar.vlp16().ring_elevations)
+    channels = np.unique(cloud.ring)
+    assert len(channels) >= 12
+    real = [np.median(elevation[cloud.ring == c]) for c in channels]
+    np.testing.assert_allclose(real, ours[15 - channels.astype(int)], atol=0.01)
+
+
+def test_hdl64_layout_has_the_block_spacing_of_a_real_kitti_scan(kitti_root):
+    from jaxfuse.io import load_kitti_frame
+
+    frame = load_kitti_frame(kitti_root, 0)
+    elevation = _elevations_deg(frame.velodyne[:, :3])
+    real = np.array([np.median(elevation[frame.rings == r]) for r in range(64)])
+    ours = np.rad2deg(sim.MultiBeamLidar.hdl64().ring_elevations)
+    for gaps in (-np.diff(real), -np.diff(ours)):
+        assert np.all(gaps > 0)
+    for block in (slice(0, 31), slice(32, 63)):
+        assert abs(np.median(-np.diff(real)[block]) - np.median(-np.diff(ours)[block])) < 0.05

@@ -1,4 +1,17 @@
-"""Readers for real sensor data. Everything returns validated numpy arrays."""
+"""Readers for real sensor data. Everything returns validated numpy arrays.
+
+* KITTI object benchmark (:func:`load_kitti_frame`) and raw drives (:class:`KittiRawDrive`).
+* PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`).
+* OpenCalib calibration JSON and sample folders (:func:`load_opencalib`).
+* Planar scans from text/npz files (:func:`read_planar_scan`), lidar-to-camera
+  transforms from YAML (:func:`read_transform_yaml`).
+* ROS 1/2 bags (:class:`RosbagSource`: LaserScan, PointCloud2, Image, CompressedImage,
+  CameraInfo, VelodyneScan), synchronised by nearest stamp with a drop report.
+* Raw VLP-16 packets (:func:`decode_vlp16_packets`, :func:`read_vlp16_bag`).
+
+Bad input raises ``FileNotFoundError`` / ``ValueError`` with a one-line message naming
+the file and the problem.
+"""
 
 from ._common import read_image as read_image
 from ._kitti import KittiCalib as KittiCalib
@@ -7,6 +20,10 @@ from ._kitti import load_kitti_frame as load_kitti_frame
 from ._kitti import read_kitti_calib as read_kitti_calib
 from ._kitti import read_velodyne_bin as read_velodyne_bin
 from ._kitti import recover_rings as recover_rings
+from ._kitti_raw import KittiRawDrive as KittiRawDrive
+from ._kitti_raw import KittiRawFrame as KittiRawFrame
+from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib
+from ._kitti_raw import read_kitti_timestamps as read_kitti_timestamps
 from ._opencalib import OpenCalibFrame as OpenCalibFrame
 from ._opencalib import load_opencalib as load_opencalib
 from ._opencalib import read_opencalib_extrinsic as read_opencalib_extrinsic
@@ -16,3 +33,22 @@ from ._pcd import PointCloud as PointCloud
 from ._pcd import read_pcd as read_pcd
 from ._pcd import write_pcd as write_pcd
 from ._pcd import write_ply as write_ply
+from ._planar_scan import read_planar_scan as read_planar_scan
+from ._rosbag import BagFrame as BagFrame
+from ._rosbag import RosbagSource as RosbagSource
+from ._rosbag import SyncReport as SyncReport
+from ._rosbag import VelodyneRecording as VelodyneRecording
+from ._rosbag import match_nearest as match_nearest
+from ._rosbag import read_vlp16_bag as read_vlp16_bag
+from ._rosmsg import CameraInfo as CameraInfo
+from ._rosmsg import PlanarScan as PlanarScan
+from ._rosmsg import camera_info_to_numpy as camera_info_to_numpy
+from ._rosmsg import compressed_image_to_numpy as compressed_image_to_numpy
+from ._rosmsg import image_to_numpy as image_to_numpy
+from ._rosmsg import laserscan_to_numpy as laserscan_to_numpy
+from ._rosmsg import pointcloud2_to_numpy as pointcloud2_to_numpy
+from ._transform_yaml import read_transform_yaml as read_transform_yaml
+from ._velodyne import Vlp16Calibration as Vlp16Calibration
+from ._velodyne import decode_vlp16_packets as decode_vlp16_packets
+from ._velodyne import read_vlp16_calibration as read_vlp16_calibration
+from ._velodyne import split_rotations as split_rotations

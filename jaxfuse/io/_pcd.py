@@ -37,16 +37,23 @@ class PointCloud:
         ring: ``(N,)`` int32 laser index from a ``ring`` or ``channel`` field, else None.
         intensity: ``(N,)`` float32 from an ``intensity`` field, else None.
         index: ``(N,)`` int64 position of each kept point in the file's row-major
-            ``(height, width)`` grid, so organized clouds can be rebuilt.
-        shape: ``(height, width)`` as stored in the file.
+            ``(height, width)`` grid, so organized clouds can be rebuilt
+            (default ``arange(N)``).
+        shape: ``(height, width)`` as stored in the file (default ``(1, N)``).
     """
 
     points: np.ndarray
     fields: dict
-    ring: np.ndarray | None
-    intensity: np.ndarray | None
-    index: np.ndarray
-    shape: tuple[int, int]
+    ring: np.ndarray | None = None
+    intensity: np.ndarray | None = None
+    index: np.ndarray | None = None
+    shape: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        if self.index is None:
+            object.__setattr__(self, "index", np.arange(len(self.points)))
+        if self.shape is None:
+            object.__setattr__(self, "shape", (1, len(self.points)))
 
     def __len__(self) -> int:
         return len(self.points)
@@ -93,7 +100,8 @@ def _layout(path: Path, header: dict) -> tuple[np.dtype, int, tuple[int, int]]:
         n = int(header["POINTS"][0]) if "POINTS" in header else width * height
         sizes, counts = [int(s) for s in sizes], [int(c) for c in counts]
     except (ValueError, IndexError):
-        raise ValueError(f"{path}: PCD header has a non-integer WIDTH/HEIGHT/POINTS/SIZE/COUNT") from None
+        raise ValueError(f"{path}: PCD header has a non-integer "
+                         "WIDTH/HEIGHT/POINTS/SIZE/COUNT") from None
     if width * height != n:
         raise ValueError(f"{path}: PCD header WIDTH x HEIGHT = {width * height} but POINTS = {n}")
     entries = []
@@ -106,6 +114,8 @@ def _layout(path: Path, header: dict) -> tuple[np.dtype, int, tuple[int, int]]:
 
 
 def _read_ascii(path, body: bytes, dtype: np.dtype, n: int) -> np.ndarray:
+    if n == 0:
+        return np.empty(0, dtype=dtype)
     try:
         records = np.loadtxt(io.BytesIO(body), dtype=dtype, ndmin=1, comments=None)
     except ValueError as err:
@@ -171,7 +181,8 @@ def read_pcd(path) -> PointCloud:
     dtype, n, shape = _layout(path, header)
     for axis in "xyz":
         if axis not in dtype.names:
-            raise ValueError(f"{path}: PCD has no {axis!r} field (fields: {', '.join(dtype.names)})")
+            raise ValueError(f"{path}: PCD has no {axis!r} field "
+                             f"(fields: {', '.join(dtype.names)})")
     encoding = header["DATA"][0].lower() if header["DATA"] else ""
     readers = {"ascii": _read_ascii, "binary": _read_binary,
                "binary_compressed": _read_compressed}
