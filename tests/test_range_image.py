@@ -212,6 +212,13 @@ def test_target_beam_layout_lands_on_target_elevations():
     want = np.sort(target)[::-1][:, None] * np.ones((1, 360))
     assert np.abs(el - want)[m].max() < np.radians(0.01)
     assert not np.asarray(up.measured).any()
+    pts, mask = (np.asarray(a) for a in ri.to_points(up))
+    assert (np.linalg.norm(pts[mask], axis=1) > 0.1).all()
+    # beams that coincide with the rings themselves (w = 0): the ring's own points
+    same = _upsample(img, elevations=np.radians(VLP16_DEG), method="robust")
+    p2, m2 = (np.asarray(a) for a in ri.to_points(same))
+    assert m2.sum() >= 0.9 * np.asarray(img.mask).sum()
+    assert (np.linalg.norm(p2[m2], axis=1) > 0.1).all()
     with pytest.raises(ValueError, match="uniform factor"):
         ri.upsample(img, elevations=target, method="paper")
 

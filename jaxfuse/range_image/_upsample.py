@@ -258,7 +258,8 @@ def _to_beams(image, elevations, method, keep) -> RangeImage:
     new = _new_points(method, p0, r0, p1, r1, w)
     mask = jnp.where(w == 0.0, image.mask[lo], jnp.where(w == 1.0, image.mask[hi], keep[lo]))
     mask = mask & inside
-    pts = jnp.where(mask[..., None], new, 0.0)
+    pts = jnp.where((w == 0.0)[..., None], p0, jnp.where((w == 1.0)[..., None], p1, new))
+    pts = jnp.where(mask[..., None], pts, 0.0)
     return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=jnp.zeros_like(mask))
 
 
