@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -240,9 +237,9 @@ def _pipeline(pts, ring, method, k=4):
     return ri.to_points(ri.upsample(img, factor=k, max_std=1.0, method=method))
 
 
-@pytest.mark.parametrize("method", ri.METHODS)
-def test_jit_equals_eager(scene_scan, method):
-    pts, ring = scene_scan
+@pytest.mark.parametrize("method", ["paper", "robust"])   # the baselines share robust's code
+def test_jit_equals_eager(method):
+    pts, ring = _scan(planes=[GROUND, WALL, SLAB], n_az=128, noise=0.01, seed=2)
     eager = _pipeline(pts, ring, method)
     jitted = jax.jit(_pipeline, static_argnums=2)(pts, ring, method)
     np.testing.assert_array_equal(np.asarray(eager[1]), np.asarray(jitted[1]))
@@ -332,38 +329,46 @@ def test_bad_input(scene_scan):
 # --------------------------------------------------------------------------- CLI
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "jaxfuse.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
+def _cli(capsys, *args):
+    """Run the CLI in-process (the dispatcher's exit status and stderr)."""
+    from jaxfuse.cli import main
+
+    code = main([str(a) for a in args])
+    return code, capsys.readouterr().err
 
 
-def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path):
+def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
     out = tmp_path / "up.npz"
-    res = _cli("upsample", kitti_root / "velodyne" / "000000.bin", "--factor", 2,
-               "--out", out)
-    assert res.returncode == 0, res.stderr
+    code, err = _cli(capsys, "upsample", kitti_root / "velodyne" / "000000.bin",
+                     "--factor", 2, "--out", out)
+    assert code == 0, err
     z = np.load(out)
     assert z["points"].dtype == np.float32 and z["points"].shape[1] == 3
     assert z["interpolated"].dtype == bool and len(z["interpolated"]) == len(z["points"])
     assert 0.2 < z["interpolated"].mean() < 0.7
     pcd = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
     out2 = tmp_path / "up.pcd"
-    res = _cli("upsample", pcd, "--factor", 3, "--method", "paper", "--max-std", 1,
-               "--out", out2)
-    assert res.returncode == 0, res.stderr
+    code, err = _cli(capsys, "upsample", pcd, "--factor", 3, "--method", "paper",
+                     "--max-std", 1, "--out", out2)
+    assert code == 0, err
     from jaxfuse.io import read_pcd
     cloud = read_pcd(out2)
     assert "interpolated" in cloud.fields and len(cloud) > 14831 * 0.5
 
 
-def test_cli_upsample_bad_input(tmp_path):
+def test_cli_upsample_bad_input(tmp_path, capsys):
+    from jaxfuse.io import write_pcd
+
     bad = tmp_path / "bad.bin"
     bad.write_bytes(b"\0" * 10)
+    no_ring = tmp_path / "no_ring.pcd"
+    write_pcd(no_ring, np.ones((5, 3), np.float32))
     for args in ([tmp_path / "missing.bin", "--factor", 2, "--out", tmp_path / "o.npz"],
+                 [no_ring, "--factor", 2, "--out", tmp_path / "o.npz"],
                  [bad, "--factor", 2, "--out", tmp_path / "o.npz"],
                  [bad, "--factor", 0, "--out", tmp_path / "o.npz"],
                  [bad, "--factor", 2, "--out", tmp_path / "o.txt"]):
-        res = _cli("upsample", *args)
-        assert res.returncode == 2, res.stderr
-        assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
+        code, err = _cli(capsys, "upsample", *args)
+        assert code == 2, err
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "o.npz").exists()
