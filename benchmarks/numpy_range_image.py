@@ -88,7 +88,7 @@ def _line_residual(a, b, c):
     return np.where(ok, np.abs(lam - 1), np.inf)
 
 
-def upsample_robust(img, k, max_std=0.7, planar_tol=0.03):
+def upsample_robust(img, k, max_std=0.6, planar_tol=0.03):
     """Planar-exact chord interpolation with the four-ring edge test, vectorised."""
     P, R, M = img["points"], img["range"], img["mask"]
     rows, cols = R.shape
@@ -104,7 +104,9 @@ def upsample_robust(img, k, max_std=0.7, planar_tol=0.03):
             res = np.where(ok, np.minimum(res, _line_residual(rz[j + 2], rz[j + 1], rz[j])), res)
         planar[j] = res <= planar_tol
     both = M[1:] & M[:-1]
-    accepted = both & (planar | (np.abs(R[1:] - R[:-1]) / np.sqrt(12) <= max_std))
+    jump = np.abs(R[1:] - R[:-1])
+    small = (jump / np.sqrt(12) <= max_std) & (jump <= 0.3 * np.minimum(R[1:], R[:-1]))
+    accepted = both & (planar | small)
     keep = accepted & (np.roll(accepted, 1, axis=1) | np.roll(accepted, -1, axis=1))
     edge = ~accepted & (M[1:] | M[:-1])
     ring_ok = M.copy()

@@ -11,7 +11,8 @@ then the accuracy/coverage curve over the threshold for paper and robust.
 Scans: KITTI HDL-64 ``.bin`` (rings from scan order) and the OpenCalib 64-beam
 ``.pcd``: 64 -> 16 -> x4; Ouster OS1-32: 32 -> 16 -> x2; VLP-16 ``.pcd``: 16 -> 8 -> x2.
 
-    python benchmarks/range_eval.py [--data ../shared/data] [--cols 1024] [--json out.json]
+    python benchmarks/range_eval.py [--data ../shared/data] [--cols 1024] [--phases]
+                                    [--json out.json]
 """
 
 from __future__ import annotations
@@ -63,13 +64,13 @@ def load_scans(data: Path) -> dict:
     return scans
 
 
-def hold_out(points, ring, every: int):
-    """Keep rings ``0, every, 2*every, ...`` (by elevation). Returns kept points, their
+def hold_out(points, ring, every: int, *, phase: int = 0):
+    """Keep rings ``phase, phase + every, ...`` (by elevation). Returns kept points, their
     row ids, the number of kept rings and the held-out points."""
     row, _ = ri.sort_rings(points, ring)
-    keep = row % every == 0
-    return points[keep], (row[keep] // every).astype(np.int32), int(row.max() // every + 1), \
-        points[~keep]
+    keep = row % every == phase
+    kept_row = ((row[keep] - phase) // every).astype(np.int32)
+    return points[keep], kept_row, int(kept_row.max() + 1), points[~keep]
 
 
 def score(points, mask, held) -> dict:
@@ -92,16 +93,33 @@ def score(points, mask, held) -> dict:
             "held_out": int(len(held))}
 
 
-def evaluate(points, ring, every: int, cols: int, *, thresholds=THRESHOLDS) -> dict:
-    kept, row, rows, held = hold_out(points, ring, every)
+def evaluate(points, ring, every: int, cols: int, *, thresholds=THRESHOLDS,
+             phase: int = 0, table=TABLE) -> dict:
+    kept, row, rows, held = hold_out(points, ring, every, phase=phase)
     image = jax.jit(lambda p, r: ri.from_points(p, ring=r, rows=rows, cols=cols))(kept, row)
     run = jax.jit(lambda im, method, max_std: ri.to_points(
         ri.upsample(im, factor=every, max_std=max_std, method=method)), static_argnums=(1, 2))
-    table = {label: score(*run(image, m, s), held) for label, m, s in TABLE}
+    scores = {label: score(*run(image, m, s), held) for label, m, s in table}
     curves = {m: [dict(max_std=s, **score(*run(image, m, s), held)) for s in thresholds]
               for m in ("paper", "robust")}
-    return {"table": table, "curves": curves, "kept_rings": rows, "factor": every,
+    return {"table": scores, "curves": curves, "kept_rings": rows, "factor": every,
             "cols": cols}
+
+
+def phases(scans: dict, cols: int) -> list[str]:
+    """Robust (default) against paper (std 1 m) for every choice of kept rings."""
+    pair = (("paper, std 1 m", "paper", 1.0), ("robust (default)", "robust", None))
+    lines = [f"\nevery ring phase, {cols} columns: MAE ratio robust/paper(std 1 m), "
+             "coverage robust vs paper"]
+    for name, (points, ring, every) in scans.items():
+        for phase in range(every):
+            t = evaluate(points, ring, every, cols, thresholds=(), phase=phase,
+                         table=pair)["table"]
+            p, r = t["paper, std 1 m"], t["robust (default)"]
+            lines.append(f"{name} phase {phase}: paper {p['mae']:.3f} m / {p['coverage']:.3f}"
+                         f", robust {r['mae']:.3f} m / {r['coverage']:.3f}, ratio "
+                         f"{r['mae'] / p['mae']:.2f}")
+    return lines
 
 
 def _fmt_table(name, res) -> str:
@@ -127,6 +145,8 @@ def main(argv=None) -> int:
                     default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")))
     ap.add_argument("--cols", default="1024", help="range-image columns, comma-separated")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--phases", action="store_true",
+                    help="also score every choice of kept rings (1st, 2nd, ... of each n)")
     args = ap.parse_args(argv)
     scans = load_scans(args.data)
     if not scans:
@@ -138,6 +158,8 @@ def main(argv=None) -> int:
             res = evaluate(points, ring, every, cols)
             results[f"{name} @ {cols}"] = res
             print(_fmt_table(name, res), flush=True)
+        if args.phases:
+            print("\n".join(phases(scans, cols)), flush=True)
     if args.json:
         from jaxfuse._atomic import write_json
         write_json(args.json, results)

@@ -38,8 +38,9 @@ back-projected), nor the fixed 0.6 degree pitch correction of their robot.
   ``j+2, j+1`` meets ring ``j``'s ray. A block failing both is accepted only when its
   range step is small: ``|r1 - r0| / sqrt(12)`` (the population standard deviation
   of a linear ramp between the two rings, the paper's statistic for large ``k``) at
-  most ``max_std`` metres (default 0.7 m). So far ground seen at grazing angles is
-  kept however large its range step, and small steps are kept at any range.
+  most ``max_std`` metres (default 0.6 m), and ``|r1 - r0|`` at most 30 % of the
+  nearer range (2 m at 3 m is an object's edge). So far ground seen at grazing angles
+  is kept however large its range step.
 * Horizontal context: an accepted block whose left and right neighbours (same ring
   pair, columns ``c - 1`` and ``c + 1``) are both rejected lies on a thin structure or
   at a vertical edge; its new rows are dropped.
@@ -67,7 +68,8 @@ __all__ = ["upsample"]
 
 METHODS = ("robust", "paper", "linear", "nearest")
 _SQRT12 = math.sqrt(12.0)
-ROBUST_MAX_STD = 0.7  # metres; default of method="robust" (benchmarks/range_eval.py)
+ROBUST_MAX_STD = 0.6  # metres; default of method="robust" (benchmarks/range_eval.py)
+_MAX_REL_STEP = 0.3   # a non-planar step above 30 % of the nearer range is an edge
 
 
 def _target_rows(image: RangeImage, elevations):
@@ -181,7 +183,7 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         64-beam sensor's angles for a 16-beam scan): ``M`` output rows, highest first,
         all interpolated; beams outside the scan's rings are masked.
     max_std: threshold in metres (semantics per method in the module docstring);
-        ``None``: paper = no filter (their ``filter_output_pc: false``), robust = 0.7 m.
+        ``None``: paper = no filter (their ``filter_output_pc: false``), robust = 0.6 m.
     method: ``"robust"`` (default), ``"paper"``, or the baselines ``"linear"``,
         ``"nearest"``. planar_tol: relative residual of the robust edge test.
 
@@ -206,8 +208,10 @@ def _block_decisions(image: RangeImage, method: str, max_std, planar_tol):
     both = image.mask[1:] & image.mask[:-1]
     if method != "robust":
         return both, image.mask
-    step = jnp.abs(image.range[1:] - image.range[:-1]) / _SQRT12
-    accepted = both & (_planar_blocks(image, planar_tol) | (step <= max_std))
+    jump = jnp.abs(image.range[1:] - image.range[:-1])
+    small = (jump / _SQRT12 <= max_std) & (
+        jump <= _MAX_REL_STEP * jnp.minimum(image.range[1:], image.range[:-1]))
+    accepted = both & (_planar_blocks(image, planar_tol) | small)
     # An accepted block between two rejected ones (left and right) is a thin structure
     # or a vertical edge: its new rows are dropped too; its returns are kept.
     keep = accepted & (jnp.roll(accepted, 1, axis=1) | jnp.roll(accepted, -1, axis=1))
