@@ -17,6 +17,7 @@ COMMANDS = {
     "calibrate-stereo": ("jaxfuse.cli.calibrate_stereo", "calibrate a stereo rig from chessboards"),
     "correct": ("jaxfuse.cli.correct", "correct KITTI stereo depth with a planar lidar scan"),
     "upsample": ("jaxfuse.cli.upsample", "densify a multi-beam lidar scan on its range image"),
+    "colorize": ("jaxfuse.cli.colorize", "colour a lidar scan from a calibrated camera image"),
 }
 
 
