@@ -25,6 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ._disparity import to_grey
+
 __all__ = ["Chessboard", "PairDetection", "RectificationMaps", "StereoCalibration",
            "calibrate_stereo", "detect_chessboard_pairs", "find_chessboard",
            "rectification_maps", "rectify_pair", "rectify_points"]
@@ -84,17 +86,6 @@ class Chessboard:
         return points
 
 
-def _grey(image: np.ndarray, name: str) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise ValueError(f"{name} must be uint8, got {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    if image.ndim == 2:
-        return image
-    raise ValueError(f"{name} must be (H, W) or (H, W, 3), got {image.shape}")
-
-
 def _min_spacing(corners: np.ndarray, board: Chessboard) -> float:
     grid = corners.reshape(board.rows, board.cols, 2)
     along_rows = np.linalg.norm(np.diff(grid, axis=1), axis=-1)
@@ -112,7 +103,7 @@ def find_chessboard(image: np.ndarray, board: Chessboard, *,
     spacing, within 2..11). A fixed large window (OpenCV's samples use 11) reaches
     neighbouring corners on small or slanted boards and roughly doubles the RMS.
     """
-    grey = _grey(image, "image")
+    grey = to_grey(image, "image")
     found, corners = cv2.findChessboardCorners(grey, board.pattern_size, flags=_FIND_FLAGS)
     if not found:
         return None
@@ -159,7 +150,7 @@ def _load_grey(item, side: str, index: int) -> tuple[str, np.ndarray | None, str
         if image is None:
             return path.name, None, f"{side} image unreadable (corrupt or not an image)"
         return path.name, image, ""
-    return f"{side}[{index}]", _grey(item, f"{side} image {index}"), ""
+    return f"{side}[{index}]", to_grey(item, f"{side} image {index}"), ""
 
 
 def detect_chessboard_pairs(left_images, right_images, board: Chessboard, *,

@@ -55,15 +55,16 @@ class SGBMParams:
         )
 
 
-def _to_grey(image: np.ndarray, name: str) -> np.ndarray:
+def to_grey(image: np.ndarray, name: str) -> np.ndarray:
+    """``(H, W)`` uint8 grey view of a uint8 RGB or grey image; ``name`` goes in errors."""
     image = np.asarray(image)
     if image.dtype != np.uint8:
-        raise ValueError(f"{name} image must be uint8, got {image.dtype}")
+        raise ValueError(f"{name} must be uint8, got {image.dtype}")
     if image.ndim == 3 and image.shape[2] == 3:
         return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     if image.ndim == 2:
         return image
-    raise ValueError(f"{name} image must be (H, W) or (H, W, 3), got {image.shape}")
+    raise ValueError(f"{name} must be (H, W) or (H, W, 3), got {image.shape}")
 
 
 def compute_disparity(left: np.ndarray, right: np.ndarray,
@@ -72,7 +73,7 @@ def compute_disparity(left: np.ndarray, right: np.ndarray,
 
     Images are uint8 RGB ``(H, W, 3)`` or grey ``(H, W)``.
     """
-    gl, gr = _to_grey(left, "left"), _to_grey(right, "right")
+    gl, gr = to_grey(left, "left image"), to_grey(right, "right image")
     if gl.shape != gr.shape:
         raise ValueError(f"left and right images differ in shape: {gl.shape} vs {gr.shape}")
     raw = params.create().compute(gl, gr).astype(np.float32) / 16.0
