@@ -1,0 +1,124 @@
+"""Extrinsic refinement on real data: error after refining from random perturbations.
+
+For each rig (KITTI stereo, KITTI left image only, OpenCalib), perturb the given
+calibration by a random rotation of ``--deg`` degrees about a random axis and a
+translation of ``--cm`` centimetres in a random direction, refine, and report the
+rotation (deg) and translation (cm) error of the result against the given
+calibration: median and worst over ``--seeds`` seeds. ``--basin`` also reports the
+largest perturbation on a ladder still recovered (within 0.6 deg / 6 cm) in 9 of 10
+seeds. Timing: the first refinement includes compilation, the rest are warm.
+
+    python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from jaxfuse import calib  # noqa: E402
+
+LADDER = [(1.0, 5.0), (2.0, 10.0), (3.0, 15.0), (4.0, 20.0), (5.0, 30.0)]
+
+
+def perturb(T, rng, deg, cm):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    P = np.eye(4)
+    P[:3, :3] = cv2_rodrigues(axis * np.deg2rad(deg))
+    P[:3, 3] = direction * cm / 100.0
+    return P @ T
+
+
+def cv2_rodrigues(w):
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(w, np.float64))[0]
+
+
+def errors(T, T_ref):
+    D = np.linalg.inv(T_ref) @ np.asarray(T, np.float64)
+    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+    return float(angle), float(100 * np.linalg.norm(D[:3, 3]))
+
+
+def rigs(data: Path, names):
+    kitti = data / "kitti" / "training"
+    out = {}
+    if "kitti_stereo" in names:
+        out["kitti_stereo"] = calib.from_kitti(kitti, 0, stereo=True)[:3]
+    if "kitti_left" in names:
+        out["kitti_left"] = calib.from_kitti(kitti, 0, stereo=False)[:3]
+    if "opencalib" in names:
+        out["opencalib"] = calib.from_opencalib(data / "opencalib" / "auto_calib")[:3]
+    return out
+
+
+def run_seeds(frame, camera, T_ref, deg, cm, seeds, objective):
+    errs, times = [], []
+    for seed in range(seeds):
+        T0 = perturb(T_ref, np.random.default_rng(seed), deg, cm)
+        start = time.perf_counter()
+        result, _ = calib.calibrate(T0, [frame], camera, objective=objective)
+        result.T_cam_lidar.block_until_ready()
+        times.append(time.perf_counter() - start)
+        errs.append(errors(result.T_cam_lidar, T_ref))
+    return np.array(errs), times
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path,
+                    default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")),
+                    help="shared data folder (default: $JAXFUSE_DATA or ../shared/data)")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--deg", type=float, default=2.0)
+    ap.add_argument("--cm", type=float, default=10.0)
+    ap.add_argument("--rigs", nargs="+", default=["kitti_stereo", "kitti_left", "opencalib"])
+    ap.add_argument("--objective", default="auto", choices=calib.OBJECTIVES)
+    ap.add_argument("--basin", action="store_true", help="also climb the perturbation ladder")
+    ap.add_argument("--json", type=Path, help="write the numbers here")
+    args = ap.parse_args(argv)
+    report = {}
+    for name, (frame, camera, T_ref) in rigs(args.data, args.rigs).items():
+        errs, times = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds,
+                                args.objective)
+        row = {"rot_median_deg": float(np.median(errs[:, 0])), "rot_worst_deg": float(errs[:, 0].max()),
+               "trans_median_cm": float(np.median(errs[:, 1])),
+               "trans_worst_cm": float(errs[:, 1].max()),
+               "seconds_first_incl_compile": round(times[0], 2),
+               "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
+               "errors": errs.round(3).tolist()}
+        print(f"{name:13s} from {args.deg:g} deg/{args.cm:g} cm over {args.seeds} seeds: "
+              f"rot median {row['rot_median_deg']:.3f} worst {row['rot_worst_deg']:.3f} deg | "
+              f"trans median {row['trans_median_cm']:.2f} worst {row['trans_worst_cm']:.2f} cm | "
+              f"first {row['seconds_first_incl_compile']:.1f} s, warm "
+              f"{row['seconds_warm_median']:.2f} s", flush=True)
+        if args.basin:
+            basin = None
+            for deg, cm in LADDER:
+                e, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
+                ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
+                print(f"{name:13s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 recovered", flush=True)
+                if ok < 9:
+                    break
+                basin = [deg, cm]
+            row["basin"] = basin
+        report[name] = row
+    if args.json:
+        from jaxfuse._atomic import write_json
+
+        write_json(args.json, report)
+
+
+if __name__ == "__main__":
+    main()

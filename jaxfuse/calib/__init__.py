@@ -1,0 +1,36 @@
+"""Targetless refinement of lidar-camera extrinsics by gradient-based optimisation.
+
+Objectives (pure JAX, differentiable in the extrinsic): :func:`stereo_residuals`
+(lidar vs stereo disparity; planar or 3D lidar), :func:`edge_residuals` (lidar depth
+edges vs image edges; single camera), :func:`mutual_information` (reflectance vs grey
+level). :func:`refine` solves on the SE(3) tangent ``T = T0 @ se3_exp(delta)``;
+:func:`calibrate` runs the coarse-to-fine pipeline on numpy frames.
+"""
+
+from ._losses import Cauchy as Cauchy
+from ._losses import Huber as Huber
+from ._losses import L2 as L2
+from ._objectives import EdgeData as EdgeData
+from ._objectives import MIData as MIData
+from ._objectives import StereoData as StereoData
+from ._objectives import edge_residuals as edge_residuals
+from ._objectives import mutual_information as mutual_information
+from ._objectives import stereo_residuals as stereo_residuals
+from ._prepare import edge_distance as edge_distance
+from ._prepare import lidar_edges as lidar_edges
+from ._prepare import smooth_disparity as smooth_disparity
+from ._refine import AXES as AXES
+from ._refine import STATUS as STATUS
+from ._refine import CalibResult as CalibResult
+from ._refine import Term as Term
+from ._refine import cost as cost
+from ._refine import refine as refine
+from ._refine import refine_mutual_information as refine_mutual_information
+from ._refine import status_message as status_message
+from ._pipeline import DEFAULT_STAGES as DEFAULT_STAGES
+from ._pipeline import OBJECTIVES as OBJECTIVES
+from ._pipeline import CalibFrame as CalibFrame
+from ._pipeline import Stage as Stage
+from ._pipeline import calibrate as calibrate
+from ._frames import from_kitti as from_kitti
+from ._frames import from_opencalib as from_opencalib

@@ -1,0 +1,53 @@
+"""Adapters from recorded data (KITTI, OpenCalib) to :class:`CalibFrame` + camera + start."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..geometry import PinholeCamera
+from ..io import load_kitti_frame, load_opencalib
+from ..stereo import compute_disparity
+from ._pipeline import CalibFrame
+
+__all__ = ["from_kitti", "from_opencalib"]
+
+
+def from_kitti(root, frame_id, *, stereo: bool | None = None):
+    """One KITTI object-layout frame as ``(CalibFrame, camera, T_cam_velo, frame)``.
+
+    The camera is the left colour camera (rectified, pinhole); the extrinsic is
+    velodyne -> rectified left camera (``KittiCalib.T_cam_velo(2)``). ``stereo=None``
+    uses the right image when the frame has one; ``True`` requires it.
+    """
+    frame = load_kitti_frame(root, frame_id, need_right=bool(stereo))
+    h, w = frame.left.shape[:2]
+    K = frame.calib.K
+    camera = PinholeCamera.from_matrix(K, width=w, height=h)
+    use_right = frame.right is not None if stereo is None else stereo
+    disparity = focal_baseline = None
+    if use_right:
+        disparity = compute_disparity(frame.left, frame.right)
+        focal_baseline = float(K[0, 0] * frame.calib.baseline)
+    cf = CalibFrame(points=frame.velodyne[:, :3], image=frame.left, rings=frame.rings,
+                    intensity=frame.velodyne[:, 3], disparity=disparity,
+                    focal_baseline=focal_baseline)
+    return cf, camera, frame.calib.T_cam_velo(2), frame
+
+
+def from_opencalib(folder):
+    """An OpenCalib folder as ``(CalibFrame, camera, T_cam_lidar, frame)``.
+
+    The image is undistorted once with OpenCV (``cv2.undistort`` to the same ``K``),
+    so the JAX side is a plain pinhole camera with intrinsics ``K``.
+    """
+    frame = load_opencalib(folder)
+    if frame.ring is None:
+        raise ValueError(f"{frame.pcd_path}: the point cloud has no 'ring' field; the edge "
+                         "objective needs laser ids")
+    w, h = frame.image_size
+    image = cv2.undistort(frame.image, frame.K, frame.dist)
+    camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
+    cf = CalibFrame(points=frame.points, image=image, rings=frame.ring,
+                    intensity=frame.intensity)
+    return cf, camera, frame.T_cam_lidar, frame

@@ -1,0 +1,61 @@
+"""Robust losses for least squares, as small immutable pytrees.
+
+A loss ``rho(r)`` enters a least-squares solver through its *square-root residual*
+``robust(r) = sign(r) * sqrt(2 rho(r))``, so that ``sum robust(r)^2 / 2 = sum rho(r)``.
+All three share ``rho(r) ~ r^2 / 2`` near zero; ``scale`` is in the residual's units.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+__all__ = ["Cauchy", "Huber", "L2"]
+
+
+class L2(eqx.Module):
+    """Plain squared loss ``rho(r) = r^2 / 2``."""
+
+    def rho(self, r: jax.Array) -> jax.Array:
+        return 0.5 * r * r
+
+    def robust(self, r: jax.Array) -> jax.Array:
+        return r
+
+
+class Huber(eqx.Module):
+    """Quadratic within ``scale``, linear beyond."""
+
+    scale: jax.Array
+
+    def __init__(self, scale=1.0):
+        self.scale = jnp.asarray(scale, dtype=jnp.float32)
+
+    def rho(self, r: jax.Array) -> jax.Array:
+        a, c = jnp.abs(r), self.scale
+        return jnp.where(a <= c, 0.5 * r * r, c * (a - 0.5 * c))
+
+    def robust(self, r: jax.Array) -> jax.Array:
+        a, c = jnp.abs(r), self.scale
+        outer = a > c
+        lin = jnp.sqrt(jnp.where(outer, c * (2.0 * a - c), 1.0))
+        return jnp.where(outer, jnp.sign(r) * lin, r)
+
+
+class Cauchy(eqx.Module):
+    """``rho(r) = scale^2 / 2 * log(1 + (r / scale)^2)``: outliers weigh ~ log |r|."""
+
+    scale: jax.Array
+
+    def __init__(self, scale=1.0):
+        self.scale = jnp.asarray(scale, dtype=jnp.float32)
+
+    def rho(self, r: jax.Array) -> jax.Array:
+        return 0.5 * self.scale**2 * jnp.log1p((r / self.scale) ** 2)
+
+    def robust(self, r: jax.Array) -> jax.Array:
+        x = (r / self.scale) ** 2
+        small = x < 1e-4
+        ratio = jnp.where(small, 1.0 - 0.5 * x, jnp.log1p(x) / jnp.where(small, 1.0, x))
+        return r * jnp.sqrt(ratio)

@@ -1,0 +1,120 @@
+"""Differentiable lidar-camera consistency objectives.
+
+Each objective takes a candidate extrinsic ``T_cam_lidar`` ``(4, 4)``, one frame's
+data (an ``eqx.Module`` with fixed shapes and a point mask) and a
+:class:`~jaxfuse.geometry.PinholeCamera`, and returns per-point ``residuals`` ``(N,)``
+(pixels) with a ``valid`` ``(N,)`` mask; invalid points have residual 0 and no
+gradient. Objectives are pure and work on one frame; batch frames with ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._sampling import bilinear
+from ..geometry import PinholeCamera, project, transform_points
+
+__all__ = ["EdgeData", "MIData", "StereoData", "edge_residuals", "mutual_information",
+           "stereo_residuals"]
+
+
+class StereoData(eqx.Module):
+    """One frame for :func:`stereo_residuals`.
+
+    points: ``(N, 3)`` lidar points (metres, lidar frame); mask ``(N,)`` bool.
+    disparity: ``(H, W)`` stereo disparity of the left camera (pixels, NaN invalid),
+        possibly smoothed for a coarse stage.
+    focal_baseline: ``f * B`` (pixels * metres), so that ``disparity = f * B / depth``.
+    """
+
+    points: jax.Array
+    mask: jax.Array
+    disparity: jax.Array
+    focal_baseline: jax.Array
+
+
+def stereo_residuals(T_cam_lidar: jax.Array, data: StereoData, camera: PinholeCamera):
+    """Disparity of each projected lidar point minus the stereo disparity sampled there.
+
+    Residual in pixels of disparity, ``f B / z_lidar - d_stereo(u, v)``: stereo noise is
+    roughly constant in disparity, so this weighs points by how well stereo sees them.
+    Works for a planar (2D) scan as well as a 3D cloud. Returns ``(residuals, valid)``.
+    """
+    p = transform_points(T_cam_lidar, data.points)
+    proj = project(p, camera, min_depth=0.5)
+    d_stereo, ok = bilinear(data.disparity, proj.uv)
+    z = jnp.where(proj.valid, proj.depth, 1.0)
+    valid = data.mask & proj.valid & ok
+    return jnp.where(valid, data.focal_baseline / z - d_stereo, 0.0), valid
+
+
+class EdgeData(eqx.Module):
+    """One frame for :func:`edge_residuals`.
+
+    points: ``(N, 3)`` lidar points on depth discontinuities (lidar frame); mask ``(N,)``.
+    distance: ``(H, W)`` distance (pixels) from each pixel to the nearest image edge,
+        possibly smoothed and truncated (see :func:`jaxfuse.calib.edge_distance`).
+    """
+
+    points: jax.Array
+    mask: jax.Array
+    distance: jax.Array
+
+
+def edge_residuals(T_cam_lidar: jax.Array, data: EdgeData, camera: PinholeCamera):
+    """Image-edge distance (pixels) at each projected lidar edge point.
+
+    Needs no stereo: lidar depth discontinuities should land on image edges.
+    Returns ``(residuals, valid)``.
+    """
+    p = transform_points(T_cam_lidar, data.points)
+    proj = project(p, camera, min_depth=0.5)
+    dist, ok = bilinear(data.distance, proj.uv)
+    valid = data.mask & proj.valid & ok
+    return jnp.where(valid, dist, 0.0), valid
+
+
+class MIData(eqx.Module):
+    """One frame for :func:`mutual_information`.
+
+    points ``(N, 3)``, mask ``(N,)``, intensity ``(N,)`` lidar reflectance scaled to
+    ``[0, 1]``, grey ``(H, W)`` image intensity in ``[0, 1]``.
+    """
+
+    points: jax.Array
+    mask: jax.Array
+    intensity: jax.Array
+    grey: jax.Array
+
+
+def mutual_information(T_cam_lidar: jax.Array, data: MIData, camera: PinholeCamera, *,
+                       bins: int = 16, bandwidth: float = 1.0):
+    """Mutual information (nats) between lidar reflectance and image grey level.
+
+    Joint histogram of ``bins x bins`` cells with Gaussian (Parzen) weights of
+    ``bandwidth`` cells, so the estimate is differentiable in ``T_cam_lidar``.
+    Returns ``(mi, num_points)``; maximise ``mi``.
+    """
+    p = transform_points(T_cam_lidar, data.points)
+    proj = project(p, camera, min_depth=0.5)
+    g, ok = bilinear(data.grey, proj.uv)
+    valid = data.mask & proj.valid & ok
+    w = valid.astype(jnp.float32)
+    centres = (jnp.arange(bins, dtype=jnp.float32) + 0.5) / bins
+
+    def parzen(x):
+        k = jnp.exp(-0.5 * ((x[:, None] - centres[None, :]) * bins / bandwidth) ** 2)
+        return k / jnp.maximum(jnp.sum(k, axis=1, keepdims=True), 1e-12)
+
+    a = parzen(jnp.clip(data.intensity, 0.0, 1.0)) * w[:, None]
+    b = parzen(jnp.clip(g, 0.0, 1.0))
+    joint = a.T @ b
+    joint = joint / jnp.maximum(jnp.sum(joint), 1e-12)
+    pa, pb = jnp.sum(joint, axis=1), jnp.sum(joint, axis=0)
+    outer = pa[:, None] * pb[None, :]
+    pos = joint > 1e-12
+    log_ratio = jnp.log(jnp.where(pos, joint, 1.0)) - jnp.log(jnp.where(pos, outer, 1.0))
+    mi = jnp.sum(jnp.where(pos, joint * log_ratio, 0.0))
+    return mi, jnp.sum(valid)

@@ -1,0 +1,199 @@
+"""Coarse-to-fine refinement of one extrinsic from numpy frames (the user-facing path).
+
+Stages go from strongly smoothed maps with wide robust scales, refining rotation
+only (a rotation error moves every projected point by many pixels; a translation
+error of centimetres moves only near points), to sharp maps refining all six axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import PinholeCamera, invert, se3_log
+from ._losses import Cauchy
+from ._objectives import (EdgeData, MIData, StereoData, edge_residuals, mutual_information,
+                          stereo_residuals)
+from ._prepare import edge_distance, lidar_edges, smooth_disparity, to_grey
+from ._refine import CalibResult, Term, cost, refine, refine_mutual_information
+
+__all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "calibrate"]
+
+OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
+_ROTATION = ("rx", "ry", "rz")
+
+
+@dataclass(frozen=True)
+class CalibFrame:
+    """One recorded frame, numpy.
+
+    points ``(N, 3)`` lidar frame (metres); image ``(H, W, 3)`` uint8 RGB of an
+    undistorted pinhole camera; rings ``(N,)`` laser ids (needed for edges);
+    intensity ``(N,)`` reflectance (needed for ``"mi"``); disparity ``(H, W)`` stereo
+    disparity of ``image`` (pixels, NaN invalid) with ``focal_baseline`` = f·B, for
+    the stereo objective.
+    """
+
+    points: np.ndarray
+    image: np.ndarray
+    rings: np.ndarray | None = None
+    intensity: np.ndarray | None = None
+    disparity: np.ndarray | None = None
+    focal_baseline: float | None = None
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One coarse-to-fine stage; lengths in pixels at a 720 px focal length (scaled
+    with the camera's focal). ``free=None`` refines all six axes."""
+
+    smooth: float
+    scale: float
+    free: tuple[str, ...] | None = None
+    max_steps: int = 50
+
+
+DEFAULT_STAGES = (
+    Stage(smooth=8.0, scale=4.0, free=_ROTATION),
+    Stage(smooth=4.0, scale=2.0, free=_ROTATION),
+    Stage(smooth=4.0, scale=2.0),
+    Stage(smooth=2.0, scale=1.0),
+    Stage(smooth=1.0, scale=0.5),
+)
+
+
+def _select(points, T0, camera, margin=0.25):
+    """Points in front of the camera and near its field of view under ``T0``."""
+    p = points @ T0[:3, :3].T + T0[:3, 3]
+    z = p[:, 2]
+    zs = np.where(z > 0.5, z, 1.0)
+    u = float(camera.fx) * p[:, 0] / zs + float(camera.cx)
+    v = float(camera.fy) * p[:, 1] / zs + float(camera.cy)
+    mw, mh = margin * camera.width, margin * camera.height
+    return (z > 0.5) & (u > -mw) & (u < camera.width + mw) & (v > -mh) & (v < camera.height + mh)
+
+
+def _bucket(n: int) -> int:
+    """Padded length: a multiple of 1024 (so a new start rarely means a new compile)."""
+    return max(1024, -(-n // 1024) * 1024)
+
+
+def _pad(arrays, n, fill=0.0):
+    return np.stack([np.concatenate([a, np.full((n - len(a),) + a.shape[1:], fill, a.dtype)])
+                     for a in arrays])
+
+
+def _resolve(objective, frames):
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    has_stereo = all(f.disparity is not None and f.focal_baseline for f in frames)
+    if objective == "auto":
+        objective = "stereo+edges" if has_stereo else "edges"
+    if "stereo" in objective and not has_stereo:
+        raise ValueError(f"objective {objective!r} needs a disparity map and focal_baseline "
+                         "for every frame (a right image); use 'edges' or 'mi' without one")
+    if "edges" in objective and any(f.rings is None for f in frames):
+        raise ValueError("the edge objective needs ring ids for every frame's points")
+    if objective == "mi" and any(f.intensity is None for f in frames):
+        raise ValueError("the 'mi' objective needs lidar intensity for every frame")
+    return objective
+
+
+def _check(frames, camera):
+    if not frames:
+        raise ValueError("calibrate needs at least one frame")
+    for i, f in enumerate(frames):
+        pts = np.asarray(f.points)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+            raise ValueError(f"frame {i}: points must have shape (N, 3), N > 0, got {pts.shape}")
+        if not np.isfinite(pts).all():
+            raise ValueError(f"frame {i}: points contain NaN or infinite values")
+        if f.image.shape[:2] != (camera.height, camera.width):
+            raise ValueError(f"frame {i}: image is {f.image.shape[1]}x{f.image.shape[0]} but "
+                             f"the camera is {camera.width}x{camera.height}")
+
+
+def _terms(kind, frames, sel, edge_sel, stage, px, edge_weight):
+    """Terms of one stage, all frames pooled (leading frame axis)."""
+    terms = []
+    if "stereo" in kind:
+        n = _bucket(max(int(s.sum()) for s in sel))
+        pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)], n)
+        mask = _pad([np.ones(int(s.sum()), bool) for s in sel], n, False)
+        disp = np.stack([smooth_disparity(f.disparity, stage.smooth * px) for f in frames])
+        fb = np.array([f.focal_baseline for f in frames], np.float32)
+        data = StereoData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(disp), jnp.asarray(fb))
+        terms.append(Term(stereo_residuals, data, Cauchy(stage.scale), frames=True))
+    if "edges" in kind:
+        n = _bucket(max(int(s.sum()) for s in edge_sel))
+        pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, edge_sel)], n)
+        mask = _pad([np.ones(int(s.sum()), bool) for s in edge_sel], n, False)
+        sigma = max(stage.smooth, 1.0) * px
+        dist = np.stack([edge_distance(f.image, sigma=sigma, blur=max(1.0, 0.5 * sigma),
+                                       max_distance=3 * sigma + 5) for f in frames])
+        data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
+        terms.append(Term(edge_residuals, data, Cauchy(max(stage.scale, 1.0) * px),
+                          weight=jnp.float32(edge_weight), frames=True))
+    return terms
+
+
+def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
+              stages=DEFAULT_STAGES, edge_weight: float = 1.0) -> tuple[CalibResult, str]:
+    """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
+
+    ``objective``: ``"auto"`` (stereo+edges when every frame has a disparity map, else
+    edges), ``"stereo"``, ``"edges"``, ``"stereo+edges"`` or ``"mi"``. Returns the
+    result of the last stage, with ``cost_initial`` the last stage's cost at ``T0``
+    (so before/after are comparable), and the objective used.
+    """
+    frames = list(frames)
+    _check(frames, camera)
+    kind = _resolve(objective, frames)
+    T0 = np.asarray(T0, np.float64)
+    if T0.shape != (4, 4) or not np.isfinite(T0).all():
+        raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
+    px = float(camera.fx) / 720.0
+    sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
+    if kind == "mi":
+        return _calibrate_mi(T0, frames, camera, sel, stages, px), kind
+    edge_sel = [s & lidar_edges(f.points, f.rings) if f.rings is not None else s
+                for f, s in zip(frames, sel)] if "edges" in kind else None
+    T = jnp.asarray(T0, jnp.float32)
+    for stage in stages:
+        terms = _terms(kind, frames, sel, edge_sel, stage, px, edge_weight)
+        result = refine(T, terms, camera, free=stage.free, max_steps=stage.max_steps)
+        T = result.T_cam_lidar
+    c0, _ = cost(jnp.asarray(T0, jnp.float32), terms, camera)
+    return _relative_to(result, T0, c0), kind
+
+
+def _relative_to(result: CalibResult, T0, cost_initial) -> CalibResult:
+    """The last stage's result with ``cost_initial`` and ``tangent`` relative to ``T0``."""
+    delta = se3_log(invert(jnp.asarray(T0, jnp.float32)) @ result.T_cam_lidar)
+    return eqx.tree_at(lambda r: (r.cost_initial, r.tangent), result, (cost_initial, delta))
+
+
+def _calibrate_mi(T0, frames, camera, sel, stages, px):
+    if len(frames) != 1:
+        raise ValueError("the 'mi' objective takes one frame")
+    f, s = frames[0], sel[0]
+    inten = np.asarray(f.intensity, np.float32)[s]
+    hi = float(np.percentile(inten, 99)) or 1.0
+    T = jnp.asarray(T0, jnp.float32)
+    for stage in stages:
+        grey = to_grey(f.image).astype(np.float32) / 255.0
+        sigma = max(stage.smooth, 1.0) * px
+        grey = cv2.GaussianBlur(grey, (0, 0), sigma)
+        n = _bucket(int(s.sum()))
+        data = MIData(jnp.asarray(_pad([np.asarray(f.points, np.float32)[s]], n)[0]),
+                      jnp.asarray(_pad([np.ones(int(s.sum()), bool)], n, False)[0]),
+                      jnp.asarray(_pad([np.clip(inten / hi, 0, 1)], n)[0]), jnp.asarray(grey))
+        result = refine_mutual_information(T, data, camera, free=stage.free,
+                                           max_steps=2 * stage.max_steps)
+        T = result.T_cam_lidar
+    mi0, _ = mutual_information(jnp.asarray(T0, jnp.float32), data, camera)
+    return _relative_to(result, T0, -mi0)
