@@ -16,7 +16,7 @@ from jaxfuse.geometry import PinholeCamera, project, se3_exp, transform_points
 
 # ----------------------------------------------------------------------------- helpers
 
-W, H, F = 192, 96, 120.0
+W, H, F = 480, 192, 300.0
 CX, CY = W / 2 - 0.5, H / 2 - 0.5
 CAMERA = PinholeCamera(fx=F, fy=F, cx=CX, cy=CY, width=W, height=H)
 FB = F * 0.5  # focal * baseline
@@ -50,47 +50,60 @@ def _errors(T, T_ref):
     return angle, 100 * np.linalg.norm(D[:3, 3])
 
 
-def _scene():
-    """Depth (m) and grey image of a ground plane, a back wall and three boxes."""
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    x, y = (u - CX) / F, (v - CY) / F
-    depth = np.full((H, W), 14.0) + 2.0 * x            # slanted back wall
-    grey = 60 + 20 * np.sin(u / 7.0)
-    ground = y > 0.01
-    z_ground = np.where(ground, 1.6 / np.where(ground, y, 1.0), np.inf)
-    take = z_ground < depth
-    depth[take], grey[take] = z_ground[take], 120
-    boxes = [(-0.9, -0.3, -0.25, 0.05, 5.0, 200), (0.1, 0.5, -0.35, 0.1, 7.0, 30),
-             (0.55, 0.8, -0.2, 0.12, 4.0, 170)]
-    for x0, x1, y0, y1, z, g in boxes:
-        m = (x > x0) & (x < x1) & (y > y0) & (y < y1) & (z < depth)
-        depth[m], grey[m] = z, g
-    return depth, grey.astype(np.uint8)
+# Fronto-parallel boxes (X range, Y range, depth Z, grey) in front of a slanted wall
+# Z = 14 + 0.1 X over a ground plane Y = 1.6 (camera frame, metres).
+_BOXES = [(-3.6, -1.2, -1.0, 0.2, 4.0, 230), (0.7, 3.5, -2.4, 0.7, 7.0, 15),
+          (2.2, 3.2, -0.8, 0.5, 4.0, 170), (-1.0, 0.0, -1.6, -0.6, 6.0, 200)]
+
+
+def _cast(origin, dirs):
+    """Range along unit ``dirs`` (M, 3) from ``origin`` (camera frame) and the grey level hit."""
+    o = np.asarray(origin, np.float64)
+    t_best = np.full(len(dirs), np.inf)
+    grey = np.zeros(len(dirs))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (14.0 + 0.1 * o[0] - o[2]) / (dirs[:, 2] - 0.1 * dirs[:, 0])     # wall
+        hit = t > 0
+        t_best[hit], grey[hit] = t[hit], 90 + 8 * np.sin(4 * (o[0] + t[hit] * dirs[hit, 0]))
+        t = (1.6 - o[1]) / dirs[:, 1]                                         # ground
+        hit = (t > 0) & (t < t_best)
+        t_best[hit], grey[hit] = t[hit], 140
+        for x0, x1, y0, y1, z, g in _BOXES:
+            t = (z - o[2]) / dirs[:, 2]
+            p = o + t[:, None] * dirs
+            hit = (t > 0) & (t < t_best) & (p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) \
+                & (p[:, 1] < y1)
+            t_best[hit], grey[hit] = t[hit], g
+    return t_best, grey
 
 
 def _synthetic_frame():
-    """A CalibFrame with exact stereo disparity and a 24-ring lidar scan of the scene."""
-    depth, grey = _scene()
+    """A CalibFrame of the box scene: exact stereo disparity and grey image from the
+    camera, a 48-ring scan ray-cast from the lidar (so occlusions differ as in reality)."""
     T = _true_extrinsic()
-    rows = np.linspace(8, H - 4, 24).astype(int)
-    u = np.arange(0, W, 1.0)
-    pts, rings = [], []
-    for k, r in enumerate(rows):
-        z = depth[r, u.astype(int)]
-        p_cam = np.stack([(u - CX) / F * z, (r - CY) / F * z, z], axis=1)
-        pts.append(p_cam)
-        rings.append(np.full(len(u), k))
-    p_cam = np.concatenate(pts)
-    p_lidar = (p_cam - T[:3, 3]) @ T[:3, :3]
-    image = np.repeat(grey[:, :, None], 3, axis=2)
-    frame = calib.CalibFrame(points=p_lidar.astype(np.float32), image=image,
-                             rings=np.concatenate(rings), intensity=None,
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([(u - CX) / F, (v - CY) / F, np.ones_like(u)], -1).reshape(-1, 3)
+    norm = np.linalg.norm(rays, axis=1)
+    t, grey = _cast(np.zeros(3), rays / norm[:, None])
+    depth = (t / norm).reshape(H, W)
+    elevation = np.deg2rad(np.linspace(10.0, -15.0, 48))
+    azimuth = np.deg2rad(np.arange(-40.0, 40.0, 0.15))
+    el, az = np.meshgrid(elevation, azimuth, indexing="ij")
+    d_lidar = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+    d_lidar = d_lidar.reshape(-1, 3)
+    r, _ = _cast(T[:3, 3], d_lidar @ T[:3, :3].T)
+    rings = np.repeat(np.arange(48), len(azimuth))
+    keep = np.isfinite(r) & (r < 60)
+    image = np.repeat(grey.reshape(H, W).astype(np.uint8)[:, :, None], 3, axis=2)
+    frame = calib.CalibFrame(points=(d_lidar * r[:, None])[keep].astype(np.float32),
+                             image=image, rings=rings[keep], intensity=None,
                              disparity=(FB / depth).astype(np.float32), focal_baseline=FB)
     return frame, T
 
 
 SYNTH_STAGES = (calib.Stage(smooth=4.0, scale=2.0, free=("rx", "ry", "rz")),
-                calib.Stage(smooth=2.0, scale=1.0), calib.Stage(smooth=0.0, scale=0.5))
+                calib.Stage(smooth=2.0, scale=1.0),
+                calib.Stage(smooth=0.0, scale=0.5, redescending=True))
 
 # ----------------------------------------------------------------------------- sampler
 
@@ -146,9 +159,11 @@ def test_objective_gradients_match_finite_differences():
     uv = project(transform_points(T0, pts), CAMERA).uv
     central = jnp.asarray((np.abs(uv[:, 0] - CX) < 0.4 * W) & (np.abs(uv[:, 1] - CY) < 0.4 * H))
     stereo = calib.StereoData(pts, central, jnp.asarray(disp), jnp.float32(FB))
-    edges = calib.lidar_edges(frame.points, frame.rings)
+    edges = jnp.asarray(calib.lidar_edges(frame.points, frame.rings))
+    uv_e = project(transform_points(T0, edges), CAMERA).uv
+    central_e = (np.abs(uv_e[:, 0] - CX) < 0.4 * W) & (np.abs(uv_e[:, 1] - CY) < 0.4 * H)
     dist = calib.edge_distance(frame.image, sigma=3.0, max_distance=15.0)
-    edge = calib.EdgeData(pts, jnp.asarray(edges) & central, jnp.asarray(dist))
+    edge = calib.EdgeData(edges, jnp.asarray(central_e), jnp.asarray(dist))
     grey = jnp.asarray(cv2.GaussianBlur(frame.image[..., 0] / 255.0, (0, 0), 2.0), jnp.float32)
     mi = calib.MIData(pts, central, jnp.asarray(
         np.clip(frame.points[:, 2] / 3 + 0.5, 0, 1), jnp.float32), grey)
@@ -183,8 +198,10 @@ def test_stereo_residuals_vanish_at_truth_and_vmap_matches_loop():
 # ----------------------------------------------------------------------------- refinement
 
 
-@pytest.mark.parametrize("objective", ["stereo", "edges"])
-def test_recovers_known_perturbation_on_synthetic_scene(objective):
+# Edges are quantised by the ring spacing (about 2.8 px here) and this scene has few of
+# them; the stereo map is exact.
+@pytest.mark.parametrize("objective, max_deg, max_cm", [("stereo", 0.1, 1.0), ("edges", 0.8, 8.0)])
+def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_cm):
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 2.0, 10.0, 3)
     result, used = calib.calibrate(T0, [frame], CAMERA, objective=objective,
@@ -193,7 +210,7 @@ def test_recovers_known_perturbation_on_synthetic_scene(objective):
     assert used == objective
     assert int(result.status) in (0, 1), calib.status_message(result.status)
     assert float(result.cost) < float(result.cost_initial)
-    assert rot < 0.1 and trans < 2.0, (rot, trans)
+    assert rot < max_deg and trans < max_cm, (rot, trans)
     assert np.all(np.asarray(result.stddev) > 0)
     np.testing.assert_allclose(np.asarray(T0) @ np.asarray(se3_exp(result.tangent)),
                                result.T_cam_lidar, atol=1e-4)
@@ -228,13 +245,79 @@ def test_too_few_points_is_a_status_not_an_exception():
     assert calib.status_message(res.status) == "too few points"
 
 
-def test_refines_real_kitti_frame_from_small_perturbation(kitti_root):
-    frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=True)
-    T0 = _perturb(T_ref, 1.0, 5.0, 0)
-    result, used = calib.calibrate(T0, [frame], camera)
-    rot, trans = _errors(result.T_cam_lidar, T_ref)
-    assert used == "stereo+edges"
-    assert float(result.cost) < float(result.cost_initial)
+def _kitti_copy(kitti_root, tmp_path, T_cam_velo):
+    """A KITTI folder whose calib holds the Tr_velo_to_cam that gives ``T_cam_velo``."""
+    from jaxfuse.io import read_kitti_calib
+
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "image_3", "velodyne"):
+        (root / sub).mkdir(parents=True)
+        for f in (kitti_root / sub).glob("000000.*"):
+            (root / sub / f.name).symlink_to(f)
+    (root / "calib").mkdir()
+    src = kitti_root / "calib" / "000000.txt"
+    c = read_kitti_calib(src)
+    pre = c.T_cam_velo(2) @ np.linalg.inv(np.r_[c.Tr_velo_to_cam, [[0, 0, 0, 1]]])
+    Tr = np.linalg.solve(pre, T_cam_velo)[:3]
+    lines = [f"Tr_velo_to_cam: {' '.join(f'{v:.12e}' for v in Tr.ravel())}"
+             if ln.startswith("Tr_velo_to_cam") else ln for ln in src.read_text().splitlines()]
+    (root / "calib" / "000000.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_cli_refines_perturbed_kitti_calibration(kitti_root, tmp_path, capsys):
+    from jaxfuse.cli import main
+    from jaxfuse.io import read_kitti_calib
+
+    T_ref = read_kitti_calib(kitti_root / "calib" / "000000.txt").T_cam_velo(2)
+    root = _kitti_copy(kitti_root, tmp_path, _perturb(T_ref, 1.0, 5.0, 0))
+    out = tmp_path / "out" / "calib.txt"
+    assert main(["calibrate", str(root), "--frame", "0", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "objective stereo+edges" in printed and "uncertainty" in printed
+    src, new = (root / "calib" / "000000.txt").read_text().splitlines(), out.read_text().splitlines()
+    assert [a == b for a, b in zip(src, new)] == [not a.startswith("Tr_velo_to_cam") for a in src]
+    rot, trans = _errors(read_kitti_calib(out).T_cam_velo(2), T_ref)
     assert rot < 0.4, rot
-    # KITTI's forward offset is weakly observable on one frame: see the benchmark.
+    # Forward translation is weakly observable on one frame (see the benchmark), so the
+    # translation bound is loose; the perturbation itself is 5 cm.
     assert trans < 15.0, trans
+
+
+def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
+    from jaxfuse.cli import main
+    from jaxfuse.io import read_opencalib_extrinsic
+
+    folder = data_root / "opencalib" / "auto_calib"
+    if not folder.is_dir():
+        pytest.skip("OpenCalib sample not found")
+    out = tmp_path / "extrinsic.json"
+    assert main(["calibrate", str(folder), "--out", str(out), "--objective", "mi"]) == 0
+    assert "objective mi" in capsys.readouterr().out
+    ref = read_opencalib_extrinsic(next(folder.glob("*-extrinsic.json")))
+    rot, trans = _errors(read_opencalib_extrinsic(out), ref)
+    assert rot < 0.5 and trans < 10.0, (rot, trans)
+
+
+def test_cli_bad_input_is_one_line(tmp_path, capsys):
+    from jaxfuse.cli import main
+
+    assert main(["calibrate", str(tmp_path / "missing"), "--out", str(tmp_path / "o.txt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "folder not found" in err[0]
+    assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "o.txt")]) == 2
+    assert "neither a KITTI folder" in capsys.readouterr().err
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "velodyne").mkdir()
+    assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "o.txt")]) == 2
+    assert "--frame" in capsys.readouterr().err
+    assert main(["calibrate", str(tmp_path), "--frame", "3", "--out", str(tmp_path / "o.txt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not found" in err[0]
+    assert not (tmp_path / "o.txt").exists()
+
+
+def test_cli_objectives_match_library():
+    from jaxfuse.cli import calibrate as cli
+
+    assert cli.OBJECTIVES == calib.OBJECTIVES

@@ -8,6 +8,7 @@ level). :func:`refine` solves on the SE(3) tangent ``T = T0 @ se3_exp(delta)``;
 """
 
 from ._losses import Cauchy as Cauchy
+from ._losses import GemanMcClure as GemanMcClure
 from ._losses import Huber as Huber
 from ._losses import L2 as L2
 from ._objectives import EdgeData as EdgeData
@@ -26,6 +27,7 @@ from ._refine import Term as Term
 from ._refine import cost as cost
 from ._refine import refine as refine
 from ._refine import refine_mutual_information as refine_mutual_information
+from ._refine import search_rotation as search_rotation
 from ._refine import status_message as status_message
 from ._pipeline import DEFAULT_STAGES as DEFAULT_STAGES
 from ._pipeline import OBJECTIVES as OBJECTIVES

@@ -11,7 +11,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Cauchy", "Huber", "L2"]
+__all__ = ["Cauchy", "GemanMcClure", "Huber", "L2"]
 
 
 class L2(eqx.Module):
@@ -59,3 +59,19 @@ class Cauchy(eqx.Module):
         small = x < 1e-4
         ratio = jnp.where(small, 1.0 - 0.5 * x, jnp.log1p(x) / jnp.where(small, 1.0, x))
         return r * jnp.sqrt(ratio)
+
+
+class GemanMcClure(eqx.Module):
+    """``rho(r) = r^2 / 2 / (1 + (r / scale)^2)``: bounded by ``scale^2 / 2``, so gross
+    outliers (depth-edge mixing, occlusions) pull with an influence falling as ``1/r^3``."""
+
+    scale: jax.Array
+
+    def __init__(self, scale=1.0):
+        self.scale = jnp.asarray(scale, dtype=jnp.float32)
+
+    def rho(self, r: jax.Array) -> jax.Array:
+        return 0.5 * r * r / (1.0 + (r / self.scale) ** 2)
+
+    def robust(self, r: jax.Array) -> jax.Array:
+        return r / jnp.sqrt(1.0 + (r / self.scale) ** 2)

@@ -11,15 +11,17 @@ from dataclasses import dataclass
 
 import cv2
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import PinholeCamera, invert, se3_log
-from ._losses import Cauchy
+from ._losses import Cauchy, GemanMcClure
 from ._objectives import (EdgeData, MIData, StereoData, edge_residuals, mutual_information,
                           stereo_residuals)
 from ._prepare import edge_distance, lidar_edges, smooth_disparity, to_grey
-from ._refine import CalibResult, Term, cost, refine, refine_mutual_information
+from ._refine import (CalibResult, Term, cost, refine, refine_mutual_information,
+                      search_rotation)
 
 __all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "calibrate"]
 
@@ -48,21 +50,23 @@ class CalibFrame:
 
 @dataclass(frozen=True)
 class Stage:
-    """One coarse-to-fine stage; lengths in pixels at a 720 px focal length (scaled
-    with the camera's focal). ``free=None`` refines all six axes."""
+    """One coarse-to-fine stage; lengths in pixels at a 720 px focal length (scaled up
+    with the camera's focal). ``free=None`` refines all six axes. The loss is Cauchy
+    with ``scale``, or Geman-McClure when ``redescending`` (gross outliers such as
+    depth-edge mixing stop pulling; use it last, near the optimum: it is non-convex)."""
 
     smooth: float
     scale: float
     free: tuple[str, ...] | None = None
     max_steps: int = 50
+    redescending: bool = False
 
 
 DEFAULT_STAGES = (
-    Stage(smooth=8.0, scale=4.0, free=_ROTATION),
-    Stage(smooth=4.0, scale=2.0, free=_ROTATION),
-    Stage(smooth=4.0, scale=2.0),
+    Stage(smooth=6.0, scale=3.0, free=_ROTATION),
+    Stage(smooth=3.0, scale=1.5, free=_ROTATION),
     Stage(smooth=2.0, scale=1.0),
-    Stage(smooth=1.0, scale=0.5),
+    Stage(smooth=1.0, scale=0.5, redescending=True),
 )
 
 
@@ -117,8 +121,9 @@ def _check(frames, camera):
                              f"the camera is {camera.width}x{camera.height}")
 
 
-def _terms(kind, frames, sel, edge_sel, stage, px, edge_weight):
+def _terms(kind, frames, sel, edges, stage, px, edge_weight):
     """Terms of one stage, all frames pooled (leading frame axis)."""
+    loss = GemanMcClure if stage.redescending else Cauchy
     terms = []
     if "stereo" in kind:
         n = _bucket(max(int(s.sum()) for s in sel))
@@ -127,28 +132,33 @@ def _terms(kind, frames, sel, edge_sel, stage, px, edge_weight):
         disp = np.stack([smooth_disparity(f.disparity, stage.smooth * px) for f in frames])
         fb = np.array([f.focal_baseline for f in frames], np.float32)
         data = StereoData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(disp), jnp.asarray(fb))
-        terms.append(Term(stereo_residuals, data, Cauchy(stage.scale), frames=True))
+        terms.append(Term(stereo_residuals, data, loss(stage.scale), frames=True))
     if "edges" in kind:
-        n = _bucket(max(int(s.sum()) for s in edge_sel))
-        pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, edge_sel)], n)
-        mask = _pad([np.ones(int(s.sum()), bool) for s in edge_sel], n, False)
+        n = _bucket(max(len(e) for e in edges))
+        pts = _pad(edges, n)
+        mask = _pad([np.ones(len(e), bool) for e in edges], n, False)
         sigma = max(stage.smooth, 1.0) * px
+        far = 3 * sigma + 5
         dist = np.stack([edge_distance(f.image, sigma=sigma, blur=max(1.0, 0.5 * sigma),
-                                       max_distance=3 * sigma + 5) for f in frames])
+                                       max_distance=far) for f in frames])
         data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
-        terms.append(Term(edge_residuals, data, Cauchy(max(stage.scale, 1.0) * px),
+        terms.append(Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
                           weight=jnp.float32(edge_weight), frames=True))
     return terms
 
 
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
-              stages=DEFAULT_STAGES, edge_weight: float = 1.0) -> tuple[CalibResult, str]:
+              stages=DEFAULT_STAGES, edge_weight: float = 1.0, search_deg: float = 3.0,
+              progress=None) -> tuple[CalibResult, str]:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
 
     ``objective``: ``"auto"`` (stereo+edges when every frame has a disparity map, else
     edges), ``"stereo"``, ``"edges"``, ``"stereo+edges"`` or ``"mi"``. Returns the
     result of the last stage, with ``cost_initial`` the last stage's cost at ``T0``
-    (so before/after are comparable), and the objective used.
+    (so before/after are comparable), and the objective used. Before the stages, the
+    first stage's cost is searched over a rotation grid of ``+-search_deg`` (0 to
+    skip; see :func:`search_rotation`). ``progress``, if given,
+    is called as ``progress(stage_index, result)`` after each stage.
     """
     frames = list(frames)
     _check(frames, camera)
@@ -156,19 +166,46 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     T0 = np.asarray(T0, np.float64)
     if T0.shape != (4, 4) or not np.isfinite(T0).all():
         raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
-    px = float(camera.fx) / 720.0
+    px = max(1.0, float(camera.fx) / 720.0)
     sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
     if kind == "mi":
-        return _calibrate_mi(T0, frames, camera, sel, stages, px), kind
-    edge_sel = [s & lidar_edges(f.points, f.rings) if f.rings is not None else s
-                for f, s in zip(frames, sel)] if "edges" in kind else None
+        return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg), kind
+    edges = None
+    if "edges" in kind:
+        edges = [lidar_edges(f.points, f.rings, across_rings=False) for f in frames]
+        edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
     T = jnp.asarray(T0, jnp.float32)
-    for stage in stages:
-        terms = _terms(kind, frames, sel, edge_sel, stage, px, edge_weight)
+    for i, stage in enumerate(stages):
+        terms = [_visible_at(T, t, camera)
+                 for t in _terms(kind, frames, sel, edges, stage, px, edge_weight)]
+        if i == 0 and search_deg > 0:
+            T, _ = search_rotation(T, eqx.Partial(_mean_cost, tuple(terms), camera),
+                                   span_deg=search_deg)
         result = refine(T, terms, camera, free=stage.free, max_steps=stage.max_steps)
         T = result.T_cam_lidar
+        if progress is not None:
+            progress(i, result)
     c0, _ = cost(jnp.asarray(T0, jnp.float32), terms, camera)
     return _relative_to(result, T0, c0), kind
+
+
+def _visible_at(T, term: Term, camera) -> Term:
+    """``term`` restricted to the points valid at ``T``: a stage then charges points that
+    leave the view (``Term.outside``) but gains nothing from points entering it."""
+    fn = term.objective
+    if term.frames:
+        _, valid = jax.vmap(fn, in_axes=(None, 0, None))(T, term.data, camera)
+    else:
+        _, valid = fn(T, term.data, camera)
+    return eqx.tree_at(lambda t: t.data.mask, term, term.data.mask & valid)
+
+
+def _mean_cost(terms, camera, T):
+    return cost(T, terms, camera)[0]
+
+
+def _neg_mi(data, camera, T):
+    return -mutual_information(T, data, camera)[0]
 
 
 def _relative_to(result: CalibResult, T0, cost_initial) -> CalibResult:
@@ -177,14 +214,14 @@ def _relative_to(result: CalibResult, T0, cost_initial) -> CalibResult:
     return eqx.tree_at(lambda r: (r.cost_initial, r.tangent), result, (cost_initial, delta))
 
 
-def _calibrate_mi(T0, frames, camera, sel, stages, px):
+def _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg):
     if len(frames) != 1:
         raise ValueError("the 'mi' objective takes one frame")
     f, s = frames[0], sel[0]
     inten = np.asarray(f.intensity, np.float32)[s]
     hi = float(np.percentile(inten, 99)) or 1.0
     T = jnp.asarray(T0, jnp.float32)
-    for stage in stages:
+    for i, stage in enumerate(stages):
         grey = to_grey(f.image).astype(np.float32) / 255.0
         sigma = max(stage.smooth, 1.0) * px
         grey = cv2.GaussianBlur(grey, (0, 0), sigma)
@@ -192,8 +229,12 @@ def _calibrate_mi(T0, frames, camera, sel, stages, px):
         data = MIData(jnp.asarray(_pad([np.asarray(f.points, np.float32)[s]], n)[0]),
                       jnp.asarray(_pad([np.ones(int(s.sum()), bool)], n, False)[0]),
                       jnp.asarray(_pad([np.clip(inten / hi, 0, 1)], n)[0]), jnp.asarray(grey))
+        if i == 0 and search_deg > 0:
+            T, _ = search_rotation(T, eqx.Partial(_neg_mi, data, camera), span_deg=search_deg)
         result = refine_mutual_information(T, data, camera, free=stage.free,
                                            max_steps=2 * stage.max_steps)
         T = result.T_cam_lidar
+        if progress is not None:
+            progress(i, result)
     mi0, _ = mutual_information(jnp.asarray(T0, jnp.float32), data, camera)
     return _relative_to(result, T0, -mi0)

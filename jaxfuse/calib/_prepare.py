@@ -64,31 +64,66 @@ def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float 
 
 
 def lidar_edges(points: np.ndarray, rings: np.ndarray, *, min_jump: float = 0.5,
-                rel_jump: float = 0.1, max_gap_deg: float = 1.0) -> np.ndarray:
-    """``(N,)`` bool: points on the near side of a depth discontinuity.
+                rel_jump: float = 0.1, max_gap_deg: float = 1.0,
+                across_rings: bool = True) -> np.ndarray:
+    """``(M, 3)`` points on the near side of the depth discontinuities of a scan.
 
-    Within each ring (sorted by azimuth), a point is an edge point when a neighbour
-    that is at most ``max_gap_deg`` away in azimuth is farther by more than
-    ``max(min_jump, rel_jump * range)`` metres. Foreground boundaries are what a
-    camera sees as an edge; the background side is occluded or shadowed.
+    A pair of neighbouring returns is an edge when the far one is farther by more than
+    ``max(min_jump, rel_jump * range)`` metres. Neighbours are consecutive points of a
+    ring (sorted by azimuth) and the azimuth-nearest point of the ring above and
+    below, at most ``max_gap_deg`` apart in azimuth; across rings the jump must also
+    be three times the step to the opposite ring, so that ground rings, whose ranges
+    grow apart smoothly, are not edges. The true boundary lies somewhere between the
+    two rays, so each edge point is placed at the foreground range on the ray halfway
+    between them: the foreground return itself would sit up to a whole ring spacing
+    (about 5 px on KITTI) inside the object and bias the fit. ``across_rings=False``
+    keeps only the edges found along rings.
     """
-    points = np.asarray(points, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)[:, :3] if np.ndim(points) == 2 else None
     rings = np.asarray(rings)
-    if points.ndim != 2 or points.shape[1] < 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if points is None or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {np.shape(points)}")
     if rings.shape != (len(points),):
         raise ValueError(f"rings must have shape ({len(points)},), got {rings.shape}")
-    r = np.linalg.norm(points[:, :3], axis=1)
+    r = np.linalg.norm(points, axis=1)
     az = np.arctan2(points[:, 1], points[:, 0])
     order = np.lexsort((az, rings))
-    rs, azs, rg = r[order], az[order], rings[order]
-    same = (rg[1:] == rg[:-1]) & (np.abs(azs[1:] - azs[:-1]) <= np.deg2rad(max_gap_deg))
+    rs, azs, rg, ps = r[order], az[order], rings[order], points[order]
+    gap = np.deg2rad(max_gap_deg)
     thr = np.maximum(min_jump, rel_jump * rs)
-    jump_next = same & (rs[1:] - rs[:-1] > thr[:-1])   # next is farther: i is foreground
-    jump_prev = same & (rs[:-1] - rs[1:] > thr[1:])    # previous is farther: i+1 is foreground
-    edge_sorted = np.zeros(len(points), dtype=bool)
-    edge_sorted[:-1] |= jump_next
-    edge_sorted[1:] |= jump_prev
-    edge = np.zeros(len(points), dtype=bool)
-    edge[order] = edge_sorted
-    return edge
+    near_idx, far_idx = [], []
+    # along the ring
+    i = np.arange(len(rs) - 1)
+    same = (rg[1:] == rg[:-1]) & (np.abs(azs[1:] - azs[:-1]) <= gap)
+    a = same & (rs[1:] - rs[:-1] > thr[:-1])
+    b = same & (rs[:-1] - rs[1:] > thr[1:])
+    near_idx += [i[a], i[b] + 1]
+    far_idx += [i[a] + 1, i[b]]
+    # across rings
+    ids, starts = np.unique(rg, return_index=True)
+    bounds = dict(zip(ids.tolist(), zip(starts, np.r_[starts[1:], len(rg)])))
+
+    def nearest(lo, hi, other):
+        """Index (into the sorted arrays) of the azimuth-nearest point of ring ``other``."""
+        if other not in bounds or bounds[other][1] - bounds[other][0] < 2:
+            return np.full(hi - lo, -1)
+        c, d = bounds[other]
+        az_o = azs[c:d]
+        j = np.clip(np.searchsorted(az_o, azs[lo:hi]), 1, len(az_o) - 1)
+        j = np.where(np.abs(azs[lo:hi] - az_o[j - 1]) < np.abs(azs[lo:hi] - az_o[j]), j - 1, j)
+        return np.where(np.abs(azs[lo:hi] - az_o[j]) <= gap, c + j, -1)
+
+    for ring, (lo, hi) in (bounds.items() if across_rings else ()):
+        idx = np.arange(lo, hi)
+        up, down = nearest(lo, hi, ring - 1), nearest(lo, hi, ring + 1)
+        ok = (up >= 0) & (down >= 0)
+        step_up = np.where(ok, rs[up] - rs[lo:hi], 0.0)
+        step_down = np.where(ok, rs[down] - rs[lo:hi], 0.0)
+        for far, step, other in ((up, step_up, step_down), (down, step_down, step_up)):
+            e = ok & (step > thr[lo:hi]) & (step > 3.0 * np.abs(other))
+            near_idx.append(idx[e])
+            far_idx.append(far[e])
+    n, f = np.concatenate(near_idx), np.concatenate(far_idx)
+    mid = ps[n] / rs[n, None] + ps[f] / rs[f, None]
+    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+    return (mid * rs[n, None]).astype(np.float32)

@@ -20,7 +20,7 @@ from ._losses import Cauchy, L2
 from ._objectives import MIData, mutual_information
 
 __all__ = ["AXES", "STATUS", "CalibResult", "Term", "cost", "refine",
-           "refine_mutual_information", "status_message"]
+           "refine_mutual_information", "search_rotation", "status_message"]
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
 """Names of the tangent components (lidar frame)."""
@@ -38,14 +38,19 @@ def status_message(status) -> str:
 class Term(eqx.Module):
     """One objective in a refinement: ``objective(T, data, camera) -> (residuals, valid)``.
 
-    ``data`` holds one frame, or several stacked on a leading axis (``frames=True``),
-    whose residuals are pooled. ``weight`` scales the term's squared residuals.
+    ``data`` (with a ``mask`` field) holds one frame, or several stacked on a leading
+    axis (``frames=True``), whose residuals are pooled. ``weight`` scales the term's
+    squared residuals. ``outside`` is the residual charged to a masked-in point that is
+    not valid at the candidate pose (out of view, on a hole of the map): without it a
+    solver lowers the cost by pushing points out of view. Set it to about the largest
+    residual that still counts as an inlier.
     """
 
     objective: Callable = eqx.field(static=True)
     data: eqx.Module
     loss: eqx.Module = L2()
     weight: jax.Array = eqx.field(default_factory=lambda: jnp.asarray(1.0, jnp.float32))
+    outside: jax.Array = eqx.field(default_factory=lambda: jnp.asarray(0.0, jnp.float32))
     frames: bool = eqx.field(static=True, default=False)
 
 
@@ -53,7 +58,7 @@ class CalibResult(eqx.Module):
     """Result of a refinement.
 
     T_cam_lidar: ``(4, 4)`` refined extrinsic. tangent: ``(6,)`` ``delta`` from the start.
-    cost_initial / cost: mean robust loss per valid point at the start / the end.
+    cost_initial / cost: mean robust loss per point at the start / the end.
     num_points: valid residuals at the end. covariance: ``(6, 6)`` Gauss-Newton
     covariance of ``delta`` (zero rows/columns for fixed axes); stddev: its diagonal's
     square root (metres, radians). status: index into :data:`STATUS`. num_steps: solver steps.
@@ -103,21 +108,21 @@ def _term_residuals(term: Term, T: jax.Array, camera: PinholeCamera):
         r, v = jax.vmap(fn, in_axes=(None, 0, None))(T, term.data, camera)
     else:
         r, v = fn(T, term.data, camera)
-    r, v = r.ravel(), v.ravel()
-    robust = jnp.sqrt(term.weight) * term.loss.robust(r)
-    return jnp.where(v, robust, 0.0), v
+    r, v, m = r.ravel(), v.ravel(), term.data.mask.ravel()
+    robust = jnp.where(v, term.loss.robust(r), jnp.where(m, term.loss.robust(term.outside), 0.0))
+    return jnp.sqrt(term.weight) * robust, v, m
 
 
 def _all_residuals(T, terms, camera):
     parts = [_term_residuals(t, T, camera) for t in terms]
-    return jnp.concatenate([p[0] for p in parts]), jnp.concatenate([p[1] for p in parts])
+    return tuple(jnp.concatenate([p[i] for p in parts]) for i in range(3))
 
 
 def cost(T_cam_lidar: jax.Array, terms: Sequence[Term], camera: PinholeCamera):
-    """Mean robust loss per valid residual of ``terms`` at ``T_cam_lidar``, and the count."""
-    r, v = _all_residuals(T_cam_lidar, terms, camera)
-    n = jnp.sum(v)
-    return 0.5 * jnp.sum(r * r) / jnp.maximum(n, 1), n
+    """Mean robust loss per point of ``terms`` at ``T_cam_lidar`` (points out of view
+    charged ``Term.outside``), and the number of valid points."""
+    r, v, m = _all_residuals(T_cam_lidar, terms, camera)
+    return 0.5 * jnp.sum(r * r) / jnp.maximum(jnp.sum(m), 1), jnp.sum(v)
 
 
 @eqx.filter_jit
@@ -157,8 +162,15 @@ def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solve
                   int(min_points))
 
 
+# BFGS starts from an identity Hessian: solve in units of 1 cm and 0.1 degree so that
+# its first steps are of a sensible size.
+_MI_UNITS = jnp.asarray([0.01] * 3 + [0.1 * jnp.pi / 180] * 3, jnp.float32)
+
+
 @eqx.filter_jit
 def _solve_mi(T0, data, camera, solver, free, max_steps, bins, bandwidth, min_points):
+    free = free * _MI_UNITS
+
     def neg_mi(y, args):
         T = T0 @ se3_exp(y * free)
         return -mutual_information(T, data, camera, bins=bins, bandwidth=bandwidth)[0]
@@ -166,17 +178,18 @@ def _solve_mi(T0, data, camera, solver, free, max_steps, bins, bandwidth, min_po
     y0 = jnp.zeros(6, jnp.float32)
     sol = optx.minimise(neg_mi, solver, y0, max_steps=max_steps, throw=False)
     finite = jnp.all(jnp.isfinite(sol.value))
-    y = jnp.where(finite, sol.value, y0) * free
-    T = T0 @ se3_exp(y)
+    y = jnp.where(finite, sol.value, y0)
+    T = T0 @ se3_exp(y * free)
     c0, c1 = neg_mi(y0, None), neg_mi(y, None)
     _, n = mutual_information(T, data, camera, bins=bins, bandwidth=bandwidth)
     # -N * MI is, up to a constant, a negative log-likelihood: covariance = inv(N * Hessian).
-    outer = free[:, None] * free[None, :]
-    H = n * jax.hessian(neg_mi)(y, None) * outer + jnp.diag(1.0 - free)
-    cov = jnp.linalg.inv(H) * outer
+    on = (free != 0).astype(jnp.float32)
+    outer = on[:, None] * on[None, :]
+    H = n * jax.hessian(neg_mi)(y, None) * outer + jnp.diag(1.0 - on)
+    cov = jnp.linalg.inv(H) * outer * (free[:, None] * free[None, :])
     std = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
     status = _status(sol.result, finite & jnp.isfinite(c1), n, min_points)
-    return CalibResult(T, y, c0, c1, n, cov, std, status, sol.stats["num_steps"])
+    return CalibResult(T, y * free, c0, c1, n, cov, std, status, sol.stats["num_steps"])
 
 
 def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=None,
@@ -192,3 +205,31 @@ def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=N
     solver = solver if solver is not None else optx.BFGS(rtol=1e-5, atol=1e-7)
     return _solve_mi(T0, data, camera, solver, _free_mask(free), int(max_steps), int(bins),
                      float(bandwidth), int(min_points))
+
+
+def search_rotation(T0, score: Callable, *, span_deg: float = 3.0, step_deg: float = 0.75,
+                    chunk: int = 64):
+    """Best rotation on a grid around ``T0``: a coarse global step before local refinement.
+
+    Evaluates ``score(T) -> scalar`` (lower is better; pure JAX) at
+    ``T0 @ se3_exp((0, 0, 0, w))`` for every ``w`` on a cubic grid of ``+-span_deg`` in
+    steps of ``step_deg`` (``(2 span/step + 1)^3`` poses, ``chunk`` at a time), and
+    returns ``(T_best, score_best)``. Rotation errors of a few degrees move projected
+    points by tens of pixels, beyond the basin of a local solver; translation errors of
+    centimetres do not, and are left to the local refinement.
+    """
+    half = int(round(span_deg / step_deg))
+    axis = jnp.arange(-half, half + 1, dtype=jnp.float32) * jnp.deg2rad(step_deg)
+    grid = jnp.stack(jnp.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    return _search(jnp.asarray(T0, jnp.float32), score, grid, int(chunk))
+
+
+@eqx.filter_jit
+def _search(T0, score, grid, chunk):
+    def one(w):
+        return score(T0 @ se3_exp(jnp.concatenate([jnp.zeros(3, w.dtype), w])))
+
+    values = jax.lax.map(one, grid, batch_size=chunk)
+    values = jnp.where(jnp.isfinite(values), values, jnp.inf)
+    best = jnp.argmin(values)
+    return T0 @ se3_exp(jnp.concatenate([jnp.zeros(3, grid.dtype), grid[best]])), values[best]

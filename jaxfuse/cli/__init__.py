@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
+    "calibrate": ("jaxfuse.cli.calibrate", "refine a lidar -> camera extrinsic from recorded frames"),
 }
 
 

@@ -1,0 +1,155 @@
+"""Writes 03_calibration_refinement.ipynb (without outputs). Run: python notebooks/build_03_calibration_refinement.py"""
+
+from pathlib import Path
+
+import nbformat as nbf
+
+cells = []
+
+
+def md(text):
+    cells.append(nbf.v4.new_markdown_cell(text.strip()))
+
+
+def code(text):
+    cells.append(nbf.v4.new_code_cell(text.strip()))
+
+
+md("""
+# 03 · Calibration refinement: lidar -> camera extrinsic from one recorded frame
+
+`jaxfuse.calib` refines an extrinsic `T_cam_lidar` on the SE(3) tangent,
+`T = T0 @ se3_exp(delta)`, by Levenberg-Marquardt (optimistix) on robust residuals:
+
+* **stereo**: disparity of each projected lidar point minus the SGBM disparity sampled there (pixels);
+* **edges**: distance from each projected lidar depth edge to the nearest image edge (pixels);
+* **mi**: mutual information of lidar reflectance and image grey level (maximised with BFGS).
+
+This notebook uses the shared KITTI frame: the cost landscape around the given calibration, a
+refinement from a perturbed start, the projected cloud before/after, and errors over a few seeds.
+The full evaluation (three rigs, 10 seeds, basin) is `benchmarks/calib_eval.py`.
+""")
+
+code("""
+import os, time
+from pathlib import Path
+import numpy as np
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+from jaxfuse import calib
+from jaxfuse.geometry import se3_exp
+
+data = Path(os.environ.get("JAXFUSE_DATA", "../../shared/data"))
+if not data.is_dir():
+    data = Path("../shared/data")
+frame, camera, T_ref, raw = calib.from_kitti(data / "kitti" / "training", 0, stereo=True)
+print(frame.points.shape, "lidar points;", camera.width, "x", camera.height, "image")
+""")
+
+md("""
+## Cost landscape along each tangent axis around the given calibration
+
+The fine-stage terms, built with the public pieces: `smooth_disparity`, `edge_distance`,
+`lidar_edges`, `StereoData`/`EdgeData`, `Term`. Axes are those of the lidar frame
+(x forward, y left, z up).
+""")
+
+code("""
+points = jnp.asarray(frame.points, jnp.float32)
+stereo = calib.StereoData(points, jnp.ones(len(points), bool),
+                          jnp.asarray(calib.smooth_disparity(frame.disparity, 1.0)),
+                          jnp.float32(frame.focal_baseline))
+edge_pts = jnp.asarray(calib.lidar_edges(frame.points, frame.rings))
+edges = calib.EdgeData(edge_pts, jnp.ones(len(edge_pts), bool),
+                       jnp.asarray(calib.edge_distance(frame.image, sigma=1.0, max_distance=8.0)))
+terms = {"stereo": [calib.Term(calib.stereo_residuals, stereo, calib.GemanMcClure(0.5), outside=2.0)],
+         "edges": [calib.Term(calib.edge_residuals, edges, calib.GemanMcClure(1.0), outside=8.0)]}
+
+import jax
+costs = {k: jax.jit(lambda T, t=t: calib.cost(T, t, camera)[0]) for k, t in terms.items()}
+steps = np.linspace(-1, 1, 21)
+span = [0.2] * 3 + [np.deg2rad(1.0)] * 3
+fig, axes = plt.subplots(1, 6, figsize=(16, 2.6), sharey=False)
+T0 = jnp.asarray(T_ref, jnp.float32)
+for i, ax in enumerate(axes):
+    for name, f in costs.items():
+        vals = [float(f(T0 @ se3_exp(jnp.asarray(np.eye(6)[i] * s * span[i], jnp.float32))))
+                for s in steps]
+        ax.plot(steps * (100 if i < 3 else 1), np.array(vals) / vals[10], label=name)
+    ax.set_title(calib.AXES[i] + (" (cm)" if i < 3 else " (deg)"))
+axes[0].legend(); axes[0].set_ylabel("cost / cost at given T")
+plt.tight_layout(); plt.show()
+""")
+
+md("""
+Rotation is sharply constrained by both objectives. Forward translation (x) is the weakest
+axis: the road and the long side walls of this street map onto themselves when the sensor
+moves forward, so only surfaces facing the camera (car backs, house fronts) constrain it.
+""")
+
+md("## Refinement from a 2° / 10 cm perturbation")
+
+code("""
+def perturb(T, seed, deg=2.0, cm=10.0):
+    rng = np.random.default_rng(seed)
+    a, b = rng.normal(size=3), rng.normal(size=3)
+    P = np.asarray(se3_exp(jnp.asarray(np.r_[b / np.linalg.norm(b) * cm / 100,
+                                             a / np.linalg.norm(a) * np.deg2rad(deg)], jnp.float32)))
+    return P @ T
+
+def errors(T, T_ref):
+    D = np.linalg.inv(T_ref) @ np.asarray(T, np.float64)
+    return (np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))),
+            100 * np.linalg.norm(D[:3, 3]))
+
+T_start = perturb(T_ref, 0)
+trace = [errors(T_start, T_ref)]
+t = time.perf_counter()
+result, used = calib.calibrate(T_start, [frame], camera,
+                               progress=lambda i, r: trace.append(errors(r.T_cam_lidar, T_ref)))
+print(f"{used}: {time.perf_counter() - t:.1f} s (includes compilation), "
+      f"{calib.status_message(result.status)}, cost {float(result.cost_initial):.3f} -> {float(result.cost):.3f}")
+for i, (deg, cm) in enumerate(trace):
+    print(f"{'start' if i == 0 else 'stage %d' % i}: rotation error {deg:.3f} deg, translation error {cm:.2f} cm")
+std = np.asarray(result.stddev)
+print("Gauss-Newton 1-sigma (noise only, a lower bound):", np.round(100 * std[:3], 2), "cm",
+      np.round(np.degrees(std[3:]), 3), "deg")
+""")
+
+md("## Lidar points over the image, before and after")
+
+code("""
+def overlay(ax, T, title):
+    p = frame.points @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+    z = p[:, 2]; front = z > 1
+    u = camera.fx * p[front, 0] / z[front] + camera.cx
+    v = camera.fy * p[front, 1] / z[front] + camera.cy
+    ok = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    ax.imshow(frame.image); ax.scatter(u[ok], v[ok], c=1 / z[front][ok], s=0.3, cmap="jet")
+    ax.set_title(title); ax.axis("off")
+
+fig, axes = plt.subplots(2, 1, figsize=(12, 7.5))
+overlay(axes[0], T_start, "start: %.2f deg / %.1f cm from the given calibration" % errors(T_start, T_ref))
+overlay(axes[1], result.T_cam_lidar, "refined: %.2f deg / %.1f cm" % errors(result.T_cam_lidar, T_ref))
+plt.tight_layout(); plt.show()
+""")
+
+md("## Errors over seeds (KITTI stereo; warm, no recompilation)")
+
+code("""
+errs, times = [], []
+for seed in range(1, 6):
+    t = time.perf_counter()
+    r, _ = calib.calibrate(perturb(T_ref, seed), [frame], camera)
+    r.T_cam_lidar.block_until_ready(); times.append(time.perf_counter() - t)
+    errs.append(errors(r.T_cam_lidar, T_ref))
+errs = np.array(errs)
+print("rotation error deg: median %.3f worst %.3f" % (np.median(errs[:, 0]), errs[:, 0].max()))
+print("translation error cm: median %.2f worst %.2f" % (np.median(errs[:, 1]), errs[:, 1].max()))
+print("seconds per refinement (warm): median %.2f" % np.median(times))
+""")
+
+nb = nbf.v4.new_notebook()
+nb["cells"] = cells
+nb["metadata"]["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+nbf.write(nb, Path(__file__).with_name("03_calibration_refinement.ipynb"))
