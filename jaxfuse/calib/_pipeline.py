@@ -20,8 +20,8 @@ from ._losses import Cauchy, GemanMcClure
 from ._objectives import (EdgeData, MIData, StereoData, edge_residuals, mutual_information,
                           stereo_residuals)
 from ._prepare import edge_distance, lidar_edges, smooth_disparity, to_grey
-from ._refine import (CalibResult, Term, cost, refine, refine_mutual_information,
-                      search_rotation)
+from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
+                      refine_mutual_information, search_rotation)
 
 __all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "calibrate"]
 
@@ -132,18 +132,20 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight):
         disp = np.stack([smooth_disparity(f.disparity, stage.smooth * px) for f in frames])
         fb = np.array([f.focal_baseline for f in frames], np.float32)
         data = StereoData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(disp), jnp.asarray(fb))
-        terms.append(Term(stereo_residuals, data, loss(stage.scale), frames=True))
+        terms.append(Term(stereo_residuals, data, loss(stage.scale),
+                          outside=jnp.float32(2.0 * stage.scale), frames=True))
     if "edges" in kind:
         n = _bucket(max(len(e) for e in edges))
         pts = _pad(edges, n)
         mask = _pad([np.ones(len(e), bool) for e in edges], n, False)
         sigma = max(stage.smooth, 1.0) * px
         far = 3 * sigma + 5
-        dist = np.stack([edge_distance(f.image, sigma=sigma, blur=max(1.0, 0.5 * sigma),
-                                       max_distance=far) for f in frames])
+        dist = np.stack([edge_distance(f.image, sigma=sigma, blur=px, max_distance=far)
+                         for f in frames])
         data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
         terms.append(Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
-                          weight=jnp.float32(edge_weight), frames=True))
+                          weight=jnp.float32(edge_weight),
+                          outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px), frames=True))
     return terms
 
 
@@ -179,7 +181,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         terms = [_visible_at(T, t, camera)
                  for t in _terms(kind, frames, sel, edges, stage, px, edge_weight)]
         if i == 0 and search_deg > 0:
-            T, _ = search_rotation(T, eqx.Partial(_mean_cost, tuple(terms), camera),
+            T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
                                    span_deg=search_deg)
         result = refine(T, terms, camera, free=stage.free, max_steps=stage.max_steps)
         T = result.T_cam_lidar
@@ -200,8 +202,13 @@ def _visible_at(T, term: Term, camera) -> Term:
     return eqx.tree_at(lambda t: t.data.mask, term, term.data.mask & valid)
 
 
-def _mean_cost(terms, camera, T):
-    return cost(T, terms, camera)[0]
+def _search_score(terms, camera, T):
+    """Mean loss over the points visible at ``T``; poses that lose more than half of
+    the stage's points score ``inf`` (otherwise an empty view would score best)."""
+    r, v, m = _all_residuals(T, terms, camera)
+    n = jnp.sum(v)
+    score = 0.5 * jnp.sum(jnp.where(v, r * r, 0.0)) / jnp.maximum(n, 1)
+    return jnp.where(n >= 0.5 * jnp.sum(m), score, jnp.inf)
 
 
 def _neg_mi(data, camera, T):

@@ -42,20 +42,23 @@ def smooth_disparity(disparity: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float = 30.0,
-                  blur: float = 1.0) -> np.ndarray:
+                  blur: float = 1.0, edge_fraction: float = 0.1) -> np.ndarray:
     """Distance (pixels, float32 ``(H, W)``) to the nearest Canny edge of ``image``.
 
-    ``blur`` (pixels) smooths the image before Canny (fewer texture edges); the
-    distance is truncated at ``max_distance`` and then Gaussian-smoothed with
-    ``sigma`` (pixels) so that it is differentiable at the edges themselves. Large
-    ``sigma``/``blur`` give a wide, coarse basin; small ones a precise optimum.
+    ``blur`` (pixels) smooths the image before Canny; the Canny thresholds adapt to
+    the image: the upper one keeps roughly the strongest ``edge_fraction`` of
+    gradients, the lower one is half of it. The distance is truncated at
+    ``max_distance`` and then Gaussian-smoothed with ``sigma`` (pixels), so that it is
+    differentiable at the edges themselves; a large ``sigma`` gives a wide, coarse
+    basin, a small one a precise optimum.
     """
     grey = to_grey(image)
     if blur > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), blur)
-    median = float(np.median(grey))
-    lo, hi = max(0.0, 0.66 * median), min(255.0, 1.33 * median)
-    edges = cv2.Canny(grey, lo, hi, L2gradient=True)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    hi = max(float(np.percentile(np.hypot(gx, gy), 100 * (1 - edge_fraction))), 1.0)
+    edges = cv2.Canny(grey, 0.5 * hi, hi, L2gradient=True)
     dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
     dist = np.minimum(dist, max_distance).astype(np.float32)
     if sigma > 0:
