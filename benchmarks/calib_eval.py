@@ -5,8 +5,8 @@ calibration by a random rotation of ``--deg`` degrees about a random axis and a
 translation of ``--cm`` centimetres in a random direction, refine, and report the
 rotation (deg) and translation (cm) error of the result against the given
 calibration: median and worst over ``--seeds`` seeds. ``--basin`` also reports the
-largest perturbation on a ladder still recovered (within 0.6 deg / 6 cm) in 9 of 10
-seeds. Timing: the first refinement includes compilation, the rest are warm.
+largest perturbation on a ladder still recovered in 9 of 10 seeds, within 0.6 deg and
+6 cm, and within 0.6 deg alone (rotation only). Timing: the first refinement includes compilation, the rest are warm.
 
     python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin]
 """
@@ -104,15 +104,21 @@ def main(argv=None):
               f"first {row['seconds_first_incl_compile']:.1f} s, warm "
               f"{row['seconds_warm_median']:.2f} s", flush=True)
         if args.basin:
-            basin = None
+            # Two criteria: the full one (0.6 deg and 6 cm) and rotation only (0.6 deg).
+            basin, basin_rot, full_holds = None, None, True
             for deg, cm in LADDER:
                 e, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
                 ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
-                print(f"{name:13s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 recovered", flush=True)
-                if ok < 9:
+                ok_rot = int(np.sum(e[:, 0] <= 0.6))
+                print(f"{name:13s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 within 0.6 deg and "
+                      f"6 cm, {ok_rot}/10 within 0.6 deg", flush=True)
+                full_holds = full_holds and ok >= 9
+                if full_holds:
+                    basin = [deg, cm]
+                if ok_rot < 9:
                     break
-                basin = [deg, cm]
-            row["basin"] = basin
+                basin_rot = [deg, cm]
+            row["basin"], row["basin_rotation_only"] = basin, basin_rot
         report[name] = row
     if args.json:
         from jaxfuse._atomic import write_json

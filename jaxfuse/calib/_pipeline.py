@@ -53,13 +53,16 @@ class Stage:
     """One coarse-to-fine stage; lengths in pixels at a 720 px focal length (scaled up
     with the camera's focal). ``free=None`` refines all six axes. The loss is Cauchy
     with ``scale``, or Geman-McClure when ``redescending`` (gross outliers such as
-    depth-edge mixing stop pulling; use it last, near the optimum: it is non-convex)."""
+    depth-edge mixing stop pulling; use it last, near the optimum: it is non-convex).
+    ``degenerate``: see :func:`refine` (directions observed this much worse than the
+    best one are held)."""
 
     smooth: float
     scale: float
     free: tuple[str, ...] | None = None
     max_steps: int = 50
     redescending: bool = False
+    degenerate: float = 0.0
 
 
 DEFAULT_STAGES = (
@@ -183,7 +186,8 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         if i == 0 and search_deg > 0:
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
                                    span_deg=search_deg)
-        result = refine(T, terms, camera, free=stage.free, max_steps=stage.max_steps)
+        result = refine(T, terms, camera, free=stage.free, max_steps=stage.max_steps,
+                        degenerate=stage.degenerate)
         T = result.T_cam_lidar
         if progress is not None:
             progress(i, result)

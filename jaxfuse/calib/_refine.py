@@ -61,7 +61,9 @@ class CalibResult(eqx.Module):
     cost_initial / cost: mean robust loss per point at the start / the end.
     num_points: valid residuals at the end. covariance: ``(6, 6)`` Gauss-Newton
     covariance of ``delta`` (zero rows/columns for fixed axes); stddev: its diagonal's
-    square root (metres, radians). status: index into :data:`STATUS`. num_steps: solver steps.
+    square root (metres, radians). status: index into :data:`STATUS`. num_steps: solver
+    steps. held: ``(6,)`` per axis, the share (0-1) of it in directions held at the
+    start as unobservable (``degenerate``); their uncertainty is not in ``covariance``.
     """
 
     T_cam_lidar: jax.Array
@@ -73,6 +75,7 @@ class CalibResult(eqx.Module):
     stddev: jax.Array
     status: jax.Array
     num_steps: jax.Array
+    held: jax.Array
 
 
 def _free_mask(free) -> jax.Array:
@@ -84,15 +87,6 @@ def _free_mask(free) -> jax.Array:
     if bad or not names:
         raise ValueError(f"free must name tangent axes from {AXES}, got {free!r}")
     return jnp.asarray([float(a in names) for a in AXES], jnp.float32)
-
-
-def _gn_covariance(J, r, n, free):
-    """``sigma^2 (J^T J)^+`` over the free axes, zero elsewhere; ``sigma^2 = |r|^2 / dof``."""
-    outer = free[:, None] * free[None, :]
-    H = J.T @ J * outer + jnp.diag(1.0 - free)
-    dof = jnp.maximum(n - jnp.sum(free), 1.0)
-    cov = jnp.sum(r * r) / dof * jnp.linalg.inv(H) * outer
-    return cov, jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
 
 
 def _status(result, finite, n, min_points):
@@ -125,31 +119,58 @@ def cost(T_cam_lidar: jax.Array, terms: Sequence[Term], camera: PinholeCamera):
     return 0.5 * jnp.sum(r * r) / jnp.maximum(jnp.sum(m), 1), jnp.sum(v)
 
 
+# Solver units: 1 cm and 0.1 degree, so that the tangent's components are comparable
+# (for LM's damping, BFGS's first steps and the observability test).
+_UNITS = jnp.asarray([0.01] * 3 + [0.1 * jnp.pi / 180] * 3, jnp.float32)
+
+
 @eqx.filter_jit
-def _solve(T0, terms, camera, solver, free, max_steps, min_points):
+def _solve(T0, terms, camera, solver, free, max_steps, min_points, degenerate):
+    def residuals(delta):
+        return _all_residuals(T0 @ se3_exp(delta), terms, camera)[0]
+
+    # Observability at the start: directions (in solver units) whose Gauss-Newton
+    # information is below `degenerate` times the best one are held at the start.
+    D = jnp.diag(free * _UNITS)
+    J0 = jax.jacfwd(residuals)(jnp.zeros(6, jnp.float32)) @ D
+    w, V = jnp.linalg.eigh(J0.T @ J0)
+    keep = (w >= jnp.maximum(degenerate, 1e-9) * jnp.max(w)).astype(jnp.float32)
+    basis = D @ (V * keep) @ V.T
+
     def fn(y, args):
-        return _all_residuals(T0 @ se3_exp(y * free), terms, camera)[0]
+        return residuals(basis @ y)
 
     y0 = jnp.zeros(6, jnp.float32)
     sol = optx.least_squares(fn, solver, y0, max_steps=max_steps, throw=False)
     finite = jnp.all(jnp.isfinite(sol.value))
-    y = jnp.where(finite, sol.value, y0) * free
-    T = T0 @ se3_exp(y)
+    y = jnp.where(finite, sol.value, y0)
+    delta = basis @ y
+    T = T0 @ se3_exp(delta)
     c0, _ = cost(T0, terms, camera)
     c1, n = cost(T, terms, camera)
-    cov, std = _gn_covariance(jax.jacfwd(fn)(y, None), fn(y, None), n, free)
+    J = jax.jacfwd(residuals)(delta) @ basis
+    r = residuals(delta)
+    dof = jnp.maximum(n - jnp.sum(keep), 1.0)
+    cov = basis @ (jnp.sum(r * r) / dof * jnp.linalg.pinv(J.T @ J)) @ basis.T
+    std = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
+    held = jnp.diag((V * (1.0 - keep)) @ V.T) * (free > 0)
     status = _status(sol.result, finite & jnp.isfinite(c1), n, min_points)
-    return CalibResult(T, y, c0, c1, n, cov, std, status, sol.stats["num_steps"])
+    return CalibResult(T, delta, c0, c1, n, cov, std, status, sol.stats["num_steps"], held)
 
 
 def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solver=None,
-           max_steps: int = 50, min_points: int = 30) -> CalibResult:
+           max_steps: int = 50, min_points: int = 30, degenerate: float = 0.0) -> CalibResult:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) by robust least squares over ``terms``.
 
     ``free``: tangent axes to refine (names from :data:`AXES`, e.g. ``("y", "rx",
     "rz")``); the others stay at ``T0``'s value. ``solver``: an optimistix
     least-squares solver (default ``LevenbergMarquardt(rtol=1e-5, atol=1e-7)``).
-    Fewer than ``min_points`` valid residuals at the end gives status 3. Compiles once
+    Fewer than ``min_points`` valid residuals at the end gives status 3.
+    ``degenerate`` > 0 holds at ``T0`` every direction of the tangent (in units of 1 cm
+    and 0.1 degree) whose Gauss-Newton information at the start is below
+    ``degenerate`` times the best-observed one (a degeneracy-aware update: a flat
+    direction is where a biased objective drifts furthest); see ``CalibResult.held``.
+    Compiles once
     per shapes of ``terms``; reuse it across coarse-to-fine stages of equal shapes.
     """
     T0 = jnp.asarray(T0, jnp.float32)
@@ -159,17 +180,12 @@ def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solve
         raise ValueError("refine needs at least one Term")
     solver = solver if solver is not None else optx.LevenbergMarquardt(rtol=1e-5, atol=1e-7)
     return _solve(T0, tuple(terms), camera, solver, _free_mask(free), int(max_steps),
-                  int(min_points))
-
-
-# BFGS starts from an identity Hessian: solve in units of 1 cm and 0.1 degree so that
-# its first steps are of a sensible size.
-_MI_UNITS = jnp.asarray([0.01] * 3 + [0.1 * jnp.pi / 180] * 3, jnp.float32)
+                  int(min_points), jnp.float32(degenerate))
 
 
 @eqx.filter_jit
 def _solve_mi(T0, data, camera, solver, free, max_steps, bins, bandwidth, min_points):
-    free = free * _MI_UNITS
+    free = free * _UNITS
 
     def neg_mi(y, args):
         T = T0 @ se3_exp(y * free)
@@ -189,7 +205,8 @@ def _solve_mi(T0, data, camera, solver, free, max_steps, bins, bandwidth, min_po
     cov = jnp.linalg.inv(H) * outer * (free[:, None] * free[None, :])
     std = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
     status = _status(sol.result, finite & jnp.isfinite(c1), n, min_points)
-    return CalibResult(T, y * free, c0, c1, n, cov, std, status, sol.stats["num_steps"])
+    return CalibResult(T, y * free, c0, c1, n, cov, std, status, sol.stats["num_steps"],
+                       jnp.zeros(6, jnp.float32))
 
 
 def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=None,
