@@ -67,7 +67,7 @@ terms = {"stereo": [calib.Term(calib.stereo_residuals, stereo, calib.GemanMcClur
 
 import jax
 costs = {k: jax.jit(lambda T, t=t: calib.cost(T, t, camera)[0]) for k, t in terms.items()}
-steps = np.linspace(-1, 1, 21)
+steps = np.linspace(-1, 1, 11)
 span = [0.2] * 3 + [np.deg2rad(1.0)] * 3
 fig, axes = plt.subplots(1, 6, figsize=(16, 2.6), sharey=False)
 T0 = jnp.asarray(T_ref, jnp.float32)
@@ -75,7 +75,7 @@ for i, ax in enumerate(axes):
     for name, f in costs.items():
         vals = [float(f(T0 @ se3_exp(jnp.asarray(np.eye(6)[i] * s * span[i], jnp.float32))))
                 for s in steps]
-        ax.plot(steps * (100 if i < 3 else 1), np.array(vals) / vals[10], label=name)
+        ax.plot(steps * (100 if i < 3 else 1), np.array(vals) / vals[5], label=name)
     ax.set_title(calib.AXES[i] + (" (cm)" if i < 3 else " (deg)"))
 axes[0].legend(); axes[0].set_ylabel("cost / cost at given T")
 plt.tight_layout(); plt.show()
@@ -138,7 +138,7 @@ md("## Errors over seeds (KITTI stereo; warm, no recompilation)")
 
 code("""
 errs, times = [], []
-for seed in range(1, 6):
+for seed in range(1, 4):
     t = time.perf_counter()
     r, _ = calib.calibrate(perturb(T_ref, seed), [frame], camera)
     r.T_cam_lidar.block_until_ready(); times.append(time.perf_counter() - t)
