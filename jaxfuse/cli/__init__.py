@@ -18,6 +18,7 @@ COMMANDS = {
     "correct": ("jaxfuse.cli.correct", "correct KITTI stereo depth with a planar lidar scan"),
     "upsample": ("jaxfuse.cli.upsample", "densify a multi-beam lidar scan on its range image"),
     "colorize": ("jaxfuse.cli.colorize", "colour a lidar scan from a calibrated camera image"),
+    "calibrate": ("jaxfuse.cli.calibrate", "refine a lidar -> camera extrinsic from recorded frames"),
 }
 
 

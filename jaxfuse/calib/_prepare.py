@@ -1,0 +1,132 @@
+"""Front end (numpy / OpenCV): the maps and point sets the objectives sample.
+
+These run once per frame and stage, outside the differentiated path: they do not
+depend on the extrinsic being refined.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["edge_distance", "lidar_edges", "smooth_disparity", "to_grey"]
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """``(H, W)`` uint8 grey from an RGB ``(H, W, 3)`` or grey uint8 image."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    if image.ndim == 2:
+        return image
+    raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {image.shape}")
+
+
+def smooth_disparity(disparity: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing that ignores NaN (normalised convolution), ``sigma`` in pixels.
+
+    Pixels where less than a fifth of the kernel's weight is valid stay NaN.
+    """
+    disparity = np.asarray(disparity, dtype=np.float32)
+    if sigma <= 0:
+        return disparity.copy()
+    valid = np.isfinite(disparity)
+    num = cv2.GaussianBlur(np.where(valid, disparity, 0).astype(np.float32), (0, 0), sigma)
+    den = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+    out = np.full_like(disparity, np.nan)
+    keep = den > 0.2
+    out[keep] = num[keep] / den[keep]
+    return out
+
+
+def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float = 30.0,
+                  blur: float = 1.0, edge_fraction: float = 0.1) -> np.ndarray:
+    """Distance (pixels, float32 ``(H, W)``) to the nearest Canny edge of ``image``.
+
+    ``blur`` (pixels) smooths the image before Canny; the Canny thresholds adapt to
+    the image: the upper one keeps roughly the strongest ``edge_fraction`` of
+    gradients, the lower one is half of it. The distance is truncated at
+    ``max_distance`` and then Gaussian-smoothed with ``sigma`` (pixels), so that it is
+    differentiable at the edges themselves; a large ``sigma`` gives a wide, coarse
+    basin, a small one a precise optimum.
+    """
+    grey = to_grey(image)
+    if blur > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), blur)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    hi = max(float(np.percentile(np.hypot(gx, gy), 100 * (1 - edge_fraction))), 1.0)
+    edges = cv2.Canny(grey, 0.5 * hi, hi, L2gradient=True)
+    dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
+    dist = np.minimum(dist, max_distance).astype(np.float32)
+    if sigma > 0:
+        dist = cv2.GaussianBlur(dist, (0, 0), sigma)
+    return dist
+
+
+def lidar_edges(points: np.ndarray, rings: np.ndarray, *, min_jump: float = 0.5,
+                rel_jump: float = 0.1, max_gap_deg: float = 1.0,
+                across_rings: bool = True) -> np.ndarray:
+    """``(M, 3)`` points on the near side of the depth discontinuities of a scan.
+
+    A pair of neighbouring returns is an edge when the far one is farther by more than
+    ``max(min_jump, rel_jump * range)`` metres. Neighbours are consecutive points of a
+    ring (sorted by azimuth) and the azimuth-nearest point of the ring above and
+    below, at most ``max_gap_deg`` apart in azimuth; across rings the jump must also
+    be three times the step to the opposite ring, so that ground rings, whose ranges
+    grow apart smoothly, are not edges. The true boundary lies somewhere between the
+    two rays, so each edge point is placed at the foreground range on the ray halfway
+    between them: the foreground return itself would sit up to a whole ring spacing
+    (about 5 px on KITTI) inside the object and bias the fit. ``across_rings=False``
+    keeps only the edges found along rings.
+    """
+    points = np.asarray(points, dtype=np.float64)[:, :3] if np.ndim(points) == 2 else None
+    rings = np.asarray(rings)
+    if points is None or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {np.shape(points)}")
+    if rings.shape != (len(points),):
+        raise ValueError(f"rings must have shape ({len(points)},), got {rings.shape}")
+    r = np.linalg.norm(points, axis=1)
+    az = np.arctan2(points[:, 1], points[:, 0])
+    order = np.lexsort((az, rings))
+    rs, azs, rg, ps = r[order], az[order], rings[order], points[order]
+    gap = np.deg2rad(max_gap_deg)
+    thr = np.maximum(min_jump, rel_jump * rs)
+    near_idx, far_idx = [], []
+    # along the ring
+    i = np.arange(len(rs) - 1)
+    same = (rg[1:] == rg[:-1]) & (np.abs(azs[1:] - azs[:-1]) <= gap)
+    a = same & (rs[1:] - rs[:-1] > thr[:-1])
+    b = same & (rs[:-1] - rs[1:] > thr[1:])
+    near_idx += [i[a], i[b] + 1]
+    far_idx += [i[a] + 1, i[b]]
+    # across rings
+    ids, starts = np.unique(rg, return_index=True)
+    bounds = dict(zip(ids.tolist(), zip(starts, np.r_[starts[1:], len(rg)])))
+
+    def nearest(lo, hi, other):
+        """Index (into the sorted arrays) of the azimuth-nearest point of ring ``other``."""
+        if other not in bounds or bounds[other][1] - bounds[other][0] < 2:
+            return np.full(hi - lo, -1)
+        c, d = bounds[other]
+        az_o = azs[c:d]
+        j = np.clip(np.searchsorted(az_o, azs[lo:hi]), 1, len(az_o) - 1)
+        j = np.where(np.abs(azs[lo:hi] - az_o[j - 1]) < np.abs(azs[lo:hi] - az_o[j]), j - 1, j)
+        return np.where(np.abs(azs[lo:hi] - az_o[j]) <= gap, c + j, -1)
+
+    for ring, (lo, hi) in (bounds.items() if across_rings else ()):
+        idx = np.arange(lo, hi)
+        up, down = nearest(lo, hi, ring - 1), nearest(lo, hi, ring + 1)
+        ok = (up >= 0) & (down >= 0)
+        step_up = np.where(ok, rs[up] - rs[lo:hi], 0.0)
+        step_down = np.where(ok, rs[down] - rs[lo:hi], 0.0)
+        for far, step, other in ((up, step_up, step_down), (down, step_down, step_up)):
+            e = ok & (step > thr[lo:hi]) & (step > 3.0 * np.abs(other))
+            near_idx.append(idx[e])
+            far_idx.append(far[e])
+    n, f = np.concatenate(near_idx), np.concatenate(far_idx)
+    mid = ps[n] / rs[n, None] + ps[f] / rs[f, None]
+    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+    return (mid * rs[n, None]).astype(np.float32)

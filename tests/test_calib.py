@@ -1,0 +1,340 @@
+"""Calibration refinement: sampler, losses, objectives (gradients vs finite differences),
+recovery of a known perturbation on a synthetic scene and on real KITTI data, CLI."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from jaxfuse import calib
+from jaxfuse._sampling import bilinear
+from jaxfuse.geometry import PinholeCamera, project, se3_exp, transform_points
+
+# ----------------------------------------------------------------------------- helpers
+
+W, H, F = 480, 192, 300.0
+CX, CY = W / 2 - 0.5, H / 2 - 0.5
+CAMERA = PinholeCamera(fx=F, fy=F, cx=CX, cy=CY, width=W, height=H)
+FB = F * 0.5  # focal * baseline
+# velodyne-like lidar axes (x forward, y left, z up) -> camera (x right, y down, z forward)
+R_CAM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def _rot(w):
+    return np.asarray(se3_exp(jnp.asarray(np.r_[0, 0, 0, w], jnp.float32)))[:3, :3]
+
+
+def _true_extrinsic():
+    T = np.eye(4)
+    T[:3, :3] = _rot([0.02, -0.01, 0.015]) @ R_CAM_LIDAR
+    T[:3, 3] = [0.05, -0.2, -0.1]
+    return T
+
+
+def _perturb(T, deg, cm, seed):
+    rng = np.random.default_rng(seed)
+    a, b = rng.normal(size=3), rng.normal(size=3)
+    P = np.eye(4)
+    P[:3, :3] = _rot(a / np.linalg.norm(a) * np.deg2rad(deg))
+    P[:3, 3] = b / np.linalg.norm(b) * cm / 100
+    return P @ T
+
+
+def _errors(T, T_ref):
+    D = np.linalg.inv(T_ref) @ np.asarray(T, np.float64)
+    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+    return angle, 100 * np.linalg.norm(D[:3, 3])
+
+
+# Fronto-parallel boxes (X range, Y range, depth Z, grey) in front of a slanted wall
+# Z = 14 + 0.1 X over a ground plane Y = 1.6 (camera frame, metres).
+_BOXES = [(-3.6, -1.2, -1.0, 0.2, 4.0, 230), (0.7, 3.5, -2.4, 0.7, 7.0, 15),
+          (2.2, 3.2, -0.8, 0.5, 4.0, 170), (-1.0, 0.0, -1.6, -0.6, 6.0, 200)]
+
+
+def _cast(origin, dirs):
+    """Range along unit ``dirs`` (M, 3) from ``origin`` (camera frame) and the grey level hit."""
+    o = np.asarray(origin, np.float64)
+    t_best = np.full(len(dirs), np.inf)
+    grey = np.zeros(len(dirs))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (14.0 + 0.1 * o[0] - o[2]) / (dirs[:, 2] - 0.1 * dirs[:, 0])     # wall
+        hit = t > 0
+        t_best[hit], grey[hit] = t[hit], 90 + 8 * np.sin(4 * (o[0] + t[hit] * dirs[hit, 0]))
+        t = (1.6 - o[1]) / dirs[:, 1]                                         # ground
+        hit = (t > 0) & (t < t_best)
+        t_best[hit], grey[hit] = t[hit], 140
+        for x0, x1, y0, y1, z, g in _BOXES:
+            t = (z - o[2]) / dirs[:, 2]
+            p = o + t[:, None] * dirs
+            hit = (t > 0) & (t < t_best) & (p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) \
+                & (p[:, 1] < y1)
+            t_best[hit], grey[hit] = t[hit], g
+    return t_best, grey
+
+
+def _synthetic_frame():
+    """A CalibFrame of the box scene: exact stereo disparity and grey image from the
+    camera, a 48-ring scan ray-cast from the lidar (so occlusions differ as in reality)."""
+    T = _true_extrinsic()
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([(u - CX) / F, (v - CY) / F, np.ones_like(u)], -1).reshape(-1, 3)
+    norm = np.linalg.norm(rays, axis=1)
+    t, grey = _cast(np.zeros(3), rays / norm[:, None])
+    depth = (t / norm).reshape(H, W)
+    elevation = np.deg2rad(np.linspace(10.0, -15.0, 48))
+    azimuth = np.deg2rad(np.arange(-40.0, 40.0, 0.25))
+    el, az = np.meshgrid(elevation, azimuth, indexing="ij")
+    d_lidar = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+    d_lidar = d_lidar.reshape(-1, 3)
+    r, _ = _cast(T[:3, 3], d_lidar @ T[:3, :3].T)
+    rings = np.repeat(np.arange(48), len(azimuth))
+    keep = np.isfinite(r) & (r < 60)
+    image = np.repeat(grey.reshape(H, W).astype(np.uint8)[:, :, None], 3, axis=2)
+    frame = calib.CalibFrame(points=(d_lidar * r[:, None])[keep].astype(np.float32),
+                             image=image, rings=rings[keep], intensity=None,
+                             disparity=(FB / depth).astype(np.float32), focal_baseline=FB)
+    return frame, T
+
+
+SYNTH_STAGES = (calib.Stage(smooth=4.0, scale=2.0, free=("rx", "ry", "rz")),
+                calib.Stage(smooth=2.0, scale=1.0),
+                calib.Stage(smooth=0.0, scale=0.5, redescending=True))
+
+# ----------------------------------------------------------------------------- sampler
+
+
+def test_bilinear_matches_numpy_and_rejects_nan():
+    rng = np.random.default_rng(0)
+    img = rng.normal(size=(7, 9)).astype(np.float32)
+    img[3, 4] = np.nan
+    uv = np.array([[0.0, 0.0], [8.0, 6.0], [2.25, 1.5], [3.5, 2.5], [4.2, 3.1], [-0.1, 2.0],
+                   [8.5, 1.0]], np.float32)
+    vals, ok = bilinear(jnp.asarray(img), jnp.asarray(uv))
+    x0, y0 = 2, 1
+    ref = (img[y0, x0] * 0.75 * 0.5 + img[y0, x0 + 1] * 0.25 * 0.5
+           + img[y0 + 1, x0] * 0.75 * 0.5 + img[y0 + 1, x0 + 1] * 0.25 * 0.5)
+    np.testing.assert_allclose(vals[2], ref, rtol=1e-6)
+    np.testing.assert_allclose(vals[:2], [img[0, 0], img[6, 8]], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(ok), [True, True, True, False, False, False, False])
+    assert np.all(np.asarray(vals)[~np.asarray(ok)] == 0)
+    g = jax.grad(lambda q: jnp.sum(bilinear(jnp.asarray(img), q)[0]))(jnp.asarray(uv))
+    assert np.isfinite(np.asarray(g)).all()
+    # channels and jit agree with the single-channel result
+    stack = jnp.stack([jnp.asarray(img), 2 * jnp.asarray(img)], axis=-1)
+    v2, ok2 = jax.jit(bilinear)(stack, jnp.asarray(uv))
+    np.testing.assert_allclose(v2[:, 1], 2 * np.asarray(vals), rtol=1e-6)
+    np.testing.assert_array_equal(ok2, ok)
+
+
+@pytest.mark.parametrize("loss", [calib.L2(), calib.Huber(0.7), calib.Cauchy(0.7)])
+def test_robust_residual_squares_to_rho(loss):
+    r = jnp.linspace(-5, 5, 101)
+    np.testing.assert_allclose(0.5 * loss.robust(r) ** 2, loss.rho(r), rtol=1e-4, atol=1e-6)
+    g = jax.grad(lambda x: jnp.sum(loss.robust(x)))(jnp.zeros(3))
+    np.testing.assert_allclose(g, 1.0, rtol=1e-5)
+
+# ----------------------------------------------------------------------------- objectives
+
+
+def _fd_check(f, delta, eps=1e-3, rtol=0.05):
+    g = np.asarray(jax.grad(f)(delta))
+    fd = np.array([(f(delta + eps * e) - f(delta - eps * e)) / (2 * eps)
+                   for e in np.eye(6, dtype=np.float32)])
+    assert np.isfinite(g).all()
+    np.testing.assert_allclose(g, fd, rtol=rtol, atol=0.02 * np.abs(fd).max())
+
+
+def test_objective_gradients_match_finite_differences():
+    frame, T = _synthetic_frame()
+    T0 = jnp.asarray(_perturb(T, 1.0, 5.0, 0), jnp.float32)
+    disp = calib.smooth_disparity(frame.disparity, 3.0)
+    pts = jnp.asarray(frame.points)
+    # Only points well inside the image, so that no point enters or leaves the valid
+    # set within the finite-difference step (that would make the sum jump).
+    uv = project(transform_points(T0, pts), CAMERA).uv
+    central = jnp.asarray((np.abs(uv[:, 0] - CX) < 0.4 * W) & (np.abs(uv[:, 1] - CY) < 0.4 * H))
+    stereo = calib.StereoData(pts, central, jnp.asarray(disp), jnp.float32(FB))
+    edges = jnp.asarray(calib.lidar_edges(frame.points, frame.rings))
+    uv_e = project(transform_points(T0, edges), CAMERA).uv
+    central_e = (np.abs(uv_e[:, 0] - CX) < 0.4 * W) & (np.abs(uv_e[:, 1] - CY) < 0.4 * H)
+    dist = calib.edge_distance(frame.image, sigma=3.0, max_distance=15.0)
+    edge = calib.EdgeData(edges, jnp.asarray(central_e), jnp.asarray(dist))
+    grey = jnp.asarray(cv2.GaussianBlur(frame.image[..., 0] / 255.0, (0, 0), 2.0), jnp.float32)
+    mi = calib.MIData(pts, central, jnp.asarray(
+        np.clip(frame.points[:, 2] / 3 + 0.5, 0, 1), jnp.float32), grey)
+    delta = jnp.asarray([0.01, -0.02, 0.01, 0.002, -0.003, 0.001], jnp.float32)
+    loss = calib.Cauchy(1.0)
+    # Bilinear sampling is piecewise linear: its exact gradient and a finite difference
+    # across cell borders differ by a few per cent, more with few points (edges).
+    for fn, data, rtol in [(calib.stereo_residuals, stereo, 0.05),
+                           (calib.edge_residuals, edge, 0.15)]:
+        def f(d, fn=fn, data=data):
+            r, v = fn(T0 @ se3_exp(d), data, CAMERA)
+            return jnp.sum(jnp.where(v, loss.rho(r), 0.0))
+        _fd_check(f, delta, rtol=rtol)
+    _fd_check(lambda d: 100 * calib.mutual_information(T0 @ se3_exp(d), mi, CAMERA)[0], delta)
+
+
+def test_stereo_residuals_vanish_at_truth_and_vmap_matches_loop():
+    frame, T = _synthetic_frame()
+    pts = jnp.asarray(frame.points)
+    data = calib.StereoData(pts, jnp.ones(len(pts), bool), jnp.asarray(frame.disparity),
+                            jnp.float32(FB))
+    r, v = calib.stereo_residuals(jnp.asarray(T, jnp.float32), data, CAMERA)
+    assert int(v.sum()) > 0.8 * len(pts)
+    assert float(jnp.median(jnp.abs(r[v]))) < 1e-3
+    batched = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), data)
+    T2 = jnp.asarray(_perturb(T, 1.0, 5.0, 1), jnp.float32)
+    rb, vb = jax.vmap(calib.stereo_residuals, in_axes=(None, 0, None))(T2, batched, CAMERA)
+    r1, v1 = jax.jit(calib.stereo_residuals)(T2, data, CAMERA)
+    np.testing.assert_allclose(rb[1], r1, atol=1e-5)
+    np.testing.assert_array_equal(vb[0], v1)
+
+# ----------------------------------------------------------------------------- refinement
+
+
+# Edges are quantised by the ring spacing (about 2.8 px here) and this scene has few of
+# them; the stereo map is exact.
+@pytest.mark.parametrize("objective, max_deg, max_cm", [("stereo", 0.2, 1.0), ("edges", 0.8, 8.0)])
+def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_cm):
+    frame, T = _synthetic_frame()
+    T0 = _perturb(T, 2.0, 10.0, 3)
+    result, used = calib.calibrate(T0, [frame], CAMERA, objective=objective,
+                                   stages=SYNTH_STAGES)
+    rot, trans = _errors(result.T_cam_lidar, T)
+    assert used == objective
+    assert int(result.status) in (0, 1), calib.status_message(result.status)
+    assert float(result.cost) < float(result.cost_initial)
+    assert rot < max_deg and trans < max_cm, (rot, trans)
+    assert np.all(np.asarray(result.stddev) > 0)
+    np.testing.assert_allclose(np.asarray(T0) @ np.asarray(se3_exp(result.tangent)),
+                               result.T_cam_lidar, atol=1e-4)
+
+
+def test_free_axes_stay_fixed_and_bad_options_raise():
+    frame, T = _synthetic_frame()
+    T0 = _perturb(T, 1.0, 5.0, 2)
+    pts = jnp.asarray(frame.points)
+    data = calib.StereoData(pts, jnp.ones(len(pts), bool),
+                            jnp.asarray(calib.smooth_disparity(frame.disparity, 2.0)),
+                            jnp.float32(FB))
+    term = calib.Term(calib.stereo_residuals, data, calib.Cauchy(1.0))
+    res = calib.refine(T0, [term], CAMERA, free=("y", "rz"))
+    t = np.asarray(res.tangent)
+    assert np.all(t[[0, 2, 3, 4]] == 0) and np.any(t[[1, 5]] != 0)
+    assert np.all(np.asarray(res.stddev)[[0, 2, 3, 4]] == 0)
+    with pytest.raises(ValueError, match="free must name"):
+        calib.refine(T0, [term], CAMERA, free=("pitch",))
+    with pytest.raises(ValueError, match="needs a disparity"):
+        calib.calibrate(T0, [calib.CalibFrame(frame.points, frame.image, frame.rings)],
+                        CAMERA, objective="stereo")
+    with pytest.raises(ValueError, match="objective must be"):
+        calib.calibrate(T0, [frame], CAMERA, objective="icp")
+
+
+def test_degenerate_directions_are_held_at_the_start():
+    frame, T = _synthetic_frame()
+    T0 = _perturb(T, 1.0, 5.0, 2)
+    pts = jnp.asarray(frame.points)
+    data = calib.StereoData(pts, jnp.ones(len(pts), bool),
+                            jnp.asarray(calib.smooth_disparity(frame.disparity, 2.0)),
+                            jnp.float32(FB))
+    term = calib.Term(calib.stereo_residuals, data, calib.Cauchy(1.0))
+    free = calib.refine(T0, [term], CAMERA)
+    assert np.all(np.asarray(free.held) == 0)
+    # A threshold of 1 keeps only the best-observed direction: five of six are held.
+    one = calib.refine(T0, [term], CAMERA, degenerate=1.0)
+    np.testing.assert_allclose(np.sum(np.asarray(one.held)), 5.0, atol=1e-3)
+    assert float(one.cost) < float(one.cost_initial)
+    assert float(free.cost) < float(one.cost)
+
+
+def test_too_few_points_is_a_status_not_an_exception():
+    frame, T = _synthetic_frame()
+    pts = jnp.asarray(frame.points[:10] + np.array([0, 0, 500.0], np.float32))
+    data = calib.StereoData(pts, jnp.ones(10, bool), jnp.asarray(frame.disparity), jnp.float32(FB))
+    res = calib.refine(T, [calib.Term(calib.stereo_residuals, data)], CAMERA)
+    assert calib.status_message(res.status) == "too few points"
+
+
+def _kitti_copy(kitti_root, tmp_path, T_cam_velo):
+    """A KITTI folder whose calib holds the Tr_velo_to_cam that gives ``T_cam_velo``."""
+    from jaxfuse.io import read_kitti_calib
+
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "image_3", "velodyne"):
+        (root / sub).mkdir(parents=True)
+        for f in (kitti_root / sub).glob("000000.*"):
+            (root / sub / f.name).symlink_to(f)
+    (root / "calib").mkdir()
+    src = kitti_root / "calib" / "000000.txt"
+    c = read_kitti_calib(src)
+    pre = c.T_cam_velo(2) @ np.linalg.inv(np.r_[c.Tr_velo_to_cam, [[0, 0, 0, 1]]])
+    Tr = np.linalg.solve(pre, T_cam_velo)[:3]
+    lines = [f"Tr_velo_to_cam: {' '.join(f'{v:.12e}' for v in Tr.ravel())}"
+             if ln.startswith("Tr_velo_to_cam") else ln for ln in src.read_text().splitlines()]
+    (root / "calib" / "000000.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_cli_refines_perturbed_kitti_calibration(kitti_root, tmp_path, capsys):
+    from jaxfuse.cli import main
+    from jaxfuse.io import read_kitti_calib
+
+    T_ref = read_kitti_calib(kitti_root / "calib" / "000000.txt").T_cam_velo(2)
+    root = _kitti_copy(kitti_root, tmp_path, _perturb(T_ref, 1.0, 5.0, 0))
+    out = tmp_path / "out" / "calib.txt"
+    assert main(["calibrate", str(root), "--frame", "0", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "objective stereo+edges" in printed and "uncertainty" in printed
+    src, new = (root / "calib" / "000000.txt").read_text().splitlines(), out.read_text().splitlines()
+    assert [a == b for a, b in zip(src, new)] == [not a.startswith("Tr_velo_to_cam") for a in src]
+    rot, trans = _errors(read_kitti_calib(out).T_cam_velo(2), T_ref)
+    assert rot < 0.4, rot
+    # Forward translation is weakly observable on one frame and drifts (see the
+    # benchmark: 15-20 cm from a 10 cm start); this bound only catches a runaway.
+    assert trans < 25.0, trans
+
+
+def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
+    from jaxfuse.cli import main
+    from jaxfuse.io import read_opencalib_extrinsic
+
+    folder = data_root / "opencalib" / "auto_calib"
+    if not folder.is_dir():
+        pytest.skip("OpenCalib sample not found")
+    out = tmp_path / "extrinsic.json"
+    assert main(["calibrate", str(folder), "--out", str(out), "--objective", "mi"]) == 0
+    assert "objective mi" in capsys.readouterr().out
+    ref = read_opencalib_extrinsic(next(folder.glob("*-extrinsic.json")))
+    rot, trans = _errors(read_opencalib_extrinsic(out), ref)
+    assert rot < 0.5 and trans < 10.0, (rot, trans)
+
+
+def test_cli_bad_input_is_one_line(tmp_path, capsys):
+    from jaxfuse.cli import main
+
+    assert main(["calibrate", str(tmp_path / "missing"), "--out", str(tmp_path / "o.txt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "folder not found" in err[0]
+    assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "o.txt")]) == 2
+    assert "neither a KITTI folder" in capsys.readouterr().err
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "velodyne").mkdir()
+    assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "o.txt")]) == 2
+    assert "--frame" in capsys.readouterr().err
+    assert main(["calibrate", str(tmp_path), "--frame", "3", "--out", str(tmp_path / "o.txt")]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert len(err) == 1 and "not found" in err[0]
+    assert not (tmp_path / "o.txt").exists()
+
+
+def test_cli_objectives_match_library():
+    from jaxfuse.cli import calibrate as cli
+
+    assert cli.OBJECTIVES == calib.OBJECTIVES
