@@ -338,3 +338,22 @@ def test_cli_objectives_match_library():
     from jaxfuse.cli import calibrate as cli
 
     assert cli.OBJECTIVES == calib.OBJECTIVES
+
+
+def test_cli_rotation_only_keeps_the_translation(kitti_root, tmp_path, capsys):
+    from jaxfuse.cli import main
+    from jaxfuse.io import read_kitti_calib
+
+    T_ref = read_kitti_calib(kitti_root / "calib" / "000000.txt").T_cam_velo(2)
+    T_start = _perturb(T_ref, 1.0, 0.0, 1)
+    root = _kitti_copy(kitti_root, tmp_path, T_start)
+    out = tmp_path / "calib.txt"
+    assert main(["calibrate", str(root), "--frame", "0", "--out", str(out),
+                 "--rotation-only"]) == 0
+    T_out = read_kitti_calib(out).T_cam_velo(2)
+    # T = T0 @ exp(delta) with a rotation-only delta turns about the lidar origin, so the
+    # translation column is the start's (up to the calib file's printed precision).
+    np.testing.assert_allclose(T_out[:3, 3], T_start[:3, 3], atol=1e-5)
+    rot, _ = _errors(T_out, T_ref)
+    rot_start, _ = _errors(T_start, T_ref)
+    assert rot < 0.5 * rot_start, (rot, rot_start)  # measured: 1.00 -> 0.20 deg

@@ -31,6 +31,7 @@ from ._refine import search_rotation as search_rotation
 from ._refine import status_message as status_message
 from ._pipeline import DEFAULT_STAGES as DEFAULT_STAGES
 from ._pipeline import OBJECTIVES as OBJECTIVES
+from ._pipeline import ROTATION_AXES as ROTATION_AXES
 from ._pipeline import CalibFrame as CalibFrame
 from ._pipeline import Stage as Stage
 from ._pipeline import calibrate as calibrate

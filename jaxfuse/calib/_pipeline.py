@@ -26,7 +26,7 @@ from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
 __all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "calibrate"]
 
 OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
-_ROTATION = ("rx", "ry", "rz")
+ROTATION_AXES = ("rx", "ry", "rz")  # Stage(free=...) that holds the translation
 
 
 @dataclass(frozen=True)
@@ -66,8 +66,8 @@ class Stage:
 
 
 DEFAULT_STAGES = (
-    Stage(smooth=6.0, scale=3.0, free=_ROTATION),
-    Stage(smooth=3.0, scale=1.5, free=_ROTATION),
+    Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES),
+    Stage(smooth=3.0, scale=1.5, free=ROTATION_AXES),
     Stage(smooth=2.0, scale=1.0),
     Stage(smooth=1.0, scale=0.5, redescending=True),
 )

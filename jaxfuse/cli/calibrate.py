@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -30,6 +31,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--objective", choices=OBJECTIVES, default="auto",
                         help="auto (default): stereo+edges when image_3 has every frame, "
                              "else edges; mi = mutual information of reflectance and grey")
+    parser.add_argument("--rotation-only", action="store_true",
+                        help="keep the starting translation and refine the rotation alone "
+                             "(on single frames translation is weakly observed and can drift "
+                             "further than it started; see the README)")
 
 
 def _layout(root: Path) -> str:
@@ -116,8 +121,11 @@ def run(args) -> int:
         print(f"stage {i + 1}: cost {float(r.cost):.4f}, {int(r.num_points)} points, "
               f"{int(r.num_steps)} steps", file=sys.stderr)
 
+    stages = calib.DEFAULT_STAGES
+    if args.rotation_only:
+        stages = tuple(dataclasses.replace(st, free=calib.ROTATION_AXES) for st in stages)
     result, used = calib.calibrate(T0, frames, camera, objective=args.objective,
-                                   progress=progress)
+                                   stages=stages, progress=progress)
     if int(result.status) == 3:
         raise CLIError(f"too few lidar points project into the image ({int(result.num_points)}); "
                        "check the starting extrinsic and the frames")
