@@ -1,4 +1,4 @@
-"""Writes 03_calibration_refinement.ipynb (without outputs). Run: python notebooks/build_03_calibration_refinement.py"""
+"""Writes 03_calibration_refinement.ipynb (without outputs). Run: python notebooks/make_03_calibration_refinement.py"""
 
 from pathlib import Path
 
