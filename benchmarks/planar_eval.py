@@ -11,7 +11,8 @@ that land on a valid stereo pixel. Cases: clean stereo, the right image shifted 
 
 Several ``--scan-elevation`` values evaluate other rings as the planar scan, one table
 each (a check of generality on the one shared frame). ``--model`` swaps the robust
-method's error model (``affine-inverse`` default, ``offset``, ``quadratic``).
+method's error model (``affine-inverse-column`` default, ``affine-inverse``,
+``offset``, ``quadratic``).
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
         rows = evaluate(args.root, args.frame, scan_elevation=elevation, model=args.model)
         everything[str(elevation)] = rows
         print(f"\nframe {args.frame}, scan = ring {rows[0]['ring']} (elevation nearest "
-              f"{elevation:g} deg), robust model: {args.model or 'affine-inverse'}")
+              f"{elevation:g} deg), robust model: {args.model or 'affine-inverse-column'}")
         print(table(rows))
         for r in rows:
             for m in ("paper", "robust"):

@@ -124,13 +124,16 @@ def projection_match(depth, cam, points, valid, *, max_rel_diff=0.3, min_depth=1
 # ----------------------------------------------------------------------------- fit
 
 MODELS = {
-    # name: (features(d), target(z), base(d), identity coefficients)
-    "quadratic": (lambda d: np.stack([d * d, d, np.ones_like(d)], 1), lambda z: z,
+    # name: (features(d, x), target(z), base(d), identity coefficients); x: the pair's
+    # normalized image column (u - cx)/fx
+    "quadratic": (lambda d, x: np.stack([d * d, d, np.ones_like(d)], 1), lambda z: z,
                   lambda d: 0.0 * d, np.array([0.0, 1.0, 0.0])),
-    "affine_inverse": (lambda d: np.stack([1 / d, np.ones_like(d)], 1), lambda z: 1 / z,
+    "affine_inverse": (lambda d, x: np.stack([1 / d, np.ones_like(d)], 1), lambda z: 1 / z,
                        lambda d: 0.0 * d, np.array([1.0, 0.0])),
-    "inverse_offset": (lambda d: np.ones_like(d)[:, None], lambda z: 1 / z, lambda d: 1 / d,
-                       np.array([0.0])),
+    "affine_inverse_column": (lambda d, x: np.stack([1 / d, np.ones_like(d), x * x], 1),
+                              lambda z: 1 / z, lambda d: 0.0 * d, np.array([1.0, 0.0, 0.0])),
+    "inverse_offset": (lambda d, x: np.ones_like(d)[:, None], lambda z: 1 / z,
+                       lambda d: 1 / d, np.array([0.0])),
 }
 
 
@@ -145,16 +148,18 @@ def _weight(loss, u):
     raise ValueError(loss)
 
 
-def fit(camera_depth, lidar_depth, mask, *, model="affine_inverse", loss="cauchy",
-        iterations=8, min_pairs=20):
-    """IRLS as in ``jaxfuse.planar.fit_depth_error``: returns (coeffs, status, scale)."""
+def fit(camera_depth, lidar_depth, mask, *, column=None, model="affine_inverse",
+        loss="cauchy", iterations=8, min_pairs=20):
+    """IRLS as in ``jaxfuse.planar.fit_depth_error``: returns (coeffs, status, scale).
+    column: (N,) normalized image column of each pair (for ``affine_inverse_column``)."""
     features, target, base, identity = MODELS[model]
+    column = np.zeros_like(camera_depth) if column is None else column
     m = mask & np.isfinite(camera_depth) & np.isfinite(lidar_depth) & (camera_depth > 0) \
-        & (lidar_depth > 0)
+        & (lidar_depth > 0) & np.isfinite(column)
     d, z = camera_depth[m].astype(np.float64), lidar_depth[m].astype(np.float64)
     if len(d) < min_pairs:
         return identity, 1, 0.0
-    F, y = features(d), target(z) - base(d)
+    F, y = features(d, column[m].astype(np.float64)), target(z) - base(d)
     floor = 1e-4 * np.abs(y).mean() + 1e-12
 
     def scale(r):
@@ -173,13 +178,17 @@ def fit(camera_depth, lidar_depth, mask, *, model="affine_inverse", loss="cauchy
     return a, 0, scale(r)
 
 
-def apply(depth, coeffs, *, model="affine_inverse"):
+def apply(depth, coeffs, *, model="affine_inverse", cam=None):
+    """Correct the whole (H, W) map; ``cam`` (fx, fy, cx, cy) for the column model."""
     valid = np.isfinite(depth) & (depth > 0)
     d = np.where(valid, depth, 1.0)
     if model == "quadratic":
         out = np.maximum(coeffs[0] * d * d + coeffs[1] * d + coeffs[2], 1e-3)
     elif model == "affine_inverse":
         out = 1.0 / np.maximum(coeffs[0] / d + coeffs[1], 1e-6)
+    elif model == "affine_inverse_column":
+        x = (np.arange(depth.shape[1]) - cam[2]) / cam[0]
+        out = 1.0 / np.maximum(coeffs[0] / d + coeffs[1] + coeffs[2] * x * x, 1e-6)
     else:
         out = 1.0 / np.maximum(1.0 / d + coeffs[0], 1e-6)
     return np.where(valid, out, np.nan)
@@ -189,13 +198,14 @@ def correct_depth(depth, cam, points, valid, *, method="robust"):
     """The composed correction (numpy). Returns (corrected depth, coeffs, status)."""
     if method == "robust":
         d, z, matched = projection_match(depth, cam, points, valid)
-        coeffs, status, _ = fit(d, z, matched)
-        model = "affine_inverse"
+        column = points[:, 0] / np.where(points[:, 2] > 0.05, points[:, 2], 1.0)
+        model = "affine_inverse_column"
+        coeffs, status, _ = fit(d, z, matched, column=column, model=model)
     else:
         cx, cz, matched = window_match(depth, cam, points, valid)
         cx, cz, filled = fill_missing(points[:, 0], points[:, 2], cx, cz, matched, valid)
         coeffs, status, _ = fit(cz, points[:, 2], matched | filled, model="quadratic",
                                 loss="l2", iterations=1, min_pairs=3)
         model = "quadratic"
-    out = apply(depth, coeffs, model=model) if status == 0 else depth.copy()
+    out = apply(depth, coeffs, model=model, cam=cam) if status == 0 else depth.copy()
     return out, coeffs, status

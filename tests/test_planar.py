@@ -372,13 +372,15 @@ class TestSequence:
         depth, scans, valid = self._stack()
         seq = P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans), jnp.asarray(valid),
                                  pooled=True)
-        assert seq.model.coeffs.shape == (2,) and seq.depth.shape == depth.shape
+        assert seq.model.coeffs.shape == (3,) and seq.depth.shape == depth.shape
         matcher = jax.jit(P.ProjectionMatcher())
         m = [matcher(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]), jnp.asarray(valid[t]))
              for t in range(3)]
         fit = _fit(jnp.concatenate([x.camera_depth for x in m]),
-                                jnp.concatenate([x.lidar_depth for x in m]),
-                                jnp.concatenate([x.matched for x in m]))
+                   jnp.concatenate([x.lidar_depth for x in m]),
+                   jnp.concatenate([x.matched for x in m]),
+                   column=jnp.concatenate([x.lidar_x / x.lidar_depth for x in m]),
+                   model=P.AffineInverseDepthColumn())
         np.testing.assert_allclose(np.asarray(seq.model.coeffs), np.asarray(fit.coeffs),
                                    rtol=1e-5, atol=1e-6)
         assert int(seq.model.n_pairs) == sum(int(x.matched.sum()) for x in m)

@@ -19,9 +19,10 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
         stereo, depth = z["depth_stereo"], z["depth"]
         assert stereo.shape == depth.shape == (1, 375, 1242) and depth.dtype == np.float32
         np.testing.assert_array_equal(np.isnan(depth), np.isnan(stereo))
-        assert z["coeffs"].shape == (1, 2) and z["status"].tolist() == [0]
-        alpha, beta = z["coeffs"][0]
-        assert abs(alpha - 1) < 0.05 and abs(beta) < 0.01  # clean stereo: a small correction
+        assert z["coeffs"].shape == (1, 3) and z["status"].tolist() == [0]
+        alpha, beta, gamma = z["coeffs"][0]
+        # clean stereo: a small correction (gamma: about 1 px of disparity at the border)
+        assert abs(alpha - 1) < 0.05 and abs(beta) < 0.01 and abs(gamma) < 0.02
 
 
 def test_robust_removes_injected_offset_on_real_frame(kitti_root):

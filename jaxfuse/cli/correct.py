@@ -17,7 +17,8 @@ __all__ = ["KittiPlanarInputs", "MODELS", "add_arguments", "kitti_planar_inputs"
            "ring_nearest", "run"]
 
 # --model name -> error model class name in jaxfuse.planar
-MODELS = {"affine-inverse": "AffineInverseDepth", "offset": "InverseDepthOffset",
+MODELS = {"affine-inverse-column": "AffineInverseDepthColumn",
+          "affine-inverse": "AffineInverseDepth", "offset": "InverseDepthOffset",
           "quadratic": "QuadraticDepth"}
 
 
@@ -29,8 +30,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output .npz")
     parser.add_argument("--method", choices=("robust", "paper"), default="robust")
     parser.add_argument("--model", choices=tuple(MODELS), default=None,
-                        help="error model (default: the method's own: affine-inverse for "
-                        "robust, quadratic for paper); offset = disparity offset only")
+                        help="error model (default: the method's own: affine-inverse-column "
+                        "for robust, quadratic for paper); affine-inverse drops the column "
+                        "term, offset = disparity offset only")
     parser.add_argument("--scan-elevation", type=float, default=0.0, metavar="DEG",
                         help="use the velodyne ring whose median elevation is nearest DEG "
                         "(default 0)")

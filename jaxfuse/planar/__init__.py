@@ -7,7 +7,7 @@ to locate obstacles"), pure JAX: each step is its own function, then composed.
    :class:`ProjectionMatcher` (robust: project, sample, gate).
 4. :func:`fill_missing` (the paper's step b).
 5. :func:`fit_depth_error` (step c): an error model (:class:`QuadraticDepth`,
-   :class:`AffineInverseDepth`) under a loss (:class:`LeastSquares`, :class:`Huber`,
+   :class:`AffineInverseDepth`, :class:`AffineInverseDepthColumn`) under a loss (:class:`LeastSquares`, :class:`Huber`,
    :class:`Cauchy`), closed form / IRLS.
 6. :func:`apply_correction` to the whole depth map.
 
@@ -21,6 +21,7 @@ from ._correct import correct_depth_from_lidar as correct_depth_from_lidar
 from ._correct import correct_sequence as correct_sequence
 from ._correct import method_parts as method_parts
 from ._fit import AffineInverseDepth as AffineInverseDepth
+from ._fit import AffineInverseDepthColumn as AffineInverseDepthColumn
 from ._fit import Cauchy as Cauchy
 from ._fit import DepthCorrection as DepthCorrection
 from ._fit import Huber as Huber

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 from ..geometry import PinholeCamera
-from ._fit import (AffineInverseDepth, Cauchy, DepthCorrection, LeastSquares,
+from ._fit import (AffineInverseDepthColumn, Cauchy, DepthCorrection, LeastSquares,
                    QuadraticDepth, apply_correction, fit_depth_error)
 from ._match import Matches, ProjectionMatcher, WindowMatcher
 from ._scan import LidarPlane, _check_scan, scan_to_camera
@@ -33,7 +34,7 @@ class CorrectionResult(eqx.Module):
 # method -> (matcher, error model, loss, iterations, min_pairs)
 _METHODS = {
     "paper": (WindowMatcher(), QuadraticDepth(), LeastSquares(), 1, 3),
-    "robust": (ProjectionMatcher(), AffineInverseDepth(), Cauchy(), 8, 20),
+    "robust": (ProjectionMatcher(), AffineInverseDepthColumn(), Cauchy(), 8, 20),
 }
 
 
@@ -50,6 +51,15 @@ def _parts(method, overrides):
     parts = method_parts(method)
     parts.update({k: v for k, v in overrides.items() if v is not None})
     return parts
+
+
+def _fit(matches: Matches, p: dict, reshape=lambda a: a) -> DepthCorrection:
+    paired = matches.paired
+    column = jnp.where(paired, matches.camera_x / jnp.where(paired, matches.camera_depth, 1.0),
+                       0.0)
+    return fit_depth_error(reshape(matches.camera_depth), reshape(matches.lidar_depth),
+                           reshape(paired), column=reshape(column), model=p["model"],
+                           loss=p["loss"], iterations=p["iterations"], min_pairs=p["min_pairs"])
 
 
 def _check_depth(depth, camera: PinholeCamera) -> None:
@@ -71,7 +81,8 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
     scan_points_cam: ``(N, 3)`` scan points in the camera frame (metres);
         scan_valid: ``(N,)`` bool. Pad ragged scans with invalid points.
     method: ``"robust"`` (default): lidar points in view, paired with the stereo
-        depth where they project, Cauchy-weighted fit of ``1/Z = α/D + β``.
+        depth where they project, Cauchy-weighted fit of ``1/Z = α/D + β + γ·x²``
+        (:class:`AffineInverseDepthColumn`, ``x`` the normalized image column).
         ``"paper"``: slice + x-window matching + fill-in + least-squares quadratic.
     plane: the scan plane (used by the window matcher), default fitted to the scan.
     matcher, model, loss, iterations, min_pairs: override the method's parts.
@@ -85,10 +96,8 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
     p = _parts(method, dict(matcher=matcher, model=model, loss=loss, iterations=iterations,
                             min_pairs=min_pairs))
     matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane)
-    fit = fit_depth_error(matches.camera_depth, matches.lidar_depth, matches.paired,
-                          model=p["model"], loss=p["loss"], iterations=p["iterations"],
-                          min_pairs=p["min_pairs"])
-    return CorrectionResult(apply_correction(depth, fit), fit, matches.matched, matches)
+    fit = _fit(matches, p)
+    return CorrectionResult(apply_correction(depth, fit, camera), fit, matches.matched, matches)
 
 
 def correct_depth_from_lidar(depth: jax.Array, camera: PinholeCamera,
@@ -130,8 +139,6 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
     p = _parts(method, {k: v for k, v in options.items() if k != "method"})
     matches = jax.vmap(lambda d, s, v: p["matcher"](d, camera, s, v, None))(
         depths, scan_points_cam, scan_valid)
-    fit = fit_depth_error(matches.camera_depth.reshape(-1), matches.lidar_depth.reshape(-1),
-                          matches.paired.reshape(-1), model=p["model"], loss=p["loss"],
-                          iterations=p["iterations"], min_pairs=p["min_pairs"])
-    corrected = jax.vmap(lambda d: apply_correction(d, fit))(depths)
+    fit = _fit(matches, p, reshape=lambda a: a.reshape(-1))
+    corrected = jax.vmap(lambda d: apply_correction(d, fit, camera))(depths)
     return CorrectionResult(corrected, fit, matches.matched, matches)

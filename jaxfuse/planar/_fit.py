@@ -6,6 +6,10 @@ corrected depth; it is fitted by weighted linear least squares in its own target
 iterated with the weights of a robust loss (iteratively reweighted least squares).
 Each solve is closed form, so the whole fit is jit/vmap/grad-safe.
 
+A model may also use the pair's normalized image column ``x = (u - cx)/fx`` (``x/z``
+in the camera frame): :class:`AffineInverseDepthColumn` does, to model the disparity
+error of a slightly mis-rectified rig, which grows with ``x²``.
+
 Models and losses are small immutable pytrees: swap ``QuadraticDepth`` for
 ``AffineInverseDepth`` or ``Cauchy`` for ``Huber`` without changing other code.
 """
@@ -17,8 +21,8 @@ import jax
 import jax.numpy as jnp
 
 __all__ = [
-    "AffineInverseDepth", "Cauchy", "DepthCorrection", "Huber", "InverseDepthOffset",
-    "LeastSquares",
+    "AffineInverseDepth", "AffineInverseDepthColumn", "Cauchy", "DepthCorrection", "Huber",
+    "InverseDepthOffset", "LeastSquares",
     "QuadraticDepth", "Status", "apply_correction", "fit_depth_error",
 ]
 
@@ -44,6 +48,7 @@ class QuadraticDepth(eqx.Module):
     min_depth: float = eqx.field(static=True, default=1e-3)  # output floor (metres)
 
     n_coeffs = 3
+    uses_column = False
 
     def identity(self, dtype=jnp.float32) -> jax.Array:
         return jnp.array([0.0, 1.0, 0.0], dtype=dtype)
@@ -51,7 +56,7 @@ class QuadraticDepth(eqx.Module):
     def target(self, z):
         return z
 
-    def features(self, d, ref):
+    def features(self, d, ref, x=None):
         t = d / ref - 1.0
         return jnp.stack([t * t, t, jnp.ones_like(t)], axis=-1)
 
@@ -62,7 +67,7 @@ class QuadraticDepth(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d):
+    def predict(self, coeffs, d, x=None):
         """Corrected depth of positive depths ``d`` (any shape)."""
         z = (coeffs[0] * d + coeffs[1]) * d + coeffs[2]
         return jnp.maximum(z, self.min_depth)
@@ -79,6 +84,7 @@ class AffineInverseDepth(eqx.Module):
     min_inverse_depth: float = eqx.field(static=True, default=1e-6)  # output cap 1e6 m
 
     n_coeffs = 2
+    uses_column = False
 
     def identity(self, dtype=jnp.float32) -> jax.Array:
         return jnp.array([1.0, 0.0], dtype=dtype)
@@ -86,7 +92,7 @@ class AffineInverseDepth(eqx.Module):
     def target(self, z):
         return 1.0 / z
 
-    def features(self, d, ref):
+    def features(self, d, ref, x=None):
         t = ref / d - 1.0
         return jnp.stack([t, jnp.ones_like(t)], axis=-1)
 
@@ -96,9 +102,48 @@ class AffineInverseDepth(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d):
+    def predict(self, coeffs, d, x=None):
         inv = jnp.maximum(coeffs[0] / d + coeffs[1], self.min_inverse_depth)
         return 1.0 / inv
+
+
+class AffineInverseDepthColumn(eqx.Module):
+    """``1/Z = α/D + β + γ·x²``, ``x = (u - cx)/fx`` the pixel's normalized column;
+    coefficients ``(α, β, γ)``.
+
+    :class:`AffineInverseDepth` plus the disparity error of a rig whose rectification
+    is off by a small rotation about the vertical axis: it shifts disparity by
+    ``f·θ·(1 + x²)``, so inverse depth by ``(θ/B)·(1 + x²)`` (``B`` the baseline);
+    ``β`` takes the constant part. A planar scan spans the image columns, so ``γ`` is
+    measurable, and without it a slope ``α`` absorbs it wherever a scan sees near
+    surfaces at the image sides and far ones in the middle (measured on KITTI:
+    ``γ ≈ 0.0045 /m``, about 1.2 px of disparity at the image border).
+    """
+
+    min_inverse_depth: float = eqx.field(static=True, default=1e-6)
+
+    n_coeffs = 3
+    uses_column = True
+
+    def identity(self, dtype=jnp.float32) -> jax.Array:
+        return jnp.array([1.0, 0.0, 0.0], dtype=dtype)
+
+    def target(self, z):
+        return 1.0 / z
+
+    def features(self, d, ref, x=None):
+        t = ref / d - 1.0
+        return jnp.stack([t, jnp.ones_like(t), x * x], axis=-1)
+
+    def physical(self, a, ref):
+        return jnp.stack([a[0] * ref, a[1] - a[0], a[2]])
+
+    def base(self, d):
+        return jnp.zeros_like(d)
+
+    def predict(self, coeffs, d, x=None):
+        inv = coeffs[0] / d + coeffs[1] + coeffs[2] * x * x
+        return 1.0 / jnp.maximum(inv, self.min_inverse_depth)
 
 
 class InverseDepthOffset(eqx.Module):
@@ -111,6 +156,7 @@ class InverseDepthOffset(eqx.Module):
     min_inverse_depth: float = eqx.field(static=True, default=1e-6)
 
     n_coeffs = 1
+    uses_column = False
 
     def identity(self, dtype=jnp.float32) -> jax.Array:
         return jnp.array([0.0], dtype=dtype)
@@ -118,7 +164,7 @@ class InverseDepthOffset(eqx.Module):
     def target(self, z):
         return 1.0 / z
 
-    def features(self, d, ref):
+    def features(self, d, ref, x=None):
         return jnp.ones_like(d)[..., None]
 
     def physical(self, a, ref):
@@ -127,7 +173,7 @@ class InverseDepthOffset(eqx.Module):
     def base(self, d):
         return 1.0 / d
 
-    def predict(self, coeffs, d):
+    def predict(self, coeffs, d, x=None):
         return 1.0 / jnp.maximum(1.0 / d + coeffs[0], self.min_inverse_depth)
 
 
@@ -166,7 +212,7 @@ class Cauchy(eqx.Module):
 class DepthCorrection(eqx.Module):
     """A fitted depth-error model (one frame, or pooled over frames).
 
-    form: the error model (``QuadraticDepth`` or ``AffineInverseDepth``).
+    form: the error model (e.g. ``QuadraticDepth``, ``AffineInverseDepthColumn``).
     coeffs: ``(k,)`` its coefficients (identity when ``status != OK``).
     n_pairs: int32, pairs that entered the fit.
     n_inliers: int32, pairs with ``|residual| <= 3·residual_scale``.
@@ -182,9 +228,9 @@ class DepthCorrection(eqx.Module):
     residual_scale: jax.Array
     status: jax.Array
 
-    def __call__(self, depth: jax.Array) -> jax.Array:
+    def __call__(self, depth: jax.Array, camera=None, *, column=None) -> jax.Array:
         """Corrected depth for an array of depths; see :func:`apply_correction`."""
-        return apply_correction(depth, self)
+        return apply_correction(depth, self, camera, column=column)
 
 
 def _masked_median(x, mask, *, bins: int = 32, decades: float = 8.0):
@@ -250,12 +296,15 @@ def _solve_weighted(F, y, w, k):
 
 
 def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.Array, *,
-                    model: eqx.Module | None = None, loss: eqx.Module | None = None,
-                    iterations: int = 8, min_pairs: int = 20) -> DepthCorrection:
+                    column: jax.Array | None = None, model: eqx.Module | None = None,
+                    loss: eqx.Module | None = None, iterations: int = 8,
+                    min_pairs: int = 20) -> DepthCorrection:
     """Fit ``lidar_depth ≈ model(camera_depth)`` over the pairs where ``mask`` is True.
 
     camera_depth, lidar_depth: ``(N,)`` metres (entries outside ``mask`` are ignored and
         may be anything, NaN included). mask: ``(N,)`` bool.
+    column: ``(N,)`` normalized image column ``x = (u - cx)/fx`` of each pair; needed by
+        models with ``uses_column`` (:class:`AffineInverseDepthColumn`), ignored by others.
     model: error model (default :class:`AffineInverseDepth`). loss: robust loss
         (default :class:`Cauchy`); the residual scale (1.4826·median |residual|) is
         re-estimated for the first two solves, then held.
@@ -272,14 +321,20 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
                          f"got {camera_depth.shape}, {lidar_depth.shape}, {mask.shape}")
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if model.uses_column and (column is None or column.shape != camera_depth.shape):
+        raise ValueError(f"{type(model).__name__} needs column=, the (N,) normalized image "
+                         f"column (u - cx)/fx of each pair")
     mask = mask & jnp.isfinite(camera_depth) & jnp.isfinite(lidar_depth) \
         & (camera_depth > 0) & (lidar_depth > 0)
+    if model.uses_column:
+        mask = mask & jnp.isfinite(column)
+        column = jnp.where(mask, column, 0.0)
     d = jnp.where(mask, camera_depth, 1.0)
     z = jnp.where(mask, lidar_depth, 1.0)
     n = jnp.sum(mask)
     ref = jax.lax.stop_gradient(jnp.sum(jnp.where(mask, d, 0.0)) / jnp.maximum(n, 1))
     ref = jnp.where(n > 0, ref, 1.0)
-    F = model.features(d, ref)
+    F = model.features(d, ref, column)
     y = model.target(z) - model.base(d)
     k = model.n_coeffs
     maskf = mask.astype(F.dtype)
@@ -319,14 +374,25 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
                            jnp.where(n > 0, s, 0.0), status)
 
 
-def apply_correction(depth: jax.Array, correction: DepthCorrection) -> jax.Array:
+def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None, *,
+                     column=None) -> jax.Array:
     """Correct every valid (finite, positive) entry of ``depth`` (any shape, metres).
 
     Invalid entries stay NaN; nothing valid is lost (model outputs are floored to a
     positive depth). Entries are returned unchanged when ``correction.status != OK``.
+    Models with ``uses_column`` need the entries' normalized image columns: from
+    ``camera`` (the :class:`~jaxfuse.PinholeCamera` of an ``(H, W)`` depth map), or
+    ``column`` (broadcast against ``depth``, e.g. ``0.0`` for the image centre).
     """
     valid = jnp.isfinite(depth) & (depth > 0)
     d = jnp.where(valid, depth, 1.0)
-    corrected = correction.form.predict(correction.coeffs, d)
+    x = column
+    if correction.form.uses_column and column is None:
+        if camera is None or depth.shape[-2:] != (camera.height, camera.width):
+            raise ValueError(f"{type(correction.form).__name__} needs the pixels' columns: "
+                             f"pass the camera of the (H, W) depth map, or column= (got depth "
+                             f"of shape {depth.shape})")
+        x = (jnp.arange(camera.width, dtype=d.dtype) - camera.cx) / camera.fx
+    corrected = correction.form.predict(correction.coeffs, d, x)
     corrected = jnp.where(correction.status == Status.OK, corrected, d)
     return jnp.where(valid, corrected, jnp.nan)
