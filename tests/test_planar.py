@@ -100,6 +100,30 @@ class TestFit:
                                model="inverse_offset")
         np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=1e-3)
 
+    def test_column_model_matches_numpy_and_needs_columns(self):
+        d, z = self._pairs()
+        x = np.random.default_rng(3).uniform(-0.8, 0.8, len(d)).astype(np.float32)
+        z_exact = 1.0 / (1.02 / d.astype(np.float64) - 0.001 + 0.004 * x.astype(np.float64) ** 2)
+        fit = _fit(jnp.asarray(d), jnp.asarray(z_exact, jnp.float32), jnp.ones(len(d), bool),
+                   column=jnp.asarray(x), model=P.AffineInverseDepthColumn())
+        np.testing.assert_allclose(np.asarray(fit.coeffs), [1.02, -0.001, 0.004], rtol=1e-3,
+                                   atol=2e-6)
+        a, status, _ = ref.fit(d.astype(np.float64), z_exact, np.ones(len(d), bool),
+                               column=x.astype(np.float64), model="affine_inverse_column")
+        np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=1e-3, atol=2e-6)
+        with pytest.raises(ValueError, match="column="):
+            P.fit_depth_error(jnp.asarray(d), jnp.asarray(z), jnp.ones(len(d), bool),
+                              model=P.AffineInverseDepthColumn())
+        with pytest.raises(ValueError, match="camera"):
+            P.apply_correction(jnp.ones((H, W)), fit)
+        # the column term is applied per image column (from the camera, or column=)
+        out = np.asarray(P.apply_correction(jnp.full((H, W), 10.0), fit, CAM))
+        xs = (np.arange(W) - CAM_TUPLE[2]) / CAM_TUPLE[0]
+        np.testing.assert_allclose(out, np.tile(1 / (0.102 - 0.001 + 0.004 * xs**2), (H, 1)),
+                                   rtol=1e-4)
+        np.testing.assert_allclose(np.asarray(fit(jnp.full(3, 10.0), column=0.0)),
+                                   1 / (0.102 - 0.001), rtol=1e-4)
+
     def test_too_few_pairs_leaves_depth_unchanged(self):
         d, z = self._pairs(n=50)
         mask = np.zeros(50, bool)
@@ -300,6 +324,23 @@ class TestCorrectDepth:
         after = np.median(np.abs(np.asarray(res.depth) - truth)[clean])
         assert before > 0.1 and after < 0.05 * before
         np.testing.assert_array_equal(np.isnan(np.asarray(res.depth)), np.isnan(noisy))
+
+    def test_robust_removes_column_dependent_error(self):
+        # a rig mis-rectified by a small yaw: inverse depth off by b + g·x² (x the
+        # normalized column). Near surfaces sit where x² is large, so the affine model's
+        # slope absorbs the column term and leaves an error the column model removes.
+        truth, _, scan = scene()
+        xs = (np.arange(W) - CAM_TUPLE[2]) / CAM_TUPLE[0]
+        stereo = (1.0 / (1.0 / truth + 0.004 + 0.03 * xs**2)).astype(np.float32)
+        valid = jnp.ones(len(scan), bool)
+        before = np.median(np.abs(stereo - truth))
+        after = {}
+        for name, model in [("column", None), ("affine", P.AffineInverseDepth())]:
+            res = jax.jit(lambda d, s, v, m=model: P.correct_depth(d, CAM, s, v, model=m))(
+                jnp.asarray(stereo), jnp.asarray(scan), valid)
+            after[name] = np.median(np.abs(np.asarray(res.depth) - truth))
+        assert after["column"] < 0.02 * before
+        assert after["affine"] > 0.1 * before
 
     def test_paper_works_where_its_assumptions_hold(self):
         # every scan point in view, a dense scan (narrow windows): the literal method works
