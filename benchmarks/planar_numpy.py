@@ -169,7 +169,7 @@ def fit(camera_depth, lidar_depth, mask, *, column=None, model="affine_inverse",
     a = identity
     s = scale(r)
     for it in range(iterations):
-        if it < 2:  # re-estimated for the first two solves, then held
+        if it < 3:  # re-estimated for the first three solves, then held
             s = scale(r)
         w = _weight(loss, r / s)
         A = (F * w[:, None]).T @ F

@@ -307,7 +307,7 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         models with ``uses_column`` (:class:`AffineInverseDepthColumn`), ignored by others.
     model: error model (default :class:`AffineInverseDepth`). loss: robust loss
         (default :class:`Cauchy`); the residual scale (1.4826·median |residual|) is
-        re-estimated for the first two solves, then held.
+        re-estimated for the first three solves, then held.
     iterations: static number of reweighting rounds (1 = a single least-squares fit).
     min_pairs: fewer pairs give ``Status.TOO_FEW_PAIRS`` and identity coefficients.
 
@@ -350,20 +350,16 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         a, ok = _solve_weighted(F, y, w, k)
         return y - F @ a, a, ok
 
-    def rescaled_step(_, carry):
-        r, _a, _ok = carry
-        return solve(r, scale_of(r))
-
     # The first weights come from the residuals of "no correction" (Z = D), so gross
     # outliers never get the pull they would have in an unweighted first fit. The
-    # scale is re-estimated for the first ``rescaled`` solves, then held (a median
-    # per step would cost more than the rest of the fit).
-    r0 = y - (model.target(d) - model.base(d))
-    rescaled = min(iterations, 2)
-    carry = jax.lax.fori_loop(0, rescaled, rescaled_step,
-                              (r0, jnp.zeros(k, F.dtype), jnp.array(False)))
-    held = scale_of(carry[0])
-    r, a, ok = jax.lax.fori_loop(rescaled, iterations, lambda _, c: solve(c[0], held), carry)
+    # scale is re-estimated for the first three solves, then held (a median per step
+    # would cost more than the rest of the fit). The loop is unrolled (``iterations``
+    # is static): on CPU a rolled loop's per-step overhead exceeds its small body.
+    r = y - (model.target(d) - model.base(d))
+    for it in range(iterations):
+        if it < 3:
+            scale = scale_of(r)
+        r, a, ok = solve(r, scale)
     s = scale_of(r)
     status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS,
                        jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)).astype(jnp.int32)
