@@ -406,8 +406,9 @@ class TestSequence:
             one = _correct(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]),
                                   jnp.asarray(valid[t]))
             np.testing.assert_allclose(np.asarray(seq.depth[t]), np.asarray(one.depth), rtol=1e-5)
+            # atol: gamma is ~0 here and its float32 noise depends on summation order
             np.testing.assert_allclose(np.asarray(seq.model.coeffs[t]),
-                                       np.asarray(one.model.coeffs), rtol=1e-5, atol=1e-6)
+                                       np.asarray(one.model.coeffs), rtol=1e-5, atol=5e-6)
 
     def test_pooled_is_one_fit_over_all_pairs(self):
         depth, scans, valid = self._stack()

@@ -286,8 +286,8 @@ def _solve_weighted(F, y, w, k):
     """
     sw = jnp.sum(w)
     sw_safe = jnp.where(sw > 0, sw, 1.0)
-    A = (F * w[:, None]).T @ F / sw_safe
-    b = (F * w[:, None]).T @ y / sw_safe
+    M = (F * w[:, None]).T @ jnp.concatenate([F, y[:, None]], axis=1) / sw_safe  # one matmul
+    A, b = M[:, :k], M[:, k]
     diag = jnp.prod(jnp.diagonal(A))
     ratio = jax.lax.stop_gradient(_det(A) / jnp.where(diag > 0, diag, 1.0))
     ok = (sw > 0) & (diag > 1e-20) & (ratio > 1e-6)
