@@ -245,13 +245,15 @@ def _masked_median(x, mask, *, bins: int = 32, decades: float = 8.0):
     k = (n - 1) // 2 + 1  # rank of the lower median
     top = jnp.max(jnp.where(mask, x, 0.0))
     top = jnp.where(top > 0, top, 1.0)
-    log_x = jnp.log(jnp.maximum(x, top * 10.0 ** (-decades)))
+    # masked-out entries at +inf never count as below an edge
+    log_x = jnp.where(mask, jnp.log(jnp.maximum(x, top * 10.0 ** (-decades))), jnp.inf)
     hi = jnp.log(top)
     lo = hi - decades * jnp.log(10.0)
     steps = jnp.arange(1, bins + 1, dtype=x.dtype) / bins
     for _ in range(2):
         edges = lo + (hi - lo) * steps
-        below = jnp.sum(mask[:, None] & (log_x[:, None] <= edges[None, :]), axis=0)
+        # (bins, N) with the reduction along the contiguous axis: half the time of (N, bins)
+        below = jnp.sum(log_x[None, :] <= edges[:, None], axis=1)
         j = jnp.argmax(below >= k)
         lo, hi = jnp.where(j > 0, edges[jnp.maximum(j - 1, 0)], lo), edges[j]
     return jnp.where(n > 0, jnp.exp(hi), 0.0)
