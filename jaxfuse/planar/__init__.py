@@ -7,8 +7,8 @@ to locate obstacles"), pure JAX: each step is its own function, then composed.
    :class:`ProjectionMatcher` (robust: project, sample, gate).
 4. :func:`fill_missing` (the paper's step b).
 5. :func:`fit_depth_error` (step c): an error model (:class:`QuadraticDepth`,
-   :class:`AffineInverseDepth`, :class:`AffineInverseDepthColumn`) under a loss (:class:`LeastSquares`, :class:`Huber`,
-   :class:`Cauchy`), closed form / IRLS.
+   :class:`AffineInverseDepth`, :class:`AffineInverseDepthColumn`) under a loss
+   (:class:`LeastSquares`, :class:`Huber`, :class:`Cauchy`), closed form / IRLS.
 6. :func:`apply_correction` to the whole depth map.
 
 :func:`correct_depth` composes them (``method="robust"`` or ``"paper"``);
