@@ -4,13 +4,22 @@ One process, side by side, on the shared KITTI scan reduced to 16 rings (every 4
 jaxfuse under one ``jax.jit`` (compile time reported separately), the same steps in
 vectorised numpy (``benchmarks/numpy_range_image.py``), and a ``jax.vmap``-ed batch.
 
-    python benchmarks/range_speed.py [--data ../shared/data] [--repeat 30] [--batch 8]
+The batch is timed twice: ``fresh`` (the plain call, new output arrays each call) and
+``reuse`` (the previous call's outputs donated back, ``donate_argnums`` with
+``keep_unused=True``, so XLA writes into the same memory). On Linux/glibc an array
+above 32 MB (glibc's largest mmap threshold) is mapped fresh from the kernel on every
+call and page-faulted while written (about one fault per 4 KiB); ``faults`` is the
+minor page faults per call. At x20 one frame's points are 7.4 MB, so batches of 5 and
+more pay this; the kernels themselves batch well (see ``reuse``).
+
+    python benchmarks/range_speed.py [--data ../shared/data] [--repeat 30] [--batch 2,4,8]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -36,12 +45,19 @@ def _time(fn, repeat):
     return float(np.median(best))
 
 
+def _time_batch(fn, args, repeat):
+    """Median seconds per call and minor page faults per call."""
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    t = _time(lambda: jax.block_until_ready(fn(*args)), repeat)
+    return t, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / repeat
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")))
     ap.add_argument("--repeat", type=int, default=30)
-    ap.add_argument("--batch", default="2,8", help="vmapped batch sizes, comma-separated")
+    ap.add_argument("--batch", default="2,4,8", help="vmapped batch sizes, comma-separated")
     ap.add_argument("--method", default="paper", choices=("paper", "robust"))
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
@@ -79,25 +95,42 @@ def main(argv=None) -> int:
         agree = float((mask_np == mask_jx).mean())
 
         rng = np.random.default_rng(0)
-        batch_ms = {}
+        batch = {}
         fb = jax.jit(jax.vmap(pipeline))
+        fb_reuse = jax.jit(lambda p, r, out_p, out_m: jax.vmap(pipeline)(p, r),
+                           donate_argnums=(2, 3), keep_unused=True)
         for b in (int(x) for x in args.batch.split(",")):
-            P = np.stack([xyz + rng.normal(0, 0.005, xyz.shape).astype(np.float32)
-                          for _ in range(b)])
-            R = np.ascontiguousarray(np.broadcast_to(ring, (b, len(ring))))
+            P = jax.device_put(np.stack([xyz + rng.normal(0, 0.005, xyz.shape).astype(
+                np.float32) for _ in range(b)]))
+            R = jax.device_put(np.ascontiguousarray(np.broadcast_to(ring, (b, len(ring)))))
+            n = max(5, args.repeat // 3)
             jax.block_until_ready(fb(P, R))
-            t_b = _time(lambda: jax.block_until_ready(fb(P, R)), max(3, args.repeat // 3))
-            batch_ms[b] = 1e3 * t_b / b
+            t_fresh, faults = _time_batch(fb, (P, R), n)
+            state = [fb(P, R)]
+
+            def reuse():
+                state[0] = fb_reuse(P, R, *state[0])
+                return state[0]
+
+            reuse()
+            t_reuse, faults_reuse = _time_batch(reuse, (), n)
+            out_mb = sum(a.nbytes for a in state[0]) / 1e6
+            batch[b] = {"fresh_ms_per_frame": 1e3 * t_fresh / b, "faults_per_call": faults,
+                        "reuse_ms_per_frame": 1e3 * t_reuse / b,
+                        "reuse_faults_per_call": faults_reuse, "output_mb": out_mb}
         row = {"factor": k, "rows_out": (ROWS - 1) * k + 1, "points_out": int(mask_jx.sum()),
                "jax_ms": 1e3 * t_jax, "jax_fps": 1 / t_jax, "compile_s": compile_s,
                "numpy_ms": 1e3 * t_np, "speedup_vs_numpy": t_np / t_jax,
-               "vmap_ms_per_frame": batch_ms, "mask_agreement_with_numpy": agree}
+               "vmap": batch, "mask_agreement_with_numpy": agree}
         results.append(row)
-        vm = "  ".join(f"B={b}: {t:5.2f}" for b, t in batch_ms.items())
         print(f"x{k:<3d} rows {row['rows_out']:4d}  jax {row['jax_ms']:6.2f} ms "
               f"({row['jax_fps']:6.1f} fps, compile {compile_s:4.1f} s)  numpy "
               f"{row['numpy_ms']:6.2f} ms  numpy/jax {row['speedup_vs_numpy']:5.2f}x  "
-              f"vmap ms/frame {vm}  mask agreement {agree:.4f}")
+              f"mask agreement {agree:.4f}")
+        for b, v in batch.items():
+            print(f"     vmap B={b}: output {v['output_mb']:5.1f} MB/call  ms/frame fresh "
+                  f"{v['fresh_ms_per_frame']:5.2f} ({v['faults_per_call']:6.0f} faults/call)  "
+                  f"reuse {v['reuse_ms_per_frame']:5.2f} ({v['reuse_faults_per_call']:4.0f})")
     if args.json:
         from jaxfuse._atomic import write_json
         write_json(args.json, results)
