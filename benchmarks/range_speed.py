@@ -7,7 +7,7 @@ vectorised numpy (``benchmarks/numpy_range_image.py``), and a ``jax.vmap``-ed ba
 The batch is timed twice: ``fresh`` (the plain call, new output arrays each call) and
 ``reuse`` (the previous call's outputs donated back, ``donate_argnums`` with
 ``keep_unused=True``, so XLA writes into the same memory). On Linux/glibc an array
-above 32 MB (glibc's largest mmap threshold) is mapped fresh from the kernel on every
+above 32 MiB (glibc's largest mmap threshold) is mapped fresh from the kernel on every
 call and page-faulted while written (about one fault per 4 KiB); ``faults`` is the
 minor page faults per call. At x20 one frame's points are 7.4 MB, so batches of 5 and
 more pay this; the kernels themselves batch well (see ``reuse``).
