@@ -185,9 +185,12 @@ def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
     code, err = finish(_cli("correct", kitti_root, "--frame", "000000", "--out",
                             tmp_path / "single.npz"))
     assert code == 0, err[-2000:]
-    with np.load(tmp_path / "single.npz") as single:  # float32 rounding of another program
-        np.testing.assert_allclose(first["coeffs"], single["coeffs"][0], rtol=1e-5, atol=1e-7)
-        np.testing.assert_allclose(first["depth"], single["depth"][0], rtol=1e-4, atol=1e-3)
+    # Another program, batched and padded: float32 summation order differs. The column
+    # model's beta and gamma trade off (near-collinear columns), so they agree to ~1e-3.
+    with np.load(tmp_path / "single.npz") as single:
+        np.testing.assert_allclose(first["coeffs"], single["coeffs"][0], rtol=2e-3, atol=1e-6)
+        # A 1e-6 /m difference in beta is 2e-4 of the depth at 200 m (1/Z -> 0).
+        np.testing.assert_allclose(first["depth"], single["depth"][0], rtol=1e-3, atol=1e-3)
 
 
 def _stereo_bag(path, frames, disparity_offset):
