@@ -127,11 +127,11 @@ def test_robust_matches_numpy_reference(scene_scan, max_std):
     np.testing.assert_allclose(np.asarray(up.points), ref["points"], atol=2e-5)
 
 
-def _paper_loops(R, Z, mask, k, max_std):
+def _paper_loops(R, mask, k, max_std):
     """The paper's node as literal loops (small images only), for the semantics test."""
     rows, cols = R.shape
     n = (rows - 1) * k + 1
-    R0, Z0 = np.where(mask, R, 0.0), np.where(mask, Z, 0.0)
+    R0 = np.where(mask, R, 0.0)
     ZI = np.zeros((n, cols))
     for i in range(n):
         j, s = min(i // k, rows - 2), i - min(i // k, rows - 2) * k
@@ -171,7 +171,7 @@ def test_paper_semantics_by_literal_loops():
     img = ri.RangeImage(points=jnp.where(mask[..., None], pts, 0), range=jnp.where(mask, R, 0),
                         mask=jnp.asarray(mask), measured=jnp.asarray(mask))
     for max_std in (None, 2.0):
-        want = _paper_loops(R, pts[..., 2], mask, k, max_std)
+        want = _paper_loops(R, mask, k, max_std)
         up = _upsample(img, factor=k, max_std=max_std, method="paper")
         np.testing.assert_array_equal(np.asarray(up.mask), want != 0)
         np.testing.assert_allclose(np.asarray(up.range), want, rtol=1e-5)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import cv2
-import numpy as np
 
 from ..geometry import PinholeCamera
 from ..io import load_kitti_frame, load_opencalib

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import optimistix as optx
 
 from ..geometry import PinholeCamera, se3_exp
-from ._losses import Cauchy, L2
+from ._losses import L2
 from ._objectives import MIData, mutual_information
 
 __all__ = ["AXES", "STATUS", "CalibResult", "Term", "cost", "refine",
