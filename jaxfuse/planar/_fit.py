@@ -142,8 +142,10 @@ class AffineInverseDepthColumn(eqx.Module):
         return jnp.zeros_like(d)
 
     def predict(self, coeffs, d, x=None):
-        inv = coeffs[0] / d + coeffs[1] + coeffs[2] * x * x
-        return 1.0 / jnp.maximum(inv, self.min_inverse_depth)
+        # d / (α + (β + γ·x²)·d) = 1 / (α/d + β + γ·x²) for d > 0, with one division
+        # per entry (the full-map apply is bound by it); x is broadcast, e.g. (W,)
+        den = coeffs[0] + (coeffs[1] + coeffs[2] * x * x) * d
+        return d / jnp.maximum(den, self.min_inverse_depth * d)
 
 
 class InverseDepthOffset(eqx.Module):
@@ -252,49 +254,53 @@ def _masked_median(x, mask, *, bins: int = 32, decades: float = 8.0):
     steps = jnp.arange(1, bins + 1, dtype=x.dtype) / bins
     for _ in range(2):
         edges = lo + (hi - lo) * steps
-        # (bins, N) with the reduction along the contiguous axis: half the time of (N, bins)
-        below = jnp.sum(log_x[None, :] <= edges[:, None], axis=1)
+        # counts as a (bins, N) @ (N,) product: one kernel where XLA's CPU reduction
+        # takes three (exact: integer counts far below 2^24)
+        below = (log_x[None, :] <= edges[:, None]).astype(x.dtype) @ jnp.ones_like(x)
         j = jnp.argmax(below >= k)
         lo, hi = jnp.where(j > 0, edges[jnp.maximum(j - 1, 0)], lo), edges[j]
     return jnp.where(n > 0, jnp.exp(hi), 0.0)
 
 
 def _det(A):
-    k = A.shape[0]
+    """Determinant of a 1x1 to 3x3 matrix given as nested lists of scalars."""
+    k = len(A)
     if k == 1:
-        return A[0, 0]
+        return A[0][0]
     if k == 2:
-        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
-    return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
-            - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
-            + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
-
-
-def _solve_small(A, b):
-    """Cramer's rule for the 1x1 to 3x3 normal equations: no LAPACK call per
-    iteration (much faster than ``jnp.linalg.solve`` at this size on CPU)."""
-    det = _det(A)
-    cols = [_det(A.at[:, i].set(b)) for i in range(A.shape[0])]
-    return jnp.stack(cols) / det
+        return A[0][0] * A[1][1] - A[0][1] * A[1][0]
+    return (A[0][0] * (A[1][1] * A[2][2] - A[1][2] * A[2][1])
+            - A[0][1] * (A[1][0] * A[2][2] - A[1][2] * A[2][0])
+            + A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]))
 
 
 def _solve_weighted(F, y, w, k):
     """Weighted least squares ``min Σ w (y - F a)²`` via normal equations; returns
     ``(a, ok)`` with ``ok`` False (and ``a`` = zeros) when the system is singular.
 
-    The columns of ``F`` are of order one (see the models' ``features``), so the
-    Hadamard ratio ``det(A) / Π diag(A)`` (1 for orthogonal columns, 0 for dependent
-    ones) is a scale-free conditioning test.
+    One matmul gives the normal equations and ``Σ w`` together; the 1x1 to 3x3 system
+    is solved by Cramer's rule on scalars with a single division (no LAPACK call,
+    no array updates): at this size every separate pass or division is a kernel
+    launch, which dominates on CPU. The columns of ``F`` are of order one (see the
+    models' ``features``), so the Hadamard ratio ``det(A) / Π diag(A)`` (1 for
+    orthogonal columns, 0 for dependent ones) is a scale-free conditioning test;
+    with ``A`` the normal matrix over ``Σ w`` (the tests are written without
+    dividing: Cramer's rule does not need the normalization).
     """
-    sw = jnp.sum(w)
-    sw_safe = jnp.where(sw > 0, sw, 1.0)
-    M = (F * w[:, None]).T @ jnp.concatenate([F, y[:, None]], axis=1) / sw_safe  # one matmul
-    A, b = M[:, :k], M[:, k]
-    diag = jnp.prod(jnp.diagonal(A))
-    ratio = jax.lax.stop_gradient(_det(A) / jnp.where(diag > 0, diag, 1.0))
-    ok = (sw > 0) & (diag > 1e-20) & (ratio > 1e-6)
-    eye = jnp.eye(k, dtype=A.dtype)
-    return _solve_small(jnp.where(ok, A, eye), jnp.where(ok, b, 0.0)), ok
+    ones = jnp.ones_like(y)[:, None]
+    lhs = jnp.concatenate([F, ones], axis=1) * w[:, None]
+    M = lhs.T @ jnp.concatenate([F, y[:, None], ones], axis=1)  # (k + 1, k + 2)
+    A = [[M[i, j] for j in range(k)] for i in range(k)]
+    b = [M[i, k] for i in range(k)]
+    sw = M[k, k + 1]
+    diag = A[0][0]
+    for i in range(1, k):
+        diag = diag * A[i][i]
+    det = _det(A)
+    ok = (sw > 0) & (diag > 1e-20 * sw ** k) & (jax.lax.stop_gradient(det) > 1e-6 * diag)
+    dets = [_det([[b[r] if c == i else A[r][c] for c in range(k)] for r in range(k)])
+            for i in range(k)]
+    return jnp.where(ok, jnp.stack(dets) / jnp.where(ok, det, 1.0), 0.0), ok
 
 
 def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.Array, *,
@@ -350,7 +356,8 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     def solve(r, scale):
         w = maskf * loss.weight(r / scale)
         a, ok = _solve_weighted(F, y, w, k)
-        return y - F @ a, a, ok
+        # elementwise, not a matvec: fuses with the next step's weights
+        return y - sum(a[i] * F[:, i] for i in range(k)), a, ok
 
     # The first weights come from the residuals of "no correction" (Z = D), so gross
     # outliers never get the pull they would have in an unweighted first fit. The
