@@ -235,15 +235,15 @@ class DepthCorrection(eqx.Module):
         return apply_correction(depth, self, camera, column=column)
 
 
-def _masked_median(x, mask, *, bins: int = 32, decades: float = 8.0):
+def _masked_median(x, mask, *, count=None, bins: int = 32, decades: float = 8.0):
     """Lower median of the non-negative ``x[mask]`` to about 2 % (0 when empty).
 
     Two passes of a log-spaced histogram (``decades`` below the maximum, ``bins``
     bins each) instead of a sort: XLA's CPU sort costs more than the whole rest of an
     IRLS step. Its value moves with ``max(x)`` (the bin edges do), and so does its
-    gradient.
+    gradient. ``count``: ``sum(mask)`` when the caller has it.
     """
-    n = jnp.sum(mask)
+    n = jnp.sum(mask) if count is None else count
     k = (n - 1) // 2 + 1  # rank of the lower median
     top = jnp.max(jnp.where(mask, x, 0.0))
     top = jnp.where(top > 0, top, 1.0)
@@ -339,19 +339,20 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         column = jnp.where(mask, column, 0.0)
     d = jnp.where(mask, camera_depth, 1.0)
     z = jnp.where(mask, lidar_depth, 1.0)
-    n = jnp.sum(mask)
-    ref = jax.lax.stop_gradient(jnp.sum(jnp.where(mask, d, 0.0)) / jnp.maximum(n, 1))
+    y = model.target(z) - model.base(d)
+    maskf = mask.astype(d.dtype)
+    # the pair count, Σ d and Σ |y| in one matvec (one kernel instead of three passes)
+    n, sum_d, sum_abs_y = jnp.stack([maskf, d * maskf, jnp.abs(y) * maskf]) @ jnp.ones_like(d)
+    n_safe = jnp.maximum(n, 1.0)
+    ref = jax.lax.stop_gradient(sum_d / n_safe)
     ref = jnp.where(n > 0, ref, 1.0)
     F = model.features(d, ref, column)
-    y = model.target(z) - model.base(d)
     k = model.n_coeffs
-    maskf = mask.astype(F.dtype)
     # scale floor, relative to the size of the targets (units differ between models)
-    mean_abs_y = jnp.sum(jnp.abs(y) * maskf) / jnp.maximum(n, 1)
-    floor = 1e-4 * jax.lax.stop_gradient(mean_abs_y) + 1e-12
+    floor = 1e-4 * jax.lax.stop_gradient(sum_abs_y / n_safe) + 1e-12
 
     def scale_of(r):
-        return jnp.maximum(1.4826 * _masked_median(jnp.abs(r), mask), floor)
+        return jnp.maximum(1.4826 * _masked_median(jnp.abs(r), mask, count=n), floor)
 
     def solve(r, scale):
         w = maskf * loss.weight(r / scale)
