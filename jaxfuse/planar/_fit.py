@@ -276,7 +276,8 @@ def _det(A):
 
 def _solve_weighted(F, y, w, k):
     """Weighted least squares ``min Σ w (y - F a)²`` via normal equations; returns
-    ``(a, ok)`` with ``ok`` False (and ``a`` = zeros) when the system is singular.
+    ``(a, ok)``, ``a`` a list of ``k`` scalars (unstacked, so that XLA fuses them into
+    the residual pass), ``ok`` False (and ``a`` = zeros) when the system is singular.
 
     One matmul gives the normal equations and ``Σ w`` together; the 1x1 to 3x3 system
     is solved by Cramer's rule on scalars with a single division (no LAPACK call,
@@ -300,7 +301,8 @@ def _solve_weighted(F, y, w, k):
     ok = (sw > 0) & (diag > 1e-20 * sw ** k) & (jax.lax.stop_gradient(det) > 1e-6 * diag)
     dets = [_det([[b[r] if c == i else A[r][c] for c in range(k)] for r in range(k)])
             for i in range(k)]
-    return jnp.where(ok, jnp.stack(dets) / jnp.where(ok, det, 1.0), 0.0), ok
+    inv_det = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
+    return [di * inv_det for di in dets], ok
 
 
 def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.Array, *,
@@ -357,8 +359,8 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     def solve(r, scale):
         w = maskf * loss.weight(r / scale)
         a, ok = _solve_weighted(F, y, w, k)
-        # elementwise, not a matvec: fuses with the next step's weights
-        return y - sum(a[i] * F[:, i] for i in range(k)), a, ok
+        # elementwise, not a matvec: one fused pass with the solve's scalars
+        return y - sum(a[i] * F[:, i] for i in range(k)), jnp.stack(a), ok
 
     # The first weights come from the residuals of "no correction" (Z = D), so gross
     # outliers never get the pull they would have in an unweighted first fit. The
