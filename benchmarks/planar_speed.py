@@ -3,10 +3,11 @@
 On the real KITTI frame with its planar ring: jitted ``jaxfuse.planar.correct_depth``
 against the vectorized numpy implementation of the same steps
 (``benchmarks/planar_numpy.py``), for both methods; then a ``jax.vmap`` batch of
-frames. Compile time is reported separately; times are medians over repeats.
+frames. Compile time is reported separately; times are medians over repeats (200 by
+default: a sub-millisecond call needs that many for a stable median on a shared CPU).
 
     python benchmarks/planar_speed.py [--root ../shared/data/kitti/training]
-        [--batch 32] [--repeats 30]
+        [--batch 32] [--repeats 200]
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def main(argv=None) -> int:
     p.add_argument("--root", type=Path, default=default_root / "kitti" / "training")
     p.add_argument("--frame", default="000000")
     p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--repeats", type=int, default=200)
     args = p.parse_args(argv)
 
     inp = kitti_planar_inputs(args.root, args.frame, baseline_scale=0.95)
