@@ -16,10 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import PinholeCamera, invert, se3_log
+from ..stereo._disparity import to_grey
 from ._losses import Cauchy, GemanMcClure
 from ._objectives import (EdgeData, MIData, StereoData, edge_residuals, mutual_information,
                           stereo_residuals)
-from ._prepare import edge_distance, lidar_edges, smooth_disparity, to_grey
+from ._prepare import edge_distance, lidar_edges, smooth_disparity
 from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
 
@@ -233,7 +234,7 @@ def _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg):
     hi = float(np.percentile(inten, 99)) or 1.0
     T = jnp.asarray(T0, jnp.float32)
     for i, stage in enumerate(stages):
-        grey = to_grey(f.image).astype(np.float32) / 255.0
+        grey = to_grey(f.image, "image").astype(np.float32) / 255.0
         sigma = max(stage.smooth, 1.0) * px
         grey = cv2.GaussianBlur(grey, (0, 0), sigma)
         n = _bucket(int(s.sum()))

@@ -9,19 +9,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["edge_distance", "lidar_edges", "smooth_disparity", "to_grey"]
+from ..stereo._disparity import to_grey
 
-
-def to_grey(image: np.ndarray) -> np.ndarray:
-    """``(H, W)`` uint8 grey from an RGB ``(H, W, 3)`` or grey uint8 image."""
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise ValueError(f"image must be uint8, got {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    if image.ndim == 2:
-        return image
-    raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {image.shape}")
+__all__ = ["edge_distance", "lidar_edges", "smooth_disparity"]
 
 
 def smooth_disparity(disparity: np.ndarray, sigma: float) -> np.ndarray:
@@ -52,7 +42,7 @@ def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float 
     differentiable at the edges themselves; a large ``sigma`` gives a wide, coarse
     basin, a small one a precise optimum.
     """
-    grey = to_grey(image)
+    grey = to_grey(image, "image")
     if blur > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), blur)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
