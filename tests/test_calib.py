@@ -216,14 +216,19 @@ def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_
                                result.T_cam_lidar, atol=1e-4)
 
 
-def test_free_axes_stay_fixed_and_bad_options_raise():
-    frame, T = _synthetic_frame()
-    T0 = _perturb(T, 1.0, 5.0, 2)
+def _stereo_term(frame):
+    """The stereo objective over every point of a synthetic frame, Cauchy loss."""
     pts = jnp.asarray(frame.points)
     data = calib.StereoData(pts, jnp.ones(len(pts), bool),
                             jnp.asarray(calib.smooth_disparity(frame.disparity, 2.0)),
                             jnp.float32(FB))
-    term = calib.Term(calib.stereo_residuals, data, calib.Cauchy(1.0))
+    return calib.Term(calib.stereo_residuals, data, calib.Cauchy(1.0))
+
+
+def test_free_axes_stay_fixed_and_bad_options_raise():
+    frame, T = _synthetic_frame()
+    T0 = _perturb(T, 1.0, 5.0, 2)
+    term = _stereo_term(frame)
     res = calib.refine(T0, [term], CAMERA, free=("y", "rz"))
     t = np.asarray(res.tangent)
     assert np.all(t[[0, 2, 3, 4]] == 0) and np.any(t[[1, 5]] != 0)
@@ -240,11 +245,7 @@ def test_free_axes_stay_fixed_and_bad_options_raise():
 def test_degenerate_directions_are_held_at_the_start():
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 1.0, 5.0, 2)
-    pts = jnp.asarray(frame.points)
-    data = calib.StereoData(pts, jnp.ones(len(pts), bool),
-                            jnp.asarray(calib.smooth_disparity(frame.disparity, 2.0)),
-                            jnp.float32(FB))
-    term = calib.Term(calib.stereo_residuals, data, calib.Cauchy(1.0))
+    term = _stereo_term(frame)
     free = calib.refine(T0, [term], CAMERA)
     assert np.all(np.asarray(free.held) == 0)
     # A threshold of 1 keeps only the best-observed direction: five of six are held.

@@ -37,8 +37,8 @@ def add_sequence_arguments(parser, *, bags: str | None = None) -> None:
                                 "right=/stereo/right/image,left_info=/stereo/left/info,"
                                 "right_info=/stereo/right/info,scan=/scan")
         group.add_argument("--lidar-to-camera", type=Path, default=None, metavar="YAML",
-                           help="bag input: T_cam_lidar (planar scanner -> left camera) "
-                                "as a YAML matrix")
+                           help="T_cam_lidar as a YAML matrix: planar scanner -> left "
+                                "camera (rectified for bag input, raw with --stereo-calib)")
     group.add_argument("--batch-size", type=int, default=8, metavar="N",
                        help="frames per batched JAX call (default 8)")
     group.add_argument("--devices", type=int, default=None, metavar="N",
