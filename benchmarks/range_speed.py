@@ -10,7 +10,10 @@ The batch is timed twice: ``fresh`` (the plain call, new output arrays each call
 above 32 MiB (glibc's largest mmap threshold) is mapped fresh from the kernel on every
 call and page-faulted while written (about one fault per 4 KiB); ``faults`` is the
 minor page faults per call. At x20 one frame's points are 7.4 MB, so batches of 5 and
-more pay this; the kernels themselves batch well (see ``reuse``).
+more pay this; the kernels themselves batch well (see ``reuse``). After the first
+pass the script calls :func:`jaxfuse.batch.keep_host_buffers` (what the sequence CLI
+commands do) and times the plain batched call again as ``kept``: no donation, the
+allocator keeps the freed pages instead.
 
     python benchmarks/range_speed.py [--data ../shared/data] [--repeat 30] [--batch 2,4,8]
 """
@@ -31,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import jaxfuse.range_image as ri  # noqa: E402
 from benchmarks import numpy_range_image as nref  # noqa: E402
+from jaxfuse.batch import keep_host_buffers  # noqa: E402
 from jaxfuse.io import read_velodyne_bin, recover_rings  # noqa: E402
 
 ROWS, COLS = 16, 2048
@@ -71,7 +75,7 @@ def main(argv=None) -> int:
     print(f"# KITTI 000000 reduced to {rows} rings: {len(xyz)} points; image {ROWS}x{COLS}; "
           f"method={args.method}, max_std=1.0; device {jax.devices()[0].platform}, "
           f"{os.cpu_count()} CPUs; median of {args.repeat}")
-    results = []
+    results, batched = [], []
     for k in (5, 10, 20):
         def pipeline(p, r, k=k):
             image = ri.from_points(p, ring=r, rows=ROWS, cols=COLS)
@@ -115,6 +119,7 @@ def main(argv=None) -> int:
             reuse()
             t_reuse, faults_reuse = _time_batch(reuse, (), n)
             out_mb = sum(a.nbytes for a in state[0]) / 1e6
+            batched.append((batch, b, fb, P, R))
             batch[b] = {"fresh_ms_per_frame": 1e3 * t_fresh / b, "faults_per_call": faults,
                         "reuse_ms_per_frame": 1e3 * t_reuse / b,
                         "reuse_faults_per_call": faults_reuse, "output_mb": out_mb}
@@ -127,10 +132,19 @@ def main(argv=None) -> int:
               f"({row['jax_fps']:6.1f} fps, compile {compile_s:4.1f} s)  numpy "
               f"{row['numpy_ms']:6.2f} ms  numpy/jax {row['speedup_vs_numpy']:5.2f}x  "
               f"mask agreement {agree:.4f}")
-        for b, v in batch.items():
-            print(f"     vmap B={b}: output {v['output_mb']:5.1f} MB/call  ms/frame fresh "
-                  f"{v['fresh_ms_per_frame']:5.2f} ({v['faults_per_call']:6.0f} faults/call)  "
-                  f"reuse {v['reuse_ms_per_frame']:5.2f} ({v['reuse_faults_per_call']:4.0f})")
+
+    kept = keep_host_buffers()
+    for batch, b, fb, P, R in batched:
+        t_kept, faults_kept = _time_batch(fb, (P, R), max(5, args.repeat // 3))
+        batch[b].update(kept_ms_per_frame=1e3 * t_kept / b, kept_faults_per_call=faults_kept)
+    print(f"# vmap ms/frame (faults/call): fresh = plain call; reuse = outputs donated back; "
+          f"kept = plain call after keep_host_buffers() ({'applied' if kept else 'not glibc'})")
+    for row in results:
+        for b, v in row["vmap"].items():
+            print(f"x{row['factor']:<3d} vmap B={b}: output {v['output_mb']:5.1f} MB/call  "
+                  f"fresh {v['fresh_ms_per_frame']:5.2f} ({v['faults_per_call']:6.0f})  "
+                  f"reuse {v['reuse_ms_per_frame']:5.2f} ({v['reuse_faults_per_call']:4.0f})  "
+                  f"kept {v['kept_ms_per_frame']:5.2f} ({v['kept_faults_per_call']:4.0f})")
     if args.json:
         from jaxfuse._atomic import write_json
         write_json(args.json, results)

@@ -275,3 +275,44 @@ def test_pipeline_produces_next_batch_while_consuming():
 
     out = [i for b in pipeline(produce, consume, range(6), batch_size=3, workers=1) for i in b]
     assert out == list(range(6))
+
+
+# --- host allocator ----------------------------------------------------------------------
+
+_FAULTS_PER_ALLOCATION = """
+import resource, sys
+import numpy as np
+if sys.argv[1] == "keep":
+    from jaxfuse.batch import keep_host_buffers
+    assert keep_host_buffers(), "mallopt refused"
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+np.ones(64 << 20, np.uint8)
+f0 = faults()
+for _ in range(5):
+    np.ones(64 << 20, np.uint8)
+print((faults() - f0) / 5)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator only")
+def test_keep_host_buffers_stops_page_faults_on_repeated_large_arrays():
+    def faults(mode):
+        out = subprocess.run([sys.executable, "-c", _FAULTS_PER_ALLOCATION, mode], cwd=REPO,
+                             capture_output=True, text=True, check=True)
+        return float(out.stdout.split()[-1])
+
+    # a 64 MiB array is mapped fresh on every allocation by default, reused once kept
+    assert faults("default") > 100
+    assert faults("keep") < 10
+
+
+def test_keep_host_buffers_bad_input_and_other_libc(monkeypatch):
+    from jaxfuse.batch import _host_memory, keep_host_buffers
+
+    with pytest.raises(ValueError, match="max_bytes"):
+        keep_host_buffers(0)
+    with pytest.raises(ValueError, match="max_bytes"):
+        keep_host_buffers(2 << 30)
+    monkeypatch.setattr(_host_memory.platform, "libc_ver", lambda: ("", ""))
+    assert keep_host_buffers() is False

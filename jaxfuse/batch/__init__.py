@@ -7,10 +7,12 @@ Kernels in jaxfuse take one frame; this module runs them over many::
     run = sharded_map(kernel, chunk_size=16)           # all local devices
     out = run(padded.values, padded.mask)              # numpy, frames in order
 
-See :mod:`jaxfuse.batch._sharding` for running the same code on many hosts.
+See :mod:`jaxfuse.batch._sharding` for running the same code on many hosts, and
+:func:`keep_host_buffers` for large batched outputs on Linux.
 """
 
 from ._chunked import map_chunked as map_chunked
+from ._host_memory import keep_host_buffers as keep_host_buffers
 from ._padding import Padded as Padded
 from ._padding import choose_capacity as choose_capacity
 from ._padding import pad_points as pad_points
