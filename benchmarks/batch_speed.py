@@ -23,6 +23,9 @@ Every measurement runs in its own process, because XLA's device count
   (measured for ``correct``: 489, 587, 576, 637 MiB peak for 100, 500, 1000, 2000
   frames; with the setting 516 and 533 MiB for 100 and 500).
 
+Every worker first calls ``jaxfuse.batch.keep_host_buffers()``, as the sequence
+commands of the CLI do, so batched outputs above 32 MiB are not mapped afresh per call.
+
 The sequence cycles a pool of ``--pool`` distinct ``jaxfuse.sim`` frames (rendering
 takes about 2 s a frame, so the 500 frames are the pool repeated). Timings are wall
 clock on whatever else the machine is doing: on a shared CPU they are pessimistic.
@@ -272,6 +275,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     if args.worker:
+        from jaxfuse.batch import keep_host_buffers
+
+        keep_host_buffers()  # as the sequence CLI commands do
         w = Workload(args.workload, args.pool_file)
         common = dict(frames=args.frames, batch=args.batch_size, chunk=args.chunk_size)
         if args.worker == "jax":
