@@ -7,10 +7,13 @@ that land on a valid stereo pixel. Cases: clean stereo, the right image shifted 
 ±1 px (a disparity offset), the calibrated baseline scaled by 0.95 and 1.05.
 
     python benchmarks/planar_eval.py [--root ../shared/data/kitti/training]
-        [--frame 000000] [--scan-elevation 0 [DEG ...]] [--model offset] [--json OUT.json]
+        [--frame 000000] [--scan-elevation 0 [DEG ...] | --all-rings] [--model offset]
+        [--json OUT.json]
 
 Several ``--scan-elevation`` values evaluate other rings as the planar scan, one table
-each (a check of generality on the one shared frame). ``--model`` swaps the robust
+each (a check of generality on the one shared frame); ``--all-rings`` runs the robust
+method with every ring from +2° to -7.6° as the scan, one line per ring, and counts the
+rings where all targets are met (see :func:`meets_targets`). ``--model`` swaps the robust
 method's error model (``affine-inverse-column`` default, ``affine-inverse``,
 ``offset``, ``quadratic``).
 """
@@ -30,9 +33,11 @@ sys.path.insert(0, str(REPO))
 
 from jaxfuse import PinholeCamera  # noqa: E402
 from jaxfuse import planar  # noqa: E402
-from jaxfuse.cli.correct import MODELS, kitti_planar_inputs  # noqa: E402
+from jaxfuse.cli.correct import MODELS  # noqa: E402
+from jaxfuse.io import kitti_planar_inputs, load_kitti_frame, ring_elevations  # noqa: E402
 from jaxfuse.planar import correct_depth  # noqa: E402
 
+ALL_RINGS = (-7.8, 2.2)  # --all-rings elevation window (deg): rings 3-31 on frame 000000
 CASES = [("clean", 0.0, 1.0), ("right +1 px", 1.0, 1.0), ("right -1 px", -1.0, 1.0),
          ("baseline x0.95", 0.0, 0.95), ("baseline x1.05", 0.0, 1.05)]
 
@@ -56,22 +61,34 @@ def score(depth, truth):
     return {"median": float(np.median(err)), "mean": float(np.mean(err)), "n": int(ok.sum())}
 
 
-def evaluate(root, frame, *, scan_elevation=0.0, model=None):
-    rows = []
+def case_inputs(root, frame, *, scan_elevation=0.0):
+    """``[(case name, KittiPlanarInputs)]``, one SGBM run per case."""
+    return [(name, kitti_planar_inputs(root, frame, scan_elevation=scan_elevation,
+                                       right_shift_px=shift, baseline_scale=scale))
+            for name, shift, scale in CASES]
+
+
+def correctors(model=None, methods=("paper", "robust")):
     robust_model = None if model is None else getattr(planar, MODELS[model])()
     fns = {"paper": jax.jit(lambda d, c, s, v: correct_depth(d, c, s, v, method="paper")),
            "robust": jax.jit(lambda d, c, s, v: correct_depth(d, c, s, v, method="robust",
                                                               model=robust_model))}
-    for name, shift, scale in CASES:
-        inp = kitti_planar_inputs(root, frame, scan_elevation=scan_elevation,
-                                  right_shift_px=shift, baseline_scale=scale)
+    return {m: fns[m] for m in methods}
+
+
+def evaluate(cases, fns, *, ring=None):
+    """One row per case; ``ring``: use that velodyne ring as the scan instead."""
+    rows = []
+    for name, inp in cases:
+        scan = inp.scan_cam if ring is None else inp.cloud_cam[inp.cloud_rings == ring]
         h, w = inp.depth.shape
         camera = PinholeCamera.from_matrix(inp.K, width=w, height=h)
         truth = lidar_truth(inp.cloud_cam, inp.K, (h, w))
-        row = {"case": name, "ring": inp.ring, "stereo": score(inp.depth, truth)}
+        row = {"case": name, "ring": inp.ring if ring is None else ring,
+               "stereo": score(inp.depth, truth)}
         valid = np.isfinite(inp.depth)
         for method, fn in fns.items():
-            res = fn(inp.depth, camera, inp.scan_cam, np.ones(len(inp.scan_cam), bool))
+            res = fn(inp.depth, camera, scan, np.ones(len(scan), bool))
             out = np.asarray(res.depth)
             row[method] = score(out, truth) | {
                 "status": int(res.model.status), "pairs": int(res.model.n_pairs),
@@ -80,6 +97,30 @@ def evaluate(root, frame, *, scan_elevation=0.0, model=None):
                 "new_pixels": int((~valid & np.isfinite(out)).sum())}
         rows.append(row)
     return rows
+
+
+def meets_targets(rows, method="robust"):
+    """The issue's targets: every injected case's corrected median within 10 % of the
+    clean stereo median, clean corrected no worse than stereo (within 2 %), no valid
+    pixel lost or gained."""
+    clean = rows[0]["stereo"]["median"]
+    return (rows[0][method]["median"] <= 1.02 * clean
+            and all(r[method]["median"] <= 1.10 * clean for r in rows[1:])
+            and all(r[method]["lost_pixels"] == 0 == r[method]["new_pixels"] for r in rows))
+
+
+def ring_table(per_ring, method="robust") -> str:
+    """One line per ring: corrected median of each case over clean stereo, pass/fail."""
+    lines = ["| ring | elev (deg) | pairs | status | stereo clean (m) | "
+             + " | ".join(name for name, *_ in CASES) + " | targets |",
+             "|---" * (len(CASES) + 5) + "|"]
+    for ring, elev, rows in per_ring:
+        clean = rows[0]["stereo"]["median"]
+        cells = [f"{r[method]['median'] / clean:.2f}" for r in rows]
+        lines.append(f"| {ring} | {elev:+.2f} | {rows[0][method]['pairs']} | "
+                     f"{'/'.join(str(r[method]['status']) for r in rows)} | {clean:.3f} | "
+                     + " | ".join(cells) + f" | {'pass' if meets_targets(rows, method) else 'FAIL'} |")
+    return "\n".join(lines)
 
 
 def table(rows) -> str:
@@ -102,21 +143,41 @@ def main(argv=None) -> int:
     p.add_argument("--root", type=Path, default=default_root / "kitti" / "training")
     p.add_argument("--frame", default="000000")
     p.add_argument("--scan-elevation", type=float, nargs="+", default=[0.0], metavar="DEG")
+    p.add_argument("--all-rings", action="store_true",
+                   help="robust method with every ring of median elevation in "
+                   f"[{ALL_RINGS[0]:g}, {ALL_RINGS[1]:+g}] deg as the scan: one line per ring "
+                   "and the count of rings meeting the targets")
     p.add_argument("--model", choices=tuple(MODELS), default=None)
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     everything = {}
-    for elevation in args.scan_elevation:
-        rows = evaluate(args.root, args.frame, scan_elevation=elevation, model=args.model)
-        everything[str(elevation)] = rows
-        print(f"\nframe {args.frame}, scan = ring {rows[0]['ring']} (elevation nearest "
-              f"{elevation:g} deg), robust model: {args.model or 'affine-inverse-column'}")
-        print(table(rows))
-        for r in rows:
-            for m in ("paper", "robust"):
-                if r[m]["lost_pixels"] or r[m]["new_pixels"]:
-                    print(f"WARNING {r['case']} {m}: lost {r[m]['lost_pixels']} valid pixels, "
-                          f"gained {r[m]['new_pixels']}")
+    model_name = args.model or "affine-inverse-column"
+    if args.all_rings:
+        cases = case_inputs(args.root, args.frame)
+        fns = correctors(args.model, methods=("robust",))
+        frame = load_kitti_frame(args.root, args.frame)
+        ids, elevations = ring_elevations(frame.velodyne[:, :3], frame.rings)
+        per_ring = [(int(r), float(e), evaluate(cases, fns, ring=int(r)))
+                    for r, e in zip(ids, elevations) if ALL_RINGS[0] <= e <= ALL_RINGS[1]]
+        everything = {str(r): rows for r, _, rows in per_ring}
+        print(f"frame {args.frame}, robust model {model_name}: corrected median / clean "
+              "stereo median per case; status per case (0 = OK)")
+        print(ring_table(per_ring))
+        n_pass = sum(meets_targets(rows) for _, _, rows in per_ring)
+        print(f"rings meeting all targets: {n_pass} of {len(per_ring)}")
+    else:
+        fns = correctors(args.model)
+        for elevation in args.scan_elevation:
+            rows = evaluate(case_inputs(args.root, args.frame, scan_elevation=elevation), fns)
+            everything[str(elevation)] = rows
+            print(f"\nframe {args.frame}, scan = ring {rows[0]['ring']} (elevation nearest "
+                  f"{elevation:g} deg), robust model: {model_name}")
+            print(table(rows))
+            for r in rows:
+                for m in ("paper", "robust"):
+                    if r[m]["lost_pixels"] or r[m]["new_pixels"]:
+                        print(f"WARNING {r['case']} {m}: lost {r[m]['lost_pixels']} valid "
+                              f"pixels, gained {r[m]['new_pixels']}")
     if args.json:
         from jaxfuse._atomic import write_json
         write_json(args.json, everything)

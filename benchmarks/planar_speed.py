@@ -27,7 +27,7 @@ sys.path.insert(0, str(REPO))
 
 from benchmarks import planar_numpy as ref  # noqa: E402
 from jaxfuse import PinholeCamera  # noqa: E402
-from jaxfuse.cli.correct import kitti_planar_inputs  # noqa: E402
+from jaxfuse.io import kitti_planar_inputs  # noqa: E402
 from jaxfuse.planar import correct_depth  # noqa: E402
 
 

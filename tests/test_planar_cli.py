@@ -29,7 +29,7 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
     import jax
 
     from jaxfuse import PinholeCamera
-    from jaxfuse.cli.correct import kitti_planar_inputs
+    from jaxfuse.io import kitti_planar_inputs
     from jaxfuse.planar import correct_depth
 
     inp = kitti_planar_inputs(kitti_root, 0, right_shift_px=1.0)
@@ -56,8 +56,7 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
 
 
 def test_ring_selection(kitti_root):
-    from jaxfuse.cli.correct import ring_nearest
-    from jaxfuse.io import load_kitti_frame
+    from jaxfuse.io import load_kitti_frame, ring_nearest
 
     frame = load_kitti_frame(kitti_root, 0)
     xyz = frame.velodyne[:, :3]

@@ -252,14 +252,12 @@ def open_stereo_sequence(path, *, scan_elevation: float = 0.0, topics: str | Non
         if topics is not None or lidar_to_camera is not None:
             raise ValueError(f"--topics and --lidar-to-camera are for bag input, but {path} "
                              "is not a ROS bag")
-        from .correct import ring_nearest
-
         kitti = open_kitti_sequence(path, need_right=True)
 
         def load_kitti(key):
             frame = kitti.load(key)
             xyz = frame.velodyne[:, :3].astype(np.float64)
-            ring = ring_nearest(xyz, frame.rings, scan_elevation)
+            ring = io.ring_nearest(xyz, frame.rings, scan_elevation)
             scan = _to_camera(xyz[frame.rings == ring], frame.calib.T_cam_velo())
             return StereoFrame(frame.left, frame.right, frame.calib.K, frame.calib.baseline,
                                scan, np.ones(len(scan), bool), f"ring {ring}")

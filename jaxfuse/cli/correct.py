@@ -8,15 +8,13 @@ calibration; stereo depth is SGBM on ``image_2``/``image_3``.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ._sequence import add_sequence_arguments
 
-__all__ = ["KittiPlanarInputs", "MODELS", "add_arguments", "error_model", "kitti_planar_inputs",
-           "ring_nearest", "run"]
+__all__ = ["MODELS", "add_arguments", "error_model", "run"]
 
 # --model name -> error model class name in jaxfuse.planar
 MODELS = {"affine-inverse-column": "AffineInverseDepthColumn",
@@ -57,58 +55,6 @@ def add_arguments(parser) -> None:
                            "default 128)")
 
 
-def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) -> int:
-    """Ring id whose median elevation (degrees) is nearest ``elevation_deg``."""
-    elev = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
-    ids = np.unique(rings)
-    medians = np.array([np.median(elev[rings == r]) for r in ids])
-    return int(ids[np.argmin(np.abs(medians - elevation_deg))])
-
-
-@dataclass(frozen=True)
-class KittiPlanarInputs:
-    """numpy inputs of one frame: stereo depth ``(H, W)`` (NaN invalid), the planar scan
-    in the left camera ``(N, 3)``, the full cloud in the camera ``(M, 3)``, K, baseline."""
-
-    frame_id: str
-    depth: np.ndarray
-    scan_cam: np.ndarray
-    cloud_cam: np.ndarray
-    K: np.ndarray
-    baseline: float
-    ring: int
-    left: np.ndarray
-
-
-def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
-                        right_shift_px: float = 0.0, baseline_scale: float = 1.0
-                        ) -> KittiPlanarInputs:
-    """Load a KITTI frame and build stereo depth + planar scan. ``right_shift_px``
-    shifts the right image horizontally (a disparity offset), ``baseline_scale``
-    scales the calibrated baseline used for depth (injected errors for evaluation)."""
-    import cv2
-
-    from ..io import load_kitti_frame
-    from ..stereo import compute_disparity, disparity_to_depth
-
-    frame = load_kitti_frame(root, frame_id, need_right=True)
-    right = frame.right
-    if right_shift_px:
-        M = np.float32([[1, 0, right_shift_px], [0, 1, 0]])
-        right = cv2.warpAffine(right, M, (right.shape[1], right.shape[0]),
-                               borderMode=cv2.BORDER_REPLICATE)
-    K = frame.calib.K
-    baseline = frame.calib.baseline * baseline_scale
-    depth, _ = disparity_to_depth(compute_disparity(frame.left, right), focal=K[0, 0],
-                                  baseline=baseline)
-    xyz = frame.velodyne[:, :3].astype(np.float64)
-    T = frame.calib.T_cam_velo()
-    cloud = xyz @ T[:3, :3].T + T[:3, 3]
-    ring = ring_nearest(xyz, frame.rings, scan_elevation)
-    return KittiPlanarInputs(frame.frame_id, depth, cloud[frame.rings == ring].astype(np.float32),
-                             cloud.astype(np.float32), K, baseline, ring, frame.left)
-
-
 def error_model(name):
     """The error model for ``--model NAME``, or None for the method's own."""
     from .. import planar
@@ -135,6 +81,7 @@ def run(args) -> int:
 
     from .. import PinholeCamera, planar
     from .._atomic import write_npz
+    from ..io import kitti_planar_inputs
     from . import CLIError
 
     if not args.root.is_dir():

@@ -1,6 +1,7 @@
 """Readers for real sensor data. Everything returns validated numpy arrays.
 
-* KITTI object benchmark (:func:`load_kitti_frame`) and raw drives (:class:`KittiRawDrive`).
+* KITTI object benchmark (:func:`load_kitti_frame`) and raw drives (:class:`KittiRawDrive`);
+  a frame as planar-correction input, stereo depth + one ring (:func:`kitti_planar_inputs`).
 * PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`).
 * OpenCalib calibration JSON and sample folders (:func:`load_opencalib`).
 * Planar scans from text/npz files (:func:`read_planar_scan`), lidar-to-camera
@@ -20,6 +21,10 @@ from ._kitti import load_kitti_frame as load_kitti_frame
 from ._kitti import read_kitti_calib as read_kitti_calib
 from ._kitti import read_velodyne_bin as read_velodyne_bin
 from ._kitti import recover_rings as recover_rings
+from ._kitti_planar import KittiPlanarInputs as KittiPlanarInputs
+from ._kitti_planar import kitti_planar_inputs as kitti_planar_inputs
+from ._kitti_planar import ring_elevations as ring_elevations
+from ._kitti_planar import ring_nearest as ring_nearest
 from ._kitti_raw import KittiRawDrive as KittiRawDrive
 from ._kitti_raw import KittiRawFrame as KittiRawFrame
 from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib

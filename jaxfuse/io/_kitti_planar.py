@@ -1,0 +1,77 @@
+"""A KITTI frame as planar-correction input: SGBM stereo depth and one velodyne ring
+as the planar scan, both in the left rectified camera (numpy)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._kitti import load_kitti_frame
+
+__all__ = ["KittiPlanarInputs", "kitti_planar_inputs", "ring_elevations", "ring_nearest"]
+
+
+def ring_elevations(points: np.ndarray, rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ring ids present in ``rings`` ``(N,)`` and their median elevations (degrees) over
+    ``points`` ``(N, 3)`` (lidar frame, z up)."""
+    elev = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    ids = np.unique(rings)
+    return ids, np.array([np.median(elev[rings == r]) for r in ids])
+
+
+def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) -> int:
+    """Ring id whose median elevation (degrees) is nearest ``elevation_deg``."""
+    ids, medians = ring_elevations(points, rings)
+    return int(ids[np.argmin(np.abs(medians - elevation_deg))])
+
+
+@dataclass(frozen=True)
+class KittiPlanarInputs:
+    """One frame's inputs (numpy, metres, left rectified camera frame).
+
+    depth: ``(H, W)`` SGBM stereo depth, NaN invalid. scan_cam: ``(N, 3)`` the planar
+    scan (velodyne ring ``ring``). cloud_cam: ``(M, 3)`` the full cloud, cloud_rings
+    ``(M,)`` its ring ids (another ring as the scan: ``cloud_cam[cloud_rings == r]``).
+    K: ``(3, 3)``; baseline: metres (as used for ``depth``); left: ``(H, W, 3)`` RGB.
+    """
+
+    frame_id: str
+    depth: np.ndarray
+    scan_cam: np.ndarray
+    cloud_cam: np.ndarray
+    cloud_rings: np.ndarray
+    K: np.ndarray
+    baseline: float
+    ring: int
+    left: np.ndarray
+
+
+def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
+                        right_shift_px: float = 0.0, baseline_scale: float = 1.0
+                        ) -> KittiPlanarInputs:
+    """Load a KITTI object-layout frame; stereo depth from ``image_2``/``image_3``
+    (default :class:`~jaxfuse.stereo.SGBMParams`), the scan = the ring whose median
+    elevation is nearest ``scan_elevation`` degrees. Injected errors for evaluation:
+    ``right_shift_px`` shifts the right image horizontally (a disparity offset),
+    ``baseline_scale`` scales the calibrated baseline used for depth."""
+    import cv2
+
+    from ..stereo import compute_disparity, disparity_to_depth
+
+    frame = load_kitti_frame(root, frame_id, need_right=True)
+    right = frame.right
+    if right_shift_px:
+        M = np.float32([[1, 0, right_shift_px], [0, 1, 0]])
+        right = cv2.warpAffine(right, M, (right.shape[1], right.shape[0]),
+                               borderMode=cv2.BORDER_REPLICATE)
+    K = frame.calib.K
+    baseline = frame.calib.baseline * baseline_scale
+    depth, _ = disparity_to_depth(compute_disparity(frame.left, right), focal=K[0, 0],
+                                  baseline=baseline)
+    xyz = frame.velodyne[:, :3].astype(np.float64)
+    T = frame.calib.T_cam_velo()
+    cloud = (xyz @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+    ring = ring_nearest(xyz, frame.rings, scan_elevation)
+    return KittiPlanarInputs(frame.frame_id, depth, cloud[frame.rings == ring], cloud,
+                             frame.rings, K, baseline, ring, frame.left)
