@@ -36,6 +36,7 @@ from ._match import ProjectionMatcher as ProjectionMatcher
 from ._match import WindowMatcher as WindowMatcher
 from ._match import estimate_angular_step as estimate_angular_step
 from ._match import fill_missing as fill_missing
+from ._match import local_depth_ratio as local_depth_ratio
 from ._match import sample_depth as sample_depth
 from ._scan import LidarPlane as LidarPlane
 from ._scan import ScanInCamera as ScanInCamera

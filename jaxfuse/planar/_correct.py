@@ -31,20 +31,21 @@ class CorrectionResult(eqx.Module):
     matches: Matches
 
 
-# method -> (matcher, error model, loss, iterations, min_pairs)
+# method -> (matcher, error model, loss, iterations, min_pairs, fallback)
+_PARTS = ("matcher", "model", "loss", "iterations", "min_pairs", "fallback")
 _METHODS = {
-    "paper": (WindowMatcher(), QuadraticDepth(), LeastSquares(), 1, 3),
-    "robust": (ProjectionMatcher(), AffineInverseDepthColumn(), Cauchy(), 8, 20),
+    "paper": (WindowMatcher(), QuadraticDepth(), LeastSquares(), 1, 3, False),
+    "robust": (ProjectionMatcher(), AffineInverseDepthColumn(), Cauchy(), 8, 20, True),
 }
 
 
 def method_parts(method: str) -> dict:
     """The parts a ``method`` name stands for (matcher, model, loss, iterations,
-    min_pairs); any of them can be overridden by keyword in :func:`correct_depth`."""
+    min_pairs, fallback); any of them can be overridden by keyword in
+    :func:`correct_depth`."""
     if method not in _METHODS:
         raise ValueError(f"method must be one of {sorted(_METHODS)}, got {method!r}")
-    return dict(zip(("matcher", "model", "loss", "iterations", "min_pairs"),
-                    _METHODS[method]))
+    return dict(zip(_PARTS, _METHODS[method]))
 
 
 def _parts(method, overrides):
@@ -59,7 +60,8 @@ def _fit(matches: Matches, p: dict, reshape=lambda a: a) -> DepthCorrection:
                        0.0)
     return fit_depth_error(reshape(matches.camera_depth), reshape(matches.lidar_depth),
                            reshape(paired), column=reshape(column), model=p["model"],
-                           loss=p["loss"], iterations=p["iterations"], min_pairs=p["min_pairs"])
+                           loss=p["loss"], iterations=p["iterations"], min_pairs=p["min_pairs"],
+                           fallback=p["fallback"])
 
 
 def _check_depth(depth, camera: PinholeCamera) -> None:
@@ -72,8 +74,8 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
                   scan_valid: jax.Array, *, method: str = "robust",
                   plane: LidarPlane | None = None, matcher: eqx.Module | None = None,
                   model: eqx.Module | None = None, loss: eqx.Module | None = None,
-                  iterations: int | None = None, min_pairs: int | None = None
-                  ) -> CorrectionResult:
+                  iterations: int | None = None, min_pairs: int | None = None,
+                  fallback: bool | None = None) -> CorrectionResult:
     """Correct a stereo depth map with a planar lidar scan (one frame).
 
     depth: ``(H, W)`` stereo depth in metres (NaN or <= 0 invalid).
@@ -81,20 +83,24 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
     scan_points_cam: ``(N, 3)`` scan points in the camera frame (metres);
         scan_valid: ``(N,)`` bool. Pad ragged scans with invalid points.
     method: ``"robust"`` (default): lidar points in view, paired with the stereo
-        depth where they project, Cauchy-weighted fit of ``1/Z = α/D + β + γ·x²``
-        (:class:`AffineInverseDepthColumn`, ``x`` the normalized image column).
+        depth where they project (not at stereo depth edges), Cauchy-weighted fit of
+        ``1/Z = α/D + β + γ·x²`` (:class:`AffineInverseDepthColumn`, ``x`` the
+        normalized image column), guarded: ``α`` or ``γ`` the pairs determine poorly
+        is fixed, a fit no better than "no correction" is not applied.
         ``"paper"``: slice + x-window matching + fill-in + least-squares quadratic.
     plane: the scan plane (used by the window matcher), default fitted to the scan.
-    matcher, model, loss, iterations, min_pairs: override the method's parts.
+    matcher, model, loss, iterations, min_pairs, fallback: override the method's parts
+        (see :func:`fit_depth_error`).
 
-    When fewer than ``min_pairs`` pairs remain (or they are degenerate), the depth is
-    returned unchanged and ``result.model.status`` says why. jit with the keyword
+    ``result.model.status`` (a :class:`Status`) says which model corrected the depth
+    (full, or reduced by the guard), or why it was returned unchanged (fewer than
+    ``min_pairs`` pairs, degenerate pairs, no gain). jit with the keyword
     options static; vmap over ``(depth, scan_points_cam, scan_valid)``.
     """
     _check_depth(depth, camera)
     _check_scan(scan_points_cam, scan_valid)
     p = _parts(method, dict(matcher=matcher, model=model, loss=loss, iterations=iterations,
-                            min_pairs=min_pairs))
+                            min_pairs=min_pairs, fallback=fallback))
     matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane)
     fit = _fit(matches, p)
     return CorrectionResult(apply_correction(depth, fit, camera), fit, matches.matched, matches)
@@ -115,7 +121,8 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
                      scan_valid: jax.Array, *, pooled: bool = False, method: str = "robust",
                      matcher: eqx.Module | None = None, model: eqx.Module | None = None,
                      loss: eqx.Module | None = None, iterations: int | None = None,
-                     min_pairs: int | None = None) -> CorrectionResult:
+                     min_pairs: int | None = None, fallback: bool | None = None
+                     ) -> CorrectionResult:
     """Correct a stack of frames, vectorized with ``jax.vmap`` (no Python loop).
 
     depths: ``(T, H, W)``; scan_points_cam: ``(T, N, 3)``; scan_valid: ``(T, N)``.
@@ -131,7 +138,7 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
         raise ValueError(f"scan_points_cam must have shape ({depths.shape[0]}, N, 3), got "
                          f"{scan_points_cam.shape}")
     options = dict(method=method, matcher=matcher, model=model, loss=loss,
-                   iterations=iterations, min_pairs=min_pairs)
+                   iterations=iterations, min_pairs=min_pairs, fallback=fallback)
     if not pooled:
         return jax.vmap(lambda d, s, v: correct_depth(d, camera, s, v, **options))(
             depths, scan_points_cam, scan_valid)

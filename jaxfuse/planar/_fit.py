@@ -16,6 +16,9 @@ Models and losses are small immutable pytrees: swap ``QuadraticDepth`` for
 
 from __future__ import annotations
 
+import functools
+import itertools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -28,11 +31,22 @@ __all__ = [
 
 
 class Status:
-    """Values of :attr:`DepthCorrection.status`."""
+    """Values of :attr:`DepthCorrection.status`: which model corrected the depth, or why
+    it was returned unchanged (:meth:`corrects` tells the two apart)."""
 
-    OK = 0
+    OK = 0  # the full model
     TOO_FEW_PAIRS = 1  # fewer than ``min_pairs`` pairs: depth returned unchanged
-    ILL_CONDITIONED = 2  # the pairs do not determine the model (e.g. one depth): unchanged
+    ILL_CONDITIONED = 2  # the pairs do not determine even the reduced model: unchanged
+    SCALE_FIXED = 3  # α poorly determined by the pairs: fitted with α = 1
+    COLUMN_DROPPED = 4  # γ poorly determined: fitted with γ = 0
+    OFFSET_ONLY = 5  # both: ``1/Z = 1/D + β``
+    NO_GAIN = 6  # the fit does not beat "no correction" on the pairs: unchanged
+
+    @staticmethod
+    def corrects(status: jax.Array) -> jax.Array:
+        """True where ``status`` means the depth was corrected (full or reduced model)."""
+        return (status == Status.OK) | ((status >= Status.SCALE_FIXED)
+                                        & (status <= Status.OFFSET_ONLY))
 
 
 # --------------------------------------------------------------------------- models
@@ -49,9 +63,17 @@ class QuadraticDepth(eqx.Module):
 
     n_coeffs = 3
     uses_column = False
+    offset_index = 2  # the constant term (the first IRLS solve fits only it)
 
     def identity(self, dtype=jnp.float32) -> jax.Array:
         return jnp.array([0.0, 1.0, 0.0], dtype=dtype)
+
+    def identity_features(self, ref):
+        """The identity in the coefficients of :meth:`features`."""
+        return [0.0 * ref, ref, ref]
+
+    def guards(self, ref):
+        return {}
 
     def target(self, z):
         return z
@@ -79,15 +101,30 @@ class AffineInverseDepth(eqx.Module):
     Exact for a disparity offset δ (``α = 1``, ``β = δ/(f·B)``) and for a baseline
     scale ``s`` (``α = s``, ``β = 0``); residuals are in inverse depth (1/m), where
     stereo noise is roughly uniform.
+
+    max_scale_se: when the standard error of ``α`` (from the weighted normal
+    equations, residual scale as σ) exceeds it, e.g. for pairs of a narrow depth
+    range, ``α`` is fixed to 1 (None: never).
     """
 
     min_inverse_depth: float = eqx.field(static=True, default=1e-6)  # output cap 1e6 m
+    max_scale_se: float | None = eqx.field(static=True, default=0.02)
 
     n_coeffs = 2
     uses_column = False
+    offset_index = 1
 
     def identity(self, dtype=jnp.float32) -> jax.Array:
         return jnp.array([1.0, 0.0], dtype=dtype)
+
+    def identity_features(self, ref):
+        return [1.0 / ref, 1.0 / ref]
+
+    def guards(self, ref):
+        """``{name: (coefficient index, largest standard error)}`` in the units of
+        :meth:`features` (``α = a₀·ref``): a coefficient with a larger standard error
+        is held at its identity value instead (:attr:`Status.SCALE_FIXED`)."""
+        return {} if self.max_scale_se is None else {"scale": (0, self.max_scale_se / ref)}
 
     def target(self, z):
         return 1.0 / z
@@ -118,15 +155,33 @@ class AffineInverseDepthColumn(eqx.Module):
     measurable, and without it a slope ``α`` absorbs it wherever a scan sees near
     surfaces at the image sides and far ones in the middle (measured on KITTI:
     ``γ ≈ 0.0045 /m``, about 1.2 px of disparity at the image border).
+
+    max_scale_se, max_column_se: standard errors above which ``α`` is fixed to 1 and
+    ``γ`` to 0 (pairs of a narrow depth range, or from one side of the image only);
+    the default γ limit, 0.003 /m, is about 0.7 px of disparity at a KITTI image border.
     """
 
     min_inverse_depth: float = eqx.field(static=True, default=1e-6)
+    max_scale_se: float | None = eqx.field(static=True, default=0.02)
+    max_column_se: float | None = eqx.field(static=True, default=0.003)  # 1/m
 
     n_coeffs = 3
     uses_column = True
+    offset_index = 1
 
     def identity(self, dtype=jnp.float32) -> jax.Array:
         return jnp.array([1.0, 0.0, 0.0], dtype=dtype)
+
+    def identity_features(self, ref):
+        return [1.0 / ref, 1.0 / ref, 0.0 * ref]
+
+    def guards(self, ref):
+        """As :meth:`AffineInverseDepth.guards`, plus ``γ`` (:attr:`Status.COLUMN_DROPPED`,
+        both: :attr:`Status.OFFSET_ONLY`)."""
+        out = {} if self.max_scale_se is None else {"scale": (0, self.max_scale_se / ref)}
+        if self.max_column_se is not None:
+            out["column"] = (2, self.max_column_se + 0.0 * ref)
+        return out
 
     def target(self, z):
         return 1.0 / z
@@ -159,9 +214,16 @@ class InverseDepthOffset(eqx.Module):
 
     n_coeffs = 1
     uses_column = False
+    offset_index = 0
 
     def identity(self, dtype=jnp.float32) -> jax.Array:
         return jnp.array([0.0], dtype=dtype)
+
+    def identity_features(self, ref):
+        return [0.0 * ref]
+
+    def guards(self, ref):
+        return {}
 
     def target(self, z):
         return 1.0 / z
@@ -188,6 +250,9 @@ class LeastSquares(eqx.Module):
     def weight(self, u):
         return jnp.ones_like(u)
 
+    def rho(self, u):
+        return 0.5 * u * u
+
 
 class Huber(eqx.Module):
     """Huber loss; ``k`` in units of the residual scale (1.345: 95 % efficiency)."""
@@ -198,6 +263,10 @@ class Huber(eqx.Module):
         a = jnp.abs(u)
         return jnp.where(a <= self.k, 1.0, self.k / jnp.where(a <= self.k, 1.0, a))
 
+    def rho(self, u):
+        a = jnp.abs(u)
+        return jnp.where(a <= self.k, 0.5 * u * u, self.k * (a - 0.5 * self.k))
+
 
 class Cauchy(eqx.Module):
     """Cauchy (Lorentzian) loss; ``c`` in units of the residual scale."""
@@ -206,6 +275,9 @@ class Cauchy(eqx.Module):
 
     def weight(self, u):
         return 1.0 / (1.0 + (u / self.c) ** 2)
+
+    def rho(self, u):
+        return 0.5 * self.c**2 * jnp.log1p((u / self.c) ** 2)
 
 
 # --------------------------------------------------------------------------- fit
@@ -274,41 +346,66 @@ def _det(A):
             + A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]))
 
 
-def _solve_weighted(F, y, w, k):
-    """Weighted least squares ``min Σ w (y - F a)²`` via normal equations; returns
-    ``(a, ok)``, ``a`` a list of ``k`` scalars (unstacked, so that XLA fuses them into
-    the residual pass), ``ok`` False (and ``a`` = zeros) when the system is singular.
-
-    One matmul gives the normal equations and ``Σ w`` together; the 1x1 to 3x3 system
-    is solved by Cramer's rule on scalars with a single division (no LAPACK call,
-    no array updates): at this size every separate pass or division is a kernel
-    launch, which dominates on CPU. The columns of ``F`` are of order one (see the
-    models' ``features``), so the Hadamard ratio ``det(A) / Π diag(A)`` (1 for
-    orthogonal columns, 0 for dependent ones) is a scale-free conditioning test;
-    with ``A`` the normal matrix over ``Σ w`` (the tests are written without
-    dividing: Cramer's rule does not need the normalization).
-    """
+def _gram(F, y, w):
+    """``M = [F, 1]ᵀ W [F, y, 1]``, ``(k + 1, k + 2)``: the normal equations and ``Σ w``
+    in one matmul (at this size every separate pass is a kernel launch, which
+    dominates on CPU)."""
     ones = jnp.ones_like(y)[:, None]
     lhs = jnp.concatenate([F, ones], axis=1) * w[:, None]
-    M = lhs.T @ jnp.concatenate([F, y[:, None], ones], axis=1)  # (k + 1, k + 2)
-    A = [[M[i, j] for j in range(k)] for i in range(k)]
-    b = [M[i, k] for i in range(k)]
+    return lhs.T @ jnp.concatenate([F, y[:, None], ones], axis=1)
+
+
+def _solve_subset(M, k, free, fixed):
+    """Weighted least squares over the coefficients ``free`` (static indices), the
+    others held at ``fixed`` (``k`` scalars); returns ``(a, ok)``, ``a`` a list of ``k``
+    scalars (unstacked, so that XLA fuses them into the residual pass), ``ok`` False
+    (and the free coefficients at ``fixed``) when the system is singular.
+
+    The 1x1 to 3x3 system is solved by Cramer's rule on scalars with a single
+    division (no LAPACK call, no array updates). The columns of ``F`` are of order one
+    (see the models' ``features``), so the Hadamard ratio ``det(A) / Π diag(A)`` (1
+    for orthogonal columns, 0 for dependent ones) is a scale-free conditioning test,
+    with ``A`` the normal matrix over ``Σ w`` (written without dividing: Cramer's rule
+    does not need the normalization).
+    """
+    m = len(free)
+    held = [j for j in range(k) if j not in free]
+    A = [[M[i, j] for j in free] for i in free]
+    b = [M[i, k] - sum(M[i, j] * fixed[j] for j in held) for i in free]
     sw = M[k, k + 1]
     diag = A[0][0]
-    for i in range(1, k):
+    for i in range(1, m):
         diag = diag * A[i][i]
     det = _det(A)
-    ok = (sw > 0) & (diag > 1e-20 * sw ** k) & (jax.lax.stop_gradient(det) > 1e-6 * diag)
-    dets = [_det([[b[r] if c == i else A[r][c] for c in range(k)] for r in range(k)])
-            for i in range(k)]
+    ok = (sw > 0) & (diag > 1e-20 * sw ** m) & (jax.lax.stop_gradient(det) > 1e-6 * diag)
     inv_det = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
-    return [di * inv_det for di in dets], ok
+    a = list(fixed)
+    for n, i in enumerate(free):
+        d_i = _det([[b[r] if c == n else A[r][c] for c in range(m)] for r in range(m)])
+        a[i] = jnp.where(ok, d_i * inv_det, fixed[i])
+    return a, ok
+
+
+def _standard_errors(M, k, ok, sigma):
+    """Standard errors of the ``k`` coefficients of a weighted least-squares fit with
+    normal matrix ``M[:k, :k]`` and residual scale ``sigma``: ``σ·sqrt((A⁻¹)ᵢᵢ)``
+    (cofactors over the determinant); +inf where the fit is singular."""
+    A = [[M[i, j] for j in range(k)] for i in range(k)]
+    det = _det(A)
+    safe = ok & (det > 0)
+    out = []
+    for i in range(k):
+        minor = [[A[r][c] for c in range(k) if c != i] for r in range(k) if r != i]
+        cof = _det(minor) if k > 1 else jnp.ones_like(det)
+        var = jnp.where(safe, cof / jnp.where(safe, det, 1.0), jnp.inf)
+        out.append(sigma * jnp.sqrt(jnp.maximum(var, 0.0)))
+    return out
 
 
 def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.Array, *,
                     column: jax.Array | None = None, model: eqx.Module | None = None,
                     loss: eqx.Module | None = None, iterations: int = 8,
-                    min_pairs: int = 20) -> DepthCorrection:
+                    min_pairs: int = 20, fallback: bool = True) -> DepthCorrection:
     """Fit ``lidar_depth ≈ model(camera_depth)`` over the pairs where ``mask`` is True.
 
     camera_depth, lidar_depth: ``(N,)`` metres (entries outside ``mask`` are ignored and
@@ -317,9 +414,18 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         models with ``uses_column`` (:class:`AffineInverseDepthColumn`), ignored by others.
     model: error model (default :class:`AffineInverseDepth`). loss: robust loss
         (default :class:`Cauchy`); the residual scale (1.4826·median |residual|) is
-        re-estimated for the first three solves, then held.
+        re-estimated for the first three solves, then held. With more than one
+        iteration the first solve fits only the model's constant term (a robust
+        location start: an injected offset does not inflate the first scale).
     iterations: static number of reweighting rounds (1 = a single least-squares fit).
     min_pairs: fewer pairs give ``Status.TOO_FEW_PAIRS`` and identity coefficients.
+    fallback: guard the fit (robust method): a coefficient the pairs determine poorly
+        (standard error above the model's ``guards`` limit, e.g. ``α`` from a narrow
+        depth range) is held at its identity value, the status says which
+        (``SCALE_FIXED``, ``COLUMN_DROPPED``, ``OFFSET_ONLY``); and when the fitted
+        model's robust loss on the pairs, plus one per free coefficient (as AIC), is
+        not below that of "no correction", identity with ``Status.NO_GAIN``.
+        False: the plain fit (the paper's).
 
     One set of pairs; pool frames by flattening their pairs, or ``jax.vmap`` per frame.
     """
@@ -350,36 +456,72 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     ref = jnp.where(n > 0, ref, 1.0)
     F = model.features(d, ref, column)
     k = model.n_coeffs
+    everything = tuple(range(k))
+    a_id = model.identity_features(ref)
     # scale floor, relative to the size of the targets (units differ between models)
     floor = 1e-4 * jax.lax.stop_gradient(sum_abs_y / n_safe) + 1e-12
 
     def scale_of(r):
         return jnp.maximum(1.4826 * _masked_median(jnp.abs(r), mask, count=n), floor)
 
-    def solve(r, scale):
-        w = maskf * loss.weight(r / scale)
-        a, ok = _solve_weighted(F, y, w, k)
-        # elementwise, not a matvec: one fused pass with the solve's scalars
-        return y - sum(a[i] * F[:, i] for i in range(k)), jnp.stack(a), ok
+    def residual(a):  # elementwise, not a matvec: one fused pass with the solve's scalars
+        return y - sum(a[i] * F[:, i] for i in range(k))
 
     # The first weights come from the residuals of "no correction" (Z = D), so gross
-    # outliers never get the pull they would have in an unweighted first fit. The
-    # scale is re-estimated for the first three solves, then held (a median per step
-    # would cost more than the rest of the fit). The loop is unrolled (``iterations``
-    # is static): on CPU a rolled loop's per-step overhead exceeds its small body.
-    r = y - (model.target(d) - model.base(d))
+    # outliers never get the pull they would have in an unweighted first fit; the first
+    # solve then fits the constant term alone. The scale is re-estimated for the first
+    # three solves, then held (a median per step would cost more than the rest of the
+    # fit). The loop is unrolled (``iterations`` is static): on CPU a rolled loop's
+    # per-step overhead exceeds its small body.
+    r_id = residual(a_id)
+    r, a = r_id, list(a_id)
     for it in range(iterations):
         if it < 3:
             scale = scale_of(r)
-        r, a, ok = solve(r, scale)
+        M = _gram(F, y, maskf * loss.weight(r / scale))
+        free = (model.offset_index,) if it == 0 and iterations > 1 else everything
+        a_new, ok = _solve_subset(M, k, free, a_id)
+        a = [jnp.where(ok, an, ao) for an, ao in zip(a_new, a)] if it else a_new
+        r = residual(a)
+    code = jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)
+    n_free = k
+    guards = model.guards(ref) if fallback else {}
+    if guards:
+        # drop every guarded coefficient whose standard error in the full fit is above
+        # its limit (dropping one only sharpens the others), refit from the same normal
+        # equations: all candidate solves are a few scalars each
+        se = _standard_errors(jax.lax.stop_gradient(M), k, ok, scale)
+        drop = {name: se[i] > limit for name, (i, limit) in guards.items()}
+        names = list(guards)
+        for r_count in range(1, len(names) + 1):
+            for subset in itertools.combinations(names, r_count):
+                held = {guards[nm][0] for nm in subset}
+                a_sub, ok_sub = _solve_subset(M, k, tuple(i for i in everything
+                                                           if i not in held), a_id)
+                chosen = functools.reduce(jnp.logical_and, [drop[nm] == (nm in subset)
+                                                            for nm in names])
+                a = [jnp.where(chosen, x, ao) for x, ao in zip(a_sub, a)]
+                code = jnp.where(chosen, jnp.where(ok_sub, _REDUCED[subset],
+                                                   Status.ILL_CONDITIONED), code)
+                n_free = jnp.where(chosen, k - len(subset), n_free)
+        r = residual(a)
     s = scale_of(r)
-    status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS,
-                       jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)).astype(jnp.int32)
-    good = status == Status.OK
-    coeffs = jnp.where(good, model.physical(a, ref), model.identity(F.dtype))
+    if fallback:
+        # "do no harm": robust loss (same scale) of the fit vs of no correction
+        loss_fit, loss_id = jnp.stack([loss.rho(r / s), loss.rho(r_id / s)]) @ maskf
+        code = jnp.where((code != Status.ILL_CONDITIONED) & (loss_fit + n_free >= loss_id),
+                         Status.NO_GAIN, code)
+    status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS, code).astype(jnp.int32)
+    coeffs = jnp.where(Status.corrects(status), model.physical(jnp.stack(a), ref),
+                       model.identity(F.dtype))
     n_inliers = jnp.sum(mask & (jnp.abs(r) <= 3.0 * s)).astype(jnp.int32)
     return DepthCorrection(model, coeffs, n.astype(jnp.int32), n_inliers,
                            jnp.where(n > 0, s, 0.0), status)
+
+
+# held coefficients (guard names) -> status
+_REDUCED = {("scale",): Status.SCALE_FIXED, ("column",): Status.COLUMN_DROPPED,
+            ("scale", "column"): Status.OFFSET_ONLY}
 
 
 def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None, *,
@@ -387,7 +529,8 @@ def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None,
     """Correct every valid (finite, positive) entry of ``depth`` (any shape, metres).
 
     Invalid entries stay NaN; nothing valid is lost (model outputs are floored to a
-    positive depth). Entries are returned unchanged when ``correction.status != OK``.
+    positive depth). Entries are returned unchanged unless
+    ``Status.corrects(correction.status)``.
     Models with ``uses_column`` need the entries' normalized image columns: from
     ``camera`` (the :class:`~jaxfuse.PinholeCamera` of an ``(H, W)`` depth map), or
     ``column`` (broadcast against ``depth``, e.g. ``0.0`` for the image centre).
@@ -402,5 +545,5 @@ def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None,
                              f"of shape {depth.shape})")
         x = (jnp.arange(camera.width, dtype=d.dtype) - camera.cx) / camera.fx
     corrected = correction.form.predict(correction.coeffs, d, x)
-    corrected = jnp.where(correction.status == Status.OK, corrected, d)
+    corrected = jnp.where(Status.corrects(correction.status), corrected, d)
     return jnp.where(valid, corrected, jnp.nan)

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from ..geometry import PinholeCamera, project, unproject
 from ._scan import LidarPlane, fit_plane, slice_cloud
 
-__all__ = ["Matches", "ProjectionMatcher", "WindowMatcher", "estimate_angular_step",
-           "fill_missing", "sample_depth"]
+__all__ = ["Matches", "ProjectionMatcher", "WindowMatcher", "local_depth_ratio",
+           "estimate_angular_step", "fill_missing", "sample_depth"]
 
 
 class Matches(NamedTuple):
@@ -187,6 +187,22 @@ def sample_depth(depth: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]
     return 1.0 / jnp.where(ok, s, 1.0), ok
 
 
+def local_depth_ratio(depth: jax.Array, uv: jax.Array, *, radius: int = 2) -> jax.Array:
+    """``(N,)`` ratio ``max/min`` of the depths in the ``(2·radius + 1)²`` pixels
+    around each of the ``(N, 2)`` pixel positions (rounded, clipped at the border);
+    +inf where one of them is invalid (NaN or <= 0). 1 on a fronto-parallel surface,
+    large across a depth edge. Not differentiable (a selection test)."""
+    h, w = depth.shape
+    offsets = jnp.arange(-radius, radius + 1)
+    rows = jnp.clip(jnp.round(uv[:, 1]).astype(jnp.int32)[:, None] + offsets, 0, h - 1)
+    cols = jnp.clip(jnp.round(uv[:, 0]).astype(jnp.int32)[:, None] + offsets, 0, w - 1)
+    window = depth[rows[:, :, None], cols[:, None, :]].reshape(uv.shape[0], -1)
+    good = jnp.isfinite(window) & (window > 0)
+    d = jnp.where(good, window, 1.0)
+    ratio = jnp.max(d, axis=1) / jnp.min(d, axis=1)  # of depth = of inverse depth
+    return jnp.where(jnp.all(good, axis=1), ratio, jnp.inf)
+
+
 class ProjectionMatcher(eqx.Module):
     """Pairs each lidar point with the stereo depth where it projects (robust mode).
 
@@ -195,11 +211,22 @@ class ProjectionMatcher(eqx.Module):
     the projected pixel and the pair is kept when ``|D/Z - 1| <= max_rel_diff``.
     There is no choice among candidates, which would bias towards "no correction";
     the robust loss of the fit rejects the remaining outliers.
+
+    Pairs at a stereo depth edge are dropped: where the ``(2·edge_radius + 1)²``
+    stereo pixels around the projection are not all valid or their depths differ by
+    more than a factor ``1 + max_edge`` (None: keep them). There, the stereo depth
+    is least reliable (foreground fattening of block matching, lidar-camera
+    parallax, bilinear mixing of two surfaces), and a few such pairs at the ends of
+    the depth range can set the fit's slope ``α``. On the KITTI frame this gate took
+    the rings meeting all targets from 19 to 23 of 29 (``benchmarks/planar_eval.py
+    --all-rings``).
     """
 
     max_rel_diff: float = eqx.field(static=True, default=0.3)
     min_depth: float = eqx.field(static=True, default=1.0)
     max_depth: float = eqx.field(static=True, default=80.0)
+    max_edge: float | None = eqx.field(static=True, default=0.05)
+    edge_radius: int = eqx.field(static=True, default=2)
 
     def __call__(self, depth: jax.Array, camera: PinholeCamera, points: jax.Array,
                  valid: jax.Array, plane: LidarPlane | None = None) -> Matches:
@@ -207,6 +234,9 @@ class ProjectionMatcher(eqx.Module):
         proj = project(points, camera)
         z = proj.depth
         sampled, ok = sample_depth(depth, proj.uv)
+        if self.max_edge is not None:
+            uv = jax.lax.stop_gradient(proj.uv)
+            ok = ok & (local_depth_ratio(depth, uv, radius=self.edge_radius) <= 1.0 + self.max_edge)
         z_safe = jnp.where(proj.valid, z, 1.0)
         matched = valid & proj.valid & ok & (z >= self.min_depth) & (z <= self.max_depth) \
             & (jnp.abs(sampled / z_safe - 1.0) <= self.max_rel_diff)
