@@ -105,8 +105,20 @@ def sample_depth(depth, uv):
     return 1.0 / np.where(ok, s, 1.0), ok
 
 
+def local_depth_ratio(depth, uv, *, radius=2):
+    """max/min depth in the (2r+1)^2 window around each rounded pixel; inf if invalid."""
+    h, w = depth.shape
+    off = np.arange(-radius, radius + 1)
+    rows = np.clip(np.rint(uv[:, 1]).astype(int)[:, None] + off, 0, h - 1)
+    cols = np.clip(np.rint(uv[:, 0]).astype(int)[:, None] + off, 0, w - 1)
+    win = depth[rows[:, :, None], cols[:, None, :]].reshape(len(uv), -1)
+    good = np.isfinite(win) & (win > 0)
+    win = np.where(good, win, 1.0)
+    return np.where(good.all(axis=1), win.max(axis=1) / win.min(axis=1), np.inf)
+
+
 def projection_match(depth, cam, points, valid, *, max_rel_diff=0.3, min_depth=1.0,
-                     max_depth=80.0):
+                     max_depth=80.0, max_edge=0.05, edge_radius=2):
     fx, fy, cx, cy = cam
     h, w = depth.shape
     z = points[:, 2]
@@ -116,6 +128,8 @@ def projection_match(depth, cam, points, valid, *, max_rel_diff=0.3, min_depth=1
     in_img = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) \
         & (uv[:, 1] <= h - 0.5)
     d, ok = sample_depth(depth, uv)
+    if max_edge is not None:  # not at a stereo depth edge
+        ok &= local_depth_ratio(depth, uv, radius=edge_radius) <= 1.0 + max_edge
     matched = valid & in_img & ok & (z >= min_depth) & (z <= max_depth) \
         & (np.abs(d / zs - 1) <= max_rel_diff)
     return d, z, matched
@@ -124,17 +138,23 @@ def projection_match(depth, cam, points, valid, *, max_rel_diff=0.3, min_depth=1
 # ----------------------------------------------------------------------------- fit
 
 MODELS = {
-    # name: (features(d, x), target(z), base(d), identity coefficients); x: the pair's
-    # normalized image column (u - cx)/fx
+    # name: (features(d, x), target(z), base(d), identity coefficients, index of the
+    # constant term, guarded coefficients {name: (index, largest standard error)});
+    # x: the pair's normalized image column (u - cx)/fx
     "quadratic": (lambda d, x: np.stack([d * d, d, np.ones_like(d)], 1), lambda z: z,
-                  lambda d: 0.0 * d, np.array([0.0, 1.0, 0.0])),
+                  lambda d: 0.0 * d, np.array([0.0, 1.0, 0.0]), 2, {}),
     "affine_inverse": (lambda d, x: np.stack([1 / d, np.ones_like(d)], 1), lambda z: 1 / z,
-                       lambda d: 0.0 * d, np.array([1.0, 0.0])),
+                       lambda d: 0.0 * d, np.array([1.0, 0.0]), 1, {"scale": (0, 0.02)}),
     "affine_inverse_column": (lambda d, x: np.stack([1 / d, np.ones_like(d), x * x], 1),
-                              lambda z: 1 / z, lambda d: 0.0 * d, np.array([1.0, 0.0, 0.0])),
+                              lambda z: 1 / z, lambda d: 0.0 * d, np.array([1.0, 0.0, 0.0]),
+                              1, {"scale": (0, 0.02), "column": (2, 0.003)}),
     "inverse_offset": (lambda d, x: np.ones_like(d)[:, None], lambda z: 1 / z,
-                       lambda d: 1 / d, np.array([0.0])),
+                       lambda d: 1 / d, np.array([0.0]), 0, {}),
 }
+# status codes (jaxfuse.planar.Status)
+OK, TOO_FEW_PAIRS, ILL_CONDITIONED, NO_GAIN = 0, 1, 2, 6
+REDUCED = {frozenset(["scale"]): 3, frozenset(["column"]): 4,
+           frozenset(["scale", "column"]): 5}
 
 
 def _weight(loss, u):
@@ -148,34 +168,75 @@ def _weight(loss, u):
     raise ValueError(loss)
 
 
+def _rho(loss, u):
+    if loss == "l2":
+        return 0.5 * u * u
+    if loss == "cauchy":
+        return 0.5 * 2.3849**2 * np.log1p((u / 2.3849) ** 2)
+    a = np.abs(u)
+    return np.where(a <= 1.345, 0.5 * u * u, 1.345 * (a - 0.5 * 1.345))
+
+
+def _solve(F, y, w, a_fixed, free):
+    """Weighted least squares over the columns ``free``, the others at ``a_fixed``."""
+    a = a_fixed.copy()
+    held = [j for j in range(len(a)) if j not in free]
+    rhs = y - F[:, held] @ a_fixed[held]
+    Fw = F[:, free] * w[:, None]
+    A = Fw.T @ F[:, free]
+    if np.linalg.cond(A) > 1e8:
+        return a_fixed.copy(), False
+    a[free] = np.linalg.solve(A, Fw.T @ rhs)
+    return a, True
+
+
 def fit(camera_depth, lidar_depth, mask, *, column=None, model="affine_inverse",
-        loss="cauchy", iterations=8, min_pairs=20):
+        loss="cauchy", iterations=8, min_pairs=20, fallback=True):
     """IRLS as in ``jaxfuse.planar.fit_depth_error``: returns (coeffs, status, scale).
     column: (N,) normalized image column of each pair (for ``affine_inverse_column``)."""
-    features, target, base, identity = MODELS[model]
+    features, target, base, identity, offset_index, guards = MODELS[model]
     column = np.zeros_like(camera_depth) if column is None else column
     m = mask & np.isfinite(camera_depth) & np.isfinite(lidar_depth) & (camera_depth > 0) \
         & (lidar_depth > 0) & np.isfinite(column)
     d, z = camera_depth[m].astype(np.float64), lidar_depth[m].astype(np.float64)
     if len(d) < min_pairs:
-        return identity, 1, 0.0
+        return identity, TOO_FEW_PAIRS, 0.0
     F, y = features(d, column[m].astype(np.float64)), target(z) - base(d)
+    k = F.shape[1]
     floor = 1e-4 * np.abs(y).mean() + 1e-12
 
     def scale(r):
         return max(1.4826 * np.median(np.abs(r)), floor)
 
-    r = y - (target(d) - base(d))
-    a = identity
-    s = scale(r)
+    r_id = y - F @ identity  # = y - (target(d) - base(d))
+    r, a = r_id, identity.copy()
     for it in range(iterations):
         if it < 3:  # re-estimated for the first three solves, then held
             s = scale(r)
         w = _weight(loss, r / s)
-        A = (F * w[:, None]).T @ F
-        a = np.linalg.solve(A, (F * w[:, None]).T @ y)
+        # the first solve: the constant term alone (a robust location start)
+        free = [offset_index] if it == 0 and iterations > 1 else list(range(k))
+        a_new, ok = _solve(F, y, w, identity, free)
+        a = a_new if ok or it == 0 else a
         r = y - F @ a
-    return a, 0, scale(r)
+    status, n_free = (OK if ok else ILL_CONDITIONED), k
+    if fallback and guards:
+        # standard errors of the full fit: held scale x sqrt(diag((F^T W F)^-1))
+        A = (F * w[:, None]).T @ F
+        se = s * np.sqrt(np.diag(np.linalg.inv(A))) if ok else np.full(k, np.inf)
+        dropped = frozenset(g for g, (i, limit) in guards.items() if se[i] > limit)
+        if dropped:
+            held = {guards[g][0] for g in dropped}
+            a, ok = _solve(F, y, w, identity, [i for i in range(k) if i not in held])
+            status, n_free = (REDUCED[dropped] if ok else ILL_CONDITIONED), k - len(held)
+            r = y - F @ a
+    s_final = scale(r)
+    if fallback and status != ILL_CONDITIONED:  # do no harm (robust AIC)
+        if _rho(loss, r / s_final).sum() + n_free >= _rho(loss, r_id / s_final).sum():
+            status = NO_GAIN
+    if status not in (OK, 3, 4, 5):
+        return identity, status, s_final
+    return a, status, s_final
 
 
 def apply(depth, coeffs, *, model="affine_inverse", cam=None):
@@ -205,7 +266,8 @@ def correct_depth(depth, cam, points, valid, *, method="robust"):
         cx, cz, matched = window_match(depth, cam, points, valid)
         cx, cz, filled = fill_missing(points[:, 0], points[:, 2], cx, cz, matched, valid)
         coeffs, status, _ = fit(cz, points[:, 2], matched | filled, model="quadratic",
-                                loss="l2", iterations=1, min_pairs=3)
+                                loss="l2", iterations=1, min_pairs=3, fallback=False)
         model = "quadratic"
-    out = apply(depth, coeffs, model=model, cam=cam) if status == 0 else depth.copy()
+    out = apply(depth, coeffs, model=model, cam=cam) if status in (0, 3, 4, 5) \
+        else depth.copy()
     return out, coeffs, status

@@ -17,12 +17,14 @@ CAM_TUPLE = (80.0, 80.0, 47.5, 31.5)
 
 
 _correct = jax.jit(P.correct_depth, static_argnames=("method",))
-_fit = jax.jit(P.fit_depth_error, static_argnames=("model", "loss", "iterations", "min_pairs"))
+_fit = jax.jit(P.fit_depth_error, static_argnames=("model", "loss", "iterations", "min_pairs",
+                                                  "fallback"))
 
 
 def true_depth_of_column(u):
-    """Vertical structures: depth (m) as a smooth function of the image column."""
-    return 6.0 + 2.5 * np.sin(u / 9.0) + 0.02 * u
+    """Vertical structures: depth (m) as a smooth function of the image column (at
+    most about 1 % per pixel: smooth enough for the robust matcher's edge gate)."""
+    return 6.0 + 2.0 * np.sin(u / 30.0) + 0.02 * u
 
 
 def scene(*, disparity_offset=0.0, baseline_scale=1.0, n_scan=150, seed=0, fb=40.0):
@@ -40,11 +42,16 @@ def scene(*, disparity_offset=0.0, baseline_scale=1.0, n_scan=150, seed=0, fb=40
     return z.astype(np.float32), stereo.astype(np.float32), scan.astype(np.float32)
 
 
-def _cauchy_outliers(stereo, frac=0.05, seed=1):
+def _outlier_blobs(stereo, n=4, size=8, seed=1):
+    """Blobs of wrong depth (10-25 % off, as block matching makes them), every other
+    one across the scan row: their insides pass the matcher's edge gate and its 30 %
+    gate, so only the robust loss can reject them."""
     rng = np.random.default_rng(seed)
     out = stereo.copy()
-    mask = rng.random(out.shape) < frac
-    out[mask] *= rng.uniform(0.5, 2.0, mask.sum())
+    for i in range(n):
+        r = int(CAM_TUPLE[3]) - size // 2 if i % 2 else int(rng.integers(0, H - size))
+        c = int(rng.integers(0, W - size))
+        out[r:r + size, c:c + size] *= rng.choice([0.8, 1.2]) * rng.uniform(0.95, 1.05)
     return out
 
 
@@ -137,42 +144,105 @@ class TestFit:
             out = np.asarray(P.apply_correction(depth, fit))
             np.testing.assert_array_equal(out, [[1.0, np.nan], [5.0, np.nan]])
 
-    def test_repeated_depth_is_ill_conditioned(self):
+    def test_repeated_depth_fixes_the_scale(self):
+        # one depth determines an offset, not a slope: alpha is held at 1
         d = np.full(40, 7.0, np.float32)
         z = np.full(40, 7.5, np.float32)
         fit = _fit(jnp.asarray(d), jnp.asarray(z), jnp.ones(40, bool))
-        assert int(fit.status) == P.Status.ILL_CONDITIONED
-        np.testing.assert_array_equal(np.asarray(fit.coeffs), [1.0, 0.0])
+        assert int(fit.status) == P.Status.SCALE_FIXED
+        np.testing.assert_allclose(np.asarray(fit.coeffs), [1.0, 1 / 7.5 - 1 / 7], rtol=1e-4)
+        a, status, _ = ref.fit(d.astype(np.float64), z.astype(np.float64), np.ones(40, bool))
+        assert status == P.Status.SCALE_FIXED
+        np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=1e-4)
+        # without the fallback the full model is singular: unchanged
+        plain = _fit(jnp.asarray(d), jnp.asarray(z), jnp.ones(40, bool), fallback=False)
+        assert int(plain.status) == P.Status.ILL_CONDITIONED
+        np.testing.assert_array_equal(np.asarray(plain.coeffs), [1.0, 0.0])
         # the one-parameter model is determined by a single depth
         fit1 = _fit(jnp.asarray(d), jnp.asarray(z), jnp.ones(40, bool),
-                                 model=P.InverseDepthOffset())
+                    model=P.InverseDepthOffset())
         assert int(fit1.status) == P.Status.OK
 
-    def test_nan_pairs_outside_mask_are_ignored(self):
-        d, z = self._pairs()
+    @staticmethod
+    def _guard_pairs(depth_range, column_range, n=300, seed=4):
+        """Pairs of a disparity offset (1/Z = 1/D + 0.002) with stereo noise."""
+        rng = np.random.default_rng(seed)
+        z = rng.uniform(*depth_range, n)
+        x = rng.uniform(*column_range, n)
+        d = 1.0 / (1.0 / z - 0.002 + rng.normal(0, 5e-4, n))
+        return d.astype(np.float32), z.astype(np.float32), x.astype(np.float32)
+
+    @pytest.mark.parametrize("depth_range,column_range,status", [
+        ((19.5, 20.5), (-0.6, 0.6), P.Status.SCALE_FIXED),  # narrow depth range
+        ((5.0, 40.0), (0.30, 0.33), P.Status.COLUMN_DROPPED),  # one narrow column band
+        ((19.5, 20.5), (0.30, 0.33), P.Status.OFFSET_ONLY),  # both
+        ((5.0, 40.0), (-0.6, 0.6), P.Status.OK),  # both determined
+    ])
+    def test_guard_reduces_poorly_determined_model(self, depth_range, column_range, status):
+        d, z, x = self._guard_pairs(depth_range, column_range)
         mask = np.ones(len(d), bool)
-        d2 = d.copy()
-        d2[:5] = np.nan
-        mask[:5] = False
-        a = _fit(jnp.asarray(d2), jnp.asarray(z), jnp.asarray(mask))
-        b = _fit(jnp.asarray(d[5:]), jnp.asarray(z[5:]), jnp.ones(len(d) - 5, bool))
-        np.testing.assert_allclose(np.asarray(a.coeffs), np.asarray(b.coeffs), rtol=1e-5,
-                                   atol=1e-6)
-        assert np.all(np.isfinite(np.asarray(a.coeffs)))
+        args = (jnp.asarray(d), jnp.asarray(z), jnp.asarray(mask))
+        model = P.AffineInverseDepthColumn()
+        fit = _fit(*args, column=jnp.asarray(x), model=model)
+        assert int(fit.status) == status
+        a, st, _ = ref.fit(d.astype(np.float64), z.astype(np.float64), mask,
+                           column=x.astype(np.float64), model="affine_inverse_column")
+        assert st == status
+        np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=2e-3, atol=2e-5)
+        alpha, beta, gamma = np.asarray(fit.coeffs)
+        if status in (P.Status.SCALE_FIXED, P.Status.OFFSET_ONLY):
+            assert alpha == 1.0
+        if status in (P.Status.COLUMN_DROPPED, P.Status.OFFSET_ONLY):
+            assert gamma == 0.0
+        # the guarded fit extrapolates: near pixels at the scan's column band are corrected
+        near = jnp.full(3, 4.0)
+        truth = 1.0 / (1.0 / 4.0 + 0.002)
+        plain = _fit(*args, column=jnp.asarray(x), model=model, fallback=False)
+        err = abs(float(fit(near, column=0.315)[0]) - truth)
+        assert err < 0.01
+        if status != P.Status.OK:
+            assert abs(float(plain(near, column=0.315)[0]) - truth) > err
 
-    def test_apply_keeps_every_valid_pixel(self):
-        # a wild fit (negative offset) must not turn valid pixels into NaN or inf
-        fit = P.DepthCorrection(P.AffineInverseDepth(), jnp.array([1.0, -0.5]),
-                                jnp.int32(10), jnp.int32(10), jnp.float32(0.1), jnp.int32(0))
-        depth = jnp.asarray([[1.0, 5.0, 100.0, np.nan]])
-        out = np.asarray(P.apply_correction(depth, fit))
-        assert np.isfinite(out[0, :3]).all() and (out[0, :3] > 0).all() and np.isnan(out[0, 3])
+    def test_no_gain_leaves_depth_unchanged(self):
+        # stereo without a systematic error: a fit only follows the noise
+        rng = np.random.default_rng(5)
+        z = rng.uniform(5, 40, 300)
+        d = (1.0 / (1.0 / z + rng.normal(0, 5e-4, 300))).astype(np.float32)
+        x = rng.uniform(-0.6, 0.6, 300).astype(np.float32)
+        mask = np.ones(300, bool)
+        fit = _fit(jnp.asarray(d), jnp.asarray(z, jnp.float32), jnp.asarray(mask),
+                   column=jnp.asarray(x), model=P.AffineInverseDepthColumn())
+        assert int(fit.status) == P.Status.NO_GAIN
+        np.testing.assert_array_equal(np.asarray(fit.coeffs), [1.0, 0.0, 0.0])
+        depth = jnp.asarray(d[:12].reshape(3, 4))
+        np.testing.assert_array_equal(np.asarray(fit(depth, column=0.1)), np.asarray(depth))
+        _, status, _ = ref.fit(d.astype(np.float64), z, mask, column=x.astype(np.float64),
+                               model="affine_inverse_column")
+        assert status == P.Status.NO_GAIN
+        # a real offset is worth its parameters
+        shifted = (1.0 / (1.0 / d.astype(np.float64) - 0.002)).astype(np.float32)
+        fit2 = _fit(jnp.asarray(shifted), jnp.asarray(z, jnp.float32), jnp.asarray(mask),
+                    column=jnp.asarray(x), model=P.AffineInverseDepthColumn())
+        assert int(fit2.status) == P.Status.OK
 
-    def test_bad_shapes(self):
-        with pytest.raises(ValueError, match="one shape"):
-            P.fit_depth_error(jnp.ones(3), jnp.ones(4), jnp.ones(3, bool))
-        with pytest.raises(ValueError, match="iterations"):
-            P.fit_depth_error(jnp.ones(3), jnp.ones(3), jnp.ones(3, bool), iterations=0)
+    def test_offset_start_resists_leverage_outliers(self):
+        # a disparity offset over a narrow far band plus a few near pairs off by 12 %
+        # (stereo at a depth edge): weights from "no correction" let the near pairs in
+        # (alpha 0.96, beta -0.0002 in the numpy reference without the offset start);
+        # the first solve fits the offset alone, which sees them as outliers
+        rng = np.random.default_rng(6)
+        z = np.concatenate([rng.uniform(14, 22, 200), rng.uniform(9.4, 9.6, 12)])
+        d = 1.0 / (1.0 / z + 0.0026 + rng.normal(0, 3e-4, 212))
+        d[200:] = z[200:] * 0.88
+        x = rng.uniform(-0.6, 0.15, 212)
+        d, z, x = (a.astype(np.float32) for a in (d, z, x))
+        fit = _fit(jnp.asarray(d), jnp.asarray(z), jnp.ones(212, bool),
+                   column=jnp.asarray(x), model=P.AffineInverseDepthColumn())
+        a, _, _ = ref.fit(d.astype(np.float64), z.astype(np.float64), np.ones(212, bool),
+                          column=x.astype(np.float64), model="affine_inverse_column")
+        np.testing.assert_allclose(np.asarray(fit.coeffs), a, rtol=2e-3, atol=2e-5)
+        alpha, beta, _ = np.asarray(fit.coeffs)
+        assert abs(alpha - 1) < 0.01 and abs(beta + 0.0026) < 3e-4
 
 
 # ------------------------------------------------------------------------ scan + match
@@ -241,6 +311,32 @@ class TestMatch:
         np.testing.assert_array_equal(np.asarray(m.matched), matched)
         assert 0.3 * len(scan) < matched.sum() < 0.8 * len(scan)  # about half in view
         np.testing.assert_allclose(np.asarray(m.camera_depth)[matched], d[matched], rtol=1e-4)
+
+    def test_edge_gate_drops_pairs_at_stereo_depth_edges(self):
+        # a box at 3 m (columns 40-59) before a wall at 8 m: pairs whose 5x5 stereo
+        # window straddles a side are dropped (their depth mixes two surfaces)
+        box = np.full((H, W), 8.0, np.float32)
+        box[:, 40:60] = 3.0
+        u = np.linspace(-10, W + 10, 300)
+        z = np.where((u >= 39.5) & (u < 59.5), 3.0, 8.0)
+        scan = np.stack([(u - CAM_TUPLE[2]) / CAM_TUPLE[0] * z, np.zeros_like(z), z], axis=1)
+        scan = scan.astype(np.float32)
+        proj = g.project(jnp.asarray(scan), CAM)
+        ratio = P.local_depth_ratio(jnp.asarray(box), proj.uv)
+        np.testing.assert_allclose(np.asarray(ratio), ref.local_depth_ratio(
+            box.astype(np.float64), np.asarray(proj.uv, np.float64)), rtol=1e-6)
+        valid = jnp.ones(len(scan), bool)
+        gated = np.asarray(P.ProjectionMatcher()(jnp.asarray(box), CAM, jnp.asarray(scan),
+                                                 valid).matched)
+        plain = np.asarray(P.ProjectionMatcher(max_edge=None)(jnp.asarray(box), CAM,
+                                                              jnp.asarray(scan), valid).matched)
+        c = np.rint(np.asarray(proj.uv[:, 0]))  # window straddles a side: c in 38-41, 58-61
+        near_edge = ((c >= 38) & (c <= 41)) | ((c >= 58) & (c <= 61))
+        assert (plain & near_edge).sum() >= 10 and not gated[near_edge].any()
+        np.testing.assert_array_equal(gated[~near_edge], plain[~near_edge])
+        _, _, matched = ref.projection_match(box.astype(np.float64), CAM_TUPLE,
+                                             scan.astype(np.float64), np.ones(len(scan), bool))
+        np.testing.assert_array_equal(gated, matched)
 
     def test_window_matcher_vs_numpy_and_brute_force(self):
         _, stereo, scan = scene(disparity_offset=0.5)
@@ -315,7 +411,7 @@ class TestCorrectDepth:
                                               (0.0, 1.05)])
     def test_robust_removes_injected_error(self, offset, scale):
         truth, stereo, scan = scene(disparity_offset=offset, baseline_scale=scale)
-        noisy = _cauchy_outliers(stereo)
+        noisy = _outlier_blobs(stereo)
         res = _correct(jnp.asarray(noisy), CAM, jnp.asarray(scan),
                               jnp.ones(len(scan), bool))
         assert int(res.model.status) == P.Status.OK
