@@ -106,7 +106,7 @@ def sample_depth(depth, uv):
 
 
 def local_depth_ratio(depth, uv, *, radius=2):
-    """max/min depth in the (2r+1)^2 window around each rounded pixel; inf if invalid."""
+    """max/min depth in the (2r+1)^2 window around each rounded pixel; NaN if invalid."""
     h, w = depth.shape
     off = np.arange(-radius, radius + 1)
     rows = np.clip(np.rint(uv[:, 1]).astype(int)[:, None] + off, 0, h - 1)
@@ -114,7 +114,7 @@ def local_depth_ratio(depth, uv, *, radius=2):
     win = depth[rows[:, :, None], cols[:, None, :]].reshape(len(uv), -1)
     good = np.isfinite(win) & (win > 0)
     win = np.where(good, win, 1.0)
-    return np.where(good.all(axis=1), win.max(axis=1) / win.min(axis=1), np.inf)
+    return np.where(good.all(axis=1), win.max(axis=1) / win.min(axis=1), np.nan)
 
 
 def projection_match(depth, cam, points, valid, *, max_rel_diff=0.3, min_depth=1.0,
@@ -230,10 +230,10 @@ def fit(camera_depth, lidar_depth, mask, *, column=None, model="affine_inverse",
             a, ok = _solve(F, y, w, identity, [i for i in range(k) if i not in held])
             status, n_free = (REDUCED[dropped] if ok else ILL_CONDITIONED), k - len(held)
             r = y - F @ a
-    s_final = scale(r)
-    if fallback and status != ILL_CONDITIONED:  # do no harm (robust AIC)
-        if _rho(loss, r / s_final).sum() + n_free >= _rho(loss, r_id / s_final).sum():
+    if fallback and status != ILL_CONDITIONED:  # do no harm (robust AIC, the fit's scale)
+        if _rho(loss, r / s).sum() + n_free >= _rho(loss, r_id / s).sum():
             status = NO_GAIN
+    s_final = scale(r)
     if status not in (OK, 3, 4, 5):
         return identity, status, s_final
     return a, status, s_final

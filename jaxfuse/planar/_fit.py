@@ -17,7 +17,6 @@ Models and losses are small immutable pytrees: swap ``QuadraticDepth`` for
 from __future__ import annotations
 
 import functools
-import itertools
 
 import equinox as eqx
 import jax
@@ -355,51 +354,71 @@ def _gram(F, y, w):
     return lhs.T @ jnp.concatenate([F, y[:, None], ones], axis=1)
 
 
-def _solve_subset(M, k, free, fixed):
-    """Weighted least squares over the coefficients ``free`` (static indices), the
-    others held at ``fixed`` (``k`` scalars); returns ``(a, ok)``, ``a`` a list of ``k``
-    scalars (unstacked, so that XLA fuses them into the residual pass), ``ok`` False
-    (and the free coefficients at ``fixed``) when the system is singular.
+def _select(p, x, y):
+    """``x`` where ``p`` else ``y``; ``p`` a Python bool (decided when tracing) or traced."""
+    if isinstance(p, bool):
+        return x if p else y
+    return jnp.where(p, x, y)
 
-    The 1x1 to 3x3 system is solved by Cramer's rule on scalars with a single
-    division (no LAPACK call, no array updates). The columns of ``F`` are of order one
-    (see the models' ``features``), so the Hadamard ratio ``det(A) / Π diag(A)`` (1
-    for orthogonal columns, 0 for dependent ones) is a scale-free conditioning test,
-    with ``A`` the normal matrix over ``Σ w`` (written without dividing: Cramer's rule
-    does not need the normalization).
+
+def _solve(M, k, fixed, pinned):
+    """Weighted least squares from the normal equations ``M`` (see :func:`_gram`), the
+    coefficients with ``pinned[i]`` (Python or traced bools) held at ``fixed[i]``;
+    returns ``(a, ok)``, ``a`` a list of ``k`` scalars (unstacked, so that XLA fuses
+    them into the residual pass), ``ok`` False (and ``a`` = ``fixed``) when singular.
+
+    A pinned coefficient's equation is replaced by ``Σw·aᵢ = Σw·fixedᵢ`` (its column
+    moved to the right-hand side), so one 3x3 solve serves every choice of pins, and
+    a traced choice costs no extra solve. The system is solved by Cramer's rule on
+    scalars with a single division (no LAPACK call, no array updates). The columns of
+    ``F`` are of order one (see the models' ``features``), so the Hadamard ratio
+    ``det(A) / Π diag(A)`` (1 for orthogonal columns, 0 for dependent ones) is a
+    scale-free conditioning test, with ``A`` the normal matrix over ``Σ w`` (written
+    without dividing: Cramer's rule does not need the normalization).
     """
-    m = len(free)
-    held = [j for j in range(k) if j not in free]
-    A = [[M[i, j] for j in free] for i in free]
-    b = [M[i, k] - sum(M[i, j] * fixed[j] for j in held) for i in free]
     sw = M[k, k + 1]
+    A = [[_select(pinned[i], sw, M[i, i]) if i == j
+          else _select(pinned[i] | pinned[j], 0.0 * sw, M[i, j]) for j in range(k)]
+         for i in range(k)]
+    b = [_select(pinned[i], sw * fixed[i],
+                 M[i, k] - sum(_select(pinned[j], M[i, j] * fixed[j], 0.0 * sw)
+                               for j in range(k) if j != i)) for i in range(k)]
     diag = A[0][0]
-    for i in range(1, m):
+    for i in range(1, k):
         diag = diag * A[i][i]
     det = _det(A)
-    ok = (sw > 0) & (diag > 1e-20 * sw ** m) & (jax.lax.stop_gradient(det) > 1e-6 * diag)
+    ok = (sw > 0) & (diag > 1e-20 * sw ** k) & (jax.lax.stop_gradient(det) > 1e-6 * diag)
     inv_det = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
-    a = list(fixed)
-    for n, i in enumerate(free):
-        d_i = _det([[b[r] if c == n else A[r][c] for c in range(m)] for r in range(m)])
-        a[i] = jnp.where(ok, d_i * inv_det, fixed[i])
+    a = []
+    for i in range(k):
+        d_i = _det([[b[r] if c == i else A[r][c] for c in range(k)] for r in range(k)])
+        a.append(_select(pinned[i], fixed[i], jnp.where(ok, d_i * inv_det, fixed[i])))
     return a, ok
 
 
-def _standard_errors(M, k, ok, sigma):
-    """Standard errors of the ``k`` coefficients of a weighted least-squares fit with
-    normal matrix ``M[:k, :k]`` and residual scale ``sigma``: ``σ·sqrt((A⁻¹)ᵢᵢ)``
-    (cofactors over the determinant); +inf where the fit is singular."""
+def _standard_errors(M, k, ok, sigma, indices):
+    """Standard errors of the coefficients ``indices`` of a weighted least-squares fit
+    with normal matrix ``M[:k, :k]`` and residual scale ``sigma``: ``σ·sqrt((A⁻¹)ᵢᵢ)``
+    (a cofactor over the determinant); +inf where the fit is singular."""
     A = [[M[i, j] for j in range(k)] for i in range(k)]
     det = _det(A)
     safe = ok & (det > 0)
-    out = []
-    for i in range(k):
+    out = {}
+    for i in indices:
         minor = [[A[r][c] for c in range(k) if c != i] for r in range(k) if r != i]
         cof = _det(minor) if k > 1 else jnp.ones_like(det)
         var = jnp.where(safe, cof / jnp.where(safe, det, 1.0), jnp.inf)
-        out.append(sigma * jnp.sqrt(jnp.maximum(var, 0.0)))
+        out[i] = sigma * jnp.sqrt(jnp.maximum(var, 0.0))
     return out
+
+
+def _computed_once(x):
+    """The vector ``x`` unchanged, through a reduction. XLA (CPU) fuses the long chain
+    of scalar ops behind a fit's coefficients and status into the full-map apply and
+    repeats it for every pixel (a vmapped batch of KITTI frames ran 30-50 % slower); a
+    reduction over a real axis ends a fusion (XLA drops an optimization barrier
+    before fusing, and simplifies reductions over one element)."""
+    return jnp.sum(jnp.diag(x), axis=1)
 
 
 def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.Array, *,
@@ -456,7 +475,6 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     ref = jnp.where(n > 0, ref, 1.0)
     F = model.features(d, ref, column)
     k = model.n_coeffs
-    everything = tuple(range(k))
     a_id = model.identity_features(ref)
     # scale floor, relative to the size of the targets (units differ between models)
     floor = 1e-4 * jax.lax.stop_gradient(sum_abs_y / n_safe) + 1e-12
@@ -479,49 +497,50 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         if it < 3:
             scale = scale_of(r)
         M = _gram(F, y, maskf * loss.weight(r / scale))
-        free = (model.offset_index,) if it == 0 and iterations > 1 else everything
-        a_new, ok = _solve_subset(M, k, free, a_id)
+        start = it == 0 and iterations > 1
+        a_new, ok = _solve(M, k, a_id, [start and i != model.offset_index for i in range(k)])
         a = [jnp.where(ok, an, ao) for an, ao in zip(a_new, a)] if it else a_new
         r = residual(a)
     code = jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)
     n_free = k
     guards = model.guards(ref) if fallback else {}
     if guards:
-        # drop every guarded coefficient whose standard error in the full fit is above
-        # its limit (dropping one only sharpens the others), refit from the same normal
-        # equations: all candidate solves are a few scalars each
-        se = _standard_errors(jax.lax.stop_gradient(M), k, ok, scale)
+        # hold every guarded coefficient whose standard error in the full fit is above
+        # its limit (holding one only sharpens the others) and refit from the same
+        # normal equations; the status says which were held
+        se = _standard_errors(jax.lax.stop_gradient(M), k, ok, scale,
+                              [i for i, _ in guards.values()])
         drop = {name: se[i] > limit for name, (i, limit) in guards.items()}
-        names = list(guards)
-        for r_count in range(1, len(names) + 1):
-            for subset in itertools.combinations(names, r_count):
-                held = {guards[nm][0] for nm in subset}
-                a_sub, ok_sub = _solve_subset(M, k, tuple(i for i in everything
-                                                           if i not in held), a_id)
-                chosen = functools.reduce(jnp.logical_and, [drop[nm] == (nm in subset)
-                                                            for nm in names])
-                a = [jnp.where(chosen, x, ao) for x, ao in zip(a_sub, a)]
-                code = jnp.where(chosen, jnp.where(ok_sub, _REDUCED[subset],
-                                                   Status.ILL_CONDITIONED), code)
-                n_free = jnp.where(chosen, k - len(subset), n_free)
+        held = {i: drop[name] for name, (i, _) in guards.items()}
+        a_red, ok_red = _solve(M, k, a_id, [held.get(i, False) for i in range(k)])
+        reduced = functools.reduce(jnp.logical_or, drop.values())
+        a = [jnp.where(reduced, x, ao) for x, ao in zip(a_red, a)]
+        which = sum(jnp.where(drop[name], bit, 0) for name, bit in _GUARD_BITS.items()
+                    if name in drop)
+        code = jnp.where(reduced, jnp.where(ok_red, jnp.asarray(_REDUCED)[which],
+                                                  Status.ILL_CONDITIONED),
+                         code)
+        n_free = k - sum(d.astype(jnp.int32) for d in drop.values())
         r = residual(a)
-    s = scale_of(r)
     if fallback:
-        # "do no harm": robust loss (same scale) of the fit vs of no correction
-        loss_fit, loss_id = jnp.stack([loss.rho(r / s), loss.rho(r_id / s)]) @ maskf
+        # "do no harm": robust loss of the fit vs of no correction, at the fit's scale
+        loss_fit, loss_id = jnp.stack([loss.rho(r / scale), loss.rho(r_id / scale)]) @ maskf
         code = jnp.where((code != Status.ILL_CONDITIONED) & (loss_fit + n_free >= loss_id),
                          Status.NO_GAIN, code)
     status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS, code).astype(jnp.int32)
+    s = scale_of(r)
     coeffs = jnp.where(Status.corrects(status), model.physical(jnp.stack(a), ref),
                        model.identity(F.dtype))
     n_inliers = jnp.sum(mask & (jnp.abs(r) <= 3.0 * s)).astype(jnp.int32)
+    packed = _computed_once(jnp.concatenate([coeffs, status.astype(coeffs.dtype)[None]]))
+    coeffs, status = packed[:-1], packed[-1].astype(jnp.int32)
     return DepthCorrection(model, coeffs, n.astype(jnp.int32), n_inliers,
                            jnp.where(n > 0, s, 0.0), status)
 
 
-# held coefficients (guard names) -> status
-_REDUCED = {("scale",): Status.SCALE_FIXED, ("column",): Status.COLUMN_DROPPED,
-            ("scale", "column"): Status.OFFSET_ONLY}
+# held coefficients (sum of guard bits) -> status
+_GUARD_BITS = {"scale": 1, "column": 2}
+_REDUCED = (Status.OK, Status.SCALE_FIXED, Status.COLUMN_DROPPED, Status.OFFSET_ONLY)
 
 
 def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None, *,

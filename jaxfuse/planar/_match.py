@@ -190,17 +190,17 @@ def sample_depth(depth: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]
 def local_depth_ratio(depth: jax.Array, uv: jax.Array, *, radius: int = 2) -> jax.Array:
     """``(N,)`` ratio ``max/min`` of the depths in the ``(2·radius + 1)²`` pixels
     around each of the ``(N, 2)`` pixel positions (rounded, clipped at the border);
-    +inf where one of them is invalid (NaN or <= 0). 1 on a fronto-parallel surface,
+    NaN where one of them is invalid (NaN or <= 0). 1 on a fronto-parallel surface,
     large across a depth edge. Not differentiable (a selection test)."""
     h, w = depth.shape
     offsets = jnp.arange(-radius, radius + 1)
     rows = jnp.clip(jnp.round(uv[:, 1]).astype(jnp.int32)[:, None] + offsets, 0, h - 1)
     cols = jnp.clip(jnp.round(uv[:, 0]).astype(jnp.int32)[:, None] + offsets, 0, w - 1)
-    window = depth[rows[:, :, None], cols[:, None, :]].reshape(uv.shape[0], -1)
-    good = jnp.isfinite(window) & (window > 0)
-    d = jnp.where(good, window, 1.0)
-    ratio = jnp.max(d, axis=1) / jnp.min(d, axis=1)  # of depth = of inverse depth
-    return jnp.where(jnp.all(good, axis=1), ratio, jnp.inf)
+    # one flat gather (N·(2r+1)² reads); NaN marks invalid pixels and max/min carry it
+    flat = (rows[:, :, None] * w + cols[:, None, :]).reshape(uv.shape[0], -1)
+    window = depth.reshape(-1)[flat]
+    window = jnp.where(window > 0, window, jnp.nan)
+    return jnp.max(window, axis=1) / jnp.min(window, axis=1)
 
 
 class ProjectionMatcher(eqx.Module):
