@@ -106,15 +106,19 @@ def sample_depth(depth, uv):
 
 
 def local_depth_ratio(depth, uv, *, radius=2):
-    """max/min depth in the (2r+1)^2 window around each rounded pixel; NaN if invalid."""
+    """max/min depth in the (2r+1)^2 window around each rounded pixel; inf if one is
+    invalid or outside the image."""
     h, w = depth.shape
     off = np.arange(-radius, radius + 1)
-    rows = np.clip(np.rint(uv[:, 1]).astype(int)[:, None] + off, 0, h - 1)
-    cols = np.clip(np.rint(uv[:, 0]).astype(int)[:, None] + off, 0, w - 1)
-    win = depth[rows[:, :, None], cols[:, None, :]].reshape(len(uv), -1)
-    good = np.isfinite(win) & (win > 0)
+    rows = np.rint(uv[:, 1]).astype(int)[:, None] + off
+    cols = np.rint(uv[:, 0]).astype(int)[:, None] + off
+    inside = (((rows >= 0) & (rows < h))[:, :, None]
+              & ((cols >= 0) & (cols < w))[:, None, :]).reshape(len(uv), -1)
+    win = depth[np.clip(rows, 0, h - 1)[:, :, None],
+                np.clip(cols, 0, w - 1)[:, None, :]].reshape(len(uv), -1)
+    good = inside & np.isfinite(win) & (win > 0)
     win = np.where(good, win, 1.0)
-    return np.where(good.all(axis=1), win.max(axis=1) / win.min(axis=1), np.nan)
+    return np.where(good.all(axis=1), win.max(axis=1) / win.min(axis=1), np.inf)
 
 
 def projection_match(depth, cam, points, valid, *, max_rel_diff=0.3, min_depth=1.0,

@@ -333,7 +333,10 @@ class TestMatch:
         c = np.rint(np.asarray(proj.uv[:, 0]))  # window straddles a side: c in 38-41, 58-61
         near_edge = ((c >= 38) & (c <= 41)) | ((c >= 58) & (c <= 61))
         assert (plain & near_edge).sum() >= 10 and not gated[near_edge].any()
-        np.testing.assert_array_equal(gated[~near_edge], plain[~near_edge])
+        # a window that leaves the image counts as an edge (as NaN padding would)
+        border = (c < 2) | (c > W - 3)
+        assert (plain & border).any() and not gated[border].any()
+        np.testing.assert_array_equal(gated[~near_edge & ~border], plain[~near_edge & ~border])
         _, _, matched = ref.projection_match(box.astype(np.float64), CAM_TUPLE,
                                              scan.astype(np.float64), np.ones(len(scan), bool))
         np.testing.assert_array_equal(gated, matched)

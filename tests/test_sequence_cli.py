@@ -251,7 +251,7 @@ def _stereo_bag(path, frames, disparity_offset):
 def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
     """`jaxfuse correct BAG --topics ... --lidar-to-camera T.yaml --out DIR` gives, per
     frame, what correct_depth gives on the same simulated pair and scan."""
-    from jaxfuse.planar import correct_depth
+    from jaxfuse.planar import Status, correct_depth
     from jaxfuse.stereo import compute_disparity, disparity_to_depth
 
     shots = _stereo_bag(tmp_path / "bag", 3, disparity_offset=1.0)
@@ -272,6 +272,8 @@ def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
         scan = (shot.planar.points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         ref = correct_depth(depth, shot.camera, scan, shot.planar.valid)
         got = results[f"{i:06d}"]
-        assert int(got["status"]) == int(ref.model.status) == 0
+        # the simulated rig is noisy (f·B = 23 px·m): the guard may hold alpha or gamma
+        assert int(got["status"]) == int(ref.model.status)
+        assert bool(Status.corrects(ref.model.status))
         # the bag's LaserScan carries float32 ranges and angles as min + i * increment
         np.testing.assert_allclose(got["coeffs"], ref.model.coeffs, rtol=2e-3)

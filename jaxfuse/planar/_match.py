@@ -189,18 +189,24 @@ def sample_depth(depth: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]
 
 def local_depth_ratio(depth: jax.Array, uv: jax.Array, *, radius: int = 2) -> jax.Array:
     """``(N,)`` ratio ``max/min`` of the depths in the ``(2·radius + 1)²`` pixels
-    around each of the ``(N, 2)`` pixel positions (rounded, clipped at the border);
-    NaN where one of them is invalid (NaN or <= 0). 1 on a fronto-parallel surface,
-    large across a depth edge. Not differentiable (a selection test)."""
+    around each of the ``(N, 2)`` pixel positions (rounded); +inf where one of them is
+    invalid (NaN or <= 0) or outside the image (so that a map padded with NaN gives
+    the same). 1 on a fronto-parallel surface, large across a depth edge. Not
+    differentiable (a selection test)."""
     h, w = depth.shape
     offsets = jnp.arange(-radius, radius + 1)
-    rows = jnp.clip(jnp.round(uv[:, 1]).astype(jnp.int32)[:, None] + offsets, 0, h - 1)
-    cols = jnp.clip(jnp.round(uv[:, 0]).astype(jnp.int32)[:, None] + offsets, 0, w - 1)
-    # one flat gather (N·(2r+1)² reads); NaN marks invalid pixels and max/min carry it
-    flat = (rows[:, :, None] * w + cols[:, None, :]).reshape(uv.shape[0], -1)
+    rows = jnp.round(uv[:, 1]).astype(jnp.int32)[:, None] + offsets
+    cols = jnp.round(uv[:, 0]).astype(jnp.int32)[:, None] + offsets
+    inside = (((rows >= 0) & (rows < h))[:, :, None]
+              & ((cols >= 0) & (cols < w))[:, None, :]).reshape(uv.shape[0], -1)
+    # one flat gather (N·(2r+1)² reads); +inf marks invalid pixels and the max carries
+    # it (not NaN: XLA's vectorized CPU reductions do not always propagate NaN)
+    flat = (jnp.clip(rows, 0, h - 1)[:, :, None] * w
+            + jnp.clip(cols, 0, w - 1)[:, None, :]).reshape(uv.shape[0], -1)
     window = depth.reshape(-1)[flat]
-    window = jnp.where(window > 0, window, jnp.nan)
-    return jnp.max(window, axis=1) / jnp.min(window, axis=1)
+    window = jnp.where(inside & (window > 0) & jnp.isfinite(window), window, jnp.inf)
+    hi, lo = jnp.max(window, axis=1), jnp.min(window, axis=1)
+    return jnp.where(jnp.isfinite(hi), hi / lo, jnp.inf)
 
 
 class ProjectionMatcher(eqx.Module):
