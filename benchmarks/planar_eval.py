@@ -113,13 +113,14 @@ def ring_table(per_ring, method="robust") -> str:
     """One line per ring: corrected median of each case over clean stereo, pass/fail."""
     lines = ["| ring | elev (deg) | pairs | status | stereo clean (m) | "
              + " | ".join(name for name, *_ in CASES) + " | targets |",
-             "|---" * (len(CASES) + 5) + "|"]
+             "|---" * (len(CASES) + 6) + "|"]
     for ring, elev, rows in per_ring:
         clean = rows[0]["stereo"]["median"]
         cells = [f"{r[method]['median'] / clean:.2f}" for r in rows]
+        verdict = "pass" if meets_targets(rows, method) else "FAIL"
         lines.append(f"| {ring} | {elev:+.2f} | {rows[0][method]['pairs']} | "
                      f"{'/'.join(str(r[method]['status']) for r in rows)} | {clean:.3f} | "
-                     + " | ".join(cells) + f" | {'pass' if meets_targets(rows, method) else 'FAIL'} |")
+                     + " | ".join(cells) + f" | {verdict} |")
     return "\n".join(lines)
 
 

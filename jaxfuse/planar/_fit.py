@@ -10,6 +10,10 @@ A model may also use the pair's normalized image column ``x = (u - cx)/fx`` (``x
 in the camera frame): :class:`AffineInverseDepthColumn` does, to model the disparity
 error of a slightly mis-rectified rig, which grows with ``x²``.
 
+The robust fit is guarded (``fallback=True``): coefficients the pairs determine poorly
+are held at their identity values, and a fit that does not beat "no correction" on the
+pairs is not applied; :class:`Status` says which happened.
+
 Models and losses are small immutable pytrees: swap ``QuadraticDepth`` for
 ``AffineInverseDepth`` or ``Cauchy`` for ``Huber`` without changing other code.
 """
