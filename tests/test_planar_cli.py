@@ -56,11 +56,14 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
 
 
 def test_ring_selection(kitti_root):
-    from jaxfuse.io import load_kitti_frame, ring_nearest
+    from jaxfuse.io import load_kitti_frame, ring_elevations, ring_nearest
 
     frame = load_kitti_frame(kitti_root, 0)
     xyz = frame.velodyne[:, :3]
+    ids, elevations = ring_elevations(xyz, frame.rings)
+    assert ids.tolist() == list(range(64)) and np.all(np.diff(elevations) < 0)  # 0 = top
     ring = ring_nearest(xyz, frame.rings, 0.0)
+    assert ring == ids[np.argmin(np.abs(elevations))]
     sel = xyz[frame.rings == ring]
     elev = np.degrees(np.arctan2(sel[:, 2], np.hypot(sel[:, 0], sel[:, 1])))
     assert abs(np.median(elev)) < 0.3
