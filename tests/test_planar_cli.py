@@ -29,7 +29,7 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
     import jax
 
     from jaxfuse import PinholeCamera
-    from jaxfuse.cli.correct import kitti_planar_inputs
+    from jaxfuse.io import kitti_planar_inputs
     from jaxfuse.planar import correct_depth
 
     inp = kitti_planar_inputs(kitti_root, 0, right_shift_px=1.0)
@@ -56,12 +56,14 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
 
 
 def test_ring_selection(kitti_root):
-    from jaxfuse.cli.correct import ring_nearest
-    from jaxfuse.io import load_kitti_frame
+    from jaxfuse.io import load_kitti_frame, ring_elevations, ring_nearest
 
     frame = load_kitti_frame(kitti_root, 0)
     xyz = frame.velodyne[:, :3]
+    ids, elevations = ring_elevations(xyz, frame.rings)
+    assert ids.tolist() == list(range(64)) and np.all(np.diff(elevations) < 0)  # 0 = top
     ring = ring_nearest(xyz, frame.rings, 0.0)
+    assert ring == ids[np.argmin(np.abs(elevations))]
     sel = xyz[frame.rings == ring]
     elev = np.degrees(np.arctan2(sel[:, 2], np.hypot(sel[:, 0], sel[:, 1])))
     assert abs(np.median(elev)) < 0.3

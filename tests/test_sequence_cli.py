@@ -185,12 +185,15 @@ def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
     code, err = finish(_cli("correct", kitti_root, "--frame", "000000", "--out",
                             tmp_path / "single.npz"))
     assert code == 0, err[-2000:]
-    # Another program, batched and padded: float32 summation order differs. The column
-    # model's beta and gamma trade off (near-collinear columns), so they agree to ~1e-3.
+    # Another program, batched and padded: float32 rounding differs, and a pair that sits
+    # on one of the matcher's thresholds (the rounded pixel of the edge gate) may flip
+    # (171 vs 172 pairs): alpha moves by ~0.001, gamma by ~0.0002 /m (a tenth of their
+    # standard errors).
     with np.load(tmp_path / "single.npz") as single:
-        np.testing.assert_allclose(first["coeffs"], single["coeffs"][0], rtol=2e-3, atol=1e-6)
-        # A 1e-6 /m difference in beta is 2e-4 of the depth at 200 m (1/Z -> 0).
-        np.testing.assert_allclose(first["depth"], single["depth"][0], rtol=1e-3, atol=1e-3)
+        diff = np.abs(first["coeffs"] - single["coeffs"][0])
+        assert np.all(diff <= [2e-3, 1e-4, 5e-4]), diff
+        near = single["depth"][0] <= 60  # where 1e-4 /m of inverse depth is < 1 % of depth
+        np.testing.assert_allclose(first["depth"][near], single["depth"][0][near], rtol=2e-2)
 
 
 def _stereo_bag(path, frames, disparity_offset):
@@ -251,7 +254,7 @@ def _stereo_bag(path, frames, disparity_offset):
 def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
     """`jaxfuse correct BAG --topics ... --lidar-to-camera T.yaml --out DIR` gives, per
     frame, what correct_depth gives on the same simulated pair and scan."""
-    from jaxfuse.planar import correct_depth
+    from jaxfuse.planar import Status, correct_depth
     from jaxfuse.stereo import compute_disparity, disparity_to_depth
 
     shots = _stereo_bag(tmp_path / "bag", 3, disparity_offset=1.0)
@@ -272,6 +275,8 @@ def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
         scan = (shot.planar.points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         ref = correct_depth(depth, shot.camera, scan, shot.planar.valid)
         got = results[f"{i:06d}"]
-        assert int(got["status"]) == int(ref.model.status) == 0
+        # the simulated rig is noisy (f·B = 23 px·m): the guard may hold alpha or gamma
+        assert int(got["status"]) == int(ref.model.status)
+        assert bool(Status.corrects(ref.model.status))
         # the bag's LaserScan carries float32 ranges and angles as min + i * increment
         np.testing.assert_allclose(got["coeffs"], ref.model.coeffs, rtol=2e-3)
