@@ -578,3 +578,12 @@ class TestGradient:
             flip = jnp.asarray(np.diag([-1.0, 1.0, -1.0, 1.0]) @ T0)
             grad0 = jax.jit(jax.grad(loss))(x0, args[0], args[1], flip, args[3])
             np.testing.assert_array_equal(np.asarray(grad0), 0.0)
+
+
+def test_status_names_and_which_statuses_correct():
+    assert P.Status.name(P.Status.SCALE_FIXED) == "SCALE_FIXED"
+    assert P.Status.name(np.int32(6)) == "NO_GAIN"
+    assert P.Status.name(99) == "unknown status 99"
+    statuses = jnp.arange(7)
+    np.testing.assert_array_equal(P.Status.corrects(statuses),
+                                  [True, False, False, True, True, True, False])

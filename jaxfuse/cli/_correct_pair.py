@@ -49,7 +49,8 @@ def run_correct_pair(args) -> int:
                                                        model=model))(depth, points_cam, valid)
     coeffs = np.asarray(res.model.coeffs, dtype=np.float64)
     print(f"{int(valid.sum())} scan points, {int(res.model.n_pairs)} pairs, status "
-          f"{int(res.model.status)}, coeffs {np.round(coeffs, 5).tolist()}", file=sys.stderr)
+          f"{planar.Status.name(res.model.status)}, coeffs {np.round(coeffs, 5).tolist()}",
+          file=sys.stderr)
     write_npz(args.out, frames=np.array([0]), depth_stereo=depth[None],
               depth=np.asarray(res.depth, dtype=np.float32)[None], coeffs=coeffs[None],
               status=np.array([int(res.model.status)]), method=np.array(args.method))

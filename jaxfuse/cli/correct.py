@@ -103,7 +103,7 @@ def run(args) -> int:
         coeffs.append(np.asarray(res.model.coeffs, dtype=np.float64))
         status.append(int(res.model.status))
         print(f"[{i}/{len(args.frame)}] frame {inp.frame_id}: ring {inp.ring}, "
-              f"{int(res.model.n_pairs)} pairs, status {status[-1]}, "
+              f"{int(res.model.n_pairs)} pairs, status {planar.Status.name(status[-1])}, "
               f"coeffs {np.round(coeffs[-1], 5).tolist()}", file=sys.stderr)
     write_npz(args.out, frames=np.array(frames), depth_stereo=np.stack(stereo),
               depth=np.stack(corrected), coeffs=np.stack(coeffs), status=np.array(status),

@@ -45,6 +45,12 @@ class Status:
     OFFSET_ONLY = 5  # both: ``1/Z = 1/D + β``
     NO_GAIN = 6  # the fit does not beat "no correction" on the pairs: unchanged
 
+    @classmethod
+    def name(cls, status: int) -> str:
+        """The name of one status value, e.g. ``"SCALE_FIXED"``, for messages."""
+        names = {v: k for k, v in vars(cls).items() if k.isupper()}
+        return names.get(int(status), f"unknown status {int(status)}")
+
     @staticmethod
     def corrects(status: jax.Array) -> jax.Array:
         """True where ``status`` means the depth was corrected (full or reduced model)."""
