@@ -88,9 +88,22 @@ def _line_residual(a, b, c):
     return np.where(ok, np.abs(lam - 1), np.inf)
 
 
-def upsample_robust(img, k, max_std=0.6, planar_tol=0.03):
+def _fill_gaps(P, R, M, gap_tol=0.05):
+    """One-column gaps of a ring between two returns within ``gap_tol`` of each other:
+    the planar midpoint of the two (stand-ins, never output)."""
+    Pl, Rl, Ml = (np.roll(x, 1, axis=1) for x in (P, R, M))
+    Pr, Rr, Mr = (np.roll(x, -1, axis=1) for x in (P, R, M))
+    gap = ~M & Ml & Mr & (np.abs(Rl - Rr) <= gap_tol * np.minimum(Rl, Rr))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mid = (Rr[..., None] * Pl + Rl[..., None] * Pr) / (Rl + Rr)[..., None]
+    P = np.where(gap[..., None], mid, P)
+    return P, np.where(gap, np.linalg.norm(P, axis=-1), R), M | gap
+
+
+def upsample_robust(img, k, max_std=0.6, planar_tol=0.05, side_tol=0.05):
     """Planar-exact chord interpolation with the four-ring edge test, vectorised."""
-    P, R, M = img["points"], img["range"], img["mask"]
+    real = img["mask"]
+    P, R, M = _fill_gaps(img["points"], img["range"], real)
     rows, cols = R.shape
     rz = np.stack([np.hypot(P[..., 0], P[..., 1]), P[..., 2]], -1)
     planar = np.zeros((rows - 1, cols), bool)
@@ -107,9 +120,19 @@ def upsample_robust(img, k, max_std=0.6, planar_tol=0.03):
     jump = np.abs(R[1:] - R[:-1])
     small = (jump / np.sqrt(12) <= max_std) & (jump <= 0.3 * np.minimum(R[1:], R[:-1]))
     accepted = both & (planar | small)
-    keep = accepted & (np.roll(accepted, 1, axis=1) | np.roll(accepted, -1, axis=1))
+    same = []
+    for shift in (1, -1):                           # neighbour block: accepted, same surface
+        near = []
+        for x, m in ((R[:-1], M[:-1]), (R[1:], M[1:])):
+            bend = np.abs(np.roll(x, 1, axis=1) - 2 * x + np.roll(x, -1, axis=1))
+            bend = np.where(np.roll(m, 1, axis=1) & np.roll(m, -1, axis=1), bend, np.inf)
+            near.append(np.minimum(np.abs(np.roll(x, shift, axis=1) - x), bend) <= side_tol * x)
+        same.append(np.roll(accepted, shift, axis=1) & near[0] & near[1])
+    # a planar block needs one same-surface neighbour, a small-step block both
+    side = np.where(planar, same[0] | same[1], same[0] & same[1])
+    keep = accepted & side & (real[1:] | real[:-1])
     edge = ~accepted & (M[1:] | M[:-1])
-    ring_ok = M.copy()
+    ring_ok = real.copy()
     ring_ok[:-1] &= ~edge
     ring_ok[1:] &= ~edge
     lo, w = _rows(rows, k)

@@ -229,6 +229,33 @@ def test_robust_keeps_more_than_paper_on_grazing_ground():
     assert np.asarray(paper.mask).sum() < 0.9 * paper.mask.size     # far ground dropped
 
 
+def test_robust_bridges_one_column_gaps_of_staggered_rings():
+    # Ouster-like: 360 shots per ring on a 720-column image, odd rings half a shot
+    # later, so no two neighbouring rings share a column. The robust method pairs each
+    # return with its ring neighbour's stand-in (planar midpoint of the two returns
+    # beside the gap) instead of treating every block as an edge.
+    el = np.radians(np.arange(-15.0, -2.0, 1.0))[:, None]
+    step = 2 * math.pi / 360
+    az = (math.pi - (np.arange(360)[None, :] + 0.25) * step
+          - (np.arange(len(el))[:, None] % 2) * step / 2)
+    u = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
+                                     np.sin(el)), -1)
+    pts = (u * (1.7 / -u[..., 2:])).reshape(-1, 3).astype(np.float32)   # ground z = -1.7
+    ring = np.repeat(np.arange(len(el)), 360).astype(np.int32)
+    img = _from_points(pts, ring=ring, rows=len(el), cols=720)
+    assert not (np.asarray(img.mask)[1:] & np.asarray(img.mask)[:-1]).any()
+    up = _upsample(img, factor=4, method="robust")
+    mask, meas = np.asarray(up.mask), np.asarray(up.measured)
+    new = mask & ~meas
+    assert meas.sum() == len(pts)                            # every return kept
+    assert new.sum() >= 0.95 * (len(el) - 1) * 3 * 720        # new rows in every column
+    z = np.asarray(up.points)[..., 2][new]
+    np.testing.assert_allclose(z, -1.7, atol=2e-5 * 60)      # planar-exact
+    ref = nref.upsample_robust(nref.from_points(pts, ring, len(el), 720), 4)
+    np.testing.assert_array_equal(mask, ref["mask"])
+    np.testing.assert_allclose(np.asarray(up.points), ref["points"], atol=2e-5)
+
+
 # --------------------------------------------------------------------------- JAX transforms
 
 

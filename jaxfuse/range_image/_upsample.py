@@ -25,25 +25,36 @@ and three loop-bound quirks of their code are not copied (no zeroing near the im
 top/bottom border, the filter skipping the last 5 columns, the last ``k`` rows never
 back-projected), nor the fixed 0.6 degree pitch correction of their robot.
 
-``method="robust"`` (default) differs in four ways, each measured on held-out rings
+``method="robust"`` (default) differs in five ways, each measured on held-out rings
 (``benchmarks/range_eval.py``):
 
+* One-column gaps: when the image has more columns than the sensor has shots per
+  revolution, or the rings fire at staggered azimuths (Ouster), a ring leaves empty
+  pixels between two of its returns and two rings rarely share a column. An empty
+  pixel whose left and right neighbours (same ring) agree in range within
+  ``_GAP_TOL`` gets their planar midpoint as a stand-in for the tests and the
+  interpolation below; it is never output itself, and new rows are only made in a
+  column where at least one of the two rings has a real return.
 * Planar-exact interpolation: a new pixel is the intersection of its ray (the
   normalised blend of the two ring directions) with the chord between the two ring
   points, ``p = ((1-w) r1 p0 + w r0 p1) / ((1-w) r1 + w r0)``. For any plane through
   both points (ground, walls) this is exact; it is linear in ``1/r``, not in ``r``.
 * Edge test from four rings instead of a range threshold: the block between rings
   ``j`` and ``j+1`` is a surface when the line through rings ``j-1, j`` meets ring
-  ``j+1``'s ray within ``planar_tol`` (relative range), or the line through
-  ``j+2, j+1`` meets ring ``j``'s ray. A block failing both is accepted only when its
-  range step is small: ``|r1 - r0| / sqrt(12)`` (the population standard deviation
-  of a linear ramp between the two rings, the paper's statistic for large ``k``) at
-  most ``max_std`` metres (default 0.6 m), and ``|r1 - r0|`` at most 30 % of the
-  nearer range (2 m at 3 m is an object's edge). So far ground seen at grazing angles
-  is kept however large its range step.
-* Horizontal context: an accepted block whose left and right neighbours (same ring
-  pair, columns ``c - 1`` and ``c + 1``) are both rejected lies on a thin structure or
-  at a vertical edge; its new rows are dropped.
+  ``j+1``'s ray within ``planar_tol`` (relative range, default 5 %), or the line
+  through ``j+2, j+1`` meets ring ``j``'s ray. A block failing both is accepted only
+  when its range step is small: ``|r1 - r0| / sqrt(12)`` (the population standard
+  deviation of a linear ramp between the two rings, the paper's statistic for large
+  ``k``) at most ``max_std`` metres (default 0.6 m), and ``|r1 - r0|`` at most 30 %
+  of the nearer range (2 m at 3 m is an object's edge). So far ground seen at
+  grazing angles is kept however large its range step.
+* Horizontal context: an accepted block makes new rows only when its neighbouring
+  blocks (same ring pair, columns ``c - 1`` and ``c + 1``) are accepted too and lie
+  on the same surface (both ring ranges within ``_SIDE_TOL``, or a steady range
+  change across the three columns: a wall at a grazing angle). A planar block needs
+  one such neighbour, a block accepted only for its small step needs both: a block
+  unlike its neighbours sits on a thin structure or at a vertical depth edge, where
+  the directions just beside the column see something else.
 * What a rejected block removes: its new rows, and the returns bordering it (a
   return next to a depth edge or an empty pixel is often a mixed return, and the
   directions just beside it are as likely to lie on the other side of the edge).
@@ -70,6 +81,8 @@ METHODS = ("robust", "paper", "linear", "nearest")
 _SQRT12 = math.sqrt(12.0)
 ROBUST_MAX_STD = 0.6  # metres; default of method="robust" (benchmarks/range_eval.py)
 _MAX_REL_STEP = 0.3   # a non-planar step above 30 % of the nearer range is an edge
+_GAP_TOL = 0.05       # a one-column gap is filled when its neighbours agree within 5 %
+_SIDE_TOL = 0.05      # a neighbouring block is the same surface within 5 % (both rings)
 
 
 def _target_rows(image: RangeImage, elevations):
@@ -129,11 +142,11 @@ def _line_hits_ray(a, b, c):
     return jnp.where(ok & (lam > 0), jnp.abs(lam - 1.0), jnp.inf)
 
 
-def _planar_blocks(image: RangeImage, planar_tol: float):
+def _planar_blocks(points, mask, planar_tol: float):
     """``(rows-1, cols)`` bool: the chord between rings j and j+1 follows a surface
     seen by three rings (j-1, j, j+1 or j, j+1, j+2)."""
-    p = jax.lax.stop_gradient(image.points)
-    m = image.mask
+    p = jax.lax.stop_gradient(points)
+    m = mask
     rz = jnp.stack([jnp.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2), p[..., 2]], axis=-1)
     pad = jnp.zeros_like(rz[:1])
     mpad = jnp.zeros_like(m[:1])
@@ -144,6 +157,31 @@ def _planar_blocks(image: RangeImage, planar_tol: float):
     down = jnp.where(ma & mb & mc, _line_hits_ray(a, b, c), jnp.inf)
     up = jnp.where(mb & mc & md, _line_hits_ray(d, c, b), jnp.inf)
     return jnp.minimum(down, up) <= planar_tol
+
+
+def _fill_gaps(image: RangeImage):
+    """Stand-in ``(points, range, mask)`` for the robust method: an empty pixel between
+    two returns of its ring (columns ``c -+ 1``) that agree in range within
+    ``_GAP_TOL`` holds their planar midpoint (the image wraps around in azimuth)."""
+    P, R, M = image.points, image.range, image.mask
+    Pl, Rl, Ml = (jnp.roll(x, 1, axis=1) for x in (P, R, M))
+    Pr, Rr, Mr = (jnp.roll(x, -1, axis=1) for x in (P, R, M))
+    gap = ~M & Ml & Mr & (jnp.abs(Rl - Rr) <= _GAP_TOL * jnp.minimum(Rl, Rr))
+    mid = _chord(Pl, Rl, Pr, Rr, 0.5)
+    return (jnp.where(gap[..., None], mid, P), jnp.where(gap, _norm(mid), R), M | gap)
+
+
+def _same_surface(accepted, R, M, shift: int):
+    """The block in column ``c - shift`` is accepted and lies on column ``c``'s surface:
+    for both rings, the range differs by at most ``_SIDE_TOL``, or columns ``c - 1, c,
+    c + 1`` change range steadily (second difference within ``_SIDE_TOL``: a wall seen
+    at a grazing angle)."""
+    def near(x, m):
+        step = jnp.abs(jnp.roll(x, shift, axis=1) - x)
+        bend = jnp.abs(jnp.roll(x, 1, axis=1) - 2.0 * x + jnp.roll(x, -1, axis=1))
+        bend = jnp.where(jnp.roll(m, 1, axis=1) & jnp.roll(m, -1, axis=1), bend, jnp.inf)
+        return jnp.minimum(step, bend) <= _SIDE_TOL * x
+    return jnp.roll(accepted, shift, axis=1) & near(R[:-1], M[:-1]) & near(R[1:], M[1:])
 
 
 def _check_options(image, factor, elevations, max_std, method, planar_tol):
@@ -173,7 +211,7 @@ def _check_options(image, factor, elevations, max_std, method, planar_tol):
 
 def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
              max_std: float | None = None, method: str = "robust",
-             planar_tol: float = 0.03) -> RangeImage:
+             planar_tol: float = 0.05) -> RangeImage:
     """Interpolate new rows between the rings of a range image.
 
     image: from :func:`from_points`, ``(rows, cols)``.
@@ -196,28 +234,34 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         max_std = ROBUST_MAX_STD
     if method == "paper":
         return _paper(image, factor, max_std)
-    keep, ring_ok = _block_decisions(image, method, max_std, planar_tol)
+    support = _fill_gaps(image) if method == "robust" else (image.points, image.range,
+                                                            image.mask)
+    keep, ring_ok = _block_decisions(image, support, method, max_std, planar_tol)
     if factor is not None:
-        return _by_factor(image, factor, method, keep, ring_ok)
-    return _to_beams(image, elevations, method, keep)
+        return _by_factor(image, support, factor, method, keep, ring_ok)
+    return _to_beams(image, support, elevations, method, keep)
 
 
-def _block_decisions(image: RangeImage, method: str, max_std, planar_tol):
-    """``keep (rows-1, cols)``: interpolate block j; ``ring_ok (rows, cols)``: keep the
-    measured return."""
-    both = image.mask[1:] & image.mask[:-1]
+def _block_decisions(image: RangeImage, support, method: str, max_std, planar_tol):
+    """``keep (rows-1, cols)``: make block j's new rows; ``ring_ok (rows, cols)``: keep the
+    measured return. ``support``: ``(points, range, mask)`` the blocks are judged on."""
+    P, R, M = support
+    both = M[1:] & M[:-1]
     if method != "robust":
         return both, image.mask
-    jump = jnp.abs(image.range[1:] - image.range[:-1])
+    jump = jnp.abs(R[1:] - R[:-1])
     small = (jump / _SQRT12 <= max_std) & (
-        jump <= _MAX_REL_STEP * jnp.minimum(image.range[1:], image.range[:-1]))
-    accepted = both & (_planar_blocks(image, planar_tol) | small)
-    # An accepted block between two rejected ones (left and right) is a thin structure
-    # or a vertical edge: its new rows are dropped too; its returns are kept.
-    keep = accepted & (jnp.roll(accepted, 1, axis=1) | jnp.roll(accepted, -1, axis=1))
-    edge = ~accepted & (image.mask[1:] | image.mask[:-1])
+        jump <= _MAX_REL_STEP * jnp.minimum(R[1:], R[:-1]))
+    planar = _planar_blocks(P, M, planar_tol)
+    accepted = both & (planar | small)
+    # New rows need same-surface neighbour blocks (one for a planar block, both for a
+    # block accepted on its small step alone) and a real return in the column.
+    left, right = _same_surface(accepted, R, M, 1), _same_surface(accepted, R, M, -1)
+    real = image.mask
+    keep = accepted & jnp.where(planar, left | right, left & right) & (real[1:] | real[:-1])
+    edge = ~accepted & (M[1:] | M[:-1])
     none = jnp.zeros_like(edge[:1])
-    ring_ok = image.mask & ~(jnp.concatenate([edge, none]) | jnp.concatenate([none, edge]))
+    ring_ok = real & ~(jnp.concatenate([edge, none]) | jnp.concatenate([none, edge]))
     return keep, ring_ok
 
 
@@ -239,8 +283,8 @@ def _stack_blocks(blocks, last):
     return jnp.concatenate([blocks.reshape(n * k, *blocks.shape[2:]), last[None]])
 
 
-def _by_factor(image, k, method, keep, ring_ok) -> RangeImage:
-    P, R = image.points, image.range
+def _by_factor(image, support, k, method, keep, ring_ok) -> RangeImage:
+    P, R, _ = support
     w = jnp.asarray(np.arange(k) / k, dtype=P.dtype)[None, :, None]      # (1, k, 1)
     new = _new_points(method, P[:-1, None], R[:-1, None], P[1:, None], R[1:, None], w)
     first = (np.arange(k) == 0)[None, :, None]
@@ -254,11 +298,12 @@ def _by_factor(image, k, method, keep, ring_ok) -> RangeImage:
     return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=measured)
 
 
-def _to_beams(image, elevations, method, keep) -> RangeImage:
+def _to_beams(image, support, elevations, method, keep) -> RangeImage:
     lo, w, inside = _target_rows(image, elevations)
     hi = lo + 1
-    p0, p1 = image.points[lo], image.points[hi]
-    r0, r1 = image.range[lo], image.range[hi]
+    P, R, _ = support
+    p0, p1 = P[lo], P[hi]
+    r0, r1 = R[lo], R[hi]
     new = _new_points(method, p0, r0, p1, r1, w)
     mask = jnp.where(w == 0.0, image.mask[lo], jnp.where(w == 1.0, image.mask[hi], keep[lo]))
     mask = mask & inside
