@@ -100,7 +100,7 @@ def _fill_gaps(P, R, M, gap_tol=0.05):
     return P, np.where(gap, np.linalg.norm(P, axis=-1), R), M | gap
 
 
-def upsample_robust(img, k, max_std=0.6, planar_tol=0.05, side_tol=0.05):
+def upsample_robust(img, k, max_std=0.6, planar_tol=0.08, side_tol=0.05, planar_max_m=0.6):
     """Planar-exact chord interpolation with the four-ring edge test, vectorised."""
     real = img["mask"]
     P, R, M = _fill_gaps(img["points"], img["range"], real)
@@ -108,14 +108,14 @@ def upsample_robust(img, k, max_std=0.6, planar_tol=0.05, side_tol=0.05):
     rz = np.stack([np.hypot(P[..., 0], P[..., 1]), P[..., 2]], -1)
     planar = np.zeros((rows - 1, cols), bool)
     for j in range(rows - 1):                       # rows-1 ring pairs, whole rows at once
-        res = np.full(cols, np.inf)
-        if j >= 1:
-            ok = M[j - 1] & M[j] & M[j + 1]
-            res = np.where(ok, np.minimum(res, _line_residual(rz[j - 1], rz[j], rz[j + 1])), res)
-        if j + 2 < rows:
-            ok = M[j] & M[j + 1] & M[j + 2]
-            res = np.where(ok, np.minimum(res, _line_residual(rz[j + 2], rz[j + 1], rz[j])), res)
-        planar[j] = res <= planar_tol
+        if j >= 1:                                  # line j-1, j at ring j+1's ray
+            res = _line_residual(rz[j - 1], rz[j], rz[j + 1])
+            ok = M[j - 1] & M[j] & M[j + 1] & (res <= planar_tol)
+            planar[j] |= ok & (np.where(ok, res, 0.0) * R[j + 1] <= planar_max_m)
+        if j + 2 < rows:                            # line j+2, j+1 at ring j's ray
+            res = _line_residual(rz[j + 2], rz[j + 1], rz[j])
+            ok = M[j] & M[j + 1] & M[j + 2] & (res <= planar_tol)
+            planar[j] |= ok & (np.where(ok, res, 0.0) * R[j] <= planar_max_m)
     both = M[1:] & M[:-1]
     jump = np.abs(R[1:] - R[:-1])
     small = (jump / np.sqrt(12) <= max_std) & (jump <= 0.3 * np.minimum(R[1:], R[:-1]))

@@ -301,22 +301,28 @@ def test_gradients_finite(scene_scan, method):
 
 
 def test_gradient_matches_finite_differences():
-    # A smooth case: a slanted plane, every block planar, so the kept set is stable.
-    pts, ring = _scan(planes=[SLAB], n_az=60)          # jittered: no point on a seam
+    # A smooth case: a slanted plane, so the kept set is stable (checked below: no
+    # decision of this jitter draw sits within the perturbation of its threshold).
+    pts, ring = _scan(planes=[SLAB], n_az=60, seed=2)  # jittered: no point on a seam
     w = np.random.default_rng(0).standard_normal((15 * 3 + 1) * 64 * 3)
     with jax.enable_x64(True):
         P = jnp.asarray(pts, dtype=jnp.float64)
 
         @jax.jit
-        def f(p):
+        def kept(p):
             img = ri.from_points(p, ring=ring, rows=16, cols=64)
-            out, mask = ri.to_points(ri.upsample(img, factor=3, max_std=0.0))
+            return ri.to_points(ri.upsample(img, factor=3, max_std=0.0))
+
+        def f(p):
+            out, mask = kept(p)
             return jnp.sum(jnp.where(mask[:, None], out, 0.0).reshape(-1) * w)
 
         g = np.asarray(jax.jit(jax.grad(f))(P))
         rng = np.random.default_rng(1)
         for _ in range(4):
             d = rng.standard_normal(P.shape) * 1e-4
+            for q in (P + d, P - d):
+                np.testing.assert_array_equal(np.asarray(kept(q)[1]), np.asarray(kept(P)[1]))
             fd = (f(P + d) - f(P - d)) / 2
             assert abs(fd - np.sum(g * d)) < 1e-6 * (abs(fd) + 1e-3)
 

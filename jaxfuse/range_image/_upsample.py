@@ -41,13 +41,14 @@ back-projected), nor the fixed 0.6 degree pitch correction of their robot.
   both points (ground, walls) this is exact; it is linear in ``1/r``, not in ``r``.
 * Edge test from four rings instead of a range threshold: the block between rings
   ``j`` and ``j+1`` is a surface when the line through rings ``j-1, j`` meets ring
-  ``j+1``'s ray within ``planar_tol`` (relative range, default 5 %), or the line
-  through ``j+2, j+1`` meets ring ``j``'s ray. A block failing both is accepted only
-  when its range step is small: ``|r1 - r0| / sqrt(12)`` (the population standard
-  deviation of a linear ramp between the two rings, the paper's statistic for large
-  ``k``) at most ``max_std`` metres (default 0.6 m), and ``|r1 - r0|`` at most 30 %
-  of the nearer range (2 m at 3 m is an object's edge). So far ground seen at
-  grazing angles is kept however large its range step.
+  ``j+1``'s ray within ``planar_tol`` (relative range, default 8 %) and within
+  ``_PLANAR_MAX_M`` (0.6 m; far away a relative bound alone accepts metres of
+  curvature), or the line through ``j+2, j+1`` meets ring ``j``'s ray so. A block
+  failing both is accepted only when its range step is small: ``|r1 - r0| /
+  sqrt(12)`` (the population standard deviation of a linear ramp between the two
+  rings, the paper's statistic for large ``k``) at most ``max_std`` metres (default
+  0.6 m), and ``|r1 - r0|`` at most 30 % of the nearer range (2 m at 3 m is an
+  object's edge). So ground seen at grazing angles is kept however large its step.
 * Horizontal context: an accepted block makes new rows only when its neighbouring
   blocks (same ring pair, columns ``c - 1`` and ``c + 1``) are accepted too and lie
   on the same surface (both ring ranges within ``_SIDE_TOL``, or a steady range
@@ -81,6 +82,8 @@ METHODS = ("robust", "paper", "linear", "nearest")
 _SQRT12 = math.sqrt(12.0)
 ROBUST_MAX_STD = 0.6  # metres; default of method="robust" (benchmarks/range_eval.py)
 _MAX_REL_STEP = 0.3   # a non-planar step above 30 % of the nearer range is an edge
+_PLANAR_MAX_M = 0.6   # metres: the four-ring plane test's absolute residual bound
+_SNAP = 1e-4          # target-beam weight this close to 0 or 1 takes the ring itself
 _GAP_TOL = 0.05       # a one-column gap is filled when its neighbours agree within 5 %
 _SIDE_TOL = 0.05      # a neighbouring block is the same surface within 5 % (both rings)
 
@@ -142,21 +145,27 @@ def _line_hits_ray(a, b, c):
     return jnp.where(ok & (lam > 0), jnp.abs(lam - 1.0), jnp.inf)
 
 
-def _planar_blocks(points, mask, planar_tol: float):
+def _planar_blocks(points, r, mask, planar_tol: float):
     """``(rows-1, cols)`` bool: the chord between rings j and j+1 follows a surface
-    seen by three rings (j-1, j, j+1 or j, j+1, j+2)."""
+    seen by three rings (j-1, j, j+1 or j, j+1, j+2): the line through two of them
+    meets the third ring's ray within ``planar_tol`` (relative) and ``_PLANAR_MAX_M``
+    metres of its return."""
     p = jax.lax.stop_gradient(points)
     m = mask
     rz = jnp.stack([jnp.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2), p[..., 2]], axis=-1)
+    r = jax.lax.stop_gradient(r)
     pad = jnp.zeros_like(rz[:1])
     mpad = jnp.zeros_like(m[:1])
     rzp = jnp.concatenate([pad, rz, pad])          # index i+1 <-> ring i
     mp = jnp.concatenate([mpad, m, mpad])
     a, b, c, d = rzp[:-3], rzp[1:-2], rzp[2:-1], rzp[3:]   # rings j-1, j, j+1, j+2
     ma, mb, mc, md = mp[:-3], mp[1:-2], mp[2:-1], mp[3:]
-    down = jnp.where(ma & mb & mc, _line_hits_ray(a, b, c), jnp.inf)
-    up = jnp.where(mb & mc & md, _line_hits_ray(d, c, b), jnp.inf)
-    return jnp.minimum(down, up) <= planar_tol
+    down = jnp.where(ma & mb & mc, _line_hits_ray(a, b, c), jnp.inf)   # at ring j+1
+    up = jnp.where(mb & mc & md, _line_hits_ray(d, c, b), jnp.inf)     # at ring j
+
+    def fits(res, rng):
+        return (res <= planar_tol) & (res * rng <= _PLANAR_MAX_M)
+    return fits(down, r[1:]) | fits(up, r[:-1])
 
 
 def _fill_gaps(image: RangeImage):
@@ -211,7 +220,7 @@ def _check_options(image, factor, elevations, max_std, method, planar_tol):
 
 def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
              max_std: float | None = None, method: str = "robust",
-             planar_tol: float = 0.05) -> RangeImage:
+             planar_tol: float = 0.08) -> RangeImage:
     """Interpolate new rows between the rings of a range image.
 
     image: from :func:`from_points`, ``(rows, cols)``.
@@ -252,7 +261,7 @@ def _block_decisions(image: RangeImage, support, method: str, max_std, planar_to
     jump = jnp.abs(R[1:] - R[:-1])
     small = (jump / _SQRT12 <= max_std) & (
         jump <= _MAX_REL_STEP * jnp.minimum(R[1:], R[:-1]))
-    planar = _planar_blocks(P, M, planar_tol)
+    planar = _planar_blocks(P, R, M, planar_tol)
     accepted = both & (planar | small)
     # New rows need same-surface neighbour blocks (one for a planar block, both for a
     # block accepted on its small step alone) and a real return in the column.
@@ -305,9 +314,12 @@ def _to_beams(image, support, elevations, method, keep) -> RangeImage:
     p0, p1 = P[lo], P[hi]
     r0, r1 = R[lo], R[hi]
     new = _new_points(method, p0, r0, p1, r1, w)
-    mask = jnp.where(w == 0.0, image.mask[lo], jnp.where(w == 1.0, image.mask[hi], keep[lo]))
+    # A beam within float precision of a ring's own elevation is that ring.
+    at0, at1 = w <= _SNAP, w >= 1.0 - _SNAP
+    mask = jnp.where(at0, image.mask[lo], jnp.where(at1, image.mask[hi], keep[lo]))
     mask = mask & inside
-    pts = jnp.where((w == 0.0)[..., None], p0, jnp.where((w == 1.0)[..., None], p1, new))
+    pts = jnp.where(at0[..., None], image.points[lo],
+                    jnp.where(at1[..., None], image.points[hi], new))
     pts = jnp.where(mask[..., None], pts, 0.0)
     return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=jnp.zeros_like(mask))
 
