@@ -245,7 +245,12 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         return _paper(image, factor, max_std)
     support = _fill_gaps(image) if method == "robust" else (image.points, image.range,
                                                             image.mask)
+    support = jax.lax.optimization_barrier(support)
     keep, ring_ok = _block_decisions(image, support, method, max_std, planar_tol)
+    # Compute the decisions once per ring pair, not once per output pixel: XLA's CPU
+    # fusion copies cheap producers into every consumer but not a sqrt, so the masks
+    # pass through one (an identity on 0/1; measured 1.8x faster at x20).
+    keep, ring_ok = (jnp.sqrt(x.astype(jnp.float32)) > 0.5 for x in (keep, ring_ok))
     if factor is not None:
         return _by_factor(image, support, factor, method, keep, ring_ok)
     return _to_beams(image, support, elevations, method, keep)
