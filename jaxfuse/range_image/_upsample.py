@@ -245,7 +245,6 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         return _paper(image, factor, max_std)
     support = _fill_gaps(image) if method == "robust" else (image.points, image.range,
                                                             image.mask)
-    support = jax.lax.optimization_barrier(support)
     keep, ring_ok = _block_decisions(image, support, method, max_std, planar_tol)
     # Compute the decisions once per ring pair, not once per output pixel: XLA's CPU
     # fusion copies cheap producers into every consumer but not a sqrt, so the masks
