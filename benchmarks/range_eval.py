@@ -11,7 +11,12 @@ then the accuracy/coverage curve over the threshold for paper and robust.
 Scans: KITTI HDL-64 ``.bin`` (rings from scan order) and the OpenCalib 64-beam
 ``.pcd``: 64 -> 16 -> x4; Ouster OS1-32: 32 -> 16 -> x2; VLP-16 ``.pcd``: 16 -> 8 -> x2.
 
-    python benchmarks/range_eval.py [--data ../shared/data] [--cols 1024] [--phases]
+Columns: ``native`` (the default) gives each scan one column per firing of a laser,
+the smallest power of two at least the largest number of returns of any ring (KITTI,
+OpenCalib and VLP-16: 2048; this Ouster, 1024 per turn: 1024). Fewer columns put two
+firings in one pixel and the z-buffer keeps one; ``--cols 1024,native`` scores both.
+
+    python benchmarks/range_eval.py [--data ../shared/data] [--cols native] [--phases]
                                     [--json out.json]
 """
 
@@ -64,6 +69,15 @@ def load_scans(data: Path) -> dict:
     return scans
 
 
+def native_cols(ring) -> int:
+    """One column per firing: the smallest power of two >= the returns of the fullest ring."""
+    return 1 << int(np.ceil(np.log2(np.bincount(ring).max())))
+
+
+def _resolve(cols: str, ring) -> int:
+    return native_cols(ring) if cols == "native" else int(cols)
+
+
 def hold_out(points, ring, every: int, *, phase: int = 0):
     """Keep rings ``phase, phase + every, ...`` (by elevation). Returns kept points, their
     row ids, the number of kept rings and the held-out points."""
@@ -106,17 +120,18 @@ def evaluate(points, ring, every: int, cols: int, *, thresholds=THRESHOLDS,
             "cols": cols}
 
 
-def phases(scans: dict, cols: int) -> list[str]:
+def phases(scans: dict, cols: str) -> list[str]:
     """Robust (default) against paper (std 1 m) for every choice of kept rings."""
     pair = (("paper, std 1 m", "paper", 1.0), ("robust (default)", "robust", None))
     lines = [f"\nevery ring phase, {cols} columns: MAE ratio robust/paper(std 1 m), "
              "coverage robust vs paper"]
     for name, (points, ring, every) in scans.items():
+        n = _resolve(cols, ring)
         for phase in range(every):
-            t = evaluate(points, ring, every, cols, thresholds=(), phase=phase,
+            t = evaluate(points, ring, every, n, thresholds=(), phase=phase,
                          table=pair)["table"]
             p, r = t["paper, std 1 m"], t["robust (default)"]
-            lines.append(f"{name} phase {phase}: paper {p['mae']:.3f} m / {p['coverage']:.3f}"
+            lines.append(f"{name} phase {phase} ({n} columns): paper {p['mae']:.3f} m / {p['coverage']:.3f}"
                          f", robust {r['mae']:.3f} m / {r['coverage']:.3f}, ratio "
                          f"{r['mae'] / p['mae']:.2f}")
     return lines
@@ -143,19 +158,24 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")))
-    ap.add_argument("--cols", default="1024", help="range-image columns, comma-separated")
+    ap.add_argument("--cols", default="native",
+                    help="range-image columns, comma-separated numbers or 'native' "
+                         "(one column per firing, per scan)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--phases", action="store_true",
                     help="also score every choice of kept rings (1st, 2nd, ... of each n)")
     args = ap.parse_args(argv)
+    bad = [c for c in args.cols.split(",") if c != "native" and not c.isdigit()]
+    if bad:
+        ap.error(f"--cols takes numbers or 'native', got {bad[0]!r}")
     scans = load_scans(args.data)
     if not scans:
         print(f"no scans found under {args.data}", file=sys.stderr)
         return 2
     results = {}
-    for cols in (int(c) for c in args.cols.split(",")):
+    for cols in args.cols.split(","):
         for name, (points, ring, every) in scans.items():
-            res = evaluate(points, ring, every, cols)
+            res = evaluate(points, ring, every, _resolve(cols, ring))
             results[f"{name} @ {cols}"] = res
             print(_fmt_table(name, res), flush=True)
         if args.phases:
