@@ -3,7 +3,10 @@ recovery of a known perturbation on a synthetic scene and on real KITTI data, CL
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -194,6 +197,102 @@ def test_stereo_residuals_vanish_at_truth_and_vmap_matches_loop():
     r1, v1 = jax.jit(calib.stereo_residuals)(T2, data, CAMERA)
     np.testing.assert_allclose(rb[1], r1, atol=1e-5)
     np.testing.assert_array_equal(vb[0], v1)
+
+def _bias_data(frame, bias, names=("offset", "column2")):
+    """Stereo data of the synthetic frame with a disparity error ``b0 + b2 x^2`` added."""
+    b0, b2 = bias
+    x = (np.arange(W) - CX) / F
+    disp = frame.disparity + (b0 + b2 * x[None, :] ** 2).astype(np.float32)
+    on = jnp.asarray([float(n in names) for n in calib.STEREO_BIAS], jnp.float32)
+    pts = jnp.asarray(frame.points)
+    return calib.StereoData(pts, jnp.ones(len(pts), bool), jnp.asarray(disp), jnp.float32(FB),
+                            on, jnp.float32(0.5))
+
+
+def test_stereo_bias_fit_matches_numpy_and_is_profiled_out():
+    frame, T = _synthetic_frame()
+    Tj = jnp.asarray(T, jnp.float32)
+    data = _bias_data(frame, (0.4, 1.0))
+    b = np.asarray(calib.stereo_bias(Tj, data, CAMERA))
+    # numpy reference: Cauchy-reweighted least squares of the raw residuals on (1, x^2)
+    raw = eqx_replace_bias(data, jnp.zeros(4, jnp.float32))
+    r, v = calib.stereo_residuals(Tj, raw, CAMERA)
+    uv = np.asarray(project(transform_points(Tj, data.points), CAMERA).uv)
+    v = np.asarray(v)
+    A = np.stack([np.ones(v.sum()), ((uv[v, 0] - CX) / F) ** 2], 1)
+    rv, ref = np.asarray(r, np.float64)[v], np.zeros(2)
+    for _ in range(3):
+        w = 1 / (1 + ((rv - A @ ref) / 0.5) ** 2)
+        ref = np.linalg.solve((A * w[:, None]).T @ A, (A * w[:, None]).T @ rv)
+    np.testing.assert_allclose(b[[0, 2]], ref, atol=1e-3)
+    np.testing.assert_allclose(b[[0, 2]], [-0.4, -1.0], atol=0.05)
+    assert b[1] == 0 and b[3] == 0
+    r_prof, v_prof = calib.stereo_residuals(Tj, data, CAMERA)
+    assert float(jnp.median(jnp.abs(r_prof[v_prof]))) < 0.02 < float(jnp.median(jnp.abs(r[v])))
+    # jit == eager, and the profiled residuals' gradient matches finite differences
+    r_jit, _ = jax.jit(calib.stereo_residuals)(Tj, data, CAMERA)
+    np.testing.assert_allclose(r_jit, r_prof, atol=1e-4)
+    T0 = jnp.asarray(_perturb(T, 0.5, 3.0, 4), jnp.float32)
+    smooth = eqx_replace_disparity(data, calib.smooth_disparity(np.asarray(data.disparity), 3.0))
+    uv0 = project(transform_points(T0, data.points), CAMERA).uv
+    central = (jnp.abs(uv0[:, 0] - CX) < 0.4 * W) & (jnp.abs(uv0[:, 1] - CY) < 0.4 * H)
+    smooth = eqx_replace_mask(smooth, central)
+
+    def f(d):
+        r, v = calib.stereo_residuals(T0 @ se3_exp(d), smooth, CAMERA)
+        return jnp.sum(jnp.where(v, calib.Cauchy(1.0).rho(r), 0.0))
+
+    _fd_check(f, jnp.asarray([0.01, -0.02, 0.01, 0.002, -0.003, 0.001], jnp.float32))
+
+
+def eqx_replace_bias(data, bias):
+    return eqx.tree_at(lambda d: d.bias, data, bias)
+
+
+def eqx_replace_disparity(data, disparity):
+    return eqx.tree_at(lambda d: d.disparity, data, jnp.asarray(disparity))
+
+
+def eqx_replace_mask(data, mask):
+    return eqx.tree_at(lambda d: d.mask, data, mask)
+
+
+def test_stereo_bias_no_longer_pulls_the_translation():
+    # A disparity error like a rectification yaw (0.3 + 1.0 x^2 px) pulls a plain fit
+    # off by centimetres; with the bias profiled out the translation comes back.
+    frame, T = _synthetic_frame()
+    x = (np.arange(W) - CX) / F
+    biased = dataclasses.replace(
+        frame, disparity=frame.disparity + (0.3 + 1.0 * x[None, :] ** 2).astype(np.float32))
+    T0 = _perturb(T, 2.0, 10.0, 3)
+    errs = {}
+    for names in [(), ("offset", "column2")]:
+        result, _ = calib.calibrate(T0, [biased], CAMERA, objective="stereo",
+                                    stages=SYNTH_STAGES, stereo_bias=names)
+        errs[names] = _errors(result.T_cam_lidar, T)
+    assert errs[()][1] > 3.0, errs
+    assert errs[("offset", "column2")][0] < 0.2 and errs[("offset", "column2")][1] < 1.5, errs
+    with pytest.raises(ValueError, match="stereo_bias must name"):
+        calib.calibrate(T0, [biased], CAMERA, objective="stereo", stereo_bias=("yaw",))
+
+
+def test_fill_disparity_and_occlusion_test():
+    disp = np.arange(60, dtype=np.float32).reshape(6, 10) + 1
+    disp[2:4, 3:5] = np.nan
+    filled, support = calib.fill_disparity(disp, margin=1)
+    assert np.isfinite(filled).all()
+    np.testing.assert_array_equal(filled[np.isfinite(disp)], disp[np.isfinite(disp)])
+    assert filled[2, 3] > disp[1, 3] and filled[3, 4] < disp[4, 4]  # between its neighbours
+    ref = np.ones_like(support)
+    ref[1:5, 2:6] = False
+    ref[[0, -1], :] = ref[:, [0, -1]] = True  # the image border is not a hole
+    np.testing.assert_array_equal(support, ref & np.isfinite(disp))
+    # z-buffer: a point 2 px beside a much nearer one is hidden; far apart, both seen
+    K = np.array([[100.0, 0, 50], [0, 100.0, 40]])
+    pts = np.array([[0.0, 0, 5], [0.1, 0, 10.0], [0.5, 0.0, 5.2], [2.0, 0, 10], [0, 0, 5.1]])
+    ok = calib.unoccluded(pts, K, (100, 80), radius=3)
+    np.testing.assert_array_equal(ok, [True, False, True, True, True])
+
 
 # ----------------------------------------------------------------------------- refinement
 

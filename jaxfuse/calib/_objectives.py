@@ -16,8 +16,14 @@ import jax.numpy as jnp
 from .._sampling import bilinear
 from ..geometry import PinholeCamera, project, transform_points
 
-__all__ = ["EdgeData", "MIData", "StereoData", "edge_residuals", "mutual_information",
-           "stereo_residuals"]
+__all__ = ["STEREO_BIAS", "EdgeData", "MIData", "StereoData", "edge_residuals",
+           "mutual_information", "stereo_bias", "stereo_residuals"]
+
+STEREO_BIAS = ("offset", "column", "column2", "scale")
+"""Nuisance terms of a stereo disparity error ``b0 + b1 x + b2 x^2 + b3 d`` (pixels;
+``x`` the normalised image column ``(u - cx) / fx``, ``d`` the disparity): a
+rectification yaw between the two cameras shifts disparity by ``f * yaw * (1 + x^2)``;
+a baseline or focal error scales it."""
 
 
 class StereoData(eqx.Module):
@@ -27,12 +33,53 @@ class StereoData(eqx.Module):
     disparity: ``(H, W)`` stereo disparity of the left camera (pixels, NaN invalid),
         possibly smoothed for a coarse stage.
     focal_baseline: ``f * B`` (pixels * metres), so that ``disparity = f * B / depth``.
+    bias: ``(4,)`` float mask of the :data:`STEREO_BIAS` terms profiled out of the
+        residuals (default none); bias_scale: Cauchy scale (pixels) of the weights of
+        that fit.
     """
 
     points: jax.Array
     mask: jax.Array
     disparity: jax.Array
     focal_baseline: jax.Array
+    bias: jax.Array = eqx.field(default_factory=lambda: jnp.zeros(4, jnp.float32))
+    bias_scale: jax.Array = eqx.field(default_factory=lambda: jnp.asarray(1.0, jnp.float32))
+
+
+def _raw_stereo(T_cam_lidar, data: StereoData, camera: PinholeCamera):
+    """Residuals before the bias fit, their ``valid`` mask and the ``(N, 4)`` bias basis."""
+    p = transform_points(T_cam_lidar, data.points)
+    proj = project(p, camera, min_depth=0.5)
+    d_stereo, ok = bilinear(data.disparity, proj.uv)
+    z = jnp.where(proj.valid, proj.depth, 1.0)
+    valid = data.mask & proj.valid & ok
+    r = jnp.where(valid, data.focal_baseline / z - d_stereo, 0.0)
+    x = jnp.where(valid, (proj.uv[:, 0] - camera.cx) / camera.fx, 0.0)
+    d = jnp.where(valid, d_stereo, 0.0)
+    return r, valid, jnp.stack([jnp.ones_like(x), x, x * x, d], axis=1)
+
+
+def _fit_bias(r, valid, A, on, scale, iterations=3):
+    """Robust (Cauchy-weighted, ``iterations`` reweightings) fit ``r ~ A @ b`` over the
+    terms ``on``; differentiable in ``r`` (so the profiled residuals are too)."""
+    off = jnp.diag(1.0 - on)
+    b = jnp.zeros(A.shape[1], r.dtype)
+    for _ in range(iterations):
+        e = (r - A @ b) / scale
+        w = jnp.where(valid, 1.0 / (1.0 + e * e), 0.0)
+        M = (A * w[:, None]).T @ A
+        M = M * on[:, None] * on[None, :] + off + 1e-6 * jnp.eye(A.shape[1])
+        b = jnp.linalg.solve(M, ((A * w[:, None]).T @ r) * on)
+    return b
+
+
+def stereo_bias(T_cam_lidar: jax.Array, data: StereoData, camera: PinholeCamera):
+    """``(4,)`` coefficients of the :data:`STEREO_BIAS` terms enabled in ``data.bias``,
+    fitted robustly to the disparity residuals at ``T_cam_lidar``: the lidar disparity
+    ``f B / z`` exceeds the stereo one ``d`` by about ``b0 + b1 x + b2 x^2 + b3 d``
+    (pixels; ``b3`` unitless). Zero where not enabled."""
+    r, valid, A = _raw_stereo(T_cam_lidar, data, camera)
+    return _fit_bias(r, valid, A, data.bias, data.bias_scale)
 
 
 def stereo_residuals(T_cam_lidar: jax.Array, data: StereoData, camera: PinholeCamera):
@@ -40,14 +87,14 @@ def stereo_residuals(T_cam_lidar: jax.Array, data: StereoData, camera: PinholeCa
 
     Residual in pixels of disparity, ``f B / z_lidar - d_stereo(u, v)``: stereo noise is
     roughly constant in disparity, so this weighs points by how well stereo sees them.
-    Works for a planar (2D) scan as well as a 3D cloud. Returns ``(residuals, valid)``.
+    Works for a planar (2D) scan as well as a 3D cloud. The stereo bias terms enabled
+    in ``data.bias`` are profiled out (fitted at every pose, see :func:`stereo_bias`),
+    so a systematic disparity error does not pull the extrinsic.
+    Returns ``(residuals, valid)``.
     """
-    p = transform_points(T_cam_lidar, data.points)
-    proj = project(p, camera, min_depth=0.5)
-    d_stereo, ok = bilinear(data.disparity, proj.uv)
-    z = jnp.where(proj.valid, proj.depth, 1.0)
-    valid = data.mask & proj.valid & ok
-    return jnp.where(valid, data.focal_baseline / z - d_stereo, 0.0), valid
+    r, valid, A = _raw_stereo(T_cam_lidar, data, camera)
+    b = _fit_bias(r, valid, A, data.bias, data.bias_scale)
+    return jnp.where(valid, r - A @ b, 0.0), valid
 
 
 class EdgeData(eqx.Module):

@@ -18,16 +18,17 @@ import numpy as np
 from ..geometry import PinholeCamera, invert, se3_log
 from ..stereo._disparity import to_grey
 from ._losses import Cauchy, GemanMcClure
-from ._objectives import (EdgeData, MIData, StereoData, edge_residuals, mutual_information,
-                          stereo_residuals)
-from ._prepare import edge_distance, lidar_edges, smooth_disparity
+from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
+                          mutual_information, stereo_residuals)
+from ._prepare import edge_distance, fill_disparity, lidar_edges, smooth_disparity, unoccluded
 from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
 
 __all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "calibrate"]
 
 OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
-ROTATION_AXES = ("rx", "ry", "rz")  # Stage(free=...) that holds the translation
+ROTATION_AXES = ("rx", "ry", "rz")
+OCC_RADIUS = 4  # Stage(free=...) that holds the translation
 
 
 @dataclass(frozen=True)
@@ -125,17 +126,38 @@ def _check(frames, camera):
                              f"the camera is {camera.width}x{camera.height}")
 
 
-def _terms(kind, frames, sel, edges, stage, px, edge_weight):
-    """Terms of one stage, all frames pooled (leading frame axis)."""
+def _bias_mask(names) -> np.ndarray:
+    names = tuple(names)
+    bad = [n for n in names if n not in STEREO_BIAS]
+    if bad:
+        raise ValueError(f"stereo_bias must name terms from {STEREO_BIAS}, got {names!r}")
+    return np.array([float(n in names) for n in STEREO_BIAS], np.float32)
+
+
+def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera):
+    """Terms of one stage, all frames pooled (leading frame axis), restricted to the
+    points valid at ``T`` (stereo: on measured disparity, away from its holes)."""
     loss = GemanMcClure if stage.redescending else Cauchy
     terms = []
     if "stereo" in kind:
         n = _bucket(max(int(s.sum()) for s in sel))
         pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)], n)
-        mask = _pad([np.ones(int(s.sum()), bool) for s in sel], n, False)
-        disp = np.stack([smooth_disparity(f.disparity, stage.smooth * px) for f in frames])
+        Tn = np.asarray(T, np.float64)
+        K = np.array([[float(camera.fx), 0, float(camera.cx)], [0, float(camera.fy), float(camera.cy)]])
+        mask = _pad([unoccluded(np.asarray(f.points, np.float64)[s] @ Tn[:3, :3].T + Tn[:3, 3], K,
+                                (camera.width, camera.height), radius=OCC_RADIUS) if OCC_RADIUS else np.ones(int(s.sum()), bool)
+                     for f, s in zip(frames, sel)], n, False)
+        maps = [fill_disparity(smooth_disparity(f.disparity, stage.smooth * px))
+                for f in frames]
+        disp = np.stack([m[0] for m in maps])
         fb = np.array([f.focal_baseline for f in frames], np.float32)
-        data = StereoData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(disp), jnp.asarray(fb))
+        k = len(frames)
+        data = StereoData(jnp.asarray(pts), jnp.asarray(mask),
+                          jnp.asarray(np.stack([np.where(m[1], m[0], np.nan) for m in maps])),
+                          jnp.asarray(fb), jnp.asarray(np.tile(bias, (k, 1))),
+                          jnp.full((k,), stage.scale, jnp.float32))
+        data = _visible_at(T, Term(stereo_residuals, data, frames=True), camera).data
+        data = eqx.tree_at(lambda d: d.disparity, data, jnp.asarray(disp))
         terms.append(Term(stereo_residuals, data, loss(stage.scale),
                           outside=jnp.float32(2.0 * stage.scale), frames=True))
     if "edges" in kind:
@@ -147,15 +169,16 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight):
         dist = np.stack([edge_distance(f.image, sigma=sigma, blur=px, max_distance=far)
                          for f in frames])
         data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
-        terms.append(Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
-                          weight=jnp.float32(edge_weight),
-                          outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px), frames=True))
+        terms.append(_visible_at(T, Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
+                                         weight=jnp.float32(edge_weight),
+                                         outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px),
+                                         frames=True), camera))
     return terms
 
 
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
               stages=DEFAULT_STAGES, edge_weight: float = 1.0, search_deg: float = 3.0,
-              progress=None) -> tuple[CalibResult, str]:
+              stereo_bias=STEREO_BIAS, progress=None) -> tuple[CalibResult, str]:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
 
     ``objective``: ``"auto"`` (stereo+edges when every frame has a disparity map, else
@@ -163,7 +186,9 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     result of the last stage, with ``cost_initial`` the last stage's cost at ``T0``
     (so before/after are comparable), and the objective used. Before the stages, the
     first stage's cost is searched over a rotation grid of ``+-search_deg`` (0 to
-    skip; see :func:`search_rotation`). ``progress``, if given,
+    skip; see :func:`search_rotation`). ``stereo_bias``: the :data:`STEREO_BIAS` terms
+    of the stereo disparity error fitted per frame alongside the extrinsic (``()`` for
+    none). ``progress``, if given,
     is called as ``progress(stage_index, result)`` after each stage.
     """
     frames = list(frames)
@@ -173,6 +198,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     if T0.shape != (4, 4) or not np.isfinite(T0).all():
         raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
     px = max(1.0, float(camera.fx) / 720.0)
+    bias = _bias_mask(stereo_bias)
     sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
     if kind == "mi":
         return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg), kind
@@ -182,8 +208,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
     T = jnp.asarray(T0, jnp.float32)
     for i, stage in enumerate(stages):
-        terms = [_visible_at(T, t, camera)
-                 for t in _terms(kind, frames, sel, edges, stage, px, edge_weight)]
+        terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera)
         if i == 0 and search_deg > 0:
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
                                    span_deg=search_deg)
