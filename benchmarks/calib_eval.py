@@ -46,9 +46,11 @@ def cv2_rodrigues(w):
 
 
 def errors(T, T_ref):
+    """Rotation error (deg), translation error (cm) and its ``(x, y, z)`` in the lidar
+    frame (cm), of ``T`` against ``T_ref``."""
     D = np.linalg.inv(T_ref) @ np.asarray(T, np.float64)
     angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
-    return float(angle), float(100 * np.linalg.norm(D[:3, 3]))
+    return (float(angle), float(100 * np.linalg.norm(D[:3, 3])), *(100 * D[:3, 3]).tolist())
 
 
 def rigs(data: Path, names):
@@ -97,10 +99,12 @@ def main(argv=None):
                "trans_worst_cm": float(errs[:, 1].max()),
                "seconds_first_incl_compile": round(times[0], 2),
                "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
-               "errors": errs.round(3).tolist()}
+               "trans_mean_lidar_xyz_cm": errs[:, 2:].mean(0).round(2).tolist(),
+               "errors": errs[:, :2].round(3).tolist()}
         print(f"{name:13s} from {args.deg:g} deg/{args.cm:g} cm over {args.seeds} seeds: "
               f"rot median {row['rot_median_deg']:.3f} worst {row['rot_worst_deg']:.3f} deg | "
-              f"trans median {row['trans_median_cm']:.2f} worst {row['trans_worst_cm']:.2f} cm | "
+              f"trans median {row['trans_median_cm']:.2f} worst {row['trans_worst_cm']:.2f} cm "
+              f"(mean lidar x/y/z {'/'.join(f'{v:+.1f}' for v in row['trans_mean_lidar_xyz_cm'])}) | "
               f"first {row['seconds_first_incl_compile']:.1f} s, warm "
               f"{row['seconds_warm_median']:.2f} s", flush=True)
         if args.basin:

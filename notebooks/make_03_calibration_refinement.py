@@ -49,16 +49,20 @@ print(frame.points.shape, "lidar points;", camera.width, "x", camera.height, "im
 md("""
 ## Cost landscape along each tangent axis around the given calibration
 
-The fine-stage terms, built with the public pieces: `smooth_disparity`, `edge_distance`,
+The fine-stage terms, built with the public pieces: `fill_disparity`, `edge_distance`,
 `lidar_edges`, `StereoData`/`EdgeData`, `Term`. Axes are those of the lidar frame
-(x forward, y left, z up).
+(x forward, y left, z up). The stereo term profiles out a disparity bias
+`b0 + b2 x^2` (`STEREO_BIAS` "offset", "column2": a rectification yaw) at every pose.
 """)
 
 code("""
 points = jnp.asarray(frame.points, jnp.float32)
+bias = jnp.asarray([float(n in ("offset", "column2")) for n in calib.STEREO_BIAS], jnp.float32)
 stereo = calib.StereoData(points, jnp.ones(len(points), bool),
-                          jnp.asarray(calib.smooth_disparity(frame.disparity, 1.0)),
-                          jnp.float32(frame.focal_baseline))
+                          jnp.asarray(calib.fill_disparity(frame.disparity)[0]),
+                          jnp.float32(frame.focal_baseline), bias, jnp.float32(0.5))
+print("stereo bias at the given calibration (px):",
+      np.round(np.asarray(calib.stereo_bias(jnp.asarray(T_ref, jnp.float32), stereo, camera)), 2))
 edge_pts = jnp.asarray(calib.lidar_edges(frame.points, frame.rings))
 edges = calib.EdgeData(edge_pts, jnp.ones(len(edge_pts), bool),
                        jnp.asarray(calib.edge_distance(frame.image, sigma=1.0, max_distance=8.0)))

@@ -34,10 +34,12 @@ from ._refine import refine_mutual_information as refine_mutual_information
 from ._refine import search_rotation as search_rotation
 from ._refine import status_message as status_message
 from ._pipeline import DEFAULT_STAGES as DEFAULT_STAGES
+from ._pipeline import STEREO_STAGES as STEREO_STAGES
 from ._pipeline import OBJECTIVES as OBJECTIVES
 from ._pipeline import ROTATION_AXES as ROTATION_AXES
 from ._pipeline import CalibFrame as CalibFrame
 from ._pipeline import Stage as Stage
 from ._pipeline import calibrate as calibrate
+from ._pipeline import default_stages as default_stages
 from ._frames import from_kitti as from_kitti
 from ._frames import from_opencalib as from_opencalib

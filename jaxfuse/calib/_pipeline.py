@@ -24,11 +24,11 @@ from ._prepare import edge_distance, fill_disparity, lidar_edges, smooth_dispari
 from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
 
-__all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "calibrate"]
+__all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES", "calibrate",
+           "default_stages"]
 
 OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
-ROTATION_AXES = ("rx", "ry", "rz")
-OCC_RADIUS = 4  # Stage(free=...) that holds the translation
+ROTATION_AXES = ("rx", "ry", "rz")  # Stage(free=...) that holds the translation
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,23 @@ DEFAULT_STAGES = (
     Stage(smooth=2.0, scale=1.0),
     Stage(smooth=1.0, scale=0.5, redescending=True),
 )
+"""Stages of the image-only objectives (edges, mi)."""
+
+STEREO_STAGES = (
+    Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES),
+    Stage(smooth=3.0, scale=1.5, free=ROTATION_AXES),
+    Stage(smooth=0.0, scale=0.5, max_steps=100),
+    Stage(smooth=0.0, scale=0.5, max_steps=100),
+)
+"""Stages of the objectives with stereo. Smoothing the disparity map biases the
+translation (on KITTI 000000 the forward offset of the minimum grows from about 2 to
+7-15 cm at ``smooth`` 1-2 px), so the translation is refined on the raw map only, twice
+(the second stage reselects the points at the pose the first reached)."""
+
+
+def default_stages(objective: str) -> tuple[Stage, ...]:
+    """:data:`STEREO_STAGES` for an objective with stereo, else :data:`DEFAULT_STAGES`."""
+    return STEREO_STAGES if "stereo" in objective else DEFAULT_STAGES
 
 
 def _select(points, T0, camera, margin=0.25):
@@ -144,8 +161,8 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera):
         pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)], n)
         Tn = np.asarray(T, np.float64)
         K = np.array([[float(camera.fx), 0, float(camera.cx)], [0, float(camera.fy), float(camera.cy)]])
-        mask = _pad([unoccluded(np.asarray(f.points, np.float64)[s] @ Tn[:3, :3].T + Tn[:3, 3], K,
-                                (camera.width, camera.height), radius=OCC_RADIUS) if OCC_RADIUS else np.ones(int(s.sum()), bool)
+        mask = _pad([unoccluded(np.asarray(f.points, np.float64)[s] @ Tn[:3, :3].T + Tn[:3, 3],
+                                K, (camera.width, camera.height), radius=round(4 * px))
                      for f, s in zip(frames, sel)], n, False)
         maps = [fill_disparity(smooth_disparity(f.disparity, stage.smooth * px))
                 for f in frames]
@@ -177,8 +194,8 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera):
 
 
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
-              stages=DEFAULT_STAGES, edge_weight: float = 1.0, search_deg: float = 3.0,
-              stereo_bias=STEREO_BIAS, progress=None) -> tuple[CalibResult, str]:
+              stages=None, edge_weight: float = 1.0, search_deg: float = 3.0,
+              stereo_bias=("offset", "column2"), progress=None) -> tuple[CalibResult, str]:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
 
     ``objective``: ``"auto"`` (stereo+edges when every frame has a disparity map, else
@@ -186,14 +203,17 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     result of the last stage, with ``cost_initial`` the last stage's cost at ``T0``
     (so before/after are comparable), and the objective used. Before the stages, the
     first stage's cost is searched over a rotation grid of ``+-search_deg`` (0 to
-    skip; see :func:`search_rotation`). ``stereo_bias``: the :data:`STEREO_BIAS` terms
-    of the stereo disparity error fitted per frame alongside the extrinsic (``()`` for
-    none). ``progress``, if given,
-    is called as ``progress(stage_index, result)`` after each stage.
+    skip; see :func:`search_rotation`). ``stages``: default :func:`default_stages` of
+    the objective. ``stereo_bias``: the :data:`STEREO_BIAS` terms of the stereo
+    disparity error profiled out per frame (``()`` for none; the default models a
+    rectification yaw; adding ``"scale"`` makes the forward offset less observable).
+    ``progress``, if given, is called as ``progress(stage_index, result)`` after each
+    stage.
     """
     frames = list(frames)
     _check(frames, camera)
     kind = _resolve(objective, frames)
+    stages = default_stages(kind) if stages is None else tuple(stages)
     T0 = np.asarray(T0, np.float64)
     if T0.shape != (4, 4) or not np.isfinite(T0).all():
         raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
@@ -204,7 +224,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg), kind
     edges = None
     if "edges" in kind:
-        edges = [lidar_edges(f.points, f.rings, across_rings=False) for f in frames]
+        edges = [lidar_edges(f.points, f.rings) for f in frames]
         edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
     T = jnp.asarray(T0, jnp.float32)
     for i, stage in enumerate(stages):

@@ -121,9 +121,12 @@ def run(args) -> int:
         print(f"stage {i + 1}: cost {float(r.cost):.4f}, {int(r.num_points)} points, "
               f"{int(r.num_steps)} steps", file=sys.stderr)
 
-    stages = calib.DEFAULT_STAGES
+    stages = None
     if args.rotation_only:
-        stages = tuple(dataclasses.replace(st, free=calib.ROTATION_AXES) for st in stages)
+        stereo = (args.objective in ("auto", "stereo", "stereo+edges")
+                  and all(f.disparity is not None for f in frames))
+        stages = tuple(dataclasses.replace(st, free=calib.ROTATION_AXES)
+                       for st in calib.default_stages("stereo" if stereo else "edges"))
     result, used = calib.calibrate(T0, frames, camera, objective=args.objective,
                                    stages=stages, progress=progress)
     if int(result.status) == 3:
