@@ -107,6 +107,9 @@ def _synthetic_frame():
 SYNTH_STAGES = (calib.Stage(smooth=4.0, scale=2.0, free=("rx", "ry", "rz")),
                 calib.Stage(smooth=2.0, scale=1.0),
                 calib.Stage(smooth=0.0, scale=0.5, redescending=True))
+# as calib.STEREO_STAGES: translation refined on the raw disparity only
+SYNTH_STEREO_STAGES = (calib.Stage(smooth=4.0, scale=2.0, free=("rx", "ry", "rz")),
+                       calib.Stage(smooth=0.0, scale=0.5), calib.Stage(smooth=0.0, scale=0.5))
 
 # ----------------------------------------------------------------------------- sampler
 
@@ -303,8 +306,8 @@ def test_fill_disparity_and_occlusion_test():
 def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_cm):
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 2.0, 10.0, 3)
-    result, used = calib.calibrate(T0, [frame], CAMERA, objective=objective,
-                                   stages=SYNTH_STAGES)
+    stages = SYNTH_STEREO_STAGES if objective == "stereo" else SYNTH_STAGES
+    result, used = calib.calibrate(T0, [frame], CAMERA, objective=objective, stages=stages)
     rot, trans = _errors(result.T_cam_lidar, T)
     assert used == objective
     assert int(result.status) in (0, 1), calib.status_message(result.status)
