@@ -104,8 +104,10 @@ def _select(points, T0, camera, margin=0.25):
 
 
 def _bucket(n: int) -> int:
-    """Padded length: a multiple of 1024 (so a new start rarely means a new compile)."""
-    return max(1024, -(-n // 1024) * 1024)
+    """Padded length: a multiple of 1024, or of 4096 above 8192 (so a new start rarely
+    means a new compile: the 10 benchmark starts on KITTI select 26.7k-30.0k points)."""
+    step = 4096 if n > 8192 else 1024
+    return max(1024, -(-n // step) * step)
 
 
 def _pad(arrays, n, fill=0.0):
