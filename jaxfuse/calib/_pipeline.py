@@ -18,13 +18,14 @@ import numpy as np
 from ..geometry import PinholeCamera, invert, se3_log
 from ..stereo._disparity import to_grey
 from ._losses import Cauchy, GemanMcClure
-from ._objectives import (EdgeData, MIData, StereoData, edge_residuals, mutual_information,
-                          stereo_residuals)
-from ._prepare import edge_distance, lidar_edges, smooth_disparity
+from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
+                          mutual_information, stereo_residuals)
+from ._prepare import edge_distance, fill_disparity, lidar_edges, smooth_disparity, unoccluded
 from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
 
-__all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "calibrate"]
+__all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES", "calibrate",
+           "default_stages"]
 
 OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
 ROTATION_AXES = ("rx", "ry", "rz")  # Stage(free=...) that holds the translation
@@ -72,6 +73,23 @@ DEFAULT_STAGES = (
     Stage(smooth=2.0, scale=1.0),
     Stage(smooth=1.0, scale=0.5, redescending=True),
 )
+"""Stages of the image-only objectives (edges, mi)."""
+
+STEREO_STAGES = (
+    Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES),
+    Stage(smooth=3.0, scale=1.5, free=ROTATION_AXES),
+    Stage(smooth=0.0, scale=0.5, max_steps=100),
+    Stage(smooth=0.0, scale=0.5, max_steps=100),
+)
+"""Stages of the objectives with stereo. Smoothing the disparity map biases the
+translation (on KITTI 000000 the forward offset of the minimum grows from about 2 to
+7-15 cm at ``smooth`` 1-2 px), so the translation is refined on the raw map only, twice
+(the second stage reselects the points at the pose the first reached)."""
+
+
+def default_stages(objective: str) -> tuple[Stage, ...]:
+    """:data:`STEREO_STAGES` for an objective with stereo, else :data:`DEFAULT_STAGES`."""
+    return STEREO_STAGES if "stereo" in objective else DEFAULT_STAGES
 
 
 def _select(points, T0, camera, margin=0.25):
@@ -86,8 +104,10 @@ def _select(points, T0, camera, margin=0.25):
 
 
 def _bucket(n: int) -> int:
-    """Padded length: a multiple of 1024 (so a new start rarely means a new compile)."""
-    return max(1024, -(-n // 1024) * 1024)
+    """Padded length: a multiple of 1024, or of 4096 above 8192 (so a new start rarely
+    means a new compile: the 10 benchmark starts on KITTI select 26.7k-30.0k points)."""
+    step = 4096 if n > 8192 else 1024
+    return max(1024, -(-n // step) * step)
 
 
 def _pad(arrays, n, fill=0.0):
@@ -125,17 +145,38 @@ def _check(frames, camera):
                              f"the camera is {camera.width}x{camera.height}")
 
 
-def _terms(kind, frames, sel, edges, stage, px, edge_weight):
-    """Terms of one stage, all frames pooled (leading frame axis)."""
+def _bias_mask(names) -> np.ndarray:
+    names = tuple(names)
+    bad = [n for n in names if n not in STEREO_BIAS]
+    if bad:
+        raise ValueError(f"stereo_bias must name terms from {STEREO_BIAS}, got {names!r}")
+    return np.array([float(n in names) for n in STEREO_BIAS], np.float32)
+
+
+def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera):
+    """Terms of one stage, all frames pooled (leading frame axis), restricted to the
+    points valid at ``T`` (stereo: on measured disparity, away from its holes)."""
     loss = GemanMcClure if stage.redescending else Cauchy
     terms = []
     if "stereo" in kind:
         n = _bucket(max(int(s.sum()) for s in sel))
         pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)], n)
-        mask = _pad([np.ones(int(s.sum()), bool) for s in sel], n, False)
-        disp = np.stack([smooth_disparity(f.disparity, stage.smooth * px) for f in frames])
+        Tn = np.asarray(T, np.float64)
+        K = np.array([[float(camera.fx), 0, float(camera.cx)], [0, float(camera.fy), float(camera.cy)]])
+        mask = _pad([unoccluded(np.asarray(f.points, np.float64)[s] @ Tn[:3, :3].T + Tn[:3, 3],
+                                K, (camera.width, camera.height), radius=round(4 * px))
+                     for f, s in zip(frames, sel)], n, False)
+        maps = [fill_disparity(smooth_disparity(f.disparity, stage.smooth * px))
+                for f in frames]
+        disp = np.stack([m[0] for m in maps])
         fb = np.array([f.focal_baseline for f in frames], np.float32)
-        data = StereoData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(disp), jnp.asarray(fb))
+        k = len(frames)
+        data = StereoData(jnp.asarray(pts), jnp.asarray(mask),
+                          jnp.asarray(np.stack([np.where(m[1], m[0], np.nan) for m in maps])),
+                          jnp.asarray(fb), jnp.asarray(np.tile(bias, (k, 1))),
+                          jnp.full((k,), stage.scale, jnp.float32))
+        data = _visible_at(T, Term(stereo_residuals, data, frames=True), camera).data
+        data = eqx.tree_at(lambda d: d.disparity, data, jnp.asarray(disp))
         terms.append(Term(stereo_residuals, data, loss(stage.scale),
                           outside=jnp.float32(2.0 * stage.scale), frames=True))
     if "edges" in kind:
@@ -147,15 +188,16 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight):
         dist = np.stack([edge_distance(f.image, sigma=sigma, blur=px, max_distance=far)
                          for f in frames])
         data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
-        terms.append(Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
-                          weight=jnp.float32(edge_weight),
-                          outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px), frames=True))
+        terms.append(_visible_at(T, Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
+                                         weight=jnp.float32(edge_weight),
+                                         outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px),
+                                         frames=True), camera))
     return terms
 
 
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
-              stages=DEFAULT_STAGES, edge_weight: float = 1.0, search_deg: float = 3.0,
-              progress=None) -> tuple[CalibResult, str]:
+              stages=None, edge_weight: float = 1.0, search_deg: float = 3.0,
+              stereo_bias=("offset", "column2"), progress=None) -> tuple[CalibResult, str]:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
 
     ``objective``: ``"auto"`` (stereo+edges when every frame has a disparity map, else
@@ -163,27 +205,32 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     result of the last stage, with ``cost_initial`` the last stage's cost at ``T0``
     (so before/after are comparable), and the objective used. Before the stages, the
     first stage's cost is searched over a rotation grid of ``+-search_deg`` (0 to
-    skip; see :func:`search_rotation`). ``progress``, if given,
-    is called as ``progress(stage_index, result)`` after each stage.
+    skip; see :func:`search_rotation`). ``stages``: default :func:`default_stages` of
+    the objective. ``stereo_bias``: the :data:`STEREO_BIAS` terms of the stereo
+    disparity error profiled out per frame (``()`` for none; the default models a
+    rectification yaw; adding ``"scale"`` makes the forward offset less observable).
+    ``progress``, if given, is called as ``progress(stage_index, result)`` after each
+    stage.
     """
     frames = list(frames)
     _check(frames, camera)
     kind = _resolve(objective, frames)
+    stages = default_stages(kind) if stages is None else tuple(stages)
     T0 = np.asarray(T0, np.float64)
     if T0.shape != (4, 4) or not np.isfinite(T0).all():
         raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
     px = max(1.0, float(camera.fx) / 720.0)
+    bias = _bias_mask(stereo_bias)
     sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
     if kind == "mi":
         return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg), kind
     edges = None
     if "edges" in kind:
-        edges = [lidar_edges(f.points, f.rings, across_rings=False) for f in frames]
+        edges = [lidar_edges(f.points, f.rings) for f in frames]
         edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
     T = jnp.asarray(T0, jnp.float32)
     for i, stage in enumerate(stages):
-        terms = [_visible_at(T, t, camera)
-                 for t in _terms(kind, frames, sel, edges, stage, px, edge_weight)]
+        terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera)
         if i == 0 and search_deg > 0:
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
                                    span_deg=search_deg)
