@@ -23,8 +23,9 @@ Every measurement runs in its own process, because XLA's device count
   (measured for ``correct``: 489, 587, 576, 637 MiB peak for 100, 500, 1000, 2000
   frames; with the setting 516 and 533 MiB for 100 and 500).
 
-Every worker first calls ``jaxfuse.batch.keep_host_buffers()``, as the sequence
-commands of the CLI do, so batched outputs above 32 MiB are not mapped afresh per call.
+The workers leave glibc's allocator as it is: ``jaxfuse.batch.keep_host_buffers()``
+speeds up large batched outputs but let peak RSS grow with the sequence (upsample, 100
+vs 500 frames: 527 vs 749 MiB with it, 462 vs 500 MiB without).
 
 The sequence cycles a pool of ``--pool`` distinct ``jaxfuse.sim`` frames (rendering
 takes about 2 s a frame, so the 500 frames are the pool repeated). Timings are wall
@@ -46,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))  # run from a checkout without installing jaxfuse
 UPSAMPLE_FACTOR = 10
 
 
@@ -275,9 +277,6 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     if args.worker:
-        from jaxfuse.batch import keep_host_buffers
-
-        keep_host_buffers()  # as the sequence CLI commands do
         w = Workload(args.workload, args.pool_file)
         common = dict(frames=args.frames, batch=args.batch_size, chunk=args.chunk_size)
         if args.worker == "jax":
@@ -325,7 +324,6 @@ def main(argv=None) -> int:
     text = json.dumps(results, indent=2)
     print(text)
     if args.json:
-        sys.path.insert(0, str(REPO))
         from jaxfuse._atomic import write_text
 
         write_text(args.json, text + "\n")

@@ -11,8 +11,8 @@ above 32 MiB (glibc's largest mmap threshold) is mapped fresh from the kernel on
 call and page-faulted while written (about one fault per 4 KiB); ``faults`` is the
 minor page faults per call. At x20 one frame's points are 7.4 MB, so batches of 5 and
 more pay this; the kernels themselves batch well (see ``reuse``). After the first
-pass the script calls :func:`jaxfuse.batch.keep_host_buffers` (what the sequence CLI
-commands do) and times the plain batched call again as ``kept``: no donation, the
+pass the script calls :func:`jaxfuse.batch.keep_host_buffers` and times the plain
+batched call again as ``kept``: no donation, the
 allocator keeps the freed pages instead.
 
     python benchmarks/range_speed.py [--data ../shared/data] [--repeat 30] [--batch 2,4,8]

@@ -308,10 +308,9 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
     """
     import sys
 
-    from ..batch import RunFolder, keep_host_buffers, run_sequence
+    from ..batch import RunFolder, run_sequence
 
     _check_batch_flags(args)
-    keep_host_buffers()  # batched outputs above 32 MiB would otherwise page-fault per call
     if not keys:
         raise ValueError("the input holds no frames")
     stream = sys.stderr if stream is None else stream
