@@ -28,9 +28,11 @@ def keep_host_buffers(max_bytes: int = 1 << 30) -> bool:
     Sets glibc's mmap threshold to ``max_bytes`` and its trim threshold to twice that
     (capped at 2 GiB), for the whole process, from now on: batched outputs below the
     threshold come from the heap and their pages stay mapped between calls. The cost
-    is that the process keeps up to that much freed memory instead of returning it to
-    the system. Call it once, before the batched work. Returns ``False`` (and changes
-    nothing) where the C library is not glibc.
+    is memory: the process keeps freed memory instead of returning it to the system,
+    and peak RSS grew with the length of a run (a 500-frame upsample run of
+    ``benchmarks/batch_speed.py``: 749 MiB against 500 MiB), so the CLI's sequence runs
+    do not call it. Call it once, before repeated large batched calls. Returns
+    ``False`` (and changes nothing) where the C library is not glibc.
     """
     if not 0 < max_bytes <= _MAX_BYTES:
         raise ValueError(f"max_bytes must be between 1 and {_MAX_BYTES} (1 GiB), got {max_bytes}")
