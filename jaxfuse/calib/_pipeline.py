@@ -162,7 +162,7 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera):
         n = _bucket(max(int(s.sum()) for s in sel))
         pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)], n)
         Tn = np.asarray(T, np.float64)
-        K = np.array([[float(camera.fx), 0, float(camera.cx)], [0, float(camera.fy), float(camera.cy)]])
+        K = np.asarray(camera.K, np.float64)
         mask = _pad([unoccluded(np.asarray(f.points, np.float64)[s] @ Tn[:3, :3].T + Tn[:3, 3],
                                 K, (camera.width, camera.height), radius=round(4 * px))
                      for f, s in zip(frames, sel)], n, False)

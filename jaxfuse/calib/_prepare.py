@@ -15,6 +15,13 @@ __all__ = ["edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity",
            "unoccluded"]
 
 
+def _blur_valid(disparity: np.ndarray, valid: np.ndarray, sigma: float):
+    """Gaussian blurs (``sigma`` pixels) of the valid values and of the validity mask:
+    their ratio is the normalised convolution, the second the valid weight."""
+    num = cv2.GaussianBlur(np.where(valid, disparity, 0).astype(np.float32), (0, 0), sigma)
+    return num, cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+
+
 def smooth_disparity(disparity: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian smoothing that ignores NaN (normalised convolution), ``sigma`` in pixels.
 
@@ -23,9 +30,7 @@ def smooth_disparity(disparity: np.ndarray, sigma: float) -> np.ndarray:
     disparity = np.asarray(disparity, dtype=np.float32)
     if sigma <= 0:
         return disparity.copy()
-    valid = np.isfinite(disparity)
-    num = cv2.GaussianBlur(np.where(valid, disparity, 0).astype(np.float32), (0, 0), sigma)
-    den = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+    num, den = _blur_valid(disparity, np.isfinite(disparity), sigma)
     out = np.full_like(disparity, np.nan)
     keep = den > 0.2
     out[keep] = num[keep] / den[keep]
@@ -44,14 +49,11 @@ def fill_disparity(disparity: np.ndarray, *, margin: int = 2) -> tuple[np.ndarra
     disparity = np.asarray(disparity, dtype=np.float32)
     valid = np.isfinite(disparity)
     filled = disparity.copy()
-    num = np.where(valid, disparity, 0).astype(np.float32)
-    den = valid.astype(np.float32)
     for sigma in (2.0, 8.0, 32.0, 128.0):
         hole = ~np.isfinite(filled)
         if not hole.any():
             break
-        n = cv2.GaussianBlur(num, (0, 0), sigma)
-        d = cv2.GaussianBlur(den, (0, 0), sigma)
+        n, d = _blur_valid(disparity, valid, sigma)
         ok = hole & (d > 1e-4)
         filled[ok] = n[ok] / d[ok]
     size = 2 * int(margin) + 1
