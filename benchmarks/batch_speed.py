@@ -142,6 +142,12 @@ def _materialise(tree) -> float:
                      for leaf in jax.tree_util.tree_leaves(tree)))
 
 
+def _consume(steps) -> float:
+    """Read each step's results as it comes, then drop it (as a writer of one file per
+    frame does, and as the loop baselines drop each frame's result)."""
+    return sum(_materialise(step) for step in steps)
+
+
 def _best_rate(step, frames: int, repeats: int = 3) -> float:
     """Frames/s of the fastest of ``repeats`` passes over the sequence: on a shared
     machine the fastest pass is the one least disturbed by other work."""
@@ -167,12 +173,12 @@ def worker_jax_stage(w: Workload, *, frames: int, batch: int, chunks: list[int],
                for s in range(0, frames, batch)]  # a pool's worth of inputs, cycled
     out = {"devices": len(jax.devices())}
     for chunk in chunks:
-        run = sharded_map(w.kernel, chunk_size=chunk, pad_to=batch)
+        run = sharded_map(w.kernel, chunk_size=chunk)
         t = time.perf_counter()
-        _materialise(run(*batches[0]))
+        _consume(run.steps(*batches[0]))
         out[f"chunk{chunk}_compile_s"] = time.perf_counter() - t
-        out[f"chunk{chunk}_fps"] = _best_rate(lambda: [_materialise(run(*b)) for b in batches],
-                                              frames)
+        out[f"chunk{chunk}_fps"] = _best_rate(
+            lambda: [_consume(run.steps(*b)) for b in batches], frames)
     if loop:
         single = jax.jit(w.kernel)
         t = time.perf_counter()
@@ -200,10 +206,10 @@ def worker_end_to_end(w: Workload, *, frames: int, batch: int, chunk: int, loop:
     for i in range(host_frames):
         w.host(i)
     host_fps = host_frames / (time.perf_counter() - t)
-    run = sharded_map(w.kernel, chunk_size=chunk, pad_to=batch)
+    run = sharded_map(w.kernel, chunk_size=chunk)
     _materialise(run(*_stack([w.host(0)])))  # compile outside the timing
     t = time.perf_counter()
-    for result in pipeline(w.host, lambda b: run(*_stack(b)), range(frames),
+    for result in pipeline(w.host, lambda b: list(run.steps(*_stack(b))), range(frames),
                            batch_size=batch, workers=workers):
         _materialise(result)
     out = {"devices": len(jax.devices()), "pipelined_fps": frames / (time.perf_counter() - t),
@@ -225,9 +231,9 @@ def worker_memory(w: Workload, *, frames: int, batch: int, chunk: int) -> dict:
     from jaxfuse.batch import map_chunked, sharded_map
 
     host = [w.host(i) for i in range(w.size)]
-    run = sharded_map(w.kernel, chunk_size=chunk, pad_to=batch)
+    run = sharded_map(w.kernel, chunk_size=chunk)
     for s in range(0, frames, batch):
-        _materialise(run(*_stack([host[i % w.size] for i in range(s, min(s + batch, frames))])))
+        _consume(run.steps(*_stack([host[i % w.size] for i in range(s, min(s + batch, frames))])))
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     specs = [jax.ShapeDtypeStruct((frames, *np.shape(x)), np.asarray(x).dtype) for x in host[0]]
     compiled = jax.jit(lambda *a: map_chunked(w.kernel, *a, chunk_size=chunk)).lower(

@@ -15,7 +15,7 @@ it over the sequence:
 * `pipeline` / `run_sequence`: a thread pool does the host work (rendering or reading,
   OpenCV SGBM) while the JAX stage corrects the previous batch;
 * `sharded_map`: the batch is split over the devices (a 1-D mesh `"frames"`), each device
-  runs its frames `chunk_size` at a time (`vmap` inside `lax.map`);
+  runs its frames `chunk_size` at a time (one compiled `vmap` step per chunk);
 * `RunFolder`: one result file per frame plus a manifest, so an interrupted run resumes.
 
 Then: do the fitted error-curve coefficients follow a stereo bias that drifts over time?
@@ -66,7 +66,7 @@ def kernel(depth, scan, valid):
     return result.depth, result.model.coeffs, result.model.status
 
 
-run = batch.sharded_map(kernel, chunk_size=2, pad_to=4)
+run = batch.sharded_map(kernel, chunk_size=2)
 
 
 def median_error(depth, truth):

@@ -30,8 +30,7 @@ def main(argv=None) -> int:
         proj = project(points, camera)
         return proj.uv, proj.valid & mask
 
-    run = sharded_map(kernel, chunk_size=2, mesh=_sequence.frame_mesh_for(args.devices),
-                      pad_to=args.batch_size)
+    run = sharded_map(kernel, chunk_size=2, mesh=_sequence.frame_mesh_for(args.devices))
 
     def produce(key):
         time.sleep(args.delay)

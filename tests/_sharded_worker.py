@@ -36,10 +36,14 @@ def main(out_path):
     chunked = jax.jit(lambda p, m: map_chunked(kernel, p, m, chunk_size=3))(
         values, mask)
     sharded = sharded_map(kernel, chunk_size=2)(values, mask)
-    short = sharded_map(kernel, chunk_size=2, pad_to=8)(values[:5], mask[:5])
-    arrays = {"devices": np.array(len(jax.devices()))}
+    short = sharded_map(kernel, chunk_size=3)(values[:5], mask[:5])
+    one = sharded_map(kernel, chunk_size=1)(values, mask)
+    steps = list(sharded_map(kernel, chunk_size=2).steps(values, mask))
+    arrays = {"devices": np.array(len(jax.devices())),
+              "step_sizes": np.array([len(step["valid"]) for step in steps])}
+    stepped = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *steps)
     for name, tree in {"loop": loop, "chunked": chunked, "sharded": sharded,
-                       "short": short}.items():
+                       "short": short, "one": one, "stepped": stepped}.items():
         for key, value in tree.items():
             arrays[f"{name}_{key}"] = np.asarray(value)
     np.savez(out_path, **arrays)

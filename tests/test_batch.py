@@ -142,6 +142,21 @@ def test_sharded_map_single_device_matches_vmap():
     assert isinstance(out[0]["mean"], np.ndarray)
 
 
+@pytest.mark.parametrize("chunk_size", [1, 2, 5])
+def test_sharded_map_steps_cover_every_frame_once_in_order(chunk_size):
+    padded = pad_points(_scans([4, 9, 6, 2, 7]), capacity=10)
+    frames = {"points": padded.values, "mask": padded.mask}
+    weights = np.linspace(0.5, 2.0, 5).astype(np.float32)
+    run = sharded_map(_kernel, chunk_size=chunk_size)
+    steps = list(run.steps(frames, weights))
+    sizes = [len(step[1]) for step in steps]
+    assert sizes == [min(chunk_size, 5 - s) for s in range(0, 5, chunk_size)]
+    ref = jax.device_get(jax.jit(jax.vmap(_kernel))(frames, weights))
+    joined = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *steps)
+    jax.tree_util.tree_map(_close, joined, ref)
+    jax.tree_util.tree_map(_close, run(frames, weights), ref)
+
+
 # --- two CPU devices (a subprocess: XLA flags must precede JAX's start) --------------------
 
 def test_two_devices_sharded_equals_chunked_equals_loop(tmp_path):
@@ -154,9 +169,10 @@ def test_two_devices_sharded_equals_chunked_equals_loop(tmp_path):
     res = np.load(out)
     assert int(res["devices"]) == 2
     assert res["loop_valid"].shape[0] == 7 and res["loop_valid"].any()
+    np.testing.assert_array_equal(res["step_sizes"], [4, 3])  # 2 frames x 2 devices, rest
     for key in ("uv", "depth", "valid"):
-        np.testing.assert_array_equal(res[f"chunked_{key}"], res[f"loop_{key}"])
-        np.testing.assert_array_equal(res[f"sharded_{key}"], res[f"loop_{key}"])
+        for name in ("chunked", "sharded", "one", "stepped"):
+            np.testing.assert_array_equal(res[f"{name}_{key}"], res[f"loop_{key}"])
         np.testing.assert_array_equal(res[f"short_{key}"], res[f"loop_{key}"][:5])
 
 

@@ -264,7 +264,7 @@ def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
     topics = "left=/left,right=/right,left_info=/left_info,right_info=/right_info,scan=/scan"
     code, err = finish(_cli("correct", tmp_path / "bag", "--topics", topics,
                             "--lidar-to-camera", tmp_path / "T.yaml", "--out",
-                            tmp_path / "out", "--batch-size", "2"))
+                            tmp_path / "out", "--batch-size", "2", "--chunk-size", "2"))
     assert code == 0, err[-2000:]
     results = read_results(tmp_path / "out")
     assert sorted(results) == ["000000", "000001", "000002"]
@@ -280,3 +280,15 @@ def test_cli_correct_stereo_bag_matches_in_process(tmp_path):
         assert bool(Status.corrects(ref.model.status))
         # the bag's LaserScan carries float32 ranges and angles as min + i * increment
         np.testing.assert_allclose(got["coeffs"], ref.model.coeffs, rtol=2e-3)
+
+
+def test_cli_sequence_bad_chunk_size_is_one_line(tmp_path):
+    shots = _stereo_bag(tmp_path / "bag", 1, disparity_offset=0.0)
+    (tmp_path / "T.yaml").write_text("T_cam_lidar:\n" + "".join(
+        f"  - [{', '.join(f'{v:.17g}' for v in row)}]\n" for row in shots[0].T_cam_planar))
+    topics = "left=/left,right=/right,left_info=/left_info,right_info=/right_info,scan=/scan"
+    code, err = finish(_cli("correct", tmp_path / "bag", "--topics", topics,
+                            "--lidar-to-camera", tmp_path / "T.yaml", "--out",
+                            tmp_path / "out", "--chunk-size", "0"))
+    assert code == 2 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == "jaxfuse correct: error: --chunk-size must be >= 1, got 0"

@@ -2,8 +2,8 @@
 
 One machine
     ``sharded_map(kernel, chunk_size=8)(frames)`` splits the frames over every local
-    device (a 1-D mesh with axis ``"frames"``), and each device runs its share in
-    chunks with :func:`map_chunked`. On CPU, test with two devices by setting
+    device (a 1-D mesh with axis ``"frames"``), and each device runs its share
+    ``chunk_size`` frames at a time. On CPU, test with two devices by setting
     ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` before JAX starts.
 
 Many machines (multi-host JAX)
@@ -25,9 +25,9 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._chunked import frame_count, map_chunked, pad_frames_to
+from ._chunked import frame_count, pad_frames_to
 
-__all__ = ["FRAMES", "frame_mesh", "sharded_map"]
+__all__ = ["FRAMES", "ShardedMap", "frame_mesh", "sharded_map"]
 
 FRAMES = "frames"
 """Name of the mesh axis that frames are split over."""
@@ -45,19 +45,31 @@ def _local_devices(mesh: Mesh) -> int:
     return sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
 
 
-def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None, pad_to: int | None = None):
+def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None) -> "ShardedMap":
     """Return ``run(*args)``: ``jax.vmap(fn)(*args)`` with frames split over ``mesh``.
 
     ``fn`` is a pure one-frame kernel (pytrees in and out); every array leaf of
-    ``args`` has the frame axis first. The frame count is padded (by repeating the
-    last frame) to a multiple of this process's device count and the padding is
-    cut from the result, so any count works. Each device processes its frames
-    ``chunk_size`` at a time, so memory per device follows ``chunk_size``.
-    Results come back as numpy arrays, the frames this process passed, in order.
-    Build ``run`` once and call it per batch: it compiles once per input shape;
-    ``pad_to`` pads shorter calls (the last batch of a sequence) up to that many
-    frames, so they reuse the same compiled shape.
+    ``args`` has the frame axis first. ``run`` walks the frames in steps of
+    ``chunk_size`` frames per device: each step is one compiled program, ``vmap``
+    over ``chunk_size`` frames on every device at once, and the steps are dispatched
+    without waiting, so the host queues the next while the devices work. Memory per
+    device follows ``chunk_size``; the call's results come back stacked, as numpy
+    arrays, the frames this process passed, in order.
+
+    The last step is padded (by repeating the last frame) and the padding is cut
+    from the result, so any frame count works. Build ``run`` once (a
+    :class:`ShardedMap`) and call it per batch: it compiles once, for the step's
+    shape, whatever the number of frames per call.
+
+    Why steps on the host rather than one program with a loop inside
+    (:func:`map_chunked`): on XLA:CPU a large per-frame result written into the
+    stacked output from inside a loop costs about as much as the kernel itself
+    (x10 upsampling: 5.8 against 2.4 ms a frame), while a step's own outputs are
+    written where they are computed.
     """
+    chunk_size = int(chunk_size)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     mesh = frame_mesh() if mesh is None else mesh
     if mesh.axis_names != (FRAMES,):
         raise ValueError(f"mesh must be 1-D with axis {FRAMES!r}, got axes {mesh.axis_names}; "
@@ -66,32 +78,78 @@ def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None, pad_to: int | 
     local_devices = _local_devices(mesh)
     if local_devices == 0:
         raise ValueError("the mesh has no device of this process; include jax.local_devices()")
-
-    def per_device(*shard):
-        return map_chunked(fn, *shard, chunk_size=chunk_size)
+    step_frames = chunk_size * local_devices
 
     # check_vma=False: kernels are written for one frame and may start a loop carry
     # from a constant (lax.fori_loop); under the varying-axis check that would be a
     # type error. Frames never communicate, so there is nothing for it to check.
-    compiled = jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=PartitionSpec(FRAMES),
-                                     out_specs=PartitionSpec(FRAMES), check_vma=False))
+    per_device = jax.vmap(fn) if chunk_size > 1 else _one_frame(fn)
+    step = jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=PartitionSpec(FRAMES),
+                                 out_specs=PartitionSpec(FRAMES), check_vma=False),
+                   in_shardings=sharding, out_shardings=sharding)
 
-    def run(*args):
+    return ShardedMap(step, sharding=sharding, step_frames=step_frames)
+
+
+class ShardedMap:
+    """A one-frame kernel mapped over frame-sharded steps; made by :func:`sharded_map`.
+
+    ``run(*args)`` returns every frame's results stacked; ``run.steps(*args)``
+    yields them one step at a time (at most ``chunk_size`` frames per local device
+    each, in order, padding cut), which saves the copy into one stacked array: for
+    large per-frame results (upsampled clouds) that copy costs a noticeable part of
+    the kernel's own time on a CPU.
+    """
+
+    def __init__(self, step, *, sharding: NamedSharding, step_frames: int):
+        self._step, self._sharding, self.step_frames = step, sharding, step_frames
+
+    def steps(self, *args):
+        """Yield each step's results (numpy pytrees, frame axis first) in frame order.
+
+        The next step is dispatched before a step's results are handed over, so the
+        devices work while the caller stores them; no more than that is queued: on a
+        CPU, steps queued all at once ran about 1.3x slower than one at a time (their
+        outputs could no longer reuse the memory of the step before).
+        """
         n = frame_count(*args)
-        length = max(n, pad_to or 0)
-        padded = pad_frames_to(jax.tree_util.tree_map(np.asarray, args),
-                               -(-length // local_devices) * local_devices)
-        global_args = jax.tree_util.tree_map(lambda leaf: _to_global(leaf, sharding), padded)
-        out = compiled(*global_args)
-        return jax.tree_util.tree_map(lambda leaf: _process_local(leaf)[:n], out)
+        size = self.step_frames
+        padded = pad_frames_to(jax.tree_util.tree_map(np.asarray, args), -(-n // size) * size)
+
+        def dispatch(start):
+            return self._step(*jax.tree_util.tree_map(
+                lambda leaf: _to_global(leaf[start:start + size], self._sharding), padded))
+
+        pending = dispatch(0)
+        for start in range(0, n, size):
+            out, pending = pending, dispatch(start + size) if start + size < n else None
+            keep = min(size, n - start)
+            yield jax.tree_util.tree_map(lambda leaf: _process_local(leaf)[:keep], out)
+
+    def __call__(self, *args):
+        """Every frame's results, stacked (numpy pytrees, frame axis first)."""
+        parts = list(self.steps(*args))
+        if len(parts) == 1:
+            return parts[0]
+        return jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
+
+
+def _one_frame(fn):
+    """``jax.vmap(fn)`` for a batch of one frame, as the kernel written for one frame:
+    vmap's size-1 batch axis costs up to 1.5x on a CPU (planar correction)."""
+    def run(*frame):
+        one = jax.tree_util.tree_map(lambda leaf: leaf[0], frame)
+        return jax.tree_util.tree_map(lambda r: r[None], fn(*one))
 
     return run
 
 
-def _to_global(local: np.ndarray, sharding: NamedSharding) -> jax.Array:
-    """This process's frames as its part of one frame-sharded global array."""
-    if jax.process_count() == 1:  # about 4x faster than the general path on CPU
-        return jax.device_put(local, sharding)
+def _to_global(local: np.ndarray, sharding: NamedSharding):
+    """This process's frames as its part of one frame-sharded global array. With one
+    process the numpy array itself: ``jit`` places it by its input sharding, about 4x
+    faster than ``jax.device_put`` per step."""
+    if jax.process_count() == 1:
+        return local
     return jax.make_array_from_process_local_data(sharding, np.asarray(local))
 
 

@@ -53,7 +53,6 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
                          "calibration")
     canvas_h, canvas_w = _canvas(*seq.load(keys[0]).left.shape[:2])
     mesh = _sequence.frame_mesh_for(args.devices)
-    chunk = -(-args.batch_size // mesh.devices.size)
 
     model = error_model(args.model)
 
@@ -63,7 +62,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         res = correct_depth(depth, camera, scan, valid, method=args.method, model=model)
         return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs
 
-    run = sharded_map(kernel, chunk_size=chunk, mesh=mesh, pad_to=args.batch_size)
+    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh), mesh=mesh)
 
     def produce(key):
         frame = seq.load(key)
@@ -83,12 +82,14 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         depth, intrinsics, scans, valids, sizes, notes = zip(*frames)
         scan = pad_points(scans, capacity=scan_capacity, overflow="truncate")
         valid = pad_points(valids, capacity=scan_capacity, overflow="truncate").values
-        corrected, coeffs, status, n_pairs = run(np.stack(depth), np.stack(intrinsics),
-                                                 scan.values, scan.mask & valid)
-        return [{"depth": corrected[t, :h, :w], "coeffs": coeffs[t], "status": status[t],
-                 "n_pairs": n_pairs[t], "scan": np.array(notes[t]),
-                 "scan_dropped": np.int64(scan.dropped[t]), "method": np.array(args.method)}
-                for t, (h, w) in enumerate(sizes)]
+        results = [dict(zip(("depth", "coeffs", "status", "n_pairs"), frame))
+                   for step in run.steps(np.stack(depth), np.stack(intrinsics), scan.values,
+                                         scan.mask & valid)
+                   for frame in zip(*step)]
+        for t, (res, (h, w)) in enumerate(zip(results, sizes)):
+            res.update(depth=res["depth"][:h, :w], scan=np.array(notes[t]),
+                       scan_dropped=np.int64(scan.dropped[t]), method=np.array(args.method))
+        return results
 
     config = {"command": "correct", "input": str(Path(args.root).resolve()),
               "method": args.method, "scan_elevation": args.scan_elevation,

@@ -41,6 +41,10 @@ def add_sequence_arguments(parser, *, bags: str | None = None) -> None:
                                 "camera (rectified for bag input, raw with --stereo-calib)")
     group.add_argument("--batch-size", type=int, default=8, metavar="N",
                        help="frames per batched JAX call (default 8)")
+    group.add_argument("--chunk-size", type=int, default=None, metavar="N",
+                       help="frames per device in one compiled step (default: 1 on a CPU, "
+                            "where one frame at a time runs fastest; elsewhere a batch's "
+                            "share of each device)")
     group.add_argument("--devices", type=int, default=None, metavar="N",
                        help="split batches over N devices (default: all); on a CPU-only "
                             "machine the host is split into N XLA devices")
@@ -79,6 +83,22 @@ def frame_mesh_for(count: int | None):
         raise ValueError(f"--devices {count} asked for, but JAX sees {len(devices)} "
                          f"({devices[0].platform}); use --devices {len(devices)} or fewer")
     return frame_mesh(devices[:count])
+
+
+def chunk_size_for(args, mesh) -> int:
+    """``--chunk-size``, or its default for the mesh's platform (see the flag's help).
+
+    On a CPU, vmapped frames no longer fit the caches: ``benchmarks/batch_speed.py``
+    measured x10 upsampling at 171, 130 and 108 frames/s with 1, 4 and 16 frames a
+    step, and planar correction at 1,485, 1,251 and 982.
+    """
+    if args.chunk_size is not None:
+        if args.chunk_size < 1:
+            raise ValueError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+        return args.chunk_size
+    if mesh.devices.flat[0].platform == "cpu":
+        return 1
+    return -(-args.batch_size // mesh.devices.size)
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,6 @@ def run_upsample_sequence(args) -> int:
     # one capacity for the whole run: the first scan's size with 25 % headroom
     capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)
-    chunk = -(-args.batch_size // mesh.devices.size)
 
     def kernel(points, row, valid):
         image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=args.cols)
@@ -47,7 +46,7 @@ def run_upsample_sequence(args) -> int:
         out, mask = ri.to_points(dense)
         return out, mask, dense.measured.reshape(-1)
 
-    run = sharded_map(kernel, chunk_size=chunk, mesh=mesh, pad_to=args.batch_size)
+    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh), mesh=mesh)
 
     def produce(key):
         points, rings = seq.load(key)
@@ -62,9 +61,9 @@ def run_upsample_sequence(args) -> int:
     def consume(frames):
         points, row = zip(*frames)
         p, r = pad_points(points, capacity=capacity), pad_points(row, capacity=capacity)
-        out, mask, measured = run(p.values, r.values, p.mask)
         return [{"points": out[t][mask[t]], "interpolated": ~measured[t][mask[t]]}
-                for t in range(len(frames))]
+                for out, mask, measured in run.steps(p.values, r.values, p.mask)
+                for t in range(len(out))]
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
