@@ -56,8 +56,10 @@ def map_chunked(fn, *args, chunk_size: int):
     its results in place into the output, so besides the inputs and outputs
     themselves only one chunk's intermediates are alive; nothing is copied per
     sequence. ``chunk_size=1`` runs the kernel unbatched, frame after frame, in one
-    program: on a CPU, memory-bound kernels (large per-frame outputs) can run
-    faster so than vmapped. Traceable: use it inside ``jit``.
+    program. Traceable: use it inside ``jit`` or ``grad`` (a loss over a sequence).
+    To run a kernel over a recorded sequence, prefer :func:`sharded_map`: on XLA:CPU
+    writing large per-frame results from inside this loop costs about as much as
+    the kernel itself (x10 upsampling: 5.8 against 2.4 ms a frame).
     """
     chunk_size = int(chunk_size)
     if chunk_size < 1:
