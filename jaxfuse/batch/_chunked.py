@@ -59,7 +59,8 @@ def map_chunked(fn, *args, chunk_size: int):
     program. Traceable: use it inside ``jit`` or ``grad`` (a loss over a sequence).
     To run a kernel over a recorded sequence, prefer :func:`sharded_map`: on XLA:CPU
     writing large per-frame results from inside this loop costs about as much as
-    the kernel itself (x10 upsampling: 5.8 against 2.4 ms a frame).
+    the kernel itself (x10 upsampling, paper method, 32 frames: 5.8 against 2.4 ms
+    a frame).
     """
     chunk_size = int(chunk_size)
     if chunk_size < 1:
