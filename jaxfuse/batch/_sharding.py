@@ -64,8 +64,8 @@ def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None) -> "ShardedMap
     Why steps on the host rather than one program with a loop inside
     (:func:`map_chunked`): on XLA:CPU a large per-frame result written into the
     stacked output from inside a loop costs about as much as the kernel itself
-    (x10 upsampling, paper method: 5.8 against 2.4 ms a frame), while a step's own outputs are
-    written where they are computed.
+    (x10 upsampling, paper method: 5.8 against 2.4 ms a frame), while a step's own
+    outputs are written where they are computed.
     """
     chunk_size = int(chunk_size)
     if chunk_size < 1:
