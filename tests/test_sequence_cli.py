@@ -291,4 +291,5 @@ def test_cli_sequence_bad_chunk_size_is_one_line(tmp_path):
                             "--lidar-to-camera", tmp_path / "T.yaml", "--out",
                             tmp_path / "out", "--chunk-size", "0"))
     assert code == 2 and "Traceback" not in err, err
-    assert err.strip().splitlines()[-1] == "jaxfuse correct: error: --chunk-size must be >= 1, got 0"
+    last = err.strip().splitlines()[-1]
+    assert last == "jaxfuse correct: error: --chunk-size must be >= 1, got 0"
