@@ -104,6 +104,11 @@ class QuadraticDepth(eqx.Module):
         return jnp.maximum(z, self.min_depth)
 
 
+def _scale_guard(max_scale_se, ref) -> dict:
+    """The guard on ``α`` (coefficient 0, in feature units ``α = a₀·ref``), if any."""
+    return {} if max_scale_se is None else {"scale": (0, max_scale_se / ref)}
+
+
 class AffineInverseDepth(eqx.Module):
     """``1/Z = α/D + β``; coefficients ``(α, β)``.
 
@@ -133,7 +138,7 @@ class AffineInverseDepth(eqx.Module):
         """``{name: (coefficient index, largest standard error)}`` in the units of
         :meth:`features` (``α = a₀·ref``): a coefficient with a larger standard error
         is held at its identity value instead (:attr:`Status.SCALE_FIXED`)."""
-        return {} if self.max_scale_se is None else {"scale": (0, self.max_scale_se / ref)}
+        return _scale_guard(self.max_scale_se, ref)
 
     def target(self, z):
         return 1.0 / z
@@ -187,7 +192,7 @@ class AffineInverseDepthColumn(eqx.Module):
     def guards(self, ref):
         """As :meth:`AffineInverseDepth.guards`, plus ``γ`` (:attr:`Status.COLUMN_DROPPED`,
         both: :attr:`Status.OFFSET_ONLY`)."""
-        out = {} if self.max_scale_se is None else {"scale": (0, self.max_scale_se / ref)}
+        out = _scale_guard(self.max_scale_se, ref)
         if self.max_column_se is not None:
             out["column"] = (2, self.max_column_se + 0.0 * ref)
         return out
