@@ -51,10 +51,10 @@ def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None) -> "ShardedMap
     ``fn`` is a pure one-frame kernel (pytrees in and out); every array leaf of
     ``args`` has the frame axis first. ``run`` walks the frames in steps of
     ``chunk_size`` frames per device: each step is one compiled program, ``vmap``
-    over ``chunk_size`` frames on every device at once, and the steps are dispatched
-    without waiting, so the host queues the next while the devices work. Memory per
-    device follows ``chunk_size``; the call's results come back stacked, as numpy
-    arrays, the frames this process passed, in order.
+    over ``chunk_size`` frames on every device at once, and each step is dispatched
+    before the results of the one before are read, so the devices do not wait on the
+    host. Memory per device follows ``chunk_size``; the call's results come back
+    stacked, as numpy arrays, the frames this process passed, in order.
 
     The last step is padded (by repeating the last frame) and the padding is cut
     from the result, so any frame count works. Build ``run`` once (a
@@ -83,8 +83,7 @@ def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None) -> "ShardedMap
     # check_vma=False: kernels are written for one frame and may start a loop carry
     # from a constant (lax.fori_loop); under the varying-axis check that would be a
     # type error. Frames never communicate, so there is nothing for it to check.
-    per_device = jax.vmap(fn) if chunk_size > 1 else _one_frame(fn)
-    step = jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=PartitionSpec(FRAMES),
+    step = jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=PartitionSpec(FRAMES),
                                  out_specs=PartitionSpec(FRAMES), check_vma=False),
                    in_shardings=sharding, out_shardings=sharding)
 
@@ -134,20 +133,11 @@ class ShardedMap:
         return jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *parts)
 
 
-def _one_frame(fn):
-    """``jax.vmap(fn)`` for a batch of one frame, as the kernel written for one frame:
-    vmap's size-1 batch axis costs up to 1.5x on a CPU (planar correction)."""
-    def run(*frame):
-        one = jax.tree_util.tree_map(lambda leaf: leaf[0], frame)
-        return jax.tree_util.tree_map(lambda r: r[None], fn(*one))
-
-    return run
-
-
 def _to_global(local: np.ndarray, sharding: NamedSharding):
     """This process's frames as its part of one frame-sharded global array. With one
-    process the numpy array itself: ``jit`` places it by its input sharding, about 4x
-    faster than ``jax.device_put`` per step."""
+    process, the numpy array itself: ``jit`` places it by its input sharding, where
+    ``jax.device_put`` cost 0.1-0.25 ms per leaf and step on a 2-core CPU (a planar
+    correction takes about 0.7 ms)."""
     if jax.process_count() == 1:
         return local
     return jax.make_array_from_process_local_data(sharding, np.asarray(local))
