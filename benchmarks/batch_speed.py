@@ -23,9 +23,8 @@ Every measurement runs in its own process, because XLA's device count
   (measured for ``correct``: 489, 587, 576, 637 MiB peak for 100, 500, 1000, 2000
   frames; with the setting 516 and 533 MiB for 100 and 500).
 
-The workers leave glibc's allocator as it is: ``jaxfuse.batch.keep_host_buffers()``
-speeds up large batched outputs but let peak RSS grow with the sequence (upsample, 100
-vs 500 frames: 527 vs 749 MiB with it, 462 vs 500 MiB without).
+The workers leave glibc's allocator as it is, as the CLI does
+(``jaxfuse.batch.keep_host_buffers()`` is for large vmapped batches; see its docstring).
 
 The sequence cycles a pool of ``--pool`` distinct ``jaxfuse.sim`` frames (rendering
 takes about 2 s a frame, so the 500 frames are the pool repeated). Timings are wall

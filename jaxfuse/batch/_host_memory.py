@@ -28,10 +28,12 @@ def keep_host_buffers(max_bytes: int = 1 << 30) -> bool:
     Sets glibc's mmap threshold to ``max_bytes`` and its trim threshold to twice that
     (capped at 2 GiB), for the whole process, from now on: batched outputs below the
     threshold come from the heap and their pages stay mapped between calls. The cost
-    is memory: the process keeps freed memory instead of returning it to the system,
-    and peak RSS grew with the length of a run (a 500-frame upsample run of
-    ``benchmarks/batch_speed.py``: 749 MiB against 500 MiB), so the CLI's sequence runs
-    do not call it. Call it once, before repeated large batched calls. Returns
+    is memory: the process keeps freed memory instead of returning it to the system.
+    With 32-frame programs, peak RSS grew with the length of a run (a 500-frame
+    upsample run of ``benchmarks/batch_speed.py``: 749 MiB against 500 MiB); with
+    :func:`sharded_map`'s one-frame steps (the CLI's default on a CPU) the outputs stay
+    below glibc's threshold, this setting is not needed, and it cost nothing (354
+    against 374 MiB). Call it once, before repeated large batched calls. Returns
     ``False`` (and changes nothing) where the C library is not glibc.
     """
     if not 0 < max_bytes <= _MAX_BYTES:
