@@ -159,17 +159,17 @@ print("fitted β·f·B (px):          ", [round(float(x), 2) for x in fitted])
 print("change from frame 0 (px):   ", [round(float(x), 2) for x in fitted - fitted[0]])"""),
     ("md", """## Throughput against chunk size
 
-The JAX stage alone on the synthetic frames above (host work done), 24 frames per
-measurement (best of 3), against a Python loop over the jitted one-frame kernel. `chunk_size` is how
-many frames one `vmap` step holds (memory grows with it; the sequence length does not
-matter). Timings are from whatever machine runs this notebook, including everything
+The JAX stage alone on the synthetic frames above (host work done), 48 frames per
+measurement (best of 3), against a Python loop over the jitted one-frame kernel.
+`chunk_size` is how many frames one `vmap` step holds on each device (memory grows with
+it; the sequence length does not matter); results are read step by step
+(`runner.steps`), as the CLI writes them. Timings are from whatever machine runs this notebook, including everything
 else it is doing; the benchmark `benchmarks/batch_speed.py` measures properly."""),
     ("code", """frames = [produce(t) for t in range(4)]
 depth, scan_t, valid_t, _ = (np.stack(x) for x in zip(*frames))
 N = 48
 cycle = np.arange(N) % len(frames)
 stack = (depth[cycle], scan_t[cycle], valid_t[cycle])
-
 
 
 def best_rate(step, repeats=3):
@@ -190,7 +190,7 @@ chunk_sizes, rates = [1, 4, 16], []
 for chunk in chunk_sizes:
     runner = batch.sharded_map(kernel, chunk_size=chunk)
     runner(*stack)  # compile
-    rates.append(best_rate(lambda: runner(*stack)))
+    rates.append(best_rate(lambda: sum(1 for _ in runner.steps(*stack))))
 print(f"loop: {loop_fps:.1f} frames/s")
 for chunk, rate in zip(chunk_sizes, rates):
     print(f"chunk_size {chunk:2d}: {rate:.1f} frames/s ({rate / loop_fps:.1f}x the loop)")"""),
