@@ -163,8 +163,9 @@ The JAX stage alone on the synthetic frames above (host work done), 48 frames pe
 measurement (best of 3), against a Python loop over the jitted one-frame kernel.
 `chunk_size` is how many frames one `vmap` step holds on each device (memory grows with
 it; the sequence length does not matter); results are read step by step
-(`runner.steps`), as the CLI writes them. Timings are from whatever machine runs this notebook, including everything
-else it is doing; the benchmark `benchmarks/batch_speed.py` measures properly."""),
+(`runner.steps`), as the CLI writes them. Timings are from whatever machine runs this
+notebook, including everything else it is doing; the benchmark
+`benchmarks/batch_speed.py` measures properly."""),
     ("code", """frames = [produce(t) for t in range(4)]
 depth, scan_t, valid_t, _ = (np.stack(x) for x in zip(*frames))
 N = 48
