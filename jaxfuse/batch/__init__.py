@@ -6,6 +6,8 @@ Kernels in jaxfuse take one frame; this module runs them over many::
     padded = pad_points(scans)                         # (T, C, 3) + (T, C) mask
     run = sharded_map(kernel, chunk_size=16)           # all local devices
     out = run(padded.values, padded.mask)              # numpy, frames in order
+    for part in run.steps(padded.values, padded.mask):  # or step by step (no copy)
+        ...
 
 See :mod:`jaxfuse.batch._sharding` for running the same code on many hosts, and
 :func:`keep_host_buffers` for large batched outputs on Linux.
@@ -22,5 +24,6 @@ from ._pipeline import prefetch as prefetch
 from ._resume import RunFolder as RunFolder
 from ._resume import run_sequence as run_sequence
 from ._sharding import FRAMES as FRAMES
+from ._sharding import ShardedMap as ShardedMap
 from ._sharding import frame_mesh as frame_mesh
 from ._sharding import sharded_map as sharded_map
