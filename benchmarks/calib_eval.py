@@ -111,7 +111,10 @@ def main(argv=None):
             # Two criteria: the full one (0.6 deg and 6 cm) and rotation only (0.6 deg).
             basin, basin_rot, full_holds = None, None, True
             for deg, cm in LADDER:
-                e, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
+                if (deg, cm) == (args.deg, args.cm) and args.seeds == 10:
+                    e = errs  # the same ten starts as the main run
+                else:
+                    e, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
                 ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
                 ok_rot = int(np.sum(e[:, 0] <= 0.6))
                 print(f"{name:13s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 within 0.6 deg and "
