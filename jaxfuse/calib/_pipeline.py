@@ -76,15 +76,17 @@ DEFAULT_STAGES = (
 """Stages of the image-only objectives (edges, mi)."""
 
 STEREO_STAGES = (
-    Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES),
-    Stage(smooth=3.0, scale=1.5, free=ROTATION_AXES),
+    Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES, max_steps=100),
+    Stage(smooth=3.0, scale=1.5, free=ROTATION_AXES, max_steps=100),
     Stage(smooth=0.0, scale=0.5, max_steps=100),
     Stage(smooth=0.0, scale=0.5, max_steps=100),
 )
 """Stages of the objectives with stereo. Smoothing the disparity map biases the
 translation (on KITTI 000000 the forward offset of the minimum grows from about 2 to
 7-15 cm at ``smooth`` 1-2 px), so the translation is refined on the raw map only, twice
-(the second stage reselects the points at the pose the first reached)."""
+(the second stage reselects the points at the pose the first reached). All stages share
+``max_steps`` (a static argument of the solver: one compile serves all four; the
+rotation stages converge in 30-40 steps)."""
 
 
 def default_stages(objective: str) -> tuple[Stage, ...]:
@@ -243,6 +245,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     return _relative_to(result, T0, c0), kind
 
 
+@eqx.filter_jit
 def _visible_at(T, term: Term, camera) -> Term:
     """``term`` restricted to the points valid at ``T``: a stage then charges points that
     leave the view (``Term.outside``) but gains nothing from points entering it."""
