@@ -138,19 +138,35 @@ overlay(axes[1], result.T_cam_lidar, "refined: %.2f deg / %.1f cm" % errors(resu
 plt.tight_layout(); plt.show()
 """)
 
-md("## Errors over seeds (KITTI stereo; warm, no recompilation)")
+md("""
+## Errors over seeds
+
+One stereo refinement takes 10-25 s on a 2-core CPU, so the statistics here use the same
+frame's left image alone (the edge objective, a second or less per refinement once compiled); the
+10-seed statistics of every rig, stereo included, come from `benchmarks/calib_eval.py`.
+""")
 
 code("""
+import dataclasses
+left = dataclasses.replace(frame, disparity=None, focal_baseline=None)  # no right image
 errs, times = [], []
-for seed in range(1, 4):
+for seed in range(10):
     t = time.perf_counter()
-    r, _ = calib.calibrate(perturb(T_ref, seed), [frame], camera)
+    r, used = calib.calibrate(perturb(T_ref, seed), [left], camera)
     r.T_cam_lidar.block_until_ready(); times.append(time.perf_counter() - t)
     errs.append(errors(r.T_cam_lidar, T_ref))
 errs = np.array(errs)
+print(f"{used}, {len(errs)} seeds from 2 deg / 10 cm:")
 print("rotation error deg: median %.3f worst %.3f" % (np.median(errs[:, 0]), errs[:, 0].max()))
 print("translation error cm: median %.2f worst %.2f" % (np.median(errs[:, 1]), errs[:, 1].max()))
-print("seconds per refinement (warm): median %.2f" % np.median(times))
+print("seconds per refinement: first %.1f (includes compilation), then median %.2f"
+      % (times[0], np.median(times[1:])))
+""")
+
+md("""
+The image-only objective brings the rotation back to a few tenths of a degree, but its
+translation minimum on this frame lies well away from the given calibration (height and
+forward): with one camera and one frame, refine the rotation only (`--rotation-only`).
 """)
 
 nb = nbf.v4.new_notebook()
