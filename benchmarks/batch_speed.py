@@ -6,10 +6,10 @@
 Every measurement runs in its own process, because XLA's device count
 (``--xla_force_host_platform_device_count``) is fixed when JAX starts:
 
-* JAX stage alone (fastest of 3 passes): frames/s of the batched kernel
-  (``sharded_map`` over 1 and 2 devices, ``--batch-size`` frames per call, each of
-  ``--chunk-sizes`` frames per vmap step) against a Python loop calling the
-  one-frame functions: jitted once (the careful baseline), and as they are, op by
+* JAX stage alone (fastest of 5 passes, the variants taken in turn): frames/s of the
+  batched kernel (``sharded_map`` over 1 and 2 devices, ``--batch-size`` frames per
+  call, each of ``--chunk-sizes`` frames per device and step, results read step by
+  step) against a Python loop calling the one-frame functions: jitted once (the careful baseline), and as they are, op by
   op (what a loop over ``correct_depth(...)`` does without ``jax.jit``). Compile
   time separately.
 * End to end, with the fastest chunk size of the JAX stage: the host stage (OpenCV
@@ -147,15 +147,17 @@ def _consume(steps) -> float:
     return sum(_materialise(step) for step in steps)
 
 
-def _best_rate(step, frames: int, repeats: int = 3) -> float:
-    """Frames/s of the fastest of ``repeats`` passes over the sequence: on a shared
-    machine the fastest pass is the one least disturbed by other work."""
-    times = []
+def _best_rates(passes: dict, frames: int, repeats: int = 5) -> dict:
+    """Frames/s of each of ``passes`` (name -> one pass over the sequence): the fastest
+    of ``repeats`` passes, taken in turn (one of each, then again), so that a slow spell
+    on a shared machine does not fall on one variant only."""
+    best = dict.fromkeys(passes, float("inf"))
     for _ in range(repeats):
-        t = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t)
-    return frames / min(times)
+        for name, one_pass in passes.items():
+            t = time.perf_counter()
+            one_pass()
+            best[name] = min(best[name], time.perf_counter() - t)
+    return {name: frames / t for name, t in best.items()}
 
 
 # --- workers (one process each) -----------------------------------------------------------
@@ -171,26 +173,28 @@ def worker_jax_stage(w: Workload, *, frames: int, batch: int, chunks: list[int],
     batches = [_stack([host[i % w.size] for i in range(s, min(s + batch, frames))])
                for s in range(0, frames, batch)]  # a pool's worth of inputs, cycled
     out = {"devices": len(jax.devices())}
+    passes = {}
     for chunk in chunks:
         run = sharded_map(w.kernel, chunk_size=chunk)
         t = time.perf_counter()
         _consume(run.steps(*batches[0]))
         out[f"chunk{chunk}_compile_s"] = time.perf_counter() - t
-        out[f"chunk{chunk}_fps"] = _best_rate(
-            lambda: [_consume(run.steps(*b)) for b in batches], frames)
+        passes[f"chunk{chunk}_fps"] = lambda run=run: [_consume(run.steps(*b)) for b in batches]
     if loop:
         single = jax.jit(w.kernel)
         t = time.perf_counter()
         _materialise(single(*host[0]))
         out["loop_compile_s"] = time.perf_counter() - t
-        out["loop_fps"] = _best_rate(
-            lambda: [_materialise(single(*host[i % w.size])) for i in range(frames)], frames)
+        passes["loop_fps"] = lambda: [_materialise(single(*host[i % w.size]))
+                                      for i in range(frames)]
+    out.update(_best_rates(passes, frames))
+    if loop:
         eager_frames = min(frames, 2 * w.size)  # op by op is slow: a few frames suffice
         _materialise(w.kernel(*host[0]))  # warm the per-primitive caches
         out["eager_loop_frames"] = eager_frames
-        out["eager_loop_fps"] = _best_rate(
-            lambda: [_materialise(w.kernel(*host[i % w.size])) for i in range(eager_frames)],
-            eager_frames, repeats=1)
+        out.update(_best_rates({"eager_loop_fps": lambda: [
+            _materialise(w.kernel(*host[i % w.size])) for i in range(eager_frames)]},
+            eager_frames, repeats=1))
     return out
 
 
