@@ -9,9 +9,9 @@ Every measurement runs in its own process, because XLA's device count
 * JAX stage alone (fastest of 5 passes, the variants taken in turn): frames/s of the
   batched kernel (``sharded_map`` over 1 and 2 devices, ``--batch-size`` frames per
   call, each of ``--chunk-sizes`` frames per device and step, results read step by
-  step) against a Python loop calling the one-frame functions: jitted once (the careful baseline), and as they are, op by
-  op (what a loop over ``correct_depth(...)`` does without ``jax.jit``). Compile
-  time separately.
+  step) against a Python loop calling the one-frame functions: jitted once (the
+  careful baseline), and as they are, op by op (what a loop over
+  ``correct_depth(...)`` does without ``jax.jit``). Compile time separately.
 * End to end, with the fastest chunk size of the JAX stage: the host stage (OpenCV
   SGBM stereo for ``correct``; padding the scan for ``upsample``) overlapped with the
   JAX stage by ``jaxfuse.batch.pipeline``, against the serial loop (host stage, then

@@ -62,7 +62,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         res = correct_depth(depth, camera, scan, valid, method=args.method, model=model)
         return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs
 
-    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh), mesh=mesh)
+    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=4), mesh=mesh)
 
     def produce(key):
         frame = seq.load(key)

@@ -42,9 +42,9 @@ def add_sequence_arguments(parser, *, bags: str | None = None) -> None:
     group.add_argument("--batch-size", type=int, default=8, metavar="N",
                        help="frames per batched JAX call (default 8)")
     group.add_argument("--chunk-size", type=int, default=None, metavar="N",
-                       help="frames per device in one compiled step (default: 1 on a CPU, "
-                            "where one frame at a time runs fastest; elsewhere a batch's "
-                            "share of each device)")
+                       help="frames per device in one compiled step (default on a CPU: "
+                            "the fastest measured, 4 for correct and 1 for upsample; "
+                            "elsewhere a batch's share of each device)")
     group.add_argument("--devices", type=int, default=None, metavar="N",
                        help="split batches over N devices (default: all); on a CPU-only "
                             "machine the host is split into N XLA devices")
@@ -85,19 +85,19 @@ def frame_mesh_for(count: int | None):
     return frame_mesh(devices[:count])
 
 
-def chunk_size_for(args, mesh) -> int:
-    """``--chunk-size``, or its default for the mesh's platform (see the flag's help).
+def chunk_size_for(args, mesh, *, cpu: int) -> int:
+    """``--chunk-size``, or its default: ``cpu`` on a CPU, else a batch's share per device.
 
-    On a CPU, vmapped frames no longer fit the caches: ``benchmarks/batch_speed.py``
-    measured x10 upsampling at 171, 130 and 108 frames/s with 1, 4 and 16 frames a
-    step, and planar correction at 1,485, 1,251 and 982.
+    On a CPU the best chunk depends on the kernel: ``benchmarks/batch_speed.py``
+    measured planar correction at 1,856, 2,643 and 1,952 frames/s with 1, 4 and 16
+    frames a step, and x10 upsampling (4.4 MB of output a frame) at 302, 247 and 192.
     """
     if args.chunk_size is not None:
         if args.chunk_size < 1:
             raise ValueError(f"--chunk-size must be >= 1, got {args.chunk_size}")
         return args.chunk_size
     if mesh.devices.flat[0].platform == "cpu":
-        return 1
+        return cpu
     return -(-args.batch_size // mesh.devices.size)
 
 

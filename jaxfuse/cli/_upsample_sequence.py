@@ -46,7 +46,7 @@ def run_upsample_sequence(args) -> int:
         out, mask = ri.to_points(dense)
         return out, mask, dense.measured.reshape(-1)
 
-    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh), mesh=mesh)
+    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=1), mesh=mesh)
 
     def produce(key):
         points, rings = seq.load(key)
