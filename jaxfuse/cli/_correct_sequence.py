@@ -82,14 +82,13 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         depth, intrinsics, scans, valids, sizes, notes = zip(*frames)
         scan = pad_points(scans, capacity=scan_capacity, overflow="truncate")
         valid = pad_points(valids, capacity=scan_capacity, overflow="truncate").values
-        results = [dict(zip(("depth", "coeffs", "status", "n_pairs"), frame))
-                   for step in run.steps(np.stack(depth), np.stack(intrinsics), scan.values,
-                                         scan.mask & valid)
-                   for frame in zip(*step)]
-        for t, (res, (h, w)) in enumerate(zip(results, sizes)):
-            res.update(depth=res["depth"][:h, :w], scan=np.array(notes[t]),
-                       scan_dropped=np.int64(scan.dropped[t]), method=np.array(args.method))
-        return results
+        steps = run.steps(np.stack(depth), np.stack(intrinsics), scan.values, scan.mask & valid)
+        outputs = [frame for step in steps for frame in zip(*step)]  # one tuple per frame
+        return [{"depth": d[:h, :w], "coeffs": coeffs, "status": status, "n_pairs": n_pairs,
+                 "scan": np.array(note), "scan_dropped": np.int64(dropped),
+                 "method": np.array(args.method)}
+                for (d, coeffs, status, n_pairs), (h, w), note, dropped
+                in zip(outputs, sizes, notes, scan.dropped)]
 
     config = {"command": "correct", "input": str(Path(args.root).resolve()),
               "method": args.method, "scan_elevation": args.scan_elevation,
