@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["frame_count", "map_chunked", "pad_frames_to"]
+__all__ = ["check_chunk_size", "frame_count", "map_chunked", "pad_frames_to"]
 
 
 def frame_count(*args) -> int:
@@ -24,6 +24,14 @@ def frame_count(*args) -> int:
         raise ValueError(f"every input leaf needs the same leading frame axis; got lengths "
                          f"{sorted(map(str, lengths))}")
     return lengths.pop()
+
+
+def check_chunk_size(chunk_size) -> int:
+    """``chunk_size`` as an int, or a ValueError if it is below 1."""
+    chunk_size = int(chunk_size)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    return chunk_size
 
 
 def pad_frames_to(tree, length: int):
@@ -62,9 +70,7 @@ def map_chunked(fn, *args, chunk_size: int):
     the kernel itself (x10 upsampling, paper method, 32 frames: 5.8 against 2.4 ms
     a frame).
     """
-    chunk_size = int(chunk_size)
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    chunk_size = check_chunk_size(chunk_size)
     n = frame_count(*args)
     chunk = min(chunk_size, n)
     starts = jnp.asarray([min(i * chunk, n - chunk) for i in range(-(-n // chunk))], jnp.int32)

@@ -25,7 +25,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._chunked import frame_count, pad_frames_to
+from ._chunked import check_chunk_size, frame_count, pad_frames_to
 
 __all__ = ["FRAMES", "ShardedMap", "frame_mesh", "sharded_map"]
 
@@ -67,9 +67,7 @@ def sharded_map(fn, *, chunk_size: int, mesh: Mesh | None = None) -> "ShardedMap
     (x10 upsampling, paper method: 5.8 against 2.4 ms a frame), while a step's own
     outputs are written where they are computed.
     """
-    chunk_size = int(chunk_size)
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    chunk_size = check_chunk_size(chunk_size)
     mesh = frame_mesh() if mesh is None else mesh
     if mesh.axis_names != (FRAMES,):
         raise ValueError(f"mesh must be 1-D with axis {FRAMES!r}, got axes {mesh.axis_names}; "
