@@ -111,11 +111,13 @@ class ShardedMap:
         """
         n = frame_count(*args)
         size = self.step_frames
-        padded = pad_frames_to(jax.tree_util.tree_map(np.asarray, args), -(-n // size) * size)
+        args = jax.tree_util.tree_map(np.asarray, args)
 
-        def dispatch(start):
+        def dispatch(start):  # only a short last step is padded (a copy of that step)
+            block = pad_frames_to(
+                jax.tree_util.tree_map(lambda leaf: leaf[start:start + size], args), size)
             return self._step(*jax.tree_util.tree_map(
-                lambda leaf: _to_global(leaf[start:start + size], self._sharding), padded))
+                lambda leaf: _to_global(leaf, self._sharding), block))
 
         pending = dispatch(0)
         for start in range(0, n, size):
