@@ -41,5 +41,6 @@ from ._pipeline import CalibFrame as CalibFrame
 from ._pipeline import Stage as Stage
 from ._pipeline import calibrate as calibrate
 from ._pipeline import default_stages as default_stages
+from ._pipeline import resolve_objective as resolve_objective
 from ._frames import from_kitti as from_kitti
 from ._frames import from_opencalib as from_opencalib

@@ -25,7 +25,7 @@ from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
 
 __all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES", "calibrate",
-           "default_stages"]
+           "default_stages", "resolve_objective"]
 
 OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
 ROTATION_AXES = ("rx", "ry", "rz")  # Stage(free=...) that holds the translation
@@ -117,7 +117,10 @@ def _pad(arrays, n, fill=0.0):
                      for a in arrays])
 
 
-def _resolve(objective, frames):
+def resolve_objective(objective: str, frames) -> str:
+    """The objective :func:`calibrate` uses for ``objective`` on ``frames`` ("auto":
+    stereo+edges when every frame has stereo, else edges); a ValueError names what
+    a frame lacks for it."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     has_stereo = all(f.disparity is not None and f.focal_baseline for f in frames)
@@ -216,7 +219,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     """
     frames = list(frames)
     _check(frames, camera)
-    kind = _resolve(objective, frames)
+    kind = resolve_objective(objective, frames)
     stages = default_stages(kind) if stages is None else tuple(stages)
     T0 = np.asarray(T0, np.float64)
     if T0.shape != (4, 4) or not np.isfinite(T0).all():

@@ -123,10 +123,9 @@ def run(args) -> int:
 
     stages = None
     if args.rotation_only:
-        stereo = (args.objective in ("auto", "stereo", "stereo+edges")
-                  and all(f.disparity is not None for f in frames))
+        objective = calib.resolve_objective(args.objective, frames)
         stages = tuple(dataclasses.replace(st, free=calib.ROTATION_AXES)
-                       for st in calib.default_stages("stereo" if stereo else "edges"))
+                       for st in calib.default_stages(objective))
     result, used = calib.calibrate(T0, frames, camera, objective=args.objective,
                                    stages=stages, progress=progress)
     if int(result.status) == 3:
