@@ -17,9 +17,19 @@ __all__ = ["edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity",
 
 def _blur_valid(disparity: np.ndarray, valid: np.ndarray, sigma: float):
     """Gaussian blurs (``sigma`` pixels) of the valid values and of the validity mask:
-    their ratio is the normalised convolution, the second the valid weight."""
-    num = cv2.GaussianBlur(np.where(valid, disparity, 0).astype(np.float32), (0, 0), sigma)
-    return num, cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+    their ratio is the normalised convolution, the second the valid weight. Wide blurs
+    (``sigma`` > 4) run on a map shrunk to 2 px per ``sigma / 2`` and are enlarged
+    back: a 128 px kernel at full size cost 0.2 s per call on a KITTI map."""
+    num = np.where(valid, disparity, 0).astype(np.float32)
+    den = valid.astype(np.float32)
+    factor = int(sigma // 2) if sigma > 4 else 1
+    if factor == 1:
+        return (cv2.GaussianBlur(num, (0, 0), sigma), cv2.GaussianBlur(den, (0, 0), sigma))
+    h, w = num.shape
+    small = (max(1, w // factor), max(1, h // factor))
+    return tuple(cv2.resize(cv2.GaussianBlur(cv2.resize(a, small, interpolation=cv2.INTER_AREA),
+                                             (0, 0), sigma / factor),
+                            (w, h), interpolation=cv2.INTER_LINEAR) for a in (num, den))
 
 
 def smooth_disparity(disparity: np.ndarray, sigma: float) -> np.ndarray:
