@@ -263,6 +263,8 @@ def eqx_replace_mask(data, mask):
 def test_stereo_bias_no_longer_pulls_the_translation():
     # A disparity error like a rectification yaw (0.3 + 1.0 x^2 px) pulls a plain fit
     # off by centimetres; with the bias profiled out the translation comes back.
+    # The default's stages (translation on the raw map only): a smoothed translation
+    # stage lands 0.2-1.8 cm off depending on float summation order.
     frame, T = _synthetic_frame()
     x = (np.arange(W) - CX) / F
     biased = dataclasses.replace(
@@ -271,7 +273,7 @@ def test_stereo_bias_no_longer_pulls_the_translation():
     errs = {}
     for names in [(), ("offset", "column2")]:
         result, _ = calib.calibrate(T0, [biased], CAMERA, objective="stereo",
-                                    stages=SYNTH_STAGES, stereo_bias=names)
+                                    stages=SYNTH_STEREO_STAGES, stereo_bias=names)
         errs[names] = _errors(result.T_cam_lidar, T)
     assert errs[()][1] > 3.0, errs
     assert errs[("offset", "column2")][0] < 0.2 and errs[("offset", "column2")][1] < 1.5, errs

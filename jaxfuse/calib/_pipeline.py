@@ -158,45 +158,65 @@ def _bias_mask(names) -> np.ndarray:
     return np.array([float(n in names) for n in STEREO_BIAS], np.float32)
 
 
-def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera):
+def _compact(term: Term, T, camera, arrays, at_least=0):
+    """``arrays`` (lists, one ``(n_i, ...)`` array per frame, aligned with the rows of
+    ``term.data``) cut to the points ``term`` keeps at ``T`` (see :func:`_visible_at`),
+    padded to a common bucket of at least ``at_least``, and their ``(frames, n)`` mask.
+    Masked-out points cost solver work without changing a residual (two thirds of
+    KITTI's stereo set)."""
+    keep = np.asarray(_visible_at(T, term, camera).data.mask)
+    cut = [[a[k[:len(a)]] for a, k in zip(arr, keep)] for arr in arrays]
+    n = max(_bucket(max(len(c) for c in cut[0])), at_least)
+    mask = _pad([np.ones(len(c), bool) for c in cut[0]], n, False)
+    return [_pad(c, n) for c in cut], mask
+
+
+def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, sizes=None):
     """Terms of one stage, all frames pooled (leading frame axis), restricted to the
-    points valid at ``T`` (stereo: on measured disparity, away from its holes)."""
+    points valid at ``T`` (stereo: on measured disparity, away from its holes).
+    ``sizes``: the padded lengths of an earlier stage's terms, the least these get
+    (later stages keep fewer points; equal shapes share one compile)."""
+    sizes = list(sizes or (0, 0))
     loss = GemanMcClure if stage.redescending else Cauchy
     terms = []
     if "stereo" in kind:
-        n = _bucket(max(int(s.sum()) for s in sel))
-        pts = _pad([np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)], n)
+        pts = [np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)]
+        n = _bucket(max(len(p) for p in pts))
         Tn = np.asarray(T, np.float64)
         K = np.asarray(camera.K, np.float64)
-        mask = _pad([unoccluded(np.asarray(f.points, np.float64)[s] @ Tn[:3, :3].T + Tn[:3, 3],
+        mask = _pad([unoccluded(p.astype(np.float64) @ Tn[:3, :3].T + Tn[:3, 3],
                                 K, (camera.width, camera.height), radius=round(4 * px))
-                     for f, s in zip(frames, sel)], n, False)
+                     for p in pts], n, False)
         maps = [fill_disparity(smooth_disparity(f.disparity, stage.smooth * px))
                 for f in frames]
-        disp = np.stack([m[0] for m in maps])
         fb = np.array([f.focal_baseline for f in frames], np.float32)
         k = len(frames)
-        data = StereoData(jnp.asarray(pts), jnp.asarray(mask),
+        data = StereoData(jnp.asarray(_pad(pts, n)), jnp.asarray(mask),
                           jnp.asarray(np.stack([np.where(m[1], m[0], np.nan) for m in maps])),
                           jnp.asarray(fb), jnp.asarray(np.tile(bias, (k, 1))),
                           jnp.full((k,), stage.scale, jnp.float32))
-        data = _visible_at(T, Term(stereo_residuals, data, frames=True), camera).data
-        data = eqx.tree_at(lambda d: d.disparity, data, jnp.asarray(disp))
+        (pts,), mask = _compact(Term(stereo_residuals, data, frames=True), T, camera, [pts],
+                                sizes.pop(0))
+        data = eqx.tree_at(lambda d: (d.points, d.mask, d.disparity), data,
+                           (jnp.asarray(pts), jnp.asarray(mask),
+                            jnp.asarray(np.stack([m[0] for m in maps]))))
         terms.append(Term(stereo_residuals, data, loss(stage.scale),
                           outside=jnp.float32(2.0 * stage.scale), frames=True))
     if "edges" in kind:
         n = _bucket(max(len(e) for e in edges))
-        pts = _pad(edges, n)
-        mask = _pad([np.ones(len(e), bool) for e in edges], n, False)
         sigma = max(stage.smooth, 1.0) * px
         far = 3 * sigma + 5
         dist = np.stack([edge_distance(f.image, sigma=sigma, blur=px, max_distance=far)
                          for f in frames])
+        data = EdgeData(jnp.asarray(_pad(edges, n)),
+                        jnp.asarray(_pad([np.ones(len(e), bool) for e in edges], n, False)),
+                        jnp.asarray(dist))
+        (pts,), mask = _compact(Term(edge_residuals, data, frames=True), T, camera, [edges],
+                                sizes.pop(0))
         data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
-        terms.append(_visible_at(T, Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
-                                         weight=jnp.float32(edge_weight),
-                                         outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px),
-                                         frames=True), camera))
+        terms.append(Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
+                          weight=jnp.float32(edge_weight),
+                          outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px), frames=True))
     return terms
 
 
@@ -234,8 +254,10 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         edges = [lidar_edges(f.points, f.rings) for f in frames]
         edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
     T = jnp.asarray(T0, jnp.float32)
+    sizes = None
     for i, stage in enumerate(stages):
-        terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera)
+        terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, sizes)
+        sizes = [t.data.mask.shape[-1] for t in terms]
         if i == 0 and search_deg > 0:
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
                                    span_deg=search_deg)
