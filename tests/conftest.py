@@ -10,6 +10,10 @@ import pytest
 
 _REPO = Path(__file__).resolve().parent.parent
 
+# CLI runs in tests (and their subprocesses) leave nothing in the user's compile cache;
+# tests/test_compile_cache.py turns it on where it checks it.
+os.environ.setdefault("JAXFUSE_CACHE_DIR", "")
+
 
 def _data_root() -> Path | None:
     env = os.environ.get("JAXFUSE_DATA")
