@@ -107,9 +107,11 @@ def depth_image(proj: Projection, camera: PinholeCamera) -> tuple[jax.Array, jax
 
 
 def visible(proj: Projection, camera: PinholeCamera, *, radius: int = 1,
-            tolerance: float = 0.05) -> jax.Array:
-    """``(N,)`` bool: valid and not hidden, i.e. no point with depth below
-    ``depth / (1 + tolerance)`` projects within ``radius`` pixels (a square window)."""
+            tolerance: float = 0.05, min_gap: float = 0.0) -> jax.Array:
+    """``(N,)`` bool: valid and not hidden, i.e. no valid point nearer by more than
+    ``max(min_gap, tolerance * its depth)`` metres projects within ``radius`` pixels
+    (a square window). A z-buffer test: lidar-camera parallax shows the camera a
+    nearer surface where the lidar saw a farther one."""
     if not isinstance(radius, (int, np.integer)) or radius < 0:
         raise ValueError(f"radius must be a non-negative int (pixels), got {radius!r}")
     depth, mask = depth_image(proj, camera)
@@ -118,7 +120,8 @@ def visible(proj: Projection, camera: PinholeCamera, *, radius: int = 1,
     nearest = jax.lax.reduce_window(zbuf, jnp.inf, jax.lax.min, (size, size), (1, 1), "SAME")
     row, col = _pixel_index(proj, camera)
     own = jax.lax.stop_gradient(proj.depth)
-    return proj.valid & (own <= nearest[row, col] * (1.0 + tolerance))
+    near = nearest[row, col]
+    return proj.valid & (own <= jnp.maximum(near + min_gap, near * (1.0 + tolerance)))
 
 
 def sample_bilinear(image, uv) -> jax.Array:

@@ -281,7 +281,7 @@ def test_stereo_bias_no_longer_pulls_the_translation():
         calib.calibrate(T0, [biased], CAMERA, objective="stereo", stereo_bias=("yaw",))
 
 
-def test_fill_disparity_and_occlusion_test():
+def test_fill_disparity():
     disp = np.arange(60, dtype=np.float32).reshape(6, 10) + 1
     disp[2:4, 3:5] = np.nan
     filled, support = calib.fill_disparity(disp, margin=1)
@@ -292,11 +292,6 @@ def test_fill_disparity_and_occlusion_test():
     ref[1:5, 2:6] = False
     ref[[0, -1], :] = ref[:, [0, -1]] = True  # the image border is not a hole
     np.testing.assert_array_equal(support, ref & np.isfinite(disp))
-    # z-buffer: a point 2 px beside a much nearer one is hidden; far apart, both seen
-    K = np.array([[100.0, 0, 50], [0, 100.0, 40]])
-    pts = np.array([[0.0, 0, 5], [0.1, 0, 10.0], [0.5, 0.0, 5.2], [2.0, 0, 10], [0, 0, 5.1]])
-    ok = calib.unoccluded(pts, K, (100, 80), radius=3)
-    np.testing.assert_array_equal(ok, [True, False, True, True, True])
 
 
 # ----------------------------------------------------------------------------- refinement

@@ -105,6 +105,22 @@ def test_jit_vmap_and_gradients():
     assert np.isfinite(g).all() and np.abs(g).sum() > 0
 
 
+def test_visible_hides_points_behind_nearer_ones():
+    # camera-frame points (identity extrinsic), 100 px focal: a point 2 px beside a much
+    # nearer one is hidden, one far apart is seen; min_gap spares a surface's own slope
+    cam = PinholeCamera.from_matrix(np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]]),
+                                    width=100, height=80)
+    pts = np.array([[0.0, 0, 5], [0.1, 0, 10.0], [0.5, 0, 5.2], [2.0, 0, 10], [0, 0, 5.28]],
+                   np.float32)
+    proj = cz.project_points(pts, np.eye(4), cam)
+    np.testing.assert_array_equal(cz.visible(proj, cam, radius=3),
+                                  [True, False, True, True, False])
+    np.testing.assert_array_equal(cz.visible(proj, cam, radius=3, min_gap=0.3),
+                                  [True, False, True, True, True])
+    np.testing.assert_array_equal(cz.visible(proj, cam, radius=0),  # same pixel only
+                                  [True, True, True, True, False])
+
+
 def test_bad_input():
     pts = np.zeros((5, 3), np.float32)
     with pytest.raises(ValueError, match="points"):

@@ -23,7 +23,6 @@ from ._prepare import edge_distance as edge_distance
 from ._prepare import fill_disparity as fill_disparity
 from ._prepare import lidar_edges as lidar_edges
 from ._prepare import smooth_disparity as smooth_disparity
-from ._prepare import unoccluded as unoccluded
 from ._refine import AXES as AXES
 from ._refine import STATUS as STATUS
 from ._refine import CalibResult as CalibResult

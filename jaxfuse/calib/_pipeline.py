@@ -15,12 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import PinholeCamera, invert, se3_log
+from ..colorize import visible
+from ..geometry import PinholeCamera, Projection, invert, project, se3_log, transform_points
 from ..stereo._disparity import to_grey
 from ._losses import Cauchy, GemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)
-from ._prepare import edge_distance, fill_disparity, lidar_edges, smooth_disparity, unoccluded
+from ._prepare import edge_distance, fill_disparity, lidar_edges, smooth_disparity
 from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
 
@@ -158,17 +159,16 @@ def _bias_mask(names) -> np.ndarray:
     return np.array([float(n in names) for n in STEREO_BIAS], np.float32)
 
 
-def _compact(term: Term, T, camera, arrays, at_least=0):
-    """``arrays`` (lists, one ``(n_i, ...)`` array per frame, aligned with the rows of
-    ``term.data``) cut to the points ``term`` keeps at ``T`` (see :func:`_visible_at`),
-    padded to a common bucket of at least ``at_least``, and their ``(frames, n)`` mask.
-    Masked-out points cost solver work without changing a residual (two thirds of
-    KITTI's stereo set)."""
+def _compact(term: Term, T, camera, points, at_least=0):
+    """``points`` (one ``(n_i, 3)`` array per frame, aligned with the rows of
+    ``term.data``) cut to those ``term`` keeps at ``T`` (see :func:`_visible_at`) and
+    padded to a common bucket of at least ``at_least``: ``(frames, n, 3)`` and its
+    ``(frames, n)`` mask. Masked-out points cost solver work without changing a
+    residual (two thirds of KITTI's stereo set)."""
     keep = np.asarray(_visible_at(T, term, camera).data.mask)
-    cut = [[a[k[:len(a)]] for a, k in zip(arr, keep)] for arr in arrays]
-    n = max(_bucket(max(len(c) for c in cut[0])), at_least)
-    mask = _pad([np.ones(len(c), bool) for c in cut[0]], n, False)
-    return [_pad(c, n) for c in cut], mask
+    cut = [p[k[:len(p)]] for p, k in zip(points, keep)]
+    n = max(_bucket(max(len(c) for c in cut)), at_least)
+    return _pad(cut, n), _pad([np.ones(len(c), bool) for c in cut], n, False)
 
 
 def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, sizes=None):
@@ -182,21 +182,19 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, si
     if "stereo" in kind:
         pts = [np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)]
         n = _bucket(max(len(p) for p in pts))
-        Tn = np.asarray(T, np.float64)
-        K = np.asarray(camera.K, np.float64)
-        mask = _pad([unoccluded(p.astype(np.float64) @ Tn[:3, :3].T + Tn[:3, 3],
-                                K, (camera.width, camera.height), radius=round(4 * px))
-                     for p in pts], n, False)
+        padded = jnp.asarray(_pad(pts, n))
+        mask = _unhidden(T, padded, jnp.asarray(_pad([np.ones(len(p), bool) for p in pts], n,
+                                                      False)), camera, round(4 * px))
         maps = [fill_disparity(smooth_disparity(f.disparity, stage.smooth * px))
                 for f in frames]
         fb = np.array([f.focal_baseline for f in frames], np.float32)
         k = len(frames)
-        data = StereoData(jnp.asarray(_pad(pts, n)), jnp.asarray(mask),
+        data = StereoData(padded, mask,
                           jnp.asarray(np.stack([np.where(m[1], m[0], np.nan) for m in maps])),
                           jnp.asarray(fb), jnp.asarray(np.tile(bias, (k, 1))),
                           jnp.full((k,), stage.scale, jnp.float32))
-        (pts,), mask = _compact(Term(stereo_residuals, data, frames=True), T, camera, [pts],
-                                sizes.pop(0))
+        pts, mask = _compact(Term(stereo_residuals, data, frames=True), T, camera, pts,
+                             sizes.pop(0))
         data = eqx.tree_at(lambda d: (d.points, d.mask, d.disparity), data,
                            (jnp.asarray(pts), jnp.asarray(mask),
                             jnp.asarray(np.stack([m[0] for m in maps]))))
@@ -211,8 +209,8 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, si
         data = EdgeData(jnp.asarray(_pad(edges, n)),
                         jnp.asarray(_pad([np.ones(len(e), bool) for e in edges], n, False)),
                         jnp.asarray(dist))
-        (pts,), mask = _compact(Term(edge_residuals, data, frames=True), T, camera, [edges],
-                                sizes.pop(0))
+        pts, mask = _compact(Term(edge_residuals, data, frames=True), T, camera, edges,
+                             sizes.pop(0))
         data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
         terms.append(Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
                           weight=jnp.float32(edge_weight),
@@ -268,6 +266,18 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
             progress(i, result)
     c0, _ = cost(jnp.asarray(T0, jnp.float32), terms, camera)
     return _relative_to(result, T0, c0), kind
+
+
+@eqx.filter_jit
+def _unhidden(T, points, mask, camera, radius: int):
+    """``(frames, n)`` bool: the masked-in points not hidden at ``T`` behind a nearer
+    one within ``radius`` pixels (nearer by 0.3 m or 5 %): the camera may not see them,
+    and stereo matching fattens the foreground over them."""
+    def one(p, m):
+        proj = project(transform_points(T, p), camera, min_depth=0.5)
+        proj = Projection(proj.uv, proj.depth, proj.valid & m)
+        return visible(proj, camera, radius=radius, tolerance=0.05, min_gap=0.3)
+    return jax.vmap(one)(points, mask)
 
 
 @eqx.filter_jit

@@ -11,8 +11,7 @@ import numpy as np
 
 from ..stereo._disparity import to_grey
 
-__all__ = ["edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity",
-           "unoccluded"]
+__all__ = ["edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity"]
 
 
 def _blur_valid(disparity: np.ndarray, valid: np.ndarray, sigma: float):
@@ -69,33 +68,6 @@ def fill_disparity(disparity: np.ndarray, *, margin: int = 2) -> tuple[np.ndarra
     size = 2 * int(margin) + 1
     support = cv2.erode(valid.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
     return filled, support
-
-
-def unoccluded(points_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
-               radius: int = 4, rel_gap: float = 0.05, min_gap: float = 0.3) -> np.ndarray:
-    """``(N,)`` bool: points (camera frame, metres) with no much nearer point close by
-    in the image (a z-buffer test).
-
-    A point is dropped when another point within ``radius`` pixels is nearer by more
-    than ``max(min_gap, rel_gap * depth)``: the camera may not see it (lidar-camera
-    parallax), and stereo matching fattens the foreground over it. ``size`` is the
-    image's ``(width, height)``; points out of the image count as unoccluded.
-    """
-    p = np.asarray(points_cam, np.float64)
-    w, h = size
-    z = p[:, 2]
-    zs = np.where(z > 1e-6, z, 1.0)
-    u = np.round(K[0, 0] * p[:, 0] / zs + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * p[:, 1] / zs + K[1, 2]).astype(np.int64)
-    inside = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    zbuf = np.full((h, w), np.inf, np.float32)
-    np.minimum.at(zbuf, (v[inside], u[inside]), z[inside].astype(np.float32))
-    size_k = 2 * int(radius) + 1
-    near = cv2.erode(zbuf, np.ones((size_k, size_k), np.uint8), borderValue=np.inf)
-    out = np.ones(len(p), bool)
-    zi = z[inside]
-    out[inside] = near[v[inside], u[inside]] >= zi - np.maximum(min_gap, rel_gap * zi)
-    return out
 
 
 def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float = 30.0,
