@@ -281,6 +281,32 @@ def test_stereo_bias_no_longer_pulls_the_translation():
         calib.calibrate(T0, [biased], CAMERA, objective="stereo", stereo_bias=("yaw",))
 
 
+def _wall_scan(reflectance):
+    """Three rings over a flat wall 10 m ahead (0.2 deg steps), ``reflectance(azimuth_deg)``."""
+    az = np.deg2rad(np.arange(-10.0, 10.0, 0.2))
+    el = np.deg2rad([-1.0, 0.0, 1.0])
+    e, a = np.meshgrid(el, az, indexing="ij")
+    d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
+    pts = d * (10.0 / d[:, :1])  # the plane x = 10 m
+    return pts, np.repeat(np.arange(3), len(az)), reflectance(np.degrees(a).ravel())
+
+
+def test_lidar_edges_on_reflectance_steps():
+    # a paint stripe at azimuth 0-2 deg on a wall with no depth edge: two edges per ring,
+    # halfway between the returns either side of each step; noise below the contrast is not
+    pts, rings, refl = _wall_scan(lambda a: np.where((a > 0.05) & (a < 2.05), 0.9, 0.1)
+                                  + 0.05 * np.sin(7.0 * a))
+    assert len(calib.lidar_edges(pts, rings)) == 0
+    found = calib.lidar_edges(pts, rings, intensity=refl)
+    az = np.degrees(np.arctan2(found[:, 1], found[:, 0]))
+    np.testing.assert_allclose(np.sort(az), np.repeat([0.1, 2.1], 3), atol=1e-4)
+    np.testing.assert_allclose(found[:, 0], 10.0, atol=1e-3)
+    _, _, faint = _wall_scan(lambda a: np.where((a > 0.05) & (a < 2.05), 0.9, 0.7))
+    assert len(calib.lidar_edges(pts, rings, intensity=faint)) == 0  # 0.2 of the 99th pct
+    with pytest.raises(ValueError, match="intensity must have shape"):
+        calib.lidar_edges(pts, rings, intensity=refl[:-1])
+
+
 def test_fill_disparity():
     disp = np.arange(60, dtype=np.float32).reshape(6, 10) + 1
     disp[2:4, 3:5] = np.nan
@@ -395,10 +421,9 @@ def test_cli_refines_perturbed_kitti_calibration(kitti_root, tmp_path, capsys):
     src, new = (root / "calib" / "000000.txt").read_text().splitlines(), out.read_text().splitlines()
     assert [a == b for a, b in zip(src, new)] == [not a.startswith("Tr_velo_to_cam") for a in src]
     rot, trans = _errors(read_kitti_calib(out).T_cam_velo(2), T_ref)
-    assert rot < 0.4, rot
-    # Forward translation is weakly observable on one frame and drifts (see the
-    # benchmark: 15-20 cm from a 10 cm start); this bound only catches a runaway.
-    assert trans < 25.0, trans
+    # measured 0.026 deg, 4.9 cm: the stereo term's own minimum lies about 4 cm from
+    # the given calibration on this frame (benchmarks/calib_eval.md)
+    assert rot < 0.2 and trans < 7.0, (rot, trans)
 
 
 def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
@@ -414,6 +439,20 @@ def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
     ref = read_opencalib_extrinsic(next(folder.glob("*-extrinsic.json")))
     rot, trans = _errors(read_opencalib_extrinsic(out), ref)
     assert rot < 0.5 and trans < 10.0, (rot, trans)
+
+
+def test_reflectance_edges_pull_opencalib_translation_in(data_root):
+    # one camera, edges objective, from 2 deg / 10 cm: the depth edges alone end about
+    # 8 cm from the given calibration (benchmarks/calib_eval.md); with the lidar's
+    # reflectance edges about 5.5 cm
+    folder = data_root / "opencalib" / "auto_calib"
+    if not folder.is_dir():
+        pytest.skip("OpenCalib sample not found")
+    frame, camera, T_ref, _ = calib.from_opencalib(folder)
+    T0 = _perturb(T_ref, 2.0, 10.0, 0)
+    result, used = calib.calibrate(T0, [frame], camera)
+    rot, trans = _errors(result.T_cam_lidar, T_ref)
+    assert used == "edges" and rot < 0.2 and trans < 6.5, (rot, trans)
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):

@@ -249,7 +249,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg), kind
     edges = None
     if "edges" in kind:
-        edges = [lidar_edges(f.points, f.rings) for f in frames]
+        edges = [lidar_edges(f.points, f.rings, intensity=f.intensity) for f in frames]
         edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
     T = jnp.asarray(T0, jnp.float32)
     sizes = None

@@ -95,10 +95,11 @@ def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float 
     return dist
 
 
-def lidar_edges(points: np.ndarray, rings: np.ndarray, *, min_jump: float = 0.5,
-                rel_jump: float = 0.1, max_gap_deg: float = 1.0,
-                across_rings: bool = True) -> np.ndarray:
-    """``(M, 3)`` points on the near side of the depth discontinuities of a scan.
+def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray | None = None,
+                min_jump: float = 0.5, rel_jump: float = 0.1, max_gap_deg: float = 1.0,
+                across_rings: bool = True, min_contrast: float = 0.25) -> np.ndarray:
+    """``(M, 3)`` points on the depth discontinuities of a scan, and on its reflectance
+    edges when ``intensity`` ``(N,)`` is given.
 
     A pair of neighbouring returns is an edge when the far one is farther by more than
     ``max(min_jump, rel_jump * range)`` metres. Neighbours are consecutive points of a
@@ -110,6 +111,13 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, min_jump: float = 0.5,
     between them: the foreground return itself would sit up to a whole ring spacing
     (about 5 px on KITTI) inside the object and bias the fit. ``across_rings=False``
     keeps only the edges found along rings.
+
+    Reflectance edges (paint, door frames, number plates: texture the camera sees too,
+    often on near, flat surfaces that have no depth edge) are found along rings: where
+    the mean reflectance (scaled by its 99th percentile) of two consecutive returns
+    differs from that of the next two by more than ``min_contrast`` (and most there),
+    over a surface with no range step above ``rel_jump / 2`` of the range. Each is
+    placed halfway between the two middle returns.
     """
     points = np.asarray(points, dtype=np.float64)[:, :3] if np.ndim(points) == 2 else None
     rings = np.asarray(rings)
@@ -158,4 +166,32 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, min_jump: float = 0.5,
     n, f = np.concatenate(near_idx), np.concatenate(far_idx)
     mid = ps[n] / rs[n, None] + ps[f] / rs[f, None]
     mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-    return (mid * rs[n, None]).astype(np.float32)
+    out = [mid * rs[n, None]]
+    if intensity is not None:
+        inten = np.asarray(intensity, np.float64)
+        if inten.shape != (len(points),):
+            raise ValueError(f"intensity must have shape ({len(points)},), got {inten.shape}")
+        out.append(_reflectance_edges(ps, rs, azs, rg, inten[order], gap, 0.5 * rel_jump,
+                                      min_contrast))
+    return np.concatenate(out).astype(np.float32)
+
+
+def _reflectance_edges(ps, rs, azs, rg, inten, gap, rel_step, min_contrast, k=2):
+    """Midpoints between returns ``i - 1`` and ``i`` (arrays sorted by ring, then
+    azimuth) where the mean reflectance of the ``k`` returns before and the ``k`` from
+    ``i`` on differ by more than ``min_contrast``, all ``2k`` on one ring, at most
+    ``gap`` radians apart and with range steps below ``rel_step`` times the range."""
+    if len(rs) < 2 * k:
+        return np.zeros((0, 3))
+    inten = inten / max(float(np.percentile(inten, 99)), 1e-12)
+    smooth = ((rg[1:] == rg[:-1]) & (np.abs(azs[1:] - azs[:-1]) <= gap)
+              & (np.abs(rs[1:] - rs[:-1]) <= rel_step * rs[:-1]))
+    i = np.arange(k, len(rs) - k + 1)
+    # steps i-k .. i+k-2 join the 2k returns
+    joined = np.lib.stride_tricks.sliding_window_view(smooth, 2 * k - 1).all(axis=1)
+    c = np.concatenate([[0.0], np.cumsum(inten)])
+    contrast = np.where(joined, np.abs(c[i + k] - 2 * c[i] + c[i - k]) / k, 0.0)
+    # a step also shows, weaker, one return either side: keep the peak only
+    peak = (contrast >= np.r_[0.0, contrast[:-1]]) & (contrast > np.r_[contrast[1:], 0.0])
+    e = i[peak & (contrast > min_contrast)]
+    return 0.5 * (ps[e - 1] + ps[e])
