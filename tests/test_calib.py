@@ -292,14 +292,16 @@ def _wall_scan(reflectance):
 
 
 def test_lidar_edges_on_reflectance_steps():
-    # a paint stripe at azimuth 0-2 deg on a wall with no depth edge: two edges per ring,
-    # halfway between the returns either side of each step; noise below the contrast is not
+    # a paint stripe at azimuth 0-2 deg on a wall with no depth edge: each step is marked
+    # halfway between the returns either side of it, and (a strong step) one azimuth step
+    # (0.2 deg) before and after; noise below the contrast is not
     pts, rings, refl = _wall_scan(lambda a: np.where((a > 0.05) & (a < 2.05), 0.9, 0.1)
                                   + 0.05 * np.sin(7.0 * a))
     assert len(calib.lidar_edges(pts, rings)) == 0
     found = calib.lidar_edges(pts, rings, intensity=refl)
     az = np.degrees(np.arctan2(found[:, 1], found[:, 0]))
-    np.testing.assert_allclose(np.sort(az), np.repeat([0.1, 2.1], 3), atol=1e-4)
+    np.testing.assert_allclose(np.sort(az), np.repeat([-0.1, 0.1, 0.3, 1.9, 2.1, 2.3], 3),
+                               atol=1e-4)
     np.testing.assert_allclose(found[:, 0], 10.0, atol=1e-3)
     _, _, faint = _wall_scan(lambda a: np.where((a > 0.05) & (a < 2.05), 0.9, 0.7))
     assert len(calib.lidar_edges(pts, rings, intensity=faint)) == 0  # 0.2 of the 99th pct
@@ -444,7 +446,7 @@ def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
 def test_reflectance_edges_pull_opencalib_translation_in(data_root):
     # one camera, edges objective, from 2 deg / 10 cm: the depth edges alone end about
     # 8 cm from the given calibration (benchmarks/calib_eval.md); with the lidar's
-    # reflectance edges about 5.5 cm
+    # reflectance edges about 4 cm
     folder = data_root / "opencalib" / "auto_calib"
     if not folder.is_dir():
         pytest.skip("OpenCalib sample not found")
@@ -452,7 +454,7 @@ def test_reflectance_edges_pull_opencalib_translation_in(data_root):
     T0 = _perturb(T_ref, 2.0, 10.0, 0)
     result, used = calib.calibrate(T0, [frame], camera)
     rot, trans = _errors(result.T_cam_lidar, T_ref)
-    assert used == "edges" and rot < 0.2 and trans < 6.5, (rot, trans)
+    assert used == "edges" and rot < 0.2 and trans < 6.0, (rot, trans)
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):

@@ -115,9 +115,12 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
     Reflectance edges (paint, door frames, number plates: texture the camera sees too,
     often on near, flat surfaces that have no depth edge) are found along rings: where
     the mean reflectance (scaled by its 99th percentile) of two consecutive returns
-    differs from that of the next two by more than ``min_contrast`` (and most there),
-    over a surface with no range step above ``rel_jump / 2`` of the range. Each is
-    placed halfway between the two middle returns.
+    differs from that of the next two by more than ``min_contrast``, over a surface
+    with no range step above ``rel_jump / 2`` of the range, halfway between the two
+    middle returns. The windows either side of a step see half its contrast, so a
+    step of more than twice ``min_contrast`` is marked three times, one azimuth step
+    apart: strong steps weigh more (measured better on both shared rigs than one mark
+    per step, ``benchmarks/calib_eval.md``).
     """
     points = np.asarray(points, dtype=np.float64)[:, :3] if np.ndim(points) == 2 else None
     rings = np.asarray(rings)
@@ -190,8 +193,6 @@ def _reflectance_edges(ps, rs, azs, rg, inten, gap, rel_step, min_contrast, k=2)
     # steps i-k .. i+k-2 join the 2k returns
     joined = np.lib.stride_tricks.sliding_window_view(smooth, 2 * k - 1).all(axis=1)
     c = np.concatenate([[0.0], np.cumsum(inten)])
-    contrast = np.where(joined, np.abs(c[i + k] - 2 * c[i] + c[i - k]) / k, 0.0)
-    # a step also shows, weaker, one return either side: keep the peak only
-    peak = (contrast >= np.r_[0.0, contrast[:-1]]) & (contrast > np.r_[contrast[1:], 0.0])
-    e = i[peak & (contrast > min_contrast)]
+    contrast = np.abs(c[i + k] - 2 * c[i] + c[i - k]) / k
+    e = i[joined & (contrast > min_contrast)]
     return 0.5 * (ps[e - 1] + ps[e])
