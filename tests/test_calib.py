@@ -282,20 +282,22 @@ def test_stereo_bias_no_longer_pulls_the_translation():
 
 
 def _wall_scan(reflectance):
-    """Three rings over a flat wall 10 m ahead (0.2 deg steps), ``reflectance(azimuth_deg)``."""
+    """Three rings (elevation -1, 0, 1 deg) over a flat wall 10 m ahead (0.2 deg steps),
+    ``reflectance(azimuth_deg, elevation_deg)``."""
     az = np.deg2rad(np.arange(-10.0, 10.0, 0.2))
     el = np.deg2rad([-1.0, 0.0, 1.0])
     e, a = np.meshgrid(el, az, indexing="ij")
     d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
     pts = d * (10.0 / d[:, :1])  # the plane x = 10 m
-    return pts, np.repeat(np.arange(3), len(az)), reflectance(np.degrees(a).ravel())
+    return pts, np.repeat(np.arange(3), len(az)), reflectance(np.degrees(a).ravel(),
+                                                              np.degrees(e).ravel())
 
 
 def test_lidar_edges_on_reflectance_steps():
     # a paint stripe at azimuth 0-2 deg on a wall with no depth edge: each step is marked
     # halfway between the returns either side of it, and (a strong step) one azimuth step
     # (0.2 deg) before and after; noise below the contrast is not
-    pts, rings, refl = _wall_scan(lambda a: np.where((a > 0.05) & (a < 2.05), 0.9, 0.1)
+    pts, rings, refl = _wall_scan(lambda a, e: np.where((a > 0.05) & (a < 2.05), 0.9, 0.1)
                                   + 0.05 * np.sin(7.0 * a))
     assert len(calib.lidar_edges(pts, rings)) == 0
     found = calib.lidar_edges(pts, rings, intensity=refl)
@@ -303,8 +305,16 @@ def test_lidar_edges_on_reflectance_steps():
     np.testing.assert_allclose(np.sort(az), np.repeat([-0.1, 0.1, 0.3, 1.9, 2.1, 2.3], 3),
                                atol=1e-4)
     np.testing.assert_allclose(found[:, 0], 10.0, atol=1e-3)
-    _, _, faint = _wall_scan(lambda a: np.where((a > 0.05) & (a < 2.05), 0.9, 0.7))
+    _, _, faint = _wall_scan(lambda a, e: np.where((a > 0.05) & (a < 2.05), 0.9, 0.7))
     assert len(calib.lidar_edges(pts, rings, intensity=faint)) == 0  # 0.2 of the 99th pct
+    # a horizontal band (the upper two rings bright): marked between the rings, at
+    # elevation -0.5 deg, where the contrast is over twice min_contrast
+    _, _, band = _wall_scan(lambda a, e: np.where(e > -0.5, 0.9, 0.3))
+    found = calib.lidar_edges(pts, rings, intensity=band)
+    el = np.degrees(np.arctan2(found[:, 2], np.hypot(found[:, 0], found[:, 1])))
+    assert len(found) == 100 and np.allclose(el, -0.5, atol=0.01), (len(found), el)
+    assert len(calib.lidar_edges(pts, rings, intensity=band, across_rings=False)) == 0
+    assert len(calib.lidar_edges(pts, rings, intensity=band, min_contrast=0.35)) == 0
     with pytest.raises(ValueError, match="intensity must have shape"):
         calib.lidar_edges(pts, rings, intensity=refl[:-1])
 

@@ -113,14 +113,16 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
     keeps only the edges found along rings.
 
     Reflectance edges (paint, door frames, number plates: texture the camera sees too,
-    often on near, flat surfaces that have no depth edge) are found along rings: where
+    often on near, flat surfaces that have no depth edge) are found along rings, where
     the mean reflectance (scaled by its 99th percentile) of two consecutive returns
     differs from that of the next two by more than ``min_contrast``, over a surface
     with no range step above ``rel_jump / 2`` of the range, halfway between the two
     middle returns. The windows either side of a step see half its contrast, so a
     step of more than twice ``min_contrast`` is marked three times, one azimuth step
     apart: strong steps weigh more (measured better on both shared rigs than one mark
-    per step, ``benchmarks/calib_eval.md``).
+    per step, ``benchmarks/calib_eval.md``). Across rings (unless ``across_rings`` is
+    False) a step needs twice the contrast, between three-return means of a ring and
+    the next (see :func:`_reflectance_edges`).
     """
     points = np.asarray(points, dtype=np.float64)[:, :3] if np.ndim(points) == 2 else None
     rings = np.asarray(rings)
@@ -156,9 +158,11 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
         j = np.where(np.abs(azs[lo:hi] - az_o[j - 1]) < np.abs(azs[lo:hi] - az_o[j]), j - 1, j)
         return np.where(np.abs(azs[lo:hi] - az_o[j]) <= gap, c + j, -1)
 
+    below = np.full(len(rs), -1)  # the azimuth-nearest return of the next ring
     for ring, (lo, hi) in (bounds.items() if across_rings else ()):
         idx = np.arange(lo, hi)
         up, down = nearest(lo, hi, ring - 1), nearest(lo, hi, ring + 1)
+        below[lo:hi] = down
         ok = (up >= 0) & (down >= 0)
         step_up = np.where(ok, rs[up] - rs[lo:hi], 0.0)
         step_down = np.where(ok, rs[down] - rs[lo:hi], 0.0)
@@ -174,25 +178,38 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
         inten = np.asarray(intensity, np.float64)
         if inten.shape != (len(points),):
             raise ValueError(f"intensity must have shape ({len(points)},), got {inten.shape}")
-        out.append(_reflectance_edges(ps, rs, azs, rg, inten[order], gap, 0.5 * rel_jump,
-                                      min_contrast))
+        inten = inten[order] / max(float(np.percentile(inten, 99)), 1e-12)
+        out += _reflectance_edges(ps, rs, azs, rg, inten, below, gap, 0.5 * rel_jump,
+                                  min_contrast)
     return np.concatenate(out).astype(np.float32)
 
 
-def _reflectance_edges(ps, rs, azs, rg, inten, gap, rel_step, min_contrast, k=2):
-    """Midpoints between returns ``i - 1`` and ``i`` (arrays sorted by ring, then
-    azimuth) where the mean reflectance of the ``k`` returns before and the ``k`` from
-    ``i`` on differ by more than ``min_contrast``, all ``2k`` on one ring, at most
-    ``gap`` radians apart and with range steps below ``rel_step`` times the range."""
+def _reflectance_edges(ps, rs, azs, rg, inten, below, gap, rel_step, min_contrast, k=2):
+    """Reflectance steps of a scan sorted by ring, then azimuth (``inten`` scaled to
+    about ``[0, 1]``; ``below[i]``: the index of the next ring's azimuth-nearest return,
+    -1 for none). Along a ring: midpoints between returns ``i - 1`` and ``i`` where the
+    mean of the ``k`` returns before and of the ``k`` from ``i`` on differ by more than
+    ``min_contrast``, all ``2k`` on one ring, at most ``gap`` radians apart and with
+    range steps below ``rel_step`` times the range. Across rings: midpoints between a
+    return and ``below`` where their means over three returns of their rings differ by
+    more than twice ``min_contrast`` (different lasers, 0.4 deg apart on KITTI, whose
+    reflectance also differs by the lasers' own gains), with the same range test.
+    Returns a list of ``(M, 3)`` arrays."""
     if len(rs) < 2 * k:
-        return np.zeros((0, 3))
-    inten = inten / max(float(np.percentile(inten, 99)), 1e-12)
-    smooth = ((rg[1:] == rg[:-1]) & (np.abs(azs[1:] - azs[:-1]) <= gap)
-              & (np.abs(rs[1:] - rs[:-1]) <= rel_step * rs[:-1]))
+        return []
+    same = rg[1:] == rg[:-1]
+    smooth = same & (np.abs(azs[1:] - azs[:-1]) <= gap) & (np.abs(rs[1:] - rs[:-1]) <= rel_step * rs[:-1])
     i = np.arange(k, len(rs) - k + 1)
     # steps i-k .. i+k-2 join the 2k returns
     joined = np.lib.stride_tricks.sliding_window_view(smooth, 2 * k - 1).all(axis=1)
     c = np.concatenate([[0.0], np.cumsum(inten)])
     contrast = np.abs(c[i + k] - 2 * c[i] + c[i - k]) / k
     e = i[joined & (contrast > min_contrast)]
-    return 0.5 * (ps[e - 1] + ps[e])
+    along = 0.5 * (ps[e - 1] + ps[e])
+    j = np.arange(len(rs))
+    mean3 = (inten + inten[np.where(np.r_[False, same], j - 1, j)]
+             + inten[np.where(np.r_[same, False], j + 1, j)]) / 3.0
+    a, b = j[below >= 0], below[below >= 0]
+    e = ((np.abs(rs[b] - rs[a]) <= rel_step * rs[a])
+         & (np.abs(mean3[b] - mean3[a]) > 2.0 * min_contrast))
+    return [along, 0.5 * (ps[a[e]] + ps[b[e]])]
