@@ -271,8 +271,8 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
 @eqx.filter_jit
 def _unhidden(T, points, mask, camera, radius: int):
     """``(frames, n)`` bool: the masked-in points not hidden at ``T`` behind a nearer
-    one within ``radius`` pixels (nearer by 0.3 m or 5 %): the camera may not see them,
-    and stereo matching fattens the foreground over them."""
+    one within ``radius`` pixels (nearer by more than 0.3 m and 5 %): the camera may
+    not see them, and stereo matching fattens the foreground over them."""
     def one(p, m):
         proj = project(transform_points(T, p), camera, min_depth=0.5)
         proj = Projection(proj.uv, proj.depth, proj.valid & m)

@@ -17,8 +17,9 @@ __all__ = ["edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity"]
 def _blur_valid(disparity: np.ndarray, valid: np.ndarray, sigma: float):
     """Gaussian blurs (``sigma`` pixels) of the valid values and of the validity mask:
     their ratio is the normalised convolution, the second the valid weight. Wide blurs
-    (``sigma`` > 4) run on a map shrunk to 2 px per ``sigma / 2`` and are enlarged
-    back: a 128 px kernel at full size cost 0.2 s per call on a KITTI map."""
+    (``sigma`` > 4) run on a map shrunk by ``sigma // 2`` (a blur of about 2 px there)
+    and are enlarged back: full size, :func:`fill_disparity` took 0.33 s on a KITTI map,
+    now 0.02 s."""
     num = np.where(valid, disparity, 0).astype(np.float32)
     den = valid.astype(np.float32)
     factor = int(sigma // 2) if sigma > 4 else 1
@@ -198,7 +199,8 @@ def _reflectance_edges(ps, rs, azs, rg, inten, below, gap, rel_step, min_contras
     if len(rs) < 2 * k:
         return []
     same = rg[1:] == rg[:-1]
-    smooth = same & (np.abs(azs[1:] - azs[:-1]) <= gap) & (np.abs(rs[1:] - rs[:-1]) <= rel_step * rs[:-1])
+    smooth = (same & (np.abs(azs[1:] - azs[:-1]) <= gap)
+              & (np.abs(rs[1:] - rs[:-1]) <= rel_step * rs[:-1]))
     i = np.arange(k, len(rs) - k + 1)
     # steps i-k .. i+k-2 join the 2k returns
     joined = np.lib.stride_tricks.sliding_window_view(smooth, 2 * k - 1).all(axis=1)
