@@ -317,6 +317,9 @@ def test_lidar_edges_on_reflectance_steps():
     assert len(calib.lidar_edges(pts, rings, intensity=band, min_contrast=0.35)) == 0
     with pytest.raises(ValueError, match="intensity must have shape"):
         calib.lidar_edges(pts, rings, intensity=refl[:-1])
+    with pytest.raises(ValueError, match="intensity contains NaN"):
+        calib.lidar_edges(pts, rings, intensity=np.where(np.arange(len(refl)) == 7, np.nan, refl))
+    assert len(calib.lidar_edges(pts, rings, intensity=np.zeros_like(refl))) == 0
 
 
 def test_fill_disparity():
@@ -377,6 +380,9 @@ def test_free_axes_stay_fixed_and_bad_options_raise():
                         CAMERA, objective="stereo")
     with pytest.raises(ValueError, match="objective must be"):
         calib.calibrate(T0, [frame], CAMERA, objective="icp")
+    bad = dataclasses.replace(frame, intensity=np.full(len(frame.points), np.nan, np.float32))
+    with pytest.raises(ValueError, match="frame 0: intensity must be"):
+        calib.calibrate(T0, [bad], CAMERA)
 
 
 def test_degenerate_directions_are_held_at_the_start():

@@ -146,6 +146,10 @@ def _check(frames, camera):
             raise ValueError(f"frame {i}: points must have shape (N, 3), N > 0, got {pts.shape}")
         if not np.isfinite(pts).all():
             raise ValueError(f"frame {i}: points contain NaN or infinite values")
+        if f.intensity is not None and (np.shape(f.intensity) != (len(pts),)
+                                        or not np.isfinite(f.intensity).all()):
+            raise ValueError(f"frame {i}: intensity must be {len(pts)} finite values (one per "
+                             "point); pass intensity=None to go without")
         if f.image.shape[:2] != (camera.height, camera.width):
             raise ValueError(f"frame {i}: image is {f.image.shape[1]}x{f.image.shape[0]} but "
                              f"the camera is {camera.width}x{camera.height}")

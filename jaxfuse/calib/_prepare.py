@@ -179,9 +179,12 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
         inten = np.asarray(intensity, np.float64)
         if inten.shape != (len(points),):
             raise ValueError(f"intensity must have shape ({len(points)},), got {inten.shape}")
-        inten = inten[order] / max(float(np.percentile(inten, 99)), 1e-12)
-        out += _reflectance_edges(ps, rs, azs, rg, inten, below, gap, 0.5 * rel_jump,
-                                  min_contrast)
+        if not np.isfinite(inten).all():
+            raise ValueError("intensity contains NaN or infinite values")
+        hi = float(np.percentile(inten, 99)) or float(inten.max())
+        if hi > 0:  # else no reflectance to compare
+            out += _reflectance_edges(ps, rs, azs, rg, inten[order] / hi, below, gap,
+                                      0.5 * rel_jump, min_contrast)
     return np.concatenate(out).astype(np.float32)
 
 
