@@ -8,8 +8,8 @@ Pipeline for one scan and one image (batch with ``jax.vmap``):
    and where the distortion polynomial is still monotonic (beyond that, points far
    outside the field of view fold back into the image).
 2. :func:`depth_image`: a sparse depth image, the nearest projected point per pixel.
-3. :func:`visible`: z-buffer test: a point is hidden when a point nearer than
-   ``depth / (1 + tolerance)`` projects within ``radius`` pixels of it.
+3. :func:`visible`: z-buffer test: a point is hidden when a point nearer by more than
+   ``max(min_gap, tolerance * depth)`` projects within ``radius`` pixels of it.
 4. :func:`sample_bilinear`: the colour under each visible point.
 
 :func:`colorize` runs all four. Unlike the paper's node (nearest pixel, no occlusion
@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._sampling import bilinear
 from .geometry import PinholeCamera, Projection, transform_points
 
 __all__ = ["Colors", "colorize", "depth_image", "distort", "project_points",
@@ -133,17 +134,8 @@ def sample_bilinear(image, uv) -> jax.Array:
     if img.ndim != 3:
         raise ValueError(f"image must have shape (H, W) or (H, W, C), got {img.shape}")
     h, w = img.shape[:2]
-    u = jnp.clip(uv[:, 0], 0.0, w - 1.0)
-    v = jnp.clip(uv[:, 1], 0.0, h - 1.0)
-    u0 = jnp.clip(jnp.floor(u), 0, max(w - 2, 0)).astype(jnp.int32)
-    v0 = jnp.clip(jnp.floor(v), 0, max(h - 2, 0)).astype(jnp.int32)
-    u1 = jnp.minimum(u0 + 1, w - 1)
-    v1 = jnp.minimum(v0 + 1, h - 1)
-    a = (u - u0)[:, None]
-    b = (v - v0)[:, None]
-    top = (1 - a) * img[v0, u0] + a * img[v0, u1]
-    bottom = (1 - a) * img[v1, u0] + a * img[v1, u1]
-    return (1 - b) * top + b * bottom
+    uv = jnp.stack([jnp.clip(uv[:, 0], 0.0, w - 1.0), jnp.clip(uv[:, 1], 0.0, h - 1.0)], -1)
+    return bilinear(img, uv)[0]
 
 
 class Colors(NamedTuple):
