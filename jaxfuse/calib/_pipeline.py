@@ -175,12 +175,13 @@ def _compact(term: Term, T, camera, points, at_least=0):
     return _pad(cut, n), _pad([np.ones(len(c), bool) for c in cut], n, False)
 
 
-def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, sizes=None):
+def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, stereo_len=0):
     """Terms of one stage, all frames pooled (leading frame axis), restricted to the
     points valid at ``T`` (stereo: on measured disparity, away from its holes).
-    ``sizes``: the padded lengths of an earlier stage's terms, the least these get
-    (later stages keep fewer points; equal shapes share one compile)."""
-    sizes = list(sizes or (0, 0))
+    The stereo points are cut to those and padded to at least ``stereo_len`` (an
+    earlier stage's length: later stages keep fewer points, and equal shapes share one
+    compile); the edge points (a few thousand, and more of them come into view as the
+    pose improves) keep the run's selection, masked."""
     loss = GemanMcClure if stage.redescending else Cauchy
     terms = []
     if "stereo" in kind:
@@ -198,7 +199,7 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, si
                           jnp.asarray(fb), jnp.asarray(np.tile(bias, (k, 1))),
                           jnp.full((k,), stage.scale, jnp.float32))
         pts, mask = _compact(Term(stereo_residuals, data, frames=True), T, camera, pts,
-                             sizes.pop(0))
+                             stereo_len)
         data = eqx.tree_at(lambda d: (d.points, d.mask, d.disparity), data,
                            (jnp.asarray(pts), jnp.asarray(mask),
                             jnp.asarray(np.stack([m[0] for m in maps]))))
@@ -213,12 +214,10 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, si
         data = EdgeData(jnp.asarray(_pad(edges, n)),
                         jnp.asarray(_pad([np.ones(len(e), bool) for e in edges], n, False)),
                         jnp.asarray(dist))
-        pts, mask = _compact(Term(edge_residuals, data, frames=True), T, camera, edges,
-                             sizes.pop(0))
-        data = EdgeData(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(dist))
-        terms.append(Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
-                          weight=jnp.float32(edge_weight),
-                          outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px), frames=True))
+        terms.append(_visible_at(T, Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
+                                         weight=jnp.float32(edge_weight),
+                                         outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px),
+                                         frames=True), camera))
     return terms
 
 
@@ -256,10 +255,11 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         edges = [lidar_edges(f.points, f.rings, intensity=f.intensity) for f in frames]
         edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
     T = jnp.asarray(T0, jnp.float32)
-    sizes = None
+    stereo_len = 0
     for i, stage in enumerate(stages):
-        terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, sizes)
-        sizes = [t.data.mask.shape[-1] for t in terms]
+        terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera,
+                       stereo_len)
+        stereo_len = terms[0].data.mask.shape[-1] if "stereo" in kind else 0
         if i == 0 and search_deg > 0:
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
                                    span_deg=search_deg)
