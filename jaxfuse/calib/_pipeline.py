@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..colorize import visible
-from ..geometry import PinholeCamera, Projection, invert, project, se3_log, transform_points
+from ..colorize import project_points, visible
+from ..geometry import PinholeCamera, invert, se3_log
 from ..stereo._disparity import to_grey
 from ._losses import Cauchy, GemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
@@ -278,8 +278,8 @@ def _unhidden(T, points, mask, camera, radius: int):
     one within ``radius`` pixels (nearer by more than 0.3 m and 5 %): the camera may
     not see them, and stereo matching fattens the foreground over them."""
     def one(p, m):
-        proj = project(transform_points(T, p), camera, min_depth=0.5)
-        proj = Projection(proj.uv, proj.depth, proj.valid & m)
+        proj = project_points(p, T, camera, min_depth=0.5)
+        proj = proj._replace(valid=proj.valid & m)
         return visible(proj, camera, radius=radius, tolerance=0.05, min_gap=0.3)
     return jax.vmap(one)(points, mask)
 
