@@ -22,7 +22,7 @@ md("""
 `T = T0 @ se3_exp(delta)`, by Levenberg-Marquardt (optimistix) on robust residuals:
 
 * **stereo**: disparity of each projected lidar point minus the SGBM disparity sampled there (pixels);
-* **edges**: distance from each projected lidar depth edge to the nearest image edge (pixels);
+* **edges**: distance from each projected lidar depth or reflectance edge to the nearest image edge (pixels);
 * **mi**: mutual information of lidar reflectance and image grey level (maximised with BFGS).
 
 This notebook uses the shared KITTI frame: the cost landscape around the given calibration, a
@@ -63,7 +63,7 @@ stereo = calib.StereoData(points, jnp.ones(len(points), bool),
                           jnp.float32(frame.focal_baseline), bias, jnp.float32(0.5))
 print("stereo bias at the given calibration (px):",
       np.round(np.asarray(calib.stereo_bias(jnp.asarray(T_ref, jnp.float32), stereo, camera)), 2))
-edge_pts = jnp.asarray(calib.lidar_edges(frame.points, frame.rings))
+edge_pts = jnp.asarray(calib.lidar_edges(frame.points, frame.rings, intensity=frame.intensity))
 edges = calib.EdgeData(edge_pts, jnp.ones(len(edge_pts), bool),
                        jnp.asarray(calib.edge_distance(frame.image, sigma=1.0, max_distance=8.0)))
 terms = {"stereo": [calib.Term(calib.stereo_residuals, stereo, calib.GemanMcClure(0.5), outside=2.0)],
@@ -141,7 +141,8 @@ plt.tight_layout(); plt.show()
 md("""
 ## Errors over seeds
 
-One stereo refinement takes 10-25 s on a 2-core CPU, so the statistics here use the same
+One stereo refinement takes 4-8 s on a 2-core CPU once compiled (about 25 s with
+compilation), so the statistics here use the same
 frame's left image alone (the edge objective, a second or less per refinement once compiled); the
 10-seed statistics of every rig, stereo included, come from `benchmarks/calib_eval.py`.
 """)
@@ -164,9 +165,10 @@ print("seconds per refinement: first %.1f (includes compilation), then median %.
 """)
 
 md("""
-The image-only objective brings the rotation back to a few tenths of a degree, but its
-translation minimum on this frame lies well away from the given calibration (height and
-forward): with one camera and one frame, refine the rotation only (`--rotation-only`).
+The image-only objective (lidar depth and reflectance edges) brings the rotation back to
+about 0.3°, and its translation minimum on this frame lies about 5-6 cm from the given
+calibration (forward, lateral and height), short of what stereo gives: on a scene with few
+edges near the camera, refine the rotation only (`--rotation-only`).
 """)
 
 nb = nbf.v4.new_notebook()
