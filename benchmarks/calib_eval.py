@@ -7,8 +7,12 @@ rotation (deg) and translation (cm) error of the result against the given
 calibration: median and worst over ``--seeds`` seeds. ``--basin`` also reports the
 largest perturbation on a ladder still recovered in 9 of 10 seeds, within 0.6 deg and
 6 cm, and within 0.6 deg alone (rotation only). Timing: the first refinement includes compilation, the rest are warm.
+``--windows`` also refines on three sub-windows of each frame (two thirds of its width:
+left, centre, right; the same sensors seeing less of the scene), a stand-in for frames
+this repository does not have: the spread over windows shows how much a result depends
+on the scene.
 
-    python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin]
+    python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows]
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from jaxfuse import calib  # noqa: E402
 
+WINDOW_LABELS = (" left 2/3", " centre 2/3", " right 2/3")
 LADDER = [(1.0, 5.0), (2.0, 10.0), (3.0, 15.0), (4.0, 20.0), (5.0, 30.0)]
 
 
@@ -65,6 +70,32 @@ def rigs(data: Path, names):
     return out
 
 
+def window(frame, camera, x0: int, width: int):
+    """``frame`` and ``camera`` cut to image columns ``x0 .. x0 + width`` (the principal
+    point moves with them; disparity values are unchanged)."""
+    import dataclasses
+
+    from jaxfuse.geometry import PinholeCamera
+
+    cut = PinholeCamera(fx=camera.fx, fy=camera.fy, cx=float(camera.cx) - x0, cy=camera.cy,
+                        width=width, height=camera.height)
+    disparity = (None if frame.disparity is None
+                 else np.ascontiguousarray(frame.disparity[:, x0:x0 + width]))
+    return dataclasses.replace(frame, image=np.ascontiguousarray(frame.image[:, x0:x0 + width]),
+                               disparity=disparity), cut
+
+
+def views(frame, camera, windows: bool):
+    """``[(label, frame, camera)]``: the whole frame, then (``windows``) its left, centre
+    and right two-thirds-wide windows."""
+    out = [("", frame, camera)]
+    if windows:
+        w = round(2 * camera.width / 3)
+        for label, x0 in zip(WINDOW_LABELS, (0, (camera.width - w) // 2, camera.width - w)):
+            out.append((label, *window(frame, camera, x0, w)))
+    return out
+
+
 def run_seeds(frame, camera, T_ref, deg, cm, seeds, objective):
     errs, times = [], []
     for seed in range(seeds):
@@ -75,6 +106,45 @@ def run_seeds(frame, camera, T_ref, deg, cm, seeds, objective):
         times.append(time.perf_counter() - start)
         errs.append(errors(result.T_cam_lidar, T_ref))
     return np.array(errs), times
+
+
+def evaluate(name, frame, camera, T_ref, args, basin: bool):
+    """The seeds' errors and timings (and, with ``basin``, the ladder) of one view."""
+    errs, times = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds,
+                            args.objective)
+    row = {"rot_median_deg": float(np.median(errs[:, 0])), "rot_worst_deg": float(errs[:, 0].max()),
+           "trans_median_cm": float(np.median(errs[:, 1])),
+           "trans_worst_cm": float(errs[:, 1].max()),
+           "seconds_first_incl_compile": round(times[0], 2),
+           "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
+           "trans_mean_lidar_xyz_cm": errs[:, 2:].mean(0).round(2).tolist(),
+           "errors": errs[:, :2].round(3).tolist()}
+    print(f"{name:23s} from {args.deg:g} deg/{args.cm:g} cm over {args.seeds} seeds: "
+          f"rot median {row['rot_median_deg']:.3f} worst {row['rot_worst_deg']:.3f} deg | "
+          f"trans median {row['trans_median_cm']:.2f} worst {row['trans_worst_cm']:.2f} cm "
+          f"(mean lidar x/y/z {'/'.join(f'{v:+.1f}' for v in row['trans_mean_lidar_xyz_cm'])}) | "
+          f"first {row['seconds_first_incl_compile']:.1f} s, warm "
+          f"{row['seconds_warm_median']:.2f} s", flush=True)
+    if basin:
+        # Two criteria: the full one (0.6 deg and 6 cm) and rotation only (0.6 deg).
+        basin, basin_rot, full_holds = None, None, True
+        for deg, cm in LADDER:
+            if (deg, cm) == (args.deg, args.cm) and args.seeds == 10:
+                e = errs  # the same ten starts as the main run
+            else:
+                e, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
+            ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
+            ok_rot = int(np.sum(e[:, 0] <= 0.6))
+            print(f"{name:23s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 within 0.6 deg and "
+                  f"6 cm, {ok_rot}/10 within 0.6 deg", flush=True)
+            full_holds = full_holds and ok >= 9
+            if full_holds:
+                basin = [deg, cm]
+            if ok_rot < 9:
+                break
+            basin_rot = [deg, cm]
+        row["basin"], row["basin_rotation_only"] = basin, basin_rot
+    return row
 
 
 def main(argv=None):
@@ -88,45 +158,24 @@ def main(argv=None):
     ap.add_argument("--rigs", nargs="+", default=["kitti_stereo", "kitti_left", "opencalib"])
     ap.add_argument("--objective", default="auto", choices=calib.OBJECTIVES)
     ap.add_argument("--basin", action="store_true", help="also climb the perturbation ladder")
+    ap.add_argument("--windows", action="store_true",
+                    help="also refine on the left, centre and right 2/3 of each image")
     ap.add_argument("--json", type=Path, help="write the numbers here")
     args = ap.parse_args(argv)
     report = {}
-    for name, (frame, camera, T_ref) in rigs(args.data, args.rigs).items():
-        errs, times = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds,
-                                args.objective)
-        row = {"rot_median_deg": float(np.median(errs[:, 0])), "rot_worst_deg": float(errs[:, 0].max()),
-               "trans_median_cm": float(np.median(errs[:, 1])),
-               "trans_worst_cm": float(errs[:, 1].max()),
-               "seconds_first_incl_compile": round(times[0], 2),
-               "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
-               "trans_mean_lidar_xyz_cm": errs[:, 2:].mean(0).round(2).tolist(),
-               "errors": errs[:, :2].round(3).tolist()}
-        print(f"{name:13s} from {args.deg:g} deg/{args.cm:g} cm over {args.seeds} seeds: "
-              f"rot median {row['rot_median_deg']:.3f} worst {row['rot_worst_deg']:.3f} deg | "
-              f"trans median {row['trans_median_cm']:.2f} worst {row['trans_worst_cm']:.2f} cm "
-              f"(mean lidar x/y/z {'/'.join(f'{v:+.1f}' for v in row['trans_mean_lidar_xyz_cm'])}) | "
-              f"first {row['seconds_first_incl_compile']:.1f} s, warm "
-              f"{row['seconds_warm_median']:.2f} s", flush=True)
-        if args.basin:
-            # Two criteria: the full one (0.6 deg and 6 cm) and rotation only (0.6 deg).
-            basin, basin_rot, full_holds = None, None, True
-            for deg, cm in LADDER:
-                if (deg, cm) == (args.deg, args.cm) and args.seeds == 10:
-                    e = errs  # the same ten starts as the main run
-                else:
-                    e, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
-                ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
-                ok_rot = int(np.sum(e[:, 0] <= 0.6))
-                print(f"{name:13s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 within 0.6 deg and "
-                      f"6 cm, {ok_rot}/10 within 0.6 deg", flush=True)
-                full_holds = full_holds and ok >= 9
-                if full_holds:
-                    basin = [deg, cm]
-                if ok_rot < 9:
-                    break
-                basin_rot = [deg, cm]
-            row["basin"], row["basin_rotation_only"] = basin, basin_rot
-        report[name] = row
+    for rig, (full, full_camera, T_ref) in rigs(args.data, args.rigs).items():
+        for label, frame, camera in views(full, full_camera, args.windows):
+            name = rig + label
+            report[name] = evaluate(name, frame, camera, T_ref, args, basin=args.basin and not label)
+        if args.windows:
+            e = np.concatenate([report[rig + label]["errors"] for label in WINDOW_LABELS])
+            report[rig + " windows"] = pooled = {
+                "rot_median_deg": float(np.median(e[:, 0])), "rot_worst_deg": float(e[:, 0].max()),
+                "trans_median_cm": float(np.median(e[:, 1])), "trans_worst_cm": float(e[:, 1].max())}
+            print(f"{rig + ' windows':23s} all {len(e)} refinements: rot median "
+                  f"{pooled['rot_median_deg']:.3f} worst {pooled['rot_worst_deg']:.3f} deg | trans "
+                  f"median {pooled['trans_median_cm']:.2f} worst {pooled['trans_worst_cm']:.2f} cm",
+                  flush=True)
     if args.json:
         from jaxfuse._atomic import write_json
 
