@@ -10,9 +10,11 @@ largest perturbation on a ladder still recovered in 9 of 10 seeds, within 0.6 de
 ``--windows`` also refines on three sub-windows of each frame (two thirds of its width:
 left, centre, right; the same sensors seeing less of the scene), a stand-in for frames
 this repository does not have: the spread over windows shows how much a result depends
-on the scene.
+on the scene. ``--spread`` reports ``calib.scene_spread`` (the same idea, inside the
+library: refine again on the windows, starting at the result) around seed 0's result of
+each view, next to that seed's error, to check that the trust number tracks the error.
 
-    python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows]
+    python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows] [--spread]
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from jaxfuse import calib  # noqa: E402
 
-WINDOW_LABELS = (" left 2/3", " centre 2/3", " right 2/3")
+WINDOW_LABELS = tuple(f" {name} 2/3" for name in calib.WINDOWS)
 LADDER = [(1.0, 5.0), (2.0, 10.0), (3.0, 15.0), (4.0, 20.0), (5.0, 30.0)]
 
 
@@ -70,34 +72,18 @@ def rigs(data: Path, names):
     return out
 
 
-def window(frame, camera, x0: int, width: int):
-    """``frame`` and ``camera`` cut to image columns ``x0 .. x0 + width`` (the principal
-    point moves with them; disparity values are unchanged)."""
-    import dataclasses
-
-    from jaxfuse.geometry import PinholeCamera
-
-    cut = PinholeCamera(fx=camera.fx, fy=camera.fy, cx=float(camera.cx) - x0, cy=camera.cy,
-                        width=width, height=camera.height)
-    disparity = (None if frame.disparity is None
-                 else np.ascontiguousarray(frame.disparity[:, x0:x0 + width]))
-    return dataclasses.replace(frame, image=np.ascontiguousarray(frame.image[:, x0:x0 + width]),
-                               disparity=disparity), cut
-
-
 def views(frame, camera, windows: bool):
     """``[(label, frame, camera)]``: the whole frame, then (``windows``) its left, centre
     and right two-thirds-wide windows."""
     out = [("", frame, camera)]
     if windows:
-        w = round(2 * camera.width / 3)
-        for label, x0 in zip(WINDOW_LABELS, (0, (camera.width - w) // 2, camera.width - w)):
-            out.append((label, *window(frame, camera, x0, w)))
+        for name, (x0, w) in calib.window_columns(camera.width, 2 / 3).items():
+            out.append((f" {name} 2/3", *calib.crop_columns(frame, camera, x0, w)))
     return out
 
 
 def run_seeds(frame, camera, T_ref, deg, cm, seeds, objective):
-    errs, times = [], []
+    errs, times, poses = [], [], []
     for seed in range(seeds):
         T0 = perturb(T_ref, np.random.default_rng(seed), deg, cm)
         start = time.perf_counter()
@@ -105,13 +91,14 @@ def run_seeds(frame, camera, T_ref, deg, cm, seeds, objective):
         result.T_cam_lidar.block_until_ready()
         times.append(time.perf_counter() - start)
         errs.append(errors(result.T_cam_lidar, T_ref))
-    return np.array(errs), times
+        poses.append(np.asarray(result.T_cam_lidar, np.float64))
+    return np.array(errs), times, poses
 
 
 def evaluate(name, frame, camera, T_ref, args, basin: bool):
     """The seeds' errors and timings (and, with ``basin``, the ladder) of one view."""
-    errs, times = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds,
-                            args.objective)
+    errs, times, poses = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds,
+                                   args.objective)
     row = {"rot_median_deg": float(np.median(errs[:, 0])), "rot_worst_deg": float(errs[:, 0].max()),
            "trans_median_cm": float(np.median(errs[:, 1])),
            "trans_worst_cm": float(errs[:, 1].max()),
@@ -125,6 +112,18 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
           f"(mean lidar x/y/z {'/'.join(f'{v:+.1f}' for v in row['trans_mean_lidar_xyz_cm'])}) | "
           f"first {row['seconds_first_incl_compile']:.1f} s, warm "
           f"{row['seconds_warm_median']:.2f} s", flush=True)
+    if args.spread:
+        # The trust number calibrate users get (scene_spread around their result), next
+        # to the error it should warn of: seed 0's, against the given calibration.
+        start = time.perf_counter()
+        sp = calib.scene_spread(poses[0], [frame], camera, objective=args.objective)
+        row["spread"] = {"rotation_deg": sp.rotation_deg, "translation_cm": sp.translation_cm,
+                         "seed0_error": errs[0, :2].round(3).tolist(),
+                         "seconds": round(time.perf_counter() - start, 2)}
+        print(f"{name:23s}   scene spread {sp.rotation_deg:.3f} deg, {sp.translation_cm:.2f} cm "
+              f"(" + ", ".join(f"{k} {c:.1f}" for k, (_, c) in sp.windows.items())
+              + f" cm) | seed 0 error {errs[0, 0]:.3f} deg, {errs[0, 1]:.2f} cm | "
+              f"{row['spread']['seconds']:.1f} s", flush=True)
     if basin:
         # Two criteria: the full one (0.6 deg and 6 cm) and rotation only (0.6 deg).
         basin, basin_rot, full_holds = None, None, True
@@ -132,7 +131,7 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
             if (deg, cm) == (args.deg, args.cm) and args.seeds == 10:
                 e = errs  # the same ten starts as the main run
             else:
-                e, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
+                e, _, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
             ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
             ok_rot = int(np.sum(e[:, 0] <= 0.6))
             print(f"{name:23s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 within 0.6 deg and "
@@ -160,6 +159,8 @@ def main(argv=None):
     ap.add_argument("--basin", action="store_true", help="also climb the perturbation ladder")
     ap.add_argument("--windows", action="store_true",
                     help="also refine on the left, centre and right 2/3 of each image")
+    ap.add_argument("--spread", action="store_true",
+                    help="also report calib.scene_spread around seed 0's result")
     ap.add_argument("--json", type=Path, help="write the numbers here")
     args = ap.parse_args(argv)
     report = {}

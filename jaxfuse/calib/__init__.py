@@ -4,7 +4,8 @@ Objectives (pure JAX, differentiable in the extrinsic): :func:`stereo_residuals`
 (lidar vs stereo disparity; planar or 3D lidar), :func:`edge_residuals` (lidar depth
 edges vs image edges; single camera), :func:`mutual_information` (reflectance vs grey
 level). :func:`refine` solves on the SE(3) tangent ``T = T0 @ se3_exp(delta)``;
-:func:`calibrate` runs the coarse-to-fine pipeline on numpy frames.
+:func:`calibrate` runs the coarse-to-fine pipeline on numpy frames;
+:func:`scene_spread` tells how much of its answer the scene decides.
 """
 
 from ._losses import Cauchy as Cauchy
@@ -41,5 +42,11 @@ from ._pipeline import Stage as Stage
 from ._pipeline import calibrate as calibrate
 from ._pipeline import default_stages as default_stages
 from ._pipeline import resolve_objective as resolve_objective
+from ._spread import WINDOWS as WINDOWS
+from ._spread import SceneSpread as SceneSpread
+from ._spread import crop_columns as crop_columns
+from ._spread import pose_change as pose_change
+from ._spread import scene_spread as scene_spread
+from ._spread import window_columns as window_columns
 from ._frames import from_kitti as from_kitti
 from ._frames import from_opencalib as from_opencalib

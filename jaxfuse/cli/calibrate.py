@@ -35,6 +35,11 @@ def add_arguments(parser) -> None:
                         help="keep the starting translation and refine the rotation alone "
                              "(on single frames translation is weakly observed and can drift "
                              "further than it started; see the README)")
+    parser.add_argument("--spread", action="store_true",
+                        help="also refine on the left, centre and right two-thirds of the "
+                             "image, from the result, and print how far those land: the part "
+                             "of the error the scene decides, which the Gauss-Newton sigmas "
+                             "do not count (three more refinements)")
 
 
 def _layout(root: Path) -> str:
@@ -92,12 +97,6 @@ def _write_kitti(args, first, T_new):
     write_text(args.out, "".join(out))
 
 
-def _change(T0, T1):
-    D = np.linalg.inv(np.asarray(T0, np.float64)) @ np.asarray(T1, np.float64)
-    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
-    return float(angle), float(100 * np.linalg.norm(D[:3, 3]))
-
-
 def run(args) -> int:
     from jaxfuse import calib
 
@@ -138,7 +137,7 @@ def run(args) -> int:
         from jaxfuse.io import write_opencalib_extrinsic
 
         write_opencalib_extrinsic(args.out, T1, first.extrinsic_path)
-    deg, cm = _change(T0, T1)
+    deg, cm = calib.pose_change(T0, T1)
     std = np.asarray(result.stddev, np.float64)
     unit = "nats of -MI" if used == "mi" else "mean robust loss, px^2"
     print(f"objective {used}: {len(frames)} frame(s), {int(result.num_points)} points, "
@@ -149,5 +148,11 @@ def run(args) -> int:
           + " ".join(f"{a}={100 * s:.2f}" for a, s in zip("xyz", std[:3])) + " cm, rotation "
           + " ".join(f"{a}={np.degrees(s):.3f}" for a, s in zip(("rx", "ry", "rz"), std[3:]))
           + " deg")
+    if args.spread:
+        sp = calib.scene_spread(T1, frames, camera, objective=used, stages=stages)
+        print(f"scene spread (refined again on each 2/3-wide window): rotation "
+              f"{sp.rotation_deg:.3f} deg, translation {sp.translation_cm:.2f} cm ("
+              + ", ".join(f"{k} {c:.2f}" for k, (_, c) in sp.windows.items()) + " cm); "
+              "expect an error of about this size")
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0

@@ -1,0 +1,93 @@
+"""Scene spread: how far a refinement moves when it sees only part of the scene.
+
+The Gauss-Newton standard deviations of :class:`CalibResult` count measurement noise
+only. On real frames the translation error is mostly bias: the objective's minimum
+sits where this scene's edges and surfaces put it, centimetres from the true pose,
+and it moves with the scene. Refining again on column windows of the same frames
+(the same sensors, less of the scene) measures that directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import PinholeCamera
+from ._pipeline import CalibFrame, calibrate
+
+__all__ = ["WINDOWS", "SceneSpread", "crop_columns", "pose_change", "scene_spread", "window_columns"]
+
+WINDOWS = ("left", "centre", "right")
+
+
+def crop_columns(frame: CalibFrame, camera: PinholeCamera, x0: int, width: int):
+    """``(frame, camera)`` cut to image columns ``x0 .. x0 + width``; the principal
+    point moves with the cut, disparity values are unchanged (pixels)."""
+    if not 0 <= x0 < x0 + width <= camera.width:
+        raise ValueError(f"columns {x0}..{x0 + width} are not inside the image's "
+                         f"0..{camera.width}")
+    cut = PinholeCamera(fx=camera.fx, fy=camera.fy, cx=float(camera.cx) - x0, cy=camera.cy,
+                        width=width, height=camera.height)
+    cols = slice(x0, x0 + width)
+    disparity = (None if frame.disparity is None
+                 else np.ascontiguousarray(frame.disparity[:, cols]))
+    return dataclasses.replace(frame, image=np.ascontiguousarray(frame.image[:, cols]),
+                               disparity=disparity), cut
+
+
+def window_columns(width: int, fraction: float) -> dict[str, tuple[int, int]]:
+    """``{name: (x0, w)}`` of the left, centre and right windows ``fraction`` of
+    ``width`` wide."""
+    w = round(fraction * width)
+    return dict(zip(WINDOWS, ((0, w), ((width - w) // 2, w), (width - w, w))))
+
+
+def pose_change(T0, T1) -> tuple[float, float]:
+    """Rotation (degrees) and translation (cm) of ``T0^-1 T1``."""
+    D = np.linalg.solve(np.asarray(T0, np.float64), np.asarray(T1, np.float64))
+    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+    return float(angle), float(100 * np.linalg.norm(D[:3, 3]))
+
+
+@dataclass(frozen=True)
+class SceneSpread:
+    """Largest rotation (deg) and translation (cm) between the refined pose and its
+    refinement on one window; ``windows`` maps each window to its ``(deg, cm)`` and
+    ``poses`` to its refined ``(4, 4)`` pose."""
+
+    rotation_deg: float
+    translation_cm: float
+    windows: dict[str, tuple[float, float]]
+    poses: dict[str, np.ndarray]
+
+
+def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
+                 fraction: float = 2 / 3, stages=None,
+                 stereo_bias=("offset", "column2")) -> SceneSpread:
+    """Refine again from ``T`` (a :func:`calibrate` result, ``(4, 4)``) on the left,
+    centre and right windows, ``fraction`` of the image wide, of every frame (rotation
+    search off: the windows start at the answer) and report how far each lands.
+
+    A spread of a few centimetres says the scene, not noise, sets the translation to
+    about that much; on the shared frames it is the same size as the error against
+    the given calibration (``benchmarks/calib_eval.md``). Costs three refinements
+    (and, once per image size, their compilation).
+    """
+    if not 0.2 <= fraction < 1.0:
+        raise ValueError(f"fraction must be in [0.2, 1), got {fraction}")
+    frames = list(frames)
+    T = np.asarray(T, np.float64)
+    windows, poses = {}, {}
+    for name, (x0, w) in window_columns(camera.width, fraction).items():
+        cut = [crop_columns(f, camera, x0, w) for f in frames]
+        result, _ = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
+                              stages=stages, search_deg=0.0, stereo_bias=stereo_bias)
+        poses[name] = np.asarray(result.T_cam_lidar, np.float64)
+        failed = int(result.status) >= 2  # solver failed, or too few points in the window
+        windows[name] = (np.nan, np.nan) if failed else pose_change(T, poses[name])
+    change = np.array(list(windows.values()))
+    worst = (np.nan, np.nan) if np.isnan(change).all() else np.nanmax(change, axis=0)
+    return SceneSpread(rotation_deg=float(worst[0]), translation_cm=float(worst[1]),
+                       windows=windows, poses=poses)
