@@ -152,7 +152,8 @@ def run(args) -> int:
         sp = calib.scene_spread(T1, frames, camera, objective=used, stages=stages)
         print(f"scene spread (refined again on each 2/3-wide window): rotation "
               f"{sp.rotation_deg:.3f} deg, translation {sp.translation_cm:.2f} cm ("
-              + ", ".join(f"{k} {c:.2f}" for k, (_, c) in sp.windows.items()) + " cm); "
-              "expect an error of about this size")
+              + ", ".join(f"{k} {c:.2f}" for k, (_, c) in sp.windows.items()) + " cm): how "
+              "far the answer moves when a third of the scene is left out; the sigmas above "
+              "count noise only")
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
