@@ -6,7 +6,8 @@ translation of ``--cm`` centimetres in a random direction, refine, and report th
 rotation (deg) and translation (cm) error of the result against the given
 calibration: median and worst over ``--seeds`` seeds. ``--basin`` also reports the
 largest perturbation on a ladder still recovered in 9 of 10 seeds, within 0.6 deg and
-6 cm, and within 0.6 deg alone (rotation only). Timing: the first refinement includes compilation, the rest are warm.
+6 cm, and within 0.6 deg alone (rotation only). Timing: the first refinement includes
+compilation, the rest are warm.
 ``--windows`` also refines on three sub-windows of each frame (two thirds of its width:
 left, centre, right; the same sensors seeing less of the scene), a stand-in for frames
 this repository does not have: the spread over windows shows how much a result depends
@@ -14,7 +15,8 @@ on the scene. ``--spread`` reports ``calib.scene_spread`` (the same idea, inside
 library: refine again on the windows, starting at the result) around seed 0's result of
 each view, next to that seed's error, to check that the trust number tracks the error.
 
-    python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows] [--spread]
+    python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows]
+        [--spread]
 """
 
 from __future__ import annotations
@@ -167,12 +169,15 @@ def main(argv=None):
     for rig, (full, full_camera, T_ref) in rigs(args.data, args.rigs).items():
         for label, frame, camera in views(full, full_camera, args.windows):
             name = rig + label
-            report[name] = evaluate(name, frame, camera, T_ref, args, basin=args.basin and not label)
+            report[name] = evaluate(name, frame, camera, T_ref, args,
+                                    basin=args.basin and not label)
         if args.windows:
             e = np.concatenate([report[rig + label]["errors"] for label in WINDOW_LABELS])
             report[rig + " windows"] = pooled = {
-                "rot_median_deg": float(np.median(e[:, 0])), "rot_worst_deg": float(e[:, 0].max()),
-                "trans_median_cm": float(np.median(e[:, 1])), "trans_worst_cm": float(e[:, 1].max())}
+                "rot_median_deg": float(np.median(e[:, 0])),
+                "rot_worst_deg": float(e[:, 0].max()),
+                "trans_median_cm": float(np.median(e[:, 1])),
+                "trans_worst_cm": float(e[:, 1].max())}
             print(f"{rig + ' windows':23s} all {len(e)} refinements: rot median "
                   f"{pooled['rot_median_deg']:.3f} worst {pooled['rot_worst_deg']:.3f} deg | trans "
                   f"median {pooled['trans_median_cm']:.2f} worst {pooled['trans_worst_cm']:.2f} cm",

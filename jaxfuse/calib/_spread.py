@@ -17,7 +17,8 @@ import numpy as np
 from ..geometry import PinholeCamera
 from ._pipeline import CalibFrame, calibrate
 
-__all__ = ["WINDOWS", "SceneSpread", "crop_columns", "pose_change", "scene_spread", "window_columns"]
+__all__ = ["WINDOWS", "SceneSpread", "crop_columns", "pose_change", "scene_spread",
+           "window_columns"]
 
 WINDOWS = ("left", "centre", "right")
 
