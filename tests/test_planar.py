@@ -194,14 +194,19 @@ class TestFit:
             assert alpha == 1.0
         if status in (P.Status.COLUMN_DROPPED, P.Status.OFFSET_ONLY):
             assert gamma == 0.0
-        # the guarded fit extrapolates: near pixels at the scan's column band are corrected
+        # the guarded fit extrapolates: near pixels (4 m, below every depth range) at the
+        # image centre (x^2 = 0, outside the band's x^2 of 0.09-0.11) are corrected. Inside
+        # the band the unguarded column term does no harm (on COLUMN_DROPPED the two
+        # errors there differ by 0.3 %, float rounding), so that is not where to look;
+        # at the centre it is 13 times the guarded error.
         near = jnp.full(3, 4.0)
         truth = 1.0 / (1.0 / 4.0 + 0.002)
         plain = _fit(*args, column=jnp.asarray(x), model=model, fallback=False)
-        err = abs(float(fit(near, column=0.315)[0]) - truth)
+        err = abs(float(fit(near, column=0.0)[0]) - truth)
         assert err < 0.01
         if status != P.Status.OK:
-            assert abs(float(plain(near, column=0.315)[0]) - truth) > err
+            plain_err = abs(float(plain(near, column=0.0)[0]) - truth)
+            assert plain_err > 5 * err, (plain_err, err)
 
     def test_no_gain_leaves_depth_unchanged(self):
         # stereo without a systematic error: a fit only follows the noise
