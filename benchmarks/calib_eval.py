@@ -57,9 +57,17 @@ def cv2_rodrigues(w):
 def errors(T, T_ref):
     """Rotation error (deg), translation error (cm) and its ``(x, y, z)`` in the lidar
     frame (cm), of ``T`` against ``T_ref``."""
-    D = np.linalg.inv(T_ref) @ np.asarray(T, np.float64)
-    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
-    return (float(angle), float(100 * np.linalg.norm(D[:3, 3])), *(100 * D[:3, 3]).tolist())
+    D = np.linalg.solve(T_ref, np.asarray(T, np.float64))
+    return (*calib.pose_change(T_ref, T), *(100 * D[:3, 3]).tolist())
+
+
+def stats(errs) -> dict:
+    """Median and worst of the rotation (deg) and translation (cm) columns of ``errs``."""
+    errs = np.asarray(errs)
+    return {"rot_median_deg": float(np.median(errs[:, 0])),
+            "rot_worst_deg": float(errs[:, 0].max()),
+            "trans_median_cm": float(np.median(errs[:, 1])),
+            "trans_worst_cm": float(errs[:, 1].max())}
 
 
 def rigs(data: Path, names):
@@ -79,8 +87,9 @@ def views(frame, camera, windows: bool):
     and right two-thirds-wide windows."""
     out = [("", frame, camera)]
     if windows:
-        for name, (x0, w) in calib.window_columns(camera.width, 2 / 3).items():
-            out.append((f" {name} 2/3", *calib.crop_columns(frame, camera, x0, w)))
+        for label, (x0, w) in zip(WINDOW_LABELS,
+                                  calib.window_columns(camera.width, 2 / 3).values()):
+            out.append((label, *calib.crop_columns(frame, camera, x0, w)))
     return out
 
 
@@ -101,10 +110,7 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
     """The seeds' errors and timings (and, with ``basin``, the ladder) of one view."""
     errs, times, poses = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds,
                                    args.objective)
-    row = {"rot_median_deg": float(np.median(errs[:, 0])), "rot_worst_deg": float(errs[:, 0].max()),
-           "trans_median_cm": float(np.median(errs[:, 1])),
-           "trans_worst_cm": float(errs[:, 1].max()),
-           "seconds_first_incl_compile": round(times[0], 2),
+    row = {**stats(errs), "seconds_first_incl_compile": round(times[0], 2),
            "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
            "trans_mean_lidar_xyz_cm": errs[:, 2:].mean(0).round(2).tolist(),
            "errors": errs[:, :2].round(3).tolist()}
@@ -173,11 +179,7 @@ def main(argv=None):
                                     basin=args.basin and not label)
         if args.windows:
             e = np.concatenate([report[rig + label]["errors"] for label in WINDOW_LABELS])
-            report[rig + " windows"] = pooled = {
-                "rot_median_deg": float(np.median(e[:, 0])),
-                "rot_worst_deg": float(e[:, 0].max()),
-                "trans_median_cm": float(np.median(e[:, 1])),
-                "trans_worst_cm": float(e[:, 1].max())}
+            report[rig + " windows"] = pooled = stats(e)
             print(f"{rig + ' windows':23s} all {len(e)} refinements: rot median "
                   f"{pooled['rot_median_deg']:.3f} worst {pooled['rot_worst_deg']:.3f} deg | trans "
                   f"median {pooled['trans_median_cm']:.2f} worst {pooled['trans_worst_cm']:.2f} cm",

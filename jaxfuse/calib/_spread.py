@@ -65,11 +65,12 @@ class SceneSpread:
 
 
 def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
-                 fraction: float = 2 / 3, stages=None,
-                 stereo_bias=("offset", "column2")) -> SceneSpread:
+                 fraction: float = 2 / 3, **options) -> SceneSpread:
     """Refine again from ``T`` (a :func:`calibrate` result, ``(4, 4)``) on the left,
     centre and right windows, ``fraction`` of the image wide, of every frame (rotation
     search off: the windows start at the answer) and report how far each lands.
+    ``options``: the other keyword arguments of :func:`calibrate` the result was
+    refined with (``stages``, ``edge_weight``, ``stereo_bias``).
 
     On the three shared full frames the translation spread (2.6-9.5 cm) is within a
     factor of two of the error against the given calibration (3.9-5.1 cm), where the
@@ -87,7 +88,7 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
     for name, (x0, w) in window_columns(camera.width, fraction).items():
         cut = [crop_columns(f, camera, x0, w) for f in frames]
         result, _ = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
-                              stages=stages, search_deg=0.0, stereo_bias=stereo_bias)
+                              search_deg=0.0, **options)
         poses[name] = np.asarray(result.T_cam_lidar, np.float64)
         failed = int(result.status) >= 2  # solver failed, or too few points in the window
         windows[name] = (np.nan, np.nan) if failed else pose_change(T, poses[name])
