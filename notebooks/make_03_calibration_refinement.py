@@ -102,9 +102,7 @@ def perturb(T, seed, deg=2.0, cm=10.0):
     return P @ T
 
 def errors(T, T_ref):
-    D = np.linalg.inv(T_ref) @ np.asarray(T, np.float64)
-    return (np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))),
-            100 * np.linalg.norm(D[:3, 3]))
+    return calib.pose_change(T_ref, T)  # (degrees, centimetres) of T against T_ref
 
 T_start = perturb(T_ref, 0)
 trace = [errors(T_start, T_ref)]
