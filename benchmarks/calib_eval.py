@@ -93,12 +93,12 @@ def views(frame, camera, windows: bool):
     return out
 
 
-def run_seeds(frame, camera, T_ref, deg, cm, seeds, objective):
+def run_seeds(frame, camera, T_ref, deg, cm, seeds, options):
     errs, times, poses = [], [], []
     for seed in range(seeds):
         T0 = perturb(T_ref, np.random.default_rng(seed), deg, cm)
         start = time.perf_counter()
-        result, _ = calib.calibrate(T0, [frame], camera, objective=objective)
+        result, _ = calib.calibrate(T0, [frame], camera, **options)
         result.T_cam_lidar.block_until_ready()
         times.append(time.perf_counter() - start)
         errs.append(errors(result.T_cam_lidar, T_ref))
@@ -108,8 +108,8 @@ def run_seeds(frame, camera, T_ref, deg, cm, seeds, objective):
 
 def evaluate(name, frame, camera, T_ref, args, basin: bool):
     """The seeds' errors and timings (and, with ``basin``, the ladder) of one view."""
-    errs, times, poses = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds,
-                                   args.objective)
+    options = {"objective": args.objective, "edge_angle_deg": args.edge_angle}
+    errs, times, poses = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds, options)
     row = {**stats(errs), "seconds_first_incl_compile": round(times[0], 2),
            "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
            "trans_mean_lidar_xyz_cm": errs[:, 2:].mean(0).round(2).tolist(),
@@ -124,7 +124,7 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
         # The trust number calibrate users get (scene_spread around their result), next
         # to the error it should warn of: seed 0's, against the given calibration.
         start = time.perf_counter()
-        sp = calib.scene_spread(poses[0], [frame], camera, objective=args.objective)
+        sp = calib.scene_spread(poses[0], [frame], camera, **options)
         row["spread"] = {"rotation_deg": sp.rotation_deg, "translation_cm": sp.translation_cm,
                          "seed0_error": errs[0, :2].round(3).tolist(),
                          "seconds": round(time.perf_counter() - start, 2)}
@@ -139,7 +139,7 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
             if (deg, cm) == (args.deg, args.cm) and args.seeds == 10:
                 e = errs  # the same ten starts as the main run
             else:
-                e, _, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, args.objective)
+                e, _, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, options)
             ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
             ok_rot = int(np.sum(e[:, 0] <= 0.6))
             print(f"{name:23s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 within 0.6 deg and "
@@ -164,6 +164,8 @@ def main(argv=None):
     ap.add_argument("--cm", type=float, default=10.0)
     ap.add_argument("--rigs", nargs="+", default=["kitti_stereo", "kitti_left", "opencalib"])
     ap.add_argument("--objective", default="auto", choices=calib.OBJECTIVES)
+    ap.add_argument("--edge-angle", type=float, default=20.0,
+                    help="calibrate's edge_angle_deg (0: any lidar edge matches any image edge)")
     ap.add_argument("--basin", action="store_true", help="also climb the perturbation ladder")
     ap.add_argument("--windows", action="store_true",
                     help="also refine on the left, centre and right 2/3 of each image")

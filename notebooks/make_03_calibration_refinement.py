@@ -22,7 +22,7 @@ md("""
 `T = T0 @ se3_exp(delta)`, by Levenberg-Marquardt (optimistix) on robust residuals:
 
 * **stereo**: disparity of each projected lidar point minus the SGBM disparity sampled there (pixels);
-* **edges**: distance from each projected lidar depth or reflectance edge to the nearest image edge (pixels);
+* **edges**: distance from each projected lidar depth or reflectance edge to the nearest image edge of its orientation (pixels);
 * **mi**: mutual information of lidar reflectance and image grey level (maximised with BFGS).
 
 This notebook uses the shared KITTI frame: the cost landscape around the given calibration, a
@@ -50,7 +50,8 @@ md("""
 ## Cost landscape along each tangent axis around the given calibration
 
 The fine-stage terms, built with the public pieces: `fill_disparity`, `edge_distance`,
-`lidar_edges`, `StereoData`/`EdgeData`, `Term`. Axes are those of the lidar frame
+`lidar_edges`, `StereoData`/`EdgeData`, `Term` (the edge term measures each lidar edge on
+the image edges of its orientation, as `calibrate` does). Axes are those of the lidar frame
 (x forward, y left, z up). The stereo term profiles out a disparity bias
 `b0 + b2 x^2` (`STEREO_BIAS` "offset", "column2": a rectification yaw) at every pose.
 """)
@@ -63,9 +64,14 @@ stereo = calib.StereoData(points, jnp.ones(len(points), bool),
                           jnp.float32(frame.focal_baseline), bias, jnp.float32(0.5))
 print("stereo bias at the given calibration (px):",
       np.round(np.asarray(calib.stereo_bias(jnp.asarray(T_ref, jnp.float32), stereo, camera)), 2))
-edge_pts = jnp.asarray(calib.lidar_edges(frame.points, frame.rings, intensity=frame.intensity))
-edges = calib.EdgeData(edge_pts, jnp.ones(len(edge_pts), bool),
-                       jnp.asarray(calib.edge_distance(frame.image, sigma=1.0, max_distance=8.0)))
+# lidar edges found along rings are measured on the upright image edges, those across
+# rings on the level ones: one distance map per orientation, a channel per point
+along, across = calib.lidar_edges(frame.points, frame.rings, intensity=frame.intensity, split=True)
+maps = [calib.edge_distance(frame.image, sigma=1.0, max_distance=8.0, orientation=o)
+        for o in ("upright", "level")]
+edges = calib.EdgeData(jnp.asarray(np.concatenate([along, across])),
+                       jnp.ones(len(along) + len(across), bool), jnp.asarray(np.stack(maps, -1)),
+                       jnp.asarray(np.repeat([0, 1], [len(along), len(across)]), jnp.int32))
 terms = {"stereo": [calib.Term(calib.stereo_residuals, stereo, calib.GemanMcClure(0.5), outside=2.0)],
          "edges": [calib.Term(calib.edge_residuals, edges, calib.GemanMcClure(1.0), outside=8.0)]}
 

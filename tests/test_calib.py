@@ -322,6 +322,93 @@ def test_lidar_edges_on_reflectance_steps():
     assert len(calib.lidar_edges(pts, rings, intensity=np.zeros_like(refl))) == 0
 
 
+def test_edge_distance_keeps_the_edges_of_one_orientation():
+    # a bright square: its left and right sides are upright edges, its top and bottom
+    # level ones; each oriented map keeps only its own sides (the corners, diagonal,
+    # stay in both), so the top's midpoint is 20 px from the nearest upright edge
+    image = np.zeros((100, 100, 3), np.uint8)
+    image[30:70, 30:70] = 200
+    side, top = (50, 30), (30, 50)  # (row, column) on the left side / the top
+    both = calib.edge_distance(image)
+    upright = calib.edge_distance(image, orientation="upright")
+    level = calib.edge_distance(image, orientation="level")
+    assert max(both[side], both[top], upright[side], level[top]) <= 1.0
+    assert upright[top] > 15.0 and level[side] > 15.0, (upright[top], level[side])
+    np.testing.assert_array_equal(calib.edge_distance(image, orientation="level", angle_deg=0.0),
+                                  both)
+    with pytest.raises(ValueError, match="orientation must be"):
+        calib.edge_distance(image, orientation="vertical")
+
+
+def test_edge_residuals_measure_each_point_on_its_channel():
+    # a (H, W, 2) stack: each point reads the map its channel names, exactly as a term
+    # on that map alone would; under jit and vmap over frames as well
+    frame, T = _synthetic_frame()
+    along, across = calib.lidar_edges(frame.points, frame.rings, split=True)
+    maps = [calib.edge_distance(frame.image, sigma=2.0, orientation=o) for o in ("upright", "level")]
+    assert np.abs(maps[0] - maps[1]).max() > 1.0
+    T = jnp.asarray(T, jnp.float32)
+    pts = jnp.asarray(np.concatenate([along, across]))
+    channel = jnp.asarray(np.repeat([0, 1], [len(along), len(across)]), jnp.int32)
+    mask = jnp.ones(len(pts), bool)
+    data = calib.EdgeData(pts, mask, jnp.asarray(np.stack(maps, -1)), channel)
+    r, v = jax.jit(calib.edge_residuals)(T, data, CAMERA)
+    for k, edge_pts in enumerate((along, across)):
+        one = calib.EdgeData(jnp.asarray(edge_pts), jnp.ones(len(edge_pts), bool),
+                             jnp.asarray(maps[k]))
+        r_k, v_k = calib.edge_residuals(T, one, CAMERA)
+        np.testing.assert_allclose(r[channel == k], r_k, atol=1e-5)
+        np.testing.assert_array_equal(v[channel == k], v_k)
+    two = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), data)
+    r2, _ = jax.vmap(calib.edge_residuals, in_axes=(None, 0, None))(T, two, CAMERA)
+    np.testing.assert_allclose(r2[1], r, atol=1e-5)
+    with pytest.raises(ValueError, match="a channel per point"):
+        calib.edge_residuals(T, calib.EdgeData(pts, mask, data.distance), CAMERA)
+    with pytest.raises(ValueError, match="a channel per point"):
+        calib.edge_residuals(T, calib.EdgeData(pts, mask, data.distance[..., 0], channel), CAMERA)
+
+
+def _box_scan():
+    """Five rings (elevation -2 to 2 deg, 0.2 deg steps) over a wall 10 m ahead, with a
+    box 5 m ahead from azimuth 0 to 4 deg, up to elevation 0.5 deg."""
+    az, el = np.meshgrid(np.deg2rad(np.arange(-10.0, 10.0, 0.2) + 0.1),
+                         np.deg2rad(np.arange(-2.0, 2.5, 1.0)), indexing="xy")
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+    on_box = (az > 0) & (az < np.deg2rad(4.0)) & (el < np.deg2rad(0.5))
+    pts = d * (np.where(on_box, 5.0, 10.0)[..., None] / d[..., :1])
+    return pts.reshape(-1, 3), np.repeat(np.arange(5), az.shape[1])
+
+
+def test_lidar_edges_split_along_and_across_rings():
+    # the box's sides cut the three lower rings (edges along rings, at azimuth 0 and
+    # 4 deg); its top lies between the 0 and 1 deg rings (edges across rings, between
+    # its sides); all on the box, 5 m ahead
+    pts, rings = _box_scan()
+    along, across = calib.lidar_edges(pts, rings, split=True)
+    az = np.degrees(np.arctan2(along[:, 1], along[:, 0]))
+    assert len(along) == 6 and np.allclose(np.sort(az), [0.0] * 3 + [4.0] * 3, atol=1e-4), az
+    el = np.degrees(np.arctan2(across[:, 2], np.hypot(across[:, 0], across[:, 1])))
+    az = np.degrees(np.arctan2(across[:, 1], across[:, 0]))
+    assert len(across) == 20 and np.allclose(el, 0.5, atol=0.01) and (az > 0).all() \
+        and (az < 4).all(), (len(across), el, az)
+    np.testing.assert_allclose(np.r_[along[:, 0], across[:, 0]], 5.0, atol=1e-3)
+    np.testing.assert_array_equal(calib.lidar_edges(pts, rings), np.concatenate([along, across]))
+    assert len(calib.lidar_edges(pts, rings, across_rings=False, split=True)[1]) == 0
+
+
+def test_oriented_edges_hold_kitti_left_rotation_on_a_sub_scene(kitti_root):
+    # KITTI left image only, its right two-thirds (parked cars and trees), seed 0 from
+    # 2 deg / 10 cm: matching every lidar edge to every image edge ends 0.97 deg off
+    # (edge_angle_deg=0; benchmarks/calib_eval.md); by orientation 0.52 deg. Translation
+    # stays 12-13 cm off either way (this sub-scene's edge minimum)
+    frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
+    x0, width = calib.window_columns(camera.width, 2 / 3)["right"]
+    frame, camera = calib.crop_columns(frame, camera, x0, width)
+    result, _ = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera)
+    rot, trans = _errors(result.T_cam_lidar, T_ref)
+    assert rot < 0.7 and trans < 15.0, (rot, trans)
+
+
 def test_fill_disparity():
     disp = np.arange(60, dtype=np.float32).reshape(6, 10) + 1
     disp[2:4, 3:5] = np.nan
@@ -380,6 +467,8 @@ def test_free_axes_stay_fixed_and_bad_options_raise():
                         CAMERA, objective="stereo")
     with pytest.raises(ValueError, match="objective must be"):
         calib.calibrate(T0, [frame], CAMERA, objective="icp")
+    with pytest.raises(ValueError, match="edge_angle_deg must be within"):
+        calib.calibrate(T0, [frame], CAMERA, edge_angle_deg=60.0)
     bad = dataclasses.replace(frame, intensity=np.full(len(frame.points), np.nan, np.float32))
     with pytest.raises(ValueError, match="frame 0: intensity must be"):
         calib.calibrate(T0, [bad], CAMERA)

@@ -102,12 +102,16 @@ class EdgeData(eqx.Module):
 
     points: ``(N, 3)`` lidar points on depth discontinuities (lidar frame); mask ``(N,)``.
     distance: ``(H, W)`` distance (pixels) from each pixel to the nearest image edge,
-        possibly smoothed and truncated (see :func:`jaxfuse.calib.edge_distance`).
+        possibly smoothed and truncated (see :func:`jaxfuse.calib.edge_distance`), or
+        ``(H, W, K)``: K such maps, e.g. one per edge orientation.
+    channel: with a ``(H, W, K)`` distance, ``(N,)`` int32, the map each point is
+        measured on (e.g. the orientation its lidar edge matches); None for one map.
     """
 
     points: jax.Array
     mask: jax.Array
     distance: jax.Array
+    channel: jax.Array | None = None
 
 
 def edge_residuals(T_cam_lidar: jax.Array, data: EdgeData, camera: PinholeCamera):
@@ -116,9 +120,16 @@ def edge_residuals(T_cam_lidar: jax.Array, data: EdgeData, camera: PinholeCamera
     Needs no stereo: lidar depth discontinuities should land on image edges.
     Returns ``(residuals, valid)``.
     """
+    if (data.channel is None) != (data.distance.ndim == 2):
+        raise ValueError("EdgeData needs a (H, W) distance map without channel, or a "
+                         f"(H, W, K) stack with a channel per point; got distance "
+                         f"{data.distance.shape} and channel "
+                         f"{None if data.channel is None else data.channel.shape}")
     p = transform_points(T_cam_lidar, data.points)
     proj = project(p, camera, min_depth=0.5)
     dist, ok = bilinear(data.distance, proj.uv)
+    if data.channel is not None:
+        dist = jnp.take_along_axis(dist, data.channel[:, None], axis=1)[:, 0]
     valid = data.mask & proj.valid & ok
     return jnp.where(valid, dist, 0.0), valid
 

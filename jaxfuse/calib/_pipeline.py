@@ -21,7 +21,8 @@ from ..stereo._disparity import to_grey
 from ._losses import Cauchy, GemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)
-from ._prepare import edge_distance, fill_disparity, lidar_edges, smooth_disparity
+from ._prepare import (ORIENTATIONS, _canny, _distance_to, fill_disparity, lidar_edges,
+                       smooth_disparity)
 from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
 
@@ -181,7 +182,9 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
     The stereo points are cut to those and padded to at least ``stereo_len`` (an
     earlier stage's length: later stages keep fewer points, and equal shapes share one
     compile); the edge points (a few thousand, and more of them come into view as the
-    pose improves) keep the run's selection, masked."""
+    pose improves) keep the run's selection, masked. ``edges``: per frame, for each of
+    :data:`ORIENTATIONS`, the lidar edges (found along rings, then across them) and
+    the image's Canny edges of that orientation, measured on that orientation's map."""
     loss = GemanMcClure if stage.redescending else Cauchy
     terms = []
     if "stereo" in kind:
@@ -206,14 +209,16 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
         terms.append(Term(stereo_residuals, data, loss(stage.scale),
                           outside=jnp.float32(2.0 * stage.scale), frames=True))
     if "edges" in kind:
-        n = _bucket(max(len(e) for e in edges))
         sigma = max(stage.smooth, 1.0) * px
-        far = 3 * sigma + 5
-        dist = np.stack([edge_distance(f.image, sigma=sigma, blur=px, max_distance=far)
-                         for f in frames])
-        data = EdgeData(jnp.asarray(_pad(edges, n)),
-                        jnp.asarray(_pad([np.ones(len(e), bool) for e in edges], n, False)),
-                        jnp.asarray(dist))
+        pts = [np.concatenate([p for p, _ in e]) for e in edges]
+        channel = [np.repeat(np.arange(len(e), dtype=np.int32), [len(p) for p, _ in e])
+                   for e in edges]
+        dist = np.stack([np.stack([_distance_to(m, sigma, 3 * sigma + 5) for _, m in e], -1)
+                         for e in edges])
+        n = _bucket(max(len(p) for p in pts))
+        data = EdgeData(jnp.asarray(_pad(pts, n)),
+                        jnp.asarray(_pad([np.ones(len(p), bool) for p in pts], n, False)),
+                        jnp.asarray(dist), jnp.asarray(_pad(channel, n, 0)))
         terms.append(_visible_at(T, Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
                                          weight=jnp.float32(edge_weight),
                                          outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px),
@@ -222,7 +227,8 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
 
 
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
-              stages=None, edge_weight: float = 1.0, search_deg: float = 3.0,
+              stages=None, edge_weight: float = 1.0, edge_angle_deg: float = 20.0,
+              search_deg: float = 3.0,
               stereo_bias=("offset", "column2"), progress=None) -> tuple[CalibResult, str]:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
 
@@ -235,6 +241,9 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     the objective. ``stereo_bias``: the :data:`STEREO_BIAS` terms of the stereo
     disparity error profiled out per frame (``()`` for none; the default models a
     rectification yaw; adding ``"scale"`` makes the forward offset less observable).
+    ``edge_angle_deg``: lidar edges found along rings match only image edges more than
+    this far from level, those found across rings only image edges more than this far
+    from upright (0 matches every edge to every image edge).
     ``progress``, if given, is called as ``progress(stage_index, result)`` after each
     stage.
     """
@@ -245,6 +254,8 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     T0 = np.asarray(T0, np.float64)
     if T0.shape != (4, 4) or not np.isfinite(T0).all():
         raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
+    if not 0.0 <= edge_angle_deg <= 45.0:
+        raise ValueError(f"edge_angle_deg must be within [0, 45] degrees, got {edge_angle_deg}")
     px = max(1.0, float(camera.fx) / 720.0)
     bias = _bias_mask(stereo_bias)
     sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
@@ -252,8 +263,12 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg), kind
     edges = None
     if "edges" in kind:
-        edges = [lidar_edges(f.points, f.rings, intensity=f.intensity) for f in frames]
-        edges = [e[_select(e.astype(np.float64), T0, camera)] for e in edges]
+        edges = []
+        for f in frames:
+            lidar = lidar_edges(f.points, f.rings, intensity=f.intensity, split=True)
+            image = _canny(f.image, ORIENTATIONS, blur=px, angle_deg=edge_angle_deg)
+            edges.append([(e[_select(e.astype(np.float64), T0, camera)], m)
+                          for e, m in zip(lidar, image)])
     T = jnp.asarray(T0, jnp.float32)
     stereo_len = 0
     for i, stage in enumerate(stages):

@@ -13,6 +13,9 @@ from ..stereo._disparity import to_grey
 
 __all__ = ["edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity"]
 
+ORIENTATIONS = ("upright", "level")
+"""Image-edge orientations matched by the lidar edges found along rings, then across."""
+
 
 def _blur_valid(disparity: np.ndarray, valid: np.ndarray, sigma: float):
     """Gaussian blurs (``sigma`` pixels) of the valid values and of the validity mask:
@@ -72,7 +75,8 @@ def fill_disparity(disparity: np.ndarray, *, margin: int = 2) -> tuple[np.ndarra
 
 
 def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float = 30.0,
-                  blur: float = 1.0, edge_fraction: float = 0.1) -> np.ndarray:
+                  blur: float = 1.0, edge_fraction: float = 0.1, orientation: str | None = None,
+                  angle_deg: float = 20.0) -> np.ndarray:
     """Distance (pixels, float32 ``(H, W)``) to the nearest Canny edge of ``image``.
 
     ``blur`` (pixels) smooths the image before Canny; the Canny thresholds adapt to
@@ -81,15 +85,44 @@ def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float 
     ``max_distance`` and then Gaussian-smoothed with ``sigma`` (pixels), so that it is
     differentiable at the edges themselves; a large ``sigma`` gives a wide, coarse
     basin, a small one a precise optimum.
+
+    ``orientation`` keeps only some edges, judged by their gradient direction:
+    ``"upright"`` drops edges within ``angle_deg`` of horizontal, ``"level"`` those
+    within ``angle_deg`` of vertical (the maps for the along-ring and the across-ring
+    edges of :func:`lidar_edges`, ``split=True``).
     """
+    edges = _canny(image, (orientation,), blur=blur, edge_fraction=edge_fraction,
+                   angle_deg=angle_deg)[0]
+    return _distance_to(edges, sigma, max_distance)
+
+
+def _canny(image, orientations, *, blur=1.0, edge_fraction=0.1, angle_deg=20.0):
+    """Canny edges of ``image`` (``(H, W)`` bool), one map per entry of
+    ``orientations`` (None: all edges; see :func:`edge_distance`)."""
     grey = to_grey(image, "image")
     if blur > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), blur)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     hi = max(float(np.percentile(np.hypot(gx, gy), 100 * (1 - edge_fraction))), 1.0)
-    edges = cv2.Canny(grey, 0.5 * hi, hi, L2gradient=True)
-    dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
+    edges = cv2.Canny(grey, 0.5 * hi, hi, L2gradient=True) > 0
+    r, c = np.nonzero(edges)
+    steep = np.degrees(np.arctan2(np.abs(gy[r, c]), np.abs(gx[r, c])))  # 0: upright, 90: level
+    keep = {None: np.ones(len(r), bool), "upright": steep <= 90.0 - angle_deg,
+            "level": steep >= angle_deg}
+    out = []
+    for orientation in orientations:
+        if orientation not in keep:
+            raise ValueError(f"orientation must be 'upright', 'level' or None, got {orientation!r}")
+        kept = np.zeros_like(edges)
+        kept[r[keep[orientation]], c[keep[orientation]]] = True
+        out.append(kept)
+    return out
+
+
+def _distance_to(edges, sigma, max_distance):
+    """Distance map of an ``(H, W)`` bool edge map, truncated, then smoothed."""
+    dist = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5)
     dist = np.minimum(dist, max_distance).astype(np.float32)
     if sigma > 0:
         dist = cv2.GaussianBlur(dist, (0, 0), sigma)
@@ -98,9 +131,10 @@ def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float 
 
 def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray | None = None,
                 min_jump: float = 0.5, rel_jump: float = 0.1, max_gap_deg: float = 1.0,
-                across_rings: bool = True, min_contrast: float = 0.25) -> np.ndarray:
+                across_rings: bool = True, min_contrast: float = 0.25, split: bool = False):
     """``(M, 3)`` points on the depth discontinuities of a scan, and on its reflectance
-    edges when ``intensity`` ``(N,)`` is given.
+    edges when ``intensity`` ``(N,)`` is given; with ``split``, ``(along, across)``:
+    the edges found along rings and those found across them.
 
     A pair of neighbouring returns is an edge when the far one is farther by more than
     ``max(min_jump, rel_jump * range)`` metres. Neighbours are consecutive points of a
@@ -124,6 +158,11 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
     per step, ``benchmarks/calib_eval.md``). Across rings (unless ``across_rings`` is
     False) a step needs twice the contrast, between three-return means of a ring and
     the next (see :func:`_reflectance_edges`).
+
+    An edge found along a ring is a boundary that crosses the ring, so in the image it
+    is not level; one found across rings is not upright. Matching each kind only to
+    image edges of its orientation (:func:`edge_distance` ``orientation``) keeps a
+    silhouette from snapping onto a nearby roof line or kerb.
     """
     points = np.asarray(points, dtype=np.float64)[:, :3] if np.ndim(points) == 2 else None
     rings = np.asarray(rings)
@@ -137,14 +176,12 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
     rs, azs, rg, ps = r[order], az[order], rings[order], points[order]
     gap = np.deg2rad(max_gap_deg)
     thr = np.maximum(min_jump, rel_jump * rs)
-    near_idx, far_idx = [], []
     # along the ring
     i = np.arange(len(rs) - 1)
     same = (rg[1:] == rg[:-1]) & (np.abs(azs[1:] - azs[:-1]) <= gap)
     a = same & (rs[1:] - rs[:-1] > thr[:-1])
     b = same & (rs[:-1] - rs[1:] > thr[1:])
-    near_idx += [i[a], i[b] + 1]
-    far_idx += [i[a] + 1, i[b]]
+    along = [_boundary(ps, rs, np.r_[i[a], i[b] + 1], np.r_[i[a] + 1, i[b]])]
     # across rings
     ids, starts = np.unique(rg, return_index=True)
     bounds = dict(zip(ids.tolist(), zip(starts, np.r_[starts[1:], len(rg)])))
@@ -160,6 +197,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
         return np.where(np.abs(azs[lo:hi] - az_o[j]) <= gap, c + j, -1)
 
     below = np.full(len(rs), -1)  # the azimuth-nearest return of the next ring
+    near_idx, far_idx = [], []
     for ring, (lo, hi) in (bounds.items() if across_rings else ()):
         idx = np.arange(lo, hi)
         up, down = nearest(lo, hi, ring - 1), nearest(lo, hi, ring + 1)
@@ -171,10 +209,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
             e = ok & (step > thr[lo:hi]) & (step > 3.0 * np.abs(other))
             near_idx.append(idx[e])
             far_idx.append(far[e])
-    n, f = np.concatenate(near_idx), np.concatenate(far_idx)
-    mid = ps[n] / rs[n, None] + ps[f] / rs[f, None]
-    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-    out = [mid * rs[n, None]]
+    none = [np.zeros(0, int)]
+    across = [_boundary(ps, rs, np.concatenate(none + near_idx), np.concatenate(none + far_idx))]
     if intensity is not None:
         inten = np.asarray(intensity, np.float64)
         if inten.shape != (len(points),):
@@ -183,9 +219,20 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
             raise ValueError("intensity contains NaN or infinite values")
         hi = float(np.percentile(inten, 99)) or float(inten.max())
         if hi > 0:  # else no reflectance to compare
-            out += _reflectance_edges(ps, rs, azs, rg, inten[order] / hi, below, gap,
-                                      0.5 * rel_jump, min_contrast)
-    return np.concatenate(out).astype(np.float32)
+            steps = _reflectance_edges(ps, rs, azs, rg, inten[order] / hi, below, gap,
+                                       0.5 * rel_jump, min_contrast)
+            along.append(steps[0])
+            across.append(steps[1])
+    along, across = (np.concatenate(e).astype(np.float32) for e in (along, across))
+    return (along, across) if split else np.concatenate([along, across])
+
+
+def _boundary(ps, rs, near, far):
+    """``(M, 3)``: at the near return's range, the ray halfway between pairs of returns
+    ``near``/``far`` (indices into ``ps`` with ranges ``rs``)."""
+    mid = ps[near] / rs[near, None] + ps[far] / rs[far, None]
+    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+    return mid * rs[near, None]
 
 
 def _reflectance_edges(ps, rs, azs, rg, inten, below, gap, rel_step, min_contrast, k=2):
@@ -198,9 +245,9 @@ def _reflectance_edges(ps, rs, azs, rg, inten, below, gap, rel_step, min_contras
     return and ``below`` where their means over three returns of their rings differ by
     more than twice ``min_contrast`` (different lasers, 0.4 deg apart on KITTI, whose
     reflectance also differs by the lasers' own gains), with the same range test.
-    Returns a list of ``(M, 3)`` arrays."""
+    Returns the ``(M, 3)`` steps found along rings and those found across them."""
     if len(rs) < 2 * k:
-        return []
+        return np.zeros((0, 3)), np.zeros((0, 3))
     same = rg[1:] == rg[:-1]
     smooth = (same & (np.abs(azs[1:] - azs[:-1]) <= gap)
               & (np.abs(rs[1:] - rs[:-1]) <= rel_step * rs[:-1]))
@@ -217,4 +264,4 @@ def _reflectance_edges(ps, rs, azs, rg, inten, below, gap, rel_step, min_contras
     a, b = j[below >= 0], below[below >= 0]
     e = ((np.abs(rs[b] - rs[a]) <= rel_step * rs[a])
          & (np.abs(mean3[b] - mean3[a]) > 2.0 * min_contrast))
-    return [along, 0.5 * (ps[a[e]] + ps[b[e]])]
+    return along, 0.5 * (ps[a[e]] + ps[b[e]])

@@ -70,12 +70,12 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
     centre and right windows, ``fraction`` of the image wide, of every frame (rotation
     search off: the windows start at the answer) and report how far each lands.
     ``options``: the other keyword arguments of :func:`calibrate` the result was
-    refined with (``stages``, ``edge_weight``, ``stereo_bias``).
+    refined with (``stages``, ``edge_weight``, ``edge_angle_deg``, ``stereo_bias``).
 
-    On the three shared full frames the translation spread (2.6-9.5 cm) is within a
-    factor of two of the error against the given calibration (3.9-5.1 cm), where the
-    Gauss-Newton sigmas per axis range from 1.3-2.8 cm (OpenCalib) down to 0.1-0.2 cm
-    (KITTI stereo). On scenes a third narrower it is erratic (within a factor of two
+    On the three shared full frames the translation spread (2.5-7.3 cm) is within a
+    factor of two of the error against the given calibration (3.2-6.0 cm), where the
+    Gauss-Newton sigmas per axis range from 1.5-3.1 cm (OpenCalib) down to 0.1-0.2 cm
+    (KITTI stereo). On scenes a third narrower it was erratic (within a factor of two
     in 4 of 9; a window with too few edges blows it up), and it cannot see a bias the
     whole frame shares (``benchmarks/calib_eval.md``). Costs three refinements (and,
     once per image size, their compilation).
