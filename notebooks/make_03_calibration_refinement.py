@@ -170,7 +170,7 @@ print("seconds per refinement: first %.1f (includes compilation), then median %.
 
 md("""
 The image-only objective (lidar depth and reflectance edges) brings the rotation back to
-about 0.3°, and its translation minimum on this frame lies about 5-6 cm from the given
+about 0.3°, and its translation minimum on this frame lies about 6-7 cm from the given
 calibration (forward, lateral and height), short of what stereo gives: on a scene with few
 edges near the camera, refine the rotation only (`--rotation-only`).
 """)
