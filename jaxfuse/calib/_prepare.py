@@ -99,6 +99,9 @@ def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float 
 def _canny(image, orientations, *, blur=1.0, edge_fraction=0.1, angle_deg=20.0):
     """Canny edges of ``image`` (``(H, W)`` bool), one map per entry of
     ``orientations`` (None: all edges; see :func:`edge_distance`)."""
+    bad = [o for o in orientations if o not in ORIENTATIONS + (None,)]
+    if bad:
+        raise ValueError(f"orientation must be 'upright', 'level' or None, got {bad[0]!r}")
     grey = to_grey(image, "image")
     if blur > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), blur)
@@ -112,8 +115,6 @@ def _canny(image, orientations, *, blur=1.0, edge_fraction=0.1, angle_deg=20.0):
             "level": steep >= angle_deg}
     out = []
     for orientation in orientations:
-        if orientation not in keep:
-            raise ValueError(f"orientation must be 'upright', 'level' or None, got {orientation!r}")
         kept = np.zeros_like(edges)
         kept[r[keep[orientation]], c[keep[orientation]]] = True
         out.append(kept)
