@@ -108,7 +108,8 @@ def run_seeds(frame, camera, T_ref, deg, cm, seeds, options):
 
 def evaluate(name, frame, camera, T_ref, args, basin: bool):
     """The seeds' errors and timings (and, with ``basin``, the ladder) of one view."""
-    options = {"objective": args.objective, "edge_angle_deg": args.edge_angle}
+    options = {"objective": args.objective, "edge_angle_deg": args.edge_angle,
+               "stereo_points": args.stereo_points}
     errs, times, poses = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds, options)
     row = {**stats(errs), "seconds_first_incl_compile": round(times[0], 2),
            "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
@@ -166,6 +167,8 @@ def main(argv=None):
     ap.add_argument("--objective", default="auto", choices=calib.OBJECTIVES)
     ap.add_argument("--edge-angle", type=float, default=20.0,
                     help="calibrate's edge_angle_deg (0: any lidar edge matches any image edge)")
+    ap.add_argument("--stereo-points", type=int, default=8192,
+                    help="calibrate's stereo_points (the most stereo points fitted per frame)")
     ap.add_argument("--basin", action="store_true", help="also climb the perturbation ladder")
     ap.add_argument("--windows", action="store_true",
                     help="also refine on the left, centre and right 2/3 of each image")

@@ -443,6 +443,53 @@ def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_
                                result.T_cam_lidar, atol=1e-4)
 
 
+class _Seen(Exception):
+    pass
+
+
+def _first_terms(monkeypatch, T0, frame, camera, **options):
+    """The terms ``calibrate`` hands its first solve (which is skipped)."""
+    from jaxfuse.calib import _pipeline
+
+    seen = []
+
+    def spy(T, terms, camera, **kw):
+        seen.append(terms)
+        raise _Seen
+
+    monkeypatch.setattr(_pipeline, "refine", spy)
+    with pytest.raises(_Seen):
+        calib.calibrate(T0, [frame], camera, search_deg=0, **options)
+    return seen[0]
+
+
+def test_stereo_points_are_a_fixed_subset_of_one_length_at_every_start(monkeypatch):
+    # Every start fits the same number of stereo points (one compile serves all), at
+    # most stereo_points, chosen by a fixed rank: two starts share nearly all of them
+    frame, T = _synthetic_frame()
+    data, kept = [], []
+    for seed, cap in ((0, 1500), (1, 1500), (0, 10**6)):
+        d = _first_terms(monkeypatch, _perturb(T, 2.0, 10.0, seed), frame, CAMERA,
+                         objective="stereo", stereo_points=cap)[0].data
+        data.append(d)
+        kept.append({tuple(p) for p in np.asarray(d.points[0])[np.asarray(d.mask[0])]})
+    assert [d.mask.shape for d in data] == [(1, 2048), (1, 2048), (1, 16384)]
+    assert len(kept[0]) == len(kept[1]) == 1500 and len(kept[2]) > 8192
+    assert len(kept[0] & kept[1]) > 0.9 * 1500 and kept[0] <= kept[2]
+    with pytest.raises(ValueError, match="stereo_points must be a positive integer"):
+        calib.calibrate(T, [frame], CAMERA, objective="stereo", stereo_points=0)
+
+
+def test_kitti_starts_share_term_shapes(kitti_root, monkeypatch):
+    # Before the stereo points were capped and lengths rounded to powers of two, seed 0
+    # fitted 16384 stereo points and seed 1 12288: a second 15-25 s compile on KITTI
+    frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=True)
+    shapes = {tuple(t.data.mask.shape for t in
+                    _first_terms(monkeypatch, _perturb(T_ref, 2.0, 10.0, seed), frame, camera))
+              for seed in range(3)}
+    assert shapes == {((1, 8192), (1, 4096))}, shapes
+
+
 def _stereo_term(frame):
     """The stereo objective over every point of a synthetic frame, Cauchy loss."""
     pts = jnp.asarray(frame.points)

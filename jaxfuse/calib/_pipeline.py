@@ -108,10 +108,11 @@ def _select(points, T0, camera, margin=0.25):
 
 
 def _bucket(n: int) -> int:
-    """Padded length: a multiple of 1024, or of 4096 above 8192 (so a new start rarely
-    means a new compile: the 10 benchmark starts on KITTI select 26.7k-30.0k points)."""
-    step = 4096 if n > 8192 else 1024
-    return max(1024, -(-n // step) * step)
+    """Padded length: a power of two, at least 1024. Every new length is a new compile
+    (15-25 s on KITTI); a start or a frame whose counts differ by a few per cent then
+    rarely crosses a length (the 10 benchmark starts select 2.7k-3.1k edges on KITTI
+    and on OpenCalib: steps of 1024 would put 3072 right among them)."""
+    return max(1024, 1 << (max(int(n), 1) - 1).bit_length())
 
 
 def _pad(arrays, n, fill=0.0):
@@ -164,25 +165,34 @@ def _bias_mask(names) -> np.ndarray:
     return np.array([float(n in names) for n in STEREO_BIAS], np.float32)
 
 
-def _compact(term: Term, T, camera, points, at_least=0):
+def _compact(term: Term, T, camera, points, priority, at_most, at_least=0):
     """``points`` (one ``(n_i, 3)`` array per frame, aligned with the rows of
-    ``term.data``) cut to those ``term`` keeps at ``T`` (see :func:`_visible_at`) and
-    padded to a common bucket of at least ``at_least``: ``(frames, n, 3)`` and its
-    ``(frames, n)`` mask. Masked-out points cost solver work without changing a
-    residual (two thirds of KITTI's stereo set)."""
+    ``term.data``) cut to those ``term`` keeps at ``T`` (see :func:`_visible_at`), at
+    most ``at_most`` per frame (those of lowest ``priority``, one ``(n_i,)`` array per
+    frame), and padded to a common bucket of at least ``at_least``: ``(frames, n, 3)``
+    and its ``(frames, n)`` mask. Masked-out points cost solver work without changing
+    a residual (two thirds of KITTI's stereo set)."""
     keep = np.asarray(_visible_at(T, term, camera).data.mask)
-    cut = [p[k[:len(p)]] for p, k in zip(points, keep)]
+    cut = []
+    for p, k, rank in zip(points, keep, priority):
+        idx = np.flatnonzero(k[:len(p)])
+        if len(idx) > at_most:
+            idx = np.sort(idx[np.argsort(rank[idx], kind="stable")[:at_most]])
+        cut.append(p[idx])
     n = max(_bucket(max(len(c) for c in cut)), at_least)
     return _pad(cut, n), _pad([np.ones(len(c), bool) for c in cut], n, False)
 
 
-def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, stereo_len=0):
+def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, stereo_len=0,
+           stereo_points=8192):
     """Terms of one stage, all frames pooled (leading frame axis), restricted to the
     points valid at ``T`` (stereo: on measured disparity, away from its holes).
-    The stereo points are cut to those and padded to at least ``stereo_len`` (an
-    earlier stage's length: later stages keep fewer points, and equal shapes share one
-    compile); the edge points (a few thousand, and more of them come into view as the
-    pose improves) keep the run's selection, masked. ``edges``: per frame, for each of
+    The stereo points are cut to those, at most ``stereo_points`` per frame (ranked by
+    a fixed pseudo-random number per lidar point, so every pose keeps nearly the same
+    subset), and padded to at least ``stereo_len`` (an earlier stage's length: later
+    stages keep fewer points, and equal shapes share one compile); the edge points (a
+    few thousand, and more of them come into view as the pose improves) keep the run's
+    selection, masked. ``edges``: per frame, for each of
     :data:`ORIENTATIONS`, the lidar edges (found along rings, then across them) and
     the image's Canny edges of that orientation, measured on that orientation's map."""
     loss = GemanMcClure if stage.redescending else Cauchy
@@ -201,8 +211,9 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
                           jnp.asarray(np.stack([np.where(m[1], m[0], np.nan) for m in maps])),
                           jnp.asarray(fb), jnp.asarray(np.tile(bias, (k, 1))),
                           jnp.full((k,), stage.scale, jnp.float32))
-        pts, mask = _compact(Term(stereo_residuals, data, frames=True), T, camera, pts,
-                             stereo_len)
+        rank = [np.random.default_rng(0).random(len(f.points))[s] for f, s in zip(frames, sel)]
+        pts, mask = _compact(Term(stereo_residuals, data, frames=True), T, camera, pts, rank,
+                             stereo_points, stereo_len)
         data = eqx.tree_at(lambda d: (d.points, d.mask, d.disparity), data,
                            (jnp.asarray(pts), jnp.asarray(mask),
                             jnp.asarray(np.stack([m[0] for m in maps]))))
@@ -228,8 +239,8 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
 
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
               stages=None, edge_weight: float = 1.0, edge_angle_deg: float = 20.0,
-              search_deg: float = 3.0,
-              stereo_bias=("offset", "column2"), progress=None) -> tuple[CalibResult, str]:
+              search_deg: float = 3.0, stereo_bias=("offset", "column2"),
+              stereo_points: int = 8192, progress=None) -> tuple[CalibResult, str]:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
 
     ``objective``: ``"auto"`` (stereo+edges when every frame has a disparity map, else
@@ -244,6 +255,10 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     ``edge_angle_deg``: lidar edges found along rings match only image edges more than
     this far from level, those found across rings only image edges more than this far
     from upright (0 matches every edge to every image edge).
+    ``stereo_points``: the most stereo points a stage fits per frame, a fixed
+    pseudo-random subset of those valid. KITTI has 9k-12k: every start and frame then
+    fits the same number, one compile for all (uncapped, the benchmark's starts needed
+    two, and the subset costs nothing measurable in accuracy, ``benchmarks/calib_eval.md``).
     ``progress``, if given, is called as ``progress(stage_index, result)`` after each
     stage.
     """
@@ -256,6 +271,8 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
     if not 0.0 <= edge_angle_deg <= 45.0:
         raise ValueError(f"edge_angle_deg must be within [0, 45] degrees, got {edge_angle_deg}")
+    if int(stereo_points) != stereo_points or stereo_points < 1:
+        raise ValueError(f"stereo_points must be a positive integer, got {stereo_points}")
     px = max(1.0, float(camera.fx) / 720.0)
     bias = _bias_mask(stereo_bias)
     sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
@@ -273,7 +290,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     stereo_len = 0
     for i, stage in enumerate(stages):
         terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera,
-                       stereo_len)
+                       stereo_len, int(stereo_points))
         stereo_len = terms[0].data.mask.shape[-1] if "stereo" in kind else 0
         if i == 0 and search_deg > 0:
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),

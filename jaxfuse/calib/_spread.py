@@ -70,7 +70,8 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
     centre and right windows, ``fraction`` of the image wide, of every frame (rotation
     search off: the windows start at the answer) and report how far each lands.
     ``options``: the other keyword arguments of :func:`calibrate` the result was
-    refined with (``stages``, ``edge_weight``, ``edge_angle_deg``, ``stereo_bias``).
+    refined with (``stages``, ``edge_weight``, ``edge_angle_deg``, ``stereo_bias``,
+    ``stereo_points``).
 
     On the three shared full frames the translation spread (2.5-7.3 cm) is within a
     factor of two of the error against the given calibration (3.2-6.0 cm), where the
