@@ -66,12 +66,8 @@ print("stereo bias at the given calibration (px):",
       np.round(np.asarray(calib.stereo_bias(jnp.asarray(T_ref, jnp.float32), stereo, camera)), 2))
 # lidar edges found along rings are measured on the upright image edges, those across
 # rings on the level ones: one distance map per orientation, a channel per point
-along, across = calib.lidar_edges(frame.points, frame.rings, intensity=frame.intensity, split=True)
-maps = [calib.edge_distance(frame.image, sigma=1.0, max_distance=8.0, orientation=o)
-        for o in ("upright", "level")]
-edges = calib.EdgeData(jnp.asarray(np.concatenate([along, across])),
-                       jnp.ones(len(along) + len(across), bool), jnp.asarray(np.stack(maps, -1)),
-                       jnp.asarray(np.repeat([0, 1], [len(along), len(across)]), jnp.int32))
+edges = calib.edge_data(frame.points, frame.rings, frame.image, intensity=frame.intensity,
+                        sigma=1.0, max_distance=8.0)
 terms = {"stereo": [calib.Term(calib.stereo_residuals, stereo, calib.GemanMcClure(0.5), outside=2.0)],
          "edges": [calib.Term(calib.edge_residuals, edges, calib.GemanMcClure(1.0), outside=8.0)]}
 

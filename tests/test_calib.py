@@ -368,6 +368,24 @@ def test_edge_residuals_measure_each_point_on_its_channel():
         calib.edge_residuals(T, calib.EdgeData(pts, mask, data.distance[..., 0], channel), CAMERA)
 
 
+def test_edge_data_is_the_calibrate_stage_term_of_one_frame():
+    # the public one-frame helper packs exactly what a calibrate stage measures: each
+    # kind of lidar edge on the distance map of its own image-edge orientation
+    frame, T = _synthetic_frame()
+    data = calib.edge_data(frame.points, frame.rings, frame.image, sigma=2.0, max_distance=11.0)
+    along, across = calib.lidar_edges(frame.points, frame.rings, split=True)
+    maps = [calib.edge_distance(frame.image, sigma=2.0, max_distance=11.0, orientation=o)
+            for o in ("upright", "level")]
+    assert len(along) > 0 and len(across) > 0 and bool(jnp.all(data.mask))
+    np.testing.assert_allclose(data.points, np.concatenate([along, across]), atol=1e-6)
+    np.testing.assert_array_equal(data.channel, np.repeat([0, 1], [len(along), len(across)]))
+    np.testing.assert_array_equal(data.distance, np.stack(maps, -1))
+    r, v = calib.edge_residuals(jnp.asarray(T, jnp.float32), data, CAMERA)
+    r1, v1 = calib.edge_residuals(jnp.asarray(_perturb(T, 1.0, 0.0, 0), jnp.float32), data, CAMERA)
+    assert int(jnp.sum(v)) > 0.8 * len(v)
+    assert float(jnp.median(r[v])) < float(jnp.median(r1[v1]))
+
+
 def _box_scan():
     """Five rings (elevation -2 to 2 deg, 0.2 deg steps) over a wall 10 m ahead, with a
     box 5 m ahead from azimuth 0 to 4 deg, up to elevation 0.5 deg."""

@@ -20,6 +20,7 @@ from ._objectives import edge_residuals as edge_residuals
 from ._objectives import mutual_information as mutual_information
 from ._objectives import stereo_bias as stereo_bias
 from ._objectives import stereo_residuals as stereo_residuals
+from ._prepare import edge_data as edge_data
 from ._prepare import edge_distance as edge_distance
 from ._prepare import fill_disparity as fill_disparity
 from ._prepare import lidar_edges as lidar_edges

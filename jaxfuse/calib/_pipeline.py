@@ -21,7 +21,7 @@ from ..stereo._disparity import to_grey
 from ._losses import Cauchy, GemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)
-from ._prepare import (ORIENTATIONS, _canny, _distance_to, fill_disparity, lidar_edges,
+from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_edges,
                        smooth_disparity)
 from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
@@ -221,15 +221,11 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
                           outside=jnp.float32(2.0 * stage.scale), frames=True))
     if "edges" in kind:
         sigma = max(stage.smooth, 1.0) * px
-        pts = [np.concatenate([p for p, _ in e]) for e in edges]
-        channel = [np.repeat(np.arange(len(e), dtype=np.int32), [len(p) for p, _ in e])
-                   for e in edges]
-        dist = np.stack([np.stack([_distance_to(m, sigma, 3 * sigma + 5) for _, m in e], -1)
-                         for e in edges])
+        pts, channel, dist = zip(*(_oriented(e, sigma, 3 * sigma + 5) for e in edges))
         n = _bucket(max(len(p) for p in pts))
         data = EdgeData(jnp.asarray(_pad(pts, n)),
                         jnp.asarray(_pad([np.ones(len(p), bool) for p in pts], n, False)),
-                        jnp.asarray(dist), jnp.asarray(_pad(channel, n, 0)))
+                        jnp.asarray(np.stack(dist)), jnp.asarray(_pad(channel, n, 0)))
         terms.append(_visible_at(T, Term(edge_residuals, data, loss(max(stage.scale, 1.0) * px),
                                          weight=jnp.float32(edge_weight),
                                          outside=jnp.float32(2.0 * max(stage.scale, 1.0) * px),

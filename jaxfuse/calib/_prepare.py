@@ -7,11 +7,13 @@ depend on the extrinsic being refined.
 from __future__ import annotations
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
 
 from ..stereo._disparity import to_grey
+from ._objectives import EdgeData
 
-__all__ = ["edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity"]
+__all__ = ["edge_data", "edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity"]
 
 ORIENTATIONS = ("upright", "level")
 """Image-edge orientations matched by the lidar edges found along rings, then across."""
@@ -94,6 +96,32 @@ def edge_distance(image: np.ndarray, *, sigma: float = 0.0, max_distance: float 
     edges = _canny(image, (orientation,), blur=blur, edge_fraction=edge_fraction,
                    angle_deg=angle_deg)[0]
     return _distance_to(edges, sigma, max_distance)
+
+
+def edge_data(points: np.ndarray, rings: np.ndarray, image: np.ndarray, *,
+              intensity: np.ndarray | None = None, sigma: float = 1.0,
+              max_distance: float = 8.0, angle_deg: float = 20.0, blur: float = 1.0) -> EdgeData:
+    """One frame's :class:`EdgeData` as a :func:`calibrate` stage builds it: the lidar edges
+    (:func:`lidar_edges` of ``points`` ``(N, 3)``, ``rings`` ``(N,)`` and, if given,
+    ``intensity`` ``(N,)``) found along rings measured on the distance map of the
+    ``image``'s upright edges, those found across rings on that of its level ones
+    (``(H, W, 2)``, a channel per point; ``sigma``, ``max_distance`` (pixels),
+    ``angle_deg`` and ``blur`` as in :func:`edge_distance`). Every point is masked in."""
+    lidar = lidar_edges(points, rings, intensity=intensity, split=True)
+    maps = _canny(image, ORIENTATIONS, blur=blur, angle_deg=angle_deg)
+    pts, channel, dist = _oriented(list(zip(lidar, maps)), sigma, max_distance)
+    return EdgeData(jnp.asarray(pts), jnp.ones(len(pts), bool), jnp.asarray(dist),
+                    jnp.asarray(channel))
+
+
+def _oriented(pairs, sigma, max_distance):
+    """``pairs`` of (lidar edge points ``(M_k, 3)``, image edges ``(H, W)`` bool), one
+    per orientation, as float32 points ``(M, 3)``, int32 channels ``(M,)`` and the
+    distance stack ``(H, W, K)`` (see :func:`_distance_to`)."""
+    pts = np.concatenate([p for p, _ in pairs]).astype(np.float32)
+    channel = np.repeat(np.arange(len(pairs), dtype=np.int32), [len(p) for p, _ in pairs])
+    dist = np.stack([_distance_to(m, sigma, max_distance) for _, m in pairs], -1)
+    return pts, channel, dist
 
 
 def _canny(image, orientations, *, blur=1.0, edge_fraction=0.1, angle_deg=20.0):
