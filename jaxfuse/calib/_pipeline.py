@@ -18,7 +18,7 @@ import numpy as np
 from ..colorize import project_points, visible
 from ..geometry import PinholeCamera, invert, se3_log
 from ..stereo._disparity import to_grey
-from ._losses import Cauchy, GemanMcClure
+from ._losses import CauchyOrGemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)
 from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_edges,
@@ -195,7 +195,9 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
     selection, masked. ``edges``: per frame, for each of
     :data:`ORIENTATIONS`, the lidar edges (found along rings, then across them) and
     the image's Canny edges of that orientation, measured on that orientation's map."""
-    loss = GemanMcClure if stage.redescending else Cauchy
+    def loss(scale):
+        return CauchyOrGemanMcClure(scale, stage.redescending)
+
     terms = []
     if "stereo" in kind:
         pts = [np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)]
@@ -337,6 +339,7 @@ def _neg_mi(data, camera, T):
     return -mutual_information(T, data, camera)[0]
 
 
+@eqx.filter_jit
 def _relative_to(result: CalibResult, T0, cost_initial) -> CalibResult:
     """The last stage's result with ``cost_initial`` and ``tangent`` relative to ``T0``."""
     delta = se3_log(invert(jnp.asarray(T0, jnp.float32)) @ result.T_cam_lidar)

@@ -13,6 +13,7 @@ from typing import Callable, Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 from ..geometry import PinholeCamera, se3_exp
@@ -112,9 +113,12 @@ def _all_residuals(T, terms, camera):
     return tuple(jnp.concatenate([p[i] for p in parts]) for i in range(3))
 
 
+@eqx.filter_jit
 def cost(T_cam_lidar: jax.Array, terms: Sequence[Term], camera: PinholeCamera):
     """Mean robust loss per point of ``terms`` at ``T_cam_lidar`` (points out of view
-    charged ``Term.outside``), and the number of valid points."""
+    charged ``Term.outside``), and the number of valid points. Compiled (per shapes of
+    ``terms``): run eagerly, its dozens of small operations each compiled on their
+    own, 5 s on KITTI's first call."""
     r, v, m = _all_residuals(T_cam_lidar, terms, camera)
     return 0.5 * jnp.sum(r * r) / jnp.maximum(jnp.sum(m), 1), jnp.sum(v)
 
@@ -236,9 +240,10 @@ def search_rotation(T0, score: Callable, *, span_deg: float = 3.0, step_deg: flo
     centimetres do not, and are left to the local refinement.
     """
     half = int(round(span_deg / step_deg))
-    axis = jnp.arange(-half, half + 1, dtype=jnp.float32) * jnp.deg2rad(step_deg)
-    grid = jnp.stack(jnp.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
-    return _search(jnp.asarray(T0, jnp.float32), score, grid, int(chunk))
+    axis = np.arange(-half, half + 1) * np.deg2rad(step_deg)
+    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    return _search(jnp.asarray(T0, jnp.float32), score, jnp.asarray(grid, jnp.float32),
+                   int(chunk))
 
 
 @eqx.filter_jit
