@@ -254,9 +254,10 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     this far from level, those found across rings only image edges more than this far
     from upright (0 matches every edge to every image edge).
     ``stereo_points``: the most stereo points a stage fits per frame, a fixed
-    pseudo-random subset of those valid. KITTI has 9k-12k: every start and frame then
-    fits the same number, one compile for all (uncapped, the benchmark's starts needed
-    two, and the subset costs nothing measurable in accuracy, ``benchmarks/calib_eval.md``).
+    pseudo-random subset of those valid. The shared KITTI frame has 9k-12k: every start
+    then fits the same number, one compile for all (uncapped, the benchmark's starts
+    needed two; the subset cost about 0.01 deg of rotation and no translation there,
+    ``benchmarks/calib_eval.md``).
     ``progress``, if given, is called as ``progress(stage_index, result)`` after each
     stage.
     """
