@@ -476,6 +476,31 @@ def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_
                                result.T_cam_lidar, atol=1e-4)
 
 
+def test_later_starts_compile_nothing():
+    # One compile serves every start: nothing calibrate jits is re-traced per call (a
+    # fresh closure under jit recompiles on every call, 15-25 s on KITTI). That the
+    # term lengths do not follow the start is test_kitti_starts_share_term_shapes.
+    compiles = []
+
+    def listen(event, seconds, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(seconds)
+
+    frame, T = _synthetic_frame()
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        counts = []
+        for seed in (0, 1, 2):
+            compiles.clear()
+            result, _ = calib.calibrate(_perturb(T, 2.0, 10.0, seed), [frame], CAMERA,
+                                        objective="stereo+edges", stages=SYNTH_STEREO_STAGES)
+            result.T_cam_lidar.block_until_ready()
+            counts.append(len(compiles))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert counts[1:] == [0, 0], counts
+
+
 class _Seen(Exception):
     pass
 
