@@ -630,6 +630,7 @@ def test_cli_refines_perturbed_kitti_calibration(kitti_root, tmp_path, capsys):
     assert main(["calibrate", str(root), "--frame", "0", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "objective stereo+edges" in printed and "uncertainty" in printed
+    assert "--spread measures it" in printed
     src, new = (root / "calib" / "000000.txt").read_text().splitlines(), out.read_text().splitlines()
     assert [a == b for a, b in zip(src, new)] == [not a.startswith("Tr_velo_to_cam") for a in src]
     rot, trans = _errors(read_kitti_calib(out).T_cam_velo(2), T_ref)

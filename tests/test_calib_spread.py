@@ -92,7 +92,9 @@ def test_cli_prints_the_scene_spread(data_root, tmp_path, capsys):
         pytest.skip("OpenCalib sample not found")
     out = tmp_path / "extrinsic.json"
     assert main(["calibrate", str(folder), "--out", str(out), "--spread"]) == 0
-    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("scene spread")]
+    printed = capsys.readouterr().out
+    line = [ln for ln in printed.splitlines() if ln.startswith("scene spread")]
     assert len(line) == 1, line
+    assert "--spread measures it" not in printed  # the hint only without --spread
     cm = float(re.search(r"translation ([0-9.]+) cm", line[0]).group(1))
     assert 0.5 < cm < 20.0, line  # measured: see benchmarks/calib_eval.md

@@ -148,6 +148,8 @@ def run(args) -> int:
           + " ".join(f"{a}={100 * s:.2f}" for a, s in zip("xyz", std[:3])) + " cm, rotation "
           + " ".join(f"{a}={np.degrees(s):.3f}" for a, s in zip(("rx", "ry", "rz"), std[3:]))
           + " deg")
+    if not args.spread:
+        print("  (noise only; a bias the scene causes can be larger: --spread measures it)")
     if args.spread:
         sp = calib.scene_spread(T1, frames, camera, objective=used, stages=stages)
         print(f"scene spread (refined again on each 2/3-wide window): rotation "
