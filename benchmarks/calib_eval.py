@@ -8,6 +8,7 @@ calibration: median and worst over ``--seeds`` seeds. ``--basin`` also reports t
 largest perturbation on a ladder still recovered in 9 of 10 seeds, within 0.6 deg and
 6 cm, and within 0.6 deg alone (rotation only). Timing: the first refinement includes
 compilation, the rest are warm.
+``--ring-step K`` keeps every K-th laser ring (a sparser lidar on the same scene).
 ``--windows`` also refines on three sub-windows of each frame (two thirds of its width:
 left, centre, right; the same sensors seeing less of the scene), a stand-in for frames
 this repository does not have: the spread over windows shows how much a result depends
@@ -16,12 +17,13 @@ library: refine again on the windows, starting at the result) around seed 0's re
 each view, next to that seed's error, to check that the trust number tracks the error.
 
     python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows]
-        [--spread]
+        [--spread] [--ring-step K]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -80,6 +82,18 @@ def rigs(data: Path, names):
     if "opencalib" in names:
         out["opencalib"] = calib.from_opencalib(data / "opencalib" / "auto_calib")[:3]
     return out
+
+
+def thin_rings(frame, step: int):
+    """``frame`` with every ``step``-th ring kept (renumbered 0, 1, ...): a sparser lidar
+    seeing the same scene (``step`` 2 and 4 turn the 64-beam scans into 32 and 16 beams)."""
+    if step == 1:
+        return frame
+    rings = np.asarray(frame.rings)
+    keep = rings % step == 0
+    return dataclasses.replace(
+        frame, points=np.asarray(frame.points)[keep], rings=rings[keep] // step,
+        intensity=None if frame.intensity is None else np.asarray(frame.intensity)[keep])
 
 
 def views(frame, camera, windows: bool):
@@ -174,10 +188,15 @@ def main(argv=None):
                     help="also refine on the left, centre and right 2/3 of each image")
     ap.add_argument("--spread", action="store_true",
                     help="also report calib.scene_spread around seed 0's result")
+    ap.add_argument("--ring-step", type=int, default=1,
+                    help="keep every K-th laser ring only (2, 4: the 64-beam scans as 32, 16 beams)")
     ap.add_argument("--json", type=Path, help="write the numbers here")
     args = ap.parse_args(argv)
+    if args.ring_step < 1:
+        ap.error(f"--ring-step must be >= 1, got {args.ring_step}")
     report = {}
     for rig, (full, full_camera, T_ref) in rigs(args.data, args.rigs).items():
+        full = thin_rings(full, args.ring_step)
         for label, frame, camera in views(full, full_camera, args.windows):
             name = rig + label
             report[name] = evaluate(name, frame, camera, T_ref, args,
