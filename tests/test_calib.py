@@ -201,6 +201,17 @@ def test_objective_gradients_match_finite_differences():
     _fd_check(lambda d: 100 * calib.mutual_information(T0 @ se3_exp(d), mi, CAMERA)[0], delta)
 
 
+def test_mi_stddev_is_inf_where_the_hessian_is_not_positive():
+    # BFGS can stop where -MI is flat or saddle-shaped along an axis; the inverse Hessian
+    # then has a variance <= 0 there, which used to print as a sigma of exactly 0
+    from jaxfuse.calib._refine import _mi_stddev
+
+    cov = jnp.diag(jnp.asarray([4e-4, -1e-4, 0.0, 9e-6, 1e-6, 5.0], jnp.float32))
+    on = jnp.asarray([1, 1, 1, 1, 1, 0], jnp.float32)
+    np.testing.assert_allclose(np.asarray(_mi_stddev(cov, on)),
+                               [0.02, np.inf, np.inf, 0.003, 0.001, 0.0], rtol=1e-6)
+
+
 def test_stereo_residuals_vanish_at_truth_and_vmap_matches_loop():
     frame, T = _synthetic_frame()
     pts = jnp.asarray(frame.points)

@@ -207,10 +207,20 @@ def _solve_mi(T0, data, camera, solver, free, max_steps, bins, bandwidth, min_po
     outer = on[:, None] * on[None, :]
     H = n * jax.hessian(neg_mi)(y, None) * outer + jnp.diag(1.0 - on)
     cov = jnp.linalg.inv(H) * outer * (free[:, None] * free[None, :])
-    std = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
+    std = _mi_stddev(cov, on)
     status = _status(sol.result, finite & jnp.isfinite(c1), n, min_points)
     return CalibResult(T, y * free, c0, c1, n, cov, std, status, sol.stats["num_steps"],
                        jnp.zeros(6, jnp.float32))
+
+
+def _mi_stddev(cov, on):
+    """``(6,)`` square roots of ``cov``'s diagonal on the free axes (``on`` 1), 0 on the
+    fixed ones, and ``inf`` where the variance is not positive: -MI's Hessian is not
+    positive definite there, so the answer is no maximum along that axis and its spread
+    is unknown (BFGS stops on a flat or saddle-shaped MI too)."""
+    var = jnp.diag(cov)
+    std = jnp.where(var > 0, jnp.sqrt(jnp.where(var > 0, var, 1.0)), jnp.inf)
+    return jnp.where(on > 0, std, 0.0)
 
 
 def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=None,
@@ -218,7 +228,9 @@ def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=N
                               bandwidth: float = 1.0, min_points: int = 30) -> CalibResult:
     """Maximise :func:`mutual_information` over ``delta`` (BFGS by default).
 
-    ``cost`` in the result is ``-MI`` (nats); the covariance is ``inv(N * Hessian)``.
+    ``cost`` in the result is ``-MI`` (nats); the covariance is ``inv(N * Hessian)``,
+    and ``stddev`` is ``inf`` on an axis along which that Hessian is not positive (no
+    maximum there: unknown, not exact).
     """
     T0 = jnp.asarray(T0, jnp.float32)
     if T0.shape != (4, 4):

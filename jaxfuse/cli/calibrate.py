@@ -144,7 +144,8 @@ def run(args) -> int:
           f"{calib.status_message(result.status)}")
     print(f"change: rotation {deg:.3f} deg, translation {cm:.2f} cm")
     print(f"cost: {float(result.cost_initial):.4f} -> {float(result.cost):.4f} ({unit})")
-    print("uncertainty (1 sigma, Gauss-Newton, lidar axes): translation "
+    how = "MI Hessian; inf: no maximum along that axis" if used == "mi" else "Gauss-Newton"
+    print(f"uncertainty (1 sigma, {how}, lidar axes): translation "
           + " ".join(f"{a}={100 * s:.2f}" for a, s in zip("xyz", std[:3])) + " cm, rotation "
           + " ".join(f"{a}={np.degrees(s):.3f}" for a, s in zip(("rx", "ry", "rz"), std[3:]))
           + " deg")
