@@ -149,8 +149,6 @@ def run(args) -> int:
           + " ".join(f"{a}={100 * s:.2f}" for a, s in zip("xyz", std[:3])) + " cm, rotation "
           + " ".join(f"{a}={np.degrees(s):.3f}" for a, s in zip(("rx", "ry", "rz"), std[3:]))
           + " deg")
-    if not args.spread:
-        print("  (noise only; a bias the scene causes can be larger: --spread measures it)")
     if args.spread:
         sp = calib.scene_spread(T1, frames, camera, objective=used, stages=stages)
         print(f"scene spread (refined again on each 2/3-wide window): rotation "
@@ -158,5 +156,7 @@ def run(args) -> int:
               + ", ".join(f"{k} {c:.2f}" for k, (_, c) in sp.windows.items()) + " cm): how "
               "far the answer moves when a third of the scene is left out; the sigmas above "
               "count noise only")
+    else:
+        print("  (noise only; a bias the scene causes can be larger: --spread measures it)")
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
