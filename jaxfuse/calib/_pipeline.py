@@ -55,9 +55,13 @@ class CalibFrame:
 @dataclass(frozen=True)
 class Stage:
     """One coarse-to-fine stage; lengths in pixels at a 720 px focal length (scaled up
-    with the camera's focal). ``free=None`` refines all six axes. The loss is Cauchy
-    with ``scale``, or Geman-McClure when ``redescending`` (gross outliers such as
-    depth-edge mixing stop pulling; use it last, near the optimum: it is non-convex).
+    with the camera's focal). ``smooth`` is the Gaussian blur of the disparity map
+    (0: the raw map) and of the edge-distance and MI maps, which take at least 1 px,
+    as does the edge loss's ``scale``: a stage of ``smooth=0`` refines stereo on the raw
+    disparity and edges on the 1 px map. ``free=None`` refines all six axes. The loss
+    is Cauchy with ``scale``, or Geman-McClure when ``redescending`` (gross outliers
+    such as depth-edge mixing stop pulling; use it last, near the optimum: it is
+    non-convex).
     ``degenerate``: see :func:`refine` (directions observed this much worse than the
     best one are held)."""
 
