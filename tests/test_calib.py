@@ -440,6 +440,19 @@ def test_lidar_edges_split_along_and_across_rings():
     assert len(calib.lidar_edges(pts, rings, across_rings=False, split=True)[1]) == 0
 
 
+def test_lidar_edges_take_ring_neighbours_by_elevation_not_by_id():
+    # Laser ids in firing order (a VLP-16's interleave) or a subset of rings (every
+    # tenth id) find the same edges as ids in elevation order: neighbours are the
+    # lasers above and below, not ids +-1
+    pts, rings = _box_scan()
+    expected = [e[np.lexsort(e.T[::-1])]
+                for e in calib.lidar_edges(pts, rings, split=True)]
+    for ids in (np.array([3, 0, 4, 1, 2]), np.arange(5) * 10, np.arange(5)[::-1]):
+        found = calib.lidar_edges(pts, ids[rings], split=True)
+        for e, want in zip(found, expected):
+            np.testing.assert_array_equal(e[np.lexsort(e.T[::-1])], want)
+
+
 def test_oriented_edges_hold_kitti_left_rotation_on_a_sub_scene(kitti_root):
     # KITTI left image only, its right two-thirds (parked cars and trees), seed 0 from
     # 2 deg / 10 cm: matching every lidar edge to every image edge ends 0.97 deg off

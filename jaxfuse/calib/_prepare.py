@@ -10,6 +10,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
+from ..range_image import sort_rings
 from ..stereo._disparity import to_grey
 from ._objectives import EdgeData
 
@@ -199,6 +200,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
         raise ValueError(f"points must have shape (N, 3), got {np.shape(points)}")
     if rings.shape != (len(points),):
         raise ValueError(f"rings must have shape ({len(points)},), got {rings.shape}")
+    rings = _by_elevation(points, rings)
     r = np.linalg.norm(points, axis=1)
     az = np.arctan2(points[:, 1], points[:, 0])
     order = np.lexsort((az, rings))
@@ -254,6 +256,19 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
             across.append(steps[1])
     along, across = (np.concatenate(e).astype(np.float32) for e in (along, across))
     return (along, across) if split else np.concatenate([along, across])
+
+
+def _by_elevation(points, rings):
+    """``rings`` renumbered ``0 .. n-1`` in elevation order (:func:`sort_rings`), in the
+    direction the given ids run: :func:`lidar_edges` takes rings ``i - 1`` and ``i + 1``
+    for the lasers above and below ``i``, which laser ids in firing order (a VLP-16's)
+    or a subset of rings are not. Ids already in elevation order come back unchanged
+    up to an offset."""
+    if len(rings) == 0:
+        return rings
+    row, n = sort_rings(points, rings)
+    top, bottom = rings[row == 0][0], rings[row == n - 1][0]
+    return n - 1 - row if top > bottom else row
 
 
 def _boundary(ps, rs, near, far):
