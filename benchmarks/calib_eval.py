@@ -16,8 +16,15 @@ on the scene. ``--spread`` reports ``calib.scene_spread`` (the same idea, inside
 library: refine again on the windows, starting at the result) around seed 0's result of
 each view, next to that seed's error, to check that the trust number tracks the error.
 
+Frames: every frame of ``DATA/kitti/training`` (or ``--kitti DIR``, ``--frames ID ...``;
+the stereo rig where the frame has a right image) and ``DATA/opencalib/auto_calib`` (or
+``--opencalib DIR ...``). With several frames of a rig, each frame gets its row and
+the rig a pooled row over all its frames' seeds: the same score on your own recordings.
+
     python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows]
         [--spread] [--ring-step K]
+    python benchmarks/calib_eval.py --kitti KITTI/training --frames 000000 000001 \
+        --opencalib DIR1 DIR2 --seeds 10
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from jaxfuse import calib  # noqa: E402
 
 WINDOW_LABELS = tuple(f" {name} 2/3" for name in calib.WINDOWS)
+RIGS = ("kitti_stereo", "kitti_left", "opencalib")
 LADDER = [(1.0, 5.0), (2.0, 10.0), (3.0, 15.0), (4.0, 20.0), (5.0, 30.0)]
 
 
@@ -72,16 +80,39 @@ def stats(errs) -> dict:
             "trans_worst_cm": float(errs[:, 1].max())}
 
 
-def rigs(data: Path, names):
-    kitti = data / "kitti" / "training"
-    out = {}
-    if "kitti_stereo" in names:
-        out["kitti_stereo"] = calib.from_kitti(kitti, 0, stereo=True)[:3]
-    if "kitti_left" in names:
-        out["kitti_left"] = calib.from_kitti(kitti, 0, stereo=False)[:3]
-    if "opencalib" in names:
-        out["opencalib"] = calib.from_opencalib(data / "opencalib" / "auto_calib")[:3]
-    return out
+def kitti_ids(root: Path, ids) -> list[str]:
+    """``ids``, or every frame of the KITTI object-layout folder ``root`` that has a scan,
+    a calib file and a left image."""
+    if ids:
+        return list(ids)
+    return sorted(p.stem for p in (root / "velodyne").glob("*.bin")
+                  if (root / "calib" / f"{p.stem}.txt").is_file()
+                  and (root / "image_2" / f"{p.stem}.png").is_file())
+
+
+def rigs(args):
+    """``(rig, name, load)`` for each rig and frame asked for; ``load()`` gives
+    ``(frame, camera, T_ref)``. Names carry the frame (KITTI id, OpenCalib folder name)
+    only where a rig has more than one."""
+    kitti = args.kitti if args.kitti is not None else args.data / "kitti" / "training"
+    folders = args.opencalib or [args.data / "opencalib" / "auto_calib"]
+    ids = kitti_ids(kitti, args.frames) if {"kitti_stereo", "kitti_left"} & set(args.rigs) else []
+    if {"kitti_stereo", "kitti_left"} & set(args.rigs) and not ids:
+        raise SystemExit(f"no KITTI frames in {kitti} (velodyne/ID.bin with calib/ID.txt and "
+                         "image_2/ID.png): pass --kitti DIR, or --rigs opencalib")
+    for rig, stereo in (("kitti_stereo", True), ("kitti_left", False)):
+        if rig not in args.rigs:
+            continue
+        for fid in ids:
+            if stereo and not (kitti / "image_3" / f"{fid}.png").is_file():
+                print(f"{rig}: frame {fid} has no right image, skipped", flush=True)
+                continue
+            name = rig if len(ids) == 1 else f"{rig} {fid}"
+            yield rig, name, lambda fid=fid, stereo=stereo: calib.from_kitti(kitti, fid, stereo=stereo)[:3]
+    if "opencalib" in args.rigs:
+        for folder in folders:
+            name = "opencalib" if len(folders) == 1 else f"opencalib {Path(folder).name}"
+            yield "opencalib", name, lambda folder=folder: calib.from_opencalib(folder)[:3]
 
 
 def thin_rings(frame, step: int):
@@ -169,15 +200,27 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
     return row
 
 
+def print_pooled(name, n, pooled):
+    print(f"{name:23s} all {n} refinements: rot median {pooled['rot_median_deg']:.3f} worst "
+          f"{pooled['rot_worst_deg']:.3f} deg | trans median {pooled['trans_median_cm']:.2f} "
+          f"worst {pooled['trans_worst_cm']:.2f} cm", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")),
                     help="shared data folder (default: $JAXFUSE_DATA or ../shared/data)")
+    ap.add_argument("--kitti", type=Path,
+                    help="KITTI object-layout folder (default: DATA/kitti/training)")
+    ap.add_argument("--frames", nargs="+", metavar="ID",
+                    help="KITTI frame ids (default: every frame of the KITTI folder)")
+    ap.add_argument("--opencalib", type=Path, nargs="+", metavar="DIR",
+                    help="OpenCalib-style folders (default: DATA/opencalib/auto_calib)")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--deg", type=float, default=2.0)
     ap.add_argument("--cm", type=float, default=10.0)
-    ap.add_argument("--rigs", nargs="+", default=["kitti_stereo", "kitti_left", "opencalib"])
+    ap.add_argument("--rigs", nargs="+", choices=RIGS, default=list(RIGS))
     ap.add_argument("--objective", default="auto", choices=calib.OBJECTIVES)
     ap.add_argument("--edge-angle", type=float, default=20.0,
                     help="calibrate's edge_angle_deg (0: any lidar edge matches any image edge)")
@@ -194,20 +237,25 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.ring_step < 1:
         ap.error(f"--ring-step must be >= 1, got {args.ring_step}")
-    report = {}
-    for rig, (full, full_camera, T_ref) in rigs(args.data, args.rigs).items():
+    report, by_rig = {}, {}
+    for rig, frame_name, load in rigs(args):
+        full, full_camera, T_ref = load()
         full = thin_rings(full, args.ring_step)
         for label, frame, camera in views(full, full_camera, args.windows):
-            name = rig + label
+            name = frame_name + label
             report[name] = evaluate(name, frame, camera, T_ref, args,
                                     basin=args.basin and not label)
+            if not label:
+                by_rig.setdefault(rig, []).append(report[name]["errors"])
         if args.windows:
-            e = np.concatenate([report[rig + label]["errors"] for label in WINDOW_LABELS])
-            report[rig + " windows"] = pooled = stats(e)
-            print(f"{rig + ' windows':23s} all {len(e)} refinements: rot median "
-                  f"{pooled['rot_median_deg']:.3f} worst {pooled['rot_worst_deg']:.3f} deg | trans "
-                  f"median {pooled['trans_median_cm']:.2f} worst {pooled['trans_worst_cm']:.2f} cm",
-                  flush=True)
+            e = np.concatenate([report[frame_name + label]["errors"] for label in WINDOW_LABELS])
+            report[frame_name + " windows"] = pooled = stats(e)
+            print_pooled(f"{frame_name} windows", len(e), pooled)
+    for rig, errs in by_rig.items():
+        if len(errs) > 1:  # several frames of one rig: the whole frames' seeds pooled
+            e = np.concatenate(errs)
+            report[f"{rig} frames"] = pooled = {**stats(e), "frames": len(errs)}
+            print_pooled(f"{rig} {len(errs)} frames", len(e), pooled)
     if args.json:
         from jaxfuse._atomic import write_json
 
