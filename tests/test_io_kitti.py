@@ -52,11 +52,36 @@ def test_projection_into_left_image(frame):
                                atol=0.05)
 
 
+def test_rings_are_single_lasers_across_the_camera_view(frame):
+    """Each ring is one laser: its elevation does not step where it passes straight
+    ahead (splitting at the wrap at the back put two lasers' halves into each ring, a
+    0.4-0.6 deg step at azimuth 0), and the scan holds exactly 64 of them."""
+    rings, xyz = frame.rings, frame.velodyne[:, :3]
+    az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
+    elev = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    steps = []
+    for r in range(64):
+        right = (rings == r) & (az > -5) & (az < 0)
+        left = (rings == r) & (az >= 0) & (az < 5)
+        if right.sum() >= 5 and left.sum() >= 5:
+            steps.append(np.median(elev[left]) - np.median(elev[right]))
+    assert len(steps) >= 40
+    assert np.max(np.abs(steps)) < 0.1, np.round(steps, 2)
+    # 63 starts after the first, none merged into the last ring
+    az_rad = np.radians(az)
+    starts = (az_rad[:-1] < 0) & (az_rad[1:] >= 0) & (np.diff(az_rad) < np.pi)
+    assert starts.sum() == 63
+
+
 def test_recover_rings_synthetic():
-    az = np.linspace(-np.pi + 0.01, np.pi - 0.01, 100)
+    # KITTI's order: each laser from straight ahead round to straight ahead (0 .. 2 pi)
+    az = np.linspace(0.01, 2 * np.pi - 0.01, 100)
     ring_pts = [np.c_[np.cos(az), np.sin(az), np.full_like(az, -0.01 * k)] for k in range(3)]
     rings = recover_rings(np.concatenate(ring_pts), n_rings=3)
     np.testing.assert_array_equal(rings, np.repeat([0, 1, 2], 100))
+    # a laser with no returns over the front (sky) still starts a new ring
+    gap = np.concatenate([ring_pts[0], ring_pts[1][20:80], ring_pts[2]])
+    np.testing.assert_array_equal(recover_rings(gap, n_rings=3), np.repeat([0, 1, 2], [100, 60, 100]))
     with pytest.raises(ValueError, match="shape"):
         recover_rings(np.zeros((0, 4)))
 

@@ -61,7 +61,7 @@ def _drive(tmp_path, raw_calib_dir, n=3, skip_velodyne=(), image=None, scan=None
         if scan is not None:
             os.symlink(scan, target)
         else:
-            az = np.linspace(-np.pi, np.pi, 50, endpoint=False)
+            az = np.linspace(0, 2 * np.pi, 50, endpoint=False)  # KITTI's order
             pts = np.concatenate([np.c_[np.cos(az), np.sin(az), np.full(50, -0.1 * r), np.ones(50)]
                                   for r in range(2)]).astype(np.float32)
             (pts * (i + 1)).tofile(target)
@@ -75,7 +75,7 @@ def test_synthetic_drive_layout(tmp_path, raw_calib_dir):
     frame = drive[2]
     assert frame.frame_id == "0000000003" and frame.index == 2
     assert frame.left.shape == (8, 12, 3) and frame.right.shape == (8, 12, 3)
-    assert frame.velodyne.shape == (100, 4) and frame.velodyne[0, 0] == pytest.approx(-4.0)
+    assert frame.velodyne.shape == (100, 4) and frame.velodyne[0, 0] == pytest.approx(4.0)
     np.testing.assert_array_equal(frame.rings, np.repeat([0, 1], 50))
     assert frame.stamp_ns - drive[0].stamp_ns == 300_000_000
     assert drive[-1].frame_id == "0000000003"
