@@ -169,7 +169,8 @@ class MultiBeamLidar:
 @dataclass(frozen=True, eq=False)
 class MultiBeamScan:
     """One multi-beam scan (lidar frame), returns only, ordered ring by ring (ring 0 =
-    top) and by ascending azimuth within a ring, like a KITTI ``.bin``.
+    top) and by ascending azimuth from -pi within a ring (a KITTI ``.bin`` starts each
+    ring straight ahead instead; ``ring`` carries the ids, so nothing relies on it).
 
     points ``(N, 3)`` m (noisy); ring ``(N,)`` int32; column ``(N,)`` int32 azimuth
     column; ranges ``(N,)`` m (noisy); true_ranges ``(N,)`` m (noise-free);
