@@ -90,6 +90,48 @@ def test_rows_sorted_by_elevation_for_any_ring_numbering(scene_scan):
     assert n == 16 and np.array_equal(row, 15 - ring)
 
 
+def test_rings_from_elevation_groups_exact_beam_angles(scene_scan):
+    """A cloud without laser ids: each laser's returns share one elevation (noise is
+    along the ray), so grouping elevations gives sort_rings' rows in any point order."""
+    pts, ring = scene_scan
+    shuffle = np.random.default_rng(5).permutation(len(pts))
+    row, n = ri.rings_from_elevation(pts[shuffle])
+    assert n == 16 and np.array_equal(row, 15 - ring[shuffle])
+    assert ri.laser_rows(pts, None)[0].tolist() == ri.sort_rings(pts, ring)[0].tolist()
+    # lasers whose elevation wanders by half their 2 deg spacing cannot be told apart
+    el = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+    wobble = el + np.radians(1.0) * np.sin(np.arange(len(pts)))
+    r, rho = np.linalg.norm(pts, axis=1), np.hypot(pts[:, 0], pts[:, 1])
+    smeared = np.c_[pts[:, :2] / rho[:, None] * (r * np.cos(wobble))[:, None], r * np.sin(wobble)]
+    with pytest.raises(ValueError, match="cannot tell the lasers apart by elevation"):
+        ri.rings_from_elevation(smeared)
+    with pytest.raises(ValueError, match="scan.pcd: no ring field, and cannot tell"):
+        ri.laser_rows(smeared, source="scan.pcd")
+    for bad, msg in ((np.zeros((0, 3)), "empty"), (np.full((4, 3), np.nan), "NaN"),
+                     (np.ones((4, 2)), "shape")):
+        with pytest.raises(ValueError, match=msg):
+            ri.rings_from_elevation(bad)
+
+
+def test_rings_from_elevation_on_real_scans(data_root):
+    """On the shared clouds with exact beam angles the ids from elevation equal the
+    sensor's ring field point for point; an HDL-64 scan (laser offsets smear each
+    laser over degrees) is refused in one line."""
+    from jaxfuse.io import read_pcd, read_velodyne_bin
+
+    for path in ("opencalib/auto_calib/calib.pcd", "velodyne_vlp16/1673400472138016708.pcd"):
+        if not (data_root / path).exists():
+            pytest.skip(f"{path} not found")
+        cloud = read_pcd(data_root / path)
+        row, n = ri.rings_from_elevation(cloud.points)
+        truth, m = ri.sort_rings(cloud.points, cloud.ring)
+        assert n == m and np.array_equal(row, truth), path
+    scan = read_velodyne_bin(data_root / "kitti/training/velodyne/000000.bin")
+    with pytest.raises(ValueError, match="cannot tell the lasers apart") as err:
+        ri.rings_from_elevation(scan[:, :3])
+    assert "\n" not in str(err.value)
+
+
 def test_to_points_keeps_measured_coordinates(scene_scan):
     pts, ring = scene_scan
     img = _from_points(pts, ring=ring, rows=16, cols=1024)

@@ -6,6 +6,7 @@ import cv2
 
 from ..geometry import PinholeCamera
 from ..io import load_kitti_frame, load_opencalib
+from ..range_image import laser_rows
 from ..stereo import compute_disparity
 from ._pipeline import CalibFrame
 
@@ -38,15 +39,17 @@ def from_opencalib(folder):
     """An OpenCalib folder as ``(CalibFrame, camera, T_cam_lidar, frame)``.
 
     The image is undistorted once with OpenCV (``cv2.undistort`` to the same ``K``),
-    so the JAX side is a plain pinhole camera with intrinsics ``K``.
+    so the JAX side is a plain pinhole camera with intrinsics ``K``. A cloud without a
+    ring field (OpenCalib's ``manual_calib`` sample) gets laser ids from its elevation
+    angles (:func:`jaxfuse.range_image.rings_from_elevation`).
     """
     frame = load_opencalib(folder)
-    if frame.ring is None:
-        raise ValueError(f"{frame.pcd_path}: the point cloud has no 'ring' field; the edge "
-                         "objective needs laser ids")
+    rings = frame.ring  # the sensor's laser ids; without them, ids from elevation
+    if rings is None:
+        rings, _ = laser_rows(frame.points, source=str(frame.pcd_path))
     w, h = frame.image_size
     image = cv2.undistort(frame.image, frame.K, frame.dist)
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
-    cf = CalibFrame(points=frame.points, image=image, rings=frame.ring,
+    cf = CalibFrame(points=frame.points, image=image, rings=rings,
                     intensity=frame.intensity)
     return cf, camera, frame.T_cam_lidar, frame

@@ -173,10 +173,11 @@ def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
     """The multi-beam scans of a KITTI folder / raw drive (rings from scan order) or
     of a ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full
     rotations; a named topic is read per message (PointCloud2 with ``ring`` or
-    ``channel``, or VelodyneScan)."""
+    ``channel``, else laser ids from elevation; or VelodyneScan)."""
     import threading
 
     from .. import io
+    from ..range_image import laser_rows
 
     path = Path(path)
     if not _is_bag(path):
@@ -204,10 +205,10 @@ def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
     def load_message(key):
         with lock:
             cloud = source[int(key)]["cloud"]
-        if cloud.ring is None:
-            raise ValueError(f"topic {topic} has no 'ring' or 'channel' field; rows of the "
-                             "range image need a laser id per point")
-        return cloud.points.astype(np.float32), cloud.ring
+        points = cloud.points.astype(np.float32)
+        if cloud.ring is None:  # no 'ring' or 'channel' field: laser ids from elevation
+            return points, laser_rows(points, source=f"topic {topic}")[0]
+        return points, cloud.ring
 
     return ScanSequence([f"{i:06d}" for i in range(len(source))], load_message, "bag",
                         list(source.report))

@@ -35,8 +35,10 @@ def add_arguments(parser) -> None:
 
 
 def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(points (N, 3) float32, ring (N,) int)`` from a KITTI .bin or a PCD with rings."""
+    """``(points (N, 3) float32, ring (N,) int)`` from a KITTI .bin or a PCD (laser ids
+    from its ring field, else from its elevations)."""
     from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings
+    from jaxfuse.range_image import laser_rows
 
     suffix = path.suffix.lower()
     if suffix == ".bin":
@@ -44,11 +46,10 @@ def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
         return np.ascontiguousarray(scan[:, :3]), recover_rings(scan)
     if suffix == ".pcd":
         cloud = read_pcd(path)
-        if cloud.ring is None:
-            raise CLIError(f"{path}: the PCD has no 'ring' or 'channel' field; rows of the "
-                           "range image need a laser id per point")
         if len(cloud) == 0:
             raise CLIError(f"{path}: the PCD holds no finite points")
+        if cloud.ring is None:  # no 'ring' or 'channel' field: laser ids from elevation
+            return cloud.points, laser_rows(cloud.points, source=str(path))[0]
         return cloud.points, cloud.ring
     raise CLIError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin or a .pcd")
 

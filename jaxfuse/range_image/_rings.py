@@ -1,10 +1,11 @@
-"""Numpy helper at the data edge: ring ids -> image rows."""
+"""Numpy helpers at the data edge: ring ids -> image rows, and ring ids for scans
+that carry none."""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sort_rings"]
+__all__ = ["laser_rows", "rings_from_elevation", "sort_rings"]
 
 
 def sort_rings(points, ring) -> tuple[np.ndarray, int]:
@@ -30,3 +31,57 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
     rank = np.empty(len(ids), np.int32)
     rank[np.argsort(-mean_el, kind="stable")] = np.arange(len(ids), dtype=np.int32)
     return rank[inverse], len(ids)
+
+
+def rings_from_elevation(points, *, min_gap_deg: float = 0.05) -> tuple[np.ndarray, int]:
+    """Laser ids for a scan without a ring field, from its points' elevation angles.
+
+    Sensors whose points carry each laser's exact elevation (a Hesai Pandar64 as in
+    OpenCalib's clouds, a VLP-16) put every return of a laser at one angle seen from
+    the origin, so the sorted elevations fall into groups separated by the laser
+    spacing (0.17 deg on the Pandar64). Groups are split where consecutive sorted
+    elevations differ by more than ``min_gap_deg``. Returns ``(row (N,) int32, n)``
+    as :func:`sort_rings` does, 0 = highest laser.
+
+    Raises ``ValueError`` when the groups are not clearly apart (a group spanning more
+    than half the distance to its neighbour): an HDL-64's laser offsets spread one
+    laser over degrees at short range, and KITTI scans need :func:`jaxfuse.io.recover_rings`.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if len(points) == 0:
+        raise ValueError("empty scan: no points")
+    if not np.isfinite(points).all():
+        raise ValueError("points contain NaN or infinite values")
+    el = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    order = np.argsort(-el, kind="stable")
+    group = np.concatenate([[0], np.cumsum(-np.diff(el[order]) > min_gap_deg)])
+    n = int(group[-1]) + 1
+    row = np.empty(len(el), np.int32)
+    row[order] = group
+    lo = np.full(n, np.inf)
+    hi = np.full(n, -np.inf)
+    np.minimum.at(lo, group, el[order])
+    np.maximum.at(hi, group, el[order])
+    centre, span = 0.5 * (lo + hi), hi - lo
+    apart = -np.diff(centre)  # to the next lower group
+    nearest = np.minimum(np.r_[np.inf, apart], np.r_[apart, np.inf])
+    if n < 2 or np.any(span > 0.5 * nearest):
+        widest = int(np.argmax(span))
+        raise ValueError(
+            f"cannot tell the lasers apart by elevation ({n} groups, one spanning "
+            f"{span[widest]:.2f} deg): give a cloud with a ring (laser id) field")
+    return row, n
+
+
+def laser_rows(points, ring=None, *, source: str = "scan") -> tuple[np.ndarray, int]:
+    """``(row (N,) int32, n)``, 0 = highest laser: :func:`sort_rings` of ``ring``, or
+    for a cloud without one (``ring=None``) :func:`rings_from_elevation`, whose error
+    then names ``source`` (a file) and the missing field."""
+    if ring is not None:
+        return sort_rings(points, ring)
+    try:
+        return rings_from_elevation(points)
+    except ValueError as err:
+        raise ValueError(f"{source}: no ring field, and {err}") from None
