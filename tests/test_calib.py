@@ -453,6 +453,28 @@ def test_lidar_edges_take_ring_neighbours_by_elevation_not_by_id():
             np.testing.assert_array_equal(e[np.lexsort(e.T[::-1])], want)
 
 
+def test_reflectance_edges_do_not_depend_on_which_way_ids_run():
+    # A painted band on a wall, rings with jittered azimuths (as real lasers fire):
+    # numbering the lasers bottom-up must pair the same returns across rings as
+    # numbering them top-down (it did not when the ids' direction was kept)
+    rows = []
+    for k, e in enumerate(np.arange(-2.0, 2.5, 1.0)):
+        jitter = np.random.default_rng(k).uniform(-0.06, 0.06, 100)
+        az = np.deg2rad(np.arange(-10.0, 10.0, 0.2) + 0.1 + 0.07 * k + jitter)
+        el = np.full_like(az, np.deg2rad(e))
+        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+        rows.append(d * (10.0 / d[:, :1]))
+    pts, rings = np.concatenate(rows), np.repeat(np.arange(5), 100)
+    el = np.degrees(np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])))
+    az = np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))
+    paint = np.where((el > 0.5) & (np.abs(az) < 3), 1.0, 0.1)
+    down, up = (calib.lidar_edges(pts, ids, intensity=paint, split=True)
+                for ids in (rings, 4 - rings))
+    assert len(down[1]) > 0
+    for a, b in zip(down, up):
+        np.testing.assert_array_equal(a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])])
+
+
 def test_oriented_edges_hold_kitti_left_rotation_on_a_sub_scene(kitti_root):
     # KITTI left image only, its right two-thirds (parked cars and trees), seed 0 from
     # 2 deg / 10 cm: matching every lidar edge to every image edge ends 0.97 deg off
@@ -676,6 +698,36 @@ def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
     ref = read_opencalib_extrinsic(next(folder.glob("*-extrinsic.json")))
     rot, trans = _errors(read_opencalib_extrinsic(out), ref)
     assert rot < 0.5 and trans < 10.0, (rot, trans)
+
+
+def test_opencalib_cloud_without_ring_field_gets_ids_from_elevation(data_root, tmp_path, capsys):
+    """OpenCalib's manual_calib sample ships a PCD of x y z intensity only: the edge
+    objective takes laser ids from the elevations and finds the same edges as with
+    the sensor's ring field; the CLI refines such a folder."""
+    from jaxfuse.cli import main
+    from jaxfuse.io import read_opencalib_extrinsic, read_pcd, write_pcd
+
+    folder = data_root / "opencalib" / "auto_calib"
+    if not folder.is_dir():
+        pytest.skip("OpenCalib sample not found")
+    bare = tmp_path / "no_ring"
+    bare.mkdir()
+    for f in folder.iterdir():
+        if f.suffix != ".pcd":
+            (bare / f.name).symlink_to(f)
+    cloud = read_pcd(folder / "calib.pcd")
+    write_pcd(bare / "calib.pcd", cloud.points, {"intensity": cloud.intensity})
+    with_ids, _, T_ref, _ = calib.from_opencalib(folder)
+    without, _, _, frame = calib.from_opencalib(bare)
+    assert frame.ring is None
+    edges = [np.unique(np.round(calib.lidar_edges(f.points, f.rings, intensity=f.intensity), 5),
+                       axis=0) for f in (with_ids, without)]
+    np.testing.assert_array_equal(edges[0], edges[1])
+    out = tmp_path / "extrinsic.json"
+    assert main(["calibrate", str(bare), "--out", str(out)]) == 0
+    assert "objective edges" in capsys.readouterr().out
+    rot, trans = _errors(read_opencalib_extrinsic(out), T_ref)
+    assert rot < 0.2 and trans < 6.0, (rot, trans)
 
 
 def test_reflectance_edges_pull_opencalib_translation_in(data_root):

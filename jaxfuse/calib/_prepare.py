@@ -259,16 +259,12 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
 
 
 def _by_elevation(points, rings):
-    """``rings`` renumbered ``0 .. n-1`` in elevation order (:func:`sort_rings`), in the
-    direction the given ids run: :func:`lidar_edges` takes rings ``i - 1`` and ``i + 1``
-    for the lasers above and below ``i``, which laser ids in firing order (a VLP-16's)
-    or a subset of rings are not. Ids already in elevation order come back unchanged
-    up to an offset."""
-    if len(rings) == 0:
-        return rings
-    row, n = sort_rings(points, rings)
-    top, bottom = rings[row == 0][0], rings[row == n - 1][0]
-    return n - 1 - row if top > bottom else row
+    """``rings`` renumbered ``0 .. n-1`` from the highest laser down (:func:`sort_rings`):
+    :func:`lidar_edges` takes rings ``i - 1`` and ``i + 1`` for the lasers above and
+    below ``i``, which laser ids in firing order (a VLP-16's) or a subset of rings are
+    not, and pairs reflectance across rings with the laser below, so that ids running
+    bottom-up would pair other returns than the same lasers numbered top-down."""
+    return rings if len(rings) == 0 else sort_rings(points, rings)[0]
 
 
 def _boundary(ps, rs, near, far):
