@@ -12,7 +12,7 @@ that land on a valid stereo pixel. Cases: clean stereo, the right image shifted 
 
 Several ``--scan-elevation`` values evaluate other rings as the planar scan, one table
 each (a check of generality on the one shared frame); ``--all-rings`` runs the robust
-method with every ring from +2° to -7.6° as the scan, one line per ring, and counts the
+method with every ring from +2° to -7.8° as the scan, one line per ring, and counts the
 rings where all targets are met (see :func:`meets_targets`). ``--model`` swaps the robust
 method's error model (``affine-inverse-column`` default, ``affine-inverse``,
 ``offset``, ``quadratic``).
