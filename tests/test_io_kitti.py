@@ -82,6 +82,11 @@ def test_recover_rings_synthetic():
     # a laser with no returns over the front (sky) still starts a new ring
     gap = np.concatenate([ring_pts[0], ring_pts[1][20:80], ring_pts[2]])
     np.testing.assert_array_equal(recover_rings(gap, n_rings=3), np.repeat([0, 1, 2], [100, 60, 100]))
+    # and so does one with returns on one side only (azimuth < 0, or >= 0)
+    for half in (ring_pts[1][50:], ring_pts[1][:50]):
+        one_side = np.concatenate([ring_pts[0], half, ring_pts[2]])
+        np.testing.assert_array_equal(recover_rings(one_side, n_rings=3),
+                                      np.repeat([0, 1, 2], [100, 50, 100]))
     with pytest.raises(ValueError, match="shape"):
         recover_rings(np.zeros((0, 4)))
 

@@ -112,9 +112,11 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
     KITTI stores points laser by laser, top laser first, and each laser's sweep starts
     and ends straight ahead: its azimuth runs from 0 up to +pi, wraps to -pi and rises
     back to 0. A new ring therefore starts where the azimuth passes from negative to
-    non-negative (by less than pi: the wrap at the back goes the other way). Splitting
-    at the wrap at the back instead puts the halves of two lasers, 0.4 deg apart, into
-    each ring, with the seam in the middle of the camera's view. Rings past
+    non-negative (by less than pi: the wrap at the back goes the other way), or steps
+    back by more than 1 deg short of a wrap (a laser with no returns on one side;
+    within a laser the azimuth never falls by more than 0.005 deg on the shared frame).
+    Splitting at the wrap at the back instead puts the halves of two lasers, 0.4 deg
+    apart, into each ring, with the seam in the middle of the camera's view. Rings past
     ``n_rings - 1`` are merged into the last. Returns ``(N,)`` int32 in
     ``[0, n_rings)``, 0 = highest laser.
     """
@@ -122,7 +124,9 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
         raise ValueError(f"points must have shape (N, 3+) with N > 0, got {points.shape}")
     az = np.arctan2(points[:, 1], points[:, 0])
-    starts = (az[:-1] < 0) & (az[1:] >= 0) & (np.diff(az) < np.pi)
+    step = np.diff(az)
+    starts = (((az[:-1] < 0) & (az[1:] >= 0) & (step < np.pi))
+              | ((step > -np.pi) & (step < -np.radians(1.0))))
     ring = np.concatenate([[0], np.cumsum(starts)])
     return np.minimum(ring, n_rings - 1).astype(np.int32)
 
