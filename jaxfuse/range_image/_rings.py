@@ -36,10 +36,10 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
 def rings_from_elevation(points, *, min_gap_deg: float = 0.05) -> tuple[np.ndarray, int]:
     """Laser ids for a scan without a ring field, from its points' elevation angles.
 
-    Sensors whose points carry each laser's exact elevation (a Hesai Pandar64 as in
-    OpenCalib's clouds, a VLP-16) put every return of a laser at one angle seen from
-    the origin, so the sorted elevations fall into groups separated by the laser
-    spacing (0.17 deg on the Pandar64). Groups are split where consecutive sorted
+    Sensors whose points carry each laser's exact elevation (OpenCalib's 64-beam
+    clouds, a VLP-16) put every return of a laser at one angle seen from the origin,
+    so the sorted elevations fall into groups separated by the laser spacing (0.17 deg
+    near the horizon on OpenCalib's lidar). Groups are split where consecutive sorted
     elevations differ by more than ``min_gap_deg``. Returns ``(row (N,) int32, n)``
     as :func:`sort_rings` does, 0 = highest laser.
 
