@@ -96,8 +96,9 @@ def rigs(args):
     only where a rig has more than one."""
     kitti = args.kitti if args.kitti is not None else args.data / "kitti" / "training"
     folders = args.opencalib or [args.data / "opencalib" / "auto_calib"]
-    ids = kitti_ids(kitti, args.frames) if {"kitti_stereo", "kitti_left"} & set(args.rigs) else []
-    if {"kitti_stereo", "kitti_left"} & set(args.rigs) and not ids:
+    wants_kitti = bool({"kitti_stereo", "kitti_left"} & set(args.rigs))
+    ids = kitti_ids(kitti, args.frames) if wants_kitti else []
+    if wants_kitti and not ids:
         raise SystemExit(f"no KITTI frames in {kitti} (velodyne/ID.bin with calib/ID.txt and "
                          "image_2/ID.png): pass --kitti DIR, or --rigs opencalib")
     for rig, stereo in (("kitti_stereo", True), ("kitti_left", False)):

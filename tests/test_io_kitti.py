@@ -67,10 +67,8 @@ def test_rings_are_single_lasers_across_the_camera_view(frame):
             steps.append(np.median(elev[left]) - np.median(elev[right]))
     assert len(steps) >= 40
     assert np.max(np.abs(steps)) < 0.1, np.round(steps, 2)
-    # 63 starts after the first, none merged into the last ring
-    az_rad = np.radians(az)
-    starts = (az_rad[:-1] < 0) & (az_rad[1:] >= 0) & (np.diff(az_rad) < np.pi)
-    assert starts.sum() == 63
+    # exactly 64 lasers: with room for more rings none appears, so none was merged
+    assert recover_rings(frame.velodyne, n_rings=1000).max() == 63
 
 
 def test_recover_rings_synthetic():

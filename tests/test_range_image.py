@@ -97,7 +97,8 @@ def test_rings_from_elevation_groups_exact_beam_angles(scene_scan):
     shuffle = np.random.default_rng(5).permutation(len(pts))
     row, n = ri.rings_from_elevation(pts[shuffle])
     assert n == 16 and np.array_equal(row, 15 - ring[shuffle])
-    assert ri.laser_rows(pts, None)[0].tolist() == ri.sort_rings(pts, ring)[0].tolist()
+    assert ri.laser_ids(pts).tolist() == ri.sort_rings(pts, ring)[0].tolist()
+    assert ri.laser_ids(pts, ring) is ring  # a ring field is used as given
     # lasers whose elevation wanders by half their 2 deg spacing cannot be told apart
     el = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
     wobble = el + np.radians(1.0) * np.sin(np.arange(len(pts)))
@@ -106,7 +107,7 @@ def test_rings_from_elevation_groups_exact_beam_angles(scene_scan):
     with pytest.raises(ValueError, match="cannot tell the lasers apart by elevation"):
         ri.rings_from_elevation(smeared)
     with pytest.raises(ValueError, match="scan.pcd: no ring field, and cannot tell"):
-        ri.laser_rows(smeared, source="scan.pcd")
+        ri.laser_ids(smeared, source="scan.pcd")
     for bad, msg in ((np.zeros((0, 3)), "empty"), (np.full((4, 3), np.nan), "NaN"),
                      (np.ones((4, 2)), "shape")):
         with pytest.raises(ValueError, match=msg):

@@ -6,7 +6,7 @@ import cv2
 
 from ..geometry import PinholeCamera
 from ..io import load_kitti_frame, load_opencalib
-from ..range_image import laser_rows
+from ..range_image import laser_ids
 from ..stereo import compute_disparity
 from ._pipeline import CalibFrame
 
@@ -44,9 +44,7 @@ def from_opencalib(folder):
     angles (:func:`jaxfuse.range_image.rings_from_elevation`).
     """
     frame = load_opencalib(folder)
-    rings = frame.ring  # the sensor's laser ids; without them, ids from elevation
-    if rings is None:
-        rings, _ = laser_rows(frame.points, source=str(frame.pcd_path))
+    rings = laser_ids(frame.points, frame.ring, source=str(frame.pcd_path))
     w, h = frame.image_size
     image = cv2.undistort(frame.image, frame.K, frame.dist)
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)

@@ -177,7 +177,7 @@ def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
     import threading
 
     from .. import io
-    from ..range_image import laser_rows
+    from ..range_image import laser_ids
 
     path = Path(path)
     if not _is_bag(path):
@@ -206,9 +206,7 @@ def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
         with lock:
             cloud = source[int(key)]["cloud"]
         points = cloud.points.astype(np.float32)
-        if cloud.ring is None:  # no 'ring' or 'channel' field: laser ids from elevation
-            return points, laser_rows(points, source=f"topic {topic}")[0]
-        return points, cloud.ring
+        return points, laser_ids(points, cloud.ring, source=f"topic {topic}")
 
     return ScanSequence([f"{i:06d}" for i in range(len(source))], load_message, "bag",
                         list(source.report))

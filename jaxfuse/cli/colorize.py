@@ -31,7 +31,7 @@ def add_arguments(parser) -> None:
 def _load(args):
     """``(points, ring, image RGB, K, dist or None, T_cam_lidar)``."""
     from jaxfuse.io import load_kitti_frame, load_opencalib
-    from jaxfuse.range_image import laser_rows
+    from jaxfuse.range_image import laser_ids
 
     src = args.source
     if not src.is_dir():
@@ -42,8 +42,8 @@ def _load(args):
                 frame.calib.K, None, frame.calib.T_cam_velo(2))
     if any(src.glob("*.pcd")):
         f = load_opencalib(src)
-        ring = f.ring if f.ring is not None else laser_rows(f.points, source=str(f.pcd_path))[0]
-        return f.points, ring, f.image, f.K, f.dist, f.T_cam_lidar
+        return (f.points, laser_ids(f.points, f.ring, source=str(f.pcd_path)), f.image, f.K,
+                f.dist, f.T_cam_lidar)
     raise CLIError(f"{src}: neither a KITTI folder (no velodyne/) nor an OpenCalib folder "
                    "(no .pcd)")
 

@@ -38,7 +38,7 @@ def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """``(points (N, 3) float32, ring (N,) int)`` from a KITTI .bin or a PCD (laser ids
     from its ring field, else from its elevations)."""
     from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings
-    from jaxfuse.range_image import laser_rows
+    from jaxfuse.range_image import laser_ids
 
     suffix = path.suffix.lower()
     if suffix == ".bin":
@@ -48,9 +48,7 @@ def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
         cloud = read_pcd(path)
         if len(cloud) == 0:
             raise CLIError(f"{path}: the PCD holds no finite points")
-        if cloud.ring is None:  # no 'ring' or 'channel' field: laser ids from elevation
-            return cloud.points, laser_rows(cloud.points, source=str(path))[0]
-        return cloud.points, cloud.ring
+        return cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path))
     raise CLIError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin or a .pcd")
 
 

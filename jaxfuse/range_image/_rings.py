@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["laser_rows", "rings_from_elevation", "sort_rings"]
+__all__ = ["laser_ids", "rings_from_elevation", "sort_rings"]
 
 
 def sort_rings(points, ring) -> tuple[np.ndarray, int]:
@@ -75,13 +75,13 @@ def rings_from_elevation(points, *, min_gap_deg: float = 0.05) -> tuple[np.ndarr
     return row, n
 
 
-def laser_rows(points, ring=None, *, source: str = "scan") -> tuple[np.ndarray, int]:
-    """``(row (N,) int32, n)``, 0 = highest laser: :func:`sort_rings` of ``ring``, or
-    for a cloud without one (``ring=None``) :func:`rings_from_elevation`, whose error
-    then names ``source`` (a file) and the missing field."""
+def laser_ids(points, ring=None, *, source: str = "scan") -> np.ndarray:
+    """``(N,)`` laser ids of a cloud: its ``ring`` field as given, or for a cloud without
+    one (``ring=None``) the rows of :func:`rings_from_elevation` (0 = highest laser),
+    whose error then names ``source`` (a file) and the missing field."""
     if ring is not None:
-        return sort_rings(points, ring)
+        return ring
     try:
-        return rings_from_elevation(points)
+        return rings_from_elevation(points)[0]
     except ValueError as err:
         raise ValueError(f"{source}: no ring field, and {err}") from None
