@@ -20,6 +20,11 @@ Frames: every frame of ``DATA/kitti/training`` (or ``--kitti DIR``, ``--frames I
 the stereo rig where the frame has a right image) and ``DATA/opencalib/auto_calib`` (or
 ``--opencalib DIR ...``). With several frames of a rig, each frame gets its row and
 the rig a pooled row over all its frames' seeds: the same score on your own recordings.
+Frames that share a given calibration (and, with ``--windows``, the windows of a frame)
+also get an agreement line: the translation offset they all share against the spread
+between them (:func:`agreement`). The score above cannot tell an error of the given
+calibration from one of the refinement; frames that agree with each other far better
+than with the given calibration point at the calibration.
 
     python benchmarks/calib_eval.py --data ../shared/data --seeds 10 [--basin] [--windows]
         [--spread] [--ring-step K]
@@ -78,6 +83,46 @@ def stats(errs) -> dict:
             "rot_worst_deg": float(errs[:, 0].max()),
             "trans_median_cm": float(np.median(errs[:, 1])),
             "trans_worst_cm": float(errs[:, 1].max())}
+
+
+def agreement(offsets) -> dict:
+    """How well views sharing one given calibration (frames of a rig, or the windows of
+    a frame) agree with each other, next to how far they all sit from that calibration.
+    ``offsets`` ``(V, 3)``: each view's mean signed translation error over its seeds
+    (lidar x/y/z, cm). ``common_cm``: the length of their mean, the offset every view
+    shares (an error of the given calibration, or a bias of the objective that no scene
+    changes); ``spread_cm``: the RMS distance of the views from that mean, the part the
+    scene decides. A spread well below the common offset says the frames agree with
+    each other better than with the given calibration."""
+    o = np.asarray(offsets, np.float64)
+    if o.ndim != 2 or o.shape[1] != 3 or len(o) < 2:
+        raise ValueError(f"agreement needs (V >= 2, 3) offsets, got shape {o.shape}")
+    common = o.mean(axis=0)
+    spread = np.sqrt(np.mean(np.sum((o - common) ** 2, axis=1)))
+    return {"views": len(o), "common_lidar_xyz_cm": common.round(2).tolist(),
+            "common_cm": round(float(np.linalg.norm(common)), 2),
+            "spread_cm": round(float(spread), 2)}
+
+
+def same_calibration(refs) -> list[list[int]]:
+    """Indices of ``refs`` (given ``(4, 4)`` calibrations) grouped where they are equal
+    (to 1e-9): KITTI frames of one recording day share one, other days have their own."""
+    groups: list[list[int]] = []
+    for i, T in enumerate(refs):
+        for g in groups:
+            if np.allclose(refs[g[0]], T, rtol=0.0, atol=1e-9):
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def print_agreement(name, a, frames=()):
+    which = f" (frames {' '.join(frames)})" if frames else ""
+    print(f"{name:23s} agreement of {a['views']}: common offset lidar x/y/z "
+          f"{'/'.join(f'{v:+.1f}' for v in a['common_lidar_xyz_cm'])} cm "
+          f"({a['common_cm']:.2f} cm), spread {a['spread_cm']:.2f} cm{which}", flush=True)
 
 
 def kitti_ids(root: Path, ids) -> list[str]:
@@ -247,16 +292,26 @@ def main(argv=None):
             report[name] = evaluate(name, frame, camera, T_ref, args,
                                     basin=args.basin and not label)
             if not label:
-                by_rig.setdefault(rig, []).append(report[name]["errors"])
+                by_rig.setdefault(rig, []).append((frame_name, report[name], T_ref))
         if args.windows:
-            e = np.concatenate([report[frame_name + label]["errors"] for label in WINDOW_LABELS])
+            rows = [report[frame_name + label] for label in WINDOW_LABELS]
+            e = np.concatenate([row["errors"] for row in rows])
             report[frame_name + " windows"] = pooled = stats(e)
+            pooled["agreement"] = agreement([row["trans_mean_lidar_xyz_cm"] for row in rows])
             print_pooled(f"{frame_name} windows", len(e), pooled)
-    for rig, errs in by_rig.items():
-        if len(errs) > 1:  # several frames of one rig: the whole frames' seeds pooled
-            e = np.concatenate(errs)
-            report[f"{rig} frames"] = pooled = {**stats(e), "frames": len(errs)}
-            print_pooled(f"{rig} {len(errs)} frames", len(e), pooled)
+            print_agreement(f"{frame_name} windows", pooled["agreement"])
+    for rig, frames in by_rig.items():
+        if len(frames) > 1:  # several frames of one rig: the whole frames' seeds pooled
+            e = np.concatenate([row["errors"] for _, row, _ in frames])
+            report[f"{rig} frames"] = pooled = {**stats(e), "frames": len(frames)}
+            print_pooled(f"{rig} {len(frames)} frames", len(e), pooled)
+            groups = same_calibration([T for _, _, T in frames])
+            pooled["agreement"] = []
+            for g in (g for g in groups if len(g) > 1):  # frames sharing a calibration
+                a = agreement([frames[i][1]["trans_mean_lidar_xyz_cm"] for i in g])
+                ids = [frames[i][0].split()[-1] for i in g] if len(groups) > 1 else []
+                pooled["agreement"].append({"frames": [frames[i][0] for i in g], **a})
+                print_agreement(f"{rig} frames", a, ids)
     if args.json:
         from jaxfuse._atomic import write_json
 

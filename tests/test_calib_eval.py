@@ -1,10 +1,13 @@
 """The calibration benchmark's choice of frames (benchmarks/calib_eval.py): every KITTI
 frame of a folder and every OpenCalib folder given, so that it scores other recordings
-the same way. No refinement runs here; the frames are empty files."""
+the same way, and the agreement between frames that share a calibration. No
+refinement runs here; the frames are empty files or stand-ins."""
 
 import argparse
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmarks import calib_eval
@@ -57,3 +60,51 @@ def test_a_folder_without_kitti_frames_is_a_one_line_error(tmp_path):
 def test_unknown_rig_names_are_refused():
     with pytest.raises(SystemExit):
         calib_eval.main(["--rigs", "kitti"])
+
+
+def test_agreement_splits_the_shared_offset_from_the_spread_between_views():
+    same = calib_eval.agreement([[3.0, 3.0, 1.0], [3.0, 3.0, 1.0]])
+    assert same["common_lidar_xyz_cm"] == [3.0, 3.0, 1.0] and same["spread_cm"] == 0.0
+    assert same["common_cm"] == pytest.approx(19 ** 0.5, abs=0.01)
+    apart = calib_eval.agreement([[1.0, 0.0, 2.0], [-1.0, 0.0, 2.0], [0.0, 3.0, 2.0],
+                                  [0.0, -3.0, 2.0]])
+    assert apart["common_lidar_xyz_cm"] == [0.0, 0.0, 2.0] and apart["views"] == 4
+    assert apart["spread_cm"] == pytest.approx((20 / 4) ** 0.5, abs=0.01)
+    with pytest.raises(ValueError, match="V >= 2"):
+        calib_eval.agreement([[1.0, 2.0, 3.0]])
+
+
+def test_frames_are_grouped_by_their_given_calibration():
+    A, B = np.eye(4), np.eye(4)
+    B[0, 3] = 0.01
+    near_A = A.copy()
+    near_A[1, 3] = 1e-12
+    assert calib_eval.same_calibration([A, B, A, near_A]) == [[0, 2, 3], [1]]
+
+
+def test_frames_sharing_a_calibration_get_an_agreement_line(tmp_path, monkeypatch, capsys):
+    # three KITTI frames, the first two of one day (one calibration), the third of another
+    A, B = np.eye(4), np.eye(4)
+    B[2, 3] = 0.3
+    refs = {"000001": A, "000002": A, "000003": B}
+    offsets = {"000001": [3.0, 2.0, 1.0], "000002": [3.2, 2.4, 0.6], "000003": [-5.0, 0.0, 0.0]}
+
+    def fake_rigs(args):
+        for fid in refs:
+            yield "kitti_left", f"kitti_left {fid}", lambda fid=fid: (fid, None, refs[fid])
+
+    def fake_evaluate(name, frame, camera, T_ref, args, basin):
+        return {"rot_median_deg": 0.1, "rot_worst_deg": 0.1, "trans_median_cm": 4.0,
+                "trans_worst_cm": 4.0, "errors": [[0.1, 4.0]],
+                "trans_mean_lidar_xyz_cm": offsets[frame]}
+
+    monkeypatch.setattr(calib_eval, "rigs", fake_rigs)
+    monkeypatch.setattr(calib_eval, "evaluate", fake_evaluate)
+    out = tmp_path / "report.json"
+    calib_eval.main(["--rigs", "kitti_left", "--json", str(out)])
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "agreement" in ln]
+    assert len(lines) == 1 and "(frames 000001 000002)" in lines[0]
+    assert "+3.1/+2.2/+0.8 cm" in lines[0] and "spread 0.30 cm" in lines[0]
+    report = json.loads(out.read_text())["kitti_left frames"]
+    assert [g["frames"] for g in report["agreement"]] == [["kitti_left 000001",
+                                                           "kitti_left 000002"]]
