@@ -73,8 +73,8 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
     refined with (``stages``, ``edge_weight``, ``edge_angle_deg``, ``stereo_bias``,
     ``stereo_points``).
 
-    On the three shared full frames the translation spread (2.3-7.2 cm) is within a
-    factor of two of the error against the given calibration (3.3-6.3 cm), where the
+    On the three shared full frames the translation spread (2.3-4.4 cm) is within a
+    factor of two of the error against the given calibration (3.3-6.4 cm), where the
     Gauss-Newton sigmas per axis range from 1.5-3.1 cm (OpenCalib) down to 0.1-0.2 cm
     (KITTI stereo). On scenes a third narrower it is erratic (within a factor of two
     in 5 of 9; a window with too few edges blows it up), and it cannot see a bias the
