@@ -762,6 +762,40 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
     assert not (tmp_path / "o.txt").exists()
 
 
+@pytest.mark.parametrize("key, index, delta", [("Tr_velo_to_cam", 3, 0.05),
+                                                 ("P2", 0, 5.0), ("P3", 3, -2.0)])
+def test_cli_refuses_frames_with_different_calibrations(kitti_root, tmp_path, capsys,
+                                                        key, index, delta):
+    """KITTI object frames come from several recording days, each with its own
+    calibration: refined together under the first frame's, the others would be wrong
+    without a word, so the command refuses them."""
+    from jaxfuse.cli import main
+
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "image_3", "velodyne", "calib"):
+        (root / sub).mkdir(parents=True)
+        for f in (kitti_root / sub).glob("000000.*"):
+            for fid in ("000000", "000001", "000002"):
+                (root / sub / f"{fid}{f.suffix}").symlink_to(f)
+    other = root / "calib" / "000002.txt"
+    lines = other.read_text().splitlines()
+    other.unlink()
+    for i, ln in enumerate(lines):
+        if ln.startswith(key + ":"):
+            name, values = ln.split(":", 1)
+            v = [float(x) for x in values.split()]
+            v[index] += delta
+            lines[i] = f"{name}: " + " ".join(f"{x:.12e}" for x in v)
+    other.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "calib.txt"
+    args = ["calibrate", str(root), "--frame", "0", "--frame", "1", "--frame", "2",
+            "--out", str(out)]
+    assert main(args) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert len(err) == 1 and "frame 2: its calibration" in err[0], err
+    assert "separate call" in err[0] and not out.exists()
+
+
 def test_cli_objectives_match_library():
     from jaxfuse.cli import calibrate as cli
 

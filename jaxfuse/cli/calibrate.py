@@ -72,8 +72,22 @@ def _kitti_frames(args):
             camera, T0, first = cam, T, raw
         elif (cam.width, cam.height) != (camera.width, camera.height):
             raise CLIError(f"frame {fid}: image size differs from frame {args.frame[0]}")
+        elif not _same_calibration(cf, cam, T, frames[0], camera, T0):
+            raise CLIError(f"frame {fid}: its calibration (P2, P3, R0_rect or Tr_velo_to_cam) "
+                           f"differs from frame {args.frame[0]}'s; frames refined together "
+                           "must share one (KITTI frames of one recording day): refine the "
+                           "others in a separate call")
         frames.append(cf)
     return frames, camera, T0, first
+
+
+def _same_calibration(frame, camera, T, frame0, camera0, T0) -> bool:
+    """Whether two KITTI frames share intrinsics, extrinsic and stereo baseline."""
+    intrinsics = [(float(getattr(camera, k)), float(getattr(camera0, k)))
+                  for k in ("fx", "fy", "cx", "cy")]
+    fb = [(frame.focal_baseline or 0.0, frame0.focal_baseline or 0.0)]
+    return (np.allclose(T, T0, rtol=0.0, atol=1e-9)
+            and all(abs(a - b) <= 1e-6 * max(1.0, abs(b)) for a, b in intrinsics + fb))
 
 
 def _write_kitti(args, first, T_new):
