@@ -83,11 +83,12 @@ def _kitti_frames(args):
 
 def _same_calibration(frame, camera, T, frame0, camera0, T0) -> bool:
     """Whether two KITTI frames share intrinsics, extrinsic and stereo baseline."""
-    intrinsics = [(float(getattr(camera, k)), float(getattr(camera0, k)))
-                  for k in ("fx", "fy", "cx", "cy")]
-    fb = [(frame.focal_baseline or 0.0, frame0.focal_baseline or 0.0)]
+    def values(f, c):
+        return np.array([c.fx, c.fy, c.cx, c.cy, f.focal_baseline or 0.0], np.float64)
+
+    a, b = values(frame, camera), values(frame0, camera0)
     return (np.allclose(T, T0, rtol=0.0, atol=1e-9)
-            and all(abs(a - b) <= 1e-6 * max(1.0, abs(b)) for a, b in intrinsics + fb))
+            and bool(np.all(np.abs(a - b) <= 1e-6 * np.maximum(1.0, np.abs(b)))))
 
 
 def _write_kitti(args, first, T_new):
