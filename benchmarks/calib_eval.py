@@ -309,7 +309,8 @@ def main(argv=None):
             pooled["agreement"] = []
             for g in (g for g in groups if len(g) > 1):  # frames sharing a calibration
                 a = agreement([frames[i][1]["trans_mean_lidar_xyz_cm"] for i in g])
-                ids = [frames[i][0].split()[-1] for i in g] if len(groups) > 1 else []
+                ids = ([frames[i][0].removeprefix(f"{rig} ") for i in g]
+                       if len(groups) > 1 else [])
                 pooled["agreement"].append({"frames": [frames[i][0] for i in g], **a})
                 print_agreement(f"{rig} frames", a, ids)
     if args.json:
