@@ -89,6 +89,68 @@ def test_recover_rings_synthetic():
         recover_rings(np.zeros((0, 4)))
 
 
+def test_recover_rings_of_a_cropped_scan_synthetic():
+    # cropped to the camera's view: each laser runs 0 .. +40 deg, then -40 .. 0 deg
+    az = np.radians(np.r_[np.linspace(0.1, 40, 50), np.linspace(-40, -0.1, 50)])
+    lasers = [np.c_[np.cos(az), np.sin(az), np.full_like(az, -0.02 * k)] for k in range(4)]
+    np.testing.assert_array_equal(recover_rings(np.concatenate(lasers), n_rings=4),
+                                  np.repeat([0, 1, 2, 3], 100))
+    # fewer lasers than the scanner has (the lowest see below the image): ids stop short
+    np.testing.assert_array_equal(recover_rings(np.concatenate(lasers[:3]), n_rings=4),
+                                  np.repeat([0, 1, 2], 100))
+    # a crop across the back (a rear camera): +150 .. 180, -180 .. -150 deg
+    back = np.radians(np.r_[np.linspace(150, 179.9, 50), np.linspace(-179.9, -150, 50)])
+    rear = [np.c_[np.cos(back), np.sin(back), np.full_like(back, -0.02 * k)] for k in range(3)]
+    np.testing.assert_array_equal(recover_rings(np.concatenate(rear), n_rings=3),
+                                  np.repeat([0, 1, 2], 100))
+
+
+def test_recover_rings_refuses_what_is_not_in_laser_order(frame):
+    with pytest.raises(ValueError, match="more than the 64 lasers") as e:
+        recover_rings(frame.velodyne[np.random.default_rng(0).permutation(len(frame.velodyne))])
+    _one_line(e)
+    # more sweeps than the scanner's lasers: refused, never merged into the last ring
+    with pytest.raises(ValueError, match="65 laser sweeps"):
+        recover_rings(np.concatenate([frame.velodyne, frame.velodyne[frame.rings == 63]]))
+    # rings in the wrong order (bottom laser first)
+    upside_down = np.concatenate([frame.velodyne[frame.rings == r] for r in range(63, -1, -1)])
+    with pytest.raises(ValueError, match="lies above"):
+        recover_rings(upside_down)
+
+
+def test_cropped_frame_rings_equal_the_full_scan(frame):
+    """The full frame cut to the points in the left image (how 3D-detection toolchains
+    store KITTI scans) keeps every point's laser id: each laser's sweep is cut at both
+    edges of the view, and a rule that starts a ring at every backward azimuth step
+    would find two rings per laser."""
+    calib, xyz = frame.calib, frame.velodyne[:, :3]
+    h, w = frame.left.shape[:2]
+    camera = geometry.PinholeCamera.from_matrix(calib.K, width=w, height=h)
+    proj = geometry.project(geometry.transform_points(calib.T_cam_velo(2), xyz), camera)
+    keep = np.asarray(proj.valid)
+    cropped = recover_rings(frame.velodyne[keep])
+    # the lowest lasers see the ground below the image: the crop keeps the top ones
+    assert cropped.max() == frame.rings[keep].max()
+    np.testing.assert_array_equal(cropped, frame.rings[keep])
+
+
+def test_rings_of_the_shared_cropped_frame(data_root):
+    root = data_root / "kitti" / "object_fov" / "testing"
+    if not root.is_dir():
+        pytest.skip(f"FOV-cropped KITTI frame not found under {data_root}")
+    scan = read_velodyne_bin(root / "velodyne" / "000002.bin")
+    rings = recover_rings(scan)
+    xyz = scan[:, :3]
+    az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
+    elev = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    # the 46 top lasers, each whole: no ring appears twice (at both crop edges)
+    assert rings.max() == 45 and np.all(np.diff(rings) >= 0)
+    median = np.array([np.median(elev[rings == r]) for r in range(46)])
+    assert np.all(np.diff(median) < -0.1)
+    for r in range(46):  # every ring spans the view, both sides of straight ahead
+        assert az[rings == r].min() < -10 and az[rings == r].max() > 10, r
+
+
 def _one_line(excinfo):
     message = str(excinfo.value)
     assert "\n" not in message

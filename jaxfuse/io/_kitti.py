@@ -110,25 +110,43 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
     """Ring (laser) index of each point of a KITTI scan, from scan order.
 
     KITTI stores points laser by laser, top laser first, and each laser's sweep starts
-    and ends straight ahead: its azimuth runs from 0 up to +pi, wraps to -pi and rises
-    back to 0. A new ring therefore starts where the azimuth passes from negative to
-    non-negative (by less than pi: the wrap at the back goes the other way), or steps
-    back by more than 1 deg short of a wrap (a laser with no returns on one side;
-    within a laser the azimuth never falls by more than 0.005 deg on the shared frame).
-    Splitting at the wrap at the back instead puts the halves of two lasers, 0.4 deg
-    apart, into each ring, with the seam in the middle of the camera's view. Rings past
-    ``n_rings - 1`` are merged into the last. Returns ``(N,)`` int32 in
-    ``[0, n_rings)``, 0 = highest laser.
+    and ends straight ahead: its phase, the azimuth counted from straight ahead into
+    ``[0, 2 pi)``, only grows along the sweep (by at most 0.005 deg backwards on the
+    shared frames). A new ring starts wherever the phase falls by more than 1 deg. The
+    rule holds for every form a KITTI scan is stored in: a full turn, a laser with no
+    returns over part of it (sky), and a scan cropped to the camera's view (each laser's
+    points from 0 to +40 deg, then from -40 back to 0: a phase jump forward, not a new
+    laser). A laser with returns only left of straight ahead followed by one with returns
+    only right of it cannot be told apart from one laser by order alone.
+
+    Returns ``(N,)`` int32, 0 = highest laser. A cropped scan may hold fewer than
+    ``n_rings`` lasers (the lowest ones see the ground below the image): ids then stop
+    short. Raises ``ValueError`` when the points are not in a laser-by-laser order:
+    more than ``n_rings`` rings, or rings whose elevation does not fall laser by laser
+    (a sorted, shuffled or merged cloud); never merges rings.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
         raise ValueError(f"points must have shape (N, 3+) with N > 0, got {points.shape}")
-    az = np.arctan2(points[:, 1], points[:, 0])
-    step = np.diff(az)
-    starts = (((az[:-1] < 0) & (az[1:] >= 0) & (step < np.pi))
-              | ((step > -np.pi) & (step < -np.radians(1.0))))
-    ring = np.concatenate([[0], np.cumsum(starts)])
-    return np.minimum(ring, n_rings - 1).astype(np.int32)
+    phase = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2 * np.pi)
+    starts = np.diff(phase) < -np.radians(1.0)
+    ring = np.concatenate([[0], np.cumsum(starts)]).astype(np.int32)
+    n = int(ring[-1]) + 1
+    if n > n_rings:
+        raise ValueError(f"found {n} laser sweeps, more than the {n_rings} lasers of the "
+                         "scanner: the points are not in KITTI's laser-by-laser order "
+                         "(sorted, shuffled or merged scans carry no ring ids); give a "
+                         "cloud with a ring field")
+    elevation = np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1]))
+    median = np.array([np.median(e) for e in np.split(elevation, np.flatnonzero(starts) + 1)])
+    rises = np.flatnonzero(np.diff(median) >= 0)
+    if len(rises):
+        k = int(rises[0])
+        raise ValueError(f"ring {k + 1} lies above ring {k} (median elevation "
+                         f"{np.degrees(median[k + 1]):.2f} against {np.degrees(median[k]):.2f} "
+                         "deg): the points are not in KITTI's laser-by-laser order, top laser "
+                         "first; give a cloud with a ring field")
+    return ring
 
 
 @dataclass(frozen=True)
