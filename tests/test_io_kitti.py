@@ -200,3 +200,72 @@ def test_undecodable_image(tmp_path, kitti_root):
     assert "000000.png" in _one_line(e) and "decode" in str(e.value)
     with pytest.raises(ValueError, match="decode"):
         read_image(root / "image_2" / "000000.png")
+
+
+def _calib_with(kitti_root, tmp_path, drop=(), change=None):
+    """The shared frame's calib file without the keys ``drop`` and with ``change``
+    (``{key: values}``) written in."""
+    lines = []
+    for line in (kitti_root / "calib" / "000000.txt").read_text().splitlines():
+        key = line.split(":", 1)[0]
+        if key in drop:
+            continue
+        if change and key in change:
+            line = f"{key}: " + " ".join(str(v) for v in change[key])
+        lines.append(line)
+    path = tmp_path / "calib.txt"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_calib_needs_only_the_keys_a_command_uses(tmp_path, kitti_root):
+    # as converted from a raw drive's calibration: no P0, P1 or Tr_imu_to_velo
+    path = _calib_with(kitti_root, tmp_path, drop=("P0", "P1", "Tr_imu_to_velo"))
+    calib = read_kitti_calib(path)
+    full = read_kitti_calib(kitti_root / "calib" / "000000.txt")
+    np.testing.assert_array_equal(calib.T_cam_velo(2), full.T_cam_velo(2))
+    assert calib.P0 is None and calib.baseline == full.baseline
+    with pytest.raises(ValueError) as e:
+        calib.T_cam_velo(0)
+    assert "no P0" in _one_line(e)
+    # without P3 the left camera still works; the right one is named as missing
+    no_right = read_kitti_calib(_calib_with(kitti_root, tmp_path, drop=("P3",)))
+    np.testing.assert_array_equal(no_right.K, full.K)
+    with pytest.raises(ValueError, match="no P3"):
+        no_right.baseline
+
+
+def test_calib_values_must_be_finite_and_rotations(tmp_path, kitti_root):
+    full = read_kitti_calib(kitti_root / "calib" / "000000.txt")
+    p2 = full.P2.ravel().tolist()
+    p2[2] = "nan"
+    with pytest.raises(ValueError) as e:
+        read_kitti_calib(_calib_with(kitti_root, tmp_path, change={"P2": p2}))
+    assert "P2 holds NaN" in _one_line(e)
+    r0 = (2 * full.R0_rect).ravel().tolist()
+    with pytest.raises(ValueError, match="R0_rect is not a rotation"):
+        read_kitti_calib(_calib_with(kitti_root, tmp_path, change={"R0_rect": r0}))
+    tr = full.Tr_velo_to_cam.copy()
+    tr[:, :3] = tr[:, :3] @ np.diag([1.0, 1.0, -1.0])  # a reflection
+    with pytest.raises(ValueError, match="Tr_velo_to_cam's rotation is not a rotation"):
+        read_kitti_calib(_calib_with(kitti_root, tmp_path,
+                                     change={"Tr_velo_to_cam": tr.ravel().tolist()}))
+
+
+def test_cropped_image_under_the_full_calibration_is_refused(tmp_path, kitti_root):
+    """An image cut to 400x150 with P2 still putting the principal point at (609, 172):
+    the calibration cannot belong to it, whatever command reads the frame."""
+    import cv2
+
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "velodyne", "calib"):
+        (root / sub).mkdir(parents=True)
+    for sub, ext in (("velodyne", ".bin"), ("calib", ".txt")):
+        (root / sub / f"000000{ext}").symlink_to(kitti_root / sub / f"000000{ext}")
+    left = cv2.imread(str(kitti_root / "image_2" / "000000.png"))
+    cv2.imwrite(str(root / "image_2" / "000000.png"), left[:150, :400])
+    with pytest.raises(ValueError) as e:
+        load_kitti_frame(root, 0)
+    message = _one_line(e)
+    assert "principal point at (610, 173)" in message or "principal point at (609, 172)" in message
+    assert "400x150" in message

@@ -54,7 +54,8 @@ def _drive(tmp_path, raw_calib_dir, n=3, skip_velodyne=(), image=None, scan=None
             if image is not None:
                 os.symlink(image[stream], target)
             else:
-                cv2.imwrite(str(target), rng.integers(0, 255, (8, 12, 3), dtype=np.uint8))
+                # the calibration's image size (1242 x 375): its principal point lies inside
+                cv2.imwrite(str(target), np.full((375, 1242, 3), rng.integers(0, 255), np.uint8))
         if i in skip_velodyne:
             continue
         target = drive / "velodyne_points" / "data" / f"{fid}.bin"
@@ -74,7 +75,7 @@ def test_synthetic_drive_layout(tmp_path, raw_calib_dir):
     assert len(drive.report) == 1 and "velodyne_points: 1 of 4 frames missing" in drive.report[0]
     frame = drive[2]
     assert frame.frame_id == "0000000003" and frame.index == 2
-    assert frame.left.shape == (8, 12, 3) and frame.right.shape == (8, 12, 3)
+    assert frame.left.shape == (375, 1242, 3) and frame.right.shape == (375, 1242, 3)
     assert frame.velodyne.shape == (100, 4) and frame.velodyne[0, 0] == pytest.approx(4.0)
     np.testing.assert_array_equal(frame.rings, np.repeat([0, 1], 50))
     assert frame.stamp_ns - drive[0].stamp_ns == 300_000_000

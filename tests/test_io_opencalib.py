@@ -122,3 +122,45 @@ def test_folder_bad_input(auto_calib, tmp_path):
     shutil.copy(auto_calib / "calib.png", folder / "calib.png")
     with pytest.raises(ValueError, match=r"calib\.pcd.*truncated"):  # truncated PCD
         load_opencalib(folder)
+
+
+def _sample_with_intrinsic(auto_calib, tmp_path, edit):
+    folder = tmp_path / "sample"
+    folder.mkdir()
+    for f in auto_calib.iterdir():
+        if not f.name.endswith("-intrinsic.json"):
+            (folder / f.name).symlink_to(f)
+    src = next(auto_calib.glob("*-intrinsic.json"))
+    doc = json.loads(src.read_text())
+    edit(next(iter(doc.values()))["param"])
+    (folder / src.name).write_text(json.dumps(doc))
+    return folder
+
+
+def test_stated_image_size_may_differ_where_k_fits_the_image(auto_calib, tmp_path):
+    """OpenCalib's manual_calib sample states img_dist_w/h 1920x1080 for a 1920x1200
+    image; its tools use K and the distortion only: loaded, with one warning."""
+    def shorter(param):
+        param["img_dist_h"] = 1080
+
+    folder = _sample_with_intrinsic(auto_calib, tmp_path, shorter)
+    with pytest.warns(UserWarning, match="1920x1080 but calib.png is 1920x1200"):
+        frame = load_opencalib(folder)
+    assert frame.image_size == (1920, 1200)
+    np.testing.assert_array_equal(frame.K, load_opencalib(auto_calib).K)
+
+
+def test_k_that_cannot_belong_to_the_image_is_refused(auto_calib, tmp_path):
+    def off_image(param):
+        param["cam_K"]["data"][0][2] = 2500.0  # cx beyond the 1920 px width
+
+    _error(load_opencalib, _sample_with_intrinsic(auto_calib, tmp_path, off_image),
+           "outside the 1920x1200 image")
+
+    def not_finite(param):
+        param["cam_K"]["data"][1][1] = float("nan")
+
+    folder = tmp_path / "nan"
+    folder.mkdir()
+    with pytest.raises(ValueError, match="cam_K"):
+        load_opencalib(_sample_with_intrinsic(auto_calib, folder, not_finite))

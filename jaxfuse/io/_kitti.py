@@ -11,13 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import read_image, require_file
+from ._common import check_finite, check_principal_point, check_rotation, read_image, require_file
 
 __all__ = ["KittiCalib", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
            "read_velodyne_bin", "recover_rings"]
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
                  "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
+_REQUIRED = ("P2", "R0_rect", "Tr_velo_to_cam")  # P3 too where the right image is used
 
 
 def _homogeneous(M: np.ndarray) -> np.ndarray:
@@ -31,16 +32,27 @@ class KittiCalib:
     """One frame's calibration (float64 numpy).
 
     ``P2``/``P3`` project rectified-camera-0 coordinates into the left/right colour
-    images; ``Tr_velo_to_cam`` maps velodyne into (unrectified) camera 0.
+    images; ``Tr_velo_to_cam`` maps velodyne into (unrectified) camera 0. ``P0``, ``P1``
+    and ``P3`` are None where the file has no such line (calibrations converted from raw
+    drives often carry only what the colour cameras need).
     """
 
-    P0: np.ndarray
-    P1: np.ndarray
+    P0: np.ndarray | None
+    P1: np.ndarray | None
     P2: np.ndarray
-    P3: np.ndarray
+    P3: np.ndarray | None
     R0_rect: np.ndarray
     Tr_velo_to_cam: np.ndarray
     extra: dict
+    source: str = "KITTI calibration"
+
+    def projection(self, camera: int) -> np.ndarray:
+        """``(3, 4)`` ``P{camera}``, or a ``ValueError`` naming the missing key."""
+        P = {0: self.P0, 1: self.P1, 2: self.P2, 3: self.P3}[camera]
+        if P is None:
+            raise ValueError(f"{self.source}: no P{camera} (camera {camera}'s projection), "
+                             f"which this command needs")
+        return P
 
     @property
     def K(self) -> np.ndarray:
@@ -53,7 +65,7 @@ class KittiCalib:
         Includes the camera's offset from camera 0 (``K^-1 P[:, 3]``), so that
         ``K @ (T_cam_velo @ X)[:3]`` equals KITTI's ``P @ R0_rect @ Tr_velo_to_cam @ X``.
         """
-        P = {0: self.P0, 1: self.P1, 2: self.P2, 3: self.P3}[camera]
+        P = self.projection(camera)
         offset = np.linalg.solve(P[:, :3], P[:, 3])
         T_camk_rect = np.eye(4)
         T_camk_rect[:3, 3] = offset
@@ -62,11 +74,17 @@ class KittiCalib:
     @property
     def baseline(self) -> float:
         """Left-right stereo baseline in metres, ``(P2[0,3] - P3[0,3]) / P2[0,0]``."""
-        return float((self.P2[0, 3] - self.P3[0, 3]) / self.P2[0, 0])
+        return float((self.P2[0, 3] - self.projection(3)[0, 3]) / self.P2[0, 0])
 
 
 def read_kitti_calib(path) -> KittiCalib:
-    """Parse a KITTI object calib file (``KEY: v1 v2 ...`` per line)."""
+    """Parse a KITTI object calib file (``KEY: v1 v2 ...`` per line).
+
+    Needs ``P2``, ``R0_rect`` and ``Tr_velo_to_cam`` (``P0``, ``P1``, ``P3`` are read
+    when present); every matrix must be finite, ``R0_rect`` and the rotation of
+    ``Tr_velo_to_cam`` rotations, ``P2``'s focal lengths positive. A ``ValueError``
+    names the file and the key otherwise.
+    """
     path = require_file(path, "KITTI calib file")
     values: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(path.read_text().splitlines(), 1):
@@ -82,13 +100,23 @@ def read_kitti_calib(path) -> KittiCalib:
     fields = {}
     for key, shape in _CALIB_SHAPES.items():
         if key not in values:
-            raise ValueError(f"{path}: missing required key {key!r} in KITTI calib file")
+            if key in _REQUIRED:
+                raise ValueError(f"{path}: missing required key {key!r} in KITTI calib file")
+            fields[key] = None
+            continue
         if values[key].size != shape[0] * shape[1]:
             raise ValueError(f"{path}: {key} has {values[key].size} values, expected "
                              f"{shape[0] * shape[1]}")
-        fields[key] = values[key].reshape(shape)
+        fields[key] = check_finite(values[key].reshape(shape), path, key)
+    check_rotation(fields["R0_rect"], path, "R0_rect")
+    check_rotation(fields["Tr_velo_to_cam"][:, :3], path, "Tr_velo_to_cam's rotation")
+    for key in ("P0", "P1", "P2", "P3"):
+        P = fields[key]
+        if P is not None and (P[0, 0] <= 0 or P[1, 1] <= 0):
+            raise ValueError(f"{path}: {key} has focal lengths {P[0, 0]:g}, {P[1, 1]:g}; "
+                             "both must be > 0")
     extra = {k: v for k, v in values.items() if k not in _CALIB_SHAPES}
-    return KittiCalib(**fields, extra=extra)
+    return KittiCalib(**fields, extra=extra, source=str(path))
 
 
 def read_velodyne_bin(path) -> np.ndarray:
@@ -162,6 +190,14 @@ class KittiFrame:
     calib: KittiCalib
 
 
+def check_image_calib(calib: KittiCalib, left: np.ndarray, image_path) -> None:
+    """A ``ValueError`` when ``calib``'s ``P2`` cannot belong to the left image (its
+    principal point outside it: an image cropped or resized under the full image's
+    calibration)."""
+    h, w = left.shape[:2]
+    check_principal_point(calib.K, w, h, f"{calib.source} (P2) for {image_path}", "P2")
+
+
 def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     """Load one frame of a KITTI object-layout folder. ``frame_id`` as int or ``'000000'``."""
     root = Path(root)
@@ -170,12 +206,14 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     fid = f"{int(frame_id):06d}" if str(frame_id).isdigit() else str(frame_id)
     calib = read_kitti_calib(root / "calib" / f"{fid}.txt")
     left = read_image(root / "image_2" / f"{fid}.png")
+    check_image_calib(calib, left, root / "image_2" / f"{fid}.png")
     right_path = root / "image_3" / f"{fid}.png"
     if need_right or right_path.exists():
         right = read_image(right_path)
         if right.shape != left.shape:
             raise ValueError(f"{right_path}: shape {right.shape} differs from the left image "
                              f"{left.shape}")
+        calib.projection(3)
     else:
         right = None
     velodyne = read_velodyne_bin(root / "velodyne" / f"{fid}.bin")

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import read_image, require_file
-from ._kitti import KittiCalib, KittiFrame, read_velodyne_bin, recover_rings
+from ._common import check_finite, check_rotation, read_image, require_file
+from ._kitti import (KittiCalib, KittiFrame, check_image_calib, read_velodyne_bin,
+                     recover_rings)
 
 __all__ = ["KittiRawDrive", "KittiRawFrame", "read_kitti_raw_calib", "read_kitti_timestamps"]
 
@@ -49,7 +50,7 @@ def _take(path: Path, values: dict, key: str, shape: tuple[int, int]) -> np.ndar
     if values[key].size != shape[0] * shape[1]:
         raise ValueError(f"{path}: {key} has {values[key].size} values, expected "
                          f"{shape[0] * shape[1]}")
-    return values[key].reshape(shape)
+    return check_finite(values[key].reshape(shape), path, key)
 
 
 def read_kitti_raw_calib(cam_to_cam, velo_to_cam) -> KittiCalib:
@@ -63,13 +64,14 @@ def read_kitti_raw_calib(cam_to_cam, velo_to_cam) -> KittiCalib:
     velo_path = require_file(velo_to_cam, "KITTI calib_velo_to_cam file")
     cam, velo = _read_key_values(cam_path), _read_key_values(velo_path)
     fields = {f"P{i}": _take(cam_path, cam, f"P_rect_0{i}", (3, 4)) for i in range(4)}
-    fields["R0_rect"] = _take(cam_path, cam, "R_rect_00", (3, 3))
-    R = _take(velo_path, velo, "R", (3, 3))
+    fields["R0_rect"] = check_rotation(_take(cam_path, cam, "R_rect_00", (3, 3)), cam_path,
+                                       "R_rect_00")
+    R = check_rotation(_take(velo_path, velo, "R", (3, 3)), velo_path, "R")
     T = _take(velo_path, velo, "T", (3, 1))
     fields["Tr_velo_to_cam"] = np.hstack([R, T])
     extra = {k: v for k, v in cam.items() if not k.startswith(("P_rect_0", "R_rect_00"))}
     extra.update({f"velo_{k}": v for k, v in velo.items()})
-    return KittiCalib(**fields, extra=extra)
+    return KittiCalib(**fields, extra=extra, source=str(cam_path))
 
 
 def read_kitti_timestamps(path) -> np.ndarray:
@@ -155,6 +157,7 @@ class KittiRawDrive:
         i = i % len(self)
         fid = self.frame_ids[i]
         left = read_image(self.root / "image_02" / "data" / f"{fid}.png")
+        check_image_calib(self.calib, left, self.root / "image_02" / "data" / f"{fid}.png")
         right_path = self.root / "image_03" / "data" / f"{fid}.png"
         right = read_image(right_path) if right_path.is_file() else None
         if right is not None and right.shape != left.shape:

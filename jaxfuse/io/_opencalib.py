@@ -9,13 +9,14 @@ an extrinsic file ``{"<lidar>-to-<camera>-extrinsic": {"param": {"sensor_calib":
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .._atomic import atomic_path
-from ._common import read_image, require_file
+from ._common import check_principal_point, read_image, require_file
 from ._pcd import read_pcd
 
 __all__ = ["OpenCalibFrame", "load_opencalib", "read_opencalib_extrinsic",
@@ -161,9 +162,15 @@ def load_opencalib(folder) -> OpenCalibFrame:
     image = read_image(image_path)
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
-    if (image.shape[1], image.shape[0]) != size:
-        raise ValueError(f"{image_path}: image is {image.shape[1]}x{image.shape[0]} but "
-                         f"{intrinsic_path.name} says {size[0]}x{size[1]}")
+    h, w = image.shape[:2]
+    check_principal_point(K, w, h, f"{intrinsic_path} for {image_path.name}", "cam_K")
+    if (w, h) != size:
+        # OpenCalib's own tools use K and the distortion only; its manual_calib sample
+        # states 1920x1080 for a 1920x1200 image
+        warnings.warn(f"{intrinsic_path.name} states img_dist_w/h {size[0]}x{size[1]} but "
+                      f"{image_path.name} is {w}x{h}; using K and the distortion as given "
+                      "(the principal point lies inside the image)", stacklevel=2)
+        size = (w, h)
     cloud = read_pcd(pcd_path)
     return OpenCalibFrame(cloud.points, cloud.intensity, cloud.ring, image, K, dist, size, T,
                           pcd_path, image_path, intrinsic_path, extrinsic_path)
