@@ -47,6 +47,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from jaxfuse import calib  # noqa: E402
 
+try:
+    from . import calib_failures as failures  # noqa: E402
+except ImportError:  # run as a script
+    import calib_failures as failures  # noqa: E402
+
 WINDOW_LABELS = tuple(f" {name} 2/3" for name in calib.WINDOWS)
 RIGS = ("kitti_stereo", "kitti_left", "opencalib")
 LADDER = [(1.0, 5.0), (2.0, 10.0), (3.0, 15.0), (4.0, 20.0), (5.0, 30.0)]
@@ -76,6 +81,14 @@ def errors(T, T_ref):
     return (*calib.pose_change(T_ref, T), *(100 * D[:3, 3]).tolist())
 
 
+def rotation_error(T, T_ref) -> np.ndarray:
+    """``(3,)`` rotation vector (degrees) of ``T_ref^-1 T``."""
+    import cv2
+
+    D = np.linalg.solve(T_ref, np.asarray(T, np.float64))
+    return np.degrees(cv2.Rodrigues(D[:3, :3])[0].ravel())
+
+
 def stats(errs) -> dict:
     """Median and worst of the rotation (deg) and translation (cm) columns of ``errs``."""
     errs = np.asarray(errs)
@@ -85,23 +98,30 @@ def stats(errs) -> dict:
             "trans_worst_cm": float(errs[:, 1].max())}
 
 
-def agreement(offsets) -> dict:
+def agreement(offsets, rotations=None) -> dict:
     """How well views sharing one given calibration (frames of a rig, or the windows of
     a frame) agree with each other, next to how far they all sit from that calibration.
     ``offsets`` ``(V, 3)``: each view's mean signed translation error over its seeds
     (lidar x/y/z, cm). ``common_cm``: the length of their mean, the offset every view
     shares (an error of the given calibration, or a bias of the objective that no scene
     changes); ``spread_cm``: the RMS distance of the views from that mean, the part the
-    scene decides. A spread well below the common offset says the frames agree with
-    each other better than with the given calibration."""
+    scene decides; ``max_pair_cm``: the largest distance between two views. A spread
+    well below the common offset says the frames agree with each other better than
+    with the given calibration. ``rotations`` ``(V, 3)``, if given: each view's mean
+    rotation error vector (degrees), giving ``max_pair_deg`` likewise."""
     o = np.asarray(offsets, np.float64)
     if o.ndim != 2 or o.shape[1] != 3 or len(o) < 2:
         raise ValueError(f"agreement needs (V >= 2, 3) offsets, got shape {o.shape}")
     common = o.mean(axis=0)
     spread = np.sqrt(np.mean(np.sum((o - common) ** 2, axis=1)))
-    return {"views": len(o), "common_lidar_xyz_cm": common.round(2).tolist(),
-            "common_cm": round(float(np.linalg.norm(common)), 2),
-            "spread_cm": round(float(spread), 2)}
+    pair = np.linalg.norm(o[:, None] - o[None], axis=-1).max()
+    out = {"views": len(o), "common_lidar_xyz_cm": common.round(2).tolist(),
+           "common_cm": round(float(np.linalg.norm(common)), 2),
+           "spread_cm": round(float(spread), 2), "max_pair_cm": round(float(pair), 2)}
+    if rotations is not None:
+        w = np.asarray(rotations, np.float64)
+        out["max_pair_deg"] = round(float(np.linalg.norm(w[:, None] - w[None], axis=-1).max()), 3)
+    return out
 
 
 def same_calibration(refs) -> list[list[int]]:
@@ -120,9 +140,11 @@ def same_calibration(refs) -> list[list[int]]:
 
 def print_agreement(name, a, frames=()):
     which = f" (frames {' '.join(frames)})" if frames else ""
+    rot = f", {a['max_pair_deg']:.3f} deg" if "max_pair_deg" in a else ""
     print(f"{name:23s} agreement of {a['views']}: common offset lidar x/y/z "
           f"{'/'.join(f'{v:+.1f}' for v in a['common_lidar_xyz_cm'])} cm "
-          f"({a['common_cm']:.2f} cm), spread {a['spread_cm']:.2f} cm{which}", flush=True)
+          f"({a['common_cm']:.2f} cm), spread {a['spread_cm']:.2f} cm, views at most "
+          f"{a['max_pair_cm']:.2f} cm{rot} apart{which}", flush=True)
 
 
 def kitti_ids(root: Path, ids) -> list[str]:
@@ -135,26 +157,40 @@ def kitti_ids(root: Path, ids) -> list[str]:
                   and (root / "image_2" / f"{p.stem}.png").is_file())
 
 
+def kitti_folders(args) -> list[Path]:
+    """``--kitti`` folders, or the shared ones: ``DATA/kitti/training`` and the
+    FOV-cropped ``DATA/kitti/object_fov/testing`` (left image only) where present."""
+    if args.kitti:
+        return list(args.kitti)
+    shared = [args.data / "kitti" / "training", args.data / "kitti" / "object_fov" / "testing"]
+    return [shared[0]] + [d for d in shared[1:] if d.is_dir()]
+
+
 def rigs(args):
     """``(rig, name, load)`` for each rig and frame asked for; ``load()`` gives
     ``(frame, camera, T_ref)``. Names carry the frame (KITTI id, OpenCalib folder name)
     only where a rig has more than one."""
-    kitti = args.kitti if args.kitti is not None else args.data / "kitti" / "training"
     folders = args.opencalib or [args.data / "opencalib" / "auto_calib"]
     wants_kitti = bool({"kitti_stereo", "kitti_left"} & set(args.rigs))
-    ids = kitti_ids(kitti, args.frames) if wants_kitti else []
-    if wants_kitti and not ids:
-        raise SystemExit(f"no KITTI frames in {kitti} (velodyne/ID.bin with calib/ID.txt and "
-                         "image_2/ID.png): pass --kitti DIR, or --rigs opencalib")
+    frames = []
+    for root in (kitti_folders(args) if wants_kitti else []):
+        ids = kitti_ids(root, args.frames) if root.is_dir() else []
+        if not ids:
+            raise SystemExit(f"no KITTI frames in {root} (velodyne/ID.bin with calib/ID.txt "
+                             "and image_2/ID.png): pass --kitti DIR, or --rigs opencalib")
+        frames += [(root, fid) for fid in ids]
+    ids = [fid for _, fid in frames]
     for rig, stereo in (("kitti_stereo", True), ("kitti_left", False)):
         if rig not in args.rigs:
             continue
-        for fid in ids:
-            if stereo and not (kitti / "image_3" / f"{fid}.png").is_file():
+        for root, fid in frames:
+            if stereo and not (root / "image_3" / f"{fid}.png").is_file():
                 print(f"{rig}: frame {fid} has no right image, skipped", flush=True)
                 continue
-            name = rig if len(ids) == 1 else f"{rig} {fid}"
-            yield rig, name, lambda fid=fid, stereo=stereo: calib.from_kitti(kitti, fid, stereo=stereo)[:3]
+            label = fid if ids.count(fid) == 1 else f"{root.parent.name}/{fid}"
+            name = rig if len(frames) == 1 else f"{rig} {label}"
+            yield rig, name, (lambda root=root, fid=fid, stereo=stereo:
+                              calib.from_kitti(root, fid, stereo=stereo)[:3])
     if "opencalib" in args.rigs:
         for folder in folders:
             name = "opencalib" if len(folders) == 1 else f"opencalib {Path(folder).name}"
@@ -184,33 +220,68 @@ def views(frame, camera, windows: bool):
     return out
 
 
+SILENT = (0.6, 8.0)
+"""A trusted result further than this (degrees, cm) from the reference is a silent failure."""
+
+
 def run_seeds(frame, camera, T_ref, deg, cm, seeds, options):
-    errs, times, poses = [], [], []
+    """Refine from ``seeds`` random perturbations of ``T_ref``: the errors ``(S, 5)``
+    (see :func:`errors`), seconds per refinement, the refined poses and whether each was
+    trusted, with the reasons of those that were not."""
+    errs, times, poses, trusted, reasons = [], [], [], [], []
     for seed in range(seeds):
         T0 = perturb(T_ref, np.random.default_rng(seed), deg, cm)
         start = time.perf_counter()
-        result, _ = calib.calibrate(T0, [frame], camera, **options)
-        result.T_cam_lidar.block_until_ready()
+        fit = calib.calibrate(T0, [frame], camera, **options)
         times.append(time.perf_counter() - start)
-        errs.append(errors(result.T_cam_lidar, T_ref))
-        poses.append(np.asarray(result.T_cam_lidar, np.float64))
-    return np.array(errs), times, poses
+        errs.append(errors(fit.T_cam_lidar, T_ref))
+        poses.append(fit.T_cam_lidar)
+        trusted.append(fit.trusted)
+        reasons.append(list(fit.reasons))
+    return np.array(errs), times, poses, np.array(trusted, bool), reasons
+
+
+def verdict_counts(errs, trusted) -> dict:
+    """Trusted, refused and silent-failure counts of one view's seeds, and the accuracy
+    of the trusted ones (``None`` when none is trusted)."""
+    errs = np.asarray(errs)
+    off = (errs[:, 0] > SILENT[0]) | (errs[:, 1] > SILENT[1])
+    return {"trusted": int(trusted.sum()), "refused": int((~trusted).sum()),
+            "silent_failures": int((trusted & off).sum()),
+            "trusted_accuracy": stats(errs[trusted]) if trusted.any() else None}
+
+
+def _verdict_text(row) -> str:
+    v = row["verdict"]
+    text = f"trusted {v['trusted']}/{v['trusted'] + v['refused']}, silent failures {v['silent_failures']}"
+    if v["trusted_accuracy"]:
+        a = v["trusted_accuracy"]
+        text += (f" (trusted: rot {a['rot_median_deg']:.3f}/{a['rot_worst_deg']:.3f} deg, "
+                 f"trans {a['trans_median_cm']:.2f}/{a['trans_worst_cm']:.2f} cm)")
+    return text
 
 
 def evaluate(name, frame, camera, T_ref, args, basin: bool):
-    """The seeds' errors and timings (and, with ``basin``, the ladder) of one view."""
+    """The seeds' errors, verdicts and timings (and, with ``basin``, the ladder) of one
+    view."""
     options = {"objective": args.objective, "edge_angle_deg": args.edge_angle,
-               "stereo_points": args.stereo_points}
-    errs, times, poses = run_seeds(frame, camera, T_ref, args.deg, args.cm, args.seeds, options)
+               "stereo_points": args.stereo_points, "restarts": args.restarts}
+    errs, times, poses, trusted, reasons = run_seeds(frame, camera, T_ref, args.deg, args.cm,
+                                                     args.seeds, options)
     row = {**stats(errs), "seconds_first_incl_compile": round(times[0], 2),
            "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
            "trans_mean_lidar_xyz_cm": errs[:, 2:].mean(0).round(2).tolist(),
-           "errors": errs[:, :2].round(3).tolist()}
+           "errors": errs[:, :2].round(3).tolist(), "trusted": trusted.tolist(),
+           "reasons": reasons, "verdict": verdict_counts(errs, trusted)}
+    if trusted.any():
+        row["trusted_mean_lidar_xyz_cm"] = errs[trusted, 2:].mean(0).round(2).tolist()
+        rotation = [rotation_error(T, T_ref) for T, ok in zip(poses, trusted) if ok]
+        row["trusted_mean_rotation_deg"] = np.mean(rotation, axis=0).round(4).tolist()
     print(f"{name:23s} from {args.deg:g} deg/{args.cm:g} cm over {args.seeds} seeds: "
           f"rot median {row['rot_median_deg']:.3f} worst {row['rot_worst_deg']:.3f} deg | "
           f"trans median {row['trans_median_cm']:.2f} worst {row['trans_worst_cm']:.2f} cm "
           f"(mean lidar x/y/z {'/'.join(f'{v:+.1f}' for v in row['trans_mean_lidar_xyz_cm'])}) | "
-          f"first {row['seconds_first_incl_compile']:.1f} s, warm "
+          f"{_verdict_text(row)} | first {row['seconds_first_incl_compile']:.1f} s, warm "
           f"{row['seconds_warm_median']:.2f} s", flush=True)
     if args.spread:
         # The trust number calibrate users get (scene_spread around their result), next
@@ -231,7 +302,7 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
             if (deg, cm) == (args.deg, args.cm) and args.seeds == 10:
                 e = errs  # the same ten starts as the main run
             else:
-                e, _, _ = run_seeds(frame, camera, T_ref, deg, cm, 10, options)
+                e = run_seeds(frame, camera, T_ref, deg, cm, 10, options)[0]
             ok = int(np.sum((e[:, 0] <= 0.6) & (e[:, 1] <= 6.0)))
             ok_rot = int(np.sum(e[:, 0] <= 0.6))
             print(f"{name:23s}   basin {deg:g} deg/{cm:g} cm: {ok}/10 within 0.6 deg and "
@@ -246,10 +317,31 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
     return row
 
 
-def print_pooled(name, n, pooled):
-    print(f"{name:23s} all {n} refinements: rot median {pooled['rot_median_deg']:.3f} worst "
-          f"{pooled['rot_worst_deg']:.3f} deg | trans median {pooled['trans_median_cm']:.2f} "
-          f"worst {pooled['trans_worst_cm']:.2f} cm", flush=True)
+def pool(rows) -> dict:
+    """The seeds of several views pooled: accuracy over all, verdict counts, and the
+    agreement of the views' trusted results (None below two views with one)."""
+    e = np.concatenate([np.asarray(row["errors"]) for row in rows])
+    trusted = np.concatenate([np.asarray(row["trusted"], bool) for row in rows])
+    return {**stats(e), "refinements": len(e), "verdict": verdict_counts(e, trusted),
+            "agreement": agreement_of(rows)}
+
+
+def agreement_of(rows) -> dict | None:
+    """:func:`agreement` of the views (rows of :func:`evaluate`) with a trusted result,
+    on their trusted seeds' mean offsets; None when fewer than two views have one."""
+    kept = [row for row in rows if "trusted_mean_lidar_xyz_cm" in row]
+    if len(kept) < 2:
+        return None
+    return agreement([row["trusted_mean_lidar_xyz_cm"] for row in kept],
+                     [row["trusted_mean_rotation_deg"] for row in kept])
+
+
+def print_pooled(name, pooled):
+    text = _verdict_text(pooled)
+    print(f"{name:23s} all {pooled['refinements']} refinements: rot median "
+          f"{pooled['rot_median_deg']:.3f} worst {pooled['rot_worst_deg']:.3f} deg | trans "
+          f"median {pooled['trans_median_cm']:.2f} worst {pooled['trans_worst_cm']:.2f} cm | "
+          f"{text}", flush=True)
 
 
 def main(argv=None):
@@ -257,10 +349,11 @@ def main(argv=None):
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")),
                     help="shared data folder (default: $JAXFUSE_DATA or ../shared/data)")
-    ap.add_argument("--kitti", type=Path,
-                    help="KITTI object-layout folder (default: DATA/kitti/training)")
+    ap.add_argument("--kitti", type=Path, nargs="+", metavar="DIR",
+                    help="KITTI object-layout folders (default: DATA/kitti/training and "
+                         "DATA/kitti/object_fov/testing)")
     ap.add_argument("--frames", nargs="+", metavar="ID",
-                    help="KITTI frame ids (default: every frame of the KITTI folder)")
+                    help="KITTI frame ids (default: every frame of each KITTI folder)")
     ap.add_argument("--opencalib", type=Path, nargs="+", metavar="DIR",
                     help="OpenCalib-style folders (default: DATA/opencalib/auto_calib)")
     ap.add_argument("--seeds", type=int, default=10)
@@ -277,16 +370,24 @@ def main(argv=None):
                     help="also refine on the left, centre and right 2/3 of each image")
     ap.add_argument("--spread", action="store_true",
                     help="also report calib.scene_spread around seed 0's result")
+    ap.add_argument("--restarts", type=int, default=4,
+                    help="calibrate's restarts (0: the verdict skips its restart check)")
+    ap.add_argument("--failures", action="store_true",
+                    help="also refine the failure cases built from each frame (failures.py: "
+                         "tiled image, another scene's image, 8 rings, ground only, a 20 deg "
+                         "sector), which a trusted result must not come from")
     ap.add_argument("--ring-step", type=int, default=1,
                     help="keep every K-th laser ring only (2, 4: the 64-beam scans as 32, 16 beams)")
     ap.add_argument("--json", type=Path, help="write the numbers here")
     args = ap.parse_args(argv)
     if args.ring_step < 1:
         ap.error(f"--ring-step must be >= 1, got {args.ring_step}")
-    report, by_rig = {}, {}
+    report, by_rig, images = {}, {}, {}
     for rig, frame_name, load in rigs(args):
         full, full_camera, T_ref = load()
         full = thin_rings(full, args.ring_step)
+        if args.failures:
+            images[frame_name] = full.image
         for label, frame, camera in views(full, full_camera, args.windows):
             name = frame_name + label
             report[name] = evaluate(name, frame, camera, T_ref, args,
@@ -295,20 +396,27 @@ def main(argv=None):
                 by_rig.setdefault(rig, []).append((frame_name, report[name], T_ref))
         if args.windows:
             rows = [report[frame_name + label] for label in WINDOW_LABELS]
-            e = np.concatenate([row["errors"] for row in rows])
-            report[frame_name + " windows"] = pooled = stats(e)
-            pooled["agreement"] = agreement([row["trans_mean_lidar_xyz_cm"] for row in rows])
-            print_pooled(f"{frame_name} windows", len(e), pooled)
-            print_agreement(f"{frame_name} windows", pooled["agreement"])
+            report[frame_name + " windows"] = pooled = pool(rows)
+            print_pooled(f"{frame_name} windows", pooled)
+            if pooled.get("agreement"):
+                print_agreement(f"{frame_name} windows", pooled["agreement"])
+        if args.failures:
+            other = next((img for img in images.values() if img.shape == full.image.shape
+                          and not np.array_equal(img, full.image)), None)
+            for case, frame in failures.cases(full, full_camera, T_ref, other).items():
+                name = f"{frame_name} [{case}]"
+                report[name] = evaluate(name, frame, full_camera, T_ref, args, basin=False)
     for rig, frames in by_rig.items():
         if len(frames) > 1:  # several frames of one rig: the whole frames' seeds pooled
-            e = np.concatenate([row["errors"] for _, row, _ in frames])
-            report[f"{rig} frames"] = pooled = {**stats(e), "frames": len(frames)}
-            print_pooled(f"{rig} {len(frames)} frames", len(e), pooled)
+            report[f"{rig} frames"] = pooled = {**pool([row for _, row, _ in frames]),
+                                                "frames": len(frames)}
+            print_pooled(f"{rig} {len(frames)} frames", pooled)
             groups = same_calibration([T for _, _, T in frames])
             pooled["agreement"] = []
             for g in (g for g in groups if len(g) > 1):  # frames sharing a calibration
-                a = agreement([frames[i][1]["trans_mean_lidar_xyz_cm"] for i in g])
+                a = agreement_of([frames[i][1] for i in g])
+                if a is None:
+                    continue
                 ids = ([frames[i][0].removeprefix(f"{rig} ") for i in g]
                        if len(groups) > 1 else [])
                 pooled["agreement"].append({"frames": [frames[i][0] for i in g], **a})

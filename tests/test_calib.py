@@ -298,8 +298,8 @@ def test_stereo_bias_no_longer_pulls_the_translation():
     T0 = _perturb(T, 2.0, 10.0, 3)
     errs = {}
     for names in [(), ("offset", "column2")]:
-        result, _ = calib.calibrate(T0, [biased], CAMERA, objective="stereo",
-                                    stages=SYNTH_STEREO_STAGES, stereo_bias=names)
+        result = calib.calibrate(T0, [biased], CAMERA, objective="stereo",
+                                 stages=SYNTH_STEREO_STAGES, stereo_bias=names, restarts=0)
         errs[names] = _errors(result.T_cam_lidar, T)
     assert errs[()][1] > 3.0, errs
     assert errs[("offset", "column2")][0] < 0.2 and errs[("offset", "column2")][1] < 1.5, errs
@@ -483,7 +483,7 @@ def test_oriented_edges_hold_kitti_left_rotation_on_a_sub_scene(kitti_root):
     frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
     x0, width = calib.window_columns(camera.width, 2 / 3)["right"]
     frame, camera = calib.crop_columns(frame, camera, x0, width)
-    result, _ = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera)
+    result = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera, restarts=0)
     rot, trans = _errors(result.T_cam_lidar, T_ref)
     assert rot < 0.7 and trans < 15.0, (rot, trans)
 
@@ -511,8 +511,10 @@ def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 2.0, 10.0, 3)
     stages = SYNTH_STEREO_STAGES if objective == "stereo" else SYNTH_STAGES
-    result, used = calib.calibrate(T0, [frame], CAMERA, objective=objective, stages=stages)
-    rot, trans = _errors(result.T_cam_lidar, T)
+    fit = calib.calibrate(T0, [frame], CAMERA, objective=objective, stages=stages)
+    result, used = fit.result, fit.objective
+    assert fit.trusted, fit.reasons
+    rot, trans = _errors(fit.T_cam_lidar, T)
     assert used == objective
     assert int(result.status) in (0, 1), calib.status_message(result.status)
     assert float(result.cost) < float(result.cost_initial)
@@ -538,9 +540,8 @@ def test_later_starts_compile_nothing():
         counts = []
         for seed in (0, 1, 2):
             compiles.clear()
-            result, _ = calib.calibrate(_perturb(T, 2.0, 10.0, seed), [frame], CAMERA,
-                                        objective="stereo+edges", stages=SYNTH_STEREO_STAGES)
-            result.T_cam_lidar.block_until_ready()
+            calib.calibrate(_perturb(T, 2.0, 10.0, seed), [frame], CAMERA,
+                            objective="stereo+edges", stages=SYNTH_STEREO_STAGES)
             counts.append(len(compiles))
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
@@ -676,7 +677,7 @@ def test_cli_refines_perturbed_kitti_calibration(kitti_root, tmp_path, capsys):
     assert main(["calibrate", str(root), "--frame", "0", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "objective stereo+edges" in printed and "uncertainty" in printed
-    assert "--spread measures it" in printed
+    assert "check restarts: ok" in printed and "trusted; wrote" in printed
     src, new = (root / "calib" / "000000.txt").read_text().splitlines(), out.read_text().splitlines()
     assert [a == b for a, b in zip(src, new)] == [not a.startswith("Tr_velo_to_cam") for a in src]
     rot, trans = _errors(read_kitti_calib(out).T_cam_velo(2), T_ref)
@@ -739,9 +740,10 @@ def test_reflectance_edges_pull_opencalib_translation_in(data_root):
         pytest.skip("OpenCalib sample not found")
     frame, camera, T_ref, _ = calib.from_opencalib(folder)
     T0 = _perturb(T_ref, 2.0, 10.0, 0)
-    result, used = calib.calibrate(T0, [frame], camera)
-    rot, trans = _errors(result.T_cam_lidar, T_ref)
-    assert used == "edges" and rot < 0.2 and trans < 6.0, (rot, trans)
+    fit = calib.calibrate(T0, [frame], camera)
+    rot, trans = _errors(fit.T_cam_lidar, T_ref)
+    assert fit.objective == "edges" and rot < 0.2 and trans < 6.0, (rot, trans)
+    assert fit.trusted, fit.reasons
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):

@@ -35,7 +35,7 @@ def test_every_kitti_frame_and_opencalib_folder_gets_a_named_row(tmp_path, capsy
     (kitti / "velodyne" / "000009.bin").touch()  # no calib or image: not a frame
     folders = [tmp_path / "rigA", tmp_path / "rigB"]
     found = [(rig, name) for rig, name, _ in
-             calib_eval.rigs(_args(tmp_path, kitti=kitti, opencalib=folders))]
+             calib_eval.rigs(_args(tmp_path, kitti=[kitti], opencalib=folders))]
     assert found == [("kitti_stereo", "kitti_stereo 000001"),
                      ("kitti_left", "kitti_left 000001"), ("kitti_left", "kitti_left 000003"),
                      ("opencalib", "opencalib rigA"), ("opencalib", "opencalib rigB")]
@@ -95,8 +95,10 @@ def test_frames_sharing_a_calibration_get_an_agreement_line(tmp_path, monkeypatc
 
     def fake_evaluate(name, frame, camera, T_ref, args, basin):
         return {"rot_median_deg": 0.1, "rot_worst_deg": 0.1, "trans_median_cm": 4.0,
-                "trans_worst_cm": 4.0, "errors": [[0.1, 4.0]],
-                "trans_mean_lidar_xyz_cm": offsets[frame]}
+                "trans_worst_cm": 4.0, "errors": [[0.1, 4.0]], "trusted": [True],
+                "trans_mean_lidar_xyz_cm": offsets[frame],
+                "trusted_mean_lidar_xyz_cm": offsets[frame],
+                "trusted_mean_rotation_deg": [0.1, 0.0, 0.0]}
 
     monkeypatch.setattr(calib_eval, "rigs", fake_rigs)
     monkeypatch.setattr(calib_eval, "evaluate", fake_evaluate)
@@ -108,3 +110,42 @@ def test_frames_sharing_a_calibration_get_an_agreement_line(tmp_path, monkeypatc
     report = json.loads(out.read_text())["kitti_left frames"]
     assert [g["frames"] for g in report["agreement"]] == [["kitti_left 000001",
                                                            "kitti_left 000002"]]
+
+
+def test_shared_kitti_folders_include_the_fov_cropped_frame(tmp_path):
+    _kitti(tmp_path / "kitti" / "training", ["000000"], right=["000000"])
+    _kitti(tmp_path / "kitti" / "object_fov" / "testing", ["000002"])
+    names = [name for _, name, _ in calib_eval.rigs(_args(tmp_path, rigs=["kitti_stereo",
+                                                                         "kitti_left"]))]
+    # the cropped frame has no right image: a left-image view only
+    assert names == ["kitti_stereo 000000", "kitti_left 000000", "kitti_left 000002"]
+
+
+def test_verdict_counts_separate_refusals_from_silent_failures():
+    errs = np.array([[0.1, 4.0, 0, 0, 0], [0.2, 9.0, 0, 0, 0], [3.0, 40.0, 0, 0, 0],
+                     [0.7, 2.0, 0, 0, 0]])
+    counts = calib_eval.verdict_counts(errs, np.array([True, True, False, True]))
+    assert (counts["trusted"], counts["refused"], counts["silent_failures"]) == (3, 1, 2)
+    assert counts["trusted_accuracy"]["trans_worst_cm"] == 9.0
+    assert calib_eval.verdict_counts(errs, np.zeros(4, bool))["trusted_accuracy"] is None
+
+
+def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
+    from benchmarks import calib_failures
+    from jaxfuse import calib
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(2000, 3)) * [10, 10, 1]
+    rings = rng.integers(0, 64, 2000)
+    image = rng.integers(0, 255, (60, 80, 3)).astype(np.uint8)
+    frame = calib.CalibFrame(points=pts, image=image, rings=rings,
+                             disparity=np.ones((60, 80), np.float32), focal_baseline=100.0)
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # the camera looks along lidar x
+    out = calib_failures.cases(frame, None, T, other_image=image[::-1].copy())
+    assert set(out) == {"tiled", "other image", "8 rings", "ground", "sector"}
+    assert out["tiled"].disparity is None and not np.array_equal(out["tiled"].image, image)
+    assert out["8 rings"].rings.max() == 7
+    assert len(out["ground"].points) < 0.2 * len(pts)
+    az = np.degrees(np.arctan2(out["sector"].points[:, 1], out["sector"].points[:, 0]))
+    assert np.abs(az).max() < 10.0 and len(az) > 0

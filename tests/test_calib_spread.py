@@ -46,9 +46,8 @@ RAW_STAGES = (calib.Stage(smooth=0.0, scale=0.5),) * 2
 
 
 def _refine_and_spread(frame, T):
-    result, _ = calib.calibrate(T, [frame], CAMERA, objective="stereo", stages=RAW_STAGES,
-                                search_deg=0.0)
-    T1 = np.asarray(result.T_cam_lidar, np.float64)
+    T1 = calib.calibrate(T, [frame], CAMERA, objective="stereo", stages=RAW_STAGES,
+                         search_deg=0.0, restarts=0).T_cam_lidar
     spread = calib.scene_spread(T1, [frame], CAMERA, objective="stereo", stages=RAW_STAGES)
     return T1, _errors(T1, T)[1], spread
 
@@ -72,8 +71,8 @@ def test_spread_grows_when_part_of_the_scene_pulls_the_answer_away():
     # each window is calibrate on the cropped frame, started at the answer
     x0, w = calib.window_columns(W, 2 / 3)["centre"]
     cut, camera = calib.crop_columns(frame, CAMERA, x0, w)
-    direct, _ = calib.calibrate(T1, [cut], camera, objective="stereo", stages=RAW_STAGES,
-                                search_deg=0.0)
+    direct = calib.calibrate(T1, [cut], camera, objective="stereo", stages=RAW_STAGES,
+                             search_deg=0.0, restarts=0)
     np.testing.assert_allclose(clean.poses["centre"], direct.T_cam_lidar, atol=1e-5)
     assert clean.windows["centre"] == pytest.approx(calib.pose_change(T1, direct.T_cam_lidar))
 
@@ -95,6 +94,5 @@ def test_cli_prints_the_scene_spread(data_root, tmp_path, capsys):
     printed = capsys.readouterr().out
     line = [ln for ln in printed.splitlines() if ln.startswith("scene spread")]
     assert len(line) == 1, line
-    assert "--spread measures it" not in printed  # the hint only without --spread
     cm = float(re.search(r"translation ([0-9.]+) cm", line[0]).group(1))
     assert 0.5 < cm < 20.0, line  # measured: see benchmarks/calib_eval.md

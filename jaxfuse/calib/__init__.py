@@ -4,7 +4,8 @@ Objectives (pure JAX, differentiable in the extrinsic): :func:`stereo_residuals`
 (lidar vs stereo disparity; planar or 3D lidar), :func:`edge_residuals` (lidar depth
 edges vs image edges; single camera), :func:`mutual_information` (reflectance vs grey
 level). :func:`refine` solves on the SE(3) tangent ``T = T0 @ se3_exp(delta)``;
-:func:`calibrate` runs the coarse-to-fine pipeline on numpy frames;
+:func:`calibrate` runs the coarse-to-fine pipeline on numpy frames and judges its
+answer (:class:`Calibration`, with a :class:`Verdict`: trusted or not, and why);
 :func:`scene_spread` tells how much of its answer the scene decides.
 """
 
@@ -39,6 +40,7 @@ from ._pipeline import STEREO_STAGES as STEREO_STAGES
 from ._pipeline import OBJECTIVES as OBJECTIVES
 from ._pipeline import ROTATION_AXES as ROTATION_AXES
 from ._pipeline import CalibFrame as CalibFrame
+from ._pipeline import Calibration as Calibration
 from ._pipeline import Stage as Stage
 from ._pipeline import calibrate as calibrate
 from ._pipeline import default_stages as default_stages
@@ -49,5 +51,8 @@ from ._spread import crop_columns as crop_columns
 from ._spread import pose_change as pose_change
 from ._spread import scene_spread as scene_spread
 from ._spread import window_columns as window_columns
+from ._verdict import Check as Check
+from ._verdict import Verdict as Verdict
+from ._verdict import gain_z as gain_z
 from ._frames import from_kitti as from_kitti
 from ._frames import from_opencalib as from_opencalib

@@ -7,6 +7,7 @@ error of centimetres moves only near points), to sharp maps refining all six axe
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -16,18 +17,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..colorize import project_points, visible
-from ..geometry import PinholeCamera, invert, se3_log
+from ..geometry import PinholeCamera, invert, se3_exp, se3_log
 from ..stereo._disparity import to_grey
 from ._losses import CauchyOrGemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)
 from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_edges,
                        smooth_disparity)
-from ._refine import (CalibResult, Term, _all_residuals, cost, refine,
-                      refine_mutual_information, search_rotation)
+from ._refine import (AXES, CalibResult, Term, _all_residuals, cost, refine,
+                      refine_mutual_information, search_rotation, status_message)
+from ._verdict import Check, Verdict, gain_z, mi_gain_z, spread_by_axis, undetermined_axes
 
-__all__ = ["OBJECTIVES", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES", "calibrate",
-           "default_stages", "resolve_objective"]
+__all__ = ["OBJECTIVES", "Calibration", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES",
+           "calibrate", "default_stages", "resolve_objective"]
 
 OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
 ROTATION_AXES = ("rx", "ry", "rz")  # Stage(free=...) that holds the translation
@@ -71,6 +73,37 @@ class Stage:
     max_steps: int = 50
     redescending: bool = False
     degenerate: float = 0.0
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What :func:`calibrate` returns: the refined extrinsic and whether to trust it.
+
+    T_cam_lidar: ``(4, 4)`` float64, the refined lidar -> camera extrinsic.
+    T_start: ``(4, 4)`` float64, the start it was refined from.
+    objective: the objective used (``"auto"`` resolved).
+    result: the last stage's :class:`CalibResult` (costs, sigmas, solver status), with
+        ``cost_initial`` the last stage's cost at ``T_start``.
+    verdict: the :class:`Verdict`: ``trusted``, and the measured ``reasons`` when not.
+    restarts: ``(K, 4, 4)`` where the restarts of the ``restarts`` check landed.
+    """
+
+    T_cam_lidar: np.ndarray
+    T_start: np.ndarray
+    objective: str
+    result: CalibResult
+    verdict: Verdict
+    restarts: np.ndarray
+
+    @property
+    def trusted(self) -> bool:
+        """Whether every check of the verdict passed."""
+        return self.verdict.trusted
+
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        """Why the result is not trusted (one line per failed check; empty if trusted)."""
+        return self.verdict.reasons
 
 
 DEFAULT_STAGES = (
@@ -124,18 +157,27 @@ def _pad(arrays, n, fill=0.0):
                      for a in arrays])
 
 
+def _has_stereo(frame) -> bool:
+    return frame.disparity is not None and bool(frame.focal_baseline)
+
+
 def resolve_objective(objective: str, frames) -> str:
     """The objective :func:`calibrate` uses for ``objective`` on ``frames`` ("auto":
-    stereo+edges when every frame has stereo, else edges); a ValueError names what
-    a frame lacks for it."""
+    stereo+edges when a frame has stereo, else edges); a ValueError names what a frame
+    lacks for it. With stereo+edges, frames without a disparity map add their edges
+    only (a drive recorded with and without the right camera refines as one)."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
-    has_stereo = all(f.disparity is not None and f.focal_baseline for f in frames)
+    stereo = [_has_stereo(f) for f in frames]
     if objective == "auto":
-        objective = "stereo+edges" if has_stereo else "edges"
-    if "stereo" in objective and not has_stereo:
+        objective = "stereo+edges" if any(stereo) else "edges"
+    if "stereo" in objective and not any(stereo):
         raise ValueError(f"objective {objective!r} needs a disparity map and focal_baseline "
-                         "for every frame (a right image); use 'edges' or 'mi' without one")
+                         "(a right image); use 'edges' or 'mi' without one")
+    if objective == "stereo" and not all(stereo):
+        raise ValueError(f"objective 'stereo' needs a disparity map for every frame (frame "
+                         f"{stereo.index(False)} has none); use 'stereo+edges', where frames "
+                         "without one add their edges")
     if "edges" in objective and any(f.rings is None for f in frames):
         raise ValueError("the edge objective needs ring ids for every frame's points")
     if objective == "mi" and any(f.intensity is None for f in frames):
@@ -204,6 +246,9 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
 
     terms = []
     if "stereo" in kind:
+        with_stereo = [i for i, f in enumerate(frames) if _has_stereo(f)]
+        frames = [frames[i] for i in with_stereo]
+        sel = [sel[i] for i in with_stereo]
         pts = [np.asarray(f.points, np.float32)[s] for f, s in zip(frames, sel)]
         n = _bucket(max(len(p) for p in pts))
         padded = jnp.asarray(_pad(pts, n))
@@ -242,26 +287,38 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
               stages=None, edge_weight: float = 1.0, edge_angle_deg: float = 20.0,
               search_deg: float = 3.0, stereo_bias=("offset", "column2"),
-              stereo_points: int = 8192, progress=None) -> tuple[CalibResult, str]:
-    """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`).
+              stereo_points: int = 8192, restarts: int = 4,
+              restart_size: tuple[float, float] = (0.5, 5.0),
+              tolerance: tuple[float, float] = (0.2, 3.0), min_z: float = 2.0,
+              prior: tuple[float, float] | None = None, hold_undetermined: bool = False,
+              progress=None) -> Calibration:
+    """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`)
+    and judge the answer.
 
     ``objective``: ``"auto"`` (stereo+edges when every frame has a disparity map, else
-    edges), ``"stereo"``, ``"edges"``, ``"stereo+edges"`` or ``"mi"``. Returns the
-    result of the last stage, with ``cost_initial`` the last stage's cost at ``T0``
-    (so before/after are comparable), and the objective used. Before the stages, the
-    first stage's cost is searched over a rotation grid of ``+-search_deg`` (0 to
-    skip; see :func:`search_rotation`). ``stages``: default :func:`default_stages` of
-    the objective. ``stereo_bias``: the :data:`STEREO_BIAS` terms of the stereo
-    disparity error profiled out per frame (``()`` for none; the default models a
-    rectification yaw; adding ``"scale"`` makes the forward offset less observable).
-    ``edge_angle_deg``: lidar edges found along rings match only image edges more than
-    this far from level, those found across rings only image edges more than this far
-    from upright (0 matches every edge to every image edge).
+    edges), ``"stereo"``, ``"edges"``, ``"stereo+edges"`` or ``"mi"``. Before the
+    stages, the first stage's cost is searched over a rotation grid of ``+-search_deg``
+    (0 to skip; see :func:`search_rotation`). ``stages``: default
+    :func:`default_stages` of the objective. ``stereo_bias``: the :data:`STEREO_BIAS`
+    terms of the stereo disparity error profiled out per frame (``()`` for none; the
+    default models a rectification yaw; adding ``"scale"`` makes the forward offset
+    less observable). ``edge_angle_deg``: lidar edges found along rings match only
+    image edges more than this far from level, those found across rings only image
+    edges more than this far from upright (0 matches every edge to every image edge).
     ``stereo_points``: the most stereo points a stage fits per frame, a fixed
-    pseudo-random subset of those valid. The shared KITTI frame has 9k-12k: every start
-    then fits the same number, one compile for all (uncapped, the benchmark's starts
-    needed two; the subset cost about 0.01 deg of rotation and no translation there,
-    ``benchmarks/calib_eval.md``).
+    pseudo-random subset of those valid (every start then fits the same number: one
+    compile for all).
+
+    The verdict (:mod:`jaxfuse.calib._verdict`): the last stage converged; the answer
+    fits better than ``T0`` with significance ``z >= min_z``; ``restarts`` refinements
+    of the last stages (the last one alone when the last two share their settings)
+    from the answer moved by ``restart_size`` (degrees, cm; random axes and
+    directions, fixed seed) each start significantly worse (``z >= min_z``) and land
+    within ``tolerance`` (degrees, cm) of it (0 restarts: not checked); and, with a
+    ``prior`` (degrees, cm: the drift expected), the change from ``T0`` is within it.
+    ``hold_undetermined``: the axes the restarts find undetermined (one plane of a
+    planar lidar leaves some free) are held at ``T0`` and the others refined again,
+    judged the same way; ``verdict.held`` names them.
     ``progress``, if given, is called as ``progress(stage_index, result)`` after each
     stage.
     """
@@ -276,11 +333,62 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         raise ValueError(f"edge_angle_deg must be within [0, 45] degrees, got {edge_angle_deg}")
     if int(stereo_points) != stereo_points or stereo_points < 1:
         raise ValueError(f"stereo_points must be a positive integer, got {stereo_points}")
+    _check_verdict_options(restarts, restart_size, tolerance, min_z, prior)
     px = max(1.0, float(camera.fx) / 720.0)
     bias = _bias_mask(stereo_bias)
     sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
-    if kind == "mi":
-        return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg), kind
+
+    def run(stages):
+        if kind == "mi":
+            return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg)
+        return _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight,
+                             edge_angle_deg, bias, search_deg, int(stereo_points), progress)
+
+    result, fitted = run(stages)
+    judge = _Judge(kind, camera, fitted, restarts, restart_size, tolerance, min_z, prior)
+    verdict, ends = judge(T0, result)
+    held = _free_axes(stages, free=False)
+    if hold_undetermined and verdict.undetermined:
+        # hold what the scene does not determine at the start, refine the rest again
+        held = tuple(a for a in AXES if a in held or a in verdict.undetermined)
+        kept = tuple(a for a in AXES if a not in held)
+        if kept:
+            stages = tuple(dataclasses.replace(st, free=tuple(a for a in kept if a in
+                                                              _free_axes([st])))
+                           for st in stages if set(kept) & set(_free_axes([st])))
+            result, fitted = run(stages)
+            judge = _Judge(kind, camera, fitted, restarts, restart_size, tolerance, min_z,
+                           prior)
+            verdict, ends = judge(T0, result)
+    verdict = dataclasses.replace(verdict, held=held)
+    return Calibration(np.asarray(result.T_cam_lidar, np.float64), T0, kind, result, verdict,
+                       ends)
+
+
+def _free_axes(stages, *, free: bool = True) -> tuple[str, ...]:
+    """The axes some stage refines (``free=False``: those none refines)."""
+    on = {a for st in stages for a in AXES if st.free is None or a in st.free}
+    return tuple(a for a in AXES if (a in on) == free)
+
+
+def _check_verdict_options(restarts, restart_size, tolerance, min_z, prior):
+    if int(restarts) != restarts or restarts < 0:
+        raise ValueError(f"restarts must be a non-negative integer, got {restarts}")
+    for name, pair in (("restart_size", restart_size), ("tolerance", tolerance),
+                       ("prior", prior)):
+        if pair is None:
+            continue
+        if len(pair) != 2 or not all(np.isfinite(v) and v >= 0 for v in pair) or not any(pair):
+            raise ValueError(f"{name} must be (degrees, centimetres), both >= 0 and not both "
+                             f"0, got {pair!r}")
+    if not np.isfinite(min_z) or min_z < 0:
+        raise ValueError(f"min_z must be >= 0, got {min_z}")
+
+
+def _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight, edge_angle_deg,
+                  bias, search_deg, stereo_points, progress):
+    """The least-squares stages; returns the last stage's result (relative to ``T0``)
+    and ``[(stage, terms)]`` of every stage, for the verdict's restarts."""
     edges = None
     if "edges" in kind:
         edges = []
@@ -291,9 +399,10 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
                           for e, m in zip(lidar, image)])
     T = jnp.asarray(T0, jnp.float32)
     stereo_len = 0
+    fitted = []
     for i, stage in enumerate(stages):
         terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera,
-                       stereo_len, int(stereo_points))
+                       stereo_len, stereo_points)
         stereo_len = terms[0].data.mask.shape[-1] if "stereo" in kind else 0
         if i == 0 and search_deg > 0:
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
@@ -301,10 +410,116 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         result = refine(T, terms, camera, free=stage.free, max_steps=stage.max_steps,
                         degenerate=stage.degenerate)
         T = result.T_cam_lidar
+        fitted.append((stage, tuple(terms)))
         if progress is not None:
             progress(i, result)
     c0, _ = cost(jnp.asarray(T0, jnp.float32), terms, camera)
-    return _relative_to(result, T0, c0), kind
+    return _relative_to(result, T0, c0), fitted
+
+
+class _Judge:
+    """The verdict's checks on one refinement (see :func:`calibrate`); ``fitted`` holds
+    ``(stage, terms)`` (MI: ``(stage, MIData)``) of every stage."""
+
+    def __init__(self, kind, camera, fitted, restarts, restart_size, tolerance, min_z, prior):
+        self.kind, self.camera, self.fitted = kind, camera, fitted
+        self.restarts, self.restart_size = int(restarts), restart_size
+        self.tolerance, self.min_z, self.prior = tolerance, float(min_z), prior
+
+    def __call__(self, T0, result) -> tuple[Verdict, np.ndarray]:
+        T1 = np.asarray(result.T_cam_lidar, np.float64)
+        checks = [self._solver(result), self._gain(T0, T1, result)]
+        ends = np.zeros((0, 4, 4))
+        undetermined = ()
+        if self.restarts and int(result.status) < 2:
+            check, ends, undetermined = self._restarts(T1)
+            checks.append(check)
+        if self.prior is not None:
+            checks.append(self._prior(T0, T1))
+        return Verdict(tuple(checks), undetermined), ends
+
+    def _solver(self, result) -> Check:
+        status = int(result.status)
+        return Check("solver", status < 2, float(status), 1.0,
+                     f"last stage {status_message(status)} ({int(result.num_points)} points)")
+
+    def _z(self, T_from, T_to) -> float:
+        stage, data = self.fitted[-1]
+        if self.kind == "mi":
+            return mi_gain_z(T_from, T_to, data, self.camera)[1]
+        return gain_z(T_from, T_to, data, self.camera)[1]
+
+    def _gain(self, T0, T1, result) -> Check:
+        z = self._z(T0, T1)
+        return Check("gain", z >= self.min_z, z, self.min_z,
+                     f"cost {float(result.cost_initial):.4f} -> {float(result.cost):.4f}, "
+                     f"better than the start by z = {z:.1f} (needs {self.min_z:g})")
+
+    def _prior(self, T0, T1) -> Check:
+        from ._spread import pose_change
+
+        deg, cm = pose_change(T0, T1)
+        ok = deg <= self.prior[0] and cm <= self.prior[1]
+        return Check("prior", ok, max(deg / max(self.prior[0], 1e-12),
+                                      cm / max(self.prior[1], 1e-12)), 1.0,
+                     f"changed {deg:.2f} deg / {cm:.1f} cm "
+                     f"({'within' if ok else 'beyond'} the prior {self.prior[0]:g} deg / "
+                     f"{self.prior[1]:g} cm)")
+
+    def _restart_stages(self):
+        """The stages a restart reruns: the last two, or the last alone when the two share
+        their settings (the stereo stages, the second of which only reselects points)."""
+        last = [len(self.fitted) - 1]
+        if len(self.fitted) > 1 and self.fitted[-2][0] != self.fitted[-1][0]:
+            last.insert(0, len(self.fitted) - 2)
+        return [self.fitted[i] for i in last]
+
+    def _restart(self, T, which):
+        T = jnp.asarray(T, jnp.float32)
+        for stage, data in which:
+            if self.kind == "mi":
+                r = refine_mutual_information(T, data, self.camera, free=stage.free,
+                                              max_steps=2 * stage.max_steps)
+            else:
+                r = refine(T, data, self.camera, free=stage.free, max_steps=stage.max_steps,
+                           degenerate=stage.degenerate)
+            T = r.T_cam_lidar
+        return np.asarray(T, np.float64)
+
+    def _restarts(self, T1):
+        which = self._restart_stages()
+        free = np.zeros(6, bool)
+        for stage, _ in which:
+            free |= np.array([stage.free is None or a in stage.free for a in AXES])
+        rng = np.random.default_rng(0)
+        starts, ends, zs = [], [], []
+        for _ in range(self.restarts):
+            starts.append(_moved(T1, rng, free, *self.restart_size))
+            ends.append(self._restart(starts[-1], which))
+            zs.append(self._z(starts[-1], T1))
+        worst, deg, cm = spread_by_axis(T1, ends)
+        deg_tol, cm_tol = self.tolerance
+        undetermined = undetermined_axes(worst, deg_tol, cm_tol)
+        z = float(min(zs))
+        ok = deg <= deg_tol and cm <= cm_tol and z >= self.min_z
+        where = f", along {'/'.join(undetermined)}" if undetermined else ""
+        size = self.restart_size
+        message = (f"{self.restarts} restarts from {size[0]:g} deg / {size[1]:g} cm away landed "
+                   f"within {deg:.2f} deg / {cm:.1f} cm{where} (tolerance {deg_tol:g} deg / "
+                   f"{cm_tol:g} cm), their starts worse by z >= {z:.1f} (needs {self.min_z:g})")
+        value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12))
+        return Check("restarts", ok, value, 1.0, message), np.stack(ends), undetermined
+
+
+def _moved(T, rng, free, deg, cm):
+    """``T @ se3_exp(delta)``: a rotation of ``deg`` about a random axis and a
+    translation of ``cm`` in a random direction, both within the ``free`` axes."""
+    delta = rng.normal(size=6) * free
+    v, w = delta[:3], delta[3:]
+    v = v / np.linalg.norm(v) * cm / 100.0 if np.any(v) else v
+    w = w / np.linalg.norm(w) * np.radians(deg) if np.any(w) else w
+    T = jnp.asarray(T, jnp.float32) @ se3_exp(jnp.asarray(np.r_[v, w], jnp.float32))
+    return np.asarray(T, np.float64)
 
 
 @eqx.filter_jit
@@ -352,12 +567,15 @@ def _relative_to(result: CalibResult, T0, cost_initial) -> CalibResult:
 
 
 def _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg):
+    """The mutual-information stages (one frame); returns the last result (relative to
+    ``T0``, cost = -MI) and ``[(stage, MIData)]`` of every stage."""
     if len(frames) != 1:
         raise ValueError("the 'mi' objective takes one frame")
     f, s = frames[0], sel[0]
     inten = np.asarray(f.intensity, np.float32)[s]
     hi = float(np.percentile(inten, 99)) or 1.0
     T = jnp.asarray(T0, jnp.float32)
+    fitted = []
     for i, stage in enumerate(stages):
         grey = to_grey(f.image, "image").astype(np.float32) / 255.0
         sigma = max(stage.smooth, 1.0) * px
@@ -371,7 +589,8 @@ def _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg):
         result = refine_mutual_information(T, data, camera, free=stage.free,
                                            max_steps=2 * stage.max_steps)
         T = result.T_cam_lidar
+        fitted.append((stage, data))
         if progress is not None:
             progress(i, result)
     mi0, _ = mutual_information(jnp.asarray(T0, jnp.float32), data, camera)
-    return _relative_to(result, T0, -mi0)
+    return _relative_to(result, T0, -mi0), fitted

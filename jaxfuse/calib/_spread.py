@@ -88,10 +88,10 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
     windows, poses = {}, {}
     for name, (x0, w) in window_columns(camera.width, fraction).items():
         cut = [crop_columns(f, camera, x0, w) for f in frames]
-        result, _ = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
-                              search_deg=0.0, **options)
-        poses[name] = np.asarray(result.T_cam_lidar, np.float64)
-        failed = int(result.status) >= 2  # solver failed, or too few points in the window
+        fit = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
+                        search_deg=0.0, restarts=0, **options)
+        poses[name] = fit.T_cam_lidar
+        failed = int(fit.result.status) >= 2  # solver failed, or too few points in the window
         windows[name] = (np.nan, np.nan) if failed else pose_change(T, poses[name])
     change = np.array(list(windows.values()))
     worst = (np.nan, np.nan) if np.isnan(change).all() else np.nanmax(change, axis=0)

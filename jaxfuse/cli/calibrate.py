@@ -2,6 +2,10 @@
 
     jaxfuse calibrate KITTI_ROOT --frame 0 [--frame 1 ...] --out OUT.txt
     jaxfuse calibrate OPENCALIB_DIR --out OUT.json
+
+Exit status: 0 with OUT written, a result the verdict trusts; 3 when the verdict does
+not trust it (one line names the failed checks; OUT is written only with
+``--write-untrusted``); 2 for bad input.
 """
 
 from __future__ import annotations
@@ -23,23 +27,52 @@ def add_arguments(parser) -> None:
                         help="KITTI object-layout folder (calib/, velodyne/, image_2/, "
                              "optional image_3/) or an OpenCalib folder (.pcd, image, "
                              "*-intrinsic.json, *-extrinsic.json)")
-    parser.add_argument("--frame", action="append", default=[], metavar="ID",
-                        help="KITTI frame id (repeat for several frames; KITTI only)")
+    parser.add_argument("--frame", action="append", default=[], metavar="[DIR:]ID",
+                        help="KITTI frame id (repeat for several frames, refined as one "
+                             "extrinsic; DIR:ID takes the frame from another KITTI folder "
+                             "of the same rig; KITTI only)")
     parser.add_argument("--out", type=Path, required=True,
                         help="KITTI: calib .txt identical to the first frame's except "
                              "Tr_velo_to_cam; OpenCalib: extrinsic .json")
     parser.add_argument("--objective", choices=OBJECTIVES, default="auto",
-                        help="auto (default): stereo+edges when image_3 has every frame, "
+                        help="auto (default): stereo+edges when a frame has image_3 (frames "
+                             "without add their edges), "
                              "else edges; mi = mutual information of reflectance and grey")
     parser.add_argument("--rotation-only", action="store_true",
                         help="keep the starting translation and refine the rotation alone "
                              "(on single frames translation is weakly observed and can drift "
                              "further than it started; see the README)")
+    parser.add_argument("--scan-elevation", type=float, default=None, metavar="DEG",
+                        help="calibrate a planar (2D) lidar: use the KITTI ring nearest DEG "
+                             "degrees as its scan, against the stereo depth (objective "
+                             "stereo); axes one plane does not determine are held at the "
+                             "start and reported")
+    parser.add_argument("--prior", type=_prior, default=None, metavar="DEG,CM",
+                        help="the drift you expect from the starting extrinsic (degrees, "
+                             "centimetres): a larger change is not trusted")
+    parser.add_argument("--write-untrusted", action="store_true",
+                        help="write OUT even when the verdict does not trust the result "
+                             "(the exit status is still 3)")
     parser.add_argument("--spread", action="store_true",
                         help="also refine on the left, centre and right two-thirds of the "
                              "image, from the result, and print how far those land: the part "
                              "of the error the scene decides, which the Gauss-Newton sigmas "
                              "do not count (three more refinements)")
+
+
+EXIT_UNTRUSTED = 3
+
+
+def _prior(text: str) -> tuple[float, float]:
+    import argparse
+
+    try:
+        deg, cm = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEG,CM such as 2,10, got {text!r}") from None
+    if not (np.isfinite(deg) and np.isfinite(cm) and deg >= 0 and cm >= 0 and deg + cm > 0):
+        raise argparse.ArgumentTypeError(f"DEG and CM must be >= 0 and not both 0, got {text!r}")
+    return deg, cm
 
 
 def _layout(root: Path) -> str:
@@ -53,26 +86,36 @@ def _layout(root: Path) -> str:
                    "folder (a .pcd with image and JSON calibration)")
 
 
+def _frame_source(root: Path, text: str) -> tuple[Path, str]:
+    """``(folder, id)`` of a ``--frame`` value: ``ID`` in ``root``, or ``DIR:ID``."""
+    folder, sep, fid = text.rpartition(":")
+    folder = Path(folder) if sep else root
+    if not (folder / "calib").is_dir():
+        raise CLIError(f"--frame {text}: {folder} is not a KITTI folder (no calib/)")
+    return folder, f"{int(fid):06d}" if fid.isdigit() else fid
+
+
 def _kitti_frames(args):
     from jaxfuse import calib
 
     if not args.frame:
         raise CLIError("a KITTI folder needs at least one --frame ID")
-    stereo = None if args.objective in ("auto", "edges", "mi") else True
-    if args.objective == "auto":
-        ids = [f"{int(f):06d}" if f.isdigit() else f for f in args.frame]
-        stereo = all((args.root / "image_3" / f"{i}.png").is_file() for i in ids)
-    if args.objective in ("edges", "mi"):
-        stereo = False
+    sources = [_frame_source(args.root, f) for f in args.frame]
+    # auto, stereo+edges: each frame's right image where it has one (frames without add
+    # their edges); stereo: every frame's; edges, mi: none
+    stereo = {"auto": None, "stereo+edges": None, "edges": False, "mi": False}.get(
+        args.objective, True)
     frames, camera, T0, first = [], None, None, None
-    for n, fid in enumerate(args.frame, 1):
-        print(f"loading frame {fid} ({n}/{len(args.frame)})", file=sys.stderr)
-        cf, cam, T, raw = calib.from_kitti(args.root, fid, stereo=stereo)
+    for n, (folder, fid) in enumerate(sources, 1):
+        print(f"loading frame {fid} ({n}/{len(sources)})", file=sys.stderr)
+        use_right = _has_right(folder, fid) if stereo is None else stereo
+        cf, cam, T, raw = calib.from_kitti(folder, fid, stereo=use_right,
+                                           scan_elevation=args.scan_elevation)
         if camera is None:
-            camera, T0, first = cam, T, raw
+            camera, T0, first = cam, T, (folder, raw)
         elif (cam.width, cam.height) != (camera.width, camera.height):
             raise CLIError(f"frame {fid}: image size differs from frame {args.frame[0]}")
-        elif not _same_calibration(cf, cam, T, frames[0], camera, T0):
+        elif not _same_calibration(cf, cam, T, frames, camera, T0):
             raise CLIError(f"frame {fid}: its calibration (P2, P3, R0_rect or Tr_velo_to_cam) "
                            f"differs from frame {args.frame[0]}'s; frames refined together "
                            "must share one (KITTI frames of one recording day): refine the "
@@ -81,17 +124,28 @@ def _kitti_frames(args):
     return frames, camera, T0, first
 
 
-def _same_calibration(frame, camera, T, frame0, camera0, T0) -> bool:
-    """Whether two KITTI frames share intrinsics, extrinsic and stereo baseline."""
-    def values(f, c):
-        return np.array([c.fx, c.fy, c.cx, c.cy, f.focal_baseline or 0.0], np.float64)
+def _has_right(folder: Path, fid: str) -> bool:
+    return (folder / "image_3" / f"{fid}.png").is_file()
 
-    a, b = values(frame, camera), values(frame0, camera0)
-    return (np.allclose(T, T0, rtol=0.0, atol=1e-9)
-            and bool(np.all(np.abs(a - b) <= 1e-6 * np.maximum(1.0, np.abs(b)))))
+
+def _same_calibration(frame, camera, T, frames, camera0, T0) -> bool:
+    """Whether a KITTI frame shares the first frame's intrinsics and extrinsic, and the
+    stereo baseline of every earlier frame with a right image."""
+    def close(a, b):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        return bool(np.all(np.abs(a - b) <= 1e-6 * np.maximum(1.0, np.abs(b))))
+
+    intrinsics = [camera.fx, camera.fy, camera.cx, camera.cy]
+    same = np.allclose(T, T0, rtol=0.0, atol=1e-9) and close(
+        intrinsics, [camera0.fx, camera0.fy, camera0.cx, camera0.cy])
+    baselines = [f.focal_baseline for f in frames if f.focal_baseline]
+    if frame.focal_baseline and baselines:
+        same = same and close(frame.focal_baseline, baselines[0])
+    return same
 
 
 def _write_kitti(args, first, T_new):
+    folder, first = first
     c = first.calib
     offset = np.linalg.solve(c.P2[:, :3], c.P2[:, 3])
     T_cam2_cam0 = np.eye(4)
@@ -99,7 +153,7 @@ def _write_kitti(args, first, T_new):
     R0 = np.eye(4)
     R0[:3, :3] = c.R0_rect
     Tr = np.linalg.solve(T_cam2_cam0 @ R0, np.asarray(T_new, np.float64))[:3]
-    src = args.root / "calib" / f"{first.frame_id}.txt"
+    src = folder / "calib" / f"{first.frame_id}.txt"
     if args.out.resolve() == src.resolve():
         raise CLIError(f"--out {args.out} would overwrite the input calibration; choose "
                        "another path")
@@ -122,6 +176,9 @@ def run(args) -> int:
     else:
         if args.frame:
             raise CLIError("--frame is for KITTI folders; an OpenCalib folder holds one frame")
+        if args.scan_elevation is not None:
+            raise CLIError("--scan-elevation calibrates a planar lidar against stereo depth: "
+                           "it needs KITTI frames with a right image")
         if args.objective in ("stereo", "stereo+edges"):
             raise CLIError(f"objective {args.objective!r} needs a stereo pair; an OpenCalib "
                            "folder has one camera: use auto, edges or mi")
@@ -136,22 +193,21 @@ def run(args) -> int:
               f"{int(r.num_steps)} steps", file=sys.stderr)
 
     stages = None
+    objective = args.objective
+    if args.scan_elevation is not None and objective == "auto":
+        objective = "stereo"  # one ring: few edges, and no edges across rings
     if args.rotation_only:
-        objective = calib.resolve_objective(args.objective, frames)
+        objective = calib.resolve_objective(objective, frames)
         stages = tuple(dataclasses.replace(st, free=calib.ROTATION_AXES)
                        for st in calib.default_stages(objective))
-    result, used = calib.calibrate(T0, frames, camera, objective=args.objective,
-                                   stages=stages, progress=progress)
+    planar = args.scan_elevation is not None
+    fit = calib.calibrate(T0, frames, camera, objective=objective, stages=stages,
+                          prior=args.prior, hold_undetermined=planar, progress=progress)
+    result, used = fit.result, fit.objective
     if int(result.status) == 3:
         raise CLIError(f"too few lidar points project into the image ({int(result.num_points)}); "
                        "check the starting extrinsic and the frames")
-    T1 = np.asarray(result.T_cam_lidar, np.float64)
-    if layout == "kitti":
-        _write_kitti(args, first, T1)
-    else:
-        from jaxfuse.io import write_opencalib_extrinsic
-
-        write_opencalib_extrinsic(args.out, T1, first.extrinsic_path)
+    T1 = fit.T_cam_lidar
     deg, cm = calib.pose_change(T0, T1)
     std = np.asarray(result.stddev, np.float64)
     unit = "nats of -MI" if used == "mi" else "mean robust loss, px^2"
@@ -171,7 +227,25 @@ def run(args) -> int:
               + ", ".join(f"{k} {c:.2f}" for k, (_, c) in sp.windows.items()) + " cm): how "
               "far the answer moves when a third of the scene is left out; the sigmas above "
               "count noise only")
-    else:
-        print("  (noise only; a bias the scene causes can be larger: --spread measures it)")
-    print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
+    for check in fit.verdict.checks:
+        print(f"check {check.name}: {'ok' if check.passed else 'FAILED'}: {check.message}")
+    if fit.verdict.held:
+        print(f"held at the start (not refined): {'/'.join(fit.verdict.held)}")
+    if fit.trusted or args.write_untrusted:
+        _write(args, layout, first, T1)
+    if not fit.trusted:
+        kept = f"wrote {args.out} anyway" if args.write_untrusted else f"{args.out} not written"
+        print(f"jaxfuse calibrate: untrusted: {'; '.join(fit.reasons)} ({kept})",
+              file=sys.stderr)
+        return EXIT_UNTRUSTED
+    print(f"trusted; wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
+
+
+def _write(args, layout, first, T1) -> None:
+    if layout == "kitti":
+        _write_kitti(args, first, T1)
+    else:
+        from jaxfuse.io import write_opencalib_extrinsic
+
+        write_opencalib_extrinsic(args.out, T1, first.extrinsic_path)

@@ -1,0 +1,70 @@
+"""Failure cases for the calibration verdict, built from a real frame.
+
+Each case keeps the frame's sensors and given calibration but takes away what lets a
+scene determine the extrinsic, so a refinement of it should be refused (or, where the
+case still constrains the pose, land within the no-silent-failure bound):
+
+- ``tiled``: the image's top 70 % under a brick pattern (a tiled wall: edges
+  everywhere, none of them the lidar's);
+- ``other image``: another scene's image of the same size (a wrong pairing);
+- ``8 rings``: every 8th laser ring (thinned edges; 8 beams of a 64-beam scan);
+- ``ground``: the points within 0.3 m of the lowest tenth (one plane);
+- ``sector``: the points within 10 deg of the camera's axis (a cropped cloud).
+
+Stereo frames keep their disparity only where the case leaves the image as it was.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+__all__ = ["cases", "tiled_image"]
+
+
+def tiled_image(image: np.ndarray, *, period: int = 48, top: float = 0.7) -> np.ndarray:
+    """``image`` with its top ``top`` under a brick pattern of ``period`` pixels."""
+    out = image.copy()
+    h, w = image.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    shift = (yy // (period // 2)) % 2 * (period // 2)
+    mortar = ((yy % (period // 2)) < 3) | (((xx + shift) % period) < 3)
+    brick = np.where(mortar, 200, 90).astype(np.uint8)
+    n = int(top * h)
+    out[:n] = brick[:n, :, None]
+    return out
+
+
+def _keep(frame, keep):
+    return dataclasses.replace(
+        frame, points=np.asarray(frame.points)[keep],
+        rings=None if frame.rings is None else np.asarray(frame.rings)[keep],
+        intensity=None if frame.intensity is None else np.asarray(frame.intensity)[keep])
+
+
+def _mono(frame):
+    return dataclasses.replace(frame, disparity=None, focal_baseline=None)
+
+
+def cases(frame, camera, T_ref, other_image=None) -> dict:
+    """``{name: frame}``: the cases above (``other image`` only with ``other_image``, an
+    image of the same size), for ``frame`` seen by ``camera`` with extrinsic ``T_ref``."""
+    points = np.asarray(frame.points, np.float64)
+    out = {"tiled": _mono(dataclasses.replace(frame, image=tiled_image(frame.image)))}
+    if other_image is not None:
+        image = cv2.resize(other_image, (frame.image.shape[1], frame.image.shape[0]))
+        out["other image"] = _mono(dataclasses.replace(frame, image=image))
+    if frame.rings is not None:
+        from jaxfuse.range_image import sort_rings
+
+        row, _ = sort_rings(points, frame.rings)
+        thin = _keep(frame, row % 8 == 0)
+        out["8 rings"] = dataclasses.replace(thin, rings=row[row % 8 == 0] // 8)
+    z = points[:, 2]
+    out["ground"] = _keep(frame, z < np.percentile(z, 10) + 0.3)
+    axis = np.linalg.solve(T_ref[:3, :3], [0.0, 0.0, 1.0])  # the camera's axis, lidar frame
+    az = np.arctan2(points[:, 1], points[:, 0]) - np.arctan2(axis[1], axis[0])
+    out["sector"] = _keep(frame, np.abs(np.angle(np.exp(1j * az))) < np.radians(10.0))
+    return out

@@ -1,0 +1,198 @@
+"""Whether a refinement can be trusted: checks measured on the refinement's own terms.
+
+A refinement always returns a pose; whether the scene determined that pose is a
+separate question. The checks here answer it from the data the last stage fitted:
+
+- ``solver``: the last stage converged (or stopped at its step limit) on enough points;
+- ``gain``: the answer fits significantly better than the start;
+- ``restarts``: refined again from starts around the answer, the translation stages
+  come back to it, and every such start fits significantly worse than the answer
+  (a scene that determines the pose has one clear minimum there);
+- ``prior``: the change is within the drift the user expects (when stated);
+- ``frames``: with several frames, each frame alone, refined from the joint answer,
+  lands near it.
+
+Significance is judged on per-point loss differences grouped into image tiles (a
+jackknife over tiles), because neighbouring points share an edge or a surface and are
+not independent: ``z = mean / standard error``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import PinholeCamera, project, transform_points
+from ._objectives import mutual_information
+from ._refine import AXES, _term_residuals
+
+__all__ = ["Check", "Verdict", "gain_z", "mi_gain_z", "point_losses", "spread_by_axis",
+           "undetermined_axes"]
+
+TILES = (4, 8)
+"""Rows and columns of the image tiles whose losses the jackknife leaves out in turn."""
+
+
+@dataclass(frozen=True)
+class Check:
+    """One measured check: ``passed``, the ``value`` measured against its ``limit``
+    (units in ``message``), and a one-line ``message`` with both."""
+
+    name: str
+    passed: bool
+    value: float
+    limit: float
+    message: str
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Whether a refinement is trusted, and why: ``checks`` in the order run (see the
+    module docstring); ``undetermined`` names the tangent axes (:data:`AXES`) along
+    which restarts or frames disagree beyond the tolerance; ``held`` those kept at the
+    start (not refined: by the stages, or as undetermined)."""
+
+    checks: tuple[Check, ...]
+    undetermined: tuple[str, ...] = ()
+    held: tuple[str, ...] = ()
+
+    @property
+    def trusted(self) -> bool:
+        """True when every check passed."""
+        return all(c.passed for c in self.checks)
+
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        """The messages of the failed checks (empty when trusted)."""
+        return tuple(c.message for c in self.checks if not c.passed)
+
+    def __str__(self) -> str:
+        held = f" (held at the start: {'/'.join(self.held)})" if self.held else ""
+        if self.trusted:
+            return "trusted" + held + ": " + "; ".join(c.message for c in self.checks)
+        return "untrusted" + held + ": " + "; ".join(self.reasons)
+
+
+@eqx.filter_jit
+def point_losses(T_cam_lidar, terms, camera: PinholeCamera):
+    """Per-point robust loss of ``terms`` at ``T_cam_lidar`` (as :func:`cost` sums it:
+    points out of view charged ``Term.outside``), their mask and the pixel each point
+    projects to: ``(M,)``, ``(M,)`` bool, ``(M, 2)`` (NaN behind the camera)."""
+    loss, mask, uv = [], [], []
+    for t in terms:
+        r, _, m = _term_residuals(t, T_cam_lidar, camera)
+        p = transform_points(T_cam_lidar, t.data.points.reshape(-1, 3))
+        proj = project(p, camera, min_depth=0.5)
+        loss.append(0.5 * r * r)
+        mask.append(m)
+        uv.append(jnp.where(proj.depth[:, None] > 0, proj.uv, jnp.nan))
+    return jnp.concatenate(loss), jnp.concatenate(mask), jnp.concatenate(uv)
+
+
+def _tiles(uv, camera: PinholeCamera, tiles=TILES):
+    """Tile index of each pixel ``(M, 2)``; points outside the image go to the nearest
+    border tile (they still count, charged as out of view)."""
+    uv = np.nan_to_num(np.asarray(uv, np.float64), nan=-1.0)
+    rows, cols = tiles
+    r = np.clip((uv[:, 1] * rows / camera.height).astype(int), 0, rows - 1)
+    c = np.clip((uv[:, 0] * cols / camera.width).astype(int), 0, cols - 1)
+    return r * cols + c
+
+
+def gain_z(T_from, T_to, terms, camera: PinholeCamera, tiles=TILES) -> tuple[float, float]:
+    """How much better ``T_to`` fits ``terms`` than ``T_from``: the mean per-point loss
+    drop and its z (mean over its jackknife standard error, leaving out one image tile
+    of ``tiles`` at a time, tiles taken where the points project at ``T_to``).
+    ``z`` >= 2 is a drop that no tile's points alone account for; ``inf`` when every
+    tile agrees exactly; 0 with fewer than two tiles holding points."""
+    l0, m, _ = (np.asarray(a) for a in point_losses(jnp.asarray(T_from, jnp.float32),
+                                                      terms, camera))
+    l1, _, uv = (np.asarray(a) for a in point_losses(jnp.asarray(T_to, jnp.float32),
+                                                     terms, camera))
+    d = (l0 - l1)[m].astype(np.float64)
+    if len(d) == 0:
+        return 0.0, 0.0
+    tile = _tiles(uv[m], camera, tiles)
+    k = tiles[0] * tiles[1]
+    s = np.bincount(tile, weights=d, minlength=k)
+    n = np.bincount(tile, minlength=k).astype(np.float64)
+    used = n > 0
+    mean = float(s.sum() / n.sum())
+    left_out = (s.sum() - s[used]) / (n.sum() - n[used])
+    return mean, _jackknife_z(mean, left_out)
+
+
+def _jackknife_z(full, left_out) -> float:
+    """``full / se`` with ``se`` the jackknife standard error of ``left_out`` (the
+    statistic with each group left out in turn)."""
+    g = len(left_out)
+    if g < 2:
+        return 0.0
+    se = float(np.sqrt((g - 1) / g * np.sum((left_out - left_out.mean()) ** 2)))
+    if se == 0.0:
+        return float(np.inf) if full > 0 else 0.0
+    return float(full / se)
+
+
+@eqx.filter_jit
+def _mi_without(T_cam_lidar, data, camera, keep):
+    """Mutual information at ``T_cam_lidar`` with the points of ``keep`` ``(G, N)``
+    only, one value per row."""
+    def one(k):
+        return mutual_information(T_cam_lidar, eqx.tree_at(lambda d: d.mask, data,
+                                                           data.mask & k), camera)[0]
+    return jax.vmap(one)(keep)
+
+
+def mi_gain_z(T_from, T_to, data, camera: PinholeCamera, tiles=TILES) -> tuple[float, float]:
+    """:func:`gain_z` for mutual information (``data`` an :class:`MIData`): the MI gained
+    from ``T_from`` to ``T_to`` and its jackknife z, leaving out one image tile (where
+    the points project at ``T_to``) at a time."""
+    T_to = jnp.asarray(T_to, jnp.float32)
+    proj = project(transform_points(T_to, data.points), camera, min_depth=0.5)
+    mask = np.asarray(data.mask)
+    tile = _tiles(np.asarray(proj.uv), camera, tiles)
+    used = np.unique(tile[mask])
+    keep = np.stack([np.ones_like(mask)] + [tile != k for k in used])
+    gain = (np.asarray(_mi_without(T_to, data, camera, jnp.asarray(keep)), np.float64)
+            - np.asarray(_mi_without(jnp.asarray(T_from, jnp.float32), data, camera,
+                                     jnp.asarray(keep)), np.float64))
+    return float(gain[0]), _jackknife_z(gain[0], gain[1:])
+
+
+def spread_by_axis(T_ref, poses) -> tuple[np.ndarray, float, float]:
+    """How far ``poses`` (``(K, 4, 4)``) lie from ``T_ref``: the largest ``|delta|`` per
+    tangent axis of ``T_ref^-1 T`` (lidar frame; metres, radians), and the largest
+    rotation (deg) and translation (cm) of any pose."""
+    from ._spread import pose_change
+
+    T_ref = np.asarray(T_ref, np.float64)
+    worst = np.zeros(6)
+    deg = cm = 0.0
+    for T in poses:
+        D = np.linalg.solve(T_ref, np.asarray(T, np.float64))
+        w = _rotation_vector(D[:3, :3])
+        worst = np.maximum(worst, np.abs(np.r_[D[:3, 3], w]))
+        a, b = pose_change(T_ref, T)
+        deg, cm = max(deg, a), max(cm, b)
+    return worst, deg, cm
+
+
+def _rotation_vector(R) -> np.ndarray:
+    """Axis-angle vector (radians) of a rotation matrix."""
+    angle = np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = np.sin(angle)
+    return axis / (2 * s) * angle if s > 1e-9 else 0.5 * axis
+
+
+def undetermined_axes(worst, deg_tol, cm_tol) -> tuple[str, ...]:
+    """Names of the axes whose spread ``worst`` (``(6,)``, metres / radians) exceeds
+    the tolerances (degrees, centimetres)."""
+    limit = np.r_[np.full(3, cm_tol / 100.0), np.full(3, np.radians(deg_tol))]
+    return tuple(a for a, w, lim in zip(AXES, worst, limit) if w > lim)
+

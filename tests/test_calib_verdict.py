@@ -1,0 +1,205 @@
+"""The calibration verdict: its statistics against numpy, refusals on scenes that do not
+determine the pose (built from the synthetic scene and the shared frames), do no harm,
+and the CLI's exit-status contract."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfuse import calib
+from jaxfuse.geometry import PinholeCamera, se3_exp
+
+from test_calib import (CAMERA, SYNTH_STAGES, _errors, _perturb, _synthetic_frame)
+
+
+class _Offsets(eqx.Module):
+    points: jnp.ndarray
+    mask: jnp.ndarray
+    r0: jnp.ndarray
+
+
+def _shifted(T, data, camera):
+    """Residual r0 + 10 t_x: the per-point loss is known in closed form."""
+    return data.r0 + 10.0 * T[0, 3], data.mask
+
+
+def test_gain_z_is_a_jackknife_over_image_tiles():
+    rng = np.random.default_rng(0)
+    cam = PinholeCamera(fx=100.0, fy=100.0, cx=80.0, cy=40.0, width=160, height=80)
+    n = 400
+    uv = rng.uniform([0, 0], [160, 80], size=(n, 2))
+    points = np.c_[(uv - [80, 40]) / 100.0 * 5.0, np.full(n, 5.0)]  # camera frame, z = 5 m
+    r0 = rng.normal(size=n)
+    data = _Offsets(jnp.asarray(points, jnp.float32), jnp.ones(n, bool),
+                    jnp.asarray(r0, jnp.float32))
+    term = calib.Term(_shifted, data)
+    T_to = np.eye(4)
+    T_from = np.eye(4)
+    T_from[0, 3] = 0.05  # residuals r0 + 0.5: worse by 0.5 r0 + 0.125 per point
+    mean, z = calib.gain_z(T_from, T_to, [term], cam)
+    # numpy: the drop per point, grouped into the 4 x 8 tiles where the points project
+    d = 0.5 * (r0 + 0.5) ** 2 - 0.5 * r0 ** 2
+    tile = (uv[:, 1] // 20).astype(int) * 8 + (uv[:, 0] // 20).astype(int)
+    left_out = np.array([d[tile != k].mean() for k in np.unique(tile)])
+    g = len(left_out)
+    se = np.sqrt((g - 1) / g * np.sum((left_out - left_out.mean()) ** 2))
+    assert mean == pytest.approx(d.mean(), rel=1e-4)
+    assert z == pytest.approx(d.mean() / se, rel=1e-3)
+    assert calib.gain_z(T_to, T_to, [term], cam) == (0.0, 0.0)
+    assert calib.gain_z(T_to, T_from, [term], cam)[1] < 0  # the other way: worse
+
+
+def _tiled(image, period=24):
+    """The image under a brick pattern: edges everywhere, none of them the scene's."""
+    h, w = image.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    shift = (yy // (period // 2)) % 2 * (period // 2)
+    mortar = ((yy % (period // 2)) < 2) | (((xx + shift) % period) < 2)
+    return np.repeat(np.where(mortar, 200, 90).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def test_synthetic_scene_trusted_and_under_repeated_texture_refused():
+    frame, T = _synthetic_frame()
+    frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
+    T0 = _perturb(T, 2.0, 10.0, 3)
+    good = calib.calibrate(T0, [frame], CAMERA, objective="edges", stages=SYNTH_STAGES)
+    assert good.trusted, good.reasons
+    assert [c.name for c in good.verdict.checks] == ["solver", "gain", "restarts"]
+    assert good.restarts.shape == (4, 4, 4)
+    tiled = dataclasses.replace(frame, image=_tiled(frame.image))
+    bad = calib.calibrate(T0, [tiled], CAMERA, objective="edges", stages=SYNTH_STAGES)
+    assert not bad.trusted
+    assert any("restarts" in r or "better than the start" in r for r in bad.reasons), bad.reasons
+    assert "untrusted" in str(bad.verdict)
+
+
+def test_do_no_harm_start_at_the_answer_is_not_a_success():
+    """Refined again from its own answer, the refinement cannot improve significantly:
+    the verdict says so instead of reporting a success."""
+    frame, T = _synthetic_frame()
+    frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
+    first = calib.calibrate(_perturb(T, 2.0, 10.0, 3), [frame], CAMERA, objective="edges",
+                            stages=SYNTH_STAGES, restarts=0)
+    again = calib.calibrate(first.T_cam_lidar, [frame], CAMERA, objective="edges",
+                            stages=SYNTH_STAGES, restarts=0, search_deg=0.0)
+    gain = {c.name: c for c in again.verdict.checks}["gain"]
+    assert not gain.passed and gain.value < 2.0, gain
+    assert not again.trusted
+
+
+def test_prior_bounds_the_change_and_options_are_checked():
+    frame, T = _synthetic_frame()
+    T0 = _perturb(T, 2.0, 10.0, 3)
+    fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
+                          restarts=0, prior=(0.5, 3.0))
+    prior = {c.name: c for c in fit.verdict.checks}["prior"]
+    assert not prior.passed and "beyond the prior 0.5 deg / 3 cm" in prior.message
+    assert not fit.trusted and prior.message in fit.reasons
+    fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
+                          restarts=0, prior=(3.0, 15.0))
+    assert fit.trusted, fit.reasons
+    for bad in (dict(prior=(1.0,)), dict(prior=(0.0, 0.0)), dict(tolerance=(-1.0, 3.0)),
+                dict(restarts=-1), dict(min_z=float("nan"))):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            calib.calibrate(T0, [frame], CAMERA, **bad)
+
+
+def test_restarts_name_the_axes_a_plane_leaves_free():
+    """A scan of the ground alone (one plane) with exact stereo: height, pitch and roll
+    are fixed by the plane, the translation along it is not; restarts say which."""
+    frame, T = _synthetic_frame()
+    cam_points = frame.points @ T[:3, :3].T + T[:3, 3]
+    ground = cam_points[:, 1] > 1.55  # the ground plane Y = 1.6 (camera frame)
+    flat = dataclasses.replace(frame, points=frame.points[ground], rings=frame.rings[ground])
+    fit = calib.calibrate(T, [flat], CAMERA, objective="stereo", stages=SYNTH_STAGES[1:],
+                          search_deg=0.0, restart_size=(0.3, 10.0))
+    assert not fit.trusted
+    assert set(fit.verdict.undetermined) & {"x", "y"}, fit.verdict.undetermined
+    assert "z" not in fit.verdict.undetermined, fit.verdict.undetermined
+
+
+# ----------------------------------------------------------------------------- real frames
+
+
+def test_real_frames_refused_where_the_image_does_not_fit_the_scan(kitti_root, data_root):
+    """The KITTI scan under a brick-tiled image, and under another scene's image (the
+    FOV-cropped frame of the same day): both refined to a confident-looking cost, both
+    refused (measured: restarts land 10-30 cm apart)."""
+    frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
+    T0 = _perturb(T_ref, 2.0, 10.0, 0)
+    tiled = calib.calibrate(T0, [dataclasses.replace(frame, image=_tiled(frame.image, 48))],
+                            camera)
+    assert not tiled.trusted, _errors(tiled.T_cam_lidar, T_ref)
+    other = data_root / "kitti" / "object_fov" / "testing"
+    if other.is_dir():
+        image = calib.from_kitti(other, "000002", stereo=False)[0].image
+        wrong = calib.calibrate(T0, [dataclasses.replace(frame, image=image)], camera)
+        assert not wrong.trusted, _errors(wrong.T_cam_lidar, T_ref)
+
+
+def test_kitti_left_trusted_and_its_checks_measured(kitti_root):
+    frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
+    fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera)
+    assert fit.trusted, fit.reasons
+    rot, trans = _errors(fit.T_cam_lidar, T_ref)
+    assert rot < 0.6 and trans < 8.0, (rot, trans)
+    checks = {c.name: c for c in fit.verdict.checks}
+    assert checks["gain"].value >= 2.0 and checks["restarts"].value <= 1.0
+    spread = [calib.pose_change(fit.T_cam_lidar, T)[1] for T in fit.restarts]
+    assert max(spread) <= 3.0, spread
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _kitti_layout(kitti_root, tmp_path, image=None):
+    """A KITTI folder of frame 000000 (left image only), optionally under another image."""
+    import cv2
+
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "velodyne", "calib"):
+        (root / sub).mkdir(parents=True)
+    for sub, ext in (("velodyne", ".bin"), ("calib", ".txt")):
+        (root / sub / f"000000{ext}").symlink_to(kitti_root / sub / f"000000{ext}")
+    if image is None:
+        (root / "image_2" / "000000.png").symlink_to(kitti_root / "image_2" / "000000.png")
+    else:
+        cv2.imwrite(str(root / "image_2" / "000000.png"), image[..., ::-1])
+    return root
+
+
+def test_cli_untrusted_exits_3_and_writes_out_only_when_asked(kitti_root, tmp_path, capsys):
+    from jaxfuse.cli import main
+
+    image = _tiled(calib.from_kitti(kitti_root, 0, stereo=False)[0].image, 48)
+    root = _kitti_layout(kitti_root, tmp_path, image)
+    out = tmp_path / "calib.txt"
+    assert main(["calibrate", str(root), "--frame", "0", "--out", str(out)]) == 3
+    captured = capsys.readouterr()
+    assert "check restarts: FAILED" in captured.out and "trusted; wrote" not in captured.out
+    err = [ln for ln in captured.err.splitlines() if ln.startswith("jaxfuse calibrate:")]
+    assert len(err) == 1 and "untrusted:" in err[0] and "not written" in err[0], err
+    assert not out.exists()
+    assert main(["calibrate", str(root), "--frame", "0", "--out", str(out),
+                 "--write-untrusted"]) == 3
+    assert out.is_file() and "wrote" in capsys.readouterr().err
+
+
+def test_cli_prior_refuses_a_change_larger_than_expected(kitti_root, tmp_path, capsys):
+    from jaxfuse.cli import main
+
+    root = _kitti_layout(kitti_root, tmp_path)
+    out = tmp_path / "calib.txt"
+    # the given calibration is 6 cm from the edge objective's answer on this frame
+    assert main(["calibrate", str(root), "--frame", "0", "--out", str(out),
+                 "--prior", "0.1,1"]) == 3
+    err = capsys.readouterr().err
+    assert "beyond the prior 0.1 deg / 1 cm" in err and not out.exists()
+    with pytest.raises(SystemExit) as e:  # argparse: usage, then one error line
+        main(["calibrate", str(root), "--frame", "0", "--out", str(out), "--prior", "1,x"])
+    assert e.value.code == 2 and "expected DEG,CM" in capsys.readouterr().err
