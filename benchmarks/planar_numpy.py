@@ -243,23 +243,28 @@ def fit(camera_depth, lidar_depth, mask, *, column=None, model="affine_inverse",
     return a, status, s_final
 
 
-def apply(depth, coeffs, *, model="affine_inverse", cam=None):
-    """Correct the whole (H, W) map; ``cam`` (fx, fy, cx, cy) for the column model."""
+def apply(depth, coeffs, *, model="affine_inverse", cam=None, max_depth=1000.0):
+    """Correct the whole (H, W) map; ``cam`` (fx, fy, cx, cy) for the column model.
+    Pixels the correction puts at or beyond ``max_depth`` (inverse depth at most
+    ``1/max_depth``, or a quadratic depth not positive) come back NaN."""
     valid = np.isfinite(depth) & (depth > 0)
     d = np.where(valid, depth, 1.0)
-    if model == "quadratic":
-        out = np.maximum(coeffs[0] * d * d + coeffs[1] * d + coeffs[2], 1e-3)
-    elif model == "affine_inverse":
-        out = 1.0 / np.maximum(coeffs[0] / d + coeffs[1], 1e-6)
-    elif model == "affine_inverse_column":
-        x = (np.arange(depth.shape[1]) - cam[2]) / cam[0]
-        out = 1.0 / np.maximum(coeffs[0] / d + coeffs[1] + coeffs[2] * x * x, 1e-6)
-    else:
-        out = 1.0 / np.maximum(1.0 / d + coeffs[0], 1e-6)
-    return np.where(valid, out, np.nan)
+    with np.errstate(divide="ignore"):
+        if model == "quadratic":
+            z = coeffs[0] * d * d + coeffs[1] * d + coeffs[2]
+            inv = np.where(z > 0, 1.0 / np.where(z > 0, z, 1.0), -1.0)
+        elif model == "affine_inverse":
+            inv = coeffs[0] / d + coeffs[1]
+        elif model == "affine_inverse_column":
+            x = (np.arange(depth.shape[1]) - cam[2]) / cam[0]
+            inv = coeffs[0] / d + coeffs[1] + coeffs[2] * x * x
+        else:
+            inv = 1.0 / d + coeffs[0]
+    ok = valid & (inv > 1.0 / max_depth)
+    return np.where(ok, 1.0 / np.where(ok, inv, 1.0), np.nan)
 
 
-def correct_depth(depth, cam, points, valid, *, method="robust"):
+def correct_depth(depth, cam, points, valid, *, method="robust", max_depth=1000.0):
     """The composed correction (numpy). Returns (corrected depth, coeffs, status)."""
     if method == "robust":
         d, z, matched = projection_match(depth, cam, points, valid)
@@ -272,6 +277,6 @@ def correct_depth(depth, cam, points, valid, *, method="robust"):
         coeffs, status, _ = fit(cz, points[:, 2], matched | filled, model="quadratic",
                                 loss="l2", iterations=1, min_pairs=3, fallback=False)
         model = "quadratic"
-    out = apply(depth, coeffs, model=model, cam=cam) if status in (0, 3, 4, 5) \
-        else depth.copy()
+    out = apply(depth, coeffs, model=model, cam=cam, max_depth=max_depth) \
+        if status in (0, 3, 4, 5) else depth.copy()
     return out, coeffs, status

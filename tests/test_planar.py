@@ -496,6 +496,67 @@ class TestCorrectDepth:
         assert not np.asarray(res.matched).any()
 
 
+class TestBeyondRange:
+    """Pixels a correction puts beyond range come back invalid (NaN), counted, never as
+    a sentinel depth: a +0.5 px disparity error (beta = -0.5/f·B) puts everything the
+    stereo saw at disparity <= 0.5 px, far background and sky, at or beyond infinity."""
+
+    def _far_scene(self):
+        truth, stereo, scan = scene(disparity_offset=0.5, fb=40.0)
+        stereo = stereo.copy()
+        stereo[:6] = 100.0   # sky: stereo disparity 0.4 px, 1/Z = 1/100 - 1/80 < 0
+        stereo[6:8] = 78.0   # 0.51 px: 1/Z = 1/78 - 1/80, Z = 3120 m
+        stereo[8:10] = 70.0  # 0.57 px: Z = 560 m
+        return truth, stereo, scan
+
+    @pytest.mark.parametrize("method", ["robust", "paper"])
+    def test_far_pixels_come_back_invalid_and_counted(self, method):
+        _, stereo, scan = self._far_scene()
+        args = (jnp.asarray(stereo), CAM, jnp.asarray(scan), jnp.ones(len(scan), bool))
+        res = _correct(*args, method=method)
+        depth = np.asarray(res.depth)
+        assert P.Status.corrects(res.model.status)
+        lost = np.isfinite(stereo) & ~np.isfinite(depth)
+        assert int(res.beyond_range) == int(lost.sum())
+        # no sentinel: every value that comes back is a depth below max_depth
+        assert np.nanmax(depth) < P.DEFAULT_MAX_DEPTH
+        out, _, _ = ref.correct_depth(stereo.astype(np.float64), CAM_TUPLE,
+                                      scan.astype(np.float64), np.ones(len(scan), bool),
+                                      method=method)
+        np.testing.assert_array_equal(np.isnan(depth), np.isnan(out))
+        if method == "robust":  # the fit removes the offset: rows 0-7 go beyond 1000 m
+            assert lost[:8].all() and not lost[8:].any()
+            tight = _correct(*args, max_depth=300.0)
+            assert not np.isfinite(np.asarray(tight.depth)[8:10]).any()
+            assert int(tight.beyond_range) == 10 * W
+            assert np.nanmax(np.asarray(tight.depth)) < 300.0
+
+    def test_sequence_counts_per_frame_and_pooled(self):
+        _, stereo, scan = self._far_scene()
+        depth = jnp.asarray(np.stack([stereo, stereo]))
+        scans = jnp.asarray(np.stack([scan, scan]))
+        valid = jnp.ones(scans.shape[:2], bool)
+        for pooled in (False, True):
+            seq = P.correct_sequence(depth, CAM, scans, valid, pooled=pooled)
+            np.testing.assert_array_equal(np.asarray(seq.beyond_range), [8 * W, 8 * W])
+
+    def test_the_model_alone_and_bad_max_depth(self):
+        fit = P.DepthCorrection(P.AffineInverseDepth(), jnp.array([1.0, -0.0125]),
+                                jnp.int32(10), jnp.int32(10), jnp.float32(0.0),
+                                jnp.int32(P.Status.OK))
+        out = np.asarray(fit(jnp.array([10.0, 70.0, 80.0, 100.0, np.nan])))
+        np.testing.assert_allclose(out[:2], [1 / (0.1 - 0.0125), 1 / (1 / 70 - 0.0125)],
+                                   rtol=1e-4)
+        assert np.isnan(out[2:]).all()  # at infinity, behind, invalid input
+        quadratic = P.DepthCorrection(P.QuadraticDepth(), jnp.array([-0.01, 1.0, 0.0]),
+                                      jnp.int32(10), jnp.int32(10), jnp.float32(0.0),
+                                      jnp.int32(P.Status.OK))
+        out = np.asarray(quadratic(jnp.array([50.0, 150.0])))  # 25 m, then -75 m
+        assert out[0] == pytest.approx(25.0) and np.isnan(out[1])
+        with pytest.raises(ValueError, match="max_depth"):
+            P.apply_correction(jnp.ones(3), fit, max_depth=0.0)
+
+
 class TestSequence:
     def _stack(self):
         frames = [scene(disparity_offset=o, seed=i) for i, o in enumerate([0.3, 0.5, 0.7])]

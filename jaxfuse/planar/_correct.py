@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 
 from ..geometry import PinholeCamera
-from ._fit import (AffineInverseDepthColumn, Cauchy, DepthCorrection, LeastSquares,
-                   QuadraticDepth, apply_correction, fit_depth_error)
+from ._fit import (DEFAULT_MAX_DEPTH, AffineInverseDepthColumn, Cauchy, DepthCorrection,
+                   LeastSquares, QuadraticDepth, apply_correction, fit_depth_error)
 from ._match import Matches, ProjectionMatcher, WindowMatcher
 from ._scan import LidarPlane, _check_scan, scan_to_camera
 
@@ -19,16 +19,20 @@ __all__ = ["CorrectionResult", "correct_depth", "correct_depth_from_lidar",
 class CorrectionResult(eqx.Module):
     """Result of :func:`correct_depth` (leading ``T`` axis from :func:`correct_sequence`).
 
-    depth: ``(H, W)`` corrected depth (metres), NaN exactly where the input was invalid.
+    depth: ``(H, W)`` corrected depth (metres), NaN exactly where the input was invalid
+        or where the correction puts the pixel beyond range (see ``max_depth`` of
+        :func:`correct_depth`).
     model: the fitted :class:`DepthCorrection`.
     matched: ``(N,)`` bool, lidar points paired with a stereo depth by the matcher.
     matches: the :class:`Matches` (pairs used by the fit: ``matches.paired``).
+    beyond_range: int32, valid input pixels the correction put beyond range (returned NaN).
     """
 
     depth: jax.Array
     model: DepthCorrection
     matched: jax.Array
     matches: Matches
+    beyond_range: jax.Array
 
 
 # method -> (matcher, error model, loss, iterations, min_pairs, fallback)
@@ -75,7 +79,8 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
                   plane: LidarPlane | None = None, matcher: eqx.Module | None = None,
                   model: eqx.Module | None = None, loss: eqx.Module | None = None,
                   iterations: int | None = None, min_pairs: int | None = None,
-                  fallback: bool | None = None) -> CorrectionResult:
+                  fallback: bool | None = None,
+                  max_depth: float = DEFAULT_MAX_DEPTH) -> CorrectionResult:
     """Correct a stereo depth map with a planar lidar scan (one frame).
 
     depth: ``(H, W)`` stereo depth in metres (NaN or <= 0 invalid).
@@ -91,6 +96,11 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
     plane: the scan plane (used by the window matcher), default fitted to the scan.
     matcher, model, loss, iterations, min_pairs, fallback: override the method's parts
         (see :func:`fit_depth_error`).
+    max_depth: metres; a pixel the correction puts at or beyond it (corrected
+        inverse depth at most ``1/max_depth``, including at infinity or behind the
+        camera) comes back NaN and is counted in ``result.beyond_range``. Default
+        :data:`DEFAULT_MAX_DEPTH` (1000 m); ``f·B / d_min`` for a rig whose smallest
+        trustworthy disparity is ``d_min`` pixels.
 
     ``result.model.status`` (a :class:`Status`) says which model corrected the depth
     (full, or reduced by the guard), or why it was returned unchanged (fewer than
@@ -103,7 +113,15 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
                             min_pairs=min_pairs, fallback=fallback))
     matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane)
     fit = _fit(matches, p)
-    return CorrectionResult(apply_correction(depth, fit, camera), fit, matches.matched, matches)
+    corrected = apply_correction(depth, fit, camera, max_depth=max_depth)
+    return CorrectionResult(corrected, fit, matches.matched, matches,
+                            _beyond_range(depth, corrected))
+
+
+def _beyond_range(depth, corrected) -> jax.Array:
+    """Valid (finite, positive) input pixels that came back NaN, over the last two axes."""
+    lost = jnp.isfinite(depth) & (depth > 0) & ~jnp.isfinite(corrected)
+    return jnp.sum(lost, axis=(-2, -1), dtype=jnp.int32)
 
 
 def correct_depth_from_lidar(depth: jax.Array, camera: PinholeCamera,
@@ -121,15 +139,16 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
                      scan_valid: jax.Array, *, pooled: bool = False, method: str = "robust",
                      matcher: eqx.Module | None = None, model: eqx.Module | None = None,
                      loss: eqx.Module | None = None, iterations: int | None = None,
-                     min_pairs: int | None = None, fallback: bool | None = None
-                     ) -> CorrectionResult:
+                     min_pairs: int | None = None, fallback: bool | None = None,
+                     max_depth: float = DEFAULT_MAX_DEPTH) -> CorrectionResult:
     """Correct a stack of frames, vectorized with ``jax.vmap`` (no Python loop).
 
     depths: ``(T, H, W)``; scan_points_cam: ``(T, N, 3)``; scan_valid: ``(T, N)``.
     pooled=False fits each frame on its own pairs; pooled=True fits one model to the
     pairs of all frames (for a rig whose error does not change over the sequence),
     then applies it to every frame. The result has a leading ``T`` axis on ``depth``,
-    ``matched`` and ``matches``; ``model`` has one too unless pooled.
+    ``matched``, ``matches`` and ``beyond_range``; ``model`` has one too unless pooled.
+    ``max_depth`` as in :func:`correct_depth`.
     """
     if depths.ndim != 3 or depths.shape[1:] != (camera.height, camera.width):
         raise ValueError(f"depths must have shape (T, {camera.height}, {camera.width}), got "
@@ -138,14 +157,16 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
         raise ValueError(f"scan_points_cam must have shape ({depths.shape[0]}, N, 3), got "
                          f"{scan_points_cam.shape}")
     options = dict(method=method, matcher=matcher, model=model, loss=loss,
-                   iterations=iterations, min_pairs=min_pairs, fallback=fallback)
+                   iterations=iterations, min_pairs=min_pairs, fallback=fallback,
+                   max_depth=max_depth)
     if not pooled:
         return jax.vmap(lambda d, s, v: correct_depth(d, camera, s, v, **options))(
             depths, scan_points_cam, scan_valid)
     _check_scan(scan_points_cam[0], scan_valid[0])
-    p = _parts(method, {k: v for k, v in options.items() if k != "method"})
+    p = _parts(method, {k: v for k, v in options.items() if k not in ("method", "max_depth")})
     matches = jax.vmap(lambda d, s, v: p["matcher"](d, camera, s, v, None))(
         depths, scan_points_cam, scan_valid)
     fit = _fit(matches, p, reshape=lambda a: a.reshape(-1))
-    corrected = jax.vmap(lambda d: apply_correction(d, fit, camera))(depths)
-    return CorrectionResult(corrected, fit, matches.matched, matches)
+    corrected = jax.vmap(lambda d: apply_correction(d, fit, camera, max_depth=max_depth))(depths)
+    return CorrectionResult(corrected, fit, matches.matched, matches,
+                            _beyond_range(depths, corrected))

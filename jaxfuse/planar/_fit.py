@@ -29,8 +29,14 @@ import jax.numpy as jnp
 __all__ = [
     "AffineInverseDepth", "AffineInverseDepthColumn", "Cauchy", "DepthCorrection", "Huber",
     "InverseDepthOffset", "LeastSquares",
-    "QuadraticDepth", "Status", "apply_correction", "fit_depth_error",
+    "QuadraticDepth", "Status", "DEFAULT_MAX_DEPTH", "apply_correction", "fit_depth_error",
 ]
+
+
+DEFAULT_MAX_DEPTH = 1000.0
+"""Metres beyond which a corrected pixel is returned invalid (NaN): a disparity of
+0.39 px on KITTI (f·B = 387 m·px), beyond any trustworthy stereo depth there. For a
+rig of your own, ``f·B / d_min`` with ``d_min`` its smallest trustworthy disparity."""
 
 
 class Status:
@@ -68,8 +74,6 @@ class QuadraticDepth(eqx.Module):
     for conditioning in float32, then converted to ``(c, d, e)``.
     """
 
-    min_depth: float = eqx.field(static=True, default=1e-3)  # output floor (metres)
-
     n_coeffs = 3
     uses_column = False
     offset_index = 2  # the constant term (the first IRLS solve fits only it)
@@ -98,10 +102,11 @@ class QuadraticDepth(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d, x=None):
-        """Corrected depth of positive depths ``d`` (any shape)."""
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+        """Corrected depth of positive depths ``d`` (any shape); NaN where the
+        quadratic is not positive or at least ``max_depth`` (metres)."""
         z = (coeffs[0] * d + coeffs[1]) * d + coeffs[2]
-        return jnp.maximum(z, self.min_depth)
+        return jnp.where((z > 0) & (z < max_depth), z, jnp.nan)
 
 
 def _scale_guard(max_scale_se, ref) -> dict:
@@ -121,7 +126,6 @@ class AffineInverseDepth(eqx.Module):
     range, ``α`` is fixed to 1 (None: never).
     """
 
-    min_inverse_depth: float = eqx.field(static=True, default=1e-6)  # output cap 1e6 m
     max_scale_se: float | None = eqx.field(static=True, default=0.02)
 
     n_coeffs = 2
@@ -153,9 +157,10 @@ class AffineInverseDepth(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d, x=None):
-        inv = jnp.maximum(coeffs[0] / d + coeffs[1], self.min_inverse_depth)
-        return 1.0 / inv
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+        """Corrected depth of positive depths ``d``; NaN where the corrected inverse
+        depth is at most ``1/max_depth``."""
+        return _from_denominator(d, coeffs[0] + coeffs[1] * d, max_depth)
 
 
 class AffineInverseDepthColumn(eqx.Module):
@@ -175,7 +180,6 @@ class AffineInverseDepthColumn(eqx.Module):
     the default γ limit, 0.003 /m, is about 0.7 px of disparity at a KITTI image border.
     """
 
-    min_inverse_depth: float = eqx.field(static=True, default=1e-6)
     max_scale_se: float | None = eqx.field(static=True, default=0.02)
     max_column_se: float | None = eqx.field(static=True, default=0.003)  # 1/m
 
@@ -210,11 +214,9 @@ class AffineInverseDepthColumn(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d, x=None):
-        # d / (α + (β + γ·x²)·d) = 1 / (α/d + β + γ·x²) for d > 0, with one division
-        # per entry (the full-map apply is bound by it); x is broadcast, e.g. (W,)
-        den = coeffs[0] + (coeffs[1] + coeffs[2] * x * x) * d
-        return d / jnp.maximum(den, self.min_inverse_depth * d)
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+        """As :meth:`AffineInverseDepth.predict`; ``x`` is broadcast, e.g. ``(W,)``."""
+        return _from_denominator(d, coeffs[0] + (coeffs[1] + coeffs[2] * x * x) * d, max_depth)
 
 
 class InverseDepthOffset(eqx.Module):
@@ -223,8 +225,6 @@ class InverseDepthOffset(eqx.Module):
     One parameter: the safest model when the pairs span a narrow depth range, but a
     baseline error is only approximated.
     """
-
-    min_inverse_depth: float = eqx.field(static=True, default=1e-6)
 
     n_coeffs = 1
     uses_column = False
@@ -251,8 +251,17 @@ class InverseDepthOffset(eqx.Module):
     def base(self, d):
         return 1.0 / d
 
-    def predict(self, coeffs, d, x=None):
-        return 1.0 / jnp.maximum(1.0 / d + coeffs[0], self.min_inverse_depth)
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+        """As :meth:`AffineInverseDepth.predict`."""
+        return _from_denominator(d, 1.0 + coeffs[0] * d, max_depth)
+
+
+def _from_denominator(d, den, max_depth):
+    """``d / den`` (the corrected depth, ``den = d · corrected inverse depth``) with one
+    division per entry (the full-map apply is bound by it); NaN where the corrected
+    inverse depth is at most ``1/max_depth`` (beyond range, at infinity or behind)."""
+    beyond = den * max_depth <= d
+    return jnp.where(beyond, jnp.nan, d / jnp.where(beyond, 1.0, den))
 
 
 # --------------------------------------------------------------------------- losses
@@ -316,9 +325,11 @@ class DepthCorrection(eqx.Module):
     residual_scale: jax.Array
     status: jax.Array
 
-    def __call__(self, depth: jax.Array, camera=None, *, column=None) -> jax.Array:
+    def __call__(self, depth: jax.Array, camera=None, *, column=None,
+                 max_depth: float = None) -> jax.Array:
         """Corrected depth for an array of depths; see :func:`apply_correction`."""
-        return apply_correction(depth, self, camera, column=column)
+        return apply_correction(depth, self, camera, column=column,
+                                max_depth=DEFAULT_MAX_DEPTH if max_depth is None else max_depth)
 
 
 def _masked_median(x, mask, *, count=None, bins: int = 32, decades: float = 8.0):
@@ -559,16 +570,19 @@ _REDUCED = (Status.OK, Status.SCALE_FIXED, Status.COLUMN_DROPPED, Status.OFFSET_
 
 
 def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None, *,
-                     column=None) -> jax.Array:
+                     column=None, max_depth: float = DEFAULT_MAX_DEPTH) -> jax.Array:
     """Correct every valid (finite, positive) entry of ``depth`` (any shape, metres).
 
-    Invalid entries stay NaN; nothing valid is lost (model outputs are floored to a
-    positive depth). Entries are returned unchanged unless
-    ``Status.corrects(correction.status)``.
+    Invalid entries stay NaN, and so do entries the correction puts beyond range: at or
+    beyond ``max_depth`` metres, at infinity or behind the camera (corrected inverse
+    depth at most ``1/max_depth``); nothing else valid is lost and no sentinel depth is
+    returned. Entries are returned unchanged unless ``Status.corrects(correction.status)``.
     Models with ``uses_column`` need the entries' normalized image columns: from
     ``camera`` (the :class:`~jaxfuse.PinholeCamera` of an ``(H, W)`` depth map), or
     ``column`` (broadcast against ``depth``, e.g. ``0.0`` for the image centre).
     """
+    if isinstance(max_depth, (int, float)) and not max_depth > 0:  # may also be traced
+        raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
     valid = jnp.isfinite(depth) & (depth > 0)
     d = jnp.where(valid, depth, 1.0)
     x = column
@@ -578,6 +592,6 @@ def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None,
                              f"pass the camera of the (H, W) depth map, or column= (got depth "
                              f"of shape {depth.shape})")
         x = (jnp.arange(camera.width, dtype=d.dtype) - camera.cx) / camera.fx
-    corrected = correction.form.predict(correction.coeffs, d, x)
+    corrected = correction.form.predict(correction.coeffs, d, x, max_depth=max_depth)
     corrected = jnp.where(Status.corrects(correction.status), corrected, d)
     return jnp.where(valid, corrected, jnp.nan)
