@@ -12,8 +12,9 @@ from jaxfuse.io import (RosbagSource, compressed_image_to_numpy, image_to_numpy,
 
 rosbags = pytest.importorskip("rosbags")
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from _bags import ros2_writer  # noqa: E402
 
 T0 = 1_700_000_000 * 10**9
 MS = 10**6
@@ -91,7 +92,7 @@ class Msgs:
 def write_bag(path, ros1, messages, *, compression=None, chunk_bytes=None):
     """``messages``: list of ``(topic, bag_time_ns, msg)``."""
     m = Msgs(ros1)
-    writer = Writer1(path) if ros1 else Writer2(path, version=9)
+    writer = Writer1(path) if ros1 else ros2_writer(path)
     if compression:
         writer.set_compression(getattr(Writer1.CompressionFormat, compression))
     if chunk_bytes:

@@ -1,157 +1,294 @@
-"""VLP-16 packet decoding: synthetic packets with known geometry, and the real bag
-against the PCD that TIER IV's nebula driver made of its last rotation."""
+"""Velodyne packets through velodyne-decoder: the real VLP-16 bag against the PCD that
+TIER IV's nebula driver made of it, the same packets as a pcap, relabelled as another
+model, in ROS 1 and ROS 2 bags, and bad input (wrong topic, damaged packets and files,
+bad calibration, the extra missing)."""
+
+import sys
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree  # scipy comes with jax
 
-from jaxfuse.io import (Vlp16Calibration, decode_vlp16_packets, read_pcd, read_vlp16_bag,
-                        read_vlp16_calibration, split_rotations)
+from jaxfuse.io import (RosbagSource, VelodyneScans, read_pcd, read_velodyne_bag,
+                        read_velodyne_calibration, read_velodyne_pcap)
+
+vd = pytest.importorskip("velodyne_decoder")
+rosbags = pytest.importorskip("rosbags")
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
+
+from _bags import ros2_writer  # noqa: E402
+
+BAG = "velodyne_vlp16/1673400471837873222"
+PCD = "velodyne_vlp16/1673400472138016708.pcd"
+CALIB = "velodyne_vlp16/VLP16_calibration.yaml"
+SCAN = "velodyne_msgs/msg/VelodyneScan"
+_DEFS = {"velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
+         SCAN: "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n"}
 
 
-def _packet(azimuths_cdeg, raw_distance, reflectivity=7, mode=0x37):
-    """One packet: 12 block azimuths, one raw distance for all 32 slots of each block."""
-    buf = bytearray(1206)
-    for b, az in enumerate(azimuths_cdeg):
-        o = 100 * b
-        buf[o:o + 4] = bytes([0xFF, 0xEE, az & 0xFF, az >> 8])
-        d = raw_distance[b] if np.ndim(raw_distance) else raw_distance
-        for s in range(32):
-            buf[o + 4 + 3 * s:o + 7 + 3 * s] = bytes([d & 0xFF, d >> 8, reflectivity])
-    buf[1200:1204] = (123456).to_bytes(4, "little")
-    buf[1204], buf[1205] = mode, 0x22
-    return np.frombuffer(bytes(buf), np.uint8)
-
-
-def test_single_return_geometry():
-    az = [1000 + 40 * b for b in range(12)]  # 10.00 deg, 0.40 deg per block
-    cloud = decode_vlp16_packets(_packet(az, 2500)[None])  # 2500 * 2 mm = 5 m
-    assert len(cloud) == 12 * 32
-    np.testing.assert_allclose(cloud.fields["distance"], 5.0)
-    calib = Vlp16Calibration.default()
-    laser = cloud.fields["laser_id"]
-    np.testing.assert_allclose(np.degrees(cloud.fields["elevation"]),
-                               np.degrees(calib.vert_correction[laser]), atol=1e-5)
-    # Block 0, second sequence, laser 0 fires 55.296 us after the block start: half a gap.
-    a = np.degrees(cloud.fields["azimuth"][16])
-    assert a == pytest.approx(10.0 + 0.4 * 55.296 / 110.592, abs=1e-4)
-    # Last block reuses the previous gap.
-    assert np.degrees(cloud.fields["azimuth"][-1]) == pytest.approx(
-        10.0 + 11 * 0.4 + 0.4 * (55.296 + 15 * 2.304) / 110.592, abs=1e-4)
-    x, y, z = cloud.points.T
-    e, r = cloud.fields["elevation"], cloud.fields["azimuth"]
-    np.testing.assert_allclose(x, 5 * np.cos(e) * np.cos(r), atol=1e-5)
-    np.testing.assert_allclose(y, -5 * np.cos(e) * np.sin(r), atol=1e-5)  # clockwise azimuth
-    np.testing.assert_allclose(z, 5 * np.sin(e), atol=1e-5)
-    # channel sorts lasers by elevation: laser 0 (-15 deg) -> 0, laser 1 (+1 deg) -> 8.
-    np.testing.assert_array_equal(calib.channel[[0, 1, 14, 15]], [0, 8, 7, 15])
-    assert cloud.ring is not None and cloud.ring.max() == 15
-
-
-def test_dual_return_keeps_identical_returns_once():
-    az = [500 + 40 * (b // 2) for b in range(12)]
-    raw = [1000 if b % 2 == 0 else (1000 if b < 6 else 1500) for b in range(12)]
-    cloud = decode_vlp16_packets(_packet(az, raw, mode=0x39)[None])
-    # 6 "last" blocks, plus the 3 "strongest" blocks that differ from their partner.
-    assert len(cloud) == 9 * 32
-    kinds = np.bincount(cloud.fields["return_type"], minlength=3)
-    np.testing.assert_array_equal(kinds, [3 * 32, 3 * 32, 3 * 32])
-    # The two blocks of a pair fire together: same azimuths and times.
-    pair = cloud.index // 32
-    a = cloud.fields["azimuth"]
-    np.testing.assert_allclose(a[pair == 7], a[pair == 6])
-
-
-def test_range_filter_and_bad_packets():
-    packet = _packet([0] * 12, 100)  # 0.2 m
-    assert len(decode_vlp16_packets(packet[None], min_range=0.3)) == 0
-    assert len(decode_vlp16_packets(packet[None], min_range=0.1)) == 384
-    with pytest.raises(ValueError, match="shape"):
-        decode_vlp16_packets(packet[None, :1000])
-    bad = packet.copy()
-    bad[300] = 0
-    with pytest.raises(ValueError, match="packet 0 is not a Velodyne data packet"):
-        decode_vlp16_packets(bad[None])
-    bad = packet.copy()
-    bad[1205] = 0x21
-    with pytest.raises(ValueError, match="not a VLP-16"):
-        decode_vlp16_packets(bad[None])
-
-
-def test_split_rotations_synthetic():
-    # 30 deg per packet from 100 deg: 1300 deg = partial, 2 full rotations, partial.
-    packets = np.stack([_packet([(10000 + 3000 * p + 250 * b) % 36000 for b in range(12)], 2000)
-                        for p in range(40)])
-    rotations, n_partial = split_rotations(decode_vlp16_packets(packets))
-    assert len(rotations) == 2 and n_partial == 2
-    assert len(rotations[0]) == len(rotations[1]) == 12 * 12 * 32
-    for rot in rotations:
-        a = np.degrees(rot.fields["azimuth"])
-        assert a[0] < 0.5 and a[-1] > 359 and np.all(np.diff(a) > -180)
+def _store(ros1=False):
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.LATEST)
+    for name, text in _DEFS.items():
+        store.register(get_types_from_msg(text, name))
+    return store
 
 
 @pytest.fixture(scope="module")
-def vlp16(data_root):
-    path = data_root / "velodyne_vlp16"
-    if not (path / "1673400471837873222").is_dir():
+def vlp16_bag(data_root):
+    path = data_root / BAG
+    if not path.is_dir():
         pytest.skip(f"VLP-16 bag not found under {data_root}")
-    pytest.importorskip("rosbags")
-    calib = read_vlp16_calibration(path / "VLP16_calibration.yaml")
-    # The recording's driver dropped returns at or below 0.5 m (its PCD has min distance 0.5).
-    rec = read_vlp16_bag(path / "1673400471837873222", calibration=calib, min_range=0.5)
-    return rec, read_pcd(path / "1673400472138016708.pcd")
+    return path
 
 
-def test_real_calibration_file(data_root):
-    calib = read_vlp16_calibration(data_root / "velodyne_vlp16" / "VLP16_calibration.yaml")
-    np.testing.assert_allclose(calib.vert_correction, Vlp16Calibration.default().vert_correction)
-    assert calib.distance_resolution == 0.002
+@pytest.fixture(scope="module")
+def messages(vlp16_bag):
+    """The shared bag's VelodyneScan messages, ``[(bag_ns, msg)]``."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([vlp16_bag], default_typestore=_store()) as reader:
+        return [(t, reader.deserialize(raw, c.msgtype))
+                for c, t, raw in reader.messages(connections=reader.connections)]
 
 
-def test_real_bag_last_rotation_matches_pcd(vlp16):
-    """The bag's 4 messages (bag stamps ...1837 to ...2138 ms) hold 603 packets; cut at
-    azimuth 0 they give 3 full rotations. The PCD is named after the last message's bag
-    stamp but, like the driver's cut, starts at azimuth 0: it is the last *full*
-    rotation (the tail of message 3 plus message 4 up to its wrap)."""
-    rec, ref = vlp16
-    assert len(rec.scans) == 3 and "2 partial rotation(s)" in rec.report[0]
-    scan = rec.scans[-1]
-    assert abs(len(scan) - len(ref)) < 0.01 * len(ref)
-    err, _ = cKDTree(scan.points).query(ref.points)
-    assert np.mean(err < 0.01) >= 0.95  # measured 0.958
-    back, _ = cKDTree(ref.points).query(scan.points)
-    # The remaining misses are nebula's dual-return shortcut: it skips the azimuth
-    # interpolation in the second-to-last block of each packet (and shifts the
-    # strongest-return blocks by one block). Everywhere else the two decoders agree.
-    blk = (scan.index // 32) % 12
-    clean = (blk % 2 == 0) & (blk < 10)
-    assert np.mean(back[clean] < 0.01) > 0.995  # measured 0.998
-    assert np.mean(back < 0.01) > 0.93  # measured 0.948
-    np.testing.assert_array_equal(np.unique(scan.ring), np.unique(ref.ring))
-    # Absolute times: rotation at 10 Hz, packets 1.33 ms apart.
-    assert np.diff(rec.stamps_ns) == pytest.approx(1e8, rel=0.01)
-    assert scan.fields["time"][0] == rec.stamps_ns[-1]
+def _packets(messages):
+    data = np.stack([np.asarray(p.data, np.uint8) for _, m in messages for p in m.packets])
+    stamps = np.array([p.stamp.sec * 10**9 + p.stamp.nanosec
+                       for _, m in messages for p in m.packets], np.int64)
+    return data, stamps
 
 
-def test_bag_without_velodyne_topic(tmp_path):
-    rosbags = pytest.importorskip("rosbags.rosbag2")
-    from rosbags.typesys import Stores, get_typestore
+def _write_bag(path, messages, *, ros1=False, product=None, topic="/velodyne_packets"):
+    """The messages into a new bag (ROS 1 ``.bag`` or ROS 2 folder), each packet's
+    product byte replaced by ``product`` if given."""
+    from rosbags.rosbag1 import Writer as Writer1
 
+    store = _store(ros1)
+    T = store.types
+    with (Writer1(path) if ros1 else ros2_writer(path)) as writer:
+        conn = writer.add_connection(topic, SCAN, typestore=store)
+        for t, msg in messages:
+            packets = []
+            for p in msg.packets:
+                data = np.array(p.data, np.uint8)
+                if product is not None:
+                    data[1205] = product
+                stamp = T["builtin_interfaces/msg/Time"](sec=p.stamp.sec, nanosec=p.stamp.nanosec)
+                packets.append(T["velodyne_msgs/msg/VelodynePacket"](stamp=stamp, data=data))
+            h = msg.header
+            header = T["std_msgs/msg/Header"](**({"seq": 0} if ros1 else {}), stamp=T[
+                "builtin_interfaces/msg/Time"](sec=h.stamp.sec, nanosec=h.stamp.nanosec),
+                frame_id=h.frame_id)
+            out = T[SCAN](header=header, packets=packets)
+            raw = store.serialize_ros1(out, SCAN) if ros1 else store.serialize_cdr(out, SCAN)
+            writer.write(conn, t, raw)
+    return path
+
+
+def _write_pcap(path, packets, stamps, *, extra=True):
+    """Packets as Ethernet/IPv4/UDP frames to port 2368, with a 512-byte position
+    packet (port 8308) and an unrelated UDP frame after every 50th."""
+    import dpkt
+
+    def frame(payload, port):
+        udp = dpkt.udp.UDP(sport=port, dport=port, data=payload)
+        udp.ulen = len(udp)
+        ip = dpkt.ip.IP(src=b"\xc0\xa8\x01\xc9", dst=b"\xff\xff\xff\xff", p=17, data=udp)
+        ip.len = len(ip)
+        return bytes(dpkt.ethernet.Ethernet(dst=b"\xff" * 6, src=b"\x60\x76\x88\x00\x00\x01",
+                                            type=0x0800, data=ip))
+
+    with open(path, "wb") as f:
+        writer = dpkt.pcap.Writer(f)
+        for i, (p, t) in enumerate(zip(packets, stamps)):
+            writer.writepkt(frame(p.tobytes(), 2368), ts=t * 1e-9)
+            if extra and i % 50 == 0:
+                writer.writepkt(frame(bytes(512), 8308), ts=t * 1e-9)
+                writer.writepkt(frame(b"hello", 9999), ts=t * 1e-9)
+    return path
+
+
+def test_real_bag_matches_the_drivers_pcd(data_root, vlp16_bag):
+    """The bag's 603 packets (4 messages of 150-151) give 4 full rotations, cut where
+    the packet azimuth wraps at 0. The PCD, named after the last message, is nebula's
+    cloud of the last one: measured 95.9 % of its points within 1 cm of ours (our own
+    VLP-16 decoder, removed, gave 95.8 %). nebula's calibration file has no vertical
+    offsets, so it is passed; the library's own VLP-16 table has the manual's."""
+    scans = read_velodyne_bag(vlp16_bag, calibration=data_root / CALIB)
+    assert isinstance(scans, VelodyneScans) and len(scans) == 4
+    assert scans.model == "VLP-16" and scans.report == ["603 VLP-16 packets, 4 full rotations"]
+    ref = read_pcd(data_root / PCD)
+    last = scans[-1]
+    assert set(last.fields) == {"x", "y", "z", "intensity", "ring", "time"}
+    assert abs(len(last) - len(ref)) < 0.01 * len(ref)
+    err, _ = cKDTree(last.points).query(ref.points)
+    assert np.mean(err < 0.01) >= 0.95  # measured 0.959
+    for other in list(scans)[:-1]:  # the earlier rotations are other clouds
+        err, _ = cKDTree(other.points).query(ref.points)
+        assert np.mean(err < 0.01) < 0.8
+    # ring: laser id by elevation, 0 = lowest, as the PCD's channel
+    np.testing.assert_array_equal(np.unique(last.ring), np.unique(ref.ring))
+    elev = np.degrees(np.arctan2(last.points[:, 2], np.hypot(*last.points[:, :2].T)))
+    for ring in np.unique(last.ring):
+        assert np.median(elev[last.ring == ring]) == pytest.approx(-15 + 2 * ring, abs=0.1)
+    # time: seconds since the rotation's first packet; rotations 0.1 s apart (10 Hz)
+    assert 0 <= last.fields["time"].min() and last.fields["time"].max() < 0.101
+    np.testing.assert_allclose(np.diff(scans.stamps_ns), 1e8, rtol=0.01)
+    assert scans.stamps_ns[-1] == 1673400472037683248  # the first packet of message 4
+
+
+def test_default_calibration_is_the_library_table(vlp16_bag, data_root):
+    """Without calibration= the library's VLP-16 table applies, with the vertical
+    offsets of the VLP-16 manual (+-11 mm), which nebula's file leaves at zero: each
+    point moves up or down by its laser's offset."""
+    default = read_velodyne_bag(vlp16_bag)[-1]
+    nebula = read_velodyne_bag(vlp16_bag, calibration=data_root / CALIB)[-1]
+    assert len(default) == len(nebula)
+    dz = default.points[:, 2] - nebula.points[:, 2]
+    offsets = np.array([11.2, -0.7, 9.7, -2.2, 8.1, -3.7, 6.6, -5.1, 5.1, -6.6, 3.7, -8.1,
+                        2.2, -9.7, 0.7, -11.2]) * 1e-3  # by laser id (manual, table 9-2)
+    by_ring = offsets[np.argsort([-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13,
+                                  -1, 15])]  # ring r = r-th laser from the bottom
+    np.testing.assert_allclose(dz, by_ring[default.ring] * np.cos(np.radians(
+        -15 + 2 * default.ring)), atol=5e-4)
+
+
+@pytest.mark.parametrize("ros1", [True, False], ids=["ros1", "ros2"])
+def test_other_models_are_detected_from_the_packets(tmp_path, messages, ros1):
+    """The old decoder refused these packets ("product 0x28, not a VLP-16"). Relabelled
+    as a VLP-32C (0x28), the same bytes decode with the VLP-32C's 32 lasers, rings by
+    elevation, from ROS 1 and ROS 2 bags alike."""
+    bag = _write_bag(tmp_path / ("c.bag" if ros1 else "c"), messages, ros1=ros1, product=0x28)
+    scans = read_velodyne_bag(bag)
+    assert scans.model == "VLP-32C" and len(scans) == 4
+    cloud = scans[0]
+    rings = np.unique(cloud.ring)
+    assert len(rings) == 30 and rings.max() == 31  # ring 0 (-25 deg) and 7 see nothing here
+    elev = np.degrees(np.arctan2(cloud.points[:, 2], np.hypot(*cloud.points[:, :2].T)))
+    medians = np.array([np.median(elev[cloud.ring == r]) for r in rings])
+    assert np.all(np.diff(medians) > 0)  # ring 0 lowest, as the ROS driver numbers them
+    # the VLP-32C's table: ring 1 at -15.64 deg, ring 31 at +15 (the VLP-16's: -15, +15
+    # on rings 0 and 15)
+    assert medians[0] == pytest.approx(-15.64, abs=0.3) and medians[-1] == pytest.approx(
+        15.0, abs=0.3)
+
+
+def test_pcap_gives_the_bags_rotations(tmp_path, messages, vlp16_bag):
+    data, stamps = _packets(messages)
+    pcap = _write_pcap(tmp_path / "vlp16.pcap", data, stamps)
+    from_pcap = read_velodyne_pcap(pcap)
+    from_bag = read_velodyne_bag(vlp16_bag)
+    assert from_pcap.report == from_bag.report and len(from_pcap) == 4
+    np.testing.assert_allclose(from_pcap.stamps_ns, from_bag.stamps_ns, atol=1000)  # pcap: us
+    for a, b in zip(from_pcap, from_bag):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.ring, b.ring)
+
+
+def test_partial_rotations_and_gaps_are_reported(tmp_path, messages):
+    data, stamps = _packets(messages)
+    # from mid-rotation 1 to mid-rotation 4: rotations 2 and 3 are full
+    scans = VelodyneScans(data[75:530], stamps[75:530])
+    assert len(scans) == 2
+    assert "2 partial rotation(s) at the ends dropped" in scans.report[0]
+    keep = np.r_[0:300, 340:603]  # 40 packets lost in rotation 2
+    scans = VelodyneScans(data[keep], stamps[keep])
+    assert "1 gap(s) in the packet stream" in scans.report[1] and "about 40 packets" in \
+        scans.report[1]
+    with pytest.raises(ValueError, match="no full rotation in 100 packets"):
+        VelodyneScans(data[200:300], stamps[200:300], source="x")
+
+
+def _one_line(exc_info, *words):
+    message = str(exc_info.value)
+    assert "\n" not in message, message
+    for word in words:
+        assert word in message, message
+
+
+def test_bad_bags(tmp_path, messages, vlp16_bag):
     store = get_typestore(Stores.LATEST)
-    with rosbags.Writer(tmp_path / "bag", version=9) as w:
+    with ros2_writer(tmp_path / "empty") as w:
         w.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
-    with pytest.raises(ValueError, match="expected one velodyne_msgs/msg/VelodyneScan topic, "
-                                         "found 0"):
-        read_vlp16_bag(tmp_path / "bag")
+    with pytest.raises(ValueError) as e:
+        read_velodyne_bag(tmp_path / "empty")
+    _one_line(e, "expected one velodyne_msgs/msg/VelodyneScan topic, found 0")
+    with pytest.raises(ValueError) as e:
+        read_velodyne_bag(vlp16_bag, topic="/points")
+    _one_line(e, "'/points' is not a velodyne_msgs/msg/VelodyneScan topic",
+              "/velodyne_packets (velodyne_msgs/msg/VelodyneScan)")
+    with pytest.raises(ValueError) as e:
+        read_velodyne_bag(_write_bag(tmp_path / "odd", messages, product=0x77))
+    _one_line(e, "odd /velodyne_packets: Data from an unsupported Velodyne model")
+    data, stamps = _packets(messages)
+    data[3, 100:102] = 0  # block 1's flag
+    with pytest.raises(ValueError) as e:
+        VelodyneScans(data, stamps, source="stream")
+    _one_line(e, "stream: packet 3 is not a Velodyne data packet")
+    data, _ = _packets(messages)
+    data[:, 1204] = 0x99
+    with pytest.raises(ValueError, match="unknown return mode byte"):
+        VelodyneScans(data, stamps)
 
 
-def test_real_bag_as_frame_source(data_root):
-    from jaxfuse.io import RosbagSource
+def test_bad_pcaps(tmp_path, messages):
+    data, stamps = _packets(messages)
+    good = _write_pcap(tmp_path / "good.pcap", data, stamps, extra=False).read_bytes()
+    record = 16 + 14 + 20 + 8 + 1206  # pcap record header, Ethernet, IPv4, UDP, packet
+    assert len(good) == 24 + len(data) * record
+    (tmp_path / "cut.pcap").write_bytes(good[:24 + 453 * record + 600])  # in packet 453
+    cut = read_velodyne_pcap(tmp_path / "cut.pcap")
+    # rotation 4 starts at packet 452 (the messages were cut a packet later)
+    assert len(cut) == 3 and cut.report[0] == ("453 VLP-16 packets, 3 full rotations, "
+                                               "1 partial rotation(s) at the ends dropped")
+    assert cut.report[1] == (f"capture ends inside a record at byte {24 + 453 * record}; "
+                             "the 453 Velodyne packets before it are used")
+    (tmp_path / "cut.pcap").write_bytes(good[:24 + 300 * record])  # rotation 2 lacks its end
+    cut = read_velodyne_pcap(tmp_path / "cut.pcap")
+    assert len(cut) == 1 and "1 partial rotation(s) at the ends dropped" in cut.report[0]
+    (tmp_path / "junk.pcap").write_bytes(b"\x00garbage" * 100)
+    with pytest.raises(ValueError) as e:
+        read_velodyne_pcap(tmp_path / "junk.pcap")
+    _one_line(e, "junk.pcap: not a pcap capture")
+    _write_pcap(tmp_path / "other.pcap", data[:, :512], stamps, extra=False)
+    with pytest.raises(ValueError) as e:
+        read_velodyne_pcap(tmp_path / "other.pcap")
+    _one_line(e, "other.pcap: no Velodyne data packets")
+    with pytest.raises(FileNotFoundError, match="pcap file not found"):
+        read_velodyne_pcap(tmp_path / "none.pcap")
 
-    bag = data_root / "velodyne_vlp16" / "1673400471837873222"
-    with RosbagSource(bag, {"lidar": "/velodyne_packets"}) as src:
+
+def test_calibration_files(tmp_path, data_root, monkeypatch):
+    """Read with PyYAML (ruamel.yaml, which only came with rosbags, is not needed)."""
+    with pytest.raises(FileNotFoundError, match="Velodyne calibration file not found"):
+        read_velodyne_bag(data_root / BAG, calibration=tmp_path / "none.yaml")
+    monkeypatch.setitem(sys.modules, "ruamel", None)
+    monkeypatch.setitem(sys.modules, "ruamel.yaml", None)
+    calib = read_velodyne_calibration(data_root / CALIB)
+    assert "vert_correction: -0.261799" in calib.to_string()
+    text = (data_root / CALIB).read_text()
+    path = tmp_path / "c.yaml"
+    path.write_text(text.replace("num_lasers: 16\n", ""))  # the library needs it: we add it
+    assert read_velodyne_calibration(path).to_string() == calib.to_string()
+    for body, match in (("lasers: [\n", "not valid YAML"), ("a: 1\n", "a 'lasers' list"),
+                        ("lasers:\n  - {laser_id: 1}\n", "laser_id 0..0")):
+        path.write_text(body)
+        with pytest.raises(ValueError) as e:
+            read_velodyne_calibration(path)
+        _one_line(e, "c.yaml", match)
+
+
+def test_real_bag_as_frame_source(vlp16_bag):
+    with RosbagSource(vlp16_bag, {"lidar": "/velodyne_packets"}) as src:
         assert len(src) == 4 and src.report == ["4 of 4 'lidar' frames assembled"]
         frame = src[3]
         # One cloud per message (not cut at azimuth 0): the header stamp is its first packet.
         assert frame.stamp_ns == 1673400472038354158
         assert 14_000 < len(frame["lidar"]) < 15_500 and frame["lidar"].ring.max() == 15
+
+
+def test_missing_extra_is_a_one_line_install_hint(vlp16_bag, monkeypatch):
+    monkeypatch.setitem(sys.modules, "velodyne_decoder", None)
+    with pytest.raises(ImportError) as e:
+        read_velodyne_bag(vlp16_bag)
+    _one_line(e, 'pip install "jaxfuse[velodyne]"')

@@ -126,7 +126,8 @@ def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
     """Sequence inputs besides KITTI object folders: a raw drive, and the real VLP-16
     packet bag (cut into full rotations). Each frame equals the single-scan command on
     the same scan (the rotation written to a PCD with its rings)."""
-    from jaxfuse.io import read_vlp16_bag, write_pcd
+    pytest.importorskip("velodyne_decoder")
+    from jaxfuse.io import read_velodyne_bag, write_pcd
 
     drive = _kitti_raw_drive(kitti_root, data_root, tmp_path / "raw", 2)
     code, err = finish(_cli("upsample", drive, "--out", tmp_path / "raw_out", *UPSAMPLE))
@@ -143,7 +144,7 @@ def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
     assert code == 0, err[-2000:]
     assert "full rotations" in err  # the decoder's report is passed on
     results = read_results(tmp_path / "bag_out")
-    scans = read_vlp16_bag(bag).scans
+    scans = list(read_velodyne_bag(bag))
     assert len(results) == len(scans) >= 2
     last = f"{len(scans) - 1:06d}"
     write_pcd(tmp_path / "last.pcd", scans[-1].points, fields={"ring": scans[-1].ring})
@@ -154,6 +155,44 @@ def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
         np.testing.assert_array_equal(results[last]["points"], ref["points"])
         np.testing.assert_array_equal(results[last]["interpolated"], ref["interpolated"])
         assert ref["interpolated"].sum() > len(scans[-1].points)  # x4: mostly new points
+
+
+def test_cli_upsample_ouster_pcap(data_root, tmp_path):
+    """`jaxfuse upsample SCAN.pcap`: an Ouster capture with its metadata JSON beside it
+    (or named by --metadata), one frame to a file or every frame to a folder; the
+    frame's points are the reader's, and both ways give the same result."""
+    pytest.importorskip("ouster.sdk")
+    from jaxfuse.io import read_ouster_pcap
+
+    folder, stem = data_root / "ouster_os1_32", "OS-1-32-G_v2.1.1_1024x10"
+    pcap, meta = folder / f"{stem}.pcap", folder / f"{stem}.json"
+    options = ["--factor", "2", "--cols", "1024"]
+    code, err = finish(_cli("upsample", pcap, "--out",
+                            tmp_path / "one.npz", *options))
+    assert code == 0, err[-2000:]
+    alone = tmp_path / "scan.pcap"  # no JSON beside it: --metadata
+    alone.symlink_to(pcap)
+    code, err = finish(_cli("upsample", alone, "--metadata", meta,
+                            "--out", tmp_path / "seq", *options))
+    assert code == 0, err[-2000:]
+    assert "1 OS-1-32-G 1024x10 frame(s), 1 full" in err
+    results = read_results(tmp_path / "seq")
+    assert sorted(results) == ["000000"]
+    cloud = read_ouster_pcap(pcap)[0]
+    with np.load(tmp_path / "one.npz") as one:
+        np.testing.assert_array_equal(results["000000"]["points"], one["points"])
+        measured = one["points"][~one["interpolated"]]
+        # measured points keep the reader's coordinates (pixels two returns share, and
+        # returns the filter drops, leave out a part of them)
+        rows = {tuple(p) for p in cloud.points.tolist()}
+        assert len(measured) > 0.6 * len(cloud)
+        assert all(tuple(p) in rows for p in measured.tolist())
+    code, err = finish(_cli("upsample", alone, "--out", tmp_path / "x.npz", *options))
+    assert code == 2 and err.count("\n") == 1
+    assert "no Velodyne data packets" in err and "scan.json" in err and "--metadata" in err
+    code, err = finish(_cli("upsample", meta, "--metadata",
+                            meta, "--out", tmp_path / "y.npz", *options))
+    assert code == 2 and "--metadata is for an Ouster .pcap" in err
 
 
 def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
@@ -198,8 +237,9 @@ def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
 
 def _stereo_bag(path, frames, disparity_offset):
     """A ROS 2 bag of simulated frames: rectified pair, camera infos, planar LaserScan."""
-    from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
+
+    from _bags import ros2_writer
 
     from jaxfuse import sim
 
@@ -237,7 +277,7 @@ def _stereo_bag(path, frames, disparity_offset):
             scan_time=0.1, range_min=0.05, range_max=100.0, ranges=ranges,
             intensities=np.zeros(0, np.float32))
 
-    with Writer(path, version=9) as writer:
+    with ros2_writer(path) as writer:
         conns = {}
         for i, f in enumerate(shots):
             ns = 10**18 + i * 10**8

@@ -15,8 +15,8 @@ import numpy as np
 from ._progress import Progress
 
 __all__ = ["KittiSequence", "ScanSequence", "StereoFrame", "add_sequence_arguments",
-           "frame_mesh_for", "is_sequence_input", "open_kitti_sequence", "open_scan_sequence",
-           "open_stereo_sequence", "request_devices", "run_frames"]
+           "frame_mesh_for", "is_pcap", "is_sequence_input", "open_kitti_sequence", "open_pcap",
+           "open_scan_sequence", "open_stereo_sequence", "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
@@ -29,7 +29,8 @@ def add_sequence_arguments(parser, *, bags: str | None = None) -> None:
         group.add_argument("--topic", default=None,
                            help="bag input: the PointCloud2 (with a ring/channel field) or "
                                 "velodyne_msgs/VelodyneScan topic (default: the bag's only "
-                                "VelodyneScan topic, cut into full rotations)")
+                                "VelodyneScan topic, any Velodyne model, cut into full "
+                                "rotations)")
     elif bags == "stereo":
         group.add_argument("--topics", default=None, metavar="NAME=TOPIC,...",
                            help="bag input: topics of the rectified pair, their camera "
@@ -146,6 +147,29 @@ def open_kitti_sequence(path, *, need_right: bool = False) -> KittiSequence:
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
 
 
+def is_pcap(path) -> bool:
+    """A packet capture: ``.pcap`` / ``.pcapng`` (Velodyne, or Ouster with its JSON)."""
+    return Path(path).suffix.lower() in (".pcap", ".pcapng")
+
+
+def open_pcap(path, *, metadata=None):
+    """The frames of a capture: an Ouster one (``metadata`` given, or ``SCAN.json``
+    beside ``SCAN.pcap``) as :class:`jaxfuse.io.OusterFrames`, else a Velodyne one as
+    :class:`jaxfuse.io.VelodyneScans`."""
+    from .. import io
+
+    path = Path(path)
+    if metadata is not None or path.with_suffix(".json").is_file():
+        return io.read_ouster_pcap(path, metadata)
+    try:
+        return io.read_velodyne_pcap(path)
+    except ValueError as err:
+        if "no Velodyne data packets" not in str(err):
+            raise
+        raise ValueError(f"{err}; for an Ouster capture put its metadata JSON beside it "
+                         f"({path.with_suffix('.json').name}) or pass --metadata JSON") from None
+
+
 def _is_bag(path: Path) -> bool:
     return (path.suffix == ".bag" and path.is_file()) or (path.is_dir() and (
         (path / "metadata.yaml").is_file() or any(path.glob("*.db3"))
@@ -153,9 +177,10 @@ def _is_bag(path: Path) -> bool:
 
 
 def is_sequence_input(path) -> bool:
-    """True for inputs of many frames: a folder (KITTI layout, ROS 2 bag) or a ROS 1 bag."""
+    """True for inputs of many frames: a folder (KITTI layout, ROS 2 bag), a ROS 1 bag
+    or a packet capture."""
     path = Path(path)
-    return path.is_dir() or _is_bag(path)
+    return path.is_dir() or _is_bag(path) or is_pcap(path)
 
 
 @dataclass(frozen=True)
@@ -169,17 +194,34 @@ class ScanSequence:
     report: list = field(default_factory=list)
 
 
-def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
-    """The multi-beam scans of a KITTI folder / raw drive (rings from scan order) or
-    of a ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full
-    rotations; a named topic is read per message (PointCloud2 with ``ring`` or
-    ``channel``, else laser ids from elevation; or VelodyneScan)."""
+def open_scan_sequence(path, *, topic: str | None = None, metadata=None) -> ScanSequence:
+    """The multi-beam scans of a KITTI folder / raw drive (rings from scan order), of
+    a packet capture (:func:`open_pcap`: Velodyne rotations or Ouster frames;
+    ``metadata`` the Ouster JSON) or of a ROS bag: ``topic=None`` decodes the bag's
+    VelodyneScan packets into full rotations; a named topic is read per message
+    (PointCloud2 with ``ring`` or ``channel``, else laser ids from elevation; or
+    VelodyneScan)."""
     import threading
 
     from .. import io
     from ..range_image import laser_ids
 
     path = Path(path)
+    if metadata is not None and not is_pcap(path):
+        raise ValueError(f"--metadata is for an Ouster .pcap, but {path} is not a capture")
+    if is_pcap(path):
+        if topic is not None:
+            raise ValueError(f"--topic is for bag input, but {path} is a packet capture")
+        frames = open_pcap(path, metadata=metadata)
+        lock = threading.Lock()
+
+        def load_frame(key):
+            with lock:
+                cloud = frames[int(key)]
+            return cloud.points.astype(np.float32), cloud.ring
+
+        return ScanSequence([f"{i:06d}" for i in range(len(frames))], load_frame, "pcap",
+                            list(frames.report))
     if not _is_bag(path):
         if topic is not None:
             raise ValueError(f"--topic is for bag input, but {path} is not a ROS bag")
@@ -191,14 +233,16 @@ def open_scan_sequence(path, *, topic: str | None = None) -> ScanSequence:
 
         return ScanSequence(kitti.keys, load_kitti, kitti.layout, kitti.report)
     if topic is None:
-        recording = io.read_vlp16_bag(path)
-        keys = [f"{i:06d}" for i in range(len(recording.scans))]
+        rotations = io.read_velodyne_bag(path)
+        lock = threading.Lock()
 
         def load_rotation(key):
-            cloud = recording.scans[int(key)]
+            with lock:
+                cloud = rotations[int(key)]
             return cloud.points.astype(np.float32), cloud.ring
 
-        return ScanSequence(keys, load_rotation, "bag", list(recording.report))
+        return ScanSequence([f"{i:06d}" for i in range(len(rotations))], load_rotation, "bag",
+                            list(rotations.report))
     source = io.RosbagSource(path, {"cloud": topic})
     lock = threading.Lock()  # a bag reader is one file handle: one frame at a time
 

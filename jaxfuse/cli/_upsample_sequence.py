@@ -1,7 +1,8 @@
-"""``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive or ROS bag
-in, one ``<frame>.npz`` per frame out (``points (M, 3)`` float32, ``interpolated (M,)`` bool,
-as the single-scan command writes), batched over devices and resumable. Called by
-:mod:`jaxfuse.cli.upsample` when the input is a folder or a bag.
+"""``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive, ROS bag or
+packet capture (Velodyne, Ouster) in, one ``<frame>.npz`` per frame out (``points (M, 3)``
+float32, ``interpolated (M,)`` bool, as the single-scan command writes), batched over
+devices and resumable. Called by :mod:`jaxfuse.cli.upsample` when the input is a folder,
+a bag or a capture.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ __all__ = ["run_upsample_sequence"]
 
 def run_upsample_sequence(args) -> int:
     """Upsample every scan of ``args.input`` (folder or bag) into the folder ``args.out``;
-    uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``, ``args.topic`` and the
+    uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``, ``args.topic``,
+    ``args.metadata`` and the
     sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
     _sequence.request_devices(args.devices)
     import jax
@@ -27,7 +29,7 @@ def run_upsample_sequence(args) -> int:
 
     if args.out.suffix:
         raise ValueError(f"with a sequence as input, --out must be a folder, got {args.out}")
-    seq = _sequence.open_scan_sequence(args.input, topic=args.topic)
+    seq = _sequence.open_scan_sequence(args.input, topic=args.topic, metadata=args.metadata)
     for line in seq.report:
         print(f"jaxfuse upsample: {line}", file=sys.stderr)
     keys = seq.keys
@@ -67,7 +69,8 @@ def run_upsample_sequence(args) -> int:
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
-              "cols": args.cols, "topic": args.topic, "frames": keys}
+              "cols": args.cols, "topic": args.topic, "frames": keys,
+              "metadata": None if args.metadata is None else str(Path(args.metadata).resolve())}
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,

@@ -1,4 +1,5 @@
-"""``jaxfuse upsample INPUT --factor K --out OUT.npz|OUT.pcd``: densify a lidar scan."""
+"""``jaxfuse upsample INPUT --factor K --out OUT.npz|OUT.pcd``: densify a lidar scan
+(a folder ``--out`` for a sequence: KITTI folder or drive, ROS bag, packet capture)."""
 
 from __future__ import annotations
 
@@ -7,16 +8,17 @@ from pathlib import Path
 import numpy as np
 
 from . import CLIError
-from ._sequence import add_sequence_arguments, is_sequence_input
+from ._sequence import add_sequence_arguments, is_pcap, is_sequence_input, open_pcap
 
 _SUFFIXES = (".npz", ".pcd")
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("input", type=Path,
-                        help="KITTI velodyne .bin (rings from scan order) or a .pcd with a "
-                             "'ring' or 'channel' field; or a KITTI object folder / raw "
-                             "drive / ROS bag for every scan in it")
+                        help="KITTI velodyne .bin (rings from scan order), a .pcd with a "
+                             "'ring' or 'channel' field, or a .pcap of one frame (Velodyne, "
+                             "or Ouster with its metadata JSON); or a KITTI object folder / "
+                             "raw drive / ROS bag / .pcap for every scan in it")
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,
@@ -31,15 +33,27 @@ def add_arguments(parser) -> None:
                              "robust default: 0.3)")
     parser.add_argument("--cols", type=int, default=2048,
                         help="range-image columns (azimuth bins over 360 degrees)")
+    parser.add_argument("--metadata", type=Path, default=None, metavar="JSON",
+                        help="Ouster .pcap input: the sensor's metadata JSON (default: "
+                             "SCAN.json beside SCAN.pcap)")
     add_sequence_arguments(parser, bags="scan")  # a sequence in: --batch-size, --resume, ...
 
 
-def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(points (N, 3) float32, ring (N,) int)`` from a KITTI .bin or a PCD (laser ids
-    from its ring field, else from its elevations)."""
+def load_scan(path: Path, *, metadata: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(points (N, 3) float32, ring (N,) int)`` from a KITTI .bin, a PCD (laser ids
+    from its ring field, else from its elevations) or a capture of one full frame."""
     from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings
     from jaxfuse.range_image import laser_ids
 
+    if metadata is not None and not is_pcap(path):
+        raise CLIError(f"--metadata is for an Ouster .pcap, but {path} is not a capture")
+    if is_pcap(path):
+        frames = open_pcap(path, metadata=metadata)
+        if len(frames) != 1:
+            raise CLIError(f"{path}: holds {len(frames)} full frames; give --out a folder "
+                           "for one FRAME.npz per frame")
+        cloud = frames[0]
+        return cloud.points, cloud.ring
     suffix = path.suffix.lower()
     if suffix == ".bin":
         scan = read_velodyne_bin(path)
@@ -49,7 +63,8 @@ def load_scan(path: Path) -> tuple[np.ndarray, np.ndarray]:
         if len(cloud) == 0:
             raise CLIError(f"{path}: the PCD holds no finite points")
         return cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path))
-    raise CLIError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin or a .pcd")
+    raise CLIError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin, a .pcd or a "
+                   ".pcap")
 
 
 def run(args) -> int:
@@ -59,7 +74,8 @@ def run(args) -> int:
         raise CLIError(f"--cols must be >= 8, got {args.cols}")
     if args.max_std is not None and not args.max_std >= 0:
         raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
-    if is_sequence_input(args.input):  # KITTI folder/drive or bag: one .npz per frame
+    one_frame_capture = is_pcap(args.input) and args.out.suffix.lower() in _SUFFIXES
+    if is_sequence_input(args.input) and not one_frame_capture:  # one .npz per frame
         from ._upsample_sequence import run_upsample_sequence
         return run_upsample_sequence(args)
     import jax
@@ -69,7 +85,7 @@ def run(args) -> int:
     out_suffix = args.out.suffix.lower()
     if out_suffix not in _SUFFIXES:
         raise CLIError(f"--out must end in .npz or .pcd, got {args.out.name!r}")
-    points, ring = load_scan(args.input)
+    points, ring = load_scan(args.input, metadata=args.metadata)
     row, rows = ri.sort_rings(points, ring)
     if rows < 2:
         raise CLIError(f"{args.input}: only {rows} ring found; need at least 2 to interpolate")

@@ -8,7 +8,9 @@
   transforms from YAML (:func:`read_transform_yaml`).
 * ROS 1/2 bags (:class:`RosbagSource`: LaserScan, PointCloud2, Image, CompressedImage,
   CameraInfo, VelodyneScan), synchronised by nearest stamp with a drop report.
-* Raw VLP-16 packets (:func:`decode_vlp16_packets`, :func:`read_vlp16_bag`).
+* Velodyne packets of every spinning model, cut into full rotations, from bags and
+  pcaps (:func:`read_velodyne_bag`, :func:`read_velodyne_pcap`; ``[velodyne]`` extra).
+* Ouster captures, one cloud per full frame (:func:`read_ouster_pcap`; ``[ouster]``).
 
 Bad input raises ``FileNotFoundError`` / ``ValueError`` with a one-line message naming
 the file and the problem.
@@ -34,6 +36,8 @@ from ._opencalib import load_opencalib as load_opencalib
 from ._opencalib import read_opencalib_extrinsic as read_opencalib_extrinsic
 from ._opencalib import read_opencalib_intrinsic as read_opencalib_intrinsic
 from ._opencalib import write_opencalib_extrinsic as write_opencalib_extrinsic
+from ._ouster import OusterFrames as OusterFrames
+from ._ouster import read_ouster_pcap as read_ouster_pcap
 from ._pcd import PointCloud as PointCloud
 from ._pcd import read_pcd as read_pcd
 from ._pcd import write_pcd as write_pcd
@@ -42,9 +46,8 @@ from ._planar_scan import read_planar_scan as read_planar_scan
 from ._rosbag import BagFrame as BagFrame
 from ._rosbag import RosbagSource as RosbagSource
 from ._rosbag import SyncReport as SyncReport
-from ._rosbag import VelodyneRecording as VelodyneRecording
 from ._rosbag import match_nearest as match_nearest
-from ._rosbag import read_vlp16_bag as read_vlp16_bag
+from ._rosbag import read_velodyne_bag as read_velodyne_bag
 from ._rosmsg import CameraInfo as CameraInfo
 from ._rosmsg import PlanarScan as PlanarScan
 from ._rosmsg import camera_info_to_numpy as camera_info_to_numpy
@@ -53,7 +56,7 @@ from ._rosmsg import image_to_numpy as image_to_numpy
 from ._rosmsg import laserscan_to_numpy as laserscan_to_numpy
 from ._rosmsg import pointcloud2_to_numpy as pointcloud2_to_numpy
 from ._transform_yaml import read_transform_yaml as read_transform_yaml
-from ._velodyne import Vlp16Calibration as Vlp16Calibration
-from ._velodyne import decode_vlp16_packets as decode_vlp16_packets
-from ._velodyne import read_vlp16_calibration as read_vlp16_calibration
-from ._velodyne import split_rotations as split_rotations
+from ._velodyne import VelodyneScans as VelodyneScans
+from ._velodyne import decode_velodyne_packets as decode_velodyne_packets
+from ._velodyne import read_velodyne_calibration as read_velodyne_calibration
+from ._velodyne import read_velodyne_pcap as read_velodyne_pcap

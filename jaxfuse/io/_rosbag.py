@@ -18,6 +18,7 @@ from __future__ import annotations
 import bz2
 import sqlite3
 import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,10 +27,9 @@ import numpy as np
 from ._pcd import PointCloud
 from ._rosmsg import (camera_info_to_numpy, compressed_image_to_numpy, image_to_numpy,
                       laserscan_to_numpy, pointcloud2_to_numpy)
-from ._velodyne import Vlp16Calibration, decode_vlp16_packets, split_rotations
+from ._velodyne import VelodyneScans, decode_velodyne_packets, velodyne_scans_of_bag
 
-__all__ = ["BagFrame", "RosbagSource", "SyncReport", "VelodyneRecording", "match_nearest",
-           "read_vlp16_bag"]
+__all__ = ["BagFrame", "RosbagSource", "SyncReport", "match_nearest", "read_velodyne_bag"]
 
 _VELODYNE_DEFS = {
     "velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
@@ -199,7 +199,8 @@ class _Bag:
         try:
             self._reader = highlevel.AnyReader([self.path], default_typestore=_typestore(False))
             self._reader.open()
-        except (highlevel.AnyReaderError, FileNotFoundError) as err:
+        except (highlevel.AnyReaderError, FileNotFoundError, sqlite3.DatabaseError) as err:
+            # (rosbags 0.9.23 lets sqlite's own error out of a damaged .db3)
             self._salvage = self._fallback(err)
             self.problem = self._salvage.problem
         if self._salvage is None:
@@ -361,15 +362,17 @@ class RosbagSource:
         path: the bag.
         topics: ``{name: topic}``, e.g. ``{"scan": "/scan", "left": "/cam/image_raw"}``.
             Supported types: LaserScan, PointCloud2, Image, CompressedImage,
-            CameraInfo, velodyne_msgs/VelodyneScan (decoded as one VLP-16 cloud per
-            message).
+            CameraInfo, velodyne_msgs/VelodyneScan (decoded as one cloud per message,
+            any Velodyne model, by velodyne-decoder; :func:`read_velodyne_bag` cuts
+            the packets into full rotations instead).
         reference: the name whose messages define the frames (default: the first).
         tolerance: largest time difference in seconds for pairing a message with a
             reference message. CameraInfo streams are paired with no limit (the
             calibration is assumed static).
         clock: ``"header"`` pairs by ``header.stamp`` (sensor time), ``"bag"`` by
             the time the recorder received the message.
-        velodyne_calibration: per-laser table for VelodyneScan topics.
+        velodyne_calibration: calibration YAML for VelodyneScan topics (default:
+            the library's table for the model the packets name).
 
     Attributes: ``report`` (list of lines: frames assembled, frames dropped per
     topic, damage), ``sync`` (:class:`SyncReport`, the same as numbers). Raises a
@@ -380,7 +383,7 @@ class RosbagSource:
 
     def __init__(self, path, topics: dict[str, str], *, reference: str | None = None,
                  tolerance: float = 0.05, clock: str = "header",
-                 velodyne_calibration: Vlp16Calibration | None = None):
+                 velodyne_calibration=None):
         if not topics:
             raise ValueError("topics must name at least one topic, e.g. {'scan': '/scan'}")
         if clock not in ("header", "bag"):
@@ -388,11 +391,20 @@ class RosbagSource:
         self.reference = next(iter(topics)) if reference is None else reference
         if self.reference not in topics:
             raise ValueError(f"reference {self.reference!r} is not one of the names {list(topics)}")
-        self._bag = _Bag(path)
+        # Every file access happens on one thread of our own: a ROS 2 sqlite bag may only
+        # be used by the thread that opened it (rosbags 0.9.23, which ouster-sdk pins),
+        # and frames are loaded from worker threads.
+        self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rosbag")
         try:
-            self._setup(topics, tolerance, clock, velodyne_calibration)
+            self._bag = self._io.submit(_Bag, path).result()
         except BaseException:
-            self._bag.close()
+            self._io.shutdown()
+            raise
+        try:
+            self._io.submit(self._setup, topics, tolerance, clock,
+                            velodyne_calibration).result()
+        except BaseException:
+            self.close()
             raise
 
     def _setup(self, topics, tolerance, clock, velodyne_calibration):
@@ -452,7 +464,7 @@ class RosbagSource:
         for name, topic in self.topics.items():
             j = r if name == self.reference else int(self._partner[name][r])
             _, bag_ns, ordinal = (col[j] for col in self._index[name])
-            raw = self._bag.read_raw(topic, int(bag_ns), int(ordinal))
+            raw = self._io.submit(self._bag.read_raw, topic, int(bag_ns), int(ordinal)).result()
             try:
                 data[name] = self._decode(self._bag.deserialize(raw, self.msgtypes[name]),
                                           self.msgtypes[name])
@@ -464,13 +476,19 @@ class RosbagSource:
     def _decode(self, msg, msgtype: str):
         if msgtype == VELODYNE_SCAN:
             packets = np.stack([np.asarray(p.data, np.uint8) for p in msg.packets])
-            return decode_vlp16_packets(packets, self._velodyne_calibration)
+            stamps = [int(p.stamp.sec) * 1_000_000_000 + int(p.stamp.nanosec)
+                      for p in msg.packets]
+            return decode_velodyne_packets(packets, stamps, where=str(self._bag.path),
+                                           calibration=self._velodyne_calibration)
         return {LASERSCAN: laserscan_to_numpy, POINTCLOUD2: pointcloud2_to_numpy,
                 IMAGE: image_to_numpy, COMPRESSED_IMAGE: compressed_image_to_numpy,
                 CAMERA_INFO: camera_info_to_numpy}[msgtype](msg)
 
     def close(self) -> None:
-        self._bag.close()
+        if self._io is not None:
+            self._io.submit(self._bag.close).result()
+            self._io.shutdown()
+            self._io = None
 
     def __enter__(self):
         return self
@@ -479,28 +497,25 @@ class RosbagSource:
         self.close()
 
 
-@dataclass(frozen=True)
-class VelodyneRecording:
-    """Full rotations decoded from a bag's VLP-16 packets.
+def read_velodyne_bag(path, *, topic: str | None = None, calibration=None,
+                      cut_azimuth: float = 0.0, min_range: float = 0.1,
+                      max_range: float = 200.0) -> VelodyneScans:
+    """The full rotations of a bag's ``velodyne_msgs/VelodyneScan`` packets (ROS 1 or
+    ROS 2), any spinning Velodyne model, decoded by velodyne-decoder.
 
-    ``scans``: complete rotations (see :func:`split_rotations`), each a
-    :class:`PointCloud` whose ``time`` field holds absolute packet-based times (ns);
-    ``stamps_ns`` ``(S,)``: time of each scan's first point; ``report``: dropped
-    partial rotations, gaps in the packet stream, damage.
-    """
+    Args:
+        path: the bag (``.bag`` file, ROS 2 folder, ``.db3`` or ``.mcap``).
+        topic: the VelodyneScan topic; may be omitted when the bag has exactly one.
+        calibration: calibration YAML (ROS ``velodyne_pointcloud`` / VeloView format)
+            or ``velodyne_decoder.Calibration``; None: the library's table for the
+            model the packets name (for an HDL-64E, the one its packets carry).
+        cut_azimuth: where rotations are cut, radians clockwise from x as the sensor
+            counts azimuth (ROS driver's ``cut_angle``).
+        min_range, max_range: returns kept, in metres.
 
-    scans: list[PointCloud]
-    stamps_ns: np.ndarray
-    report: list[str]
-
-
-def read_vlp16_bag(path, *, topic: str | None = None,
-                   calibration: Vlp16Calibration | None = None, cut_azimuth: float = 0.0,
-                   min_range: float = 0.3, max_range: float = 200.0) -> VelodyneRecording:
-    """Decode every ``velodyne_msgs/VelodyneScan`` packet of a bag and cut the packet
-    stream into full rotations at ``cut_azimuth`` (radians, clockwise from x).
-
-    ``topic`` may be omitted when the bag has exactly one VelodyneScan topic.
+    Returns:
+        :class:`VelodyneScans`: ``len()``, ``[i]`` and iteration give one
+        :class:`PointCloud` per full rotation, fields ``x y z intensity ring time``.
     """
     bag = _Bag(path)
     try:
@@ -511,35 +526,11 @@ def read_vlp16_bag(path, *, topic: str | None = None,
                                  f"{len(found)} ({', '.join(found) or 'none'}); pass topic=")
             topic = found[0]
         elif bag.topics.get(topic) != VELODYNE_SCAN:
+            have = ", ".join(f"{t} ({m})" for t, m in sorted(bag.topics.items())) or "none"
             raise ValueError(f"{bag.path}: topic {topic!r} is not a {VELODYNE_SCAN} topic in "
-                             f"this bag (it has: {', '.join(sorted(bag.topics)) or 'none'})")
-        packets, stamps = [], []
-        for _, _, raw in bag.iter_raw({topic}):
-            msg = bag.deserialize(raw, VELODYNE_SCAN)
-            for p in msg.packets:
-                packets.append(np.asarray(p.data, np.uint8))
-                stamps.append(int(p.stamp.sec) * 1_000_000_000 + int(p.stamp.nanosec))
-        problem = bag.problem
+                             f"this bag (it has: {have})")
+        return velodyne_scans_of_bag(bag, topic, VELODYNE_SCAN, calibration=calibration,
+                                     cut_azimuth=cut_azimuth, min_range=min_range,
+                                     max_range=max_range)
     finally:
         bag.close()
-    if not packets:
-        raise ValueError(f"{bag.path}: topic {topic!r} has no packets")
-    stamps = np.asarray(stamps, np.int64)
-    cloud = decode_vlp16_packets(np.stack(packets), calibration, min_range=min_range,
-                                 max_range=max_range, packet_stamps_ns=stamps)
-    scans, n_partial = split_rotations(cloud, cut_azimuth=cut_azimuth)
-    report = [f"{len(packets)} packets, {len(scans)} full rotations"
-              + (f", {n_partial} partial rotation(s) at the ends dropped" if n_partial else "")]
-    gaps = np.diff(stamps)
-    if len(gaps) > 2:
-        typical = np.median(gaps)
-        big = gaps > 3 * typical
-        if big.any():
-            lost = int(np.sum(np.round(gaps[big] / typical) - 1))
-            report.append(f"{int(big.sum())} gap(s) in the packet stream (largest "
-                          f"{gaps.max() / 1e6:.1f} ms, about {lost} packets lost); the "
-                          "rotations around them are incomplete")
-    if problem:
-        report.append(problem)
-    starts = np.array([int(s.fields["time"][0]) for s in scans], np.int64)
-    return VelodyneRecording(scans, starts, report)

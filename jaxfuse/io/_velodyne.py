@@ -1,245 +1,350 @@
-"""Raw Velodyne VLP-16 packets (1206-byte UDP payloads) decoded in numpy.
+"""Velodyne lidar packets of every spinning model, decoded by ``velodyne-decoder``.
 
-A packet holds 12 blocks of 100 bytes (flag ``0xFFEE``, azimuth in 0.01 degree, then
-two firing sequences of 16 lasers, each a uint16 distance and a uint8 reflectivity),
-a uint32 timestamp (microseconds past the hour) and two factory bytes (return mode
-``0x37`` strongest, ``0x38`` last, ``0x39`` dual; product ``0x22`` = VLP-16).
-
-Output frame as in the ROS velodyne driver: x forward, y left, z up; azimuth runs
-clockwise seen from above, so ``x = d cos(e) cos(a)``, ``y = -d cos(e) sin(a)``.
+The library detects the model (VLP-16, Puck Hi-Res, VLP-32A/B/C, HDL-32E, HDL-64E
+S1-S3, VLS-128) and the rotation rate from the packets, and applies each model's
+firing timing and calibration. jaxfuse reads the packets (ROS bags through
+``rosbags``, pcap captures through ``dpkt``), checks them, and groups them into
+rotations: a rotation ends at the packet whose azimuth passes ``cut_azimuth``, as
+the ROS driver cuts them (the packet that spans the cut belongs to the rotation it
+ends). Output frame as in the ROS driver: x forward, y left, z up.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from ._common import require_file
 from ._pcd import PointCloud
 
-__all__ = ["Vlp16Calibration", "decode_vlp16_packets", "read_vlp16_calibration",
-           "split_rotations", "take_points"]
+__all__ = ["VelodyneScans", "decode_velodyne_packets", "read_velodyne_calibration",
+           "read_velodyne_pcap"]
 
 PACKET_BYTES = 1206
-_BLOCK_FLAG = 0xEEFF  # bytes FF EE read as little-endian uint16
-_FIRING_US = 2.304  # between two lasers of one sequence
-_SEQUENCE_US = 55.296  # between the two sequences of a block
-_BLOCK_US = 2 * _SEQUENCE_US
-_RETURN_MODES = {0x37: "strongest", 0x38: "last", 0x39: "dual"}
-_VLP16 = 0x22
+_RETURN_MODES = range(0x37, 0x3D)  # strongest, last, dual, and the VLS-128 variants
+_INSTALL = 'pip install "jaxfuse[velodyne]"'
 
 
-@dataclass(frozen=True)
-class Vlp16Calibration:
-    """Per-laser table of a VLP-16 (radians, metres), indexed by laser id 0..15.
-
-    ``vert_correction`` is each laser's elevation, ``rot_correction`` an azimuth
-    offset, ``dist_correction`` an additive range offset, ``vert_offset`` /
-    ``horiz_offset`` the laser's displacement from the rotation axis.
-    """
-
-    vert_correction: np.ndarray
-    rot_correction: np.ndarray
-    dist_correction: np.ndarray
-    vert_offset: np.ndarray
-    horiz_offset: np.ndarray
-    distance_resolution: float = 0.002
-
-    @classmethod
-    def default(cls) -> "Vlp16Calibration":
-        """The nominal VLP-16 table: elevations -15, 1, -13, 3, ... 15 degrees."""
-        elev = np.radians(np.where(np.arange(16) % 2 == 0, -15 + np.arange(16), np.arange(16)))
-        zero = np.zeros(16)
-        return cls(elev, zero, zero, zero, zero)
-
-    @property
-    def channel(self) -> np.ndarray:
-        """``(16,)`` rank of each laser by elevation (0 = lowest), the usual ring id."""
-        return np.argsort(np.argsort(self.vert_correction, kind="stable"), kind="stable")
+def velodyne_decoder():
+    """The ``velodyne_decoder`` module, or a one-line ImportError naming the extra."""
+    try:
+        import velodyne_decoder
+    except ImportError:
+        raise ImportError(f"decoding Velodyne packets needs velodyne-decoder: {_INSTALL}"
+                          ) from None
+    return velodyne_decoder
 
 
-def read_vlp16_calibration(path) -> Vlp16Calibration:
-    """Read a ROS velodyne_pointcloud calibration YAML (``lasers:`` list, 16 entries).
+def read_velodyne_calibration(path):
+    """A ROS ``velodyne_pointcloud`` / VeloView calibration YAML as a
+    ``velodyne_decoder.Calibration`` (a ``lasers:`` list with ``laser_id``,
+    ``vert_correction``, ... in radians and metres; ``num_lasers`` and
+    ``distance_resolution`` default to the list's length and 0.002 m)."""
+    import yaml
 
-    Two-point distance corrections (``dist_correction_x/_y``, ``focal_*``, used by
-    the HDL-64) must be zero, since they are not applied.
-    """
+    vd = velodyne_decoder()
     path = require_file(path, "Velodyne calibration file")
     try:
-        from ruamel.yaml import YAML, YAMLError
-    except ImportError:
-        raise ImportError(f"{path}: reading the calibration needs ruamel.yaml: "
-                          'pip install "jaxfuse[io]"') from None
-    try:
-        doc = YAML(typ="safe").load(path.read_text())
-    except YAMLError as err:
+        doc = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
     lasers = doc.get("lasers") if isinstance(doc, dict) else None
-    if not isinstance(lasers, list) or len(lasers) != 16:
-        raise ValueError(f"{path}: expected a 'lasers' list of 16 entries for a VLP-16, got "
-                         f"{len(lasers) if isinstance(lasers, list) else 'none'}")
-    table = {k: np.zeros(16) for k in ("vert_correction", "rot_correction", "dist_correction",
-                                       "vert_offset_correction", "horiz_offset_correction")}
-    for entry in lasers:
-        if not isinstance(entry, dict) or entry.get("laser_id") not in range(16):
-            raise ValueError(f"{path}: laser entry without a laser_id in 0..15: {entry!r:.60}")
-        for key in table:
-            table[key][entry["laser_id"]] = float(entry.get(key, 0.0))
-        for key in ("dist_correction_x", "dist_correction_y", "focal_distance", "focal_slope"):
-            if float(entry.get(key, 0.0)) != 0.0:
-                raise ValueError(f"{path}: laser {entry['laser_id']} has {key} != 0; two-point "
-                                 "distance corrections are not supported (HDL-64 tables)")
-    return Vlp16Calibration(table["vert_correction"], table["rot_correction"],
-                            table["dist_correction"], table["vert_offset_correction"],
-                            table["horiz_offset_correction"],
-                            float(doc.get("distance_resolution", 0.002)))
+    if not isinstance(lasers, list) or not lasers:
+        raise ValueError(f"{path}: expected a Velodyne calibration with a 'lasers' list")
+    ids = [entry.get("laser_id") if isinstance(entry, dict) else None for entry in lasers]
+    if not all(isinstance(i, int) for i in ids) or sorted(ids) != list(range(len(lasers))):
+        raise ValueError(f"{path}: the 'lasers' entries must have laser_id 0..{len(lasers) - 1}, "
+                         "each once")
+    doc = {"distance_resolution": 0.002, **doc, "num_lasers": len(lasers)}
+    try:
+        return vd.Calibration.from_string(yaml.safe_dump(doc))
+    except RuntimeError as err:
+        raise ValueError(f"{path}: not a usable Velodyne calibration ({err})") from None
 
 
-def _check_packets(packets) -> np.ndarray:
+def _calibration(calibration):
+    if calibration is None or type(calibration).__name__ == "Calibration":
+        return calibration
+    return read_velodyne_calibration(calibration)
+
+
+def check_packets(packets, *, where: str) -> np.ndarray:
+    """``(P, 1206)`` uint8 data packets, or a one-line ``ValueError``."""
     packets = np.asarray(packets, dtype=np.uint8)
     if packets.ndim != 2 or packets.shape[1] != PACKET_BYTES:
-        raise ValueError(f"packets must have shape (P, {PACKET_BYTES}), got {packets.shape}")
-    blocks = packets[:, :1200].reshape(-1, 12, 100)
-    flags = blocks[:, :, 0].astype(np.uint16) | blocks[:, :, 1].astype(np.uint16) << 8
-    if len(packets) and np.any(flags != _BLOCK_FLAG):
-        bad = int(np.flatnonzero((flags != _BLOCK_FLAG).any(axis=1))[0])
-        raise ValueError(f"packet {bad} is not a Velodyne data packet (block flag != 0xFFEE)")
-    if len(packets) and np.any(packets[:, 1205] != _VLP16):
-        raise ValueError(f"packets come from product 0x{int(packets[0, 1205]):02X}, not a "
-                         "VLP-16 (0x22)")
-    modes = set(np.unique(packets[:, 1204]).tolist())
-    if not modes <= set(_RETURN_MODES) or len(modes) > 1:
-        raise ValueError(f"unknown or mixed return modes {sorted(modes)} (expected one of "
-                         "0x37, 0x38, 0x39)")
+        raise ValueError(f"{where}: packets must have shape (P, {PACKET_BYTES}), got "
+                         f"{packets.shape}")
+    flags = packets[:, :1200].reshape(len(packets), 12, 100)[:, :, :2]
+    bad = ~((flags[..., 0] == 0xFF) & np.isin(flags[..., 1], (0xEE, 0xDD, 0xCC, 0xBB)))
+    if bad.any():
+        raise ValueError(f"{where}: packet {int(np.flatnonzero(bad.any(axis=1))[0])} is not a "
+                         "Velodyne data packet (a block flag is not 0xFFEE/DD/CC/BB)")
+    if len(packets) and not _is_hdl64e(packets):  # HDL-64E: these two bytes are status
+        modes = np.unique(packets[:, 1204])
+        if not np.isin(modes, _RETURN_MODES).all():
+            raise ValueError(f"{where}: unknown return mode byte(s) "
+                             f"{', '.join(f'0x{m:02X}' for m in modes)} (expected 0x37-0x3C)")
     return packets
 
 
-def decode_vlp16_packets(packets, calibration: Vlp16Calibration | None = None, *,
-                         min_range: float = 0.3, max_range: float = 200.0,
-                         packet_stamps_ns=None) -> PointCloud:
-    """Decode VLP-16 data packets into a point cloud.
+def _is_hdl64e(packets: np.ndarray) -> bool:
+    """HDL-64E packets end in status bytes that change from packet to packet; the
+    other models end in a constant return mode and product id (velodyne-decoder's test)."""
+    tail = packets[:5, 1204:]
+    return len(tail) == 5 and bool(np.any(tail != tail[0]))
+
+
+def _hdl64e_calibration(packets: np.ndarray, where: str):
+    """An HDL-64E's model and calibration from the status bytes of its packets."""
+    import yaml
+
+    vd = velodyne_decoder()
+    try:
+        status = vd.hdl64e.read_status_info(p.tobytes() for p in packets)
+        calib = vd.hdl64e.status_info_to_calib_dict(status)
+    except (ValueError, KeyError) as err:
+        raise ValueError(f"{where}: HDL-64E packets, but their status bytes hold no calibration "
+                         f"({err}); pass calibration=YAML") from None
+    if calib["status"]["Calibration Time"] is None or \
+            [laser["laser_id"] for laser in calib["lasers"]] != list(range(64)):
+        raise ValueError(f"{where}: HDL-64E packets, but their status bytes hold no complete "
+                         "calibration; pass calibration=YAML")
+    model = vd.Model.HDL64E_S2 if calib["status"]["Model"] == "S2" else vd.Model.HDL64E_S3
+    return model, vd.Calibration.from_string(yaml.dump(calib))
+
+
+def decode_velodyne_packets(packets, stamps_ns, *, calibration=None, model=None,
+                            min_range: float = 0.1, max_range: float = 200.0,
+                            where: str = "packets") -> PointCloud:
+    """Decode Velodyne data packets (any spinning model) into one cloud.
 
     Args:
-        packets: ``(P, 1206)`` uint8 packet payloads, in time order.
-        calibration: per-laser table; the nominal one when None.
-        min_range, max_range: keep returns with ``min_range < distance < max_range``
-            (metres); a zero distance means no return.
-        packet_stamps_ns: optional ``(P,)`` int receive time of each packet; then
-            the ``time`` field is absolute (ns), else relative to each packet's start.
+        packets: ``(P, 1206)`` uint8 UDP payloads in time order, P >= 1.
+        stamps_ns: ``(P,)`` int receive time of each packet (ns).
+        calibration: a calibration YAML path or ``velodyne_decoder.Calibration``;
+            None: the library's table for the detected model (for an HDL-64E, the
+            one its packets carry).
+        model: a ``velodyne_decoder.Model``; None: detected from the packets.
+        min_range, max_range: returns kept, in metres.
+        where: names the source in error messages.
 
     Returns:
-        A :class:`PointCloud` in firing order, with fields ``x y z intensity distance
-        azimuth elevation`` (float32; angles in radians, azimuth clockwise in
-        [0, 2 pi)), ``laser_id`` and ``channel`` (uint16; ``channel`` sorts lasers by
-        elevation, 0 = lowest, and becomes ``ring``), ``return_type`` (uint8: 0 the only
-        return, or both dual returns identical; 1 the last return; 2 the other dual
-        return) and ``time`` (int64 ns). ``index`` points into the ``(12 P, 32)`` grid
-        of (block, firing) slots.
-
-    Each firing's azimuth is interpolated between its block's azimuth and the next
-    block's, by firing time (VLP-16 manual). TIER IV's nebula driver skips this for
-    the second-to-last block of each dual-return packet and gives the strongest-return
-    blocks the next pair's azimuth; its clouds differ from ours there by up to 0.4 deg.
+        A :class:`PointCloud` with fields ``x y z intensity`` (float32), ``ring``
+        (uint16: laser id ordered by elevation, 0 = lowest, as the ROS driver numbers
+        it) and ``time`` (float32 s since the first packet).
     """
-    calib = calibration if calibration is not None else Vlp16Calibration.default()
-    packets = _check_packets(packets)
-    n_packets = len(packets)
-    dual = n_packets > 0 and packets[0, 1204] == 0x39
-    blocks = packets[:, :1200].reshape(n_packets, 12, 100)
-    azimuth = (blocks[:, :, 2].astype(np.int64) | blocks[:, :, 3].astype(np.int64) << 8)
-    data = blocks[:, :, 4:].reshape(n_packets, 12, 32, 3)
-    raw = data[..., 0].astype(np.int64) | data[..., 1].astype(np.int64) << 8
-    reflectivity = data[..., 2]
-
-    # Azimuth gap of each block to the next block that fires later in the same
-    # packet (dual mode: block pairs share an azimuth); the packet's final block(s)
-    # reuse the gap before them, as the Velodyne driver does.
-    step = 2 if dual else 1
-    gap = np.zeros_like(azimuth)
-    gap[:, :-step] = (azimuth[:, step:] - azimuth[:, :-step]) % 36000
-    gap[:, -step:] = gap[:, -2 * step:-step]
-    az, gap = azimuth.reshape(-1), gap.reshape(-1)
-    firing_us = (np.arange(32) // 16) * _SEQUENCE_US + (np.arange(32) % 16) * _FIRING_US
-    slot_az = az[:, None] + gap[:, None] * firing_us[None, :] / _BLOCK_US  # 0.01 degree
-    laser = np.tile(np.arange(16), 2)
-    rot = np.radians(slot_az / 100.0) - calib.rot_correction[laser][None, :]
-    rot = np.mod(rot, 2 * np.pi)
-
-    block_in_packet = np.tile(np.arange(12), n_packets)
-    block_us = (block_in_packet // step) * _BLOCK_US
-    time_ns = np.rint((block_us[:, None] + firing_us[None, :]) * 1e3).astype(np.int64)
-    if packet_stamps_ns is not None:
-        stamps = np.asarray(packet_stamps_ns, dtype=np.int64).reshape(-1)
-        if stamps.shape != (n_packets,):
-            raise ValueError(f"packet_stamps_ns must have shape ({n_packets},), got "
-                             f"{stamps.shape}")
-        time_ns = time_ns + np.repeat(stamps, 12)[:, None]
-
-    raw = raw.reshape(-1, 32)
-    reflectivity = reflectivity.reshape(-1, 32)
-    distance = raw * calib.distance_resolution + calib.dist_correction[laser][None, :]
-    return_type = np.zeros(raw.shape, np.uint8)
-    keep = (raw > 0) & (distance > min_range) & (distance < max_range)
-    if dual:
-        last, other = raw[0::2], raw[1::2]  # even blocks: last return; odd: strongest/second
-        same = last == other
-        return_type[0::2] = np.where(same, 0, 1)
-        return_type[1::2] = np.where(same, 0, 2)
-        keep[1::2] &= ~same  # identical returns are kept once
-    index = np.flatnonzero(keep.reshape(-1))
-    slot = index % 32
-    elev = calib.vert_correction[laser[slot]]
-    d = distance.reshape(-1)[index]
-    r = rot.reshape(-1)[index]
-    v_off, h_off = calib.vert_offset[laser[slot]], calib.horiz_offset[laser[slot]]
-    xy = d * np.cos(elev) - v_off * np.sin(elev)
-    x = xy * np.cos(r) + h_off * np.sin(r)
-    y = -xy * np.sin(r) + h_off * np.cos(r)
-    z = d * np.sin(elev) + v_off * np.cos(elev)
-    points = np.stack([x, y, z], axis=1).astype(np.float32)
-    channel = calib.channel[laser[slot]].astype(np.uint16)
-    fields = {
-        "x": points[:, 0], "y": points[:, 1], "z": points[:, 2],
-        "intensity": reflectivity.reshape(-1)[index].astype(np.float32),
-        "distance": d.astype(np.float32), "azimuth": r.astype(np.float32),
-        "elevation": elev.astype(np.float32),
-        "laser_id": laser[slot].astype(np.uint16), "channel": channel,
-        "return_type": return_type.reshape(-1)[index],
-        "time": time_ns.reshape(-1)[index],
-    }
-    return PointCloud(points, fields, channel.astype(np.int32), fields["intensity"], index,
-                      (12 * n_packets, 32))
+    return _decode(packets, stamps_ns, calibration=calibration, model=model,
+                   min_range=min_range, max_range=max_range, where=where)[0]
 
 
-def take_points(cloud: PointCloud, select) -> PointCloud:
-    """The sub-cloud of ``cloud`` at ``select`` (indices or boolean mask)."""
-    fields = {k: v[select] for k, v in cloud.fields.items()}
-    return PointCloud(cloud.points[select], fields,
-                      None if cloud.ring is None else cloud.ring[select],
-                      None if cloud.intensity is None else cloud.intensity[select],
-                      cloud.index[select], cloud.shape)
+def _decode(packets, stamps_ns, *, calibration, model, min_range, max_range, where):
+    """:func:`decode_velodyne_packets`, and the model the library decoded."""
+    vd = velodyne_decoder()
+    packets = check_packets(packets, where=where)
+    stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    if len(packets) == 0 or stamps.shape != (len(packets),):
+        raise ValueError(f"{where}: need P >= 1 packets and P stamps, got {len(packets)} "
+                         f"packets and {stamps.shape[0]} stamps")
+    calibration = _calibration(calibration)
+    if calibration is None and model is None and _is_hdl64e(packets):
+        model, calibration = _hdl64e_calibration(packets, where)
+    config = vd.Config(model=model, calibration=calibration, min_range=min_range,
+                       max_range=max_range, timestamp_first_packet=True)
+    vector = vd.PacketVector([vd.VelodynePacket(int(t) * 1e-9, p.tobytes())
+                              for t, p in zip(stamps, packets)])
+    decoder = vd.ScanDecoder(config)
+    try:
+        _, cloud = decoder.decode(vector, True)
+    except RuntimeError as err:  # e.g. "Data from an unsupported Velodyne model"
+        raise ValueError(f"{where}: {err}") from None
+    points = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float32)
+    fields = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2],
+              "intensity": cloud["intensity"].astype(np.float32),
+              "ring": cloud["ring"].astype(np.uint16),
+              "time": cloud["time"].astype(np.float32)}
+    cloud = PointCloud(points, fields, fields["ring"].astype(np.int32), fields["intensity"])
+    return cloud, decoder.model_id
 
 
-def split_rotations(cloud: PointCloud, *, cut_azimuth: float = 0.0
-                    ) -> tuple[list[PointCloud], int]:
-    """Cut a decoded packet stream into full rotations.
+def _model_name(model) -> str:
+    """``Model.VLP32C`` -> ``"VLP-32C"``."""
+    name = getattr(model, "name", str(model))
+    for prefix in ("HDL", "VLP", "VLS"):
+        if name.startswith(prefix) and not name.startswith(prefix + "-"):
+            name = f"{prefix}-{name[len(prefix):]}"
+    return name.replace("_", " ").replace("PuckHiRes", "Puck Hi-Res")
 
-    A rotation ends where the azimuth, measured from ``cut_azimuth`` (radians,
-    clockwise as in the ``azimuth`` field), wraps around. Only rotations with a cut
-    at both ends are returned; the partial pieces before the first cut and after
-    the last are dropped and counted.
 
-    Returns:
-        ``(rotations, n_partial)``: complete rotations in time order, and the number
-        of partial pieces dropped (0, 1 or 2).
+class VelodyneScans:
+    """Full rotations of a Velodyne packet stream, decoded one at a time.
+
+    ``scans[i]`` is a :class:`PointCloud` (fields ``x y z intensity ring time``, see
+    :func:`decode_velodyne_packets`); iterating yields them in time order.
+    ``stamps_ns`` ``(S,)``: receive time of each rotation's first packet; ``model``:
+    the sensor, from the packets; ``report``: lines about dropped partial rotations,
+    gaps in the stream and damage. Made by :func:`read_velodyne_bag` and
+    :func:`read_velodyne_pcap`.
     """
-    if "azimuth" not in cloud.fields:
-        raise ValueError("cloud has no 'azimuth' field; decode it with decode_vlp16_packets")
-    rel = np.mod(cloud.fields["azimuth"].astype(np.float64) - cut_azimuth, 2 * np.pi)
-    cuts = np.flatnonzero(np.diff(rel) < -np.pi) + 1
-    if len(cuts) == 0:
-        return [], int(len(rel) > 0)
-    pieces = [take_points(cloud, slice(a, b)) for a, b in zip(cuts[:-1], cuts[1:])]
-    n_partial = int(cuts[0] > 0) + int(cuts[-1] < len(rel))
-    return pieces, n_partial
+
+    def __init__(self, packets, stamps_ns, *, calibration=None, cut_azimuth: float = 0.0,
+                 min_range: float = 0.1, max_range: float = 200.0, source: str = "packets",
+                 problem: str | None = None):
+        velodyne_decoder()  # the missing extra is said here, not at the first rotation
+        self.source = source
+        packets = check_packets(packets, where=source)
+        stamps = np.asarray(stamps_ns, dtype=np.int64)
+        if len(packets) == 0:
+            raise ValueError(f"{source}: no Velodyne data packets")
+        self._packets, self._stamps = packets, stamps
+        self._options = {"calibration": _calibration(calibration), "model": None,
+                         "min_range": min_range, "max_range": max_range}
+        if self._options["calibration"] is None and _is_hdl64e(packets):
+            self._options["model"], self._options["calibration"] = \
+                _hdl64e_calibration(packets, source)
+        # one packet decoded now: an unsupported model is an error here, not later
+        _, model = _decode(packets[:1], stamps[:1], where=source, **self._options)
+        self.model = _model_name(model)
+        self._groups, n_partial = _rotations(packets, cut_azimuth)
+        self.stamps_ns = np.array([stamps[a] for a, _ in self._groups], np.int64)
+        self.report = [f"{len(packets)} {self.model} packets, {len(self._groups)} full "
+                       "rotations" + (f", {n_partial} partial rotation(s) at the ends dropped"
+                                      if n_partial else "")]
+        gaps = np.diff(stamps)
+        if len(gaps) > 2:
+            typical = np.median(gaps)
+            big = gaps > 3 * typical
+            if big.any():
+                lost = int(np.sum(np.round(gaps[big] / typical) - 1))
+                self.report.append(f"{int(big.sum())} gap(s) in the packet stream (largest "
+                                   f"{gaps.max() / 1e6:.1f} ms, about {lost} packets lost); "
+                                   "the rotations around them are incomplete")
+        if problem:
+            self.report.append(problem)
+        if not self._groups:
+            raise ValueError(f"{source}: no full rotation in {len(packets)} packets")
+
+    def __len__(self) -> int:
+        return len(self._groups)
+
+    def __getitem__(self, i: int) -> PointCloud:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"rotation {i} out of range for {len(self)} rotations")
+        a, b = self._groups[i % len(self)]
+        return decode_velodyne_packets(self._packets[a:b], self._stamps[a:b],
+                                       where=f"{self.source}: rotation {i % len(self)}",
+                                       **self._options)
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+
+def _rotations(packets: np.ndarray, cut_azimuth: float) -> tuple[list[tuple[int, int]], int]:
+    """``[(first, end)]`` packet ranges of the full rotations, and the number of
+    partial pieces dropped. A rotation ends with the packet after which the azimuth
+    (first block, 0.01 deg, from ``cut_azimuth`` radians) wraps. The first and the last
+    piece count as full when they start (end) within 1.25 packets of the cut."""
+    azimuth = packets[:, 2].astype(np.int64) | packets[:, 3].astype(np.int64) << 8
+    cut = int(round(np.degrees(cut_azimuth) * 100)) % 36000
+    rel = (azimuth - cut) % 36000
+    advance = np.diff(rel)
+    ends = list(np.flatnonzero(advance < -18000) + 1)
+    bounds = [0] + ends + [len(packets)]
+    pieces = list(zip(bounds[:-1], bounds[1:]))
+    full = [True] * len(pieces)
+    if len(rel) > 1:
+        first_step, last_step = rel[1] - rel[0], rel[-1] - rel[-2]
+        full[0] = full[0] and 0 < first_step and rel[0] < first_step
+        full[-1] = full[-1] and 0 < last_step and rel[-1] + last_step >= 36000
+    else:
+        full = [False]
+    return [p for p, ok in zip(pieces, full) if ok], full.count(False)
+
+
+def read_velodyne_pcap(path, *, calibration=None, cut_azimuth: float = 0.0,
+                       min_range: float = 0.1, max_range: float = 200.0) -> VelodyneScans:
+    """The full rotations of a Velodyne ``.pcap`` capture (libpcap format).
+
+    Every UDP payload of 1206 bytes is taken as a data packet (position and
+    telemetry packets are smaller); the capture's time stamps become ``stamps_ns``.
+    A capture that ends inside a record keeps what came before (``report`` says so).
+    ``calibration``, ``cut_azimuth`` (radians, clockwise from x as the sensor counts
+    azimuth), ``min_range``/``max_range`` (m): as for :func:`read_velodyne_bag`.
+    """
+    velodyne_decoder()
+    path = require_file(path, "pcap file")
+    packets, stamps, problem = [], [], None
+    try:
+        for stamp, frame in _pcap_records(path):
+            payload = _udp_payload(frame)
+            if payload is not None and len(payload) == PACKET_BYTES:
+                packets.append(np.frombuffer(payload, np.uint8))
+                stamps.append(stamp)
+    except _Truncated as err:
+        problem = f"{err}; the {len(packets)} Velodyne packets before it are used"
+    if not packets:
+        raise ValueError(f"{path}: no Velodyne data packets (UDP payloads of {PACKET_BYTES} "
+                         "bytes) in the capture" + (f"; {problem}" if problem else ""))
+    return VelodyneScans(np.stack(packets), np.asarray(stamps, np.int64),
+                         calibration=calibration, cut_azimuth=cut_azimuth,
+                         min_range=min_range, max_range=max_range, source=str(path),
+                         problem=problem)
+
+
+class _Truncated(Exception):
+    pass
+
+
+_PCAP_MAGIC = {b"\xd4\xc3\xb2\xa1": ("<", 1000), b"\xa1\xb2\xc3\xd4": (">", 1000),
+               b"\x4d\x3c\xb2\xa1": ("<", 1), b"\xa1\xb2\x3c\x4d": (">", 1)}
+
+
+def _pcap_records(path: Path):
+    """``(stamp_ns, frame bytes)`` of each record of a libpcap file (micro- or
+    nanosecond stamps, either byte order); raises ``_Truncated`` where it ends early."""
+    import struct
+
+    blob = path.read_bytes()
+    if blob[:4] not in _PCAP_MAGIC:
+        hint = " (pcapng: convert it with editcap -F pcap)" if blob[:4] == b"\x0a\x0d\x0d\x0a" \
+            else ""
+        raise ValueError(f"{path}: not a pcap capture (no libpcap magic number){hint}")
+    order, to_ns = _PCAP_MAGIC[blob[:4]]
+    pos = 24
+    while pos < len(blob):
+        if pos + 16 > len(blob):
+            raise _Truncated(f"capture ends inside a record header at byte {pos}")
+        sec, frac, size, _ = struct.unpack_from(order + "IIII", blob, pos)
+        if pos + 16 + size > len(blob):
+            raise _Truncated(f"capture ends inside a record at byte {pos}")
+        yield sec * 1_000_000_000 + frac * to_ns, blob[pos + 16:pos + 16 + size]
+        pos += 16 + size
+
+
+def _udp_payload(frame: bytes) -> bytes | None:
+    """The UDP payload of an Ethernet (or Linux cooked) frame, else None."""
+    import dpkt
+
+    for kind in (dpkt.ethernet.Ethernet, dpkt.sll.SLL):
+        try:
+            ip = kind(frame).data
+        except (dpkt.dpkt.UnpackError, IndexError):
+            continue
+        udp = getattr(ip, "data", None)
+        if isinstance(udp, dpkt.udp.UDP):
+            return bytes(udp.data)
+    return None
+
+
+def velodyne_scans_of_bag(bag, topic: str, msgtype: str, **options) -> VelodyneScans:
+    """All packets of ``topic`` in an open bag (``_rosbag._Bag``) as rotations."""
+    packets, stamps = [], []
+    for _, _, raw in bag.iter_raw({topic}):
+        msg = bag.deserialize(raw, msgtype)
+        for p in msg.packets:
+            packets.append(np.asarray(p.data, np.uint8))
+            stamps.append(int(p.stamp.sec) * 1_000_000_000 + int(p.stamp.nanosec))
+    if not packets:
+        raise ValueError(f"{bag.path}: topic {topic!r} has no packets")
+    return VelodyneScans(np.stack(packets), np.asarray(stamps, np.int64),
+                         source=f"{Path(bag.path)} {topic}", problem=bag.problem, **options)
