@@ -154,3 +154,46 @@ def test_transform_errors(tmp_path, body, match):
 def test_transform_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="transform file"):
         read_transform_yaml(tmp_path / "T.yaml")
+
+
+# ------------------------------------------- which library reads which YAML file
+
+def test_plain_yaml_is_read_by_pyyaml_opencv_files_by_opencv(tmp_path, monkeypatch):
+    """A file OpenCV wrote (``%YAML:1.0`` first) goes to cv2.FileStorage, any other to
+    PyYAML; each path is checked by making the other library unusable."""
+    import yaml
+
+    import jaxfuse.io._yaml as yaml_io
+
+    written = tmp_path / "cv.yaml"
+    fs = cv2.FileStorage(str(written), cv2.FILE_STORAGE_WRITE)
+    fs.write("T_cam_lidar", T_EXAMPLE)
+    fs.release()
+    plain = tmp_path / "plain.yaml"  # hand-written, with OpenCV's tag but not its header
+    flat = ", ".join(repr(float(v)) for v in T_EXAMPLE.ravel())
+    plain.write_text(f"T_cam_lidar: !!opencv-matrix\n  rows: 4\n  cols: 4\n  dt: d\n"
+                     f"  data: [{flat}]\n")
+    with monkeypatch.context() as m:
+        m.setattr(yaml_io.cv2, "FileStorage", None)  # OpenCV unusable: plain files still read
+        np.testing.assert_array_equal(read_transform_yaml(plain), T_EXAMPLE)
+    with monkeypatch.context() as m:
+        m.setattr(yaml, "load", None)  # PyYAML unusable: OpenCV's files still read
+        np.testing.assert_array_equal(read_transform_yaml(written), T_EXAMPLE)
+
+
+def test_yaml_that_filestorage_could_not_read(tmp_path):
+    """Anchors and aliases (FileStorage refuses them) work; a repeated key, which PyYAML
+    alone would silently overwrite, is a one-line error with its line."""
+    path = tmp_path / "T.yaml"
+    path.write_text("calibrated: &T\n" + _nested(T_EXAMPLE) + "T_cam_lidar: *T\n")
+    np.testing.assert_array_equal(read_transform_yaml(path), T_EXAMPLE)
+    path.write_text("T_cam_lidar:\n" + _nested(T_EXAMPLE) + "T_cam_lidar: [1, 2]\n")
+    with pytest.raises(ValueError) as e:
+        read_transform_yaml(path)
+    assert "T.yaml: the transform file repeats a key (line 1)" in str(e.value)
+    assert "\n" not in str(e.value)
+    path.write_text("T_cam_lidar: [1, 2\n")
+    with pytest.raises(ValueError) as e:
+        read_transform_yaml(path)
+    assert "cannot parse the transform file as YAML (line 2:" in str(e.value)
+    assert "\n" not in str(e.value)

@@ -1,16 +1,23 @@
-"""Small YAML reading through OpenCV's ``cv2.FileStorage`` (no PyYAML dependency).
+"""YAML reading: PyYAML for every file OpenCV did not write, ``cv2.FileStorage`` for
+OpenCV's own.
 
-``FileStorage`` parses the YAML that calibration tools write: OpenCV's own files
-(``!!opencv-matrix``), ROS ``camera_info`` files, and plain maps of numbers, strings
-and (nested) lists. Anchors, multi-document files and the like are not supported.
+OpenCV's ``FileStorage`` starts every file with a ``%YAML`` directive (``%YAML:1.0``,
+which PyYAML refuses, before OpenCV 4; ``%YAML 1.2`` since) and writes
+``!!opencv-matrix`` maps; such files are read by OpenCV itself. Any other file (ROS
+``camera_info``, hand-written transforms, driver calibrations) is read by PyYAML's
+safe loader, where ``!!opencv-matrix`` is accepted as a plain map and a repeated key
+is an error rather than a silent overwrite.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+import yaml
 
 from ._common import require_file
+
+_OPENCV_HEADER = b"%YAML"  # FileStorage's first line; ROS and hand-written files have none
 
 
 def _to_python(node: cv2.FileNode):
@@ -25,18 +32,40 @@ def _to_python(node: cv2.FileNode):
     return None
 
 
-def read_yaml(path, what: str) -> dict:
-    """Top-level map of a YAML file as Python dicts, lists, floats and strings.
+class _Repeated(Exception):
+    pass
 
-    Numbers become ``float``; an OpenCV ``!!opencv-matrix`` becomes a dict with
-    ``rows``, ``cols``, ``dt`` and ``data``. Raises ``FileNotFoundError`` or a
-    one-line ``ValueError`` naming ``what`` and the file.
-    """
-    path = require_file(path, what)
+
+class _Loader(yaml.SafeLoader):
+    """Safe loading; ``!!opencv-matrix`` as a map; repeated keys refused."""
+
+    def construct_mapping(self, node, deep=False):
+        keys = [self.construct_object(k, deep=True) for k, _ in node.value]
+        if len(set(map(str, keys))) != len(keys):
+            raise _Repeated(f"line {node.start_mark.line + 1}")
+        return super().construct_mapping(node, deep=deep)
+
+
+_Loader.add_constructor("tag:yaml.org,2002:opencv-matrix",
+                        lambda loader, node: loader.construct_mapping(node, deep=True))
+
+
+def _numbers_as_float(value):
+    """Numbers as ``float`` everywhere (as FileStorage gives them), bools kept."""
+    if isinstance(value, dict):
+        return {k: _numbers_as_float(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_numbers_as_float(v) for v in value]
+    if isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def _read_opencv(path, what: str) -> dict:
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
     except (cv2.error, SystemError):
-        raise ValueError(f"{path}: cannot parse the {what} as YAML") from None
+        raise ValueError(f"{path}: cannot parse the {what} as OpenCV YAML") from None
     try:
         root = storage.root()
         if not storage.isOpened() or not root.isMap():
@@ -47,6 +76,31 @@ def read_yaml(path, what: str) -> dict:
         return _to_python(root)
     finally:
         storage.release()
+
+
+def read_yaml(path, what: str) -> dict:
+    """Top-level map of a YAML file as Python dicts, lists, floats and strings.
+
+    Numbers become ``float``; an OpenCV ``!!opencv-matrix`` becomes a dict with
+    ``rows``, ``cols``, ``dt`` and ``data``. Raises ``FileNotFoundError`` or a
+    one-line ``ValueError`` naming ``what`` and the file.
+    """
+    path = require_file(path, what)
+    blob = path.read_bytes()
+    if blob.lstrip().startswith(_OPENCV_HEADER):
+        return _read_opencv(path, what)
+    try:
+        doc = yaml.load(blob.decode("utf-8"), Loader=_Loader)  # noqa: S506 - a SafeLoader
+    except _Repeated as err:
+        raise ValueError(f"{path}: the {what} repeats a key ({err})") from None
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        raise ValueError(f"{path}: cannot parse the {what} as YAML ({where}{problem})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: the {what} must be a YAML map of named entries")
+    return _numbers_as_float(doc)
 
 
 def as_matrix(value, shape: tuple[int, int], *, name: str, where) -> np.ndarray:
