@@ -64,13 +64,59 @@ def test_interrupted_run_resumes_without_loss(tmp_path, reference, sig):
     code, err = finish(_start(out, "--resume"))
     assert code == 0, err[-2000:]
     assert f"({len(before)} already done, resuming)" in err
-    assert "frames/s" in err and "ETA" in err
+    assert "frame/s" not in err and "\r" not in err  # stderr is a pipe: no progress bar
     after = done_frames(out)
     assert len(after) == FRAMES
     for key, stamp in stamps.items():  # finished frames were kept, not recomputed
         assert (out / after[key]["file"]).stat().st_mtime_ns == stamp
     assert not [p.name for p in out.glob(".*")]
     _assert_same(read_results(out), reference)
+
+
+class _Terminal:
+    """A stream that says it is a terminal."""
+
+    def __init__(self):
+        self.text = ""
+
+    def write(self, text):
+        self.text += text
+
+    def flush(self):
+        pass
+
+    def isatty(self):
+        return True
+
+
+def test_progress_bar_rate_and_eta_count_only_this_runs_frames(monkeypatch):
+    """On a terminal, tqdm's bar shows done/total, frames/s and the ETA; after a resume
+    the rate counts only frames computed in this process: 4 done before, 3 more in
+    1 s -> 3 frames/s and 1 s left for the last 3, not 7 frames/s."""
+    import io
+
+    import tqdm.std
+
+    from jaxfuse.cli._progress import Progress
+
+    clock = [100.0]
+    monkeypatch.setattr(tqdm.std, "time", lambda: clock[0])
+    terminal = _Terminal()
+    progress = Progress(label="upsample", stream=terminal, interval=0)
+    progress.start(4, 10)
+    assert terminal.text.startswith("upsample: 6 of 10 to compute (4 already done, resuming)\n")
+    clock[0] += 1.0
+    progress.update(7, 10)
+    assert " 7/10 [00:01<00:01,  3.00frame/s]" in terminal.text, terminal.text
+    clock[0] += 1.0
+    progress.update(10, 10)
+    assert "10/10 [00:02<00:00,  3.00frame/s]" in terminal.text
+    piped = io.StringIO()  # not a terminal: the start line only
+    progress = Progress(label="upsample", stream=piped, interval=0)
+    progress.start(4, 10)
+    progress.update(7, 10)
+    progress.update(10, 10)
+    assert piped.getvalue() == "upsample: 6 of 10 to compute (4 already done, resuming)\n"
 
 
 def test_without_resume_an_existing_run_is_refused(tmp_path, reference):

@@ -69,7 +69,7 @@ def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path, single_
     assert code == 2 and "pass --resume" in err  # refuses to start over silently
     code, err = finish(_cli(*sequence, "--resume"))
     assert code == 0, err[-2000:]
-    assert f"({len(before)} already done, resuming)" in err and "ETA" in err
+    assert f"({len(before)} already done, resuming)" in err
     for key, stamp in stamps.items():
         assert (out / before[key]["file"]).stat().st_mtime_ns == stamp
     results = read_results(out)

@@ -380,11 +380,14 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
     run = RunFolder(out, config=config, resume=args.resume)
     progress = Progress(label=label, stream=stream)
     progress.start(len(keys) - len(run.pending(keys)), len(keys))
-    computed = run_sequence(
-        run, keys, produce=produce, consume=consume, batch_size=args.batch_size,
-        workers=args.workers, skip_failed=True, on_batch=progress.update,
-        on_failure=lambda key, why: print(f"{label}: frame {key} skipped: {why}",
-                                          file=stream, flush=True))
+    try:
+        computed = run_sequence(
+            run, keys, produce=produce, consume=consume, batch_size=args.batch_size,
+            workers=args.workers, skip_failed=True, on_batch=progress.update,
+            on_failure=lambda key, why: print(f"{label}: frame {key} skipped: {why}",
+                                              file=stream, flush=True))
+    finally:
+        progress.close()
     failed = [k for k in keys if str(k) in run.failed]
     print(f"{label}: {len(keys) - len(run.pending(keys))} of {len(keys)} frames in {out}/ "
           f"({computed} computed now)"
