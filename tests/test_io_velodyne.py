@@ -292,3 +292,14 @@ def test_missing_extra_is_a_one_line_install_hint(vlp16_bag, monkeypatch):
     with pytest.raises(ImportError) as e:
         read_velodyne_bag(vlp16_bag)
     _one_line(e, 'pip install "jaxfuse[velodyne]"')
+
+
+def test_frame_source_with_calibration(vlp16_bag, data_root):
+    """RosbagSource decodes a VelodyneScan message with the given calibration file."""
+    with RosbagSource(vlp16_bag, {"lidar": "/velodyne_packets"},
+                      velodyne_calibration=data_root / CALIB) as src:
+        nebula = src[3]["lidar"]
+    with RosbagSource(vlp16_bag, {"lidar": "/velodyne_packets"}) as src:
+        default = src[3]["lidar"]
+    dz = np.abs(default.points[:, 2] - nebula.points[:, 2])
+    assert len(default) == len(nebula) and 0.005 < dz.max() < 0.0115  # the vertical offsets

@@ -28,6 +28,7 @@ from ._pcd import PointCloud
 from ._rosmsg import (camera_info_to_numpy, compressed_image_to_numpy, image_to_numpy,
                       laserscan_to_numpy, pointcloud2_to_numpy)
 from ._velodyne import VelodyneScans, decode_velodyne_packets, velodyne_scans_of_bag
+from ._velodyne import _calibration as velodyne_calibration_of
 
 __all__ = ["BagFrame", "RosbagSource", "SyncReport", "match_nearest", "read_velodyne_bag"]
 
@@ -420,6 +421,8 @@ class RosbagSource:
                 raise ValueError(f"{bag.path}: topic {topic!r} has unsupported type "
                                  f"{bag.topics[topic]} (supported: {', '.join(_SUPPORTED)})")
             self.msgtypes[name] = bag.topics[topic]
+        if velodyne_calibration is not None and VELODYNE_SCAN in self.msgtypes.values():
+            velodyne_calibration = velodyne_calibration_of(velodyne_calibration)  # read once
         self._velodyne_calibration = velodyne_calibration
         by_topic = {t: n for n, t in topics.items()}
         index = {n: ([], [], []) for n in topics}  # stamp, bag time, ordinal at that bag time
