@@ -26,3 +26,17 @@ def test_short_example_runs_and_corrects():
     before = np.median(np.abs(depth - frame.depth)[ok])
     after = np.median(np.abs(result.depth - frame.depth)[ok])
     assert after < 0.3 * before
+
+
+def test_readme_test_command_installs_and_lists_every_extra():
+    """CI runs the README's test command, so every optional dependency declared is
+    installed and tested there; the README's table says what each extra is for."""
+    import tomllib
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    tests = re.findall(r"```bash\n\s*(pip install [^\n]+)\n\s*```", README)[1]
+    installed = re.search(r'pip install -e "\.\[([^\]]+)\]"', tests).group(1).split(",")
+    assert sorted(installed) == sorted(extras), tests
+    for name in extras:
+        assert re.search(rf"^\| `{name}` \|", README, flags=re.M), f"README lists no {name}"
