@@ -202,8 +202,9 @@ class VelodyneScans:
         if self._options["calibration"] is None and _is_hdl64e(packets):
             self._options["model"], self._options["calibration"] = \
                 _hdl64e_calibration(packets, source)
-        # one packet decoded now: an unsupported model is an error here, not later
-        _, model = _decode(packets[:1], stamps[:1], where=source, **self._options)
+        # a few packets decoded now: an unsupported model is an error here, not later
+        # (16, so that an HDL-64E's changing status bytes are seen as such)
+        _, model = _decode(packets[:16], stamps[:16], where=source, **self._options)
         self.model = _model_name(model)
         self._groups, n_partial = _rotations(packets, cut_azimuth)
         self.stamps_ns = np.array([stamps[a] for a, _ in self._groups], np.int64)
