@@ -303,3 +303,15 @@ def test_frame_source_with_calibration(vlp16_bag, data_root):
         default = src[3]["lidar"]
     dz = np.abs(default.points[:, 2] - nebula.points[:, 2])
     assert len(default) == len(nebula) and 0.005 < dz.max() < 0.0115  # the vertical offsets
+
+
+def test_hdl64e_without_calibration_in_its_status_bytes(messages):
+    """An HDL-64E's packets end in status bytes that change from packet to packet (other
+    models: a constant return mode and product id); its calibration comes from them, and
+    a stream without one asks for calibration= in one line."""
+    data, stamps = _packets(messages)
+    data[:, 1204] = np.arange(len(data)) % 7 + ord("H")  # status type ...
+    data[:, 1205] = np.arange(len(data)) % 251  # ... and value, no calibration block
+    with pytest.raises(ValueError) as e:
+        VelodyneScans(data, stamps, source="hdl")
+    _one_line(e, "hdl: HDL-64E packets, but their status bytes hold no", "pass calibration=")
