@@ -14,23 +14,15 @@ from jaxfuse.io import (RosbagSource, VelodyneScans, read_pcd, read_velodyne_bag
 
 vd = pytest.importorskip("velodyne_decoder")
 rosbags = pytest.importorskip("rosbags")
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from _bags import ros2_writer  # noqa: E402
+from _bags import (VELODYNE_SCAN, ros2_writer, velodyne_messages,  # noqa: E402
+                   velodyne_packets, velodyne_typestore, write_udp_pcap)
 
 BAG = "velodyne_vlp16/1673400471837873222"
 PCD = "velodyne_vlp16/1673400472138016708.pcd"
 CALIB = "velodyne_vlp16/VLP16_calibration.yaml"
-SCAN = "velodyne_msgs/msg/VelodyneScan"
-_DEFS = {"velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
-         SCAN: "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n"}
-
-
-def _store(ros1=False):
-    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.LATEST)
-    for name, text in _DEFS.items():
-        store.register(get_types_from_msg(text, name))
-    return store
+SCAN = VELODYNE_SCAN
 
 
 @pytest.fixture(scope="module")
@@ -44,18 +36,7 @@ def vlp16_bag(data_root):
 @pytest.fixture(scope="module")
 def messages(vlp16_bag):
     """The shared bag's VelodyneScan messages, ``[(bag_ns, msg)]``."""
-    from rosbags.highlevel import AnyReader
-
-    with AnyReader([vlp16_bag], default_typestore=_store()) as reader:
-        return [(t, reader.deserialize(raw, c.msgtype))
-                for c, t, raw in reader.messages(connections=reader.connections)]
-
-
-def _packets(messages):
-    data = np.stack([np.asarray(p.data, np.uint8) for _, m in messages for p in m.packets])
-    stamps = np.array([p.stamp.sec * 10**9 + p.stamp.nanosec
-                       for _, m in messages for p in m.packets], np.int64)
-    return data, stamps
+    return velodyne_messages(vlp16_bag)
 
 
 def _write_bag(path, messages, *, ros1=False, product=None, topic="/velodyne_packets"):
@@ -63,7 +44,7 @@ def _write_bag(path, messages, *, ros1=False, product=None, topic="/velodyne_pac
     product byte replaced by ``product`` if given."""
     from rosbags.rosbag1 import Writer as Writer1
 
-    store = _store(ros1)
+    store = velodyne_typestore(ros1)
     T = store.types
     with (Writer1(path) if ros1 else ros2_writer(path)) as writer:
         conn = writer.add_connection(topic, SCAN, typestore=store)
@@ -82,29 +63,6 @@ def _write_bag(path, messages, *, ros1=False, product=None, topic="/velodyne_pac
             out = T[SCAN](header=header, packets=packets)
             raw = store.serialize_ros1(out, SCAN) if ros1 else store.serialize_cdr(out, SCAN)
             writer.write(conn, t, raw)
-    return path
-
-
-def _write_pcap(path, packets, stamps, *, extra=True):
-    """Packets as Ethernet/IPv4/UDP frames to port 2368, with a 512-byte position
-    packet (port 8308) and an unrelated UDP frame after every 50th."""
-    import dpkt
-
-    def frame(payload, port):
-        udp = dpkt.udp.UDP(sport=port, dport=port, data=payload)
-        udp.ulen = len(udp)
-        ip = dpkt.ip.IP(src=b"\xc0\xa8\x01\xc9", dst=b"\xff\xff\xff\xff", p=17, data=udp)
-        ip.len = len(ip)
-        return bytes(dpkt.ethernet.Ethernet(dst=b"\xff" * 6, src=b"\x60\x76\x88\x00\x00\x01",
-                                            type=0x0800, data=ip))
-
-    with open(path, "wb") as f:
-        writer = dpkt.pcap.Writer(f)
-        for i, (p, t) in enumerate(zip(packets, stamps)):
-            writer.writepkt(frame(p.tobytes(), 2368), ts=t * 1e-9)
-            if extra and i % 50 == 0:
-                writer.writepkt(frame(bytes(512), 8308), ts=t * 1e-9)
-                writer.writepkt(frame(b"hello", 9999), ts=t * 1e-9)
     return path
 
 
@@ -174,8 +132,8 @@ def test_other_models_are_detected_from_the_packets(tmp_path, messages, ros1):
 
 
 def test_pcap_gives_the_bags_rotations(tmp_path, messages, vlp16_bag):
-    data, stamps = _packets(messages)
-    pcap = _write_pcap(tmp_path / "vlp16.pcap", data, stamps)
+    data, stamps = velodyne_packets(messages)
+    pcap = write_udp_pcap(tmp_path / "vlp16.pcap", data, stamps)
     from_pcap = read_velodyne_pcap(pcap)
     from_bag = read_velodyne_bag(vlp16_bag)
     assert from_pcap.report == from_bag.report and len(from_pcap) == 4
@@ -186,7 +144,7 @@ def test_pcap_gives_the_bags_rotations(tmp_path, messages, vlp16_bag):
 
 
 def test_partial_rotations_and_gaps_are_reported(tmp_path, messages):
-    data, stamps = _packets(messages)
+    data, stamps = velodyne_packets(messages)
     # from mid-rotation 1 to mid-rotation 4: rotations 2 and 3 are full
     scans = VelodyneScans(data[75:530], stamps[75:530])
     assert len(scans) == 2
@@ -220,20 +178,20 @@ def test_bad_bags(tmp_path, messages, vlp16_bag):
     with pytest.raises(ValueError) as e:
         read_velodyne_bag(_write_bag(tmp_path / "odd", messages, product=0x77))
     _one_line(e, "odd /velodyne_packets: Data from an unsupported Velodyne model")
-    data, stamps = _packets(messages)
+    data, stamps = velodyne_packets(messages)
     data[3, 100:102] = 0  # block 1's flag
     with pytest.raises(ValueError) as e:
         VelodyneScans(data, stamps, source="stream")
     _one_line(e, "stream: packet 3 is not a Velodyne data packet")
-    data, _ = _packets(messages)
+    data, _ = velodyne_packets(messages)
     data[:, 1204] = 0x99
     with pytest.raises(ValueError, match="unknown return mode byte"):
         VelodyneScans(data, stamps)
 
 
 def test_bad_pcaps(tmp_path, messages):
-    data, stamps = _packets(messages)
-    good = _write_pcap(tmp_path / "good.pcap", data, stamps, extra=False).read_bytes()
+    data, stamps = velodyne_packets(messages)
+    good = write_udp_pcap(tmp_path / "good.pcap", data, stamps, extra=False).read_bytes()
     record = 16 + 14 + 20 + 8 + 1206  # pcap record header, Ethernet, IPv4, UDP, packet
     assert len(good) == 24 + len(data) * record
     (tmp_path / "cut.pcap").write_bytes(good[:24 + 453 * record + 600])  # in packet 453
@@ -250,7 +208,7 @@ def test_bad_pcaps(tmp_path, messages):
     with pytest.raises(ValueError) as e:
         read_velodyne_pcap(tmp_path / "junk.pcap")
     _one_line(e, "junk.pcap: not a pcap capture")
-    _write_pcap(tmp_path / "other.pcap", data[:, :512], stamps, extra=False)
+    write_udp_pcap(tmp_path / "other.pcap", data[:, :512], stamps, extra=False)
     with pytest.raises(ValueError) as e:
         read_velodyne_pcap(tmp_path / "other.pcap")
     _one_line(e, "other.pcap: no Velodyne data packets")
@@ -309,7 +267,7 @@ def test_hdl64e_without_calibration_in_its_status_bytes(messages):
     """An HDL-64E's packets end in status bytes that change from packet to packet (other
     models: a constant return mode and product id); its calibration comes from them, and
     a stream without one asks for calibration= in one line."""
-    data, stamps = _packets(messages)
+    data, stamps = velodyne_packets(messages)
     data[:, 1204] = np.arange(len(data)) % 7 + ord("H")  # status type ...
     data[:, 1205] = np.arange(len(data)) % 251  # ... and value, no calibration block
     with pytest.raises(ValueError) as e:

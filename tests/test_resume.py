@@ -119,6 +119,35 @@ def test_progress_bar_rate_and_eta_count_only_this_runs_frames(monkeypatch):
     assert piped.getvalue() == "upsample: 6 of 10 to compute (4 already done, resuming)\n"
 
 
+def test_progress_bar_on_a_real_terminal(tmp_path):
+    """The worker's stderr on a pseudo-terminal (one that reports no size, as some CI
+    consoles do): tqdm's bar is drawn there, ending at 24/24 with its rate; on a pipe
+    (the tests above) it is not."""
+    import pty
+    import re
+
+    master, slave = pty.openpty()
+    env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.Popen([sys.executable, str(WORKER), str(tmp_path / "run"), "--frames",
+                             str(FRAMES), "--batch-size", "4"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=slave)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # EIO: the worker closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    assert proc.wait(timeout=120) == 0
+    text = b"".join(chunks).decode(errors="replace")
+    assert re.search(r"frames: 100%.*24/24 \[\d\d:\d\d<00:00, +[\d.]+frame/s\]", text), text
+
+
 def test_without_resume_an_existing_run_is_refused(tmp_path, reference):
     out = tmp_path / "run"
     RunFolder(out, config={"frames": FRAMES, "batch_size": 4})

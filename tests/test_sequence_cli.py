@@ -123,9 +123,10 @@ def _kitti_raw_drive(kitti_root, data_root, folder, frames):
 
 def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
                                         single_scan_upsampled):
-    """Sequence inputs besides KITTI object folders: a raw drive, and the real VLP-16
-    packet bag (cut into full rotations). Each frame equals the single-scan command on
-    the same scan (the rotation written to a PCD with its rings)."""
+    """Sequence inputs besides KITTI object folders: a raw drive, the real VLP-16
+    packet bag (cut into full rotations) and its packets as a pcap. Each frame equals
+    the single-scan command on the same scan (the rotation written to a PCD with its
+    rings); the pcap's frames equal the bag's."""
     pytest.importorskip("velodyne_decoder")
     from jaxfuse.io import read_velodyne_bag, write_pcd
 
@@ -155,6 +156,18 @@ def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
         np.testing.assert_array_equal(results[last]["points"], ref["points"])
         np.testing.assert_array_equal(results[last]["interpolated"], ref["interpolated"])
         assert ref["interpolated"].sum() > len(scans[-1].points)  # x4: mostly new points
+
+    # the same packets as a Velodyne capture: the same frames
+    from _bags import velodyne_messages, velodyne_packets, write_udp_pcap
+
+    pcap = write_udp_pcap(tmp_path / "vlp16.pcap", *velodyne_packets(velodyne_messages(bag)))
+    code, err = finish(_cli("upsample", pcap, "--out", tmp_path / "pcap_out", *options))
+    assert code == 0, err[-2000:]
+    assert "603 VLP-16 packets, 4 full rotations" in err
+    from_pcap = read_results(tmp_path / "pcap_out")
+    assert sorted(from_pcap) == sorted(results)
+    for key, arrays in results.items():
+        np.testing.assert_array_equal(from_pcap[key]["points"], arrays["points"], err_msg=key)
 
 
 def test_cli_upsample_ouster_pcap(data_root, tmp_path):

@@ -2,7 +2,20 @@
 
 from __future__ import annotations
 
+import os
 import sys
+
+
+def _width(stream) -> dict:
+    """tqdm's size options: follow the terminal, or 100 x 24 where the terminal
+    reports no size (a pseudo-terminal without one gives 0 x 0, where tqdm draws
+    nothing)."""
+    try:
+        if os.get_terminal_size(stream.fileno()).columns < 20:
+            return {"ncols": 100, "nrows": 24}
+    except (AttributeError, OSError, ValueError):
+        pass
+    return {"dynamic_ncols": True}
 
 
 class Progress:
@@ -30,8 +43,8 @@ class Progress:
         self.close()
         tty = getattr(self.stream, "isatty", None)
         self._bar = tqdm(total=total, initial=done, desc=self.label, unit="frame",
-                         file=self.stream, mininterval=self.interval, dynamic_ncols=True,
-                         disable=not (tty is not None and tty()))
+                         file=self.stream, mininterval=self.interval,
+                         disable=not (tty is not None and tty()), **_width(self.stream))
 
     def update(self, done: int, total: int) -> None:
         if self._bar is None:
