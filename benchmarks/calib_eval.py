@@ -226,19 +226,22 @@ SILENT = (0.6, 8.0)
 
 def run_seeds(frame, camera, T_ref, deg, cm, seeds, options):
     """Refine from ``seeds`` random perturbations of ``T_ref``: the errors ``(S, 5)``
-    (see :func:`errors`), seconds per refinement, the refined poses and whether each was
-    trusted, with the reasons of those that were not."""
-    errs, times, poses, trusted, reasons = [], [], [], [], []
+    (see :func:`errors`), seconds per refinement, the refined poses, whether each was
+    trusted, the reasons of those that were not, and every check's outcome per seed."""
+    errs, times, poses, trusted, reasons, checks = [], [], [], [], [], []
     for seed in range(seeds):
         T0 = perturb(T_ref, np.random.default_rng(seed), deg, cm)
         start = time.perf_counter()
-        fit = calib.calibrate(T0, [frame], camera, **options)
+        fit = calib.calibrate(T0, frame if isinstance(frame, list) else [frame], camera,
+                              **options)
         times.append(time.perf_counter() - start)
         errs.append(errors(fit.T_cam_lidar, T_ref))
         poses.append(fit.T_cam_lidar)
         trusted.append(fit.trusted)
         reasons.append(list(fit.reasons))
-    return np.array(errs), times, poses, np.array(trusted, bool), reasons
+        checks.append({c.name: [bool(c.passed), round(float(c.value), 4), c.message]
+                       for c in fit.verdict.checks})
+    return np.array(errs), times, poses, np.array(trusted, bool), reasons, checks
 
 
 def verdict_counts(errs, trusted) -> dict:
@@ -265,14 +268,15 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
     """The seeds' errors, verdicts and timings (and, with ``basin``, the ladder) of one
     view."""
     options = {"objective": args.objective, "edge_angle_deg": args.edge_angle,
-               "stereo_points": args.stereo_points, "restarts": args.restarts}
-    errs, times, poses, trusted, reasons = run_seeds(frame, camera, T_ref, args.deg, args.cm,
-                                                     args.seeds, options)
+               "stereo_points": args.stereo_points,
+               "checks": calib.Checks(restarts=args.restarts, windows=not args.no_windows_check)}
+    errs, times, poses, trusted, reasons, checks = run_seeds(frame, camera, T_ref, args.deg,
+                                                             args.cm, args.seeds, options)
     row = {**stats(errs), "seconds_first_incl_compile": round(times[0], 2),
            "seconds_warm_median": round(float(np.median(times[1:] or times)), 2),
            "trans_mean_lidar_xyz_cm": errs[:, 2:].mean(0).round(2).tolist(),
            "errors": errs[:, :2].round(3).tolist(), "trusted": trusted.tolist(),
-           "reasons": reasons, "verdict": verdict_counts(errs, trusted)}
+           "reasons": reasons, "checks": checks, "verdict": verdict_counts(errs, trusted)}
     if trusted.any():
         row["trusted_mean_lidar_xyz_cm"] = errs[trusted, 2:].mean(0).round(2).tolist()
         rotation = [rotation_error(T, T_ref) for T, ok in zip(poses, trusted) if ok]
@@ -287,7 +291,8 @@ def evaluate(name, frame, camera, T_ref, args, basin: bool):
         # The trust number calibrate users get (scene_spread around their result), next
         # to the error it should warn of: seed 0's, against the given calibration.
         start = time.perf_counter()
-        sp = calib.scene_spread(poses[0], [frame], camera, **options)
+        sp = calib.scene_spread(poses[0], [frame], camera,
+                                **{k: v for k, v in options.items() if k != "checks"})
         row["spread"] = {"rotation_deg": sp.rotation_deg, "translation_cm": sp.translation_cm,
                          "seed0_error": errs[0, :2].round(3).tolist(),
                          "seconds": round(time.perf_counter() - start, 2)}
@@ -336,6 +341,52 @@ def agreement_of(rows) -> dict | None:
                      [row["trusted_mean_rotation_deg"] for row in kept])
 
 
+def joint_views(loaded):
+    """``(name, view names, frames, camera, T_ref)``: the KITTI frames of one given calibration refined
+    together, as ``kitti joint`` (each frame's stereo view where it has one, its left
+    image otherwise) and ``kitti_left joint`` (left images only). ``loaded``: view name
+    -> ``(rig, frame, camera, T_ref)`` of every single-frame view evaluated."""
+    left = {n.removeprefix("kitti_left").strip(): v for n, v in loaded.items()
+            if v[0] == "kitti_left"}
+    stereo = {n.removeprefix("kitti_stereo").strip(): v for n, v in loaded.items()
+              if v[0] == "kitti_stereo"}
+    ids = list(left)
+    for group in same_calibration([left[i][3] for i in ids]):
+        if len(group) < 2:
+            continue
+        members = [ids[i] for i in group]
+        _, _, camera, T_ref = left[members[0]]
+        if any((left[m][2].width, left[m][2].height) != (camera.width, camera.height)
+               for m in members):
+            print(f"joint: frames {' '.join(members)} differ in image size, skipped", flush=True)
+            continue
+        label = " + ".join(m or "frame" for m in members)
+        if stereo:
+            views = [f"kitti_stereo {m}".strip() if m in stereo else f"kitti_left {m}".strip()
+                     for m in members]
+            yield (f"kitti joint ({label})", views, [stereo[m][1] if m in stereo
+                                                     else left[m][1] for m in members],
+                   camera, T_ref)
+        yield (f"kitti_left joint ({label})", [f"kitti_left {m}".strip() for m in members],
+               [left[m][1] for m in members], camera, T_ref)
+
+
+def against_frames(joint, singles) -> dict:
+    """For each single-frame view: how far its trusted results' mean pose lies from the
+    joint view's (cm, deg), or None where either has no trusted result."""
+    out = {}
+    for name, row in singles.items():
+        if "trusted_mean_lidar_xyz_cm" not in row or "trusted_mean_lidar_xyz_cm" not in joint:
+            out[name] = None
+            continue
+        cm = np.linalg.norm(np.subtract(row["trusted_mean_lidar_xyz_cm"],
+                                        joint["trusted_mean_lidar_xyz_cm"]))
+        deg = np.linalg.norm(np.subtract(row["trusted_mean_rotation_deg"],
+                                         joint["trusted_mean_rotation_deg"]))
+        out[name] = {"cm": round(float(cm), 2), "deg": round(float(deg), 3)}
+    return out
+
+
 def print_pooled(name, pooled):
     text = _verdict_text(pooled)
     print(f"{name:23s} all {pooled['refinements']} refinements: rot median "
@@ -371,21 +422,29 @@ def main(argv=None):
     ap.add_argument("--spread", action="store_true",
                     help="also report calib.scene_spread around seed 0's result")
     ap.add_argument("--restarts", type=int, default=4,
-                    help="calibrate's restarts (0: the verdict skips its restart check)")
+                    help="the verdict's restarts (0: it skips its restart check)")
+    ap.add_argument("--no-windows-check", action="store_true",
+                    help="the verdict skips its windows check")
     ap.add_argument("--failures", action="store_true",
                     help="also refine the failure cases built from each frame (failures.py: "
                          "tiled image, another scene's image, 8 rings, ground only, a 20 deg "
                          "sector), which a trusted result must not come from")
+    ap.add_argument("--joint", action="store_true",
+                    help="also refine the KITTI frames that share a calibration together "
+                         "(one extrinsic from all of them: stereo where a frame has a right "
+                         "image, its edges otherwise; and left images only), next to each "
+                         "frame alone")
     ap.add_argument("--ring-step", type=int, default=1,
                     help="keep every K-th laser ring only (2, 4: the 64-beam scans as 32, 16 beams)")
     ap.add_argument("--json", type=Path, help="write the numbers here")
     args = ap.parse_args(argv)
     if args.ring_step < 1:
         ap.error(f"--ring-step must be >= 1, got {args.ring_step}")
-    report, by_rig, images = {}, {}, {}
+    report, by_rig, images, loaded = {}, {}, {}, {}
     for rig, frame_name, load in rigs(args):
         full, full_camera, T_ref = load()
         full = thin_rings(full, args.ring_step)
+        loaded[frame_name] = (rig, full, full_camera, T_ref)
         if args.failures:
             images[frame_name] = full.image
         for label, frame, camera in views(full, full_camera, args.windows):
@@ -406,6 +465,15 @@ def main(argv=None):
             for case, frame in failures.cases(full, full_camera, T_ref, other).items():
                 name = f"{frame_name} [{case}]"
                 report[name] = evaluate(name, frame, full_camera, T_ref, args, basin=False)
+    if args.joint:
+        for name, members, frames, camera, T_ref in joint_views(loaded):
+            report[name] = row = evaluate(name, frames, camera, T_ref, args, basin=False)
+            singles = {m: report[m] for m in members if m in report}
+            row["vs_frames"] = against_frames(row, singles)
+            for m, d in row["vs_frames"].items():
+                print(f"{name:23s}   vs {m} alone: " + ("no trusted result to compare"
+                      if d is None else f"{d['cm']:.2f} cm, {d['deg']:.3f} deg apart"),
+                      flush=True)
     for rig, frames in by_rig.items():
         if len(frames) > 1:  # several frames of one rig: the whole frames' seeds pooled
             report[f"{rig} frames"] = pooled = {**pool([row for _, row, _ in frames]),

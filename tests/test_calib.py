@@ -299,7 +299,8 @@ def test_stereo_bias_no_longer_pulls_the_translation():
     errs = {}
     for names in [(), ("offset", "column2")]:
         result = calib.calibrate(T0, [biased], CAMERA, objective="stereo",
-                                 stages=SYNTH_STEREO_STAGES, stereo_bias=names, restarts=0)
+                                 stages=SYNTH_STEREO_STAGES, stereo_bias=names,
+                                     checks=calib.Checks(restarts=0, windows=False))
         errs[names] = _errors(result.T_cam_lidar, T)
     assert errs[()][1] > 3.0, errs
     assert errs[("offset", "column2")][0] < 0.2 and errs[("offset", "column2")][1] < 1.5, errs
@@ -483,7 +484,8 @@ def test_oriented_edges_hold_kitti_left_rotation_on_a_sub_scene(kitti_root):
     frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
     x0, width = calib.window_columns(camera.width, 2 / 3)["right"]
     frame, camera = calib.crop_columns(frame, camera, x0, width)
-    result = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera, restarts=0)
+    result = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera,
+        checks=calib.Checks(restarts=0, windows=False))
     rot, trans = _errors(result.T_cam_lidar, T_ref)
     assert rot < 0.7 and trans < 15.0, (rot, trans)
 
@@ -511,7 +513,10 @@ def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 2.0, 10.0, 3)
     stages = SYNTH_STEREO_STAGES if objective == "stereo" else SYNTH_STAGES
-    fit = calib.calibrate(T0, [frame], CAMERA, objective=objective, stages=stages)
+    # (the windows check is left out: two thirds of this small scene's image, with the
+    # stereo bias profiled, leave its yaw to within 0.45 deg; see test_calib_verdict.py)
+    fit = calib.calibrate(T0, [frame], CAMERA, objective=objective, stages=stages,
+                          checks=calib.Checks(windows=False))
     result, used = fit.result, fit.objective
     assert fit.trusted, fit.reasons
     rot, trans = _errors(fit.T_cam_lidar, T)
@@ -687,6 +692,9 @@ def test_cli_refines_perturbed_kitti_calibration(kitti_root, tmp_path, capsys):
 
 
 def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
+    """Mutual information from the given calibration: it barely moves (the start is as
+    good as its answer) and its forward axis is flat (the MI Hessian's sigma is inf
+    there), so the verdict does not stand behind it: exit 3, OUT only when asked."""
     from jaxfuse.cli import main
     from jaxfuse.io import read_opencalib_extrinsic
 
@@ -694,8 +702,11 @@ def test_cli_refines_opencalib_folder(data_root, tmp_path, capsys):
     if not folder.is_dir():
         pytest.skip("OpenCalib sample not found")
     out = tmp_path / "extrinsic.json"
-    assert main(["calibrate", str(folder), "--out", str(out), "--objective", "mi"]) == 0
-    assert "objective mi" in capsys.readouterr().out
+    args = ["calibrate", str(folder), "--out", str(out), "--objective", "mi"]
+    assert main(args) == 3 and not out.exists()
+    captured = capsys.readouterr()
+    assert "objective mi" in captured.out and "check gain: FAILED" in captured.out
+    assert main(args + ["--write-untrusted"]) == 3
     ref = read_opencalib_extrinsic(next(folder.glob("*-extrinsic.json")))
     rot, trans = _errors(read_opencalib_extrinsic(out), ref)
     assert rot < 0.5 and trans < 10.0, (rot, trans)

@@ -149,3 +149,29 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     assert len(out["ground"].points) < 0.2 * len(pts)
     az = np.degrees(np.arctan2(out["sector"].points[:, 1], out["sector"].points[:, 0]))
     assert np.abs(az).max() < 10.0 and len(az) > 0
+
+
+def test_joint_views_pair_the_frames_of_one_calibration():
+    """--joint refines the frames of one given calibration together: each frame's stereo
+    view where it has one (its left image otherwise), and the left images only."""
+    A, B = np.eye(4), np.eye(4)
+    B[0, 3] = 0.2
+
+    class Cam:
+        width, height = 10, 5
+
+    loaded = {"kitti_stereo 000000": ("kitti_stereo", "S0", Cam, A),
+              "kitti_left 000000": ("kitti_left", "L0", Cam, A),
+              "kitti_left 000002": ("kitti_left", "L2", Cam, A),
+              "kitti_left 000007": ("kitti_left", "L7", Cam, B)}  # another recording day
+    views = list(calib_eval.joint_views(loaded))
+    assert [(v[0], v[1], v[2]) for v in views] == [
+        ("kitti joint (000000 + 000002)", ["kitti_stereo 000000", "kitti_left 000002"],
+         ["S0", "L2"]),
+        ("kitti_left joint (000000 + 000002)", ["kitti_left 000000", "kitti_left 000002"],
+         ["L0", "L2"])]
+    joint = {"trusted_mean_lidar_xyz_cm": [0.0, 3.0, 1.0], "trusted_mean_rotation_deg": [0, 0, 0]}
+    single = {"trusted_mean_lidar_xyz_cm": [3.0, 3.0, 5.0],
+              "trusted_mean_rotation_deg": [0.1, 0, 0]}
+    apart = calib_eval.against_frames(joint, {"a": single, "b": {}})
+    assert apart == {"a": {"cm": 5.0, "deg": 0.1}, "b": None}

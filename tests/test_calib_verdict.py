@@ -69,7 +69,7 @@ def test_synthetic_scene_trusted_and_under_repeated_texture_refused():
     T0 = _perturb(T, 2.0, 10.0, 3)
     good = calib.calibrate(T0, [frame], CAMERA, objective="edges", stages=SYNTH_STAGES)
     assert good.trusted, good.reasons
-    assert [c.name for c in good.verdict.checks] == ["solver", "gain", "restarts"]
+    assert [c.name for c in good.verdict.checks] == ["solver", "gain", "restarts", "windows"]
     assert good.restarts.shape == (4, 4, 4)
     tiled = dataclasses.replace(frame, image=_tiled(frame.image))
     bad = calib.calibrate(T0, [tiled], CAMERA, objective="edges", stages=SYNTH_STAGES)
@@ -84,9 +84,10 @@ def test_do_no_harm_start_at_the_answer_is_not_a_success():
     frame, T = _synthetic_frame()
     frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
     first = calib.calibrate(_perturb(T, 2.0, 10.0, 3), [frame], CAMERA, objective="edges",
-                            stages=SYNTH_STAGES, restarts=0)
+                            stages=SYNTH_STAGES, checks=calib.Checks(restarts=0, windows=False))
     again = calib.calibrate(first.T_cam_lidar, [frame], CAMERA, objective="edges",
-                            stages=SYNTH_STAGES, restarts=0, search_deg=0.0)
+                            stages=SYNTH_STAGES,
+                                checks=calib.Checks(restarts=0, windows=False), search_deg=0.0)
     gain = {c.name: c for c in again.verdict.checks}["gain"]
     assert not gain.passed and gain.value < 2.0, gain
     assert not again.trusted
@@ -96,17 +97,20 @@ def test_prior_bounds_the_change_and_options_are_checked():
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 2.0, 10.0, 3)
     fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
-                          restarts=0, prior=(0.5, 3.0))
+                          checks=calib.Checks(restarts=0, windows=False, prior=(0.5, 3.0)))
     prior = {c.name: c for c in fit.verdict.checks}["prior"]
     assert not prior.passed and "beyond the prior 0.5 deg / 3 cm" in prior.message
     assert not fit.trusted and prior.message in fit.reasons
     fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
-                          restarts=0, prior=(3.0, 15.0))
+                          checks=calib.Checks(restarts=0, windows=False, prior=(3.0, 15.0)))
     assert fit.trusted, fit.reasons
     for bad in (dict(prior=(1.0,)), dict(prior=(0.0, 0.0)), dict(tolerance=(-1.0, 3.0)),
-                dict(restarts=-1), dict(min_z=float("nan"))):
+                dict(window_tolerance=(0.5, float("inf"))), dict(restarts=-1),
+                dict(min_z=float("nan"))):
         with pytest.raises(ValueError, match=next(iter(bad))):
-            calib.calibrate(T0, [frame], CAMERA, **bad)
+            calib.Checks(**bad)
+    with pytest.raises(ValueError, match="calib.Checks"):
+        calib.calibrate(T0, [frame], CAMERA, checks={"restarts": 2})
 
 
 def test_restarts_name_the_axes_a_plane_leaves_free():
@@ -117,7 +121,8 @@ def test_restarts_name_the_axes_a_plane_leaves_free():
     ground = cam_points[:, 1] > 1.55  # the ground plane Y = 1.6 (camera frame)
     flat = dataclasses.replace(frame, points=frame.points[ground], rings=frame.rings[ground])
     fit = calib.calibrate(T, [flat], CAMERA, objective="stereo", stages=SYNTH_STAGES[1:],
-                          search_deg=0.0, restart_size=(0.3, 10.0))
+                          search_deg=0.0,
+                              checks=calib.Checks(restart_size=(0.3, 10.0), windows=False))
     assert not fit.trusted
     assert set(fit.verdict.undetermined) & {"x", "y"}, fit.verdict.undetermined
     assert "z" not in fit.verdict.undetermined, fit.verdict.undetermined

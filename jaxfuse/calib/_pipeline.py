@@ -27,6 +27,7 @@ from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_ed
 from ._refine import (AXES, CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation, status_message)
 from ._verdict import Check, Verdict, gain_z, mi_gain_z, spread_by_axis, undetermined_axes
+from ._views import WINDOWS, pose_change, window_columns
 
 __all__ = ["OBJECTIVES", "Calibration", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES",
            "calibrate", "default_stages", "resolve_objective"]
@@ -73,6 +74,47 @@ class Stage:
     max_steps: int = 50
     redescending: bool = False
     degenerate: float = 0.0
+
+
+@dataclass(frozen=True)
+class Checks:
+    """Settings of the verdict :func:`calibrate` gives its answer (see
+    :mod:`jaxfuse.calib._verdict`); angles in degrees, lengths in centimetres.
+
+    restarts: refinements of the last stages (the last one alone when the last two
+        share their settings) from the answer moved by ``restart_size`` (random axes
+        and directions, fixed seed); each start must fit significantly worse than the
+        answer and each must land within ``tolerance`` of it (0: not checked).
+    windows: refine again (the same stages as the restarts) on the left, centre and
+        right two-thirds of every image, from the answer; each must land within
+        ``window_tolerance`` (a scene whose parts disagree does not determine the pose).
+    min_z: the significance (jackknife z over image tiles) that "fits better" needs,
+        for the answer against the start and against each restart's start.
+    prior: the drift expected from the start ``(deg, cm)``; a larger change is not
+        trusted (None: not checked).
+    """
+
+    restarts: int = 4
+    restart_size: tuple[float, float] = (0.5, 5.0)
+    tolerance: tuple[float, float] = (0.2, 3.0)
+    windows: bool = True
+    window_tolerance: tuple[float, float] = (0.3, 15.0)
+    min_z: float = 2.0
+    prior: tuple[float, float] | None = None
+
+    def __post_init__(self):
+        if int(self.restarts) != self.restarts or self.restarts < 0:
+            raise ValueError(f"restarts must be a non-negative integer, got {self.restarts}")
+        for name in ("restart_size", "tolerance", "window_tolerance", "prior"):
+            pair = getattr(self, name)
+            if pair is None:
+                continue
+            if (len(pair) != 2 or not all(np.isfinite(v) and v >= 0 for v in pair)
+                    or not any(pair)):
+                raise ValueError(f"{name} must be (degrees, centimetres), both >= 0 and not "
+                                 f"both 0, got {pair!r}")
+        if not np.isfinite(self.min_z) or self.min_z < 0:
+            raise ValueError(f"min_z must be >= 0, got {self.min_z}")
 
 
 @dataclass(frozen=True)
@@ -133,15 +175,19 @@ def default_stages(objective: str) -> tuple[Stage, ...]:
     return STEREO_STAGES if "stereo" in objective else DEFAULT_STAGES
 
 
-def _select(points, T0, camera, margin=0.25):
-    """Points in front of the camera and near its field of view under ``T0``."""
+def _select(points, T0, camera, margin=0.25, columns=None):
+    """Points in front of the camera and near its field of view under ``T0``; with
+    ``columns`` ``(u0, u1)``, only those projecting into those image columns."""
     p = points @ T0[:3, :3].T + T0[:3, 3]
     z = p[:, 2]
     zs = np.where(z > 0.5, z, 1.0)
     u = float(camera.fx) * p[:, 0] / zs + float(camera.cx)
     v = float(camera.fy) * p[:, 1] / zs + float(camera.cy)
     mw, mh = margin * camera.width, margin * camera.height
-    return (z > 0.5) & (u > -mw) & (u < camera.width + mw) & (v > -mh) & (v < camera.height + mh)
+    keep = (z > 0.5) & (u > -mw) & (u < camera.width + mw) & (v > -mh) & (v < camera.height + mh)
+    if columns is not None:
+        keep &= (u >= columns[0]) & (u < columns[1])
+    return keep
 
 
 def _bucket(n: int) -> int:
@@ -230,7 +276,7 @@ def _compact(term: Term, T, camera, points, priority, at_most, at_least=0):
 
 
 def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, stereo_len=0,
-           stereo_points=8192):
+           stereo_points=8192, edge_len=0):
     """Terms of one stage, all frames pooled (leading frame axis), restricted to the
     points valid at ``T`` (stereo: on measured disparity, away from its holes).
     The stereo points are cut to those, at most ``stereo_points`` per frame (ranked by
@@ -238,7 +284,7 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
     subset), and padded to at least ``stereo_len`` (an earlier stage's length: later
     stages keep fewer points, and equal shapes share one compile); the edge points (a
     few thousand, and more of them come into view as the pose improves) keep the run's
-    selection, masked. ``edges``: per frame, for each of
+    selection, masked, padded to at least ``edge_len``. ``edges``: per frame, for each of
     :data:`ORIENTATIONS`, the lidar edges (found along rings, then across them) and
     the image's Canny edges of that orientation, measured on that orientation's map."""
     def loss(scale):
@@ -273,7 +319,7 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
     if "edges" in kind:
         sigma = max(stage.smooth, 1.0) * px
         pts, channel, dist = zip(*(_oriented(e, sigma, 3 * sigma + 5) for e in edges))
-        n = _bucket(max(len(p) for p in pts))
+        n = max(_bucket(max(len(p) for p in pts)), edge_len)
         data = EdgeData(jnp.asarray(_pad(pts, n)),
                         jnp.asarray(_pad([np.ones(len(p), bool) for p in pts], n, False)),
                         jnp.asarray(np.stack(dist)), jnp.asarray(_pad(channel, n, 0)))
@@ -287,11 +333,8 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
 def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
               stages=None, edge_weight: float = 1.0, edge_angle_deg: float = 20.0,
               search_deg: float = 3.0, stereo_bias=("offset", "column2"),
-              stereo_points: int = 8192, restarts: int = 4,
-              restart_size: tuple[float, float] = (0.5, 5.0),
-              tolerance: tuple[float, float] = (0.2, 3.0), min_z: float = 2.0,
-              prior: tuple[float, float] | None = None, hold_undetermined: bool = False,
-              progress=None) -> Calibration:
+              stereo_points: int = 8192, checks: Checks = Checks(),
+              hold_undetermined: bool = False, progress=None) -> Calibration:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) from ``frames`` (list of :class:`CalibFrame`)
     and judge the answer.
 
@@ -309,13 +352,11 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     pseudo-random subset of those valid (every start then fits the same number: one
     compile for all).
 
-    The verdict (:mod:`jaxfuse.calib._verdict`): the last stage converged; the answer
-    fits better than ``T0`` with significance ``z >= min_z``; ``restarts`` refinements
-    of the last stages (the last one alone when the last two share their settings)
-    from the answer moved by ``restart_size`` (degrees, cm; random axes and
-    directions, fixed seed) each start significantly worse (``z >= min_z``) and land
-    within ``tolerance`` (degrees, cm) of it (0 restarts: not checked); and, with a
-    ``prior`` (degrees, cm: the drift expected), the change from ``T0`` is within it.
+    The verdict (:mod:`jaxfuse.calib._verdict`, settings :class:`Checks`): the last
+    stage converged; the answer fits significantly better than ``T0``; restarts from
+    around the answer come back to it from starts that fit worse; the left, centre and
+    right parts of the scene, refined alone from the answer, stay near it; and the
+    change is within the user's ``prior`` drift.
     ``hold_undetermined``: the axes the restarts find undetermined (one plane of a
     planar lidar leaves some free) are held at ``T0`` and the others refined again,
     judged the same way; ``verdict.held`` names them.
@@ -333,36 +374,53 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         raise ValueError(f"edge_angle_deg must be within [0, 45] degrees, got {edge_angle_deg}")
     if int(stereo_points) != stereo_points or stereo_points < 1:
         raise ValueError(f"stereo_points must be a positive integer, got {stereo_points}")
-    _check_verdict_options(restarts, restart_size, tolerance, min_z, prior)
+    if not isinstance(checks, Checks):
+        raise ValueError(f"checks must be a calib.Checks, got {type(checks).__name__}")
     px = max(1.0, float(camera.fx) / 720.0)
     bias = _bias_mask(stereo_bias)
-    sel = [_select(np.asarray(f.points, np.float64), T0, camera) for f in frames]
+
+    def fit(T_start, stages, search_deg, progress=None, columns=None, lengths=(0, 0)):
+        sel = [_select(np.asarray(f.points, np.float64), T_start, camera, columns=columns)
+               for f in frames]
+        if kind == "mi":
+            return _calibrate_mi(T_start, frames, camera, sel, stages, px, progress, search_deg,
+                                 lengths[0])
+        return _calibrate_ls(T_start, kind, frames, camera, sel, stages, px, edge_weight,
+                             edge_angle_deg, bias, search_deg, int(stereo_points), progress,
+                             columns, lengths)
 
     def run(stages):
-        if kind == "mi":
-            return _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg)
-        return _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight,
-                             edge_angle_deg, bias, search_deg, int(stereo_points), progress)
+        return fit(T0, stages, search_deg, progress)
 
     result, fitted = run(stages)
-    judge = _Judge(kind, camera, fitted, restarts, restart_size, tolerance, min_z, prior)
-    verdict, ends = judge(T0, result)
+    judge = _Judge(kind, camera, fitted, checks, fit)
     held = _free_axes(stages, free=False)
-    if hold_undetermined and verdict.undetermined:
+    if hold_undetermined:
         # hold what the scene does not determine at the start, refine the rest again
-        held = tuple(a for a in AXES if a in held or a in verdict.undetermined)
+        T1 = np.asarray(result.T_cam_lidar, np.float64)
+        undetermined, probes = judge.probe_axes(T1)
+        held = tuple(a for a in AXES if a in held or a in undetermined)
         kept = tuple(a for a in AXES if a not in held)
-        if kept:
+        if not kept:
+            check = Check("axes", False, float(len(undetermined)), 0.0,
+                          "no axis is determined by these frames: " + probes)
+            return Calibration(T0, T0, kind, result, Verdict((check,), undetermined, held),
+                               np.zeros((0, 4, 4)))
+        if undetermined:
             stages = tuple(dataclasses.replace(st, free=tuple(a for a in kept if a in
                                                               _free_axes([st])))
                            for st in stages if set(kept) & set(_free_axes([st])))
             result, fitted = run(stages)
-            judge = _Judge(kind, camera, fitted, restarts, restart_size, tolerance, min_z,
-                           prior)
-            verdict, ends = judge(T0, result)
+            judge = _Judge(kind, camera, fitted, checks, fit)
+    verdict, ends = judge(T0, result)
     verdict = dataclasses.replace(verdict, held=held)
     return Calibration(np.asarray(result.T_cam_lidar, np.float64), T0, kind, result, verdict,
                        ends)
+
+
+def _searched(stage) -> tuple[str, ...]:
+    """The rotation axes the grid search before ``stage`` covers: those it refines."""
+    return tuple(a for a in ROTATION_AXES if a in _free_axes([stage]))
 
 
 def _free_axes(stages, *, free: bool = True) -> tuple[str, ...]:
@@ -371,42 +429,31 @@ def _free_axes(stages, *, free: bool = True) -> tuple[str, ...]:
     return tuple(a for a in AXES if (a in on) == free)
 
 
-def _check_verdict_options(restarts, restart_size, tolerance, min_z, prior):
-    if int(restarts) != restarts or restarts < 0:
-        raise ValueError(f"restarts must be a non-negative integer, got {restarts}")
-    for name, pair in (("restart_size", restart_size), ("tolerance", tolerance),
-                       ("prior", prior)):
-        if pair is None:
-            continue
-        if len(pair) != 2 or not all(np.isfinite(v) and v >= 0 for v in pair) or not any(pair):
-            raise ValueError(f"{name} must be (degrees, centimetres), both >= 0 and not both "
-                             f"0, got {pair!r}")
-    if not np.isfinite(min_z) or min_z < 0:
-        raise ValueError(f"min_z must be >= 0, got {min_z}")
-
-
 def _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight, edge_angle_deg,
-                  bias, search_deg, stereo_points, progress):
+                  bias, search_deg, stereo_points, progress, columns=None, lengths=(0, 0)):
     """The least-squares stages; returns the last stage's result (relative to ``T0``)
-    and ``[(stage, terms)]`` of every stage, for the verdict's restarts."""
+    and ``[(stage, terms)]`` of every stage, for the verdict's restarts. ``columns``:
+    the edges too only where they project into those image columns at ``T0`` (the
+    verdict's windows); ``lengths``: the least padded lengths of the stereo and edge
+    terms (a window padded to the whole frame's lengths reuses its compiled solve)."""
     edges = None
     if "edges" in kind:
         edges = []
         for f in frames:
             lidar = lidar_edges(f.points, f.rings, intensity=f.intensity, split=True)
             image = _canny(f.image, ORIENTATIONS, blur=px, angle_deg=edge_angle_deg)
-            edges.append([(e[_select(e.astype(np.float64), T0, camera)], m)
+            edges.append([(e[_select(e.astype(np.float64), T0, camera, columns=columns)], m)
                           for e, m in zip(lidar, image)])
     T = jnp.asarray(T0, jnp.float32)
-    stereo_len = 0
+    stereo_len, edge_len = lengths
     fitted = []
     for i, stage in enumerate(stages):
         terms = _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera,
-                       stereo_len, stereo_points)
+                       stereo_len, stereo_points, edge_len)
         stereo_len = terms[0].data.mask.shape[-1] if "stereo" in kind else 0
-        if i == 0 and search_deg > 0:
+        if i == 0 and search_deg > 0 and _searched(stage):
             T, _ = search_rotation(T, eqx.Partial(_search_score, tuple(terms), camera),
-                                   span_deg=search_deg)
+                                   span_deg=search_deg, axes=_searched(stage))
         result = refine(T, terms, camera, free=stage.free, max_steps=stage.max_steps,
                         degenerate=stage.degenerate)
         T = result.T_cam_lidar
@@ -418,23 +465,26 @@ def _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight, edge_a
 
 
 class _Judge:
-    """The verdict's checks on one refinement (see :func:`calibrate`); ``fitted`` holds
-    ``(stage, terms)`` (MI: ``(stage, MIData)``) of every stage."""
+    """The verdict's checks on one refinement (see :class:`Checks`). ``fitted`` holds
+    ``(stage, terms)`` (MI: ``(stage, MIData)``) of every stage; ``fit(T_start,
+    stages, search_deg, columns=, lengths=)`` refines again (the windows)."""
 
-    def __init__(self, kind, camera, fitted, restarts, restart_size, tolerance, min_z, prior):
-        self.kind, self.camera, self.fitted = kind, camera, fitted
-        self.restarts, self.restart_size = int(restarts), restart_size
-        self.tolerance, self.min_z, self.prior = tolerance, float(min_z), prior
+    def __init__(self, kind, camera, fitted, checks: Checks, fit):
+        self.kind, self.camera, self.fitted, self.checks = kind, camera, fitted, checks
+        self.fit = fit
 
     def __call__(self, T0, result) -> tuple[Verdict, np.ndarray]:
         T1 = np.asarray(result.T_cam_lidar, np.float64)
         checks = [self._solver(result), self._gain(T0, T1, result)]
         ends = np.zeros((0, 4, 4))
         undetermined = ()
-        if self.restarts and int(result.status) < 2:
+        usable = int(result.status) < 2
+        if self.checks.restarts and usable:
             check, ends, undetermined = self._restarts(T1)
             checks.append(check)
-        if self.prior is not None:
+        if self.checks.windows and usable:
+            checks.append(self._windows(T1))
+        if self.checks.prior is not None:
             checks.append(self._prior(T0, T1))
         return Verdict(tuple(checks), undetermined), ends
 
@@ -450,21 +500,19 @@ class _Judge:
         return gain_z(T_from, T_to, data, self.camera)[1]
 
     def _gain(self, T0, T1, result) -> Check:
-        z = self._z(T0, T1)
-        return Check("gain", z >= self.min_z, z, self.min_z,
+        z, need = self._z(T0, T1), self.checks.min_z
+        return Check("gain", z >= need, z, need,
                      f"cost {float(result.cost_initial):.4f} -> {float(result.cost):.4f}, "
-                     f"better than the start by z = {z:.1f} (needs {self.min_z:g})")
+                     f"better than the start by z = {z:.1f} (needs {need:g})")
 
     def _prior(self, T0, T1) -> Check:
-        from ._spread import pose_change
-
+        prior = self.checks.prior
         deg, cm = pose_change(T0, T1)
-        ok = deg <= self.prior[0] and cm <= self.prior[1]
-        return Check("prior", ok, max(deg / max(self.prior[0], 1e-12),
-                                      cm / max(self.prior[1], 1e-12)), 1.0,
-                     f"changed {deg:.2f} deg / {cm:.1f} cm "
-                     f"({'within' if ok else 'beyond'} the prior {self.prior[0]:g} deg / "
-                     f"{self.prior[1]:g} cm)")
+        ok = deg <= prior[0] and cm <= prior[1]
+        return Check("prior", ok, max(deg / max(prior[0], 1e-12), cm / max(prior[1], 1e-12)),
+                     1.0, f"changed {deg:.2f} deg / {cm:.1f} cm "
+                          f"({'within' if ok else 'beyond'} the prior {prior[0]:g} deg / "
+                          f"{prior[1]:g} cm)")
 
     def _restart_stages(self):
         """The stages a restart reruns: the last two, or the last alone when the two share
@@ -488,27 +536,84 @@ class _Judge:
 
     def _restarts(self, T1):
         which = self._restart_stages()
-        free = np.zeros(6, bool)
-        for stage, _ in which:
-            free |= np.array([stage.free is None or a in stage.free for a in AXES])
+        free = np.array([a in _free_axes([st for st, _ in which]) for a in AXES])
         rng = np.random.default_rng(0)
+        n, size, (deg_tol, cm_tol) = self.checks.restarts, self.checks.restart_size, \
+            self.checks.tolerance
         starts, ends, zs = [], [], []
-        for _ in range(self.restarts):
-            starts.append(_moved(T1, rng, free, *self.restart_size))
+        for _ in range(n):
+            starts.append(_moved(T1, rng, free, *size))
             ends.append(self._restart(starts[-1], which))
             zs.append(self._z(starts[-1], T1))
         worst, deg, cm = spread_by_axis(T1, ends)
-        deg_tol, cm_tol = self.tolerance
         undetermined = undetermined_axes(worst, deg_tol, cm_tol)
-        z = float(min(zs))
-        ok = deg <= deg_tol and cm <= cm_tol and z >= self.min_z
+        z, need = float(min(zs)), self.checks.min_z
+        ok = deg <= deg_tol and cm <= cm_tol and z >= need
         where = f", along {'/'.join(undetermined)}" if undetermined else ""
-        size = self.restart_size
-        message = (f"{self.restarts} restarts from {size[0]:g} deg / {size[1]:g} cm away landed "
-                   f"within {deg:.2f} deg / {cm:.1f} cm{where} (tolerance {deg_tol:g} deg / "
-                   f"{cm_tol:g} cm), their starts worse by z >= {z:.1f} (needs {self.min_z:g})")
+        message = (f"{n} restarts from {size[0]:g} deg / {size[1]:g} cm away landed within "
+                   f"{deg:.2f} deg / {cm:.1f} cm{where} (tolerance {deg_tol:g} deg / "
+                   f"{cm_tol:g} cm), their starts worse by z >= {z:.1f} (needs {need:g})")
         value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12))
         return Check("restarts", ok, value, 1.0, message), np.stack(ends), undetermined
+
+    def probe_axes(self, T1) -> tuple[tuple[str, ...], str]:
+        """The axes the last stages do not determine, one probe per refined axis: moved
+        by ``restart_size`` along that axis alone (signs alternating), refined with every
+        axis free, does it come back within ``tolerance``? Returns the undetermined axes
+        and a line with each axis's return error (cm, deg)."""
+        which = self._restart_stages()
+        size, tol = self.checks.restart_size, self.checks.tolerance
+        undetermined, parts = [], []
+        for i, axis in enumerate(a for a in AXES if a in _free_axes([st for st, _ in which])):
+            k = AXES.index(axis)
+            delta = np.zeros(6)
+            rotation = k >= 3
+            delta[k] = (-1) ** i * (np.radians(size[0]) if rotation else size[1] / 100.0)
+            start = np.asarray(jnp.asarray(T1, jnp.float32)
+                               @ se3_exp(jnp.asarray(delta, jnp.float32)), np.float64)
+            end = self._restart(start, which)
+            off = spread_by_axis(T1, [end])[0][k]
+            off = np.degrees(off) if rotation else 100.0 * off
+            if off > (tol[0] if rotation else tol[1]):
+                undetermined.append(axis)
+            parts.append(f"{axis} {off:.2f}")
+        line = (f"probes moved {size[0]:g} deg / {size[1]:g} cm along each axis came back within "
+                + ", ".join(parts) + f" (cm, deg; tolerance {tol[1]:g} cm / {tol[0]:g} deg)")
+        return tuple(undetermined), line
+
+    def _lengths(self):
+        """The padded lengths of the restart stages' terms (stereo, edges; MI: points)."""
+        _, data = self._restart_stages()[0]
+        if self.kind == "mi":
+            return (data.mask.shape[-1], 0)
+        lengths = [0, 0]
+        for term in data:
+            lengths[term.objective is edge_residuals] = term.data.mask.shape[-1]
+        return tuple(lengths)
+
+    def _windows(self, T1) -> Check:
+        stages = [stage for stage, _ in self._restart_stages()]
+        deg_tol, cm_tol = self.checks.window_tolerance
+        moved, failed = [], []
+        for name, (x0, w) in window_columns(self.camera.width, 2 / 3).items():
+            # the points that project into the window at the answer, on the whole image
+            # (shapes as the whole frame's: no new compile)
+            result, _ = self.fit(T1, stages, 0.0, columns=(x0, x0 + w),
+                                 lengths=self._lengths())
+            if int(result.status) >= 2:
+                failed.append(f"{name}: {status_message(result.status)}")
+                continue
+            moved.append((name, *pose_change(T1, np.asarray(result.T_cam_lidar, np.float64))))
+        deg = max((m[1] for m in moved), default=0.0)
+        cm = max((m[2] for m in moved), default=0.0)
+        ok = not failed and deg <= deg_tol and cm <= cm_tol
+        parts = ", ".join(f"{n} {a:.2f} deg / {b:.1f} cm" for n, a, b in moved)
+        message = (f"the {'/'.join(WINDOWS)} two-thirds of the scene, refined alone from the "
+                   f"answer, moved {parts or 'nowhere'}"
+                   + (f"; {'; '.join(failed)}" if failed else "")
+                   + f" (tolerance {deg_tol:g} deg / {cm_tol:g} cm)")
+        value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12), float(bool(failed)) * 2)
+        return Check("windows", ok, value, 1.0, message)
 
 
 def _moved(T, rng, free, deg, cm):
@@ -566,9 +671,10 @@ def _relative_to(result: CalibResult, T0, cost_initial) -> CalibResult:
     return eqx.tree_at(lambda r: (r.cost_initial, r.tangent), result, (cost_initial, delta))
 
 
-def _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg):
+def _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg, length=0):
     """The mutual-information stages (one frame); returns the last result (relative to
-    ``T0``, cost = -MI) and ``[(stage, MIData)]`` of every stage."""
+    ``T0``, cost = -MI) and ``[(stage, MIData)]`` of every stage (points padded to at
+    least ``length``)."""
     if len(frames) != 1:
         raise ValueError("the 'mi' objective takes one frame")
     f, s = frames[0], sel[0]
@@ -580,12 +686,13 @@ def _calibrate_mi(T0, frames, camera, sel, stages, px, progress, search_deg):
         grey = to_grey(f.image, "image").astype(np.float32) / 255.0
         sigma = max(stage.smooth, 1.0) * px
         grey = cv2.GaussianBlur(grey, (0, 0), sigma)
-        n = _bucket(int(s.sum()))
+        n = max(_bucket(int(s.sum())), length)
         data = MIData(jnp.asarray(_pad([np.asarray(f.points, np.float32)[s]], n)[0]),
                       jnp.asarray(_pad([np.ones(int(s.sum()), bool)], n, False)[0]),
                       jnp.asarray(_pad([np.clip(inten / hi, 0, 1)], n)[0]), jnp.asarray(grey))
-        if i == 0 and search_deg > 0:
-            T, _ = search_rotation(T, eqx.Partial(_neg_mi, data, camera), span_deg=search_deg)
+        if i == 0 and search_deg > 0 and _searched(stage):
+            T, _ = search_rotation(T, eqx.Partial(_neg_mi, data, camera), span_deg=search_deg,
+                                   axes=_searched(stage))
         result = refine_mutual_information(T, data, camera, free=stage.free,
                                            max_steps=2 * stage.max_steps)
         T = result.T_cam_lidar

@@ -14,13 +14,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import lineax as lx
 import optimistix as optx
 
 from ..geometry import PinholeCamera, se3_exp
 from ._losses import L2
 from ._objectives import MIData, mutual_information
 
-__all__ = ["AXES", "STATUS", "CalibResult", "Term", "cost", "refine",
+__all__ = ["AXES", "STATUS", "CalibResult", "Term", "cost", "default_solver", "refine",
            "refine_mutual_information", "search_rotation", "status_message"]
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -162,13 +163,23 @@ def _solve(T0, terms, camera, solver, free, max_steps, min_points, degenerate):
     return CalibResult(T, delta, c0, c1, n, cov, std, status, sol.stats["num_steps"], held)
 
 
+def default_solver():
+    """Levenberg-Marquardt (``rtol=1e-5, atol=1e-7``) solving each damped step by Cholesky
+    on the 6x6 normal equations instead of QR of the Jacobian: the same answers, about
+    12 % faster with stereo. (Dogleg is faster still, but along a direction the scene
+    does not determine it strides metres where the damped steps stay put, and the
+    verdict's restarts name those directions by how far they move.)"""
+    return optx.LevenbergMarquardt(rtol=1e-5, atol=1e-7,
+                                   linear_solver=lx.Normal(lx.Cholesky()))
+
+
 def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solver=None,
            max_steps: int = 50, min_points: int = 30, degenerate: float = 0.0) -> CalibResult:
     """Refine ``T0`` (``(4, 4)`` lidar -> camera) by robust least squares over ``terms``.
 
     ``free``: tangent axes to refine (names from :data:`AXES`, e.g. ``("y", "rx",
     "rz")``); the others stay at ``T0``'s value. ``solver``: an optimistix
-    least-squares solver (default ``LevenbergMarquardt(rtol=1e-5, atol=1e-7)``).
+    least-squares solver (default :func:`default_solver`).
     Fewer than ``min_points`` valid residuals at the end gives status 3.
     ``degenerate`` > 0 holds at ``T0`` every direction of the tangent (in units of 1 cm
     and 0.1 degree) whose Gauss-Newton information at the start is below
@@ -182,7 +193,7 @@ def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solve
         raise ValueError(f"T0 must have shape (4, 4), got {T0.shape}")
     if not terms:
         raise ValueError("refine needs at least one Term")
-    solver = solver if solver is not None else optx.LevenbergMarquardt(rtol=1e-5, atol=1e-7)
+    solver = solver if solver is not None else default_solver()
     return _solve(T0, tuple(terms), camera, solver, _free_mask(free), int(max_steps),
                   int(min_points), jnp.float32(degenerate))
 
@@ -241,19 +252,24 @@ def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=N
 
 
 def search_rotation(T0, score: Callable, *, span_deg: float = 3.0, step_deg: float = 0.75,
-                    chunk: int = 64):
+                    chunk: int = 64, axes=("rx", "ry", "rz")):
     """Best rotation on a grid around ``T0``: a coarse global step before local refinement.
 
     Evaluates ``score(T) -> scalar`` (lower is better; pure JAX) at
-    ``T0 @ se3_exp((0, 0, 0, w))`` for every ``w`` on a cubic grid of ``+-span_deg`` in
-    steps of ``step_deg`` (``(2 span/step + 1)^3`` poses, ``chunk`` at a time), and
-    returns ``(T_best, score_best)``. Rotation errors of a few degrees move projected
-    points by tens of pixels, beyond the basin of a local solver; translation errors of
-    centimetres do not, and are left to the local refinement.
+    ``T0 @ se3_exp((0, 0, 0, w))`` for every ``w`` on a grid of ``+-span_deg`` in steps of
+    ``step_deg`` over the rotation ``axes`` (the others 0; all three: ``(2 span/step +
+    1)^3`` poses, ``chunk`` at a time), and returns ``(T_best, score_best)``. Rotation
+    errors of a few degrees move projected points by tens of pixels, beyond the basin of
+    a local solver; translation errors of centimetres do not, and are left to the local
+    refinement.
     """
+    bad = [a for a in axes if a not in AXES[3:]]
+    if bad or not axes:
+        raise ValueError(f"axes must name rotation axes from {AXES[3:]}, got {axes!r}")
     half = int(round(span_deg / step_deg))
-    axis = np.arange(-half, half + 1) * np.deg2rad(step_deg)
-    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    steps = np.arange(-half, half + 1) * np.deg2rad(step_deg)
+    grid = np.stack(np.meshgrid(*[steps if a in axes else np.zeros(1) for a in AXES[3:]],
+                                indexing="ij"), -1).reshape(-1, 3)
     return _search(jnp.asarray(T0, jnp.float32), score, jnp.asarray(grid, jnp.float32),
                    int(chunk))
 

@@ -9,48 +9,15 @@ and it moves with the scene. Refining again on column windows of the same frames
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..geometry import PinholeCamera
-from ._pipeline import CalibFrame, calibrate
+from ._pipeline import Checks, calibrate
+from ._views import crop_columns, pose_change, window_columns
 
-__all__ = ["WINDOWS", "SceneSpread", "crop_columns", "pose_change", "scene_spread",
-           "window_columns"]
-
-WINDOWS = ("left", "centre", "right")
-
-
-def crop_columns(frame: CalibFrame, camera: PinholeCamera, x0: int, width: int):
-    """``(frame, camera)`` cut to image columns ``x0 .. x0 + width``; the principal
-    point moves with the cut, disparity values are unchanged (pixels)."""
-    if not 0 <= x0 < x0 + width <= camera.width:
-        raise ValueError(f"columns {x0}..{x0 + width} are not inside the image's "
-                         f"0..{camera.width}")
-    cut = PinholeCamera(fx=camera.fx, fy=camera.fy, cx=float(camera.cx) - x0, cy=camera.cy,
-                        width=width, height=camera.height)
-    cols = slice(x0, x0 + width)
-    disparity = (None if frame.disparity is None
-                 else np.ascontiguousarray(frame.disparity[:, cols]))
-    return dataclasses.replace(frame, image=np.ascontiguousarray(frame.image[:, cols]),
-                               disparity=disparity), cut
-
-
-def window_columns(width: int, fraction: float) -> dict[str, tuple[int, int]]:
-    """``{name: (x0, w)}`` of the left, centre and right windows ``fraction`` of
-    ``width`` wide."""
-    w = round(fraction * width)
-    return dict(zip(WINDOWS, ((0, w), ((width - w) // 2, w), (width - w, w))))
-
-
-def pose_change(T0, T1) -> tuple[float, float]:
-    """Rotation (degrees) and translation (cm) of ``T0^-1 T1``."""
-    D = np.linalg.solve(np.asarray(T0, np.float64), np.asarray(T1, np.float64))
-    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
-    return float(angle), float(100 * np.linalg.norm(D[:3, 3]))
-
+__all__ = ["SceneSpread", "scene_spread"]
 
 @dataclass(frozen=True)
 class SceneSpread:
@@ -89,7 +56,7 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
     for name, (x0, w) in window_columns(camera.width, fraction).items():
         cut = [crop_columns(f, camera, x0, w) for f in frames]
         fit = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
-                        search_deg=0.0, restarts=0, **options)
+                        search_deg=0.0, checks=Checks(restarts=0, windows=False), **options)
         poses[name] = fit.T_cam_lidar
         failed = int(fit.result.status) >= 2  # solver failed, or too few points in the window
         windows[name] = (np.nan, np.nan) if failed else pose_change(T, poses[name])

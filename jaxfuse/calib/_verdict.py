@@ -29,6 +29,7 @@ import numpy as np
 from ..geometry import PinholeCamera, project, transform_points
 from ._objectives import mutual_information
 from ._refine import AXES, _term_residuals
+from ._views import pose_change
 
 __all__ = ["Check", "Verdict", "gain_z", "mi_gain_z", "point_losses", "spread_by_axis",
            "undetermined_axes"]
@@ -168,8 +169,6 @@ def spread_by_axis(T_ref, poses) -> tuple[np.ndarray, float, float]:
     """How far ``poses`` (``(K, 4, 4)``) lie from ``T_ref``: the largest ``|delta|`` per
     tangent axis of ``T_ref^-1 T`` (lidar frame; metres, radians), and the largest
     rotation (deg) and translation (cm) of any pose."""
-    from ._spread import pose_change
-
     T_ref = np.asarray(T_ref, np.float64)
     worst = np.zeros(6)
     deg = cm = 0.0

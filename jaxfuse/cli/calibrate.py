@@ -106,17 +106,17 @@ def _kitti_frames(args):
     stereo = {"auto": None, "stereo+edges": None, "edges": False, "mi": False}.get(
         args.objective, True)
     frames, camera, T0, first = [], None, None, None
-    for n, (folder, fid) in enumerate(sources, 1):
-        print(f"loading frame {fid} ({n}/{len(sources)})", file=sys.stderr)
+    for n, ((folder, fid), given) in enumerate(zip(sources, args.frame), 1):
+        print(f"loading frame {given} ({n}/{len(sources)})", file=sys.stderr)
         use_right = _has_right(folder, fid) if stereo is None else stereo
         cf, cam, T, raw = calib.from_kitti(folder, fid, stereo=use_right,
                                            scan_elevation=args.scan_elevation)
         if camera is None:
             camera, T0, first = cam, T, (folder, raw)
         elif (cam.width, cam.height) != (camera.width, camera.height):
-            raise CLIError(f"frame {fid}: image size differs from frame {args.frame[0]}")
+            raise CLIError(f"frame {given}: image size differs from frame {args.frame[0]}")
         elif not _same_calibration(cf, cam, T, frames, camera, T0):
-            raise CLIError(f"frame {fid}: its calibration (P2, P3, R0_rect or Tr_velo_to_cam) "
+            raise CLIError(f"frame {given}: its calibration (P2, P3, R0_rect or Tr_velo_to_cam) "
                            f"differs from frame {args.frame[0]}'s; frames refined together "
                            "must share one (KITTI frames of one recording day): refine the "
                            "others in a separate call")
@@ -202,7 +202,8 @@ def run(args) -> int:
                        for st in calib.default_stages(objective))
     planar = args.scan_elevation is not None
     fit = calib.calibrate(T0, frames, camera, objective=objective, stages=stages,
-                          prior=args.prior, hold_undetermined=planar, progress=progress)
+                          checks=calib.Checks(prior=args.prior), hold_undetermined=planar,
+                          progress=progress)
     result, used = fit.result, fit.objective
     if int(result.status) == 3:
         raise CLIError(f"too few lidar points project into the image ({int(result.num_points)}); "
