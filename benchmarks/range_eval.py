@@ -8,8 +8,15 @@ points that got a prediction), for copying the nearest ring, linear interpolatio
 the paper's method (no filter, and its std filter at 1 m), and the robust method;
 then the accuracy/coverage curve over the threshold for paper and robust.
 
-Scans: KITTI HDL-64 ``.bin`` (rings from scan order) and the OpenCalib 64-beam
-``.pcd``: 64 -> 16 -> x4; Ouster OS1-32: 32 -> 16 -> x2; VLP-16 ``.pcd``: 16 -> 8 -> x2.
+Scans: KITTI HDL-64 ``.bin`` (rings from scan order), the FOV-cropped KITTI scan of
+``kitti/object_fov`` (its 46 lasers in the camera's view) and the OpenCalib 64-beam
+``.pcd``: every 4th ring, x4; Ouster OS1-32: 32 -> 16 -> x2; VLP-16 ``.pcd``: 16 -> 8 -> x2.
+
+``--curve`` scores each method as a curve of MAE against coverage over its threshold
+(paper: std 0.25-4 m and no filter; robust: its own ``max_std``) for every choice of
+kept rings, and compares them at matched coverage (:func:`matched`): the largest ratio
+of robust's MAE to paper's over the coverages both reach, the default's coverage
+against paper at 1 m, and robust's reach against plain bilinear's coverage.
 
 Columns: ``native`` (the default) gives each scan one column per firing of a laser,
 the smallest power of two at least the largest number of returns of any ring (KITTI,
@@ -52,6 +59,10 @@ def load_scans(data: Path) -> dict:
     if kitti.exists():
         scan = read_velodyne_bin(kitti)
         scans["KITTI HDL-64"] = (np.ascontiguousarray(scan[:, :3]), recover_rings(scan), 4)
+    cropped = data / "kitti/object_fov/testing/velodyne/000002.bin"
+    if cropped.exists():
+        scan = read_velodyne_bin(cropped)
+        scans["KITTI cropped"] = (np.ascontiguousarray(scan[:, :3]), recover_rings(scan), 4)
     opencalib = data / "opencalib/auto_calib/calib.pcd"
     if opencalib.exists():
         cloud = read_pcd(opencalib)
@@ -137,6 +148,96 @@ def phases(scans: dict, cols: str) -> list[str]:
     return lines
 
 
+PAPER_CURVE = (0.25, 0.5, 1.0, 2.0, 4.0, None)     # std (m); None: no filter
+ROBUST_CURVE = (0.1, 0.2, 0.3, 0.6, 1.0, 2.0, 4.0, 10.0, 100.0)
+
+
+def curves(points, ring, every: int, cols: int, *, phase: int = 0) -> dict:
+    """MAE and coverage of paper and robust over their thresholds, of the robust default
+    and of plain bilinear (``linear``), for one choice of kept rings."""
+    kept, row, rows, held = hold_out(points, ring, every, phase=phase)
+    image = jax.jit(lambda p, r: ri.from_points(p, ring=r, rows=rows, cols=cols))(kept, row)
+    run = jax.jit(lambda im, method, max_std: ri.to_points(
+        ri.upsample(im, factor=every, max_std=max_std, method=method)), static_argnums=(1, 2))
+    return {"paper": [dict(max_std=t, **score(*run(image, "paper", t), held))
+                      for t in PAPER_CURVE],
+            "robust": [dict(max_std=t, **score(*run(image, "robust", t), held))
+                       for t in ROBUST_CURVE],
+            "default": score(*run(image, "robust", None), held),
+            "paper_1m": score(*run(image, "paper", 1.0), held),
+            "linear": score(*run(image, "linear", None), held)}
+
+
+def _mae_at(curve, coverage):
+    """MAE of a curve (points ``{coverage, mae}``) at ``coverage``, linear between its
+    points in coverage; None outside the coverages it reaches."""
+    pts = sorted((c["coverage"], c["mae"]) for c in curve if np.isfinite(c["mae"]))
+    cov = np.array([p[0] for p in pts])
+    if len(cov) == 0 or not cov[0] <= coverage <= cov[-1]:
+        return None
+    return float(np.interp(coverage, cov, [p[1] for p in pts]))
+
+
+def matched(c: dict, *, samples: int = 50) -> dict:
+    """Robust against paper at matched coverage: ``worst_ratio`` (the largest ratio of
+    robust's MAE to paper's over the coverages both curves reach), the default's
+    coverage minus paper's at 1 m, and the reach (robust's highest coverage minus
+    bilinear's, and whether robust's MAE there is below the paper curve's, or below
+    paper's at its own highest coverage where paper does not reach that far)."""
+    def span(curve):
+        cov = [p["coverage"] for p in curve if np.isfinite(p["mae"])]
+        return min(cov), max(cov)
+
+    (p_lo, p_hi), (r_lo, r_hi) = span(c["paper"]), span(c["robust"])
+    lo, hi = max(p_lo, r_lo), min(p_hi, r_hi)
+    ratios = [(_mae_at(c["robust"], x) / _mae_at(c["paper"], x), x)
+              for x in np.linspace(lo, hi, samples)] if lo <= hi else []
+    worst = max(ratios) if ratios else (None, None)
+    top = max((p for p in c["robust"] if np.isfinite(p["mae"])), key=lambda p: p["coverage"])
+    paper_there = _mae_at(c["paper"], top["coverage"])
+    if paper_there is None:  # beyond paper's reach: its most covering point
+        paper_there = max(c["paper"], key=lambda p: p["coverage"])["mae"]
+    return {"worst_ratio": worst[0], "worst_at_coverage": worst[1],
+            "overlap": [lo, hi] if lo <= hi else None,
+            "default_coverage": c["default"]["coverage"],
+            "default_vs_paper_1m": c["default"]["coverage"] - c["paper_1m"]["coverage"],
+            "reach": top["coverage"], "reach_vs_linear": top["coverage"] - c["linear"]["coverage"],
+            "reach_mae": top["mae"], "paper_mae_at_reach": paper_there}
+
+
+def curve_report(scans: dict, cols: str) -> tuple[list[str], dict]:
+    """One line per scan and phase, and a summary per scan (worst over phases)."""
+    lines = [f"\nMAE vs coverage, {cols} columns: worst robust/paper MAE ratio at matched "
+             "coverage | default coverage - paper(1 m) | reach - bilinear (robust MAE vs paper "
+             "there)"]
+    out = {}
+    for name, (points, ring, every) in scans.items():
+        n = _resolve(cols, ring)
+        per = []
+        for phase in range(every):
+            c = curves(points, ring, every, n, phase=phase)
+            m = matched(c)
+            per.append({"curves": c, **m})
+            ratio = "n/a" if m["worst_ratio"] is None else f"{m['worst_ratio']:.2f}"
+            lines.append(f"{name} phase {phase}: ratio {ratio} (at {m['worst_at_coverage'] or 0:.3f})"
+                         f" | default {m['default_coverage']:.3f} ({m['default_vs_paper_1m']:+.3f})"
+                         f" | reach {m['reach']:.3f} ({m['reach_vs_linear']:+.3f}; MAE "
+                         f"{m['reach_mae']:.3f} vs paper {m['paper_mae_at_reach']:.3f})")
+        ratios = [p["worst_ratio"] for p in per if p["worst_ratio"] is not None]
+        out[name] = {"phases": per, "worst_ratio": max(ratios) if ratios else None,
+                     "worst_default_vs_paper_1m": min(p["default_vs_paper_1m"] for p in per),
+                     "worst_reach_vs_linear": min(p["reach_vs_linear"] for p in per),
+                     "reach_below_paper": all(p["reach_mae"] <= p["paper_mae_at_reach"]
+                                              for p in per)}
+        s = out[name]
+        lines.append(f"{name}: worst over phases: ratio "
+                     + ("n/a" if s["worst_ratio"] is None else f"{s['worst_ratio']:.2f}")
+                     + f", default - paper(1 m) {s['worst_default_vs_paper_1m']:+.3f}, reach - "
+                     f"bilinear {s['worst_reach_vs_linear']:+.3f}, reach below paper: "
+                     f"{s['reach_below_paper']}")
+    return lines, out
+
+
 def _fmt_table(name, res) -> str:
     lines = [f"\n{name}: keep every {res['factor']}th ring ({res['kept_rings']} rings), "
              f"x{res['factor']}, {res['cols']} columns, "
@@ -164,6 +265,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--phases", action="store_true",
                     help="also score every choice of kept rings (1st, 2nd, ... of each n)")
+    ap.add_argument("--curve", action="store_true",
+                    help="MAE against coverage over the thresholds, every ring phase, and "
+                         "robust against paper at matched coverage (replaces the tables)")
     args = ap.parse_args(argv)
     bad = [c for c in args.cols.split(",") if c != "native" and not c.isdigit()]
     if bad:
@@ -173,6 +277,14 @@ def main(argv=None) -> int:
         print(f"no scans found under {args.data}", file=sys.stderr)
         return 2
     results = {}
+    if args.curve:
+        for cols in args.cols.split(","):
+            lines, results[cols] = curve_report(scans, cols)
+            print("\n".join(lines), flush=True)
+        if args.json:
+            from jaxfuse._atomic import write_json
+            write_json(args.json, results)
+        return 0
     for cols in args.cols.split(","):
         for name, (points, ring, every) in scans.items():
             res = evaluate(points, ring, every, _resolve(cols, ring))

@@ -18,7 +18,11 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
         assert z["frames"].tolist() == ["000000"]
         stereo, depth = z["depth_stereo"], z["depth"]
         assert stereo.shape == depth.shape == (1, 375, 1242) and depth.dtype == np.float32
-        np.testing.assert_array_equal(np.isnan(depth), np.isnan(stereo))
+        # NaN where the stereo was invalid, or where the correction put the pixel beyond
+        # --max-depth (counted; on this clean frame none)
+        lost = np.isfinite(stereo) & np.isnan(depth)
+        assert z["beyond_range"].tolist() == [int(lost.sum())] == [0]
+        np.testing.assert_array_equal(np.isnan(depth) & ~lost, np.isnan(stereo))
         assert z["coeffs"].shape == (1, 3) and z["status"].tolist() == [0]
         alpha, beta, gamma = z["coeffs"][0]
         # clean stereo: a small correction (gamma: about 1 px of disparity at the border)
@@ -52,7 +56,13 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
 
     before, after = median_error(inp.depth), median_error(np.asarray(res.depth))
     assert after < 0.5 * before
-    assert not (np.isfinite(inp.depth) & ~np.isfinite(np.asarray(res.depth))).any()
+    # pixels lost only where the correction put them beyond range: counted, at most 1 %,
+    # and only where the stereo itself put them far beyond the lidar's 60 m
+    out = np.asarray(res.depth)
+    lost = np.isfinite(inp.depth) & ~np.isfinite(out)
+    assert int(res.beyond_range) == int(lost.sum()) <= 0.01 * np.isfinite(inp.depth).sum()
+    assert not lost.any() or inp.depth[lost].min() > 60.0
+    assert np.nanmax(out) < 1000.0
 
 
 def test_ring_selection(kitti_root):

@@ -448,3 +448,29 @@ def test_cli_upsample_bad_input(tmp_path, capsys):
         assert code == 2, err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "o.npz").exists()
+
+
+def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
+    """Two points, one ring, one azimuth: each gets one line, exit 2 and no output (a
+    2-point PCD without a ring field used to give exit 0 and an empty cloud)."""
+    from jaxfuse.io import write_pcd
+
+    az = np.radians(np.linspace(-30, 30, 40))
+    cases = {
+        "two points": (np.array([[5.0, 0.0, 0.0], [5.0, 1.0, -0.4]]), None,
+                       "no two neighbouring rings"),
+        "one ring": (np.c_[5 * np.cos(az), 5 * np.sin(az), np.zeros(40)], np.zeros(40, int),
+                     "1 ring"),
+        "one azimuth": (np.c_[np.full(40, 5.0), np.zeros(40), np.linspace(-1, 1, 40)],
+                        np.arange(40) // 10, "one azimuth"),
+    }
+    for name, (points, ring, message) in cases.items():
+        path = tmp_path / f"{name.replace(' ', '_')}.pcd"
+        fields = {} if ring is None else {"ring": ring.astype(np.uint16)}
+        write_pcd(path, points.astype(np.float32), fields)
+        code, err = _cli(capsys, "upsample", path, "--factor", 2, "--out", tmp_path / "o.npz")
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (name, err)
+        assert not (tmp_path / "o.npz").exists()
+    # a real, sparse scan still forms one: two rings that overlap in azimuth
+    two = np.concatenate([cases["one ring"][0], cases["one ring"][0] + [0, 0, 0.3]])
+    ri.check_scan(two, np.repeat([1, 0], 40), cols=2048)

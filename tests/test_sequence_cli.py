@@ -102,6 +102,22 @@ def test_cli_damaged_frame_is_skipped_then_retried(kitti_root, tmp_path,
                                   single_scan_upsampled["points"])
 
 
+def test_cli_scan_that_forms_no_range_image_is_skipped(kitti_root, tmp_path):
+    """A scan of two points in a sequence (and as the first frame): reported and
+    skipped, the other frames go on, and the exit status says frames were skipped."""
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 3)
+    for fid in ("000000", "000002"):
+        bad = seq / "velodyne" / f"{fid}.bin"
+        bad.unlink()
+        np.array([[5.0, 0.0, 0.0, 0.1], [5.0, 1.0, -0.4, 0.1]], np.float32).tofile(bad)
+    out = tmp_path / "out"
+    code, err = finish(_cli("upsample", seq, "--out", out, *UPSAMPLE))
+    assert code == 1, err[-2000:]
+    assert "frame 000000 skipped" in err and "range image needs at least two rings" in err, \
+        err[-2000:]
+    assert sorted(read_results(out)) == ["000001"]
+
+
 def _kitti_raw_drive(kitti_root, data_root, folder, frames):
     """A raw-drive layout (date folder with the real raw calib files) whose frames are
     the shared object-benchmark frame, linked ``frames`` times."""

@@ -46,13 +46,16 @@ def run_correct_pair(args) -> int:
     points_cam = geometry.transform_points(np.asarray(T_rect_lidar, np.float32), points)
     model = error_model(args.model)
     res = jax.jit(lambda d, s, v: planar.correct_depth(d, camera, s, v, method=args.method,
-                                                       model=model))(depth, points_cam, valid)
+                                                       model=model, max_depth=args.max_depth))(
+        depth, points_cam, valid)
     coeffs = np.asarray(res.model.coeffs, dtype=np.float64)
     print(f"{int(valid.sum())} scan points, {int(res.model.n_pairs)} pairs, status "
-          f"{planar.Status.name(res.model.status)}, coeffs {np.round(coeffs, 5).tolist()}",
+          f"{planar.Status.name(res.model.status)}, coeffs {np.round(coeffs, 5).tolist()}, "
+          f"{int(res.beyond_range)} pixels put beyond {args.max_depth:g} m (NaN)",
           file=sys.stderr)
     write_npz(args.out, frames=np.array([0]), depth_stereo=depth[None],
               depth=np.asarray(res.depth, dtype=np.float32)[None], coeffs=coeffs[None],
-              status=np.array([int(res.model.status)]), method=np.array(args.method))
+              status=np.array([int(res.model.status)]),
+              beyond_range=np.array([int(res.beyond_range)]), method=np.array(args.method))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0

@@ -59,8 +59,10 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     def kernel(depth, intrinsics, scan, valid):
         camera = PinholeCamera(fx=intrinsics[0], fy=intrinsics[1], cx=intrinsics[2],
                                cy=intrinsics[3], width=canvas_w, height=canvas_h)
-        res = correct_depth(depth, camera, scan, valid, method=args.method, model=model)
-        return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs
+        res = correct_depth(depth, camera, scan, valid, method=args.method, model=model,
+                            max_depth=args.max_depth)
+        return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs, \
+            res.beyond_range
 
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=4), mesh=mesh)
 
@@ -85,16 +87,29 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         steps = run.steps(np.stack(depth), np.stack(intrinsics), scan.values, scan.mask & valid)
         outputs = [frame for step in steps for frame in zip(*step)]  # one tuple per frame
         return [{"depth": d[:h, :w], "coeffs": coeffs, "status": status, "n_pairs": n_pairs,
-                 "scan": np.array(note), "scan_dropped": np.int64(dropped),
-                 "method": np.array(args.method)}
-                for (d, coeffs, status, n_pairs), (h, w), note, dropped
+                 "beyond_range": beyond, "scan": np.array(note),
+                 "scan_dropped": np.int64(dropped), "method": np.array(args.method)}
+                for (d, coeffs, status, n_pairs, beyond), (h, w), note, dropped
                 in zip(outputs, sizes, notes, scan.dropped)]
 
     config = {"command": "correct", "input": str(Path(args.root).resolve()),
               "method": args.method, "scan_elevation": args.scan_elevation,
+              "max_depth": args.max_depth,
               "topics": args.topics, "lidar_to_camera": str(args.lidar_to_camera),
               "scan_capacity": scan_capacity, "frames": keys}
     print(f"correct: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
-    return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
-                                consume=consume, label="correct")
+    beyond = []  # pixels put beyond --max-depth, per frame computed in this run
+
+    def consume_counted(frames):
+        results = consume(frames)
+        beyond.extend(int(r["beyond_range"]) for r in results)
+        return results
+
+    status = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
+                                  produce=produce, consume=consume_counted, label="correct")
+    if beyond:
+        print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "
+              f"{len(beyond)} frames (each frame's count: beyond_range in its .npz)",
+              file=sys.stderr)
+    return status

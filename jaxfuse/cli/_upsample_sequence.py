@@ -15,6 +15,24 @@ from . import _sequence
 __all__ = ["run_upsample_sequence"]
 
 
+def _first_usable(seq, keys, cols):
+    """``(key, points, rings)`` of the first frame that forms a range image: it sets the
+    run's rows and capacity (frames before it are reported and skipped by the run)."""
+    import jaxfuse.range_image as ri
+
+    first_error = None
+    for key in keys:
+        try:
+            points, rings = seq.load(key)
+            row, rows = ri.sort_rings(points, rings)
+            ri.check_scan(points, row, cols=cols, source=f"frame {key}")
+            return key, points, rows
+        except ValueError as err:
+            first_error = first_error or err
+    raise ValueError(f"no frame of the {len(keys)} forms a range image (the first: "
+                     f"{first_error})")
+
+
 def run_upsample_sequence(args) -> int:
     """Upsample every scan of ``args.input`` (folder or bag) into the folder ``args.out``;
     uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``, ``args.topic``,
@@ -33,11 +51,8 @@ def run_upsample_sequence(args) -> int:
     for line in seq.report:
         print(f"jaxfuse upsample: {line}", file=sys.stderr)
     keys = seq.keys
-    first_points, first_rings = seq.load(keys[0])
-    _, rows = ri.sort_rings(first_points, first_rings)
-    if rows < 2:
-        raise ValueError(f"frame {keys[0]}: only {rows} ring; need at least 2 to interpolate")
-    # one capacity for the whole run: the first scan's size with 25 % headroom
+    first, first_points, rows = _first_usable(seq, keys, args.cols)
+    # one capacity for the whole run: the first usable scan's size with 25 % headroom
     capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)
 
@@ -53,11 +68,12 @@ def run_upsample_sequence(args) -> int:
     def produce(key):
         points, rings = seq.load(key)
         row, n = ri.sort_rings(points, rings)
+        ri.check_scan(points, row, cols=args.cols, source="scan")
         if n != rows:
-            raise ValueError(f"scan has {n} rings, the first frame {keys[0]} {rows}")
+            raise ValueError(f"scan has {n} rings, the first usable frame {first} {rows}")
         if len(points) > capacity:
             raise ValueError(f"scan has {len(points)} points, more than the run's capacity "
-                             f"{capacity} (set from the first frame {keys[0]})")
+                             f"{capacity} (set from the first usable frame {first})")
         return points, row
 
     def consume(frames):

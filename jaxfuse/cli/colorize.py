@@ -65,6 +65,8 @@ def run(args) -> int:
     if args.factor < 1 or args.radius < 0 or args.cols < 8:
         raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
     points, ring, image, K, dist, T = _load(args)
+    if len(points) == 0:
+        raise CLIError(f"{args.source}: the scan holds no points")
     h, w = image.shape[:2]
     camera = PinholeCamera.from_matrix(K, width=w, height=h)
     valid = np.ones(len(points), bool)
@@ -72,6 +74,7 @@ def run(args) -> int:
         if ring is None:
             raise CLIError(f"{args.source}: the scan has no ring ids; cannot upsample")
         row, rows = ri.sort_rings(points, ring)
+        ri.check_scan(points, row, cols=args.cols, source=str(args.source))
         dense = jax.jit(lambda p, r: ri.to_points(ri.upsample(
             ri.from_points(p, ring=r, rows=rows, cols=args.cols), factor=args.factor,
             max_std=args.max_std, method=args.method)))

@@ -39,6 +39,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scan-elevation", type=float, default=0.0, metavar="DEG",
                         help="use the velodyne ring whose median elevation is nearest DEG "
                         "(default 0)")
+    parser.add_argument("--max-depth", type=float, default=1000.0, metavar="M",
+                        help="pixels the correction puts at or beyond M metres come back "
+                             "invalid (NaN) and are counted (default 1000: 0.39 px of "
+                             "disparity on KITTI)")
     add_sequence_arguments(parser, bags="stereo")  # --batch-size, --devices, --resume, ...
     pair = parser.add_argument_group(
         "your own rig", "one unrectified pair: --stereo-calib CALIB.yaml (from `jaxfuse "
@@ -63,6 +67,8 @@ def error_model(name):
 
 
 def run(args) -> int:
+    if not np.isfinite(args.max_depth) or args.max_depth <= 0:
+        raise ValueError(f"--max-depth must be a positive number of metres, got {args.max_depth}")
     if args.stereo_calib is not None:  # a user's own rig: one unrectified pair
         from ._correct_pair import run_correct_pair
         return run_correct_pair(args)
@@ -88,8 +94,9 @@ def run(args) -> int:
         raise FileNotFoundError(f"KITTI folder not found: {args.root}")
     model = error_model(args.model)
     fn = jax.jit(lambda d, cam, s, v: planar.correct_depth(d, cam, s, v, method=args.method,
-                                                           model=model))
-    frames, stereo, corrected, coeffs, status = [], [], [], [], []
+                                                           model=model,
+                                                           max_depth=args.max_depth))
+    frames, stereo, corrected, coeffs, status, beyond = [], [], [], [], [], []
     for i, fid in enumerate(args.frame, 1):
         inp = kitti_planar_inputs(args.root, fid, scan_elevation=args.scan_elevation)
         h, w = inp.depth.shape
@@ -102,11 +109,13 @@ def run(args) -> int:
         corrected.append(np.asarray(res.depth, dtype=np.float32))
         coeffs.append(np.asarray(res.model.coeffs, dtype=np.float64))
         status.append(int(res.model.status))
+        beyond.append(int(res.beyond_range))
         print(f"[{i}/{len(args.frame)}] frame {inp.frame_id}: ring {inp.ring}, "
               f"{int(res.model.n_pairs)} pairs, status {planar.Status.name(status[-1])}, "
-              f"coeffs {np.round(coeffs[-1], 5).tolist()}", file=sys.stderr)
+              f"coeffs {np.round(coeffs[-1], 5).tolist()}, {beyond[-1]} pixels put beyond "
+              f"{args.max_depth:g} m (NaN)", file=sys.stderr)
     write_npz(args.out, frames=np.array(frames), depth_stereo=np.stack(stereo),
               depth=np.stack(corrected), coeffs=np.stack(coeffs), status=np.array(status),
-              method=np.array(args.method))
+              beyond_range=np.array(beyond), method=np.array(args.method))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0

@@ -87,8 +87,7 @@ def run(args) -> int:
         raise CLIError(f"--out must end in .npz or .pcd, got {args.out.name!r}")
     points, ring = load_scan(args.input, metadata=args.metadata)
     row, rows = ri.sort_rings(points, ring)
-    if rows < 2:
-        raise CLIError(f"{args.input}: only {rows} ring found; need at least 2 to interpolate")
+    ri.check_scan(points, row, cols=args.cols, source=str(args.input))
 
     @jax.jit
     def densify(p, r):

@@ -15,6 +15,7 @@ from ._image import RangeImage as RangeImage
 from ._image import column_azimuths as column_azimuths
 from ._image import from_points as from_points
 from ._image import to_points as to_points
+from ._rings import check_scan as check_scan
 from ._rings import laser_ids as laser_ids
 from ._rings import rings_from_elevation as rings_from_elevation
 from ._rings import sort_rings as sort_rings

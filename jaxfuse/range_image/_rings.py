@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["laser_ids", "rings_from_elevation", "sort_rings"]
+__all__ = ["check_scan", "laser_ids", "rings_from_elevation", "sort_rings"]
 
 
 def sort_rings(points, ring) -> tuple[np.ndarray, int]:
@@ -85,3 +85,29 @@ def laser_ids(points, ring=None, *, source: str = "scan") -> np.ndarray:
         return rings_from_elevation(points)[0]
     except ValueError as err:
         raise ValueError(f"{source}: no ring field, and {err}") from None
+
+
+def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
+    """A one-line ``ValueError`` naming ``source`` when a scan cannot form a range image
+    to upsample: ``points`` ``(N, 3)`` with ``row`` ``(N,)`` from :func:`sort_rings`.
+    Degenerate are fewer than two rings with points, all points on one azimuth column
+    (of ``cols`` over 360 degrees), and no two neighbouring rings with points at a
+    shared column (nothing to interpolate between, e.g. a handful of stray points)."""
+    points = np.asarray(points, dtype=np.float64)
+    row = np.asarray(row)
+    finite = np.isfinite(points).all(axis=1)
+    points, row = points[finite], row[finite]
+    rings = np.unique(row)
+    if len(rings) < 2:
+        raise ValueError(f"{source}: {len(points)} points on {len(rings)} ring; a range "
+                         "image needs at least two rings to interpolate between")
+    az = np.arctan2(points[:, 1], points[:, 0])
+    col = np.clip(np.floor((np.pi - az) * (cols / (2 * np.pi))).astype(np.int64), 0, cols - 1)
+    if len(np.unique(col)) < 2:
+        raise ValueError(f"{source}: all {len(points)} points lie on one azimuth (one of "
+                         f"{cols} columns); nothing to interpolate along the rings")
+    cells = set(zip(row.tolist(), col.tolist()))
+    if not any((r + 1, c) in cells for r, c in cells):
+        raise ValueError(f"{source}: {len(points)} points, but no two neighbouring rings have "
+                         "points at a shared azimuth; nothing to interpolate between (too few "
+                         "points for a range image)")
