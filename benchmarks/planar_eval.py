@@ -35,7 +35,6 @@ sys.path.insert(0, str(REPO))
 
 from jaxfuse import PinholeCamera  # noqa: E402
 from jaxfuse import planar  # noqa: E402
-from jaxfuse.cli.correct import MODELS  # noqa: E402
 from jaxfuse.io import kitti_planar_inputs, load_kitti_frame, ring_elevations  # noqa: E402
 from jaxfuse.planar import correct_depth  # noqa: E402
 
@@ -71,7 +70,7 @@ def case_inputs(root, frame, *, scan_elevation=0.0):
 
 
 def correctors(model=None, methods=("paper", "robust"), max_depth=planar.DEFAULT_MAX_DEPTH):
-    robust_model = None if model is None else getattr(planar, MODELS[model])()
+    robust_model = planar.error_model(model)
     fns = {"paper": jax.jit(lambda d, c, s, v: correct_depth(d, c, s, v, method="paper",
                                                              max_depth=max_depth)),
            "robust": jax.jit(lambda d, c, s, v: correct_depth(d, c, s, v, method="robust",
@@ -171,7 +170,7 @@ def main(argv=None) -> int:
                    help="robust method with every ring of median elevation in "
                    f"[{ALL_RINGS[0]:g}, {ALL_RINGS[1]:+g}] deg as the scan: one line per ring "
                    "and the count of rings meeting the targets")
-    p.add_argument("--model", choices=tuple(MODELS), default=None)
+    p.add_argument("--model", choices=tuple(planar.ERROR_MODELS), default=None)
     p.add_argument("--max-depth", type=float, default=planar.DEFAULT_MAX_DEPTH, metavar="M",
                    help="the corrections' max_depth, metres (default %(default)g)")
     p.add_argument("--json", type=Path)

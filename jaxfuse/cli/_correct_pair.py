@@ -22,7 +22,6 @@ def run_correct_pair(args) -> int:
 
     from .. import geometry, io, planar, stereo
     from .._atomic import write_npz
-    from .correct import error_model
 
     missing = [f"--{name.replace('_', '-')}" for name in _REQUIRED if getattr(args, name) is None]
     if missing:
@@ -44,7 +43,7 @@ def run_correct_pair(args) -> int:
     camera = calib.rectified_camera()
     points, valid = planar.scan_from_polar(angles, ranges)
     points_cam = geometry.transform_points(np.asarray(T_rect_lidar, np.float32), points)
-    model = error_model(args.model)
+    model = planar.error_model(args.model)
     res = jax.jit(lambda d, s, v: planar.correct_depth(d, camera, s, v, method=args.method,
                                                        model=model, max_depth=args.max_depth))(
         depth, points_cam, valid)

@@ -32,9 +32,8 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
 
     from .. import PinholeCamera
     from ..batch import pad_points, sharded_map
-    from ..planar import correct_depth
+    from ..planar import correct_depth, error_model
     from ..stereo import compute_disparity, disparity_to_depth
-    from .correct import error_model
 
     seq = _sequence.open_stereo_sequence(args.root, scan_elevation=args.scan_elevation,
                                          topics=args.topics,

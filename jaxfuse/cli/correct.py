@@ -12,14 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..planar import ERROR_MODELS
 from ._sequence import add_sequence_arguments
 
-__all__ = ["MODELS", "add_arguments", "error_model", "run"]
-
-# --model name -> error model class name in jaxfuse.planar
-MODELS = {"affine-inverse-column": "AffineInverseDepthColumn",
-          "affine-inverse": "AffineInverseDepth", "offset": "InverseDepthOffset",
-          "quadratic": "QuadraticDepth"}
+__all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser) -> None:
@@ -32,7 +28,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", type=Path, required=True,
                         help="output .npz, or a folder for one FRAME.npz per frame")
     parser.add_argument("--method", choices=("robust", "paper"), default="robust")
-    parser.add_argument("--model", choices=tuple(MODELS), default=None,
+    parser.add_argument("--model", choices=tuple(ERROR_MODELS), default=None,
                         help="error model (default: the method's own: affine-inverse-column "
                         "for robust, quadratic for paper); affine-inverse drops the column "
                         "term, offset = disparity offset only")
@@ -57,13 +53,6 @@ def add_arguments(parser) -> None:
     pair.add_argument("--num-disparities", type=int, default=128, metavar="N",
                       help="SGBM disparity range for --stereo-calib (multiple of 16, "
                            "default 128)")
-
-
-def error_model(name):
-    """The error model for ``--model NAME``, or None for the method's own."""
-    from .. import planar
-
-    return None if name is None else getattr(planar, MODELS[name])()
 
 
 def run(args) -> int:
@@ -92,7 +81,7 @@ def run(args) -> int:
 
     if not args.root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {args.root}")
-    model = error_model(args.model)
+    model = planar.error_model(args.model)
     fn = jax.jit(lambda d, cam, s, v: planar.correct_depth(d, cam, s, v, method=args.method,
                                                            model=model,
                                                            max_depth=args.max_depth))

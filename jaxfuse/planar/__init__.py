@@ -8,7 +8,8 @@ to locate obstacles"), pure JAX: each step is its own function, then composed.
 4. :func:`fill_missing` (the paper's step b).
 5. :func:`fit_depth_error` (step c): an error model (:class:`QuadraticDepth`,
    :class:`AffineInverseDepth`, :class:`AffineInverseDepthColumn`) under a loss
-   (:class:`LeastSquares`, :class:`Huber`, :class:`Cauchy`), closed form / IRLS.
+   (:class:`LeastSquares`, :class:`Huber`, :class:`Cauchy`), closed form / IRLS;
+   :func:`error_model` gives a model by name (:data:`ERROR_MODELS`).
 6. :func:`apply_correction` to the whole depth map.
 
 :func:`correct_depth` composes them (``method="robust"`` or ``"paper"``);
@@ -21,6 +22,7 @@ from ._correct import correct_depth_from_lidar as correct_depth_from_lidar
 from ._correct import correct_sequence as correct_sequence
 from ._correct import method_parts as method_parts
 from ._fit import DEFAULT_MAX_DEPTH as DEFAULT_MAX_DEPTH
+from ._fit import ERROR_MODELS as ERROR_MODELS
 from ._fit import AffineInverseDepth as AffineInverseDepth
 from ._fit import AffineInverseDepthColumn as AffineInverseDepthColumn
 from ._fit import Cauchy as Cauchy
@@ -31,6 +33,7 @@ from ._fit import LeastSquares as LeastSquares
 from ._fit import QuadraticDepth as QuadraticDepth
 from ._fit import Status as Status
 from ._fit import apply_correction as apply_correction
+from ._fit import error_model as error_model
 from ._fit import fit_depth_error as fit_depth_error
 from ._match import Matches as Matches
 from ._match import ProjectionMatcher as ProjectionMatcher

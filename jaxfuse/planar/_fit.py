@@ -29,7 +29,8 @@ import jax.numpy as jnp
 __all__ = [
     "AffineInverseDepth", "AffineInverseDepthColumn", "Cauchy", "DepthCorrection", "Huber",
     "InverseDepthOffset", "LeastSquares",
-    "QuadraticDepth", "Status", "DEFAULT_MAX_DEPTH", "apply_correction", "fit_depth_error",
+    "QuadraticDepth", "Status", "DEFAULT_MAX_DEPTH", "ERROR_MODELS", "apply_correction",
+    "error_model", "fit_depth_error",
 ]
 
 
@@ -254,6 +255,24 @@ class InverseDepthOffset(eqx.Module):
     def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
         """As :meth:`AffineInverseDepth.predict`."""
         return _from_denominator(d, 1.0 + coeffs[0] * d, max_depth)
+
+
+ERROR_MODELS = {"affine-inverse-column": AffineInverseDepthColumn,
+                "affine-inverse": AffineInverseDepth, "offset": InverseDepthOffset,
+                "quadratic": QuadraticDepth}
+"""The error models by name (the names ``jaxfuse correct --model`` takes)."""
+
+
+def error_model(name: str | None):
+    """A fresh error model with its default settings for a name of :data:`ERROR_MODELS`
+    (``"affine-inverse-column"``, ...), or None for ``None`` (the method's own model).
+    An unknown name raises ``ValueError`` listing the known ones."""
+    if name is None:
+        return None
+    if name not in ERROR_MODELS:
+        raise ValueError(f"unknown error model {name!r}; choose one of "
+                         f"{', '.join(ERROR_MODELS)}")
+    return ERROR_MODELS[name]()
 
 
 def _from_denominator(d, den, max_depth):
