@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._fusion import materialize
 from ..geometry import azimuth as _azimuth
 from ..geometry import elevation as _elevation
 from ..geometry import safe_norm
@@ -168,9 +169,9 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     pts = jnp.where(mask[:, None], points[safe], 0.0).reshape(rows, cols, 3)
     rng = jnp.where(mask, r[safe], 0.0).reshape(rows, cols)
     mask = mask.reshape(rows, cols)
-    # Materialise the image: otherwise XLA fuses the gathers above into every pixel
-    # of a later upsample (measured: 4x slower at x20).
-    pts, rng, mask = jax.lax.optimization_barrier((pts, rng, mask))
+    # Materialise the image: otherwise XLA fuses the work above into every pixel of a
+    # later upsample (measured: 4x slower at x20).
+    pts, rng, mask = materialize((pts, rng, mask))
     return RangeImage(points=pts, range=rng, mask=mask, measured=mask)
 
 

@@ -74,6 +74,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._fusion import materialize
 from ._image import RangeImage, column_azimuths
 
 __all__ = ["upsample"]
@@ -243,8 +244,9 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         max_std = ROBUST_MAX_STD
     if method == "paper":
         return _paper(image, factor, max_std)
-    support = _fill_gaps(image) if method == "robust" else (image.points, image.range,
-                                                            image.mask)
+    # The support feeds every new row: computed once (see materialize), not k times.
+    support = materialize(_fill_gaps(image)) if method == "robust" else (
+        image.points, image.range, image.mask)
     keep, ring_ok = _block_decisions(image, support, method, max_std, planar_tol)
     # Compute the decisions once per ring pair, not once per output pixel: XLA's CPU
     # fusion copies cheap producers into every consumer but not a sqrt, so the masks
