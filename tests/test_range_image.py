@@ -474,3 +474,29 @@ def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
     # a real, sparse scan still forms one: two rings that overlap in azimuth
     two = np.concatenate([cases["one ring"][0], cases["one ring"][0] + [0, 0, 0.3]])
     ri.check_scan(two, np.repeat([1, 0], 40), cols=2048)
+
+
+def test_check_scan_and_sort_rings_on_any_ids():
+    """The counting fast path (small non-negative laser ids) and np.unique (any other
+    ids) give the same rows; rings only count as neighbours when their ids are
+    consecutive, and NaN points are left out of the checks."""
+    from jaxfuse.range_image._rings import _unique_ids
+
+    rng = np.random.default_rng(5)
+    for ids in (rng.integers(0, 64, 1000), rng.integers(-5, 5, 1000),
+                rng.integers(0, 1 << 20, 1000), np.array([7, 7, 3], np.uint16)):
+        values, inverse = _unique_ids(ids)
+        ref_values, ref_inverse = np.unique(ids, return_inverse=True)
+        np.testing.assert_array_equal(values, ref_values)
+        np.testing.assert_array_equal(inverse, ref_inverse)
+    az = np.radians(np.linspace(-30, 30, 40))
+    ring = np.c_[5 * np.cos(az), 5 * np.sin(az), np.zeros(40)]
+    two = np.concatenate([ring, ring + [0, 0, 0.3]])
+    ri.check_scan(two, np.repeat([1, 0], 40), cols=2048)
+    with pytest.raises(ValueError, match="no two neighbouring rings"):
+        ri.check_scan(two, np.repeat([2, 0], 40), cols=2048)  # rings 0 and 2: a gap
+    with_nan = np.concatenate([two, [[np.nan, 0.0, 0.0]]])
+    ri.check_scan(with_nan, np.r_[np.repeat([1, 0], 40), 5], cols=2048)
+    points = np.concatenate([ring + [0, 0, 0.6], ring, ring + [0, 0, 0.3]])
+    ids = np.repeat([900, 40000, 7], 40)  # above, below, middle
+    assert ri.sort_rings(points, ids)[0].tolist() == np.repeat([0, 2, 1], 40).tolist()

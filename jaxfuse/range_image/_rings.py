@@ -25,7 +25,7 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
         raise ValueError("empty scan: no points")
     if ring.dtype.kind not in "iu":
         raise ValueError(f"ring must hold integer laser ids, got dtype {ring.dtype}")
-    ids, inverse = np.unique(ring, return_inverse=True)
+    ids, inverse = _unique_ids(ring)
     el = np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1]))
     mean_el = np.bincount(inverse, weights=el) / np.bincount(inverse)
     rank = np.empty(len(ids), np.int32)
@@ -95,19 +95,34 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
     shared column (nothing to interpolate between, e.g. a handful of stray points)."""
     points = np.asarray(points, dtype=np.float64)
     row = np.asarray(row)
-    finite = np.isfinite(points).all(axis=1)
-    points, row = points[finite], row[finite]
-    rings = np.unique(row)
+    if not np.isfinite(points).all():  # (the row test alone costs 3 ms on a KITTI scan)
+        finite = np.isfinite(points).all(axis=1)
+        points, row = points[finite], row[finite]
+    rings, ring_index = _unique_ids(row)
     if len(rings) < 2:
         raise ValueError(f"{source}: {len(points)} points on {len(rings)} ring; a range "
                          "image needs at least two rings to interpolate between")
     az = np.arctan2(points[:, 1], points[:, 0])
     col = np.clip(np.floor((np.pi - az) * (cols / (2 * np.pi))).astype(np.int64), 0, cols - 1)
-    if len(np.unique(col)) < 2:
+    cells = np.zeros((len(rings), cols), bool)  # the occupied (ring, column) cells
+    cells[ring_index, col] = True
+    if np.count_nonzero(cells.any(axis=0)) < 2:
         raise ValueError(f"{source}: all {len(points)} points lie on one azimuth (one of "
                          f"{cols} columns); nothing to interpolate along the rings")
-    cells = set(zip(row.tolist(), col.tolist()))
-    if not any((r + 1, c) in cells for r, c in cells):
+    below = rings[1:] == rings[:-1] + 1  # consecutive ids: neighbouring rings
+    if not (cells[:-1][below] & cells[1:][below]).any():
         raise ValueError(f"{source}: {len(points)} points, but no two neighbouring rings have "
                          "points at a shared azimuth; nothing to interpolate between (too few "
                          "points for a range image)")
+
+
+def _unique_ids(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(ids, return_inverse=True)`` for integer ids; by counting (no sort)
+    when they are small non-negative numbers, as laser ids are (4 against 1 ms for a
+    KITTI scan)."""
+    if ids.size and ids.dtype.kind in "iu" and 0 <= ids.min() and ids.max() < 1 << 16:
+        present = np.bincount(ids) > 0
+        values = np.flatnonzero(present)
+        lookup = np.cumsum(present) - 1
+        return values.astype(ids.dtype), lookup[ids]
+    return np.unique(ids, return_inverse=True)
