@@ -51,6 +51,34 @@ def test_write_pcd_round_trip_and_pypcd4_agrees(tmp_path):
     assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
 
 
+def test_write_pcd_binary_compressed_round_trip_and_pypcd4_agrees(tmp_path):
+    """``compress=True`` writes PCL's LZF ``binary_compressed`` (one block of columns),
+    read back by our reader (a multi-count field too) and by pypcd4; bool as uint8."""
+    xyz, intensity, ring = _cloud(n=500, seed=3)
+    flag = np.arange(len(xyz)) % 3 == 0
+    normals = np.random.default_rng(4).normal(size=(len(xyz), 3)).astype(np.float32)
+    path = tmp_path / "lzf.pcd"
+    write_pcd(path, xyz, fields={"intensity": intensity, "ring": ring, "flag": flag},
+              compress=True)
+    blob = path.read_bytes()
+    assert b"DATA binary_compressed\n" in blob
+    assert len(blob) < 500 * (3 * 4 + 4 + 2 + 1)  # the few distinct values compress
+    pc = read_pcd(path)
+    np.testing.assert_array_equal(pc.points, xyz)
+    np.testing.assert_array_equal(pc.intensity, intensity)
+    np.testing.assert_array_equal(pc.ring, ring)
+    np.testing.assert_array_equal(pc.fields["flag"], flag.astype(np.uint8))
+    ref = pypcd4.PointCloud.from_path(path).pc_data
+    for axis, values in zip("xyz", xyz.T):
+        np.testing.assert_array_equal(ref[axis], values)
+    np.testing.assert_array_equal(ref["ring"], ring)
+    np.testing.assert_array_equal(ref["flag"], flag.astype(np.uint8))
+    write_pcd(tmp_path / "normals.pcd", xyz, fields={"normal": normals}, compress=True)
+    np.testing.assert_array_equal(read_pcd(tmp_path / "normals.pcd").fields["normal"], normals)
+    write_pcd(tmp_path / "empty.pcd", np.zeros((0, 3), np.float32), compress=True)
+    assert len(read_pcd(tmp_path / "empty.pcd")) == 0
+
+
 def test_organized_cloud_drops_nan_points(tmp_path):
     grid = np.arange(2 * 3 * 3, dtype=np.float32).reshape(6, 3)
     grid[[1, 4]] = np.nan

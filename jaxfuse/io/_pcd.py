@@ -209,34 +209,34 @@ def _pcd_type(dt: np.dtype) -> tuple[str, int]:
     return kind, dt.itemsize
 
 
-def write_pcd(path, points, fields: dict | None = None) -> None:
-    """Write a binary PCD atomically.
+def write_pcd(path, points, fields: dict | None = None, *, compress: bool = False) -> None:
+    """Write a binary PCD atomically (PCL, Open3D and ROS tools read it).
 
     Args:
         path: output file.
         points: ``(N, 3)`` x, y, z, stored as float32.
         fields: optional extra per-point arrays by name, ``(N,)`` or ``(N, count)``,
-            stored in their own dtype (e.g. ``{"intensity": f32, "ring": u16}``).
+            stored in their own dtype (e.g. ``{"intensity": f32, "ring": u16}``; bool
+            as uint8).
+        compress: ``DATA binary_compressed`` (PCL's LZF of each field's column; needs
+            the ``lzf`` module, ``pip install "jaxfuse[io]"``) instead of ``binary``.
+            On float coordinates LZF saves about 1 %, so it is rarely worth it.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
     columns = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
-    columns = {k: v.astype(np.float32) for k, v in columns.items()}
+    columns = {k: v.astype(np.float32, copy=False) for k, v in columns.items()}
     for name, values in (fields or {}).items():
         values = np.asarray(values)
         if name in columns or not name.isidentifier():
             raise ValueError(f"bad PCD field name {name!r} (duplicate or not an identifier)")
         if values.dtype == np.bool_:
-            values = values.astype(np.uint8)
+            values = values.view(np.uint8)
         if values.shape[:1] != (len(points),) or values.ndim > 2:
             raise ValueError(f"field {name!r} has shape {values.shape}, expected "
                              f"({len(points)},) or ({len(points)}, count)")
         columns[name] = values
-    entries = [(k, v.dtype.newbyteorder("<"), v.shape[1:]) for k, v in columns.items()]
-    records = np.empty(len(points), dtype=entries)
-    for name, values in columns.items():
-        records[name] = values
     types = [_pcd_type(v.dtype) for v in columns.values()]
     counts = [int(np.prod(v.shape[1:])) for v in columns.values()]
     header = (
@@ -246,10 +246,35 @@ def write_pcd(path, points, fields: dict | None = None) -> None:
         f"TYPE {' '.join(t for t, _ in types)}\n"
         f"COUNT {' '.join(str(c) for c in counts)}\n"
         f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-        f"POINTS {len(points)}\nDATA binary\n"
-    )
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(header.encode("ascii") + records.tobytes())
+        f"POINTS {len(points)}\nDATA {'binary_compressed' if compress else 'binary'}\n"
+    ).encode("ascii")
+    if compress:
+        body = _compressed_body(columns)
+    else:  # row-major records: x y z f1 f2 ...
+        entries = [(k, v.dtype.newbyteorder("<"), v.shape[1:]) for k, v in columns.items()]
+        body = np.empty(len(points), dtype=entries)
+        for name, values in columns.items():
+            body[name] = values
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(header)
+        f.write(body.view(np.uint8) if isinstance(body, np.ndarray) else body)
+
+
+def _compressed_body(columns: dict) -> bytes:
+    """PCL's ``binary_compressed`` data: packed and unpacked sizes (uint32), then one LZF
+    block holding each field's values in turn (column-major)."""
+    try:
+        import lzf
+    except ImportError:
+        raise ImportError('writing binary_compressed PCD needs the \'lzf\' module: '
+                          'pip install "jaxfuse[io]"') from None
+    raw = b"".join(np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("<")).tobytes()
+                   for v in columns.values())
+    # LZF can grow incompressible data a little; give it room, as PCL does
+    packed = lzf.compress(raw, len(raw) + len(raw) // 16 + 64) if raw else b""
+    if packed is None:
+        raise ValueError("LZF could not compress the PCD data")
+    return struct.pack("<II", len(packed), len(raw)) + packed
 
 
 def write_ply(path, points, colors=None) -> None:
