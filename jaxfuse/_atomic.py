@@ -37,9 +37,12 @@ def atomic_path(path, *, suffix: str | None = None):
         raise
 
 
-def write_npz(path, **arrays) -> None:
+def write_npz(path, *, compress: bool = False, **arrays) -> None:
+    """Write ``arrays`` (by name) as an ``.npz``: stored as they are (``np.savez``), or
+    deflated with ``compress=True`` (``np.savez_compressed``: on the KITTI x10 cloud
+    400 against 17 ms a frame, for 18 % fewer bytes)."""
     with atomic_path(path, suffix=".npz") as tmp:
-        np.savez_compressed(tmp, **arrays)
+        (np.savez_compressed if compress else np.savez)(tmp, **arrays)
 
 
 def write_json(path, obj) -> None:

@@ -1,6 +1,8 @@
 """A sequence command for tests/test_resume.py to kill and resume: synthetic scans
 (deterministic per frame id, a delay standing in for disk and stereo), projected
-in batches over the requested devices, stored through jaxfuse.cli._sequence."""
+in batches over the requested devices, stored through jaxfuse.cli._sequence.
+``--slow-writes S`` holds every result S seconds in its temporary file before the
+rename, as a slow disk would: killed then, the writer threads are mid-file."""
 
 import argparse
 import sys
@@ -17,11 +19,21 @@ def main(argv=None) -> int:
     parser.add_argument("out", type=Path)
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--delay", type=float, default=0.0)
+    parser.add_argument("--slow-writes", type=float, default=0.0)
     _sequence.add_sequence_arguments(parser)
     args = parser.parse_args(argv)
     _sequence.request_devices(args.devices)
 
+    from jaxfuse import _atomic
     from jaxfuse.batch import pad_points, sharded_map
+
+    if args.slow_writes:
+        def slow_write_npz(path, *, compress=False, **arrays):
+            with _atomic.atomic_path(path, suffix=".npz") as tmp:
+                (np.savez_compressed if compress else np.savez)(tmp, **arrays)
+                time.sleep(args.slow_writes)  # the file is whole, not yet renamed
+
+        _atomic.write_npz = slow_write_npz
     from jaxfuse.geometry import PinholeCamera, project
 
     camera = PinholeCamera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,34 @@ def test_interrupted_run_resumes_without_loss(tmp_path, reference, sig):
     for key, stamp in stamps.items():  # finished frames were kept, not recomputed
         assert (out / after[key]["file"]).stat().st_mtime_ns == stamp
     assert not [p.name for p in out.glob(".*")]
+    _assert_same(read_results(out), reference)
+
+
+def test_killed_while_the_writer_pool_is_busy(tmp_path, reference):
+    """SIGKILL while both writer threads hold a result in a temporary file (a slow disk)
+    and more wait in their queue: every frame the manifest lists is whole (its file
+    there, with the recorded size), no half-written file is visible, and a resumed run
+    cleans the temporaries and ends equal to an uninterrupted one."""
+    out = tmp_path / "run"
+    proc = _start(out, "--writers", "2", "--slow-writes", "0.25")
+    wait_for(out, proc, 4)
+    deadline = time.monotonic() + 30
+    while len(list(out.glob(".*.npz"))) < 2:  # both writers inside a file
+        assert proc.poll() is None and time.monotonic() < deadline, "the writers never overlapped"
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    code, _ = finish(proc)
+    assert code == -signal.SIGKILL
+    left = [p.name for p in out.glob(".*")]
+    assert left, "the kill found no writer mid-file"
+    before = done_frames(out)
+    assert 4 <= len(before) < FRAMES, "the run was not interrupted midway"
+    for key, entry in before.items():
+        assert (out / entry["file"]).stat().st_size == entry["bytes"], key
+    read_results(out)  # every visible .npz is a whole archive
+    code, err = finish(_start(out, "--resume", "--writers", "2"))
+    assert code == 0, err[-2000:]
+    assert not list(out.glob(".*"))
     _assert_same(read_results(out), reference)
 
 
@@ -219,3 +248,101 @@ def test_failed_frames_are_skipped_recorded_and_retried(tmp_path):
     assert run_sequence(again, keys, produce=produce, consume=consume, batch_size=2) == 1
     assert again.failed == {} and again.pending(keys) == []
     np.testing.assert_array_equal(again.load("000002")["x"], [4, 4, 4])
+
+
+# --- the writer pool, in process ---------------------------------------------------------
+
+def test_writer_queue_bounds_the_frames_held(tmp_path):
+    """With the writers stalled, submit returns at once for 2 * threads frames and then
+    waits for a slot: at most that many results are held, however fast they come."""
+    import threading
+
+    from jaxfuse.batch import FrameWriter
+
+    release = threading.Event()
+    held = []
+
+    def finish(result):
+        held.append(result)
+        release.wait(10)
+        return {"x": result}
+
+    writer = FrameWriter(RunFolder(tmp_path, config={}), threads=2, finish=finish)
+    submitted = []
+
+    def feed():
+        for i in range(6):
+            writer.submit(f"{i:06d}", np.full(3, i))
+            submitted.append(i)
+
+    feeder = threading.Thread(target=feed)
+    feeder.start()
+    time.sleep(0.5)
+    assert submitted == [0, 1, 2, 3] and len(held) == 2  # 2 being written, 2 queued
+    release.set()
+    feeder.join(10)
+    writer.close()
+    assert submitted == list(range(6)) and writer.written == 6
+    again = RunFolder(tmp_path, config={}, resume=True)
+    assert again.pending([f"{i:06d}" for i in range(6)]) == []
+    np.testing.assert_array_equal(again.load("000005")["x"], [5, 5, 5])
+
+
+def test_a_writer_error_stops_the_run_and_keeps_what_was_written(tmp_path):
+    from jaxfuse.batch import run_sequence
+
+    def finish(frame):
+        if int(frame[0]) == 5:
+            raise OSError(28, "No space left on device")
+        return {"x": frame}
+
+    keys = [f"{i:06d}" for i in range(12)]
+    run = RunFolder(tmp_path, config={})
+    with pytest.raises(OSError, match="No space left"):
+        run_sequence(run, keys, produce=lambda k: np.full(2, int(k)), consume=list,
+                     finish=finish, batch_size=2, writers=1)
+    stored = RunFolder(tmp_path, config={}, resume=True)
+    done = [k for k in keys if stored.is_done(k)]
+    assert done[:5] == keys[:5] and "000005" not in done
+
+
+def test_timings_say_which_stage_the_main_thread_waited_for(tmp_path):
+    from jaxfuse.batch import run_sequence
+
+    keys = [f"{i:06d}" for i in range(8)]
+
+    def slow(seconds, fn):
+        def run(x):
+            time.sleep(seconds)
+            return fn(x)
+        return run
+
+    stages = {"loaders": (0.05, 0.0, 0.0), "jax": (0.0, 0.05, 0.0), "writers": (0.0, 0.0, 0.1)}
+    for name, (load, jax_stage, write) in stages.items():
+        timings = {}
+        run = RunFolder(tmp_path / name, config={})
+        run_sequence(run, keys, produce=slow(load, lambda k: np.zeros(1)),
+                     consume=slow(jax_stage * 2, list), finish=slow(write, lambda f: {"x": f}),
+                     batch_size=2, workers=1, writers=1, timings=timings)
+        parts = ("waiting for frames", "jax stage", "waiting for writers")
+        slowest = max(parts, key=timings.get)
+        assert slowest == {"loaders": "waiting for frames", "jax": "jax stage",
+                           "writers": "waiting for writers"}[name], (name, timings)
+        assert abs(sum(timings[p] for p in parts) - timings["total"]) < 0.05
+
+
+def test_pcd_output_and_the_format_in_the_manifest(tmp_path):
+    from jaxfuse.batch import NpzOutput, PcdOutput
+
+    points = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]], np.float32)
+    run = RunFolder(tmp_path, config={"a": 1}, output=PcdOutput())
+    run.save({"000000": {"points": points, "interpolated": np.array([True, False])}})
+    assert (tmp_path / "000000.pcd").read_bytes().startswith(b"# .PCD v0.7")
+    back = RunFolder(tmp_path, config={"a": 1}, output=PcdOutput(), resume=True).load("000000")
+    np.testing.assert_array_equal(back["points"], points)
+    np.testing.assert_array_equal(back["interpolated"], [1, 0])
+    for other in (NpzOutput(), PcdOutput(compress=True)):
+        with pytest.raises(ValueError, match=r"other settings \(differs in: output\)"):
+            RunFolder(tmp_path, config={"a": 1}, output=other, resume=True)
+    with pytest.raises(ValueError, match="a PCD output needs a 'points' array"):
+        run.save({"000001": {"depth": np.zeros((2, 2))}})

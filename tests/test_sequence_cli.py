@@ -5,6 +5,7 @@ sequence frame is compared with the one-frame command on the same input."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -227,10 +228,12 @@ def test_cli_upsample_ouster_pcap(data_root, tmp_path):
 def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
     """Ctrl-C `jaxfuse correct FOLDER --out DIR` midway (exit 130), resume: every frame
     (the same KITTI frame) is identical, and matches the one-frame command."""
-    frames = 6
+    frames = 12  # enough that the run is still going when the signal lands (the frames
+    # handed to the writers are still written: batch, queue, then exit)
     seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
     out = tmp_path / "out"
-    command = ["correct", seq, "--out", out, "--batch-size", "2", "--devices", "2"]
+    command = ["correct", seq, "--out", out, "--batch-size", "2", "--devices", "2",
+               "--workers", "1"]
     proc = _cli(*command)
     wait_for(out, proc, 2)
     proc.send_signal(signal.SIGINT)
@@ -362,3 +365,48 @@ def test_cli_sequence_bad_chunk_size_is_one_line(tmp_path):
     assert code == 2 and "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
     assert last == "jaxfuse correct: error: --chunk-size must be >= 1, got 0"
+
+
+def test_cli_upsample_sequence_formats_and_compression(kitti_root, data_root, tmp_path,
+                                                       single_scan_upsampled):
+    """A raw drive whose images cannot be decoded (upsampling reads only the scans) to
+    npz (stored, not deflated, by default), npz --compress (deflated) and --format pcd
+    (binary PCD, --compress: binary_compressed): every frame holds the single-scan
+    command's points, and the last line says where the main thread's time went."""
+    import zipfile
+
+    from jaxfuse.io import read_pcd
+
+    drive = _kitti_raw_drive(kitti_root, data_root, tmp_path / "raw", 2)
+    for image in drive.glob("image_0*/data/*.png"):
+        image.unlink()
+        image.write_bytes(b"not a png")
+    ref = single_scan_upsampled
+    runs = {"npz": [], "deflated": ["--compress"], "pcd": ["--format", "pcd"],
+            "pcd_lzf": ["--format", "pcd", "--compress"]}
+    for name, extra in runs.items():
+        code, err = finish(_cli("upsample", drive, "--out", tmp_path / name, *UPSAMPLE, *extra))
+        assert code == 0, err[-2000:]
+        assert re.search(r"upsample: [\d.]+ s for 2 frames \([\d.]+ frames/s\); the main thread "
+                         r"waiting for frames [\d.]+ s, jax stage [\d.]+ s, waiting for writers "
+                         r"[\d.]+ s", err), err[-2000:]
+    for name in ("npz", "deflated"):
+        for key, arrays in read_results(tmp_path / name).items():
+            np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
+            np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
+        with zipfile.ZipFile(tmp_path / name / "0000000001.npz") as archive:
+            kinds = {info.compress_type for info in archive.infolist()}
+        assert kinds == {zipfile.ZIP_STORED if name == "npz" else zipfile.ZIP_DEFLATED}
+    for name, encoding in (("pcd", b"DATA binary\n"), ("pcd_lzf", b"DATA binary_compressed\n")):
+        files = sorted((tmp_path / name).glob("*.pcd"))
+        assert [f.name for f in files] == ["0000000000.pcd", "0000000001.pcd"]
+        assert not list((tmp_path / name).glob("*.npz"))
+        for path in files:
+            assert encoding in path.read_bytes()[:400]
+            cloud = read_pcd(path)
+            np.testing.assert_array_equal(cloud.points, ref["points"], err_msg=path.name)
+            np.testing.assert_array_equal(cloud.fields["interpolated"],
+                                          ref["interpolated"].astype(np.uint8))
+    code, err = finish(_cli("upsample", drive, "--out", tmp_path / "pcd", *UPSAMPLE,
+                            "--resume"))  # npz asked for a folder of PCDs: refused
+    assert code == 2 and "differs in: output" in err, err[-2000:]

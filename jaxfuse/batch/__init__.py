@@ -1,5 +1,5 @@
 """Whole sequences: padding ragged frames, chunked vmap, device sharding, pipelining,
-and resumable output folders.
+and resumable output folders written by a pool of writer threads (``.npz`` or PCD).
 
 Kernels in jaxfuse take one frame; this module runs them over many::
 
@@ -21,6 +21,10 @@ from ._padding import pad_points as pad_points
 from ._pipeline import FrameError as FrameError
 from ._pipeline import pipeline as pipeline
 from ._pipeline import prefetch as prefetch
+from ._output import NpzOutput as NpzOutput
+from ._output import PcdOutput as PcdOutput
+from ._output import output_format as output_format
+from ._resume import FrameWriter as FrameWriter
 from ._resume import RunFolder as RunFolder
 from ._resume import run_sequence as run_sequence
 from ._sharding import FRAMES as FRAMES

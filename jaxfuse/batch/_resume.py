@@ -6,21 +6,26 @@ moment therefore leaves finished frames listed, never a half-written result; on
 resume a frame counts as done only if the manifest lists it *and* its file is
 there with the recorded size. Anything else is computed again. Frames that could
 not be computed are listed under ``failed`` with the reason, and retried on resume.
+
+Results are written by a small pool of writer threads (:class:`FrameWriter`), so
+the JAX stage computes the next batch while the last one goes to disk; a bounded
+number of frames waits for them, so memory stays bounded however long the run.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Hashable, Iterable, Sequence
 
-import numpy as np
-
 from .. import _atomic
+from ._output import NpzOutput
 from ._pipeline import pipeline
 
-__all__ = ["RunFolder", "run_sequence"]
+__all__ = ["FrameWriter", "RunFolder", "run_sequence"]
 
 MANIFEST = "manifest.json"
 _VERSION = 1
@@ -31,16 +36,32 @@ def _normalise(config: dict) -> dict:
 
 
 class RunFolder:
-    """An output folder holding one ``<key>.npz`` per finished frame.
+    """An output folder holding one result file per finished frame (``<key>.npz`` or,
+    with ``output=PcdOutput()``, ``<key>.pcd``).
 
-    ``config`` (JSON-able: input path, options) is stored in the manifest; resuming
-    with a different config is refused, so a folder never mixes results of two
-    settings. Without ``resume`` a folder that already holds a run is refused too.
+    ``config`` (JSON-able: input path, options) is stored in the manifest together with
+    the output format; resuming with a different config or format is refused, so a
+    folder never mixes results of two settings. Without ``resume`` a folder that
+    already holds a run is refused too.
+
+    Thread-safe: writer threads call :meth:`store` and :meth:`flush` while the main
+    thread records failures. The manifest is rewritten by :meth:`flush`, at most every
+    ``manifest_interval`` seconds (and then no more often than 20 times its own write
+    time, so a manifest of many frames costs at most 5 % of a writer's time), and
+    whenever ``force=True``; a frame stored but not yet flushed counts as not done.
     """
 
-    def __init__(self, folder, *, config: dict, resume: bool = False):
+    def __init__(self, folder, *, config: dict, resume: bool = False, output=None,
+                 manifest_interval: float = 0.2):
         self.folder = Path(folder)
-        self.config = _normalise(config)
+        self.output = NpzOutput() if output is None else output
+        self.config = _normalise({**config, "output": self.output.describe()})
+        self.manifest_interval = float(manifest_interval)
+        self._lock = threading.Lock()  # guards _done, failed and the dirty flag
+        self._manifest_lock = threading.Lock()  # one manifest write at a time, in order
+        self._dirty = False
+        self._last_flush = 0.0
+        self._flush_cost = 0.0
         manifest_path = self.folder / MANIFEST
         if self.folder.exists() and not self.folder.is_dir():
             raise ValueError(f"{self.folder} exists and is not a folder; choose another output")
@@ -78,8 +99,16 @@ class RunFolder:
                 path.unlink()
 
     def _write_manifest(self) -> None:
-        _atomic.write_json(self.folder / MANIFEST, {"version": _VERSION, "config": self.config,
-                                                    "done": self._done, "failed": self.failed})
+        with self._manifest_lock:
+            with self._lock:
+                text = json.dumps({"version": _VERSION, "config": self.config,
+                                   "done": self._done, "failed": self.failed},
+                                  indent=2, sort_keys=True) + "\n"
+                self._dirty = False
+            start = time.perf_counter()
+            _atomic.write_text(self.folder / MANIFEST, text)
+            self._flush_cost = time.perf_counter() - start
+            self._last_flush = time.monotonic()
 
     @staticmethod
     def _key(key: Hashable) -> str:
@@ -90,56 +119,163 @@ class RunFolder:
 
     def path(self, key: Hashable) -> Path:
         """Where frame ``key``'s result is (or will be) stored."""
-        return self.folder / f"{self._key(key)}.npz"
+        return self.folder / f"{self._key(key)}{self.output.suffix}"
 
     def is_done(self, key: Hashable) -> bool:
-        return self._key(key) in self._done
+        with self._lock:
+            return self._key(key) in self._done
 
     def pending(self, keys: Iterable[Hashable]) -> list:
         """The keys whose result is not yet stored, in the given order."""
-        return [k for k in keys if not self.is_done(k)]
+        with self._lock:
+            return [k for k in keys if self._key(k) not in self._done]
+
+    def store(self, key: Hashable, arrays: dict) -> None:
+        """Write frame ``key``'s result (``{name: array}``) atomically and record it as
+        done at the next :meth:`flush` (any thread)."""
+        path = self.path(key)
+        self.output.write(path, arrays)
+        entry = {"file": path.name, "bytes": path.stat().st_size,
+                 "time": round(time.time(), 3)}
+        with self._lock:
+            self._done[self._key(key)] = entry
+            self.failed.pop(self._key(key), None)
+            self._dirty = True
+
+    def record_failed(self, failed: dict) -> None:
+        """Record ``{key: reason}`` for frames that could not be computed (they stay
+        pending: a resumed run tries them again); written at the next :meth:`flush`."""
+        if not failed:
+            return
+        with self._lock:
+            self.failed.update({self._key(k): str(why) for k, why in failed.items()})
+            self._dirty = True
+
+    def flush(self, *, force: bool = False) -> None:
+        """Rewrite the manifest if anything changed and it is due (or ``force``)."""
+        wait = max(self.manifest_interval, 20.0 * self._flush_cost)
+        if self._dirty and (force or time.monotonic() - self._last_flush >= wait):
+            self._write_manifest()
 
     def save(self, results: dict, failed: dict | None = None) -> None:
-        """Store ``{key: {name: array}}`` (one or more frames), then record them, with
-        ``failed`` (``{key: reason}``) for frames that could not be computed. Failed
-        frames stay pending: a resumed run tries them again."""
+        """Store ``{key: {name: array}}`` (one or more frames) and ``failed``
+        (``{key: reason}``), then rewrite the manifest."""
         for key, arrays in results.items():
-            path = self.path(key)
-            _atomic.write_npz(path, **{n: np.asarray(a) for n, a in arrays.items()})
-            self._done[self._key(key)] = {"file": path.name, "bytes": path.stat().st_size,
-                                          "time": round(time.time(), 3)}
-            self.failed.pop(self._key(key), None)
-        self.failed.update({self._key(k): str(why) for k, why in (failed or {}).items()})
-        self._write_manifest()
+            self.store(key, arrays)
+        self.record_failed(failed or {})
+        self.flush(force=True)
 
     def load(self, key: Hashable) -> dict:
         """The stored arrays of frame ``key``."""
         if not self.is_done(key):
             raise FileNotFoundError(f"frame {key!r} has no stored result in {self.folder}")
-        with np.load(self.path(key)) as data:
-            return dict(data)
+        return self.output.read(self.path(key))
+
+
+class FrameWriter:
+    """Store results into a :class:`RunFolder` from ``threads`` writer threads.
+
+    :meth:`submit` hands one frame's result over and returns at once, unless
+    ``max_pending`` frames (default ``2 * threads``) are already queued or being
+    written: then it waits for a slot, so memory stays bounded. ``finish(result)``,
+    when given, turns a result into the ``{name: array}`` to store, in the writer
+    thread (host work after the JAX stage, e.g. dropping masked points). The first
+    error of a writer is raised by the next :meth:`submit` or by :meth:`close`.
+    ``waited`` counts the seconds :meth:`submit` and :meth:`close` spent waiting.
+    """
+
+    def __init__(self, run: RunFolder, *, threads: int = 2, max_pending: int | None = None,
+                 finish: Callable | None = None):
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        max_pending = 2 * threads if max_pending is None else int(max_pending)
+        if max_pending < 1:
+            raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+        self.run, self.finish = run, finish
+        self.written, self.waited = 0, 0.0
+        self._slots = threading.Semaphore(max_pending)
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=threads,
+                                                           thread_name_prefix="jaxfuse-writer")
+        self._errors: list[BaseException] = []
+        self._count = threading.Lock()
+
+    def _write(self, key, result) -> None:
+        try:
+            self.run.store(key, result if self.finish is None else self.finish(result))
+            self.run.flush()
+        except BaseException as err:
+            self._errors.append(err)
+        else:
+            with self._count:
+                self.written += 1
+        finally:
+            self._slots.release()
+
+    def _raise_first_error(self) -> None:
+        if self._errors:
+            raise self._errors[0]
+
+    def submit(self, key: Hashable, result) -> None:
+        """Queue frame ``key``'s result for writing (waits while the queue is full)."""
+        self._raise_first_error()
+        start = time.perf_counter()
+        self._slots.acquire()
+        self.waited += time.perf_counter() - start
+        try:
+            self._pool.submit(self._write, key, result)
+        except BaseException:
+            self._slots.release()
+            raise
+
+    def close(self, *, raise_errors: bool = True) -> None:
+        """Wait until every frame handed over is written (also on an interrupted run:
+        at most ``max_pending`` frames), then rewrite the manifest."""
+        start = time.perf_counter()
+        try:
+            self._pool.shutdown(wait=True)
+        finally:
+            self.waited += time.perf_counter() - start
+            self.run.flush(force=True)
+        if raise_errors:
+            self._raise_first_error()
 
 
 def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
                  consume: Callable[[list], list], batch_size: int, workers: int = 2,
+                 writers: int = 2, finish: Callable | None = None,
                  skip_failed: bool = False,
                  on_batch: Callable[[int, int], None] | None = None,
-                 on_failure: Callable[[Hashable, str], None] | None = None) -> int:
+                 on_failure: Callable[[Hashable, str], None] | None = None,
+                 timings: dict | None = None) -> int:
     """Compute and store every frame of ``keys`` that ``run`` does not hold yet.
 
-    ``produce(key)`` loads one frame on the host (threads, e.g. reading + OpenCV);
-    ``consume(list_of_produced)`` is the batched JAX stage and returns one
-    ``{name: array}`` per frame. Each batch is stored before the next is taken, so
-    an interruption loses at most the batch in flight. ``on_batch(done, total)``
-    is called after each stored batch (for a progress line).
+    ``produce(key)`` loads one frame on the host (``workers`` threads, e.g. reading +
+    OpenCV); ``consume(list_of_produced)`` is the batched JAX stage, in this thread,
+    and returns one result per frame; ``finish(result)`` (default: the result itself)
+    makes the ``{name: array}`` to store, in one of ``writers`` writer threads
+    (:class:`FrameWriter`), which write while the next batch is computed. At most
+    ``2 * writers`` frames wait for them. Ctrl-C (or any error) loses only the batch
+    being computed: the frames handed to the writers are written and listed before it
+    propagates. A kill (SIGKILL) loses also the frames being written and those
+    written in the last ``run.manifest_interval`` seconds (listed only once the
+    manifest is rewritten; a resumed run computes them again), never a listed frame.
+    ``on_batch(done, total)`` is called after each batch is handed to the writers (for
+    a progress line).
 
     A ``produce`` error stops the run with a :class:`FrameError` naming the frame,
     unless ``skip_failed``: then the frame is recorded in ``run.failed`` (and passed
     to ``on_failure(key, reason)``), the other frames go on, and a later resumed
-    run tries it again. Returns the number of frames computed in this call.
+    run tries it again. A writer's error (a full disk) stops the run. Returns the
+    number of frames stored in this call. ``timings``, when given, receives the
+    seconds this thread spent ``waiting for frames`` (the loaders), in ``consume``
+    (``jax stage``), ``waiting for writers`` (a full queue, and the last writes) and
+    in ``total``.
     """
     todo = run.pending(keys)
     total, done = len(keys), len(keys) - len(todo)
+    spent = {"waiting for frames": 0.0, "jax stage": 0.0, "waiting for writers": 0.0,
+             "total": 0.0}
+    started = time.perf_counter()
 
     def produce_keyed(key):
         try:
@@ -150,22 +286,36 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
             return key, None, f"{type(err).__name__}: {err}"
 
     def consume_keyed(batch):
+        start = time.perf_counter()
         good = [(k, frame) for k, frame, why in batch if why is None]
         failed = {k: why for k, _, why in batch if why is not None}
         results = consume([frame for _, frame in good]) if good else []
         if len(results) != len(good):
             raise ValueError(f"consume returned {len(results)} results for {len(good)} frames")
-        return dict(zip((k for k, _ in good), results)), failed
+        spent["jax stage"] += time.perf_counter() - start
+        return list(zip((k for k, _ in good), results)), failed
 
-    computed = 0
-    for stored, failed in pipeline(produce_keyed, consume_keyed, todo, batch_size=batch_size,
-                                   workers=workers):
-        run.save(stored, failed)
-        done += len(stored)
-        computed += len(stored)
-        for key, why in failed.items():
-            if on_failure is not None:
-                on_failure(key, why)
-        if on_batch is not None:
-            on_batch(done, total)
-    return computed
+    writer = FrameWriter(run, threads=writers, finish=finish)
+    try:
+        for stored, failed in pipeline(produce_keyed, consume_keyed, todo,
+                                       batch_size=batch_size, workers=workers):
+            for key, result in stored:
+                writer.submit(key, result)
+            run.record_failed(failed)
+            done += len(stored)
+            for key, why in failed.items():
+                if on_failure is not None:
+                    on_failure(key, why)
+            if on_batch is not None:
+                on_batch(done, total)
+    except BaseException:
+        writer.close(raise_errors=False)  # the frames computed are still stored
+        raise
+    writer.close()
+    spent["waiting for writers"] = writer.waited
+    spent["total"] = time.perf_counter() - started
+    spent["waiting for frames"] = max(0.0, spent["total"] - spent["jax stage"]
+                                      - writer.waited)
+    if timings is not None:
+        timings.update(spent)
+    return writer.written

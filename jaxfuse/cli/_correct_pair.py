@@ -52,7 +52,7 @@ def run_correct_pair(args) -> int:
           f"{planar.Status.name(res.model.status)}, coeffs {np.round(coeffs, 5).tolist()}, "
           f"{int(res.beyond_range)} pixels put beyond {args.max_depth:g} m (NaN)",
           file=sys.stderr)
-    write_npz(args.out, frames=np.array([0]), depth_stereo=depth[None],
+    write_npz(args.out, compress=args.compress, frames=np.array([0]), depth_stereo=depth[None],
               depth=np.asarray(res.depth, dtype=np.float32)[None], coeffs=coeffs[None],
               status=np.array([int(res.model.status)]),
               beyond_range=np.array([int(res.beyond_range)]), method=np.array(args.method))

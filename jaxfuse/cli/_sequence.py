@@ -14,16 +14,19 @@ import numpy as np
 
 from ._progress import Progress
 
-__all__ = ["KittiSequence", "ScanSequence", "StereoFrame", "add_sequence_arguments",
-           "frame_mesh_for", "is_pcap", "is_sequence_input", "open_kitti_sequence", "open_pcap",
-           "open_scan_sequence", "open_stereo_sequence", "request_devices", "run_frames"]
+__all__ = ["KittiSequence", "ScanSequence", "StereoFrame", "add_compress_argument",
+           "add_sequence_arguments", "frame_mesh_for", "is_pcap", "is_sequence_input",
+           "open_kitti_sequence", "open_pcap", "open_scan_sequence", "open_stereo_sequence",
+           "output_for", "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
 
-def add_sequence_arguments(parser, *, bags: str | None = None) -> None:
-    """The batch flags, plus the bag-input flags for ``bags="scan"`` (``--topic``, a
-    multi-beam cloud) or ``bags="stereo"`` (``--topics``, ``--lidar-to-camera``)."""
+def add_sequence_arguments(parser, *, bags: str | None = None,
+                           formats: Sequence[str] = ("npz",)) -> None:
+    """The batch and output flags, plus the bag-input flags for ``bags="scan"``
+    (``--topic``, a multi-beam cloud) or ``bags="stereo"`` (``--topics``,
+    ``--lidar-to-camera``); ``--format`` where ``formats`` offers more than npz."""
     group = parser.add_argument_group("sequences")
     if bags == "scan":
         group.add_argument("--topic", default=None,
@@ -52,9 +55,17 @@ def add_sequence_arguments(parser, *, bags: str | None = None) -> None:
     group.add_argument("--workers", type=int, default=2, metavar="N",
                        help="threads loading frames and running stereo ahead of the JAX "
                             "stage (default 2)")
+    group.add_argument("--writers", type=int, default=2, metavar="N",
+                       help="threads writing results while the next batch is computed "
+                            "(default 2; at most 2N frames wait for them)")
     group.add_argument("--resume", action="store_true",
                        help="continue an interrupted run in the same output folder, "
                             "skipping finished frames")
+    if len(formats) > 1:
+        group.add_argument("--format", choices=tuple(formats), default=formats[0],
+                           help="one file per frame: npz (every array), or pcd (binary PCD: "
+                                "x y z and the other arrays as fields, for PCL, Open3D and "
+                                f"ROS tools); default {formats[0]}")
 
 
 def request_devices(count: int | None) -> None:
@@ -105,12 +116,15 @@ def chunk_size_for(args, mesh, *, cpu: int) -> int:
 @dataclass(frozen=True)
 class KittiSequence:
     """The frames of a KITTI folder: ``keys`` (frame ids, in order), ``load(key)`` ->
-    :class:`jaxfuse.io.KittiFrame`, and ``report``: lines about frames left out."""
+    :class:`jaxfuse.io.KittiFrame`, ``report``: lines about frames left out, and
+    ``load_scan(key)`` -> the velodyne scan ``(N, 4)`` and its ring ids alone (no
+    image read)."""
 
     keys: list
     load: Callable
     layout: str
     report: list = field(default_factory=list)
+    load_scan: Callable | None = None
 
 
 def open_kitti_sequence(path, *, need_right: bool = False) -> KittiSequence:
@@ -132,9 +146,13 @@ def open_kitti_sequence(path, *, need_right: bool = False) -> KittiSequence:
         report = [f"{name}: {len(every - have)} of {len(every)} frames missing (first "
                   f"{min(every - have)}); those frames are skipped"
                   for name, have in ids.items() if every - have]
+        def load_scan(key):
+            velodyne = io.read_velodyne_bin(path / "velodyne" / f"{key}.bin")
+            return velodyne, io.recover_rings(velodyne)
+
         return KittiSequence(keys, lambda key: io.load_kitti_frame(path, key,
                                                                    need_right=need_right),
-                             "object", report)
+                             "object", report, load_scan)
     if (path / "image_02" / "data").is_dir():
         if not hasattr(io, "KittiRawDrive"):
             raise ValueError(f"{path} is a KITTI raw drive, but this jaxfuse has no raw-drive "
@@ -142,7 +160,7 @@ def open_kitti_sequence(path, *, need_right: bool = False) -> KittiSequence:
         drive = io.KittiRawDrive(path, need_right=need_right)
         position = {fid: i for i, fid in enumerate(drive.frame_ids)}
         return KittiSequence(list(drive.frame_ids), lambda key: drive[position[key]], "raw",
-                             list(drive.report))
+                             list(drive.report), lambda key: drive.scan(position[key]))
     raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
 
@@ -227,9 +245,9 @@ def open_scan_sequence(path, *, topic: str | None = None, metadata=None) -> Scan
             raise ValueError(f"--topic is for bag input, but {path} is not a ROS bag")
         kitti = open_kitti_sequence(path)
 
-        def load_kitti(key):
-            frame = kitti.load(key)
-            return np.ascontiguousarray(frame.velodyne[:, :3], np.float32), frame.rings
+        def load_kitti(key):  # the scan alone: upsampling needs no image
+            velodyne, rings = kitti.load_scan(key)
+            return np.ascontiguousarray(velodyne[:, :3], np.float32), rings
 
         return ScanSequence(kitti.keys, load_kitti, kitti.layout, kitti.report)
     if topic is None:
@@ -352,22 +370,43 @@ def open_stereo_sequence(path, *, scan_elevation: float = 0.0, topics: str | Non
                          list(source.report))
 
 
+def add_compress_argument(parser) -> None:
+    """``--compress``: deflate ``.npz`` (LZF for PCD) output, for one file or a folder."""
+    parser.add_argument("--compress", action="store_true",
+                        help="compress the output (npz: deflate, pcd: binary_compressed); "
+                             "off by default: a lidar cloud shrinks by 1-18 %% for 3-25x "
+                             "the write time")
+
+
 def _check_batch_flags(args) -> None:
-    if args.batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    for flag in ("batch_size", "workers", "writers"):
+        if getattr(args, flag) < 1:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got "
+                             f"{getattr(args, flag)}")
+
+
+def output_for(args):
+    """The run folder's output format from ``--format`` and ``--compress``."""
+    from ..batch import output_format
+
+    return output_format(getattr(args, "format", "npz"),
+                         compress=getattr(args, "compress", False))
 
 
 def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
                produce: Callable, consume: Callable[[list], list],
-               label: str = "frames", stream=None) -> int:
-    """Compute every frame of ``keys`` not yet in ``out`` and store one ``.npz`` each.
+               finish: Callable | None = None, label: str = "frames", stream=None) -> int:
+    """Compute every frame of ``keys`` not yet in ``out`` and store one file each
+    (``--format``, ``--compress``), written by ``--writers`` threads.
 
-    A frame whose input cannot be read or processed on the host is reported (one
-    line) and skipped; the others go on. Returns the exit status: 0, or 1 when some
-    frames failed (run again with ``--resume`` to retry just those). Interrupting
-    (Ctrl-C, kill) loses at most the batch in flight.
+    ``produce`` is the per-frame host stage (``--workers`` threads), ``consume`` the
+    batched JAX stage (this thread), ``finish`` per-frame host work after it (in the
+    writer threads). A frame whose input cannot be read or processed on the host is
+    reported (one line) and skipped; the others go on. Returns the exit status: 0, or
+    1 when some frames failed (run again with ``--resume`` to retry just those).
+    Interrupting (Ctrl-C) loses at most the batch in flight. The last line says where
+    this thread's time went (waiting for the loaders, the JAX stage, waiting for the
+    writers): the slowest stage is the one the others wait for.
     """
     import sys
 
@@ -377,13 +416,15 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
     if not keys:
         raise ValueError("the input holds no frames")
     stream = sys.stderr if stream is None else stream
-    run = RunFolder(out, config=config, resume=args.resume)
+    run = RunFolder(out, config=config, resume=args.resume, output=output_for(args))
     progress = Progress(label=label, stream=stream)
     progress.start(len(keys) - len(run.pending(keys)), len(keys))
+    timings: dict = {}
     try:
         computed = run_sequence(
-            run, keys, produce=produce, consume=consume, batch_size=args.batch_size,
-            workers=args.workers, skip_failed=True, on_batch=progress.update,
+            run, keys, produce=produce, consume=consume, finish=finish,
+            batch_size=args.batch_size, workers=args.workers, writers=args.writers,
+            skip_failed=True, on_batch=progress.update, timings=timings,
             on_failure=lambda key, why: print(f"{label}: frame {key} skipped: {why}",
                                               file=stream, flush=True))
     finally:
@@ -393,4 +434,10 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
           f"({computed} computed now)"
           + (f"; {len(failed)} failed (first {failed[0]}), see {out}/manifest.json, retry "
              "with --resume" if failed else ""), file=stream, flush=True)
+    if computed:
+        print(f"{label}: {timings['total']:.1f} s for {computed} frames "
+              f"({computed / max(timings['total'], 1e-9):.1f} frames/s); the main thread "
+              + ", ".join(f"{name} {timings[name]:.1f} s" for name in
+                          ("waiting for frames", "jax stage", "waiting for writers")),
+              file=stream, flush=True)
     return 1 if failed else 0

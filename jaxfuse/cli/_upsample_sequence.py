@@ -1,8 +1,13 @@
 """``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive, ROS bag or
 packet capture (Velodyne, Ouster) in, one ``<frame>.npz`` per frame out (``points (M, 3)``
-float32, ``interpolated (M,)`` bool, as the single-scan command writes), batched over
-devices and resumable. Called by :mod:`jaxfuse.cli.upsample` when the input is a folder,
-a bag or a capture.
+float32, ``interpolated (M,)`` bool, as the single-scan command writes; or a binary
+``<frame>.pcd`` with ``--format pcd``), batched over devices and resumable. Called by
+:mod:`jaxfuse.cli.upsample` when the input is a folder, a bag or a capture.
+
+Where the work runs: reading a scan, its ring ids (KITTI: from scan order), the
+rings' rows and the range-image checks in the ``--workers`` loader threads; the range
+image and the upsampling in the JAX stage (this thread); dropping the empty pixels
+and writing in the ``--writers`` threads.
 """
 
 from __future__ import annotations
@@ -10,9 +15,20 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from . import _sequence
 
 __all__ = ["run_upsample_sequence"]
+
+
+def rows_where(values, mask):
+    """``values[mask]`` for ``(M, k)`` rows, by moving each row as one opaque item: 3.2
+    against 16 ms for the 1.3 million rows of a KITTI scan x10 (numpy copies a row of
+    a 2-D boolean selection element by element)."""
+    values = np.ascontiguousarray(values)
+    rows = values.view(np.dtype((np.void, values.dtype.itemsize * values.shape[1])))
+    return rows[:, 0][mask].view(values.dtype).reshape(-1, values.shape[1])
 
 
 def _first_usable(seq, keys, cols):
@@ -79,9 +95,13 @@ def run_upsample_sequence(args) -> int:
     def consume(frames):
         points, row = zip(*frames)
         p, r = pad_points(points, capacity=capacity), pad_points(row, capacity=capacity)
-        return [{"points": out[t][mask[t]], "interpolated": ~measured[t][mask[t]]}
+        return [(out[t], mask[t], measured[t])
                 for out, mask, measured in run.steps(p.values, r.values, p.mask)
                 for t in range(len(out))]
+
+    def finish(result):  # in a writer thread: the image's pixels that hold a point
+        out, mask, measured = result
+        return {"points": rows_where(out, mask), "interpolated": ~measured[mask]}
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
@@ -90,4 +110,4 @@ def run_upsample_sequence(args) -> int:
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
-                                consume=consume, label="upsample")
+                                consume=consume, finish=finish, label="upsample")

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..planar import ERROR_MODELS
-from ._sequence import add_sequence_arguments
+from ._sequence import add_compress_argument, add_sequence_arguments
 
 __all__ = ["add_arguments", "run"]
 
@@ -27,6 +27,7 @@ def add_arguments(parser) -> None:
                              "default is every frame")
     parser.add_argument("--out", type=Path, required=True,
                         help="output .npz, or a folder for one FRAME.npz per frame")
+    add_compress_argument(parser)
     parser.add_argument("--method", choices=("robust", "paper"), default="robust")
     parser.add_argument("--model", choices=tuple(ERROR_MODELS), default=None,
                         help="error model (default: the method's own: affine-inverse-column "
@@ -103,8 +104,9 @@ def run(args) -> int:
               f"{int(res.model.n_pairs)} pairs, status {planar.Status.name(status[-1])}, "
               f"coeffs {np.round(coeffs[-1], 5).tolist()}, {beyond[-1]} pixels put beyond "
               f"{args.max_depth:g} m (NaN)", file=sys.stderr)
-    write_npz(args.out, frames=np.array(frames), depth_stereo=np.stack(stereo),
-              depth=np.stack(corrected), coeffs=np.stack(coeffs), status=np.array(status),
+    write_npz(args.out, compress=args.compress, frames=np.array(frames),
+              depth_stereo=np.stack(stereo), depth=np.stack(corrected),
+              coeffs=np.stack(coeffs), status=np.array(status),
               beyond_range=np.array(beyond), method=np.array(args.method))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from . import CLIError
-from ._sequence import add_sequence_arguments, is_pcap, is_sequence_input, open_pcap
+from ._sequence import (add_compress_argument, add_sequence_arguments, is_pcap,
+                        is_sequence_input, open_pcap)
 
 _SUFFIXES = (".npz", ".pcd")
 
@@ -24,7 +25,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", type=Path, required=True,
                         help="OUT.npz (points (M, 3) float32, interpolated (M,) bool) or "
                              "OUT.pcd (x y z + interpolated field); with a folder input, a "
-                             "folder of FRAME.npz")
+                             "folder of FRAME.npz (or FRAME.pcd with --format pcd)")
+    add_compress_argument(parser)
     parser.add_argument("--method", choices=("robust", "paper"), default="robust",
                         help="robust (default): planar-exact, edge-aware; paper: the "
                              "published bilinear + std filter")
@@ -36,7 +38,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--metadata", type=Path, default=None, metavar="JSON",
                         help="Ouster .pcap input: the sensor's metadata JSON (default: "
                              "SCAN.json beside SCAN.pcap)")
-    add_sequence_arguments(parser, bags="scan")  # a sequence in: --batch-size, --resume, ...
+    add_sequence_arguments(parser, bags="scan", formats=("npz", "pcd"))  # --resume, ...
 
 
 def load_scan(path: Path, *, metadata: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -102,11 +104,13 @@ def run(args) -> int:
     if out_suffix == ".npz":
         from jaxfuse._atomic import write_npz
 
-        write_npz(args.out, points=pts.astype(np.float32), interpolated=interpolated)
+        write_npz(args.out, compress=args.compress, points=pts.astype(np.float32),
+                  interpolated=interpolated)
     else:
         from jaxfuse.io import write_pcd
 
-        write_pcd(args.out, pts, fields={"interpolated": interpolated.astype(np.uint8)})
+        write_pcd(args.out, pts, fields={"interpolated": interpolated.astype(np.uint8)},
+                  compress=args.compress)
     print(f"{args.input.name}: {len(points)} points, {rows} rings -> {len(pts)} points "
           f"({int(interpolated.sum())} interpolated, x{args.factor}, {args.method}) "
           f"-> {args.out}")

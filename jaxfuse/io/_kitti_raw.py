@@ -151,10 +151,20 @@ class KittiRawDrive:
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    def __getitem__(self, i: int) -> KittiRawFrame:
+    def _index(self, i: int) -> int:
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame {i} out of range for a drive of {len(self)} frames")
-        i = i % len(self)
+        return i % len(self)
+
+    def scan(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``i``'s velodyne scan alone, without reading its images: ``(N, 4)``
+        float32 (x, y, z, reflectance) and its ``(N,)`` ring ids (``recover_rings``)."""
+        fid = self.frame_ids[self._index(i)]
+        velodyne = read_velodyne_bin(self.root / "velodyne_points" / "data" / f"{fid}.bin")
+        return velodyne, recover_rings(velodyne)
+
+    def __getitem__(self, i: int) -> KittiRawFrame:
+        i = self._index(i)
         fid = self.frame_ids[i]
         left = read_image(self.root / "image_02" / "data" / f"{fid}.png")
         check_image_calib(self.calib, left, self.root / "image_02" / "data" / f"{fid}.png")
