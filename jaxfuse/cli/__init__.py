@@ -11,6 +11,7 @@ import argparse
 import importlib
 import os
 import sys
+import tempfile
 
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
@@ -37,15 +38,18 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def use_compile_cache(environ=os.environ) -> str | None:
-    """Keep XLA's compiled programs on disk, so a second run skips compilation
-    (``jaxfuse calibrate`` on a KITTI stereo frame: 23 s, then 9 s).
+def use_compile_cache(environ=os.environ, *, stream=None) -> str | None:
+    """Keep XLA's compiled programs on disk, so a second run skips compilation.
 
     The folder is ``$JAXFUSE_CACHE_DIR``, by default ``$XDG_CACHE_HOME/jaxfuse/xla``
-    (``~/.cache/jaxfuse/xla``); an empty ``JAXFUSE_CACHE_DIR`` turns it off, and so
-    does a folder that cannot be created. Delete the folder to clear it. Returns the
-    folder used, or None. Takes effect only before the process's first compilation.
+    (``~/.cache/jaxfuse/xla``); an empty ``JAXFUSE_CACHE_DIR`` turns it off. Delete the
+    folder to clear it. A folder that cannot be created or written (read-only, not a
+    folder) turns it off with one warning line on ``stream`` (stderr); a write that
+    fails later (a full disk) gives one warning line too, and the command goes on
+    compiling as if there were no cache. Returns the folder used, or None. Takes
+    effect only before the process's first compilation.
     """
+    stream = sys.stderr if stream is None else stream
     folder = environ.get("JAXFUSE_CACHE_DIR")
     if folder is None:
         base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -54,14 +58,43 @@ def use_compile_cache(environ=os.environ) -> str | None:
         return None
     try:
         os.makedirs(folder, exist_ok=True)
-    except OSError:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        print(f"jaxfuse: warning: compile cache off, cannot write to {folder} "
+              f"({err.strerror or err}); set JAXFUSE_CACHE_DIR to a writable folder, or to "
+              "an empty value to turn the cache off", file=stream, flush=True)
         return None
     import jax
 
     jax.config.update("jax_compilation_cache_dir", folder)
     # every program: the small eager ones add up to 6 of the 14 s saved above
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    _one_line_for_cache_errors(folder, stream)
     return folder
+
+
+def _one_line_for_cache_errors(folder: str, stream) -> None:
+    """JAX warns once per program whose cache entry it cannot read or write (a full
+    disk: dozens of multi-line warnings); say it once, in one line, instead."""
+    import warnings
+
+    shown = warnings.showwarning
+    said = []
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message)
+        if "persistent compilation cache entry" not in text:
+            return shown(message, category, filename, lineno, file, line)
+        if not said:
+            said.append(text)
+            reason = text.rpartition("': ")[2] or text
+            print(f"jaxfuse: warning: the compile cache in {folder} failed ({reason}); "
+                  "going on without it", file=stream, flush=True)
+        return None
+
+    warnings.showwarning = show
 
 
 def main(argv=None) -> int:
