@@ -385,11 +385,13 @@ def test_cli_upsample_sequence_formats_and_compression(kitti_root, data_root, tm
     runs = {"npz": [], "deflated": ["--compress"], "pcd": ["--format", "pcd"],
             "pcd_lzf": ["--format", "pcd", "--compress"]}
     for name, extra in runs.items():
-        code, err = finish(_cli("upsample", drive, "--out", tmp_path / name, *UPSAMPLE, *extra))
+        code, err = finish(_cli("upsample", drive, "--out", tmp_path / name, *UPSAMPLE,
+                                "--batch-size", "1", *extra))
         assert code == 0, err[-2000:]
-        assert re.search(r"upsample: [\d.]+ s for 2 frames \([\d.]+ frames/s\); the main thread "
-                         r"waiting for frames [\d.]+ s, jax stage [\d.]+ s, waiting for writers "
-                         r"[\d.]+ s", err), err[-2000:]
+        assert re.search(r"upsample: [\d.]+ s for 2 frames, [\d.]+ frames/s after the first "
+                         r"batch \([\d.]+ s, compiling\); the main thread waiting for frames "
+                         r"[\d.]+ s, jax stage [\d.]+ s, waiting for writers [\d.]+ s", err), \
+            err[-2000:]
     for name in ("npz", "deflated"):
         for key, arrays in read_results(tmp_path / name).items():
             np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)

@@ -269,7 +269,8 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
     number of frames stored in this call. ``timings``, when given, receives the
     seconds this thread spent ``waiting for frames`` (the loaders), in ``consume``
     (``jax stage``), ``waiting for writers`` (a full queue, and the last writes) and
-    in ``total``.
+    in ``total``, and the ``first batch`` (seconds from the start to its end, which
+    compiles the JAX stage) with its number of frames (``first batch frames``).
     """
     todo = run.pending(keys)
     total, done = len(keys), len(keys) - len(todo)
@@ -293,6 +294,9 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
         if len(results) != len(good):
             raise ValueError(f"consume returned {len(results)} results for {len(good)} frames")
         spent["jax stage"] += time.perf_counter() - start
+        if good and "first batch" not in spent:  # compiles the JAX stage
+            spent["first batch"] = time.perf_counter() - started
+            spent["first batch frames"] = len(good)
         return list(zip((k for k, _ in good), results)), failed
 
     writer = FrameWriter(run, threads=writers, finish=finish)

@@ -435,9 +435,12 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
           + (f"; {len(failed)} failed (first {failed[0]}), see {out}/manifest.json, retry "
              "with --resume" if failed else ""), file=stream, flush=True)
     if computed:
-        print(f"{label}: {timings['total']:.1f} s for {computed} frames "
-              f"({computed / max(timings['total'], 1e-9):.1f} frames/s); the main thread "
-              + ", ".join(f"{name} {timings[name]:.1f} s" for name in
-                          ("waiting for frames", "jax stage", "waiting for writers")),
-              file=stream, flush=True)
+        after = computed - timings["first batch frames"]
+        rate = (f", {after / max(timings['total'] - timings['first batch'], 1e-9):.1f} "
+                f"frames/s after the first batch ({timings['first batch']:.1f} s, compiling)"
+                if after > 0 else "")
+        print(f"{label}: {timings['total']:.1f} s for {computed} frames{rate}; the main "
+              "thread " + ", ".join(f"{name} {timings[name]:.1f} s" for name in
+                                    ("waiting for frames", "jax stage",
+                                     "waiting for writers")), file=stream, flush=True)
     return 1 if failed else 0
