@@ -13,7 +13,7 @@ import numpy as np
 
 from . import _sequence
 
-__all__ = ["run_correct_sequence"]
+__all__ = ["correct_kernel", "run_correct_sequence"]
 
 _CANVAS = 32  # depth maps are padded (NaN) to a multiple of this, so that slightly
 # different image sizes (KITTI object frames: 1224-1242 x 370-376) share one shape
@@ -23,6 +23,26 @@ def _canvas(h: int, w: int) -> tuple[int, int]:
     return math.ceil(h / _CANVAS) * _CANVAS, math.ceil(w / _CANVAS) * _CANVAS
 
 
+def correct_kernel(*, canvas: tuple[int, int], method: str, model, max_depth: float):
+    """The sequence's one-frame JAX kernel: a stereo depth map on the ``canvas``
+    (``(H, W)``, NaN-padded), ``fx, fy, cx, cy``, the scan in the camera and its mask ->
+    corrected depth, coefficients, status, pairs used, pixels put beyond range."""
+    from .. import PinholeCamera
+    from ..planar import correct_depth
+
+    height, width = canvas
+
+    def kernel(depth, intrinsics, scan, valid):
+        camera = PinholeCamera(fx=intrinsics[0], fy=intrinsics[1], cx=intrinsics[2],
+                               cy=intrinsics[3], width=width, height=height)
+        res = correct_depth(depth, camera, scan, valid, method=method, model=model,
+                            max_depth=max_depth)
+        return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs, \
+            res.beyond_range
+
+    return kernel
+
+
 def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     """Correct every frame of ``args.root`` (frames ``args.frame`` if given) into the
     folder ``args.out``; uses ``args.method``, ``args.scan_elevation`` and the
@@ -30,9 +50,8 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     _sequence.request_devices(args.devices)
     import jax
 
-    from .. import PinholeCamera
     from ..batch import pad_points, sharded_map
-    from ..planar import correct_depth, error_model
+    from ..planar import error_model
     from ..stereo import compute_disparity, disparity_to_depth
 
     seq = _sequence.open_stereo_sequence(args.root, scan_elevation=args.scan_elevation,
@@ -55,14 +74,8 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
 
     model = error_model(args.model)
 
-    def kernel(depth, intrinsics, scan, valid):
-        camera = PinholeCamera(fx=intrinsics[0], fy=intrinsics[1], cx=intrinsics[2],
-                               cy=intrinsics[3], width=canvas_w, height=canvas_h)
-        res = correct_depth(depth, camera, scan, valid, method=args.method, model=model,
+    kernel = correct_kernel(canvas=(canvas_h, canvas_w), method=args.method, model=model,
                             max_depth=args.max_depth)
-        return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs, \
-            res.beyond_range
-
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=4), mesh=mesh)
 
     def produce(key):

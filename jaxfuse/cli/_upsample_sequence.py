@@ -19,7 +19,28 @@ import numpy as np
 
 from . import _sequence
 
-__all__ = ["run_upsample_sequence"]
+__all__ = ["finish_frame", "rows_where", "run_upsample_sequence", "upsample_kernel"]
+
+
+def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
+    """The sequence's one-frame JAX kernel: padded points ``(C, 3)``, their rows
+    ``(C,)`` and padding mask -> every pixel of the upsampled image as points
+    ``(R * cols, 3)``, its mask and which pixels were measured."""
+    import jaxfuse.range_image as ri
+
+    def kernel(points, row, valid):
+        image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=cols)
+        dense = ri.upsample(image, factor=factor, max_std=max_std, method=method)
+        out, mask = ri.to_points(dense)
+        return out, mask, dense.measured.reshape(-1)
+
+    return kernel
+
+
+def finish_frame(result) -> dict:
+    """What is stored of one frame (in a writer thread): the pixels that hold a point."""
+    out, mask, measured = result
+    return {"points": rows_where(out, mask), "interpolated": ~measured[mask]}
 
 
 def rows_where(values, mask):
@@ -72,13 +93,8 @@ def run_upsample_sequence(args) -> int:
     capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)
 
-    def kernel(points, row, valid):
-        image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=args.cols)
-        dense = ri.upsample(image, factor=args.factor, max_std=args.max_std,
-                            method=args.method)
-        out, mask = ri.to_points(dense)
-        return out, mask, dense.measured.reshape(-1)
-
+    kernel = upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
+                             max_std=args.max_std, method=args.method)
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=1), mesh=mesh)
 
     def produce(key):
@@ -99,10 +115,6 @@ def run_upsample_sequence(args) -> int:
                 for out, mask, measured in run.steps(p.values, r.values, p.mask)
                 for t in range(len(out))]
 
-    def finish(result):  # in a writer thread: the image's pixels that hold a point
-        out, mask, measured = result
-        return {"points": rows_where(out, mask), "interpolated": ~measured[mask]}
-
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
               "cols": args.cols, "topic": args.topic, "frames": keys,
@@ -110,4 +122,4 @@ def run_upsample_sequence(args) -> int:
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
-                                consume=consume, finish=finish, label="upsample")
+                                consume=consume, finish=finish_frame, label="upsample")

@@ -1,0 +1,402 @@
+"""End-to-end speed of the sequence commands, where users see it: the CLI on a recorded
+drive, files in and files out.
+
+    python benchmarks/sequence_speed.py [--data ../shared/data] [--short 24] [--long 120]
+        [--repeat 3] [--commands upsample,correct] [--memory 100,500] [--no-stages]
+        [--workdir /tmp] [--json results.json]
+
+The drive is a KITTI raw-drive layout (``2011_09_26/2011_09_26_drive_0001_sync`` with
+the real raw calibration files) whose frames are the shared KITTI frame
+(``kitti/training`` 000000: stereo pair + 64-beam scan), linked once per frame: real
+images and a real scan, read from disk every frame as a real drive would be.
+
+* **End to end**: ``jaxfuse upsample DRIVE --factor 10 --out DIR`` and ``jaxfuse correct
+  DRIVE --out DIR``, each a subprocess with default options, on a short and a long
+  drive, ``--repeat`` times, short and long in turn. Frames/s *marginal* is
+  ``(long - short) / (t_long - t_short)``: start-up, imports and compilation cancel
+  out (the runs use no compile cache: ``JAXFUSE_CACHE_DIR=''``). Also the marginal CPU
+  time a frame (user + system, from ``wait4``), which another job's load changes less
+  than the wall clock: ``cores * 1000 / cpu_ms`` is the rate the pipeline would reach on
+  that many idle cores if it kept them all busy. Each run's last line (where its main
+  thread waited) is kept.
+* **Each stage alone**, in this process, one thread, the same functions the CLI runs
+  (median ms a frame): reading the files, ring recovery, the host checks, SGBM stereo
+  (the reference for ``correct``: also two SGBM threads at once, as the CLI's two
+  loaders run), the JAX stage (the CLI's kernel, batches of 8), dropping empty pixels
+  and writing one result (npz, npz deflated, PCD). And the reference for ``upsample``:
+  the disk, as ``open().write()`` of the same bytes per frame into files of the same
+  folder, without and with ``fsync`` (the page cache, then the device).
+* **Peak memory**: each command's peak RSS (``wait4``) on drives of ``--memory``
+  frames.
+
+Timings are wall clock on whatever else the machine runs; ``/proc/loadavg`` is
+recorded before every measurement. On a shared CPU they are pessimistic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))  # run from a checkout without installing jaxfuse
+
+COMMANDS = {"upsample": ["--factor", "10"], "correct": []}
+_SUMMARY = re.compile(r"(\w+): ([\d.]+) s for (\d+) frames.*; the main thread waiting for "
+                      r"frames ([\d.]+) s, jax stage ([\d.]+) s, waiting for writers "
+                      r"([\d.]+) s")
+
+
+def load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+# --- the drive -----------------------------------------------------------------------------
+
+def build_drive(data: Path, folder: Path, frames: int) -> Path:
+    """A raw-drive layout of ``frames`` frames, each the shared KITTI frame (symlinks)."""
+    kitti = data / "kitti" / "training"
+    date = folder / "2011_09_26"
+    drive = date / "2011_09_26_drive_0001_sync"
+    date.mkdir(parents=True)
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
+        (date / name).symlink_to(data / "kitti" / "raw_calib_2011_09_26" / name)
+    for stream, source, suffix in (("image_02", "image_2", "png"),
+                                   ("image_03", "image_3", "png"),
+                                   ("velodyne_points", "velodyne", "bin")):
+        (drive / stream / "data").mkdir(parents=True)
+        (drive / stream / "timestamps.txt").write_text("".join(
+            f"2011-09-26 13:02:25.{i:09d}\n" for i in range(frames)))
+        for i in range(frames):
+            (drive / stream / "data" / f"{i:010d}.{suffix}").symlink_to(
+                kitti / source / f"000000.{suffix}")
+    return drive
+
+
+# --- the CLI, end to end -------------------------------------------------------------------
+
+def run_cli(command: str, drive: Path, out: Path, extra=()) -> dict:
+    """One CLI run in a subprocess: wall seconds, peak RSS (MiB), its summary line."""
+    env = dict(os.environ, JAXFUSE_CACHE_DIR="", JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(REPO))
+    env.pop("XLA_FLAGS", None)
+    argv = [sys.executable, "-m", "jaxfuse.cli", command, str(drive), "--out", str(out),
+            *COMMANDS[command], *extra]
+    before = load()
+    with tempfile.TemporaryFile("w+") as err:
+        start = time.perf_counter()
+        proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        err.seek(0)
+        text = err.read()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} exited {proc.returncode}:\n{text[-2000:]}")
+    match = _SUMMARY.search(text)
+    summary = None if match is None else {
+        "seconds": float(match[2]), "frames": int(match[3]),
+        "waiting for frames": float(match[4]), "jax stage": float(match[5]),
+        "waiting for writers": float(match[6])}
+    return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024, "summary": summary,
+            "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "load": before}
+
+
+def end_to_end(command: str, drives: dict, work: Path, *, short: int, long: int,
+               repeat: int) -> dict:
+    runs = []
+    for i in range(repeat):
+        pair = {}
+        for frames in (short, long):
+            out = work / f"out_{command}_{frames}"
+            pair[frames] = run_cli(command, drives[frames], out)
+            shutil.rmtree(out)
+        marginal = (long - short) / (pair[long]["wall_s"] - pair[short]["wall_s"])
+        cpu = {n: pair[n]["user_s"] + pair[n]["sys_s"] for n in pair}
+        cpu_ms = 1e3 * (cpu[long] - cpu[short]) / (long - short)
+        runs.append({"short": pair[short], "long": pair[long], "marginal_fps": marginal,
+                     "marginal_cpu_ms": cpu_ms})
+        print(f"  {command} run {i + 1}: {short} frames {pair[short]['wall_s']:.1f} s, "
+              f"{long} frames {pair[long]['wall_s']:.1f} s -> {marginal:.1f} frames/s "
+              f"marginal, {cpu_ms:.0f} ms of CPU a frame (load {pair[short]['load']} / "
+              f"{pair[long]['load']})", flush=True)
+    rates = [r["marginal_fps"] for r in runs]
+    cpu_ms = [r["marginal_cpu_ms"] for r in runs]
+    return {"runs": runs,
+            "marginal_fps": {"min": min(rates), "median": statistics.median(rates),
+                             "max": max(rates)},
+            "marginal_cpu_ms": {"min": min(cpu_ms), "median": statistics.median(cpu_ms),
+                                "max": max(cpu_ms)}}
+
+
+def memory(command: str, drives: dict, work: Path, lengths) -> dict:
+    result = {}
+    for frames in lengths:
+        out = work / f"mem_{command}_{frames}"
+        run = run_cli(command, drives[frames], out)
+        shutil.rmtree(out)
+        result[frames] = run
+        rate = run["summary"]["frames"] / run["summary"]["seconds"] if run["summary"] else None
+        print(f"  {command} {frames} frames: peak RSS {run['peak_rss_mib']:.0f} MiB, "
+              f"{run['wall_s']:.1f} s ({rate:.1f} frames/s in the run) (load {run['load']})",
+              flush=True)
+    return result
+
+
+# --- each stage alone ----------------------------------------------------------------------
+
+def _median_ms(fn, repeat: int = 15, warm: int = 2) -> float:
+    for _ in range(warm):
+        fn()
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def _per_frame(ms: float) -> dict:
+    return {"ms": round(ms, 2), "fps": round(1e3 / ms, 1)}
+
+
+def _threads_fps(fn, threads: int, per_thread: int) -> float:
+    """Frames/s of ``threads`` threads each calling ``fn`` ``per_thread`` times."""
+    fn()
+    workers = [threading.Thread(target=lambda: [fn() for _ in range(per_thread)])
+               for _ in range(threads)]
+    start = time.perf_counter()
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    return threads * per_thread / (time.perf_counter() - start)
+
+
+def stages(drive: Path, work: Path) -> dict:
+    import jax
+
+    from jaxfuse import io
+    from jaxfuse import range_image as ri
+    from jaxfuse.batch import (NpzOutput, PcdOutput, choose_capacity, frame_mesh, pad_points,
+                               sharded_map)
+    from jaxfuse.cli._correct_sequence import _canvas, correct_kernel
+    from jaxfuse.cli._sequence import _to_camera
+    from jaxfuse.cli._upsample_sequence import finish_frame, upsample_kernel
+    from jaxfuse.stereo import compute_disparity, disparity_to_depth
+
+    out = {"load": load()}
+    raw = io.KittiRawDrive(drive, need_right=True)
+    fid = raw.frame_ids[0]
+    bin_path = drive / "velodyne_points" / "data" / f"{fid}.bin"
+    left_path = drive / "image_02" / "data" / f"{fid}.png"
+    right_path = drive / "image_03" / "data" / f"{fid}.png"
+
+    # upsample --factor 10 (default: robust, 2048 columns)
+    velodyne = io.read_velodyne_bin(bin_path)
+    rings = io.recover_rings(velodyne)
+    points = np.ascontiguousarray(velodyne[:, :3], np.float32)
+    row, rows = ri.sort_rings(points, rings)
+    capacity = choose_capacity([int(len(points) * 1.25)], multiple=4096)
+    run = sharded_map(upsample_kernel(rows=rows, cols=2048, factor=10, max_std=None,
+                                      method="robust"), chunk_size=1, mesh=frame_mesh())
+    batch = 8
+    p = pad_points([points] * batch, capacity=capacity)
+    r = pad_points([row] * batch, capacity=capacity)
+
+    def jax_upsample():
+        return [(o[t], m[t], s[t]) for o, m, s in run.steps(p.values, r.values, p.mask)
+                for t in range(len(o))]
+
+    start = time.perf_counter()
+    results = jax_upsample()
+    compile_s = time.perf_counter() - start
+    stored = finish_frame(results[0])
+    frame_bytes = sum(a.nbytes for a in stored.values())
+    folder = work / "stage_writes"
+    folder.mkdir()
+    count = iter(range(10**6))
+
+    def write(fmt):
+        return lambda: fmt.write(folder / f"{next(count)}{fmt.suffix}", stored)
+
+    up = {
+        "read scan (.bin)": _median_ms(lambda: io.read_velodyne_bin(bin_path)),
+        "ring recovery": _median_ms(lambda: io.recover_rings(velodyne)),
+        "rows + range-image checks": _median_ms(
+            lambda: ri.check_scan(points, ri.sort_rings(points, rings)[0], cols=2048)),
+        "pad to capacity": _median_ms(lambda: pad_points([points], capacity=capacity)),
+        "JAX stage (range image + x10, per frame of 8)": _median_ms(jax_upsample, 7) / batch,
+        "drop empty pixels": _median_ms(lambda: finish_frame(results[0])),
+        "write npz": _median_ms(write(NpzOutput()), 9),
+        "write pcd": _median_ms(write(PcdOutput()), 9),
+        "write npz --compress": _median_ms(write(NpzOutput(compress=True)), 3, 1),
+    }
+    out["upsample"] = {name: _per_frame(ms) for name, ms in up.items()}
+    out["upsample_compile_s"] = round(compile_s, 2)
+    out["upsample_frame_mb"] = round(frame_bytes / 1e6, 2)
+
+    # the disk: the same bytes per frame, plain writes, then fsync'd
+    blob = np.random.default_rng(0).integers(0, 255, frame_bytes, np.uint8)
+
+    def disk(sync: bool, n: int = 40) -> float:
+        start = time.perf_counter()
+        for i in range(n):
+            with open(folder / f"disk_{sync}_{i}.bin", "wb") as f:
+                f.write(blob)
+                if sync:
+                    f.flush()
+                    os.fsync(f.fileno())
+        return n * frame_bytes / (time.perf_counter() - start) / 1e6
+
+    out["disk_mb_s"] = {"page cache": round(disk(False), 0), "fsync": round(disk(True), 0)}
+    shutil.rmtree(folder)
+
+    # correct (robust, default model)
+    frame = raw[0]
+    K, baseline = frame.calib.K, frame.calib.baseline
+    h, w = frame.left.shape[:2]
+    canvas = _canvas(h, w)
+
+    def stereo():
+        depth, _ = disparity_to_depth(compute_disparity(frame.left, frame.right),
+                                      focal=float(K[0, 0]), baseline=baseline)
+        return depth
+
+    depth = stereo()
+    xyz = frame.velodyne[:, :3].astype(np.float64)
+
+    def scan():
+        ring = io.ring_nearest(xyz, frame.rings, 0.0)
+        return _to_camera(xyz[frame.rings == ring], frame.calib.T_cam_velo())
+
+    scan_cam = scan()
+    padded = np.full(canvas, np.nan, np.float32)
+    padded[:h, :w] = depth
+    intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
+    run_c = sharded_map(correct_kernel(canvas=canvas, method="robust", model=None,
+                                       max_depth=1000.0), chunk_size=4, mesh=frame_mesh())
+    scans = pad_points([scan_cam] * batch, capacity=4096, overflow="truncate")
+    depths, intr = np.stack([padded] * batch), np.stack([intrinsics] * batch)
+
+    def jax_correct():
+        return [jax.tree_util.tree_map(np.asarray, s)
+                for s in run_c.steps(depths, intr, scans.values, scans.mask)]
+
+    start = time.perf_counter()
+    step = jax_correct()[0]
+    compile_c = time.perf_counter() - start
+    result = {"depth": step[0][0][:h, :w], "coeffs": step[1][0], "status": step[2][0],
+              "n_pairs": step[3][0], "beyond_range": step[4][0]}
+    folder.mkdir()
+    count = iter(range(10**6))
+    co = {
+        "read pair (2 PNG)": _median_ms(lambda: (io.read_image(left_path),
+                                                 io.read_image(right_path))),
+        "read scan (.bin)": _median_ms(lambda: io.read_velodyne_bin(bin_path)),
+        "ring recovery": _median_ms(lambda: io.recover_rings(frame.velodyne)),
+        "planar scan (nearest ring, to camera)": _median_ms(scan),
+        "SGBM stereo + depth": _median_ms(stereo, 9),
+        "JAX stage (correction, per frame of 8)": _median_ms(jax_correct, 9) / batch,
+        "write npz": _median_ms(lambda: NpzOutput().write(folder / f"{next(count)}.npz",
+                                                          result), 9),
+    }
+    shutil.rmtree(folder)
+    out["correct"] = {name: _per_frame(ms) for name, ms in co.items()}
+    out["correct_compile_s"] = round(compile_c, 2)
+    out["sgbm_fps"] = {"1 thread": round(1e3 / co["SGBM stereo + depth"], 1),
+                       "2 threads": round(_threads_fps(stereo, 2, 8), 1)}
+    return out
+
+
+# --- report --------------------------------------------------------------------------------
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path,
+                        default=Path(os.environ.get("JAXFUSE_DATA", REPO.parent / "shared"
+                                                    / "data")))
+    parser.add_argument("--short", type=int, default=24)
+    parser.add_argument("--long", type=int, default=120)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--commands", default="upsample,correct")
+    parser.add_argument("--memory", default="100,500",
+                        help="drive lengths for peak RSS ('' to skip)")
+    parser.add_argument("--no-stages", action="store_true")
+    parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    if not (args.data / "kitti" / "training").is_dir():
+        parser.error(f"no KITTI frame under {args.data}: pass --data or set JAXFUSE_DATA")
+    commands = [c for c in args.commands.split(",") if c]
+    lengths = [int(n) for n in args.memory.split(",") if n]
+    report = {"load_start": load(), "cpus": os.cpu_count(), "argv": sys.argv[1:]}
+    work = Path(tempfile.mkdtemp(prefix="sequence_speed_", dir=args.workdir))
+    try:
+        drives = {n: build_drive(args.data, work / f"drive_{n}", n)
+                  for n in sorted({args.short, args.long, *lengths})}
+        if not args.no_stages:
+            print("each stage alone (one thread, median ms a frame):", flush=True)
+            report["stages"] = stages(drives[args.short], work)
+            for command in ("upsample", "correct"):
+                for name, v in report["stages"][command].items():
+                    print(f"  {command}: {name}: {v['ms']:.1f} ms ({v['fps']:.0f} frames/s)")
+            print(f"  disk (MB/s): {report['stages']['disk_mb_s']}; an upsample frame is "
+                  f"{report['stages']['upsample_frame_mb']} MB; SGBM alone (frames/s): "
+                  f"{report['stages']['sgbm_fps']}", flush=True)
+        for command in commands:
+            print(f"end to end, {command}:", flush=True)
+            report[command] = end_to_end(command, drives, work, short=args.short,
+                                         long=args.long, repeat=args.repeat)
+            if lengths:
+                report[f"{command}_memory"] = memory(command, drives, work, lengths)
+        report["load_end"] = load()
+        if "stages" in report:
+            st = report["stages"]
+            for command in commands:
+                fps = report[command]["marginal_fps"]
+                cpu = report[command]["marginal_cpu_ms"]
+                print(f"{command}: {cpu['min']:.0f}-{cpu['max']:.0f} ms of CPU a frame "
+                      f"(median {cpu['median']:.0f}): at most "
+                      f"{report['cpus'] * 1e3 / cpu['median']:.0f} frames/s on "
+                      f"{report['cpus']} idle cores")
+                if command == "correct":
+                    ref = max(st["sgbm_fps"].values())
+                    print(f"correct: {fps['min']:.1f}-{fps['max']:.1f} frames/s marginal "
+                          f"(median {fps['median']:.1f}); SGBM alone {ref:.1f}: "
+                          f"{ref / fps['median']:.2f}x slower than SGBM alone")
+                else:
+                    mb = st["upsample_frame_mb"]
+                    bound = {k: v / mb for k, v in st["disk_mb_s"].items()}
+                    print(f"upsample: {fps['min']:.1f}-{fps['max']:.1f} frames/s marginal "
+                          f"(median {fps['median']:.1f}, {fps['median'] * mb:.0f} MB/s); the "
+                          f"disk takes {bound['page cache']:.0f} frames/s into the page "
+                          f"cache, {bound['fsync']:.0f} to the device")
+        for command in commands:
+            mem = report.get(f"{command}_memory")
+            if mem and len(mem) > 1:
+                lo, hi = mem[min(mem)]["peak_rss_mib"], mem[max(mem)]["peak_rss_mib"]
+                print(f"{command}: peak RSS {lo:.0f} MiB ({min(mem)} frames) -> {hi:.0f} MiB "
+                      f"({max(mem)} frames): {100 * (hi / lo - 1):+.1f} %")
+        print(f"load {report['load_start']} at the start, {report['load_end']} at the end")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
