@@ -94,3 +94,13 @@ def test_cache_writes_failing_later_give_one_line_not_one_warning_per_program(tm
     assert lines == [f"jaxfuse: warning: the compile cache in {tmp_path / 'cache'} failed "
                      "(OSError: [Errno 28] No space left on device); going on without it"], \
         out.stderr
+
+
+def test_jaxfuse_help_documents_the_cache(capsys):
+    from jaxfuse.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "$JAXFUSE_CACHE_DIR, by default $XDG_CACHE_HOME/jaxfuse/xla" in text
+    assert "to an empty value to turn it off" in text and "one warning line" in text

@@ -28,8 +28,19 @@ class CLIError(Exception):
     """An error to report to the user as one line, exit status 2."""
 
 
+_EPILOG = """\
+compiled programs are kept on disk, so a second run of a command on inputs of the same
+shapes skips XLA's compilation: in $JAXFUSE_CACHE_DIR, by default
+$XDG_CACHE_HOME/jaxfuse/xla (~/.cache/jaxfuse/xla). Set JAXFUSE_CACHE_DIR to move it,
+or to an empty value to turn it off; delete the folder to clear it. A folder that
+cannot be written, or a disk that fills up, gives one warning line and the command runs
+without the cache."""
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jaxfuse", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="jaxfuse", description=__doc__.splitlines()[0],
+                                     epilog=_EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
