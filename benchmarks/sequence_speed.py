@@ -85,6 +85,59 @@ def build_drive(data: Path, folder: Path, frames: int) -> Path:
     return drive
 
 
+# --- the references, in their own process, run beside each CLI pair ------------------------
+
+def reference_main(kind: str, data: Path, frames: int, out: Path) -> None:
+    """``sgbm``: SGBM + depth on the shared pair ``frames`` times (the images read once);
+    ``disk``: ``frames`` files of one upsample frame's bytes written into ``out``, then
+    the same with ``fsync``. Prints one JSON line: seconds, and for disk the MB."""
+    if kind == "sgbm":
+        from jaxfuse import io
+        from jaxfuse.stereo import compute_disparity, disparity_to_depth
+
+        root = data / "kitti" / "training"
+        left = io.read_image(root / "image_2" / "000000.png")
+        right = io.read_image(root / "image_3" / "000000.png")
+        calib = io.read_kitti_calib(root / "calib" / "000000.txt")
+        disparity_to_depth(compute_disparity(left, right), focal=float(calib.K[0, 0]),
+                           baseline=calib.baseline)  # warm
+        start = time.perf_counter()
+        for _ in range(frames):
+            disparity_to_depth(compute_disparity(left, right), focal=float(calib.K[0, 0]),
+                               baseline=calib.baseline)
+        print(json.dumps({"seconds": time.perf_counter() - start}))
+        return
+    blob = np.random.default_rng(0).integers(0, 255, int(11.07e6), np.uint8)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"mb": frames * blob.nbytes / 1e6}
+    for sync in (False, True):
+        start = time.perf_counter()
+        for i in range(frames):
+            with open(out / f"{sync}_{i}.bin", "wb") as f:
+                f.write(blob)
+                if sync:
+                    f.flush()
+                    os.fsync(f.fileno())
+        result["fsync_s" if sync else "page_cache_s"] = time.perf_counter() - start
+    shutil.rmtree(out)
+    print(json.dumps(result))
+
+
+def run_reference(kind: str, data: Path, frames: int, work: Path) -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    before = load()
+    proc = subprocess.Popen([sys.executable, __file__, "--reference", kind, "--frames",
+                             str(frames), "--data", str(data), "--workdir", str(work)],
+                            env=env, stdout=subprocess.PIPE, text=True)
+    text = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"the {kind} reference failed")
+    result = json.loads(text.strip().splitlines()[-1])
+    result.update(load=before, cpu_s=usage.ru_utime + usage.ru_stime)
+    return result
+
+
 # --- the CLI, end to end -------------------------------------------------------------------
 
 def run_cli(command: str, drive: Path, out: Path, extra=()) -> dict:
@@ -114,31 +167,56 @@ def run_cli(command: str, drive: Path, out: Path, extra=()) -> dict:
             "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "load": before}
 
 
-def end_to_end(command: str, drives: dict, work: Path, *, short: int, long: int,
+def _spread(values) -> dict:
+    return {"min": min(values), "median": statistics.median(values), "max": max(values)}
+
+
+def end_to_end(command: str, drives: dict, work: Path, data: Path, *, short: int, long: int,
                repeat: int) -> dict:
+    """Marginal frames/s and CPU ms a frame of ``command``, and in each repetition, right
+    after the CLI pair, its reference on the same number of frames (``correct``: SGBM
+    alone; ``upsample``: the disk) as a ratio, so both see the same load."""
     runs = []
+    frames = long - short
     for i in range(repeat):
         pair = {}
-        for frames in (short, long):
-            out = work / f"out_{command}_{frames}"
-            pair[frames] = run_cli(command, drives[frames], out)
+        for n in (short, long):
+            out = work / f"out_{command}_{n}"
+            pair[n] = run_cli(command, drives[n], out)
             shutil.rmtree(out)
-        marginal = (long - short) / (pair[long]["wall_s"] - pair[short]["wall_s"])
+        marginal = frames / (pair[long]["wall_s"] - pair[short]["wall_s"])
         cpu = {n: pair[n]["user_s"] + pair[n]["sys_s"] for n in pair}
-        cpu_ms = 1e3 * (cpu[long] - cpu[short]) / (long - short)
-        runs.append({"short": pair[short], "long": pair[long], "marginal_fps": marginal,
-                     "marginal_cpu_ms": cpu_ms})
+        cpu_ms = 1e3 * (cpu[long] - cpu[short]) / frames
+        row = {"short": pair[short], "long": pair[long], "marginal_fps": marginal,
+               "marginal_cpu_ms": cpu_ms}
+        if command == "correct":
+            ref = run_reference("sgbm", data, frames, work)
+            row.update(sgbm=ref, sgbm_fps=frames / ref["seconds"],
+                       sgbm_cpu_ms=1e3 * ref["cpu_s"] / frames)
+            row["ratio"] = row["sgbm_fps"] / marginal
+            note = (f"; SGBM alone {row['sgbm_fps']:.1f} frames/s, {row['sgbm_cpu_ms']:.0f} "
+                    f"ms of CPU a frame: {row['ratio']:.2f}x (load {ref['load']})")
+        else:
+            ref = run_reference("disk", data, frames, work / "disk")
+            row.update(disk=ref, disk_fps={k: frames / ref[f"{k}_s"]
+                                           for k in ("page_cache", "fsync")})
+            note = (f"; the disk {row['disk_fps']['page_cache']:.0f} frames/s into the page "
+                    f"cache, {row['disk_fps']['fsync']:.0f} fsync'd (load {ref['load']})")
+        runs.append(row)
         print(f"  {command} run {i + 1}: {short} frames {pair[short]['wall_s']:.1f} s, "
               f"{long} frames {pair[long]['wall_s']:.1f} s -> {marginal:.1f} frames/s "
               f"marginal, {cpu_ms:.0f} ms of CPU a frame (load {pair[short]['load']} / "
-              f"{pair[long]['load']})", flush=True)
-    rates = [r["marginal_fps"] for r in runs]
-    cpu_ms = [r["marginal_cpu_ms"] for r in runs]
-    return {"runs": runs,
-            "marginal_fps": {"min": min(rates), "median": statistics.median(rates),
-                             "max": max(rates)},
-            "marginal_cpu_ms": {"min": min(cpu_ms), "median": statistics.median(cpu_ms),
-                                "max": max(cpu_ms)}}
+              f"{pair[long]['load']}){note}", flush=True)
+    result = {"runs": runs, "marginal_fps": _spread([r["marginal_fps"] for r in runs]),
+              "marginal_cpu_ms": _spread([r["marginal_cpu_ms"] for r in runs])}
+    if command == "correct":
+        result["sgbm_fps"] = _spread([r["sgbm_fps"] for r in runs])
+        result["ratio"] = _spread([r["ratio"] for r in runs])
+        result["cpu_ratio"] = _spread([r["marginal_cpu_ms"] / r["sgbm_cpu_ms"] for r in runs])
+    else:
+        result["disk_fps"] = {k: _spread([r["disk_fps"][k] for r in runs])
+                              for k in ("page_cache", "fsync")}
+    return result
 
 
 def memory(command: str, drives: dict, work: Path, lengths) -> dict:
@@ -148,10 +226,8 @@ def memory(command: str, drives: dict, work: Path, lengths) -> dict:
         run = run_cli(command, drives[frames], out)
         shutil.rmtree(out)
         result[frames] = run
-        rate = run["summary"]["frames"] / run["summary"]["seconds"] if run["summary"] else None
         print(f"  {command} {frames} frames: peak RSS {run['peak_rss_mib']:.0f} MiB, "
-              f"{run['wall_s']:.1f} s ({rate:.1f} frames/s in the run) (load {run['load']})",
-              flush=True)
+              f"{run['wall_s']:.1f} s (load {run['load']})", flush=True)
     return result
 
 
@@ -337,7 +413,12 @@ def main(argv=None) -> int:
     parser.add_argument("--no-stages", action="store_true")
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--reference", choices=("sgbm", "disk"), help=argparse.SUPPRESS)
+    parser.add_argument("--frames", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.reference:
+        reference_main(args.reference, args.data, args.frames, args.workdir)
+        return 0
     if not (args.data / "kitti" / "training").is_dir():
         parser.error(f"no KITTI frame under {args.data}: pass --data or set JAXFUSE_DATA")
     commands = [c for c in args.commands.split(",") if c]
@@ -358,32 +439,30 @@ def main(argv=None) -> int:
                   f"{report['stages']['sgbm_fps']}", flush=True)
         for command in commands:
             print(f"end to end, {command}:", flush=True)
-            report[command] = end_to_end(command, drives, work, short=args.short,
+            report[command] = end_to_end(command, drives, work, args.data, short=args.short,
                                          long=args.long, repeat=args.repeat)
             if lengths:
                 report[f"{command}_memory"] = memory(command, drives, work, lengths)
         report["load_end"] = load()
-        if "stages" in report:
-            st = report["stages"]
-            for command in commands:
-                fps = report[command]["marginal_fps"]
-                cpu = report[command]["marginal_cpu_ms"]
-                print(f"{command}: {cpu['min']:.0f}-{cpu['max']:.0f} ms of CPU a frame "
-                      f"(median {cpu['median']:.0f}): at most "
-                      f"{report['cpus'] * 1e3 / cpu['median']:.0f} frames/s on "
-                      f"{report['cpus']} idle cores")
-                if command == "correct":
-                    ref = max(st["sgbm_fps"].values())
-                    print(f"correct: {fps['min']:.1f}-{fps['max']:.1f} frames/s marginal "
-                          f"(median {fps['median']:.1f}); SGBM alone {ref:.1f}: "
-                          f"{ref / fps['median']:.2f}x slower than SGBM alone")
-                else:
-                    mb = st["upsample_frame_mb"]
-                    bound = {k: v / mb for k, v in st["disk_mb_s"].items()}
-                    print(f"upsample: {fps['min']:.1f}-{fps['max']:.1f} frames/s marginal "
-                          f"(median {fps['median']:.1f}, {fps['median'] * mb:.0f} MB/s); the "
-                          f"disk takes {bound['page cache']:.0f} frames/s into the page "
-                          f"cache, {bound['fsync']:.0f} to the device")
+        for command in commands:
+            res = report[command]
+            fps, cpu = res["marginal_fps"], res["marginal_cpu_ms"]
+            print(f"{command}: {fps['min']:.1f}-{fps['max']:.1f} frames/s marginal (median "
+                  f"{fps['median']:.1f}); {cpu['min']:.0f}-{cpu['max']:.0f} ms of CPU a frame: "
+                  f"at most {report['cpus'] * 1e3 / cpu['median']:.0f} frames/s on "
+                  f"{report['cpus']} idle cores")
+            if command == "correct":
+                print(f"correct: SGBM alone {res['sgbm_fps']['min']:.1f}-"
+                      f"{res['sgbm_fps']['max']:.1f} frames/s beside it; the CLI "
+                      f"{res['ratio']['min']:.2f}-{res['ratio']['max']:.2f}x slower, "
+                      f"{res['cpu_ratio']['min']:.2f}-{res['cpu_ratio']['max']:.2f}x its CPU "
+                      "a frame")
+            else:
+                d = res["disk_fps"]
+                print(f"upsample: the disk beside it took {d['page_cache']['min']:.0f}-"
+                      f"{d['page_cache']['max']:.0f} frames/s into the page cache, "
+                      f"{d['fsync']['min']:.0f}-{d['fsync']['max']:.0f} fsync'd (11.07 MB a "
+                      "frame)")
         for command in commands:
             mem = report.get(f"{command}_memory")
             if mem and len(mem) > 1:
