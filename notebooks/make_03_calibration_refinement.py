@@ -109,15 +109,31 @@ def errors(T, T_ref):
 T_start = perturb(T_ref, 0)
 trace = [errors(T_start, T_ref)]
 t = time.perf_counter()
-result, used = calib.calibrate(T_start, [frame], camera,
-                               progress=lambda i, r: trace.append(errors(r.T_cam_lidar, T_ref)))
-print(f"{used}: {time.perf_counter() - t:.1f} s (includes compilation), "
+fit = calib.calibrate(T_start, [frame], camera,
+                      progress=lambda i, r: trace.append(errors(r.T_cam_lidar, T_ref)))
+result = fit.result  # the last stage: costs, Gauss-Newton sigmas, solver status
+print(f"{fit.objective}: {time.perf_counter() - t:.1f} s (includes compilation and the checks), "
       f"{calib.status_message(result.status)}, cost {float(result.cost_initial):.3f} -> {float(result.cost):.3f}")
 for i, (deg, cm) in enumerate(trace):
     print(f"{'start' if i == 0 else 'stage %d' % i}: rotation error {deg:.3f} deg, translation error {cm:.2f} cm")
+print("answer: rotation error %.3f deg, translation error %.2f cm" % errors(fit.T_cam_lidar, T_ref))
 std = np.asarray(result.stddev)
 print("Gauss-Newton 1-sigma (noise only, a lower bound):", np.round(100 * std[:3], 2), "cm",
       np.round(np.degrees(std[3:]), 3), "deg")
+print("trusted:", fit.trusted)
+for check in fit.verdict.checks:
+    print(f"  {check.name}: {'ok' if check.passed else 'FAILED'}: {check.message}")
+""")
+
+md("""
+Every refinement carries a verdict. `fit.trusted` is true only when every check passed:
+the solver converged; the answer fits the image significantly better than the start
+(a z-score of the cost gain over a jackknife of image tiles); restarts 0.5° / 5 cm around
+the answer come back within 0.2° / 3 cm from starts that fit worse; the left, centre and
+right two-thirds of the scene, refined alone, stay within 0.3° / 15 cm; and, when given
+(`calib.Checks(prior=(deg, cm))`), the change stays within the drift the user expects.
+`fit.reasons` holds the messages of the checks that failed; `jaxfuse calibrate` then exits
+3 without writing its output.
 """)
 
 md("## Lidar points over the image, before and after")
@@ -134,33 +150,34 @@ def overlay(ax, T, title):
 
 fig, axes = plt.subplots(2, 1, figsize=(12, 7.5))
 overlay(axes[0], T_start, "start: %.2f deg / %.1f cm from the given calibration" % errors(T_start, T_ref))
-overlay(axes[1], result.T_cam_lidar, "refined: %.2f deg / %.1f cm" % errors(result.T_cam_lidar, T_ref))
+overlay(axes[1], fit.T_cam_lidar, "refined: %.2f deg / %.1f cm" % errors(fit.T_cam_lidar, T_ref))
 plt.tight_layout(); plt.show()
 """)
 
 md("""
 ## Errors over seeds
 
-One stereo refinement takes 4-8 s on a 2-core CPU once compiled (about 25 s with
-compilation), so the statistics here use the same
-frame's left image alone (the edge objective, a second or less per refinement once compiled); the
+A stereo refinement with its checks (four restarts and three windows) takes about 8 s on a
+2-core CPU once compiled (about 28 s with compilation), so the statistics here use the same
+frame's left image alone (the edge objective, 1-3 s with its checks once compiled); the
 10-seed statistics of every rig, stereo included, come from `benchmarks/calib_eval.py`.
 """)
 
 code("""
 import dataclasses
 left = dataclasses.replace(frame, disparity=None, focal_baseline=None)  # no right image
-errs, times = [], []
-for seed in range(10):
+errs, times, trusted = [], [], 0
+for seed in range(6):
     t = time.perf_counter()
-    r, used = calib.calibrate(perturb(T_ref, seed), [left], camera)
-    r.T_cam_lidar.block_until_ready(); times.append(time.perf_counter() - t)
+    r = calib.calibrate(perturb(T_ref, seed), [left], camera)
+    times.append(time.perf_counter() - t)
     errs.append(errors(r.T_cam_lidar, T_ref))
+    trusted += r.trusted
 errs = np.array(errs)
-print(f"{used}, {len(errs)} seeds from 2 deg / 10 cm:")
+print(f"{r.objective}, {len(errs)} seeds from 2 deg / 10 cm: {trusted} trusted")
 print("rotation error deg: median %.3f worst %.3f" % (np.median(errs[:, 0]), errs[:, 0].max()))
 print("translation error cm: median %.2f worst %.2f" % (np.median(errs[:, 1]), errs[:, 1].max()))
-print("seconds per refinement: first %.1f (includes compilation), then median %.2f"
+print("seconds per refinement with its checks: first %.1f (includes compilation), then median %.2f"
       % (times[0], np.median(times[1:])))
 """)
 
@@ -188,7 +205,7 @@ print(f"scene spread ({time.perf_counter() - t:.1f} s, includes compiling the wi
 for name, (deg, cm) in spread.windows.items():
     print(f"  {name:6s} window lands {deg:.2f} deg / {cm:.1f} cm from the answer")
 print("error of this answer against the given calibration: %.2f deg / %.1f cm" % errors(r.T_cam_lidar, T_ref))
-print("Gauss-Newton 1-sigma translation:", np.round(100 * np.asarray(r.stddev)[:3], 1), "cm")
+print("Gauss-Newton 1-sigma translation:", np.round(100 * np.asarray(r.result.stddev)[:3], 1), "cm")
 """)
 
 md("""
