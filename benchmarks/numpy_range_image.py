@@ -100,7 +100,7 @@ def _fill_gaps(P, R, M, gap_tol=0.05):
     return P, np.where(gap, np.linalg.norm(P, axis=-1), R), M | gap
 
 
-def upsample_robust(img, k, max_std=0.6, planar_tol=0.08, side_tol=0.05, planar_max_m=0.6):
+def upsample_robust(img, k, max_std=0.6, planar_tol=0.08, planar_max_m=0.6):
     """Planar-exact chord interpolation with the four-ring edge test, vectorised."""
     real = img["mask"]
     P, R, M = _fill_gaps(img["points"], img["range"], real)
@@ -118,19 +118,10 @@ def upsample_robust(img, k, max_std=0.6, planar_tol=0.08, side_tol=0.05, planar_
             planar[j] |= ok & (np.where(ok, res, 0.0) * R[j] <= planar_max_m)
     both = M[1:] & M[:-1]
     jump = np.abs(R[1:] - R[:-1])
-    small = (jump / np.sqrt(12) <= max_std) & (jump <= 0.3 * np.minimum(R[1:], R[:-1]))
+    rel = min(0.3 * max(1.0, max_std / 0.6), 1.0)  # the relative cap grows with max_std
+    small = (jump / np.sqrt(12) <= max_std) & (jump <= rel * np.minimum(R[1:], R[:-1]))
     accepted = both & (planar | small)
-    same = []
-    for shift in (1, -1):                           # neighbour block: accepted, same surface
-        near = []
-        for x, m in ((R[:-1], M[:-1]), (R[1:], M[1:])):
-            bend = np.abs(np.roll(x, 1, axis=1) - 2 * x + np.roll(x, -1, axis=1))
-            bend = np.where(np.roll(m, 1, axis=1) & np.roll(m, -1, axis=1), bend, np.inf)
-            near.append(np.minimum(np.abs(np.roll(x, shift, axis=1) - x), bend) <= side_tol * x)
-        same.append(np.roll(accepted, shift, axis=1) & near[0] & near[1])
-    # a planar block needs one same-surface neighbour, a small-step block both
-    side = np.where(planar, same[0] | same[1], same[0] & same[1])
-    keep = accepted & side & (real[1:] | real[:-1])
+    keep = accepted & (real[1:] | real[:-1])
     edge = ~accepted & (M[1:] | M[:-1])
     ring_ok = real.copy()
     ring_ok[:-1] &= ~edge

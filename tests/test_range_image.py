@@ -272,6 +272,32 @@ def test_robust_keeps_more_than_paper_on_grazing_ground():
     assert np.asarray(paper.mask).sum() < 0.9 * paper.mask.size     # far ground dropped
 
 
+def _two_ring_step(r0, r1, n_az=90):
+    """Two rings (0 and -2 degrees) at constant ranges ``r0`` (upper) and ``r1``: one
+    step between them that no plane through three rings can explain."""
+    az = np.linspace(math.pi, -math.pi, n_az, endpoint=False)
+    pts, ring = [], []
+    for j, (el, r) in enumerate(((0.0, r0), (math.radians(-2.0), r1))):
+        pts.append(np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az),
+                             np.full(n_az, r * np.sin(el))], -1))
+        ring.append(np.full(n_az, 1 - j))
+    return _from_points(jnp.asarray(np.concatenate(pts), jnp.float32),
+                        ring=jnp.asarray(np.concatenate(ring), jnp.int32), rows=2, cols=n_az)
+
+
+@pytest.mark.parametrize("r1, max_std, filled", [
+    (4.5, 0.6, False),    # 1.5 m at 3 m: 50 % > 30 %, an edge at the default
+    (4.5, 1.2, True),     # max_std 2x the default: the relative cap 60 %
+    (3.6, 0.6, True),     # 20 %: a small step at the default
+    (7.0, 100.0, False),  # 133 %: beyond the cap of 100 % whatever max_std
+])
+def test_robust_relative_step_cap_grows_with_max_std(r1, max_std, filled):
+    img = _two_ring_step(3.0, r1)
+    up = _upsample(img, factor=4, max_std=max_std, method="robust")
+    new = np.asarray(up.mask)[1:4][:, np.asarray(img.mask).all(axis=0)]
+    assert new.size and (new.all() if filled else not new.any())
+
+
 def test_robust_bridges_one_column_gaps_of_staggered_rings():
     # Ouster-like: 360 shots per ring on a 720-column image, odd rings half a shot
     # later, so no two neighbouring rings share a column. The robust method pairs each

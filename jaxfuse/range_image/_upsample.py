@@ -25,7 +25,7 @@ and three loop-bound quirks of their code are not copied (no zeroing near the im
 top/bottom border, the filter skipping the last 5 columns, the last ``k`` rows never
 back-projected), nor the fixed 0.6 degree pitch correction of their robot.
 
-``method="robust"`` (default) differs in five ways, each measured on held-out rings
+``method="robust"`` (default) differs in four ways, each measured on held-out rings
 (``benchmarks/range_eval.py``):
 
 * One-column gaps: when the image has more columns than the sensor has shots per
@@ -47,15 +47,10 @@ back-projected), nor the fixed 0.6 degree pitch correction of their robot.
   failing both is accepted only when its range step is small: ``|r1 - r0| /
   sqrt(12)`` (the population standard deviation of a linear ramp between the two
   rings, the paper's statistic for large ``k``) at most ``max_std`` metres (default
-  0.6 m), and ``|r1 - r0|`` at most 30 % of the nearer range (2 m at 3 m is an
-  object's edge). So ground seen at grazing angles is kept however large its step.
-* Horizontal context: an accepted block makes new rows only when its neighbouring
-  blocks (same ring pair, columns ``c - 1`` and ``c + 1``) are accepted too and lie
-  on the same surface (both ring ranges within ``_SIDE_TOL``, or a steady range
-  change across the three columns: a wall at a grazing angle). A planar block needs
-  one such neighbour, a block accepted only for its small step needs both: a block
-  unlike its neighbours sits on a thin structure or at a vertical depth edge, where
-  the directions just beside the column see something else.
+  0.6 m), and ``|r1 - r0|`` at most ``0.3 max(1, max_std / 0.6)`` (capped at 1) of the
+  nearer range (2 m at 3 m is an object's edge; a larger ``max_std`` relaxes both
+  bounds together, so sweeping it reaches plain bilinear's coverage). So ground seen
+  at grazing angles is kept however large its step.
 * What a rejected block removes: its new rows, and the returns bordering it (a
   return next to a depth edge or an empty pixel is often a mixed return, and the
   directions just beside it are as likely to lie on the other side of the edge).
@@ -83,10 +78,10 @@ METHODS = ("robust", "paper", "linear", "nearest")
 _SQRT12 = math.sqrt(12.0)
 ROBUST_MAX_STD = 0.6  # metres; default of method="robust" (benchmarks/range_eval.py)
 _MAX_REL_STEP = 0.3   # a non-planar step above 30 % of the nearer range is an edge
+#                       (at the default max_std; it grows with max_std, up to 100 %)
 _PLANAR_MAX_M = 0.6   # metres: the four-ring plane test's absolute residual bound
 _SNAP = 1e-4          # target-beam weight this close to 0 or 1 takes the ring itself
 _GAP_TOL = 0.05       # a one-column gap is filled when its neighbours agree within 5 %
-_SIDE_TOL = 0.05      # a neighbouring block is the same surface within 5 % (both rings)
 
 
 def _target_rows(image: RangeImage, elevations):
@@ -181,19 +176,6 @@ def _fill_gaps(image: RangeImage):
     return (jnp.where(gap[..., None], mid, P), jnp.where(gap, _norm(mid), R), M | gap)
 
 
-def _same_surface(accepted, R, M, shift: int):
-    """The block in column ``c - shift`` is accepted and lies on column ``c``'s surface:
-    for both rings, the range differs by at most ``_SIDE_TOL``, or columns ``c - 1, c,
-    c + 1`` change range steadily (second difference within ``_SIDE_TOL``: a wall seen
-    at a grazing angle)."""
-    def near(x, m):
-        step = jnp.abs(jnp.roll(x, shift, axis=1) - x)
-        bend = jnp.abs(jnp.roll(x, 1, axis=1) - 2.0 * x + jnp.roll(x, -1, axis=1))
-        bend = jnp.where(jnp.roll(m, 1, axis=1) & jnp.roll(m, -1, axis=1), bend, jnp.inf)
-        return jnp.minimum(step, bend) <= _SIDE_TOL * x
-    return jnp.roll(accepted, shift, axis=1) & near(R[:-1], M[:-1]) & near(R[1:], M[1:])
-
-
 def _check_options(image, factor, elevations, max_std, method, planar_tol):
     if not isinstance(image, RangeImage):
         raise ValueError(f"image must be a RangeImage (from from_points), got {type(image)}")
@@ -265,15 +247,13 @@ def _block_decisions(image: RangeImage, support, method: str, max_std, planar_to
     if method != "robust":
         return both, image.mask
     jump = jnp.abs(R[1:] - R[:-1])
-    small = (jump / _SQRT12 <= max_std) & (
-        jump <= _MAX_REL_STEP * jnp.minimum(R[1:], R[:-1]))
+    rel = min(_MAX_REL_STEP * max(1.0, max_std / ROBUST_MAX_STD), 1.0)
+    small = (jump / _SQRT12 <= max_std) & (jump <= rel * jnp.minimum(R[1:], R[:-1]))
     planar = _planar_blocks(P, R, M, planar_tol)
     accepted = both & (planar | small)
-    # New rows need same-surface neighbour blocks (one for a planar block, both for a
-    # block accepted on its small step alone) and a real return in the column.
-    left, right = _same_surface(accepted, R, M, 1), _same_surface(accepted, R, M, -1)
+    # New rows only in a column where at least one of the two rings has a real return.
     real = image.mask
-    keep = accepted & jnp.where(planar, left | right, left & right) & (real[1:] | real[:-1])
+    keep = accepted & (real[1:] | real[:-1])
     edge = ~accepted & (M[1:] | M[:-1])
     none = jnp.zeros_like(edge[:1])
     ring_ok = real & ~(jnp.concatenate([edge, none]) | jnp.concatenate([none, edge]))
