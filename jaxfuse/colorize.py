@@ -58,11 +58,11 @@ def distort(xy: jax.Array, dist) -> tuple[jax.Array, jax.Array]:
     return jnp.stack([xd, yd], axis=-1), (radial > 0) & (slope > 0)
 
 
-def project_points(points, T_cam_points, camera: PinholeCamera, *, dist=None,
+def project_points(points, T_cam_lidar, camera: PinholeCamera, *, dist=None,
                    min_depth: float = 0.1) -> Projection:
     """Project ``(N, 3)`` points (e.g. lidar frame) into a camera.
 
-    T_cam_points: ``(4, 4)`` maps the points' frame into the camera frame (x right,
+    T_cam_lidar: ``(4, 4)`` maps the points' frame into the camera frame (x right,
     y down, z forward). dist: optional ``(5,)`` OpenCV coefficients. Returns
     :class:`jaxfuse.geometry.Projection` (``uv`` pixels with centres at integers,
     ``depth`` = camera z in metres, ``valid``).
@@ -70,9 +70,9 @@ def project_points(points, T_cam_points, camera: PinholeCamera, *, dist=None,
     points = jnp.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
-    T = jnp.asarray(T_cam_points)
+    T = jnp.asarray(T_cam_lidar)
     if T.shape != (4, 4):
-        raise ValueError(f"T_cam_points must have shape (4, 4), got {T.shape}")
+        raise ValueError(f"T_cam_lidar must have shape (4, 4), got {T.shape}")
     pc = transform_points(T.astype(points.dtype), points)
     z = pc[:, 2]
     front = z > min_depth
@@ -152,7 +152,7 @@ class Colors(NamedTuple):
     depth: jax.Array
 
 
-def colorize(points, image, T_cam_points, camera: PinholeCamera, *, dist=None,
+def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, dist=None,
              valid=None, radius: int = 1, tolerance: float = 0.05,
              min_depth: float = 0.1) -> Colors:
     """Colour ``(N, 3)`` points from an ``(H, W, C)`` image of a calibrated camera.
@@ -166,7 +166,7 @@ def colorize(points, image, T_cam_points, camera: PinholeCamera, *, dist=None,
     if image.shape[:2] != (camera.height, camera.width):
         raise ValueError(f"image has shape {image.shape[:2]}, camera expects "
                          f"({camera.height}, {camera.width})")
-    proj = project_points(points, T_cam_points, camera, dist=dist, min_depth=min_depth)
+    proj = project_points(points, T_cam_lidar, camera, dist=dist, min_depth=min_depth)
     if valid is not None:
         valid = jnp.asarray(valid, dtype=bool)
         if valid.shape != proj.valid.shape:

@@ -327,8 +327,8 @@ def test_keep_host_buffers_bad_input_and_other_libc(monkeypatch):
     from jaxfuse.batch import _host_memory, keep_host_buffers
 
     with pytest.raises(ValueError, match="max_bytes"):
-        keep_host_buffers(0)
+        keep_host_buffers(max_bytes=0)
     with pytest.raises(ValueError, match="max_bytes"):
-        keep_host_buffers(2 << 30)
+        keep_host_buffers(max_bytes=2 << 30)
     monkeypatch.setattr(_host_memory.platform, "libc_ver", lambda: ("", ""))
     assert keep_host_buffers() is False

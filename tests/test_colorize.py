@@ -125,7 +125,7 @@ def test_bad_input():
     pts = np.zeros((5, 3), np.float32)
     with pytest.raises(ValueError, match="points"):
         cz.project_points(pts[:, :2], T_CAM_LIDAR, CAM)
-    with pytest.raises(ValueError, match="T_cam_points"):
+    with pytest.raises(ValueError, match="T_cam_lidar"):
         cz.project_points(pts, np.eye(3), CAM)
     with pytest.raises(ValueError, match="dist"):
         cz.project_points(pts, T_CAM_LIDAR, CAM, dist=np.zeros(3))

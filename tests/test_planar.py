@@ -124,7 +124,7 @@ class TestFit:
         with pytest.raises(ValueError, match="camera"):
             P.apply_correction(jnp.ones((H, W)), fit)
         # the column term is applied per image column (from the camera, or column=)
-        out = np.asarray(P.apply_correction(jnp.full((H, W), 10.0), fit, CAM))
+        out = np.asarray(P.apply_correction(jnp.full((H, W), 10.0), fit, camera=CAM))
         xs = (np.arange(W) - CAM_TUPLE[2]) / CAM_TUPLE[0]
         np.testing.assert_allclose(out, np.tile(1 / (0.102 - 0.001 + 0.004 * xs**2), (H, 1)),
                                    rtol=1e-4)

@@ -103,3 +103,52 @@ def test_cli_model_choices_are_the_planar_names():
     correct.add_arguments(parser)
     action = next(a for a in parser._actions if a.dest == "model")
     assert tuple(action.choices) == tuple(planar.ERROR_MODELS)
+
+
+PUBLIC = ("jaxfuse.planar", "jaxfuse.range_image", "jaxfuse.colorize", "jaxfuse.calib",
+          "jaxfuse.geometry", "jaxfuse.stereo", "jaxfuse.io", "jaxfuse.batch", "jaxfuse.sim")
+
+# Defaults that stay positional because they are inputs, not options.
+POSITIONAL_INPUTS = {
+    "jaxfuse.io.read_ouster_pcap": "metadata_json: the capture's second file",
+    "jaxfuse.io.write_pcd": "fields: the data written beside x y z",
+    "jaxfuse.io.write_ply": "colors: the data written beside x y z",
+    "jaxfuse.stereo.compute_disparity": "params: the matcher, as cv2's own call takes it",
+    "jaxfuse.sim.simulate": "num_frames",
+    "jaxfuse.sim.indoor_scene": "seed",
+    "jaxfuse.sim.render_stereo": "stereo: the rig rendered",
+    "jaxfuse.sim.scan_multibeam": "lidar: the sensor simulated",
+    "jaxfuse.sim.scan_planar": "lidar: the sensor simulated",
+    "jaxfuse.range_image.laser_ids": "ring: the laser ids, when the cloud has them",
+    "jaxfuse.batch.output_format": "name: the format looked up",
+}
+
+
+def _public_callables():
+    import importlib
+    import inspect
+
+    for module_name in PUBLIC:
+        module = importlib.import_module(module_name)
+        names = getattr(module, "__all__", None) or [n for n in dir(module) if n[0] != "_"]
+        for name in names:
+            obj = getattr(module, name)
+            if not getattr(obj, "__module__", "").startswith("jaxfuse"):
+                continue
+            if inspect.isfunction(obj):
+                yield f"{module_name}.{name}", obj
+            elif inspect.isclass(obj) and "__call__" in vars(obj):
+                yield f"{module_name}.{name}.__call__", vars(obj)["__call__"]
+
+
+def test_public_options_are_keyword_only():
+    import inspect
+
+    positional = []
+    for name, fn in _public_callables():
+        params = inspect.signature(fn).parameters.values()
+        late = [p.name for p in params
+                if p.kind == p.POSITIONAL_OR_KEYWORD and p.default is not p.empty]
+        if late and name not in POSITIONAL_INPUTS:
+            positional.append(f"{name}({', '.join(late)})")
+    assert not positional, "options that can be passed by position: " + "; ".join(positional)

@@ -22,7 +22,7 @@ _INT_MAX = 2**31 - 1
 _MAX_BYTES = 1 << 30
 
 
-def keep_host_buffers(max_bytes: int = 1 << 30) -> bool:
+def keep_host_buffers(*, max_bytes: int = 1 << 30) -> bool:
     """Let glibc reuse freed memory for arrays up to ``max_bytes`` instead of unmapping it.
 
     Sets glibc's mmap threshold to ``max_bytes`` and its trim threshold to twice that

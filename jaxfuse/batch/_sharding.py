@@ -33,7 +33,7 @@ FRAMES = "frames"
 """Name of the mesh axis that frames are split over."""
 
 
-def frame_mesh(devices=None) -> Mesh:
+def frame_mesh(*, devices=None) -> Mesh:
     """A 1-D mesh named ``"frames"`` over ``devices`` (default: every device, all hosts)."""
     devices = list(jax.devices() if devices is None else devices)
     if not devices:

@@ -104,7 +104,7 @@ def _tiles(uv, camera: PinholeCamera, tiles=TILES):
     return r * cols + c
 
 
-def gain_z(T_from, T_to, terms, camera: PinholeCamera, tiles=TILES) -> tuple[float, float]:
+def gain_z(T_from, T_to, terms, camera: PinholeCamera, *, tiles=TILES) -> tuple[float, float]:
     """How much better ``T_to`` fits ``terms`` than ``T_from``: the mean per-point loss
     drop and its z (mean over its jackknife standard error, leaving out one image tile
     of ``tiles`` at a time, tiles taken where the points project at ``T_to``).
@@ -149,7 +149,7 @@ def _mi_without(T_cam_lidar, data, camera, keep):
     return jax.vmap(one)(keep)
 
 
-def mi_gain_z(T_from, T_to, data, camera: PinholeCamera, tiles=TILES) -> tuple[float, float]:
+def mi_gain_z(T_from, T_to, data, camera: PinholeCamera, *, tiles=TILES) -> tuple[float, float]:
     """:func:`gain_z` for mutual information (``data`` an :class:`MIData`): the MI gained
     from ``T_from`` to ``T_to`` and its jackknife z, leaving out one image tile (where
     the points project at ``T_to``) at a time."""

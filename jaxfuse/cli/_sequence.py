@@ -94,7 +94,7 @@ def frame_mesh_for(count: int | None):
     if count is not None and count > len(devices):
         raise ValueError(f"--devices {count} asked for, but JAX sees {len(devices)} "
                          f"({devices[0].platform}); use --devices {len(devices)} or fewer")
-    return frame_mesh(devices[:count])
+    return frame_mesh(devices=devices[:count])
 
 
 def chunk_size_for(args, mesh, *, cpu: int) -> int:

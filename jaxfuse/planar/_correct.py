@@ -111,9 +111,9 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
     _check_scan(scan_points_cam, scan_valid)
     p = _parts(method, dict(matcher=matcher, model=model, loss=loss, iterations=iterations,
                             min_pairs=min_pairs, fallback=fallback))
-    matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane)
+    matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane=plane)
     fit = _fit(matches, p)
-    corrected = apply_correction(depth, fit, camera, max_depth=max_depth)
+    corrected = apply_correction(depth, fit, camera=camera, max_depth=max_depth)
     return CorrectionResult(corrected, fit, matches.matched, matches,
                             _beyond_range(depth, corrected))
 
@@ -167,6 +167,6 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
     matches = jax.vmap(lambda d, s, v: p["matcher"](d, camera, s, v, None))(
         depths, scan_points_cam, scan_valid)
     fit = _fit(matches, p, reshape=lambda a: a.reshape(-1))
-    corrected = jax.vmap(lambda d: apply_correction(d, fit, camera, max_depth=max_depth))(depths)
+    corrected = jax.vmap(lambda d: apply_correction(d, fit, camera=camera, max_depth=max_depth))(depths)
     return CorrectionResult(corrected, fit, matches.matched, matches,
                             _beyond_range(depths, corrected))

@@ -344,10 +344,10 @@ class DepthCorrection(eqx.Module):
     residual_scale: jax.Array
     status: jax.Array
 
-    def __call__(self, depth: jax.Array, camera=None, *, column=None,
+    def __call__(self, depth: jax.Array, *, camera=None, column=None,
                  max_depth: float = None) -> jax.Array:
         """Corrected depth for an array of depths; see :func:`apply_correction`."""
-        return apply_correction(depth, self, camera, column=column,
+        return apply_correction(depth, self, camera=camera, column=column,
                                 max_depth=DEFAULT_MAX_DEPTH if max_depth is None else max_depth)
 
 
@@ -588,7 +588,7 @@ _GUARD_BITS = {"scale": 1, "column": 2}
 _REDUCED = (Status.OK, Status.SCALE_FIXED, Status.COLUMN_DROPPED, Status.OFFSET_ONLY)
 
 
-def apply_correction(depth: jax.Array, correction: DepthCorrection, camera=None, *,
+def apply_correction(depth: jax.Array, correction: DepthCorrection, *, camera=None,
                      column=None, max_depth: float = DEFAULT_MAX_DEPTH) -> jax.Array:
     """Correct every valid (finite, positive) entry of ``depth`` (any shape, metres).
 

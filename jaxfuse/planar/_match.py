@@ -2,7 +2,7 @@
 matcher for real data, and the paper's fill-in of unmatched lidar points.
 
 Both matchers are small immutable pytrees with the same call,
-``matcher(depth, camera, points_cam, valid, plane=None) -> Matches``, so
+``matcher(depth, camera, points_cam, valid, *, plane=None) -> Matches``, so
 :func:`jaxfuse.planar.correct_depth` takes either.
 """
 
@@ -79,7 +79,7 @@ class WindowMatcher(eqx.Module):
     fill: bool = eqx.field(static=True, default=True)
 
     def __call__(self, depth: jax.Array, camera: PinholeCamera, points: jax.Array,
-                 valid: jax.Array, plane: LidarPlane | None = None) -> Matches:
+                 valid: jax.Array, *, plane: LidarPlane | None = None) -> Matches:
         plane = fit_plane(points, valid) if plane is None else plane
         cloud, cloud_valid = unproject(depth, camera)
         in_slice = slice_cloud(cloud, cloud_valid, plane, band=self.band).reshape(-1)
@@ -235,7 +235,7 @@ class ProjectionMatcher(eqx.Module):
     edge_radius: int = eqx.field(static=True, default=2)
 
     def __call__(self, depth: jax.Array, camera: PinholeCamera, points: jax.Array,
-                 valid: jax.Array, plane: LidarPlane | None = None) -> Matches:
+                 valid: jax.Array, *, plane: LidarPlane | None = None) -> Matches:
         del plane  # not needed: the projection decides
         proj = project(points, camera)
         z = proj.depth

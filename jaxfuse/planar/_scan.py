@@ -34,7 +34,7 @@ class ScanInCamera(NamedTuple):
     plane: LidarPlane
 
 
-def scan_from_polar(angles: jax.Array, ranges: jax.Array, valid: jax.Array | None = None
+def scan_from_polar(angles: jax.Array, ranges: jax.Array, *, valid: jax.Array | None = None
                     ) -> tuple[jax.Array, jax.Array]:
     """``(N,)`` bearings (radians, from the lidar x axis towards y) and ranges (metres)
     -> ``(N, 3)`` points in the lidar frame (``z = 0``) and their ``(N,)`` mask.
