@@ -1,0 +1,77 @@
+"""The docs stay true: the CLI reference lists every option of every command, and every
+``jaxfuse`` command shown in the README and docs/ parses."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from jaxfuse.cli import COMMANDS, _parser
+
+ROOT = Path(__file__).resolve().parents[1]
+OPTION = re.compile(r"(?<![\w-])(--?[A-Za-z][\w-]*)")
+
+
+def _options(parser) -> set[str]:
+    return {s for a in parser._actions for s in a.option_strings}
+
+
+def _sections(text: str) -> dict[str, str]:
+    parts = re.split(r"^## (jaxfuse(?: [\w-]+)?)\n", text, flags=re.M)
+    return dict(zip(parts[1::2], parts[2::2]))
+
+
+def test_cli_reference_lists_every_option_and_no_other():
+    sections = _sections((ROOT / "docs" / "cli.md").read_text())
+    sub = next(a for a in _parser()._actions if a.dest == "command")
+    assert set(sections) == {"jaxfuse"} | {f"jaxfuse {name}" for name in COMMANDS}, (
+        "docs/cli.md is stale: run python docs/make_cli_reference.py")
+    for name in COMMANDS:
+        parser = sub.choices[name]
+        usage = sections[f"jaxfuse {name}"].split("\n\n")[0]
+        shown = set(OPTION.findall(usage))  # usage names each option by its first string
+        assert shown == {a.option_strings[0] for a in parser._actions if a.option_strings}, (
+            f"docs/cli.md is stale for {name}: run python docs/make_cli_reference.py")
+        for option in _options(parser):
+            assert option in sections[f"jaxfuse {name}"]
+
+
+def _commands(path: Path):
+    """Every ``jaxfuse ...`` line of the fenced bash blocks (continuations joined)."""
+    text = path.read_text()
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.split(" && ")[-1].strip()
+            if line.startswith("jaxfuse "):
+                yield line
+
+
+DOCUMENTED = [(p.relative_to(ROOT).as_posix(), c)
+              for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+              for c in _commands(p)]
+
+
+def test_the_docs_show_commands():
+    assert len(DOCUMENTED) >= 8
+
+
+@pytest.mark.parametrize("where, command", DOCUMENTED)
+def test_documented_command_parses(where, command, capsys):
+    words = [w for w in shlex.split(command)[1:] if not re.fullmatch(r"\[.*\]", w)]
+    try:
+        _parser().parse_args(words)
+    except SystemExit as exit_:
+        pytest.fail(f"{where}: `{command}` does not parse ({capsys.readouterr().err.strip()})"
+                    f" [{exit_.code}]")
+
+
+def test_readme_python_example_runs(data_root, capsys):
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) == 1
+    exec(compile(blocks[0].replace("../shared/data", str(data_root)), "README.md", "exec"), {})
+    before, after, status = capsys.readouterr().out.splitlines()[0].split()
+    assert float(after) < 0.25 * float(before) and status == "OK"
