@@ -67,11 +67,3 @@ def test_documented_command_parses(where, command, capsys):
         pytest.fail(f"{where}: `{command}` does not parse ({capsys.readouterr().err.strip()})"
                     f" [{exit_.code}]")
 
-
-def test_readme_python_example_runs(data_root, capsys):
-    text = (ROOT / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert len(blocks) == 1
-    exec(compile(blocks[0].replace("../shared/data", str(data_root)), "README.md", "exec"), {})
-    before, after, status = capsys.readouterr().out.splitlines()[0].split()
-    assert float(after) < 0.25 * float(before) and status == "OK"

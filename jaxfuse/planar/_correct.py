@@ -164,7 +164,7 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
             depths, scan_points_cam, scan_valid)
     _check_scan(scan_points_cam[0], scan_valid[0])
     p = _parts(method, {k: v for k, v in options.items() if k not in ("method", "max_depth")})
-    matches = jax.vmap(lambda d, s, v: p["matcher"](d, camera, s, v, None))(
+    matches = jax.vmap(lambda d, s, v: p["matcher"](d, camera, s, v))(
         depths, scan_points_cam, scan_valid)
     fit = _fit(matches, p, reshape=lambda a: a.reshape(-1))
     corrected = jax.vmap(lambda d: apply_correction(d, fit, camera=camera, max_depth=max_depth))(depths)
