@@ -269,3 +269,22 @@ def test_cropped_image_under_the_full_calibration_is_refused(tmp_path, kitti_roo
     message = _one_line(e)
     assert "principal point at (610, 173)" in message or "principal point at (609, 172)" in message
     assert "400x150" in message
+
+
+def test_write_kitti_calib_round_trips_and_keeps_the_other_lines(tmp_path, kitti_root):
+    from jaxfuse.io import write_kitti_calib
+
+    template = kitti_root / "calib" / "000000.txt"
+    calib = read_kitti_calib(template)
+    T = geometry.se3_exp(np.array([0.05, -0.02, 0.01, 0.01, -0.02, 0.015], np.float32))
+    T_new = np.asarray(T, np.float64) @ calib.T_cam_velo()
+    out = tmp_path / "refined.txt"
+    write_kitti_calib(out, T_new, template)
+    np.testing.assert_allclose(read_kitti_calib(out).T_cam_velo(), T_new, atol=1e-9)
+    old, new = template.read_text().splitlines(), out.read_text().splitlines()
+    changed = [a.split(":")[0] for a, b in zip(old, new, strict=True) if a != b]
+    assert changed == ["Tr_velo_to_cam"]
+    with pytest.raises(ValueError, match="overwrite"):
+        write_kitti_calib(template, T_new, template)
+    with pytest.raises(ValueError, match="finite"):
+        write_kitti_calib(out, np.full((4, 4), np.nan), template)

@@ -144,28 +144,6 @@ def _same_calibration(frame, camera, T, frames, camera0, T0) -> bool:
     return same
 
 
-def _write_kitti(args, first, T_new):
-    folder, first = first
-    c = first.calib
-    offset = np.linalg.solve(c.P2[:, :3], c.P2[:, 3])
-    T_cam2_cam0 = np.eye(4)
-    T_cam2_cam0[:3, 3] = offset
-    R0 = np.eye(4)
-    R0[:3, :3] = c.R0_rect
-    Tr = np.linalg.solve(T_cam2_cam0 @ R0, np.asarray(T_new, np.float64))[:3]
-    src = folder / "calib" / f"{first.frame_id}.txt"
-    if args.out.resolve() == src.resolve():
-        raise CLIError(f"--out {args.out} would overwrite the input calibration; choose "
-                       "another path")
-    lines = src.read_text().splitlines(keepends=True)
-    value = " ".join(f"{v:.12e}" for v in Tr.ravel())
-    out = [f"Tr_velo_to_cam: {value}\n" if ln.split(":", 1)[0].strip() == "Tr_velo_to_cam"
-           else ln for ln in lines]
-    from jaxfuse._atomic import write_text
-
-    write_text(args.out, "".join(out))
-
-
 def run(args) -> int:
     from jaxfuse import calib
 
@@ -244,9 +222,10 @@ def run(args) -> int:
 
 
 def _write(args, layout, first, T1) -> None:
-    if layout == "kitti":
-        _write_kitti(args, first, T1)
-    else:
-        from jaxfuse.io import write_opencalib_extrinsic
+    from jaxfuse.io import write_kitti_calib, write_opencalib_extrinsic
 
+    if layout == "kitti":
+        folder, frame = first
+        write_kitti_calib(args.out, T1, folder / "calib" / f"{frame.frame_id}.txt")
+    else:
         write_opencalib_extrinsic(args.out, T1, first.extrinsic_path)

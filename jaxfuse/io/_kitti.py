@@ -14,7 +14,7 @@ import numpy as np
 from ._common import check_finite, check_principal_point, check_rotation, read_image, require_file
 
 __all__ = ["KittiCalib", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
-           "read_velodyne_bin", "recover_rings"]
+           "read_velodyne_bin", "recover_rings", "write_kitti_calib"]
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
                  "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
@@ -117,6 +117,30 @@ def read_kitti_calib(path) -> KittiCalib:
                              "both must be > 0")
     extra = {k: v for k, v in values.items() if k not in _CALIB_SHAPES}
     return KittiCalib(**fields, extra=extra, source=str(path))
+
+
+def write_kitti_calib(path, T_cam_velo, template_path) -> None:
+    """Write ``template_path`` (a KITTI calib file) to ``path`` with ``Tr_velo_to_cam``
+    replaced so that its :meth:`KittiCalib.T_cam_velo` (camera 2) equals ``T_cam_velo``
+    (``(4, 4)`` velodyne -> rectified left camera); every other line is copied as it is.
+    Atomic. ``path`` must not be the template."""
+    from .._atomic import write_text
+
+    T = np.asarray(T_cam_velo, np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_cam_velo must be a finite (4, 4) matrix, got shape {T.shape}")
+    template = require_file(template_path, "KITTI calib file")
+    if Path(path).resolve() == template.resolve():
+        raise ValueError(f"{path} would overwrite the calibration it is written from; "
+                         "choose another path")
+    calib = read_kitti_calib(template)
+    T_cam2_cam0 = np.eye(4)
+    T_cam2_cam0[:3, 3] = np.linalg.solve(calib.P2[:, :3], calib.P2[:, 3])
+    Tr = np.linalg.solve(T_cam2_cam0 @ _homogeneous(calib.R0_rect), T)[:3]
+    value = " ".join(f"{v:.12e}" for v in Tr.ravel())
+    lines = [f"Tr_velo_to_cam: {value}\n" if ln.split(":", 1)[0].strip() == "Tr_velo_to_cam"
+             else ln for ln in template.read_text().splitlines(keepends=True)]
+    write_text(path, "".join(lines))
 
 
 def read_velodyne_bin(path) -> np.ndarray:
