@@ -189,30 +189,15 @@ edges near the camera, refine the rotation only (`--rotation-only`).
 """)
 
 md("""
-## How far to trust the translation: the scene spread
+## How far to trust the translation
 
 The Gauss-Newton sigmas above count measurement noise; on real frames the translation
-error is mostly bias that moves with the scene. `calib.scene_spread` (`jaxfuse calibrate
---spread`) refines again on the left, centre and right two-thirds of the image, starting
-at the answer, and reports how far each lands.
-""")
-
-code("""
-t = time.perf_counter()
-spread = calib.scene_spread(r.T_cam_lidar, [left], camera)
-print(f"scene spread ({time.perf_counter() - t:.1f} s, includes compiling the window size): "
-      f"rotation {spread.rotation_deg:.2f} deg, translation {spread.translation_cm:.1f} cm")
-for name, (deg, cm) in spread.windows.items():
-    print(f"  {name:6s} window lands {deg:.2f} deg / {cm:.1f} cm from the answer")
-print("error of this answer against the given calibration: %.2f deg / %.1f cm" % errors(r.T_cam_lidar, T_ref))
-print("Gauss-Newton 1-sigma translation:", np.round(100 * np.asarray(r.result.stddev)[:3], 1), "cm")
-""")
-
-md("""
-On this frame the spread (several centimetres) is of the size of the error, where the
-Gauss-Newton sigmas are a few times smaller. On the shared frames it stays within a factor
-of two of the error for full images, but it is erratic on narrower scenes and blind to a
-bias the whole frame shares (`benchmarks/calib_eval.md`): read it as a warning, not a bound.
+error is mostly bias that moves with the scene. The verdict's `windows` check measures
+that part: the left, centre and right two-thirds of the scene, refined alone from the
+answer, must land within 15 cm of it (its message gives each distance; `jaxfuse
+calibrate --spread` prints the same as `calib.scene_spread`). It cannot see a bias the
+whole frame shares: on this frame every objective puts the lidar 3-5 cm forward of the
+given calibration (`benchmarks/calib_eval.md`).
 """)
 
 nb = nbf.v4.new_notebook()

@@ -543,14 +543,15 @@ def test_later_starts_compile_nothing():
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
         counts = []
-        for seed in (0, 1, 2):
+        for seed in (0, 1):
             compiles.clear()
             calib.calibrate(_perturb(T, 2.0, 10.0, seed), [frame], CAMERA,
-                            objective="stereo+edges", stages=SYNTH_STEREO_STAGES)
+                            objective="stereo+edges", stages=SYNTH_STEREO_STAGES,
+                            checks=calib.Checks(restarts=1))  # one restart, every window
             counts.append(len(compiles))
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
-    assert counts[1:] == [0, 0], counts
+    assert counts[1:] == [0], counts
 
 
 class _Seen(Exception):
