@@ -495,15 +495,7 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     """
     model = AffineInverseDepth() if model is None else model
     loss = Cauchy() if loss is None else loss
-    if camera_depth.ndim != 1 or camera_depth.shape != lidar_depth.shape \
-            or mask.shape != camera_depth.shape:
-        raise ValueError(f"camera_depth, lidar_depth and mask must be (N,) arrays of one shape; "
-                         f"got {camera_depth.shape}, {lidar_depth.shape}, {mask.shape}")
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
-    if model.uses_column and (column is None or column.shape != camera_depth.shape):
-        raise ValueError(f"{type(model).__name__} needs column=, the (N,) normalized image "
-                         f"column (u - cx)/fx of each pair")
+    _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations)
     mask = mask & jnp.isfinite(camera_depth) & jnp.isfinite(lidar_depth) \
         & (camera_depth > 0) & (lidar_depth > 0)
     if model.uses_column:
@@ -530,48 +522,17 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     def residual(a):  # elementwise, not a matvec: one fused pass with the solve's scalars
         return y - sum(a[i] * F[:, i] for i in range(k))
 
-    # The first weights come from the residuals of "no correction" (Z = D), so gross
-    # outliers never get the pull they would have in an unweighted first fit; the first
-    # solve then fits the constant term alone. The scale is re-estimated for the first
-    # three solves, then held (a median per step would cost more than the rest of the
-    # fit). The loop is unrolled (``iterations`` is static): on CPU a rolled loop's
-    # per-step overhead exceeds its small body.
     r_id = residual(a_id)
-    r, a = r_id, list(a_id)
-    for it in range(iterations):
-        if it < 3:
-            scale = scale_of(r)
-        M = _gram(F, y, maskf * loss.weight(r / scale))
-        start = it == 0 and iterations > 1
-        a_new, ok = _solve(M, k, a_id, [start and i != model.offset_index for i in range(k)])
-        a = [jnp.where(ok, an, ao) for an, ao in zip(a_new, a)] if it else a_new
-        r = residual(a)
+    a, M, ok, scale = _irls(F, y, maskf, model, loss, a_id, r_id, residual, scale_of,
+                            iterations)
     code = jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)
     n_free = k
     guards = model.guards(ref) if fallback else {}
     if guards:
-        # hold every guarded coefficient whose standard error in the full fit is above
-        # its limit (holding one only sharpens the others) and refit from the same
-        # normal equations; the status says which were held
-        se = _standard_errors(jax.lax.stop_gradient(M), k, ok, scale,
-                              [i for i, _ in guards.values()])
-        drop = {name: se[i] > limit for name, (i, limit) in guards.items()}
-        held = {i: drop[name] for name, (i, _) in guards.items()}
-        a_red, ok_red = _solve(M, k, a_id, [held.get(i, False) for i in range(k)])
-        reduced = functools.reduce(jnp.logical_or, drop.values())
-        a = [jnp.where(reduced, x, ao) for x, ao in zip(a_red, a)]
-        which = sum(jnp.where(drop[name], bit, 0) for name, bit in _GUARD_BITS.items()
-                    if name in drop)
-        code = jnp.where(reduced, jnp.where(ok_red, jnp.asarray(_REDUCED)[which],
-                                                  Status.ILL_CONDITIONED),
-                         code)
-        n_free = k - sum(d.astype(jnp.int32) for d in drop.values())
-        r = residual(a)
+        a, code, n_free = _guard(M, k, ok, scale, a, a_id, guards, code)
+    r = residual(a)
     if fallback:
-        # "do no harm": robust loss of the fit vs of no correction, at the fit's scale
-        loss_fit, loss_id = jnp.stack([loss.rho(r / scale), loss.rho(r_id / scale)]) @ maskf
-        code = jnp.where((code != Status.ILL_CONDITIONED) & (loss_fit + n_free >= loss_id),
-                         Status.NO_GAIN, code)
+        code = _no_gain(loss, r, r_id, scale, maskf, n_free, code)
     status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS, code).astype(jnp.int32)
     s = scale_of(r)
     coeffs = jnp.where(Status.corrects(status), model.physical(jnp.stack(a), ref),
@@ -581,6 +542,72 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     coeffs, status = packed[:-1], packed[-1].astype(jnp.int32)
     return DepthCorrection(model, coeffs, n.astype(jnp.int32), n_inliers,
                            jnp.where(n > 0, s, 0.0), status)
+
+
+def _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations) -> None:
+    if camera_depth.ndim != 1 or camera_depth.shape != lidar_depth.shape \
+            or mask.shape != camera_depth.shape:
+        raise ValueError(f"camera_depth, lidar_depth and mask must be (N,) arrays of one shape; "
+                         f"got {camera_depth.shape}, {lidar_depth.shape}, {mask.shape}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if model.uses_column and (column is None or column.shape != camera_depth.shape):
+        raise ValueError(f"{type(model).__name__} needs column=, the (N,) normalized image "
+                         f"column (u - cx)/fx of each pair")
+
+
+def _irls(F, y, maskf, model, loss, a_id, r_id, residual, scale_of, iterations: int):
+    """Iteratively reweighted least squares: ``(coefficients, last normal equations,
+    last solve ok, residual scale)``.
+
+    The first weights come from the residuals of "no correction" (Z = D), so gross
+    outliers never get the pull they would have in an unweighted first fit; the first
+    solve then fits the constant term alone. The scale is re-estimated for the first
+    three solves, then held (a median per step would cost more than the rest of the
+    fit). The loop is unrolled (``iterations`` is static): on CPU a rolled loop's
+    per-step overhead exceeds its small body.
+    """
+    k = model.n_coeffs
+    r, a = r_id, list(a_id)
+    for it in range(iterations):
+        if it < 3:
+            scale = scale_of(r)
+        M = _gram(F, y, maskf * loss.weight(r / scale))
+        start = it == 0 and iterations > 1
+        a_new, ok = _solve(M, k, a_id, [start and i != model.offset_index for i in range(k)])
+        a = [jnp.where(ok, an, ao) for an, ao in zip(a_new, a)] if it else a_new
+        r = residual(a)
+    return a, M, ok, scale
+
+
+def _guard(M, k: int, ok, scale, a, a_id, guards: dict, code):
+    """Hold every guarded coefficient whose standard error in the full fit is above its
+    limit (holding one only sharpens the others) and refit from the same normal
+    equations: ``(coefficients, status, number of free coefficients)``; the status
+    says which were held."""
+    se = _standard_errors(jax.lax.stop_gradient(M), k, ok, scale,
+                          [i for i, _ in guards.values()])
+    drop = {name: se[i] > limit for name, (i, limit) in guards.items()}
+    held = {i: drop[name] for name, (i, _) in guards.items()}
+    a_red, ok_red = _solve(M, k, a_id, [held.get(i, False) for i in range(k)])
+    reduced = functools.reduce(jnp.logical_or, drop.values())
+    a = [jnp.where(reduced, x, ao) for x, ao in zip(a_red, a)]
+    which = sum(jnp.where(drop[name], bit, 0) for name, bit in _GUARD_BITS.items()
+                if name in drop)
+    code = jnp.where(reduced, jnp.where(ok_red, jnp.asarray(_REDUCED)[which],
+                                              Status.ILL_CONDITIONED),
+                     code)
+    n_free = k - sum(d.astype(jnp.int32) for d in drop.values())
+    return a, code, n_free
+
+
+def _no_gain(loss, r, r_id, scale, maskf, n_free, code):
+    """"Do no harm": ``Status.NO_GAIN`` when the fit's robust loss on the pairs, plus one
+    per free coefficient (as AIC), is not below that of no correction (at the fit's
+    scale)."""
+    loss_fit, loss_id = jnp.stack([loss.rho(r / scale), loss.rho(r_id / scale)]) @ maskf
+    return jnp.where((code != Status.ILL_CONDITIONED) & (loss_fit + n_free >= loss_id),
+                     Status.NO_GAIN, code)
 
 
 # held coefficients (sum of guard bits) -> status
