@@ -541,6 +541,9 @@ def test_later_starts_compile_nothing():
 
     frame, T = _synthetic_frame()
     jax.monitoring.register_event_duration_secs_listener(listen)
+    # without the test run's disk cache: a re-traced program served from it would not
+    # count as a compile here, yet costs its tracing on every call
+    jax.config.update("jax_enable_compilation_cache", False)
     try:
         counts = []
         for seed in (0, 1):
@@ -551,6 +554,7 @@ def test_later_starts_compile_nothing():
             counts.append(len(compiles))
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+        jax.config.update("jax_enable_compilation_cache", True)
     assert counts[1:] == [0], counts
 
 

@@ -25,8 +25,8 @@ _FULL = ("import errno; from jax._src import lru_cache\n"
 
 
 def _run(code: str, **env) -> subprocess.CompletedProcess:
-    base = {k: v for k, v in os.environ.items()
-            if k not in ("JAXFUSE_CACHE_DIR", "XDG_CACHE_HOME")}
+    base = {k: v for k, v in os.environ.items()  # not the test run's own cache either
+            if k not in ("JAXFUSE_CACHE_DIR", "XDG_CACHE_HOME", "JAX_COMPILATION_CACHE_DIR")}
     return subprocess.run([sys.executable, "-c", code], env={**base, **env}, cwd=_REPO,
                           capture_output=True, text=True, timeout=120, check=True)
 
