@@ -24,6 +24,10 @@ COMMANDS = {
 }
 
 
+_DESCRIPTION = ("lidar-camera fusion: planar lidar + stereo depth correction, range-image "
+                "upsampling and colouring, extrinsic refinement with a verdict")
+
+
 class CLIError(Exception):
     """An error to report to the user as one line, exit status 2."""
 
@@ -38,7 +42,7 @@ without the cache."""
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jaxfuse", description=__doc__.splitlines()[0],
+    parser = argparse.ArgumentParser(prog="jaxfuse", description=_DESCRIPTION,
                                      epilog=_EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
