@@ -111,16 +111,23 @@ def reference_main(kind: str, data: Path, frames: int, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     result = {"mb": frames * blob.nbytes / 1e6}
     for sync in (False, True):
-        start = time.perf_counter()
-        for i in range(frames):
-            with open(out / f"{sync}_{i}.bin", "wb") as f:
-                f.write(blob)
-                if sync:
-                    f.flush()
-                    os.fsync(f.fileno())
-        result["fsync_s" if sync else "page_cache_s"] = time.perf_counter() - start
+        result["fsync_s" if sync else "page_cache_s"] = write_files(out, blob, frames,
+                                                                     sync=sync)
     shutil.rmtree(out)
     print(json.dumps(result))
+
+
+def write_files(folder: Path, blob: np.ndarray, n: int, *, sync: bool) -> float:
+    """Seconds to write ``blob`` into ``n`` new files in ``folder`` (``fsync`` each when
+    ``sync``): what the disk takes of a run's output."""
+    start = time.perf_counter()
+    for i in range(n):
+        with open(folder / f"disk_{sync}_{i}.bin", "wb") as f:
+            f.write(blob)
+            if sync:
+                f.flush()
+                os.fsync(f.fileno())
+    return time.perf_counter() - start
 
 
 def run_reference(kind: str, data: Path, frames: int, work: Path) -> dict:
@@ -328,14 +335,7 @@ def stages(drive: Path, work: Path) -> dict:
     blob = np.random.default_rng(0).integers(0, 255, frame_bytes, np.uint8)
 
     def disk(sync: bool, n: int = 40) -> float:
-        start = time.perf_counter()
-        for i in range(n):
-            with open(folder / f"disk_{sync}_{i}.bin", "wb") as f:
-                f.write(blob)
-                if sync:
-                    f.flush()
-                    os.fsync(f.fileno())
-        return n * frame_bytes / (time.perf_counter() - start) / 1e6
+        return n * frame_bytes / write_files(folder, blob, n, sync=sync) / 1e6
 
     out["disk_mb_s"] = {"page cache": round(disk(False), 0), "fsync": round(disk(True), 0)}
     shutil.rmtree(folder)
