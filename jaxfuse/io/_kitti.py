@@ -134,9 +134,9 @@ def write_kitti_calib(path, T_cam_velo, template_path) -> None:
         raise ValueError(f"{path} would overwrite the calibration it is written from; "
                          "choose another path")
     calib = read_kitti_calib(template)
-    T_cam2_cam0 = np.eye(4)
-    T_cam2_cam0[:3, 3] = np.linalg.solve(calib.P2[:, :3], calib.P2[:, 3])
-    Tr = np.linalg.solve(T_cam2_cam0 @ _homogeneous(calib.R0_rect), T)[:3]
+    # T_cam_velo = (camera 2's offset @ R0_rect) @ Tr_velo_to_cam: keep the first factor
+    rect = calib.T_cam_velo() @ np.linalg.inv(_homogeneous(calib.Tr_velo_to_cam))
+    Tr = np.linalg.solve(rect, T)[:3]
     value = " ".join(f"{v:.12e}" for v in Tr.ravel())
     lines = [f"Tr_velo_to_cam: {value}\n" if ln.split(":", 1)[0].strip() == "Tr_velo_to_cam"
              else ln for ln in template.read_text().splitlines(keepends=True)]
