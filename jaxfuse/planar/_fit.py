@@ -523,14 +523,14 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         return y - sum(a[i] * F[:, i] for i in range(k))
 
     r_id = residual(a_id)
-    a, M, ok, scale = _irls(F, y, maskf, model, loss, a_id, r_id, residual, scale_of,
-                            iterations)
+    a, r, M, ok, scale = _irls(F, y, maskf, model, loss, a_id, r_id, residual, scale_of,
+                               iterations)
     code = jnp.where(ok, Status.OK, Status.ILL_CONDITIONED)
     n_free = k
     guards = model.guards(ref) if fallback else {}
     if guards:
         a, code, n_free = _guard(M, k, ok, scale, a, a_id, guards, code)
-    r = residual(a)
+        r = residual(a)
     if fallback:
         code = _no_gain(loss, r, r_id, scale, maskf, n_free, code)
     status = jnp.where(n < min_pairs, Status.TOO_FEW_PAIRS, code).astype(jnp.int32)
@@ -557,8 +557,8 @@ def _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations
 
 
 def _irls(F, y, maskf, model, loss, a_id, r_id, residual, scale_of, iterations: int):
-    """Iteratively reweighted least squares: ``(coefficients, last normal equations,
-    last solve ok, residual scale)``.
+    """Iteratively reweighted least squares: ``(coefficients, their residuals, last
+    normal equations, last solve ok, residual scale)``.
 
     The first weights come from the residuals of "no correction" (Z = D), so gross
     outliers never get the pull they would have in an unweighted first fit; the first
@@ -577,7 +577,7 @@ def _irls(F, y, maskf, model, loss, a_id, r_id, residual, scale_of, iterations: 
         a_new, ok = _solve(M, k, a_id, [start and i != model.offset_index for i in range(k)])
         a = [jnp.where(ok, an, ao) for an, ao in zip(a_new, a)] if it else a_new
         r = residual(a)
-    return a, M, ok, scale
+    return a, r, M, ok, scale
 
 
 def _guard(M, k: int, ok, scale, a, a_id, guards: dict, code):
