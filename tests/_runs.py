@@ -31,8 +31,11 @@ def wait_for(out, proc, count, timeout=120):
 
 
 def read_results(out) -> dict:
+    """Every visible ``.npz`` of ``out`` by frame. Hidden ``.NAME.*`` files are the
+    atomic writer's temporaries, which a killed run may leave (``pathlib``'s ``*``
+    matches them too): the tests check those apart."""
     results = {}
-    for path in sorted(out.glob("*.npz")):
+    for path in sorted(p for p in out.glob("*.npz") if not p.name.startswith(".")):
         with np.load(path) as data:  # every visible file must be a complete archive
             results[path.stem] = {k: data[k] for k in data.files}
     return results
