@@ -54,8 +54,10 @@ def single_scan_upsampled(kitti_root, tmp_path_factory):
 
 def test_cli_upsample_sequence_killed_then_resumed(kitti_root, tmp_path, single_scan_upsampled):
     """Kill `jaxfuse upsample FOLDER` midway, resume: every frame (the same scan) equals
-    the single-scan command's output, and nothing finished was recomputed."""
-    frames = 12
+    the single-scan command's output, and nothing finished was recomputed. (Enough
+    frames that the kill lands midway: with 12, the run finished before the kill in one
+    of five runs here, the manifest being rewritten at most every 0.2 s.)"""
+    frames = 40
     seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
     out = tmp_path / "out"
     sequence = ["upsample", seq, "--out", out, *UPSAMPLE, "--batch-size", "1", "--devices", "2"]
