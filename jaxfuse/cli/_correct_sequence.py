@@ -50,14 +50,16 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     _sequence.request_devices(args.devices)
     import jax
 
+    from .. import io
     from ..batch import pad_points, sharded_map
     from ..planar import error_model
     from ..stereo import compute_disparity, disparity_to_depth
 
-    seq = _sequence.open_stereo_sequence(args.root, scan_elevation=args.scan_elevation,
-                                         topics=args.topics,
-                                         lidar_to_camera=args.lidar_to_camera)
+    seq = io.open_stereo(args.root, scan_elevation=args.scan_elevation,
+                         topics=_sequence.parse_topics(args.topics),
+                         lidar_to_camera=args.lidar_to_camera)
     keys = seq.keys
+    position = {key: i for i, key in enumerate(keys)}
     if args.frame:
         unknown = sorted(set(args.frame) - set(keys))
         if unknown:
@@ -69,7 +71,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     if not keys:
         raise ValueError(f"{args.root}: no frame has left and right images, a scan and "
                          "calibration")
-    canvas_h, canvas_w = _canvas(*seq.load(keys[0]).left.shape[:2])
+    canvas_h, canvas_w = _canvas(*seq[position[keys[0]]].left.shape[:2])
     mesh = _sequence.frame_mesh_for(args.devices)
 
     model = error_model(args.model)
@@ -79,7 +81,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=4), mesh=mesh)
 
     def produce(key):
-        frame = seq.load(key)
+        frame = seq[position[key]]
         h, w = frame.left.shape[:2]
         if h > canvas_h or w > canvas_w:
             raise ValueError(f"image is {w}x{h}, larger than the {canvas_w}x{canvas_h} "

@@ -6,18 +6,13 @@ frame) and ``consume`` (the batched JAX stage) and calls :func:`run_frames`."""
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Hashable, Sequence
 
-import numpy as np
-
 from ._progress import Progress
 
-__all__ = ["KittiSequence", "ScanSequence", "StereoFrame", "add_compress_argument",
-           "add_sequence_arguments", "frame_mesh_for", "is_pcap", "is_sequence_input",
-           "open_kitti_sequence", "open_pcap", "open_scan_sequence", "open_stereo_sequence",
-           "output_for", "request_devices", "run_frames"]
+__all__ = ["add_compress_argument", "add_sequence_arguments", "frame_mesh_for",
+           "output_for", "parse_topics", "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
@@ -113,261 +108,18 @@ def chunk_size_for(args, mesh, *, cpu: int) -> int:
     return -(-args.batch_size // mesh.devices.size)
 
 
-@dataclass(frozen=True)
-class KittiSequence:
-    """The frames of a KITTI folder: ``keys`` (frame ids, in order), ``load(key)`` ->
-    :class:`jaxfuse.io.KittiFrame`, ``report``: lines about frames left out, and
-    ``load_scan(key)`` -> the velodyne scan ``(N, 4)`` and its ring ids alone (no
-    image read)."""
-
-    keys: list
-    load: Callable
-    layout: str
-    report: list = field(default_factory=list)
-    load_scan: Callable | None = None
-
-
-def open_kitti_sequence(path, *, need_right: bool = False) -> KittiSequence:
-    """A KITTI object-layout folder (``image_2/``, ``velodyne/``, ``calib/``) or a raw
-    ``*_sync`` drive (``image_02/data/``, ...) as a sequence of frames."""
-    from .. import io
-
-    path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"input folder not found: {path}")
-    if (path / "image_2").is_dir():
-        streams = {"image_2": ".png", "velodyne": ".bin", "calib": ".txt"}
-        if need_right:
-            streams["image_3"] = ".png"
-        ids = {name: {p.stem for p in (path / name).glob(f"*{suffix}")}
-               for name, suffix in streams.items()}
-        every = set.union(*ids.values())
-        keys = sorted(set.intersection(*ids.values()))
-        report = [f"{name}: {len(every - have)} of {len(every)} frames missing (first "
-                  f"{min(every - have)}); those frames are skipped"
-                  for name, have in ids.items() if every - have]
-        def load_scan(key):
-            velodyne = io.read_velodyne_bin(path / "velodyne" / f"{key}.bin")
-            return velodyne, io.recover_rings(velodyne)
-
-        return KittiSequence(keys, lambda key: io.load_kitti_frame(path, key,
-                                                                   need_right=need_right),
-                             "object", report, load_scan)
-    if (path / "image_02" / "data").is_dir():
-        if not hasattr(io, "KittiRawDrive"):
-            raise ValueError(f"{path} is a KITTI raw drive, but this jaxfuse has no raw-drive "
-                             "reader (jaxfuse.io.KittiRawDrive)")
-        drive = io.KittiRawDrive(path, need_right=need_right)
-        position = {fid: i for i, fid in enumerate(drive.frame_ids)}
-        return KittiSequence(list(drive.frame_ids), lambda key: drive[position[key]], "raw",
-                             list(drive.report), lambda key: drive.scan(position[key]))
-    raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
-                     "nor a raw drive (image_02/data/, velodyne_points/data/)")
-
-
-def is_pcap(path) -> bool:
-    """A packet capture: ``.pcap`` / ``.pcapng`` (Velodyne, or Ouster with its JSON)."""
-    return Path(path).suffix.lower() in (".pcap", ".pcapng")
-
-
-def open_pcap(path, *, metadata=None):
-    """The frames of a capture: an Ouster one (``metadata`` given, or ``SCAN.json``
-    beside ``SCAN.pcap``) as :class:`jaxfuse.io.OusterFrames`, else a Velodyne one as
-    :class:`jaxfuse.io.VelodyneScans`."""
-    from .. import io
-
-    path = Path(path)
-    if metadata is not None or path.with_suffix(".json").is_file():
-        return io.read_ouster_pcap(path, metadata)
-    try:
-        return io.read_velodyne_pcap(path)
-    except ValueError as err:
-        if "no Velodyne data packets" not in str(err):
-            raise
-        raise ValueError(f"{err}; for an Ouster capture put its metadata JSON beside it "
-                         f"({path.with_suffix('.json').name}) or pass --metadata JSON") from None
-
-
-def _is_bag(path: Path) -> bool:
-    return (path.suffix == ".bag" and path.is_file()) or (path.is_dir() and (
-        (path / "metadata.yaml").is_file() or any(path.glob("*.db3"))
-        or any(path.glob("*.mcap"))))
-
-
-def is_sequence_input(path) -> bool:
-    """True for inputs of many frames: a folder (KITTI layout, ROS 2 bag), a ROS 1 bag
-    or a packet capture."""
-    path = Path(path)
-    return path.is_dir() or _is_bag(path) or is_pcap(path)
-
-
-@dataclass(frozen=True)
-class ScanSequence:
-    """Lidar scans of a sequence: ``keys``, ``load(key) -> (points (N, 3) float32,
-    ring (N,) int)``, and ``report`` lines (frames dropped, damage)."""
-
-    keys: list
-    load: Callable
-    layout: str
-    report: list = field(default_factory=list)
-
-
-def open_scan_sequence(path, *, topic: str | None = None, metadata=None) -> ScanSequence:
-    """The multi-beam scans of a KITTI folder / raw drive (rings from scan order), of
-    a packet capture (:func:`open_pcap`: Velodyne rotations or Ouster frames;
-    ``metadata`` the Ouster JSON) or of a ROS bag: ``topic=None`` decodes the bag's
-    VelodyneScan packets into full rotations; a named topic is read per message
-    (PointCloud2 with ``ring`` or ``channel``, else laser ids from elevation; or
-    VelodyneScan)."""
-    import threading
-
-    from .. import io
-    from ..range_image import laser_ids
-
-    path = Path(path)
-    if metadata is not None and not is_pcap(path):
-        raise ValueError(f"--metadata is for an Ouster .pcap, but {path} is not a capture")
-    if is_pcap(path):
-        if topic is not None:
-            raise ValueError(f"--topic is for bag input, but {path} is a packet capture")
-        frames = open_pcap(path, metadata=metadata)
-        lock = threading.Lock()
-
-        def load_frame(key):
-            with lock:
-                cloud = frames[int(key)]
-            return cloud.points.astype(np.float32), cloud.ring
-
-        return ScanSequence([f"{i:06d}" for i in range(len(frames))], load_frame, "pcap",
-                            list(frames.report))
-    if not _is_bag(path):
-        if topic is not None:
-            raise ValueError(f"--topic is for bag input, but {path} is not a ROS bag")
-        kitti = open_kitti_sequence(path)
-
-        def load_kitti(key):  # the scan alone: upsampling needs no image
-            velodyne, rings = kitti.load_scan(key)
-            return np.ascontiguousarray(velodyne[:, :3], np.float32), rings
-
-        return ScanSequence(kitti.keys, load_kitti, kitti.layout, kitti.report)
-    if topic is None:
-        rotations = io.read_velodyne_bag(path)
-        lock = threading.Lock()
-
-        def load_rotation(key):
-            with lock:
-                cloud = rotations[int(key)]
-            return cloud.points.astype(np.float32), cloud.ring
-
-        return ScanSequence([f"{i:06d}" for i in range(len(rotations))], load_rotation, "bag",
-                            list(rotations.report))
-    source = io.RosbagSource(path, {"cloud": topic})
-    lock = threading.Lock()  # a bag reader is one file handle: one frame at a time
-
-    def load_message(key):
-        with lock:
-            cloud = source[int(key)]["cloud"]
-        points = cloud.points.astype(np.float32)
-        return points, laser_ids(points, cloud.ring, source=f"topic {topic}")
-
-    return ScanSequence([f"{i:06d}" for i in range(len(source))], load_message, "bag",
-                        list(source.report))
-
-
-@dataclass(frozen=True)
-class StereoFrame:
-    """What the planar correction needs of one frame (numpy): the rectified RGB pair,
-    the left camera's ``K`` ``(3, 3)``, the baseline (m), the planar scan in the left
-    camera frame ``(N, 3)`` float32 with its ``(N,)`` mask, and a note (ring used)."""
-
-    left: np.ndarray
-    right: np.ndarray
-    K: np.ndarray
-    baseline: float
-    scan_cam: np.ndarray
-    scan_valid: np.ndarray
-    note: str = ""
-
-
-_STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
-
-
-def _parse_topics(text: str | None) -> dict:
+def parse_topics(text: str | None) -> dict | None:
+    """``--topics NAME=TOPIC,...`` as a dict (None when not given); the names are
+    checked by :func:`jaxfuse.io.open_stereo`."""
     if not text:
-        raise ValueError("a bag needs --topics " + ",".join(f"{n}=TOPIC" for n in _STEREO_TOPICS))
+        return None
     topics = {}
     for item in text.split(","):
         name, sep, topic = item.partition("=")
         if not sep or not topic:
             raise ValueError(f"--topics: expected NAME=TOPIC, got {item!r}")
         topics[name.strip()] = topic.strip()
-    missing = [n for n in _STEREO_TOPICS if n not in topics]
-    unknown = sorted(set(topics) - set(_STEREO_TOPICS))
-    if missing or unknown:
-        raise ValueError(f"--topics needs exactly {', '.join(_STEREO_TOPICS)}"
-                         + (f"; missing {', '.join(missing)}" if missing else "")
-                         + (f"; unknown {', '.join(unknown)}" if unknown else ""))
     return topics
-
-
-def _to_camera(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    return (points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-
-
-def open_stereo_sequence(path, *, scan_elevation: float = 0.0, topics: str | None = None,
-                         lidar_to_camera=None) -> KittiSequence:
-    """Stereo pairs + planar scans of a sequence; ``load(key) ->`` :class:`StereoFrame`.
-
-    KITTI folders and raw drives: the planar scan is the velodyne ring whose median
-    elevation is nearest ``scan_elevation`` degrees. ROS bags: ``topics`` names the
-    pair, both camera infos (``K`` from the left ``P``, the baseline from the right
-    ``P[0, 3] = -fx·B``) and a LaserScan mapped with the ``lidar_to_camera`` YAML;
-    frames follow the left image, partners paired by nearest stamp.
-    """
-    import threading
-
-    from .. import io
-
-    path = Path(path)
-    if not _is_bag(path):
-        if topics is not None or lidar_to_camera is not None:
-            raise ValueError(f"--topics and --lidar-to-camera are for bag input, but {path} "
-                             "is not a ROS bag")
-        kitti = open_kitti_sequence(path, need_right=True)
-
-        def load_kitti(key):
-            frame = kitti.load(key)
-            xyz = frame.velodyne[:, :3].astype(np.float64)
-            ring = io.ring_nearest(xyz, frame.rings, scan_elevation)
-            scan = _to_camera(xyz[frame.rings == ring], frame.calib.T_cam_velo())
-            return StereoFrame(frame.left, frame.right, frame.calib.K, frame.calib.baseline,
-                               scan, np.ones(len(scan), bool), f"ring {ring}")
-
-        return KittiSequence(kitti.keys, load_kitti, kitti.layout, kitti.report)
-    names = _parse_topics(topics)
-    if lidar_to_camera is None:
-        raise ValueError("a bag needs --lidar-to-camera YAML (the planar scanner -> left "
-                         "camera transform)")
-    T = io.read_transform_yaml(lidar_to_camera)
-    source = io.RosbagSource(path, {n: names[n] for n in _STEREO_TOPICS}, reference="left")
-    lock = threading.Lock()  # a bag reader is one file handle: one frame at a time
-
-    def load_bag(key):
-        with lock:
-            frame = source[int(key)]
-        left_info, right_info = frame["left_info"], frame["right_info"]
-        baseline = -float(right_info.P[0, 3]) / float(right_info.P[0, 0])
-        if not baseline > 0:
-            raise ValueError(f"{names['right_info']}: P[0, 3] = {right_info.P[0, 3]} gives no "
-                             "positive baseline (expected -fx·B for the right camera)")
-        scan = frame["scan"]
-        xy = np.nan_to_num(scan.points, nan=0.0)
-        scan_cam = _to_camera(np.c_[xy, np.zeros(len(xy))].astype(np.float64), T)
-        return StereoFrame(frame["left"], frame["right"], np.asarray(left_info.P[:, :3]),
-                           baseline, scan_cam, np.asarray(scan.valid, bool))
-
-    return KittiSequence([f"{i:06d}" for i in range(len(source))], load_bag, "bag",
-                         list(source.report))
 
 
 def add_compress_argument(parser) -> None:

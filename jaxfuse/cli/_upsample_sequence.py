@@ -52,21 +52,21 @@ def rows_where(values, mask):
     return rows[:, 0][mask].view(values.dtype).reshape(-1, values.shape[1])
 
 
-def _first_usable(seq, keys, cols):
+def _first_usable(scans, cols):
     """``(key, points, rings)`` of the first frame that forms a range image: it sets the
     run's rows and capacity (frames before it are reported and skipped by the run)."""
     import jaxfuse.range_image as ri
 
     first_error = None
-    for key in keys:
+    for i, key in enumerate(scans.keys):
         try:
-            points, rings = seq.load(key)
+            points, rings = scans[i]
             row, rows = ri.sort_rings(points, rings)
             ri.check_scan(points, row, cols=cols, source=f"frame {key}")
             return key, points, rows
         except ValueError as err:
             first_error = first_error or err
-    raise ValueError(f"no frame of the {len(keys)} forms a range image (the first: "
+    raise ValueError(f"no frame of the {len(scans)} forms a range image (the first: "
                      f"{first_error})")
 
 
@@ -80,15 +80,19 @@ def run_upsample_sequence(args) -> int:
 
     import jaxfuse.range_image as ri
 
+    from .. import io
     from ..batch import choose_capacity, pad_points, sharded_map
 
     if args.out.suffix:
         raise ValueError(f"with a sequence as input, --out must be a folder, got {args.out}")
-    seq = _sequence.open_scan_sequence(args.input, topic=args.topic, metadata=args.metadata)
-    for line in seq.report:
+    scans = io.open_scans(args.input, topic=args.topic, metadata=args.metadata)
+    for line in scans.report:
         print(f"jaxfuse upsample: {line}", file=sys.stderr)
-    keys = seq.keys
-    first, first_points, rows = _first_usable(seq, keys, args.cols)
+    keys = scans.keys
+    if not keys:
+        raise ValueError("the input holds no frames")
+    position = {key: i for i, key in enumerate(keys)}
+    first, first_points, rows = _first_usable(scans, args.cols)
     # one capacity for the whole run: the first usable scan's size with 25 % headroom
     capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)
@@ -98,7 +102,7 @@ def run_upsample_sequence(args) -> int:
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=1), mesh=mesh)
 
     def produce(key):
-        points, rings = seq.load(key)
+        points, rings = scans[position[key]]
         row, n = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
         if n != rows:

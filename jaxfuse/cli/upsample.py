@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from . import CLIError
-from ._sequence import (add_compress_argument, add_sequence_arguments, is_pcap,
-                        is_sequence_input, open_pcap)
+from ._sequence import add_compress_argument, add_sequence_arguments
 
 _SUFFIXES = (".npz", ".pcd")
 
@@ -41,34 +40,6 @@ def add_arguments(parser) -> None:
     add_sequence_arguments(parser, bags="scan", formats=("npz", "pcd"))  # --resume, ...
 
 
-def load_scan(path: Path, *, metadata: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(points (N, 3) float32, ring (N,) int)`` from a KITTI .bin, a PCD (laser ids
-    from its ring field, else from its elevations) or a capture of one full frame."""
-    from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings
-    from jaxfuse.range_image import laser_ids
-
-    if metadata is not None and not is_pcap(path):
-        raise CLIError(f"--metadata is for an Ouster .pcap, but {path} is not a capture")
-    if is_pcap(path):
-        frames = open_pcap(path, metadata=metadata)
-        if len(frames) != 1:
-            raise CLIError(f"{path}: holds {len(frames)} full frames; give --out a folder "
-                           "for one FRAME.npz per frame")
-        cloud = frames[0]
-        return cloud.points, cloud.ring
-    suffix = path.suffix.lower()
-    if suffix == ".bin":
-        scan = read_velodyne_bin(path)
-        return np.ascontiguousarray(scan[:, :3]), recover_rings(scan)
-    if suffix == ".pcd":
-        cloud = read_pcd(path)
-        if len(cloud) == 0:
-            raise CLIError(f"{path}: the PCD holds no finite points")
-        return cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path))
-    raise CLIError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin, a .pcd or a "
-                   ".pcap")
-
-
 def run(args) -> int:
     if args.factor < 1:
         raise CLIError(f"--factor must be >= 1, got {args.factor}")
@@ -76,8 +47,10 @@ def run(args) -> int:
         raise CLIError(f"--cols must be >= 8, got {args.cols}")
     if args.max_std is not None and not args.max_std >= 0:
         raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
-    one_frame_capture = is_pcap(args.input) and args.out.suffix.lower() in _SUFFIXES
-    if is_sequence_input(args.input) and not one_frame_capture:  # one .npz per frame
+    from jaxfuse import io
+
+    one_frame_capture = io.is_capture(args.input) and args.out.suffix.lower() in _SUFFIXES
+    if io.is_sequence(args.input) and not one_frame_capture:  # one .npz per frame
         from ._upsample_sequence import run_upsample_sequence
         return run_upsample_sequence(args)
     import jax
@@ -87,7 +60,7 @@ def run(args) -> int:
     out_suffix = args.out.suffix.lower()
     if out_suffix not in _SUFFIXES:
         raise CLIError(f"--out must end in .npz or .pcd, got {args.out.name!r}")
-    points, ring = load_scan(args.input, metadata=args.metadata)
+    points, ring = io.read_scan(args.input, metadata=args.metadata)
     row, rows = ri.sort_rings(points, ring)
     ri.check_scan(points, row, cols=args.cols, source=str(args.input))
 

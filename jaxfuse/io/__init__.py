@@ -1,7 +1,11 @@
 """Readers for real sensor data. Everything returns validated numpy arrays.
 
-* KITTI object benchmark (:func:`load_kitti_frame`) and raw drives (:class:`KittiRawDrive`);
-  a frame as planar-correction input, stereo depth + one ring (:func:`kitti_planar_inputs`).
+* KITTI object benchmark (:func:`load_kitti_frame`, :class:`KittiFolder`) and raw drives
+  (:class:`KittiRawDrive`); a frame as planar-correction input, stereo depth + one ring
+  (:func:`kitti_planar_inputs`, :func:`ring_scan`).
+* Any recording as a source of frames (``len()``, ``[i]``, ``keys``): scans
+  (:func:`open_scans`), stereo pairs with a planar scan (:func:`open_stereo`), KITTI
+  frames (:func:`open_kitti`); one scan from a file (:func:`read_scan`).
 * PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`).
 * OpenCalib calibration JSON and sample folders (:func:`load_opencalib`).
 * Planar scans from text/npz files (:func:`read_planar_scan`), lidar-to-camera
@@ -18,6 +22,7 @@ the file and the problem.
 
 from ._common import read_image as read_image
 from ._kitti import KittiCalib as KittiCalib
+from ._kitti import KittiFolder as KittiFolder
 from ._kitti import KittiFrame as KittiFrame
 from ._kitti import load_kitti_frame as load_kitti_frame
 from ._kitti import read_kitti_calib as read_kitti_calib
@@ -28,6 +33,7 @@ from ._kitti_planar import KittiPlanarInputs as KittiPlanarInputs
 from ._kitti_planar import kitti_planar_inputs as kitti_planar_inputs
 from ._kitti_planar import ring_elevations as ring_elevations
 from ._kitti_planar import ring_nearest as ring_nearest
+from ._kitti_planar import ring_scan as ring_scan
 from ._kitti_raw import KittiRawDrive as KittiRawDrive
 from ._kitti_raw import KittiRawFrame as KittiRawFrame
 from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib
@@ -56,6 +62,17 @@ from ._rosmsg import compressed_image_to_numpy as compressed_image_to_numpy
 from ._rosmsg import image_to_numpy as image_to_numpy
 from ._rosmsg import laserscan_to_numpy as laserscan_to_numpy
 from ._rosmsg import pointcloud2_to_numpy as pointcloud2_to_numpy
+from ._sources import STEREO_TOPICS as STEREO_TOPICS
+from ._sources import FrameSource as FrameSource
+from ._sources import StereoFrame as StereoFrame
+from ._sources import is_bag as is_bag
+from ._sources import is_capture as is_capture
+from ._sources import is_sequence as is_sequence
+from ._sources import open_kitti as open_kitti
+from ._sources import open_scans as open_scans
+from ._sources import open_stereo as open_stereo
+from ._sources import read_capture as read_capture
+from ._sources import read_scan as read_scan
 from ._transform_yaml import read_transform_yaml as read_transform_yaml
 from ._velodyne import VelodyneScans as VelodyneScans
 from ._velodyne import decode_velodyne_packets as decode_velodyne_packets

@@ -13,7 +13,7 @@ import numpy as np
 
 from ._common import check_finite, check_principal_point, check_rotation, read_image, require_file
 
-__all__ = ["KittiCalib", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
+__all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
            "read_velodyne_bin", "recover_rings", "write_kitti_calib"]
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
@@ -242,3 +242,48 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
         right = None
     velodyne = read_velodyne_bin(root / "velodyne" / f"{fid}.bin")
     return KittiFrame(fid, left, right, velodyne, recover_rings(velodyne), calib)
+
+
+class KittiFolder:
+    """A KITTI object-layout folder as a sequence of frames, read like
+    :class:`KittiRawDrive`: ``len()``, ``folder[i]`` -> :class:`KittiFrame`,
+    ``frame_ids`` (sorted), ``scan(i)`` (the velodyne scan alone) and ``report``
+    (lines naming the frames missing from a stream; those frames are left out).
+
+    Args:
+        root: the folder with ``image_2/``, ``velodyne/`` and ``calib/``.
+        need_right: require ``image_3/`` for every frame.
+    """
+
+    def __init__(self, root, *, need_right: bool = False):
+        self.root = Path(root)
+        if not (self.root / "image_2").is_dir():
+            raise FileNotFoundError(f"KITTI object folder not found: {self.root} (no image_2/)")
+        self.need_right = need_right
+        streams = {"image_2": ".png", "velodyne": ".bin", "calib": ".txt"}
+        if need_right:
+            streams["image_3"] = ".png"
+        ids = {name: {p.stem for p in (self.root / name).glob(f"*{suffix}")}
+               for name, suffix in streams.items()}
+        every = set.union(*ids.values())
+        self.frame_ids = sorted(set.intersection(*ids.values()))
+        self.report = [f"{name}: {len(every - have)} of {len(every)} frames missing (first "
+                       f"{min(every - have)}); those frames are skipped"
+                       for name, have in ids.items() if every - have]
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def _frame_id(self, i: int) -> str:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"frame {i} out of range for a folder of {len(self)} frames")
+        return self.frame_ids[i]
+
+    def scan(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``i``'s velodyne scan alone, without reading its images: ``(N, 4)``
+        float32 (x, y, z, reflectance) and its ``(N,)`` ring ids (``recover_rings``)."""
+        velodyne = read_velodyne_bin(self.root / "velodyne" / f"{self._frame_id(i)}.bin")
+        return velodyne, recover_rings(velodyne)
+
+    def __getitem__(self, i: int) -> KittiFrame:
+        return load_kitti_frame(self.root, self._frame_id(i), need_right=self.need_right)

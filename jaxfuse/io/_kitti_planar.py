@@ -9,7 +9,8 @@ import numpy as np
 
 from ._kitti import load_kitti_frame
 
-__all__ = ["KittiPlanarInputs", "kitti_planar_inputs", "ring_elevations", "ring_nearest"]
+__all__ = ["KittiPlanarInputs", "kitti_planar_inputs", "ring_elevations", "ring_nearest",
+           "ring_scan", "to_camera"]
 
 
 def ring_elevations(points: np.ndarray, rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -24,6 +25,22 @@ def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) ->
     """Ring id whose median elevation (degrees) is nearest ``elevation_deg``."""
     ids, medians = ring_elevations(points, rings)
     return int(ids[np.argmin(np.abs(medians - elevation_deg))])
+
+
+def to_camera(points: np.ndarray, T_cam_lidar: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` float32: ``points`` ``(N, 3)`` (float64) mapped by ``T_cam_lidar`` ``(4, 4)``."""
+    return (points @ T_cam_lidar[:3, :3].T + T_cam_lidar[:3, 3]).astype(np.float32)
+
+
+def ring_scan(points, rings, T_cam_lidar, *, scan_elevation: float = 0.0
+              ) -> tuple[np.ndarray, int]:
+    """One ring of a multi-beam cloud as a planar scan: the ring whose median elevation
+    is nearest ``scan_elevation`` degrees, its points ``(M, 3)`` float32 mapped into the
+    camera by ``T_cam_lidar`` ``(4, 4)``, and its ring id. ``points`` ``(N, 3+)`` in the
+    lidar frame (z up; extra columns ignored), ``rings`` ``(N,)``."""
+    xyz = np.asarray(points, np.float64)[:, :3]
+    ring = ring_nearest(xyz, rings, scan_elevation)
+    return to_camera(xyz[rings == ring], np.asarray(T_cam_lidar, np.float64)), ring
 
 
 @dataclass(frozen=True)
@@ -69,9 +86,8 @@ def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
     baseline = frame.calib.baseline * baseline_scale
     depth, _ = disparity_to_depth(compute_disparity(frame.left, right), focal=K[0, 0],
                                   baseline=baseline)
-    xyz = frame.velodyne[:, :3].astype(np.float64)
     T = frame.calib.T_cam_velo()
-    cloud = (xyz @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-    ring = ring_nearest(xyz, frame.rings, scan_elevation)
-    return KittiPlanarInputs(frame.frame_id, depth, cloud[frame.rings == ring], cloud,
-                             frame.rings, K, baseline, ring, frame.left)
+    scan, ring = ring_scan(frame.velodyne, frame.rings, T, scan_elevation=scan_elevation)
+    cloud = to_camera(frame.velodyne[:, :3].astype(np.float64), T)
+    return KittiPlanarInputs(frame.frame_id, depth, scan, cloud, frame.rings, K, baseline,
+                             ring, frame.left)

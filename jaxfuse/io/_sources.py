@@ -1,0 +1,305 @@
+"""Recorded sequences as sources of frames: ``len(source)``, ``source[i]``, ``source.keys``.
+
+One opener per need, whatever the recording:
+
+* :func:`open_kitti`: a KITTI object folder or raw ``*_sync`` drive, frame by frame;
+* :func:`open_scans`: the multi-beam scans of a KITTI folder or drive, a Velodyne or
+  Ouster capture, or a ROS bag, each as ``(points (N, 3) float32, ring (N,) int)``;
+* :func:`open_stereo`: rectified stereo pairs with a planar scan in the left camera
+  (:class:`StereoFrame`), from a KITTI folder or drive (one velodyne ring as the scan)
+  or a ROS bag;
+* :func:`read_scan`: one scan from a single file.
+
+Sources are safe to index from several threads: readers that hold one file handle
+(bags, captures) are read one frame at a time.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["FrameSource", "STEREO_TOPICS", "StereoFrame", "is_bag", "is_capture",
+           "is_sequence", "open_kitti", "open_scans", "open_stereo", "read_capture",
+           "read_scan"]
+
+STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
+
+
+class FrameSource:
+    """The frames of one recording, in order.
+
+    ``len(source)``; ``source[i]`` reads frame ``i`` (negative ``i`` counts from the end);
+    ``keys``: the frame ids (KITTI's, or ``000000, 000001, ...`` for bags and captures);
+    ``report``: lines about frames left out or damaged; ``layout``: ``"object"``,
+    ``"raw"``, ``"pcap"`` or ``"bag"``.
+    """
+
+    def __init__(self, keys: Sequence[str], load: Callable, *, layout: str,
+                 report: Sequence[str] = (), serial: bool = False):
+        self.keys = list(keys)
+        self.layout = layout
+        self.report = list(report)
+        self._load = load
+        self._lock = threading.Lock() if serial else None
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __getitem__(self, i: int):
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"frame {i} out of range for a source of {len(self)} frames")
+        if self._lock is None:
+            return self._load(i % len(self))
+        with self._lock:
+            return self._load(i % len(self))
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+
+def is_capture(path) -> bool:
+    """A packet capture: ``.pcap`` / ``.pcapng`` (Velodyne, or Ouster with its JSON)."""
+    return Path(path).suffix.lower() in (".pcap", ".pcapng")
+
+
+def is_bag(path) -> bool:
+    """A ROS 1 ``.bag`` file or a ROS 2 bag folder (``metadata.yaml``, ``.db3``, ``.mcap``)."""
+    path = Path(path)
+    return (path.suffix == ".bag" and path.is_file()) or (path.is_dir() and (
+        (path / "metadata.yaml").is_file() or any(path.glob("*.db3"))
+        or any(path.glob("*.mcap"))))
+
+
+def is_sequence(path) -> bool:
+    """True for inputs of many frames: a folder (KITTI layout, ROS 2 bag), a ROS 1 bag
+    or a packet capture."""
+    path = Path(path)
+    return path.is_dir() or is_bag(path) or is_capture(path)
+
+
+def read_capture(path, *, metadata=None):
+    """The frames of a capture: an Ouster one (``metadata`` given, or ``SCAN.json``
+    beside ``SCAN.pcap``) as :class:`~jaxfuse.io.OusterFrames`, else a Velodyne one as
+    :class:`~jaxfuse.io.VelodyneScans`; both give one ``PointCloud`` per frame."""
+    from ._ouster import read_ouster_pcap
+    from ._velodyne import read_velodyne_pcap
+
+    path = Path(path)
+    if metadata is not None or path.with_suffix(".json").is_file():
+        return read_ouster_pcap(path, metadata)
+    try:
+        return read_velodyne_pcap(path)
+    except ValueError as err:
+        if "no Velodyne data packets" not in str(err):
+            raise
+        raise ValueError(f"{err}; for an Ouster capture put its metadata JSON beside it "
+                         f"({path.with_suffix('.json').name}) or pass --metadata JSON") from None
+
+
+def open_kitti(path, *, need_right: bool = False):
+    """A KITTI object-layout folder (``image_2/``, ``velodyne/``, ``calib/``) as a
+    :class:`~jaxfuse.io.KittiFolder`, or a raw ``*_sync`` drive (``image_02/data/``, ...)
+    as a :class:`~jaxfuse.io.KittiRawDrive`: both give ``len()``, ``[i]`` -> a KITTI
+    frame, ``frame_ids``, ``scan(i)`` and ``report``."""
+    from ._kitti import KittiFolder
+    from ._kitti_raw import KittiRawDrive
+
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"input folder not found: {path}")
+    if (path / "image_2").is_dir():
+        return KittiFolder(path, need_right=need_right)
+    if (path / "image_02" / "data").is_dir():
+        return KittiRawDrive(path, need_right=need_right)
+    raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
+                     "nor a raw drive (image_02/data/, velodyne_points/data/)")
+
+
+def _layout(kitti) -> str:
+    from ._kitti import KittiFolder
+
+    return "object" if isinstance(kitti, KittiFolder) else "raw"
+
+
+def _numbered(n: int) -> list[str]:
+    return [f"{i:06d}" for i in range(n)]
+
+
+def _cloud_scan(cloud) -> tuple[np.ndarray, np.ndarray]:
+    return cloud.points.astype(np.float32), cloud.ring
+
+
+def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
+    """The multi-beam scans of a recording; ``source[i] -> (points (N, 3) float32,
+    ring (N,) int)``.
+
+    * KITTI object folder or raw drive: the velodyne scans, rings from scan order
+      (:func:`~jaxfuse.io.recover_rings`); no image is read.
+    * Packet capture (:func:`read_capture`): Velodyne rotations, or Ouster frames
+      (``metadata``: the sensor's JSON).
+    * ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full rotations
+      (any Velodyne model); a named topic is read per message (PointCloud2 with ``ring``
+      or ``channel``, else laser ids from elevation; or VelodyneScan).
+    """
+    path = Path(path)
+    if metadata is not None and not is_capture(path):
+        raise ValueError(f"--metadata is for an Ouster .pcap, but {path} is not a capture")
+    if topic is not None and not is_bag(path):
+        raise ValueError(f"--topic is for bag input, but {path} is "
+                         + ("a packet capture" if is_capture(path) else "not a ROS bag"))
+    if is_capture(path):
+        frames = read_capture(path, metadata=metadata)
+        return FrameSource(_numbered(len(frames)), lambda i: _cloud_scan(frames[i]),
+                           layout="pcap", report=frames.report, serial=True)
+    if not is_bag(path):
+        kitti = open_kitti(path)
+
+        def load_kitti(i):  # the scan alone: upsampling needs no image
+            velodyne, rings = kitti.scan(i)
+            return np.ascontiguousarray(velodyne[:, :3], np.float32), rings
+
+        return FrameSource(kitti.frame_ids, load_kitti, layout=_layout(kitti),
+                           report=kitti.report)
+    from ._rosbag import RosbagSource, read_velodyne_bag
+
+    if topic is None:
+        rotations = read_velodyne_bag(path)
+        return FrameSource(_numbered(len(rotations)), lambda i: _cloud_scan(rotations[i]),
+                           layout="bag", report=rotations.report, serial=True)
+    source = RosbagSource(path, {"cloud": topic})
+
+    def load_message(i):
+        from ..range_image import laser_ids
+
+        cloud = source[i]["cloud"]
+        points = cloud.points.astype(np.float32)
+        return points, laser_ids(points, cloud.ring, source=f"topic {topic}")
+
+    return FrameSource(_numbered(len(source)), load_message, layout="bag",
+                       report=source.report, serial=True)
+
+
+def read_scan(path, *, metadata=None) -> tuple[np.ndarray, np.ndarray]:
+    """One scan from a file: ``(points (N, 3) float32, ring (N,) int)``.
+
+    A KITTI ``.bin`` (rings from scan order), a PCD (laser ids from its ``ring`` or
+    ``channel`` field, else from its elevations) or a capture of one full frame.
+    """
+    from ._kitti import read_velodyne_bin, recover_rings
+    from ._pcd import read_pcd
+
+    path = Path(path)
+    if metadata is not None and not is_capture(path):
+        raise ValueError(f"--metadata is for an Ouster .pcap, but {path} is not a capture")
+    if is_capture(path):
+        frames = read_capture(path, metadata=metadata)
+        if len(frames) != 1:
+            raise ValueError(f"{path}: holds {len(frames)} full frames; give --out a folder "
+                             "for one FRAME.npz per frame")
+        cloud = frames[0]
+        return cloud.points, cloud.ring
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        scan = read_velodyne_bin(path)
+        return np.ascontiguousarray(scan[:, :3]), recover_rings(scan)
+    if suffix == ".pcd":
+        from ..range_image import laser_ids
+
+        cloud = read_pcd(path)
+        if len(cloud) == 0:
+            raise ValueError(f"{path}: the PCD holds no finite points")
+        return cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path))
+    raise ValueError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin, a .pcd or a "
+                     ".pcap")
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """What the planar correction needs of one frame (numpy): the rectified RGB pair,
+    the left camera's ``K`` ``(3, 3)``, the baseline (m), the planar scan in the left
+    camera frame ``(N, 3)`` float32 with its ``(N,)`` mask, and a note (ring used)."""
+
+    left: np.ndarray
+    right: np.ndarray
+    K: np.ndarray
+    baseline: float
+    scan_cam: np.ndarray
+    scan_valid: np.ndarray
+    note: str = ""
+
+
+def _check_topics(topics) -> dict:
+    if not topics:
+        raise ValueError("a bag needs --topics " + ",".join(f"{n}=TOPIC" for n in STEREO_TOPICS))
+    missing = [n for n in STEREO_TOPICS if n not in topics]
+    unknown = sorted(set(topics) - set(STEREO_TOPICS))
+    if missing or unknown:
+        raise ValueError(f"--topics needs exactly {', '.join(STEREO_TOPICS)}"
+                         + (f"; missing {', '.join(missing)}" if missing else "")
+                         + (f"; unknown {', '.join(unknown)}" if unknown else ""))
+    return dict(topics)
+
+
+def open_stereo(path, *, scan_elevation: float = 0.0, topics: Mapping[str, str] | None = None,
+                lidar_to_camera=None) -> FrameSource:
+    """Stereo pairs with a planar scan; ``source[i] ->`` :class:`StereoFrame`.
+
+    KITTI folders and raw drives: the planar scan is the velodyne ring whose median
+    elevation is nearest ``scan_elevation`` degrees (:func:`~jaxfuse.io.ring_scan`). ROS
+    bags:
+    ``topics`` maps each of :data:`STEREO_TOPICS` to a topic: the rectified pair, both
+    camera infos (``K`` from the left ``P``, the baseline from the right
+    ``P[0, 3] = -fx·B``) and a LaserScan, mapped into the left camera by
+    ``lidar_to_camera`` (a YAML file or a ``(4, 4)`` matrix); frames follow the left
+    image, partners paired by nearest stamp.
+    """
+    path = Path(path)
+    if not is_bag(path):
+        if topics is not None or lidar_to_camera is not None:
+            raise ValueError(f"--topics and --lidar-to-camera are for bag input, but {path} "
+                             "is not a ROS bag")
+        from ._kitti_planar import ring_scan
+
+        kitti = open_kitti(path, need_right=True)
+
+        def load_kitti(i):
+            frame = kitti[i]
+            scan, ring = ring_scan(frame.velodyne, frame.rings, frame.calib.T_cam_velo(),
+                                   scan_elevation=scan_elevation)
+            return StereoFrame(frame.left, frame.right, frame.calib.K, frame.calib.baseline,
+                               scan, np.ones(len(scan), bool), f"ring {ring}")
+
+        return FrameSource(kitti.frame_ids, load_kitti, layout=_layout(kitti),
+                           report=kitti.report)
+    from ._kitti_planar import to_camera
+    from ._rosbag import RosbagSource
+    from ._transform_yaml import read_transform_yaml
+
+    names = _check_topics(topics)
+    if lidar_to_camera is None:
+        raise ValueError("a bag needs --lidar-to-camera YAML (the planar scanner -> left "
+                         "camera transform)")
+    T = (np.asarray(lidar_to_camera, np.float64) if isinstance(lidar_to_camera, np.ndarray)
+         else read_transform_yaml(lidar_to_camera))
+    source = RosbagSource(path, {n: names[n] for n in STEREO_TOPICS}, reference="left")
+
+    def load_bag(i):
+        frame = source[i]
+        left_info, right_info = frame["left_info"], frame["right_info"]
+        baseline = -float(right_info.P[0, 3]) / float(right_info.P[0, 0])
+        if not baseline > 0:
+            raise ValueError(f"{names['right_info']}: P[0, 3] = {right_info.P[0, 3]} gives no "
+                             "positive baseline (expected -fx·B for the right camera)")
+        scan = frame["scan"]
+        xy = np.nan_to_num(scan.points, nan=0.0)
+        scan_cam = to_camera(np.c_[xy, np.zeros(len(xy))].astype(np.float64), T)
+        return StereoFrame(frame["left"], frame["right"], np.asarray(left_info.P[:, :3]),
+                           baseline, scan_cam, np.asarray(scan.valid, bool))
+
+    return FrameSource(_numbered(len(source)), load_bag, layout="bag", report=source.report,
+                       serial=True)

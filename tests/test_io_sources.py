@@ -1,0 +1,140 @@
+"""Recordings as sources of frames (``jaxfuse.io.open_kitti / open_scans / open_stereo``):
+each frame equals what the single-frame readers give, on the shared real data."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from jaxfuse import io
+
+
+@pytest.fixture()
+def thinned_kitti(kitti_root, tmp_path):
+    """The shared KITTI folder as three frames (000000 under three ids), one of them
+    without its velodyne scan."""
+    for name, suffix in {"image_2": ".png", "image_3": ".png", "velodyne": ".bin",
+                         "calib": ".txt"}.items():
+        (tmp_path / name).mkdir()
+        for fid in ("000000", "000001", "000002"):
+            if not (name == "velodyne" and fid == "000001"):
+                (tmp_path / name / f"{fid}{suffix}").symlink_to(kitti_root / name /
+                                                                f"000000{suffix}")
+    return tmp_path
+
+
+class TestKitti:
+    def test_folder_frames_are_the_single_frame_reader(self, kitti_root):
+        folder = io.open_kitti(kitti_root)
+        assert isinstance(folder, io.KittiFolder)
+        assert folder.frame_ids[0] == "000000" and len(folder) == len(folder.frame_ids)
+        frame, alone = folder[0], io.load_kitti_frame(kitti_root, "000000")
+        np.testing.assert_array_equal(frame.velodyne, alone.velodyne)
+        np.testing.assert_array_equal(frame.left, alone.left)
+        velodyne, rings = folder.scan(0)
+        np.testing.assert_array_equal(velodyne, alone.velodyne)
+        np.testing.assert_array_equal(rings, alone.rings)
+        np.testing.assert_array_equal(folder[-1].velodyne, folder[len(folder) - 1].velodyne)
+        with pytest.raises(IndexError, match="out of range"):
+            folder[len(folder)]
+
+    def test_missing_stream_is_reported_and_left_out(self, thinned_kitti):
+        folder = io.open_kitti(thinned_kitti)
+        assert folder.frame_ids == ["000000", "000002"]
+        assert folder.report == ["velodyne: 1 of 3 frames missing (first 000001); those "
+                                 "frames are skipped"]
+
+    def test_raw_drive_and_unknown_layout(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="not found"):
+            io.open_kitti(tmp_path / "nowhere")
+        with pytest.raises(ValueError, match="neither a KITTI object folder"):
+            io.open_kitti(tmp_path)
+        (tmp_path / "image_02" / "data").mkdir(parents=True)
+        with pytest.raises(FileNotFoundError, match="calib_cam_to_cam"):
+            io.open_kitti(tmp_path)  # taken as a raw drive, which needs its calibration
+
+
+class TestScans:
+    def test_kitti_scans_are_read_scan_of_each_bin(self, thinned_kitti, kitti_root):
+        scans = io.open_scans(thinned_kitti)
+        assert scans.keys == ["000000", "000002"] and scans.layout == "object"
+        assert len(scans.report) == 1
+        points, ring = scans[1]
+        want_points, want_ring = io.read_scan(kitti_root / "velodyne" / "000000.bin")
+        assert points.dtype == np.float32 and points.shape == want_points.shape
+        np.testing.assert_array_equal(points, want_points)
+        np.testing.assert_array_equal(ring, want_ring)
+
+    def test_bag_rotations_are_the_decoder_output(self, data_root):
+        pytest.importorskip("velodyne_decoder")
+        pytest.importorskip("rosbags")
+        bag = data_root / "velodyne_vlp16" / "1673400471837873222"
+        scans, rotations = io.open_scans(bag), io.read_velodyne_bag(bag)
+        assert scans.layout == "bag" and len(scans) == len(rotations) > 0
+        assert scans.keys[:2] == ["000000", "000001"]
+        points, ring = scans[0]
+        assert points.dtype == np.float32
+        np.testing.assert_array_equal(points, rotations[0].points.astype(np.float32))
+        np.testing.assert_array_equal(ring, rotations[0].ring)
+
+    def test_options_for_the_wrong_input(self, kitti_root, tmp_path):
+        with pytest.raises(ValueError, match="--topic is for bag input.*not a ROS bag"):
+            io.open_scans(kitti_root, topic="/points")
+        with pytest.raises(ValueError, match="--metadata is for an Ouster .pcap"):
+            io.open_scans(kitti_root, metadata=tmp_path / "m.json")
+        with pytest.raises(ValueError, match="unsupported input '.txt'"):
+            (tmp_path / "scan.txt").write_text("1 2 3\n")
+            io.read_scan(tmp_path / "scan.txt")
+
+    def test_serial_sources_read_one_frame_at_a_time(self):
+        inside, most = [0], [0]
+        guard = threading.Lock()
+
+        def load(i):
+            with guard:
+                inside[0] += 1
+                most[0] = max(most[0], inside[0])
+            time.sleep(0.01)
+            with guard:
+                inside[0] -= 1
+            return i
+
+        source = io.FrameSource([f"{i:06d}" for i in range(8)], load, layout="bag",
+                                serial=True)
+        threads = [threading.Thread(target=lambda i=i: source[i]) for i in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert most[0] == 1
+        assert list(source) == list(range(8))
+
+
+class TestStereo:
+    def test_kitti_stereo_frame_is_the_planar_inputs_scan(self, kitti_root):
+        frames = io.open_stereo(kitti_root, scan_elevation=-1.0)
+        frame = frames[frames.keys.index("000000")]
+        want = io.kitti_planar_inputs(kitti_root, "000000", scan_elevation=-1.0)
+        np.testing.assert_array_equal(frame.scan_cam, want.scan_cam)
+        assert frame.note == f"ring {want.ring}" and frame.scan_valid.all()
+        np.testing.assert_array_equal(frame.K, want.K)
+        assert frame.baseline == want.baseline
+        assert frame.right.shape == frame.left.shape
+
+    def test_bag_options_are_checked(self, kitti_root, tmp_path):
+        with pytest.raises(ValueError, match="are for bag input"):
+            io.open_stereo(kitti_root, topics={"left": "/l"})
+        bag = tmp_path / "rig"
+        bag.mkdir()
+        (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+        with pytest.raises(ValueError, match="a bag needs --topics"):
+            io.open_stereo(bag)
+        with pytest.raises(ValueError, match="missing right_info, scan; unknown depth"):
+            io.open_stereo(bag, topics={"left": "/l", "right": "/r", "left_info": "/li",
+                                        "depth": "/d"})
+        topics = dict.fromkeys(io.STEREO_TOPICS, "/t")
+        with pytest.raises(ValueError, match="a bag needs --lidar-to-camera"):
+            io.open_stereo(bag, topics=topics)
