@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._sampling import bilinear
+from ._status import points_status
 from .geometry import PinholeCamera, Projection, transform_points
 
 __all__ = ["Colors", "colorize", "depth_image", "distort", "project_points",
@@ -144,12 +145,18 @@ class Colors(NamedTuple):
     rgb: ``(N, C)`` float32 colour in the image's units (0-255 for uint8); 0 where
         ``mask`` is False. mask: ``(N,)`` bool, the point was coloured.
     uv, depth: the projection (pixels, metres), for overlays.
+    status: ``Status.OK``, or ``Status.NO_POINTS`` when no point was coloured.
     """
 
     rgb: jax.Array
     mask: jax.Array
     uv: jax.Array
     depth: jax.Array
+
+    @property
+    def status(self) -> jax.Array:
+        """int32 :class:`~jaxfuse.Status` (a batch: one per frame)."""
+        return points_status(self.mask, ndim=1)
 
 
 def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, dist=None,

@@ -113,7 +113,7 @@ fit = calib.calibrate(T_start, [frame], camera,
                       progress=lambda i, r: trace.append(errors(r.T_cam_lidar, T_ref)))
 result = fit.result  # the last stage: costs, Gauss-Newton sigmas, solver status
 print(f"{fit.objective}: {time.perf_counter() - t:.1f} s (includes compilation and the checks), "
-      f"{calib.status_message(result.status)}, cost {float(result.cost_initial):.3f} -> {float(result.cost):.3f}")
+      f"solver {calib.status_message(fit.status)}, cost {float(result.cost_initial):.3f} -> {float(result.cost):.3f}")
 for i, (deg, cm) in enumerate(trace):
     print(f"{'start' if i == 0 else 'stage %d' % i}: rotation error {deg:.3f} deg, translation error {cm:.2f} cm")
 print("answer: rotation error %.3f deg, translation error %.2f cm" % errors(fit.T_cam_lidar, T_ref))
@@ -127,7 +127,7 @@ for check in fit.verdict.checks:
 
 md("""
 Every refinement carries a verdict. `fit.trusted` is true only when every check passed:
-the solver converged; the answer fits the image significantly better than the start
+the solver gave an answer (`fit.status`, a `jaxfuse.Status` code); the answer fits the image significantly better than the start
 (a z-score of the cost gain over a jackknife of image tiles); restarts 0.5° / 5 cm around
 the answer come back within 0.2° / 3 cm from starts that fit worse; the left, centre and
 right two-thirds of the scene, refined alone, stay within 0.3° / 15 cm; and, when given

@@ -521,7 +521,8 @@ def test_recovers_known_perturbation_on_synthetic_scene(objective, max_deg, max_
     assert fit.trusted, fit.reasons
     rot, trans = _errors(fit.T_cam_lidar, T)
     assert used == objective
-    assert int(result.status) in (0, 1), calib.status_message(result.status)
+    assert bool(calib.Status.refined(result.status)), calib.status_message(result.status)
+    assert int(fit.status) == int(result.status)
     assert float(result.cost) < float(result.cost_initial)
     assert rot < max_deg and trans < max_cm, (rot, trans)
     assert np.all(np.asarray(result.stddev) > 0)
@@ -654,7 +655,8 @@ def test_too_few_points_is_a_status_not_an_exception():
     pts = jnp.asarray(frame.points[:10] + np.array([0, 0, 500.0], np.float32))
     data = calib.StereoData(pts, jnp.ones(10, bool), jnp.asarray(frame.disparity), jnp.float32(FB))
     res = calib.refine(T, [calib.Term(calib.stereo_residuals, data)], CAMERA)
-    assert calib.status_message(res.status) == "too few points"
+    assert int(res.status) == calib.Status.TOO_FEW_POINTS
+    assert calib.status_message(res.status) == "TOO_FEW_POINTS (too few points)"
 
 
 def _kitti_copy(kitti_root, tmp_path, T_cam_velo):

@@ -27,14 +27,14 @@ from ._prepare import fill_disparity as fill_disparity
 from ._prepare import lidar_edges as lidar_edges
 from ._prepare import smooth_disparity as smooth_disparity
 from ._refine import AXES as AXES
-from ._refine import STATUS as STATUS
 from ._refine import CalibResult as CalibResult
 from ._refine import Term as Term
 from ._refine import cost as cost
 from ._refine import refine as refine
 from ._refine import refine_mutual_information as refine_mutual_information
 from ._refine import search_rotation as search_rotation
-from ._refine import status_message as status_message
+from .._status import Status as Status
+from .._status import status_message as status_message
 from ._pipeline import DEFAULT_STAGES as DEFAULT_STAGES
 from ._pipeline import STEREO_STAGES as STEREO_STAGES
 from ._pipeline import OBJECTIVES as OBJECTIVES

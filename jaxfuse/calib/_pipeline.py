@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..colorize import project_points, visible
+from .._status import Status, status_message
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
 from ..stereo._disparity import to_grey
 from ._losses import CauchyOrGemanMcClure
@@ -25,7 +26,7 @@ from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residu
 from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_edges,
                        smooth_disparity)
 from ._refine import (AXES, CalibResult, Term, _all_residuals, cost, refine,
-                      refine_mutual_information, search_rotation, status_message)
+                      refine_mutual_information, search_rotation)
 from ._verdict import Check, Verdict, gain_z, mi_gain_z, spread_by_axis, undetermined_axes
 from ._views import WINDOWS, pose_change, window_columns
 
@@ -146,6 +147,12 @@ class Calibration:
     def reasons(self) -> tuple[str, ...]:
         """Why the result is not trusted (one line per failed check; empty if trusted)."""
         return self.verdict.reasons
+
+    @property
+    def status(self):
+        """The last stage's solver status, a :class:`~jaxfuse.Status` code (the verdict,
+        not the status, says whether to trust the result)."""
+        return self.result.status
 
 
 DEFAULT_STAGES = (
@@ -478,7 +485,7 @@ class _Judge:
         checks = [self._solver(result), self._gain(T0, T1, result)]
         ends = np.zeros((0, 4, 4))
         undetermined = ()
-        usable = int(result.status) < 2
+        usable = bool(Status.refined(int(result.status)))
         if self.checks.restarts and usable:
             check, ends, undetermined = self._restarts(T1)
             checks.append(check)
@@ -490,8 +497,10 @@ class _Judge:
 
     def _solver(self, result) -> Check:
         status = int(result.status)
-        return Check("solver", status < 2, float(status), 1.0,
-                     f"last stage {status_message(status)} ({int(result.num_points)} points)")
+        return Check("solver", bool(Status.refined(status)), float(status),
+                     float(Status.MAX_STEPS),
+                     f"last stage: solver {status_message(status)} ({int(result.num_points)} "
+                     "points)")
 
     def _z(self, T_from, T_to) -> float:
         stage, data = self.fitted[-1]
@@ -600,7 +609,7 @@ class _Judge:
             # (shapes as the whole frame's: no new compile)
             result, _ = self.fit(T1, stages, 0.0, columns=(x0, x0 + w),
                                  lengths=self._lengths())
-            if int(result.status) >= 2:
+            if not Status.refined(int(result.status)):
                 failed.append(f"{name}: {status_message(result.status)}")
                 continue
             moved.append((name, *pose_change(T1, np.asarray(result.T_cam_lidar, np.float64))))

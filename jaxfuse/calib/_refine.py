@@ -17,25 +17,16 @@ import numpy as np
 import lineax as lx
 import optimistix as optx
 
+from .._status import Status
 from ..geometry import PinholeCamera, se3_exp
 from ._losses import L2
 from ._objectives import MIData, mutual_information
 
-__all__ = ["AXES", "STATUS", "CalibResult", "Term", "cost", "default_solver", "refine",
-           "refine_mutual_information", "search_rotation", "status_message"]
+__all__ = ["AXES", "CalibResult", "Term", "cost", "default_solver", "refine",
+           "refine_mutual_information", "search_rotation"]
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
 """Names of the tangent components (lidar frame)."""
-
-STATUS = ("converged", "stopped at max_steps", "solver failed (non-finite or singular)",
-          "too few points")
-"""``CalibResult.status`` codes, in order."""
-
-
-def status_message(status) -> str:
-    """Human-readable text of a ``CalibResult.status`` code."""
-    return STATUS[int(status)]
-
 
 class Term(eqx.Module):
     """One objective in a refinement: ``objective(T, data, camera) -> (residuals, valid)``.
@@ -63,8 +54,8 @@ class CalibResult(eqx.Module):
     cost_initial / cost: mean robust loss per point at the start / the end.
     num_points: valid residuals at the end. covariance: ``(6, 6)`` Gauss-Newton
     covariance of ``delta`` (zero rows/columns for fixed axes); stddev: its diagonal's
-    square root (metres, radians). status: index into :data:`STATUS`. num_steps: solver
-    steps. held: ``(6,)`` per axis, the share (0-1) of it in directions held at the
+    square root (metres, radians). status: a :class:`~jaxfuse.Status` code (``OK``,
+    ``MAX_STEPS``, ``SOLVER_FAILED``, ``TOO_FEW_POINTS``). num_steps: solver steps. held: ``(6,)`` per axis, the share (0-1) of it in directions held at the
     start as unobservable (``degenerate``); their uncertainty is not in ``covariance``.
     """
 
@@ -92,10 +83,11 @@ def _free_mask(free) -> jax.Array:
 
 
 def _status(result, finite, n, min_points):
-    status = jnp.where(result == optx.RESULTS.successful, 0,
-                       jnp.where(result == optx.RESULTS.nonlinear_max_steps_reached, 1, 2))
-    status = jnp.where(finite, status, 2)
-    return jnp.where(n < min_points, 3, status).astype(jnp.int32)
+    status = jnp.where(result == optx.RESULTS.successful, Status.OK,
+                       jnp.where(result == optx.RESULTS.nonlinear_max_steps_reached,
+                                 Status.MAX_STEPS, Status.SOLVER_FAILED))
+    status = jnp.where(finite, status, Status.SOLVER_FAILED)
+    return jnp.where(n < min_points, Status.TOO_FEW_POINTS, status).astype(jnp.int32)
 
 
 def _term_residuals(term: Term, T: jax.Array, camera: PinholeCamera):
@@ -180,7 +172,7 @@ def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solve
     ``free``: tangent axes to refine (names from :data:`AXES`, e.g. ``("y", "rx",
     "rz")``); the others stay at ``T0``'s value. ``solver``: an optimistix
     least-squares solver (default :func:`default_solver`).
-    Fewer than ``min_points`` valid residuals at the end gives status 3.
+    Fewer than ``min_points`` valid residuals at the end gives ``Status.TOO_FEW_POINTS``.
     ``degenerate`` > 0 holds at ``T0`` every direction of the tangent (in units of 1 cm
     and 0.1 degree) whose Gauss-Newton information at the start is below
     ``degenerate`` times the best-observed one (a degeneracy-aware update: a flat

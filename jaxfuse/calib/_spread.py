@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._status import Status
 from ..geometry import PinholeCamera
 from ._pipeline import Checks, calibrate
 from ._views import crop_columns, pose_change, window_columns
@@ -58,7 +59,7 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
         fit = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
                         search_deg=0.0, checks=Checks(restarts=0, windows=False), **options)
         poses[name] = fit.T_cam_lidar
-        failed = int(fit.result.status) >= 2  # solver failed, or too few points in the window
+        failed = not Status.refined(int(fit.result.status))  # or too few points in the window
         windows[name] = (np.nan, np.nan) if failed else pose_change(T, poses[name])
     change = np.array(list(windows.values()))
     worst = (np.nan, np.nan) if np.isnan(change).all() else np.nanmax(change, axis=0)

@@ -183,7 +183,7 @@ def run(args) -> int:
                           checks=calib.Checks(prior=args.prior), hold_undetermined=planar,
                           progress=progress)
     result, used = fit.result, fit.objective
-    if int(result.status) == 3:
+    if int(result.status) == calib.Status.TOO_FEW_POINTS:
         raise CLIError(f"too few lidar points project into the image ({int(result.num_points)}); "
                        "check the starting extrinsic and the frames")
     T1 = fit.T_cam_lidar
@@ -191,7 +191,7 @@ def run(args) -> int:
     std = np.asarray(result.stddev, np.float64)
     unit = "nats of -MI" if used == "mi" else "mean robust loss, px^2"
     print(f"objective {used}: {len(frames)} frame(s), {int(result.num_points)} points, "
-          f"{calib.status_message(result.status)}")
+          f"solver {calib.status_message(result.status)}")
     print(f"change: rotation {deg:.3f} deg, translation {cm:.2f} cm")
     print(f"cost: {float(result.cost_initial):.4f} -> {float(result.cost):.4f} ({unit})")
     how = "MI Hessian; inf: no maximum along that axis" if used == "mi" else "Gauss-Newton"

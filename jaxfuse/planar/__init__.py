@@ -31,7 +31,7 @@ from ._fit import Huber as Huber
 from ._fit import InverseDepthOffset as InverseDepthOffset
 from ._fit import LeastSquares as LeastSquares
 from ._fit import QuadraticDepth as QuadraticDepth
-from ._fit import Status as Status
+from .._status import Status as Status
 from ._fit import apply_correction as apply_correction
 from ._fit import error_model as error_model
 from ._fit import fit_depth_error as fit_depth_error

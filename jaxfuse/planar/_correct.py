@@ -26,6 +26,7 @@ class CorrectionResult(eqx.Module):
     matched: ``(N,)`` bool, lidar points paired with a stereo depth by the matcher.
     matches: the :class:`Matches` (pairs used by the fit: ``matches.paired``).
     beyond_range: int32, valid input pixels the correction put beyond range (returned NaN).
+    status: ``model.status``, a :class:`~jaxfuse.Status` code.
     """
 
     depth: jax.Array
@@ -33,6 +34,11 @@ class CorrectionResult(eqx.Module):
     matched: jax.Array
     matches: Matches
     beyond_range: jax.Array
+
+    @property
+    def status(self) -> jax.Array:
+        """int32 :class:`~jaxfuse.Status`: which model corrected the depth, or why not."""
+        return self.model.status
 
 
 # method -> (matcher, error model, loss, iterations, min_pairs, fallback)
@@ -102,7 +108,7 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
         :data:`DEFAULT_MAX_DEPTH` (1000 m); ``f·B / d_min`` for a rig whose smallest
         trustworthy disparity is ``d_min`` pixels.
 
-    ``result.model.status`` (a :class:`Status`) says which model corrected the depth
+    ``result.status`` (a :class:`~jaxfuse.Status`) says which model corrected the depth
     (full, or reduced by the guard), or why it was returned unchanged (fewer than
     ``min_pairs`` pairs, degenerate pairs, no gain). jit with the keyword
     options static; vmap over ``(depth, scan_points_cam, scan_valid)``.

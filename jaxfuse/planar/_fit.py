@@ -26,10 +26,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._status import Status
+
 __all__ = [
     "AffineInverseDepth", "AffineInverseDepthColumn", "Cauchy", "DepthCorrection", "Huber",
     "InverseDepthOffset", "LeastSquares",
-    "QuadraticDepth", "Status", "DEFAULT_MAX_DEPTH", "ERROR_MODELS", "apply_correction",
+    "QuadraticDepth", "DEFAULT_MAX_DEPTH", "ERROR_MODELS", "apply_correction",
     "error_model", "fit_depth_error",
 ]
 
@@ -38,31 +40,6 @@ DEFAULT_MAX_DEPTH = 1000.0
 """Metres beyond which a corrected pixel is returned invalid (NaN): a disparity of
 0.39 px on KITTI (f·B = 387 m·px), beyond any trustworthy stereo depth there. For a
 rig of your own, ``f·B / d_min`` with ``d_min`` its smallest trustworthy disparity."""
-
-
-class Status:
-    """Values of :attr:`DepthCorrection.status`: which model corrected the depth, or why
-    it was returned unchanged (:meth:`corrects` tells the two apart)."""
-
-    OK = 0  # the full model
-    TOO_FEW_PAIRS = 1  # fewer than ``min_pairs`` pairs: depth returned unchanged
-    ILL_CONDITIONED = 2  # the pairs do not determine even the reduced model: unchanged
-    SCALE_FIXED = 3  # α poorly determined by the pairs: fitted with α = 1
-    COLUMN_DROPPED = 4  # γ poorly determined: fitted with γ = 0
-    OFFSET_ONLY = 5  # both: ``1/Z = 1/D + β``
-    NO_GAIN = 6  # the fit does not beat "no correction" on the pairs: unchanged
-
-    @classmethod
-    def name(cls, status: int) -> str:
-        """The name of one status value, e.g. ``"SCALE_FIXED"``, for messages."""
-        names = {v: k for k, v in vars(cls).items() if k.isupper()}
-        return names.get(int(status), f"unknown status {int(status)}")
-
-    @staticmethod
-    def corrects(status: jax.Array) -> jax.Array:
-        """True where ``status`` means the depth was corrected (full or reduced model)."""
-        return (status == Status.OK) | ((status >= Status.SCALE_FIXED)
-                                        & (status <= Status.OFFSET_ONLY))
 
 
 # --------------------------------------------------------------------------- models

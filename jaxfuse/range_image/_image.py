@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._fusion import materialize
+from .._status import points_status
 from ..geometry import azimuth as _azimuth
 from ..geometry import elevation as _elevation
 from ..geometry import safe_norm
@@ -46,6 +47,12 @@ class RangeImage(eqx.Module):
     range: jax.Array
     mask: jax.Array
     measured: jax.Array
+
+    @property
+    def status(self) -> jax.Array:
+        """int32 :class:`~jaxfuse.Status`: ``OK``, or ``NO_POINTS`` for an image without a
+        point (a batch: one per image)."""
+        return points_status(self.mask, ndim=2)
 
     @property
     def shape(self) -> tuple[int, int]:
