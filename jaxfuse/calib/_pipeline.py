@@ -19,7 +19,7 @@ import numpy as np
 from ..colorize import project_points, visible
 from .._status import Status, status_message
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
-from ..stereo._disparity import to_grey
+from ..stereo import to_grey
 from ._losses import CauchyOrGemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)

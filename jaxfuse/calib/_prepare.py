@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..range_image import sort_rings
-from ..stereo._disparity import to_grey
+from ..stereo import to_grey
 from ._objectives import EdgeData
 
 __all__ = ["edge_data", "edge_distance", "fill_disparity", "lidar_edges", "smooth_disparity"]

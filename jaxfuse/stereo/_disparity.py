@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["SGBMParams", "compute_disparity", "depth_to_points", "disparity_to_depth"]
+__all__ = ["SGBMParams", "compute_disparity", "depth_to_points", "disparity_to_depth",
+           "to_grey"]
 
 
 @dataclass(frozen=True)
