@@ -207,13 +207,44 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
     rs, azs, rg, ps = r[order], az[order], rings[order], points[order]
     gap = np.deg2rad(max_gap_deg)
     thr = np.maximum(min_jump, rel_jump * rs)
-    # along the ring
+    along = [_depth_edges_along(ps, rs, azs, rg, thr, gap)]
+    edges, below = _depth_edges_across(ps, rs, azs, rg, thr, gap, across_rings)
+    across = [edges]
+    if intensity is not None:
+        inten = _check_intensity(intensity, len(points))
+        hi = float(np.percentile(inten, 99)) or float(inten.max())
+        if hi > 0:  # else no reflectance to compare
+            steps = _reflectance_edges(ps, rs, azs, rg, inten[order] / hi, below, gap,
+                                       0.5 * rel_jump, min_contrast)
+            along.append(steps[0])
+            across.append(steps[1])
+    along, across = (np.concatenate(e).astype(np.float32) for e in (along, across))
+    return (along, across) if split else np.concatenate([along, across])
+
+
+def _check_intensity(intensity, n: int) -> np.ndarray:
+    inten = np.asarray(intensity, np.float64)
+    if inten.shape != (n,):
+        raise ValueError(f"intensity must have shape ({n},), got {inten.shape}")
+    if not np.isfinite(inten).all():
+        raise ValueError("intensity contains NaN or infinite values")
+    return inten
+
+
+def _depth_edges_along(ps, rs, azs, rg, thr, gap) -> np.ndarray:
+    """Boundary points of the range steps between consecutive returns of a ring
+    (arrays sorted by ring, then azimuth; ``thr`` the step threshold per return)."""
     i = np.arange(len(rs) - 1)
     same = (rg[1:] == rg[:-1]) & (np.abs(azs[1:] - azs[:-1]) <= gap)
     a = same & (rs[1:] - rs[:-1] > thr[:-1])
     b = same & (rs[:-1] - rs[1:] > thr[1:])
-    along = [_boundary(ps, rs, np.r_[i[a], i[b] + 1], np.r_[i[a] + 1, i[b]])]
-    # across rings
+    return _boundary(ps, rs, np.r_[i[a], i[b] + 1], np.r_[i[a] + 1, i[b]])
+
+
+def _depth_edges_across(ps, rs, azs, rg, thr, gap, across_rings: bool):
+    """Boundary points of the range steps to the azimuth-nearest return of the ring above
+    or below (none unless ``across_rings``), and ``below`` ``(N,)``: the index of each
+    return's neighbour in the next ring, -1 where none (found only with ``across_rings``)."""
     ids, starts = np.unique(rg, return_index=True)
     bounds = dict(zip(ids.tolist(), zip(starts, np.r_[starts[1:], len(rg)])))
 
@@ -227,8 +258,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
         j = np.where(np.abs(azs[lo:hi] - az_o[j - 1]) < np.abs(azs[lo:hi] - az_o[j]), j - 1, j)
         return np.where(np.abs(azs[lo:hi] - az_o[j]) <= gap, c + j, -1)
 
-    below = np.full(len(rs), -1)  # the azimuth-nearest return of the next ring
-    near_idx, far_idx = [], []
+    below = np.full(len(rs), -1)
+    near_idx, far_idx = [np.zeros(0, int)], [np.zeros(0, int)]
     for ring, (lo, hi) in (bounds.items() if across_rings else ()):
         idx = np.arange(lo, hi)
         up, down = nearest(lo, hi, ring - 1), nearest(lo, hi, ring + 1)
@@ -240,22 +271,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
             e = ok & (step > thr[lo:hi]) & (step > 3.0 * np.abs(other))
             near_idx.append(idx[e])
             far_idx.append(far[e])
-    none = [np.zeros(0, int)]
-    across = [_boundary(ps, rs, np.concatenate(none + near_idx), np.concatenate(none + far_idx))]
-    if intensity is not None:
-        inten = np.asarray(intensity, np.float64)
-        if inten.shape != (len(points),):
-            raise ValueError(f"intensity must have shape ({len(points)},), got {inten.shape}")
-        if not np.isfinite(inten).all():
-            raise ValueError("intensity contains NaN or infinite values")
-        hi = float(np.percentile(inten, 99)) or float(inten.max())
-        if hi > 0:  # else no reflectance to compare
-            steps = _reflectance_edges(ps, rs, azs, rg, inten[order] / hi, below, gap,
-                                       0.5 * rel_jump, min_contrast)
-            along.append(steps[0])
-            across.append(steps[1])
-    along, across = (np.concatenate(e).astype(np.float32) for e in (along, across))
-    return (along, across) if split else np.concatenate([along, across])
+    return _boundary(ps, rs, np.concatenate(near_idx), np.concatenate(far_idx)), below
 
 
 def _by_elevation(points, rings):
