@@ -43,17 +43,10 @@ def correct_kernel(*, canvas: tuple[int, int], method: str, model, max_depth: fl
     return kernel
 
 
-def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
-    """Correct every frame of ``args.root`` (frames ``args.frame`` if given) into the
-    folder ``args.out``; uses ``args.method``, ``args.scan_elevation`` and the
-    sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
-    _sequence.request_devices(args.devices)
-    import jax
-
+def _selected_frames(args):
+    """The stereo source of ``args.root``, the keys to correct (``--frame``, else all)
+    and each key's position in the source; prints the source's report."""
     from .. import io
-    from ..batch import pad_points, sharded_map
-    from ..planar import error_model
-    from ..stereo import compute_disparity, disparity_to_depth
 
     seq = io.open_stereo(args.root, scan_elevation=args.scan_elevation,
                          topics=_sequence.parse_topics(args.topics),
@@ -71,28 +64,45 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     if not keys:
         raise ValueError(f"{args.root}: no frame has left and right images, a scan and "
                          "calibration")
-    canvas_h, canvas_w = _canvas(*seq[position[keys[0]]].left.shape[:2])
+    return seq, keys, position
+
+
+def _kernel_inputs(frame, canvas: tuple[int, int], first: str):
+    """One frame's host stage (a loader thread): SGBM depth on the NaN-padded canvas,
+    ``fx, fy, cx, cy``, the scan and its mask, the image size and the frame's note."""
+    from ..stereo import compute_disparity, disparity_to_depth
+
+    canvas_h, canvas_w = canvas
+    h, w = frame.left.shape[:2]
+    if h > canvas_h or w > canvas_w:
+        raise ValueError(f"image is {w}x{h}, larger than the {canvas_w}x{canvas_h} "
+                         f"canvas set by the first frame {first}")
+    K = frame.K
+    depth, _ = disparity_to_depth(compute_disparity(frame.left, frame.right),
+                                  focal=float(K[0, 0]), baseline=frame.baseline)
+    padded = np.full(canvas, np.nan, np.float32)
+    padded[:h, :w] = depth
+    intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
+    return padded, intrinsics, frame.scan_cam, frame.scan_valid, (h, w), frame.note
+
+
+def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
+    """Correct every frame of ``args.root`` (frames ``args.frame`` if given) into the
+    folder ``args.out``; uses ``args.method``, ``args.scan_elevation`` and the
+    sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
+    _sequence.request_devices(args.devices)
+    import jax
+
+    from ..batch import pad_points, sharded_map
+    from ..planar import error_model
+
+    seq, keys, position = _selected_frames(args)
+    canvas = _canvas(*seq[position[keys[0]]].left.shape[:2])
     mesh = _sequence.frame_mesh_for(args.devices)
-
-    model = error_model(args.model)
-
-    kernel = correct_kernel(canvas=(canvas_h, canvas_w), method=args.method, model=model,
+    kernel = correct_kernel(canvas=canvas, method=args.method, model=error_model(args.model),
                             max_depth=args.max_depth)
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=4), mesh=mesh)
-
-    def produce(key):
-        frame = seq[position[key]]
-        h, w = frame.left.shape[:2]
-        if h > canvas_h or w > canvas_w:
-            raise ValueError(f"image is {w}x{h}, larger than the {canvas_w}x{canvas_h} "
-                             f"canvas set by the first frame {keys[0]}")
-        K = frame.K
-        depth, _ = disparity_to_depth(compute_disparity(frame.left, frame.right),
-                                      focal=float(K[0, 0]), baseline=frame.baseline)
-        padded = np.full((canvas_h, canvas_w), np.nan, np.float32)
-        padded[:h, :w] = depth
-        intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
-        return padded, intrinsics, frame.scan_cam, frame.scan_valid, (h, w), frame.note
+    beyond = []  # pixels put beyond --max-depth, per frame computed in this run
 
     def consume(frames):
         depth, intrinsics, scans, valids, sizes, notes = zip(*frames)
@@ -100,10 +110,11 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         valid = pad_points(valids, capacity=scan_capacity, overflow="truncate").values
         steps = run.steps(np.stack(depth), np.stack(intrinsics), scan.values, scan.mask & valid)
         outputs = [frame for step in steps for frame in zip(*step)]  # one tuple per frame
+        beyond.extend(int(out[4]) for out in outputs)
         return [{"depth": d[:h, :w], "coeffs": coeffs, "status": status, "n_pairs": n_pairs,
-                 "beyond_range": beyond, "scan": np.array(note),
+                 "beyond_range": n_beyond, "scan": np.array(note),
                  "scan_dropped": np.int64(dropped), "method": np.array(args.method)}
-                for (d, coeffs, status, n_pairs, beyond), (h, w), note, dropped
+                for (d, coeffs, status, n_pairs, n_beyond), (h, w), note, dropped
                 in zip(outputs, sizes, notes, scan.dropped)]
 
     config = {"command": "correct", "input": str(Path(args.root).resolve()),
@@ -113,15 +124,9 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
               "scan_capacity": scan_capacity, "frames": keys}
     print(f"correct: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
-    beyond = []  # pixels put beyond --max-depth, per frame computed in this run
-
-    def consume_counted(frames):
-        results = consume(frames)
-        beyond.extend(int(r["beyond_range"]) for r in results)
-        return results
-
-    status = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
-                                  produce=produce, consume=consume_counted, label="correct")
+    status = _sequence.run_frames(
+        args, out=args.out, keys=keys, config=config, consume=consume, label="correct",
+        produce=lambda key: _kernel_inputs(seq[position[key]], canvas, keys[0]))
     if beyond:
         print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "
               f"{len(beyond)} frames (each frame's count: beyond_range in its .npz)",
