@@ -144,27 +144,65 @@ def _same_calibration(frame, camera, T, frames, camera0, T0) -> bool:
     return same
 
 
+def _frames(args, layout: str):
+    """``(frames, camera, T0, first)`` of a KITTI or OpenCalib folder; ``first`` is what
+    :func:`_write` needs to write the result in the input's own format."""
+    from jaxfuse import calib
+
+    if layout == "kitti":
+        return _kitti_frames(args)
+    if args.frame:
+        raise CLIError("--frame is for KITTI folders; an OpenCalib folder holds one frame")
+    if args.scan_elevation is not None:
+        raise CLIError("--scan-elevation calibrates a planar lidar against stereo depth: "
+                       "it needs KITTI frames with a right image")
+    if args.objective in ("stereo", "stereo+edges"):
+        raise CLIError(f"objective {args.objective!r} needs a stereo pair; an OpenCalib "
+                       "folder has one camera: use auto, edges or mi")
+    cf, camera, T0, first = calib.from_opencalib(args.root)
+    if args.out.resolve() == first.extrinsic_path.resolve():
+        raise CLIError(f"--out {args.out} would overwrite the input extrinsic; choose "
+                       "another path")
+    return [cf], camera, T0, first
+
+
+def _print_result(fit, frames, T0) -> None:
+    """The refinement's numbers on stdout: change, cost, sigmas, each check's verdict."""
+    from jaxfuse import calib
+
+    result, used = fit.result, fit.objective
+    deg, cm = calib.pose_change(T0, fit.T_cam_lidar)
+    std = np.asarray(result.stddev, np.float64)
+    unit = "nats of -MI" if used == "mi" else "mean robust loss, px^2"
+    print(f"objective {used}: {len(frames)} frame(s), {int(result.num_points)} points, "
+          f"solver {calib.status_message(result.status)}")
+    print(f"change: rotation {deg:.3f} deg, translation {cm:.2f} cm")
+    print(f"cost: {float(result.cost_initial):.4f} -> {float(result.cost):.4f} ({unit})")
+    how = "MI Hessian; inf: no maximum along that axis" if used == "mi" else "Gauss-Newton"
+    print(f"uncertainty (1 sigma, {how}, lidar axes): translation "
+          + " ".join(f"{a}={100 * s:.2f}" for a, s in zip("xyz", std[:3])) + " cm, rotation "
+          + " ".join(f"{a}={np.degrees(s):.3f}" for a, s in zip(("rx", "ry", "rz"), std[3:]))
+          + " deg")
+
+
+def _print_spread(fit, frames, camera, stages) -> None:
+    from jaxfuse import calib
+
+    sp = calib.scene_spread(fit.T_cam_lidar, frames, camera, objective=fit.objective,
+                            stages=stages)
+    print(f"scene spread (refined again on each 2/3-wide window): rotation "
+          f"{sp.rotation_deg:.3f} deg, translation {sp.translation_cm:.2f} cm ("
+          + ", ".join(f"{k} {c:.2f}" for k, (_, c) in sp.windows.items()) + " cm): how "
+          "far the answer moves when a third of the scene is left out; the sigmas above "
+          "count noise only")
+
+
 def run(args) -> int:
     from jaxfuse import calib
 
     start = time.perf_counter()
     layout = _layout(args.root)
-    if layout == "kitti":
-        frames, camera, T0, first = _kitti_frames(args)
-    else:
-        if args.frame:
-            raise CLIError("--frame is for KITTI folders; an OpenCalib folder holds one frame")
-        if args.scan_elevation is not None:
-            raise CLIError("--scan-elevation calibrates a planar lidar against stereo depth: "
-                           "it needs KITTI frames with a right image")
-        if args.objective in ("stereo", "stereo+edges"):
-            raise CLIError(f"objective {args.objective!r} needs a stereo pair; an OpenCalib "
-                           "folder has one camera: use auto, edges or mi")
-        cf, camera, T0, first = calib.from_opencalib(args.root)
-        frames = [cf]
-        if args.out.resolve() == first.extrinsic_path.resolve():
-            raise CLIError(f"--out {args.out} would overwrite the input extrinsic; choose "
-                           "another path")
+    frames, camera, T0, first = _frames(args, layout)
 
     def progress(i, r):
         print(f"stage {i + 1}: cost {float(r.cost):.4f}, {int(r.num_points)} points, "
@@ -178,40 +216,23 @@ def run(args) -> int:
         objective = calib.resolve_objective(objective, frames)
         stages = tuple(dataclasses.replace(st, free=calib.ROTATION_AXES)
                        for st in calib.default_stages(objective))
-    planar = args.scan_elevation is not None
     fit = calib.calibrate(T0, frames, camera, objective=objective, stages=stages,
-                          checks=calib.Checks(prior=args.prior), hold_undetermined=planar,
+                          checks=calib.Checks(prior=args.prior),
+                          hold_undetermined=args.scan_elevation is not None,
                           progress=progress)
-    result, used = fit.result, fit.objective
-    if int(result.status) == calib.Status.TOO_FEW_POINTS:
-        raise CLIError(f"too few lidar points project into the image ({int(result.num_points)}); "
-                       "check the starting extrinsic and the frames")
-    T1 = fit.T_cam_lidar
-    deg, cm = calib.pose_change(T0, T1)
-    std = np.asarray(result.stddev, np.float64)
-    unit = "nats of -MI" if used == "mi" else "mean robust loss, px^2"
-    print(f"objective {used}: {len(frames)} frame(s), {int(result.num_points)} points, "
-          f"solver {calib.status_message(result.status)}")
-    print(f"change: rotation {deg:.3f} deg, translation {cm:.2f} cm")
-    print(f"cost: {float(result.cost_initial):.4f} -> {float(result.cost):.4f} ({unit})")
-    how = "MI Hessian; inf: no maximum along that axis" if used == "mi" else "Gauss-Newton"
-    print(f"uncertainty (1 sigma, {how}, lidar axes): translation "
-          + " ".join(f"{a}={100 * s:.2f}" for a, s in zip("xyz", std[:3])) + " cm, rotation "
-          + " ".join(f"{a}={np.degrees(s):.3f}" for a, s in zip(("rx", "ry", "rz"), std[3:]))
-          + " deg")
+    if int(fit.status) == calib.Status.TOO_FEW_POINTS:
+        raise CLIError(f"too few lidar points project into the image "
+                       f"({int(fit.result.num_points)}); check the starting extrinsic and "
+                       "the frames")
+    _print_result(fit, frames, T0)
     if args.spread:
-        sp = calib.scene_spread(T1, frames, camera, objective=used, stages=stages)
-        print(f"scene spread (refined again on each 2/3-wide window): rotation "
-              f"{sp.rotation_deg:.3f} deg, translation {sp.translation_cm:.2f} cm ("
-              + ", ".join(f"{k} {c:.2f}" for k, (_, c) in sp.windows.items()) + " cm): how "
-              "far the answer moves when a third of the scene is left out; the sigmas above "
-              "count noise only")
+        _print_spread(fit, frames, camera, stages)
     for check in fit.verdict.checks:
         print(f"check {check.name}: {'ok' if check.passed else 'FAILED'}: {check.message}")
     if fit.verdict.held:
         print(f"held at the start (not refined): {'/'.join(fit.verdict.held)}")
     if fit.trusted or args.write_untrusted:
-        _write(args, layout, first, T1)
+        _write(args, layout, first, fit.T_cam_lidar)
     if not fit.trusted:
         kept = f"wrote {args.out} anyway" if args.write_untrusted else f"{args.out} not written"
         print(f"jaxfuse calibrate: untrusted: {'; '.join(fit.reasons)} ({kept})",
