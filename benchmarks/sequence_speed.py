@@ -276,7 +276,6 @@ def stages(drive: Path, work: Path) -> dict:
     from jaxfuse.batch import (NpzOutput, PcdOutput, choose_capacity, frame_mesh, pad_points,
                                sharded_map)
     from jaxfuse.cli._correct_sequence import _canvas, correct_kernel
-    from jaxfuse.cli._sequence import _to_camera
     from jaxfuse.cli._upsample_sequence import finish_frame, upsample_kernel
     from jaxfuse.stereo import compute_disparity, disparity_to_depth
 
@@ -355,8 +354,7 @@ def stages(drive: Path, work: Path) -> dict:
     xyz = frame.velodyne[:, :3].astype(np.float64)
 
     def scan():
-        ring = io.ring_nearest(xyz, frame.rings, 0.0)
-        return _to_camera(xyz[frame.rings == ring], frame.calib.T_cam_velo())
+        return io.ring_scan(xyz, frame.rings, frame.calib.T_cam_velo())[0]
 
     scan_cam = scan()
     padded = np.full(canvas, np.nan, np.float32)
