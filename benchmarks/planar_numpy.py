@@ -92,10 +92,11 @@ def fill_missing(lidar_x, lidar_depth, camera_x, camera_depth, matched, valid, *
 
 def sample_depth(depth, uv):
     h, w = depth.shape
-    u0, v0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-    fu, fv = uv[:, 0] - u0, uv[:, 1] - v0
-    inside = (u0 >= 0) & (u0 + 1 < w) & (v0 >= 0) & (v0 + 1 < h)
-    i0, j0 = np.clip(v0, 0, h - 2), np.clip(u0, 0, w - 2)
+    # the last column / row is inside, sampled from the cell to its left / above
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    j0 = np.clip(np.floor(uv[:, 0]), 0, w - 2).astype(int)
+    i0 = np.clip(np.floor(uv[:, 1]), 0, h - 2).astype(int)
+    fu, fv = uv[:, 0] - j0, uv[:, 1] - i0
     c = np.stack([depth[i0, j0], depth[i0, j0 + 1], depth[i0 + 1, j0], depth[i0 + 1, j0 + 1]], 1)
     good = np.isfinite(c) & (c > 0)
     inv = np.where(good, 1.0 / np.where(good, c, 1.0), 0.0)

@@ -14,12 +14,14 @@ import jax.numpy as jnp
 __all__ = ["bilinear"]
 
 
-def bilinear(image: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]:
+def bilinear(image: jax.Array, uv: jax.Array, *, of=None) -> tuple[jax.Array, jax.Array]:
     """Sample ``image`` ``(H, W)`` or ``(H, W, C)`` at ``uv`` ``(N, 2)`` pixels.
 
     Returns ``values`` ``(N,)`` or ``(N, C)`` and ``valid`` ``(N,)`` bool. Values are
-    differentiable in ``uv`` (piecewise linear) and in ``image``. One image; batch
-    with ``jax.vmap``.
+    differentiable in ``uv`` (piecewise linear) and in ``image``. ``of``: a function
+    applied to the four neighbours' values before they are interpolated (inverse depth,
+    say), reading only those; a neighbour it maps to a non-finite value is missing.
+    One image; batch with ``jax.vmap``.
     """
     if image.ndim not in (2, 3):
         raise ValueError(f"image must be (H, W) or (H, W, C), got shape {image.shape}")
@@ -37,6 +39,8 @@ def bilinear(image: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]:
     xi, yi = x0.astype(jnp.int32), y0.astype(jnp.int32)
     x1, y1 = jnp.minimum(xi + 1, w - 1), jnp.minimum(yi + 1, h - 1)
     corners = jnp.stack([image[yi, xi], image[yi, x1], image[y1, xi], image[y1, x1]])
+    if of is not None:
+        corners = of(corners)
     finite = jnp.isfinite(corners)
     if image.ndim == 3:
         finite = jnp.all(finite, axis=-1)

@@ -29,34 +29,10 @@ import numpy as np
 
 from ._sampling import bilinear
 from ._status import points_status
-from .geometry import PinholeCamera, Projection, transform_points
+from .geometry import PinholeCamera, Projection, distort, project, transform_points
 
 __all__ = ["Colors", "colorize", "depth_image", "distort", "project_points",
            "render_overlay", "sample_bilinear", "visible"]
-
-
-def _check_dist(dist) -> jax.Array:
-    dist = jnp.asarray(dist, dtype=jnp.float32)
-    if dist.shape not in ((4,), (5,)):
-        raise ValueError(f"dist must hold 5 coefficients (k1, k2, p1, p2, k3; OpenCV order) "
-                         f"or 4 (k3 = 0), got shape {dist.shape}")
-    return jnp.pad(dist, (0, 5 - dist.shape[0]))
-
-
-def distort(xy: jax.Array, dist) -> tuple[jax.Array, jax.Array]:
-    """OpenCV radial-tangential distortion of ``(N, 2)`` normalised coordinates.
-
-    Returns the distorted ``(N, 2)`` coordinates and an ``(N,)`` mask of points where
-    the radial factor is positive and increasing with radius (the model's valid zone).
-    """
-    k1, k2, p1, p2, k3 = _check_dist(dist)
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    slope = 1.0 + r2 * (3.0 * k1 + r2 * (5.0 * k2 + r2 * 7.0 * k3))  # d(r * radial)/dr
-    return jnp.stack([xd, yd], axis=-1), (radial > 0) & (slope > 0)
 
 
 def project_points(points, T_cam_lidar, camera: PinholeCamera, *, dist=None,
@@ -74,19 +50,8 @@ def project_points(points, T_cam_lidar, camera: PinholeCamera, *, dist=None,
     T = jnp.asarray(T_cam_lidar)
     if T.shape != (4, 4):
         raise ValueError(f"T_cam_lidar must have shape (4, 4), got {T.shape}")
-    pc = transform_points(T.astype(points.dtype), points)
-    z = pc[:, 2]
-    front = z > min_depth
-    zs = jnp.where(front, z, 1.0)
-    xy = pc[:, :2] / zs[:, None]
-    ok = front
-    if dist is not None:
-        xy, zone = distort(xy, dist)
-        ok = ok & zone
-    u = camera.fx * xy[:, 0] + camera.cx
-    v = camera.fy * xy[:, 1] + camera.cy
-    inside = (u >= -0.5) & (u <= camera.width - 0.5) & (v >= -0.5) & (v <= camera.height - 0.5)
-    return Projection(jnp.stack([u, v], axis=-1), z, ok & inside)
+    return project(transform_points(T.astype(points.dtype), points), camera,
+                   min_depth=min_depth, dist=dist)
 
 
 def _pixel_index(proj: Projection, camera: PinholeCamera):

@@ -26,6 +26,7 @@ __all__ = [
     "Projection",
     "azimuth",
     "compose",
+    "distort",
     "elevation",
     "invert",
     "pixel_rays",
@@ -119,9 +120,12 @@ class Projection(NamedTuple):
     valid: jax.Array
 
 
-def project(points_cam: jax.Array, camera: PinholeCamera, *, min_depth: float = 0.05) -> Projection:
-    """Project ``(N, 3)`` camera-frame points to pixels.
+def project(points_cam: jax.Array, camera: PinholeCamera, *, min_depth: float = 0.05,
+            dist=None) -> Projection:
+    """Project ``(N, 3)`` camera-frame points to pixels (centres at integers).
 
+    dist: optional OpenCV distortion ``(5,)`` (k1, k2, p1, p2, k3) or ``(4,)``
+    (:func:`distort`); a point outside the model's valid zone is not ``valid``.
     Points with ``z <= min_depth`` get ``valid=False`` and finite (meaningless) pixel
     coordinates; gradients stay finite everywhere.
     """
@@ -129,10 +133,40 @@ def project(points_cam: jax.Array, camera: PinholeCamera, *, min_depth: float = 
     x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
     front = z > min_depth
     z_safe = jnp.where(front, z, 1.0)
-    u = camera.fx * x / z_safe + camera.cx
-    v = camera.fy * y / z_safe + camera.cy
+    if dist is None:
+        u = camera.fx * x / z_safe + camera.cx
+        v = camera.fy * y / z_safe + camera.cy
+    else:
+        xy, zone = distort(jnp.stack([x / z_safe, y / z_safe], axis=-1), dist)
+        u = camera.fx * xy[..., 0] + camera.cx
+        v = camera.fy * xy[..., 1] + camera.cy
+        front = front & zone
     inside = (u >= -0.5) & (u <= camera.width - 0.5) & (v >= -0.5) & (v <= camera.height - 0.5)
     return Projection(jnp.stack([u, v], axis=-1), z, front & inside)
+
+
+def _check_dist(dist) -> jax.Array:
+    dist = jnp.asarray(dist, dtype=jnp.float32)
+    if dist.shape not in ((4,), (5,)):
+        raise ValueError(f"dist must hold 5 coefficients (k1, k2, p1, p2, k3; OpenCV order) "
+                         f"or 4 (k3 = 0), got shape {dist.shape}")
+    return jnp.pad(dist, (0, 5 - dist.shape[0]))
+
+
+def distort(xy: jax.Array, dist) -> tuple[jax.Array, jax.Array]:
+    """OpenCV radial-tangential distortion of ``(N, 2)`` normalised coordinates.
+
+    Returns the distorted ``(N, 2)`` coordinates and an ``(N,)`` mask of points where
+    the radial factor is positive and increasing with radius (the model's valid zone).
+    """
+    k1, k2, p1, p2, k3 = _check_dist(dist)
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    slope = 1.0 + r2 * (3.0 * k1 + r2 * (5.0 * k2 + r2 * 7.0 * k3))  # d(r * radial)/dr
+    return jnp.stack([xd, yd], axis=-1), (radial > 0) & (slope > 0)
 
 
 def pixel_rays(camera: PinholeCamera) -> jax.Array:

@@ -302,10 +302,15 @@ class TestMatch:
         d_ref, ok_ref = ref.sample_depth(depth.astype(np.float64), uv.astype(np.float64))
         np.testing.assert_array_equal(np.asarray(ok), ok_ref)
         np.testing.assert_allclose(np.asarray(d)[ok_ref], d_ref[ok_ref], rtol=1e-4)
-        # exact at pixel centres
-        d0, ok0 = P.sample_depth(jnp.asarray(depth), jnp.array([[3.0, 4.0]]))
-        if bool(ok0[0]):
-            np.testing.assert_allclose(float(d0[0]), depth[4, 3], rtol=1e-6)
+        # exact at pixel centres, the last row and column included
+        depth[:6, :6] = 5.0 + np.arange(36, dtype=np.float32).reshape(6, 6)
+        depth[-2:, -2:] = [[7.0, 8.0], [9.0, 10.0]]
+        centres = jnp.array([[3.0, 4.0], [W - 1.0, H - 1.0], [W - 1.0, H - 2.0]])
+        d0, ok0 = P.sample_depth(jnp.asarray(depth), centres)
+        assert np.asarray(ok0).all()
+        np.testing.assert_allclose(np.asarray(d0), [depth[4, 3], 10.0, 8.0], rtol=1e-6)
+        _, out = P.sample_depth(jnp.asarray(depth), jnp.array([[W - 0.99, 1.0], [1.0, -0.01]]))
+        assert not np.asarray(out).any()
 
     def test_projection_matcher_vs_numpy(self):
         _, stereo, scan = scene(disparity_offset=0.5)

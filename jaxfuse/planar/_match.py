@@ -14,6 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._sampling import bilinear
 from ..geometry import PinholeCamera, project, unproject
 from ._scan import LidarPlane, fit_plane, slice_cloud
 
@@ -169,22 +170,15 @@ def sample_depth(depth: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]
     ok) and ``(N,)`` ok: all four neighbours valid and inside. Differentiable in
     ``uv``.
     """
-    h, w = depth.shape
-    u0 = jnp.floor(uv[:, 0])
-    v0 = jnp.floor(uv[:, 1])
-    fu, fv = uv[:, 0] - u0, uv[:, 1] - v0
-    u0, v0 = u0.astype(jnp.int32), v0.astype(jnp.int32)
-    inside = (u0 >= 0) & (u0 + 1 < w) & (v0 >= 0) & (v0 + 1 < h)
-    i0, j0 = jnp.clip(v0, 0, h - 2), jnp.clip(u0, 0, w - 2)
-    corners = jnp.stack([depth[i0, j0], depth[i0, j0 + 1], depth[i0 + 1, j0],
-                         depth[i0 + 1, j0 + 1]], axis=-1)  # (N, 4), only N x 4 reads
-    good = jnp.isfinite(corners) & (corners > 0)
-    inv = jnp.where(good, 1.0 / jnp.where(good, corners, 1.0), 0.0)
-    top = inv[:, 0] * (1 - fu) + inv[:, 1] * fu
-    bottom = inv[:, 2] * (1 - fu) + inv[:, 3] * fu
-    s = top * (1 - fv) + bottom * fv
-    ok = inside & jnp.all(good, axis=-1) & (s > 0)
+    s, ok = bilinear(depth, uv, of=_inverse_depth)
+    ok = ok & (s > 0)
     return 1.0 / jnp.where(ok, s, 1.0), ok
+
+
+def _inverse_depth(depth: jax.Array) -> jax.Array:
+    """``1/depth``, NaN where the depth is invalid (NaN or <= 0)."""
+    good = jnp.isfinite(depth) & (depth > 0)
+    return jnp.where(good, 1.0 / jnp.where(good, depth, 1.0), jnp.nan)
 
 
 def local_depth_ratio(depth: jax.Array, uv: jax.Array, *, radius: int = 2) -> jax.Array:
