@@ -89,6 +89,21 @@ class TestFit:
         expect = np.polyfit(d[mask].astype(np.float64), z[mask].astype(np.float64), 2)
         np.testing.assert_allclose(np.asarray(fit.coeffs), expect, rtol=2e-3, atol=2e-3)
 
+    @pytest.mark.parametrize("planar_loss, calib_loss", [
+        (P.Huber(1.345), "Huber"), (P.Cauchy(2.3849), "Cauchy"), (P.LeastSquares(), "L2")])
+    def test_irls_weight_is_the_loss_derivative_and_calib_agrees(self, planar_loss, calib_loss):
+        from jaxfuse import calib
+
+        u = jnp.linspace(-9.0, 9.0, 181)
+        grad = jax.vmap(jax.grad(planar_loss.rho))(u)
+        nonzero = jnp.abs(u) > 1e-3
+        np.testing.assert_allclose(np.asarray(planar_loss.weight(u))[nonzero],
+                                   np.asarray(grad / u)[nonzero], rtol=1e-5)
+        scale = getattr(planar_loss, "k", getattr(planar_loss, "c", None))
+        same = getattr(calib, calib_loss)(*(() if scale is None else (scale,)))
+        np.testing.assert_allclose(np.asarray(same.rho(u)), np.asarray(planar_loss.rho(u)),
+                                   rtol=1e-6)
+
     @pytest.mark.parametrize("loss", [P.Cauchy(), P.Huber(), P.LeastSquares()])
     def test_losses_exact_data(self, loss):
         d, z = self._pairs()

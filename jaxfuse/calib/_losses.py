@@ -11,6 +11,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._losses import (cauchy_rho, cauchy_robust, geman_mcclure_rho, geman_mcclure_robust,
+                       huber_rho, huber_robust)
+
 __all__ = ["Cauchy", "GemanMcClure", "Huber", "L2"]
 
 
@@ -33,14 +36,10 @@ class Huber(eqx.Module):
         self.scale = jnp.asarray(scale, dtype=jnp.float32)
 
     def rho(self, r: jax.Array) -> jax.Array:
-        a, c = jnp.abs(r), self.scale
-        return jnp.where(a <= c, 0.5 * r * r, c * (a - 0.5 * c))
+        return huber_rho(r, self.scale)
 
     def robust(self, r: jax.Array) -> jax.Array:
-        a, c = jnp.abs(r), self.scale
-        outer = a > c
-        lin = jnp.sqrt(jnp.where(outer, c * (2.0 * a - c), 1.0))
-        return jnp.where(outer, jnp.sign(r) * lin, r)
+        return huber_robust(r, self.scale)
 
 
 class Cauchy(eqx.Module):
@@ -52,13 +51,10 @@ class Cauchy(eqx.Module):
         self.scale = jnp.asarray(scale, dtype=jnp.float32)
 
     def rho(self, r: jax.Array) -> jax.Array:
-        return 0.5 * self.scale**2 * jnp.log1p((r / self.scale) ** 2)
+        return cauchy_rho(r, self.scale)
 
     def robust(self, r: jax.Array) -> jax.Array:
-        x = (r / self.scale) ** 2
-        small = x < 1e-4
-        ratio = jnp.where(small, 1.0 - 0.5 * x, jnp.log1p(x) / jnp.where(small, 1.0, x))
-        return r * jnp.sqrt(ratio)
+        return cauchy_robust(r, self.scale)
 
 
 class GemanMcClure(eqx.Module):
@@ -71,10 +67,10 @@ class GemanMcClure(eqx.Module):
         self.scale = jnp.asarray(scale, dtype=jnp.float32)
 
     def rho(self, r: jax.Array) -> jax.Array:
-        return 0.5 * r * r / (1.0 + (r / self.scale) ** 2)
+        return geman_mcclure_rho(r, self.scale)
 
     def robust(self, r: jax.Array) -> jax.Array:
-        return r / jnp.sqrt(1.0 + (r / self.scale) ** 2)
+        return geman_mcclure_robust(r, self.scale)
 
 
 class CauchyOrGemanMcClure(eqx.Module):

@@ -13,6 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._losses import cauchy_weight
 from .._sampling import bilinear
 from ..geometry import PinholeCamera, project, transform_points
 
@@ -65,8 +66,7 @@ def _fit_bias(r, valid, A, on, scale, iterations=3):
     off = jnp.diag(1.0 - on)
     b = jnp.zeros(A.shape[1], r.dtype)
     for _ in range(iterations):
-        e = (r - A @ b) / scale
-        w = jnp.where(valid, 1.0 / (1.0 + e * e), 0.0)
+        w = jnp.where(valid, cauchy_weight(r - A @ b, scale), 0.0)
         M = (A * w[:, None]).T @ A
         M = M * on[:, None] * on[None, :] + off + 1e-6 * jnp.eye(A.shape[1])
         b = jnp.linalg.solve(M, ((A * w[:, None]).T @ r) * on)

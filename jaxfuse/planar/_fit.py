@@ -26,6 +26,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._losses import cauchy_rho, cauchy_weight, huber_rho, huber_weight
 from .._status import Status
 
 __all__ = [
@@ -279,12 +280,10 @@ class Huber(eqx.Module):
     k: float = eqx.field(static=True, default=1.345)
 
     def weight(self, u):
-        a = jnp.abs(u)
-        return jnp.where(a <= self.k, 1.0, self.k / jnp.where(a <= self.k, 1.0, a))
+        return huber_weight(u, self.k)
 
     def rho(self, u):
-        a = jnp.abs(u)
-        return jnp.where(a <= self.k, 0.5 * u * u, self.k * (a - 0.5 * self.k))
+        return huber_rho(u, self.k)
 
 
 class Cauchy(eqx.Module):
@@ -293,10 +292,10 @@ class Cauchy(eqx.Module):
     c: float = eqx.field(static=True, default=2.3849)
 
     def weight(self, u):
-        return 1.0 / (1.0 + (u / self.c) ** 2)
+        return cauchy_weight(u, self.c)
 
     def rho(self, u):
-        return 0.5 * self.c**2 * jnp.log1p((u / self.c) ** 2)
+        return cauchy_rho(u, self.c)
 
 
 # --------------------------------------------------------------------------- fit
