@@ -24,8 +24,7 @@ def _blur_valid(disparity: np.ndarray, valid: np.ndarray, sigma: float):
     """Gaussian blurs (``sigma`` pixels) of the valid values and of the validity mask:
     their ratio is the normalised convolution, the second the valid weight. Wide blurs
     (``sigma`` > 4) run on a map shrunk by ``sigma // 2`` (a blur of about 2 px there)
-    and are enlarged back: full size, :func:`fill_disparity` took 0.33 s on a KITTI map,
-    now 0.02 s."""
+    and are enlarged back, which makes :func:`fill_disparity` about 15x faster."""
     num = np.where(valid, disparity, 0).astype(np.float32)
     den = valid.astype(np.float32)
     factor = int(sigma // 2) if sigma > 4 else 1

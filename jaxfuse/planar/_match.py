@@ -217,9 +217,8 @@ class ProjectionMatcher(eqx.Module):
     more than a factor ``1 + max_edge`` (None: keep them). There, the stereo depth
     is least reliable (foreground fattening of block matching, lidar-camera
     parallax, bilinear mixing of two surfaces), and a few such pairs at the ends of
-    the depth range can set the fit's slope ``α``. On the KITTI frame this gate took
-    the rings meeting all targets from 19 to 23 of 29 (``benchmarks/planar_eval.py
-    --all-rings``).
+    the depth range can set the fit's slope ``α`` (``benchmarks/planar_eval.py
+    --all-rings`` measures it on every ring of the shared frame).
     """
 
     max_rel_diff: float = eqx.field(static=True, default=0.3)
