@@ -51,24 +51,44 @@ def _err(depth, truth, mask):
             "pixels": int(ok.sum())}
 
 
-def run(out: Path) -> dict:
-    scene = sim.indoor_scene(0)
-    rig = sim.Rig(multibeam=None)
-    frame = sim.render_frame(scene, sim.trajectory(1)[0], rig=rig, errors=ERRORS, seed=0)
-    disparity = compute_disparity(frame.left, frame.right, SGBM)
-    stereo, _ = disparity_to_depth(disparity, focal=frame.focal, baseline=frame.baseline)
-
-    # pixels that see the table top, and planar beams that hit a leg (exact geometry)
+def _table_masks(scene, frame, shape):
+    """From the exact geometry: ``(H, W)`` pixels that see the table top, and the planar
+    beams that hit a leg and that hit the top."""
     T_world_cam = frame.truth.T_world_cam
     rays = np.asarray(pixel_rays(frame.camera), np.float64).reshape(-1, 3)
     hit = scene.raycast(T_world_cam[:3, 3], rays @ T_world_cam[:3, :3].T).box
-    top = (hit == scene.index("table_top")).reshape(stereo.shape)
+    top = (hit == scene.index("table_top")).reshape(shape)
     legs = [scene.index(f"table_leg_{i}") for i in range(4)]
     a = frame.planar.angles.astype(np.float64)
     T_wp = frame.truth.T_world_planar
     beams = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1) @ T_wp[:3, :3].T
     on_leg = np.isin(scene.raycast(T_wp[:3, 3], beams).box, legs) & frame.planar.valid
     top_points = scene.raycast(T_wp[:3, 3], beams).box == scene.index("table_top")
+    return top, on_leg, top_points
+
+
+def _summary(metrics: dict) -> list[str]:
+    t, image = metrics["table_top"], metrics["image"]
+    return [
+        f"injected: disparity +{ERRORS.disparity_offset_px:g} px, baseline x"
+        f"{ERRORS.baseline_scale:g}; planar lidar: {metrics['planar_points_on_table_legs']} "
+        f"points on the table legs, {metrics['planar_points_on_table_top']} on its top",
+        f"table top median abs depth error: stereo {t['stereo']['median_m']:.3f} m -> "
+        f"robust {t['robust']['median_m']:.3f} m; paper method {t['paper']['median_m']:.3f} m "
+        f"(360-degree scan), {t['paper_in_view']['median_m']:.3f} m (scan cut to the view)",
+        f"whole image median: stereo {image['stereo']['median_m']:.3f} m -> robust "
+        f"{image['robust']['median_m']:.3f} m, paper {image['paper']['median_m']:.3f} m / "
+        f"{image['paper_in_view']['median_m']:.3f} m",
+    ]
+
+
+def run(out: Path) -> dict:
+    scene = sim.indoor_scene(0)
+    rig = sim.Rig(multibeam=None)
+    frame = sim.render_frame(scene, sim.trajectory(1)[0], rig=rig, errors=ERRORS, seed=0)
+    disparity = compute_disparity(frame.left, frame.right, SGBM)
+    stereo, _ = disparity_to_depth(disparity, focal=frame.focal, baseline=frame.baseline)
+    top, on_leg, top_points = _table_masks(scene, frame, stereo.shape)
 
     scan = scan_to_camera(jnp.asarray(frame.planar.points, jnp.float32),
                           jnp.asarray(frame.planar.valid), jnp.asarray(frame.T_cam_planar,
@@ -95,7 +115,7 @@ def run(out: Path) -> dict:
         metrics["image"][m] = _err(depth, truth, everywhere)
         metrics[f"{m}_model"] = {"coeffs": np.asarray(res.model.coeffs).round(6).tolist(),
                                  "pairs": int(res.model.n_pairs),
-                                 "status": int(res.model.status),
+                                 "status": int(res.status),
                                  "leg_points_matched": int((np.asarray(res.matched)
                                                             & on_leg).sum())}
     write_png(out / "planar_table.png", np.concatenate([
@@ -103,17 +123,5 @@ def run(out: Path) -> dict:
         _label(_colour(np.asarray(results["robust"].depth), top), "corrected (robust)"),
         _label(_colour(np.where(np.isfinite(truth), truth, np.nan), top), "exact depth")],
         axis=1))
-    t = metrics["table_top"]
-    metrics["summary"] = [
-        f"injected: disparity +{ERRORS.disparity_offset_px:g} px, baseline x"
-        f"{ERRORS.baseline_scale:g}; planar lidar: {metrics['planar_points_on_table_legs']} "
-        f"points on the table legs, {metrics['planar_points_on_table_top']} on its top",
-        f"table top median abs depth error: stereo {t['stereo']['median_m']:.3f} m -> "
-        f"robust {t['robust']['median_m']:.3f} m; paper method {t['paper']['median_m']:.3f} m "
-        f"(360-degree scan), {t['paper_in_view']['median_m']:.3f} m (scan cut to the view)",
-        f"whole image median: stereo {metrics['image']['stereo']['median_m']:.3f} m -> robust "
-        f"{metrics['image']['robust']['median_m']:.3f} m, paper "
-        f"{metrics['image']['paper']['median_m']:.3f} m / "
-        f"{metrics['image']['paper_in_view']['median_m']:.3f} m",
-    ]
+    metrics["summary"] = _summary(metrics)
     return metrics
