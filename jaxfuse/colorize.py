@@ -12,11 +12,13 @@ Pipeline for one scan and one image (batch with ``jax.vmap``):
    ``max(min_gap, tolerance * depth)`` projects within ``radius`` pixels of it.
 4. :func:`sample_bilinear`: the colour under each visible point.
 
-:func:`colorize` runs all four. Unlike the paper's node (nearest pixel, no occlusion
-or in-front test), background points seen through a foreground object's silhouette
-are not painted with the object's colour, and points behind the camera are never
-coloured. Colours are differentiable with respect to the points and the extrinsic
-(through ``uv``); the masks are not.
+:func:`colorize` runs all four (``method="robust"``, the default). ``method="paper"``
+colours as the seed's node does: every projected point takes the colour of the pixel
+nearest to it, with no occlusion test, so background points seen through a foreground
+object's silhouette are painted with the object's colour. In both modes points behind
+the camera are never coloured (the node projects them too, mirrored into the image).
+Robust colours are differentiable with respect to the points and the extrinsic
+(through ``uv``); the masks, and paper colours, are not.
 """
 
 from __future__ import annotations
@@ -124,16 +126,20 @@ class Colors(NamedTuple):
         return points_status(self.mask, ndim=1)
 
 
-def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, dist=None,
-             valid=None, radius: int = 1, tolerance: float = 0.05,
+def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, method: str = "robust",
+             dist=None, valid=None, radius: int = 1, tolerance: float = 0.05,
              min_depth: float = 0.1) -> Colors:
     """Colour ``(N, 3)`` points from an ``(H, W, C)`` image of a calibrated camera.
 
-    Projection with distortion (:func:`project_points`), a z-buffer occlusion test
-    (:func:`visible`, ``radius`` pixels, relative ``tolerance``), bilinear colours.
-    valid: optional ``(N,)`` mask of real points (e.g. ``to_points``'s mask). The image
-    must match ``camera.height, camera.width``.
+    ``method="robust"``: projection with distortion (:func:`project_points`), a z-buffer
+    occlusion test (:func:`visible`, ``radius`` pixels, relative ``tolerance``), bilinear
+    colours. ``"paper"``: the same projection, the nearest pixel's colour, no occlusion
+    test (``radius`` and ``tolerance`` unused). valid: optional ``(N,)`` mask of real
+    points (e.g. ``to_points``'s mask). The image must match ``camera.height,
+    camera.width``.
     """
+    if method not in ("robust", "paper"):
+        raise ValueError(f"method must be 'robust' or 'paper', got {method!r}")
     image = jnp.asarray(image)
     if image.shape[:2] != (camera.height, camera.width):
         raise ValueError(f"image has shape {image.shape[:2]}, camera expects "
@@ -144,6 +150,12 @@ def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, dist=None,
         if valid.shape != proj.valid.shape:
             raise ValueError(f"valid must have shape {proj.valid.shape}, got {valid.shape}")
         proj = proj._replace(valid=proj.valid & valid)
+    if method == "paper":
+        row, col = _pixel_index(proj, camera)
+        img = image.astype(jnp.float32)
+        img = img[..., None] if img.ndim == 2 else img
+        return Colors(jnp.where(proj.valid[:, None], img[row, col], 0.0), proj.valid,
+                      proj.uv, proj.depth)
     seen = visible(proj, camera, radius=radius, tolerance=tolerance)
     rgb = jnp.where(seen[:, None], sample_bilinear(image, proj.uv), 0.0)
     return Colors(rgb, seen, proj.uv, proj.depth)

@@ -166,3 +166,27 @@ def test_cli_colorize_bad_input(tmp_path, capsys):
         code, err = _cli(capsys, "colorize", *args)
         assert code == 2, err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_paper_method_takes_the_nearest_pixel_and_colours_occluded_points():
+    # the scene of test_occluded_points_are_not_coloured: the paper's node paints the wall
+    # behind the patch with the patch's colours
+    ys, zs = np.meshgrid(np.linspace(-2, 2, 81), np.linspace(-1.5, 1.5, 61))
+    wall = np.stack([np.full(ys.size, 20.0), ys.ravel() * 5, zs.ravel() * 5], 1)
+    yp, zp = np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(-0.5, 0.5, 41))
+    patch = np.stack([np.full(yp.size, 5.0), yp.ravel(), zp.ravel()], 1)
+    pts = np.concatenate([wall, patch, [[-5.0, 0.0, 0.0]]]).astype(np.float32)  # last: behind
+    T = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    image = _image()
+    paper = jax.jit(cz.colorize, static_argnames=("method",))(pts, image, T, CAM,
+                                                               method="paper")
+    robust = _colorize(pts, image, T, CAM)
+    proj = cz.project_points(pts, T, CAM)
+    valid = np.asarray(proj.valid)
+    np.testing.assert_array_equal(np.asarray(paper.mask), valid)
+    assert not valid[-1] and np.asarray(paper.mask).sum() > np.asarray(robust.mask).sum()
+    u, v = (np.clip(np.rint(np.asarray(proj.uv)[:, i]), 0, n - 1).astype(int)
+            for i, n in ((0, CAM.width), (1, CAM.height)))
+    np.testing.assert_array_equal(np.asarray(paper.rgb)[valid], image[v, u][valid])
+    with pytest.raises(ValueError, match="method must be"):
+        cz.colorize(pts, image, T, CAM, method="nearest")

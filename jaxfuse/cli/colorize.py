@@ -20,7 +20,10 @@ def add_arguments(parser) -> None:
                         help="PNG of the coloured points on the image, coloured by depth")
     parser.add_argument("--factor", type=int, default=1,
                         help="upsample the scan x K on its range image first (default 1: no)")
-    parser.add_argument("--method", choices=("robust", "paper"), default="robust")
+    parser.add_argument("--method", choices=("robust", "paper"), default="robust",
+                        help="robust (default): edge-aware upsampling, occlusion-tested "
+                             "bilinear colours; paper: the published bilinear upsampling "
+                             "and nearest-pixel colours without an occlusion test")
     parser.add_argument("--max-std", type=float, default=None,
                         help="upsampling filter threshold in metres (see jaxfuse upsample)")
     parser.add_argument("--cols", type=int, default=2048, help="range-image columns")
@@ -79,8 +82,8 @@ def run(args) -> int:
             ri.from_points(p, ring=r, rows=rows, cols=args.cols), factor=args.factor,
             max_std=args.max_std, method=args.method)))
         points, valid = (np.asarray(a) for a in dense(points, row))
-    colors = jax.jit(lambda p, m: colorize(p, image, T, camera, dist=dist, valid=m,
-                                           radius=args.radius))(points, valid)
+    colors = jax.jit(lambda p, m: colorize(p, image, T, camera, method=args.method, dist=dist,
+                                           valid=m, radius=args.radius))(points, valid)
     mask = np.asarray(colors.mask)
     pts = points[mask]
     rgb = np.clip(np.round(np.asarray(colors.rgb)[mask]), 0, 255).astype(np.uint8)
