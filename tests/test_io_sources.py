@@ -138,3 +138,32 @@ class TestStereo:
         topics = dict.fromkeys(io.STEREO_TOPICS, "/t")
         with pytest.raises(ValueError, match="a bag needs --lidar-to-camera"):
             io.open_stereo(bag, topics=topics)
+
+
+class TestLidarCamera:
+    def test_kitti_frame(self, kitti_root):
+        assert io.lidar_camera_layout(kitti_root) == "kitti"
+        frame, alone = io.load_lidar_camera(kitti_root, "000000"), io.load_kitti_frame(
+            kitti_root, "000000")
+        np.testing.assert_array_equal(frame.points, alone.velodyne[:, :3])
+        np.testing.assert_array_equal(frame.ring, alone.rings)
+        np.testing.assert_array_equal(frame.T_cam_lidar, alone.calib.T_cam_velo(2))
+        assert frame.dist is None and frame.image.shape == alone.left.shape
+        with pytest.raises(ValueError, match="needs a frame id"):
+            io.load_lidar_camera(kitti_root)
+
+    def test_opencalib_folder_gets_laser_ids(self, data_root):
+        folder = data_root / "opencalib" / "auto_calib"
+        assert io.lidar_camera_layout(folder) == "opencalib"
+        frame, raw = io.load_lidar_camera(folder), io.load_opencalib(folder)
+        np.testing.assert_array_equal(frame.points, raw.points)
+        assert frame.ring.shape == (len(raw.points),) and frame.ring.dtype.kind in "iu"
+        np.testing.assert_array_equal(frame.dist, raw.dist)
+        with pytest.raises(ValueError, match="holds one frame"):
+            io.load_lidar_camera(folder, "000000")
+
+    def test_neither_layout(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="folder not found"):
+            io.lidar_camera_layout(tmp_path / "nowhere")
+        with pytest.raises(ValueError, match="neither a KITTI folder"):
+            io.load_lidar_camera(tmp_path, "0")

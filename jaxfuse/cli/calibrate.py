@@ -75,17 +75,6 @@ def _prior(text: str) -> tuple[float, float]:
     return deg, cm
 
 
-def _layout(root: Path) -> str:
-    if not root.is_dir():
-        raise FileNotFoundError(f"folder not found: {root}")
-    if (root / "calib").is_dir() and (root / "velodyne").is_dir():
-        return "kitti"
-    if any(root.glob("*.pcd")):
-        return "opencalib"
-    raise CLIError(f"{root}: neither a KITTI folder (calib/ and velodyne/) nor an OpenCalib "
-                   "folder (a .pcd with image and JSON calibration)")
-
-
 def _frame_source(root: Path, text: str) -> tuple[Path, str]:
     """``(folder, id)`` of a ``--frame`` value: ``ID`` in ``root``, or ``DIR:ID``."""
     folder, sep, fid = text.rpartition(":")
@@ -198,10 +187,10 @@ def _print_spread(fit, frames, camera, stages) -> None:
 
 
 def run(args) -> int:
-    from jaxfuse import calib
+    from jaxfuse import calib, io
 
     start = time.perf_counter()
-    layout = _layout(args.root)
+    layout = io.lidar_camera_layout(args.root)
     frames, camera, T0, first = _frames(args, layout)
 
     def progress(i, r):

@@ -13,7 +13,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("source", type=Path,
                         help="a KITTI object-layout folder (velodyne/, image_2/, calib/) "
                              "or an OpenCalib sample folder (.pcd, image, two JSON files)")
-    parser.add_argument("--frame", default="0", help="KITTI frame id (default 0)")
+    parser.add_argument("--frame", default=None, help="KITTI frame id (default 0)")
     parser.add_argument("--out", type=Path, required=True,
                         help="coloured cloud: .ply (binary, RGB) or .pcd (x y z r g b)")
     parser.add_argument("--overlay", type=Path, default=None,
@@ -31,26 +31,6 @@ def add_arguments(parser) -> None:
                         help="z-buffer neighbourhood in pixels (default 1: 3x3)")
 
 
-def _load(args):
-    """``(points, ring, image RGB, K, dist or None, T_cam_lidar)``."""
-    from jaxfuse.io import load_kitti_frame, load_opencalib
-    from jaxfuse.range_image import laser_ids
-
-    src = args.source
-    if not src.is_dir():
-        raise FileNotFoundError(f"source folder not found: {src}")
-    if (src / "velodyne").is_dir():
-        frame = load_kitti_frame(src, args.frame)
-        return (np.ascontiguousarray(frame.velodyne[:, :3]), frame.rings, frame.left,
-                frame.calib.K, None, frame.calib.T_cam_velo(2))
-    if any(src.glob("*.pcd")):
-        f = load_opencalib(src)
-        return (f.points, laser_ids(f.points, f.ring, source=str(f.pcd_path)), f.image, f.K,
-                f.dist, f.T_cam_lidar)
-    raise CLIError(f"{src}: neither a KITTI folder (no velodyne/) nor an OpenCalib folder "
-                   "(no .pcd)")
-
-
 def run(args) -> int:
     import jax
 
@@ -58,7 +38,7 @@ def run(args) -> int:
     from jaxfuse._atomic import write_png
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import write_pcd, write_ply
+    from jaxfuse.io import lidar_camera_layout, load_lidar_camera, write_pcd, write_ply
 
     suffix = args.out.suffix.lower()
     if suffix not in (".ply", ".pcd"):
@@ -67,15 +47,16 @@ def run(args) -> int:
         raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
     if args.factor < 1 or args.radius < 0 or args.cols < 8:
         raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
-    points, ring, image, K, dist, T = _load(args)
+    kitti = lidar_camera_layout(args.source) == "kitti"
+    frame = load_lidar_camera(args.source, (args.frame or "0") if kitti else args.frame)
+    points, ring, image, dist, T = (frame.points, frame.ring, frame.image, frame.dist,
+                                    frame.T_cam_lidar)
     if len(points) == 0:
         raise CLIError(f"{args.source}: the scan holds no points")
     h, w = image.shape[:2]
-    camera = PinholeCamera.from_matrix(K, width=w, height=h)
+    camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
     valid = np.ones(len(points), bool)
     if args.factor > 1:
-        if ring is None:
-            raise CLIError(f"{args.source}: the scan has no ring ids; cannot upsample")
         row, rows = ri.sort_rings(points, ring)
         ri.check_scan(points, row, cols=args.cols, source=str(args.source))
         dense = jax.jit(lambda p, r: ri.to_points(ri.upsample(

@@ -64,10 +64,13 @@ from ._rosmsg import laserscan_to_numpy as laserscan_to_numpy
 from ._rosmsg import pointcloud2_to_numpy as pointcloud2_to_numpy
 from ._sources import STEREO_TOPICS as STEREO_TOPICS
 from ._sources import FrameSource as FrameSource
+from ._sources import LidarCameraFrame as LidarCameraFrame
 from ._sources import StereoFrame as StereoFrame
 from ._sources import is_bag as is_bag
 from ._sources import is_capture as is_capture
 from ._sources import is_sequence as is_sequence
+from ._sources import lidar_camera_layout as lidar_camera_layout
+from ._sources import load_lidar_camera as load_lidar_camera
 from ._sources import open_kitti as open_kitti
 from ._sources import open_scans as open_scans
 from ._sources import open_stereo as open_stereo

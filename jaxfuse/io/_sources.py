@@ -8,7 +8,9 @@ One opener per need, whatever the recording:
 * :func:`open_stereo`: rectified stereo pairs with a planar scan in the left camera
   (:class:`StereoFrame`), from a KITTI folder or drive (one velodyne ring as the scan)
   or a ROS bag;
-* :func:`read_scan`: one scan from a single file.
+* :func:`read_scan`: one scan from a single file;
+* :func:`load_lidar_camera`: one lidar scan with its camera image and calibration, from
+  a KITTI object folder or an OpenCalib sample folder (:func:`lidar_camera_layout`).
 
 Sources are safe to index from several threads: readers that hold one file handle
 (bags, captures) are read one frame at a time.
@@ -23,9 +25,9 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["FrameSource", "STEREO_TOPICS", "StereoFrame", "is_bag", "is_capture",
-           "is_sequence", "open_kitti", "open_scans", "open_stereo", "read_capture",
-           "read_scan"]
+__all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame", "is_bag",
+           "is_capture", "is_sequence", "lidar_camera_layout", "load_lidar_camera",
+           "open_kitti", "open_scans", "open_stereo", "read_capture", "read_scan"]
 
 STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
 
@@ -216,6 +218,63 @@ def read_scan(path, *, metadata=None) -> tuple[np.ndarray, np.ndarray]:
         return cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path))
     raise ValueError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin, a .pcd or a "
                      ".pcap")
+
+
+def lidar_camera_layout(path) -> str:
+    """``"kitti"`` for a KITTI object folder (``calib/`` and ``velodyne/``), ``"opencalib"``
+    for an OpenCalib sample folder (a ``.pcd`` beside its image and JSON calibration)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"folder not found: {path}")
+    if (path / "calib").is_dir() and (path / "velodyne").is_dir():
+        return "kitti"
+    if any(path.glob("*.pcd")):
+        return "opencalib"
+    raise ValueError(f"{path}: neither a KITTI folder (calib/ and velodyne/) nor an OpenCalib "
+                     "folder (a .pcd with image and JSON calibration)")
+
+
+@dataclass(frozen=True)
+class LidarCameraFrame:
+    """One lidar scan and the camera image it was calibrated to (numpy).
+
+    points: ``(N, 3)`` float32, lidar frame. ring: ``(N,)`` laser ids (KITTI: from scan
+    order; a cloud without a ring field: from its elevations). intensity: ``(N,)`` or
+    None. image: ``(H, W, 3)`` uint8 RGB. K: ``(3, 3)``; dist: ``(5,)`` OpenCV
+    coefficients, or None for a rectified image. T_cam_lidar: ``(4, 4)``.
+    """
+
+    points: np.ndarray
+    ring: np.ndarray
+    intensity: np.ndarray | None
+    image: np.ndarray
+    K: np.ndarray
+    dist: np.ndarray | None
+    T_cam_lidar: np.ndarray
+    source: str
+
+
+def load_lidar_camera(path, frame_id=None) -> LidarCameraFrame:
+    """The scan, image and calibration of a KITTI object folder's frame ``frame_id``
+    (the left colour camera) or of an OpenCalib sample folder (``frame_id`` None)."""
+    from ._kitti import load_kitti_frame
+    from ._opencalib import load_opencalib
+
+    layout = lidar_camera_layout(path)
+    if layout == "kitti":
+        if frame_id is None:
+            raise ValueError(f"{path}: a KITTI folder needs a frame id")
+        frame = load_kitti_frame(path, frame_id)
+        return LidarCameraFrame(np.ascontiguousarray(frame.velodyne[:, :3]), frame.rings,
+                                frame.velodyne[:, 3], frame.left, frame.calib.K, None,
+                                frame.calib.T_cam_velo(2), f"{path} frame {frame.frame_id}")
+    if frame_id is not None:
+        raise ValueError(f"{path}: an OpenCalib folder holds one frame; give no frame id")
+    from ..range_image import laser_ids
+
+    f = load_opencalib(path)
+    return LidarCameraFrame(f.points, laser_ids(f.points, f.ring, source=str(f.pcd_path)),
+                            f.intensity, f.image, f.K, f.dist, f.T_cam_lidar, str(f.pcd_path))
 
 
 @dataclass(frozen=True)
