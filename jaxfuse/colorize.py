@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_shape
 from ._sampling import bilinear
 from ._status import points_status
 from .geometry import PinholeCamera, Projection, distort, project, transform_points
@@ -47,11 +48,9 @@ def project_points(points, T_cam_lidar, camera: PinholeCamera, *, dist=None,
     ``depth`` = camera z in metres, ``valid``).
     """
     points = jnp.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    check_shape(points, (None, 3), "points")
     T = jnp.asarray(T_cam_lidar)
-    if T.shape != (4, 4):
-        raise ValueError(f"T_cam_lidar must have shape (4, 4), got {T.shape}")
+    check_shape(T, (4, 4), "T_cam_lidar")
     return project(transform_points(T.astype(points.dtype), points), camera,
                    min_depth=min_depth, dist=dist)
 

@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_shape
+
 __all__ = [
     "PinholeCamera",
     "Projection",
@@ -298,5 +300,4 @@ def transform_points(T_b_a: jax.Array, points_a: jax.Array) -> jax.Array:
 
 
 def _check_points(points, name: str) -> None:
-    if points.ndim < 1 or points.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
+    check_shape(points, (..., 3), name)

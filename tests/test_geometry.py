@@ -87,7 +87,7 @@ class TestProject:
             assert (np.asarray(mapped.valid[i]) == np.asarray(e.valid)).all()
 
     def test_rejects_wrong_shape(self):
-        with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        with pytest.raises(ValueError, match=r"points_cam must have shape \(\.\.\., 3\)"):
             g.project(jnp.zeros((4, 2)), CAM)
 
 

@@ -143,7 +143,7 @@ class TestStereo:
 class TestLidarCamera:
     def test_kitti_frame(self, kitti_root):
         assert io.lidar_camera_layout(kitti_root) == "kitti"
-        frame, alone = io.load_lidar_camera(kitti_root, "000000"), io.load_kitti_frame(
+        frame, alone = io.load_lidar_camera(kitti_root, frame_id="000000"), io.load_kitti_frame(
             kitti_root, "000000")
         np.testing.assert_array_equal(frame.points, alone.velodyne[:, :3])
         np.testing.assert_array_equal(frame.ring, alone.rings)
@@ -160,10 +160,10 @@ class TestLidarCamera:
         assert frame.ring.shape == (len(raw.points),) and frame.ring.dtype.kind in "iu"
         np.testing.assert_array_equal(frame.dist, raw.dist)
         with pytest.raises(ValueError, match="holds one frame"):
-            io.load_lidar_camera(folder, "000000")
+            io.load_lidar_camera(folder, frame_id="000000")
 
     def test_neither_layout(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="folder not found"):
             io.lidar_camera_layout(tmp_path / "nowhere")
         with pytest.raises(ValueError, match="neither a KITTI folder"):
-            io.load_lidar_camera(tmp_path, "0")
+            io.load_lidar_camera(tmp_path, frame_id="0")

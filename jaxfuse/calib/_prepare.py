@@ -10,6 +10,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import check_shape
 from ..range_image import sort_rings
 from ..stereo import to_grey
 from ._objectives import EdgeData
@@ -197,8 +198,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray, *, intensity: np.ndarray 
     rings = np.asarray(rings)
     if points is None or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {np.shape(points)}")
-    if rings.shape != (len(points),):
-        raise ValueError(f"rings must have shape ({len(points)},), got {rings.shape}")
+    check_shape(rings, (len(points),), "rings")
     rings = _by_elevation(points, rings)
     r = np.linalg.norm(points, axis=1)
     az = np.arctan2(points[:, 1], points[:, 0])

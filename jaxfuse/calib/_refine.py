@@ -17,6 +17,7 @@ import numpy as np
 import lineax as lx
 import optimistix as optx
 
+from .._checks import check_shape
 from .._status import Status
 from ..geometry import PinholeCamera, se3_exp
 from ._losses import L2
@@ -181,8 +182,7 @@ def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solve
     per shapes of ``terms``; reuse it across coarse-to-fine stages of equal shapes.
     """
     T0 = jnp.asarray(T0, jnp.float32)
-    if T0.shape != (4, 4):
-        raise ValueError(f"T0 must have shape (4, 4), got {T0.shape}")
+    check_shape(T0, (4, 4), "T0")
     if not terms:
         raise ValueError("refine needs at least one Term")
     solver = solver if solver is not None else default_solver()
@@ -236,8 +236,7 @@ def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=N
     maximum there: unknown, not exact).
     """
     T0 = jnp.asarray(T0, jnp.float32)
-    if T0.shape != (4, 4):
-        raise ValueError(f"T0 must have shape (4, 4), got {T0.shape}")
+    check_shape(T0, (4, 4), "T0")
     solver = solver if solver is not None else optx.BFGS(rtol=1e-5, atol=1e-7)
     return _solve_mi(T0, data, camera, solver, _free_mask(free), int(max_steps), int(bins),
                      float(bandwidth), int(min_points))

@@ -48,7 +48,7 @@ def run(args) -> int:
     if args.factor < 1 or args.radius < 0 or args.cols < 8:
         raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
     kitti = lidar_camera_layout(args.source) == "kitti"
-    frame = load_lidar_camera(args.source, (args.frame or "0") if kitti else args.frame)
+    frame = load_lidar_camera(args.source, frame_id=(args.frame or "0") if kitti else args.frame)
     points, ring, image, dist, T = (frame.points, frame.ring, frame.image, frame.dist,
                                     frame.T_cam_lidar)
     if len(points) == 0:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._checks import check_shape
 from .._atomic import atomic_path
 from ._common import require_file
 
@@ -223,8 +224,7 @@ def write_pcd(path, points, fields: dict | None = None, *, compress: bool = Fals
             On float coordinates LZF saves about 1 %, so it is rarely worth it.
     """
     points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    check_shape(points, (None, 3), "points")
     columns = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
     columns = {k: v.astype(np.float32, copy=False) for k, v in columns.items()}
     for name, values in (fields or {}).items():
@@ -286,8 +286,7 @@ def write_ply(path, points, colors=None) -> None:
         colors: optional ``(N, 3)`` uint8 RGB (floats in [0, 1] are scaled by 255).
     """
     points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    check_shape(points, (None, 3), "points")
     entries = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     props = "property float x\nproperty float y\nproperty float z\n"
     if colors is not None:

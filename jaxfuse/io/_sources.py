@@ -254,7 +254,7 @@ class LidarCameraFrame:
     source: str
 
 
-def load_lidar_camera(path, frame_id=None) -> LidarCameraFrame:
+def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
     """The scan, image and calibration of a KITTI object folder's frame ``frame_id``
     (the left colour camera) or of an OpenCalib sample folder (``frame_id`` None)."""
     from ._kitti import load_kitti_frame

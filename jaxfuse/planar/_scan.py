@@ -7,6 +7,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._checks import check_shape
 from ..geometry import transform_points
 
 __all__ = ["LidarPlane", "ScanInCamera", "fit_plane", "scan_from_polar", "scan_to_camera",
@@ -99,9 +100,7 @@ def slice_cloud(points: jax.Array, valid: jax.Array, plane: LidarPlane, *, band:
 
 
 def _check_scan(points, valid) -> None:
-    if points.ndim != 2 or points.shape[-1] != 3:
-        raise ValueError(f"scan points must have shape (N, 3), got {points.shape}")
-    if valid.shape != points.shape[:1]:
-        raise ValueError(f"scan mask must have shape ({points.shape[0]},), got {valid.shape}")
+    check_shape(points, (None, 3), "scan points")
+    check_shape(valid, points.shape[:1], "scan mask")
     if valid.dtype != jnp.bool_:
         raise ValueError(f"scan mask must be boolean, got {valid.dtype}")

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import check_shape
 from .._fusion import materialize
 from .._status import points_status
 from ..geometry import azimuth as _azimuth
@@ -139,8 +140,7 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     """
     _check_shape_options(rows, cols)
     points = jnp.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    check_shape(points, (None, 3), "points")
     if not jnp.issubdtype(points.dtype, jnp.floating):
         raise ValueError(f"points must be floating point, got dtype {points.dtype}")
     if ring is None and elevations is None:

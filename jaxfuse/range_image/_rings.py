@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._checks import check_shape
+
 __all__ = ["check_scan", "laser_ids", "rings_from_elevation", "sort_rings"]
 
 
@@ -17,10 +19,8 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
     """
     points = np.asarray(points, dtype=np.float64)
     ring = np.asarray(ring)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
-    if ring.shape != (len(points),):
-        raise ValueError(f"ring must have shape ({len(points)},), got {ring.shape}")
+    check_shape(points, (None, 3), "points")
+    check_shape(ring, (len(points),), "ring")
     if len(ring) == 0:
         raise ValueError("empty scan: no points")
     if ring.dtype.kind not in "iu":
@@ -48,8 +48,7 @@ def rings_from_elevation(points, *, min_gap_deg: float = 0.05) -> tuple[np.ndarr
     laser over degrees at short range, and KITTI scans need :func:`jaxfuse.io.recover_rings`.
     """
     points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    check_shape(points, (None, 3), "points")
     if len(points) == 0:
         raise ValueError("empty scan: no points")
     if not np.isfinite(points).all():
