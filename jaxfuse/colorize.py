@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_shape
-from ._sampling import bilinear
+from .sampling import bilinear
 from ._status import points_status
 from .geometry import PinholeCamera, Projection, distort, project, transform_points
 

@@ -9,7 +9,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 from jaxfuse import calib
-from jaxfuse._sampling import bilinear
+from jaxfuse.sampling import bilinear
 from jaxfuse.geometry import PinholeCamera, project, se3_exp, transform_points
 
 

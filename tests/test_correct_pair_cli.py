@@ -1,10 +1,15 @@
 """``jaxfuse correct --stereo-calib``: a user's own rig, end to end on a simulated pair."""
 
+import cv2
 import numpy as np
 import pytest
 
 from jaxfuse import sim, stereo
 from jaxfuse.cli import main
+
+
+def _write_png(path, rgb):
+    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
 @pytest.fixture(scope="module")
@@ -17,9 +22,8 @@ def rig_files(tmp_path_factory):
     calib = stereo.stereo_rectify(frame.K, None, frame.K, None, np.eye(3),
                                   np.array([-frame.baseline, 0.0, 0.0]), (w, h))
     stereo.save_stereo_calibration(d / "calib.yaml", calib)
-    from jaxfuse._atomic import write_png
-    write_png(d / "left.png", frame.left)
-    write_png(d / "right.png", frame.right)
+    _write_png(d / "left.png", frame.left)
+    _write_png(d / "right.png", frame.right)
     scan = frame.planar
     lines = [f"{a:.6f} {r:.4f}" if v else f"{a:.6f} nan"
              for a, r, v in zip(scan.angles, scan.ranges, scan.valid)]
@@ -80,8 +84,7 @@ def test_bad_scan_file(rig_files, tmp_path, capsys):
 
 def test_image_size_must_match_calibration(rig_files, tmp_path, capsys):
     d, frame = rig_files
-    from jaxfuse._atomic import write_png
     small = tmp_path / "small.png"
-    write_png(small, frame.left[::2, ::2])
+    _write_png(small, frame.left[::2, ::2])
     assert main(_argv(d, tmp_path / "x.npz", **{"--left": small})) == 2
     assert "calibration is for" in capsys.readouterr().err

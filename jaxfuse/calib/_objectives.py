@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from .._losses import cauchy_weight
-from .._sampling import bilinear
+from ..sampling import bilinear
 from ..geometry import PinholeCamera, project, transform_points
 
 __all__ = ["STEREO_BIAS", "EdgeData", "MIData", "StereoData", "edge_residuals",

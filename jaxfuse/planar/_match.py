@@ -14,7 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._sampling import bilinear
+from ..sampling import bilinear
 from ..geometry import PinholeCamera, project, unproject
 from ._scan import LidarPlane, fit_plane, slice_cloud
 
