@@ -1,16 +1,22 @@
 """Calibration refinement: sampler, losses, objectives (gradients vs finite differences),
 recovery of a known perturbation on a synthetic scene and on real KITTI data, CLI."""
+
 from __future__ import annotations
+
 import dataclasses
+
 import cv2
 import equinox as eqx
 import numpy as np
 import pytest
+
 import jax
 import jax.numpy as jnp
+
+from _checks import finite_differences
 from jaxfuse import calib
-from jaxfuse.sampling import bilinear
 from jaxfuse.geometry import PinholeCamera, project, se3_exp, transform_points
+from jaxfuse.sampling import bilinear
 
 
 W, H, F = 480, 192, 300.0
@@ -108,8 +114,7 @@ SYNTH_STEREO_STAGES = (calib.Stage(smooth=4.0, scale=2.0, free=("rx", "ry", "rz"
 
 def _fd_check(f, delta, eps=1e-3, rtol=0.05):
     g = np.asarray(jax.grad(f)(delta))
-    fd = np.array([(f(delta + eps * e) - f(delta - eps * e)) / (2 * eps)
-                   for e in np.eye(6, dtype=np.float32)])
+    fd = finite_differences(f, delta, np.eye(6, dtype=np.float32), eps)
     assert np.isfinite(g).all()
     np.testing.assert_allclose(g, fd, rtol=rtol, atol=0.02 * np.abs(fd).max())
 

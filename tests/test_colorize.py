@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
 from jaxfuse import colorize as cz
 from jaxfuse.geometry import PinholeCamera
 
@@ -92,11 +93,9 @@ def test_jit_vmap_and_gradients():
     pts = np.stack([rng.uniform(3, 10, (2, 300)), rng.uniform(-3, 3, (2, 300)),
                     rng.uniform(-1, 1, (2, 300))], -1).astype(np.float32)
     img = _image()
-    batched = jax.jit(jax.vmap(lambda p: cz.colorize(p, img, T_CAM_LIDAR, CAM, dist=DIST)))(pts)
-    for i in range(2):
-        eager = cz.colorize(pts[i], img, T_CAM_LIDAR, CAM, dist=DIST)
-        np.testing.assert_array_equal(np.asarray(batched.mask[i]), np.asarray(eager.mask))
-        np.testing.assert_allclose(np.asarray(batched.rgb[i]), np.asarray(eager.rgb), atol=1e-3)
+    one = lambda p: cz.colorize(p, img, T_CAM_LIDAR, CAM, dist=DIST)  # noqa: E731
+    assert_jit_matches_eager(one, pts[0], rtol=1e-5, atol=1e-3)
+    assert_vmap_matches_loop(one, pts, rtol=1e-5, atol=1e-3)
 
     def loss(p):
         return jnp.sum(cz.colorize(p, img, T_CAM_LIDAR, CAM, dist=DIST).rgb)

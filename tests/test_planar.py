@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _checks import finite_differences
 from benchmarks import planar_numpy as ref
 from jaxfuse import PinholeCamera
 from jaxfuse import geometry as g
@@ -654,12 +655,9 @@ class TestGradient:
             x0 = jnp.asarray([0.01, -0.005, 0.02, 0.002, -0.003, 0.001])
             grad = jax.jit(jax.grad(loss))(x0, *args)
             assert np.isfinite(np.asarray(grad)).all() and np.abs(np.asarray(grad)).max() > 0
-            eps = 1e-6
-            for i in range(6):
-                e = jnp.zeros(6).at[i].set(eps)
-                fd = (loss(x0 + e, *args) - loss(x0 - e, *args)) / (2 * eps)
-                np.testing.assert_allclose(float(grad[i]), float(fd), rtol=2e-3,
-                                           atol=1e-6 * float(np.abs(grad).max()) + 1e-9)
+            fd = finite_differences(lambda x: loss(x, *args), x0, np.eye(6), 1e-6)
+            np.testing.assert_allclose(np.asarray(grad), fd, rtol=2e-3,
+                                       atol=1e-6 * float(np.abs(grad).max()) + 1e-9)
             # nothing in view (the scan turned behind the camera): still finite, zero
             flip = jnp.asarray(np.diag([-1.0, 1.0, -1.0, 1.0]) @ T0)
             grad0 = jax.jit(jax.grad(loss))(x0, args[0], args[1], flip, args[3])

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
 import jaxfuse.range_image as ri
 from benchmarks import numpy_range_image as nref
 
@@ -336,10 +337,8 @@ def _pipeline(pts, ring, method, k=4):
 @pytest.mark.parametrize("method", ["paper", "robust"])   # the baselines share robust's code
 def test_jit_equals_eager(method):
     pts, ring = _scan(planes=[GROUND, WALL, SLAB], n_az=128, noise=0.01, seed=2)
-    eager = _pipeline(pts, ring, method)
-    jitted = jax.jit(_pipeline, static_argnums=2)(pts, ring, method)
-    np.testing.assert_array_equal(np.asarray(eager[1]), np.asarray(jitted[1]))
-    np.testing.assert_allclose(np.asarray(eager[0]), np.asarray(jitted[0]), atol=1e-5)
+    assert_jit_matches_eager(lambda p, r: _pipeline(p, r, method), pts, ring, rtol=1e-6,
+                             atol=1e-5)
 
 
 def test_vmap_equals_loop():
@@ -347,11 +346,8 @@ def test_vmap_equals_loop():
     n = min(len(p) for p, _ in scans)
     P = np.stack([p[:n] for p, _ in scans])
     R = np.stack([r[:n] for _, r in scans])
-    batched = jax.jit(jax.vmap(lambda p, r: _pipeline(p, r, "robust")))(P, R)
-    for i in range(3):
-        one = jax.jit(_pipeline, static_argnums=2)(P[i], R[i], "robust")
-        np.testing.assert_array_equal(np.asarray(batched[1][i]), np.asarray(one[1]))
-        np.testing.assert_allclose(np.asarray(batched[0][i]), np.asarray(one[0]), atol=1e-5)
+    assert_vmap_matches_loop(lambda p, r: _pipeline(p, r, "robust"), P, R, rtol=1e-6,
+                             atol=1e-5)
 
 
 @pytest.mark.parametrize("method", ri.METHODS)
