@@ -802,11 +802,6 @@ class TestCli:
         assert len(err) == 1 and "frame 2: its calibration" in err[0], err
         assert "separate call" in err[0] and not out.exists()
 
-    def test_cli_objectives_match_library(self):
-        from jaxfuse.cli import calibrate as cli
-
-        assert cli.OBJECTIVES == calib.OBJECTIVES
-
     def test_cli_rotation_only_keeps_the_translation(self, kitti_root, tmp_path, capsys):
         from jaxfuse.cli import main
         from jaxfuse.io import read_kitti_calib

@@ -152,3 +152,17 @@ def test_public_options_are_keyword_only():
         if late and name not in POSITIONAL_INPUTS:
             positional.append(f"{name}({', '.join(late)})")
     assert not positional, "options that can be passed by position: " + "; ".join(positional)
+
+
+def test_cli_parsers_do_not_import_the_calibration_solver():
+    """``jaxfuse --help`` and every command's parser build without optimistix and
+    ``jaxfuse.calib`` (0.4 s of imports that correct and upsample never use): option
+    names they share with the library come from ``jaxfuse._options``."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from jaxfuse.cli import _parser; _parser(); "
+            "print(sorted(m for m in ('optimistix', 'jaxfuse.calib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=PACKAGE.parent)
+    assert out.stdout.strip() == "[]", out.stdout

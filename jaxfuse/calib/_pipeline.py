@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..colorize import project_points, visible
+from .._options import CALIB_OBJECTIVES
 from .._status import Status, status_message
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
 from ..stereo import to_grey
@@ -33,7 +34,7 @@ from ._views import WINDOWS, pose_change, window_columns
 __all__ = ["OBJECTIVES", "Calibration", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES",
            "calibrate", "default_stages", "resolve_objective"]
 
-OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
+OBJECTIVES = CALIB_OBJECTIVES
 ROTATION_AXES = ("rx", "ry", "rz")  # Stage(free=...) that holds the translation
 
 

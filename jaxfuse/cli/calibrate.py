@@ -17,9 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._options import CALIB_OBJECTIVES
 from . import CLIError
-
-OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
 
 
 def add_arguments(parser) -> None:
@@ -34,7 +33,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", type=Path, required=True,
                         help="KITTI: calib .txt identical to the first frame's except "
                              "Tr_velo_to_cam; OpenCalib: extrinsic .json")
-    parser.add_argument("--objective", choices=OBJECTIVES, default="auto",
+    parser.add_argument("--objective", choices=CALIB_OBJECTIVES, default="auto",
                         help="auto (default): stereo+edges when a frame has image_3 (frames "
                              "without add their edges), "
                              "else edges; mi = mutual information of reflectance and grey")
