@@ -18,7 +18,7 @@ class Status:
     """The status codes of jaxfuse results, with :meth:`name` and :meth:`message`."""
 
     OK = 0
-    # planar depth correction (DepthCorrection.status, DepthErrorModel.status)
+    # planar depth correction (CorrectionResult.status, DepthCorrection.status)
     TOO_FEW_PAIRS = 1
     ILL_CONDITIONED = 2
     SCALE_FIXED = 3

@@ -30,9 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_shape
-from .sampling import bilinear
 from ._status import points_status
 from .geometry import PinholeCamera, Projection, distort, project, transform_points
+from .sampling import bilinear
 
 __all__ = ["Colors", "colorize", "depth_image", "distort", "project_points",
            "render_overlay", "sample_bilinear", "visible"]
@@ -92,14 +92,20 @@ def visible(proj: Projection, camera: PinholeCamera, *, radius: int = 1,
     return proj.valid & (own <= jnp.maximum(near + min_gap, near * (1.0 + tolerance)))
 
 
-def sample_bilinear(image, uv) -> jax.Array:
-    """Bilinear samples ``(N, C)`` float32 of an ``(H, W, C)`` (or ``(H, W)``) image at
-    ``(N, 2)`` pixel coordinates (centres at integers; clamped at the border)."""
+def _as_channels(image) -> jax.Array:
+    """``(H, W, C)`` float32 of an ``(H, W, C)`` or ``(H, W)`` image."""
     img = jnp.asarray(image, dtype=jnp.float32)
     if img.ndim == 2:
         img = img[..., None]
     if img.ndim != 3:
         raise ValueError(f"image must have shape (H, W) or (H, W, C), got {img.shape}")
+    return img
+
+
+def sample_bilinear(image, uv) -> jax.Array:
+    """Bilinear samples ``(N, C)`` float32 of an ``(H, W, C)`` (or ``(H, W)``) image at
+    ``(N, 2)`` pixel coordinates (centres at integers; clamped at the border)."""
+    img = _as_channels(image)
     h, w = img.shape[:2]
     uv = jnp.stack([jnp.clip(uv[:, 0], 0.0, w - 1.0), jnp.clip(uv[:, 1], 0.0, h - 1.0)], -1)
     return bilinear(img, uv)[0]
@@ -151,10 +157,8 @@ def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, method: str =
         proj = proj._replace(valid=proj.valid & valid)
     if method == "paper":
         row, col = _pixel_index(proj, camera)
-        img = image.astype(jnp.float32)
-        img = img[..., None] if img.ndim == 2 else img
-        return Colors(jnp.where(proj.valid[:, None], img[row, col], 0.0), proj.valid,
-                      proj.uv, proj.depth)
+        return Colors(jnp.where(proj.valid[:, None], _as_channels(image)[row, col], 0.0),
+                      proj.valid, proj.uv, proj.depth)
     seen = visible(proj, camera, radius=radius, tolerance=tolerance)
     rgb = jnp.where(seen[:, None], sample_bilinear(image, proj.uv), 0.0)
     return Colors(rgb, seen, proj.uv, proj.depth)

@@ -111,6 +111,9 @@ class TestScans:
             t.join()
         assert most[0] == 1
         assert list(source) == list(range(8))
+        assert source.load("000005") == 5
+        with pytest.raises(KeyError, match="no frame '000009'"):
+            source.load("000009")
 
 
 class TestStereo:

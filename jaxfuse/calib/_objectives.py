@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 
 from .._losses import cauchy_weight
-from ..sampling import bilinear
 from ..geometry import PinholeCamera, project, transform_points
+from ..sampling import bilinear
 
 __all__ = ["STEREO_BIAS", "EdgeData", "MIData", "StereoData", "edge_residuals",
            "mutual_information", "stereo_bias", "stereo_residuals"]

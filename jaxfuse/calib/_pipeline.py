@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..colorize import project_points, visible
 from .._options import CALIB_OBJECTIVES
 from .._status import Status, status_message
+from ..colorize import project_points, visible
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
 from ..stereo import to_grey
 from ._losses import CauchyOrGemanMcClure

@@ -56,8 +56,9 @@ class CalibResult(eqx.Module):
     num_points: valid residuals at the end. covariance: ``(6, 6)`` Gauss-Newton
     covariance of ``delta`` (zero rows/columns for fixed axes); stddev: its diagonal's
     square root (metres, radians). status: a :class:`~jaxfuse.Status` code (``OK``,
-    ``MAX_STEPS``, ``SOLVER_FAILED``, ``TOO_FEW_POINTS``). num_steps: solver steps. held: ``(6,)`` per axis, the share (0-1) of it in directions held at the
-    start as unobservable (``degenerate``); their uncertainty is not in ``covariance``.
+    ``MAX_STEPS``, ``SOLVER_FAILED``, ``TOO_FEW_POINTS``). num_steps: solver steps.
+    held: ``(6,)`` per axis, the share (0-1) of it in directions held at the start as
+    unobservable (``degenerate``); their uncertainty is not in ``covariance``.
     """
 
     T_cam_lidar: jax.Array

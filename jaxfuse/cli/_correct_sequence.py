@@ -44,15 +44,14 @@ def correct_kernel(*, canvas: tuple[int, int], method: str, model, max_depth: fl
 
 
 def _selected_frames(args):
-    """The stereo source of ``args.root``, the keys to correct (``--frame``, else all)
-    and each key's position in the source; prints the source's report."""
+    """The stereo source of ``args.root`` and the keys to correct (``--frame``, else
+    all); prints the source's report."""
     from .. import io
 
     seq = io.open_stereo(args.root, scan_elevation=args.scan_elevation,
                          topics=_sequence.parse_topics(args.topics),
                          lidar_to_camera=args.lidar_to_camera)
     keys = seq.keys
-    position = {key: i for i, key in enumerate(keys)}
     if args.frame:
         unknown = sorted(set(args.frame) - set(keys))
         if unknown:
@@ -64,7 +63,7 @@ def _selected_frames(args):
     if not keys:
         raise ValueError(f"{args.root}: no frame has left and right images, a scan and "
                          "calibration")
-    return seq, keys, position
+    return seq, keys
 
 
 def _kernel_inputs(frame, canvas: tuple[int, int], first: str):
@@ -96,8 +95,8 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     from ..batch import pad_points, sharded_map
     from ..planar import error_model
 
-    seq, keys, position = _selected_frames(args)
-    canvas = _canvas(*seq[position[keys[0]]].left.shape[:2])
+    seq, keys = _selected_frames(args)
+    canvas = _canvas(*seq.load(keys[0]).left.shape[:2])
     mesh = _sequence.frame_mesh_for(args.devices)
     kernel = correct_kernel(canvas=canvas, method=args.method, model=error_model(args.model),
                             max_depth=args.max_depth)
@@ -126,7 +125,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     status = _sequence.run_frames(
         args, out=args.out, keys=keys, config=config, consume=consume, label="correct",
-        produce=lambda key: _kernel_inputs(seq[position[key]], canvas, keys[0]))
+        produce=lambda key: _kernel_inputs(seq.load(key), canvas, keys[0]))
     if beyond:
         print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "
               f"{len(beyond)} frames (each frame's count: beyond_range in its .npz)",

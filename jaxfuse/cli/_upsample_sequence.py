@@ -91,7 +91,6 @@ def run_upsample_sequence(args) -> int:
     keys = scans.keys
     if not keys:
         raise ValueError("the input holds no frames")
-    position = {key: i for i, key in enumerate(keys)}
     first, first_points, rows = _first_usable(scans, args.cols)
     # one capacity for the whole run: the first usable scan's size with 25 % headroom
     capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
@@ -102,7 +101,7 @@ def run_upsample_sequence(args) -> int:
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=1), mesh=mesh)
 
     def produce(key):
-        points, rings = scans[position[key]]
+        points, rings = scans.load(key)
         row, n = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
         if n != rows:

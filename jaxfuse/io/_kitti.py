@@ -244,6 +244,16 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     return KittiFrame(fid, left, right, velodyne, recover_rings(velodyne), calib)
 
 
+def complete_frames(ids: dict) -> tuple[list, list]:
+    """The frame ids present in every stream of ``ids`` (stream name -> set of ids),
+    sorted, and one report line per stream that misses some (those frames are left out)."""
+    every = set.union(*ids.values())
+    report = [f"{name}: {len(every - have)} of {len(every)} frames missing (first "
+              f"{min(every - have)}); those frames are skipped"
+              for name, have in ids.items() if every - have]
+    return sorted(set.intersection(*ids.values())), report
+
+
 class KittiFolder:
     """A KITTI object-layout folder as a sequence of frames, read like
     :class:`KittiRawDrive`: ``len()``, ``folder[i]`` -> :class:`KittiFrame`,
@@ -263,13 +273,9 @@ class KittiFolder:
         streams = {"image_2": ".png", "velodyne": ".bin", "calib": ".txt"}
         if need_right:
             streams["image_3"] = ".png"
-        ids = {name: {p.stem for p in (self.root / name).glob(f"*{suffix}")}
-               for name, suffix in streams.items()}
-        every = set.union(*ids.values())
-        self.frame_ids = sorted(set.intersection(*ids.values()))
-        self.report = [f"{name}: {len(every - have)} of {len(every)} frames missing (first "
-                       f"{min(every - have)}); those frames are skipped"
-                       for name, have in ids.items() if every - have]
+        self.frame_ids, self.report = complete_frames(
+            {name: {p.stem for p in (self.root / name).glob(f"*{suffix}")}
+             for name, suffix in streams.items()})
 
     def __len__(self) -> int:
         return len(self.frame_ids)

@@ -87,7 +87,8 @@ def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
     depth, _ = disparity_to_depth(compute_disparity(frame.left, right), focal=K[0, 0],
                                   baseline=baseline)
     T = frame.calib.T_cam_velo()
-    scan, ring = ring_scan(frame.velodyne, frame.rings, T, scan_elevation=scan_elevation)
-    cloud = to_camera(frame.velodyne[:, :3].astype(np.float64), T)
+    xyz = frame.velodyne[:, :3].astype(np.float64)
+    scan, ring = ring_scan(xyz, frame.rings, T, scan_elevation=scan_elevation)
+    cloud = to_camera(xyz, T)
     return KittiPlanarInputs(frame.frame_id, depth, scan, cloud, frame.rings, K, baseline,
                              ring, frame.left)

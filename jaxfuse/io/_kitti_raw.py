@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from ._common import check_finite, check_rotation, read_image, require_file
-from ._kitti import (KittiCalib, KittiFrame, check_image_calib, read_velodyne_bin,
-                     recover_rings)
+from ._kitti import (KittiCalib, KittiFrame, check_image_calib, complete_frames,
+                     read_velodyne_bin, recover_rings)
 
 __all__ = ["KittiRawDrive", "KittiRawFrame", "read_kitti_raw_calib", "read_kitti_timestamps"]
 
@@ -119,22 +119,19 @@ class KittiRawDrive:
         self.calib = read_kitti_raw_calib(calib_dir / "calib_cam_to_cam.txt",
                                           calib_dir / "calib_velo_to_cam.txt")
         streams = ["left", "velodyne"] + (["right"] if need_right else [])
-        ids: dict[str, set[str]] = {}
+        ids: dict[str, set[str]] = {}  # by folder name, as the report names them
         for name in streams:
             folder = self.root / _STREAMS[name] / "data"
             if not folder.is_dir():
                 raise FileNotFoundError(f"{self.root}: missing {_STREAMS[name]}/data "
                                         f"({name} stream)")
             suffix = ".bin" if name == "velodyne" else ".png"
-            ids[name] = {p.stem for p in folder.iterdir() if p.suffix == suffix}
-            if name == "velodyne" and not ids[name] and any(folder.glob("*.txt")):
+            found = {p.stem for p in folder.iterdir() if p.suffix == suffix}
+            if name == "velodyne" and not found and any(folder.glob("*.txt")):
                 raise ValueError(f"{folder}: holds .txt scans (unsynced 'extract' data); "
                                  "use the '_sync' drive with .bin scans")
-        every = set.union(*ids.values())
-        self.frame_ids = sorted(set.intersection(*ids.values()))
-        self.report = [f"{_STREAMS[n]}: {len(every - ids[n])} of {len(every)} frames missing "
-                       f"(first {min(every - ids[n])}); those frames are skipped"
-                       for n in streams if every - ids[n]]
+            ids[_STREAMS[name]] = found
+        self.frame_ids, self.report = complete_frames(ids)
         if not self.frame_ids:
             raise ValueError(f"{self.root}: no frame has both an image_02 image and a "
                              "velodyne scan")

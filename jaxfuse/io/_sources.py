@@ -35,8 +35,9 @@ STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
 class FrameSource:
     """The frames of one recording, in order.
 
-    ``len(source)``; ``source[i]`` reads frame ``i`` (negative ``i`` counts from the end);
-    ``keys``: the frame ids (KITTI's, or ``000000, 000001, ...`` for bags and captures);
+    ``len(source)``; ``source[i]`` reads frame ``i`` (negative ``i`` counts from the end),
+    ``source.load(key)`` the frame whose id is ``key``; ``keys``: the frame ids (KITTI's,
+    or ``000000, 000001, ...`` for bags and captures);
     ``report``: lines about frames left out or damaged; ``layout``: ``"object"``,
     ``"raw"``, ``"pcap"`` or ``"bag"``.
     """
@@ -46,7 +47,8 @@ class FrameSource:
         self.keys = list(keys)
         self.layout = layout
         self.report = list(report)
-        self._load = load
+        self._read = load
+        self._position = {key: i for i, key in enumerate(self.keys)}
         self._lock = threading.Lock() if serial else None
 
     def __len__(self) -> int:
@@ -56,9 +58,15 @@ class FrameSource:
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame {i} out of range for a source of {len(self)} frames")
         if self._lock is None:
-            return self._load(i % len(self))
+            return self._read(i % len(self))
         with self._lock:
-            return self._load(i % len(self))
+            return self._read(i % len(self))
+
+    def load(self, key: str):
+        """The frame whose id is ``key`` (a ``KeyError`` naming it if there is none)."""
+        if key not in self._position:
+            raise KeyError(f"no frame {key!r} in this source of {len(self)} frames")
+        return self[self._position[key]]
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))

@@ -14,8 +14,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..sampling import bilinear
 from ..geometry import PinholeCamera, project, unproject
+from ..sampling import bilinear
 from ._scan import LidarPlane, fit_plane, slice_cloud
 
 __all__ = ["Matches", "ProjectionMatcher", "WindowMatcher", "local_depth_ratio",
