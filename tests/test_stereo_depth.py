@@ -22,6 +22,20 @@ def test_constant_shift_gives_constant_disparity():
     assert np.isfinite(core).mean() > 0.9
 
 
+def test_disparity_at_the_top_of_the_search_is_invalid():
+    """SGBM stops at min_disparity + num_disparities - 1 for anything nearer than its
+    search reaches: that value is a bound, not a measurement, and comes back NaN."""
+    params = stereo.SGBMParams(num_disparities=32)
+    left, right = _textured_pair(shift=31)
+    raw = params.create().compute(left, right)[20:-20, 50:-20] / 16.0
+    assert (raw == 31).mean() > 0.9  # the case: OpenCV reports the top of its range
+    assert np.isnan(stereo.compute_disparity(left, right, params)[20:-20, 50:-20]).all()
+    left, right = _textured_pair(shift=30)
+    core = stereo.compute_disparity(left, right, params)[20:-20, 50:-20]
+    assert np.nanmedian(core) == pytest.approx(30.0, abs=0.1)
+    assert np.isfinite(core).mean() > 0.9
+
+
 def test_disparity_to_depth():
     disp = np.array([[10.0, np.nan, 0.0, 5.0]], dtype=np.float32)
     depth, valid = stereo.disparity_to_depth(disp, focal=700.0, baseline=0.5)

@@ -72,14 +72,18 @@ def compute_disparity(left: np.ndarray, right: np.ndarray,
                       params: SGBMParams = SGBMParams()) -> np.ndarray:
     """Disparity (pixels, float32, ``(H, W)``) of a rectified pair; NaN where invalid.
 
-    Images are uint8 RGB ``(H, W, 3)`` or grey ``(H, W)``.
+    Images are uint8 RGB ``(H, W, 3)`` or grey ``(H, W)``. Invalid: where SGBM found no
+    match, and where it stopped at the top of its search range
+    (``min_disparity + num_disparities - 1``): there the scene may be nearer than the
+    search reaches, so the value is a bound, not a measurement (on KITTI frame 000000,
+    2,871 pixels sit at 127 px, i.e. 3.03 m, whose lidar depths run from 2.7 to 13 m).
     """
     gl, gr = to_grey(left, "left image"), to_grey(right, "right image")
     if gl.shape != gr.shape:
         raise ValueError(f"left and right images differ in shape: {gl.shape} vs {gr.shape}")
     raw = params.create().compute(gl, gr).astype(np.float32) / 16.0
-    raw[raw <= params.min_disparity - 1 + 1e-3] = np.nan
-    raw[raw <= 0] = np.nan
+    top = params.min_disparity + params.num_disparities - 1
+    raw[(raw <= params.min_disparity - 1 + 1e-3) | (raw >= top) | (raw <= 0)] = np.nan
     return raw
 
 
