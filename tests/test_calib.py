@@ -682,6 +682,26 @@ class TestRefinement:
 
 
 
+class TestFrames:
+    """Adapters from recorded folders to calibration frames."""
+
+    def test_kitti_frames_of_two_folders_share_one_rig(self, kitti_root, data_root):
+        cropped = data_root / "kitti" / "object_fov" / "testing"
+        if not (cropped / "calib" / "000002.txt").is_file():
+            pytest.skip("no kitti/object_fov/testing/000002 in the shared data")
+        seen = []
+        frames, camera, T, first = calib.from_kitti_frames(
+            [(kitti_root, "000000"), (cropped, "000002")],
+            on_load=lambda i, n: seen.append((i, n)))
+        one, cam1, T1, _ = calib.from_kitti(kitti_root, "000000")
+        assert seen == [(0, 2), (1, 2)] and first.frame_id == "000000"
+        assert frames[0].disparity is not None and frames[1].disparity is None  # left only
+        np.testing.assert_array_equal(frames[0].points, one.points)
+        np.testing.assert_array_equal(T, T1)
+        assert (camera.width, camera.fx) == (cam1.width, cam1.fx)
+        with pytest.raises(ValueError, match="no frames"):
+            calib.from_kitti_frames([])
+
 class TestCli:
     """jaxfuse calibrate on real folders and on bad input."""
 
@@ -799,7 +819,7 @@ class TestCli:
                 "--out", str(out)]
         assert main(args) == 2
         err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
-        assert len(err) == 1 and "frame 2: its calibration" in err[0], err
+        assert len(err) == 1 and "frame 000002: its calibration" in err[0], err
         assert "separate call" in err[0] and not out.exists()
 
     def test_cli_rotation_only_keeps_the_translation(self, kitti_root, tmp_path, capsys):

@@ -56,4 +56,5 @@ from ._verdict import Check as Check
 from ._verdict import Verdict as Verdict
 from ._verdict import gain_z as gain_z
 from ._frames import from_kitti as from_kitti
+from ._frames import from_kitti_frames as from_kitti_frames
 from ._frames import from_opencalib as from_opencalib

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
+import numpy as np
 
 from ..geometry import PinholeCamera
 from ..io import load_kitti_frame, load_opencalib, ring_nearest
@@ -10,7 +13,7 @@ from ..range_image import laser_ids
 from ..stereo import compute_disparity
 from ._pipeline import CalibFrame
 
-__all__ = ["from_kitti", "from_opencalib"]
+__all__ = ["from_kitti", "from_kitti_frames", "from_opencalib"]
 
 
 def from_kitti(root, frame_id, *, stereo: bool | None = None,
@@ -39,6 +42,58 @@ def from_kitti(root, frame_id, *, stereo: bool | None = None,
                     intensity=frame.velodyne[keep, 3], disparity=disparity,
                     focal_baseline=focal_baseline)
     return cf, camera, frame.calib.T_cam_velo(2), frame
+
+
+def from_kitti_frames(sources, *, stereo: bool | None = None,
+                      scan_elevation: float | None = None, on_load=None):
+    """Several KITTI frames of one rig, to refine one extrinsic from all of them:
+    ``(frames, camera, T_cam_velo, first)``, ``first`` the first frame as read.
+
+    sources: ``[(folder, frame_id), ...]``, from one or several object-layout folders.
+    stereo, scan_elevation: as in :func:`from_kitti`, for every frame (``stereo=None``:
+    each frame's right image where it has one). on_load: called with ``(i, n)`` before
+    frame ``i`` (of ``n``) is read, for progress. Raises ``ValueError`` naming the frame
+    when its image size, intrinsics, extrinsic or stereo baseline differ from the first
+    frame's: frames refined together must share one calibration (KITTI: one recording
+    day).
+    """
+    sources = [(Path(folder), str(fid)) for folder, fid in sources]
+    if not sources:
+        raise ValueError("no frames given: pass at least one (folder, frame id)")
+    frames, camera, T0, first = [], None, None, None
+    for i, (folder, fid) in enumerate(sources):
+        if on_load is not None:
+            on_load(i, len(sources))
+        cf, cam, T, raw = from_kitti(folder, fid, stereo=stereo, scan_elevation=scan_elevation)
+        name = fid if folder == sources[0][0] else f"{folder}:{fid}"
+        if camera is None:
+            camera, T0, first = cam, T, raw
+        elif (cam.width, cam.height) != (camera.width, camera.height):
+            raise ValueError(f"frame {name}: image size {cam.width}x{cam.height} differs from "
+                             f"frame {sources[0][1]}'s {camera.width}x{camera.height}")
+        elif not _same_calibration(cf, cam, T, frames, camera, T0):
+            raise ValueError(f"frame {name}: its calibration (P2, P3, R0_rect or "
+                             f"Tr_velo_to_cam) differs from frame {sources[0][1]}'s; frames "
+                             "refined together must share one (KITTI frames of one recording "
+                             "day): refine the others in a separate call")
+        frames.append(cf)
+    return frames, camera, T0, first
+
+
+def _same_calibration(frame, camera, T, frames, camera0, T0) -> bool:
+    """Whether a frame shares the first frame's intrinsics and extrinsic, and the stereo
+    baseline of every earlier frame with a right image."""
+    def close(a, b):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        return bool(np.all(np.abs(a - b) <= 1e-6 * np.maximum(1.0, np.abs(b))))
+
+    intrinsics = [camera.fx, camera.fy, camera.cx, camera.cy]
+    same = np.allclose(T, T0, rtol=0.0, atol=1e-9) and close(
+        intrinsics, [camera0.fx, camera0.fy, camera0.cx, camera0.cy])
+    baselines = [f.focal_baseline for f in frames if f.focal_baseline]
+    if frame.focal_baseline and baselines:
+        same = same and close(frame.focal_baseline, baselines[0])
+    return same
 
 
 def from_opencalib(folder):

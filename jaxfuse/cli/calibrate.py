@@ -93,43 +93,13 @@ def _kitti_frames(args):
     # their edges); stereo: every frame's; edges, mi: none
     stereo = {"auto": None, "stereo+edges": None, "edges": False, "mi": False}.get(
         args.objective, True)
-    frames, camera, T0, first = [], None, None, None
-    for n, ((folder, fid), given) in enumerate(zip(sources, args.frame), 1):
-        print(f"loading frame {given} ({n}/{len(sources)})", file=sys.stderr)
-        use_right = _has_right(folder, fid) if stereo is None else stereo
-        cf, cam, T, raw = calib.from_kitti(folder, fid, stereo=use_right,
-                                           scan_elevation=args.scan_elevation)
-        if camera is None:
-            camera, T0, first = cam, T, (folder, raw)
-        elif (cam.width, cam.height) != (camera.width, camera.height):
-            raise CLIError(f"frame {given}: image size differs from frame {args.frame[0]}")
-        elif not _same_calibration(cf, cam, T, frames, camera, T0):
-            raise CLIError(f"frame {given}: its calibration (P2, P3, R0_rect or Tr_velo_to_cam) "
-                           f"differs from frame {args.frame[0]}'s; frames refined together "
-                           "must share one (KITTI frames of one recording day): refine the "
-                           "others in a separate call")
-        frames.append(cf)
-    return frames, camera, T0, first
 
+    def loading(i, n):
+        print(f"loading frame {args.frame[i]} ({i + 1}/{n})", file=sys.stderr)
 
-def _has_right(folder: Path, fid: str) -> bool:
-    return (folder / "image_3" / f"{fid}.png").is_file()
-
-
-def _same_calibration(frame, camera, T, frames, camera0, T0) -> bool:
-    """Whether a KITTI frame shares the first frame's intrinsics and extrinsic, and the
-    stereo baseline of every earlier frame with a right image."""
-    def close(a, b):
-        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-        return bool(np.all(np.abs(a - b) <= 1e-6 * np.maximum(1.0, np.abs(b))))
-
-    intrinsics = [camera.fx, camera.fy, camera.cx, camera.cy]
-    same = np.allclose(T, T0, rtol=0.0, atol=1e-9) and close(
-        intrinsics, [camera0.fx, camera0.fy, camera0.cx, camera0.cy])
-    baselines = [f.focal_baseline for f in frames if f.focal_baseline]
-    if frame.focal_baseline and baselines:
-        same = same and close(frame.focal_baseline, baselines[0])
-    return same
+    frames, camera, T0, first = calib.from_kitti_frames(
+        sources, stereo=stereo, scan_elevation=args.scan_elevation, on_load=loading)
+    return frames, camera, T0, (sources[0][0], first)
 
 
 def _frames(args, layout: str):
