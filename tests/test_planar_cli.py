@@ -65,6 +65,25 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
     assert np.nanmax(out) < 1000.0
 
 
+def test_a_low_ring_fits_the_scale_of_the_whole_cloud(kitti_root):
+    """Ring 29 (-7.2 deg) sees the road at 12-13 m and a few returns at 3 m, where SGBM
+    stops at the top of its search (127 px): such censored depths, kept, pulled the
+    fitted scale to 1.04 and pushed far pixels out by 10-20 %. Invalid, the ring's scale
+    is the full cloud's (0.99)."""
+    import jax
+
+    from jaxfuse import PinholeCamera
+    from jaxfuse.io import kitti_planar_inputs
+    from jaxfuse.planar import correct_depth
+
+    inp = kitti_planar_inputs(kitti_root, 0)
+    h, w = inp.depth.shape
+    scan = inp.cloud_cam[inp.cloud_rings == 29]
+    cam = PinholeCamera.from_matrix(inp.K, width=w, height=h)
+    res = jax.jit(correct_depth)(inp.depth, cam, scan, np.ones(len(scan), bool))
+    assert abs(float(res.model.coeffs[0]) - 0.99) < 0.02
+
+
 def test_ring_selection(kitti_root):
     from jaxfuse.io import load_kitti_frame, ring_elevations, ring_nearest
 
