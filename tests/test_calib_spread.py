@@ -60,6 +60,7 @@ def test_spread_grows_when_part_of_the_scene_pulls_the_answer_away():
     assert clean.translation_cm == max(c for _, c in clean.windows.values())
     # measured: error 0.34 cm; the windows of this small scene are weaker (1.0-5.7 cm)
     assert clean.translation_cm > error, (clean.windows, error)
+    assert clean.status == calib.Status.OK
     # A stereo scale error over the right third of the image (a bad matching region):
     # the whole frame's answer is pulled off (measured 22 cm) and windows that see less
     # of the region land elsewhere (measured spread 18 cm).
@@ -76,6 +77,30 @@ def test_spread_grows_when_part_of_the_scene_pulls_the_answer_away():
                              search_deg=0.0, checks=calib.Checks(restarts=0, windows=False))
     np.testing.assert_allclose(clean.poses["centre"], direct.T_cam_lidar, atol=1e-5)
     assert clean.windows["centre"] == pytest.approx(calib.pose_change(T1, direct.T_cam_lidar))
+
+
+def test_spread_status_names_a_window_without_an_answer(monkeypatch):
+    """The spread covers the windows that gave an answer and its status says when one
+    did not (here the right window's refinement stops with too few points)."""
+    from types import SimpleNamespace
+
+    from jaxfuse.calib import _spread
+
+    frame, T = _synthetic_frame()
+    moved = T.copy()
+    moved[0, 3] += 0.02
+    calls = iter([(calib.Status.OK, moved), (calib.Status.MAX_STEPS, T),
+                  (calib.Status.TOO_FEW_POINTS, T)])
+
+    def fake_calibrate(T0, frames, camera, **kw):
+        code, pose = next(calls)
+        return SimpleNamespace(T_cam_lidar=pose, result=SimpleNamespace(status=code))
+
+    monkeypatch.setattr(_spread, "calibrate", fake_calibrate)
+    spread = calib.scene_spread(T, [frame], CAMERA)
+    assert spread.status == calib.Status.TOO_FEW_POINTS
+    assert np.isnan(spread.windows["right"]).all()
+    assert spread.translation_cm == pytest.approx(2.0, abs=1e-6)  # the left window's
 
 
 def test_spread_options_are_checked():

@@ -23,13 +23,17 @@ __all__ = ["SceneSpread", "scene_spread"]
 @dataclass(frozen=True)
 class SceneSpread:
     """Largest rotation (deg) and translation (cm) between the refined pose and its
-    refinement on one window; ``windows`` maps each window to its ``(deg, cm)`` and
-    ``poses`` to its refined ``(4, 4)`` pose."""
+    refinement on one window; ``windows`` maps each window to its ``(deg, cm)`` (NaN
+    where that refinement gave no answer) and ``poses`` to its refined ``(4, 4)`` pose.
+    ``status``: a :class:`~jaxfuse.Status` code, ``OK`` when every window's refinement
+    gave an answer, else the status of the first that did not (``TOO_FEW_POINTS`` for a
+    window that holds too few lidar points): the spread then covers the others only."""
 
     rotation_deg: float
     translation_cm: float
     windows: dict[str, tuple[float, float]]
     poses: dict[str, np.ndarray]
+    status: int
 
 
 def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
@@ -53,15 +57,18 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
         raise ValueError(f"fraction must be in [0.2, 1), got {fraction}")
     frames = list(frames)
     T = np.asarray(T, np.float64)
-    windows, poses = {}, {}
+    windows, poses, status = {}, {}, Status.OK
     for name, (x0, w) in window_columns(camera.width, fraction).items():
         cut = [crop_columns(f, camera, x0, w) for f in frames]
         fit = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
                         search_deg=0.0, checks=Checks(restarts=0, windows=False), **options)
         poses[name] = fit.T_cam_lidar
-        failed = not Status.refined(int(fit.result.status))  # or too few points in the window
+        code = int(fit.result.status)
+        failed = not Status.refined(code)  # or too few points in the window
+        if failed and status == Status.OK:
+            status = code
         windows[name] = (np.nan, np.nan) if failed else pose_change(T, poses[name])
     change = np.array(list(windows.values()))
     worst = (np.nan, np.nan) if np.isnan(change).all() else np.nanmax(change, axis=0)
     return SceneSpread(rotation_deg=float(worst[0]), translation_cm=float(worst[1]),
-                       windows=windows, poses=poses)
+                       windows=windows, poses=poses, status=int(status))
