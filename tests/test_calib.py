@@ -681,7 +681,6 @@ class TestRefinement:
         assert calib.status_message(res.status) == "TOO_FEW_POINTS (too few points)"
 
 
-
 class TestFrames:
     """Adapters from recorded folders to calibration frames."""
 
@@ -701,6 +700,7 @@ class TestFrames:
         assert (camera.width, camera.fx) == (cam1.width, cam1.fx)
         with pytest.raises(ValueError, match="no frames"):
             calib.from_kitti_frames([])
+
 
 class TestCli:
     """jaxfuse calibrate on real folders and on bad input."""
