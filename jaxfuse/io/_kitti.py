@@ -180,17 +180,17 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
         raise ValueError(f"points must have shape (N, 3+) with N > 0, got {points.shape}")
-    phase = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2 * np.pi)
-    starts = np.diff(phase) < -np.radians(1.0)
-    ring = np.concatenate([[0], np.cumsum(starts)]).astype(np.int32)
-    n = int(ring[-1]) + 1
+    azimuth = np.arctan2(points[:, 1], points[:, 0])
+    phase = np.where(azimuth < 0, azimuth + np.asarray(2 * np.pi, azimuth.dtype), azimuth)
+    bounds = np.flatnonzero(np.diff(phase) < -np.radians(1.0)) + 1  # each ring's first point
+    n = len(bounds) + 1
     if n > n_rings:
         raise ValueError(f"found {n} laser sweeps, more than the {n_rings} lasers of the "
                          "scanner: the points are not in KITTI's laser-by-laser order "
                          "(sorted, shuffled or merged scans carry no ring ids); give a "
                          "cloud with a ring field")
-    elevation = np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1]))
-    median = np.array([np.median(e) for e in np.split(elevation, np.flatnonzero(starts) + 1)])
+    elevation = np.arctan2(points[:, 2], np.sqrt(points[:, 0] ** 2 + points[:, 1] ** 2))
+    median = np.array([_lower_median(e) for e in np.split(elevation, bounds)])
     rises = np.flatnonzero(np.diff(median) >= 0)
     if len(rises):
         k = int(rises[0])
@@ -198,7 +198,14 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
                          f"{np.degrees(median[k + 1]):.2f} against {np.degrees(median[k]):.2f} "
                          "deg): the points are not in KITTI's laser-by-laser order, top laser "
                          "first; give a cloud with a ring field")
-    return ring
+    lengths = np.diff(np.concatenate([[0], bounds, [len(points)]]))
+    return np.repeat(np.arange(n, dtype=np.int32), lengths)
+
+
+def _lower_median(x: np.ndarray):
+    """The lower median of a non-empty array (one partition, no sort)."""
+    k = (len(x) - 1) // 2
+    return np.partition(x, k)[k]
 
 
 @dataclass(frozen=True)

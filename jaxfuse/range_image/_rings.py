@@ -17,7 +17,7 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
     firing order, a subset such as every 4th ring). Returns ``(row (N,) int32, n)``
     ready for ``from_points(points, ring=row, rows=n, ...)``.
     """
-    points = np.asarray(points, dtype=np.float64)
+    points = _floating(points)
     ring = np.asarray(ring)
     check_shape(points, (None, 3), "points")
     check_shape(ring, (len(points),), "ring")
@@ -26,7 +26,7 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
     if ring.dtype.kind not in "iu":
         raise ValueError(f"ring must hold integer laser ids, got dtype {ring.dtype}")
     ids, inverse = _unique_ids(ring)
-    el = np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1]))
+    el = np.arctan2(points[:, 2], np.sqrt(points[:, 0] ** 2 + points[:, 1] ** 2))
     mean_el = np.bincount(inverse, weights=el) / np.bincount(inverse)
     rank = np.empty(len(ids), np.int32)
     rank[np.argsort(-mean_el, kind="stable")] = np.arange(len(ids), dtype=np.int32)
@@ -92,7 +92,7 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
     Degenerate are fewer than two rings with points, all points on one azimuth column
     (of ``cols`` over 360 degrees), and no two neighbouring rings with points at a
     shared column (nothing to interpolate between, e.g. a handful of stray points)."""
-    points = np.asarray(points, dtype=np.float64)
+    points = _floating(points)
     row = np.asarray(row)
     if not np.isfinite(points).all():  # (the row test alone costs 3 ms on a KITTI scan)
         finite = np.isfinite(points).all(axis=1)
@@ -103,8 +103,9 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
                          "image needs at least two rings to interpolate between")
     az = np.arctan2(points[:, 1], points[:, 0])
     col = np.clip(np.floor((np.pi - az) * (cols / (2 * np.pi))).astype(np.int64), 0, cols - 1)
-    cells = np.zeros((len(rings), cols), bool)  # the occupied (ring, column) cells
-    cells[ring_index, col] = True
+    cells = np.zeros(len(rings) * cols, bool)  # the occupied (ring, column) cells
+    cells[ring_index * cols + col] = True
+    cells = cells.reshape(len(rings), cols)
     if np.count_nonzero(cells.any(axis=0)) < 2:
         raise ValueError(f"{source}: all {len(points)} points lie on one azimuth (one of "
                          f"{cols} columns); nothing to interpolate along the rings")
@@ -113,6 +114,13 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
         raise ValueError(f"{source}: {len(points)} points, but no two neighbouring rings have "
                          "points at a shared azimuth; nothing to interpolate between (too few "
                          "points for a range image)")
+
+
+def _floating(points) -> np.ndarray:
+    """``points`` as float32 when they are (as scans are: their trigonometry then costs
+    half), else as float64."""
+    points = np.asarray(points)
+    return points.astype(np.result_type(points.dtype, np.float32), copy=False)
 
 
 def _unique_ids(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
