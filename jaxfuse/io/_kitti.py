@@ -189,8 +189,11 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
                          "scanner: the points are not in KITTI's laser-by-laser order "
                          "(sorted, shuffled or merged scans carry no ring ids); give a "
                          "cloud with a ring field")
-    elevation = np.arctan2(points[:, 2], np.sqrt(points[:, 0] ** 2 + points[:, 1] ** 2))
-    median = np.array([_lower_median(e) for e in np.split(elevation, bounds)])
+    # the slope z / rho orders points as their elevation does: its lower median is the
+    # median elevation's tangent, without an arctangent per point
+    rho = np.sqrt(points[:, 0] ** 2 + points[:, 1] ** 2)
+    slope = points[:, 2] / np.maximum(rho, np.finfo(rho.dtype).tiny)
+    median = np.arctan([_lower_median(s) for s in np.split(slope, bounds)])
     rises = np.flatnonzero(np.diff(median) >= 0)
     if len(rises):
         k = int(rises[0])
