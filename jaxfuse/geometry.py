@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import check_shape
+from ._fusion import sum_small_axis
 
 __all__ = [
     "PinholeCamera",
@@ -46,7 +47,7 @@ _EPS = 1e-6
 
 def safe_norm(x: jax.Array, *, axis: int = -1, eps: float = 1e-12) -> jax.Array:
     """Euclidean norm with a finite gradient at zero (safe-``where`` pattern)."""
-    sq = jnp.sum(x * x, axis=axis)
+    sq = sum_small_axis(x * x, axis=axis)
     nonzero = sq > eps
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
@@ -200,7 +201,7 @@ def azimuth(points: jax.Array) -> jax.Array:
     """Azimuth ``atan2(y, x)`` in ``(-pi, pi]`` of ``(..., 3)`` points (lidar frame)."""
     x, y = points[..., 0], points[..., 1]
     origin = (x == 0) & (y == 0)
-    return jnp.where(origin, 0.0, jnp.arctan2(y, jnp.where(origin, 1.0, x)))
+    return jnp.where(origin, 0.0, _atan2(y, jnp.where(origin, 1.0, x)))
 
 
 def elevation(points: jax.Array) -> jax.Array:
@@ -208,7 +209,40 @@ def elevation(points: jax.Array) -> jax.Array:
     rho = safe_norm(points[..., :2])
     z = points[..., 2]
     origin = (rho == 0) & (z == 0)
-    return jnp.where(origin, 0.0, jnp.arctan2(z, jnp.where(origin, 1.0, rho)))
+    return jnp.where(origin, 0.0, _atan2(z, jnp.where(origin, 1.0, rho)))
+
+
+# Cephes' single-precision arctangent (S. L. Moshier, ``atanf.c``): odd polynomial in
+# the argument reduced to |u| <= tan(pi/8)
+_ATAN_POLY = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.33329491539e-1)
+
+
+@jax.custom_jvp
+def _atan2(y: jax.Array, x: jax.Array) -> jax.Array:
+    """``atan2(y, x)`` in ``[-pi, pi]`` from vectorisable arithmetic, within 3e-7 rad of
+    the exact value in float32 (XLA's CPU ``atan2`` is a scalar call per element; float64
+    inputs still use it, see ``benchmarks/range_speed.md``). ``-0.0`` counts as ``+0.0``."""
+    if jnp.result_type(y, x) == jnp.float64:
+        return jnp.arctan2(y, x)
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    t = lo / jnp.where(hi > 0, hi, 1.0)  # tan of the angle to the nearer axis, in [0, 1]
+    above = t > 0.41421356237309503  # tan(pi/8): atan(t) = pi/4 + atan((t - 1)/(t + 1))
+    u = jnp.where(above, (t - 1.0) / (t + 1.0), t)
+    z = u * u
+    c0, c1, c2, c3 = _ATAN_POLY
+    a = u + u * z * (((c0 * z + c1) * z + c2) * z + c3) + jnp.where(above, np.pi / 4, 0.0)
+    a = jnp.where(ay > ax, np.pi / 2 - a, a)
+    a = jnp.where(x < 0, np.pi - a, a)
+    return jnp.where(y < 0, -a, a)
+
+
+@_atan2.defjvp
+def _atan2_jvp(primals, tangents):
+    (y, x), (dy, dx) = primals, tangents
+    r2 = x * x + y * y
+    ok = r2 > 0
+    return _atan2(y, x), jnp.where(ok, (x * dy - y * dx) / jnp.where(ok, r2, 1.0), 0.0)
 
 
 # --------------------------------------------------------------------------- SE(3)

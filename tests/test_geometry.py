@@ -132,6 +132,37 @@ class TestAngles:
         grad = jax.grad(lambda p: jnp.sum(f(p)))(jnp.zeros((2, 3)))
         assert np.isfinite(np.asarray(grad)).all()
 
+    def test_within_3e7_rad_of_the_exact_angle_all_around(self):
+        # every direction of a dense sweep, at lidar ranges from 1 mm to 100 m, on and
+        # beside the axes and diagonals, where the arctangent's argument reduction switches
+        theta = np.concatenate([np.linspace(-np.pi, np.pi, 400_001),
+                                np.arange(-4, 5) * np.pi / 4 + np.float32(1e-7)])
+        for r in (1e-3, 1.0, 100.0):
+            x, y = (r * np.cos(theta)).astype(np.float32), (r * np.sin(theta)).astype(np.float32)
+            pts = np.stack([x, y, 0.3 * y], axis=1)
+            p64 = pts.astype(np.float64)
+            exact_az = np.arctan2(p64[:, 1], p64[:, 0])
+            exact_el = np.arctan2(p64[:, 2], np.hypot(p64[:, 0], p64[:, 1]))
+            az, el = (np.asarray(jax.jit(f)(pts)) for f in (g.azimuth, g.elevation))
+            wrapped = np.abs(np.angle(np.exp(1j * (az - exact_az))))  # +pi and -pi agree
+            assert wrapped.max() < 3e-7, r
+            assert np.abs(el - exact_el).max() < 3e-7, r
+            assert (az > -np.pi - 1e-6).all() and (az <= np.pi + 1e-6).all()
+
+    def test_gradients_match_the_arctangent(self):
+        pts = jnp.asarray(np.random.default_rng(4).normal(size=(50, 3)), jnp.float32)
+        ours = jax.grad(lambda p: jnp.sum(jnp.sin(g.azimuth(p)) + g.elevation(p) ** 2))(pts)
+        exact = jax.grad(lambda p: jnp.sum(
+            jnp.sin(jnp.arctan2(p[:, 1], p[:, 0]))
+            + jnp.arctan2(p[:, 2], jnp.hypot(p[:, 0], p[:, 1])) ** 2))(pts)
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(exact), rtol=1e-5, atol=1e-6)
+
+    def test_safe_norm_over_any_axis(self):
+        x = jnp.asarray(np.random.default_rng(5).normal(size=(4, 3, 6)), jnp.float32)
+        for axis in (0, 1, 2, -1):
+            np.testing.assert_allclose(np.asarray(g.safe_norm(x, axis=axis)),
+                                       np.linalg.norm(np.asarray(x), axis=axis), rtol=1e-6)
+
 
 class TestSE3:
     @pytest.mark.parametrize("seed", range(5))

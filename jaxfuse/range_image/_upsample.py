@@ -69,7 +69,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._fusion import materialize
+from .._fusion import materialize, sum_small_axis
 from ._image import RangeImage, column_azimuths
 
 __all__ = ["upsample"]
@@ -116,7 +116,7 @@ def _unit(points, r):
 def _blend_direction(u0, u1, w):
     """Normalised blend of two unit directions (``(..., 3)``)."""
     u = (1.0 - w)[..., None] * u0 + w[..., None] * u1
-    n = jnp.sqrt(jnp.maximum(jnp.sum(u * u, axis=-1), 1e-20))
+    n = jnp.sqrt(jnp.maximum(sum_small_axis(u * u), 1e-20))
     return u / n[..., None]
 
 
@@ -311,7 +311,7 @@ def _to_beams(image, support, elevations, method, keep) -> RangeImage:
 
 
 def _norm(p):
-    sq = jnp.sum(p * p, axis=-1)
+    sq = sum_small_axis(p * p)
     ok = sq > 0
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
