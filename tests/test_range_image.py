@@ -91,6 +91,25 @@ def test_rows_sorted_by_elevation_for_any_ring_numbering(scene_scan):
     assert n == 16 and np.array_equal(row, 15 - ring)
 
 
+def test_sorted_rings_takes_each_id_as_its_row(scene_scan):
+    pts, ring = scene_scan
+    perm = np.random.default_rng(3).permutation(16)
+    row, n = ri.sort_rings(pts, perm[ring])
+    f = jax.jit(lambda p, r: ri.from_points(p, ring=r, rows=n, cols=128, sorted_rings=True))
+    given, resorted = f(pts, row), _from_points(pts, ring=row, rows=n, cols=128)
+    for a, b in zip(jax.tree_util.tree_leaves(given), jax.tree_util.tree_leaves(resorted)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # ids that are not in elevation order stay where they are: id k fills row k
+    raw = f(pts, perm[ring])
+    for k in range(n):
+        sorted_row = row[perm[ring] == k][0]
+        assert np.asarray(raw.mask)[k].sum() == np.asarray(given.mask)[sorted_row].sum()
+    assert not np.array_equal(np.asarray(raw.mask), np.asarray(given.mask))
+    bad = row.copy()
+    bad[:10] = 99  # out-of-range ids are ignored, as without sorted_rings
+    assert np.asarray(f(pts, bad).mask).sum() < np.asarray(given.mask).sum()
+
+
 def test_rings_from_elevation_groups_exact_beam_angles(scene_scan):
     """A cloud without laser ids: each laser's returns share one elevation (noise is
     along the ray), so grouping elevations gives sort_rings' rows in any point order."""
@@ -406,6 +425,10 @@ def test_bad_input(scene_scan):
         (lambda: ri.from_points(pts, ring=ring, rows=16.0, cols=64), "rows"),
         (lambda: ri.from_points(pts, ring=ring, rows=1, cols=64), "at least 2"),
         (lambda: ri.from_points(pts, elevations=np.zeros(3), rows=16, cols=64), "elevations"),
+        (lambda: ri.from_points(pts, ring=ring, elevations=np.zeros(16), rows=16, cols=64,
+                                sorted_rings=True), "sorted_rings"),
+        (lambda: ri.from_points(pts, elevations=np.zeros(16), rows=16, cols=64,
+                                sorted_rings=True), "sorted_rings"),
         (lambda: ri.upsample(img, factor=0), "factor"),
         (lambda: ri.upsample(img, factor=2.0), "factor"),
         (lambda: ri.upsample(img), "exactly one"),

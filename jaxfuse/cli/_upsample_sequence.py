@@ -29,7 +29,8 @@ def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
     import jaxfuse.range_image as ri
 
     def kernel(points, row, valid):
-        image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=cols)
+        image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=cols,
+                               sorted_rings=True)
         dense = ri.upsample(image, factor=factor, max_std=max_std, method=method)
         out, mask = ri.to_points(dense)
         return out, mask, dense.measured.reshape(-1)

@@ -60,8 +60,8 @@ def run(args) -> int:
         row, rows = ri.sort_rings(points, ring)
         ri.check_scan(points, row, cols=args.cols, source=str(args.source))
         dense = jax.jit(lambda p, r: ri.to_points(ri.upsample(
-            ri.from_points(p, ring=r, rows=rows, cols=args.cols), factor=args.factor,
-            max_std=args.max_std, method=args.method)))
+            ri.from_points(p, ring=r, rows=rows, cols=args.cols, sorted_rings=True),
+            factor=args.factor, max_std=args.max_std, method=args.method)))
         points, valid = (np.asarray(a) for a in dense(points, row))
     colors = jax.jit(lambda p, m: colorize(p, image, T, camera, method=args.method, dist=dist,
                                            valid=m, radius=args.radius))(points, valid)

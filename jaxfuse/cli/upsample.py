@@ -66,7 +66,7 @@ def run(args) -> int:
 
     @jax.jit
     def densify(p, r):
-        image = ri.from_points(p, ring=r, rows=rows, cols=args.cols)
+        image = ri.from_points(p, ring=r, rows=rows, cols=args.cols, sorted_rings=True)
         dense = ri.upsample(image, factor=args.factor, max_std=args.max_std,
                             method=args.method)
         out, mask = ri.to_points(dense)

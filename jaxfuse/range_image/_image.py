@@ -14,6 +14,7 @@ Conventions
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -84,8 +85,9 @@ def _check_shape_options(rows, cols) -> None:
         raise ValueError(f"rows must be at least 2 to form a range image, got {rows}")
 
 
-def _ring_rows(ring, el, valid, rows, elevations):
-    """Row of each point from its ring id: rings sorted by elevation, highest first."""
+def _ring_rows(ring, el, valid, rows, elevations, sorted_rings):
+    """Row of each point from its ring id: rings sorted by elevation, highest first (or
+    the ids themselves, ``sorted_rings``)."""
     ring = jnp.asarray(ring)
     if ring.shape != el.shape:
         raise ValueError(f"ring must have shape {el.shape} (one id per point), got {ring.shape}")
@@ -94,6 +96,8 @@ def _ring_rows(ring, el, valid, rows, elevations):
     ring = ring.astype(jnp.int32)
     valid = valid & (ring >= 0) & (ring < rows)
     ring_safe = jnp.where(valid, ring, 0)
+    if sorted_rings:
+        return ring_safe, valid
     if elevations is not None:
         table = jnp.asarray(elevations, dtype=jnp.float32)
         if table.shape != (rows,):
@@ -122,7 +126,8 @@ def _table_rows(el, elevations, rows):
 
 
 def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
-                valid=None, min_range: float = 1e-3, max_range: float = math.inf) -> RangeImage:
+                valid=None, min_range: float = 1e-3, max_range: float = math.inf,
+                sorted_rings: bool = False) -> RangeImage:
     """Build the range image of one scan; the nearest return wins each pixel.
 
     points: ``(N, 3)`` lidar-frame points (metres).
@@ -133,6 +138,10 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
         ``ring``, the beam table: each point goes to the beam nearest its elevation.
     rows, cols: static image size. valid: optional ``(N,)`` bool (padding mask).
     min_range, max_range: returns outside ``[min_range, max_range]`` metres are ignored.
+    sorted_rings: the ``ring`` ids are rows already, highest first (as
+        :func:`sort_rings` returns them): each id is its row, and the kernel does not
+        sort the rings again by their mean elevation (a third of this function's time
+        on a 64-beam scan; see ``benchmarks/range_speed.md``). Not with ``elevations``.
 
     Pure and jit-able (``rows``/``cols`` static); batch with ``jax.vmap``. The z-buffer
     is a scatter-min (no sort): ties keep the lowest point index. Gradients flow to the
@@ -146,9 +155,12 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     if ring is None and elevations is None:
         raise ValueError("give ring= (laser id per point) or elevations= (beam table, "
                          "radians) so that rows follow the beams")
+    if sorted_rings and (ring is None or elevations is not None):
+        raise ValueError("sorted_rings=True takes ring= (rows, highest first, as sort_rings "
+                         "returns them) and no elevations=")
     n = points.shape[0]
     r = safe_norm(points)
-    finite = jnp.all(jnp.isfinite(points), axis=1)
+    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(points[:, i]) for i in range(3)])
     ok = finite & (r >= min_range) & (r <= max_range)
     if valid is not None:
         valid = jnp.asarray(valid)
@@ -158,7 +170,7 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     points = jnp.where(ok[:, None], points, 0.0)
     el = _elevation(points)
     if ring is not None:
-        row, ok = _ring_rows(ring, el, ok, rows, elevations)
+        row, ok = _ring_rows(ring, el, ok, rows, elevations, sorted_rings)
     else:
         row = _table_rows(el, elevations, rows)
     az = jax.lax.stop_gradient(_azimuth(points))

@@ -15,7 +15,7 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
 
     points: ``(N, 3)``; ring: ``(N,)`` integer ids in any order or numbering (VLP-16
     firing order, a subset such as every 4th ring). Returns ``(row (N,) int32, n)``
-    ready for ``from_points(points, ring=row, rows=n, ...)``.
+    ready for ``from_points(points, ring=row, rows=n, sorted_rings=True, ...)``.
     """
     points = _floating(points)
     ring = np.asarray(ring)
