@@ -9,6 +9,7 @@ import contextlib
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -38,11 +39,31 @@ def atomic_path(path, *, suffix: str | None = None):
 
 
 def write_npz(path, *, compress: bool = False, **arrays) -> None:
-    """Write ``arrays`` (by name) as an ``.npz``: stored as they are (``np.savez``), or
-    deflated with ``compress=True`` (``np.savez_compressed``: on the KITTI x10 cloud
-    400 against 17 ms a frame, for 18 % fewer bytes)."""
+    """Write ``arrays`` (by name) as an ``.npz``: stored as they are (the bytes of
+    ``np.savez``), or deflated with ``compress=True`` (``np.savez_compressed``: on the
+    KITTI x10 cloud 400 against 17 ms a frame, for 18 % fewer bytes)."""
     with atomic_path(path, suffix=".npz") as tmp:
-        (np.savez_compressed if compress else np.savez)(tmp, **arrays)
+        if compress:
+            np.savez_compressed(tmp, **arrays)
+        else:
+            _savez_stored(tmp, arrays)
+
+
+def _savez_stored(path, arrays: dict) -> None:
+    """``np.savez(path, **arrays)``, each array's memory written as it is: ``np.savez``
+    copies every array into a ``bytes`` first (with the GIL held: writer threads then
+    stall the main one; ``benchmarks/range_speed.md``)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as archive:
+        for name, array in arrays.items():
+            array = np.asanyarray(array)
+            if array.dtype.hasobject:
+                raise ValueError(f"{name}: object arrays cannot be stored in an .npz here")
+            header = np.lib.format.header_data_from_array_1_0(array)
+            # as numpy does: a Fortran-ordered array as it lies, any other in C order
+            data = array.T if header["fortran_order"] else np.ascontiguousarray(array)
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array_header_1_0(member, header)
+                member.write(data.reshape(-1).view(np.uint8).data)
 
 
 def write_json(path, obj) -> None:

@@ -346,3 +346,29 @@ def test_pcd_output_and_the_format_in_the_manifest(tmp_path):
             RunFolder(tmp_path, config={"a": 1}, output=other, resume=True)
     with pytest.raises(ValueError, match="a PCD output needs a 'points' array"):
         run.save({"000001": {"depth": np.zeros((2, 2))}})
+
+
+def test_npz_output_holds_what_numpy_savez_writes(tmp_path):
+    import zipfile
+
+    from jaxfuse.batch import NpzOutput
+
+    rng = np.random.default_rng(2)
+    arrays = {"points": rng.normal(size=(1000, 3)).astype(np.float32),
+              "interpolated": rng.random(1000) > 0.5,
+              "depth": np.asfortranarray(rng.normal(size=(4, 5))),  # copied to C order
+              "big_endian": np.arange(6, dtype=">i4").reshape(2, 3)[:, ::2],  # a view
+              "none": np.zeros((0, 3), np.float32), "scalar": np.float64(2.5)}
+    NpzOutput().write(tmp_path / "ours.npz", arrays)
+    np.savez(tmp_path / "numpy.npz", **arrays)
+    ours, ref = (zipfile.ZipFile(tmp_path / f) for f in ("ours.npz", "numpy.npz"))
+    assert ours.namelist() == ref.namelist()
+    for name in ref.namelist():  # every member byte for byte, CRCs checked on reading
+        assert ours.read(name) == ref.read(name), name
+    back = NpzOutput().read(tmp_path / "ours.npz")
+    for name, array in arrays.items():
+        np.testing.assert_array_equal(back[name], array)
+        assert back[name].dtype == np.asarray(array).dtype
+    with pytest.raises(ValueError, match="object arrays"):
+        NpzOutput().write(tmp_path / "bad.npz", {"x": np.array([None, 1])})
+    assert not (tmp_path / "bad.npz").exists()
