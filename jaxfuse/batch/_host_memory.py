@@ -30,10 +30,11 @@ def keep_host_buffers(*, max_bytes: int = 1 << 30) -> bool:
     threshold come from the heap and their pages stay mapped between calls. The cost
     is memory: the process keeps freed memory instead of returning it to the system.
     With 32-frame programs, peak RSS grew with the length of a run (a 500-frame
-    upsample run of ``benchmarks/batch_speed.py``: 749 MiB against 500 MiB); with
-    :func:`sharded_map`'s one-frame steps (the CLI's default on a CPU) the outputs stay
-    below glibc's threshold, this setting is not needed, and it cost nothing (354
-    against 374 MiB). Call it once, before repeated large batched calls. Returns
+    upsample run of ``benchmarks/batch_speed.py``: 749 MiB against 500 MiB). One-frame
+    steps of x10 upsampling on a 64-beam scan (15 MB of points a frame) fault in about
+    2,000 fresh pages a call without it and 235 with it, yet the upsampling CLI ran no
+    faster with it and its peak memory grew more, so the CLI leaves it off
+    (``benchmarks/range_speed.md``). Call it once, before repeated large calls. Returns
     ``False`` (and changes nothing) where the C library is not glibc.
     """
     if not 0 < max_bytes <= _MAX_BYTES:
