@@ -356,7 +356,7 @@ def test_npz_output_holds_what_numpy_savez_writes(tmp_path):
     rng = np.random.default_rng(2)
     arrays = {"points": rng.normal(size=(1000, 3)).astype(np.float32),
               "interpolated": rng.random(1000) > 0.5,
-              "depth": np.asfortranarray(rng.normal(size=(4, 5))),  # copied to C order
+              "depth": np.asfortranarray(rng.normal(size=(4, 5))),  # stays Fortran-ordered
               "big_endian": np.arange(6, dtype=">i4").reshape(2, 3)[:, ::2],  # a view
               "none": np.zeros((0, 3), np.float32), "scalar": np.float64(2.5)}
     NpzOutput().write(tmp_path / "ours.npz", arrays)
