@@ -169,6 +169,31 @@ def test_q_matches_opencv(calib):
 
 # ---------------------------------------------------------------- synthetic rigs
 
+def _central(detections, k):
+    """The ``k`` pairs whose left board sits nearest the image centre (a thinned set)."""
+    offset = [np.abs(d.corners_left.mean(axis=0) - [320, 240]).sum() for d in detections]
+    return [detections[i] for i in np.argsort(offset)[:k]]
+
+
+def test_ray_sigma_says_where_the_views_leave_the_rectified_view_undetermined(detections,
+                                                                               calib):
+    """The sample set's boards never reach the left image's corners: with the sixth-order
+    term free, where a rectified pixel lands there is known to several pixels only; the
+    same number from the five most central pairs is far worse, and holding k3 at 0
+    (which the views do not need: same RMS) brings it near a pixel."""
+    assert calib.ray_sigma.shape == (2,) and calib.ray_sigma_at.shape == (2, 2)
+    left, right = calib.ray_sigma
+    assert left > 3 * stereo.RAY_SIGMA_WARNING and 0.5 < right < 2.0
+    u, v = calib.ray_sigma_at[0]
+    assert min(u, 640 - u) < 80 and min(v, 480 - v) < 80  # at a corner of the image
+    central = stereo.calibrate_stereo(_central(detections, 5), BOARD)
+    assert central.ray_sigma[0] > 5 * left
+    fixed = stereo.calibrate_stereo(detections, BOARD, fix_k3=True)
+    assert fixed.dist_left[4] == fixed.dist_right[4] == 0.0
+    assert fixed.rms_stereo == pytest.approx(calib.rms_stereo, rel=0.01)
+    assert fixed.ray_sigma[0] < left / 2 and fixed.ray_sigma[1] < right
+
+
 def _synthetic_rig():
     K = np.array([[600.0, 0, 330], [0, 605.0, 235], [0, 0, 1]])
     dist = np.array([-0.2, 0.05, 0.001, -0.0005, 0.0])
@@ -221,6 +246,55 @@ def test_calibrate_recovers_a_known_rig_from_projected_corners():
     assert fixed.rms_left == calib.rms_left
 
 
+def _board_views(rng, targets, noise=0.2):
+    """Noisy corners of a 9x6 board (4 cm squares) centred at each target pixel of the
+    synthetic rig's left camera, randomly tilted, 0.55-0.8 m away, seen whole by both
+    cameras."""
+    K, dist, R, T = _synthetic_rig()
+    board = stereo.Chessboard(9, 6, square=0.04)
+    centre = np.array([4 * 0.04, 2.5 * 0.04, 0.0])
+    views = []
+    for target in targets:
+        for _ in range(200):
+            R_board = cv2.Rodrigues(rng.uniform(-0.4, 0.4, 3))[0]
+            t_board = rng.uniform(0.55, 0.8) * np.linalg.solve(K, [*target, 1.0]) \
+                - R_board @ centre
+            corners = [cv2.projectPoints(board.object_points(), cv2.Rodrigues(Rb)[0], tb, K,
+                                         dist)[0].reshape(-1, 2)
+                       for Rb, tb in ((R_board, t_board), (R @ R_board, R @ t_board + T))]
+            if all(((c >= 3) & (c <= [636, 476])).all() for c in corners):
+                break
+        else:
+            raise AssertionError(f"no board pose centred at {target} is seen whole")
+        views.append(stereo.PairDetection(
+            "l", "r", *[(c + rng.normal(0, noise, c.shape)).astype(np.float32)
+                        for c in corners], image_size=(640, 480)))
+    return board, views
+
+
+def test_ray_sigma_predicts_the_error_of_a_known_rig():
+    """Against the true lens: the error at the point ``ray_sigma`` calls worst is of the
+    size it predicts (RMS ratio over seeds between 0.3 and 2), and boards spread over
+    the image determine the view far better than boards at its centre."""
+    K, dist, _, _ = _synthetic_rig()
+    spread = [(u, v) for u in (200, 320, 440) for v in (150, 240, 330)]
+    sigmas = {}
+    for name, targets in (("spread", spread), ("centre", [(320, 240)] * 9)):
+        ratios, sigmas[name] = [], []
+        for seed in range(5):
+            board, views = _board_views(np.random.default_rng(seed), targets)
+            calib = stereo.calibrate_stereo(views, board)
+            u, v = calib.ray_sigma_at[0]
+            ray = cv2.undistortPoints(np.array([[[u, v]]]), calib.K_left,
+                                      calib.dist_left).reshape(2)
+            truth = cv2.projectPoints(np.array([[*ray, 1.0]]), np.zeros(3), np.zeros(3), K,
+                                      dist)[0].reshape(2)
+            ratios.append(np.linalg.norm(truth - [u, v]) / calib.ray_sigma[0])
+            sigmas[name].append(calib.ray_sigma[0])
+        assert 0.3 < np.sqrt(np.mean(np.square(ratios))) < 2.0, (name, ratios)
+    assert np.median(sigmas["centre"]) > 5 * np.median(sigmas["spread"])
+
+
 def test_chessboard_object_points_and_parse():
     board = stereo.Chessboard.parse("9x6", square=0.025)
     points = board.object_points()
@@ -253,6 +327,8 @@ def test_calibration_rejects_vertical_or_unequal_rectification():
         stereo.StereoCalibration(**{**fields, "P_right": shifted})
     with pytest.raises(ValueError, match="K_left"):
         stereo.StereoCalibration(**{**fields, "K_left": np.eye(2)})
+    with pytest.raises(ValueError, match="ray_sigma must have shape"):
+        stereo.StereoCalibration(**fields, ray_sigma=np.ones(3))
 
 
 def test_rectify_bad_input():
@@ -423,6 +499,10 @@ def test_cli_calibrates_the_real_set(board_dir, calib, tmp_path, capsys):
     assert out.count("  ok") == 13
     assert f"stereo {calib.rms_stereo:.3f} px" in out
     assert f"{calib.baseline:.4f} m" in out
+    assert f"determined to {calib.ray_sigma[0]:.2f} px (left)" in out
+    # the left camera's corners are undetermined: a warning naming where, file still written
+    assert err.count("warning:") == 1 + (calib.ray_sigma[1] > stereo.RAY_SIGMA_WARNING)
+    assert "warning: the left camera's rectified view is determined only to" in err
     _assert_same_rig(stereo.load_stereo_calibration(out_file), calib, atol=1e-12)
     _assert_same_rig(stereo.load_ros_camera_info(tmp_path / "ros" / "left.yaml",
                                                  tmp_path / "ros" / "right.yaml"),

@@ -2,8 +2,9 @@
 
 Pairs the sorted matches of the two globs (``left01.jpg`` with ``right01.jpg``, ...),
 finds the chessboard in each pair, calibrates the rig and writes an OpenCV YAML file
-(optionally ROS ``camera_info`` files too). Prints each pair's status, the RMS values
-and the baseline.
+(optionally ROS ``camera_info`` files too). Prints each pair's status, the RMS values,
+the baseline and how well the views determine each rectified view, with a warning on
+stderr where that is worse than :data:`jaxfuse.stereo.RAY_SIGMA_WARNING` pixels.
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--alpha", type=float, default=0.0,
                         help="rectification scaling: 0 keeps only valid pixels (default), "
                              "1 keeps all source pixels")
+    parser.add_argument("--fix-k3", action="store_true",
+                        help="hold the sixth-order radial distortion term at 0 (lenses "
+                             "of mild distortion; the term few views determine least)")
     parser.add_argument("--subpix-window", type=int, default=None, metavar="PX",
                         help="half window of the sub-pixel corner refinement (default: "
                              "adapted to the board's size in each image)")
@@ -53,8 +57,9 @@ def _expand(pattern: str, side: str) -> list[str]:
 
 
 def run(args) -> int:
-    from jaxfuse.stereo import (Chessboard, calibrate_stereo, detect_chessboard_pairs,
-                                save_ros_camera_info, save_stereo_calibration)
+    from jaxfuse.stereo import (RAY_SIGMA_WARNING, Chessboard, calibrate_stereo,
+                                detect_chessboard_pairs, save_ros_camera_info,
+                                save_stereo_calibration)
 
     if len(args.globs) != 2:
         raise CLIError(f"expected LEFT_GLOB RIGHT_GLOB, got {len(args.globs)} arguments; "
@@ -79,13 +84,23 @@ def run(args) -> int:
               + ("ok" if d.ok else f"rejected: {d.reason}"))
     used = [d for d in detections if d.ok]
     print(f"{len(used)} of {len(detections)} pairs usable")
-    calib = calibrate_stereo(detections, board, min_pairs=args.min_pairs, alpha=args.alpha)
+    calib = calibrate_stereo(detections, board, min_pairs=args.min_pairs, alpha=args.alpha,
+                             fix_k3=args.fix_k3)
     worst = int(calib.view_rms.max(axis=1).argmax())
     print(f"RMS reprojection error: left {calib.rms_left:.3f} px, right "
           f"{calib.rms_right:.3f} px, stereo {calib.rms_stereo:.3f} px "
           f"(worst pair {used[worst].left}: {calib.view_rms[worst].max():.3f} px)")
     print(f"baseline {calib.baseline:.4f} m ({calib.baseline / board.square:.3f} squares), "
           f"rectified focal {calib.focal:.1f} px")
+    print(f"rectified views determined to {calib.ray_sigma[0]:.2f} px (left), "
+          f"{calib.ray_sigma[1]:.2f} px (right): the largest 1-sigma error of a pixel's ray")
+    for side, sigma, (u, v) in zip(("left", "right"), calib.ray_sigma, calib.ray_sigma_at):
+        if sigma > RAY_SIGMA_WARNING:
+            print(f"warning: the {side} camera's rectified view is determined only to "
+                  f"{sigma:.2f} px (1 sigma) near raw pixel ({u:.0f}, {v:.0f}), more than "
+                  f"{RAY_SIGMA_WARNING:g} px: add views with the board there"
+                  + ("" if args.fix_k3 else ", or --fix-k3 for a lens of mild distortion"),
+                  file=sys.stderr)
     save_stereo_calibration(args.out, calib)
     print(f"wrote {args.out}")
     if args.ros_out is not None:

@@ -5,6 +5,7 @@ from ._disparity import compute_disparity as compute_disparity
 from ._disparity import depth_to_points as depth_to_points
 from ._disparity import disparity_to_depth as disparity_to_depth
 from ._disparity import to_grey as to_grey
+from ._calibrate import RAY_SIGMA_WARNING as RAY_SIGMA_WARNING
 from ._calibrate import Chessboard as Chessboard
 from ._calibrate import PairDetection as PairDetection
 from ._calibrate import RectificationMaps as RectificationMaps

@@ -7,7 +7,8 @@ The steps, each usable on its own:
    pair was rejected.
 2. :func:`calibrate_stereo` fits each camera's intrinsics and distortion
    (``cv2.calibrateCamera``), the rig's extrinsics (``cv2.stereoCalibrate``) and the
-   rectification (``cv2.stereoRectify``), and returns a :class:`StereoCalibration`.
+   rectification (``cv2.stereoRectify``), and returns a :class:`StereoCalibration`
+   with how well the views determine each rectified view (``ray_sigma``).
 3. :func:`rectify_pair` rectifies any later pair with it; depth from the rectified
    pair is ``disparity_to_depth(d, focal=calib.focal, baseline=calib.baseline)``.
 
@@ -27,9 +28,9 @@ import numpy as np
 
 from ._disparity import to_grey
 
-__all__ = ["Chessboard", "PairDetection", "RectificationMaps", "StereoCalibration",
-           "calibrate_stereo", "detect_chessboard_pairs", "find_chessboard",
-           "rectification_maps", "rectify_pair", "rectify_points"]
+__all__ = ["RAY_SIGMA_WARNING", "Chessboard", "PairDetection", "RectificationMaps",
+           "StereoCalibration", "calibrate_stereo", "detect_chessboard_pairs",
+           "find_chessboard", "rectification_maps", "rectify_pair", "rectify_points"]
 
 _FIND_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
@@ -226,6 +227,13 @@ class StereoCalibration:
     - ``rms_left``, ``rms_right``, ``rms_stereo``: reprojection RMS (pixels) of the
       fits; NaN when unknown (e.g. loaded from ROS files). ``view_rms`` ``(M, 2)``:
       per used pair, left and right, from the stereo fit (None when unknown).
+    - ``ray_sigma`` ``(2,)``: for the left and the right camera, the largest standard
+      deviation (pixels) over the rectified view of where a rectified pixel's ray
+      lands in the raw image, from the covariance of the camera's intrinsics and
+      distortion given its views (see :func:`calibrate_stereo`); ``ray_sigma_at``
+      ``(2, 2)``: the raw pixel ``(u, v)`` where each is largest. Near the image
+      centre it is the principal point's uncertainty; where no board was seen the
+      distortion polynomial is extrapolated and it grows. None when unknown.
     """
 
     image_size: tuple[int, int]
@@ -243,6 +251,8 @@ class StereoCalibration:
     rms_right: float = float("nan")
     rms_stereo: float = float("nan")
     view_rms: np.ndarray | None = None
+    ray_sigma: np.ndarray | None = None
+    ray_sigma_at: np.ndarray | None = None
 
     def __post_init__(self):
         width, height = (int(v) for v in self.image_size)
@@ -265,8 +275,13 @@ class StereoCalibration:
             raise ValueError("rectified left and right intrinsics differ (P_left[:, :3] != "
                              "P_right[:, :3]); rectify with equal principal points "
                              "(cv2.CALIB_ZERO_DISPARITY) so disparity maps to depth")
-        if self.view_rms is not None:
-            object.__setattr__(self, "view_rms", np.asarray(self.view_rms, dtype=np.float64))
+        for name, shape in (("view_rms", None), ("ray_sigma", (2,)), ("ray_sigma_at", (2, 2))):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.asarray(value, dtype=np.float64)
+                if shape is not None and value.shape != shape:
+                    raise ValueError(f"{name} must have shape {shape}, got {value.shape}")
+                object.__setattr__(self, name, value)
 
     @property
     def focal(self) -> float:
@@ -324,8 +339,15 @@ def _too_few_message(detections, usable: int, min_pairs: int) -> str:
             + "; check the board size (inner corners, e.g. 9x6) and add more views")
 
 
+RAY_SIGMA_WARNING = 1.0
+"""Pixels: a rectified view determined worse than this somewhere (``ray_sigma``) gets a
+warning from ``jaxfuse calibrate-stereo``. Block matching compares rows of the two
+rectified images, so an error of a pixel or more there misaligns them."""
+
+
 def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
-                     fix_intrinsics: bool = False, alpha: float = 0.0) -> StereoCalibration:
+                     fix_intrinsics: bool = False, fix_k3: bool = False,
+                     alpha: float = 0.0) -> StereoCalibration:
     """Calibrate and rectify a stereo rig from :func:`detect_chessboard_pairs` output.
 
     Each camera is calibrated alone (Zhang's method, ``cv2.calibrateCamera``; these fits
@@ -333,10 +355,18 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     extrinsics and, starting from those intrinsics, refines them jointly (``rms_stereo``);
     ``fix_intrinsics=True`` keeps the per-camera intrinsics instead (with 0.1 px corner
     noise on a synthetic rig, joint refinement cut the rotation error from 0.26° to
-    0.1°). ``alpha`` is ``cv2.stereoRectify``'s free scaling: 0 (default) zooms so
-    every rectified pixel is valid, 1 keeps every source pixel. Raises ``ValueError``
-    when fewer than ``min_pairs`` (at least 3) pairs are usable, naming the rejection
-    reasons.
+    0.1°). ``fix_k3=True`` holds the sixth-order radial term at 0 (OpenCV's
+    ``CALIB_FIX_K3``): for a lens of mild distortion seen in few views it is the term
+    the views determine least, and it dominates ``ray_sigma`` near the image corners.
+    ``alpha`` is ``cv2.stereoRectify``'s free scaling: 0 (default) zooms so every
+    rectified pixel is valid, 1 keeps every source pixel. Raises ``ValueError`` when
+    fewer than ``min_pairs`` (at least 3) pairs are usable, naming the rejection reasons.
+
+    ``ray_sigma`` is first-order (Gauss-Newton) error propagation from each camera's own
+    views at the final intrinsics: every view's pose refitted and eliminated, corner
+    noise independent with the fit's residual RMS. Correlated corner errors make it
+    optimistic: leaving one view out at a time on OpenCV's sample set spreads the
+    positions at the image corners and centre two to three times as wide.
     """
     used = [d for d in detections if d.ok]
     if len(used) < max(int(min_pairs), 3):
@@ -347,12 +377,13 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     objects = [board.object_points()] * len(used)
     left = [d.corners_left.reshape(-1, 1, 2) for d in used]
     right = [d.corners_right.reshape(-1, 1, 2) for d in used]
-    flags = cv2.CALIB_FIX_INTRINSIC if fix_intrinsics else cv2.CALIB_USE_INTRINSIC_GUESS
+    k3 = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    flags = (cv2.CALIB_FIX_INTRINSIC if fix_intrinsics else cv2.CALIB_USE_INTRINSIC_GUESS) | k3
     try:
         rms_left, K_left, dist_left, *_ = cv2.calibrateCameraExtended(
-            objects, left, size, None, None)
+            objects, left, size, None, None, flags=k3)
         rms_right, K_right, dist_right, *_ = cv2.calibrateCameraExtended(
-            objects, right, size, None, None)
+            objects, right, size, None, None, flags=k3)
         (rms_stereo, K_left, dist_left, K_right, dist_right, R, T, _E, _F, _rv, _tv,
          view_rms) = cv2.stereoCalibrateExtended(
             objects, left, right, K_left, dist_left, K_right, dist_right, size, None, None,
@@ -364,12 +395,69 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     except cv2.error as err:
         raise ValueError(f"OpenCV calibration failed ({err.err}); the views may be "
                          f"degenerate: tilt the board differently between views") from None
+    free = np.ones(9, bool)
+    free[8] = not fix_k3
+    sigma_at = [_ray_sigma(objects, corners, K, dist, rect, P1, size, free)
+                for corners, K, dist, rect in ((left, K_left, dist_left, R1),
+                                               (right, K_right, dist_right, R2))]
     return StereoCalibration(
         image_size=size, K_left=K_left, dist_left=dist_left, K_right=K_right,
         dist_right=dist_right, R_right_left=R, t_right_left=T, rect_left=R1,
         rect_right=R2, P_left=P1, P_right=P2, rms_left=float(rms_left),
         rms_right=float(rms_right), rms_stereo=float(rms_stereo),
-        view_rms=np.asarray(view_rms).reshape(-1, 2))
+        view_rms=np.asarray(view_rms).reshape(-1, 2),
+        ray_sigma=np.array([s for s, _ in sigma_at]),
+        ray_sigma_at=np.array([at for _, at in sigma_at]))
+
+
+def _intrinsic_jacobian(jacobian: np.ndarray) -> np.ndarray:
+    """The ``(2N, 9)`` columns ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` of
+    ``cv2.projectPoints``' jacobian (its first six are the pose)."""
+    return jacobian[:, 6:15]
+
+
+def _intrinsics_covariance(objects, corners, K, dist, free) -> np.ndarray:
+    """``(9, 9)`` covariance of ``(fx, fy, cx, cy, k1, k2, p1, p2, k3)`` given one
+    camera's views (zero rows and columns for terms not ``free``): the Gauss-Newton
+    normal matrix with each view's pose (refitted at ``K``, ``dist``) eliminated by
+    its Schur complement, scaled by the residual variance per coordinate."""
+    normal = np.zeros((9, 9))
+    sse, n_obs = 0.0, 0
+    for obj, uv in zip(objects, corners):
+        _ok, rvec, tvec = cv2.solvePnP(obj, uv, K, dist)
+        projected, jac = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        residual = (uv.reshape(-1, 2) - projected.reshape(-1, 2)).ravel()
+        sse, n_obs = sse + float(residual @ residual), n_obs + residual.size
+        J_pose, J_in = jac[:, :6], _intrinsic_jacobian(jac)
+        cross = J_in.T @ J_pose
+        normal += J_in.T @ J_in - cross @ np.linalg.solve(J_pose.T @ J_pose, cross.T)
+    dof = max(n_obs - int(free.sum()) - 6 * len(objects), 1)
+    cov = np.zeros((9, 9))
+    cov[np.ix_(free, free)] = sse / dof * np.linalg.pinv(normal[np.ix_(free, free)])
+    return cov
+
+
+def _ray_sigma(objects, corners, K, dist, rect, P, size, free, grid=(17, 13)):
+    """Largest standard deviation (pixels) of where a rectified pixel's ray lands in
+    the raw image, over a ``grid`` of the rectified view that falls inside the raw
+    image, and the raw pixel ``(u, v)`` where it is largest."""
+    width, height = size
+    u, v = np.meshgrid(np.linspace(0, width - 1, grid[0]), np.linspace(0, height - 1, grid[1]))
+    K_rect = P[:, :3]
+    rays = np.stack([(u.ravel() - K_rect[0, 2]) / K_rect[0, 0],
+                     (v.ravel() - K_rect[1, 2]) / K_rect[1, 1], np.ones(u.size)], axis=1)
+    raw_rays = rays @ rect  # rect maps raw -> rectified, so x_raw = rect.T @ x_rect
+    pixels, jac = cv2.projectPoints(raw_rays[raw_rays[:, 2] > 0], np.zeros(3), np.zeros(3),
+                                    K, dist)
+    pixels = pixels.reshape(-1, 2)
+    J = _intrinsic_jacobian(jac)
+    cov = _intrinsics_covariance(objects, corners, K, dist, free)
+    sigma = np.sqrt(np.einsum("ij,jk,ik->i", J, cov, J).reshape(-1, 2).sum(axis=1))
+    inside = ((pixels >= 0) & (pixels <= [width - 1, height - 1])).all(axis=1)
+    if not inside.any():
+        return float("nan"), np.array([np.nan, np.nan])
+    worst = int(np.argmax(np.where(inside, sigma, -1.0)))
+    return float(sigma[worst]), pixels[worst]
 
 
 @dataclass(frozen=True, eq=False)
