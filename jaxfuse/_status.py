@@ -31,6 +31,8 @@ class Status:
     TOO_FEW_POINTS = 9
     # range images and colouring (RangeImage.status, Colors.status)
     NO_POINTS = 10
+    # chessboard stereo calibration (StereoCalibration.status)
+    VIEW_UNDETERMINED = 11
 
     _MESSAGES = {
         OK: "the result is what was asked for",
@@ -45,6 +47,9 @@ class Status:
         SOLVER_FAILED: "the solver failed (non-finite or singular)",
         TOO_FEW_POINTS: "too few points",
         NO_POINTS: "no points: the range image is empty, or no point is seen by the camera",
+        VIEW_UNDETERMINED: "the chessboard views leave part of a rectified view undetermined "
+                           "beyond RAY_SIGMA_WARNING pixels (ray_sigma, ray_sigma_at say "
+                           "where): add views with the board there",
     }
 
     @classmethod

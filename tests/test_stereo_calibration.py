@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxfuse import stereo
+from jaxfuse import Status, stereo
 from jaxfuse.cli import main
 
 BOARD = stereo.Chessboard(9, 6, square=1.0)
@@ -188,6 +188,7 @@ def test_ray_sigma_says_where_the_views_leave_the_rectified_view_undetermined(de
     assert min(u, 640 - u) < 80 and min(v, 480 - v) < 80  # at a corner of the image
     central = stereo.calibrate_stereo(_central(detections, 5), BOARD)
     assert central.ray_sigma[0] > 5 * left
+    assert calib.status == Status.VIEW_UNDETERMINED == central.status
     fixed = stereo.calibrate_stereo(detections, BOARD, fix_k3=True)
     assert fixed.dist_left[4] == fixed.dist_right[4] == 0.0
     assert fixed.rms_stereo == pytest.approx(calib.rms_stereo, rel=0.01)
@@ -293,6 +294,19 @@ def test_ray_sigma_predicts_the_error_of_a_known_rig():
             sigmas[name].append(calib.ray_sigma[0])
         assert 0.3 < np.sqrt(np.mean(np.square(ratios))) < 2.0, (name, ratios)
     assert np.median(sigmas["centre"]) > 5 * np.median(sigmas["spread"])
+
+
+def test_status_follows_ray_sigma():
+    c = _synthetic_calibration()  # built from matrices: ray_sigma unknown
+    assert c.ray_sigma is None and c.status == Status.OK
+    fields = {k: getattr(c, k) for k in ("image_size", "K_left", "dist_left", "K_right",
+                                         "dist_right", "R_right_left", "t_right_left",
+                                         "rect_left", "rect_right", "P_left", "P_right")}
+    at = np.zeros((2, 2))
+    assert stereo.StereoCalibration(**fields, ray_sigma=[0.4, 0.9], ray_sigma_at=at).status \
+        == Status.OK
+    status = stereo.StereoCalibration(**fields, ray_sigma=[0.4, 1.2], ray_sigma_at=at).status
+    assert status == Status.VIEW_UNDETERMINED and status.dtype == np.int32
 
 
 def test_chessboard_object_points_and_parse():

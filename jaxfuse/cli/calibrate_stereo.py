@@ -57,6 +57,7 @@ def _expand(pattern: str, side: str) -> list[str]:
 
 
 def run(args) -> int:
+    from jaxfuse import Status
     from jaxfuse.stereo import (RAY_SIGMA_WARNING, Chessboard, calibrate_stereo,
                                 detect_chessboard_pairs, save_ros_camera_info,
                                 save_stereo_calibration)
@@ -93,7 +94,8 @@ def run(args) -> int:
     print(f"baseline {calib.baseline:.4f} m ({calib.baseline / board.square:.3f} squares), "
           f"rectified focal {calib.focal:.1f} px")
     print(f"rectified views determined to {calib.ray_sigma[0]:.2f} px (left), "
-          f"{calib.ray_sigma[1]:.2f} px (right): the largest 1-sigma error of a pixel's ray")
+          f"{calib.ray_sigma[1]:.2f} px (right): the largest 1-sigma error of a pixel's ray "
+          f"(status {Status.name(calib.status)})")
     for side, sigma, (u, v) in zip(("left", "right"), calib.ray_sigma, calib.ray_sigma_at):
         if sigma > RAY_SIGMA_WARNING:
             print(f"warning: the {side} camera's rectified view is determined only to "

@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .._status import Status
 from ._disparity import to_grey
 
 __all__ = ["RAY_SIGMA_WARNING", "Chessboard", "PairDetection", "RectificationMaps",
@@ -39,6 +40,12 @@ _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3
 # many gradient samples, small enough never to reach a neighbouring corner.
 _SUBPIX_FRACTION = 0.3
 _SUBPIX_LIMITS = (2, 11)
+
+RAY_SIGMA_WARNING = 1.0
+"""Pixels: a rectified view determined worse than this somewhere (``ray_sigma``) makes
+the calibration's ``status`` ``VIEW_UNDETERMINED`` and ``jaxfuse calibrate-stereo`` warn.
+Block matching compares rows of the two rectified images, so an error of a pixel or more
+there misaligns them."""
 
 
 @dataclass(frozen=True)
@@ -284,6 +291,14 @@ class StereoCalibration:
                 object.__setattr__(self, name, value)
 
     @property
+    def status(self) -> np.int32:
+        """int32 :class:`~jaxfuse.Status`: ``VIEW_UNDETERMINED`` when ``ray_sigma`` exceeds
+        :data:`RAY_SIGMA_WARNING` for either camera, else ``OK`` (also when unknown)."""
+        undetermined = self.ray_sigma is not None and bool(
+            np.any(self.ray_sigma > RAY_SIGMA_WARNING))
+        return np.int32(Status.VIEW_UNDETERMINED if undetermined else Status.OK)
+
+    @property
     def focal(self) -> float:
         """Rectified focal length (pixels), the ``focal`` of ``disparity_to_depth``."""
         return float(self.P_left[0, 0])
@@ -337,12 +352,6 @@ def _too_few_message(detections, usable: int, min_pairs: int) -> str:
     return (f"only {usable} of {len(detections)} image pairs show the board in both images, "
             f"need at least {min_pairs}" + (f" (rejected: {summary})" if summary else "")
             + "; check the board size (inner corners, e.g. 9x6) and add more views")
-
-
-RAY_SIGMA_WARNING = 1.0
-"""Pixels: a rectified view determined worse than this somewhere (``ray_sigma``) gets a
-warning from ``jaxfuse calibrate-stereo``. Block matching compares rows of the two
-rectified images, so an error of a pixel or more there misaligns them."""
 
 
 def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
