@@ -60,6 +60,26 @@ def test_pair_is_corrected(rig_files, tmp_path):
     assert after < 0.3 * before  # the +1 px offset is mostly removed (0.46 -> 0.05 m)
 
 
+def test_undetermined_calibration_file_warns(rig_files, tmp_path, capsys):
+    """A calibration whose views left part of a rectified view undetermined (its file
+    says so) still corrects, with a warning naming the camera and where."""
+    d, _ = rig_files
+    calib = stereo.load_stereo_calibration(d / "calib.yaml")
+    fields = {k: getattr(calib, k) for k in ("image_size", "K_left", "dist_left", "K_right",
+                                             "dist_right", "R_right_left", "t_right_left",
+                                             "rect_left", "rect_right", "P_left", "P_right")}
+    shaky = stereo.StereoCalibration(**fields, ray_sigma=[0.5, 3.25],
+                                     ray_sigma_at=[[10.0, 12.0], [300.0, 7.0]])
+    stereo.save_stereo_calibration(tmp_path / "shaky.yaml", shaky)
+    out = tmp_path / "pair.npz"
+    assert main(_argv(d, out, **{"--stereo-calib": tmp_path / "shaky.yaml"})) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "right rectified view is determined only to 3.25 px" in err
+    assert "(300, 7)" in err and out.exists()
+    assert main(_argv(d, tmp_path / "plain.npz")) == 0
+    assert "warning:" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("drop,message", [
     ("--scan", "needs --scan"),
     ("--lidar-to-camera", "needs --lidar-to-camera"),

@@ -384,6 +384,20 @@ def test_opencv_yaml_round_trip(tmp_path):
     assert fs.getNode("image_width").real() == 640
     fs.release()
     assert [p.name for p in tmp_path.iterdir()] == ["calib.yaml"]  # no temporary left
+    assert loaded.ray_sigma is None  # not known for this rig, not written
+
+
+def test_ray_sigma_survives_the_yaml_file(calib, tmp_path):
+    path = tmp_path / "calib.yaml"
+    stereo.save_stereo_calibration(path, calib)
+    loaded = stereo.load_stereo_calibration(path)
+    np.testing.assert_array_equal(loaded.ray_sigma, calib.ray_sigma)
+    np.testing.assert_array_equal(loaded.ray_sigma_at, calib.ray_sigma_at)
+    assert loaded.status == calib.status == Status.VIEW_UNDETERMINED
+    text = path.read_text()
+    path.write_text(text[:text.index("ray_sigma_at")])  # one of the two entries only
+    with pytest.raises(ValueError, match="missing 'ray_sigma_at'"):
+        stereo.load_stereo_calibration(path)
 
 
 def test_ros_camera_info_round_trip(tmp_path):

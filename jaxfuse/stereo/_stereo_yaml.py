@@ -6,7 +6,9 @@ OpenCV's ``stereo_calib`` sample, readable with ``cv2.FileStorage(path, READ)``:
 intrinsics ``3x3`` and distortion ``1x5``); ``R`` ``3x3``, ``T`` ``3x1`` (right camera
 from left: ``x_right = R x_left + T``); ``R1``, ``R2`` ``3x3``, ``P1``, ``P2`` ``3x4``,
 ``Q`` ``4x4`` (``cv2.stereoRectify``); ``rms_left``, ``rms_right``, ``rms_stereo``
-(pixels), and, for reading by eye, ``baseline`` and ``focal``.
+(pixels); ``ray_sigma`` ``1x2`` (pixels) and ``ray_sigma_at`` ``2x2`` when known (see
+:class:`~jaxfuse.stereo.StereoCalibration`), and, for reading by eye, ``baseline`` and
+``focal``.
 
 **ROS** (:func:`save_ros_camera_info`, one file per camera, the format of
 ``camera_calibration_parsers`` and ``camera_info_manager``): ``image_width``,
@@ -59,6 +61,9 @@ def save_stereo_calibration(path, calibration: StereoCalibration) -> None:
             for name in ("rms_left", "rms_right", "rms_stereo"):
                 if math.isfinite(getattr(c, name)):
                     storage.write(name, float(getattr(c, name)))
+            if c.ray_sigma is not None and c.ray_sigma_at is not None:
+                storage.write("ray_sigma", c.ray_sigma.reshape(1, 2))
+                storage.write("ray_sigma_at", c.ray_sigma_at)
             storage.write("baseline", c.baseline)
             storage.write("focal", c.focal)
         finally:
@@ -122,7 +127,20 @@ def load_stereo_calibration(path) -> StereoCalibration:
         R_right_left=matrix("R", (3, 3)), t_right_left=matrix("T", (3, 1)).reshape(3),
         rect_left=matrix("R1", (3, 3)), rect_right=matrix("R2", (3, 3)),
         P_left=matrix("P1", (3, 4)), P_right=matrix("P2", (3, 4)),
-        rms_left=rms("rms_left"), rms_right=rms("rms_right"), rms_stereo=rms("rms_stereo"))
+        rms_left=rms("rms_left"), rms_right=rms("rms_right"), rms_stereo=rms("rms_stereo"),
+        **_ray_sigma(entries, path))
+
+
+def _ray_sigma(entries: dict, path) -> dict:
+    """``ray_sigma``/``ray_sigma_at`` keyword arguments from the file's optional entries."""
+    if "ray_sigma" not in entries and "ray_sigma_at" not in entries:
+        return {}
+    sigma = as_matrix(_entry(entries, "ray_sigma", path), (1, 2), name="ray_sigma", where=path)
+    at = as_matrix(_entry(entries, "ray_sigma_at", path), (2, 2), name="ray_sigma_at",
+                   where=path)
+    if not (sigma >= 0).all():
+        raise ValueError(f"{path}: ray_sigma must be non-negative pixels, got {sigma.tolist()}")
+    return {"ray_sigma": sigma.reshape(2), "ray_sigma_at": at}
 
 
 def _ros_matrix(name: str, matrix: np.ndarray) -> str:
