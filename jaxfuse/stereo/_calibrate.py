@@ -433,7 +433,9 @@ def _intrinsics_covariance(objects, corners, K, dist, free) -> np.ndarray:
     normal = np.zeros((9, 9))
     sse, n_obs = 0.0, 0
     for obj, uv in zip(objects, corners):
-        _ok, rvec, tvec = cv2.solvePnP(obj, uv, K, dist)
+        ok, rvec, tvec = cv2.solvePnP(obj, uv, K, dist)
+        if not ok:  # a view whose pose cannot be refitted adds no information here
+            continue
         projected, jac = cv2.projectPoints(obj, rvec, tvec, K, dist)
         residual = (uv.reshape(-1, 2) - projected.reshape(-1, 2)).ravel()
         sse, n_obs = sse + float(residual @ residual), n_obs + residual.size
