@@ -431,18 +431,18 @@ def _intrinsics_covariance(objects, corners, K, dist, free) -> np.ndarray:
     normal matrix with each view's pose (refitted at ``K``, ``dist``) eliminated by
     its Schur complement, scaled by the residual variance per coordinate."""
     normal = np.zeros((9, 9))
-    sse, n_obs = 0.0, 0
+    sse, n_obs, n_views = 0.0, 0, 0
     for obj, uv in zip(objects, corners):
         ok, rvec, tvec = cv2.solvePnP(obj, uv, K, dist)
         if not ok:  # a view whose pose cannot be refitted adds no information here
             continue
         projected, jac = cv2.projectPoints(obj, rvec, tvec, K, dist)
         residual = (uv.reshape(-1, 2) - projected.reshape(-1, 2)).ravel()
-        sse, n_obs = sse + float(residual @ residual), n_obs + residual.size
+        sse, n_obs, n_views = sse + float(residual @ residual), n_obs + residual.size, n_views + 1
         J_pose, J_in = jac[:, :6], _intrinsic_jacobian(jac)
         cross = J_in.T @ J_pose
         normal += J_in.T @ J_in - cross @ np.linalg.solve(J_pose.T @ J_pose, cross.T)
-    dof = max(n_obs - int(free.sum()) - 6 * len(objects), 1)
+    dof = max(n_obs - int(free.sum()) - 6 * n_views, 1)
     cov = np.zeros((9, 9))
     cov[np.ix_(free, free)] = sse / dof * np.linalg.pinv(normal[np.ix_(free, free)])
     return cov
