@@ -195,6 +195,33 @@ def test_ray_sigma_says_where_the_views_leave_the_rectified_view_undetermined(de
     assert fixed.ray_sigma[0] < left / 2 and fixed.ray_sigma[1] < right
 
 
+def _desynchronised_set(board_dir, folder, pair=4, shift_px=4.0):
+    """The shared set with one right image moved down by ``shift_px`` (as if the board
+    moved between the two exposures): ``(left paths, right paths)``."""
+    lefts, rights = _pairs(board_dir)
+    image = cv2.imread(str(rights[pair]), cv2.IMREAD_GRAYSCALE)
+    moved = cv2.warpAffine(image, np.float32([[1, 0, 0], [0, 1, shift_px]]),
+                           image.shape[::-1], borderMode=cv2.BORDER_REPLICATE)
+    (folder / "left").mkdir()
+    (folder / "right").mkdir()
+    for i, (left, right) in enumerate(zip(lefts, rights)):
+        (folder / "left" / left.name).write_bytes(left.read_bytes())
+        if i == pair:
+            cv2.imwrite(str(folder / "right" / right.name), moved)
+        else:
+            (folder / "right" / right.name).write_bytes(right.read_bytes())
+    return _pairs(folder)
+
+
+def test_outlier_views_name_a_pair_whose_board_moved(board_dir, calib, tmp_path):
+    assert len(calib.outlier_views()) == 0  # the shared set: worst pair 1.6x the median
+    moved = stereo.calibrate_stereo(
+        stereo.detect_chessboard_pairs(*_desynchronised_set(board_dir, tmp_path), BOARD),
+        BOARD)
+    assert list(moved.outlier_views()) == [4]
+    assert moved.view_rms[4].max() > 1.0 > moved.view_rms[np.arange(13) != 4].max()
+
+
 def _synthetic_rig():
     K = np.array([[600.0, 0, 330], [0, 605.0, 235], [0, 0, 1]])
     dist = np.array([-0.2, 0.05, 0.001, -0.0005, 0.0])
@@ -531,10 +558,21 @@ def test_cli_calibrates_the_real_set(board_dir, calib, tmp_path, capsys):
     # the left camera's corners are undetermined: a warning naming where, file still written
     assert err.count("warning:") == 1 + (calib.ray_sigma[1] > stereo.RAY_SIGMA_WARNING)
     assert "warning: the left camera's rectified view is determined only to" in err
+    assert "may have moved" not in err
     _assert_same_rig(stereo.load_stereo_calibration(out_file), calib, atol=1e-12)
     _assert_same_rig(stereo.load_ros_camera_info(tmp_path / "ros" / "left.yaml",
                                                  tmp_path / "ros" / "right.yaml"),
                      calib, rms=False, atol=1e-9)
+
+
+def test_cli_warns_of_a_pair_whose_board_moved(board_dir, tmp_path, capsys):
+    lefts, rights = _desynchronised_set(board_dir, tmp_path)
+    out_file = tmp_path / "calib.yaml"
+    code, out, err = _cli(capsys, tmp_path / "left" / "*.jpg", tmp_path / "right" / "*.jpg",
+                          "--board", "9x6", "--square", "1", "--out", out_file)
+    assert code == 0 and out_file.exists()
+    lines = [line for line in err.splitlines() if "may have moved" in line]
+    assert len(lines) == 1 and f"pair {lefts[4].name} fits 1." in lines[0]
 
 
 def _assert_one_line_error(code, err, match, out_file):

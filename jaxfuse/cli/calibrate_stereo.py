@@ -14,6 +14,8 @@ import re
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from jaxfuse.cli import CLIError
 
 
@@ -91,6 +93,12 @@ def run(args) -> int:
     print(f"RMS reprojection error: left {calib.rms_left:.3f} px, right "
           f"{calib.rms_right:.3f} px, stereo {calib.rms_stereo:.3f} px "
           f"(worst pair {used[worst].left}: {calib.view_rms[worst].max():.3f} px)")
+    median = float(np.median(calib.view_rms.max(axis=1)))
+    for i in calib.outlier_views():
+        print(f"warning: pair {used[i].left} fits {calib.view_rms[i].max():.2f} px, "
+              f"{calib.view_rms[i].max() / median:.1f}x the median pair: its board may have "
+              f"moved between the two exposures or been misdetected; check it or leave it out",
+              file=sys.stderr)
     print(f"baseline {calib.baseline:.4f} m ({calib.baseline / board.square:.3f} squares), "
           f"rectified focal {calib.focal:.1f} px")
     print(f"rectified views determined to {calib.ray_sigma[0]:.2f} px (left), "

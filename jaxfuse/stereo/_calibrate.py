@@ -298,6 +298,16 @@ class StereoCalibration:
             np.any(self.ray_sigma > RAY_SIGMA_WARNING))
         return np.int32(Status.VIEW_UNDETERMINED if undetermined else Status.OK)
 
+    def outlier_views(self, factor: float = 3.0) -> np.ndarray:
+        """Indices (into the pairs used, in order) of the views whose stereo-fit RMS, the
+        worse of left and right, exceeds ``factor`` times the median view's: a board that
+        moved between the two exposures (unsynchronised cameras) or a corner found in
+        the wrong place. Empty when ``view_rms`` is unknown."""
+        if self.view_rms is None or len(self.view_rms) == 0:
+            return np.zeros(0, dtype=np.int64)
+        worst = self.view_rms.max(axis=1)
+        return np.flatnonzero(worst > factor * np.median(worst))
+
     @property
     def focal(self) -> float:
         """Rectified focal length (pixels), the ``focal`` of ``disparity_to_depth``."""
