@@ -11,8 +11,8 @@ that land on a valid stereo pixel. Cases: clean stereo, the right image shifted 
         [--json OUT.json]
 
 Several ``--scan-elevation`` values evaluate other rings as the planar scan, one table
-each (a check of generality on the one shared frame); ``--all-rings`` runs the robust
-method with every ring from +2° to -7.8° as the scan, one line per ring, and counts the
+each (a check of generality on the one shared frame); ``--all-rings`` runs both
+methods with every ring from +2° to -7.8° as the scan, one line per ring, and counts the
 rings where all targets are met (see :func:`meets_targets` and :func:`meets_range_targets`).
 ``--model`` swaps the robust method's error model (``affine-inverse-column`` default,
 ``affine-inverse``, ``offset``, ``quadratic``); ``--max-depth`` is the corrections'
@@ -167,7 +167,7 @@ def main(argv=None) -> int:
     p.add_argument("--frame", default="000000")
     p.add_argument("--scan-elevation", type=float, nargs="+", default=[0.0], metavar="DEG")
     p.add_argument("--all-rings", action="store_true",
-                   help="robust method with every ring of median elevation in "
+                   help="both methods with every ring of median elevation in "
                    f"[{ALL_RINGS[0]:g}, {ALL_RINGS[1]:+g}] deg as the scan: one line per ring "
                    "and the count of rings meeting the targets")
     p.add_argument("--model", choices=tuple(planar.ERROR_MODELS), default=None)
@@ -179,20 +179,22 @@ def main(argv=None) -> int:
     model_name = args.model or "affine-inverse-column"
     if args.all_rings:
         cases = case_inputs(args.root, args.frame)
-        fns = correctors(args.model, methods=("robust",), max_depth=args.max_depth)
+        fns = correctors(args.model, max_depth=args.max_depth)
         frame = load_kitti_frame(args.root, args.frame)
         ids, elevations = ring_elevations(frame.velodyne[:, :3], frame.rings)
         per_ring = [(int(r), float(e), evaluate(cases, fns, ring=int(r)))
                     for r, e in zip(ids, elevations) if ALL_RINGS[0] <= e <= ALL_RINGS[1]]
         everything = {str(r): rows for r, _, rows in per_ring}
-        print(f"frame {args.frame}, robust model {model_name}: corrected median / clean "
-              "stereo median per case; status per case (0 = OK)")
-        print(ring_table(per_ring))
-        n_pass = sum(meets_targets(rows) for _, _, rows in per_ring)
-        n_range = sum(meets_range_targets(rows) for _, _, rows in per_ring)
-        print(f"rings meeting all targets: {n_pass} of {len(per_ring)}; the range targets "
-              f"(mean <= stereo mean, <= 1 % lost, lost only beyond 60 m): {n_range} of "
-              f"{len(per_ring)}")
+        for method in ("robust", "paper"):
+            label = f"robust model {model_name}" if method == "robust" else "paper"
+            print(f"\nframe {args.frame}, {label}: corrected median / clean stereo median "
+                  "per case; status per case (0 = OK)")
+            print(ring_table(per_ring, method))
+            n_pass = sum(meets_targets(rows, method) for _, _, rows in per_ring)
+            n_range = sum(meets_range_targets(rows, method) for _, _, rows in per_ring)
+            print(f"{method}: rings meeting all targets: {n_pass} of {len(per_ring)}; the "
+                  f"range targets (mean <= stereo mean, <= 1 % lost, lost only beyond 60 m): "
+                  f"{n_range} of {len(per_ring)}")
     else:
         fns = correctors(args.model, max_depth=args.max_depth)
         for elevation in args.scan_elevation:
