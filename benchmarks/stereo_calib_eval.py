@@ -8,9 +8,9 @@ Three parts, each over every case it can build from the 13 shared pairs:
 1. **Thinned sets**: the full set, the k pairs nearest the image centre (k = 5, 7, 9) and
    ``--subsets`` random sets of 6 pairs, with the sixth-order term fitted and held
    (``fix_k3``). Per set: stereo RMS, ``ray_sigma`` (left, right) and the status.
-2. **Gauss-Newton against leave-one-out**: for the full set, the spread of where the
-   left camera's rays land (at ``ray_sigma_at`` and at the image centre) when each pair
-   is left out in turn (jackknife), against what ``ray_sigma``'s propagation predicts.
+2. **Jackknife against Gauss-Newton**: for the full set, ``ray_sigma`` (leave one view
+   out) against first-order propagation of each camera's fit covariance at the same
+   point, k3 fitted and held.
 3. **A pair whose board moved**: every pair in turn with its right image moved down by
    1, 2, 4 and 8 px; whether ``outlier_views`` names it (and only it).
 """
@@ -29,7 +29,6 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from jaxfuse import Status, stereo  # noqa: E402
-from jaxfuse.stereo._calibrate import _intrinsic_jacobian, _intrinsics_covariance  # noqa: E402
 
 BOARD = stereo.Chessboard(9, 6, square=1.0)
 
@@ -64,34 +63,45 @@ def thinned(detections, subsets: int, seed: int = 0) -> list[str]:
     return lines
 
 
-def jackknife(detections) -> list[str]:
-    """Leave-one-out spread of the left camera's ray positions against Gauss-Newton."""
-    n = len(detections)
-    calib = stereo.calibrate_stereo(detections, BOARD)
-    objects = [BOARD.object_points()] * n
-    corners = [d.corners_left.reshape(-1, 1, 2) for d in detections]
-    size = detections[0].image_size
-    points = np.array([calib.ray_sigma_at[0], [size[0] / 2, size[1] / 2]])
-    rays = cv2.undistortPoints(points.reshape(-1, 1, 2), calib.K_left, calib.dist_left)
-    rays = np.concatenate([rays.reshape(-1, 2), np.ones((len(points), 1))], axis=1)
-    landed = []
-    for i in range(n):
-        keep = [j for j in range(n) if j != i]
-        _, K, dist, *_ = cv2.calibrateCamera([objects[j] for j in keep],
-                                             [corners[j] for j in keep], size, None, None)
-        landed.append(cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2))
-    landed = np.array(landed)
-    spread = np.sqrt((n - 1) / n * ((landed - landed.mean(axis=0)) ** 2).sum(axis=(0, 2)))
-    free = np.ones(9, bool)
-    _, K, dist, *_ = cv2.calibrateCamera(objects, corners, size, None, None)
-    cov = _intrinsics_covariance(objects, corners, K, dist, free)
-    _, jac = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)
-    J = _intrinsic_jacobian(jac)
-    predicted = np.sqrt(np.einsum("ij,jk,ik->i", J, cov, J).reshape(-1, 2).sum(axis=1))
-    return [f"left camera, the left camera's own fit (all 13 pairs): at ray_sigma_at "
-            f"{points[0].round().tolist()} leave-one-out {spread[0]:.2f} px against Gauss-Newton "
-            f"{predicted[0]:.2f} px ({spread[0] / predicted[0]:.1f}x); at the image centre "
-            f"{spread[1]:.2f} against {predicted[1]:.2f} px ({spread[1] / predicted[1]:.1f}x)"]
+def _gauss_newton_sigma(objects, corners, K, dist, rays, free) -> np.ndarray:
+    """First-order propagation of one camera's intrinsic covariance (poses refitted and
+    eliminated, corner noise independent at the fit's RMS) to where ``rays`` land:
+    ``(N,)`` pixels. The reference the jackknife is compared with."""
+    normal, sse, n_obs = np.zeros((9, 9)), 0.0, 0
+    for obj, uv in zip(objects, corners):
+        _, rvec, tvec = cv2.solvePnP(obj, uv, K, dist)
+        projected, jac = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        residual = (uv.reshape(-1, 2) - projected.reshape(-1, 2)).ravel()
+        sse, n_obs = sse + float(residual @ residual), n_obs + residual.size
+        J_pose, J_in = jac[:, :6], jac[:, 6:15]
+        cross = J_in.T @ J_pose
+        normal += J_in.T @ J_in - cross @ np.linalg.solve(J_pose.T @ J_pose, cross.T)
+    cov = np.zeros((9, 9))
+    dof = n_obs - int(free.sum()) - 6 * len(objects)
+    cov[np.ix_(free, free)] = sse / dof * np.linalg.inv(normal[np.ix_(free, free)])
+    J = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[1][:, 6:15]
+    return np.sqrt(np.einsum("ij,jk,ik->i", J, cov, J).reshape(-1, 2).sum(axis=1))
+
+
+def propagation(detections) -> list[str]:
+    """``ray_sigma`` (jackknife) against Gauss-Newton at the same point, all 13 pairs."""
+    lines = ["| k3 | camera | ray_sigma (jackknife), px | Gauss-Newton there, px | ratio |",
+             "|---|---|---|---|---|"]
+    objects = [BOARD.object_points()] * len(detections)
+    for fix_k3 in (False, True):
+        calib = stereo.calibrate_stereo(detections, BOARD, fix_k3=fix_k3)
+        free = np.ones(9, bool)
+        free[8] = not fix_k3
+        for side, index in (("left", 0), ("right", 1)):
+            K, dist = getattr(calib, f"K_{side}"), getattr(calib, f"dist_{side}")
+            corners = [getattr(d, f"corners_{side}").reshape(-1, 1, 2) for d in detections]
+            ray = cv2.undistortPoints(calib.ray_sigma_at[index].reshape(1, 1, 2), K, dist)
+            ray = np.append(ray.reshape(2), 1.0)[None]
+            gn = float(_gauss_newton_sigma(objects, corners, K, dist, ray, free)[0])
+            jk = float(calib.ray_sigma[index])
+            lines.append(f"| {'held' if fix_k3 else 'fitted'} | {side} | {jk:.2f} | {gn:.2f} | "
+                         f"{jk / gn:.1f}x |")
+    return lines
 
 
 def moved_pairs(detections, rights, shifts=(1.0, 2.0, 4.0, 8.0)) -> list[str]:
@@ -136,7 +146,7 @@ def main(argv=None) -> int:
     detections = stereo.detect_chessboard_pairs(lefts, rights, BOARD)
     print("\n".join(thinned(detections, args.subsets)))
     print()
-    print("\n".join(jackknife(detections)))
+    print("\n".join(propagation(detections)))
     print()
     print("\n".join(moved_pairs(detections, rights)))
     return 0

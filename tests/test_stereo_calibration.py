@@ -180,10 +180,10 @@ def test_ray_sigma_says_where_the_views_leave_the_rectified_view_undetermined(de
     """The sample set's boards never reach the left image's corners: with the sixth-order
     term free, where a rectified pixel lands there is known to several pixels only; the
     same number from the five most central pairs is far worse, and holding k3 at 0
-    (which the views do not need: same RMS) brings it near a pixel."""
+    (which the views do not need: same RMS) brings it to a few pixels."""
     assert calib.ray_sigma.shape == (2,) and calib.ray_sigma_at.shape == (2, 2)
     left, right = calib.ray_sigma
-    assert left > 3 * stereo.RAY_SIGMA_WARNING and 0.5 < right < 2.0
+    assert left > 5 * stereo.RAY_SIGMA_WARNING and 1.0 < right < left / 2
     u, v = calib.ray_sigma_at[0]
     assert min(u, 640 - u) < 80 and min(v, 480 - v) < 80  # at a corner of the image
     central = stereo.calibrate_stereo(_central(detections, 5), BOARD)
@@ -192,7 +192,11 @@ def test_ray_sigma_says_where_the_views_leave_the_rectified_view_undetermined(de
     fixed = stereo.calibrate_stereo(detections, BOARD, fix_k3=True)
     assert fixed.dist_left[4] == fixed.dist_right[4] == 0.0
     assert fixed.rms_stereo == pytest.approx(calib.rms_stereo, rel=0.01)
-    assert fixed.ray_sigma[0] < left / 2 and fixed.ray_sigma[1] < right
+    assert fixed.ray_sigma.max() < left / 2
+    # too few views to leave one out and still fit a camera: the worst case, said so
+    few = stereo.calibrate_stereo(detections[:3], BOARD, min_pairs=3)
+    assert few.ray_sigma.min() > 3 * stereo.RAY_SIGMA_WARNING
+    assert few.status == Status.VIEW_UNDETERMINED
 
 
 def _desynchronised_set(board_dir, folder, pair=4, shift_px=4.0):
@@ -301,9 +305,10 @@ def _board_views(rng, targets, noise=0.2):
 
 
 def test_ray_sigma_predicts_the_error_of_a_known_rig():
-    """Against the true lens: the error at the point ``ray_sigma`` calls worst is of the
-    size it predicts (RMS ratio over seeds between 0.3 and 2), and boards spread over
-    the image determine the view far better than boards at its centre."""
+    """Against the true lens, with independent corner noise: the error at the point
+    ``ray_sigma`` calls worst is never much above what it predicts (RMS ratio over seeds
+    below 2; above 0.3 where the boards cover the view), and boards spread over the
+    image determine the view far better than boards at its centre."""
     K, dist, _, _ = _synthetic_rig()
     spread = [(u, v) for u in (200, 320, 440) for v in (150, 240, 330)]
     sigmas = {}
@@ -319,7 +324,9 @@ def test_ray_sigma_predicts_the_error_of_a_known_rig():
                                       dist)[0].reshape(2)
             ratios.append(np.linalg.norm(truth - [u, v]) / calib.ray_sigma[0])
             sigmas[name].append(calib.ray_sigma[0])
-        assert 0.3 < np.sqrt(np.mean(np.square(ratios))) < 2.0, (name, ratios)
+        rms = np.sqrt(np.mean(np.square(ratios)))
+        # never an underestimate; where the boards cover the view, close to the error
+        assert rms < 2.0 and (name == "centre" or rms > 0.3), (name, ratios)
     assert np.median(sigmas["centre"]) > 5 * np.median(sigmas["spread"])
 
 

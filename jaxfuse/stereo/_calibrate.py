@@ -236,8 +236,8 @@ class StereoCalibration:
       per used pair, left and right, from the stereo fit (None when unknown).
     - ``ray_sigma`` ``(2,)``: for the left and the right camera, the largest standard
       deviation (pixels) over the rectified view of where a rectified pixel's ray
-      lands in the raw image, from the covariance of the camera's intrinsics and
-      distortion given its views (see :func:`calibrate_stereo`); ``ray_sigma_at``
+      lands in the raw image, from how the camera's intrinsics and distortion move
+      when one view is left out (see :func:`calibrate_stereo`); ``ray_sigma_at``
       ``(2, 2)``: the raw pixel ``(u, v)`` where each is largest. Near the image
       centre it is the principal point's uncertainty; where no board was seen the
       distortion polynomial is extrapolated and it grows. None when unknown.
@@ -381,11 +381,11 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     rectified pixel is valid, 1 keeps every source pixel. Raises ``ValueError`` when
     fewer than ``min_pairs`` (at least 3) pairs are usable, naming the rejection reasons.
 
-    ``ray_sigma`` is first-order (Gauss-Newton) error propagation from each camera's own
-    views at the final intrinsics: every view's pose refitted and eliminated, corner
-    noise independent with the fit's residual RMS. Correlated corner errors make it
-    optimistic: leaving one view out at a time on OpenCV's sample set spreads the
-    positions at the image corners and centre two to three times as wide.
+    ``ray_sigma`` is a leave-one-view-out jackknife of each camera's own fit (the
+    camera refitted without each view in turn, from the full fit): where corner errors
+    are independent it matches first-order propagation of the fit's covariance, and where
+    neighbouring corners share their errors (real detections) it is larger (2.1-2.4x on
+    OpenCV's sample set, ``benchmarks/stereo_calib_eval.md``), as it should be.
     """
     used = [d for d in detections if d.ok]
     if len(used) < max(int(min_pairs), 3):
@@ -414,9 +414,7 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     except cv2.error as err:
         raise ValueError(f"OpenCV calibration failed ({err.err}); the views may be "
                          f"degenerate: tilt the board differently between views") from None
-    free = np.ones(9, bool)
-    free[8] = not fix_k3
-    sigma_at = [_ray_sigma(objects, corners, K, dist, rect, P1, size, free)
+    sigma_at = [_ray_sigma(objects, corners, K, dist, rect, P1, size, k3)
                 for corners, K, dist, rect in ((left, K_left, dist_left, R1),
                                                (right, K_right, dist_right, R2))]
     return StereoCalibration(
@@ -429,56 +427,44 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
         ray_sigma_at=np.array([at for _, at in sigma_at]))
 
 
-def _intrinsic_jacobian(jacobian: np.ndarray) -> np.ndarray:
-    """The ``(2N, 9)`` columns ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` of
-    ``cv2.projectPoints``' jacobian (its first six are the pose)."""
-    return jacobian[:, 6:15]
-
-
-def _intrinsics_covariance(objects, corners, K, dist, free) -> np.ndarray:
-    """``(9, 9)`` covariance of ``(fx, fy, cx, cy, k1, k2, p1, p2, k3)`` given one
-    camera's views (zero rows and columns for terms not ``free``): the Gauss-Newton
-    normal matrix with each view's pose (refitted at ``K``, ``dist``) eliminated by
-    its Schur complement, scaled by the residual variance per coordinate."""
-    normal = np.zeros((9, 9))
-    sse, n_obs, n_views = 0.0, 0, 0
-    for obj, uv in zip(objects, corners):
-        ok, rvec, tvec = cv2.solvePnP(obj, uv, K, dist)
-        if not ok:  # a view whose pose cannot be refitted adds no information here
-            continue
-        projected, jac = cv2.projectPoints(obj, rvec, tvec, K, dist)
-        residual = (uv.reshape(-1, 2) - projected.reshape(-1, 2)).ravel()
-        sse, n_obs, n_views = sse + float(residual @ residual), n_obs + residual.size, n_views + 1
-        J_pose, J_in = jac[:, :6], _intrinsic_jacobian(jac)
-        cross = J_in.T @ J_pose
-        normal += J_in.T @ J_in - cross @ np.linalg.solve(J_pose.T @ J_pose, cross.T)
-    dof = max(n_obs - int(free.sum()) - 6 * n_views, 1)
-    cov = np.zeros((9, 9))
-    cov[np.ix_(free, free)] = sse / dof * np.linalg.pinv(normal[np.ix_(free, free)])
-    return cov
-
-
-def _ray_sigma(objects, corners, K, dist, rect, P, size, free, grid=(17, 13)):
-    """Largest standard deviation (pixels) of where a rectified pixel's ray lands in
-    the raw image, over a ``grid`` of the rectified view that falls inside the raw
-    image, and the raw pixel ``(u, v)`` where it is largest."""
+def _ray_sigma(objects, corners, K, dist, rect, P, size, flags, grid=(17, 13)):
+    """Largest leave-one-view-out (jackknife) standard deviation, in pixels, of where a
+    rectified pixel's ray lands in the raw image, over a ``grid`` of the rectified view
+    that falls inside the raw image, and the raw pixel ``(u, v)`` where it is largest.
+    ``(inf, that pixel)`` when a camera refitted without one view fails (too few views
+    to tell)."""
     width, height = size
     u, v = np.meshgrid(np.linspace(0, width - 1, grid[0]), np.linspace(0, height - 1, grid[1]))
     K_rect = P[:, :3]
     rays = np.stack([(u.ravel() - K_rect[0, 2]) / K_rect[0, 0],
                      (v.ravel() - K_rect[1, 2]) / K_rect[1, 1], np.ones(u.size)], axis=1)
-    raw_rays = rays @ rect  # rect maps raw -> rectified, so x_raw = rect.T @ x_rect
-    pixels, jac = cv2.projectPoints(raw_rays[raw_rays[:, 2] > 0], np.zeros(3), np.zeros(3),
-                                    K, dist)
-    pixels = pixels.reshape(-1, 2)
-    J = _intrinsic_jacobian(jac)
-    cov = _intrinsics_covariance(objects, corners, K, dist, free)
-    sigma = np.sqrt(np.einsum("ij,jk,ik->i", J, cov, J).reshape(-1, 2).sum(axis=1))
+    rays = rays @ rect  # rect maps raw -> rectified, so x_raw = rect.T @ x_rect
+    rays = rays[rays[:, 2] > 0]
+    pixels = _land(rays, K, dist)
     inside = ((pixels >= 0) & (pixels <= [width - 1, height - 1])).all(axis=1)
     if not inside.any():
         return float("nan"), np.array([np.nan, np.nan])
+    n = len(objects)
+    landed = []
+    for i in range(n):
+        keep = [j for j in range(n) if j != i]
+        try:
+            _rms, K_i, dist_i, *_ = cv2.calibrateCamera(
+                [objects[j] for j in keep], [corners[j] for j in keep], size, K.copy(),
+                dist.copy(), flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS)
+        except cv2.error:
+            return float("inf"), pixels[int(np.argmax(inside))]
+        landed.append(_land(rays, K_i, dist_i))
+    landed = np.asarray(landed)
+    spread = landed - landed.mean(axis=0)
+    sigma = np.sqrt((n - 1) / n * np.einsum("vpk,vpk->p", spread, spread))
     worst = int(np.argmax(np.where(inside, sigma, -1.0)))
     return float(sigma[worst]), pixels[worst]
+
+
+def _land(rays: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` raw pixels of ``(N, 3)`` rays in the camera frame."""
+    return cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
 
 
 @dataclass(frozen=True, eq=False)
