@@ -1,5 +1,7 @@
 """``jaxfuse correct --stereo-calib``: a user's own rig, end to end on a simulated pair."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -65,11 +67,8 @@ def test_undetermined_calibration_file_warns(rig_files, tmp_path, capsys):
     says so) still corrects, with a warning naming the camera and where."""
     d, _ = rig_files
     calib = stereo.load_stereo_calibration(d / "calib.yaml")
-    fields = {k: getattr(calib, k) for k in ("image_size", "K_left", "dist_left", "K_right",
-                                             "dist_right", "R_right_left", "t_right_left",
-                                             "rect_left", "rect_right", "P_left", "P_right")}
-    shaky = stereo.StereoCalibration(**fields, ray_sigma=[0.5, 3.25],
-                                     ray_sigma_at=[[10.0, 12.0], [300.0, 7.0]])
+    shaky = dataclasses.replace(calib, ray_sigma=[0.5, 3.25],
+                                ray_sigma_at=[[10.0, 12.0], [300.0, 7.0]])
     stereo.save_stereo_calibration(tmp_path / "shaky.yaml", shaky)
     out = tmp_path / "pair.npz"
     assert main(_argv(d, out, **{"--stereo-calib": tmp_path / "shaky.yaml"})) == 0

@@ -1,5 +1,6 @@
 """Chessboard stereo calibration: real OpenCV chessboard set, synthetic rigs, files, CLI."""
 
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -333,14 +334,13 @@ def test_ray_sigma_predicts_the_error_of_a_known_rig():
 def test_status_follows_ray_sigma():
     c = _synthetic_calibration()  # built from matrices: ray_sigma unknown
     assert c.ray_sigma is None and c.status == Status.OK
-    fields = {k: getattr(c, k) for k in ("image_size", "K_left", "dist_left", "K_right",
-                                         "dist_right", "R_right_left", "t_right_left",
-                                         "rect_left", "rect_right", "P_left", "P_right")}
     at = np.zeros((2, 2))
-    assert stereo.StereoCalibration(**fields, ray_sigma=[0.4, 0.9], ray_sigma_at=at).status \
-        == Status.OK
-    status = stereo.StereoCalibration(**fields, ray_sigma=[0.4, 1.2], ray_sigma_at=at).status
-    assert status == Status.VIEW_UNDETERMINED and status.dtype == np.int32
+    within = dataclasses.replace(c, ray_sigma=[0.4, 0.9], ray_sigma_at=at)
+    assert within.status == Status.OK and within.undetermined_cameras() == []
+    beyond = dataclasses.replace(c, ray_sigma=[0.4, 1.2], ray_sigma_at=[[1, 2], [3, 4]])
+    assert beyond.status == Status.VIEW_UNDETERMINED and beyond.status.dtype == np.int32
+    [(side, sigma, where)] = beyond.undetermined_cameras()
+    assert (side, sigma, list(where)) == ("right", 1.2, [3, 4])
 
 
 def test_chessboard_object_points_and_parse():

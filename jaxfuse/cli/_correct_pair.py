@@ -20,7 +20,7 @@ _REQUIRED = ("left", "right", "scan", "lidar_to_camera")
 def run_correct_pair(args) -> int:
     import jax
 
-    from .. import Status, geometry, io, planar, stereo
+    from .. import geometry, io, planar, stereo
     from .._atomic import write_npz
 
     missing = [f"--{name.replace('_', '-')}" for name in _REQUIRED if getattr(args, name) is None]
@@ -31,12 +31,12 @@ def run_correct_pair(args) -> int:
     if args.out.suffix != ".npz":
         raise CLIError(f"--out must end in .npz for one pair, got {args.out}")
     calib = stereo.load_stereo_calibration(args.stereo_calib)
-    if calib.status == Status.VIEW_UNDETERMINED:
-        side = int(np.argmax(calib.ray_sigma))
-        print(f"warning: {args.stereo_calib}: the {('left', 'right')[side]} rectified view is "
-              f"determined only to {calib.ray_sigma[side]:.2f} px (1 sigma) near raw pixel "
-              f"({calib.ray_sigma_at[side][0]:.0f}, {calib.ray_sigma_at[side][1]:.0f}); "
-              f"depth there may be wrong", file=sys.stderr)
+    undetermined = calib.undetermined_cameras()
+    if undetermined:  # the worse camera
+        side, sigma, (u, v) = max(undetermined, key=lambda camera: camera[1])
+        print(f"warning: {args.stereo_calib}: the {side} rectified view is determined only "
+              f"to {sigma:.2f} px (1 sigma) near raw pixel ({u:.0f}, {v:.0f}); depth there "
+              f"may be wrong", file=sys.stderr)
     left, right = io.read_image(args.left), io.read_image(args.right)
     if left.shape[:2][::-1] != tuple(calib.image_size):
         raise CLIError(f"{args.left}: image is {left.shape[1]}x{left.shape[0]}, the calibration "

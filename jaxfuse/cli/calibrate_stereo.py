@@ -89,14 +89,14 @@ def run(args) -> int:
     print(f"{len(used)} of {len(detections)} pairs usable")
     calib = calibrate_stereo(detections, board, min_pairs=args.min_pairs, alpha=args.alpha,
                              fix_k3=args.fix_k3)
-    worst = int(calib.view_rms.max(axis=1).argmax())
+    view_rms = calib.view_rms.max(axis=1)  # each pair's worse camera
+    worst = int(view_rms.argmax())
     print(f"RMS reprojection error: left {calib.rms_left:.3f} px, right "
           f"{calib.rms_right:.3f} px, stereo {calib.rms_stereo:.3f} px "
-          f"(worst pair {used[worst].left}: {calib.view_rms[worst].max():.3f} px)")
-    median = float(np.median(calib.view_rms.max(axis=1)))
+          f"(worst pair {used[worst].left}: {view_rms[worst]:.3f} px)")
     for i in calib.outlier_views():
-        print(f"warning: pair {used[i].left} fits {calib.view_rms[i].max():.2f} px, "
-              f"{calib.view_rms[i].max() / median:.1f}x the median pair: its board may have "
+        print(f"warning: pair {used[i].left} fits {view_rms[i]:.2f} px, "
+              f"{view_rms[i] / np.median(view_rms):.1f}x the median pair: its board may have "
               f"moved between the two exposures or been misdetected; check it or leave it out",
               file=sys.stderr)
     print(f"baseline {calib.baseline:.4f} m ({calib.baseline / board.square:.3f} squares), "
@@ -104,13 +104,12 @@ def run(args) -> int:
     print(f"rectified views determined to {calib.ray_sigma[0]:.2f} px (left), "
           f"{calib.ray_sigma[1]:.2f} px (right): the largest 1-sigma error of a pixel's ray "
           f"(status {Status.name(calib.status)})")
-    for side, sigma, (u, v) in zip(("left", "right"), calib.ray_sigma, calib.ray_sigma_at):
-        if sigma > RAY_SIGMA_WARNING:
-            print(f"warning: the {side} camera's rectified view is determined only to "
-                  f"{sigma:.2f} px (1 sigma) near raw pixel ({u:.0f}, {v:.0f}), more than "
-                  f"{RAY_SIGMA_WARNING:g} px: add views with the board there"
-                  + ("" if args.fix_k3 else ", or --fix-k3 for a lens of mild distortion"),
-                  file=sys.stderr)
+    for side, sigma, (u, v) in calib.undetermined_cameras():
+        print(f"warning: the {side} camera's rectified view is determined only to "
+              f"{sigma:.2f} px (1 sigma) near raw pixel ({u:.0f}, {v:.0f}), more than "
+              f"{RAY_SIGMA_WARNING:g} px: add views with the board there"
+              + ("" if args.fix_k3 else ", or --fix-k3 for a lens of mild distortion"),
+              file=sys.stderr)
     save_stereo_calibration(args.out, calib)
     print(f"wrote {args.out}")
     if args.ros_out is not None:

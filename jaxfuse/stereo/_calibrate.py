@@ -290,12 +290,21 @@ class StereoCalibration:
                     raise ValueError(f"{name} must have shape {shape}, got {value.shape}")
                 object.__setattr__(self, name, value)
 
+    def undetermined_cameras(self) -> list[tuple[str, float, np.ndarray]]:
+        """``(side, ray_sigma, ray_sigma_at)`` of each camera (``"left"``, ``"right"``)
+        whose rectified view is determined worse than :data:`RAY_SIGMA_WARNING` pixels
+        somewhere; empty when both are within it or ``ray_sigma`` is unknown."""
+        if self.ray_sigma is None:
+            return []
+        return [(side, float(sigma), at) for side, sigma, at
+                in zip(("left", "right"), self.ray_sigma, self.ray_sigma_at)
+                if sigma > RAY_SIGMA_WARNING]
+
     @property
     def status(self) -> np.int32:
         """int32 :class:`~jaxfuse.Status`: ``VIEW_UNDETERMINED`` when ``ray_sigma`` exceeds
         :data:`RAY_SIGMA_WARNING` for either camera, else ``OK`` (also when unknown)."""
-        undetermined = self.ray_sigma is not None and bool(
-            np.any(self.ray_sigma > RAY_SIGMA_WARNING))
+        undetermined = bool(self.undetermined_cameras())
         return np.int32(Status.VIEW_UNDETERMINED if undetermined else Status.OK)
 
     def outlier_views(self, factor: float = 3.0) -> np.ndarray:

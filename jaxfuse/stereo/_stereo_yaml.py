@@ -128,10 +128,10 @@ def load_stereo_calibration(path) -> StereoCalibration:
         rect_left=matrix("R1", (3, 3)), rect_right=matrix("R2", (3, 3)),
         P_left=matrix("P1", (3, 4)), P_right=matrix("P2", (3, 4)),
         rms_left=rms("rms_left"), rms_right=rms("rms_right"), rms_stereo=rms("rms_stereo"),
-        **_ray_sigma(entries, path))
+        **_ray_sigma_entries(entries, path))
 
 
-def _ray_sigma(entries: dict, path) -> dict:
+def _ray_sigma_entries(entries: dict, path) -> dict:
     """``ray_sigma``/``ray_sigma_at`` keyword arguments from the file's optional entries."""
     if "ray_sigma" not in entries and "ray_sigma_at" not in entries:
         return {}
