@@ -244,23 +244,32 @@ def fit(camera_depth, lidar_depth, mask, *, column=None, model="affine_inverse",
     return a, status, s_final
 
 
-def apply(depth, coeffs, *, model="affine_inverse", cam=None, max_depth=1000.0):
+def far_depth(camera_depth, mask, quantile=0.95):
+    """The guarded fit's ``far_depth``: the lower ``quantile`` of the pairs' stereo depths."""
+    m = mask & np.isfinite(camera_depth) & (camera_depth > 0)
+    return float(np.quantile(camera_depth[m], quantile, method="lower")) if m.any() else np.inf
+
+
+def apply(depth, coeffs, *, model="affine_inverse", cam=None, max_depth=1000.0,
+          far_depth=np.inf):
     """Correct the whole (H, W) map; ``cam`` (fx, fy, cx, cy) for the column model.
     Pixels the correction puts at or beyond ``max_depth`` (inverse depth at most
-    ``1/max_depth``, or a quadratic depth not positive) come back NaN."""
+    ``1/max_depth``, or a quadratic depth not positive) come back NaN. Beyond
+    ``far_depth`` an inverse-depth model's shift shrinks in proportion to 1/D."""
     valid = np.isfinite(depth) & (depth > 0)
     d = np.where(valid, depth, 1.0)
+    taper = np.minimum(d, far_depth) / d  # 1 up to far_depth, then far_depth / D
     with np.errstate(divide="ignore"):
         if model == "quadratic":
             z = coeffs[0] * d * d + coeffs[1] * d + coeffs[2]
             inv = np.where(z > 0, 1.0 / np.where(z > 0, z, 1.0), -1.0)
         elif model == "affine_inverse":
-            inv = coeffs[0] / d + coeffs[1]
+            inv = coeffs[0] / d + coeffs[1] * taper
         elif model == "affine_inverse_column":
             x = (np.arange(depth.shape[1]) - cam[2]) / cam[0]
-            inv = coeffs[0] / d + coeffs[1] + coeffs[2] * x * x
+            inv = coeffs[0] / d + (coeffs[1] + coeffs[2] * x * x) * taper
         else:
-            inv = 1.0 / d + coeffs[0]
+            inv = 1.0 / d + coeffs[0] * taper
     ok = valid & (inv > 1.0 / max_depth)
     return np.where(ok, 1.0 / np.where(ok, inv, 1.0), np.nan)
 
@@ -272,12 +281,13 @@ def correct_depth(depth, cam, points, valid, *, method="robust", max_depth=1000.
         column = points[:, 0] / np.where(points[:, 2] > 0.05, points[:, 2], 1.0)
         model = "affine_inverse_column"
         coeffs, status, _ = fit(d, z, matched, column=column, model=model)
+        far = far_depth(d, matched & np.isfinite(z) & (z > 0) & np.isfinite(column))
     else:
         cx, cz, matched = window_match(depth, cam, points, valid)
         cx, cz, filled = fill_missing(points[:, 0], points[:, 2], cx, cz, matched, valid)
         coeffs, status, _ = fit(cz, points[:, 2], matched | filled, model="quadratic",
                                 loss="l2", iterations=1, min_pairs=3, fallback=False)
-        model = "quadratic"
-    out = apply(depth, coeffs, model=model, cam=cam, max_depth=max_depth) \
+        model, far = "quadratic", np.inf
+    out = apply(depth, coeffs, model=model, cam=cam, max_depth=max_depth, far_depth=far) \
         if status in (0, 3, 4, 5) else depth.copy()
     return out, coeffs, status

@@ -1,6 +1,8 @@
 """jaxfuse.planar kernels against the numpy reference, under jit and vmap, with
 gradients, degenerate cases and bad input (small synthetic scenes: fast)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,6 +20,7 @@ CAM_TUPLE = (80.0, 80.0, 47.5, 31.5)
 
 
 _correct = jax.jit(P.correct_depth, static_argnames=("method",))
+_plain = jax.jit(functools.partial(P.correct_depth, fallback=False))  # robust, unguarded
 _fit = jax.jit(P.fit_depth_error, static_argnames=("model", "loss", "iterations", "min_pairs",
                                                   "fallback"))
 
@@ -520,7 +523,10 @@ class TestCorrectDepth:
 class TestBeyondRange:
     """Pixels a correction puts beyond range come back invalid (NaN), counted, never as
     a sentinel depth: a +0.5 px disparity error (beta = -0.5/f·B) puts everything the
-    stereo saw at disparity <= 0.5 px, far background and sky, at or beyond infinity."""
+    stereo saw at disparity <= 0.5 px, far background and sky, at or beyond infinity
+    when the fit is extrapolated there (the paper's quadratic, or a plain fit); the
+    guarded fit gives pixels deeper than its pairs the relative correction it has at the
+    pairs' far end (``far_depth``), so they stay finite."""
 
     def _far_scene(self):
         truth, stereo, scan = scene(disparity_offset=0.5, fb=40.0)
@@ -530,10 +536,13 @@ class TestBeyondRange:
         stereo[8:10] = 70.0  # 0.57 px: Z = 560 m
         return truth, stereo, scan
 
-    @pytest.mark.parametrize("method", ["robust", "paper"])
-    def test_far_pixels_come_back_invalid_and_counted(self, method):
+    def _args(self):
         _, stereo, scan = self._far_scene()
-        args = (jnp.asarray(stereo), CAM, jnp.asarray(scan), jnp.ones(len(scan), bool))
+        return stereo, (jnp.asarray(stereo), CAM, jnp.asarray(scan), jnp.ones(len(scan), bool))
+
+    @pytest.mark.parametrize("method", ["robust", "paper"])
+    def test_far_pixels_match_numpy_and_no_sentinel(self, method):
+        stereo, args = self._args()
         res = _correct(*args, method=method)
         depth = np.asarray(res.depth)
         assert P.Status.corrects(res.model.status)
@@ -542,15 +551,43 @@ class TestBeyondRange:
         # no sentinel: every value that comes back is a depth below max_depth
         assert np.nanmax(depth) < P.DEFAULT_MAX_DEPTH
         out, _, _ = ref.correct_depth(stereo.astype(np.float64), CAM_TUPLE,
-                                      scan.astype(np.float64), np.ones(len(scan), bool),
+                                      np.asarray(args[2], np.float64), np.ones(len(args[2]), bool),
                                       method=method)
         np.testing.assert_array_equal(np.isnan(depth), np.isnan(out))
-        if method == "robust":  # the fit removes the offset: rows 0-7 go beyond 1000 m
-            assert lost[:8].all() and not lost[8:].any()
-            tight = _correct(*args, max_depth=300.0)
-            assert not np.isfinite(np.asarray(tight.depth)[8:10]).any()
-            assert int(tight.beyond_range) == 10 * W
-            assert np.nanmax(np.asarray(tight.depth)) < 300.0
+        np.testing.assert_allclose(depth, out, rtol=5e-3)
+
+    def test_guarded_fit_is_not_extrapolated_beyond_its_pairs(self):
+        stereo, args = self._args()
+        res = _correct(*args)
+        m = res.model
+        paired = np.asarray(res.matches.paired)
+        far = np.quantile(np.asarray(res.matches.camera_depth)[paired], 0.95, method="lower")
+        assert float(m.far_depth) == pytest.approx(far) and 5.0 < far < 12.0
+        alpha, beta, gamma = np.asarray(m.coeffs)
+        assert beta == pytest.approx(-0.5 / 40.0, rel=0.1)  # the injected offset
+        x = (np.arange(W) - CAM.cx) / CAM.fx
+        relative = alpha + (beta + gamma * x * x) * far  # D / Z beyond far_depth
+        depth = np.asarray(res.depth)
+        np.testing.assert_allclose(depth[:6], 100.0 / relative[None, :].repeat(6, 0), rtol=1e-4)
+        np.testing.assert_allclose(depth[8:10], 70.0 / relative[None, :].repeat(2, 0), rtol=1e-4)
+        assert int(res.beyond_range) == 0
+        tight = _correct(*args, max_depth=100.0)  # the sky now lands beyond 100 m
+        lost = np.isfinite(stereo) & ~np.isfinite(np.asarray(tight.depth))
+        assert lost[:6].all() and not lost[8:].any()
+        assert int(tight.beyond_range) == int(lost.sum())
+        assert np.nanmax(np.asarray(tight.depth)) < 100.0
+
+    def test_plain_fit_extrapolated_goes_beyond_range(self):
+        stereo, args = self._args()
+        res = _plain(*args)
+        assert np.isinf(float(res.model.far_depth))
+        lost = np.isfinite(stereo) & ~np.isfinite(np.asarray(res.depth))
+        assert lost[:8].all() and not lost[8:].any()  # 1/Z <= 1/1000 for rows 0-7
+        assert int(res.beyond_range) == 8 * W
+        tight = _plain(*args, max_depth=300.0)
+        assert not np.isfinite(np.asarray(tight.depth)[8:10]).any()
+        assert int(tight.beyond_range) == 10 * W
+        assert np.nanmax(np.asarray(tight.depth)) < 300.0
 
     def test_sequence_counts_per_frame_and_pooled(self):
         _, stereo, scan = self._far_scene()
@@ -558,8 +595,11 @@ class TestBeyondRange:
         scans = jnp.asarray(np.stack([scan, scan]))
         valid = jnp.ones(scans.shape[:2], bool)
         for pooled in (False, True):
-            seq = P.correct_sequence(depth, CAM, scans, valid, pooled=pooled)
+            seq = P.correct_sequence(depth, CAM, scans, valid, pooled=pooled, fallback=False)
             np.testing.assert_array_equal(np.asarray(seq.beyond_range), [8 * W, 8 * W])
+            guarded = P.correct_sequence(depth, CAM, scans, valid, pooled=pooled,
+                                         max_depth=100.0)
+            np.testing.assert_array_equal(np.asarray(guarded.beyond_range), [6 * W, 6 * W])
 
     def test_the_model_alone_and_bad_max_depth(self):
         fit = P.DepthCorrection(P.AffineInverseDepth(), jnp.array([1.0, -0.0125]),

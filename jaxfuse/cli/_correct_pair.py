@@ -60,6 +60,7 @@ def run_correct_pair(args) -> int:
           file=sys.stderr)
     write_npz(args.out, compress=args.compress, frames=np.array([0]), depth_stereo=depth[None],
               depth=np.asarray(res.depth, dtype=np.float32)[None], coeffs=coeffs[None],
+              far_depth=np.array([float(res.model.far_depth)]),
               status=np.array([int(res.model.status)]),
               beyond_range=np.array([int(res.beyond_range)]), method=np.array(args.method))
     print(f"wrote {args.out}", file=sys.stderr)

@@ -37,8 +37,8 @@ def correct_kernel(*, canvas: tuple[int, int], method: str, model, max_depth: fl
                                cy=intrinsics[3], width=width, height=height)
         res = correct_depth(depth, camera, scan, valid, method=method, model=model,
                             max_depth=max_depth)
-        return res.depth, res.model.coeffs, res.model.status, res.model.n_pairs, \
-            res.beyond_range
+        return res.depth, res.model.coeffs, res.model.far_depth, res.model.status, \
+            res.model.n_pairs, res.beyond_range
 
     return kernel
 
@@ -109,11 +109,11 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         valid = pad_points(valids, capacity=scan_capacity, overflow="truncate").values
         steps = run.steps(np.stack(depth), np.stack(intrinsics), scan.values, scan.mask & valid)
         outputs = [frame for step in steps for frame in zip(*step)]  # one tuple per frame
-        beyond.extend(int(out[4]) for out in outputs)
-        return [{"depth": d[:h, :w], "coeffs": coeffs, "status": status, "n_pairs": n_pairs,
-                 "beyond_range": n_beyond, "scan": np.array(note),
+        beyond.extend(int(out[-1]) for out in outputs)
+        return [{"depth": d[:h, :w], "coeffs": coeffs, "far_depth": far, "status": status,
+                 "n_pairs": n_pairs, "beyond_range": n_beyond, "scan": np.array(note),
                  "scan_dropped": np.int64(dropped), "method": np.array(args.method)}
-                for (d, coeffs, status, n_pairs, n_beyond), (h, w), note, dropped
+                for (d, coeffs, far, status, n_pairs, n_beyond), (h, w), note, dropped
                 in zip(outputs, sizes, notes, scan.dropped)]
 
     config = {"command": "correct", "input": str(Path(args.root).resolve()),

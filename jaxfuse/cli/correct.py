@@ -86,7 +86,7 @@ def run(args) -> int:
     fn = jax.jit(lambda d, cam, s, v: planar.correct_depth(d, cam, s, v, method=args.method,
                                                            model=model,
                                                            max_depth=args.max_depth))
-    frames, stereo, corrected, coeffs, status, beyond = [], [], [], [], [], []
+    frames, stereo, corrected, coeffs, far, status, beyond = [], [], [], [], [], [], []
     for i, fid in enumerate(args.frame, 1):
         inp = kitti_planar_inputs(args.root, fid, scan_elevation=args.scan_elevation)
         h, w = inp.depth.shape
@@ -98,6 +98,7 @@ def run(args) -> int:
         stereo.append(inp.depth)
         corrected.append(np.asarray(res.depth, dtype=np.float32))
         coeffs.append(np.asarray(res.model.coeffs, dtype=np.float64))
+        far.append(float(res.model.far_depth))
         status.append(int(res.model.status))
         beyond.append(int(res.beyond_range))
         print(f"[{i}/{len(args.frame)}] frame {inp.frame_id}: ring {inp.ring}, "
@@ -106,7 +107,7 @@ def run(args) -> int:
               f"{args.max_depth:g} m (NaN)", file=sys.stderr)
     write_npz(args.out, compress=args.compress, frames=np.array(frames),
               depth_stereo=np.stack(stereo), depth=np.stack(corrected),
-              coeffs=np.stack(coeffs), status=np.array(status),
+              coeffs=np.stack(coeffs), far_depth=np.array(far), status=np.array(status),
               beyond_range=np.array(beyond), method=np.array(args.method))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0

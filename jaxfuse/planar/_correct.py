@@ -97,7 +97,9 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
         depth where they project (not at stereo depth edges), Cauchy-weighted fit of
         ``1/Z = α/D + β + γ·x²`` (:class:`AffineInverseDepthColumn`, ``x`` the
         normalized image column), guarded: ``α`` or ``γ`` the pairs determine poorly
-        is fixed, a fit no better than "no correction" is not applied.
+        is fixed, a fit no better than "no correction" is not applied, and pixels
+        deeper than the pairs (``result.model.far_depth``) get the relative correction
+        at the pairs' far end instead of an extrapolated one.
         ``"paper"``: slice + x-window matching + fill-in + least-squares quadratic.
     plane: the scan plane (used by the window matcher), default fitted to the scan.
     matcher, model, loss, iterations, min_pairs, fallback: override the method's parts

@@ -81,9 +81,10 @@ class QuadraticDepth(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH, far_depth=None):
         """Corrected depth of positive depths ``d`` (any shape); NaN where the
-        quadratic is not positive or at least ``max_depth`` (metres)."""
+        quadratic is not positive or at least ``max_depth`` (metres). ``far_depth`` is
+        not used: the quadratic is applied as fitted, everywhere."""
         z = (coeffs[0] * d + coeffs[1]) * d + coeffs[2]
         return jnp.where((z > 0) & (z < max_depth), z, jnp.nan)
 
@@ -136,10 +137,12 @@ class AffineInverseDepth(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH, far_depth=None):
         """Corrected depth of positive depths ``d``; NaN where the corrected inverse
-        depth is at most ``1/max_depth``."""
-        return _from_denominator(d, coeffs[0] + coeffs[1] * d, max_depth)
+        depth is at most ``1/max_depth``. Beyond ``far_depth`` (metres, None: nowhere)
+        the correction is the relative one at ``far_depth``: ``β`` enters as
+        ``β·min(D, far_depth)/D``, so the inverse-depth shift tapers to 0 at infinity."""
+        return _from_denominator(d, coeffs[0] + coeffs[1] * _upto(d, far_depth), max_depth)
 
 
 class AffineInverseDepthColumn(eqx.Module):
@@ -193,9 +196,10 @@ class AffineInverseDepthColumn(eqx.Module):
     def base(self, d):
         return jnp.zeros_like(d)
 
-    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH, far_depth=None):
         """As :meth:`AffineInverseDepth.predict`; ``x`` is broadcast, e.g. ``(W,)``."""
-        return _from_denominator(d, coeffs[0] + (coeffs[1] + coeffs[2] * x * x) * d, max_depth)
+        return _from_denominator(d, coeffs[0] + (coeffs[1] + coeffs[2] * x * x)
+                                 * _upto(d, far_depth), max_depth)
 
 
 class InverseDepthOffset(eqx.Module):
@@ -230,9 +234,9 @@ class InverseDepthOffset(eqx.Module):
     def base(self, d):
         return 1.0 / d
 
-    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH):
+    def predict(self, coeffs, d, x=None, *, max_depth=DEFAULT_MAX_DEPTH, far_depth=None):
         """As :meth:`AffineInverseDepth.predict`."""
-        return _from_denominator(d, 1.0 + coeffs[0] * d, max_depth)
+        return _from_denominator(d, 1.0 + coeffs[0] * _upto(d, far_depth), max_depth)
 
 
 ERROR_MODELS = {"affine-inverse-column": AffineInverseDepthColumn,
@@ -251,6 +255,11 @@ def error_model(name: str | None):
         raise ValueError(f"unknown error model {name!r}; choose one of "
                          f"{', '.join(ERROR_MODELS)}")
     return ERROR_MODELS[name]()
+
+
+def _upto(d, far_depth):
+    """``d`` capped at ``far_depth`` (None: not capped)."""
+    return d if far_depth is None else jnp.minimum(d, far_depth)
 
 
 def _from_denominator(d, den, max_depth):
@@ -311,6 +320,10 @@ class DepthCorrection(eqx.Module):
     residual_scale: robust scale (1.4826·median |residual|) in the model's target
         units: metres for ``QuadraticDepth``, 1/m for ``AffineInverseDepth``.
     status: int32, a :class:`Status` value.
+    far_depth: metres; beyond it an inverse-depth model applies the relative correction
+        it has at ``far_depth`` (see :meth:`AffineInverseDepth.predict`): the 95th
+        percentile of the pairs' stereo depths in the guarded fit, so the correction is
+        not extrapolated past what the pairs saw; ``inf`` (never) in the plain fit.
     """
 
     form: eqx.Module
@@ -319,6 +332,7 @@ class DepthCorrection(eqx.Module):
     n_inliers: jax.Array
     residual_scale: jax.Array
     status: jax.Array
+    far_depth: jax.Array = float("inf")
 
     def __call__(self, depth: jax.Array, *, camera=None, column=None,
                  max_depth: float = None) -> jax.Array:
@@ -465,7 +479,11 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         (``SCALE_FIXED``, ``COLUMN_DROPPED``, ``OFFSET_ONLY``); and when the fitted
         model's robust loss on the pairs, plus one per free coefficient (as AIC), is
         not below that of "no correction", identity with ``Status.NO_GAIN``.
-        False: the plain fit (the paper's).
+        Also, beyond the 95th percentile of the pairs' stereo depths the guarded
+        correction is not extrapolated: it applies the relative correction it has there
+        (``DepthCorrection.far_depth``), so a fit to a narrow band of depths cannot
+        move far pixels by more than it moves the farthest pairs.
+        False: the plain fit (the paper's), applied as fitted at every depth.
 
     One set of pairs; pool frames by flattening their pairs, or ``jax.vmap`` per frame.
     """
@@ -516,8 +534,16 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     n_inliers = jnp.sum(mask & (jnp.abs(r) <= 3.0 * s)).astype(jnp.int32)
     packed = _computed_once(jnp.concatenate([coeffs, status.astype(coeffs.dtype)[None]]))
     coeffs, status = packed[:-1], packed[-1].astype(jnp.int32)
+    far_depth = _far_depth(d, mask, n) if fallback else jnp.asarray(jnp.inf, d.dtype)
     return DepthCorrection(model, coeffs, n.astype(jnp.int32), n_inliers,
-                           jnp.where(n > 0, s, 0.0), status)
+                           jnp.where(n > 0, s, 0.0), status, far_depth)
+
+
+def _far_depth(d, mask, n, quantile: float = 0.95):
+    """The ``quantile`` of the masked depths ``d`` (``n`` of them; ``inf`` when none)."""
+    ordered = jnp.sort(jnp.where(mask, jax.lax.stop_gradient(d), jnp.inf))
+    index = jnp.floor(quantile * (jnp.maximum(n, 1.0) - 1.0)).astype(jnp.int32)
+    return ordered[index]
 
 
 def _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations) -> None:
@@ -593,7 +619,8 @@ _REDUCED = (Status.OK, Status.SCALE_FIXED, Status.COLUMN_DROPPED, Status.OFFSET_
 
 def apply_correction(depth: jax.Array, correction: DepthCorrection, *, camera=None,
                      column=None, max_depth: float = DEFAULT_MAX_DEPTH) -> jax.Array:
-    """Correct every valid (finite, positive) entry of ``depth`` (any shape, metres).
+    """Correct every valid (finite, positive) entry of ``depth`` (any shape, metres),
+    beyond ``correction.far_depth`` with the relative correction at that depth.
 
     Invalid entries stay NaN, and so do entries the correction puts beyond range: at or
     beyond ``max_depth`` metres, at infinity or behind the camera (corrected inverse
@@ -614,6 +641,7 @@ def apply_correction(depth: jax.Array, correction: DepthCorrection, *, camera=No
                              f"pass the camera of the (H, W) depth map, or column= (got depth "
                              f"of shape {depth.shape})")
         x = (jnp.arange(camera.width, dtype=d.dtype) - camera.cx) / camera.fx
-    corrected = correction.form.predict(correction.coeffs, d, x, max_depth=max_depth)
+    corrected = correction.form.predict(correction.coeffs, d, x, max_depth=max_depth,
+                                        far_depth=correction.far_depth)
     corrected = jnp.where(Status.corrects(correction.status), corrected, d)
     return jnp.where(valid, corrected, jnp.nan)
