@@ -341,6 +341,14 @@ def test_status_follows_ray_sigma():
     assert beyond.status == Status.VIEW_UNDETERMINED and beyond.status.dtype == np.int32
     [(side, sigma, where)] = beyond.undetermined_cameras()
     assert (side, sigma, list(where)) == ("right", 1.2, [3, 4])
+    assert stereo.describe_ray_sigma(sigma, where) == \
+        "determined only to 1.20 px (1 sigma) near raw pixel (3, 4)"
+    # NaN: no pixel of the rectified view lands in the raw image; inf: too few views
+    for bad, words in ((np.nan, "lands inside the raw image"), (np.inf, "too few views")):
+        broken = dataclasses.replace(c, ray_sigma=[bad, 0.4], ray_sigma_at=[[np.nan] * 2, [1, 2]])
+        assert broken.status == Status.VIEW_UNDETERMINED
+        [(side, sigma, where)] = broken.undetermined_cameras()
+        assert side == "left" and words in stereo.describe_ray_sigma(sigma, where)
 
 
 def test_chessboard_object_points_and_parse():

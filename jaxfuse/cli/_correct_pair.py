@@ -33,10 +33,10 @@ def run_correct_pair(args) -> int:
     calib = stereo.load_stereo_calibration(args.stereo_calib)
     undetermined = calib.undetermined_cameras()
     if undetermined:  # the worse camera
-        side, sigma, (u, v) = max(undetermined, key=lambda camera: camera[1])
-        print(f"warning: {args.stereo_calib}: the {side} rectified view is determined only "
-              f"to {sigma:.2f} px (1 sigma) near raw pixel ({u:.0f}, {v:.0f}); depth there "
-              f"may be wrong", file=sys.stderr)
+        side, sigma, at = max(undetermined, key=lambda cam: np.nan_to_num(cam[1], nan=np.inf))
+        print(f"warning: {args.stereo_calib}: the {side} rectified view is "
+              f"{stereo.describe_ray_sigma(sigma, at)}; depth there may be wrong",
+              file=sys.stderr)
     left, right = io.read_image(args.left), io.read_image(args.right)
     if left.shape[:2][::-1] != tuple(calib.image_size):
         raise CLIError(f"{args.left}: image is {left.shape[1]}x{left.shape[0]}, the calibration "

@@ -61,8 +61,8 @@ def _expand(pattern: str, side: str) -> list[str]:
 def run(args) -> int:
     from jaxfuse import Status
     from jaxfuse.stereo import (RAY_SIGMA_WARNING, Chessboard, calibrate_stereo,
-                                detect_chessboard_pairs, save_ros_camera_info,
-                                save_stereo_calibration)
+                                describe_ray_sigma, detect_chessboard_pairs,
+                                save_ros_camera_info, save_stereo_calibration)
 
     if len(args.globs) != 2:
         raise CLIError(f"expected LEFT_GLOB RIGHT_GLOB, got {len(args.globs)} arguments; "
@@ -104,9 +104,9 @@ def run(args) -> int:
     print(f"rectified views determined to {calib.ray_sigma[0]:.2f} px (left), "
           f"{calib.ray_sigma[1]:.2f} px (right): the largest 1-sigma error of a pixel's ray "
           f"(status {Status.name(calib.status)})")
-    for side, sigma, (u, v) in calib.undetermined_cameras():
-        print(f"warning: the {side} camera's rectified view is determined only to "
-              f"{sigma:.2f} px (1 sigma) near raw pixel ({u:.0f}, {v:.0f}), more than "
+    for side, sigma, at in calib.undetermined_cameras():
+        print(f"warning: the {side} camera's rectified view is "
+              f"{describe_ray_sigma(sigma, at)}, not within "
               f"{RAY_SIGMA_WARNING:g} px: add views with the board there"
               + ("" if args.fix_k3 else ", or --fix-k3 for a lens of mild distortion"),
               file=sys.stderr)

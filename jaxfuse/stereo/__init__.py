@@ -11,6 +11,7 @@ from ._calibrate import PairDetection as PairDetection
 from ._calibrate import RectificationMaps as RectificationMaps
 from ._calibrate import StereoCalibration as StereoCalibration
 from ._calibrate import calibrate_stereo as calibrate_stereo
+from ._calibrate import describe_ray_sigma as describe_ray_sigma
 from ._calibrate import detect_chessboard_pairs as detect_chessboard_pairs
 from ._calibrate import find_chessboard as find_chessboard
 from ._calibrate import rectification_maps as rectification_maps

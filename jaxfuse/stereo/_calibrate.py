@@ -30,7 +30,8 @@ from .._status import Status
 from ._disparity import to_grey
 
 __all__ = ["RAY_SIGMA_WARNING", "Chessboard", "PairDetection", "RectificationMaps",
-           "StereoCalibration", "calibrate_stereo", "detect_chessboard_pairs",
+           "StereoCalibration", "calibrate_stereo", "describe_ray_sigma",
+           "detect_chessboard_pairs",
            "find_chessboard", "rectification_maps", "rectify_pair", "rectify_points"]
 
 _FIND_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -293,12 +294,13 @@ class StereoCalibration:
     def undetermined_cameras(self) -> list[tuple[str, float, np.ndarray]]:
         """``(side, ray_sigma, ray_sigma_at)`` of each camera (``"left"``, ``"right"``)
         whose rectified view is determined worse than :data:`RAY_SIGMA_WARNING` pixels
-        somewhere; empty when both are within it or ``ray_sigma`` is unknown."""
+        somewhere, or not at all (``ray_sigma`` NaN or inf: see :func:`describe_ray_sigma`);
+        empty when both are within it or ``ray_sigma`` is unknown."""
         if self.ray_sigma is None:
             return []
         return [(side, float(sigma), at) for side, sigma, at
                 in zip(("left", "right"), self.ray_sigma, self.ray_sigma_at)
-                if sigma > RAY_SIGMA_WARNING]
+                if not sigma <= RAY_SIGMA_WARNING]
 
     @property
     def status(self) -> np.int32:
@@ -434,6 +436,16 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
         view_rms=np.asarray(view_rms).reshape(-1, 2),
         ray_sigma=np.array([s for s, _ in sigma_at]),
         ray_sigma_at=np.array([at for _, at in sigma_at]))
+
+
+def describe_ray_sigma(sigma: float, at) -> str:
+    """How well a rectified view is determined, in words, from its ``ray_sigma`` (px)
+    and ``ray_sigma_at`` (raw pixel): "determined only to ..." or why it is not at all."""
+    if np.isnan(sigma):
+        return "not determined: none of its pixels lands inside the raw image"
+    if np.isinf(sigma):
+        return "not determined: too few views to refit the camera without one of them"
+    return f"determined only to {sigma:.2f} px (1 sigma) near raw pixel ({at[0]:.0f}, {at[1]:.0f})"
 
 
 def _ray_sigma(objects, corners, K, dist, rect, P, size, flags, grid=(17, 13)):
