@@ -24,6 +24,14 @@ def _sections(text: str) -> dict[str, str]:
     return dict(zip(parts[1::2], parts[2::2]))
 
 
+def test_cli_reference_is_what_the_parsers_print():
+    """Help texts included (a changed default must reach docs/cli.md)."""
+    import runpy
+    make = runpy.run_path(str(ROOT / "docs" / "make_cli_reference.py"))
+    assert make["reference"]() == (ROOT / "docs" / "cli.md").read_text(), (
+        "docs/cli.md is stale: run python docs/make_cli_reference.py")
+
+
 def test_cli_reference_lists_every_option_and_no_other():
     sections = _sections((ROOT / "docs" / "cli.md").read_text())
     sub = next(a for a in _parser()._actions if a.dest == "command")
