@@ -46,7 +46,7 @@ from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings  # noqa: E402
 
 MATCH_DEG = 0.25
 THRESHOLDS = (0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
-# (label, method, max_std); robust's default threshold is ROBUST_MAX_STD (0.6 m)
+# (label, method, max_std); robust's default threshold is ROBUST_MAX_STD (1 m)
 TABLE = (("nearest ring", "nearest", None), ("linear", "linear", None),
          ("paper, no filter", "paper", None), ("paper, std 1 m", "paper", 1.0),
          ("robust (default)", "robust", None), ("robust, std 1 m", "robust", 1.0))

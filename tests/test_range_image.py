@@ -306,9 +306,11 @@ def _two_ring_step(r0, r1, n_az=90):
 
 
 @pytest.mark.parametrize("r1, max_std, filled", [
-    (4.5, 0.6, False),    # 1.5 m at 3 m: 50 % > 30 %, an edge at the default
-    (4.5, 1.2, True),     # max_std 2x the default: the relative cap 60 %
-    (3.6, 0.6, True),     # 20 %: a small step at the default
+    (4.5, 0.6, False),    # 1.5 m at 3 m: 50 % > 30 %, an edge up to max_std 0.6 m
+    (4.6, None, False),   # 53 %: above the default's (1 m) cap of 50 %
+    (4.4, None, True),    # 47 %: within it
+    (4.5, 1.2, True),     # max_std 1.2 m: the relative cap 60 %
+    (3.6, 0.6, True),     # 20 %: a small step
     (7.0, 100.0, False),  # 133 %: beyond the cap of 100 % whatever max_std
 ])
 def test_robust_relative_step_cap_grows_with_max_std(r1, max_std, filled):

@@ -31,7 +31,7 @@ def add_arguments(parser) -> None:
                              "published bilinear + std filter")
     parser.add_argument("--max-std", type=float, default=None,
                         help="filter threshold in metres (paper default: no filter; "
-                             "robust default: 0.3)")
+                             "robust default: 1)")
     parser.add_argument("--cols", type=int, default=2048,
                         help="range-image columns (azimuth bins over 360 degrees)")
     parser.add_argument("--metadata", type=Path, default=None, metavar="JSON",

@@ -20,4 +20,5 @@ from ._rings import laser_ids as laser_ids
 from ._rings import rings_from_elevation as rings_from_elevation
 from ._rings import sort_rings as sort_rings
 from ._upsample import METHODS as METHODS
+from ._upsample import ROBUST_MAX_STD as ROBUST_MAX_STD
 from ._upsample import upsample as upsample

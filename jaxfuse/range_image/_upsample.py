@@ -47,9 +47,10 @@ back-projected), nor the fixed 0.6 degree pitch correction of their robot.
   failing both is accepted only when its range step is small: ``|r1 - r0| /
   sqrt(12)`` (the population standard deviation of a linear ramp between the two
   rings, the paper's statistic for large ``k``) at most ``max_std`` metres (default
-  0.6 m), and ``|r1 - r0|`` at most ``0.3 max(1, max_std / 0.6)`` (capped at 1) of the
-  nearer range (2 m at 3 m is an object's edge; a larger ``max_std`` relaxes both
-  bounds together, so sweeping it reaches plain bilinear's coverage). So ground seen
+  1 m), and ``|r1 - r0|`` at most ``0.3 max(1, max_std / 0.6)`` (capped at 1) of the
+  nearer range (0.5 at the default; 2 m at 3 m is an object's edge; a larger
+  ``max_std`` relaxes both bounds together, so sweeping it reaches plain bilinear's
+  coverage). So ground seen
   at grazing angles is kept however large its step.
 * What a rejected block removes: its new rows, and the returns bordering it (a
   return next to a depth edge or an empty pixel is often a mixed return, and the
@@ -76,9 +77,10 @@ __all__ = ["upsample"]
 
 METHODS = ("robust", "paper", "linear", "nearest")
 _SQRT12 = math.sqrt(12.0)
-ROBUST_MAX_STD = 0.6  # metres; default of method="robust" (benchmarks/range_eval.py)
+ROBUST_MAX_STD = 1.0  # metres; default of method="robust" (benchmarks/range_eval.md)
 _MAX_REL_STEP = 0.3   # a non-planar step above 30 % of the nearer range is an edge
-#                       (at the default max_std; it grows with max_std, up to 100 %)
+_REL_STEP_FROM = 0.6  # metres: max_std up to which that holds; beyond, it grows in
+#                       proportion to max_std, up to 100 %
 _PLANAR_MAX_M = 0.6   # metres: the four-ring plane test's absolute residual bound
 _SNAP = 1e-4          # target-beam weight this close to 0 or 1 takes the ring itself
 _GAP_TOL = 0.05       # a one-column gap is filled when its neighbours agree within 5 %
@@ -213,7 +215,8 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         64-beam sensor's angles for a 16-beam scan): ``M`` output rows, highest first,
         all interpolated; beams outside the scan's rings are masked.
     max_std: threshold in metres (semantics per method in the module docstring);
-        ``None``: paper = no filter (their ``filter_output_pc: false``), robust = 0.6 m.
+        ``None``: paper = no filter (their ``filter_output_pc: false``), robust =
+        :data:`ROBUST_MAX_STD` (1 m).
     method: ``"robust"`` (default), ``"paper"``, or the baselines ``"linear"``,
         ``"nearest"``. planar_tol: relative residual of the robust edge test.
 
@@ -247,7 +250,7 @@ def _block_decisions(image: RangeImage, support, method: str, max_std, planar_to
     if method != "robust":
         return both, image.mask
     jump = jnp.abs(R[1:] - R[:-1])
-    rel = min(_MAX_REL_STEP * max(1.0, max_std / ROBUST_MAX_STD), 1.0)
+    rel = min(_MAX_REL_STEP * max(1.0, max_std / _REL_STEP_FROM), 1.0)
     small = (jump / _SQRT12 <= max_std) & (jump <= rel * jnp.minimum(R[1:], R[:-1]))
     planar = _planar_blocks(P, R, M, planar_tol)
     accepted = both & (planar | small)
