@@ -726,7 +726,8 @@ class TestCli:
     def test_cli_refines_opencalib_folder(self, data_root, tmp_path, capsys):
         """Mutual information from the given calibration: it barely moves (the start is as
         good as its answer) and its forward axis is flat (the MI Hessian's sigma is inf
-        there), so the verdict does not stand behind it: exit 3, OUT only when asked."""
+        there), so the verdict does not stand behind it: exit 3, OUT written as asked (that
+        OUT is not written unless asked: test_calib_verdict's tiled-image CLI test)."""
         from jaxfuse.cli import main
         from jaxfuse.io import read_opencalib_extrinsic
 
@@ -735,10 +736,9 @@ class TestCli:
             pytest.skip("OpenCalib sample not found")
         out = tmp_path / "extrinsic.json"
         args = ["calibrate", str(folder), "--out", str(out), "--objective", "mi"]
-        assert main(args) == 3 and not out.exists()
+        assert main(args + ["--write-untrusted"]) == 3 and out.is_file()
         captured = capsys.readouterr()
         assert "objective mi" in captured.out and "check gain: FAILED" in captured.out
-        assert main(args + ["--write-untrusted"]) == 3
         ref = read_opencalib_extrinsic(next(folder.glob("*-extrinsic.json")))
         rot, trans = _errors(read_opencalib_extrinsic(out), ref)
         assert rot < 0.5 and trans < 10.0, (rot, trans)
