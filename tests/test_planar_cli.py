@@ -13,7 +13,8 @@ from jaxfuse.cli import main
 def test_correct_real_frame(kitti_root, tmp_path, capsys):
     out = tmp_path / "c.npz"
     assert main(["correct", str(kitti_root), "--frame", "000000", "--out", str(out)]) == 0
-    assert "[1/1] frame 000000" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "[1/1] frame 000000" in err
     with np.load(out) as z:
         assert z["frames"].tolist() == ["000000"]
         stereo, depth = z["depth_stereo"], z["depth"]
@@ -25,6 +26,15 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
         np.testing.assert_array_equal(np.isnan(depth) & ~lost, np.isnan(stereo))
         assert z["coeffs"].shape == (1, 3) and z["status"].tolist() == [0]
         alpha, beta, gamma = z["coeffs"][0]
+        # beyond the pairs' reach the correction is held (printed, stored)
+        far = float(z["far_depth"][0])
+        assert 10.0 < far < 80.0 and f"(held beyond {far:.1f} m)" in err
+        # and a user can rebuild the corrected map from what the file holds
+        x = (np.arange(1242) - 609.5593) / 721.5377
+        d = stereo[0]
+        rebuilt = d / (alpha + (beta + gamma * x * x) * np.minimum(d, far))
+        ok = np.isfinite(depth[0])
+        np.testing.assert_allclose(depth[0][ok], rebuilt[ok], rtol=1e-4)
         # clean stereo: a small correction (gamma: about 1 px of disparity at the border)
         assert abs(alpha - 1) < 0.05 and abs(beta) < 0.01 and abs(gamma) < 0.02
 
