@@ -562,7 +562,7 @@ class TestBeyondRange:
         m = res.model
         paired = np.asarray(res.matches.paired)
         far = np.quantile(np.asarray(res.matches.camera_depth)[paired], 0.95, method="lower")
-        assert float(m.far_depth) == pytest.approx(far) and 5.0 < far < 12.0
+        assert float(m.far_depth) == pytest.approx(far, rel=1e-3) and 5.0 < far < 12.0
         alpha, beta, gamma = np.asarray(m.coeffs)
         assert beta == pytest.approx(-0.5 / 40.0, rel=0.1)  # the injected offset
         x = (np.arange(W) - CAM.cx) / CAM.fx

@@ -341,16 +341,24 @@ class DepthCorrection(eqx.Module):
                                 max_depth=DEFAULT_MAX_DEPTH if max_depth is None else max_depth)
 
 
-def _masked_median(x, mask, *, count=None, bins: int = 32, decades: float = 8.0):
-    """Lower median of the non-negative ``x[mask]`` to about 2 % (0 when empty).
+def _masked_median(x, mask, *, count=None):
+    """Lower median of the non-negative ``x[mask]`` to about 2 % (0 when empty); see
+    :func:`_masked_quantile`."""
+    return _masked_quantile(x, mask, 0.5, count=count)
 
-    Two passes of a log-spaced histogram (``decades`` below the maximum, ``bins``
-    bins each) instead of a sort: XLA's CPU sort costs more than the whole rest of an
-    IRLS step. Its value moves with ``max(x)`` (the bin edges do), and so does its
+
+def _masked_quantile(x, mask, q: float, *, count=None, passes: int = 2, bins: int = 32,
+                     decades: float = 8.0):
+    """The lower ``q`` quantile (``sorted[floor(q·(n-1))]``) of the non-negative
+    ``x[mask]``, to about 2 % with 2 ``passes`` (0.06 % with 3); 0 when empty.
+
+    Passes of a log-spaced histogram (``decades`` below the maximum, ``bins`` bins
+    each) instead of a sort: XLA's CPU sort costs more than the whole rest of an IRLS
+    step. Its value moves with ``max(x)`` (the bin edges do), and so does its
     gradient. ``count``: ``sum(mask)`` when the caller has it.
     """
     n = jnp.sum(mask) if count is None else count
-    k = (n - 1) // 2 + 1  # rank of the lower median
+    k = jnp.floor(q * (n - 1)) + 1  # rank of the lower quantile
     top = jnp.max(jnp.where(mask, x, 0.0))
     top = jnp.where(top > 0, top, 1.0)
     # masked-out entries at +inf never count as below an edge
@@ -358,7 +366,7 @@ def _masked_median(x, mask, *, count=None, bins: int = 32, decades: float = 8.0)
     hi = jnp.log(top)
     lo = hi - decades * jnp.log(10.0)
     steps = jnp.arange(1, bins + 1, dtype=x.dtype) / bins
-    for _ in range(2):
+    for _ in range(passes):
         edges = lo + (hi - lo) * steps
         # counts as a (bins, N) @ (N,) product: one kernel where XLA's CPU reduction
         # takes three (exact: integer counts far below 2^24)
@@ -540,10 +548,10 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
 
 
 def _far_depth(d, mask, n, quantile: float = 0.95):
-    """The ``quantile`` of the masked depths ``d`` (``n`` of them; ``inf`` when none)."""
-    ordered = jnp.sort(jnp.where(mask, jax.lax.stop_gradient(d), jnp.inf))
-    index = jnp.floor(quantile * (jnp.maximum(n, 1.0) - 1.0)).astype(jnp.int32)
-    return ordered[index]
+    """The ``quantile`` of the masked depths ``d`` (``n`` of them) to 0.06 %; ``inf``
+    when none."""
+    far = _masked_quantile(jax.lax.stop_gradient(d), mask, quantile, count=n, passes=3)
+    return jnp.where(n > 0, far, jnp.inf)
 
 
 def _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations) -> None:
