@@ -39,6 +39,18 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
         assert abs(alpha - 1) < 0.05 and abs(beta) < 0.01 and abs(gamma) < 0.02
 
 
+def _truth(inp, max_depth=60.0):
+    """Pixel rows, columns and depths of the full cloud's points in the image, 0.1-60 m."""
+    h, w = inp.depth.shape
+    z = inp.cloud_cam[:, 2]
+    keep = (z > 0.1) & (z <= max_depth)
+    uv = inp.cloud_cam[keep] @ inp.K.T
+    u = np.rint(uv[:, 0] / uv[:, 2]).astype(int)
+    v = np.rint(uv[:, 1] / uv[:, 2]).astype(int)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return v[inside], u[inside], z[keep][inside]
+
+
 def test_robust_removes_injected_offset_on_real_frame(kitti_root):
     import jax
 
@@ -50,14 +62,7 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
     h, w = inp.depth.shape
     cam = PinholeCamera.from_matrix(inp.K, width=w, height=h)
     res = jax.jit(correct_depth)(inp.depth, cam, inp.scan_cam, np.ones(len(inp.scan_cam), bool))
-    # score against the full 64-beam cloud at the nearest pixel, 0-60 m
-    z = inp.cloud_cam[:, 2]
-    keep = (z > 0.1) & (z <= 60)
-    uv = inp.cloud_cam[keep] @ inp.K.T
-    u = np.rint(uv[:, 0] / uv[:, 2]).astype(int)
-    v = np.rint(uv[:, 1] / uv[:, 2]).astype(int)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    truth, u, v = z[keep][inside], u[inside], v[inside]
+    v, u, truth = _truth(inp)  # the full 64-beam cloud at the nearest pixel, 0-60 m
 
     def median_error(depth):
         d = depth[v, u]
@@ -73,6 +78,33 @@ def test_robust_removes_injected_offset_on_real_frame(kitti_root):
     assert int(res.beyond_range) == int(lost.sum()) <= 0.01 * np.isfinite(inp.depth).sum()
     assert not lost.any() or inp.depth[lost].min() > 60.0
     assert np.nanmax(out) < 1000.0
+
+
+def test_a_ring_on_the_road_does_not_move_far_pixels_more_than_its_pairs(kitti_root):
+    """Ring 31 (-7.8 deg) pairs lie almost all on the road at 11-14 m, whose stereo/lidar
+    offset is not the rest of the image's. Extrapolated, the fit's slope took the clean
+    frame's mean error to 1.31x the stereo's; held beyond the pairs' 95th-percentile depth
+    (far_depth) it stays near the stereo's."""
+    import jax
+
+    from jaxfuse import PinholeCamera
+    from jaxfuse.io import kitti_planar_inputs
+    from jaxfuse.planar import correct_depth
+
+    inp = kitti_planar_inputs(kitti_root, 0, scan_elevation=-7.8)
+    h, w = inp.depth.shape
+    cam = PinholeCamera.from_matrix(inp.K, width=w, height=h)
+    res = jax.jit(correct_depth)(inp.depth, cam, inp.scan_cam, np.ones(len(inp.scan_cam), bool))
+    v, u, truth = _truth(inp)
+
+    def mean_error(depth):
+        d = depth[v, u]
+        ok = np.isfinite(d)
+        return np.mean(np.abs(d[ok] - truth[ok]))
+
+    assert 10.0 < float(res.model.far_depth) < 20.0  # the road band
+    assert mean_error(np.asarray(res.depth)) < 1.1 * mean_error(inp.depth)  # measured 1.03x
+    assert int(res.beyond_range) == 0
 
 
 def test_a_low_ring_fits_the_scale_of_the_whole_cloud(kitti_root):
