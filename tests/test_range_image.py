@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import jax
 import jax.numpy as jnp
@@ -547,3 +548,28 @@ def test_check_scan_and_sort_rings_on_any_ids():
     points = np.concatenate([ring + [0, 0, 0.6], ring, ring + [0, 0, 0.3]])
     ids = np.repeat([900, 40000, 7], 40)  # above, below, middle
     assert ri.sort_rings(points, ids)[0].tolist() == np.repeat([0, 2, 1], 40).tolist()
+
+
+@pytest.mark.parametrize("scan, phase", [("KITTI cropped", 2), ("Ouster OS1-32", 1)])
+def test_default_covers_more_than_paper_at_1m_with_a_lower_error(data_root, scan, phase):
+    """The default is what users get: on the two scans where ``max_std`` 0.6 m covered only
+    0.001-0.002 more than paper's std 1 m filter (held-out rings, benchmarks/range_eval.py
+    --curve), the 1 m default covers clearly more, and is still more accurate."""
+    from benchmarks import range_eval
+
+    scans = range_eval.load_scans(data_root)
+    if scan not in scans:
+        pytest.skip(f"{scan} not in the shared data")
+    points, ring, every = scans[scan]
+    kept, row, rows, held = range_eval.hold_out(points, ring, every, phase=phase)
+    cols = range_eval.native_cols(ring)
+
+    @functools.partial(jax.jit, static_argnames=("method", "max_std"))
+    def dense(p, r, method="robust", max_std=None):
+        image = ri.from_points(p, ring=r, rows=rows, cols=cols)
+        return ri.to_points(ri.upsample(image, factor=every, method=method, max_std=max_std))
+
+    robust, paper = (range_eval.score(*dense(kept, row, **kw), held)
+                     for kw in ({}, {"method": "paper", "max_std": 1.0}))
+    assert robust["coverage"] > paper["coverage"] + 0.015, (robust, paper)  # measured +0.026-0.028
+    assert robust["mae"] < 0.8 * paper["mae"], (robust, paper)  # measured 0.60-0.64x
