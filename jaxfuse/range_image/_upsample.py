@@ -50,8 +50,7 @@ back-projected), nor the fixed 0.6 degree pitch correction of their robot.
   1 m), and ``|r1 - r0|`` at most ``0.3 max(1, max_std / 0.6)`` (capped at 1) of the
   nearer range (0.5 at the default; 2 m at 3 m is an object's edge; a larger
   ``max_std`` relaxes both bounds together, so sweeping it reaches plain bilinear's
-  coverage). So ground seen
-  at grazing angles is kept however large its step.
+  coverage). So ground seen at grazing angles is kept however large its step.
 * What a rejected block removes: its new rows, and the returns bordering it (a
   return next to a depth edge or an empty pixel is often a mixed return, and the
   directions just beside it are as likely to lie on the other side of the edge).
