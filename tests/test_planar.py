@@ -594,11 +594,14 @@ class TestBeyondRange:
         depth = jnp.asarray(np.stack([stereo, stereo]))
         scans = jnp.asarray(np.stack([scan, scan]))
         valid = jnp.ones(scans.shape[:2], bool)
+        run = jax.jit(functools.partial(P.correct_sequence, camera=CAM),
+                      static_argnames=("pooled", "fallback"))
         for pooled in (False, True):
-            seq = P.correct_sequence(depth, CAM, scans, valid, pooled=pooled, fallback=False)
+            seq = run(depth, scan_points_cam=scans, scan_valid=valid, pooled=pooled,
+                      fallback=False)
             np.testing.assert_array_equal(np.asarray(seq.beyond_range), [8 * W, 8 * W])
-            guarded = P.correct_sequence(depth, CAM, scans, valid, pooled=pooled,
-                                         max_depth=100.0)
+            guarded = run(depth, scan_points_cam=scans, scan_valid=valid, pooled=pooled,
+                          max_depth=100.0)
             np.testing.assert_array_equal(np.asarray(guarded.beyond_range), [6 * W, 6 * W])
 
     def test_the_model_alone_and_bad_max_depth(self):
