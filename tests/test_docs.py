@@ -47,6 +47,16 @@ def test_cli_reference_lists_every_option_and_no_other():
             assert option in sections[f"jaxfuse {name}"]
 
 
+def test_cli_help_states_the_kernels_defaults():
+    """Help texts that name a kernel's default name its current value."""
+    import jaxfuse.range_image as ri
+
+    sub = next(a for a in _parser()._actions if a.dest == "command")
+    (help_text,) = [a.help for a in sub.choices["upsample"]._actions
+                    if "--max-std" in a.option_strings]
+    assert f"robust default: {ri.ROBUST_MAX_STD:g})" in help_text, help_text
+
+
 def _commands(path: Path):
     """Every ``jaxfuse ...`` line of the fenced bash blocks (continuations joined)."""
     text = path.read_text()
