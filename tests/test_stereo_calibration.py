@@ -440,6 +440,18 @@ def test_ray_sigma_survives_the_yaml_file(calib, tmp_path):
     path.write_text(text[:text.index("ray_sigma_at")])  # one of the two entries only
     with pytest.raises(ValueError, match="missing 'ray_sigma_at'"):
         stereo.load_stereo_calibration(path)
+    # a view calibrate_stereo could not determine (NaN: outside the raw image; inf: too
+    # few views) is written so and read back so, still undetermined
+    for bad in (np.nan, np.inf):
+        broken = dataclasses.replace(calib, ray_sigma=[bad, 0.4],
+                                     ray_sigma_at=[[np.nan] * 2, [1, 2]])
+        stereo.save_stereo_calibration(path, broken)
+        loaded = stereo.load_stereo_calibration(path)
+        np.testing.assert_array_equal(loaded.ray_sigma, broken.ray_sigma)
+        assert loaded.status == Status.VIEW_UNDETERMINED
+    stereo.save_stereo_calibration(path, dataclasses.replace(calib, ray_sigma=[-1.0, 0.4]))
+    with pytest.raises(ValueError, match="ray_sigma must be non-negative"):
+        stereo.load_stereo_calibration(path)
 
 
 def test_ros_camera_info_round_trip(tmp_path):

@@ -103,11 +103,13 @@ def read_yaml(path, what: str) -> dict:
     return _numbers_as_float(doc)
 
 
-def as_matrix(value, shape: tuple[int, int], *, name: str, where) -> np.ndarray:
+def as_matrix(value, shape: tuple[int, int], *, name: str, where,
+              finite: bool = True) -> np.ndarray:
     """A float64 matrix from a YAML value: ``{rows, cols, data}``, nested or flat list.
 
     ``shape`` is the expected ``(rows, cols)``; ``name`` and ``where`` (the file)
-    go into the error message.
+    go into the error message. ``finite=False`` lets NaN and infinities through (for
+    entries where they mean "unknown", never for a calibration's matrices).
     """
     rows, cols = shape
     if isinstance(value, dict):
@@ -128,6 +130,6 @@ def as_matrix(value, shape: tuple[int, int], *, name: str, where) -> np.ndarray:
         raise ValueError(f"{where}: {name} has {len(value)} numbers, expected "
                          f"{rows * cols} ({rows}x{cols})")
     matrix = np.asarray(value, dtype=np.float64).reshape(rows, cols)
-    if not np.all(np.isfinite(matrix)):
+    if finite and not np.all(np.isfinite(matrix)):
         raise ValueError(f"{where}: {name} contains non-finite numbers")
     return matrix

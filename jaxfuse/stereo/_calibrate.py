@@ -304,8 +304,8 @@ class StereoCalibration:
 
     @property
     def status(self) -> np.int32:
-        """int32 :class:`~jaxfuse.Status`: ``VIEW_UNDETERMINED`` when ``ray_sigma`` exceeds
-        :data:`RAY_SIGMA_WARNING` for either camera, else ``OK`` (also when unknown)."""
+        """int32 :class:`~jaxfuse.Status`: ``VIEW_UNDETERMINED`` when either camera is in
+        :meth:`undetermined_cameras`, else ``OK`` (also when ``ray_sigma`` is unknown)."""
         undetermined = bool(self.undetermined_cameras())
         return np.int32(Status.VIEW_UNDETERMINED if undetermined else Status.OK)
 

@@ -132,13 +132,15 @@ def load_stereo_calibration(path) -> StereoCalibration:
 
 
 def _ray_sigma_entries(entries: dict, path) -> dict:
-    """``ray_sigma``/``ray_sigma_at`` keyword arguments from the file's optional entries."""
+    """``ray_sigma``/``ray_sigma_at`` keyword arguments from the file's optional entries;
+    NaN or infinite where ``calibrate_stereo`` could not determine a view, as written."""
     if "ray_sigma" not in entries and "ray_sigma_at" not in entries:
         return {}
-    sigma = as_matrix(_entry(entries, "ray_sigma", path), (1, 2), name="ray_sigma", where=path)
+    sigma = as_matrix(_entry(entries, "ray_sigma", path), (1, 2), name="ray_sigma",
+                      where=path, finite=False)
     at = as_matrix(_entry(entries, "ray_sigma_at", path), (2, 2), name="ray_sigma_at",
-                   where=path)
-    if not (sigma >= 0).all():
+                   where=path, finite=False)
+    if (sigma < 0).any():
         raise ValueError(f"{path}: ray_sigma must be non-negative pixels, got {sigma.tolist()}")
     return {"ray_sigma": sigma.reshape(2), "ray_sigma_at": at}
 
