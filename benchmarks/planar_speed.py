@@ -2,7 +2,7 @@
 
 On the real KITTI frame with its planar ring: jitted ``jaxfuse.planar.correct_depth``
 against the vectorized numpy implementation of the same steps
-(``benchmarks/planar_numpy.py``), for both methods; then a ``jax.vmap`` batch of
+(``reference/planar_numpy.py``), for both methods; then a ``jax.vmap`` batch of
 frames. Compile time is reported separately; times are medians over repeats (200 by
 default: a sub-millisecond call needs that many for a stable median on a shared CPU).
 
@@ -25,7 +25,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from benchmarks import planar_numpy as ref  # noqa: E402
+from reference import planar_numpy as ref  # noqa: E402
 from jaxfuse import PinholeCamera  # noqa: E402
 from jaxfuse.io import kitti_planar_inputs  # noqa: E402
 from jaxfuse.planar import correct_depth  # noqa: E402

@@ -30,21 +30,19 @@ firings in one pixel and the z-buffer keeps one; ``--cols 1024,native`` scores b
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 from pathlib import Path
 
 import jax
 import numpy as np
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import jaxfuse.range_image as ri  # noqa: E402
-from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings  # noqa: E402
+from reference.held_out_rings import (  # noqa: E402
+    hold_out, load_scans, native_cols, score)
 
-MATCH_DEG = 0.25
 THRESHOLDS = (0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
 # (label, method, max_std); robust's default threshold is ROBUST_MAX_STD (1 m)
 TABLE = (("nearest ring", "nearest", None), ("linear", "linear", None),
@@ -52,70 +50,8 @@ TABLE = (("nearest ring", "nearest", None), ("linear", "linear", None),
          ("robust (default)", "robust", None), ("robust, std 1 m", "robust", 1.0))
 
 
-def load_scans(data: Path) -> dict:
-    """name -> (points (N, 3) float32, ring ids (N,), keep every n-th ring)."""
-    scans = {}
-    kitti = data / "kitti/training/velodyne/000000.bin"
-    if kitti.exists():
-        scan = read_velodyne_bin(kitti)
-        scans["KITTI HDL-64"] = (np.ascontiguousarray(scan[:, :3]), recover_rings(scan), 4)
-    cropped = data / "kitti/object_fov/testing/velodyne/000002.bin"
-    if cropped.exists():
-        scan = read_velodyne_bin(cropped)
-        scans["KITTI cropped"] = (np.ascontiguousarray(scan[:, :3]), recover_rings(scan), 4)
-    opencalib = data / "opencalib/auto_calib/calib.pcd"
-    if opencalib.exists():
-        cloud = read_pcd(opencalib)
-        scans["OpenCalib 64-beam"] = (cloud.points, cloud.ring, 4)
-    ouster = data / "ouster_os1_32/OS-1-32-G_v2.1.1_1024x10.npz"
-    if ouster.exists():
-        xyz = np.load(ouster)["xyz"].astype(np.float32)           # (32, 1024, 3)
-        ring = np.broadcast_to(np.arange(xyz.shape[0])[:, None], xyz.shape[:2])
-        ok = np.linalg.norm(xyz, axis=-1) > 0.1
-        scans["Ouster OS1-32"] = (xyz[ok], ring[ok].astype(np.int32), 2)
-    vlp = data / "velodyne_vlp16/1673400472138016708.pcd"
-    if vlp.exists():
-        cloud = read_pcd(vlp)
-        scans["VLP-16"] = (cloud.points, cloud.ring, 2)
-    return scans
-
-
-def native_cols(ring) -> int:
-    """One column per firing: the smallest power of two >= the returns of the fullest ring."""
-    return 1 << int(np.ceil(np.log2(np.bincount(ring).max())))
-
-
 def _resolve(cols: str, ring) -> int:
     return native_cols(ring) if cols == "native" else int(cols)
-
-
-def hold_out(points, ring, every: int, *, phase: int = 0):
-    """Keep rings ``phase, phase + every, ...`` (by elevation). Returns kept points, their
-    row ids, the number of kept rings and the held-out points."""
-    row, _ = ri.sort_rings(points, ring)
-    keep = row % every == phase
-    kept_row = ((row[keep] - phase) // every).astype(np.int32)
-    return points[keep], kept_row, int(kept_row.max() + 1), points[~keep]
-
-
-def score(points, mask, held) -> dict:
-    """Range error of the output point nearest in direction to each held-out point."""
-    out = np.asarray(points)[np.asarray(mask)]
-    if len(out) == 0:
-        nan = float("nan")
-        return {"mae": nan, "median": nan, "p90": nan, "coverage": 0.0, "held_out": len(held)}
-    r_out = np.linalg.norm(out, axis=1)
-    tree = cKDTree(out / r_out[:, None])
-    r_held = np.linalg.norm(held, axis=1)
-    chord = 2 * math.sin(math.radians(MATCH_DEG) / 2)
-    dist, idx = tree.query(held / r_held[:, None], distance_upper_bound=chord)
-    hit = np.isfinite(dist)
-    err = np.abs(r_out[idx[hit]] - r_held[hit])
-    if len(err) == 0:
-        err = np.array([np.nan])
-    return {"mae": float(err.mean()), "median": float(np.median(err)),
-            "p90": float(np.percentile(err, 90)), "coverage": float(hit.mean()),
-            "held_out": int(len(held))}
 
 
 def evaluate(points, ring, every: int, cols: int, *, thresholds=THRESHOLDS,

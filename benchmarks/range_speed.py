@@ -2,7 +2,7 @@
 
 One process, side by side, on the shared KITTI scan reduced to 16 rings (every 4th):
 jaxfuse under one ``jax.jit`` (compile time reported separately), the same steps in
-vectorised numpy (``benchmarks/numpy_range_image.py``), and a ``jax.vmap``-ed batch.
+vectorised numpy (``reference/range_image_numpy.py``), and a ``jax.vmap``-ed batch.
 
 The batch is timed twice: ``fresh`` (the plain call, new output arrays each call) and
 ``reuse`` (the previous call's outputs donated back, ``donate_argnums`` with
@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import jaxfuse.range_image as ri  # noqa: E402
-from benchmarks import numpy_range_image as nref  # noqa: E402
+from reference import range_image_numpy as nref  # noqa: E402
 from jaxfuse.batch import keep_host_buffers  # noqa: E402
 from jaxfuse.io import read_velodyne_bin, recover_rings  # noqa: E402
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from _checks import finite_differences
-from benchmarks import planar_numpy as ref
+from reference import planar_numpy as ref
 from jaxfuse import PinholeCamera
 from jaxfuse import geometry as g
 from jaxfuse import planar as P

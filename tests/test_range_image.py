@@ -11,7 +11,8 @@ import pytest
 
 from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
 import jaxfuse.range_image as ri
-from benchmarks import numpy_range_image as nref
+from reference import held_out_rings
+from reference import range_image_numpy as nref
 
 VLP16_DEG = np.arange(-15.0, 16.0, 2.0)
 
@@ -528,15 +529,15 @@ def test_check_scan_and_sort_rings_on_any_ids():
     """The counting fast path (small non-negative laser ids) and np.unique (any other
     ids) give the same rows; rings only count as neighbours when their ids are
     consecutive, and NaN points are left out of the checks."""
-    from jaxfuse.range_image._rings import _unique_ids
-
     rng = np.random.default_rng(5)
     for ids in (rng.integers(0, 64, 1000), rng.integers(-5, 5, 1000),
                 rng.integers(0, 1 << 20, 1000), np.array([7, 7, 3], np.uint16)):
-        values, inverse = _unique_ids(ids)
-        ref_values, ref_inverse = np.unique(ids, return_inverse=True)
-        np.testing.assert_array_equal(values, ref_values)
-        np.testing.assert_array_equal(inverse, ref_inverse)
+        values, rank = np.unique(ids, return_inverse=True)
+        el = 0.001 * rank - 0.1  # a larger id looks higher: it gets an earlier row
+        points = np.c_[np.cos(el), np.zeros_like(el), np.sin(el)] * 10.0
+        rows, n = ri.sort_rings(points, ids)
+        assert n == len(values)
+        np.testing.assert_array_equal(rows, len(values) - 1 - rank)
     az = np.radians(np.linspace(-30, 30, 40))
     ring = np.c_[5 * np.cos(az), 5 * np.sin(az), np.zeros(40)]
     two = np.concatenate([ring, ring + [0, 0, 0.3]])
@@ -555,21 +556,19 @@ def test_default_covers_more_than_paper_at_1m_with_a_lower_error(data_root, scan
     """The default is what users get: on the two scans where ``max_std`` 0.6 m covered only
     0.001-0.002 more than paper's std 1 m filter (held-out rings, benchmarks/range_eval.py
     --curve), the 1 m default covers clearly more, and is still more accurate."""
-    from benchmarks import range_eval
-
-    scans = range_eval.load_scans(data_root)
+    scans = held_out_rings.load_scans(data_root)
     if scan not in scans:
         pytest.skip(f"{scan} not in the shared data")
     points, ring, every = scans[scan]
-    kept, row, rows, held = range_eval.hold_out(points, ring, every, phase=phase)
-    cols = range_eval.native_cols(ring)
+    kept, row, rows, held = held_out_rings.hold_out(points, ring, every, phase=phase)
+    cols = held_out_rings.native_cols(ring)
 
     @functools.partial(jax.jit, static_argnames=("method", "max_std"))
     def dense(p, r, method="robust", max_std=None):
         image = ri.from_points(p, ring=r, rows=rows, cols=cols)
         return ri.to_points(ri.upsample(image, factor=every, method=method, max_std=max_std))
 
-    robust, paper = (range_eval.score(*dense(kept, row, **kw), held)
+    robust, paper = (held_out_rings.score(*dense(kept, row, **kw), held)
                      for kw in ({}, {"method": "paper", "max_std": 1.0}))
     assert robust["coverage"] > paper["coverage"] + 0.015, (robust, paper)  # measured +0.026-0.028
     assert robust["mae"] < 0.8 * paper["mae"], (robust, paper)  # measured 0.60-0.64x

@@ -163,8 +163,6 @@ def test_plain_yaml_is_read_by_pyyaml_opencv_files_by_opencv(tmp_path, monkeypat
     PyYAML; each path is checked by making the other library unusable."""
     import yaml
 
-    import jaxfuse.io._yaml as yaml_io
-
     written = tmp_path / "cv.yaml"
     fs = cv2.FileStorage(str(written), cv2.FILE_STORAGE_WRITE)
     fs.write("T_cam_lidar", T_EXAMPLE)
@@ -174,7 +172,7 @@ def test_plain_yaml_is_read_by_pyyaml_opencv_files_by_opencv(tmp_path, monkeypat
     plain.write_text(f"T_cam_lidar: !!opencv-matrix\n  rows: 4\n  cols: 4\n  dt: d\n"
                      f"  data: [{flat}]\n")
     with monkeypatch.context() as m:
-        m.setattr(yaml_io.cv2, "FileStorage", None)  # OpenCV unusable: plain files still read
+        m.setattr(cv2, "FileStorage", None)  # OpenCV unusable: plain files still read
         np.testing.assert_array_equal(read_transform_yaml(plain), T_EXAMPLE)
     with monkeypatch.context() as m:
         m.setattr(yaml, "load", None)  # PyYAML unusable: OpenCV's files still read

@@ -1,7 +1,9 @@
-"""The calibration benchmark's choice of frames (benchmarks/calib_eval.py): every KITTI
-frame of a folder and every OpenCalib folder given, so that it scores other recordings
-the same way, and the agreement between frames that share a calibration. No
-refinement runs here; the frames are empty files or stand-ins."""
+"""Tests of the calibration benchmark itself (benchmarks/calib_eval.py): its choice of
+frames (every KITTI frame of a folder and every OpenCalib folder given, so that it
+scores other recordings the same way) and the agreement between frames that share a
+calibration. They live beside the benchmark: the library's tests (tests/) import
+only jaxfuse's public names. No refinement runs here; the frames are empty files or
+stand-ins."""
 
 import argparse
 import json
