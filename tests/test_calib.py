@@ -249,16 +249,14 @@ class TestSampler:
     def test_stage_loss_is_cauchy_or_geman_mcclure_in_one_pytree(self):
         # calibrate's stages switch to Geman-McClure last; one pytree structure for both
         # means one compile of the solver for all stages (two before)
-        from jaxfuse.calib._losses import CauchyOrGemanMcClure
-
         r = jnp.linspace(-5, 5, 101)
         for flag, ref in ((False, calib.Cauchy(0.7)), (True, calib.GemanMcClure(0.7))):
-            loss = CauchyOrGemanMcClure(0.7, flag)
+            loss = calib.CauchyOrGemanMcClure(0.7, flag)
             np.testing.assert_allclose(loss.rho(r), ref.rho(r), rtol=1e-6)
             np.testing.assert_allclose(jax.vmap(jax.grad(loss.robust))(r),
                                        jax.vmap(jax.grad(ref.robust))(r), rtol=1e-5, atol=1e-7)
-        assert (jax.tree_util.tree_structure(CauchyOrGemanMcClure(0.5, True))
-                == jax.tree_util.tree_structure(CauchyOrGemanMcClure(3.0, False)))
+        assert (jax.tree_util.tree_structure(calib.CauchyOrGemanMcClure(0.5, True))
+                == jax.tree_util.tree_structure(calib.CauchyOrGemanMcClure(3.0, False)))
 
 
 

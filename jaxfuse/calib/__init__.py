@@ -10,6 +10,7 @@ answer (:class:`Calibration`, with a :class:`Verdict`: trusted or not, and why);
 """
 
 from ._losses import Cauchy as Cauchy
+from ._losses import CauchyOrGemanMcClure as CauchyOrGemanMcClure
 from ._losses import GemanMcClure as GemanMcClure
 from ._losses import Huber as Huber
 from ._losses import L2 as L2

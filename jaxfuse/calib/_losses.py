@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from .._losses import (cauchy_rho, cauchy_robust, geman_mcclure_rho, geman_mcclure_robust,
                        huber_rho, huber_robust)
 
-__all__ = ["Cauchy", "GemanMcClure", "Huber", "L2"]
+__all__ = ["Cauchy", "CauchyOrGemanMcClure", "GemanMcClure", "Huber", "L2"]
 
 
 class L2(eqx.Module):
