@@ -589,6 +589,20 @@ class TestBeyondRange:
         assert int(tight.beyond_range) == 10 * W
         assert np.nanmax(np.asarray(tight.depth)) < 300.0
 
+    def test_describe_names_status_hold_and_pixels_beyond(self):
+        stereo, args = self._args()
+        res, plain = _correct(*args, method="robust"), _plain(*args, max_depth=300.0)
+        far = float(res.model.far_depth)
+        line = P.describe(res)
+        assert line.startswith(f"{int(res.model.n_pairs)} pairs, status "
+                               f"{P.Status.name(res.model.status)}, coeffs [")
+        assert f"(held beyond {far:.1f} m), " in line
+        assert line.endswith(f"{int(res.beyond_range)} pixels put beyond 1000 m (NaN)")
+        # the plain fit is not held anywhere, and the line says so by leaving it out
+        assert "held" not in P.describe(plain, max_depth=300.0)
+        assert P.describe(plain, max_depth=300.0).endswith(
+            f"{int(plain.beyond_range)} pixels put beyond 300 m (NaN)")
+
     def test_sequence_counts_per_frame_and_pooled(self):
         _, stereo, scan = self._far_scene()
         depth = jnp.asarray(np.stack([stereo, stereo]))

@@ -54,10 +54,7 @@ def run_correct_pair(args) -> int:
                                                        model=model, max_depth=args.max_depth))(
         depth, points_cam, valid)
     coeffs, far = np.asarray(res.model.coeffs, dtype=np.float64), float(res.model.far_depth)
-    held = f" (held beyond {far:.1f} m)" if np.isfinite(far) else ""
-    print(f"{int(valid.sum())} scan points, {int(res.model.n_pairs)} pairs, status "
-          f"{planar.Status.name(res.model.status)}, coeffs {np.round(coeffs, 5).tolist()}{held}, "
-          f"{int(res.beyond_range)} pixels put beyond {args.max_depth:g} m (NaN)",
+    print(f"{int(valid.sum())} scan points, {planar.describe(res, max_depth=args.max_depth)}",
           file=sys.stderr)
     write_npz(args.out, compress=args.compress, frames=np.array([0]), depth_stereo=depth[None],
               depth=np.asarray(res.depth, dtype=np.float32)[None], coeffs=coeffs[None],

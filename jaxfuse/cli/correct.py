@@ -101,11 +101,8 @@ def run(args) -> int:
         far.append(float(res.model.far_depth))
         status.append(int(res.model.status))
         beyond.append(int(res.beyond_range))
-        held = f" (held beyond {far[-1]:.1f} m)" if np.isfinite(far[-1]) else ""
         print(f"[{i}/{len(args.frame)}] frame {inp.frame_id}: ring {inp.ring}, "
-              f"{int(res.model.n_pairs)} pairs, status {planar.Status.name(status[-1])}, "
-              f"coeffs {np.round(coeffs[-1], 5).tolist()}{held}, "
-              f"{beyond[-1]} pixels put beyond {args.max_depth:g} m (NaN)", file=sys.stderr)
+              f"{planar.describe(res, max_depth=args.max_depth)}", file=sys.stderr)
     write_npz(args.out, compress=args.compress, frames=np.array(frames),
               depth_stereo=np.stack(stereo), depth=np.stack(corrected),
               coeffs=np.stack(coeffs), far_depth=np.array(far), status=np.array(status),

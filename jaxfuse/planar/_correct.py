@@ -5,7 +5,9 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from .._status import Status
 from ..geometry import PinholeCamera
 from ._fit import (DEFAULT_MAX_DEPTH, AffineInverseDepthColumn, Cauchy, DepthCorrection,
                    LeastSquares, QuadraticDepth, apply_correction, fit_depth_error)
@@ -13,7 +15,7 @@ from ._match import Matches, ProjectionMatcher, WindowMatcher
 from ._scan import LidarPlane, _check_scan, scan_to_camera
 
 __all__ = ["CorrectionResult", "correct_depth", "correct_depth_from_lidar",
-           "correct_sequence", "method_parts"]
+           "correct_sequence", "describe", "method_parts"]
 
 
 class CorrectionResult(eqx.Module):
@@ -124,6 +126,18 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
     corrected = apply_correction(depth, fit, camera=camera, max_depth=max_depth)
     return CorrectionResult(corrected, fit, matches.matched, matches,
                             _beyond_range(depth, corrected))
+
+
+def describe(result: CorrectionResult, *, max_depth: float = DEFAULT_MAX_DEPTH) -> str:
+    """One line for a concrete single-frame result (not inside ``jit``): pairs, status,
+    coefficients, the depth beyond which the correction is held, and the pixels put
+    beyond ``max_depth`` (the value the result was computed with)."""
+    fit = result.model
+    coeffs = np.round(np.asarray(fit.coeffs, dtype=np.float64), 5).tolist()
+    far = float(fit.far_depth)
+    held = f" (held beyond {far:.1f} m)" if np.isfinite(far) else ""
+    return (f"{int(fit.n_pairs)} pairs, status {Status.name(fit.status)}, coeffs {coeffs}{held}, "
+            f"{int(result.beyond_range)} pixels put beyond {max_depth:g} m (NaN)")
 
 
 def _beyond_range(depth, corrected) -> jax.Array:
