@@ -26,8 +26,9 @@ images and a real scan, read from disk every frame as a real drive would be.
   and writing one result (npz, npz deflated, PCD). And the reference for ``upsample``:
   the disk, as ``open().write()`` of the same bytes per frame into files of the same
   folder, without and with ``fsync`` (the page cache, then the device).
-* **Peak memory**: each command's peak RSS (``wait4``) on drives of ``--memory``
-  frames.
+* **Memory**: each command's peak RSS (``wait4``) on drives of ``--memory`` frames, and
+  its RSS over the second half of the run (sampled from ``/proc`` every 0.2 s, the
+  median): the level a long drive holds, which a brief peak does not move.
 
 Timings are wall clock on whatever else the machine runs; ``/proc/loadavg`` is
 recorded before every measurement. On a shared CPU they are pessimistic.
@@ -158,6 +159,7 @@ def run_cli(command: str, drive: Path, out: Path, extra=()) -> dict:
     with tempfile.TemporaryFile("w+") as err:
         start = time.perf_counter()
         proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        rss = _sample_rss(proc.pid)
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - start
         proc.returncode = os.waitstatus_to_exitcode(status)
@@ -171,7 +173,38 @@ def run_cli(command: str, drive: Path, out: Path, extra=()) -> dict:
         "waiting for frames": float(match[4]), "jax stage": float(match[5]),
         "waiting for writers": float(match[6])}
     return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024, "summary": summary,
-            "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "load": before}
+            "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "load": before,
+            "steady_rss_mib": _steady_rss(rss)}
+
+
+def _sample_rss(pid: int, every_s: float = 0.2) -> list:
+    """RSS (MiB) of process ``pid`` every ``every_s`` seconds until it exits, sampled by a
+    thread (``/proc``; an empty list elsewhere). Filled in while the caller waits."""
+    samples = []
+
+    def poll():
+        path = Path(f"/proc/{pid}/status")
+        while True:
+            try:
+                text = path.read_text()
+            except OSError:
+                return
+            kib = next((line.split()[1] for line in text.splitlines()
+                        if line.startswith("VmRSS:")), None)
+            if kib is None:  # a zombie: exited, not yet waited for
+                return
+            samples.append(int(kib) / 1024)
+            time.sleep(every_s)
+
+    threading.Thread(target=poll, daemon=True).start()
+    return samples
+
+
+def _steady_rss(samples) -> float | None:
+    """Median RSS over the second half of a run's samples: the level a long drive holds,
+    which a brief peak (the writer queue filling while the disk stalls) does not move."""
+    half = samples[len(samples) // 2:]
+    return statistics.median(half) if half else None
 
 
 def _spread(values) -> dict:
@@ -233,8 +266,10 @@ def memory(command: str, drives: dict, work: Path, lengths) -> dict:
         run = run_cli(command, drives[frames], out)
         shutil.rmtree(out)
         result[frames] = run
+        steady = run["steady_rss_mib"]
         print(f"  {command} {frames} frames: peak RSS {run['peak_rss_mib']:.0f} MiB, "
-              f"{run['wall_s']:.1f} s (load {run['load']})", flush=True)
+              + ("" if steady is None else f"{steady:.0f} MiB over the run's second half, ")
+              + f"{run['wall_s']:.1f} s (load {run['load']})", flush=True)
     return result
 
 
@@ -464,9 +499,12 @@ def main(argv=None) -> int:
         for command in commands:
             mem = report.get(f"{command}_memory")
             if mem and len(mem) > 1:
-                lo, hi = mem[min(mem)]["peak_rss_mib"], mem[max(mem)]["peak_rss_mib"]
-                print(f"{command}: peak RSS {lo:.0f} MiB ({min(mem)} frames) -> {hi:.0f} MiB "
-                      f"({max(mem)} frames): {100 * (hi / lo - 1):+.1f} %")
+                for key, label in (("peak_rss_mib", "peak RSS"),
+                                   ("steady_rss_mib", "RSS over the second half")):
+                    lo, hi = mem[min(mem)][key], mem[max(mem)][key]
+                    if lo and hi:
+                        print(f"{command}: {label} {lo:.0f} MiB ({min(mem)} frames) -> "
+                              f"{hi:.0f} MiB ({max(mem)} frames): {100 * (hi / lo - 1):+.1f} %")
         print(f"load {report['load_start']} at the start, {report['load_end']} at the end")
     finally:
         shutil.rmtree(work, ignore_errors=True)
