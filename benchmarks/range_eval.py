@@ -10,7 +10,8 @@ then the accuracy/coverage curve over the threshold for paper and robust.
 
 Scans: KITTI HDL-64 ``.bin`` (rings from scan order), the FOV-cropped KITTI scan of
 ``kitti/object_fov`` (its 46 lasers in the camera's view) and the OpenCalib 64-beam
-``.pcd``: every 4th ring, x4; Ouster OS1-32: 32 -> 16 -> x2; VLP-16 ``.pcd``: 16 -> 8 -> x2.
+``.pcd``: every 4th ring, x4; Ouster OS1-32: 32 -> 16 -> x2; VLP-16 ``.pcd`` and each full
+rotation of the VLP-16 bag (raw packets, 4 rotations): 16 -> 8 -> x2.
 
 ``--curve`` scores each method as a curve of MAE against coverage over its threshold
 (paper: std 0.25-4 m and no filter; robust: its own ``max_std``) for every choice of

@@ -15,13 +15,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import jaxfuse.range_image as ri
-from jaxfuse.io import read_pcd, read_velodyne_bin, recover_rings
+from jaxfuse.io import open_scans, read_pcd, read_velodyne_bin, recover_rings
 
 MATCH_DEG = 0.25
 
 
-def load_scans(data: Path) -> dict:
-    """name -> (points (N, 3) float32, ring ids (N,), keep every n-th ring)."""
+def load_scans(data: Path, *, with_bag: bool = True) -> dict:
+    """name -> (points (N, 3) float32, ring ids (N,), keep every n-th ring): every shared
+    scan, and each full rotation of the VLP-16 bag unless ``with_bag`` is False."""
     scans = {}
     kitti = data / "kitti/training/velodyne/000000.bin"
     if kitti.exists():
@@ -45,6 +46,16 @@ def load_scans(data: Path) -> dict:
     if vlp.exists():
         cloud = read_pcd(vlp)
         scans["VLP-16"] = (cloud.points, cloud.ring, 2)
+    bag = data / "velodyne_vlp16/1673400471837873222"
+    if bag.is_dir() and with_bag:
+        try:
+            rotations = open_scans(bag)  # raw VLP-16 packets, cut into full rotations
+        except ImportError as err:  # rosbags: the io extra
+            print(f"held_out_rings: {bag.name} skipped: {err}")
+        else:
+            for i in range(len(rotations)):
+                points, ring = rotations[i]
+                scans[f"VLP-16 bag, rotation {i}"] = (points, ring, 2)
     return scans
 
 

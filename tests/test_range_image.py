@@ -556,7 +556,7 @@ def test_default_covers_more_than_paper_at_1m_with_a_lower_error(data_root, scan
     """The default is what users get: on the two scans where ``max_std`` 0.6 m covered only
     0.001-0.002 more than paper's std 1 m filter (held-out rings, benchmarks/range_eval.py
     --curve), the 1 m default covers clearly more, and is still more accurate."""
-    scans = held_out_rings.load_scans(data_root)
+    scans = held_out_rings.load_scans(data_root, with_bag=False)
     if scan not in scans:
         pytest.skip(f"{scan} not in the shared data")
     points, ring, every = scans[scan]
