@@ -588,29 +588,27 @@ class TestRefinement:
         # One compile serves every start: nothing calibrate jits is re-traced per call (a
         # fresh closure under jit recompiles on every call, 15-25 s on KITTI). That the
         # term lengths do not follow the start is test_kitti_starts_share_term_shapes.
-        compiles = []
+        # Traces are counted, not compiles: a re-traced program that the test run's disk
+        # cache serves compiles nothing, yet costs its tracing on every call.
+        traces = []
 
         def listen(event, seconds, **kwargs):
-            if event == "/jax/core/compile/backend_compile_duration":
-                compiles.append(seconds)
+            if event == "/jax/core/compile/jaxpr_trace_duration":
+                traces.append(seconds)
 
         frame, T = _synthetic_frame()
         jax.monitoring.register_event_duration_secs_listener(listen)
-        # without the test run's disk cache: a re-traced program served from it would not
-        # count as a compile here, yet costs its tracing on every call
-        jax.config.update("jax_enable_compilation_cache", False)
         try:
             counts = []
             for seed in (0, 1):
-                compiles.clear()
+                traces.clear()
                 calib.calibrate(_perturb(T, 2.0, 10.0, seed), [frame], CAMERA,
                                 objective="stereo+edges", stages=SYNTH_STEREO_STAGES,
                                 checks=calib.Checks(restarts=1))  # one restart, every window
-                counts.append(len(compiles))
+                counts.append(len(traces))
         finally:
             jax.monitoring.unregister_event_duration_listener(listen)
-            jax.config.update("jax_enable_compilation_cache", True)
-        assert counts[1:] == [0], counts
+        assert counts[0] > 0 and counts[1:] == [0], counts
 
     def test_stereo_points_are_a_fixed_subset_of_one_length_at_every_start(self, monkeypatch):
         # Every start fits the same number of stereo points (one compile serves all), at
