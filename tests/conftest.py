@@ -20,19 +20,40 @@ _RUN_CACHE = "JAXFUSE_TEST_XLA_CACHE"
 
 
 def pytest_configure(config):
-    """One XLA compile cache for the whole run, in a temporary folder: the test workers,
-    the CLI subprocesses and the notebook kernels compile many of the same programs.
-    Set before jax is imported (JAX reads these variables at import), inherited by
-    every process the run starts; removed at the end by the process that made it."""
+    """One XLA compile cache for the run, inherited by every process it starts (the test
+    workers, the CLI subprocesses and the notebook kernels compile many of the same
+    programs), and kept for the next run: ``$JAXFUSE_TEST_XLA_CACHE``, by default
+    ``$XDG_CACHE_HOME/jaxfuse/test-xla`` (``~/.cache/jaxfuse/test-xla``; delete it to
+    clear it). A second run of the suite takes about two thirds of the first's time.
+    Where that folder cannot be written, a temporary one serves this run only. Set
+    before jax is imported (JAX reads these variables at import)."""
     if _RUN_CACHE not in os.environ:
-        os.environ[_RUN_CACHE] = tempfile.mkdtemp(prefix="jaxfuse-test-xla-")
-        config._jaxfuse_run_cache = os.environ[_RUN_CACHE]
+        kept = _kept_cache()
+        if kept is None:  # this run's alone: removed at its end
+            kept = config._jaxfuse_run_cache = tempfile.mkdtemp(prefix="jaxfuse-test-xla-")
+        os.environ[_RUN_CACHE] = kept
     os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_RUN_CACHE]
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
     # a size limit turns on JAX's file lock (filelock, in the test extra), so that no
-    # process reads an entry another one is still writing
+    # process reads an entry another one is still writing; past it, the least recently
+    # used programs go (a run stores about 30 MB)
     if importlib.util.find_spec("filelock") is not None:
-        os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(8 << 30)
+        os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(1 << 30)
+
+
+def _kept_cache() -> str | None:
+    """The folder the suite keeps its compiled programs in, or None if it is not
+    writable."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    folder = os.path.join(base, "jaxfuse", "test-xla")
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError:
+        return None
+    return folder
 
 
 def pytest_unconfigure(config):
