@@ -43,7 +43,8 @@ def pytest_configure(config):
 
 def _kept_cache() -> str | None:
     """The folder the suite keeps its compiled programs in, or None if it is not
-    writable."""
+    writable. (The same probe as ``jaxfuse.cli.use_compile_cache``, written again here:
+    importing jaxfuse imports jax, which must not happen before these variables are set.)"""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     folder = os.path.join(base, "jaxfuse", "test-xla")
     try:

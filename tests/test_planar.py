@@ -590,7 +590,7 @@ class TestBeyondRange:
         assert np.nanmax(np.asarray(tight.depth)) < 300.0
 
     def test_describe_names_status_hold_and_pixels_beyond(self):
-        stereo, args = self._args()
+        _, args = self._args()
         res, plain = _correct(*args, method="robust"), _plain(*args, max_depth=300.0)
         far = float(res.model.far_depth)
         line = P.describe(res)
