@@ -16,9 +16,9 @@ def reference() -> str:
     saved = os.environ.get("COLUMNS")
     os.environ["COLUMNS"] = WIDTH
     try:
-        from jaxfuse.cli import COMMANDS, _parser
+        from jaxfuse.cli import COMMANDS, build_parser
 
-        parser = _parser()
+        parser = build_parser()
         sub = next(a for a in parser._actions if a.dest == "command")
         parts = ["# Command-line reference", "",
                  "Generated from the parsers by `python docs/make_cli_reference.py`; "

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from jaxfuse.cli import COMMANDS, _parser
+from jaxfuse.cli import COMMANDS, build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 OPTION = re.compile(r"(?<![\w-])(--?[A-Za-z][\w-]*)")
@@ -34,7 +34,7 @@ def test_cli_reference_is_what_the_parsers_print():
 
 def test_cli_reference_lists_every_option_and_no_other():
     sections = _sections((ROOT / "docs" / "cli.md").read_text())
-    sub = next(a for a in _parser()._actions if a.dest == "command")
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert set(sections) == {"jaxfuse"} | {f"jaxfuse {name}" for name in COMMANDS}, (
         "docs/cli.md is stale: run python docs/make_cli_reference.py")
     for name in COMMANDS:
@@ -51,7 +51,7 @@ def test_cli_help_states_the_kernels_defaults():
     """Help texts that name a kernel's default name its current value."""
     import jaxfuse.range_image as ri
 
-    sub = next(a for a in _parser()._actions if a.dest == "command")
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
     (help_text,) = [a.help for a in sub.choices["upsample"]._actions
                     if "--max-std" in a.option_strings]
     assert f"robust default: {ri.ROBUST_MAX_STD:g})" in help_text, help_text
@@ -80,7 +80,7 @@ def test_the_docs_show_commands():
 def test_documented_command_parses(where, command, capsys):
     words = [w for w in shlex.split(command)[1:] if not re.fullmatch(r"\[.*\]", w)]
     try:
-        _parser().parse_args(words)
+        build_parser().parse_args(words)
     except SystemExit as exit_:
         pytest.fail(f"{where}: `{command}` does not parse ({capsys.readouterr().err.strip()})"
                     f" [{exit_.code}]")

@@ -1,6 +1,7 @@
 """The package's shape: no module imports another that imports it back (at any depth,
-function-level imports included), and the choice of a planar error model by name
-lives in ``jaxfuse.planar``, below the CLI."""
+function-level imports included), the choice of a planar error model by name lives in
+``jaxfuse.planar``, below the CLI, public options are keyword-only, tests use public
+names but for the listed white-box ones, and no function runs past 60 lines of code."""
 
 from __future__ import annotations
 
@@ -161,8 +162,89 @@ def test_cli_parsers_do_not_import_the_calibration_solver():
     import subprocess
     import sys
 
-    code = ("import sys; from jaxfuse.cli import _parser; _parser(); "
+    code = ("import sys; from jaxfuse.cli import build_parser; build_parser(); "
             "print(sorted(m for m in ('optimistix', 'jaxfuse.calib') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=PACKAGE.parent)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+# The private jaxfuse names tests may reach, each for what the public API cannot give a
+# test: a fault or a spy injected with monkeypatch, or a unit test of an internal helper.
+# Everything else in the tests goes through public names (a new private import fails).
+WHITE_BOX = {
+    "jaxfuse._fusion": "unit test of materialize, the kernels' compute-once identity",
+    "jaxfuse._atomic": "_resume_worker.py slows the atomic write to be killed mid-file",
+    "jaxfuse.batch._host_memory": "libc faked away to test the keep_host_buffers refusal",
+    "jaxfuse.calib._pipeline": "a spy on the terms calibrate hands its first solve",
+    "jaxfuse.calib._refine": "unit test of _mi_stddev: no zero sigma off a saddle",
+    "jaxfuse.calib._spread": "per-window results injected to test the spread's status",
+    "jaxfuse.cli._progress": "the progress bar against tqdm's clock, faked",
+    "jaxfuse.cli._sequence": "_resume_worker.py drives the sequence runner on fake frames",
+    "jaxfuse.range_image._image": "materialize switched off to measure what it saves",
+    "jaxfuse.range_image._upsample": "materialize switched off to measure what it saves",
+}
+TEST_FILES = ("tests/*.py", "benchmarks/test_*.py")
+
+
+def _private_prefix(dotted: str) -> str | None:
+    """``a.b._c.d`` -> ``a.b._c``: the name up to its first private part; None if public."""
+    parts = dotted.split(".")
+    for i, part in enumerate(parts):
+        if part.startswith("_") and not part.startswith("__"):
+            return ".".join(parts[:i + 1])
+    return None
+
+
+def private_imports(path: Path) -> set[str]:
+    """The private ``jaxfuse`` names a file imports (as :func:`_private_prefix` cuts them)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jaxfuse"):
+            names = [f"{node.module}.{alias.name}" for alias in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names if a.name.startswith("jaxfuse")]
+        else:
+            continue
+        found.update(p for p in map(_private_prefix, names) if p)
+    return found
+
+
+def test_private_import_finder_finds_each_form(tmp_path):
+    source = tmp_path / "test_x.py"
+    source.write_text("from jaxfuse.calib import _spread, refine\nimport jaxfuse._fusion\n"
+                      "from jaxfuse.calib._refine import _mi_stddev\nimport jaxfuse.planar\n")
+    assert private_imports(source) == {"jaxfuse.calib._spread", "jaxfuse._fusion",
+                                       "jaxfuse.calib._refine"}
+
+
+def test_tests_reach_private_names_only_where_listed():
+    used = {}
+    for pattern in TEST_FILES:
+        for path in sorted(PACKAGE.parent.glob(pattern)):
+            for name in private_imports(path):
+                used.setdefault(name, []).append(path.name)
+    unlisted = {name: files for name, files in used.items() if name not in WHITE_BOX}
+    assert not unlisted, f"tests import private names (make them public or list why): {unlisted}"
+    stale = sorted(set(WHITE_BOX) - set(used))
+    assert not stale, f"WHITE_BOX lists names no test imports any more: {stale}"
+
+
+def _code_lines(fn: ast.FunctionDef) -> int:
+    """Lines of a function after its docstring."""
+    body = fn.body
+    doc = isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
+        and isinstance(body[0].value.value, str)
+    start = body[1].lineno if doc and len(body) > 1 else body[0].lineno
+    return fn.end_lineno - start + 1
+
+
+def test_no_function_is_longer_than_60_lines_of_code():
+    """Past about 60 lines a function is split into named steps (docstrings not counted)."""
+    long = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) \
+                    and _code_lines(node) > 60:
+                long.append(f"{_module_name(path)}.{node.name} ({_code_lines(node)})")
+    assert not long, f"functions over 60 lines of code: {long}"

@@ -41,7 +41,9 @@ cannot be written, or a disk that fills up, gives one warning line and the comma
 without the cache."""
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxfuse`` parser with every subcommand (what ``docs/cli.md`` is made from);
+    ``args._module`` names the module whose ``run(args)`` a parsed command calls."""
     parser = argparse.ArgumentParser(prog="jaxfuse", description=_DESCRIPTION,
                                      epilog=_EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -113,7 +115,7 @@ def _one_line_for_cache_errors(folder: str, stream) -> None:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     module = importlib.import_module(args._module)
     use_compile_cache()
     try:
