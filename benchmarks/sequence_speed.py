@@ -54,6 +54,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))  # run from a checkout without installing jaxfuse
 
+from reference.kitti_drive import raw_drive  # noqa: E402
+
 COMMANDS = {"upsample": ["--factor", "10"], "correct": []}
 _SUMMARY = re.compile(r"(\w+): ([\d.]+) s for (\d+) frames.*; the main thread waiting for "
                       r"frames ([\d.]+) s, jax stage ([\d.]+) s, waiting for writers "
@@ -62,28 +64,6 @@ _SUMMARY = re.compile(r"(\w+): ([\d.]+) s for (\d+) frames.*; the main thread wa
 
 def load() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-
-
-# --- the drive -----------------------------------------------------------------------------
-
-def build_drive(data: Path, folder: Path, frames: int) -> Path:
-    """A raw-drive layout of ``frames`` frames, each the shared KITTI frame (symlinks)."""
-    kitti = data / "kitti" / "training"
-    date = folder / "2011_09_26"
-    drive = date / "2011_09_26_drive_0001_sync"
-    date.mkdir(parents=True)
-    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
-        (date / name).symlink_to(data / "kitti" / "raw_calib_2011_09_26" / name)
-    for stream, source, suffix in (("image_02", "image_2", "png"),
-                                   ("image_03", "image_3", "png"),
-                                   ("velodyne_points", "velodyne", "bin")):
-        (drive / stream / "data").mkdir(parents=True)
-        (drive / stream / "timestamps.txt").write_text("".join(
-            f"2011-09-26 13:02:25.{i:09d}\n" for i in range(frames)))
-        for i in range(frames):
-            (drive / stream / "data" / f"{i:010d}.{suffix}").symlink_to(
-                kitti / source / f"000000.{suffix}")
-    return drive
 
 
 # --- the references, in their own process, run beside each CLI pair ------------------------
@@ -459,7 +439,7 @@ def main(argv=None) -> int:
     report = {"load_start": load(), "cpus": os.cpu_count(), "argv": sys.argv[1:]}
     work = Path(tempfile.mkdtemp(prefix="sequence_speed_", dir=args.workdir))
     try:
-        drives = {n: build_drive(args.data, work / f"drive_{n}", n)
+        drives = {n: raw_drive(args.data, work / f"drive_{n}", n)
                   for n in sorted({args.short, args.long, *lengths})}
         if not args.no_stages:
             print("each stage alone (one thread, median ms a frame):", flush=True)

@@ -16,6 +16,8 @@ import pytest
 
 from _runs import done_frames, finish, read_results, wait_for
 
+from reference.kitti_drive import raw_drive
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -121,25 +123,6 @@ def test_cli_scan_that_forms_no_range_image_is_skipped(kitti_root, tmp_path):
     assert sorted(read_results(out)) == ["000001"]
 
 
-def _kitti_raw_drive(kitti_root, data_root, folder, frames):
-    """A raw-drive layout (date folder with the real raw calib files) whose frames are
-    the shared object-benchmark frame, linked ``frames`` times."""
-    date = folder / "2011_09_26"
-    drive = date / "2011_09_26_drive_0001_sync"
-    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
-        (date / name).parent.mkdir(parents=True, exist_ok=True)
-        (date / name).symlink_to(data_root / "kitti" / "raw_calib_2011_09_26" / name)
-    for stream, source, suffix in (("image_02", "image_2", "png"), ("image_03", "image_3", "png"),
-                                   ("velodyne_points", "velodyne", "bin")):
-        (drive / stream / "data").mkdir(parents=True)
-        (drive / stream / "timestamps.txt").write_text("".join(
-            f"2011-09-26 13:02:25.{i:09d}\n" for i in range(frames)))
-        for i in range(frames):
-            (drive / stream / "data" / f"{i:010d}.{suffix}").symlink_to(
-                kitti_root / source / f"000000.{suffix}")
-    return drive
-
-
 def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
                                         single_scan_upsampled):
     """Sequence inputs besides KITTI object folders: a raw drive, the real VLP-16
@@ -149,7 +132,7 @@ def test_cli_upsample_raw_drive_and_bag(kitti_root, data_root, tmp_path,
     pytest.importorskip("velodyne_decoder")
     from jaxfuse.io import read_velodyne_bag, write_pcd
 
-    drive = _kitti_raw_drive(kitti_root, data_root, tmp_path / "raw", 2)
+    drive = raw_drive(data_root, tmp_path / "raw", 2)
     code, err = finish(_cli("upsample", drive, "--out", tmp_path / "raw_out", *UPSAMPLE))
     assert code == 0, err[-2000:]
     raw = read_results(tmp_path / "raw_out")
@@ -379,7 +362,7 @@ def test_cli_upsample_sequence_formats_and_compression(kitti_root, data_root, tm
 
     from jaxfuse.io import read_pcd
 
-    drive = _kitti_raw_drive(kitti_root, data_root, tmp_path / "raw", 2)
+    drive = raw_drive(data_root, tmp_path / "raw", 2)
     for image in drive.glob("image_0*/data/*.png"):
         image.unlink()
         image.write_bytes(b"not a png")
