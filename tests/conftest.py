@@ -82,8 +82,17 @@ def data_root() -> Path:
 
 
 @pytest.fixture(scope="session")
-def kitti_root(data_root) -> Path:
-    path = data_root / "kitti" / "training"
-    if not path.is_dir():
-        pytest.skip(f"KITTI sample not found under {data_root}")
-    return path
+def shared_path(data_root):
+    """``shared_path("kitti/training", "KITTI sample")``: that path under the shared data,
+    or the test skips, naming what is missing."""
+    def find(relative: str, what: str) -> Path:
+        path = data_root / relative
+        if not path.exists():
+            pytest.skip(f"{what} not found under {data_root}")
+        return path
+    return find
+
+
+@pytest.fixture(scope="session")
+def kitti_root(shared_path) -> Path:
+    return shared_path("kitti/training", "KITTI sample")

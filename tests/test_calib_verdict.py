@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jaxfuse import calib
-from jaxfuse.geometry import PinholeCamera, se3_exp
+from jaxfuse.geometry import PinholeCamera
 
 from test_calib import (CAMERA, SYNTH_STAGES, _errors, _perturb, _synthetic_frame)
 

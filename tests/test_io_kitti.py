@@ -134,10 +134,8 @@ def test_cropped_frame_rings_equal_the_full_scan(frame):
     np.testing.assert_array_equal(cropped, frame.rings[keep])
 
 
-def test_rings_of_the_shared_cropped_frame(data_root):
-    root = data_root / "kitti" / "object_fov" / "testing"
-    if not root.is_dir():
-        pytest.skip(f"FOV-cropped KITTI frame not found under {data_root}")
+def test_rings_of_the_shared_cropped_frame(shared_path):
+    root = shared_path("kitti/object_fov/testing", "FOV-cropped KITTI frame")
     scan = read_velodyne_bin(root / "velodyne" / "000002.bin")
     rings = recover_rings(scan)
     xyz = scan[:, :3]

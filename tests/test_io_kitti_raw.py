@@ -11,11 +11,8 @@ from jaxfuse.io import KittiRawDrive, read_kitti_calib, read_kitti_raw_calib, re
 
 
 @pytest.fixture(scope="module")
-def raw_calib_dir(data_root):
-    path = data_root / "kitti" / "raw_calib_2011_09_26"
-    if not path.is_dir():
-        pytest.skip(f"KITTI raw calibration not found under {data_root}")
-    return path
+def raw_calib_dir(shared_path):
+    return shared_path("kitti/raw_calib_2011_09_26", "KITTI raw calibration")
 
 
 def test_real_raw_calib_matches_object_benchmark(raw_calib_dir, kitti_root):

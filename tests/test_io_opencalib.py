@@ -12,11 +12,8 @@ from jaxfuse.io import (load_opencalib, read_opencalib_extrinsic, read_opencalib
 
 
 @pytest.fixture(scope="module")
-def auto_calib(data_root):
-    path = data_root / "opencalib" / "auto_calib"
-    if not path.is_dir():
-        pytest.skip(f"OpenCalib sample not found under {data_root}")
-    return path
+def auto_calib(shared_path):
+    return shared_path("opencalib/auto_calib", "OpenCalib sample")
 
 
 def _brown_conrady(xn, dist):

@@ -17,11 +17,9 @@ STEM = "ouster_os1_32/OS-1-32-G_v2.1.1_1024x10"
 
 
 @pytest.fixture(scope="module")
-def capture(data_root):
-    pcap = data_root / f"{STEM}.pcap"
-    if not pcap.is_file():
-        pytest.skip(f"Ouster capture not found under {data_root}")
-    return pcap, data_root / f"{STEM}.json", np.load(data_root / f"{STEM}.npz")
+def capture(shared_path):
+    pcap = shared_path(f"{STEM}.pcap", "Ouster capture")
+    return pcap, pcap.with_suffix(".json"), np.load(pcap.with_suffix(".npz"))
 
 
 def test_frame_matches_the_decoded_npz(capture):

@@ -26,11 +26,8 @@ SCAN = VELODYNE_SCAN
 
 
 @pytest.fixture(scope="module")
-def vlp16_bag(data_root):
-    path = data_root / BAG
-    if not path.is_dir():
-        pytest.skip(f"VLP-16 bag not found under {data_root}")
-    return path
+def vlp16_bag(shared_path):
+    return shared_path(BAG, "VLP-16 bag")
 
 
 @pytest.fixture(scope="module")

@@ -16,11 +16,8 @@ BOARD = stereo.Chessboard(9, 6, square=1.0)
 # ---------------------------------------------------------------- real data fixtures
 
 @pytest.fixture(scope="module")
-def board_dir(data_root) -> Path:
-    path = data_root / "chessboard_stereo"
-    if not path.is_dir():
-        pytest.skip(f"chessboard_stereo not found under {data_root}")
-    return path
+def board_dir(shared_path) -> Path:
+    return shared_path("chessboard_stereo", "chessboard_stereo")
 
 
 def _pairs(board_dir):
