@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
 from jax.test_util import check_grads
 
 from jaxfuse import geometry as g
@@ -78,13 +79,9 @@ class TestProject:
 
     def test_jit_and_vmap(self):
         batch = jnp.stack([jnp.asarray(_random_points(50, s)) for s in range(3)])
-        eager = [g.project(b, CAM) for b in batch]
-        jitted = jax.jit(g.project)(batch[0], CAM)
-        np.testing.assert_allclose(np.asarray(jitted.uv), np.asarray(eager[0].uv), rtol=1e-6)
-        mapped = jax.vmap(g.project, in_axes=(0, None))(batch, CAM)
-        for i, e in enumerate(eager):
-            np.testing.assert_allclose(np.asarray(mapped.uv[i]), np.asarray(e.uv), rtol=1e-6)
-            assert (np.asarray(mapped.valid[i]) == np.asarray(e.valid)).all()
+        project = lambda points: g.project(points, CAM)  # noqa: E731
+        assert_jit_matches_eager(project, batch[0], rtol=1e-6)
+        assert_vmap_matches_loop(project, batch, rtol=1e-6)
 
     def test_rejects_wrong_shape(self):
         with pytest.raises(ValueError, match=r"points_cam must have shape \(\.\.\., 3\)"):
@@ -215,12 +212,8 @@ class TestSE3:
 
     def test_jit_and_vmap(self):
         xis = jnp.stack([jnp.asarray(_random_tangent(s)) for s in range(4)])
-        mapped = jax.vmap(g.se3_exp)(xis)
-        for i in range(4):
-            np.testing.assert_allclose(np.asarray(mapped[i]), np.asarray(g.se3_exp(xis[i])),
-                                       atol=1e-6)
-        np.testing.assert_allclose(np.asarray(jax.jit(g.se3_exp)(xis[0])),
-                                   np.asarray(g.se3_exp(xis[0])), atol=1e-6)
+        assert_vmap_matches_loop(g.se3_exp, xis, atol=1e-6)
+        assert_jit_matches_eager(g.se3_exp, xis[0], atol=1e-6)
 
     def test_bad_tangent_shape(self):
         with pytest.raises(ValueError, match=r"\(6,\)"):
