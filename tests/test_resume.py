@@ -198,6 +198,24 @@ def test_non_empty_folder_without_manifest_is_refused(tmp_path):
         RunFolder(tmp_path, config={})
 
 
+def test_a_flush_not_due_is_made_when_it_falls_due(tmp_path):
+    """A frame stored just after a manifest write is not listed at once (the interval
+    bounds the rewrites), but is listed once the interval has passed, although nothing
+    else is stored or flushed: a run whose input stalls loses no listed frame to a kill."""
+    import json
+
+    run = RunFolder(tmp_path, config={}, manifest_interval=0.3)
+    run.store("000000", {"x": np.arange(3)})
+    run.flush()
+    listed = lambda: json.loads((tmp_path / "manifest.json").read_text())["done"]  # noqa: E731
+    assert listed() == {}
+    deadline = time.monotonic() + 10
+    while not listed():
+        assert time.monotonic() < deadline, "the put-off flush was never made"
+        time.sleep(0.02)
+    assert list(listed()) == ["000000"]
+
+
 def test_damaged_or_unrecorded_results_are_recomputed(tmp_path):
     run = RunFolder(tmp_path, config={"a": 1})
     run.save({"000000": {"x": np.arange(5)}, "000001": {"x": np.arange(6)}})

@@ -48,7 +48,10 @@ class RunFolder:
     thread records failures. The manifest is rewritten by :meth:`flush`, at most every
     ``manifest_interval`` seconds (and then no more often than 20 times its own write
     time, so a manifest of many frames costs at most 5 % of a writer's time), and
-    whenever ``force=True``; a frame stored but not yet flushed counts as not done.
+    whenever ``force=True``; a flush that is not due yet is made when it falls due (a
+    timer thread), so a stored frame is listed within that interval even when no other
+    frame follows (a stalled input). A frame stored but not yet flushed counts as not
+    done.
     """
 
     def __init__(self, folder, *, config: dict, resume: bool = False, output=None,
@@ -62,6 +65,7 @@ class RunFolder:
         self._dirty = False
         self._last_flush = 0.0
         self._flush_cost = 0.0
+        self._due: threading.Timer | None = None  # the flush put off until it is due
         manifest_path = self.folder / MANIFEST
         if self.folder.exists() and not self.folder.is_dir():
             raise ValueError(f"{self.folder} exists and is not a folder; choose another output")
@@ -154,8 +158,20 @@ class RunFolder:
     def flush(self, *, force: bool = False) -> None:
         """Rewrite the manifest if anything changed and it is due (or ``force``)."""
         wait = max(self.manifest_interval, 20.0 * self._flush_cost)
-        if self._dirty and (force or time.monotonic() - self._last_flush >= wait):
+        left = wait - (time.monotonic() - self._last_flush)
+        if self._dirty and (force or left <= 0):
             self._write_manifest()
+        elif self._dirty:
+            with self._lock:
+                if self._due is None:
+                    self._due = threading.Timer(left, self._flush_when_due)
+                    self._due.daemon = True
+                    self._due.start()
+
+    def _flush_when_due(self) -> None:
+        with self._lock:
+            self._due = None
+        self.flush()
 
     def save(self, results: dict, failed: dict | None = None) -> None:
         """Store ``{key: {name: array}}`` (one or more frames) and ``failed``
