@@ -2,7 +2,9 @@
 (deterministic per frame id, a delay standing in for disk and stereo), projected
 in batches over the requested devices, stored through jaxfuse.cli._sequence.
 ``--slow-writes S`` holds every result S seconds in its temporary file before the
-rename, as a slow disk would: killed then, the writer threads are mid-file."""
+rename, as a slow disk would: killed then, the writer threads are mid-file.
+``--hold-from N`` holds frames N.. in their loader until a file ``release`` appears
+beside OUT, so that a test's signal lands midway however fast the machine."""
 
 import argparse
 import sys
@@ -20,6 +22,9 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--delay", type=float, default=0.0)
     parser.add_argument("--slow-writes", type=float, default=0.0)
+    parser.add_argument("--hold-from", type=int, default=None,
+                        help="frames from this index on wait for a file 'release' beside OUT "
+                             "(so a test interrupts the run midway, however fast it runs)")
     _sequence.add_sequence_arguments(parser)
     args = parser.parse_args(argv)
     _sequence.request_devices(args.devices)
@@ -44,8 +49,13 @@ def main(argv=None) -> int:
 
     run = sharded_map(kernel, chunk_size=2, mesh=_sequence.frame_mesh_for(args.devices))
 
+    release = args.out.parent / "release"
+
     def produce(key):
         time.sleep(args.delay)
+        while args.hold_from is not None and int(key) >= args.hold_from \
+                and not release.exists():
+            time.sleep(0.01)
         rng = np.random.default_rng(int(key))
         n = int(rng.integers(50, 120))
         return (rng.normal(size=(n, 3)) * [8, 2, 8] + [0, 0, 12]).astype(np.float32)

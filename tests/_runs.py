@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -39,3 +42,33 @@ def read_results(out) -> dict:
         with np.load(path) as data:  # every visible file must be a complete archive
             results[path.stem] = {k: data[k] for k in data.files}
     return results
+
+
+class HeldFile:
+    """``path`` (a link to an input file) replaced by a named pipe: the command reading it
+    blocks there, midway through its run, until :meth:`release`; then the link is put
+    back, for a resumed run."""
+
+    def __init__(self, path: Path):
+        self.path, self.target = path, path.resolve()
+        path.unlink()
+        os.mkfifo(path)
+
+    def release(self, proc, timeout=60) -> None:
+        """Hand the reader the file's bytes (if it still opens it before ``proc`` ends)."""
+        deadline = time.monotonic() + timeout
+        fd = None
+        while fd is None and proc.poll() is None:
+            try:
+                fd = os.open(self.path, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError as err:
+                if err.errno != errno.ENXIO:  # ENXIO: no reader has it open yet
+                    raise
+                assert time.monotonic() < deadline, f"nothing read {self.path}"
+                time.sleep(0.01)
+        if fd is not None:
+            os.set_blocking(fd, True)
+            with os.fdopen(fd, "wb") as pipe:
+                pipe.write(self.target.read_bytes())
+        self.path.unlink()
+        self.path.symlink_to(self.target)

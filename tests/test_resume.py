@@ -50,9 +50,11 @@ def _assert_same(results, reference):
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
 def test_interrupted_run_resumes_without_loss(tmp_path, reference, sig):
     out = tmp_path / "run"
-    proc = _start(out, delay=0.08)
+    proc = _start(out, "--hold-from", "12")  # frames 12.. wait for the file "release"
     wait_for(out, proc, 8)
     proc.send_signal(sig)
+    time.sleep(0.2)  # the interrupt is raised first; then Ctrl-C waits for the loaders
+    (tmp_path / "release").touch()
     code, err = finish(proc)
     assert code == (-signal.SIGKILL if sig == signal.SIGKILL else 130), err[-2000:]
     before = done_frames(out)

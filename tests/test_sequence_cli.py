@@ -9,12 +9,13 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _runs import done_frames, finish, read_results, wait_for
+from _runs import HeldFile, done_frames, finish, read_results, wait_for
 
 from reference.kitti_drive import raw_drive
 
@@ -213,19 +214,21 @@ def test_cli_upsample_ouster_pcap(data_root, tmp_path):
 def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
     """Ctrl-C `jaxfuse correct FOLDER --out DIR` midway (exit 130), resume: every frame
     (the same KITTI frame) is identical, and matches the one-frame command."""
-    frames = 12  # enough that the run is still going when the signal lands (the frames
-    # handed to the writers are still written: batch, queue, then exit)
+    frames = 6
     seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
+    held = HeldFile(seq / "calib" / "000004.txt")  # frame 4 waits in its loader
     out = tmp_path / "out"
     command = ["correct", seq, "--out", out, "--batch-size", "2", "--devices", "2",
                "--workers", "1"]
     proc = _cli(*command)
     wait_for(out, proc, 2)
     proc.send_signal(signal.SIGINT)
+    time.sleep(0.2)  # the interrupt is raised first; then Ctrl-C waits for the loader
+    held.release(proc)
     code, err = finish(proc)
     assert code == 130 and "interrupted" in err, err[-2000:]
     before = done_frames(out)
-    assert 2 <= len(before) < frames, "the run was not interrupted midway"
+    assert 2 <= len(before) <= 4, "the run was not interrupted at the held frame"
     assert not list(out.glob(".*"))  # Ctrl-C removes its temporary files
     code, err = finish(_cli(*command, "--resume"))
     assert code == 0, err[-2000:]
