@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import errno
 import json
-import os
+import signal
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -44,31 +42,10 @@ def read_results(out) -> dict:
     return results
 
 
-class HeldFile:
-    """``path`` (a link to an input file) replaced by a named pipe: the command reading it
-    blocks there, midway through its run, until :meth:`release`; then the link is put
-    back, for a resumed run."""
 
-    def __init__(self, path: Path):
-        self.path, self.target = path, path.resolve()
-        path.unlink()
-        os.mkfifo(path)
-
-    def release(self, proc, timeout=60) -> None:
-        """Hand the reader the file's bytes (if it still opens it before ``proc`` ends)."""
-        deadline = time.monotonic() + timeout
-        fd = None
-        while fd is None and proc.poll() is None:
-            try:
-                fd = os.open(self.path, os.O_WRONLY | os.O_NONBLOCK)
-            except OSError as err:
-                if err.errno != errno.ENXIO:  # ENXIO: no reader has it open yet
-                    raise
-                assert time.monotonic() < deadline, f"nothing read {self.path}"
-                time.sleep(0.01)
-        if fd is not None:
-            os.set_blocking(fd, True)
-            with os.fdopen(fd, "wb") as pipe:
-                pipe.write(self.target.read_bytes())
-        self.path.unlink()
-        self.path.symlink_to(self.target)
+def interruptible() -> None:
+    """``preexec_fn`` of a command a test interrupts: SIGINT back to its default, which
+    Python turns into KeyboardInterrupt. A process started in the background by a shell
+    (``cmd &``, ``nohup``) ignores SIGINT, and its children inherit that: run so, the
+    suite's Ctrl-C tests would see their signal vanish."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

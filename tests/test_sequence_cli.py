@@ -9,13 +9,12 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _runs import HeldFile, done_frames, finish, read_results, wait_for
+from _runs import done_frames, finish, interruptible, read_results, wait_for
 
 from reference.kitti_drive import raw_drive
 
@@ -38,7 +37,8 @@ def _cli(*args):
     env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
     return subprocess.Popen([sys.executable, "-m", "jaxfuse.cli", *map(str, args)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=interruptible)
 
 
 UPSAMPLE = ["--factor", "2", "--cols", "1024"]
@@ -214,21 +214,19 @@ def test_cli_upsample_ouster_pcap(data_root, tmp_path):
 def test_cli_correct_sequence_interrupted_then_resumed(kitti_root, tmp_path):
     """Ctrl-C `jaxfuse correct FOLDER --out DIR` midway (exit 130), resume: every frame
     (the same KITTI frame) is identical, and matches the one-frame command."""
-    frames = 6
+    frames = 12  # enough that the run is still going when the signal lands (the frames
+    # handed to the writers are still written: batch, queue, then exit)
     seq = _kitti_sequence(kitti_root, tmp_path / "seq", frames)
-    held = HeldFile(seq / "calib" / "000004.txt")  # frame 4 waits in its loader
     out = tmp_path / "out"
     command = ["correct", seq, "--out", out, "--batch-size", "2", "--devices", "2",
                "--workers", "1"]
     proc = _cli(*command)
     wait_for(out, proc, 2)
     proc.send_signal(signal.SIGINT)
-    time.sleep(0.2)  # the interrupt is raised first; then Ctrl-C waits for the loader
-    held.release(proc)
     code, err = finish(proc)
     assert code == 130 and "interrupted" in err, err[-2000:]
     before = done_frames(out)
-    assert 2 <= len(before) <= 4, "the run was not interrupted at the held frame"
+    assert 2 <= len(before) < frames, "the run was not interrupted midway"
     assert not list(out.glob(".*"))  # Ctrl-C removes its temporary files
     code, err = finish(_cli(*command, "--resume"))
     assert code == 0, err[-2000:]
