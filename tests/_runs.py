@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import time
 
 import numpy as np
@@ -40,12 +39,3 @@ def read_results(out) -> dict:
         with np.load(path) as data:  # every visible file must be a complete archive
             results[path.stem] = {k: data[k] for k in data.files}
     return results
-
-
-
-def interruptible() -> None:
-    """``preexec_fn`` of a command a test interrupts: SIGINT back to its default, which
-    Python turns into KeyboardInterrupt. A process started in the background by a shell
-    (``cmd &``, ``nohup``) ignores SIGINT, and its children inherit that: run so, the
-    suite's Ctrl-C tests would see their signal vanish."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)

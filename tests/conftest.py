@@ -20,6 +20,22 @@ _RUN_CACHE = "JAXFUSE_TEST_XLA_CACHE"
 
 
 def pytest_configure(config):
+    _interruptible()
+    _share_compile_cache(config)
+
+
+def _interruptible() -> None:
+    """SIGINT raises KeyboardInterrupt in this process, so that the commands the tests
+    interrupt with it do too: a shell starts a background job (``pytest &``, ``nohup``)
+    with SIGINT ignored, and children inherit an ignored signal (a handled one is reset
+    to its default at ``exec``), so their Ctrl-C tests would see the signal vanish."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _share_compile_cache(config) -> None:
     """One XLA compile cache for the run, inherited by every process it starts (the test
     workers, the CLI subprocesses and the notebook kernels compile many of the same
     programs), and kept for the next run: ``$JAXFUSE_TEST_XLA_CACHE``, by default
@@ -55,6 +71,15 @@ def _kept_cache() -> str | None:
     except OSError:
         return None
     return folder
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (the README's command): one worker more than the cores on a small
+    machine. Tests that wait on a subprocess or a notebook kernel leave their core idle;
+    a third worker on 2 cores took the suite from 368 to 317-342 s."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else \
+        (os.cpu_count() or 1)
+    return cores + 1 if cores <= 4 else cores
 
 
 def pytest_unconfigure(config):

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _runs import done_frames, finish, interruptible, read_results, wait_for
+from _runs import done_frames, finish, read_results, wait_for
 from jaxfuse.batch import RunFolder
 
 REPO = Path(__file__).resolve().parent.parent
@@ -27,8 +27,7 @@ def _start(out, *extra, delay=0.0):
     return subprocess.Popen([sys.executable, str(WORKER), str(out), "--frames", str(FRAMES),
                              "--delay", str(delay), "--batch-size", "4", "--devices", "2",
                              *extra],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=interruptible)
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _runs import done_frames, finish, interruptible, read_results, wait_for
+from _runs import done_frames, finish, read_results, wait_for
 
 from reference.kitti_drive import raw_drive
 
@@ -37,8 +37,7 @@ def _cli(*args):
     env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
     return subprocess.Popen([sys.executable, "-m", "jaxfuse.cli", *map(str, args)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=interruptible)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 UPSAMPLE = ["--factor", "2", "--cols", "1024"]
