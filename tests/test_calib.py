@@ -113,7 +113,8 @@ SYNTH_STEREO_STAGES = (calib.Stage(smooth=4.0, scale=2.0, free=("rx", "ry", "rz"
 
 
 def _fd_check(f, delta, eps=1e-3, rtol=0.05):
-    g = np.asarray(jax.grad(f)(delta))
+    f = jax.jit(f)  # one compile for the 12 differences, not op by op each time
+    g = np.asarray(jax.jit(jax.grad(f))(delta))
     fd = finite_differences(f, delta, np.eye(6, dtype=np.float32), eps)
     assert np.isfinite(g).all()
     np.testing.assert_allclose(g, fd, rtol=rtol, atol=0.02 * np.abs(fd).max())
@@ -436,15 +437,16 @@ class TestEdges:
         channel = jnp.asarray(np.repeat([0, 1], [len(along), len(across)]), jnp.int32)
         mask = jnp.ones(len(pts), bool)
         data = calib.EdgeData(pts, mask, jnp.asarray(np.stack(maps, -1)), channel)
-        r, v = jax.jit(calib.edge_residuals)(T, data, CAMERA)
+        residuals = jax.jit(calib.edge_residuals)
+        r, v = residuals(T, data, CAMERA)
         for k, edge_pts in enumerate((along, across)):
             one = calib.EdgeData(jnp.asarray(edge_pts), jnp.ones(len(edge_pts), bool),
                                  jnp.asarray(maps[k]))
-            r_k, v_k = calib.edge_residuals(T, one, CAMERA)
+            r_k, v_k = residuals(T, one, CAMERA)
             np.testing.assert_allclose(r[channel == k], r_k, atol=1e-5)
             np.testing.assert_array_equal(v[channel == k], v_k)
         two = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), data)
-        r2, _ = jax.vmap(calib.edge_residuals, in_axes=(None, 0, None))(T, two, CAMERA)
+        r2, _ = jax.jit(jax.vmap(calib.edge_residuals, in_axes=(None, 0, None)))(T, two, CAMERA)
         np.testing.assert_allclose(r2[1], r, atol=1e-5)
         with pytest.raises(ValueError, match="a channel per point"):
             calib.edge_residuals(T, calib.EdgeData(pts, mask, data.distance), CAMERA)

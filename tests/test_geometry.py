@@ -194,13 +194,14 @@ class TestSE3:
                                    atol=1e-5)
 
     def test_gradient_at_zero_rotation_is_finite_and_correct(self):
+        @jax.jit  # compiled once: float64 op by op is compiled anew for every primitive
         def f(xi):
             return g.transform_points(g.se3_exp(xi), pts)
 
         with jax.enable_x64(True):
             pts = jnp.asarray(_random_points(3), dtype=jnp.float64)
             zero = jnp.zeros(6, dtype=jnp.float64)
-            jac = jax.jacobian(f)(zero)
+            jac = jax.jit(jax.jacobian(f))(zero)
             assert np.isfinite(np.asarray(jac)).all()
             # d(R p + t)/d(v, w) at identity = [I, -[p]x]
             p = np.asarray(pts[0])

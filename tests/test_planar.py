@@ -21,6 +21,8 @@ CAM_TUPLE = (80.0, 80.0, 47.5, 31.5)
 
 _correct = jax.jit(P.correct_depth, static_argnames=("method",))
 _plain = jax.jit(functools.partial(P.correct_depth, fallback=False))  # robust, unguarded
+_sequence = jax.jit(lambda d, s, v, pooled=False: P.correct_sequence(d, CAM, s, v, pooled=pooled),
+                    static_argnames="pooled")
 _fit = jax.jit(P.fit_depth_error, static_argnames=("model", "loss", "iterations", "min_pairs",
                                                   "fallback"))
 
@@ -644,7 +646,7 @@ class TestSequence:
 
     def test_vmap_equals_loop(self):
         depth, scans, valid = self._stack()
-        seq = P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans), jnp.asarray(valid))
+        seq = _sequence(jnp.asarray(depth), jnp.asarray(scans), jnp.asarray(valid))
         for t in range(len(depth)):
             one = _correct(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]),
                                   jnp.asarray(valid[t]))
@@ -655,8 +657,7 @@ class TestSequence:
 
     def test_pooled_is_one_fit_over_all_pairs(self):
         depth, scans, valid = self._stack()
-        seq = P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans), jnp.asarray(valid),
-                                 pooled=True)
+        seq = _sequence(jnp.asarray(depth), jnp.asarray(scans), jnp.asarray(valid), pooled=True)
         assert seq.model.coeffs.shape == (3,) and seq.depth.shape == depth.shape
         matcher = jax.jit(P.ProjectionMatcher())
         m = [matcher(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]), jnp.asarray(valid[t]))
