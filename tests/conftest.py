@@ -40,7 +40,7 @@ def _share_compile_cache(config) -> None:
     workers, the CLI subprocesses and the notebook kernels compile many of the same
     programs), and kept for the next run: ``$JAXFUSE_TEST_XLA_CACHE``, by default
     ``$XDG_CACHE_HOME/jaxfuse/test-xla`` (``~/.cache/jaxfuse/test-xla``; delete it to
-    clear it). A second run of the suite takes about two thirds of the first's time.
+    clear it). A second run of the suite takes about half the first's time.
     Where that folder cannot be written, a temporary one serves this run only. Set
     before jax is imported (JAX reads these variables at import)."""
     if _RUN_CACHE not in os.environ:
