@@ -1,6 +1,6 @@
 """A sequence command for tests/test_resume.py to kill and resume: synthetic scans
-(deterministic per frame id, a delay standing in for disk and stereo), projected
-in batches over the requested devices, stored through jaxfuse.cli._sequence.
+(deterministic per frame id), projected in batches over the requested devices, stored
+through jaxfuse.cli._sequence.
 ``--slow-writes S`` holds every result S seconds in its temporary file before the
 rename, as a slow disk would: killed then, the writer threads are mid-file.
 ``--hold-from N`` holds frames N.. in their loader until a file ``release`` appears
@@ -20,7 +20,6 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("out", type=Path)
     parser.add_argument("--frames", type=int, default=24)
-    parser.add_argument("--delay", type=float, default=0.0)
     parser.add_argument("--slow-writes", type=float, default=0.0)
     parser.add_argument("--hold-from", type=int, default=None,
                         help="frames from this index on wait for a file 'release' beside OUT "
@@ -52,7 +51,6 @@ def main(argv=None) -> int:
     release = args.out.parent / "release"
 
     def produce(key):
-        time.sleep(args.delay)
         while args.hold_from is not None and int(key) >= args.hold_from \
                 and not release.exists():
             time.sleep(0.01)

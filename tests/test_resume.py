@@ -21,11 +21,11 @@ WORKER = REPO / "tests" / "_resume_worker.py"
 FRAMES = 24
 
 
-def _start(out, *extra, delay=0.0):
+def _start(out, *extra):
     env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
     return subprocess.Popen([sys.executable, str(WORKER), str(out), "--frames", str(FRAMES),
-                             "--delay", str(delay), "--batch-size", "4", "--devices", "2",
+                             "--batch-size", "4", "--devices", "2",
                              *extra],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
