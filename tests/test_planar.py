@@ -21,8 +21,8 @@ CAM_TUPLE = (80.0, 80.0, 47.5, 31.5)
 
 _correct = jax.jit(P.correct_depth, static_argnames=("method",))
 _plain = jax.jit(functools.partial(P.correct_depth, fallback=False))  # robust, unguarded
-_sequence = jax.jit(lambda d, s, v, pooled=False: P.correct_sequence(d, CAM, s, v, pooled=pooled),
-                    static_argnames="pooled")
+_sequence = jax.jit(functools.partial(P.correct_sequence, camera=CAM),
+                    static_argnames=("pooled", "fallback"))
 _fit = jax.jit(P.fit_depth_error, static_argnames=("model", "loss", "iterations", "min_pairs",
                                                   "fallback"))
 
@@ -610,14 +610,12 @@ class TestBeyondRange:
         depth = jnp.asarray(np.stack([stereo, stereo]))
         scans = jnp.asarray(np.stack([scan, scan]))
         valid = jnp.ones(scans.shape[:2], bool)
-        run = jax.jit(functools.partial(P.correct_sequence, camera=CAM),
-                      static_argnames=("pooled", "fallback"))
         for pooled in (False, True):
-            seq = run(depth, scan_points_cam=scans, scan_valid=valid, pooled=pooled,
-                      fallback=False)
+            seq = _sequence(depth, scan_points_cam=scans, scan_valid=valid, pooled=pooled,
+                            fallback=False)
             np.testing.assert_array_equal(np.asarray(seq.beyond_range), [8 * W, 8 * W])
-            guarded = run(depth, scan_points_cam=scans, scan_valid=valid, pooled=pooled,
-                          max_depth=100.0)
+            guarded = _sequence(depth, scan_points_cam=scans, scan_valid=valid, pooled=pooled,
+                                max_depth=100.0)
             np.testing.assert_array_equal(np.asarray(guarded.beyond_range), [6 * W, 6 * W])
 
     def test_the_model_alone_and_bad_max_depth(self):
@@ -646,7 +644,8 @@ class TestSequence:
 
     def test_vmap_equals_loop(self):
         depth, scans, valid = self._stack()
-        seq = _sequence(jnp.asarray(depth), jnp.asarray(scans), jnp.asarray(valid))
+        seq = _sequence(jnp.asarray(depth), scan_points_cam=jnp.asarray(scans),
+                        scan_valid=jnp.asarray(valid))
         for t in range(len(depth)):
             one = _correct(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]),
                                   jnp.asarray(valid[t]))
@@ -657,7 +656,8 @@ class TestSequence:
 
     def test_pooled_is_one_fit_over_all_pairs(self):
         depth, scans, valid = self._stack()
-        seq = _sequence(jnp.asarray(depth), jnp.asarray(scans), jnp.asarray(valid), pooled=True)
+        seq = _sequence(jnp.asarray(depth), scan_points_cam=jnp.asarray(scans),
+                        scan_valid=jnp.asarray(valid), pooled=True)
         assert seq.model.coeffs.shape == (3,) and seq.depth.shape == depth.shape
         matcher = jax.jit(P.ProjectionMatcher())
         m = [matcher(jnp.asarray(depth[t]), CAM, jnp.asarray(scans[t]), jnp.asarray(valid[t]))
