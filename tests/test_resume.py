@@ -206,7 +206,7 @@ def test_a_flush_not_due_is_made_when_it_falls_due(tmp_path):
     else is stored or flushed: a run whose input stalls loses no listed frame to a kill."""
     import json
 
-    run = RunFolder(tmp_path, config={}, manifest_interval=0.3)
+    run = RunFolder(tmp_path, config={}, manifest_interval=1.0)  # not due for a second
     run.store("000000", {"x": np.arange(3)})
     run.flush()
     listed = lambda: json.loads((tmp_path / "manifest.json").read_text())["done"]  # noqa: E731
