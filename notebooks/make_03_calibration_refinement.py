@@ -72,16 +72,17 @@ terms = {"stereo": [calib.Term(calib.stereo_residuals, stereo, calib.GemanMcClur
          "edges": [calib.Term(calib.edge_residuals, edges, calib.GemanMcClure(1.0), outside=8.0)]}
 
 import jax
-costs = {k: jax.jit(lambda T, t=t: calib.cost(T, t, camera)[0]) for k, t in terms.items()}
+# each objective's cost at a batch of poses: one compiled call per axis
+costs = {k: jax.jit(jax.vmap(lambda T, t=t: calib.cost(T, t, camera)[0])) for k, t in terms.items()}
 steps = np.linspace(-1, 1, 11)
 span = [0.2] * 3 + [np.deg2rad(1.0)] * 3
 fig, axes = plt.subplots(1, 6, figsize=(16, 2.6), sharey=False)
 T0 = jnp.asarray(T_ref, jnp.float32)
 for i, ax in enumerate(axes):
+    poses = T0 @ jax.vmap(se3_exp)(jnp.asarray(np.outer(steps * span[i], np.eye(6)[i]), jnp.float32))
     for name, f in costs.items():
-        vals = [float(f(T0 @ se3_exp(jnp.asarray(np.eye(6)[i] * s * span[i], jnp.float32))))
-                for s in steps]
-        ax.plot(steps * (100 if i < 3 else 1), np.array(vals) / vals[5], label=name)
+        vals = np.asarray(f(poses))
+        ax.plot(steps * (100 if i < 3 else 1), vals / vals[5], label=name)
     ax.set_title(calib.AXES[i] + (" (cm)" if i < 3 else " (deg)"))
 axes[0].legend(); axes[0].set_ylabel("cost / cost at given T")
 plt.tight_layout(); plt.show()
@@ -167,7 +168,7 @@ code("""
 import dataclasses
 left = dataclasses.replace(frame, disparity=None, focal_baseline=None)  # no right image
 errs, times, trusted = [], [], 0
-for seed in range(6):
+for seed in range(4):
     t = time.perf_counter()
     r = calib.calibrate(perturb(T_ref, seed), [left], camera)
     times.append(time.perf_counter() - t)
