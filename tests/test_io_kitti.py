@@ -195,9 +195,54 @@ def test_undecodable_image(tmp_path, kitti_root):
     (root / "image_2" / "000000.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     with pytest.raises(ValueError) as e:
         load_kitti_frame(root, 0)
-    assert "000000.png" in _one_line(e) and "decode" in str(e.value)
-    with pytest.raises(ValueError, match="decode"):
+    assert "000000.png" in _one_line(e) and "before its IEND chunk" in str(e.value)
+    (root / "image_2" / "000000.png").write_bytes(b"GIF89a garbage")  # left to OpenCV
+    with pytest.raises(ValueError, match="cannot decode"):
         read_image(root / "image_2" / "000000.png")
+
+
+def test_images_cut_short_are_refused_in_one_line(tmp_path, kitti_root):
+    """A truncated PNG or JPEG is an error naming the file: OpenCV returns a truncated
+    JPEG with its missing rows grey (a warning on stderr only), so stereo or colour would
+    silently use them. Complete files, with bytes after their end too, read as before."""
+    import cv2
+
+    png = (kitti_root / "image_2" / "000000.png").read_bytes()
+    rgb = read_image(kitti_root / "image_2" / "000000.png")
+    ok, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1])
+    jpg = jpg.tobytes()
+    cases = {"cut.png": (png[: len(png) // 2], "before its IEND chunk"),
+             "cut_end.png": (png[:-2], "before its IEND chunk"),  # into its CRC
+             "cut.jpg": (jpg[: len(jpg) // 2], "no end marker")}
+    for name, (data, why) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(ValueError) as e:
+            read_image(tmp_path / name)
+        assert name in _one_line(e) and "cut short or corrupt" in str(e.value) and why in str(e.value)
+    (tmp_path / "tail.png").write_bytes(png + b"\0" * 16)
+    (tmp_path / "whole.jpg").write_bytes(jpg + b"\0" * 16)
+    np.testing.assert_array_equal(read_image(tmp_path / "tail.png"), rgb)
+    decoded = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+    np.testing.assert_array_equal(read_image(tmp_path / "whole.jpg"), decoded)
+
+
+def test_cli_image_cut_short_is_one_line_on_stderr(tmp_path, kitti_root, capfd):
+    """Read by libpng, a truncated PNG also printed libpng's own line on stderr."""
+    from jaxfuse.cli import main
+
+    root = tmp_path / "kitti"
+    for sub in ("calib", "image_3", "velodyne"):
+        (root / sub).mkdir(parents=True)
+        (root / sub / next((kitti_root / sub).glob("000000.*")).name).symlink_to(
+            next((kitti_root / sub).glob("000000.*")))
+    (root / "image_2").mkdir()
+    png = (kitti_root / "image_2" / "000000.png").read_bytes()
+    (root / "image_2" / "000000.png").write_bytes(png[:30000])
+    out = tmp_path / "c.npz"
+    assert main(["correct", str(root), "--frame", "000000", "--out", str(out)]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "000000.png: image cut short or corrupt" in err[0], err
+    assert not out.exists()
 
 
 def _calib_with(kitti_root, tmp_path, drop=(), change=None):

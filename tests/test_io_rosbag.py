@@ -245,6 +245,9 @@ def test_image_encodings():
         image_to_numpy(short)
     broken = m.compressed(0, rgb)
     broken.data = broken.data[:20]
+    with pytest.raises(ValueError, match="cut short or corrupt"):
+        compressed_image_to_numpy(broken)
+    broken.format, broken.data = "jpeg", np.frombuffer(b"\xff\xd8 not a jpeg", np.uint8)
     with pytest.raises(ValueError, match="cannot be decoded"):
         compressed_image_to_numpy(broken)
 

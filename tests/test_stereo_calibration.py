@@ -544,6 +544,18 @@ def test_detection_bad_input(tmp_path):
         stereo.find_chessboard(blank.astype(np.float32), BOARD)
 
 
+def test_detection_refuses_a_view_cut_short(board_dir, tmp_path):
+    """OpenCV decodes a truncated JPEG with its missing rows grey: the view is refused
+    as unreadable, not searched for a board in half an image."""
+    left, right = _pairs(board_dir)
+    data = left[0].read_bytes()
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    found = stereo.detect_chessboard_pairs([cut, left[0]], [right[0], right[0]], BOARD)
+    assert "left image unreadable (cut short or corrupt" in found[0].reason, found[0].reason
+    assert not found[0].ok and found[1].ok
+
+
 def test_too_few_boards(detections):
     with pytest.raises(ValueError, match="only 4 of 4 .* need at least 5"):
         stereo.calibrate_stereo(detections[:4], BOARD)

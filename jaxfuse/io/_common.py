@@ -16,19 +16,53 @@ def require_file(path, what: str) -> Path:
     return path
 
 
-def read_image(path) -> np.ndarray:
-    """Read an image file as ``(H, W, 3)`` uint8 RGB (or ``(H, W)`` for grey files)."""
-    path = require_file(path, "image")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+_PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def cut_short(data: bytes) -> str | None:
+    """Why the encoded PNG or JPEG ``data`` is incomplete (a file cut short), or None.
+
+    Decoders do not say: libjpeg fills a truncated JPEG's missing rows with grey and only
+    warns on stderr, and libpng's error goes to stderr besides the failure. A PNG must
+    end with its ``IEND`` chunk, a JPEG's last scan must be followed by its end marker
+    (``FF D9``; the scan data cannot hold one, its ``FF`` bytes are escaped). Other
+    formats: None (left to the decoder)."""
+    if data.startswith(_PNG):
+        pos = len(_PNG)
+        while pos + 12 <= len(data):  # chunks: length, type, data, CRC
+            length, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
+            pos += 12 + length
+            if kind == b"IEND":
+                return None
+        return "it ends before its IEND chunk"
+    if data.startswith(b"\xff\xd8") and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
+        return "its last scan has no end marker (FF D9)"
+    return None
+
+
+def decode_image(data: bytes, where) -> np.ndarray:
+    """Encoded image bytes (PNG, JPEG, ...) -> ``(H, W, 3)`` uint8 RGB (or ``(H, W)``); a
+    one-line ``ValueError`` naming ``where`` when they are cut short or cannot be decoded."""
+    why = cut_short(data)
+    if why is not None:
+        raise ValueError(f"{where}: image cut short or corrupt ({why}); copy or extract it "
+                         "again")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise ValueError(f"{path}: cannot decode image (corrupt or unsupported format)")
+        raise ValueError(f"{where}: cannot decode image (corrupt or unsupported format)")
     if image.dtype != np.uint8:
-        raise ValueError(f"{path}: expected an 8-bit image, got {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = image[:, :, :3]
+        raise ValueError(f"{where}: expected an 8-bit image, got {image.dtype}")
     if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
+        image = cv2.cvtColor(image, code)
     return image
+
+
+def read_image(path) -> np.ndarray:
+    """Read an image file as ``(H, W, 3)`` uint8 RGB (or ``(H, W)`` for grey files); a
+    one-line ``ValueError`` when it is truncated or cannot be decoded."""
+    path = require_file(path, "image")
+    return decode_image(path.read_bytes(), path)
 
 
 def check_finite(M: np.ndarray, where, key: str) -> np.ndarray:

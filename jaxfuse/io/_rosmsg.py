@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ._common import cut_short
 from ._pcd import PointCloud
 
 __all__ = ["CameraInfo", "PlanarScan", "camera_info_to_numpy", "compressed_image_to_numpy",
@@ -130,7 +131,11 @@ def image_to_numpy(msg) -> np.ndarray:
 
 def compressed_image_to_numpy(msg) -> np.ndarray:
     """``sensor_msgs/CompressedImage`` (JPEG/PNG) -> ``(H, W, 3)`` uint8 RGB or ``(H, W)``."""
-    image = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    why = cut_short(data.tobytes())
+    if why is not None:
+        raise ValueError(f"CompressedImage ({msg.format!r}) is cut short or corrupt ({why})")
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ValueError(f"CompressedImage ({msg.format!r}) cannot be decoded")
     if image.ndim == 3:
