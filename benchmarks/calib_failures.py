@@ -7,6 +7,8 @@ case still constrains the pose, land within the no-silent-failure bound):
 - ``tiled``: the image's top 70 % under a brick pattern (a tiled wall: edges
   everywhere, none of them the lidar's);
 - ``other image``: another scene's image of the same size (a wrong pairing);
+- ``mirrored``: the image flipped left to right (a camera driver's flip setting);
+- ``blurred``: the image under a 5 px Gaussian blur (out of focus, or motion blur);
 - ``8 rings``: every 8th laser ring (thinned edges; 8 beams of a 64-beam scan);
 - ``ground``: the points within 0.3 m of the lowest tenth (one plane);
 - ``sector``: the points within 10 deg of the camera's axis (a cropped cloud).
@@ -52,7 +54,10 @@ def cases(frame, camera, T_ref, other_image=None) -> dict:
     """``{name: frame}``: the cases above (``other image`` only with ``other_image``, an
     image of the same size), for ``frame`` seen by ``camera`` with extrinsic ``T_ref``."""
     points = np.asarray(frame.points, np.float64)
-    out = {"tiled": _mono(dataclasses.replace(frame, image=tiled_image(frame.image)))}
+    out = {"tiled": _mono(dataclasses.replace(frame, image=tiled_image(frame.image))),
+           "mirrored": _mono(dataclasses.replace(frame, image=frame.image[:, ::-1].copy())),
+           "blurred": _mono(dataclasses.replace(
+               frame, image=cv2.GaussianBlur(frame.image, (0, 0), 5.0)))}
     if other_image is not None:
         image = cv2.resize(other_image, (frame.image.shape[1], frame.image.shape[0]))
         out["other image"] = _mono(dataclasses.replace(frame, image=image))

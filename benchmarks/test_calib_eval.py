@@ -145,8 +145,11 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     T = np.eye(4)
     T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # the camera looks along lidar x
     out = calib_failures.cases(frame, None, T, other_image=image[::-1].copy())
-    assert set(out) == {"tiled", "other image", "8 rings", "ground", "sector"}
-    assert out["tiled"].disparity is None and not np.array_equal(out["tiled"].image, image)
+    assert set(out) == {"tiled", "mirrored", "blurred", "other image", "8 rings", "ground",
+                        "sector"}
+    for case in ("tiled", "mirrored", "blurred", "other image"):  # the image changed
+        assert out[case].disparity is None and not np.array_equal(out[case].image, image)
+    np.testing.assert_array_equal(out["mirrored"].image, image[:, ::-1])
     assert out["8 rings"].rings.max() == 7
     assert len(out["ground"].points) < 0.2 * len(pts)
     az = np.degrees(np.arctan2(out["sector"].points[:, 1], out["sector"].points[:, 0]))
