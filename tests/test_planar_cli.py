@@ -139,6 +139,12 @@ def test_ring_selection(kitti_root):
     elev = np.degrees(np.arctan2(sel[:, 2], np.hypot(sel[:, 0], sel[:, 1])))
     assert abs(np.median(elev)) < 0.3
     assert ring_nearest(xyz, frame.rings, -2.0) > ring
+    # the rings as a KITTI scan stores them (one run each) and shuffled: the same answer
+    assert np.all(np.diff(frame.rings) >= 0)
+    order = np.random.default_rng(0).permutation(len(xyz))
+    shuffled = ring_elevations(xyz[order], frame.rings[order])
+    np.testing.assert_array_equal(shuffled[0], ids)
+    np.testing.assert_array_equal(shuffled[1], elevations)
 
 
 @pytest.mark.parametrize("args,message", [
