@@ -525,6 +525,25 @@ def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
     ri.check_scan(two, np.repeat([1, 0], 40), cols=2048)
 
 
+def test_check_scan_of_a_large_scan_decides_as_the_whole_scan():
+    """A large scan is cleared by a strided subset when the subset passes; where it does
+    not (here ring 1's one return, the only thing that makes two neighbouring rings share
+    a column, sits at an odd index that the subset [::2] leaves out), the whole scan
+    decides, and an error counts all of its points."""
+    def ring(n, z):
+        az = np.radians(np.linspace(-60, 60, n))
+        return np.c_[5 * np.cos(az), 5 * np.sin(az), np.full(n, z)]
+
+    points = np.concatenate([ring(10001, 0.6), [[5.0, 0.0, 0.3]], ring(10000, 0.0)])
+    row = np.r_[np.zeros(10001, int), 1, np.full(10000, 2)]
+    assert len(points) // 8192 == 2 and row[1::2].tolist().count(1) == 1
+    ri.check_scan(points, row, cols=2048)
+    with pytest.raises(ValueError, match="no two neighbouring rings"):
+        ri.check_scan(np.delete(points, 10001, axis=0), np.delete(row, 10001), cols=2048)
+    with pytest.raises(ValueError, match="20002 points on 1 ring"):
+        ri.check_scan(points, np.zeros(len(points), int), cols=2048)
+
+
 def test_check_scan_and_sort_rings_on_any_ids():
     """The counting fast path (small non-negative laser ids) and np.unique (any other
     ids) give the same rows; rings only count as neighbours when their ids are

@@ -86,34 +86,53 @@ def laser_ids(points, ring=None, *, source: str = "scan") -> np.ndarray:
         raise ValueError(f"{source}: no ring field, and {err}") from None
 
 
+_CHECK_SAMPLE = 8192  # points: a strided subset of about this many decides a normal scan
+
+
 def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
     """A one-line ``ValueError`` naming ``source`` when a scan cannot form a range image
     to upsample: ``points`` ``(N, 3)`` with ``row`` ``(N,)`` from :func:`sort_rings`.
     Degenerate are fewer than two rings with points, all points on one azimuth column
     (of ``cols`` over 360 degrees), and no two neighbouring rings with points at a
-    shared column (nothing to interpolate between, e.g. a handful of stray points)."""
+    shared column (nothing to interpolate between, e.g. a handful of stray points).
+
+    Each test can only pass more easily with more points, so a strided subset that
+    passes them clears the whole scan (0.3 against 4.2 ms on a KITTI scan); the whole
+    scan is tested where the subset fails."""
     points = _floating(points)
     row = np.asarray(row)
     if not np.isfinite(points).all():  # (the row test alone costs 3 ms on a KITTI scan)
         finite = np.isfinite(points).all(axis=1)
         points, row = points[finite], row[finite]
+    step = len(points) // _CHECK_SAMPLE
+    if step > 1 and _degenerate(points[::step], row[::step], cols, source) is None:
+        return
+    why = _degenerate(points, row, cols, source)
+    if why is not None:
+        raise ValueError(why)
+
+
+def _degenerate(points, row, cols: int, source: str) -> str | None:
+    """Why the finite ``points`` with rows ``row`` form no range image (see
+    :func:`check_scan`), or None."""
     rings, ring_index = _unique_ids(row)
     if len(rings) < 2:
-        raise ValueError(f"{source}: {len(points)} points on {len(rings)} ring; a range "
-                         "image needs at least two rings to interpolate between")
+        return (f"{source}: {len(points)} points on {len(rings)} ring; a range image needs "
+                "at least two rings to interpolate between")
     az = np.arctan2(points[:, 1], points[:, 0])
     col = np.clip(np.floor((np.pi - az) * (cols / (2 * np.pi))).astype(np.int64), 0, cols - 1)
     cells = np.zeros(len(rings) * cols, bool)  # the occupied (ring, column) cells
     cells[ring_index * cols + col] = True
     cells = cells.reshape(len(rings), cols)
     if np.count_nonzero(cells.any(axis=0)) < 2:
-        raise ValueError(f"{source}: all {len(points)} points lie on one azimuth (one of "
-                         f"{cols} columns); nothing to interpolate along the rings")
+        return (f"{source}: all {len(points)} points lie on one azimuth (one of {cols} "
+                "columns); nothing to interpolate along the rings")
     below = rings[1:] == rings[:-1] + 1  # consecutive ids: neighbouring rings
     if not (cells[:-1][below] & cells[1:][below]).any():
-        raise ValueError(f"{source}: {len(points)} points, but no two neighbouring rings have "
-                         "points at a shared azimuth; nothing to interpolate between (too few "
-                         "points for a range image)")
+        return (f"{source}: {len(points)} points, but no two neighbouring rings have points "
+                "at a shared azimuth; nothing to interpolate between (too few points for a "
+                "range image)")
+    return None
 
 
 def _floating(points) -> np.ndarray:
