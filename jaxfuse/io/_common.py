@@ -52,6 +52,11 @@ def decode_image(data: bytes, where) -> np.ndarray:
         raise ValueError(f"{where}: cannot decode image (corrupt or unsupported format)")
     if image.dtype != np.uint8:
         raise ValueError(f"{where}: expected an 8-bit image, got {image.dtype}")
+    return as_rgb(image)
+
+
+def as_rgb(image: np.ndarray) -> np.ndarray:
+    """An image as OpenCV decodes it (BGR or BGRA) as RGB; a grey ``(H, W)`` one as it is."""
     if image.ndim == 3:
         code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
         image = cv2.cvtColor(image, code)

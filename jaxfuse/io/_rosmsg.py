@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ._common import cut_short
+from ._common import as_rgb, cut_short
 from ._pcd import PointCloud
 
 __all__ = ["CameraInfo", "PlanarScan", "camera_info_to_numpy", "compressed_image_to_numpy",
@@ -138,10 +138,7 @@ def compressed_image_to_numpy(msg) -> np.ndarray:
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ValueError(f"CompressedImage ({msg.format!r}) cannot be decoded")
-    if image.ndim == 3:
-        code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
-        image = cv2.cvtColor(image, code)
-    return image
+    return as_rgb(image)
 
 
 @dataclass(frozen=True)
