@@ -426,9 +426,10 @@ def main(argv=None):
     ap.add_argument("--no-windows-check", action="store_true",
                     help="the verdict skips its windows check")
     ap.add_argument("--failures", action="store_true",
-                    help="also refine the failure cases built from each frame (failures.py: "
-                         "tiled image, another scene's image, 8 rings, ground only, a 20 deg "
-                         "sector), which a trusted result must not come from")
+                    help="also refine the failure cases built from each frame "
+                         "(calib_failures.py: tiled, mirrored or blurred image, another "
+                         "scene's image, 8 rings, ground only, a 20 deg sector, the camera's "
+                         "view only), which a trusted result must not come from")
     ap.add_argument("--joint", action="store_true",
                     help="also refine the KITTI frames that share a calibration together "
                          "(one extrinsic from all of them: stereo where a frame has a right "
@@ -462,7 +463,8 @@ def main(argv=None):
         if args.failures:
             other = next((img for img in images.values() if img.shape == full.image.shape
                           and not np.array_equal(img, full.image)), None)
-            for case, frame in failures.cases(full, full_camera, T_ref, other).items():
+            for case, frame in failures.cases(full, full_camera, T_ref, other,
+                                               scan_order=rig != "opencalib").items():
                 name = f"{frame_name} [{case}]"
                 report[name] = evaluate(name, frame, full_camera, T_ref, args, basin=False)
     if args.joint:

@@ -11,7 +11,10 @@ case still constrains the pose, land within the no-silent-failure bound):
 - ``blurred``: the image under a 5 px Gaussian blur (out of focus, or motion blur);
 - ``8 rings``: every 8th laser ring (thinned edges; 8 beams of a 64-beam scan);
 - ``ground``: the points within 0.3 m of the lowest tenth (one plane);
-- ``sector``: the points within 10 deg of the camera's axis (a cropped cloud).
+- ``sector``: the points within 10 deg of the camera's axis (a cropped cloud);
+- ``camera view``: the points the camera sees, in scan order, rings recovered again from
+  that order where the frame's came from it (a KITTI scan as 3D-detection toolchains
+  store it, ``kitti/object_fov``); only for a scan that reaches beyond the image.
 
 Stereo frames keep their disparity only where the case leaves the image as it was.
 """
@@ -23,7 +26,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-__all__ = ["cases", "tiled_image"]
+__all__ = ["camera_view", "cases", "tiled_image"]
 
 
 def tiled_image(image: np.ndarray, *, period: int = 48, top: float = 0.7) -> np.ndarray:
@@ -50,9 +53,28 @@ def _mono(frame):
     return dataclasses.replace(frame, disparity=None, focal_baseline=None)
 
 
-def cases(frame, camera, T_ref, other_image=None) -> dict:
+def camera_view(frame, camera, T_ref, *, scan_order: bool = False):
+    """``frame`` with only the points that project into ``camera``'s image through
+    ``T_ref``, in their order; ``scan_order``: their rings recovered from that order
+    (:func:`jaxfuse.io.recover_rings`), as a cropped KITTI ``.bin`` would be read."""
+    points = np.asarray(frame.points, np.float64)
+    cam = points @ T_ref[:3, :3].T + T_ref[:3, 3]
+    z = np.where(cam[:, 2] > 0, cam[:, 2], np.inf)
+    u = float(camera.fx) * cam[:, 0] / z + float(camera.cx)
+    v = float(camera.fy) * cam[:, 1] / z + float(camera.cy)
+    seen = np.isfinite(z) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    out = _keep(frame, seen)
+    if scan_order and frame.rings is not None:
+        from jaxfuse.io import recover_rings
+
+        out = dataclasses.replace(out, rings=recover_rings(points[seen]))
+    return out, float(seen.mean())
+
+
+def cases(frame, camera, T_ref, other_image=None, *, scan_order: bool = False) -> dict:
     """``{name: frame}``: the cases above (``other image`` only with ``other_image``, an
-    image of the same size), for ``frame`` seen by ``camera`` with extrinsic ``T_ref``."""
+    image of the same size), for ``frame`` seen by ``camera`` with extrinsic ``T_ref``;
+    ``scan_order``: the frame's rings came from its points' order (KITTI)."""
     points = np.asarray(frame.points, np.float64)
     out = {"tiled": _mono(dataclasses.replace(frame, image=tiled_image(frame.image))),
            "mirrored": _mono(dataclasses.replace(frame, image=frame.image[:, ::-1].copy())),
@@ -72,4 +94,7 @@ def cases(frame, camera, T_ref, other_image=None) -> dict:
     axis = np.linalg.solve(T_ref[:3, :3], [0.0, 0.0, 1.0])  # the camera's axis, lidar frame
     az = np.arctan2(points[:, 1], points[:, 0]) - np.arctan2(axis[1], axis[0])
     out["sector"] = _keep(frame, np.abs(np.angle(np.exp(1j * az))) < np.radians(10.0))
+    view, share = camera_view(frame, camera, T_ref, scan_order=scan_order)
+    if share < 0.95:  # a scan already cropped to the image is its own camera view
+        out["camera view"] = view
     return out

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from benchmarks import calib_eval
+from jaxfuse.geometry import PinholeCamera
 
 
 def _kitti(root: Path, ids, right=()):
@@ -144,9 +145,10 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
                              disparity=np.ones((60, 80), np.float32), focal_baseline=100.0)
     T = np.eye(4)
     T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # the camera looks along lidar x
-    out = calib_failures.cases(frame, None, T, other_image=image[::-1].copy())
+    camera = PinholeCamera(fx=40.0, fy=40.0, cx=40.0, cy=30.0, width=80, height=60)
+    out = calib_failures.cases(frame, camera, T, other_image=image[::-1].copy())
     assert set(out) == {"tiled", "mirrored", "blurred", "other image", "8 rings", "ground",
-                        "sector"}
+                        "sector", "camera view"}
     for case in ("tiled", "mirrored", "blurred", "other image"):  # the image changed
         assert out[case].disparity is None and not np.array_equal(out[case].image, image)
     np.testing.assert_array_equal(out["mirrored"].image, image[:, ::-1])
@@ -154,6 +156,36 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     assert len(out["ground"].points) < 0.2 * len(pts)
     az = np.degrees(np.arctan2(out["sector"].points[:, 1], out["sector"].points[:, 0]))
     assert np.abs(az).max() < 10.0 and len(az) > 0
+    # in front of the camera and inside the image: -1 <= -y/x < 1, -0.75 <= -z/x < 0.75
+    ahead = pts[:, 0] > 0
+    u, v = -pts[:, 1] / np.where(ahead, pts[:, 0], 1), -pts[:, 2] / np.where(ahead, pts[:, 0], 1)
+    seen = ahead & (u >= -1) & (u < 1) & (v >= -0.75) & (v < 0.75)
+    np.testing.assert_array_equal(out["camera view"].points, pts[seen])
+    np.testing.assert_array_equal(out["camera view"].rings, rings[seen])
+    # a scan already cropped to the image is its own camera view: no such case
+    assert "camera view" not in calib_failures.cases(out["camera view"], camera, T)
+
+
+def test_camera_view_reads_the_rings_again_from_the_cropped_scan():
+    """As a cropped KITTI .bin is read: ring ids from the order of the points kept (each
+    laser's sweep from straight ahead to +45 deg, then from -45 deg back to it)."""
+    from benchmarks import calib_failures
+    from jaxfuse import calib
+
+    phase = np.radians(np.arange(0.0, 360.0, 0.5))
+    pts = np.concatenate([10 * np.c_[np.cos(e) * np.cos(phase), np.cos(e) * np.sin(phase),
+                                     np.full_like(phase, np.sin(e))]
+                          for e in np.radians(np.linspace(2.0, -8.0, 8))])
+    frame = calib.CalibFrame(points=pts, image=np.zeros((60, 80, 3), np.uint8),
+                             rings=np.repeat(np.arange(8), len(phase)) + 3)  # ids to be replaced
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    camera = PinholeCamera(fx=40.0, fy=40.0, cx=40.0, cy=30.0, width=80, height=60)
+    view, share = calib_failures.camera_view(frame, camera, T, scan_order=True)
+    assert 0.2 < share < 0.3  # 90 of 360 degrees
+    np.testing.assert_array_equal(view.rings, np.repeat(np.arange(8), 180))
+    kept, _ = calib_failures.camera_view(frame, camera, T)  # the given ids, not recovered
+    np.testing.assert_array_equal(kept.rings, view.rings + 3)
 
 
 def test_joint_views_pair_the_frames_of_one_calibration():
