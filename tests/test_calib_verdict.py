@@ -147,6 +147,26 @@ def test_real_frames_refused_where_the_image_does_not_fit_the_scan(kitti_root, d
         assert not wrong.trusted, _errors(wrong.T_cam_lidar, T_ref)
 
 
+def test_kitti_left_cut_to_the_camera_view_is_not_trusted_beyond_8_cm(kitti_root):
+    """000000's scan cut to the points the camera sees, rings read again from its order
+    (as KITTI object_fov stores scans), left image only. This start ends 8.3 cm from the
+    given calibration; with the image-only stages capped at 50 steps the verdict's
+    window refinements stopped short and it was trusted (a silent failure)."""
+    from jaxfuse.io import recover_rings
+
+    frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
+    p = np.asarray(frame.points, np.float64) @ T_ref[:3, :3].T + T_ref[:3, 3]
+    z = np.where(p[:, 2] > 0, p[:, 2], np.inf)
+    u = float(camera.fx) * p[:, 0] / z + float(camera.cx)
+    v = float(camera.fy) * p[:, 1] / z + float(camera.cy)
+    seen = np.isfinite(z) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    view = dataclasses.replace(frame, points=frame.points[seen], intensity=frame.intensity[seen],
+                               rings=recover_rings(frame.points[seen]))
+    fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 8), [view], camera)
+    rot, trans = _errors(fit.T_cam_lidar, T_ref)
+    assert rot < 0.6 and not (fit.trusted and trans > 8.0), (rot, trans, fit.reasons)
+
+
 def test_kitti_left_trusted_and_its_checks_measured(kitti_root):
     frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
     fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera)

@@ -157,12 +157,16 @@ class Calibration:
 
 
 DEFAULT_STAGES = (
-    Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES),
-    Stage(smooth=3.0, scale=1.5, free=ROTATION_AXES),
-    Stage(smooth=2.0, scale=1.0),
-    Stage(smooth=1.0, scale=0.5, redescending=True),
+    Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES, max_steps=200),
+    Stage(smooth=3.0, scale=1.5, free=ROTATION_AXES, max_steps=200),
+    Stage(smooth=2.0, scale=1.0, max_steps=200),
+    Stage(smooth=1.0, scale=0.5, redescending=True, max_steps=200),
 )
-"""Stages of the image-only objectives (edges, mi)."""
+"""Stages of the image-only objectives (edges, mi). ``max_steps`` is a cap the solver
+should not reach: at 50, the last stages and the verdict's window refinements stopped
+short on KITTI left images (shallow translation valleys), so whether the windows check
+passed depended on where the cap cut a refinement, not on the scene
+(``benchmarks/calib_eval.md``)."""
 
 STEREO_STAGES = (
     Stage(smooth=6.0, scale=3.0, free=ROTATION_AXES, max_steps=100),
