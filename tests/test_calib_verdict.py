@@ -162,7 +162,9 @@ def test_kitti_left_cut_to_the_camera_view_is_not_trusted_beyond_8_cm(kitti_root
     seen = np.isfinite(z) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
     view = dataclasses.replace(frame, points=frame.points[seen], intensity=frame.intensity[seen],
                                rings=recover_rings(frame.points[seen]))
-    fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 8), [view], camera)
+    # (the restarts pass either way: the windows check is the one the cap decided)
+    fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 8), [view], camera,
+                          checks=calib.Checks(restarts=0))
     rot, trans = _errors(fit.T_cam_lidar, T_ref)
     assert rot < 0.6 and not (fit.trusted and trans > 8.0), (rot, trans, fit.reasons)
 
