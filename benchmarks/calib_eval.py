@@ -427,7 +427,7 @@ def main(argv=None):
                     help="the verdict skips its windows check")
     ap.add_argument("--failures", action="store_true",
                     help="also refine the failure cases built from each frame "
-                         "(calib_failures.py: tiled, mirrored or blurred image, another "
+                         "(calib_failures.py: tiled, mirrored, blurred or distorted image, another "
                          "scene's image, 8 rings, ground only, a 20 deg sector, the camera's "
                          "view only), which a trusted result must not come from")
     ap.add_argument("--joint", action="store_true",

@@ -9,6 +9,9 @@ case still constrains the pose, land within the no-silent-failure bound):
 - ``other image``: another scene's image of the same size (a wrong pairing);
 - ``mirrored``: the image flipped left to right (a camera driver's flip setting);
 - ``blurred``: the image under a 5 px Gaussian blur (out of focus, or motion blur);
+- ``distorted``: the image as its lens would record it, barrel distortion ``k1 = -0.37``
+  (KITTI's colour cameras: ``D_02`` of the 2011-09-26 raw calibration) at the camera's own
+  intrinsics (a raw frame passed with the intrinsics of the undistorted one);
 - ``8 rings``: every 8th laser ring (thinned edges; 8 beams of a 64-beam scan);
 - ``ground``: the points within 0.3 m of the lowest tenth (one plane);
 - ``sector``: the points within 10 deg of the camera's axis (a cropped cloud);
@@ -26,7 +29,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-__all__ = ["camera_view", "cases", "tiled_image"]
+__all__ = ["camera_view", "cases", "distorted_image", "tiled_image"]
 
 
 def tiled_image(image: np.ndarray, *, period: int = 48, top: float = 0.7) -> np.ndarray:
@@ -51,6 +54,18 @@ def _keep(frame, keep):
 
 def _mono(frame):
     return dataclasses.replace(frame, disparity=None, focal_baseline=None)
+
+
+def distorted_image(image: np.ndarray, camera, k1: float = -0.37) -> np.ndarray:
+    """``image`` (undistorted, seen by ``camera``) as a lens of radial distortion ``k1``
+    would record it at the same intrinsics; what falls outside the image is black."""
+    h, w = image.shape[:2]
+    K = np.array([[float(camera.fx), 0, float(camera.cx)], [0, float(camera.fy), float(camera.cy)],
+                  [0, 0, 1]])
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    where = cv2.undistortPoints(np.stack([xx.ravel(), yy.ravel()], -1)[:, None], K,
+                                np.array([k1, 0.0, 0.0, 0.0]), P=K).reshape(h, w, 2)
+    return cv2.remap(image, where[..., 0], where[..., 1], cv2.INTER_LINEAR)
 
 
 def camera_view(frame, camera, T_ref, *, scan_order: bool = False):
@@ -79,7 +94,9 @@ def cases(frame, camera, T_ref, other_image=None, *, scan_order: bool = False) -
     out = {"tiled": _mono(dataclasses.replace(frame, image=tiled_image(frame.image))),
            "mirrored": _mono(dataclasses.replace(frame, image=frame.image[:, ::-1].copy())),
            "blurred": _mono(dataclasses.replace(
-               frame, image=cv2.GaussianBlur(frame.image, (0, 0), 5.0)))}
+               frame, image=cv2.GaussianBlur(frame.image, (0, 0), 5.0))),
+           "distorted": _mono(dataclasses.replace(
+               frame, image=distorted_image(frame.image, camera)))}
     if other_image is not None:
         image = cv2.resize(other_image, (frame.image.shape[1], frame.image.shape[0]))
         out["other image"] = _mono(dataclasses.replace(frame, image=image))

@@ -147,9 +147,9 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # the camera looks along lidar x
     camera = PinholeCamera(fx=40.0, fy=40.0, cx=40.0, cy=30.0, width=80, height=60)
     out = calib_failures.cases(frame, camera, T, other_image=image[::-1].copy())
-    assert set(out) == {"tiled", "mirrored", "blurred", "other image", "8 rings", "ground",
-                        "sector", "camera view"}
-    for case in ("tiled", "mirrored", "blurred", "other image"):  # the image changed
+    assert set(out) == {"tiled", "mirrored", "blurred", "distorted", "other image", "8 rings",
+                        "ground", "sector", "camera view"}
+    for case in ("tiled", "mirrored", "blurred", "distorted", "other image"):  # image changed
         assert out[case].disparity is None and not np.array_equal(out[case].image, image)
     np.testing.assert_array_equal(out["mirrored"].image, image[:, ::-1])
     assert out["8 rings"].rings.max() == 7
@@ -164,6 +164,21 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     np.testing.assert_array_equal(out["camera view"].rings, rings[seen])
     # a scan already cropped to the image is its own camera view: no such case
     assert "camera view" not in calib_failures.cases(out["camera view"], camera, T)
+
+
+def test_distorted_image_moves_points_as_the_lens_would():
+    """Barrel distortion at the camera's intrinsics: a point at normalised radius 0.4
+    appears at 0.4 (1 + k1 0.4^2); the principal point stays."""
+    from benchmarks import calib_failures
+
+    camera = PinholeCamera(fx=100.0, fy=100.0, cx=150.0, cy=100.0, width=300, height=200)
+    image = np.zeros((200, 300), np.uint8)
+    image[99:102, 149:152] = image[99:102, 189:192] = 255  # at the centre, at x = +0.4
+    out = calib_failures.distorted_image(image, camera, k1=-0.37).astype(float)
+    cols = np.arange(300)
+    right, centre = out[95:106, 170:], out[95:106, 140:161]
+    assert abs((right.sum(0) @ cols[170:]) / right.sum() - (150 + 40 * (1 - 0.37 * 0.16))) < 0.3
+    assert abs((centre.sum(0) @ cols[140:161]) / centre.sum() - 150) < 0.1
 
 
 def test_camera_view_reads_the_rings_again_from_the_cropped_scan():
