@@ -71,7 +71,13 @@ def distorted_image(image: np.ndarray, camera, k1: float = -0.37) -> np.ndarray:
 def camera_view(frame, camera, T_ref, *, scan_order: bool = False):
     """``frame`` with only the points that project into ``camera``'s image through
     ``T_ref``, in their order; ``scan_order``: their rings recovered from that order
-    (:func:`jaxfuse.io.recover_rings`), as a cropped KITTI ``.bin`` would be read."""
+    (:func:`jaxfuse.io.recover_rings`), as a cropped KITTI ``.bin`` would be read.
+
+    The crop is the detection toolchains' (``0 <= u < W``, ``0 <= v < H``, in front of the
+    camera: OpenPCDet's ``get_fov_flag`` for KITTI), not
+    :func:`jaxfuse.geometry.project`'s ``valid`` (pixel centres at integers, depth above
+    5 cm): on 000000 the two differ by 19 of 17,835 points, and the left-only results
+    with them (``benchmarks/calib_eval.md``)."""
     points = np.asarray(frame.points, np.float64)
     cam = points @ T_ref[:3, :3].T + T_ref[:3, 3]
     z = np.where(cam[:, 2] > 0, cam[:, 2], np.inf)
