@@ -149,19 +149,14 @@ def test_real_frames_refused_where_the_image_does_not_fit_the_scan(kitti_root, d
 
 def test_kitti_left_cut_to_the_camera_view_is_not_trusted_beyond_8_cm(kitti_root):
     """000000's scan cut to the points the camera sees, rings read again from its order
-    (as KITTI object_fov stores scans), left image only. This start ends 8.3 cm from the
-    given calibration; with the image-only stages capped at 50 steps the verdict's
-    window refinements stopped short and it was trusted (a silent failure)."""
-    from jaxfuse.io import recover_rings
+    (as KITTI object_fov stores scans: the benchmark's failure case), left image only.
+    This start ends 8.3 cm from the given calibration; with the image-only stages capped
+    at 50 steps the verdict's window refinements stopped short and it was trusted (a
+    silent failure)."""
+    from benchmarks.calib_failures import camera_view
 
     frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
-    p = np.asarray(frame.points, np.float64) @ T_ref[:3, :3].T + T_ref[:3, 3]
-    z = np.where(p[:, 2] > 0, p[:, 2], np.inf)
-    u = float(camera.fx) * p[:, 0] / z + float(camera.cx)
-    v = float(camera.fy) * p[:, 1] / z + float(camera.cy)
-    seen = np.isfinite(z) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    view = dataclasses.replace(frame, points=frame.points[seen], intensity=frame.intensity[seen],
-                               rings=recover_rings(frame.points[seen]))
+    view, _ = camera_view(frame, camera, T_ref, scan_order=True)
     # (the restarts pass either way: the windows check is the one the cap decided)
     fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 8), [view], camera,
                           checks=calib.Checks(restarts=0))
