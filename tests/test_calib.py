@@ -737,6 +737,7 @@ class TestCli:
         assert main(args + ["--write-untrusted"]) == 3 and out.is_file()
         captured = capsys.readouterr()
         assert "objective mi" in captured.out and "check gain: FAILED" in captured.out
+        assert "check lens: " in captured.out  # profiled on -MI
         ref = read_opencalib_extrinsic(next(folder.glob("*-extrinsic.json")))
         rot, trans = _errors(read_opencalib_extrinsic(out), ref)
         assert rot < 0.5 and trans < 10.0, (rot, trans)

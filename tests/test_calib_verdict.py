@@ -69,7 +69,8 @@ def test_synthetic_scene_trusted_and_under_repeated_texture_refused():
     T0 = _perturb(T, 2.0, 10.0, 3)
     good = calib.calibrate(T0, [frame], CAMERA, objective="edges", stages=SYNTH_STAGES)
     assert good.trusted, good.reasons
-    assert [c.name for c in good.verdict.checks] == ["solver", "gain", "restarts", "windows"]
+    assert [c.name for c in good.verdict.checks] == ["solver", "gain", "lens", "restarts",
+                                                     "windows"]
     assert good.restarts.shape == (4, 4, 4)
     tiled = dataclasses.replace(frame, image=_tiled(frame.image))
     bad = calib.calibrate(T0, [tiled], CAMERA, objective="edges", stages=SYNTH_STAGES)
@@ -106,11 +107,56 @@ def test_prior_bounds_the_change_and_options_are_checked():
     assert fit.trusted, fit.reasons
     for bad in (dict(prior=(1.0,)), dict(prior=(0.0, 0.0)), dict(tolerance=(-1.0, 3.0)),
                 dict(window_tolerance=(0.5, float("inf"))), dict(restarts=-1),
-                dict(min_z=float("nan"))):
+                dict(min_z=float("nan")), dict(lens_tolerance=0.0),
+                dict(lens_tolerance=0.5)):
         with pytest.raises(ValueError, match=next(iter(bad))):
             calib.Checks(**bad)
     with pytest.raises(ValueError, match="calib.Checks"):
         calib.calibrate(T0, [frame], CAMERA, checks={"restarts": 2})
+
+
+def test_radially_moved_points_project_as_through_the_lens():
+    """The lens check's model: points moved in the camera frame at ``T`` project where
+    OpenCV's radial distortion (geometry.distort) puts them, and only in front."""
+    from jaxfuse.calib._verdict import _radially_moved
+    from jaxfuse.geometry import project, transform_points
+
+    rng = np.random.default_rng(1)
+    T = jnp.asarray(_perturb(np.eye(4), 5.0, 30.0, 2), jnp.float32)
+    points = jnp.asarray(rng.uniform([-8, -3, -2], [8, 3, 30], size=(500, 3)), jnp.float32)
+    cam = transform_points(T, points)
+    for k1 in (-0.3, 0.2):
+        moved = transform_points(T, _radially_moved(T, points, k1))
+        lens = project(cam, CAMERA, min_depth=0.5, dist=jnp.asarray([k1, 0.0, 0.0, 0.0]))
+        pinhole = project(moved, CAMERA, min_depth=0.5)
+        front = np.asarray(cam[:, 2] > 0.5)
+        np.testing.assert_allclose(np.asarray(pinhole.uv)[front], np.asarray(lens.uv)[front],
+                                   rtol=1e-5, atol=2e-2)
+        np.testing.assert_allclose(np.asarray(moved)[~front], np.asarray(cam)[~front], atol=1e-4)
+
+
+def test_synthetic_scene_under_lens_distortion_refused_with_the_distortion_named():
+    """The box scene's image as a lens of k1 = -0.2 records it, at the camera's own
+    intrinsics: the lens check finds that distortion at the answer; undistorted, next to
+    none."""
+    from benchmarks.calib_failures import distorted_image
+
+    frame, T = _synthetic_frame()
+    frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
+    T0 = _perturb(T, 2.0, 10.0, 3)
+    checks = calib.Checks(restarts=0, windows=False)
+    good = calib.calibrate(T0, [frame], CAMERA, objective="edges", stages=SYNTH_STAGES,
+                           checks=checks)
+    lens = {c.name: c for c in good.verdict.checks}["lens"]
+    assert lens.passed and lens.value < 0.5, lens.message  # measured: +0.3 % at the corners
+    bent = dataclasses.replace(frame, image=distorted_image(frame.image, CAMERA, k1=-0.2))
+    fit = calib.calibrate(T0, [bent], CAMERA, objective="edges", stages=SYNTH_STAGES,
+                          checks=checks)
+    lens = {c.name: c for c in fit.verdict.checks}["lens"]
+    k1 = float(lens.message.split("k1 = ")[1].split(",")[0])
+    # measured -0.13: at the answer the pose has absorbed part of the distortion
+    assert not lens.passed and not fit.trusted and -0.25 < k1 < -0.1, lens.message
+    assert "undistorted" in lens.message
 
 
 def test_restarts_name_the_axes_a_plane_leaves_free():
@@ -164,6 +210,24 @@ def test_kitti_left_cut_to_the_camera_view_is_not_trusted_beyond_8_cm(kitti_root
     assert rot < 0.6 and not (fit.trusted and trans > 8.0), (rot, trans, fit.reasons)
 
 
+def test_kitti_left_distorted_image_is_refused_naming_the_distortion(kitti_root):
+    """000000's left image as its lens records it (KITTI's k1 = -0.37), passed with the
+    undistorted intrinsics (the benchmark's failure case). This start ends 16 cm off with
+    agreeing restarts and windows: trusted before the lens check (a silent failure)."""
+    from benchmarks.calib_failures import distorted_image
+
+    frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
+    bent = dataclasses.replace(frame, image=distorted_image(frame.image, camera))
+    # restarts and windows pass at this start (measured): solver, gain and lens decide
+    fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 1), [bent], camera,
+                          checks=calib.Checks(restarts=0, windows=False))
+    rot, trans = _errors(fit.T_cam_lidar, T_ref)
+    lens = {c.name: c for c in fit.verdict.checks}["lens"]
+    k1 = float(lens.message.split("k1 = ")[1].split(",")[0])
+    assert not (fit.trusted and trans > 8.0), (rot, trans, fit.reasons)
+    assert not lens.passed and -0.42 < k1 < -0.32, lens.message
+
+
 def test_kitti_left_trusted_and_its_checks_measured(kitti_root):
     frame, camera, T_ref, _ = calib.from_kitti(kitti_root, 0, stereo=False)
     fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera)
@@ -172,6 +236,7 @@ def test_kitti_left_trusted_and_its_checks_measured(kitti_root):
     assert rot < 0.6 and trans < 8.0, (rot, trans)
     checks = {c.name: c for c in fit.verdict.checks}
     assert checks["gain"].value >= 2.0 and checks["restarts"].value <= 1.0
+    assert checks["lens"].value == 0.0, checks["lens"].message
     spread = [calib.pose_change(fit.T_cam_lidar, T)[1] for T in fit.restarts]
     assert max(spread) <= 3.0, spread
 

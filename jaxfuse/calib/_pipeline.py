@@ -28,7 +28,8 @@ from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_ed
                        smooth_disparity)
 from ._refine import (AXES, CalibResult, Term, _all_residuals, cost, refine,
                       refine_mutual_information, search_rotation)
-from ._verdict import Check, Verdict, gain_z, mi_gain_z, spread_by_axis, undetermined_axes
+from ._verdict import (LENS_SCALES, Check, Verdict, corner_radius, gain_z, lens_fit, mi_gain_z,
+                       spread_by_axis, undetermined_axes)
 from ._views import WINDOWS, pose_change, window_columns
 
 __all__ = ["OBJECTIVES", "Calibration", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES",
@@ -90,6 +91,10 @@ class Checks:
     windows: refine again (the same stages as the restarts) on the left, centre and
         right two-thirds of every image, from the answer; each must land within
         ``window_tolerance`` (a scene whose parts disagree does not determine the pose).
+    lens: profile the last stage over a radial lens distortion at the answer; the best
+        one must scale the image's corners by at most ``lens_tolerance`` (a fraction of
+        their radius): an image that fits best with a distortion was not undistorted
+        with the intrinsics given, and the answer compensates for it.
     min_z: the significance (jackknife z over image tiles) that "fits better" needs,
         for the answer against the start and against each restart's start.
     prior: the drift expected from the start ``(deg, cm)``; a larger change is not
@@ -101,6 +106,8 @@ class Checks:
     tolerance: tuple[float, float] = (0.2, 3.0)
     windows: bool = True
     window_tolerance: tuple[float, float] = (0.3, 15.0)
+    lens: bool = True
+    lens_tolerance: float = 0.02
     min_z: float = 2.0
     prior: tuple[float, float] | None = None
 
@@ -115,6 +122,9 @@ class Checks:
                     or not any(pair)):
                 raise ValueError(f"{name} must be (degrees, centimetres), both >= 0 and not "
                                  f"both 0, got {pair!r}")
+        if not 0 < self.lens_tolerance < 0.5:
+            raise ValueError(f"lens_tolerance must be a fraction of the corner radius in "
+                             f"(0, 0.5), got {self.lens_tolerance}")
         if not np.isfinite(self.min_z) or self.min_z < 0:
             raise ValueError(f"min_z must be >= 0, got {self.min_z}")
 
@@ -488,6 +498,8 @@ class _Judge:
     def __call__(self, T0, result) -> tuple[Verdict, np.ndarray]:
         T1 = np.asarray(result.T_cam_lidar, np.float64)
         checks = [self._solver(result), self._gain(T0, T1, result)]
+        if self.checks.lens:
+            checks.append(self._lens(T1))
         ends = np.zeros((0, 4, 4))
         undetermined = ()
         usable = bool(Status.refined(int(result.status)))
@@ -518,6 +530,21 @@ class _Judge:
         return Check("gain", z >= need, z, need,
                      f"cost {float(result.cost_initial):.4f} -> {float(result.cost):.4f}, "
                      f"better than the start by z = {z:.1f} (needs {need:g})")
+
+    def _lens(self, T1) -> Check:
+        k1, scale = lens_fit(T1, self.fitted[-1][1], self.camera)
+        tol = self.checks.lens_tolerance
+        if scale == 0.0:
+            return Check("lens", True, 0.0, 1.0,
+                         "at the answer no lens distortion fits better than none (tried up to "
+                         f"{100 * LENS_SCALES[-1]:g} % at the image corners)")
+        px = abs(scale) * corner_radius(self.camera) * float(self.camera.fx)
+        ok = abs(scale) <= tol
+        hint = "" if ok else ": is the image undistorted, with the intrinsics it was taken with?"
+        return Check("lens", ok, abs(scale) / tol, 1.0,
+                     f"at the answer the fit is best with lens distortion k1 = {k1:+.3f}, "
+                     f"{100 * scale:+.1f} % ({px:.0f} px) at the image corners (tolerance "
+                     f"{100 * tol:g} %){hint}")
 
     def _prior(self, T0, T1) -> Check:
         prior = self.checks.prior

@@ -8,6 +8,10 @@ separate question. The checks here answer it from the data the last stage fitted
 - ``restarts``: refined again from starts around the answer, the translation stages
   come back to it, and every such start fits significantly worse than the answer
   (a scene that determines the pose has one clear minimum there);
+- ``lens``: at the answer, the fit is best without lens distortion: profiled over a
+  radial distortion ``k1``, the best one scales the image's corners by less than a
+  tolerance (an image still distorted, or passed with other intrinsics than it was taken
+  with, fits best with the distortion it has: the answer then compensates for it);
 - ``prior``: the change is within the drift the user expects (when stated);
 - ``frames``: with several frames, each frame alone, refined from the joint answer,
   lands near it.
@@ -27,12 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import PinholeCamera, project, transform_points
-from ._objectives import mutual_information
-from ._refine import AXES, _term_residuals
+from ._objectives import MIData, mutual_information
+from ._refine import AXES, _all_residuals, _term_residuals
 from ._views import pose_change
 
-__all__ = ["Check", "Verdict", "gain_z", "mi_gain_z", "point_losses", "spread_by_axis",
-           "undetermined_axes"]
+__all__ = ["Check", "Verdict", "corner_radius", "gain_z", "lens_fit", "mi_gain_z",
+           "point_losses", "spread_by_axis", "undetermined_axes"]
 
 TILES = (4, 8)
 """Rows and columns of the image tiles whose losses the jackknife leaves out in turn."""
@@ -163,6 +167,76 @@ def mi_gain_z(T_from, T_to, data, camera: PinholeCamera, *, tiles=TILES) -> tupl
             - np.asarray(_mi_without(jnp.asarray(T_from, jnp.float32), data, camera,
                                      jnp.asarray(keep)), np.float64))
     return float(gain[0]), _jackknife_z(gain[0], gain[1:])
+
+
+LENS_SCALES = np.linspace(-0.5, 0.5, 201)
+"""Radial scale errors at the image corners (``k1 r_c^2``) that :func:`lens_fit` tries:
+up to half the corner radius either way, in steps of 0.5 %."""
+
+
+def corner_radius(camera: PinholeCamera) -> float:
+    """The largest normalised radius ``sqrt(x^2 + y^2)`` of the image's corners."""
+    u = (np.array([-0.5, camera.width - 0.5]) - float(camera.cx)) / float(camera.fx)
+    v = (np.array([-0.5, camera.height - 0.5]) - float(camera.cy)) / float(camera.fy)
+    return float(np.sqrt(np.max(u ** 2) + np.max(v ** 2)))
+
+
+def _radially_moved(T, points, k1):
+    """``points`` (``(..., 3)``, lidar frame) moved so that at ``T`` they project where a
+    lens of radial distortion ``k1`` images them: camera-frame ``x, y`` scaled by
+    ``1 + k1 (x^2 + y^2) / z^2`` (points within 0.5 m of the camera plane or behind it
+    stay)."""
+    p = points @ T[:3, :3].T + T[:3, 3]
+    z = p[..., 2]
+    front = z > 0.5
+    zs = jnp.where(front, z, 1.0)
+    s = jnp.where(front, 1.0 + k1 * (p[..., 0] ** 2 + p[..., 1] ** 2) / (zs * zs), 1.0)
+    p = jnp.concatenate([p[..., :2] * s[..., None], p[..., 2:]], axis=-1)
+    return (p - T[:3, 3]) @ T[:3, :3]
+
+
+@eqx.filter_jit
+def _lens_costs(T, terms, camera, k1s):
+    """The summed loss of ``terms`` at ``T`` with their points moved as by each radial
+    distortion of ``k1s`` ``(K,)``: ``(K,)``."""
+    def one(k1):
+        moved = [eqx.tree_at(lambda t: t.data.points, t, _radially_moved(T, t.data.points, k1))
+                 for t in terms]
+        r, _, _ = _all_residuals(T, moved, camera)
+        return 0.5 * jnp.sum(r * r)
+    return jax.vmap(one)(k1s)
+
+
+@eqx.filter_jit
+def _lens_neg_mi(T, data, camera, k1s):
+    """:func:`_lens_costs` for mutual information: ``-MI`` per ``k1``."""
+    def one(k1):
+        moved = eqx.tree_at(lambda d: d.points, data, _radially_moved(T, data.points, k1))
+        return -mutual_information(T, moved, camera)[0]
+    return jax.vmap(one)(k1s)
+
+
+def lens_fit(T, fitted, camera: PinholeCamera) -> tuple[float, float]:
+    """The radial distortion ``k1`` with which ``fitted`` (the terms of a stage, or its
+    :class:`MIData`) fits best at ``T``, and the scale error it makes at the image's
+    corners, ``k1 r_c^2`` (``r_c``: :func:`corner_radius`). Profiled over
+    :data:`LENS_SCALES`, parabolic between grid points; 0 unless some distortion fits
+    strictly better than none."""
+    rc2 = corner_radius(camera) ** 2
+    k1s = LENS_SCALES / rc2
+    T = jnp.asarray(T, jnp.float32)
+    fn = _lens_neg_mi if isinstance(fitted, MIData) else _lens_costs
+    data = fitted if isinstance(fitted, MIData) else tuple(fitted)
+    costs = np.asarray(fn(T, data, camera, jnp.asarray(k1s, jnp.float32)), np.float64)
+    i, none = int(np.argmin(costs)), len(k1s) // 2
+    if not costs[i] < costs[none]:
+        return 0.0, 0.0
+    k1 = k1s[i]
+    if 0 < i < len(k1s) - 1:
+        a, b, c = costs[i - 1:i + 2]
+        if a - 2 * b + c > 0:
+            k1 += 0.5 * (a - c) / (a - 2 * b + c) * (k1s[1] - k1s[0])
+    return float(k1), float(k1 * rc2)
 
 
 def spread_by_axis(T_ref, poses) -> tuple[np.ndarray, float, float]:
