@@ -179,6 +179,7 @@ WHITE_BOX = {
     "jaxfuse.calib._pipeline": "a spy on the terms calibrate hands its first solve",
     "jaxfuse.calib._refine": "unit test of _mi_stddev: no zero sigma off a saddle",
     "jaxfuse.calib._spread": "per-window results injected to test the spread's status",
+    "jaxfuse.calib._verdict": "the lens check's point model against geometry.distort",
     "jaxfuse.cli._progress": "the progress bar against tqdm's clock, faked",
     "jaxfuse.cli._sequence": "_resume_worker.py drives the sequence runner on fake frames",
     "jaxfuse.range_image._image": "materialize switched off to measure what it saves",
