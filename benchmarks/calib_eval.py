@@ -429,7 +429,8 @@ def main(argv=None):
                     help="also refine the failure cases built from each frame "
                          "(calib_failures.py: tiled, mirrored, blurred or distorted image, another "
                          "scene's image, 8 rings, ground only, a 20 deg sector, the camera's "
-                         "view only), which a trusted result must not come from")
+                         "view only; other intrinsics: focal length, principal point, a "
+                         "resized image), which a trusted result must not come from")
     ap.add_argument("--joint", action="store_true",
                     help="also refine the KITTI frames that share a calibration together "
                          "(one extrinsic from all of them: stereo where a frame has a right "
@@ -467,6 +468,9 @@ def main(argv=None):
                                                scan_order=rig != "opencalib").items():
                 name = f"{frame_name} [{case}]"
                 report[name] = evaluate(name, frame, full_camera, T_ref, args, basin=False)
+            for case, (frame, camera) in failures.camera_cases(full, full_camera).items():
+                name = f"{frame_name} [{case}]"
+                report[name] = evaluate(name, frame, camera, T_ref, args, basin=False)
     if args.joint:
         for name, members, frames, camera, T_ref in joint_views(loaded):
             report[name] = row = evaluate(name, frames, camera, T_ref, args, basin=False)

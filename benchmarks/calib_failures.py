@@ -20,6 +20,15 @@ case still constrains the pose, land within the no-silent-failure bound):
   store it, ``kitti/object_fov``); only for a scan that reaches beyond the image.
 
 Stereo frames keep their disparity only where the case leaves the image as it was.
+
+:func:`camera_cases` pass the frame's image with other intrinsics than it was taken with
+(a wrong or stale calibration file, an image resized without its ``K``), so a case carries
+its own camera; all are single-image:
+
+- ``focal +3 %`` / ``focal -3 %``: ``fx`` and ``fy`` scaled;
+- ``principal point +20 px``: ``cx`` moved right;
+- ``half size, K unscaled``: the image at half its width and height, ``K`` as it was
+  (its principal point still inside the smaller image, so no input check refuses it).
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-__all__ = ["camera_view", "cases", "distorted_image", "tiled_image"]
+__all__ = ["camera_cases", "camera_view", "cases", "distorted_image", "tiled_image"]
 
 
 def tiled_image(image: np.ndarray, *, period: int = 48, top: float = 0.7) -> np.ndarray:
@@ -120,4 +129,23 @@ def cases(frame, camera, T_ref, other_image=None, *, scan_order: bool = False) -
     view, share = camera_view(frame, camera, T_ref, scan_order=scan_order)
     if share < 0.95:  # a scan already cropped to the image is its own camera view
         out["camera view"] = view
+    return out
+
+
+def camera_cases(frame, camera) -> dict:
+    """``{name: (frame, camera)}``: the cases of other intrinsics (module docstring)."""
+    from jaxfuse.geometry import PinholeCamera
+
+    k = dict(fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx),
+             cy=float(camera.cy), width=camera.width, height=camera.height)
+    mono = _mono(frame)
+    out = {f"focal {sign}3 %": (mono, PinholeCamera(**{**k, "fx": k["fx"] * f,
+                                                       "fy": k["fy"] * f}))
+           for sign, f in (("+", 1.03), ("-", 0.97))}
+    out["principal point +20 px"] = (mono, PinholeCamera(**{**k, "cx": k["cx"] + 20.0}))
+    w, h = camera.width // 2, camera.height // 2
+    if 0 <= k["cx"] < w and 0 <= k["cy"] < h:
+        half = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
+        out["half size, K unscaled"] = (dataclasses.replace(mono, image=half),
+                                        PinholeCamera(**{**k, "width": w, "height": h}))
     return out

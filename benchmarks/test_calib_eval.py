@@ -164,6 +164,20 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     np.testing.assert_array_equal(out["camera view"].rings, rings[seen])
     # a scan already cropped to the image is its own camera view: no such case
     assert "camera view" not in calib_failures.cases(out["camera view"], camera, T)
+    centred = PinholeCamera(fx=40.0, fy=40.0, cx=39.5, cy=29.5, width=80, height=60)
+    other = calib_failures.camera_cases(frame, centred)
+    assert set(other) == {"focal +3 %", "focal -3 %", "principal point +20 px",
+                          "half size, K unscaled"}
+    for case, (f, cam) in other.items():  # the scan kept, the image alone, its camera other
+        np.testing.assert_array_equal(f.points, pts)
+        assert f.disparity is None and f.image.shape[:2] == (cam.height, cam.width)
+    longer = other["focal +3 %"][1]
+    assert float(longer.fx) == float(longer.fy) == pytest.approx(41.2)
+    assert float(other["principal point +20 px"][1].cx) == 59.5
+    f, cam = other["half size, K unscaled"]
+    assert (cam.width, cam.height, float(cam.fx), float(cam.cx)) == (40, 30, 40.0, 39.5)
+    # where K's principal point falls outside the half image, the input check refuses it
+    assert "half size, K unscaled" not in calib_failures.camera_cases(frame, camera)
 
 
 def test_distorted_image_moves_points_as_the_lens_would():
