@@ -268,7 +268,7 @@ def _spawn(task: str, workload: str, devices: int, pool: Path, args, **extra) ->
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=500)
     p.add_argument("--pool", type=int, default=6, help="distinct synthetic frames (cycled)")
     p.add_argument("--batch-size", type=int, default=32)

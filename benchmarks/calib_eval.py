@@ -396,7 +396,7 @@ def print_pooled(name, pooled):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")),
                     help="shared data folder (default: $JAXFUSE_DATA or ../shared/data)")

@@ -65,7 +65,7 @@ def run(argv, cache: str, *, explain: bool = False) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path,
                         default=Path(os.environ.get("JAXFUSE_DATA", REPO.parent / "shared"
                                                     / "data")))

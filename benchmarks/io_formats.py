@@ -179,7 +179,7 @@ def pcd(data: Path, repeat: int) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     default = os.environ.get("JAXFUSE_DATA", str(Path(__file__).resolve().parents[1].parent
                                                   / "shared" / "data"))
     parser.add_argument("--data", type=Path, default=Path(default))

@@ -109,7 +109,7 @@ def summary(name, rows) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("JAXFUSE_DATA", REPO.parent / "shared" / "data")))
     ap.add_argument("--rigs", nargs="+", choices=("kitti", "sim"), default=["kitti", "sim"])

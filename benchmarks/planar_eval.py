@@ -162,7 +162,7 @@ def table(rows) -> str:
 
 def main(argv=None) -> int:
     default_root = Path(os.environ.get("JAXFUSE_DATA", REPO.parent / "shared" / "data"))
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, default=default_root / "kitti" / "training")
     p.add_argument("--frame", default="000000")
     p.add_argument("--scan-elevation", type=float, nargs="+", default=[0.0], metavar="DEG")

@@ -413,7 +413,7 @@ def stages(drive: Path, work: Path) -> dict:
 # --- report --------------------------------------------------------------------------------
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path,
                         default=Path(os.environ.get("JAXFUSE_DATA", REPO.parent / "shared"
                                                     / "data")))

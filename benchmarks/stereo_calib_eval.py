@@ -134,7 +134,7 @@ def moved_pairs(detections, rights, shifts=(1.0, 2.0, 4.0, 8.0)) -> list[str]:
 
 def main(argv=None) -> int:
     default = Path(os.environ.get("JAXFUSE_DATA", REPO.parent / "shared" / "data"))
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=default)
     parser.add_argument("--subsets", type=int, default=20)
     args = parser.parse_args(argv)

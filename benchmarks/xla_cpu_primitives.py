@@ -43,7 +43,7 @@ def _median_ms(f, x, repeat):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("JAXFUSE_DATA", "../shared/data")))
     ap.add_argument("--repeat", type=int, default=200)
