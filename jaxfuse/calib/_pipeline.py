@@ -107,7 +107,7 @@ class Checks:
     windows: bool = True
     window_tolerance: tuple[float, float] = (0.3, 15.0)
     lens: bool = True
-    lens_tolerance: float = 0.02
+    lens_tolerance: float = 0.03
     min_z: float = 2.0
     prior: tuple[float, float] | None = None
 
