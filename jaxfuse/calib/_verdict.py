@@ -169,11 +169,10 @@ def mi_gain_z(T_from, T_to, data, camera: PinholeCamera, *, tiles=TILES) -> tupl
     return float(gain[0]), _jackknife_z(gain[0], gain[1:])
 
 
-LENS_SCALES = np.linspace(-0.4, 0.4, 161)
+LENS_SCALES = np.linspace(-0.5, 0.5, 201)
 """Radial scale errors at the image corners (``k1 r_c^2``) that :func:`lens_fit` tries:
-up to 40 % of the corner radius either way, in steps of 0.5 % (KITTI's colour lenses make
-31 %; at 46 % a sparse scan pulled to the image centre can fit its dense edges by chance:
-KITTI 000000 left thinned to 32 rings, ``benchmarks/calib_eval.md``)."""
+up to half the corner radius either way, in steps of 0.5 % (KITTI's colour lenses make
+31 %; ``benchmarks/calib_eval.md`` on why the range does not stop at 40 %)."""
 
 
 def corner_radius(camera: PinholeCamera) -> float:
