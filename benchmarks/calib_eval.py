@@ -148,13 +148,12 @@ def print_agreement(name, a, frames=()):
 
 
 def kitti_ids(root: Path, ids) -> list[str]:
-    """``ids``, or every frame of the KITTI object-layout folder ``root`` that has a scan,
-    a calib file and a left image."""
-    if ids:
-        return list(ids)
-    return sorted(p.stem for p in (root / "velodyne").glob("*.bin")
-                  if (root / "calib" / f"{p.stem}.txt").is_file()
-                  and (root / "image_2" / f"{p.stem}.png").is_file())
+    """The frames of the KITTI object-layout folder ``root`` that have a scan, a calib file
+    and a left image: all of them, or those of ``ids`` (in their order)."""
+    found = sorted(p.stem for p in (root / "velodyne").glob("*.bin")
+                   if (root / "calib" / f"{p.stem}.txt").is_file()
+                   and (root / "image_2" / f"{p.stem}.png").is_file())
+    return [i for i in ids if i in found] if ids else found
 
 
 def kitti_folders(args) -> list[Path]:
@@ -173,12 +172,18 @@ def rigs(args):
     folders = args.opencalib or [args.data / "opencalib" / "auto_calib"]
     wants_kitti = bool({"kitti_stereo", "kitti_left"} & set(args.rigs))
     frames = []
-    for root in (kitti_folders(args) if wants_kitti else []):
+    roots = kitti_folders(args) if wants_kitti else []
+    for root in roots:
         ids = kitti_ids(root, args.frames) if root.is_dir() else []
-        if not ids:
+        if not ids and not args.frames:
             raise SystemExit(f"no KITTI frames in {root} (velodyne/ID.bin with calib/ID.txt "
                              "and image_2/ID.png): pass --kitti DIR, or --rigs opencalib")
         frames += [(root, fid) for fid in ids]
+    missing = [fid for fid in (args.frames or []) if fid not in {f for _, f in frames}]
+    if roots and missing:
+        raise SystemExit(f"--frames {' '.join(missing)}: in none of "
+                         f"{', '.join(str(r) for r in roots)} (velodyne/ID.bin with calib/ID.txt "
+                         "and image_2/ID.png)")
     ids = [fid for _, fid in frames]
     for rig, stereo in (("kitti_stereo", True), ("kitti_left", False)):
         if rig not in args.rigs:

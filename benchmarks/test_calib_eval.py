@@ -122,6 +122,11 @@ def test_shared_kitti_folders_include_the_fov_cropped_frame(tmp_path):
                                                                          "kitti_left"]))]
     # the cropped frame has no right image: a left-image view only
     assert names == ["kitti_stereo 000000", "kitti_left 000000", "kitti_left 000002"]
+    # --frames picks from whichever folder holds each frame, and names one held by none
+    one = _args(tmp_path, frames=["000002"], rigs=["kitti_left"])
+    assert [name for _, name, _ in calib_eval.rigs(one)] == ["kitti_left"]
+    with pytest.raises(SystemExit, match="--frames 000007: in none of"):
+        list(calib_eval.rigs(_args(tmp_path, frames=["000000", "000007"], rigs=["kitti_left"])))
 
 
 def test_verdict_counts_separate_refusals_from_silent_failures():
