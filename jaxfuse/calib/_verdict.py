@@ -10,8 +10,9 @@ separate question. The checks here answer it from the data the last stage fitted
   (a scene that determines the pose has one clear minimum there);
 - ``lens``: at the answer, the fit is best without lens distortion: profiled over a
   radial distortion ``k1``, the best one scales the image's corners by less than a
-  tolerance (an image still distorted, or passed with other intrinsics than it was taken
-  with, fits best with the distortion it has: the answer then compensates for it);
+  tolerance (an image left distorted fits best with the distortion it has, which the
+  answer has partly absorbed; intrinsics a pose can imitate, such as a shifted principal
+  point, it does not see);
 - ``prior``: the change is within the drift the user expects (when stated);
 - ``frames``: with several frames, each frame alone, refined from the joint answer,
   lands near it.
