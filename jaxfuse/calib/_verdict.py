@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import PinholeCamera, project, transform_points
+from ..geometry import PinholeCamera, distort, invert, project, transform_points
 from ._objectives import MIData, mutual_information
 from ._refine import AXES, _all_residuals, _term_residuals
 from ._views import pose_change
@@ -188,13 +188,13 @@ def _radially_moved(T, points, k1):
     lens of radial distortion ``k1`` images them: camera-frame ``x, y`` scaled by
     ``1 + k1 (x^2 + y^2) / z^2`` (points within 0.5 m of the camera plane or behind it
     stay)."""
-    p = points @ T[:3, :3].T + T[:3, 3]
-    z = p[..., 2]
+    p = transform_points(T, points)
+    z = p[..., 2:]
     front = z > 0.5
     zs = jnp.where(front, z, 1.0)
-    s = jnp.where(front, 1.0 + k1 * (p[..., 0] ** 2 + p[..., 1] ** 2) / (zs * zs), 1.0)
-    p = jnp.concatenate([p[..., :2] * s[..., None], p[..., 2:]], axis=-1)
-    return (p - T[:3, 3]) @ T[:3, :3]
+    xy, _ = distort(p[..., :2] / zs, jnp.stack([k1, 0.0, 0.0, 0.0]))
+    moved = jnp.concatenate([jnp.where(front, xy * zs, p[..., :2]), z], axis=-1)
+    return transform_points(invert(T), moved)
 
 
 @eqx.filter_jit
