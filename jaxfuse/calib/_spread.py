@@ -61,7 +61,8 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
     for name, (x0, w) in window_columns(camera.width, fraction).items():
         cut = [crop_columns(f, camera, x0, w) for f in frames]
         fit = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
-                        search_deg=0.0, checks=Checks(restarts=0, windows=False), **options)
+                        search_deg=0.0,
+                        checks=Checks(restarts=0, windows=False, lens=False), **options)
         poses[name] = fit.T_cam_lidar
         code = int(fit.result.status)
         failed = not Status.refined(code)  # or too few points in the window
