@@ -179,12 +179,12 @@ def rigs(args):
             raise SystemExit(f"no KITTI frames in {root} (velodyne/ID.bin with calib/ID.txt "
                              "and image_2/ID.png): pass --kitti DIR, or --rigs opencalib")
         frames += [(root, fid) for fid in ids]
-    missing = [fid for fid in (args.frames or []) if fid not in {f for _, f in frames}]
+    ids = [fid for _, fid in frames]
+    missing = [fid for fid in (args.frames or []) if fid not in ids]
     if roots and missing:
         raise SystemExit(f"--frames {' '.join(missing)}: in none of "
                          f"{', '.join(str(r) for r in roots)} (velodyne/ID.bin with calib/ID.txt "
                          "and image_2/ID.png)")
-    ids = [fid for _, fid in frames]
     for rig, stereo in (("kitti_stereo", True), ("kitti_left", False)):
         if rig not in args.rigs:
             continue
