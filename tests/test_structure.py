@@ -177,7 +177,8 @@ WHITE_BOX = {
     "jaxfuse._atomic": "_resume_worker.py slows the atomic write to be killed mid-file",
     "jaxfuse.batch._host_memory": "libc faked away to test the keep_host_buffers refusal",
     "jaxfuse.calib._pipeline": "a spy on the terms calibrate hands its first solve",
-    "jaxfuse.calib._refine": "unit test of _mi_stddev: no zero sigma off a saddle",
+    "jaxfuse.calib._refine": "unit tests of _mi_stddev (no zero sigma off a saddle) and of the "
+                             "solver's stop against the same solver without it",
     "jaxfuse.calib._spread": "per-window results injected to test the spread's status",
     "jaxfuse.calib._verdict": "the lens check's point model against geometry.distort",
     "jaxfuse.cli._progress": "the progress bar against tqdm's clock, faked",

@@ -157,14 +157,37 @@ def _solve(T0, terms, camera, solver, free, max_steps, min_points, degenerate):
     return CalibResult(T, delta, c0, c1, n, cov, std, status, sol.stats["num_steps"], held)
 
 
+class _StallingLevenbergMarquardt(optx.LevenbergMarquardt):
+    """optimistix's Levenberg-Marquardt that also stops, converged, after ``patience``
+    rejected steps in a row. Each rejection shrinks the trust region 4x, so the eighth
+    proposes a step 65,000 times shorter than the first: when none of them lowers the
+    cost, the solve has reached the noise of a robust cost sampled bilinearly. optimistix
+    judges convergence on accepted steps only, and here the per-residual Cauchy test
+    rarely passes, so a plain solve goes on proposing steps until ``max_steps``: on a
+    KITTI stereo refinement 35 of its 100, its answer unchanged to 1e-6; on the test's
+    synthetic scene 55 steps against 23, the answer within 0.001 deg / 0.4 mm and the
+    cost within 3e-4 of its value."""
+
+    patience: int = eqx.field(static=True)
+
+    def __init__(self, rtol: float, atol: float, patience: int = 8, **kwargs):
+        super().__init__(rtol, atol, **kwargs)
+        self.patience = int(patience)
+
+    def terminate(self, fn, y, args, options, state, tags):
+        stalled = state.num_steps_since_acceptance >= self.patience
+        return state.terminate | stalled, state.result
+
+
 def default_solver():
-    """Levenberg-Marquardt (``rtol=1e-5, atol=1e-7``) solving each damped step by Cholesky
+    """Levenberg-Marquardt (``rtol=1e-5, atol=1e-7``, stopping after 8 rejected steps in
+    a row: :class:`_StallingLevenbergMarquardt`) solving each damped step by Cholesky
     on the 6x6 normal equations instead of QR of the Jacobian: the same answers, about
     12 % faster with stereo. (Dogleg is faster still, but along a direction the scene
     does not determine it strides metres where the damped steps stay put, and the
     verdict's restarts name those directions by how far they move.)"""
-    return optx.LevenbergMarquardt(rtol=1e-5, atol=1e-7,
-                                   linear_solver=lx.Normal(lx.Cholesky()))
+    return _StallingLevenbergMarquardt(rtol=1e-5, atol=1e-7,
+                                       linear_solver=lx.Normal(lx.Cholesky()))
 
 
 def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solver=None,
