@@ -160,7 +160,7 @@ def _solve(T0, terms, camera, solver, free, max_steps, min_points, degenerate):
 class _StallingLevenbergMarquardt(optx.LevenbergMarquardt):
     """optimistix's Levenberg-Marquardt that also stops, converged, after ``patience``
     rejected steps in a row. Each rejection shrinks the trust region 4x, so the eighth
-    proposes a step 65,000 times shorter than the first: when none of them lowers the
+    proposes a step 16,000 times shorter than the first: when none of them lowers the
     cost, the solve has reached the noise of a robust cost sampled bilinearly. optimistix
     judges convergence on accepted steps only, and here the per-residual Cauchy test
     rarely passes, so a plain solve goes on proposing steps until ``max_steps``: on a
