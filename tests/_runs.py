@@ -1,4 +1,5 @@
-"""Helpers of the tests that run, interrupt and resume sequence commands in subprocesses."""
+"""Helpers of the tests that run the commands: in this process, or in subprocesses they
+interrupt and resume."""
 
 from __future__ import annotations
 
@@ -6,6 +7,17 @@ import json
 import time
 
 import numpy as np
+
+
+def run_cli(capture, *args):
+    """The command run to its end in this process (its programs traced once per test
+    worker, not once per run): its exit status and what it wrote to stderr during the
+    call. ``capture``: pytest's ``capsys``, or ``capfd`` where libraries write to fd 2."""
+    from jaxfuse.cli import main
+
+    capture.readouterr()
+    code = main([str(a) for a in args])
+    return code, capture.readouterr().err
 
 
 def finish(proc, timeout=240):

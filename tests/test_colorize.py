@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
+from _runs import run_cli
 from jaxfuse import colorize as cz
 from jaxfuse.geometry import PinholeCamera
 
@@ -134,26 +135,18 @@ def test_bad_input():
         cz.visible(cz.project_points(pts, T_CAM_LIDAR, CAM), CAM, radius=-1)
 
 
-def _cli(capsys, *args):
-    """Run the CLI in-process (the dispatcher's exit status and stderr)."""
-    from jaxfuse.cli import main
-
-    code = main([str(a) for a in args])
-    return code, capsys.readouterr().err
-
-
 def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsys):
     from jaxfuse.io import read_pcd
 
     folder = data_root / "opencalib" / "auto_calib"
-    code, err = _cli(capsys, "colorize", folder, "--out", tmp_path / "c.pcd",
+    code, err = run_cli(capsys, "colorize", folder, "--out", tmp_path / "c.pcd",
                      "--overlay", tmp_path / "o.png")
     assert code == 0, err
     cloud = read_pcd(tmp_path / "c.pcd")
     assert len(cloud) > 5000 and {"r", "g", "b"} <= set(cloud.fields)
     overlay = cv2.imread(str(tmp_path / "o.png"))
     assert overlay.shape == (1200, 1920, 3)
-    code, err = _cli(capsys, "colorize", kitti_root, "--factor", 2, "--out", tmp_path / "k.ply")
+    code, err = run_cli(capsys, "colorize", kitti_root, "--factor", 2, "--out", tmp_path / "k.ply")
     assert code == 0, err
     assert (tmp_path / "k.ply").read_bytes().startswith(b"ply")
 
@@ -162,7 +155,7 @@ def test_cli_colorize_bad_input(tmp_path, capsys):
     for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.txt"]):
-        code, err = _cli(capsys, "colorize", *args)
+        code, err = run_cli(capsys, "colorize", *args)
         assert code == 2, err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
 

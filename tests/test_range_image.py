@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
+from _runs import run_cli
 import jaxfuse.range_image as ri
 from reference import held_out_rings
 from reference import range_image_numpy as nref
@@ -454,17 +455,9 @@ def test_bad_input(scene_scan):
 # --------------------------------------------------------------------------- CLI
 
 
-def _cli(capsys, *args):
-    """Run the CLI in-process (the dispatcher's exit status and stderr)."""
-    from jaxfuse.cli import main
-
-    code = main([str(a) for a in args])
-    return code, capsys.readouterr().err
-
-
 def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
     out = tmp_path / "up.npz"
-    code, err = _cli(capsys, "upsample", kitti_root / "velodyne" / "000000.bin",
+    code, err = run_cli(capsys, "upsample", kitti_root / "velodyne" / "000000.bin",
                      "--factor", 2, "--out", out)
     assert code == 0, err
     z = np.load(out)
@@ -473,7 +466,7 @@ def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
     assert 0.2 < z["interpolated"].mean() < 0.7
     pcd = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
     out2 = tmp_path / "up.pcd"
-    code, err = _cli(capsys, "upsample", pcd, "--factor", 3, "--method", "paper",
+    code, err = run_cli(capsys, "upsample", pcd, "--factor", 3, "--method", "paper",
                      "--max-std", 1, "--out", out2)
     assert code == 0, err
     from jaxfuse.io import read_pcd
@@ -493,7 +486,7 @@ def test_cli_upsample_bad_input(tmp_path, capsys):
                  [bad, "--factor", 2, "--out", tmp_path / "o.npz"],
                  [bad, "--factor", 0, "--out", tmp_path / "o.npz"],
                  [bad, "--factor", 2, "--out", tmp_path / "o.txt"]):
-        code, err = _cli(capsys, "upsample", *args)
+        code, err = run_cli(capsys, "upsample", *args)
         assert code == 2, err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "o.npz").exists()
@@ -517,7 +510,7 @@ def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
         path = tmp_path / f"{name.replace(' ', '_')}.pcd"
         fields = {} if ring is None else {"ring": ring.astype(np.uint16)}
         write_pcd(path, points.astype(np.float32), fields)
-        code, err = _cli(capsys, "upsample", path, "--factor", 2, "--out", tmp_path / "o.npz")
+        code, err = run_cli(capsys, "upsample", path, "--factor", 2, "--out", tmp_path / "o.npz")
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (name, err)
         assert not (tmp_path / "o.npz").exists()
     # a real, sparse scan still forms one: two rings that overlap in azimuth

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _runs import done_frames, finish, read_results, wait_for
+from _runs import done_frames, finish, read_results, run_cli, wait_for
 
 from reference.kitti_drive import raw_drive
 
@@ -40,16 +40,6 @@ def _cli(*args):
     env.pop("XLA_FLAGS", None)
     return subprocess.Popen([sys.executable, "-m", "jaxfuse.cli", *map(str, args)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _run(capfd, *args):
-    """The command run to its end in this process (its programs traced once per test
-    worker, not once per run): its exit status and what it wrote to stderr."""
-    from jaxfuse.cli import main
-
-    capfd.readouterr()
-    code = main([str(a) for a in args])
-    return code, capfd.readouterr().err
 
 
 UPSAMPLE = ["--factor", "2", "--cols", "1024"]
@@ -107,13 +97,13 @@ def test_cli_damaged_frame_is_skipped_then_retried(capfd, kitti_root, tmp_path,
     damaged.unlink()
     damaged.write_bytes(b"\0" * 10)  # not a whole number of float32 x, y, z, r records
     out = tmp_path / "out"
-    code, err = _run(capfd, "upsample", seq, "--out", out, *UPSAMPLE, "--batch-size", "2")
+    code, err = run_cli(capfd, "upsample", seq, "--out", out, *UPSAMPLE, "--batch-size", "2")
     assert code == 1, err[-2000:]
     assert "frame 000001 skipped" in err and "1 failed (first 000001)" in err
     assert sorted(read_results(out)) == ["000000", "000002"]
     damaged.unlink()
     damaged.symlink_to(kitti_root / "velodyne" / "000000.bin")
-    code, err = _run(capfd, "upsample", seq, "--out", out, *UPSAMPLE, "--resume")
+    code, err = run_cli(capfd, "upsample", seq, "--out", out, *UPSAMPLE, "--resume")
     assert code == 0, err[-2000:]
     assert "1 of 3 to compute" in err
     np.testing.assert_array_equal(read_results(out)["000001"]["points"],
@@ -129,7 +119,7 @@ def test_cli_scan_that_forms_no_range_image_is_skipped(capfd, kitti_root, tmp_pa
         bad.unlink()
         np.array([[5.0, 0.0, 0.0, 0.1], [5.0, 1.0, -0.4, 0.1]], np.float32).tofile(bad)
     out = tmp_path / "out"
-    code, err = _run(capfd, "upsample", seq, "--out", out, *UPSAMPLE)
+    code, err = run_cli(capfd, "upsample", seq, "--out", out, *UPSAMPLE)
     assert code == 1, err[-2000:]
     assert "frame 000000 skipped" in err and "range image needs at least two rings" in err, \
         err[-2000:]
@@ -146,7 +136,7 @@ def test_cli_upsample_raw_drive_and_bag(capfd, kitti_root, data_root, tmp_path,
     from jaxfuse.io import read_velodyne_bag, write_pcd
 
     drive = raw_drive(data_root, tmp_path / "raw", 2)
-    code, err = _run(capfd, "upsample", drive, "--out", tmp_path / "raw_out", *UPSAMPLE)
+    code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / "raw_out", *UPSAMPLE)
     assert code == 0, err[-2000:]
     raw = read_results(tmp_path / "raw_out")
     assert sorted(raw) == ["0000000000", "0000000001"]
@@ -156,7 +146,7 @@ def test_cli_upsample_raw_drive_and_bag(capfd, kitti_root, data_root, tmp_path,
 
     bag = data_root / "velodyne_vlp16" / "1673400471837873222"
     options = ["--factor", "4", "--cols", "1800"]
-    code, err = _run(capfd, "upsample", bag, "--out", tmp_path / "bag_out", *options)
+    code, err = run_cli(capfd, "upsample", bag, "--out", tmp_path / "bag_out", *options)
     assert code == 0, err[-2000:]
     assert "full rotations" in err  # the decoder's report is passed on
     results = read_results(tmp_path / "bag_out")
@@ -164,8 +154,8 @@ def test_cli_upsample_raw_drive_and_bag(capfd, kitti_root, data_root, tmp_path,
     assert len(results) == len(scans) >= 2
     last = f"{len(scans) - 1:06d}"
     write_pcd(tmp_path / "last.pcd", scans[-1].points, fields={"ring": scans[-1].ring})
-    code, err = _run(capfd, "upsample", tmp_path / "last.pcd", "--out",
-                             tmp_path / "last.npz", *options)
+    code, err = run_cli(capfd, "upsample", tmp_path / "last.pcd", "--out",
+                        tmp_path / "last.npz", *options)
     assert code == 0, err[-2000:]
     with np.load(tmp_path / "last.npz") as ref:
         np.testing.assert_array_equal(results[last]["points"], ref["points"])
@@ -176,7 +166,7 @@ def test_cli_upsample_raw_drive_and_bag(capfd, kitti_root, data_root, tmp_path,
     from _bags import velodyne_messages, velodyne_packets, write_udp_pcap
 
     pcap = write_udp_pcap(tmp_path / "vlp16.pcap", *velodyne_packets(velodyne_messages(bag)))
-    code, err = _run(capfd, "upsample", pcap, "--out", tmp_path / "pcap_out", *options)
+    code, err = run_cli(capfd, "upsample", pcap, "--out", tmp_path / "pcap_out", *options)
     assert code == 0, err[-2000:]
     assert "603 VLP-16 packets, 4 full rotations" in err
     from_pcap = read_results(tmp_path / "pcap_out")
@@ -195,13 +185,13 @@ def test_cli_upsample_ouster_pcap(capfd, data_root, tmp_path):
     folder, stem = data_root / "ouster_os1_32", "OS-1-32-G_v2.1.1_1024x10"
     pcap, meta = folder / f"{stem}.pcap", folder / f"{stem}.json"
     options = ["--factor", "2", "--cols", "1024"]
-    code, err = _run(capfd, "upsample", pcap, "--out",
-                            tmp_path / "one.npz", *options)
+    code, err = run_cli(capfd, "upsample", pcap, "--out",
+                        tmp_path / "one.npz", *options)
     assert code == 0, err[-2000:]
     alone = tmp_path / "scan.pcap"  # no JSON beside it: --metadata
     alone.symlink_to(pcap)
-    code, err = _run(capfd, "upsample", alone, "--metadata", meta,
-                            "--out", tmp_path / "seq", *options)
+    code, err = run_cli(capfd, "upsample", alone, "--metadata", meta,
+                        "--out", tmp_path / "seq", *options)
     assert code == 0, err[-2000:]
     assert "1 OS-1-32-G 1024x10 frame(s), 1 full" in err
     results = read_results(tmp_path / "seq")
@@ -215,11 +205,11 @@ def test_cli_upsample_ouster_pcap(capfd, data_root, tmp_path):
         rows = {tuple(p) for p in cloud.points.tolist()}
         assert len(measured) > 0.6 * len(cloud)
         assert all(tuple(p) in rows for p in measured.tolist())
-    code, err = _run(capfd, "upsample", alone, "--out", tmp_path / "x.npz", *options)
+    code, err = run_cli(capfd, "upsample", alone, "--out", tmp_path / "x.npz", *options)
     assert code == 2 and err.count("\n") == 1
     assert "no Velodyne data packets" in err and "scan.json" in err and "--metadata" in err
-    code, err = _run(capfd, "upsample", meta, "--metadata",
-                            meta, "--out", tmp_path / "y.npz", *options)
+    code, err = run_cli(capfd, "upsample", meta, "--metadata",
+                        meta, "--out", tmp_path / "y.npz", *options)
     assert code == 2 and "--metadata is for an Ouster .pcap" in err
 
 
@@ -251,8 +241,8 @@ def test_cli_correct_sequence_interrupted_then_resumed(capfd, kitti_root, tmp_pa
             np.testing.assert_array_equal(arrays[name], first[name], err_msg=f"{key}/{name}")
     assert int(first["status"]) == 0 and int(first["n_pairs"]) > 100
 
-    code, err = _run(capfd, "correct", kitti_root, "--frame", "000000", "--out",
-                     tmp_path / "single.npz")
+    code, err = run_cli(capfd, "correct", kitti_root, "--frame", "000000", "--out",
+                        tmp_path / "single.npz")
     assert code == 0, err[-2000:]
     # Another program, batched and padded: float32 rounding differs, and a pair that sits
     # on one of the matcher's thresholds (the rounded pixel of the edge gate) may flip
@@ -332,9 +322,9 @@ def test_cli_correct_stereo_bag_matches_in_process(capfd, tmp_path):
                      for row in shots[0].T_cam_planar)
     (tmp_path / "T.yaml").write_text(f"T_cam_lidar:\n{rows}\n")
     topics = "left=/left,right=/right,left_info=/left_info,right_info=/right_info,scan=/scan"
-    code, err = _run(capfd, "correct", tmp_path / "bag", "--topics", topics,
-                            "--lidar-to-camera", tmp_path / "T.yaml", "--out",
-                            tmp_path / "out", "--batch-size", "2", "--chunk-size", "2")
+    code, err = run_cli(capfd, "correct", tmp_path / "bag", "--topics", topics,
+                        "--lidar-to-camera", tmp_path / "T.yaml", "--out",
+                        tmp_path / "out", "--batch-size", "2", "--chunk-size", "2")
     assert code == 0, err[-2000:]
     results = read_results(tmp_path / "out")
     assert sorted(results) == ["000000", "000001", "000002"]
@@ -357,9 +347,9 @@ def test_cli_sequence_bad_chunk_size_is_one_line(capfd, tmp_path):
     (tmp_path / "T.yaml").write_text("T_cam_lidar:\n" + "".join(
         f"  - [{', '.join(f'{v:.17g}' for v in row)}]\n" for row in shots[0].T_cam_planar))
     topics = "left=/left,right=/right,left_info=/left_info,right_info=/right_info,scan=/scan"
-    code, err = _run(capfd, "correct", tmp_path / "bag", "--topics", topics,
-                            "--lidar-to-camera", tmp_path / "T.yaml", "--out",
-                            tmp_path / "out", "--chunk-size", "0")
+    code, err = run_cli(capfd, "correct", tmp_path / "bag", "--topics", topics,
+                        "--lidar-to-camera", tmp_path / "T.yaml", "--out",
+                        tmp_path / "out", "--chunk-size", "0")
     assert code == 2 and "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
     assert last == "jaxfuse correct: error: --chunk-size must be >= 1, got 0"
@@ -383,8 +373,8 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
     runs = {"npz": [], "deflated": ["--compress"], "pcd": ["--format", "pcd"],
             "pcd_lzf": ["--format", "pcd", "--compress"]}
     for name, extra in runs.items():
-        code, err = _run(capfd, "upsample", drive, "--out", tmp_path / name, *UPSAMPLE,
-                                "--batch-size", "1", *extra)
+        code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / name, *UPSAMPLE,
+                            "--batch-size", "1", *extra)
         assert code == 0, err[-2000:]
         assert re.search(r"upsample: [\d.]+ s for 2 frames, [\d.]+ frames/s after the first "
                          r"batch \([\d.]+ s, compiling\); the main thread waiting for frames "
@@ -407,6 +397,6 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
             np.testing.assert_array_equal(cloud.points, ref["points"], err_msg=path.name)
             np.testing.assert_array_equal(cloud.fields["interpolated"],
                                           ref["interpolated"].astype(np.uint8))
-    code, err = _run(capfd, "upsample", drive, "--out", tmp_path / "pcd", *UPSAMPLE,
-                            "--resume")  # npz asked for a folder of PCDs: refused
+    code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / "pcd", *UPSAMPLE,
+                        "--resume")  # npz asked for a folder of PCDs: refused
     assert code == 2 and "differs in: output" in err, err[-2000:]
