@@ -278,6 +278,37 @@ def test_calib_needs_only_the_keys_a_command_uses(tmp_path, kitti_root):
         no_right.baseline
 
 
+def test_a_baseline_that_is_not_positive_is_refused_naming_the_file(tmp_path, kitti_root,
+                                                                   capfd):
+    """P3 copied from P2 (or the two swapped) gives no depth: before, ``correct`` said
+    "focal and baseline must be positive" without naming the file, and ``calibrate``
+    dropped the stereo term without a word and refined from edges alone."""
+    from jaxfuse.cli import main
+
+    full = read_kitti_calib(kitti_root / "calib" / "000000.txt")
+    p2, p3 = full.P2.ravel().tolist(), full.P3.ravel().tolist()
+    for change, sign in (({"P3": p2}, "0 m"), ({"P2": p3, "P3": p2}, "-0.5")):
+        calib = read_kitti_calib(_calib_with(kitti_root, tmp_path, change=change))
+        with pytest.raises(ValueError) as e:
+            calib.baseline
+        assert "calib.txt: P2 and P3 give a stereo baseline of " + sign in _one_line(e)
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "image_3", "velodyne"):
+        (root / sub).mkdir(parents=True)
+        name = next((kitti_root / sub).glob("000000.*")).name
+        (root / sub / name).symlink_to(kitti_root / sub / name)
+    (root / "calib").mkdir()
+    _calib_with(kitti_root, tmp_path, change={"P3": p2}).rename(root / "calib" / "000000.txt")
+    for command, out in (("correct", "c.npz"), ("calibrate", "c.txt")):
+        capfd.readouterr()
+        assert main([command, str(root), "--frame", "000000", "--out",
+                     str(tmp_path / out)]) == 2
+        err = [l for l in capfd.readouterr().err.strip().splitlines()
+               if not l.startswith("loading")]
+        assert len(err) == 1 and "stereo baseline of 0 m" in err[0], err
+        assert not (tmp_path / out).exists()
+
+
 def test_calib_values_must_be_finite_and_rotations(tmp_path, kitti_root):
     full = read_kitti_calib(kitti_root / "calib" / "000000.txt")
     p2 = full.P2.ravel().tolist()

@@ -73,8 +73,15 @@ class KittiCalib:
 
     @property
     def baseline(self) -> float:
-        """Left-right stereo baseline in metres, ``(P2[0,3] - P3[0,3]) / P2[0,0]``."""
-        return float((self.P2[0, 3] - self.projection(3)[0, 3]) / self.P2[0, 0])
+        """Left-right stereo baseline in metres, ``(P2[0,3] - P3[0,3]) / P2[0,0]``; a
+        ``ValueError`` naming the file when it is not positive (``P3`` a copy of ``P2``,
+        or the two swapped): no depth can come from such a pair."""
+        baseline = float((self.P2[0, 3] - self.projection(3)[0, 3]) / self.P2[0, 0])
+        if not baseline > 0:
+            raise ValueError(f"{self.source}: P2 and P3 give a stereo baseline of "
+                             f"{baseline:g} m; the right camera's P3[0,3] must be below "
+                             "P2[0,3] (is P3 a copy of P2, or are the two swapped?)")
+        return baseline
 
 
 def read_kitti_calib(path) -> KittiCalib:
