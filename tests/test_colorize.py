@@ -151,6 +151,30 @@ def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsy
     assert (tmp_path / "k.ply").read_bytes().startswith(b"ply")
 
 
+def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):
+    """A grey image (KITTI's cameras 0 and 1, mono cameras) colours each point with its
+    level in r, g and b; before, writing the cloud failed with an IndexError traceback."""
+    from jaxfuse.io import read_pcd
+
+    root = tmp_path / "kitti"
+    for sub in ("velodyne", "calib"):
+        (root / sub).mkdir(parents=True)
+        name = next((kitti_root / sub).glob("000000.*")).name
+        (root / sub / name).symlink_to(kitti_root / sub / name)
+    (root / "image_2").mkdir()
+    colour = cv2.imread(str(kitti_root / "image_2" / "000000.png"))
+    grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+    cv2.imwrite(str(root / "image_2" / "000000.png"), grey)
+    code, err = run_cli(capsys, "colorize", root, "--out", tmp_path / "g.pcd",
+                        "--overlay", tmp_path / "o.png")
+    assert code == 0, err
+    cloud = read_pcd(tmp_path / "g.pcd")
+    r, g, b = (np.asarray(cloud.fields[c]) for c in "rgb")
+    assert len(r) > 10_000 and np.array_equal(r, g) and np.array_equal(g, b)
+    assert 40 < r.mean() < 200  # the scene's levels, not zeros
+    assert cv2.imread(str(tmp_path / "o.png")).shape == colour.shape
+
+
 def test_cli_colorize_bad_input(tmp_path, capsys):
     for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.ply"],

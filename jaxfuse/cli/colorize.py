@@ -51,6 +51,8 @@ def run(args) -> int:
     frame = load_lidar_camera(args.source, frame_id=(args.frame or "0") if kitti else args.frame)
     points, ring, image, dist, T = (frame.points, frame.ring, frame.image, frame.dist,
                                     frame.T_cam_lidar)
+    if image.ndim == 2:  # a grey camera: its level in r, g and b
+        image = np.repeat(image[:, :, None], 3, axis=2)
     if len(points) == 0:
         raise CLIError(f"{args.source}: the scan holds no points")
     h, w = image.shape[:2]
