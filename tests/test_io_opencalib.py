@@ -159,5 +159,13 @@ def test_k_that_cannot_belong_to_the_image_is_refused(auto_calib, tmp_path):
 
     folder = tmp_path / "nan"
     folder.mkdir()
-    with pytest.raises(ValueError, match="cam_K"):
+    with pytest.raises(ValueError, match="'param.cam_K.data' holds NaN or infinite values"):
         load_opencalib(_sample_with_intrinsic(auto_calib, folder, not_finite))
+
+    def distortion_not_finite(param):  # was "has 5 values, expected 5 ... or 4"
+        param["cam_dist"]["data"][0][0] = float("nan")
+
+    folder = tmp_path / "nan_dist"
+    folder.mkdir()
+    with pytest.raises(ValueError, match="'param.cam_dist.data' holds NaN or infinite values"):
+        load_opencalib(_sample_with_intrinsic(auto_calib, folder, distortion_not_finite))

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_path
-from ._common import check_principal_point, read_image, require_file
+from ._common import check_finite, check_principal_point, read_image, require_file
 from ._pcd import read_pcd
 
 __all__ = ["OpenCalibFrame", "load_opencalib", "read_opencalib_extrinsic",
@@ -48,10 +48,9 @@ def _matrix(path, param: dict, key: str, shape: tuple[int, ...]) -> np.ndarray:
         M = np.array(block["data"], dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"{path}: 'param.{key}.data' is not a numeric matrix") from None
-    if M.size != int(np.prod(shape)) or not np.isfinite(M).all():
-        raise ValueError(f"{path}: 'param.{key}.data' has shape {M.shape}, expected "
-                         f"{shape} finite numbers")
-    return M.reshape(shape)
+    if M.size != int(np.prod(shape)):
+        raise ValueError(f"{path}: 'param.{key}.data' has shape {M.shape}, expected {shape}")
+    return check_finite(M.reshape(shape), path, f"'param.{key}.data'")
 
 
 def read_opencalib_intrinsic(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
@@ -65,10 +64,14 @@ def read_opencalib_intrinsic(path) -> tuple[np.ndarray, np.ndarray, tuple[int, i
     block = param.get("cam_dist")
     if not isinstance(block, dict) or "data" not in block:
         raise ValueError(f"{path}: missing required key 'param.cam_dist.data'")
-    dist = np.asarray(block["data"], dtype=np.float64).ravel()
-    if dist.size not in (4, 5) or not np.isfinite(dist).all():
+    try:
+        dist = np.asarray(block["data"], dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: 'param.cam_dist.data' is not a list of numbers") from None
+    if dist.size not in (4, 5):
         raise ValueError(f"{path}: 'param.cam_dist.data' has {dist.size} values, expected 5 "
                          "(k1, k2, p1, p2, k3) or 4")
+    check_finite(dist, path, "'param.cam_dist.data'")
     dist = np.pad(dist, (0, 5 - dist.size))
     size = []
     for key in ("img_dist_w", "img_dist_h"):
