@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-__all__ = ["check_shape"]
+import numpy as np
+
+__all__ = ["MAX_MEDIAN_RANGE", "check_metres", "check_shape"]
 
 
 def check_shape(array, shape: tuple, name: str) -> None:
@@ -18,3 +20,24 @@ def check_shape(array, shape: tuple, name: str) -> None:
         shown = ", ".join("..." if s is ... else "N" if s is None else str(s) for s in shape)
         shown = f"({shown},)" if len(shape) == 1 else f"({shown})"
         raise ValueError(f"{name} must have shape {shown}, got {got}")
+
+
+MAX_MEDIAN_RANGE = 1000.0
+"""Metres: no lidar's scan has half its returns beyond this (long-range sensors reach a
+few hundred metres; street and indoor scans have medians of 5-50 m)."""
+
+
+def check_metres(points, source: str) -> None:
+    """A one-line ``ValueError`` naming ``source`` when the returns of a scan ``(N, 3)``
+    lie at a median range beyond :data:`MAX_MEDIAN_RANGE` from the sensor: points in
+    millimetres, or in world coordinates, which every threshold in metres (a range
+    image's filter, a calibration's restarts) would misread without a word. Points at
+    the origin (no return) and non-finite ones are not counted."""
+    points = np.asarray(points)
+    sample = points[:: max(1, len(points) // 8192)].astype(np.float64)
+    r = np.sqrt(np.sum(sample * sample, axis=1))
+    r = r[np.isfinite(r) & (r > 0)]
+    if len(r) and np.median(r) > MAX_MEDIAN_RANGE:
+        raise ValueError(f"{source}: the points lie at a median range of {np.median(r):,.0f} "
+                         f"from the sensor, beyond {MAX_MEDIAN_RANGE:g} m: give a scan in "
+                         "the sensor's frame, in metres (is it in millimetres?)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import jax
@@ -12,6 +13,7 @@ import pytest
 from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
 from _runs import run_cli
 import jaxfuse.range_image as ri
+from jaxfuse import io
 from reference import held_out_rings
 from reference import range_image_numpy as nref
 
@@ -516,6 +518,35 @@ def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
     # a real, sparse scan still forms one: two rings that overlap in azimuth
     two = np.concatenate([cases["one ring"][0], cases["one ring"][0] + [0, 0, 0.3]])
     ri.check_scan(two, np.repeat([1, 0], 40), cols=2048)
+
+
+def test_scans_not_in_metres_are_refused_by_every_command(tmp_path, kitti_root, capsys):
+    """The shared KITTI scan in millimetres: upsample wrote a cloud of a few per cent of
+    the points (every range step beyond the filter's metres) with exit 0. Upsample,
+    colorize and calibrate now refuse it in one line; the same scan in metres passes."""
+    from jaxfuse import calib
+
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "calib"):
+        (root / sub).mkdir(parents=True)
+        name = next((kitti_root / sub).glob("000000.*")).name
+        (root / sub / name).symlink_to(kitti_root / sub / name)
+    (root / "velodyne").mkdir()
+    scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    mm = scan * np.float32([1000, 1000, 1000, 1])
+    mm.tofile(root / "velodyne" / "000000.bin")
+    for command, source, out in (("upsample", root / "velodyne" / "000000.bin", "u.npz"),
+                                 ("colorize", root, "c.pcd"), ("calibrate", root, "c.txt")):
+        extra = ("--factor", 2) if command == "upsample" else ("--frame", "000000")
+        code, err = run_cli(capsys, command, source, *extra, "--out", tmp_path / out)
+        lines = [ln for ln in err.strip().splitlines() if not ln.startswith("loading")]
+        assert code == 2 and len(lines) == 1, (command, err)
+        assert "beyond 1000 m" in lines[0] and "millimetres" in lines[0], lines
+        assert not (tmp_path / out).exists()
+    frame, camera, T, _ = calib.from_kitti(kitti_root, 0, stereo=False)
+    with pytest.raises(ValueError, match="frame 0: the points lie at a median range of"):
+        calib.calibrate(T, [dataclasses.replace(frame, points=frame.points * 1000)], camera)
+    ri.check_scan(scan[:, :3], io.recover_rings(scan[:, :3]), cols=2048)
 
 
 def test_check_scan_of_a_large_scan_decides_as_the_whole_scan():

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import check_metres
 from .._options import CALIB_OBJECTIVES
 from .._status import Status, status_message
 from ..colorize import project_points, visible
@@ -262,6 +263,7 @@ def _check(frames, camera):
             raise ValueError(f"frame {i}: points must have shape (N, 3), N > 0, got {pts.shape}")
         if not np.isfinite(pts).all():
             raise ValueError(f"frame {i}: points contain NaN or infinite values")
+        check_metres(pts, f"frame {i}")
         if f.intensity is not None and (np.shape(f.intensity) != (len(pts),)
                                         or not np.isfinite(f.intensity).all()):
             raise ValueError(f"frame {i}: intensity must be {len(pts)} finite values (one per "

@@ -36,6 +36,7 @@ def run(args) -> int:
 
     import jaxfuse.range_image as ri
     from jaxfuse._atomic import write_png
+    from jaxfuse._checks import check_metres
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
     from jaxfuse.io import lidar_camera_layout, load_lidar_camera, write_pcd, write_ply
@@ -55,6 +56,7 @@ def run(args) -> int:
         image = np.repeat(image[:, :, None], 3, axis=2)
     if len(points) == 0:
         raise CLIError(f"{args.source}: the scan holds no points")
+    check_metres(points, str(args.source))
     h, w = image.shape[:2]
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
     valid = np.ones(len(points), bool)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._checks import check_shape
+from .._checks import check_metres, check_shape
 
 __all__ = ["check_scan", "laser_ids", "rings_from_elevation", "sort_rings"]
 
@@ -98,9 +98,11 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
 
     Each test can only pass more easily with more points, so a strided subset that
     passes them clears the whole scan (0.3 against 4.2 ms on a KITTI scan); the whole
-    scan is tested where the subset fails."""
+    scan is tested where the subset fails. A scan not in metres is refused too
+    (:func:`jaxfuse._checks.check_metres`: the range filters are in metres)."""
     points = _floating(points)
     row = np.asarray(row)
+    check_metres(points, source)
     if not np.isfinite(points).all():  # (the row test alone costs 3 ms on a KITTI scan)
         finite = np.isfinite(points).all(axis=1)
         points, row = points[finite], row[finite]
