@@ -73,6 +73,9 @@ class PinholeCamera(eqx.Module):
         self.cy = jnp.asarray(cy, dtype=jnp.float32)
         self.width = int(width)
         self.height = int(height)
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"camera width and height must be >= 1 pixel, got "
+                             f"{self.width}x{self.height}")
 
     @classmethod
     def from_matrix(cls, K, *, width: int, height: int) -> "PinholeCamera":

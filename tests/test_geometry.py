@@ -40,6 +40,8 @@ class TestCamera:
             g.PinholeCamera.from_matrix([[1, 0.5, 0], [0, 1, 0], [0, 0, 1]], width=1, height=1)
         with pytest.raises(ValueError, match=r"\(3, 4\)"):
             g.PinholeCamera.from_projection(np.eye(3), width=1, height=1)
+        with pytest.raises(ValueError, match="width and height must be >= 1 pixel, got 0x10"):
+            g.PinholeCamera.from_matrix(np.eye(3), width=0, height=10)
 
     def test_is_pytree_with_static_size(self):
         leaves = jax.tree_util.tree_leaves(CAM)

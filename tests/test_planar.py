@@ -310,6 +310,8 @@ class TestScan:
             P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool), method="fast")
         with pytest.raises(ValueError, match=r"\(4, 4\)"):
             P.scan_to_camera(jnp.ones((5, 3)), jnp.ones(5, bool), jnp.eye(3))
+        with pytest.raises(ValueError, match="holds no points"):  # was XLA's "modulo by zero"
+            P.correct_depth(depth, CAM, jnp.ones((0, 3)), jnp.ones(0, bool))
 
 
 class TestMatch:

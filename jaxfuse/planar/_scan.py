@@ -101,6 +101,9 @@ def slice_cloud(points: jax.Array, valid: jax.Array, plane: LidarPlane, *, band:
 
 def _check_scan(points, valid) -> None:
     check_shape(points, (None, 3), "scan points")
+    if points.shape[0] == 0:
+        raise ValueError("the scan holds no points (shape (0, 3)); pad a frame without "
+                         "returns to a fixed length with scan_valid False")
     check_shape(valid, points.shape[:1], "scan mask")
     if valid.dtype != jnp.bool_:
         raise ValueError(f"scan mask must be boolean, got {valid.dtype}")
