@@ -24,7 +24,8 @@ def reference() -> str:
                  "Generated from the parsers by `python docs/make_cli_reference.py`; "
                  "`jaxfuse COMMAND --help` prints the same.", "",
                  "Exit status: 0 done; 1 a sequence run finished with frames it could not "
-                 "compute (listed in its `manifest.json`); 2 bad input or options (one line "
+                 "compute (listed in its `manifest.json`) or left out for a missing file "
+                 "(named on stderr); 2 bad input or options (one line "
                  "on stderr); 3 `calibrate` does not trust its result (see "
                  "[calibration](calibration.md)); 130 interrupted.", "",
                  "## jaxfuse", "", "```text", parser.format_help().rstrip(), "```", ""]

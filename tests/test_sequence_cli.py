@@ -126,6 +126,29 @@ def test_cli_scan_that_forms_no_range_image_is_skipped(capfd, kitti_root, tmp_pa
     assert sorted(read_results(out)) == ["000001"]
 
 
+def test_cli_frames_missing_a_file_are_named_and_the_exit_status_says_so(capfd, data_root,
+                                                                         tmp_path):
+    """A raw drive whose frame 1 has no scan and frame 3 no right image: the other
+    frames are computed, the missing ones named, and the run exits 1 (it exited 0, a
+    script could not tell that frames of the drive have no output)."""
+    drive = raw_drive(data_root, tmp_path / "raw", 4)
+    (drive / "velodyne_points" / "data" / "0000000001.bin").unlink()
+    (drive / "image_03" / "data" / "0000000003.png").unlink()
+    for command, extra, done in (("upsample", UPSAMPLE, ["0000000000", "0000000002",
+                                                         "0000000003"]),
+                                 ("correct", [], ["0000000000", "0000000002"])):
+        out = tmp_path / command
+        code, err = run_cli(capfd, command, drive, "--out", out, *extra)
+        assert code == 1, err[-2000:]
+        assert "velodyne_points: 1 of 4 frames missing (first 0000000001)" in err
+        left_out = 1 if command == "upsample" else 2
+        assert f"; {left_out} more left out for a missing file (first 0000000001)" in err, err
+        assert sorted(read_results(out)) == done
+    code, err = run_cli(capfd, "correct", drive, "--frame", "0000000002", "--out",
+                        tmp_path / "one")
+    assert code == 0 and "left out" not in err, err[-2000:]  # only what was asked
+
+
 def test_cli_upsample_raw_drive_and_bag(capfd, kitti_root, data_root, tmp_path,
                                         single_scan_upsampled):
     """Sequence inputs besides KITTI object folders: a raw drive, the real VLP-16

@@ -125,7 +125,8 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     status = _sequence.run_frames(
         args, out=args.out, keys=keys, config=config, consume=consume, label="correct",
-        produce=lambda key: _kernel_inputs(seq.load(key), canvas, keys[0]))
+        produce=lambda key: _kernel_inputs(seq.load(key), canvas, keys[0]),
+        left_out=() if args.frame else seq.left_out)
     if beyond:
         print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "
               f"{len(beyond)} frames (each frame's count: beyond_range in its .npz)",

@@ -147,15 +147,18 @@ def output_for(args):
 
 def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
                produce: Callable, consume: Callable[[list], list],
-               finish: Callable | None = None, label: str = "frames", stream=None) -> int:
+               finish: Callable | None = None, label: str = "frames", stream=None,
+               left_out: Sequence[Hashable] = ()) -> int:
     """Compute every frame of ``keys`` not yet in ``out`` and store one file each
     (``--format``, ``--compress``), written by ``--writers`` threads.
 
     ``produce`` is the per-frame host stage (``--workers`` threads), ``consume`` the
     batched JAX stage (this thread), ``finish`` per-frame host work after it (in the
     writer threads). A frame whose input cannot be read or processed on the host is
-    reported (one line) and skipped; the others go on. Returns the exit status: 0, or
-    1 when some frames failed (run again with ``--resume`` to retry just those).
+    reported (one line) and skipped; the others go on. ``left_out``: frames of the
+    recording not in ``keys`` because a file they need is missing (the source said
+    which). Returns the exit status: 0, or 1 when some frames failed (run again with
+    ``--resume`` to retry just those) or were left out.
     Interrupting (Ctrl-C) loses at most the batch in flight. The last line says where
     this thread's time went (waiting for the loaders, the JAX stage, waiting for the
     writers): the slowest stage is the one the others wait for.
@@ -185,7 +188,9 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
     print(f"{label}: {len(keys) - len(run.pending(keys))} of {len(keys)} frames in {out}/ "
           f"({computed} computed now)"
           + (f"; {len(failed)} failed (first {failed[0]}), see {out}/manifest.json, retry "
-             "with --resume" if failed else ""), file=stream, flush=True)
+             "with --resume" if failed else "")
+          + (f"; {len(left_out)} more left out for a missing file (first {left_out[0]})"
+             if left_out else ""), file=stream, flush=True)
     if computed:
         after = computed - timings["first batch frames"]
         rate = (f", {after / max(timings['total'] - timings['first batch'], 1e-9):.1f} "
@@ -195,4 +200,4 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
               "thread " + ", ".join(f"{name} {timings[name]:.1f} s" for name in
                                     ("waiting for frames", "jax stage",
                                      "waiting for writers")), file=stream, flush=True)
-    return 1 if failed else 0
+    return 1 if failed or left_out else 0

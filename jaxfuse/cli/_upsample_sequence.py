@@ -126,4 +126,5 @@ def run_upsample_sequence(args) -> int:
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
-                                consume=consume, finish=finish_frame, label="upsample")
+                                consume=consume, finish=finish_frame, label="upsample",
+                                left_out=scans.left_out)

@@ -261,21 +261,23 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     return KittiFrame(fid, left, right, velodyne, recover_rings(velodyne), calib)
 
 
-def complete_frames(ids: dict) -> tuple[list, list]:
+def complete_frames(ids: dict) -> tuple[list, list, list]:
     """The frame ids present in every stream of ``ids`` (stream name -> set of ids),
-    sorted, and one report line per stream that misses some (those frames are left out)."""
+    sorted; one report line per stream that misses some; and the ids left out (present
+    in some stream, missing from another), sorted."""
     every = set.union(*ids.values())
+    complete = set.intersection(*ids.values())
     report = [f"{name}: {len(every - have)} of {len(every)} frames missing (first "
               f"{min(every - have)}); those frames are skipped"
               for name, have in ids.items() if every - have]
-    return sorted(set.intersection(*ids.values())), report
+    return sorted(complete), report, sorted(every - complete)
 
 
 class KittiFolder:
     """A KITTI object-layout folder as a sequence of frames, read like
     :class:`KittiRawDrive`: ``len()``, ``folder[i]`` -> :class:`KittiFrame`,
-    ``frame_ids`` (sorted), ``scan(i)`` (the velodyne scan alone) and ``report``
-    (lines naming the frames missing from a stream; those frames are left out).
+    ``frame_ids`` (sorted), ``scan(i)`` (the velodyne scan alone), ``report`` (lines
+    naming the frames missing from a stream) and ``left_out`` (those frames' ids).
 
     Args:
         root: the folder with ``image_2/``, ``velodyne/`` and ``calib/``.
@@ -290,7 +292,7 @@ class KittiFolder:
         streams = {"image_2": ".png", "velodyne": ".bin", "calib": ".txt"}
         if need_right:
             streams["image_3"] = ".png"
-        self.frame_ids, self.report = complete_frames(
+        self.frame_ids, self.report, self.left_out = complete_frames(
             {name: {p.stem for p in (self.root / name).glob(f"*{suffix}")}
              for name, suffix in streams.items()})
 

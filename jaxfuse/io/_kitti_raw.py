@@ -131,7 +131,7 @@ class KittiRawDrive:
                 raise ValueError(f"{folder}: holds .txt scans (unsynced 'extract' data); "
                                  "use the '_sync' drive with .bin scans")
             ids[_STREAMS[name]] = found
-        self.frame_ids, self.report = complete_frames(ids)
+        self.frame_ids, self.report, self.left_out = complete_frames(ids)
         if not self.frame_ids:
             raise ValueError(f"{self.root}: no frame has both an image_02 image and a "
                              "velodyne scan")

@@ -38,15 +38,19 @@ class FrameSource:
     ``len(source)``; ``source[i]`` reads frame ``i`` (negative ``i`` counts from the end),
     ``source.load(key)`` the frame whose id is ``key``; ``keys``: the frame ids (KITTI's,
     or ``000000, 000001, ...`` for bags and captures);
-    ``report``: lines about frames left out or damaged; ``layout``: ``"object"``,
+    ``report``: lines about frames left out or damaged; ``left_out``: the ids of frames
+    the recording has but that miss a file a frame needs (KITTI layouts; a capture's or
+    bag's partial first and last rotations are not counted); ``layout``: ``"object"``,
     ``"raw"``, ``"pcap"`` or ``"bag"``.
     """
 
     def __init__(self, keys: Sequence[str], load: Callable, *, layout: str,
-                 report: Sequence[str] = (), serial: bool = False):
+                 report: Sequence[str] = (), left_out: Sequence[str] = (),
+                 serial: bool = False):
         self.keys = list(keys)
         self.layout = layout
         self.report = list(report)
+        self.left_out = list(left_out)
         self._read = load
         self._position = {key: i for i, key in enumerate(self.keys)}
         self._lock = threading.Lock() if serial else None
@@ -174,7 +178,7 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
             return np.ascontiguousarray(velodyne[:, :3], np.float32), rings
 
         return FrameSource(kitti.frame_ids, load_kitti, layout=_layout(kitti),
-                           report=kitti.report)
+                           report=kitti.report, left_out=kitti.left_out)
     from ._rosbag import RosbagSource, read_velodyne_bag
 
     if topic is None:
@@ -342,7 +346,7 @@ def open_stereo(path, *, scan_elevation: float = 0.0, topics: Mapping[str, str] 
                                scan, np.ones(len(scan), bool), f"ring {ring}")
 
         return FrameSource(kitti.frame_ids, load_kitti, layout=_layout(kitti),
-                           report=kitti.report)
+                           report=kitti.report, left_out=kitti.left_out)
     from ._kitti_planar import to_camera
     from ._rosbag import RosbagSource
     from ._transform_yaml import read_transform_yaml
