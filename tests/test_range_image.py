@@ -521,9 +521,9 @@ def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
 
 
 def test_scans_not_in_metres_are_refused_by_every_command(tmp_path, kitti_root, capsys):
-    """The shared KITTI scan in millimetres: upsample wrote a cloud of a few per cent of
-    the points (every range step beyond the filter's metres) with exit 0. Upsample,
-    colorize and calibrate now refuse it in one line; the same scan in metres passes."""
+    """The shared KITTI scan in millimetres: every command refuses it in one line (the
+    VLP-16 scan in millimetres came out of upsample as 7 % of its points, exit 0); the
+    same scan in metres passes."""
     from jaxfuse import calib
 
     root = tmp_path / "kitti"
@@ -535,8 +535,11 @@ def test_scans_not_in_metres_are_refused_by_every_command(tmp_path, kitti_root, 
     scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
     mm = scan * np.float32([1000, 1000, 1000, 1])
     mm.tofile(root / "velodyne" / "000000.bin")
+    (root / "image_3").mkdir()
+    (root / "image_3" / "000000.png").symlink_to(kitti_root / "image_3" / "000000.png")
     for command, source, out in (("upsample", root / "velodyne" / "000000.bin", "u.npz"),
-                                 ("colorize", root, "c.pcd"), ("calibrate", root, "c.txt")):
+                                 ("colorize", root, "c.pcd"), ("calibrate", root, "c.txt"),
+                                 ("correct", root, "d.npz")):
         extra = ("--factor", 2) if command == "upsample" else ("--frame", "000000")
         code, err = run_cli(capsys, command, source, *extra, "--out", tmp_path / out)
         lines = [ln for ln in err.strip().splitlines() if not ln.startswith("loading")]

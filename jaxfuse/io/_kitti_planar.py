@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._checks import check_metres
 from ._kitti import load_kitti_frame
 
 __all__ = ["KittiPlanarInputs", "kitti_planar_inputs", "ring_elevations", "ring_nearest",
@@ -44,8 +45,10 @@ def ring_scan(points, rings, T_cam_lidar, *, scan_elevation: float = 0.0
     """One ring of a multi-beam cloud as a planar scan: the ring whose median elevation
     is nearest ``scan_elevation`` degrees, its points ``(M, 3)`` float32 mapped into the
     camera by ``T_cam_lidar`` ``(4, 4)``, and its ring id. ``points`` ``(N, 3+)`` in the
-    lidar frame (z up; extra columns ignored), ``rings`` ``(N,)``."""
+    lidar frame (z up, metres: a scan at a median range beyond 1 km is refused; extra
+    columns ignored), ``rings`` ``(N,)``."""
     xyz = np.asarray(points, np.float64)[:, :3]
+    check_metres(xyz, "scan")
     ring = ring_nearest(xyz, rings, scan_elevation)
     return to_camera(xyz[rings == ring], np.asarray(T_cam_lidar, np.float64)), ring
 
