@@ -13,9 +13,7 @@ separate question. The checks here answer it from the data the last stage fitted
   tolerance (an image left distorted fits best with the distortion it has, which the
   answer has partly absorbed; intrinsics a pose can imitate, such as a shifted principal
   point, it does not see);
-- ``prior``: the change is within the drift the user expects (when stated);
-- ``frames``: with several frames, each frame alone, refined from the joint answer,
-  lands near it.
+- ``prior``: the change is within the drift the user expects (when stated).
 
 Significance is judged on per-point loss differences grouped into image tiles (a
 jackknife over tiles), because neighbouring points share an edge or a surface and are
@@ -59,7 +57,7 @@ class Check:
 class Verdict:
     """Whether a refinement is trusted, and why: ``checks`` in the order run (see the
     module docstring); ``undetermined`` names the tangent axes (:data:`AXES`) along
-    which restarts or frames disagree beyond the tolerance; ``held`` those kept at the
+    which the restarts disagree beyond the tolerance; ``held`` those kept at the
     start (not refined: by the stages, or as undetermined)."""
 
     checks: tuple[Check, ...]
