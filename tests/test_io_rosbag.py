@@ -203,7 +203,7 @@ def test_truncated_ros2_bag_is_a_clear_error(tmp_path):
     bag = write_bag(tmp_path / "rec", False, _recording(False))
     db = next(bag.glob("*.db3"))
     db.write_bytes(db.read_bytes()[:5000])
-    with pytest.raises(ValueError, match=r"rec: cannot open bag \(.*malformed"):
+    with pytest.raises(ValueError, match=r"rec\.db3: cannot read ROS 2 sqlite file \(.*malformed"):
         RosbagSource(bag, TOPICS)
 
 
@@ -269,6 +269,22 @@ def test_ros2_bag_without_metadata_is_read_directly(tmp_path):
     with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
         assert len(src) == 8 and "without metadata.yaml" in src.sync.problem
         np.testing.assert_array_equal(src[0]["png"], _rgb(100))
+
+
+def test_ros2_bag_with_metadata_cut_short_is_read_directly(tmp_path):
+    """A metadata.yaml cut mid-write, short of a key or of valid YAML: read from the
+    .db3 as without one (the second gave rosbags' five-line YAML parser error, which the
+    CLI printed as its 'one line')."""
+    bag = write_bag(tmp_path / "rec", False, _recording(False))
+    text = (bag / "metadata.yaml").read_text()
+    for cut, why in ((text[: len(text) // 2], "A metadata key is missing"),
+                     (text[: len(text) // 2] + "\n  [", "Could not load YAML")):
+        (bag / "metadata.yaml").write_text(cut)
+        with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
+            problem = src.sync.problem
+            assert len(src) == 8 and "whose metadata.yaml cannot be read" in problem
+            assert why in problem and "\n" not in problem, problem
+            np.testing.assert_array_equal(src[0]["png"], _rgb(100))
 
 
 def test_missing_rosbags_is_a_one_line_install_hint(tmp_path, monkeypatch):

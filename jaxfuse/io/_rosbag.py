@@ -159,10 +159,10 @@ class _Truncated(Exception):
 
 
 class _Ros2Sqlite:
-    """Direct reader of ROS 2 sqlite3 files whose ``metadata.yaml`` is missing (a
-    recorder that was killed before closing the bag)."""
+    """Direct reader of ROS 2 sqlite3 files whose ``metadata.yaml`` is missing or cannot
+    be read (a recorder that was killed before closing the bag)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, why: str = "without metadata.yaml"):
         files = [path] if path.is_file() else sorted(path.glob("*.db3"))
         self.connections: dict[str, tuple[str, str, str]] = {}
         self.messages: list[tuple[str, int, bytes]] = []
@@ -180,7 +180,7 @@ class _Ros2Sqlite:
                     con.close()
             except sqlite3.Error as err:
                 raise ValueError(f"{db}: cannot read ROS 2 sqlite file ({err})") from None
-        self.problem = (f"ROS 2 bag without metadata.yaml (recording not closed cleanly); read "
+        self.problem = (f"ROS 2 bag {why} (recording not closed cleanly); read "
                         f"{len(self.messages)} messages from {len(files)} .db3 file(s) directly")
 
 
@@ -234,8 +234,11 @@ class _Bag:
                     return salvage
         folder = path if path.is_dir() else path.parent
         has_db3 = path.suffix == ".db3" or (path.is_dir() and any(path.glob("*.db3")))
-        if has_db3 and not (folder / "metadata.yaml").exists():
-            return _Ros2Sqlite(path)
+        err = " ".join(str(err).split())  # rosbags quotes YAML errors over several lines
+        if has_db3:
+            why = (f"whose metadata.yaml cannot be read ({err})"
+                   if (folder / "metadata.yaml").exists() else "without metadata.yaml")
+            return _Ros2Sqlite(path, why)
         raise ValueError(f"{path}: cannot open bag ({err})") from None
 
     def close(self) -> None:
