@@ -52,6 +52,30 @@ def test_every_image_yields_corners(detections):
         assert d.image_size == (640, 480)
 
 
+def test_pairs_whose_images_are_not_partners_are_rejected(detections, calib, board_dir,
+                                                          tmp_path, capsys):
+    """Two right images swapped (globs that sort differently on each side): each such
+    pair implies a left -> right pose 81 deg and 210 mm from the others', and the fit
+    through them put the right camera to the left ("swap the cameras or rotate the
+    images"). Both are rejected by name; the rest calibrate as the clean set does."""
+    swapped = [dataclasses.replace(d, corners_right=detections[1 - i].corners_right)
+               if i < 2 else d for i, d in enumerate(detections)]
+    checked = stereo.reject_unpaired_views(swapped, BOARD)
+    assert [bool(d.reason) for d in checked] == [True, True] + [False] * 11
+    assert "left-right pose lies 8" in checked[0].reason and "not partners" in checked[0].reason
+    assert stereo.reject_unpaired_views(detections, BOARD) == list(detections)  # all partners
+    fit = stereo.calibrate_stereo(swapped, BOARD)
+    assert abs(fit.baseline - calib.baseline) < 0.002 * calib.baseline
+    lefts, rights = _pairs(board_dir)
+    for i, path in enumerate(rights):
+        (tmp_path / f"r{i:02d}.jpg").symlink_to(rights[(1 - i) if i < 2 else i])
+    code = main(["calibrate-stereo", str(board_dir / "left" / "*.jpg"),
+                 str(tmp_path / "r*.jpg"), "--board", "9x6", "--square", "0.025",
+                 "--out", str(tmp_path / "rig.yaml")])
+    out = capsys.readouterr().out
+    assert code == 0 and "11 of 13 pairs usable" in out and out.count("not partners") == 2
+
+
 def test_reprojection_rms(calib):
     # The issue expects 0.4-0.5 px per camera with OpenCV's sample settings; the
     # adaptive sub-pixel window does better (about 0.18-0.2 px), see the next test.

@@ -62,7 +62,8 @@ def run(args) -> int:
     from jaxfuse import Status
     from jaxfuse.stereo import (RAY_SIGMA_WARNING, Chessboard, calibrate_stereo,
                                 describe_ray_sigma, detect_chessboard_pairs,
-                                save_ros_camera_info, save_stereo_calibration)
+                                reject_unpaired_views, save_ros_camera_info,
+                                save_stereo_calibration)
 
     if len(args.globs) != 2:
         raise CLIError(f"expected LEFT_GLOB RIGHT_GLOB, got {len(args.globs)} arguments; "
@@ -79,8 +80,9 @@ def run(args) -> int:
                        f"order)")
     print(f"finding {board.cols}x{board.rows} chessboards in {len(lefts)} image pairs ...",
           file=sys.stderr)
-    detections = detect_chessboard_pairs(lefts, rights, board,
-                                         subpix_window=args.subpix_window)
+    detections = reject_unpaired_views(
+        detect_chessboard_pairs(lefts, rights, board, subpix_window=args.subpix_window),
+        board, k3=args.fix_k3)
     width = max(len(d.left) for d in detections)
     for d in detections:
         print(f"{d.left:<{width}}  {d.right:<{width}}  "

@@ -17,6 +17,7 @@ from ._calibrate import find_chessboard as find_chessboard
 from ._calibrate import rectification_maps as rectification_maps
 from ._calibrate import rectify_pair as rectify_pair
 from ._calibrate import rectify_points as rectify_points
+from ._calibrate import reject_unpaired_views as reject_unpaired_views
 from ._stereo_yaml import load_ros_camera_info as load_ros_camera_info
 from ._stereo_yaml import load_stereo_calibration as load_stereo_calibration
 from ._stereo_yaml import save_ros_camera_info as save_ros_camera_info

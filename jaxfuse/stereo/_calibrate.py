@@ -31,8 +31,8 @@ from ._disparity import to_grey
 
 __all__ = ["RAY_SIGMA_WARNING", "Chessboard", "PairDetection", "RectificationMaps",
            "StereoCalibration", "calibrate_stereo", "describe_ray_sigma",
-           "detect_chessboard_pairs",
-           "find_chessboard", "rectification_maps", "rectify_pair", "rectify_points"]
+           "detect_chessboard_pairs", "find_chessboard", "rectification_maps",
+           "rectify_pair", "rectify_points", "reject_unpaired_views"]
 
 _FIND_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
@@ -204,6 +204,57 @@ def detect_chessboard_pairs(left_images, right_images, board: Chessboard, *,
                 size = pair_size
         detections.append(PairDetection(lname, rname, *corners, image_size=pair_size,
                                         reason=reason))
+    return detections
+
+
+def _left_to_right(used, board: Chessboard, side_flags: int = 0):
+    """Each pair's left -> right camera pose from the two cameras calibrated alone:
+    ``(rotation vectors (P, 3), translations (P, 3))``."""
+    objects = [board.object_points()] * len(used)
+    poses = []
+    for side in ("left", "right"):
+        corners = [getattr(d, f"corners_{side}").reshape(-1, 1, 2) for d in used]
+        _rms, _K, _dist, rvecs, tvecs = cv2.calibrateCamera(
+            objects, corners, used[0].image_size, None, None, flags=side_flags)
+        poses.append([(cv2.Rodrigues(r)[0], np.ravel(t)) for r, t in zip(rvecs, tvecs)])
+    rotations, translations = [], []
+    for (R_l, t_l), (R_r, t_r) in zip(*poses):
+        R = R_r @ R_l.T
+        rotations.append(cv2.Rodrigues(R)[0].ravel())
+        translations.append(t_r - R @ t_l)
+    return np.array(rotations), np.array(translations)
+
+
+def reject_unpaired_views(detections, board: Chessboard, *, k3: bool = False
+                          ) -> list[PairDetection]:
+    """``detections`` with the pairs rejected whose two images cannot show the board at one
+    moment: the left -> right pose a pair implies (each camera calibrated alone) lies
+    more than 10 times the median pair's deviation, and more than 1 degree or 5 % of the
+    baseline, from the pairs' median. Such a pair (files matched out of order, a board
+    that moved between two unsynchronised shots) drags the rig's fit far off (the shared
+    chessboard set with two right images swapped: 81 deg and 208 mm from the other pairs,
+    which lie within 0.24 deg and 1.8 mm). Unchanged with fewer than 3 usable pairs or
+    when a camera cannot be calibrated alone."""
+    detections = list(detections)
+    used = [i for i, d in enumerate(detections) if d.ok]
+    if len(used) < 3:
+        return detections
+    try:
+        rotations, translations = _left_to_right([detections[i] for i in used], board,
+                                                 cv2.CALIB_FIX_K3 if k3 else 0)
+    except cv2.error:
+        return detections
+    deg = np.degrees(np.linalg.norm(rotations - np.median(rotations, axis=0), axis=1))
+    t_ref = np.median(translations, axis=0)
+    mm = 1000.0 * np.linalg.norm(translations - t_ref, axis=1)
+    far = ((deg > max(10 * np.median(deg), 1.0))
+           | (mm > max(10 * np.median(mm), 50.0 * np.linalg.norm(t_ref))))
+    for i, d_deg, d_mm in zip(np.asarray(used)[far], deg[far], mm[far]):
+        d = detections[i]
+        detections[i] = PairDetection(
+            d.left, d.right, d.corners_left, d.corners_right, d.image_size,
+            reason=f"its left-right pose lies {d_deg:.1f} deg / {d_mm:.0f} mm from the other "
+                   "pairs' (not taken at one moment, or not partners)")
     return detections
 
 
@@ -395,7 +446,8 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     ``CALIB_FIX_K3``): for a lens of mild distortion seen in few views it is the term
     the views determine least, and it dominates ``ray_sigma`` near the image corners.
     ``alpha`` is ``cv2.stereoRectify``'s free scaling: 0 (default) zooms so every
-    rectified pixel is valid, 1 keeps every source pixel. Raises ``ValueError`` when
+    rectified pixel is valid, 1 keeps every source pixel. Pairs
+    :func:`reject_unpaired_views` rejects are left out. Raises ``ValueError`` when
     fewer than ``min_pairs`` (at least 3) pairs are usable, naming the rejection reasons.
 
     ``ray_sigma`` is a leave-one-view-out jackknife of each camera's own fit (the
@@ -404,6 +456,7 @@ def calibrate_stereo(detections, board: Chessboard, *, min_pairs: int = 5,
     neighbouring corners share their errors (real detections) it is larger (2.1-2.4x on
     OpenCV's sample set, ``benchmarks/stereo_calib_eval.md``), as it should be.
     """
+    detections = reject_unpaired_views(detections, board, k3=fix_k3)
     used = [d for d in detections if d.ok]
     if len(used) < max(int(min_pairs), 3):
         raise ValueError(_too_few_message(detections, len(used), max(int(min_pairs), 3)))
