@@ -38,6 +38,6 @@ def check_metres(points, source: str) -> None:
     r = np.sqrt(np.sum(sample * sample, axis=1))
     r = r[np.isfinite(r) & (r > 0)]
     if len(r) and np.median(r) > MAX_MEDIAN_RANGE:
-        raise ValueError(f"{source}: the points lie at a median range of {np.median(r):,.0f} "
+        raise ValueError(f"{source}: the points lie at a median range of {np.median(r):,.0f} m "
                          f"from the sensor, beyond {MAX_MEDIAN_RANGE:g} m: give a scan in "
                          "the sensor's frame, in metres (is it in millimetres?)")
