@@ -222,8 +222,8 @@ class _Bag:
                 self._by_time.setdefault((conns[conn][0], t), []).append(raw)
 
     def _fallback(self, err):
-        """A reader for the bags rosbags refuses: ROS 1 without index, ROS 2 without
-        metadata.yaml; anything else is a one-line error."""
+        """A reader for the bags rosbags refuses: ROS 1 without index, ROS 2 whose
+        metadata.yaml is missing or cannot be read; anything else is a one-line error."""
         path = self.path
         if path.is_file():
             with path.open("rb") as f:
@@ -234,12 +234,12 @@ class _Bag:
                     return salvage
         folder = path if path.is_dir() else path.parent
         has_db3 = path.suffix == ".db3" or (path.is_dir() and any(path.glob("*.db3")))
-        err = " ".join(str(err).split())  # rosbags quotes YAML errors over several lines
+        reason = " ".join(str(err).split())  # rosbags quotes YAML errors over lines
         if has_db3:
-            why = (f"whose metadata.yaml cannot be read ({err})"
+            why = (f"whose metadata.yaml cannot be read ({reason})"
                    if (folder / "metadata.yaml").exists() else "without metadata.yaml")
             return _Ros2Sqlite(path, why)
-        raise ValueError(f"{path}: cannot open bag ({err})") from None
+        raise ValueError(f"{path}: cannot open bag ({reason})") from None
 
     def close(self) -> None:
         if self._salvage is None:
