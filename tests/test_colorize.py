@@ -175,6 +175,23 @@ def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "o.png")).shape == colour.shape
 
 
+def test_cli_colorize_refuses_a_scan_the_camera_does_not_see(kitti_root, tmp_path, capsys):
+    """A scan of points at the origin (no returns) wrote an empty cloud with exit 0."""
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "calib"):
+        (root / sub).mkdir(parents=True)
+        name = next((kitti_root / sub).glob("000000.*")).name
+        (root / sub / name).symlink_to(kitti_root / sub / name)
+    (root / "velodyne").mkdir()
+    scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    scan[:, :3] = 0.0  # every return at the sensor
+    scan.tofile(root / "velodyne" / "000000.bin")
+    code, err = run_cli(capsys, "colorize", root, "--out", tmp_path / "c.pcd")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "none of the 103344 points is seen by the camera" in err
+    assert not (tmp_path / "c.pcd").exists()
+
+
 def test_cli_colorize_bad_input(tmp_path, capsys):
     for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.ply"],

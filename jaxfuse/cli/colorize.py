@@ -70,6 +70,10 @@ def run(args) -> int:
     colors = jax.jit(lambda p, m: colorize(p, image, T, camera, method=args.method, dist=dist,
                                            valid=m, radius=args.radius))(points, valid)
     mask = np.asarray(colors.mask)
+    if not mask.any():
+        raise CLIError(f"{args.source}: none of the {int(valid.sum())} points is seen by the "
+                       "camera (in front of it, inside the image, not hidden); check the "
+                       "scan and the extrinsic")
     pts = points[mask]
     rgb = np.clip(np.round(np.asarray(colors.rgb)[mask]), 0, 255).astype(np.uint8)
     if suffix == ".ply":
