@@ -348,11 +348,20 @@ class TestObjectives:
         central = (jnp.abs(uv0[:, 0] - CX) < 0.4 * W) & (jnp.abs(uv0[:, 1] - CY) < 0.4 * H)
         smooth = eqx_replace_mask(smooth, central)
 
-        def f(d):
-            r, v = calib.stereo_residuals(T0 @ se3_exp(d), smooth, CAMERA)
+        def f(d, data=smooth):
+            r, v = calib.stereo_residuals(T0 @ se3_exp(d), data, CAMERA)
             return jnp.sum(jnp.where(v, calib.Cauchy(1.0).rho(r), 0.0))
 
-        _fd_check(f, jnp.asarray([0.01, -0.02, 0.01, 0.002, -0.003, 0.001], jnp.float32))
+        delta = jnp.asarray([0.01, -0.02, 0.01, 0.002, -0.003, 0.001], jnp.float32)
+        _fd_check(f, delta)
+        # the bias fit's weights held (calibrate's refinements): the same residuals, a
+        # gradient near the exact one but not equal to it
+        held = dataclasses.replace(smooth, hold_bias_weights=True)
+        np.testing.assert_array_equal(calib.stereo_residuals(T0, held, CAMERA)[0],
+                                      calib.stereo_residuals(T0, smooth, CAMERA)[0])
+        g_exact, g_held = (np.asarray(jax.jit(jax.grad(f))(delta, data=d)) for d in (smooth, held))
+        apart = np.linalg.norm(g_held - g_exact) / np.linalg.norm(g_exact)
+        assert 1e-4 < apart < 0.2, apart
 
     def test_stereo_bias_no_longer_pulls_the_translation(self):
         # A disparity error like a rectification yaw (0.3 + 1.0 x^2 px) pulls a plain fit

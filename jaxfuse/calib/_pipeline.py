@@ -331,7 +331,7 @@ def _terms(kind, frames, sel, edges, stage, px, edge_weight, bias, T, camera, st
         data = StereoData(padded, mask,
                           jnp.asarray(np.stack([np.where(m[1], m[0], np.nan) for m in maps])),
                           jnp.asarray(fb), jnp.asarray(np.tile(bias, (k, 1))),
-                          jnp.full((k,), stage.scale, jnp.float32))
+                          jnp.full((k,), stage.scale, jnp.float32), hold_bias_weights=True)
         rank = [np.random.default_rng(0).random(len(f.points))[s] for f, s in zip(frames, sel)]
         pts, mask = _compact(Term(stereo_residuals, data, frames=True), T, camera, pts, rank,
                              stereo_points, stereo_len)
