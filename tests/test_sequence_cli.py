@@ -149,6 +149,25 @@ def test_cli_frames_missing_a_file_are_named_and_the_exit_status_says_so(capfd, 
     assert code == 0 and "left out" not in err, err[-2000:]  # only what was asked
 
 
+def test_cli_upsample_reads_the_velodyne_folder_alone(capfd, kitti_root, tmp_path,
+                                                      single_scan_upsampled):
+    """KITTI's velodyne download without images or calibration (as detection datasets are
+    often fetched), and a bare folder of .bin scans: upsampling reads only the scans
+    (both were refused as "neither a KITTI object folder nor a raw drive")."""
+    scans = tmp_path / "velodyne_only" / "velodyne"
+    scans.mkdir(parents=True)
+    for i in range(2):
+        (scans / f"{i:06d}.bin").symlink_to(kitti_root / "velodyne" / "000000.bin")
+    for name, source in (("folder", scans.parent), ("bins", scans)):
+        code, err = run_cli(capfd, "upsample", source, "--out", tmp_path / f"out_{name}",
+                            *UPSAMPLE)
+        assert code == 0, (name, err[-2000:])
+        results = read_results(tmp_path / f"out_{name}")
+        assert sorted(results) == ["000000", "000001"], name
+        np.testing.assert_array_equal(results["000001"]["points"],
+                                      single_scan_upsampled["points"])
+
+
 def test_cli_upsample_raw_drive_and_bag(capfd, kitti_root, data_root, tmp_path,
                                         single_scan_upsampled):
     """Sequence inputs besides KITTI object folders: a raw drive, the real VLP-16

@@ -17,8 +17,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("input", type=Path,
                         help="KITTI velodyne .bin (rings from scan order), a .pcd with a "
                              "'ring' or 'channel' field, or a .pcap of one frame (Velodyne, "
-                             "or Ouster with its metadata JSON); or a KITTI object folder / "
-                             "raw drive / ROS bag / .pcap for every scan in it")
+                             "or Ouster with its metadata JSON); or a KITTI object folder "
+                             "(velodyne/ alone will do) / folder of .bin scans / raw drive / "
+                             "ROS bag / .pcap for every scan in it")
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,

@@ -134,6 +134,19 @@ def open_kitti(path, *, need_right: bool = False):
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
 
 
+def _velodyne_folder(path: Path) -> Path | None:
+    """The folder of KITTI ``.bin`` scans that ``path`` is, or holds as ``velodyne/``
+    without ``image_2/`` (an object folder's velodyne download alone); None otherwise (a
+    whole object folder is read as one, so that frames missing their scan are named; a
+    raw drive keeps its scans in ``velodyne_points/data/``)."""
+    if (path / "image_2").is_dir():
+        return None
+    for folder in (path / "velodyne", path):
+        if folder.is_dir() and any(folder.glob("*.bin")):
+            return folder
+    return None
+
+
 def _layout(kitti) -> str:
     from ._kitti import KittiFolder
 
@@ -152,7 +165,8 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
     """The multi-beam scans of a recording; ``source[i] -> (points (N, 3) float32,
     ring (N,) int)``.
 
-    * KITTI object folder or raw drive: the velodyne scans, rings from scan order
+    * KITTI object folder or raw drive, or a folder of KITTI ``.bin`` scans alone (as
+      ``velodyne/`` or itself): the velodyne scans, rings from scan order
       (:func:`~jaxfuse.io.recover_rings`); no image is read.
     * Packet capture (:func:`read_capture`): Velodyne rotations, or Ouster frames
       (``metadata``: the sensor's JSON).
@@ -171,6 +185,17 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
         return FrameSource(_numbered(len(frames)), lambda i: _cloud_scan(frames[i]),
                            layout="pcap", report=frames.report, serial=True)
     if not is_bag(path):
+        scans = _velodyne_folder(path)
+        if scans is not None:
+            from ._kitti import read_velodyne_bin, recover_rings
+
+            ids = sorted(p.stem for p in scans.glob("*.bin"))
+
+            def load_bin(i):
+                velodyne = read_velodyne_bin(scans / f"{ids[i]}.bin")
+                return np.ascontiguousarray(velodyne[:, :3], np.float32), recover_rings(velodyne)
+
+            return FrameSource(ids, load_bin, layout="object")
         kitti = open_kitti(path)
 
         def load_kitti(i):  # the scan alone: upsampling needs no image
