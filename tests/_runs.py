@@ -20,6 +20,17 @@ def run_cli(capture, *args):
     return code, capture.readouterr().err
 
 
+def kitti_frame(kitti_root, root, streams):
+    """``root`` as a KITTI object folder holding the shared frame 000000 of ``streams``
+    (``"image_2"``, ``"velodyne"``, ...) as symlinks; the tests write the other streams,
+    damaged. Returns ``root``."""
+    for sub in streams:
+        (root / sub).mkdir(parents=True)
+        name = next((kitti_root / sub).glob("000000.*")).name
+        (root / sub / name).symlink_to(kitti_root / sub / name)
+    return root
+
+
 def finish(proc, timeout=240):
     _, err = proc.communicate(timeout=timeout)
     return proc.returncode, err

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
-from _runs import run_cli
+from _runs import kitti_frame, run_cli
 from jaxfuse import colorize as cz
 from jaxfuse.geometry import PinholeCamera
 
@@ -156,11 +156,7 @@ def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):
     level in r, g and b; before, writing the cloud failed with an IndexError traceback."""
     from jaxfuse.io import read_pcd
 
-    root = tmp_path / "kitti"
-    for sub in ("velodyne", "calib"):
-        (root / sub).mkdir(parents=True)
-        name = next((kitti_root / sub).glob("000000.*")).name
-        (root / sub / name).symlink_to(kitti_root / sub / name)
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("velodyne", "calib"))
     (root / "image_2").mkdir()
     colour = cv2.imread(str(kitti_root / "image_2" / "000000.png"))
     grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
@@ -177,11 +173,7 @@ def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):
 
 def test_cli_colorize_refuses_a_scan_the_camera_does_not_see(kitti_root, tmp_path, capsys):
     """A scan of points at the origin (no returns) wrote an empty cloud with exit 0."""
-    root = tmp_path / "kitti"
-    for sub in ("image_2", "calib"):
-        (root / sub).mkdir(parents=True)
-        name = next((kitti_root / sub).glob("000000.*")).name
-        (root / sub / name).symlink_to(kitti_root / sub / name)
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "calib"))
     (root / "velodyne").mkdir()
     scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
     scan[:, :3] = 0.0  # every return at the sensor

@@ -5,6 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
+from _runs import kitti_frame
 from jaxfuse import geometry
 from jaxfuse.io import (load_kitti_frame, read_image, read_kitti_calib, read_velodyne_bin,
                         recover_rings)
@@ -230,11 +231,7 @@ def test_cli_image_cut_short_is_one_line_on_stderr(tmp_path, kitti_root, capfd):
     """Read by libpng, a truncated PNG also printed libpng's own line on stderr."""
     from jaxfuse.cli import main
 
-    root = tmp_path / "kitti"
-    for sub in ("calib", "image_3", "velodyne"):
-        (root / sub).mkdir(parents=True)
-        (root / sub / next((kitti_root / sub).glob("000000.*")).name).symlink_to(
-            next((kitti_root / sub).glob("000000.*")))
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("calib", "image_3", "velodyne"))
     (root / "image_2").mkdir()
     png = (kitti_root / "image_2" / "000000.png").read_bytes()
     (root / "image_2" / "000000.png").write_bytes(png[:30000])
@@ -292,11 +289,7 @@ def test_a_baseline_that_is_not_positive_is_refused_naming_the_file(tmp_path, ki
         with pytest.raises(ValueError) as e:
             calib.baseline
         assert "calib.txt: P2 and P3 give a stereo baseline of " + sign in _one_line(e)
-    root = tmp_path / "kitti"
-    for sub in ("image_2", "image_3", "velodyne"):
-        (root / sub).mkdir(parents=True)
-        name = next((kitti_root / sub).glob("000000.*")).name
-        (root / sub / name).symlink_to(kitti_root / sub / name)
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "image_3", "velodyne"))
     (root / "calib").mkdir()
     _calib_with(kitti_root, tmp_path, change={"P3": p2}).rename(root / "calib" / "000000.txt")
     for command, out in (("correct", "c.npz"), ("calibrate", "c.txt")):

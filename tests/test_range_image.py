@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
-from _runs import run_cli
+from _runs import kitti_frame, run_cli
 import jaxfuse.range_image as ri
 from jaxfuse import io
 from reference import held_out_rings
@@ -526,17 +526,11 @@ def test_scans_not_in_metres_are_refused_by_every_command(tmp_path, kitti_root, 
     same scan in metres passes."""
     from jaxfuse import calib
 
-    root = tmp_path / "kitti"
-    for sub in ("image_2", "calib"):
-        (root / sub).mkdir(parents=True)
-        name = next((kitti_root / sub).glob("000000.*")).name
-        (root / sub / name).symlink_to(kitti_root / sub / name)
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "image_3", "calib"))
     (root / "velodyne").mkdir()
     scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
     mm = scan * np.float32([1000, 1000, 1000, 1])
     mm.tofile(root / "velodyne" / "000000.bin")
-    (root / "image_3").mkdir()
-    (root / "image_3" / "000000.png").symlink_to(kitti_root / "image_3" / "000000.png")
     for command, source, out in (("upsample", root / "velodyne" / "000000.bin", "u.npz"),
                                  ("colorize", root, "c.pcd"), ("calibrate", root, "c.txt"),
                                  ("correct", root, "d.npz")):
