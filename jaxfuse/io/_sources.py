@@ -187,15 +187,9 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
     if not is_bag(path):
         scans = _velodyne_folder(path)
         if scans is not None:
-            from ._kitti import read_velodyne_bin, recover_rings
-
             ids = sorted(p.stem for p in scans.glob("*.bin"))
-
-            def load_bin(i):
-                velodyne = read_velodyne_bin(scans / f"{ids[i]}.bin")
-                return np.ascontiguousarray(velodyne[:, :3], np.float32), recover_rings(velodyne)
-
-            return FrameSource(ids, load_bin, layout="object")
+            return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin"),
+                               layout="object")
         kitti = open_kitti(path)
 
         def load_kitti(i):  # the scan alone: upsampling needs no image
