@@ -79,6 +79,21 @@ def test_undetermined_calibration_file_warns(rig_files, tmp_path, capsys):
     assert "warning:" not in capsys.readouterr().err
 
 
+def test_pair_without_stereo_depth_says_it_is_not_corrected(rig_files, tmp_path, capsys):
+    d, frame = rig_files
+    black = np.zeros_like(frame.left)
+    _write_png(tmp_path / "left.png", black)
+    _write_png(tmp_path / "right.png", black)
+    out = tmp_path / "pair.npz"
+    assert main(_argv(d, out, **{"--left": tmp_path / "left.png",
+                                 "--right": tmp_path / "right.png"})) == 0
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert last.startswith("warning: the depth is not corrected, status TOO_FEW_PAIRS")
+    assert np.load(out)["status"].tolist() == [1]
+    assert main(_argv(d, tmp_path / "plain.npz")) == 0
+    assert "not corrected" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("drop,message", [
     ("--scan", "needs --scan"),
     ("--lidar-to-camera", "needs --lidar-to-camera"),

@@ -14,7 +14,7 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
     out = tmp_path / "c.npz"
     assert main(["correct", str(kitti_root), "--frame", "000000", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "[1/1] frame 000000" in err
+    assert "[1/1] frame 000000" in err and "not corrected" not in err
     with np.load(out) as z:
         assert z["frames"].tolist() == ["000000"]
         stereo, depth = z["depth_stereo"], z["depth"]
@@ -37,6 +37,28 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
         np.testing.assert_allclose(depth[0][ok], rebuilt[ok], rtol=1e-4)
         # clean stereo: a small correction (gamma: about 1 px of disparity at the border)
         assert abs(alpha - 1) < 0.05 and abs(beta) < 0.01 and abs(gamma) < 0.02
+
+
+def test_a_frame_the_correction_cannot_fit_says_so(kitti_root, tmp_path, capsys):
+    """Black images: no stereo depth, no pairs. The stereo depth is written unchanged
+    with its status, and a warning line says the depth is not corrected (it said so only
+    in the status)."""
+    import cv2
+
+    from _runs import kitti_frame
+
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ["calib", "velodyne"])
+    for sub in ("image_2", "image_3"):
+        (root / sub).mkdir()
+        cv2.imwrite(str(root / sub / "000000.png"), np.zeros((375, 1242, 3), np.uint8))
+    out = tmp_path / "c.npz"
+    assert main(["correct", str(root), "--frame", "000000", "--out", str(out)]) == 0
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert last == ("warning: the depth is not corrected, status TOO_FEW_PAIRS (fewer than "
+                    "min_pairs scan/stereo pairs: depth returned unchanged)")
+    with np.load(out) as z:
+        assert z["status"].tolist() == [1]
+        np.testing.assert_array_equal(z["depth"], z["depth_stereo"])
 
 
 def _truth(inp, max_depth=60.0):

@@ -126,6 +126,24 @@ def test_cli_scan_that_forms_no_range_image_is_skipped(capfd, kitti_root, tmp_pa
     assert sorted(read_results(out)) == ["000001"]
 
 
+def test_cli_correct_sequence_counts_the_frames_it_could_not_correct(capfd, kitti_root,
+                                                                    tmp_path):
+    """A frame of black images among good ones: every frame is written with its status,
+    and the last line counts the frames whose depth is the stereo's, uncorrected."""
+    import cv2
+
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 3)
+    for sub in ("image_2", "image_3"):
+        (seq / sub / "000001.png").unlink()
+        cv2.imwrite(str(seq / sub / "000001.png"), np.zeros((375, 1242, 3), np.uint8))
+    code, err = run_cli(capfd, "correct", seq, "--out", tmp_path / "out")
+    assert code == 0, err[-2000:]
+    assert err.splitlines()[-1] == ("warning: the depth is not corrected in 1 of 3 frames "
+                                    "(1 TOO_FEW_PAIRS); each frame's status says why")
+    results = read_results(tmp_path / "out")
+    assert [int(results[k]["status"]) for k in sorted(results)] == [0, 1, 0]
+
+
 def test_cli_frames_missing_a_file_are_named_and_the_exit_status_says_so(capfd, data_root,
                                                                          tmp_path):
     """A raw drive whose frame 1 has no scan and frame 3 no right image: the other

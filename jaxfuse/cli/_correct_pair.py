@@ -62,4 +62,7 @@ def run_correct_pair(args) -> int:
               status=np.array([int(res.model.status)]),
               beyond_range=np.array([int(res.beyond_range)]), method=np.array(args.method))
     print(f"wrote {args.out}", file=sys.stderr)
+    uncorrected = planar.describe_uncorrected(res.model.status)
+    if uncorrected:
+        print(uncorrected, file=sys.stderr)
     return 0

@@ -93,7 +93,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     import jax
 
     from ..batch import pad_points, sharded_map
-    from ..planar import error_model
+    from ..planar import describe_uncorrected, error_model
 
     seq, keys = _selected_frames(args)
     canvas = _canvas(*seq.load(keys[0]).left.shape[:2])
@@ -101,7 +101,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     kernel = correct_kernel(canvas=canvas, method=args.method, model=error_model(args.model),
                             max_depth=args.max_depth)
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=4), mesh=mesh)
-    beyond = []  # pixels put beyond --max-depth, per frame computed in this run
+    beyond, statuses = [], []  # per frame computed in this run
 
     def consume(frames):
         depth, intrinsics, scans, valids, sizes, notes = zip(*frames)
@@ -110,6 +110,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         steps = run.steps(np.stack(depth), np.stack(intrinsics), scan.values, scan.mask & valid)
         outputs = [frame for step in steps for frame in zip(*step)]  # one tuple per frame
         beyond.extend(int(out[-1]) for out in outputs)
+        statuses.extend(int(out[3]) for out in outputs)
         return [{"depth": d[:h, :w], "coeffs": coeffs, "far_depth": far, "status": status,
                  "n_pairs": n_pairs, "beyond_range": n_beyond, "scan": np.array(note),
                  "scan_dropped": np.int64(dropped), "method": np.array(args.method)}
@@ -131,4 +132,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "
               f"{len(beyond)} frames (each frame's count: beyond_range in its .npz)",
               file=sys.stderr)
+    uncorrected = describe_uncorrected(statuses) if statuses else None
+    if uncorrected:
+        print(uncorrected, file=sys.stderr)
     return status

@@ -108,4 +108,7 @@ def run(args) -> int:
               coeffs=np.stack(coeffs), far_depth=np.array(far), status=np.array(status),
               beyond_range=np.array(beyond), method=np.array(args.method))
     print(f"wrote {args.out}", file=sys.stderr)
+    uncorrected = planar.describe_uncorrected(status)
+    if uncorrected:
+        print(uncorrected, file=sys.stderr)
     return 0

@@ -21,6 +21,7 @@ from ._correct import correct_depth as correct_depth
 from ._correct import correct_depth_from_lidar as correct_depth_from_lidar
 from ._correct import correct_sequence as correct_sequence
 from ._correct import describe as describe
+from ._correct import describe_uncorrected as describe_uncorrected
 from ._correct import method_parts as method_parts
 from ._fit import DEFAULT_MAX_DEPTH as DEFAULT_MAX_DEPTH
 from ._fit import ERROR_MODELS as ERROR_MODELS

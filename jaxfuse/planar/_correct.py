@@ -15,7 +15,7 @@ from ._match import Matches, ProjectionMatcher, WindowMatcher
 from ._scan import LidarPlane, _check_scan, scan_to_camera
 
 __all__ = ["CorrectionResult", "correct_depth", "correct_depth_from_lidar",
-           "correct_sequence", "describe", "method_parts"]
+           "correct_sequence", "describe", "describe_uncorrected", "method_parts"]
 
 
 class CorrectionResult(eqx.Module):
@@ -138,6 +138,25 @@ def describe(result: CorrectionResult, *, max_depth: float = DEFAULT_MAX_DEPTH) 
     held = f" (held beyond {far:.1f} m)" if np.isfinite(far) else ""
     return (f"{int(fit.n_pairs)} pairs, status {Status.name(fit.status)}, coeffs {coeffs}{held}, "
             f"{int(result.beyond_range)} pixels put beyond {max_depth:g} m (NaN)")
+
+
+def describe_uncorrected(statuses) -> str | None:
+    """A warning line for the frames whose depth came back as the stereo gave it
+    (``TOO_FEW_PAIRS``, ``ILL_CONDITIONED``, ``NO_GAIN``), or ``None`` when every frame
+    of ``statuses`` (one status per frame) was corrected."""
+    statuses = np.atleast_1d(np.asarray(statuses))
+    kept = [int(s) for s in statuses if not Status.corrects(s)]
+    if not kept:
+        return None
+    if statuses.size == 1:
+        return f"warning: the depth is not corrected, status {Status.name(kept[0])} " \
+               f"({Status.message(kept[0])})"
+    counts = {}
+    for s in kept:
+        counts[Status.name(s)] = counts.get(Status.name(s), 0) + 1
+    named = ", ".join(f"{n} {name}" for name, n in counts.items())
+    return (f"warning: the depth is not corrected in {len(kept)} of {statuses.size} frames "
+            f"({named}); each frame's status says why")
 
 
 def _beyond_range(depth, corrected) -> jax.Array:
