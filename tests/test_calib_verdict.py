@@ -70,7 +70,7 @@ def test_synthetic_scene_trusted_and_under_repeated_texture_refused():
     good = calib.calibrate(T0, [frame], CAMERA, objective="edges", stages=SYNTH_STAGES)
     assert good.trusted, good.reasons
     assert [c.name for c in good.verdict.checks] == ["solver", "gain", "lens", "restarts",
-                                                     "windows"]
+                                                     "windows", "prior"]
     assert good.restarts.shape == (4, 4, 4)
     tiled = dataclasses.replace(frame, image=_tiled(frame.image))
     bad = calib.calibrate(T0, [tiled], CAMERA, objective="edges", stages=SYNTH_STAGES)
@@ -113,6 +113,26 @@ def test_prior_bounds_the_change_and_options_are_checked():
             calib.Checks(**bad)
     with pytest.raises(ValueError, match="calib.Checks"):
         calib.calibrate(T0, [frame], CAMERA, checks={"restarts": 2})
+
+
+def test_default_prior_refuses_a_change_beyond_the_measured_basin():
+    """With no drift stated, a change beyond 6 deg / 40 cm is not trusted (a focal length
+    3 % off moved OpenCalib's answer 46-70 cm from its start, every other check passing),
+    and the message says the bound is the default; prior=None checks nothing."""
+    from jaxfuse.calib._pipeline import _Judge
+
+    assert calib.Checks().prior == calib.DEFAULT_PRIOR == (6.0, 40.0)
+    judge = _Judge("edges", CAMERA, (), calib.Checks(), None)
+    T0 = _perturb(np.eye(4), 2.0, 10.0, 0)
+    for deg, cm, ok in ((5.9, 0.0, True), (0.0, 39.0, True), (6.1, 0.0, False),
+                        (0.0, 41.0, False)):
+        T1 = _perturb(T0, deg, cm, 1)
+        check = judge._prior(T0, T1)
+        assert check.passed is ok, (deg, cm, check)
+        assert ("the default: beyond the starts" in check.message) is not ok, check.message
+    stated = _Judge("edges", CAMERA, (), calib.Checks(prior=(10.0, 50.0)), None)
+    assert stated._prior(T0, _perturb(T0, 0.0, 45.0, 1)).passed
+    assert "default" not in stated._prior(T0, _perturb(T0, 0.0, 55.0, 1)).message
 
 
 def test_radially_moved_points_project_as_through_the_lens():
@@ -269,12 +289,14 @@ def test_cli_untrusted_exits_3_and_writes_out_only_when_asked(kitti_root, tmp_pa
     assert main(["calibrate", str(root), "--frame", "0", "--out", str(out)]) == 3
     captured = capsys.readouterr()
     assert "check restarts: FAILED" in captured.out and "trusted; wrote" not in captured.out
+    assert "check prior: ok" in captured.out, captured.out  # the default prior
     err = [ln for ln in captured.err.splitlines() if ln.startswith("jaxfuse calibrate:")]
     assert len(err) == 1 and "untrusted:" in err[0] and "not written" in err[0], err
     assert not out.exists()
     assert main(["calibrate", str(root), "--frame", "0", "--out", str(out),
-                 "--write-untrusted"]) == 3
-    assert out.is_file() and "wrote" in capsys.readouterr().err
+                 "--write-untrusted", "--prior", "none"]) == 3
+    captured = capsys.readouterr()
+    assert out.is_file() and "wrote" in captured.err and "check prior" not in captured.out
 
 
 def test_cli_prior_refuses_a_change_larger_than_expected(kitti_root, tmp_path, capsys):

@@ -42,6 +42,7 @@ from ._pipeline import OBJECTIVES as OBJECTIVES
 from ._pipeline import ROTATION_AXES as ROTATION_AXES
 from ._pipeline import CalibFrame as CalibFrame
 from ._pipeline import Calibration as Calibration
+from ._pipeline import DEFAULT_PRIOR as DEFAULT_PRIOR
 from ._pipeline import Checks as Checks
 from ._pipeline import Stage as Stage
 from ._pipeline import calibrate as calibrate

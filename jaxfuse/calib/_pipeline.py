@@ -80,6 +80,13 @@ class Stage:
     degenerate: float = 0.0
 
 
+DEFAULT_PRIOR = (6.0, 40.0)
+"""The change from the start (deg, cm) trusted when no drift is stated: the starts the
+refinement was measured to recover from on the shared frames reach 5° / 30 cm
+(``benchmarks/calib_eval.md``, basin of convergence), and a trusted answer there lies
+within 0.6° / 8 cm of the reference. A larger change rests on nothing measured."""
+
+
 @dataclass(frozen=True)
 class Checks:
     """Settings of the verdict :func:`calibrate` gives its answer (see
@@ -99,7 +106,7 @@ class Checks:
     min_z: the significance (jackknife z over image tiles) that "fits better" needs,
         for the answer against the start and against each restart's start.
     prior: the drift expected from the start ``(deg, cm)``; a larger change is not
-        trusted (None: not checked).
+        trusted (default :data:`DEFAULT_PRIOR`, 6° / 40 cm; None: not checked).
     """
 
     restarts: int = 4
@@ -110,7 +117,7 @@ class Checks:
     lens: bool = True
     lens_tolerance: float = 0.03
     min_z: float = 2.0
-    prior: tuple[float, float] | None = None
+    prior: tuple[float, float] | None = DEFAULT_PRIOR
 
     def __post_init__(self):
         if int(self.restarts) != self.restarts or self.restarts < 0:
@@ -380,7 +387,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     stage converged; the answer fits significantly better than ``T0``; restarts from
     around the answer come back to it from starts that fit worse; the left, centre and
     right parts of the scene, refined alone from the answer, stay near it; and the
-    change is within the user's ``prior`` drift.
+    change is within the ``prior`` drift (the user's, else :data:`DEFAULT_PRIOR`).
     ``hold_undetermined``: the axes the restarts find undetermined (one plane of a
     planar lidar leaves some free) are held at ``T0`` and the others refined again,
     judged the same way; ``verdict.held`` names them.
@@ -552,10 +559,12 @@ class _Judge:
         prior = self.checks.prior
         deg, cm = pose_change(T0, T1)
         ok = deg <= prior[0] and cm <= prior[1]
+        default = "" if ok or tuple(prior) != DEFAULT_PRIOR else \
+            ", the default: beyond the starts the refinement is measured to recover from"
         return Check("prior", ok, max(deg / max(prior[0], 1e-12), cm / max(prior[1], 1e-12)),
                      1.0, f"changed {deg:.2f} deg / {cm:.1f} cm "
                           f"({'within' if ok else 'beyond'} the prior {prior[0]:g} deg / "
-                          f"{prior[1]:g} cm)")
+                          f"{prior[1]:g} cm{default})")
 
     def _restart_stages(self):
         """The stages a restart reruns: the last two, or the last alone when the two share

@@ -13,7 +13,8 @@ separate question. The checks here answer it from the data the last stage fitted
   tolerance (an image left distorted fits best with the distortion it has, which the
   answer has partly absorbed; intrinsics a pose can imitate, such as a shifted principal
   point, it does not see);
-- ``prior``: the change is within the drift the user expects (when stated).
+- ``prior``: the change is within the drift the user expects (by default 6° / 40 cm,
+  beyond the starts the refinement is measured to recover from).
 
 Significance is judged on per-point loss differences grouped into image tiles (a
 jackknife over tiles), because neighbouring points share an edge or a surface and are

@@ -46,9 +46,11 @@ def add_arguments(parser) -> None:
                              "degrees as its scan, against the stereo depth (objective "
                              "stereo); axes one plane does not determine are held at the "
                              "start and reported")
-    parser.add_argument("--prior", type=_prior, default=None, metavar="DEG,CM",
+    parser.add_argument("--prior", type=_prior, default=_DEFAULT, metavar="DEG,CM",
                         help="the drift you expect from the starting extrinsic (degrees, "
-                             "centimetres): a larger change is not trusted")
+                             "centimetres): a larger change is not trusted (default 6,40: "
+                             "the starts refinements are measured to recover from; 'none': "
+                             "not checked)")
     parser.add_argument("--write-untrusted", action="store_true",
                         help="write OUT even when the verdict does not trust the result "
                              "(the exit status is still 3)")
@@ -62,9 +64,14 @@ def add_arguments(parser) -> None:
 EXIT_UNTRUSTED = 3
 
 
-def _prior(text: str) -> tuple[float, float]:
+_DEFAULT = object()  # --prior not given: calib.Checks() decides (a string would be parsed)
+
+
+def _prior(text: str) -> tuple[float, float] | None:
     import argparse
 
+    if text.strip().lower() == "none":
+        return None
     try:
         deg, cm = (float(v) for v in text.split(","))
     except ValueError:
@@ -175,7 +182,8 @@ def run(args) -> int:
         stages = tuple(dataclasses.replace(st, free=calib.ROTATION_AXES)
                        for st in calib.default_stages(objective))
     fit = calib.calibrate(T0, frames, camera, objective=objective, stages=stages,
-                          checks=calib.Checks(prior=args.prior),
+                          checks=calib.Checks() if args.prior is _DEFAULT
+                          else calib.Checks(prior=args.prior),
                           hold_undetermined=args.scan_elevation is not None,
                           progress=progress)
     if int(fit.status) == calib.Status.TOO_FEW_POINTS:
