@@ -572,6 +572,35 @@ class TestEdges:
 class TestRefinement:
     """calibrate and refine: recovery, compiles, shapes, held axes, status."""
 
+    @pytest.mark.parametrize("chunk", [64, 7])
+    def test_rotation_search_finds_the_grid_minimum(self, chunk):
+        """The grid search against numpy over the same 729 poses, whatever the batch
+        (equal batches, the last pose repeated to fill them: the score is traced once),
+        and with the best pose last: the padding's copies of it do not move the answer."""
+        T0 = _perturb(np.eye(4), 1.0, 5.0, 0)
+        steps = np.deg2rad(np.arange(-4, 5) * 0.75)
+        grid = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+        rodrigues = [cv2.Rodrigues(w)[0] for w in grid]
+        for target in (np.deg2rad([0.7, -1.6, 2.2]), grid[-1]):
+            R_target = cv2.Rodrigues(target)[0]
+            R_goal = jnp.asarray(T0[:3, :3] @ R_target, jnp.float32)
+            # |R0 Rw - R0 Rt|^2 = |Rw - Rt|^2
+            values = [np.sum((R - R_target) ** 2) for R in rodrigues]
+            best = int(np.argmin(values))
+            traces = []
+
+            def score(T, R_goal=R_goal):
+                traces.append(T.shape)
+                return jnp.sum((T[:3, :3] - R_goal) ** 2)
+
+            T, value = calib.search_rotation(T0, score, span_deg=3.0, step_deg=0.75,
+                                             chunk=chunk)
+            assert len(traces) == 1  # equal batches: no second program for a remainder
+            expected = T0.copy()
+            expected[:3, :3] = T0[:3, :3] @ rodrigues[best]
+            np.testing.assert_allclose(np.asarray(T), expected, atol=1e-5)
+            assert float(value) == pytest.approx(values[best], abs=1e-5)
+
     # Edges are quantised by the ring spacing (about 2.8 px here) and this scene has few of
     # them; the stereo map is exact.
     @pytest.mark.parametrize("objective, max_deg, max_cm", [("stereo", 0.2, 1.0), ("edges", 0.8, 8.0)])

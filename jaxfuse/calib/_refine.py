@@ -285,8 +285,15 @@ def search_rotation(T0, score: Callable, *, span_deg: float = 3.0, step_deg: flo
     steps = np.arange(-half, half + 1) * np.deg2rad(step_deg)
     grid = np.stack(np.meshgrid(*[steps if a in axes else np.zeros(1) for a in AXES[3:]],
                                 indexing="ij"), -1).reshape(-1, 3)
-    return _search(jnp.asarray(T0, jnp.float32), score, jnp.asarray(grid, jnp.float32),
-                   int(chunk))
+    # Batches of equal size, the last pose repeated to fill them: a grid that is not a
+    # multiple of the batch makes lax.map trace and compile the score a second time
+    # for the remainder (KITTI stereo, 729 poses in batches of 64: 0.77 s of tracing and
+    # 3.9 s of compilation, against 0.35 s and 1.7 s in 12 batches of 61). argmin keeps
+    # the first of equal scores, so the copies change nothing.
+    batches = -(-len(grid) // int(chunk))
+    size = -(-len(grid) // batches)
+    grid = np.concatenate([grid, np.repeat(grid[-1:], batches * size - len(grid), axis=0)])
+    return _search(jnp.asarray(T0, jnp.float32), score, jnp.asarray(grid, jnp.float32), size)
 
 
 @eqx.filter_jit
