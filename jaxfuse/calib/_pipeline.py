@@ -27,10 +27,10 @@ from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residu
                           mutual_information, stereo_residuals)
 from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_edges,
                        smooth_disparity)
-from ._refine import (AXES, CalibResult, Term, _all_residuals, cost, refine,
+from ._refine import (AXES, CalibResult, Term, _all_residuals, refine,
                       refine_mutual_information, search_rotation)
 from ._verdict import (LENS_SCALES, Check, Verdict, corner_radius, gain_z, lens_fit, mi_gain_z,
-                       spread_by_axis, undetermined_axes)
+                       point_losses, spread_by_axis, undetermined_axes)
 from ._views import WINDOWS, pose_change, window_columns
 
 __all__ = ["OBJECTIVES", "Calibration", "CalibFrame", "Stage", "DEFAULT_STAGES", "STEREO_STAGES",
@@ -491,8 +491,11 @@ def _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight, edge_a
         fitted.append((stage, tuple(terms)))
         if progress is not None:
             progress(i, result)
-    c0, _ = cost(jnp.asarray(T0, jnp.float32), terms, camera)
-    return _relative_to(result, T0, c0), fitted
+    # the start's cost from the verdict's per-point losses, a program the gain check
+    # compiles anyway (a call of `cost` here compiled one more: 1.3 s on KITTI stereo)
+    loss, mask, _ = point_losses(jnp.asarray(T0, jnp.float32), tuple(terms), camera)
+    c0 = np.sum(np.asarray(loss), dtype=np.float64) / max(int(np.sum(np.asarray(mask))), 1)
+    return _relative_to(result, T0, jnp.float32(c0)), fitted
 
 
 class _Judge:

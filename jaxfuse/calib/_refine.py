@@ -147,8 +147,8 @@ def _solve(T0, terms, camera, solver, free, max_steps, min_points, degenerate):
     T = T0 @ se3_exp(delta)
     c0, _ = cost(T0, terms, camera)
     c1, n = cost(T, terms, camera)
-    J = jax.jacfwd(residuals)(delta) @ basis
-    r = residuals(delta)
+    J, r = jax.jacfwd(lambda d: (residuals(d),) * 2, has_aux=True)(delta)  # one trace
+    J = J @ basis
     dof = jnp.maximum(n - jnp.sum(keep), 1.0)
     cov = basis @ (jnp.sum(r * r) / dof * jnp.linalg.pinv(J.T @ J)) @ basis.T
     std = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
