@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -151,10 +153,7 @@ def describe_uncorrected(statuses) -> str | None:
     if statuses.size == 1:
         return f"warning: the depth is not corrected, status {Status.name(kept[0])} " \
                f"({Status.message(kept[0])})"
-    counts = {}
-    for s in kept:
-        counts[Status.name(s)] = counts.get(Status.name(s), 0) + 1
-    named = ", ".join(f"{n} {name}" for name, n in counts.items())
+    named = ", ".join(f"{n} {name}" for name, n in Counter(map(Status.name, kept)).items())
     return (f"warning: the depth is not corrected in {len(kept)} of {statuses.size} frames "
             f"({named}); each frame's status says why")
 
