@@ -61,7 +61,13 @@ class TestScans:
     def test_kitti_scans_are_read_scan_of_each_bin(self, thinned_kitti, kitti_root):
         scans = io.open_scans(thinned_kitti)
         assert scans.keys == ["000000", "000002"] and scans.layout == "object"
-        assert len(scans.report) == 1
+        assert scans.report == ["velodyne: 1 of 3 frames missing (first 000001); those "
+                                "frames are skipped"] and scans.left_out == ["000001"]
+        # a scan needs no image or calibration (it was left out without them)
+        for name in ("image_2/000002.png", "calib/000002.txt", "image_3/000002.png"):
+            (thinned_kitti / name).unlink()
+        scans = io.open_scans(thinned_kitti)
+        assert scans.keys == ["000000", "000002"] and scans.left_out == ["000001"]
         points, ring = scans[1]
         want_points, want_ring = io.read_scan(kitti_root / "velodyne" / "000000.bin")
         assert points.dtype == np.float32 and points.shape == want_points.shape

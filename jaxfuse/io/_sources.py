@@ -136,15 +136,24 @@ def open_kitti(path, *, need_right: bool = False):
 
 def _velodyne_folder(path: Path) -> Path | None:
     """The folder of KITTI ``.bin`` scans that ``path`` is, or holds as ``velodyne/``
-    without ``image_2/`` (an object folder's velodyne download alone); None otherwise (a
-    whole object folder is read as one, so that frames missing their scan are named; a
-    raw drive keeps its scans in ``velodyne_points/data/``)."""
-    if (path / "image_2").is_dir():
-        return None
+    (an object folder, or its velodyne download alone); None otherwise (a raw drive
+    keeps its scans in ``velodyne_points/data/``)."""
     for folder in (path / "velodyne", path):
         if folder.is_dir() and any(folder.glob("*.bin")):
             return folder
     return None
+
+
+def _scans_missing(path: Path, ids: list[str]) -> tuple[list[str], list[str]]:
+    """An object folder's frames that have an image or a calibration file but no scan
+    (``left_out``), and the report line naming them; the scans alone need neither."""
+    others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
+              for f in (path / sub).glob(f"*{suffix}")}
+    every = others | set(ids)
+    missing = sorted(every - set(ids))
+    report = [f"velodyne: {len(missing)} of {len(every)} frames missing (first "
+              f"{missing[0]}); those frames are skipped"] if missing else []
+    return report, missing
 
 
 def _layout(kitti) -> str:
@@ -167,7 +176,8 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
 
     * KITTI object folder or raw drive, or a folder of KITTI ``.bin`` scans alone (as
       ``velodyne/`` or itself): the velodyne scans, rings from scan order
-      (:func:`~jaxfuse.io.recover_rings`); no image is read.
+      (:func:`~jaxfuse.io.recover_rings`); no image or calibration is read or needed
+      (an object folder's frames with an image but no scan are named, ``left_out``).
     * Packet capture (:func:`read_capture`): Velodyne rotations, or Ouster frames
       (``metadata``: the sensor's JSON).
     * ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full rotations
@@ -188,8 +198,9 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
         scans = _velodyne_folder(path)
         if scans is not None:
             ids = sorted(p.stem for p in scans.glob("*.bin"))
+            report, missing = _scans_missing(path, ids) if scans != path else ([], [])
             return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin"),
-                               layout="object")
+                               layout="object", report=report, left_out=missing)
         kitti = open_kitti(path)
 
         def load_kitti(i):  # the scan alone: upsampling needs no image
