@@ -145,14 +145,14 @@ def _velodyne_folder(path: Path) -> Path | None:
 
 
 def _scans_missing(path: Path, ids: list[str]) -> tuple[list[str], list[str]]:
-    """An object folder's frames that have an image or a calibration file but no scan
-    (``left_out``), and the report line naming them; the scans alone need neither."""
+    """An object folder's report line naming the frames that have an image or a
+    calibration file but no scan, and those frames (``left_out``); the scans alone need
+    neither, so the second stream holds every frame."""
+    from ._kitti import complete_frames
+
     others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
               for f in (path / sub).glob(f"*{suffix}")}
-    every = others | set(ids)
-    missing = sorted(every - set(ids))
-    report = [f"velodyne: {len(missing)} of {len(every)} frames missing (first "
-              f"{missing[0]}); those frames are skipped"] if missing else []
+    _, report, missing = complete_frames({"velodyne": set(ids), "frames": others | set(ids)})
     return report, missing
 
 
