@@ -171,6 +171,28 @@ def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "o.png")).shape == colour.shape
 
 
+def test_cli_colorize_takes_the_folders_first_frame(kitti_root, tmp_path, capsys):
+    """Without --frame a KITTI folder's first complete frame is coloured; before, the
+    default was frame 0, so a folder holding only 000007 (as the shared object_fov folder
+    holds only 000002) failed with "calib file not found: ...000000.txt"."""
+    root = tmp_path / "kitti"
+    for sub in ("image_2", "velodyne", "calib"):
+        (root / sub).mkdir(parents=True)
+        src = next((kitti_root / sub).glob("000000.*"))
+        (root / sub / f"000007{src.suffix}").symlink_to(src)
+    (root / "velodyne" / "000003.bin").symlink_to(kitti_root / "velodyne" / "000000.bin")
+    from jaxfuse.cli import main
+
+    capsys.readouterr()
+    assert main(["colorize", str(root), "--out", str(tmp_path / "c.ply")]) == 0
+    assert "frame 000007: coloured" in capsys.readouterr().out
+    assert (tmp_path / "c.ply").read_bytes().startswith(b"ply")
+    for sub in ("image_2", "velodyne", "calib"):
+        (tmp_path / "empty_kitti" / sub).mkdir(parents=True)
+    code, err = run_cli(capsys, "colorize", tmp_path / "empty_kitti", "--out", tmp_path / "e.ply")
+    assert code == 2 and "no frame has all of velodyne/, image_2/ and calib/" in err, err
+
+
 def test_cli_colorize_refuses_a_scan_the_camera_does_not_see(kitti_root, tmp_path, capsys):
     """A scan of points at the origin (no returns) wrote an empty cloud with exit 0."""
     root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "calib"))

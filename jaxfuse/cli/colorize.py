@@ -13,7 +13,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("source", type=Path,
                         help="a KITTI object-layout folder (velodyne/, image_2/, calib/) "
                              "or an OpenCalib sample folder (.pcd, image, two JSON files)")
-    parser.add_argument("--frame", default=None, help="KITTI frame id (default 0)")
+    parser.add_argument("--frame", default=None,
+                        help="KITTI frame id (default: the folder's first complete frame)")
     parser.add_argument("--out", type=Path, required=True,
                         help="coloured cloud: .ply (binary, RGB) or .pcd (x y z r g b)")
     parser.add_argument("--overlay", type=Path, default=None,
@@ -39,7 +40,8 @@ def run(args) -> int:
     from jaxfuse._checks import check_metres
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import lidar_camera_layout, load_lidar_camera, write_pcd, write_ply
+    from jaxfuse.io import (KittiFolder, lidar_camera_layout, load_lidar_camera, write_pcd,
+                            write_ply)
 
     suffix = args.out.suffix.lower()
     if suffix not in (".ply", ".pcd"):
@@ -48,8 +50,13 @@ def run(args) -> int:
         raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
     if args.factor < 1 or args.radius < 0 or args.cols < 8:
         raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
-    kitti = lidar_camera_layout(args.source) == "kitti"
-    frame = load_lidar_camera(args.source, frame_id=(args.frame or "0") if kitti else args.frame)
+    frame_id = args.frame
+    if lidar_camera_layout(args.source) == "kitti" and frame_id is None:
+        ids = KittiFolder(args.source).frame_ids
+        if not ids:
+            raise CLIError(f"{args.source}: no frame has all of velodyne/, image_2/ and calib/")
+        frame_id = ids[0]
+    frame = load_lidar_camera(args.source, frame_id=frame_id)
     points, ring, image, dist, T = (frame.points, frame.ring, frame.image, frame.dist,
                                     frame.T_cam_lidar)
     if image.ndim == 2:  # a grey camera: its level in r, g and b
@@ -82,6 +89,6 @@ def run(args) -> int:
         write_pcd(args.out, pts, fields={"r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2]})
     if args.overlay is not None:
         write_png(args.overlay, render_overlay(image, colors.uv, colors.depth, mask))
-    print(f"{args.source}: coloured {len(pts)} of {int(valid.sum())} points -> {args.out}"
+    print(f"{frame.source}: coloured {len(pts)} of {int(valid.sum())} points -> {args.out}"
           + (f", overlay {args.overlay}" if args.overlay else ""))
     return 0
