@@ -79,6 +79,35 @@ def test_synthetic_scene_trusted_and_under_repeated_texture_refused():
     assert "untrusted" in str(bad.verdict)
 
 
+def test_checks_refine_on_threads_with_the_answers_of_one(monkeypatch):
+    """The restarts and the windows run concurrently, one thread per core, and land
+    exactly where the same refinements one after another land."""
+    import threading
+
+    from jaxfuse.calib import _pipeline
+
+    frame, T = _synthetic_frame()
+    frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
+    T0 = _perturb(T, 2.0, 10.0, 3)
+    threads = []
+    restart = _pipeline._Judge._restart
+
+    def recorded(self, *args):
+        threads.append(threading.current_thread().name)
+        return restart(self, *args)
+
+    monkeypatch.setattr(_pipeline._Judge, "_restart", recorded)
+    runs = {}
+    for cores in (1, 2):
+        monkeypatch.setattr(_pipeline.os, "cpu_count", lambda: cores)
+        threads.clear()
+        runs[cores] = calib.calibrate(T0, [frame], CAMERA, objective="edges",
+                                      stages=SYNTH_STAGES)
+        assert len(threads) == 4 and all(t.startswith("calib") for t in threads) == (cores > 1)
+    np.testing.assert_array_equal(runs[1].restarts, runs[2].restarts)
+    assert str(runs[1].verdict) == str(runs[2].verdict)
+
+
 def test_do_no_harm_start_at_the_answer_is_not_a_success():
     """Refined again from its own answer, the refinement cannot improve significantly:
     the verdict says so instead of reporting a success."""

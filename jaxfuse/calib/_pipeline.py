@@ -7,7 +7,9 @@ error of centimetres moves only near points), to sharp maps refining all six axe
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import os
 from dataclasses import dataclass
 
 import cv2
@@ -390,7 +392,9 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     change is within the ``prior`` drift (the user's, else :data:`DEFAULT_PRIOR`).
     ``hold_undetermined``: the axes the restarts find undetermined (one plane of a
     planar lidar leaves some free) are held at ``T0`` and the others refined again,
-    judged the same way; ``verdict.held`` names them.
+    judged the same way; ``verdict.held`` names them. The restarts, the windows and the
+    probes run on one thread per core (each is a few compiled solves, which XLA runs on
+    one core); their answers are those of one thread.
     ``progress``, if given, is called as ``progress(stage_index, result)`` after each
     stage.
     """
@@ -595,11 +599,9 @@ class _Judge:
         rng = np.random.default_rng(0)
         n, size, (deg_tol, cm_tol) = self.checks.restarts, self.checks.restart_size, \
             self.checks.tolerance
-        starts, ends, zs = [], [], []
-        for _ in range(n):
-            starts.append(_moved(T1, rng, free, *size))
-            ends.append(self._restart(starts[-1], which))
-            zs.append(self._z(starts[-1], T1))
+        starts = [_moved(T1, rng, free, *size) for _ in range(n)]
+        ends = _concurrently(lambda T: self._restart(T, which), starts)
+        zs = [self._z(T, T1) for T in starts]
         worst, deg, cm = spread_by_axis(T1, ends)
         undetermined = undetermined_axes(worst, deg_tol, cm_tol)
         z, need = float(min(zs)), self.checks.min_z
@@ -618,15 +620,19 @@ class _Judge:
         and a line with each axis's return error (cm, deg)."""
         which = self._restart_stages()
         size, tol = self.checks.restart_size, self.checks.tolerance
-        undetermined, parts = [], []
-        for i, axis in enumerate(a for a in AXES if a in _free_axes([st for st, _ in which])):
+        axes = [a for a in AXES if a in _free_axes([st for st, _ in which])]
+        starts = []
+        for i, axis in enumerate(axes):
             k = AXES.index(axis)
             delta = np.zeros(6)
+            delta[k] = (-1) ** i * (np.radians(size[0]) if k >= 3 else size[1] / 100.0)
+            starts.append(np.asarray(jnp.asarray(T1, jnp.float32)
+                                     @ se3_exp(jnp.asarray(delta, jnp.float32)), np.float64))
+        ends = _concurrently(lambda T: self._restart(T, which), starts)
+        undetermined, parts = [], []
+        for axis, end in zip(axes, ends):
+            k = AXES.index(axis)
             rotation = k >= 3
-            delta[k] = (-1) ** i * (np.radians(size[0]) if rotation else size[1] / 100.0)
-            start = np.asarray(jnp.asarray(T1, jnp.float32)
-                               @ se3_exp(jnp.asarray(delta, jnp.float32)), np.float64)
-            end = self._restart(start, which)
             off = spread_by_axis(T1, [end])[0][k]
             off = np.degrees(off) if rotation else 100.0 * off
             if off > (tol[0] if rotation else tol[1]):
@@ -649,12 +655,13 @@ class _Judge:
     def _windows(self, T1) -> Check:
         stages = [stage for stage, _ in self._restart_stages()]
         deg_tol, cm_tol = self.checks.window_tolerance
+        windows = window_columns(self.camera.width, 2 / 3)
+        # the points that project into the window at the answer, on the whole image
+        # (shapes as the whole frame's: no new compile)
+        fits = _concurrently(lambda c: self.fit(T1, stages, 0.0, columns=(c[0], c[0] + c[1]),
+                                                lengths=self._lengths())[0], windows.values())
         moved, failed = [], []
-        for name, (x0, w) in window_columns(self.camera.width, 2 / 3).items():
-            # the points that project into the window at the answer, on the whole image
-            # (shapes as the whole frame's: no new compile)
-            result, _ = self.fit(T1, stages, 0.0, columns=(x0, x0 + w),
-                                 lengths=self._lengths())
+        for name, result in zip(windows, fits):
             if not Status.refined(int(result.status)):
                 failed.append(f"{name}: {status_message(result.status)}")
                 continue
@@ -669,6 +676,17 @@ class _Judge:
                    + f" (tolerance {deg_tol:g} deg / {cm_tol:g} cm)")
         value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12), float(bool(failed)) * 2)
         return Check("windows", ok, value, 1.0, message)
+
+
+def _concurrently(fn, items) -> list:
+    """``[fn(x) for x in items]``, on as many threads as the host has cores: each call
+    is a few compiled solves, and XLA runs so small a solve on one core."""
+    items = list(items)
+    workers = min(len(items), os.cpu_count() or 1)
+    if workers < 2:
+        return [fn(x) for x in items]
+    with concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="calib") as pool:
+        return list(pool.map(fn, items))
 
 
 def _moved(T, rng, free, deg, cm):
