@@ -90,7 +90,8 @@ def evaluate(name, frames, camera, T_ref, seeds, deg, cm):
 
 def summary(name, rows) -> dict:
     """Per axis: how often refined (not held), and the median / worst absolute error of
-    the refined ones (trusted results only)."""
+    the refined ones (trusted results only); then, over every result, the median
+    absolute error at the start and at the end, and the worst at the end."""
     trusted = [r for r in rows if r["trusted"]]
     out = {"trusted": len(trusted), "refused": len(rows) - len(trusted), "axes": {}}
     for i, a in enumerate(AXES):
@@ -105,6 +106,15 @@ def summary(name, rows) -> dict:
                      else f"{a}: {v['median']:.2f}/{v['worst']:.2f} {unit} "
                           f"(refined {v['refined']}/{len(trusted)})")
     print(f"{name}: trusted {out['trusted']}/{len(rows)}; " + "; ".join(cells), flush=True)
+    # every result, trusted or not: does the refinement improve on its start per axis?
+    start = np.abs([r["start_errors"] for r in rows])
+    end = np.abs([r["errors"] for r in rows])
+    out["all"] = {a: {"start_median": float(np.median(start[:, i])),
+                      "median": float(np.median(end[:, i])), "worst": float(end[:, i].max())}
+                  for i, a in enumerate(AXES)}
+    print(f"{name}: every result, |error| median start -> end (worst end): "
+          + "; ".join(f"{a} {v['start_median']:.2f} -> {v['median']:.2f} ({v['worst']:.2f})"
+                      for a, v in out["all"].items()) + " (cm, deg)", flush=True)
     return out
 
 
