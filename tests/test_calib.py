@@ -377,7 +377,7 @@ class TestObjectives:
         for names in [(), ("offset", "column2")]:
             result = calib.calibrate(T0, [biased], CAMERA, objective="stereo",
                                      stages=SYNTH_STEREO_STAGES, stereo_bias=names,
-                                         checks=calib.Checks(restarts=0, windows=False))
+                                         checks=calib.Checks(restarts=0, starts=0, windows=False))
             errs[names] = _errors(result.T_cam_lidar, T)
         assert errs[()][1] > 3.0, errs
         assert errs[("offset", "column2")][0] < 0.2 and errs[("offset", "column2")][1] < 1.5, errs
@@ -537,7 +537,7 @@ class TestEdges:
         x0, width = calib.window_columns(camera.width, 2 / 3)["right"]
         frame, camera = calib.crop_columns(frame, camera, x0, width)
         result = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 0), [frame], camera,
-            checks=calib.Checks(restarts=0, windows=False))
+            checks=calib.Checks(restarts=0, starts=0, windows=False))
         rot, trans = _errors(result.T_cam_lidar, T_ref)
         assert rot < 0.7 and trans < 15.0, (rot, trans)
 

@@ -70,7 +70,7 @@ def test_synthetic_scene_trusted_and_under_repeated_texture_refused():
     good = calib.calibrate(T0, [frame], CAMERA, objective="edges", stages=SYNTH_STAGES)
     assert good.trusted, good.reasons
     assert [c.name for c in good.verdict.checks] == ["solver", "gain", "lens", "restarts",
-                                                     "windows", "prior"]
+                                                     "starts", "windows", "prior"]
     assert good.restarts.shape == (4, 4, 4)
     tiled = dataclasses.replace(frame, image=_tiled(frame.image))
     bad = calib.calibrate(T0, [tiled], CAMERA, objective="edges", stages=SYNTH_STAGES)
@@ -114,10 +114,10 @@ def test_do_no_harm_start_at_the_answer_is_not_a_success():
     frame, T = _synthetic_frame()
     frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
     first = calib.calibrate(_perturb(T, 2.0, 10.0, 3), [frame], CAMERA, objective="edges",
-                            stages=SYNTH_STAGES, checks=calib.Checks(restarts=0, windows=False))
+                            stages=SYNTH_STAGES, checks=calib.Checks(restarts=0, starts=0, windows=False))
     again = calib.calibrate(first.T_cam_lidar, [frame], CAMERA, objective="edges",
                             stages=SYNTH_STAGES,
-                                checks=calib.Checks(restarts=0, windows=False), search_deg=0.0)
+                                checks=calib.Checks(restarts=0, starts=0, windows=False), search_deg=0.0)
     gain = {c.name: c for c in again.verdict.checks}["gain"]
     assert not gain.passed and gain.value < 2.0, gain
     assert not again.trusted
@@ -127,12 +127,12 @@ def test_prior_bounds_the_change_and_options_are_checked():
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 2.0, 10.0, 3)
     fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
-                          checks=calib.Checks(restarts=0, windows=False, prior=(0.5, 3.0)))
+                          checks=calib.Checks(restarts=0, starts=0, windows=False, prior=(0.5, 3.0)))
     prior = {c.name: c for c in fit.verdict.checks}["prior"]
     assert not prior.passed and "beyond the prior 0.5 deg / 3 cm" in prior.message
     assert not fit.trusted and prior.message in fit.reasons
     fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
-                          checks=calib.Checks(restarts=0, windows=False, prior=(3.0, 15.0)))
+                          checks=calib.Checks(restarts=0, starts=0, windows=False, prior=(3.0, 15.0)))
     assert fit.trusted, fit.reasons
     for bad in (dict(prior=(1.0,)), dict(prior=(0.0, 0.0)), dict(tolerance=(-1.0, 3.0)),
                 dict(window_tolerance=(0.5, float("inf"))), dict(restarts=-1),
@@ -193,7 +193,7 @@ def test_synthetic_scene_under_lens_distortion_refused_with_the_distortion_named
     frame, T = _synthetic_frame()
     frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
     T0 = _perturb(T, 2.0, 10.0, 3)
-    checks = calib.Checks(restarts=0, windows=False)
+    checks = calib.Checks(restarts=0, starts=0, windows=False)
     good = calib.calibrate(T0, [frame], CAMERA, objective="edges", stages=SYNTH_STAGES,
                            checks=checks)
     lens = {c.name: c for c in good.verdict.checks}["lens"]
@@ -254,9 +254,27 @@ def test_kitti_left_cut_to_the_camera_view_is_not_trusted_beyond_8_cm(kitti_root
     view, _ = camera_view(frame, camera, T_ref, scan_order=True)
     # (the restarts pass either way: the windows check is the one the cap decided)
     fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 8), [view], camera,
-                          checks=calib.Checks(restarts=0))
+                          checks=calib.Checks(restarts=0, starts=0))
     rot, trans = _errors(fit.T_cam_lidar, T_ref)
     assert rot < 0.6 and not (fit.trusted and trans > 8.0), (rot, trans, fit.reasons)
+
+
+def test_cropped_eight_ring_scan_refused_where_the_answer_follows_the_start(shared_path):
+    """object_fov 000002 (a scan cut to the camera's view) thinned to 8 rings, left image
+    (the benchmark's failure case). From this start the refinement ends 4.3 deg off, its
+    restarts within 0.13 deg and its windows within tolerance: trusted before the starts
+    check (a silent failure). Refined from starts 1 deg / 5 cm away from its own start, it
+    lands 0.6-1.4 deg from that answer."""
+    from benchmarks.calib_failures import cases
+
+    root = shared_path("kitti/object_fov/testing", "KITTI object_fov frame")
+    frame, camera, T_ref, _ = calib.from_kitti(root, "000002", stereo=False)
+    thin = cases(frame, camera, T_ref)["8 rings"]
+    fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 1), [thin], camera)
+    rot, trans = _errors(fit.T_cam_lidar, T_ref)
+    starts = {c.name: c for c in fit.verdict.checks}["starts"]
+    assert rot > 0.6 and not fit.trusted, (rot, trans, fit.reasons)
+    assert not starts.passed and starts.value > 2.0, starts.message
 
 
 def test_kitti_left_distorted_image_is_refused_naming_the_distortion(kitti_root):
@@ -269,7 +287,7 @@ def test_kitti_left_distorted_image_is_refused_naming_the_distortion(kitti_root)
     bent = dataclasses.replace(frame, image=distorted_image(frame.image, camera))
     # restarts and windows pass at this start (measured): solver, gain and lens decide
     fit = calib.calibrate(_perturb(T_ref, 2.0, 10.0, 1), [bent], camera,
-                          checks=calib.Checks(restarts=0, windows=False))
+                          checks=calib.Checks(restarts=0, starts=0, windows=False))
     rot, trans = _errors(fit.T_cam_lidar, T_ref)
     lens = {c.name: c for c in fit.verdict.checks}["lens"]
     k1 = float(lens.message.split("k1 = ")[1].split(",")[0])
@@ -285,6 +303,7 @@ def test_kitti_left_trusted_and_its_checks_measured(kitti_root):
     assert rot < 0.6 and trans < 8.0, (rot, trans)
     checks = {c.name: c for c in fit.verdict.checks}
     assert checks["gain"].value >= 2.0 and checks["restarts"].value <= 1.0
+    assert checks["starts"].value <= 1.0, checks["starts"].message
     assert checks["lens"].value == 0.0, checks["lens"].message
     spread = [calib.pose_change(fit.T_cam_lidar, T)[1] for T in fit.restarts]
     assert max(spread) <= 3.0, spread

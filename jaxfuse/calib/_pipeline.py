@@ -98,6 +98,11 @@ class Checks:
         share their settings) from the answer moved by ``restart_size`` (random axes
         and directions, fixed seed); each start must fit significantly worse than the
         answer and each must land within ``tolerance`` of it (0: not checked).
+    starts: whole refinements (every stage, the rotation search too) from the start
+        moved by ``start_size`` (random axes and directions, fixed seed); each must land
+        within ``tolerance`` of the answer (0: not checked). A scene that determines
+        the pose has one basin around it, wider than the start's error; one whose
+        answer depends on where the refinement began does not.
     windows: refine again (the same stages as the restarts) on the left, centre and
         right two-thirds of every image, from the answer; each must land within
         ``window_tolerance`` (a scene whose parts disagree does not determine the pose).
@@ -113,6 +118,8 @@ class Checks:
 
     restarts: int = 4
     restart_size: tuple[float, float] = (0.5, 5.0)
+    starts: int = 2
+    start_size: tuple[float, float] = (1.0, 5.0)
     tolerance: tuple[float, float] = (0.2, 3.0)
     windows: bool = True
     window_tolerance: tuple[float, float] = (0.3, 15.0)
@@ -122,9 +129,11 @@ class Checks:
     prior: tuple[float, float] | None = DEFAULT_PRIOR
 
     def __post_init__(self):
-        if int(self.restarts) != self.restarts or self.restarts < 0:
-            raise ValueError(f"restarts must be a non-negative integer, got {self.restarts}")
-        for name in ("restart_size", "tolerance", "window_tolerance", "prior"):
+        for name in ("restarts", "starts"):
+            n = getattr(self, name)
+            if int(n) != n or n < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {n}")
+        for name in ("restart_size", "start_size", "tolerance", "window_tolerance", "prior"):
             pair = getattr(self, name)
             if pair is None:
                 continue
@@ -387,14 +396,15 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
 
     The verdict (:mod:`jaxfuse.calib._verdict`, settings :class:`Checks`): the last
     stage converged; the answer fits significantly better than ``T0``; restarts from
-    around the answer come back to it from starts that fit worse; the left, centre and
-    right parts of the scene, refined alone from the answer, stay near it; and the
-    change is within the ``prior`` drift (the user's, else :data:`DEFAULT_PRIOR`).
+    around the answer come back to it from starts that fit worse; whole refinements
+    from around ``T0`` land on it too; the left, centre and right parts of the scene,
+    refined alone from the answer, stay near it; and the change is within the
+    ``prior`` drift (the user's, else :data:`DEFAULT_PRIOR`).
     ``hold_undetermined``: the axes the restarts find undetermined (one plane of a
     planar lidar leaves some free) are held at ``T0`` and the others refined again,
-    judged the same way; ``verdict.held`` names them. The restarts, the windows and the
-    probes run on one thread per core (each is a few compiled solves, which XLA runs on
-    one core); their answers are those of one thread.
+    judged the same way; ``verdict.held`` names them. The restarts, the starts, the
+    windows and the probes run on one thread per core (each is a few compiled solves,
+    which XLA runs on one core); their answers are those of one thread.
     ``progress``, if given, is called as ``progress(stage_index, result)`` after each
     stage.
     """
@@ -428,7 +438,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
         return fit(T0, stages, search_deg, progress)
 
     result, fitted = run(stages)
-    judge = _Judge(kind, camera, fitted, checks, fit)
+    judge = _Judge(kind, camera, fitted, checks, fit, search_deg)
     held = _free_axes(stages, free=False)
     if hold_undetermined:
         # hold what the scene does not determine at the start, refine the rest again
@@ -446,7 +456,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
                                                               _free_axes([st])))
                            for st in stages if set(kept) & set(_free_axes([st])))
             result, fitted = run(stages)
-            judge = _Judge(kind, camera, fitted, checks, fit)
+            judge = _Judge(kind, camera, fitted, checks, fit, search_deg)
     verdict, ends = judge(T0, result)
     verdict = dataclasses.replace(verdict, held=held)
     return Calibration(np.asarray(result.T_cam_lidar, np.float64), T0, kind, result, verdict,
@@ -505,11 +515,12 @@ def _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight, edge_a
 class _Judge:
     """The verdict's checks on one refinement (see :class:`Checks`). ``fitted`` holds
     ``(stage, terms)`` (MI: ``(stage, MIData)``) of every stage; ``fit(T_start,
-    stages, search_deg, columns=, lengths=)`` refines again (the windows)."""
+    stages, search_deg, columns=, lengths=)`` refines again (the windows, the starts),
+    ``search_deg`` the refinement's rotation search."""
 
-    def __init__(self, kind, camera, fitted, checks: Checks, fit):
+    def __init__(self, kind, camera, fitted, checks: Checks, fit, search_deg=0.0):
         self.kind, self.camera, self.fitted, self.checks = kind, camera, fitted, checks
-        self.fit = fit
+        self.fit, self.search_deg = fit, search_deg
 
     def __call__(self, T0, result) -> tuple[Verdict, np.ndarray]:
         T1 = np.asarray(result.T_cam_lidar, np.float64)
@@ -522,6 +533,8 @@ class _Judge:
         if self.checks.restarts and usable:
             check, ends, undetermined = self._restarts(T1)
             checks.append(check)
+        if self.checks.starts and usable:
+            checks.append(self._starts(T0, T1))
         if self.checks.windows and usable:
             checks.append(self._windows(T1))
         if self.checks.prior is not None:
@@ -642,9 +655,30 @@ class _Judge:
                 + ", ".join(parts) + f" (cm, deg; tolerance {tol[1]:g} cm / {tol[0]:g} deg)")
         return tuple(undetermined), line
 
-    def _lengths(self):
-        """The padded lengths of the restart stages' terms (stereo, edges; MI: points)."""
-        _, data = self._restart_stages()[0]
+    def _starts(self, T0, T1) -> Check:
+        stages = [stage for stage, _ in self.fitted]
+        free = np.array([a in _free_axes(stages) for a in AXES])
+        rng = np.random.default_rng(1)
+        n, size, (deg_tol, cm_tol) = self.checks.starts, self.checks.start_size, \
+            self.checks.tolerance
+        starts = [_moved(T0, rng, free, *size) for _ in range(n)]
+        # padded as the first stage was: the same compiled solves
+        lengths = self._lengths(self.fitted[0][1])
+        fits = _concurrently(lambda T: self.fit(T, stages, self.search_deg,
+                                                lengths=lengths)[0], starts)
+        moved = [pose_change(T1, np.asarray(r.T_cam_lidar, np.float64)) for r in fits]
+        deg, cm = max(m[0] for m in moved), max(m[1] for m in moved)
+        ok = deg <= deg_tol and cm <= cm_tol
+        message = (f"{n} refinements from the start moved {size[0]:g} deg / {size[1]:g} cm "
+                   f"landed " + ", ".join(f"{a:.2f} deg / {b:.1f} cm" for a, b in moved)
+                   + f" from the answer (tolerance {deg_tol:g} deg / {cm_tol:g} cm)")
+        value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12))
+        return Check("starts", ok, value, 1.0, message)
+
+    def _lengths(self, data=None):
+        """The padded lengths of ``data`` (default: the restart stages' terms): stereo,
+        edges; MI: points."""
+        data = self._restart_stages()[0][1] if data is None else data
         if self.kind == "mi":
             return (data.mask.shape[-1], 0)
         lengths = [0, 0]

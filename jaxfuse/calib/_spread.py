@@ -62,7 +62,7 @@ def scene_spread(T, frames, camera: PinholeCamera, *, objective: str = "auto",
         cut = [crop_columns(f, camera, x0, w) for f in frames]
         fit = calibrate(T, [c[0] for c in cut], cut[0][1], objective=objective,
                         search_deg=0.0,
-                        checks=Checks(restarts=0, windows=False, lens=False), **options)
+                        checks=Checks(restarts=0, starts=0, windows=False, lens=False), **options)
         poses[name] = fit.T_cam_lidar
         code = int(fit.result.status)
         failed = not Status.refined(code)  # or too few points in the window

@@ -8,6 +8,8 @@ separate question. The checks here answer it from the data the last stage fitted
 - ``restarts``: refined again from starts around the answer, the translation stages
   come back to it, and every such start fits significantly worse than the answer
   (a scene that determines the pose has one clear minimum there);
+- ``starts``: whole refinements from the start moved a little land on the answer too
+  (an answer that follows where the refinement began is one of several minima);
 - ``lens``: at the answer, the fit is best without lens distortion: profiled over a
   radial distortion ``k1``, the best one scales the image's corners by less than a
   tolerance (an image left distorted fits best with the distortion it has, which the
