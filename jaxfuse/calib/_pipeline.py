@@ -100,9 +100,13 @@ class Checks:
         answer and each must land within ``tolerance`` of it (0: not checked).
     starts: whole refinements (every stage, the rotation search too) from the start
         moved by ``start_size`` (random axes and directions, fixed seed); each must land
-        within ``tolerance`` of the answer (0: not checked). A scene that determines
-        the pose has one basin around it, wider than the start's error; one whose
-        answer depends on where the refinement began does not.
+        within ``start_tolerance`` of the answer (0: not checked). A scene that
+        determines the pose has one basin around it, wider than the start's error; one
+        whose answer depends on where the refinement began does not. The tolerance's
+        translation is twice the restarts': on the shared frames the refinements from
+        such starts land within 0.1 deg / 3.2 cm of right answers (along their weak
+        axis), and 0.34-1.4 deg / 14-15 cm from the wrong answers that pass every other
+        check.
     windows: refine again (the same stages as the restarts) on the left, centre and
         right two-thirds of every image, from the answer; each must land within
         ``window_tolerance`` (a scene whose parts disagree does not determine the pose).
@@ -120,6 +124,7 @@ class Checks:
     restart_size: tuple[float, float] = (0.5, 5.0)
     starts: int = 2
     start_size: tuple[float, float] = (1.0, 5.0)
+    start_tolerance: tuple[float, float] = (0.2, 6.0)
     tolerance: tuple[float, float] = (0.2, 3.0)
     windows: bool = True
     window_tolerance: tuple[float, float] = (0.3, 15.0)
@@ -133,7 +138,8 @@ class Checks:
             n = getattr(self, name)
             if int(n) != n or n < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {n}")
-        for name in ("restart_size", "start_size", "tolerance", "window_tolerance", "prior"):
+        for name in ("restart_size", "start_size", "tolerance", "start_tolerance",
+                     "window_tolerance", "prior"):
             pair = getattr(self, name)
             if pair is None:
                 continue
@@ -660,7 +666,7 @@ class _Judge:
         free = np.array([a in _free_axes(stages) for a in AXES])
         rng = np.random.default_rng(1)
         n, size, (deg_tol, cm_tol) = self.checks.starts, self.checks.start_size, \
-            self.checks.tolerance
+            self.checks.start_tolerance
         starts = [_moved(T0, rng, free, *size) for _ in range(n)]
         # padded as the first stage was: the same compiled solves
         lengths = self._lengths(self.fitted[0][1])
