@@ -130,7 +130,8 @@ md("""
 Every refinement carries a verdict. `fit.trusted` is true only when every check passed:
 the solver gave an answer (`fit.status`, a `jaxfuse.Status` code); the answer fits the image significantly better than the start
 (a z-score of the cost gain over a jackknife of image tiles); restarts 0.5° / 5 cm around
-the answer come back within 0.2° / 3 cm from starts that fit worse; the left, centre and
+the answer come back within 0.2° / 3 cm from starts that fit worse; two whole refinements
+from the start moved 1° / 5 cm land within 0.2° / 6 cm of the answer; the left, centre and
 right two-thirds of the scene, refined alone, stay within 0.3° / 15 cm; and, when given
 (`calib.Checks(prior=(deg, cm))`), the change stays within the drift the user expects.
 `fit.reasons` holds the messages of the checks that failed; `jaxfuse calibrate` then exits
@@ -158,9 +159,10 @@ plt.tight_layout(); plt.show()
 md("""
 ## Errors over seeds
 
-A stereo refinement with its checks (four restarts and three windows) takes about 8 s on a
-2-core CPU once compiled (about 28 s with compilation), so the statistics here use the same
-frame's left image alone (the edge objective, 1-3 s with its checks once compiled); the
+A stereo refinement with its checks (four restarts, two whole refinements and three
+windows) takes about 6 s on a 2-core CPU once compiled (about 26 s with compilation), so the
+statistics here use the same frame's left image alone (the edge objective, about 3 s with
+its checks once compiled); the
 10-seed statistics of every rig, stereo included, come from `benchmarks/calib_eval.py`.
 """)
 
