@@ -186,6 +186,20 @@ def test_cli_upsample_reads_the_velodyne_folder_alone(capfd, kitti_root, tmp_pat
                                       single_scan_upsampled["points"])
 
 
+@pytest.mark.parametrize("command, out", [("upsample", "dense.pcd"), ("correct", "depth.npz")])
+def test_cli_of_a_folder_without_frames_names_the_folder(capfd, tmp_path, command, out):
+    """A folder of images given to `upsample` or `correct` with a file as --out: the error
+    is the folder (it was "--out must be a folder" and "give --frame ID"), and nothing is
+    written."""
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "left01.jpg").write_bytes(b"not a scan")
+    extra = ["--factor", "2"] if command == "upsample" else []
+    code, err = run_cli(capfd, command, photos, *extra, "--out", tmp_path / out)
+    assert code == 2 and "is neither a KITTI object folder" in err, err
+    assert "--out" not in err and "--frame" not in err and not (tmp_path / out).exists()
+
+
 def test_cli_upsample_raw_drive_and_bag(capfd, kitti_root, data_root, tmp_path,
                                         single_scan_upsampled):
     """Sequence inputs besides KITTI object folders: a raw drive, the real VLP-16

@@ -71,6 +71,9 @@ def run(args) -> int:
     if args.out.suffix != ".npz":
         raise ValueError(f"--out must end in .npz (one file) or name a folder, got {args.out}")
     if not args.frame:
+        from ..io import open_kitti
+
+        open_kitti(args.root)  # a folder that is no KITTI layout is the error to name first
         raise ValueError("give --frame ID with an .npz --out (or a folder --out for every "
                          "frame)")
     import jax
