@@ -587,10 +587,9 @@ class _Judge:
         ok = deg <= prior[0] and cm <= prior[1]
         default = "" if ok or tuple(prior) != DEFAULT_PRIOR else \
             ", the default: beyond the starts the refinement is measured to recover from"
-        return Check("prior", ok, max(deg / max(prior[0], 1e-12), cm / max(prior[1], 1e-12)),
-                     1.0, f"changed {deg:.2f} deg / {cm:.1f} cm "
-                          f"({'within' if ok else 'beyond'} the prior {prior[0]:g} deg / "
-                          f"{prior[1]:g} cm{default})")
+        return Check("prior", ok, _share(deg, cm, prior), 1.0,
+                     f"changed {deg:.2f} deg / {cm:.1f} cm ({'within' if ok else 'beyond'} "
+                     f"the prior {prior[0]:g} deg / {prior[1]:g} cm{default})")
 
     def _restart_stages(self):
         """The stages a restart reruns: the last two, or the last alone when the two share
@@ -629,7 +628,7 @@ class _Judge:
         message = (f"{n} restarts from {size[0]:g} deg / {size[1]:g} cm away landed within "
                    f"{deg:.2f} deg / {cm:.1f} cm{where} (tolerance {deg_tol:g} deg / "
                    f"{cm_tol:g} cm), their starts worse by z >= {z:.1f} (needs {need:g})")
-        value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12))
+        value = _share(deg, cm, self.checks.tolerance)
         return Check("restarts", ok, value, 1.0, message), np.stack(ends), undetermined
 
     def probe_axes(self, T1) -> tuple[tuple[str, ...], str]:
@@ -678,8 +677,7 @@ class _Judge:
         message = (f"{n} refinements from the start moved {size[0]:g} deg / {size[1]:g} cm "
                    f"landed " + ", ".join(f"{a:.2f} deg / {b:.1f} cm" for a, b in moved)
                    + f" from the answer (tolerance {deg_tol:g} deg / {cm_tol:g} cm)")
-        value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12))
-        return Check("starts", ok, value, 1.0, message)
+        return Check("starts", ok, _share(deg, cm, self.checks.start_tolerance), 1.0, message)
 
     def _lengths(self, data=None):
         """The padded lengths of ``data`` (default: the restart stages' terms): stereo,
@@ -714,8 +712,14 @@ class _Judge:
                    f"answer, moved {parts or 'nowhere'}"
                    + (f"; {'; '.join(failed)}" if failed else "")
                    + f" (tolerance {deg_tol:g} deg / {cm_tol:g} cm)")
-        value = max(deg / max(deg_tol, 1e-12), cm / max(cm_tol, 1e-12), float(bool(failed)) * 2)
+        value = max(_share(deg, cm, self.checks.window_tolerance), float(bool(failed)) * 2)
         return Check("windows", ok, value, 1.0, message)
+
+
+def _share(deg, cm, tolerance) -> float:
+    """The larger of a change's rotation and translation as a share of ``tolerance``
+    ``(deg, cm)``: a check's value against its limit of 1."""
+    return max(deg / max(tolerance[0], 1e-12), cm / max(tolerance[1], 1e-12))
 
 
 def _concurrently(fn, items) -> list:
