@@ -84,10 +84,12 @@ def run_upsample_sequence(args) -> int:
     from .. import io
     from ..batch import choose_capacity, pad_points, sharded_map
 
-    # the source first: a folder that holds no scans is the error to name, not --out
-    scans = io.open_scans(args.input, topic=args.topic, metadata=args.metadata)
     if args.out.suffix:
+        # a folder that holds no scans is the error to name first (a bag would be decoded)
+        if Path(args.input).is_dir() and not io.is_bag(args.input):
+            io.open_scans(args.input)
         raise ValueError(f"with a sequence as input, --out must be a folder, got {args.out}")
+    scans = io.open_scans(args.input, topic=args.topic, metadata=args.metadata)
     for line in scans.report:
         print(f"jaxfuse upsample: {line}", file=sys.stderr)
     keys = scans.keys
