@@ -74,7 +74,8 @@ def test_spread_grows_when_part_of_the_scene_pulls_the_answer_away():
     x0, w = calib.window_columns(W, 2 / 3)["centre"]
     cut, camera = calib.crop_columns(frame, CAMERA, x0, w)
     direct = calib.calibrate(T1, [cut], camera, objective="stereo", stages=RAW_STAGES,
-                             search_deg=0.0, checks=calib.Checks(restarts=0, starts=0, windows=False))
+                             search_deg=0.0,
+                             checks=calib.Checks(restarts=0, starts=0, windows=False))
     np.testing.assert_allclose(clean.poses["centre"], direct.T_cam_lidar, atol=1e-5)
     assert clean.windows["centre"] == pytest.approx(calib.pose_change(T1, direct.T_cam_lidar))
 

@@ -114,10 +114,12 @@ def test_do_no_harm_start_at_the_answer_is_not_a_success():
     frame, T = _synthetic_frame()
     frame = dataclasses.replace(frame, disparity=None, focal_baseline=None)
     first = calib.calibrate(_perturb(T, 2.0, 10.0, 3), [frame], CAMERA, objective="edges",
-                            stages=SYNTH_STAGES, checks=calib.Checks(restarts=0, starts=0, windows=False))
+                            stages=SYNTH_STAGES,
+                            checks=calib.Checks(restarts=0, starts=0, windows=False))
     again = calib.calibrate(first.T_cam_lidar, [frame], CAMERA, objective="edges",
                             stages=SYNTH_STAGES,
-                                checks=calib.Checks(restarts=0, starts=0, windows=False), search_deg=0.0)
+                            checks=calib.Checks(restarts=0, starts=0, windows=False),
+                            search_deg=0.0)
     gain = {c.name: c for c in again.verdict.checks}["gain"]
     assert not gain.passed and gain.value < 2.0, gain
     assert not again.trusted
@@ -127,15 +129,18 @@ def test_prior_bounds_the_change_and_options_are_checked():
     frame, T = _synthetic_frame()
     T0 = _perturb(T, 2.0, 10.0, 3)
     fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
-                          checks=calib.Checks(restarts=0, starts=0, windows=False, prior=(0.5, 3.0)))
+                          checks=calib.Checks(restarts=0, starts=0, windows=False,
+                                              prior=(0.5, 3.0)))
     prior = {c.name: c for c in fit.verdict.checks}["prior"]
     assert not prior.passed and "beyond the prior 0.5 deg / 3 cm" in prior.message
     assert not fit.trusted and prior.message in fit.reasons
     fit = calib.calibrate(T0, [frame], CAMERA, objective="stereo", stages=SYNTH_STAGES,
-                          checks=calib.Checks(restarts=0, starts=0, windows=False, prior=(3.0, 15.0)))
+                          checks=calib.Checks(restarts=0, starts=0, windows=False,
+                                              prior=(3.0, 15.0)))
     assert fit.trusted, fit.reasons
     for bad in (dict(prior=(1.0,)), dict(prior=(0.0, 0.0)), dict(tolerance=(-1.0, 3.0)),
                 dict(window_tolerance=(0.5, float("inf"))), dict(restarts=-1),
+                dict(starts=1.5), dict(start_size=(1.0, -5.0)), dict(start_tolerance=(0.0, 0.0)),
                 dict(min_z=float("nan")), dict(lens_tolerance=0.0),
                 dict(lens_tolerance=0.5)):
         with pytest.raises(ValueError, match=next(iter(bad))):
