@@ -352,6 +352,82 @@ def test_robust_bridges_one_column_gaps_of_staggered_rings():
     np.testing.assert_allclose(np.asarray(up.points), ref["points"], atol=2e-5)
 
 
+# --------------------------------------------------------------------------- intensity
+
+_AFFINE = np.array([0.05, -0.02, 0.1], np.float32)   # an intensity that varies over space
+
+
+def _affine_intensity(p):
+    return np.asarray(p) @ _AFFINE + 1.0
+
+
+def test_from_points_keeps_the_winning_points_intensity(scene_scan):
+    pts, ring = scene_scan
+    extra = pts[::7] * 1.5                                  # farther duplicates lose
+    allp, allr = np.concatenate([pts, extra]), np.concatenate([ring, ring[::7]])
+    img = _from_points(allp, ring=allr, rows=16, cols=256, intensity=_affine_intensity(allp))
+    m = np.asarray(img.mask)
+    np.testing.assert_allclose(np.asarray(img.intensity)[m],
+                               _affine_intensity(np.asarray(img.points)[m]), rtol=1e-6)
+    assert (np.asarray(img.intensity)[~m] == 0).all()
+    assert _from_points(pts, ring=ring, rows=16, cols=256).intensity is None
+    with pytest.raises(ValueError, match="intensity"):
+        ri.from_points(pts, ring=ring, rows=16, cols=256, intensity=np.ones(3))
+
+
+@pytest.mark.parametrize("method", ri.METHODS)
+def test_new_pixels_blend_the_rings_intensity_as_their_position(scene_scan, method):
+    pts, ring = scene_scan
+    r = np.linalg.norm(pts, axis=1)
+    measured = _from_points(pts, ring=ring, rows=16, cols=200)
+    if method == "robust":
+        # new points lie on the chord: an intensity affine in space is exact there
+        # (blending by the row weight w instead is off by up to a few percent)
+        img = _from_points(pts, ring=ring, rows=16, cols=200, intensity=_affine_intensity(pts))
+        up = _upsample(img, factor=5, max_std=1.0, method=method)
+        want = _affine_intensity(np.asarray(up.points))
+    else:
+        # paper and linear blend range by w, nearest copies it: intensity = range follows
+        img = _from_points(pts, ring=ring, rows=16, cols=200, intensity=r)
+        up = _upsample(img, factor=5, max_std=1.0, method=method)
+        want = np.asarray(up.range)
+    m, meas = np.asarray(up.mask), np.asarray(up.measured)
+    new = m & ~meas
+    assert new.sum() > 0.5 * m.sum()
+    np.testing.assert_allclose(np.asarray(up.intensity)[m], want[m], rtol=2e-5, atol=1e-5)
+    assert (np.asarray(up.intensity)[~m] == 0).all()
+    without = _upsample(measured, factor=5, max_std=1.0, method=method)
+    assert without.intensity is None
+    np.testing.assert_array_equal(np.asarray(without.mask), m)  # intensity changes nothing else
+    np.testing.assert_array_equal(np.asarray(without.points), np.asarray(up.points))
+
+
+def test_target_beams_carry_intensity():
+    pts, ring = _scan(planes=[GROUND, WALL], n_az=360)
+    img = _from_points(pts, ring=ring, rows=16, cols=360, intensity=_affine_intensity(pts))
+    for target in (np.radians(np.linspace(-14.5, 14.5, 64)), np.radians(VLP16_DEG)):
+        up = _upsample(img, elevations=target, method="robust", max_std=1.0)
+        m = np.asarray(up.mask)
+        np.testing.assert_allclose(np.asarray(up.intensity)[m],
+                                   _affine_intensity(np.asarray(up.points)[m]), rtol=2e-5,
+                                   atol=1e-5)
+
+
+def test_intensity_under_jit_and_vmap():
+    scans = [_scan(planes=[GROUND, WALL, SLAB], n_az=128, noise=0.02, seed=s) for s in range(3)]
+    n = min(len(p) for p, _ in scans)
+    P = np.stack([p[:n] for p, _ in scans])
+    R = np.stack([r[:n] for _, r in scans])
+    inten = np.stack([_affine_intensity(p) for p in P])
+
+    def fn(p, r, i):
+        img = ri.from_points(p, ring=r, rows=16, cols=128, intensity=i)
+        return ri.upsample(img, factor=4, method="robust").intensity
+
+    assert_jit_matches_eager(fn, P[0], R[0], inten[0], rtol=1e-6, atol=1e-6)
+    assert_vmap_matches_loop(fn, P, R, inten, rtol=1e-6, atol=1e-6)
+
+
 # --------------------------------------------------------------------------- JAX transforms
 
 
@@ -466,6 +542,14 @@ def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
     assert z["points"].dtype == np.float32 and z["points"].shape[1] == 3
     assert z["interpolated"].dtype == bool and len(z["interpolated"]) == len(z["points"])
     assert 0.2 < z["interpolated"].mean() < 0.7
+    # the scan's reflectance carried: measured returns keep theirs, new ones lie between
+    scan = io.read_velodyne_bin(kitti_root / "velodyne" / "000000.bin")
+    measured = z["interpolated"] == 0
+    by_point = dict(zip(map(tuple, scan[:, :3]), scan[:, 3]))
+    np.testing.assert_array_equal(z["intensity"][measured],
+                                  [by_point[tuple(p)] for p in z["points"][measured]])
+    assert z["intensity"].dtype == np.float32 and 0 <= z["intensity"].min() <= 1
+    assert z["intensity"].max() <= scan[:, 3].max()
     pcd = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
     out2 = tmp_path / "up.pcd"
     code, err = run_cli(capsys, "upsample", pcd, "--factor", 3, "--method", "paper",
@@ -474,6 +558,14 @@ def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
     from jaxfuse.io import read_pcd
     cloud = read_pcd(out2)
     assert "interpolated" in cloud.fields and len(cloud) > 14831 * 0.5
+    assert 0 < np.median(cloud.intensity) < 255
+    # a cloud without intensity gives none
+    no_intensity = tmp_path / "xyz_ring.pcd"
+    src = read_pcd(pcd)
+    io.write_pcd(no_intensity, src.points, fields={"ring": src.ring.astype(np.uint16)})
+    code, err = run_cli(capsys, "upsample", no_intensity, "--factor", 2, "--out", out)
+    assert code == 0, err
+    assert set(np.load(out)) == {"points", "interpolated"}
 
 
 def test_cli_upsample_bad_input(tmp_path, capsys):

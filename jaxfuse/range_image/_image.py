@@ -41,6 +41,8 @@ class RangeImage(eqx.Module):
     mask: the pixel holds a point (measured or interpolated).
     measured: the pixel holds a measured return (a subset of ``mask``); False for
         pixels created by :func:`jaxfuse.range_image.upsample`.
+    intensity: optional float32 intensity (reflectance) of each pixel's point, in the
+        input's own units; 0 where masked. None when the scan came without one.
 
     Batch with ``jax.vmap``: a stacked ``RangeImage`` has a leading axis on every field.
     """
@@ -49,6 +51,7 @@ class RangeImage(eqx.Module):
     range: jax.Array
     mask: jax.Array
     measured: jax.Array
+    intensity: jax.Array | None = None
 
     @property
     def status(self) -> jax.Array:
@@ -127,7 +130,7 @@ def _table_rows(el, elevations, rows):
 
 def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
                 valid=None, min_range: float = 1e-3, max_range: float = math.inf,
-                sorted_rings: bool = False) -> RangeImage:
+                sorted_rings: bool = False, intensity=None) -> RangeImage:
     """Build the range image of one scan; the nearest return wins each pixel.
 
     points: ``(N, 3)`` lidar-frame points (metres).
@@ -142,6 +145,8 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
         :func:`sort_rings` returns them): each id is its row, and the kernel does not
         sort the rings again by their mean elevation (a third of this function's time
         on a 64-beam scan; see ``benchmarks/range_speed.md``). Not with ``elevations``.
+    intensity: optional ``(N,)`` intensity (reflectance) of each point; each pixel keeps
+        its winning point's (``RangeImage.intensity``).
 
     Pure and jit-able (``rows``/``cols`` static); batch with ``jax.vmap``. The z-buffer
     is a scatter-min (no sort): ties keep the lowest point index. Gradients flow to the
@@ -159,6 +164,10 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
         raise ValueError("sorted_rings=True takes ring= (rows, highest first, as sort_rings "
                          "returns them) and no elevations=")
     n = points.shape[0]
+    if intensity is not None:
+        intensity = jnp.asarray(intensity)
+        check_shape(intensity, (n,), "intensity")
+        intensity = jax.lax.stop_gradient(intensity.astype(jnp.float32))
     r = safe_norm(points)
     finite = functools.reduce(jnp.logical_and, [jnp.isfinite(points[:, i]) for i in range(3)])
     ok = finite & (r >= min_range) & (r <= max_range)
@@ -187,11 +196,13 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     safe = jnp.where(mask, winner, 0)
     pts = jnp.where(mask[:, None], points[safe], 0.0).reshape(rows, cols, 3)
     rng = jnp.where(mask, r[safe], 0.0).reshape(rows, cols)
+    inten = None if intensity is None else jnp.where(
+        mask, jnp.nan_to_num(intensity[safe]), 0.0).reshape(rows, cols)
     mask = mask.reshape(rows, cols)
     # Materialise the image: otherwise XLA fuses the work above into every pixel of a
     # later upsample (measured: 4x slower at x20).
-    pts, rng, mask = materialize((pts, rng, mask))
-    return RangeImage(points=pts, range=rng, mask=mask, measured=mask)
+    pts, rng, mask, inten = materialize((pts, rng, mask, inten))
+    return RangeImage(points=pts, range=rng, mask=mask, measured=mask, intensity=inten)
 
 
 def to_points(image: RangeImage) -> tuple[jax.Array, jax.Array]:

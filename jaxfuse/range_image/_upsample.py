@@ -59,6 +59,11 @@ back-projected), nor the fixed 0.6 degree pitch correction of their robot.
 
 ``method="linear"`` (linear in range, no filter) and ``method="nearest"`` (copy the
 nearer ring's range) are the baselines of the evaluation.
+
+Intensity, where the image has one (``from_points(..., intensity=)``): a measured pixel
+keeps its own; a new pixel takes the two rings' intensities blended as its position is
+(robust: by where it lies along the chord; paper and linear: by ``w``; nearest: the
+nearer ring's). The paper's node carries none; this is ours.
 """
 
 from __future__ import annotations
@@ -121,14 +126,23 @@ def _blend_direction(u0, u1, w):
     return u / n[..., None]
 
 
-def _chord(p0, r0, p1, r1, w):
-    """Intersection of the blended ray with the chord p0-p1 (exact for planes)."""
+def _chord_weight(r0, r1, w):
+    """Where the blended ray meets the chord p0-p1 (exact for planes), as the weight
+    ``t`` of ``p1`` along it: ``p = (1 - t) p0 + t p1``."""
     a = (1.0 - w) * r1
     b = w * r0
     den = a + b
     ok = den > 0
-    den = jnp.where(ok, den, 1.0)
-    return (a[..., None] * p0 + b[..., None] * p1) / den[..., None]
+    return jnp.where(ok, b / jnp.where(ok, den, 1.0), w)
+
+
+def _lerp(x0, x1, t):
+    return x0 + t * (x1 - x0)
+
+
+def _chord(p0, r0, p1, r1, w):
+    """Intersection of the blended ray with the chord p0-p1 (exact for planes)."""
+    return _lerp(p0, p1, _chord_weight(r0, r1, w)[..., None])
 
 
 def _line_hits_ray(a, b, c):
@@ -166,15 +180,20 @@ def _planar_blocks(points, r, mask, planar_tol: float):
 
 
 def _fill_gaps(image: RangeImage):
-    """Stand-in ``(points, range, mask)`` for the robust method: an empty pixel between
-    two returns of its ring (columns ``c -+ 1``) that agree in range within
-    ``_GAP_TOL`` holds their planar midpoint (the image wraps around in azimuth)."""
+    """Stand-in ``(points, range, mask, intensity)`` for the robust method: an empty
+    pixel between two returns of its ring (columns ``c -+ 1``) that agree in range
+    within ``_GAP_TOL`` holds their planar midpoint (the image wraps around in azimuth)
+    and the mean of their intensities."""
     P, R, M = image.points, image.range, image.mask
     Pl, Rl, Ml = (jnp.roll(x, 1, axis=1) for x in (P, R, M))
     Pr, Rr, Mr = (jnp.roll(x, -1, axis=1) for x in (P, R, M))
     gap = ~M & Ml & Mr & (jnp.abs(Rl - Rr) <= _GAP_TOL * jnp.minimum(Rl, Rr))
     mid = _chord(Pl, Rl, Pr, Rr, 0.5)
-    return (jnp.where(gap[..., None], mid, P), jnp.where(gap, _norm(mid), R), M | gap)
+    inten = image.intensity
+    if inten is not None:
+        mean = 0.5 * (jnp.roll(inten, 1, axis=1) + jnp.roll(inten, -1, axis=1))
+        inten = jnp.where(gap, mean, inten)
+    return (jnp.where(gap[..., None], mid, P), jnp.where(gap, _norm(mid), R), M | gap, inten)
 
 
 def _check_options(image, factor, elevations, max_std, method, planar_tol):
@@ -230,7 +249,7 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
         return _paper(image, factor, max_std)
     # The support feeds every new row: computed once (see materialize), not k times.
     support = materialize(_fill_gaps(image)) if method == "robust" else (
-        image.points, image.range, image.mask)
+        image.points, image.range, image.mask, image.intensity)
     keep, ring_ok = _block_decisions(image, support, method, max_std, planar_tol)
     # Compute the decisions once per ring pair, not once per output pixel: XLA's CPU
     # fusion copies cheap producers into every consumer but not a sqrt, so the masks
@@ -243,8 +262,9 @@ def upsample(image: RangeImage, *, factor: int | None = None, elevations=None,
 
 def _block_decisions(image: RangeImage, support, method: str, max_std, planar_tol):
     """``keep (rows-1, cols)``: make block j's new rows; ``ring_ok (rows, cols)``: keep the
-    measured return. ``support``: ``(points, range, mask)`` the blocks are judged on."""
-    P, R, M = support
+    measured return. ``support``: ``(points, range, mask, intensity)`` the blocks are judged
+    on."""
+    P, R, M, _ = support
     both = M[1:] & M[:-1]
     if method != "robust":
         return both, image.mask
@@ -263,12 +283,19 @@ def _block_decisions(image: RangeImage, support, method: str, max_std, planar_to
 
 
 def _new_points(method, p0, r0, p1, r1, w):
-    """Interpolated points between rings (arrays broadcast together)."""
+    """Interpolated points between rings (arrays broadcast together), and the weight
+    ``t`` of ring 1 in each (the intensity is blended by it)."""
     if method == "robust":
-        return _chord(p0, r0, p1, r1, w)
+        t = _chord_weight(r0, r1, w)
+        return _lerp(p0, p1, t[..., None]), t
     u = _blend_direction(_unit(p0, r0), _unit(p1, r1), w)
-    r = (1.0 - w) * r0 + w * r1 if method == "linear" else jnp.where(w <= 0.5, r0, r1)
-    return u * r[..., None]
+    t = w if method == "linear" else (w > 0.5).astype(w.dtype)
+    return u * _lerp(r0, r1, t)[..., None], t
+
+
+def _blend_intensity(i0, i1, t, mask):
+    """``(1 - t) i0 + t i1`` where ``mask``, else 0."""
+    return jnp.where(mask, _lerp(i0, i1, t), 0.0)
 
 
 def _stack_blocks(blocks, last):
@@ -281,27 +308,31 @@ def _stack_blocks(blocks, last):
 
 
 def _by_factor(image, support, k, method, keep, ring_ok) -> RangeImage:
-    P, R, _ = support
+    P, R, _, inten = support
     w = jnp.asarray(np.arange(k) / k, dtype=P.dtype)[None, :, None]      # (1, k, 1)
-    new = _new_points(method, P[:-1, None], R[:-1, None], P[1:, None], R[1:, None], w)
+    new, t = _new_points(method, P[:-1, None], R[:-1, None], P[1:, None], R[1:, None], w)
     first = (np.arange(k) == 0)[None, :, None]
     mask = jnp.where(first, ring_ok[:-1, None], keep[:, None])
     pts = jnp.where(first[..., None], P[:-1, None], new)
     pts = jnp.where(mask[..., None], pts, 0.0)
     measured = first & image.measured[:-1, None] & mask
+    if inten is not None:  # t = 0 on a block's first row, ring j itself
+        inten = _stack_blocks(_blend_intensity(inten[:-1, None], inten[1:, None], t, mask),
+                              jnp.where(ring_ok[-1], inten[-1], 0.0))
     mask = _stack_blocks(mask, ring_ok[-1])
     pts = _stack_blocks(pts, jnp.where(ring_ok[-1][:, None], P[-1], 0.0))
     measured = _stack_blocks(measured, image.measured[-1] & ring_ok[-1])
-    return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=measured)
+    return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=measured,
+                      intensity=inten)
 
 
 def _to_beams(image, support, elevations, method, keep) -> RangeImage:
     lo, w, inside = _target_rows(image, elevations)
     hi = lo + 1
-    P, R, _ = support
+    P, R, _, inten = support
     p0, p1 = P[lo], P[hi]
     r0, r1 = R[lo], R[hi]
-    new = _new_points(method, p0, r0, p1, r1, w)
+    new, t = _new_points(method, p0, r0, p1, r1, w)
     # A beam within float precision of a ring's own elevation is that ring.
     at0, at1 = w <= _SNAP, w >= 1.0 - _SNAP
     mask = jnp.where(at0, image.mask[lo], jnp.where(at1, image.mask[hi], keep[lo]))
@@ -309,7 +340,12 @@ def _to_beams(image, support, elevations, method, keep) -> RangeImage:
     pts = jnp.where(at0[..., None], image.points[lo],
                     jnp.where(at1[..., None], image.points[hi], new))
     pts = jnp.where(mask[..., None], pts, 0.0)
-    return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=jnp.zeros_like(mask))
+    if inten is not None:  # a snapped beam is its ring, measured intensity and all
+        i0, i1 = image.intensity[lo], image.intensity[hi]
+        inten = jnp.where(at0, jnp.where(mask, i0, 0.0), jnp.where(
+            at1, jnp.where(mask, i1, 0.0), _blend_intensity(inten[lo], inten[hi], t, mask)))
+    return RangeImage(points=pts, range=_norm(pts), mask=mask, measured=jnp.zeros_like(mask),
+                      intensity=inten)
 
 
 def _norm(p):
@@ -334,7 +370,7 @@ def _paper_drop(R, a0_zero, both, k: int, max_std: float):
 
 def _paper(image: RangeImage, k: int, max_std: float | None) -> RangeImage:
     """The paper's steps 1-4 (module docstring), in blocks of ``k`` rows."""
-    P, M = image.points, image.mask
+    P, M, inten = image.points, image.mask, image.intensity
     R = jnp.where(M, image.range, 0.0)
     Z = jnp.where(M, P[..., 2], 0.0)
     empty = ~M
@@ -362,7 +398,11 @@ def _paper(image: RangeImage, k: int, max_std: float | None) -> RangeImage:
     rng = jnp.where(mask, r, 0.0)
     measured = first & image.measured[:-1, None] & mask
     last = ~near[-1]
+    if inten is not None:  # linear in w, as range and z are
+        inten = _stack_blocks(_blend_intensity(inten[:-1, None], inten[1:, None], w, mask),
+                              jnp.where(last, inten[-1], 0.0))
     return RangeImage(points=_stack_blocks(pts, jnp.where(last[:, None], P[-1], 0.0)),
                       range=_stack_blocks(rng, jnp.where(last, R[-1], 0.0)),
                       mask=_stack_blocks(mask, last),
-                      measured=_stack_blocks(measured, image.measured[-1] & last))
+                      measured=_stack_blocks(measured, image.measured[-1] & last),
+                      intensity=inten)
