@@ -458,6 +458,7 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
         for key, arrays in read_results(tmp_path / name).items():
             np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
             np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
+            np.testing.assert_array_equal(arrays["intensity"], ref["intensity"])
         with zipfile.ZipFile(tmp_path / name / "0000000001.npz") as archive:
             kinds = {info.compress_type for info in archive.infolist()}
         assert kinds == {zipfile.ZIP_STORED if name == "npz" else zipfile.ZIP_DEFLATED}
@@ -471,6 +472,7 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
             np.testing.assert_array_equal(cloud.points, ref["points"], err_msg=path.name)
             np.testing.assert_array_equal(cloud.fields["interpolated"],
                                           ref["interpolated"].astype(np.uint8))
+            np.testing.assert_array_equal(cloud.intensity, ref["intensity"])
     code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / "pcd", *UPSAMPLE,
                         "--resume")  # npz asked for a folder of PCDs: refused
     assert code == 2 and "differs in: output" in err, err[-2000:]

@@ -1,7 +1,8 @@
 """``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive, ROS bag or
 packet capture (Velodyne, Ouster) in, one ``<frame>.npz`` per frame out (``points (M, 3)``
-float32, ``interpolated (M,)`` bool, as the single-scan command writes; or a binary
-``<frame>.pcd`` with ``--format pcd``), batched over devices and resumable. Called by
+float32, ``interpolated (M,)`` bool and, where the scans have one, ``intensity (M,)``
+float32, as the single-scan command writes; or a binary ``<frame>.pcd`` with ``--format
+pcd``), batched over devices and resumable. Called by
 :mod:`jaxfuse.cli.upsample` when the input is a folder, a bag or a capture.
 
 Where the work runs: reading a scan, its ring ids (KITTI: from scan order), the
@@ -24,24 +25,29 @@ __all__ = ["finish_frame", "rows_where", "run_upsample_sequence", "upsample_kern
 
 def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
     """The sequence's one-frame JAX kernel: padded points ``(C, 3)``, their rows
-    ``(C,)`` and padding mask -> every pixel of the upsampled image as points
-    ``(R * cols, 3)``, its mask and which pixels were measured."""
+    ``(C,)``, padding mask and optionally intensity ``(C,)`` -> every pixel of the
+    upsampled image as points ``(R * cols, 3)``, its mask, which pixels were measured
+    and, given an intensity, each pixel's."""
     import jaxfuse.range_image as ri
 
-    def kernel(points, row, valid):
+    def kernel(points, row, valid, intensity=None):
         image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=cols,
-                               sorted_rings=True)
+                               sorted_rings=True, intensity=intensity)
         dense = ri.upsample(image, factor=factor, max_std=max_std, method=method)
         out, mask = ri.to_points(dense)
-        return out, mask, dense.measured.reshape(-1)
+        result = out, mask, dense.measured.reshape(-1)
+        return result if intensity is None else (*result, dense.intensity.reshape(-1))
 
     return kernel
 
 
 def finish_frame(result) -> dict:
     """What is stored of one frame (in a writer thread): the pixels that hold a point."""
-    out, mask, measured = result
-    return {"points": rows_where(out, mask), "interpolated": ~measured[mask]}
+    out, mask, measured, *intensity = result
+    stored = {"points": rows_where(out, mask), "interpolated": ~measured[mask]}
+    if intensity:
+        stored["intensity"] = intensity[0][mask]
+    return stored
 
 
 def rows_where(values, mask):
@@ -54,17 +60,18 @@ def rows_where(values, mask):
 
 
 def _first_usable(scans, cols):
-    """``(key, points, rings)`` of the first frame that forms a range image: it sets the
-    run's rows and capacity (frames before it are reported and skipped by the run)."""
+    """``(key, points, rows, intensity)`` of the first frame that forms a range image: it
+    sets the run's rows, capacity and whether intensity is kept (frames before it are
+    reported and skipped by the run)."""
     import jaxfuse.range_image as ri
 
     first_error = None
     for i, key in enumerate(scans.keys):
         try:
-            points, rings = scans[i]
+            points, rings, intensity = scans[i]
             row, rows = ri.sort_rings(points, rings)
             ri.check_scan(points, row, cols=cols, source=f"frame {key}")
-            return key, points, rows
+            return key, points, rows, intensity
         except ValueError as err:
             first_error = first_error or err
     raise ValueError(f"no frame of the {len(scans)} forms a range image (the first: "
@@ -89,13 +96,15 @@ def run_upsample_sequence(args) -> int:
         if Path(args.input).is_dir() and not io.is_bag(args.input):
             io.open_scans(args.input)
         raise ValueError(f"with a sequence as input, --out must be a folder, got {args.out}")
-    scans = io.open_scans(args.input, topic=args.topic, metadata=args.metadata)
+    scans = io.open_scans(args.input, topic=args.topic, metadata=args.metadata,
+                          return_intensity=True)
     for line in scans.report:
         print(f"jaxfuse upsample: {line}", file=sys.stderr)
     keys = scans.keys
     if not keys:
         raise ValueError("the input holds no frames")
-    first, first_points, rows = _first_usable(scans, args.cols)
+    first, first_points, rows, first_intensity = _first_usable(scans, args.cols)
+    with_intensity = first_intensity is not None  # kept when the first usable frame has one
     # one capacity for the whole run: the first usable scan's size with 25 % headroom
     capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)
@@ -105,7 +114,9 @@ def run_upsample_sequence(args) -> int:
     run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=1), mesh=mesh)
 
     def produce(key):
-        points, rings = scans.load(key)
+        points, rings, intensity = scans.load(key)
+        if with_intensity and intensity is None:
+            raise ValueError(f"scan has no intensity, the first usable frame {first} has")
         row, n = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
         if n != rows:
@@ -113,14 +124,14 @@ def run_upsample_sequence(args) -> int:
         if len(points) > capacity:
             raise ValueError(f"scan has {len(points)} points, more than the run's capacity "
                              f"{capacity} (set from the first usable frame {first})")
-        return points, row
+        return (points, row, intensity) if with_intensity else (points, row)
 
     def consume(frames):
-        points, row = zip(*frames)
-        p, r = pad_points(points, capacity=capacity), pad_points(row, capacity=capacity)
-        return [(out[t], mask[t], measured[t])
-                for out, mask, measured in run.steps(p.values, r.values, p.mask)
-                for t in range(len(out))]
+        padded = [pad_points(part, capacity=capacity) for part in zip(*frames)]
+        arrays = [padded[0].values, padded[1].values, padded[0].mask,
+                  *(p.values for p in padded[2:])]
+        return [tuple(a[t] for a in step) for step in run.steps(*arrays)
+                for t in range(len(step[0]))]
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,

@@ -23,8 +23,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,
-                        help="OUT.npz (points (M, 3) float32, interpolated (M,) bool) or "
-                             "OUT.pcd (x y z + interpolated field); with a folder input, a "
+                        help="OUT.npz (points (M, 3) float32, interpolated (M,) bool, and "
+                             "intensity (M,) float32 where the scan has one) or OUT.pcd (x y "
+                             "z + interpolated [+ intensity] fields); with a folder input, a "
                              "folder of FRAME.npz (or FRAME.pcd with --format pcd)")
     add_compress_argument(parser)
     parser.add_argument("--method", choices=("robust", "paper"), default="robust",
@@ -61,30 +62,21 @@ def run(args) -> int:
     out_suffix = args.out.suffix.lower()
     if out_suffix not in _SUFFIXES:
         raise CLIError(f"--out must end in .npz or .pcd, got {args.out.name!r}")
-    points, ring = io.read_scan(args.input, metadata=args.metadata)
+    points, ring, intensity = io.read_scan(args.input, metadata=args.metadata,
+                                           return_intensity=True)
     row, rows = ri.sort_rings(points, ring)
     ri.check_scan(points, row, cols=args.cols, source=str(args.input))
 
-    @jax.jit
-    def densify(p, r):
-        image = ri.from_points(p, ring=r, rows=rows, cols=args.cols, sorted_rings=True)
-        dense = ri.upsample(image, factor=args.factor, max_std=args.max_std,
-                            method=args.method)
-        out, mask = ri.to_points(dense)
-        return out, mask, dense.measured.reshape(-1)
+    from ._upsample_sequence import finish_frame, upsample_kernel
 
-    out, mask, measured = (np.asarray(a) for a in densify(points, row))
-    pts, interpolated = out[mask], ~measured[mask]
-    if out_suffix == ".npz":
-        from jaxfuse._atomic import write_npz
+    densify = jax.jit(upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
+                                      max_std=args.max_std, method=args.method))
+    valid = np.ones(len(points), bool)
+    stored = finish_frame([np.asarray(a) for a in densify(points, row, valid, intensity)])
+    from jaxfuse.batch import output_format
 
-        write_npz(args.out, compress=args.compress, points=pts.astype(np.float32),
-                  interpolated=interpolated)
-    else:
-        from jaxfuse.io import write_pcd
-
-        write_pcd(args.out, pts, fields={"interpolated": interpolated.astype(np.uint8)},
-                  compress=args.compress)
+    output_format(out_suffix[1:], compress=args.compress).write(args.out, stored)
+    pts, interpolated = stored["points"], stored["interpolated"]
     print(f"{args.input.name}: {len(points)} points, {rows} rings -> {len(pts)} points "
           f"({int(interpolated.sum())} interpolated, x{args.factor}, {args.method}) "
           f"-> {args.out}")

@@ -166,13 +166,26 @@ def _numbered(n: int) -> list[str]:
     return [f"{i:06d}" for i in range(n)]
 
 
-def _cloud_scan(cloud) -> tuple[np.ndarray, np.ndarray]:
-    return cloud.points.astype(np.float32), cloud.ring
+def _scan(points, ring, intensity, return_intensity: bool) -> tuple:
+    """``(points, ring)``, and ``intensity`` third when asked for."""
+    points = np.ascontiguousarray(points, np.float32)
+    return (points, ring, intensity) if return_intensity else (points, ring)
 
 
-def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
+def _cloud_scan(cloud, return_intensity: bool = False) -> tuple:
+    return _scan(cloud.points, cloud.ring, cloud.intensity, return_intensity)
+
+
+def _bin_scan(scan: np.ndarray, rings: np.ndarray, return_intensity: bool) -> tuple:
+    """Of a KITTI ``(N, 4)`` scan; its reflectance is the intensity."""
+    return _scan(scan[:, :3], rings, np.ascontiguousarray(scan[:, 3]), return_intensity)
+
+
+def open_scans(path, *, topic: str | None = None, metadata=None,
+               return_intensity: bool = False) -> FrameSource:
     """The multi-beam scans of a recording; ``source[i] -> (points (N, 3) float32,
-    ring (N,) int)``.
+    ring (N,) int)``, and with ``return_intensity`` a third entry, the ``(N,)`` float32
+    intensity (KITTI: reflectance), or None where the recording has none.
 
     * KITTI object folder or raw drive, or a folder of KITTI ``.bin`` scans alone (as
       ``velodyne/`` or itself): the velodyne scans, rings from scan order
@@ -192,20 +205,21 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
                          + ("a packet capture" if is_capture(path) else "not a ROS bag"))
     if is_capture(path):
         frames = read_capture(path, metadata=metadata)
-        return FrameSource(_numbered(len(frames)), lambda i: _cloud_scan(frames[i]),
+        return FrameSource(_numbered(len(frames)),
+                           lambda i: _cloud_scan(frames[i], return_intensity),
                            layout="pcap", report=frames.report, serial=True)
     if not is_bag(path):
         scans = _velodyne_folder(path)
         if scans is not None:
             ids = sorted(p.stem for p in scans.glob("*.bin"))
             report, missing = _scans_missing(path, ids) if scans != path else ([], [])
-            return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin"),
+            return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
+                                                        return_intensity=return_intensity),
                                layout="object", report=report, left_out=missing)
         kitti = open_kitti(path)
 
         def load_kitti(i):  # the scan alone: upsampling needs no image
-            velodyne, rings = kitti.scan(i)
-            return np.ascontiguousarray(velodyne[:, :3], np.float32), rings
+            return _bin_scan(*kitti.scan(i), return_intensity)
 
         return FrameSource(kitti.frame_ids, load_kitti, layout=_layout(kitti),
                            report=kitti.report, left_out=kitti.left_out)
@@ -213,7 +227,8 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
 
     if topic is None:
         rotations = read_velodyne_bag(path)
-        return FrameSource(_numbered(len(rotations)), lambda i: _cloud_scan(rotations[i]),
+        return FrameSource(_numbered(len(rotations)),
+                           lambda i: _cloud_scan(rotations[i], return_intensity),
                            layout="bag", report=rotations.report, serial=True)
     source = RosbagSource(path, {"cloud": topic})
 
@@ -222,14 +237,17 @@ def open_scans(path, *, topic: str | None = None, metadata=None) -> FrameSource:
 
         cloud = source[i]["cloud"]
         points = cloud.points.astype(np.float32)
-        return points, laser_ids(points, cloud.ring, source=f"topic {topic}")
+        return _scan(points, laser_ids(points, cloud.ring, source=f"topic {topic}"),
+                     cloud.intensity, return_intensity)
 
     return FrameSource(_numbered(len(source)), load_message, layout="bag",
                        report=source.report, serial=True)
 
 
-def read_scan(path, *, metadata=None) -> tuple[np.ndarray, np.ndarray]:
-    """One scan from a file: ``(points (N, 3) float32, ring (N,) int)``.
+def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
+    """One scan from a file: ``(points (N, 3) float32, ring (N,) int)``, and with
+    ``return_intensity`` a third entry, the ``(N,)`` float32 intensity (KITTI:
+    reflectance; a PCD: its ``intensity`` field), or None where the file has none.
 
     A KITTI ``.bin`` (rings from scan order), a PCD (laser ids from its ``ring`` or
     ``channel`` field, else from its elevations) or a capture of one full frame.
@@ -245,19 +263,19 @@ def read_scan(path, *, metadata=None) -> tuple[np.ndarray, np.ndarray]:
         if len(frames) != 1:
             raise ValueError(f"{path}: holds {len(frames)} full frames; give --out a folder "
                              "for one FRAME.npz per frame")
-        cloud = frames[0]
-        return cloud.points, cloud.ring
+        return _cloud_scan(frames[0], return_intensity)
     suffix = path.suffix.lower()
     if suffix == ".bin":
         scan = read_velodyne_bin(path)
-        return np.ascontiguousarray(scan[:, :3]), recover_rings(scan)
+        return _bin_scan(scan, recover_rings(scan), return_intensity)
     if suffix == ".pcd":
         from ..range_image import laser_ids
 
         cloud = read_pcd(path)
         if len(cloud) == 0:
             raise ValueError(f"{path}: the PCD holds no finite points")
-        return cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path))
+        return _scan(cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path)),
+                     cloud.intensity, return_intensity)
     raise ValueError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin, a .pcd or a "
                      ".pcap")
 
