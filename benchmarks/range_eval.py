@@ -19,13 +19,17 @@ kept rings, and compares them at matched coverage (:func:`matched`): the largest
 of robust's MAE to paper's over the coverages both reach, the default's coverage
 against paper at 1 m, and robust's reach against plain bilinear's coverage.
 
+``--intensity`` scores the intensity the new points carry instead: against the held-out
+returns' own intensity (each scan's units: KITTI reflectance 0-1, Velodyne and OpenCalib
+0-255), for every scan with one and every ring phase, beside copying the nearer ring's.
+
 Columns: ``native`` (the default) gives each scan one column per firing of a laser,
 the smallest power of two at least the largest number of returns of any ring (KITTI,
 OpenCalib and VLP-16: 2048; this Ouster, 1024 per turn: 1024). Fewer columns put two
 firings in one pixel and the z-buffer keeps one; ``--cols 1024,native`` scores both.
 
     python benchmarks/range_eval.py [--data ../shared/data] [--cols native] [--phases]
-                                    [--json out.json]
+                                    [--curve] [--intensity] [--json out.json]
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import jaxfuse.range_image as ri  # noqa: E402
 from reference.held_out_rings import (  # noqa: E402
-    hold_out, load_scans, native_cols, score)
+    hold_out, kept, load_scans, native_cols, score, score_intensity)
 
 THRESHOLDS = (0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
 # (label, method, max_std); robust's default threshold is ROBUST_MAX_STD (1 m)
@@ -175,6 +179,43 @@ def curve_report(scans: dict, cols: str) -> tuple[list[str], dict]:
     return lines, out
 
 
+INTENSITY_METHODS = (("nearest ring", "nearest", None), ("linear", "linear", None),
+                     ("paper, std 1 m", "paper", 1.0), ("robust (default)", "robust", None))
+
+
+def intensity_report(scans: dict) -> tuple[list[str], dict]:
+    """Intensity MAE of each method's new points on the held-out rings, every phase."""
+    lines = ["\nintensity of the new points against the held-out returns' (MAE in the scan's "
+             "units, matched share in brackets; the scan's own mean |intensity - median|)"]
+    out = {}
+    for name, (points, ring, every, inten) in scans.items():
+        if inten is None:
+            continue
+        inten = np.asarray(inten, np.float32)
+        spread = float(np.mean(np.abs(inten - np.median(inten))))
+        per = {label: [] for label, _, _ in INTENSITY_METHODS}
+        for phase in range(every):
+            keep = kept(points, ring, every, phase=phase)
+            k_pts, row, rows, held = hold_out(points, ring, every, phase=phase)
+            cols = native_cols(ring)
+            image = jax.jit(lambda p, r, i: ri.from_points(
+                p, ring=r, rows=rows, cols=cols, sorted_rings=True, intensity=i))(
+                k_pts, row, inten[keep])
+            run = jax.jit(lambda im, method, max_std: ri.upsample(
+                im, factor=every, max_std=max_std, method=method), static_argnums=(1, 2))
+            for label, method, max_std in INTENSITY_METHODS:
+                up = run(image, method, max_std)
+                pts, mask = ri.to_points(up)
+                per[label].append(score_intensity(pts, mask, up.intensity.reshape(-1), held,
+                                                  inten[~keep]))
+        out[name] = per
+        cells = "; ".join(f"{label} " + ", ".join(f"{s['mae']:.3g} ({s['coverage']:.2f})"
+                                                  for s in scores)
+                          for label, scores in per.items())
+        lines.append(f"{name} (spread {spread:.3g}), phases 0-{every - 1}: {cells}")
+    return lines, out
+
+
 def _fmt_table(name, res) -> str:
     lines = [f"\n{name}: keep every {res['factor']}th ring ({res['kept_rings']} rings), "
              f"x{res['factor']}, {res['cols']} columns, "
@@ -200,6 +241,8 @@ def main(argv=None) -> int:
                     help="range-image columns, comma-separated numbers or 'native' "
                          "(one column per firing, per scan)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--intensity", action="store_true",
+                    help="score the new points' intensity (replaces the tables)")
     ap.add_argument("--phases", action="store_true",
                     help="also score every choice of kept rings (1st, 2nd, ... of each n)")
     ap.add_argument("--curve", action="store_true",
@@ -209,11 +252,18 @@ def main(argv=None) -> int:
     bad = [c for c in args.cols.split(",") if c != "native" and not c.isdigit()]
     if bad:
         ap.error(f"--cols takes numbers or 'native', got {bad[0]!r}")
-    scans = load_scans(args.data)
+    scans = load_scans(args.data, intensity=args.intensity)
     if not scans:
         print(f"no scans found under {args.data}", file=sys.stderr)
         return 2
     results = {}
+    if args.intensity:
+        lines, results = intensity_report(scans)
+        print("\n".join(lines), flush=True)
+        if args.json:
+            from jaxfuse._atomic import write_json
+            write_json(args.json, results)
+        return 0
     if args.curve:
         for cols in args.cols.split(","):
             lines, results[cols] = curve_report(scans, cols)

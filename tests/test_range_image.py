@@ -704,3 +704,27 @@ def test_default_covers_more_than_paper_at_1m_with_a_lower_error(data_root, scan
                      for kw in ({}, {"method": "paper", "max_std": 1.0}))
     assert robust["coverage"] > paper["coverage"] + 0.015, (robust, paper)  # measured +0.026-0.028
     assert robust["mae"] < 0.8 * paper["mae"], (robust, paper)  # measured 0.60-0.64x
+
+
+@pytest.mark.parametrize("scan", ["KITTI HDL-64", "VLP-16"])
+def test_new_points_intensity_beats_the_nearer_rings_on_real_scans(data_root, scan):
+    """Held-out rings of a real scan (``benchmarks/range_eval.py --intensity``): the blended
+    intensity of robust's new points is nearer the held-out returns' than copying the
+    nearer ring's (KITTI phase 0: 0.095 against 0.104; VLP-16: 17.6 against 21.4), and far
+    nearer than a constant."""
+    scans = held_out_rings.load_scans(data_root, with_bag=False, intensity=True)
+    if scan not in scans:
+        pytest.skip(f"{scan} not in the shared data")
+    points, ring, every, inten = scans[scan]
+    keep = held_out_rings.kept(points, ring, every)
+    kept, row, rows, held = held_out_rings.hold_out(points, ring, every)
+    image = _from_points(kept, ring=row, rows=rows, cols=held_out_rings.native_cols(ring),
+                         intensity=inten[keep])
+    mae = {}
+    for method in ("robust", "nearest"):
+        up = _upsample(image, factor=every, method=method)
+        out, mask = ri.to_points(up)
+        mae[method] = held_out_rings.score_intensity(out, mask, up.intensity.reshape(-1), held,
+                                                     inten[~keep])["mae"]
+    spread = np.mean(np.abs(inten[~keep] - np.median(inten)))
+    assert mae["robust"] < 0.95 * mae["nearest"] and mae["robust"] < 0.85 * spread, mae
