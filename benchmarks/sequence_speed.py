@@ -57,6 +57,7 @@ sys.path.insert(0, str(REPO))  # run from a checkout without installing jaxfuse
 from reference.kitti_drive import raw_drive  # noqa: E402
 
 COMMANDS = {"upsample": ["--factor", "10"], "correct": []}
+FRAME_BYTES = 15_070_000  # an upsample frame of the shared scan: x y z, interpolated, intensity
 _SUMMARY = re.compile(r"(\w+): ([\d.]+) s for (\d+) frames.*; the main thread waiting for "
                       r"frames ([\d.]+) s, jax stage ([\d.]+) s, waiting for writers "
                       r"([\d.]+) s")
@@ -88,7 +89,7 @@ def reference_main(kind: str, data: Path, frames: int, out: Path) -> None:
                                baseline=calib.baseline)
         print(json.dumps({"seconds": time.perf_counter() - start}))
         return
-    blob = np.random.default_rng(0).integers(0, 255, int(11.07e6), np.uint8)
+    blob = np.random.default_rng(0).integers(0, 255, FRAME_BYTES, np.uint8)
     out.mkdir(parents=True, exist_ok=True)
     result = {"mb": frames * blob.nbytes / 1e6}
     for sync in (False, True):
@@ -310,12 +311,13 @@ def stages(drive: Path, work: Path) -> dict:
     run = sharded_map(upsample_kernel(rows=rows, cols=2048, factor=10, max_std=None,
                                       method="robust"), chunk_size=1, mesh=frame_mesh())
     batch = 8
-    p = pad_points([points] * batch, capacity=capacity)
-    r = pad_points([row] * batch, capacity=capacity)
+    p, r, i = (pad_points([a] * batch, capacity=capacity)
+               for a in (points, row, np.ascontiguousarray(velodyne[:, 3])))
 
-    def jax_upsample():
-        return [(o[t], m[t], s[t]) for o, m, s in run.steps(p.values, r.values, p.mask)
-                for t in range(len(o))]
+    def jax_upsample():  # as the CLI runs it, the reflectance carried
+        return [tuple(a[t] for a in step) for step in run.steps(p.values, r.values, p.mask,
+                                                                 i.values)
+                for t in range(len(step[0]))]
 
     start = time.perf_counter()
     results = jax_upsample()
@@ -474,8 +476,8 @@ def main(argv=None) -> int:
                 d = res["disk_fps"]
                 print(f"upsample: the disk beside it took {d['page_cache']['min']:.0f}-"
                       f"{d['page_cache']['max']:.0f} frames/s into the page cache, "
-                      f"{d['fsync']['min']:.0f}-{d['fsync']['max']:.0f} fsync'd (11.07 MB a "
-                      "frame)")
+                      f"{d['fsync']['min']:.0f}-{d['fsync']['max']:.0f} fsync'd "
+                      f"({FRAME_BYTES / 1e6:.2f} MB a frame)")
         for command in commands:
             mem = report.get(f"{command}_memory")
             if mem and len(mem) > 1:
