@@ -566,6 +566,20 @@ def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
     code, err = run_cli(capsys, "upsample", no_intensity, "--factor", 2, "--out", out)
     assert code == 0, err
     assert set(np.load(out)) == {"points", "interpolated"}
+    # KITTI's own layout, x y z intensity, for its detection toolchains
+    as_bin = tmp_path / "up.bin"
+    code, err = run_cli(capsys, "upsample", kitti_root / "velodyne" / "000000.bin",
+                        "--factor", 2, "--out", as_bin)
+    assert code == 0, err
+    scan = io.read_velodyne_bin(as_bin)
+    np.testing.assert_array_equal(scan[:, :3], z["points"])
+    np.testing.assert_array_equal(scan[:, 3], z["intensity"])
+    for bad, why in (((no_intensity, "--factor", 2), "has no intensity, which a KITTI .bin"),
+                     ((pcd, "--factor", 2, "--compress"), "a KITTI .bin cannot be compressed")):
+        as_bin.unlink(missing_ok=True)
+        code, err = run_cli(capsys, "upsample", *bad, "--out", as_bin)
+        assert code == 2 and why in err and len(err.strip().splitlines()) == 1, err
+        assert not as_bin.exists()
 
 
 def test_cli_upsample_bad_input(tmp_path, capsys):

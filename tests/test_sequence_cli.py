@@ -432,9 +432,10 @@ def test_cli_sequence_bad_chunk_size_is_one_line(capfd, tmp_path):
 def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_root, tmp_path,
                                                        single_scan_upsampled):
     """A raw drive whose images cannot be decoded (upsampling reads only the scans) to
-    npz (stored, not deflated, by default), npz --compress (deflated) and --format pcd
-    (binary PCD, --compress: binary_compressed): every frame holds the single-scan
-    command's points, and the last line says where the main thread's time went."""
+    npz (stored, not deflated, by default), npz --compress (deflated), --format pcd
+    (binary PCD, --compress: binary_compressed) and --format bin (KITTI velodyne): every
+    frame holds the single-scan command's points and intensity, and the last line says
+    where the main thread's time went."""
     import zipfile
 
     from jaxfuse.io import read_pcd
@@ -445,7 +446,7 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
         image.write_bytes(b"not a png")
     ref = single_scan_upsampled
     runs = {"npz": [], "deflated": ["--compress"], "pcd": ["--format", "pcd"],
-            "pcd_lzf": ["--format", "pcd", "--compress"]}
+            "pcd_lzf": ["--format", "pcd", "--compress"], "bin": ["--format", "bin"]}
     for name, extra in runs.items():
         code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / name, *UPSAMPLE,
                             "--batch-size", "1", *extra)
@@ -473,6 +474,14 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
             np.testing.assert_array_equal(cloud.fields["interpolated"],
                                           ref["interpolated"].astype(np.uint8))
             np.testing.assert_array_equal(cloud.intensity, ref["intensity"])
+    from jaxfuse.io import read_velodyne_bin
+
+    files = sorted((tmp_path / "bin").glob("*.bin"))
+    assert [f.name for f in files] == ["0000000000.bin", "0000000001.bin"]
+    for path in files:
+        scan = read_velodyne_bin(path)
+        np.testing.assert_array_equal(scan[:, :3], ref["points"], err_msg=path.name)
+        np.testing.assert_array_equal(scan[:, 3], ref["intensity"])
     code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / "pcd", *UPSAMPLE,
                         "--resume")  # npz asked for a folder of PCDs: refused
     assert code == 2 and "differs in: output" in err, err[-2000:]

@@ -1,5 +1,6 @@
 """Whole sequences: padding ragged frames, chunked vmap, device sharding, pipelining,
-and resumable output folders written by a pool of writer threads (``.npz`` or PCD).
+and resumable output folders written by a pool of writer threads (``.npz``, PCD or a
+KITTI velodyne ``.bin``).
 
 Kernels in jaxfuse take one frame; this module runs them over many::
 
@@ -21,6 +22,7 @@ from ._padding import pad_points as pad_points
 from ._pipeline import FrameError as FrameError
 from ._pipeline import pipeline as pipeline
 from ._pipeline import prefetch as prefetch
+from ._output import BinOutput as BinOutput
 from ._output import NpzOutput as NpzOutput
 from ._output import PcdOutput as PcdOutput
 from ._output import output_format as output_format

@@ -1,5 +1,6 @@
-"""File formats of a run folder's per-frame results: ``.npz`` (any arrays) or binary
-PCD (a point cloud: ``points`` plus per-point fields)."""
+"""File formats of a run folder's per-frame results: ``.npz`` (any arrays), binary PCD
+(a point cloud: ``points`` plus per-point fields) or a KITTI velodyne ``.bin`` (points and
+intensity)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NpzOutput", "PcdOutput", "output_format"]
+__all__ = ["BinOutput", "NpzOutput", "PcdOutput", "output_format"]
 
 
 @dataclass(frozen=True)
@@ -60,11 +61,48 @@ class PcdOutput:
                 **{n: a for n, a in cloud.fields.items() if n not in ("x", "y", "z")}}
 
 
-_FORMATS = {"npz": NpzOutput, "pcd": PcdOutput}
+@dataclass(frozen=True)
+class BinOutput:
+    """One KITTI velodyne ``.bin`` per frame: float32 x y z intensity, row by row, as
+    KITTI's ``velodyne/`` folders hold and 3D-detection toolchains read them. Needs the
+    result's ``points`` ``(N, 3)`` and ``intensity`` ``(N,)``; its other arrays (such as
+    ``interpolated``) have no place in the format and are not stored. Not compressed."""
+
+    compress: bool = False
+    suffix = ".bin"
+
+    def __post_init__(self):
+        if self.compress:
+            raise ValueError("a KITTI .bin cannot be compressed; drop --compress or choose "
+                             "npz or pcd")
+
+    def describe(self) -> dict:
+        return {"format": "bin"}
+
+    def write(self, path, arrays: dict) -> None:
+        from .._atomic import atomic_path
+
+        missing = [n for n in ("points", "intensity") if n not in arrays]
+        if missing:
+            raise ValueError(f"a KITTI .bin output needs {' and '.join(missing)} (x y z "
+                             "intensity); choose npz or pcd for a scan without intensity")
+        rows = np.concatenate([np.asarray(arrays["points"], np.float32),
+                               np.asarray(arrays["intensity"], np.float32)[:, None]], axis=1)
+        with atomic_path(path, suffix=".bin") as tmp:
+            rows.tofile(tmp)
+
+    def read(self, path) -> dict:
+        from ..io import read_velodyne_bin
+
+        scan = read_velodyne_bin(path)
+        return {"points": scan[:, :3], "intensity": scan[:, 3]}
+
+
+_FORMATS = {"npz": NpzOutput, "pcd": PcdOutput, "bin": BinOutput}
 
 
 def output_format(name: str = "npz", *, compress: bool = False):
-    """The output format called ``name`` (``"npz"`` or ``"pcd"``)."""
+    """The output format called ``name`` (``"npz"``, ``"pcd"`` or ``"bin"``)."""
     if name not in _FORMATS:
         raise ValueError(f"unknown output format {name!r}; choose one of {', '.join(_FORMATS)}")
     return _FORMATS[name](compress=compress)

@@ -57,10 +57,12 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
                        help="continue an interrupted run in the same output folder, "
                             "skipping finished frames")
     if len(formats) > 1:
+        kinds = {"npz": "npz (every array)", "pcd": "pcd (binary PCD: x y z and the other "
+                 "arrays as fields, for PCL, Open3D and ROS tools)", "bin": "bin (KITTI "
+                 "velodyne: float32 x y z intensity, for KITTI's 3D-detection toolchains)"}
         group.add_argument("--format", choices=tuple(formats), default=formats[0],
-                           help="one file per frame: npz (every array), or pcd (binary PCD: "
-                                "x y z and the other arrays as fields, for PCL, Open3D and "
-                                f"ROS tools); default {formats[0]}")
+                           help=f"one file per frame: {', '.join(kinds[f] for f in formats)}; "
+                                f"default {formats[0]}")
 
 
 def request_devices(count: int | None) -> None:

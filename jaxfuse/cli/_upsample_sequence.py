@@ -20,7 +20,8 @@ import numpy as np
 
 from . import _sequence
 
-__all__ = ["finish_frame", "rows_where", "run_upsample_sequence", "upsample_kernel"]
+__all__ = ["check_intensity", "finish_frame", "rows_where", "run_upsample_sequence",
+           "upsample_kernel"]
 
 
 def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
@@ -48,6 +49,13 @@ def finish_frame(result) -> dict:
     if intensity:
         stored["intensity"] = intensity[0][mask]
     return stored
+
+
+def check_intensity(output, intensity, source: str) -> None:
+    """A KITTI ``.bin`` output needs the scan's intensity: refuse before computing."""
+    if output.suffix == ".bin" and intensity is None:
+        raise ValueError(f"{source} has no intensity, which a KITTI .bin output needs "
+                         "(x y z intensity); write .npz or .pcd")
 
 
 def rows_where(values, mask):
@@ -105,6 +113,7 @@ def run_upsample_sequence(args) -> int:
         raise ValueError("the input holds no frames")
     first, first_points, rows, first_intensity = _first_usable(scans, args.cols)
     with_intensity = first_intensity is not None  # kept when the first usable frame has one
+    check_intensity(_sequence.output_for(args), first_intensity, f"frame {first}")
     # one capacity for the whole run: the first usable scan's size with 25 % headroom
     capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)

@@ -10,7 +10,7 @@ import numpy as np
 from . import CLIError
 from ._sequence import add_compress_argument, add_sequence_arguments
 
-_SUFFIXES = (".npz", ".pcd")
+_SUFFIXES = (".npz", ".pcd", ".bin")
 
 
 def add_arguments(parser) -> None:
@@ -24,9 +24,10 @@ def add_arguments(parser) -> None:
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,
                         help="OUT.npz (points (M, 3) float32, interpolated (M,) bool, and "
-                             "intensity (M,) float32 where the scan has one) or OUT.pcd (x y "
-                             "z + interpolated [+ intensity] fields); with a folder input, a "
-                             "folder of FRAME.npz (or FRAME.pcd with --format pcd)")
+                             "intensity (M,) float32 where the scan has one), OUT.pcd (x y z "
+                             "+ interpolated [+ intensity] fields) or OUT.bin (KITTI "
+                             "velodyne: x y z intensity); with a folder input, a folder of "
+                             "FRAME.npz (or FRAME.pcd / FRAME.bin with --format)")
     add_compress_argument(parser)
     parser.add_argument("--method", choices=("robust", "paper"), default="robust",
                         help="robust (default): planar-exact, edge-aware; paper: the "
@@ -39,7 +40,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--metadata", type=Path, default=None, metavar="JSON",
                         help="Ouster .pcap input: the sensor's metadata JSON (default: "
                              "SCAN.json beside SCAN.pcap)")
-    add_sequence_arguments(parser, bags="scan", formats=("npz", "pcd"))  # --resume, ...
+    add_sequence_arguments(parser, bags="scan", formats=("npz", "pcd", "bin"))  # --resume, ...
 
 
 def run(args) -> int:
@@ -58,24 +59,24 @@ def run(args) -> int:
     import jax
 
     import jaxfuse.range_image as ri
+    from jaxfuse.batch import output_format
+
+    from ._upsample_sequence import check_intensity, finish_frame, upsample_kernel
 
     out_suffix = args.out.suffix.lower()
     if out_suffix not in _SUFFIXES:
-        raise CLIError(f"--out must end in .npz or .pcd, got {args.out.name!r}")
+        raise CLIError(f"--out must end in .npz, .pcd or .bin, got {args.out.name!r}")
+    output = output_format(out_suffix[1:], compress=args.compress)
     points, ring, intensity = io.read_scan(args.input, metadata=args.metadata,
                                            return_intensity=True)
     row, rows = ri.sort_rings(points, ring)
     ri.check_scan(points, row, cols=args.cols, source=str(args.input))
-
-    from ._upsample_sequence import finish_frame, upsample_kernel
-
+    check_intensity(output, intensity, str(args.input))
     densify = jax.jit(upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
                                       max_std=args.max_std, method=args.method))
     valid = np.ones(len(points), bool)
     stored = finish_frame([np.asarray(a) for a in densify(points, row, valid, intensity)])
-    from jaxfuse.batch import output_format
-
-    output_format(out_suffix[1:], compress=args.compress).write(args.out, stored)
+    output.write(args.out, stored)
     pts, interpolated = stored["points"], stored["interpolated"]
     print(f"{args.input.name}: {len(points)} points, {rows} rings -> {len(pts)} points "
           f"({int(interpolated.sum())} interpolated, x{args.factor}, {args.method}) "
