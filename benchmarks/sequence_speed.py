@@ -57,7 +57,8 @@ sys.path.insert(0, str(REPO))  # run from a checkout without installing jaxfuse
 from reference.kitti_drive import raw_drive  # noqa: E402
 
 COMMANDS = {"upsample": ["--factor", "10"], "correct": []}
-FRAME_BYTES = 15_070_000  # an upsample frame of the shared scan: x y z, interpolated, intensity
+FRAME_BYTES = 16_840_000  # an upsample frame of the shared scan: x y z, interpolated, ring,
+#                           intensity
 _SUMMARY = re.compile(r"(\w+): ([\d.]+) s for (\d+) frames.*; the main thread waiting for "
                       r"frames ([\d.]+) s, jax stage ([\d.]+) s, waiting for writers "
                       r"([\d.]+) s")
@@ -322,7 +323,7 @@ def stages(drive: Path, work: Path) -> dict:
     start = time.perf_counter()
     results = jax_upsample()
     compile_s = time.perf_counter() - start
-    stored = finish_frame(results[0])
+    stored = finish_frame(results[0], cols=2048)
     frame_bytes = sum(a.nbytes for a in stored.values())
     folder = work / "stage_writes"
     folder.mkdir()
@@ -338,7 +339,7 @@ def stages(drive: Path, work: Path) -> dict:
             lambda: ri.check_scan(points, ri.sort_rings(points, rings)[0], cols=2048)),
         "pad to capacity": _median_ms(lambda: pad_points([points], capacity=capacity)),
         "JAX stage (range image + x10, per frame of 8)": _median_ms(jax_upsample, 7) / batch,
-        "drop empty pixels": _median_ms(lambda: finish_frame(results[0])),
+        "drop empty pixels": _median_ms(lambda: finish_frame(results[0], cols=2048)),
         "write npz": _median_ms(write(NpzOutput()), 9),
         "write pcd": _median_ms(write(PcdOutput()), 9),
         "write npz --compress": _median_ms(write(NpzOutput(compress=True)), 3, 1),

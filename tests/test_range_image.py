@@ -550,6 +550,10 @@ def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
                                   [by_point[tuple(p)] for p in z["points"][measured]])
     assert z["intensity"].dtype == np.float32 and 0 <= z["intensity"].min() <= 1
     assert z["intensity"].max() <= scan[:, 3].max()
+    # each point's row of the x2 image: rings on even rows, new points on odd ones
+    assert z["ring"].dtype == np.uint16 and (np.diff(z["ring"].astype(int)) >= 0).all()
+    assert (z["ring"][measured] % 2 == 0).all() and (z["ring"][~measured] % 2 == 1).all()
+    assert z["ring"].max() == 2 * (64 - 1)
     pcd = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
     out2 = tmp_path / "up.pcd"
     code, err = run_cli(capsys, "upsample", pcd, "--factor", 3, "--method", "paper",
@@ -559,13 +563,17 @@ def test_cli_upsample_kitti_and_pcd(kitti_root, data_root, tmp_path, capsys):
     cloud = read_pcd(out2)
     assert "interpolated" in cloud.fields and len(cloud) > 14831 * 0.5
     assert 0 < np.median(cloud.intensity) < 255
+    # the output's rows are its rings: it can be upsampled again
+    code, err = run_cli(capsys, "upsample", out2, "--factor", 2, "--out", tmp_path / "again.npz")
+    assert code == 0, err
+    assert np.load(tmp_path / "again.npz")["ring"].max() == 2 * cloud.ring.max()
     # a cloud without intensity gives none
     no_intensity = tmp_path / "xyz_ring.pcd"
     src = read_pcd(pcd)
     io.write_pcd(no_intensity, src.points, fields={"ring": src.ring.astype(np.uint16)})
     code, err = run_cli(capsys, "upsample", no_intensity, "--factor", 2, "--out", out)
     assert code == 0, err
-    assert set(np.load(out)) == {"points", "interpolated"}
+    assert set(np.load(out)) == {"points", "interpolated", "ring"}
     # KITTI's own layout, x y z intensity, for its detection toolchains
     as_bin = tmp_path / "up.bin"
     code, err = run_cli(capsys, "upsample", kitti_root / "velodyne" / "000000.bin",

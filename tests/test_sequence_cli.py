@@ -460,6 +460,7 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
             np.testing.assert_array_equal(arrays["points"], ref["points"], err_msg=key)
             np.testing.assert_array_equal(arrays["interpolated"], ref["interpolated"])
             np.testing.assert_array_equal(arrays["intensity"], ref["intensity"])
+            np.testing.assert_array_equal(arrays["ring"], ref["ring"])
         with zipfile.ZipFile(tmp_path / name / "0000000001.npz") as archive:
             kinds = {info.compress_type for info in archive.infolist()}
         assert kinds == {zipfile.ZIP_STORED if name == "npz" else zipfile.ZIP_DEFLATED}
@@ -474,6 +475,7 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
             np.testing.assert_array_equal(cloud.fields["interpolated"],
                                           ref["interpolated"].astype(np.uint8))
             np.testing.assert_array_equal(cloud.intensity, ref["intensity"])
+            np.testing.assert_array_equal(cloud.ring, ref["ring"])
     from jaxfuse.io import read_velodyne_bin
 
     files = sorted((tmp_path / "bin").glob("*.bin"))

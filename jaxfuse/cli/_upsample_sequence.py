@@ -1,7 +1,7 @@
 """``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive, ROS bag or
 packet capture (Velodyne, Ouster) in, one ``<frame>.npz`` per frame out (``points (M, 3)``
-float32, ``interpolated (M,)`` bool and, where the scans have one, ``intensity (M,)``
-float32, as the single-scan command writes; or a binary ``<frame>.pcd`` with ``--format
+float32, ``interpolated (M,)`` bool, ``ring (M,)`` uint16 and, where the scans have one,
+``intensity (M,)`` float32, as the single-scan command writes; or a binary ``<frame>.pcd`` with ``--format
 pcd``), batched over devices and resumable. Called by
 :mod:`jaxfuse.cli.upsample` when the input is a folder, a bag or a capture.
 
@@ -13,6 +13,7 @@ and writing in the ``--writers`` threads.
 
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 
@@ -42,10 +43,12 @@ def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
     return kernel
 
 
-def finish_frame(result) -> dict:
-    """What is stored of one frame (in a writer thread): the pixels that hold a point."""
+def finish_frame(result, *, cols: int) -> dict:
+    """What is stored of one frame (in a writer thread): the pixels that hold a point,
+    with the row of the upsampled image each lies in (``ring``, 0 = the top row)."""
     out, mask, measured, *intensity = result
-    stored = {"points": rows_where(out, mask), "interpolated": ~measured[mask]}
+    ring = (np.flatnonzero(mask) // cols).astype(np.uint16)
+    stored = {"points": rows_where(out, mask), "interpolated": ~measured[mask], "ring": ring}
     if intensity:
         stored["intensity"] = intensity[0][mask]
     return stored
@@ -86,18 +89,10 @@ def _first_usable(scans, cols):
                      f"{first_error})")
 
 
-def run_upsample_sequence(args) -> int:
-    """Upsample every scan of ``args.input`` (folder or bag) into the folder ``args.out``;
-    uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``, ``args.topic``,
-    ``args.metadata`` and the
-    sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
-    _sequence.request_devices(args.devices)
-    import jax
-
-    import jaxfuse.range_image as ri
-
+def _open_scans(args):
+    """``args.input``'s scans with their intensity; its report printed. Refuses a file
+    ``--out`` and an input without frames."""
     from .. import io
-    from ..batch import choose_capacity, pad_points, sharded_map
 
     if args.out.suffix:
         # a folder that holds no scans is the error to name first (a bag would be decoded)
@@ -108,9 +103,25 @@ def run_upsample_sequence(args) -> int:
                           return_intensity=True)
     for line in scans.report:
         print(f"jaxfuse upsample: {line}", file=sys.stderr)
-    keys = scans.keys
-    if not keys:
+    if not scans.keys:
         raise ValueError("the input holds no frames")
+    return scans
+
+
+def run_upsample_sequence(args) -> int:
+    """Upsample every scan of ``args.input`` (folder or bag) into the folder ``args.out``;
+    uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``, ``args.topic``,
+    ``args.metadata`` and the
+    sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
+    _sequence.request_devices(args.devices)
+    import jax
+
+    import jaxfuse.range_image as ri
+
+    from ..batch import choose_capacity, pad_points, sharded_map
+
+    scans = _open_scans(args)
+    keys = scans.keys
     first, first_points, rows, first_intensity = _first_usable(scans, args.cols)
     with_intensity = first_intensity is not None  # kept when the first usable frame has one
     check_intensity(_sequence.output_for(args), first_intensity, f"frame {first}")
@@ -148,6 +159,7 @@ def run_upsample_sequence(args) -> int:
               "metadata": None if args.metadata is None else str(Path(args.metadata).resolve())}
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
+    finish = functools.partial(finish_frame, cols=args.cols)
     return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
-                                consume=consume, finish=finish_frame, label="upsample",
+                                consume=consume, finish=finish, label="upsample",
                                 left_out=scans.left_out)

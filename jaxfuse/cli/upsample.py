@@ -23,11 +23,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,
-                        help="OUT.npz (points (M, 3) float32, interpolated (M,) bool, and "
-                             "intensity (M,) float32 where the scan has one), OUT.pcd (x y z "
-                             "+ interpolated [+ intensity] fields) or OUT.bin (KITTI "
-                             "velodyne: x y z intensity); with a folder input, a folder of "
-                             "FRAME.npz (or FRAME.pcd / FRAME.bin with --format)")
+                        help="OUT.npz (points (M, 3) float32, interpolated (M,) bool, ring "
+                             "(M,) uint16: the row, and intensity (M,) float32 where the "
+                             "scan has one), OUT.pcd (x y z + those fields) or OUT.bin "
+                             "(KITTI velodyne: x y z intensity); with a folder input, a "
+                             "folder of FRAME.npz (or FRAME.pcd / FRAME.bin with --format)")
     add_compress_argument(parser)
     parser.add_argument("--method", choices=("robust", "paper"), default="robust",
                         help="robust (default): planar-exact, edge-aware; paper: the "
@@ -75,7 +75,8 @@ def run(args) -> int:
     densify = jax.jit(upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
                                       max_std=args.max_std, method=args.method))
     valid = np.ones(len(points), bool)
-    stored = finish_frame([np.asarray(a) for a in densify(points, row, valid, intensity)])
+    stored = finish_frame([np.asarray(a) for a in densify(points, row, valid, intensity)],
+                          cols=args.cols)
     output.write(args.out, stored)
     pts, interpolated = stored["points"], stored["interpolated"]
     print(f"{args.input.name}: {len(points)} points, {rows} rings -> {len(pts)} points "
