@@ -143,12 +143,20 @@ def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsy
                      "--overlay", tmp_path / "o.png")
     assert code == 0, err
     cloud = read_pcd(tmp_path / "c.pcd")
-    assert len(cloud) > 5000 and {"r", "g", "b"} <= set(cloud.fields)
+    assert len(cloud) > 5000 and {"r", "g", "b", "intensity"} <= set(cloud.fields)
+    source = read_pcd(folder / "calib.pcd")  # each coloured return keeps its intensity
+    by_point = dict(zip(map(tuple, source.points), source.intensity))
+    np.testing.assert_array_equal(cloud.intensity, [by_point[tuple(p)] for p in cloud.points])
     overlay = cv2.imread(str(tmp_path / "o.png"))
     assert overlay.shape == (1200, 1920, 3)
     code, err = run_cli(capsys, "colorize", kitti_root, "--factor", 2, "--out", tmp_path / "k.ply")
     assert code == 0, err
-    assert (tmp_path / "k.ply").read_bytes().startswith(b"ply")
+    blob = (tmp_path / "k.ply").read_bytes()
+    header, body = blob.split(b"end_header\n")
+    assert header.startswith(b"ply") and b"property float intensity" in header
+    vertices = np.frombuffer(body, [("xyz", "<f4", 3), ("rgb", "u1", 3), ("i", "<f4")])
+    assert f"element vertex {len(vertices)}".encode() in header
+    assert 0 <= vertices["i"].min() and 0.1 < np.median(vertices["i"]) < 0.9  # reflectance
 
 
 def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):

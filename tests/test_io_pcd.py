@@ -109,6 +109,14 @@ def test_write_ply_binary_little_endian(tmp_path):
     np.testing.assert_array_equal(np.c_[rec["r"], rec["g"], rec["b"]], colors)
     write_ply(path, xyz)
     assert len(path.read_bytes().split(b"end_header\n", 1)[1]) == 12 * len(xyz)
+    inten = np.linspace(0, 1, len(xyz), dtype=np.float32)
+    write_ply(path, xyz, colors, intensity=inten)
+    head, body = path.read_bytes().split(b"end_header\n", 1)
+    assert head.endswith(b"property uchar blue\nproperty float intensity\n")
+    rec = np.frombuffer(body, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3), ("i", "<f4")])
+    np.testing.assert_array_equal(rec["i"], inten)
+    with pytest.raises(ValueError, match="intensity"):
+        write_ply(path, xyz, intensity=inten[:-1])
     with pytest.raises(ValueError, match="colors"):
         write_ply(path, xyz, colors[:3])
 

@@ -16,7 +16,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frame", default=None,
                         help="KITTI frame id (default: the folder's first complete frame)")
     parser.add_argument("--out", type=Path, required=True,
-                        help="coloured cloud: .ply (binary, RGB) or .pcd (x y z r g b)")
+                        help="coloured cloud: .ply (binary, RGB) or .pcd (x y z r g b), with "
+                             "the scan's intensity where it has one")
     parser.add_argument("--overlay", type=Path, default=None,
                         help="PNG of the coloured points on the image, coloured by depth")
     parser.add_argument("--factor", type=int, default=1,
@@ -35,13 +36,11 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import jax
 
-    import jaxfuse.range_image as ri
     from jaxfuse._atomic import write_png
     from jaxfuse._checks import check_metres
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import (KittiFolder, lidar_camera_layout, load_lidar_camera, write_pcd,
-                            write_ply)
+    from jaxfuse.io import KittiFolder, lidar_camera_layout, load_lidar_camera
 
     suffix = args.out.suffix.lower()
     if suffix not in (".ply", ".pcd"):
@@ -66,14 +65,9 @@ def run(args) -> int:
     check_metres(points, str(args.source))
     h, w = image.shape[:2]
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
-    valid = np.ones(len(points), bool)
+    valid, intensity = np.ones(len(points), bool), frame.intensity
     if args.factor > 1:
-        row, rows = ri.sort_rings(points, ring)
-        ri.check_scan(points, row, cols=args.cols, source=str(args.source))
-        dense = jax.jit(lambda p, r: ri.to_points(ri.upsample(
-            ri.from_points(p, ring=r, rows=rows, cols=args.cols, sorted_rings=True),
-            factor=args.factor, max_std=args.max_std, method=args.method)))
-        points, valid = (np.asarray(a) for a in dense(points, row))
+        points, valid, intensity = _densified(args, points, ring, intensity)
     colors = jax.jit(lambda p, m: colorize(p, image, T, camera, method=args.method, dist=dist,
                                            valid=m, radius=args.radius))(points, valid)
     mask = np.asarray(colors.mask)
@@ -83,12 +77,41 @@ def run(args) -> int:
                        "scan and the extrinsic")
     pts = points[mask]
     rgb = np.clip(np.round(np.asarray(colors.rgb)[mask]), 0, 255).astype(np.uint8)
-    if suffix == ".ply":
-        write_ply(args.out, pts, rgb)
-    else:
-        write_pcd(args.out, pts, fields={"r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2]})
+    _write_cloud(args.out, pts, rgb, None if intensity is None else intensity[mask])
     if args.overlay is not None:
         write_png(args.overlay, render_overlay(image, colors.uv, colors.depth, mask))
     print(f"{frame.source}: coloured {len(pts)} of {int(valid.sum())} points -> {args.out}"
           + (f", overlay {args.overlay}" if args.overlay else ""))
     return 0
+
+
+def _densified(args, points, ring, intensity):
+    """The scan upsampled x ``args.factor``: every pixel's point, the mask of those that
+    hold one, and their intensity (None without one)."""
+    import jax
+
+    import jaxfuse.range_image as ri
+
+    from ._upsample_sequence import upsample_kernel
+
+    row, rows = ri.sort_rings(points, ring)
+    ri.check_scan(points, row, cols=args.cols, source=str(args.source))
+    kernel = jax.jit(upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
+                                     max_std=args.max_std, method=args.method))
+    valid = np.ones(len(points), bool)
+    out, mask, _, *dense = (np.asarray(a) for a in kernel(points, row, valid, intensity))
+    return out, mask, dense[0] if dense else None
+
+
+def _write_cloud(path, points, rgb, intensity) -> None:
+    """``.ply`` or ``.pcd`` by the suffix: x y z, r g b and, if given, the intensity."""
+    from jaxfuse.io import write_pcd, write_ply
+
+    intensity = None if intensity is None else np.asarray(intensity, np.float32)
+    if path.suffix.lower() == ".ply":
+        write_ply(path, points, rgb, intensity=intensity)
+        return
+    fields = {"r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2]}
+    if intensity is not None:
+        fields["intensity"] = intensity
+    write_pcd(path, points, fields=fields)

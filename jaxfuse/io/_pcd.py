@@ -277,13 +277,15 @@ def _compressed_body(columns: dict) -> bytes:
     return struct.pack("<II", len(packed), len(raw)) + packed
 
 
-def write_ply(path, points, colors=None) -> None:
+def write_ply(path, points, colors=None, *, intensity=None) -> None:
     """Write a binary little-endian PLY atomically.
 
     Args:
         path: output file.
         points: ``(N, 3)`` x, y, z, stored as float32.
         colors: optional ``(N, 3)`` uint8 RGB (floats in [0, 1] are scaled by 255).
+        intensity: optional ``(N,)``, stored as a float ``intensity`` property (a scalar
+            field in CloudCompare; Open3D skips it).
     """
     points = np.asarray(points)
     check_shape(points, (None, 3), "points")
@@ -298,12 +300,19 @@ def write_ply(path, points, colors=None) -> None:
         colors = colors.astype(np.uint8)
         entries += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
         props += "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+    if intensity is not None:
+        intensity = np.asarray(intensity)
+        check_shape(intensity, (len(points),), "intensity")
+        entries.append(("intensity", "<f4"))
+        props += "property float intensity\n"
     records = np.empty(len(points), dtype=entries)
     for i, axis in enumerate("xyz"):
         records[axis] = points[:, i]
     if colors is not None:
         for i, channel in enumerate(("red", "green", "blue")):
             records[channel] = colors[:, i]
+    if intensity is not None:
+        records["intensity"] = intensity
     header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
               f"{props}end_header\n")
     with atomic_path(path) as tmp:
