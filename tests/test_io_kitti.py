@@ -117,6 +117,11 @@ def test_recover_rings_refuses_what_is_not_in_laser_order(frame):
     upside_down = np.concatenate([frame.velodyne[frame.rings == r] for r in range(63, -1, -1)])
     with pytest.raises(ValueError, match="lies above"):
         recover_rings(upside_down)
+    # thinned to every 200th point, in order: lasers with returns on one side merge; the
+    # message names thinning, not only a wrong order
+    with pytest.raises(ValueError, match="lies above.*a thinned scan") as e:
+        recover_rings(frame.velodyne[::200])
+    _one_line(e)
 
 
 def test_cropped_frame_rings_equal_the_full_scan(frame):

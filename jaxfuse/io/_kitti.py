@@ -207,7 +207,8 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
         raise ValueError(f"ring {k + 1} lies above ring {k} (median elevation "
                          f"{np.degrees(median[k + 1]):.2f} against {np.degrees(median[k]):.2f} "
                          "deg): the points are not in KITTI's laser-by-laser order, top laser "
-                         "first; give a cloud with a ring field")
+                         "first, or too few are left (a thinned scan) for that order to part "
+                         "the lasers; give a cloud with a ring field")
     lengths = np.diff(np.concatenate([[0], bounds, [len(points)]]))
     return np.repeat(np.arange(n, dtype=np.int32), lengths)
 
