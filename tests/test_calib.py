@@ -782,6 +782,32 @@ class TestCli:
         # the given calibration on this frame (benchmarks/calib_eval.md)
         assert rot < 0.2 and trans < 7.0, (rot, trans)
 
+    def test_cli_refines_a_raw_drive(self, data_root, kitti_root, tmp_path, capsys):
+        """A KITTI raw drive (as recorded: calibration in its date folder) is refined like
+        an object folder, and the answer is written as the drive's own
+        calib_velo_to_cam.txt, R and T replaced."""
+        from jaxfuse.cli import main
+        from jaxfuse.io import read_kitti_raw_calib, write_kitti_raw_calib
+        from reference.kitti_drive import raw_drive
+
+        drive = raw_drive(data_root, tmp_path, 1)
+        date = drive.parent
+        cam, velo = date / "calib_cam_to_cam.txt", date / "calib_velo_to_cam.txt"
+        T_ref = read_kitti_raw_calib(cam, velo).T_cam_velo(2)
+        start = tmp_path / "start.txt"
+        write_kitti_raw_calib(start, _perturb(T_ref, 1.0, 5.0, 0), cam, velo)
+        velo.unlink()
+        start.rename(velo)
+        out = tmp_path / "out" / "calib_velo_to_cam.txt"
+        assert main(["calibrate", str(drive), "--frame", "0", "--out", str(out)]) == 0
+        assert "objective stereo+edges" in capsys.readouterr().out
+        src, new = velo.read_text().splitlines(), out.read_text().splitlines()
+        assert [a == b for a, b in zip(src, new)] == [not a.startswith(("R:", "T:")) for a in src]
+        rot, trans = _errors(read_kitti_raw_calib(cam, out).T_cam_velo(2), T_ref)
+        assert rot < 0.2 and trans < 7.0, (rot, trans)  # as the object folder's frame
+        assert main(["calibrate", str(drive), "--frame", "3", "--out", str(out)]) == 2
+        assert "no frame 0000000003" in capsys.readouterr().err
+
     def test_cli_refines_opencalib_folder(self, data_root, tmp_path, capsys):
         """Mutual information from the given calibration: it barely moves (the start is as
         good as its answer) and its forward axis is flat (the MI Hessian's sigma is inf

@@ -136,3 +136,39 @@ def test_raw_calib_missing_key(tmp_path, raw_calib_dir):
     velo.write_text("R: 1 0 0 0 1 0 0 0 1\n")
     with pytest.raises(ValueError, match="calib_velo_to_cam.txt: missing required key 'T'"):
         read_kitti_raw_calib(raw_calib_dir / "calib_cam_to_cam.txt", velo)
+
+
+def test_write_raw_calib_round_trips_and_copies_the_rest(tmp_path, raw_calib_dir):
+    from jaxfuse.io import write_kitti_raw_calib
+
+    cam, velo = raw_calib_dir / "calib_cam_to_cam.txt", raw_calib_dir / "calib_velo_to_cam.txt"
+    T = read_kitti_raw_calib(cam, velo).T_cam_velo(2)
+    moved = T.copy()
+    moved[:3, 3] += [0.03, -0.02, 0.05]
+    c, s = np.cos(0.01), np.sin(0.01)
+    moved[:3, :3] = moved[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    out = tmp_path / "calib_velo_to_cam.txt"
+    write_kitti_raw_calib(out, moved, cam, velo)
+    np.testing.assert_allclose(read_kitti_raw_calib(cam, out).T_cam_velo(2), moved, atol=1e-9)
+    src, new = velo.read_text().splitlines(), out.read_text().splitlines()
+    assert len(src) == len(new)
+    assert [a == b for a, b in zip(src, new)] == [not a.startswith(("R:", "T:")) for a in src]
+    with pytest.raises(ValueError, match="would overwrite"):
+        write_kitti_raw_calib(velo, moved, cam, velo)
+    with pytest.raises(ValueError, match="finite"):
+        write_kitti_raw_calib(out, np.full((4, 4), np.nan), cam, velo)
+
+
+def test_kitti_frame_of_a_raw_drive(tmp_path, data_root, kitti_root):
+    """`io.kitti_frame` reads a raw drive's frame by its id (any zero padding) as it reads
+    an object folder's; a missing id is named with the drive's range."""
+    from jaxfuse.io import kitti_frame
+    from reference.kitti_drive import raw_drive
+
+    drive = raw_drive(data_root, tmp_path, 2)
+    raw, obj = kitti_frame(drive, 1), kitti_frame(kitti_root, "0")
+    assert raw.frame_id == "0000000001" and kitti_frame(drive, "0000000001").frame_id == raw.frame_id
+    np.testing.assert_array_equal(raw.velodyne, obj.velodyne)
+    np.testing.assert_allclose(raw.calib.T_cam_velo(2), obj.calib.T_cam_velo(2), atol=1e-12)
+    with pytest.raises(ValueError, match="no frame 0000000005 .* 0000000000 to 0000000001"):
+        kitti_frame(drive, 5)

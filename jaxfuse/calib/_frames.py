@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from ..geometry import PinholeCamera
-from ..io import load_kitti_frame, load_opencalib, ring_nearest
+from ..io import kitti_frame, load_opencalib, ring_nearest
 from ..range_image import laser_ids
 from ..stereo import compute_disparity
 from ._pipeline import CalibFrame
@@ -18,7 +18,8 @@ __all__ = ["from_kitti", "from_kitti_frames", "from_opencalib"]
 
 def from_kitti(root, frame_id, *, stereo: bool | None = None,
                scan_elevation: float | None = None):
-    """One KITTI object-layout frame as ``(CalibFrame, camera, T_cam_velo, frame)``.
+    """One KITTI frame (object folder or raw drive) as ``(CalibFrame, camera, T_cam_velo,
+    frame)``.
 
     The camera is the left colour camera (rectified, pinhole); the extrinsic is
     velodyne -> rectified left camera (``KittiCalib.T_cam_velo(2)``). ``stereo=None``
@@ -26,7 +27,7 @@ def from_kitti(root, frame_id, *, stereo: bool | None = None,
     ``scan_elevation`` (degrees): keep only the ring nearest it, a stand-in for a
     planar 2D lidar at the velodyne (as ``jaxfuse correct`` takes its scan).
     """
-    frame = load_kitti_frame(root, frame_id, need_right=bool(stereo))
+    frame = kitti_frame(root, frame_id, need_right=bool(stereo))
     h, w = frame.left.shape[:2]
     K = frame.calib.K
     camera = PinholeCamera.from_matrix(K, width=w, height=h)
@@ -49,7 +50,8 @@ def from_kitti_frames(sources, *, stereo: bool | None = None,
     """Several KITTI frames of one rig, to refine one extrinsic from all of them:
     ``(frames, camera, T_cam_velo, first)``, ``first`` the first frame as read.
 
-    sources: ``[(folder, frame_id), ...]``, from one or several object-layout folders.
+    sources: ``[(folder, frame_id), ...]``, from one or several KITTI object folders or
+    raw drives.
     stereo, scan_elevation: as in :func:`from_kitti`, for every frame (``stereo=None``:
     each frame's right image where it has one). on_load: called with ``(i, n)`` before
     frame ``i`` (of ``n``) is read, for progress. Raises ``ValueError`` naming the frame

@@ -1,6 +1,7 @@
 """``jaxfuse calibrate``: refine a lidar -> camera extrinsic from recorded frames.
 
     jaxfuse calibrate KITTI_ROOT --frame 0 [--frame 1 ...] --out OUT.txt
+    jaxfuse calibrate KITTI_RAW_DRIVE --frame 0 [--frame 50 ...] --out calib_velo_to_cam.txt
     jaxfuse calibrate OPENCALIB_DIR --out OUT.json
 
 Exit status: 0 with OUT written, a result the verdict trusts; 3 when the verdict does
@@ -24,15 +25,18 @@ from . import CLIError
 def add_arguments(parser) -> None:
     parser.add_argument("root", type=Path,
                         help="KITTI object-layout folder (calib/, velodyne/, image_2/, "
-                             "optional image_3/) or an OpenCalib folder (.pcd, image, "
-                             "*-intrinsic.json, *-extrinsic.json)")
+                             "optional image_3/), KITTI raw drive (*_sync: image_02/data/, "
+                             "velodyne_points/data/, optional image_03/data/; calibration "
+                             "files beside it or in its date folder) or an OpenCalib folder "
+                             "(.pcd, image, *-intrinsic.json, *-extrinsic.json)")
     parser.add_argument("--frame", action="append", default=[], metavar="[DIR:]ID",
                         help="KITTI frame id (repeat for several frames, refined as one "
                              "extrinsic; DIR:ID takes the frame from another KITTI folder "
-                             "of the same rig; KITTI only)")
+                             "or drive of the same rig; KITTI only)")
     parser.add_argument("--out", type=Path, required=True,
                         help="KITTI: calib .txt identical to the first frame's except "
-                             "Tr_velo_to_cam; OpenCalib: extrinsic .json")
+                             "Tr_velo_to_cam; raw drive: calib_velo_to_cam.txt identical to "
+                             "the drive's except R and T; OpenCalib: extrinsic .json")
     parser.add_argument("--objective", choices=CALIB_OBJECTIVES, default="auto",
                         help="auto (default): stereo+edges when a frame has image_3 (frames "
                              "without add their edges), "
@@ -85,8 +89,9 @@ def _frame_source(root: Path, text: str) -> tuple[Path, str]:
     """``(folder, id)`` of a ``--frame`` value: ``ID`` in ``root``, or ``DIR:ID``."""
     folder, sep, fid = text.rpartition(":")
     folder = Path(folder) if sep else root
-    if not (folder / "calib").is_dir():
-        raise CLIError(f"--frame {text}: {folder} is not a KITTI folder (no calib/)")
+    if not ((folder / "calib").is_dir() or (folder / "image_02" / "data").is_dir()):
+        raise CLIError(f"--frame {text}: {folder} is neither a KITTI folder (no calib/) nor "
+                       "a raw drive (no image_02/data/)")
     return folder, f"{int(fid):06d}" if fid.isdigit() else fid
 
 
@@ -114,7 +119,7 @@ def _frames(args, layout: str):
     :func:`_write` needs to write the result in the input's own format."""
     from jaxfuse import calib
 
-    if layout == "kitti":
+    if layout in ("kitti", "kitti_raw"):
         return _kitti_frames(args)
     if args.frame:
         raise CLIError("--frame is for KITTI folders; an OpenCalib folder holds one frame")
@@ -209,10 +214,14 @@ def run(args) -> int:
 
 
 def _write(args, layout, first, T1) -> None:
-    from jaxfuse.io import write_kitti_calib, write_opencalib_extrinsic
+    from jaxfuse.io import write_kitti_calib, write_kitti_raw_calib, write_opencalib_extrinsic
 
     if layout == "kitti":
         folder, frame = first
         write_kitti_calib(args.out, T1, folder / "calib" / f"{frame.frame_id}.txt")
+    elif layout == "kitti_raw":  # both raw calibration files lie in one folder
+        cam_to_cam = Path(first[1].calib.source)
+        write_kitti_raw_calib(args.out, T1, cam_to_cam,
+                              cam_to_cam.parent / "calib_velo_to_cam.txt")
     else:
         write_opencalib_extrinsic(args.out, T1, first.extrinsic_path)

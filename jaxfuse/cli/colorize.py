@@ -11,8 +11,9 @@ from . import CLIError
 
 def add_arguments(parser) -> None:
     parser.add_argument("source", type=Path,
-                        help="a KITTI object-layout folder (velodyne/, image_2/, calib/) "
-                             "or an OpenCalib sample folder (.pcd, image, two JSON files)")
+                        help="a KITTI object-layout folder (velodyne/, image_2/, calib/), "
+                             "a KITTI raw drive (image_02/data/, velodyne_points/data/) or "
+                             "an OpenCalib sample folder (.pcd, image, two JSON files)")
     parser.add_argument("--frame", default=None,
                         help="KITTI frame id (default: the folder's first complete frame)")
     parser.add_argument("--out", type=Path, required=True,
@@ -40,7 +41,7 @@ def run(args) -> int:
     from jaxfuse._checks import check_metres
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import KittiFolder, lidar_camera_layout, load_lidar_camera
+    from jaxfuse.io import lidar_camera_layout, load_lidar_camera, open_kitti
 
     suffix = args.out.suffix.lower()
     if suffix not in (".ply", ".pcd"):
@@ -50,8 +51,8 @@ def run(args) -> int:
     if args.factor < 1 or args.radius < 0 or args.cols < 8:
         raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
     frame_id = args.frame
-    if lidar_camera_layout(args.source) == "kitti" and frame_id is None:
-        ids = KittiFolder(args.source).frame_ids
+    if lidar_camera_layout(args.source) != "opencalib" and frame_id is None:
+        ids = open_kitti(args.source).frame_ids
         if not ids:
             raise CLIError(f"{args.source}: no frame has all of velodyne/, image_2/ and calib/")
         frame_id = ids[0]

@@ -38,6 +38,7 @@ from ._kitti_raw import KittiRawDrive as KittiRawDrive
 from ._kitti_raw import KittiRawFrame as KittiRawFrame
 from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib
 from ._kitti_raw import read_kitti_timestamps as read_kitti_timestamps
+from ._kitti_raw import write_kitti_raw_calib as write_kitti_raw_calib
 from ._opencalib import OpenCalibFrame as OpenCalibFrame
 from ._opencalib import load_opencalib as load_opencalib
 from ._opencalib import read_opencalib_extrinsic as read_opencalib_extrinsic
@@ -69,6 +70,7 @@ from ._sources import StereoFrame as StereoFrame
 from ._sources import is_bag as is_bag
 from ._sources import is_capture as is_capture
 from ._sources import is_sequence as is_sequence
+from ._sources import kitti_frame as kitti_frame
 from ._sources import lidar_camera_layout as lidar_camera_layout
 from ._sources import load_lidar_camera as load_lidar_camera
 from ._sources import open_kitti as open_kitti

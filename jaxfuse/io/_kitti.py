@@ -14,7 +14,7 @@ import numpy as np
 from ._common import check_finite, check_principal_point, check_rotation, read_image, require_file
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
-           "read_velodyne_bin", "recover_rings", "write_kitti_calib"]
+           "read_velodyne_bin", "recover_rings", "velo_to_cam", "write_kitti_calib"]
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
                  "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
@@ -133,21 +133,27 @@ def write_kitti_calib(path, T_cam_velo, template_path) -> None:
     Atomic. ``path`` must not be the template."""
     from .._atomic import write_text
 
-    T = np.asarray(T_cam_velo, np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"T_cam_velo must be a finite (4, 4) matrix, got shape {T.shape}")
     template = require_file(template_path, "KITTI calib file")
     if Path(path).resolve() == template.resolve():
         raise ValueError(f"{path} would overwrite the calibration it is written from; "
                          "choose another path")
-    calib = read_kitti_calib(template)
-    # T_cam_velo = (camera 2's offset @ R0_rect) @ Tr_velo_to_cam: keep the first factor
-    rect = calib.T_cam_velo() @ np.linalg.inv(_homogeneous(calib.Tr_velo_to_cam))
-    Tr = np.linalg.solve(rect, T)[:3]
+    Tr = velo_to_cam(read_kitti_calib(template), T_cam_velo)
     value = " ".join(f"{v:.12e}" for v in Tr.ravel())
     lines = [f"Tr_velo_to_cam: {value}\n" if ln.split(":", 1)[0].strip() == "Tr_velo_to_cam"
              else ln for ln in template.read_text().splitlines(keepends=True)]
     write_text(path, "".join(lines))
+
+
+def velo_to_cam(calib: KittiCalib, T_cam_velo) -> np.ndarray:
+    """``(3, 4)`` ``Tr_velo_to_cam`` (velodyne -> unrectified camera 0) that makes
+    ``calib.T_cam_velo(2)`` equal ``T_cam_velo`` (``(4, 4)``, velodyne -> rectified left
+    camera), ``calib``'s ``P2`` and ``R0_rect`` kept."""
+    T = np.asarray(T_cam_velo, np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_cam_velo must be a finite (4, 4) matrix, got shape {T.shape}")
+    # T_cam_velo = (camera 2's offset @ R0_rect) @ Tr_velo_to_cam: keep the first factor
+    rect = calib.T_cam_velo() @ np.linalg.inv(_homogeneous(calib.Tr_velo_to_cam))
+    return np.linalg.solve(rect, T)[:3]
 
 
 def read_velodyne_bin(path) -> np.ndarray:

@@ -20,9 +20,10 @@ import numpy as np
 
 from ._common import check_finite, check_rotation, read_image, require_file
 from ._kitti import (KittiCalib, KittiFrame, check_image_calib, complete_frames,
-                     read_velodyne_bin, recover_rings)
+                     read_velodyne_bin, recover_rings, velo_to_cam)
 
-__all__ = ["KittiRawDrive", "KittiRawFrame", "read_kitti_raw_calib", "read_kitti_timestamps"]
+__all__ = ["KittiRawDrive", "KittiRawFrame", "read_kitti_raw_calib", "read_kitti_timestamps",
+           "write_kitti_raw_calib"]
 
 _TEXT_KEYS = ("calib_time",)
 _STREAMS = {"left": "image_02", "right": "image_03", "velodyne": "velodyne_points"}
@@ -74,6 +75,29 @@ def read_kitti_raw_calib(cam_to_cam, velo_to_cam) -> KittiCalib:
     return KittiCalib(**fields, extra=extra, source=str(cam_path))
 
 
+def write_kitti_raw_calib(path, T_cam_velo, cam_to_cam, velo_to_cam_path) -> None:
+    """Write ``velo_to_cam_path`` (a raw drive's ``calib_velo_to_cam.txt``) to ``path``
+    with ``R`` and ``T`` replaced so that, read with ``cam_to_cam``, its
+    :meth:`KittiCalib.T_cam_velo` (camera 2) equals ``T_cam_velo`` (``(4, 4)`` velodyne ->
+    rectified left camera); every other line is copied as it is. Atomic. ``path`` must
+    not be the template."""
+    from .._atomic import write_text
+
+    template = require_file(velo_to_cam_path, "KITTI calib_velo_to_cam file")
+    if Path(path).resolve() == template.resolve():
+        raise ValueError(f"{path} would overwrite the calibration it is written from; "
+                         "choose another path")
+    Tr = velo_to_cam(read_kitti_raw_calib(cam_to_cam, template), T_cam_velo)
+    values = {"R": Tr[:, :3], "T": Tr[:, 3]}
+    lines = []
+    for line in template.read_text().splitlines(keepends=True):
+        key = line.split(":", 1)[0].strip()
+        if key in values:
+            line = f"{key}: {' '.join(f'{v:.12e}' for v in values[key].ravel())}\n"
+        lines.append(line)
+    write_text(path, "".join(lines))
+
+
 def read_kitti_timestamps(path) -> np.ndarray:
     """Read a KITTI ``timestamps.txt`` (``YYYY-MM-DD HH:MM:SS.fffffffff`` per line)
     as ``(N,)`` int64 nanoseconds since the Unix epoch."""
@@ -115,9 +139,9 @@ class KittiRawDrive:
         if calib_dir is None:
             in_drive = (self.root / "calib_cam_to_cam.txt").is_file()
             calib_dir = self.root if in_drive else self.root.parent
-        calib_dir = Path(calib_dir)
-        self.calib = read_kitti_raw_calib(calib_dir / "calib_cam_to_cam.txt",
-                                          calib_dir / "calib_velo_to_cam.txt")
+        self.calib_dir = Path(calib_dir)
+        self.calib = read_kitti_raw_calib(self.calib_dir / "calib_cam_to_cam.txt",
+                                          self.calib_dir / "calib_velo_to_cam.txt")
         streams = ["left", "velodyne"] + (["right"] if need_right else [])
         ids: dict[str, set[str]] = {}  # by folder name, as the report names them
         for name in streams:

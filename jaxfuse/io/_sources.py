@@ -26,8 +26,9 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 __all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame", "is_bag",
-           "is_capture", "is_sequence", "lidar_camera_layout", "load_lidar_camera",
-           "open_kitti", "open_scans", "open_stereo", "read_capture", "read_scan"]
+           "is_capture", "is_sequence", "kitti_frame", "lidar_camera_layout",
+           "load_lidar_camera", "open_kitti", "open_scans", "open_stereo", "read_capture",
+           "read_scan"]
 
 STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
 
@@ -281,17 +282,40 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
 
 
 def lidar_camera_layout(path) -> str:
-    """``"kitti"`` for a KITTI object folder (``calib/`` and ``velodyne/``), ``"opencalib"``
-    for an OpenCalib sample folder (a ``.pcd`` beside its image and JSON calibration)."""
+    """``"kitti"`` for a KITTI object folder (``calib/`` and ``velodyne/``), ``"kitti_raw"``
+    for a KITTI raw drive (``image_02/data/`` and ``velodyne_points/data/``, calibration
+    beside it or in its date folder), ``"opencalib"`` for an OpenCalib sample folder (a
+    ``.pcd`` beside its image and JSON calibration)."""
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"folder not found: {path}")
     if (path / "calib").is_dir() and (path / "velodyne").is_dir():
         return "kitti"
+    if (path / "image_02" / "data").is_dir() and (path / "velodyne_points" / "data").is_dir():
+        return "kitti_raw"
     if any(path.glob("*.pcd")):
         return "opencalib"
-    raise ValueError(f"{path}: neither a KITTI folder (calib/ and velodyne/) nor an OpenCalib "
+    raise ValueError(f"{path}: neither a KITTI folder (calib/ and velodyne/), a KITTI raw "
+                     "drive (image_02/data/ and velodyne_points/data/) nor an OpenCalib "
                      "folder (a .pcd with image and JSON calibration)")
+
+
+def kitti_frame(path, frame_id: str, *, need_right: bool = False):
+    """Frame ``frame_id`` (as int or string) of a KITTI object folder or raw drive (a
+    :class:`~jaxfuse.io.KittiFrame`; ``need_right``: its right image is required)."""
+    from ._kitti import load_kitti_frame
+
+    if not (Path(path) / "image_02" / "data").is_dir():
+        return load_kitti_frame(path, frame_id, need_right=need_right)
+    from ._kitti_raw import KittiRawDrive
+
+    frame_id = f"{int(frame_id):010d}" if str(frame_id).isdigit() else str(frame_id)
+    drive = KittiRawDrive(path, need_right=need_right)
+    if frame_id not in drive.frame_ids:
+        raise ValueError(f"{path}: no frame {frame_id} with an image_02 image and a velodyne "
+                         f"scan{' and an image_03 image' if need_right else ''} (the drive "
+                         f"has {drive.frame_ids[0]} to {drive.frame_ids[-1]})")
+    return drive[drive.frame_ids.index(frame_id)]
 
 
 @dataclass(frozen=True)
@@ -315,16 +339,16 @@ class LidarCameraFrame:
 
 
 def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
-    """The scan, image and calibration of a KITTI object folder's frame ``frame_id``
-    (the left colour camera) or of an OpenCalib sample folder (``frame_id`` None)."""
-    from ._kitti import load_kitti_frame
+    """The scan, image and calibration of a KITTI object folder's or raw drive's frame
+    ``frame_id`` (the left colour camera) or of an OpenCalib sample folder (``frame_id``
+    None)."""
     from ._opencalib import load_opencalib
 
     layout = lidar_camera_layout(path)
-    if layout == "kitti":
+    if layout in ("kitti", "kitti_raw"):
         if frame_id is None:
             raise ValueError(f"{path}: a KITTI folder needs a frame id")
-        frame = load_kitti_frame(path, frame_id)
+        frame = kitti_frame(path, frame_id)
         return LidarCameraFrame(np.ascontiguousarray(frame.velodyne[:, :3]), frame.rings,
                                 frame.velodyne[:, 3], frame.left, frame.calib.K, None,
                                 frame.calib.T_cam_velo(2), f"{path} frame {frame.frame_id}")
