@@ -201,6 +201,18 @@ def test_cli_colorize_takes_the_folders_first_frame(kitti_root, tmp_path, capsys
     assert code == 2 and "no frame has all of velodyne/, image_2/ and calib/" in err, err
 
 
+def test_cli_colorize_a_raw_drive(data_root, tmp_path, capsys):
+    """A KITTI raw drive: its first frame by default, as an object folder's."""
+    from jaxfuse.cli import main
+    from reference.kitti_drive import raw_drive
+
+    drive = raw_drive(data_root, tmp_path, 2)
+    capsys.readouterr()
+    assert main(["colorize", str(drive), "--out", str(tmp_path / "c.pcd")]) == 0
+    assert "frame 0000000000: coloured 17434 of 103344 points" in capsys.readouterr().out
+    assert main(["colorize", str(drive), "--frame", "1", "--out", str(tmp_path / "c.pcd")]) == 0
+
+
 def test_cli_colorize_refuses_a_scan_the_camera_does_not_see(kitti_root, tmp_path, capsys):
     """A scan of points at the origin (no returns) wrote an empty cloud with exit 0."""
     root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "calib"))
