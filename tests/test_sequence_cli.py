@@ -487,3 +487,13 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
     code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / "pcd", *UPSAMPLE,
                         "--resume")  # npz asked for a folder of PCDs: refused
     assert code == 2 and "differs in: output" in err, err[-2000:]
+    # a folder written before the frames held intensity and rings: not resumed into
+    import json
+
+    manifest = tmp_path / "npz" / "manifest.json"
+    old = json.loads(manifest.read_text())
+    del old["config"]["arrays"]
+    manifest.write_text(json.dumps(old))
+    code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / "npz", *UPSAMPLE,
+                        "--resume")
+    assert code == 2 and "differs in: arrays" in err, err[-2000:]

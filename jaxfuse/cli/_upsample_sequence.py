@@ -156,6 +156,7 @@ def run_upsample_sequence(args) -> int:
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
               "cols": args.cols, "topic": args.topic, "frames": keys,
+              "arrays": ["points", "interpolated", "ring"] + ["intensity"] * with_intensity,
               "metadata": None if args.metadata is None else str(Path(args.metadata).resolve())}
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
