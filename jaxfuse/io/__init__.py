@@ -1,8 +1,10 @@
 """Readers for real sensor data. Everything returns validated numpy arrays.
 
 * KITTI object benchmark (:func:`load_kitti_frame`, :class:`KittiFolder`) and raw drives
-  (:class:`KittiRawDrive`); a frame as planar-correction input, stereo depth + one ring
-  (:func:`kitti_planar_inputs`, :func:`ring_scan`).
+  (:class:`KittiRawDrive`), a frame of either (:func:`kitti_frame`); their calibration
+  written back (:func:`write_kitti_calib`, :func:`write_kitti_raw_calib`); a frame as
+  planar-correction input, stereo depth + one ring (:func:`kitti_planar_inputs`,
+  :func:`ring_scan`).
 * Any recording as a source of frames (``len()``, ``[i]``, ``keys``): scans
   (:func:`open_scans`), stereo pairs with a planar scan (:func:`open_stereo`), KITTI
   frames (:func:`open_kitti`); one scan from a file (:func:`read_scan`).
