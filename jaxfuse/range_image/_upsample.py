@@ -126,14 +126,13 @@ def _blend_direction(u0, u1, w):
     return u / n[..., None]
 
 
-def _chord_weight(r0, r1, w):
-    """Where the blended ray meets the chord p0-p1 (exact for planes), as the weight
-    ``t`` of ``p1`` along it: ``p = (1 - t) p0 + t p1``."""
+def _chord_weights(r0, r1, w):
+    """The weights ``(a, b)`` of ``p0`` and ``p1`` (unnormalised) where the blended ray
+    meets the chord p0-p1, and their sum (1 where it is 0)."""
     a = (1.0 - w) * r1
     b = w * r0
     den = a + b
-    ok = den > 0
-    return jnp.where(ok, b / jnp.where(ok, den, 1.0), w)
+    return a, b, jnp.where(den > 0, den, 1.0)
 
 
 def _lerp(x0, x1, t):
@@ -142,7 +141,8 @@ def _lerp(x0, x1, t):
 
 def _chord(p0, r0, p1, r1, w):
     """Intersection of the blended ray with the chord p0-p1 (exact for planes)."""
-    return _lerp(p0, p1, _chord_weight(r0, r1, w)[..., None])
+    a, b, den = _chord_weights(r0, r1, w)
+    return (a[..., None] * p0 + b[..., None] * p1) / den[..., None]
 
 
 def _line_hits_ray(a, b, c):
@@ -285,9 +285,9 @@ def _block_decisions(image: RangeImage, support, method: str, max_std, planar_to
 def _new_points(method, p0, r0, p1, r1, w):
     """Interpolated points between rings (arrays broadcast together), and the weight
     ``t`` of ring 1 in each (the intensity is blended by it)."""
-    if method == "robust":
-        t = _chord_weight(r0, r1, w)
-        return _lerp(p0, p1, t[..., None]), t
+    if method == "robust":  # t: where the point lies along the chord (unused: no cost)
+        _, b, den = _chord_weights(r0, r1, w)
+        return _chord(p0, r0, p1, r1, w), b / den
     u = _blend_direction(_unit(p0, r0), _unit(p1, r1), w)
     t = w if method == "linear" else (w > 0.5).astype(w.dtype)
     return u * _lerp(r0, r1, t)[..., None], t
