@@ -86,6 +86,45 @@ class TestScans:
         np.testing.assert_array_equal(points, rotations[0].points.astype(np.float32))
         np.testing.assert_array_equal(ring, rotations[0].ring)
 
+    def test_nuscenes_lidar_files(self, kitti_root, tmp_path, capsys):
+        """A nuScenes ``.pcd.bin`` (x y z intensity ring, five float32) holding the shared
+        KITTI scan, its lasers numbered bottom first: one file or a LIDAR_TOP folder reads
+        as the KITTI file does, and upsamples to the same points."""
+        from _runs import run_cli
+
+        scan = io.read_velodyne_bin(kitti_root / "velodyne" / "000000.bin")
+        ring = io.recover_rings(scan)
+        folder = tmp_path / "samples" / "LIDAR_TOP"
+        folder.mkdir(parents=True)
+        rows = np.c_[scan[:, :3], scan[:, 3] * 255, 63 - ring].astype(np.float32)
+        for stamp in ("1533151603547590", "1533151604048025"):
+            rows.tofile(folder / f"n008-2018-08-01__LIDAR_TOP__{stamp}.pcd.bin")
+        one = folder / "n008-2018-08-01__LIDAR_TOP__1533151603547590.pcd.bin"
+        points, laser, intensity = io.read_scan(one, return_intensity=True)
+        np.testing.assert_array_equal(points, scan[:, :3])
+        np.testing.assert_array_equal(laser, 63 - ring)
+        np.testing.assert_array_equal(intensity, rows[:, 3])
+        scans = io.open_scans(folder)
+        assert scans.layout == "nuscenes" and len(scans) == 2
+        assert scans.keys[0] == "n008-2018-08-01__LIDAR_TOP__1533151603547590"
+        np.testing.assert_array_equal(scans[1][0], points)
+        kitti_bin = kitti_root / "velodyne" / "000000.bin"
+        for name, source in (("nuscenes", one), ("kitti", kitti_bin)):
+            code, err = run_cli(capsys, "upsample", source, "--factor", 2, "--out",
+                                tmp_path / f"{name}.npz")
+            assert code == 0, err
+        ours, kitti = np.load(tmp_path / "nuscenes.npz"), np.load(tmp_path / "kitti.npz")
+        np.testing.assert_array_equal(ours["points"], kitti["points"])
+        np.testing.assert_array_equal(ours["ring"], kitti["ring"])
+        np.testing.assert_allclose(ours["intensity"], 255 * kitti["intensity"], rtol=1e-6)
+        (folder / "cut.pcd.bin").write_bytes(one.read_bytes()[:-4])
+        with pytest.raises(ValueError, match="not a multiple of 20"):
+            io.read_scan(folder / "cut.pcd.bin")
+        rows[7, 4] = 0.5
+        rows.tofile(folder / "odd.pcd.bin")
+        with pytest.raises(ValueError, match="fifth column holds 0.5, not a ring index"):
+            io.read_scan(folder / "odd.pcd.bin")
+
     def test_options_for_the_wrong_input(self, kitti_root, tmp_path):
         with pytest.raises(ValueError, match="--topic is for bag input.*not a ROS bag"):
             io.open_scans(kitti_root, topic="/points")

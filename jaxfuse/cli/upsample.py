@@ -15,11 +15,12 @@ _SUFFIXES = (".npz", ".pcd", ".bin")
 
 def add_arguments(parser) -> None:
     parser.add_argument("input", type=Path,
-                        help="KITTI velodyne .bin (rings from scan order), a .pcd with a "
-                             "'ring' or 'channel' field, or a .pcap of one frame (Velodyne, "
-                             "or Ouster with its metadata JSON); or a KITTI object folder "
-                             "(velodyne/ alone will do) / folder of .bin scans / raw drive / "
-                             "ROS bag / .pcap for every scan in it")
+                        help="KITTI velodyne .bin (rings from scan order), a nuScenes "
+                             ".pcd.bin, a .pcd with a 'ring' or 'channel' field, or a .pcap "
+                             "of one frame (Velodyne, or Ouster with its metadata JSON); or "
+                             "a KITTI object folder (velodyne/ alone will do) / folder of "
+                             ".bin scans / raw drive / nuScenes LIDAR_TOP folder / ROS bag / "
+                             ".pcap for every scan in it")
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,

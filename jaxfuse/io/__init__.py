@@ -8,7 +8,8 @@
 * Any recording as a source of frames (``len()``, ``[i]``, ``keys``): scans
   (:func:`open_scans`), stereo pairs with a planar scan (:func:`open_stereo`), KITTI
   frames (:func:`open_kitti`); one scan from a file (:func:`read_scan`).
-* PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`).
+* PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`),
+  nuScenes lidar files (:func:`read_nuscenes_bin`).
 * OpenCalib calibration JSON and sample folders (:func:`load_opencalib`).
 * Planar scans from text/npz files (:func:`read_planar_scan`), lidar-to-camera
   transforms from YAML (:func:`read_transform_yaml`).
@@ -41,6 +42,8 @@ from ._kitti_raw import KittiRawFrame as KittiRawFrame
 from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib
 from ._kitti_raw import read_kitti_timestamps as read_kitti_timestamps
 from ._kitti_raw import write_kitti_raw_calib as write_kitti_raw_calib
+from ._nuscenes import is_nuscenes_bin as is_nuscenes_bin
+from ._nuscenes import read_nuscenes_bin as read_nuscenes_bin
 from ._opencalib import OpenCalibFrame as OpenCalibFrame
 from ._opencalib import load_opencalib as load_opencalib
 from ._opencalib import read_opencalib_extrinsic as read_opencalib_extrinsic

@@ -38,11 +38,12 @@ class FrameSource:
 
     ``len(source)``; ``source[i]`` reads frame ``i`` (negative ``i`` counts from the end),
     ``source.load(key)`` the frame whose id is ``key``; ``keys``: the frame ids (KITTI's,
-    or ``000000, 000001, ...`` for bags and captures);
+    nuScenes' file names less ``.pcd.bin``, or ``000000, 000001, ...`` for bags and
+    captures);
     ``report``: lines about frames left out or damaged; ``left_out``: the ids of frames
     the recording has but that miss a file a frame needs (KITTI layouts; a capture's or
     bag's partial first and last rotations are not counted); ``layout``: ``"object"``,
-    ``"raw"``, ``"pcap"`` or ``"bag"``.
+    ``"raw"``, ``"nuscenes"``, ``"pcap"`` or ``"bag"``.
     """
 
     def __init__(self, keys: Sequence[str], load: Callable, *, layout: str,
@@ -135,6 +136,17 @@ def open_kitti(path, *, need_right: bool = False):
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
 
 
+def _nuscenes_folder(path: Path) -> list[str] | None:
+    """The frame ids (names less ``.pcd.bin``) of a folder of nuScenes lidar files (such
+    as ``samples/LIDAR_TOP``), or None when ``path`` holds none."""
+    from ._nuscenes import SUFFIX, is_nuscenes_bin
+
+    if not path.is_dir():
+        return None
+    names = sorted(p.name for p in path.glob("*.bin") if is_nuscenes_bin(p))
+    return [n[: -len(SUFFIX)] for n in names] or None
+
+
 def _velodyne_folder(path: Path) -> Path | None:
     """The folder of KITTI ``.bin`` scans that ``path`` is, or holds as ``velodyne/``
     (an object folder, or its velodyne download alone); None otherwise (a raw drive
@@ -192,6 +204,8 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
       ``velodyne/`` or itself): the velodyne scans, rings from scan order
       (:func:`~jaxfuse.io.recover_rings`); no image or calibration is read or needed
       (an object folder's frames with an image but no scan are named, ``left_out``).
+    * A folder of nuScenes lidar files (``samples/LIDAR_TOP``, ``*.pcd.bin``): their ring
+      index and intensity columns.
     * Packet capture (:func:`read_capture`): Velodyne rotations, or Ouster frames
       (``metadata``: the sensor's JSON).
     * ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full rotations
@@ -210,6 +224,11 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
                            lambda i: _cloud_scan(frames[i], return_intensity),
                            layout="pcap", report=frames.report, serial=True)
     if not is_bag(path):
+        nuscenes = _nuscenes_folder(path)
+        if nuscenes is not None:
+            return FrameSource(nuscenes, lambda i: read_scan(
+                path / f"{nuscenes[i]}.pcd.bin", return_intensity=return_intensity),
+                layout="nuscenes")
         scans = _velodyne_folder(path)
         if scans is not None:
             ids = sorted(p.stem for p in scans.glob("*.bin"))
@@ -250,8 +269,9 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
     ``return_intensity`` a third entry, the ``(N,)`` float32 intensity (KITTI:
     reflectance; a PCD: its ``intensity`` field), or None where the file has none.
 
-    A KITTI ``.bin`` (rings from scan order), a PCD (laser ids from its ``ring`` or
-    ``channel`` field, else from its elevations) or a capture of one full frame.
+    A KITTI ``.bin`` (rings from scan order), a nuScenes ``.pcd.bin`` (x y z intensity
+    ring), a PCD (laser ids from its ``ring`` or ``channel`` field, else from its
+    elevations) or a capture of one full frame.
     """
     from ._kitti import read_velodyne_bin, recover_rings
     from ._pcd import read_pcd
@@ -266,6 +286,10 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
                              "for one FRAME.npz per frame")
         return _cloud_scan(frames[0], return_intensity)
     suffix = path.suffix.lower()
+    from ._nuscenes import is_nuscenes_bin, read_nuscenes_bin
+
+    if is_nuscenes_bin(path):
+        return _scan(*read_nuscenes_bin(path), return_intensity)
     if suffix == ".bin":
         scan = read_velodyne_bin(path)
         return _bin_scan(scan, recover_rings(scan), return_intensity)
