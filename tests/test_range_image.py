@@ -413,34 +413,22 @@ def test_target_beams_carry_intensity():
                                    atol=1e-5)
 
 
-def test_intensity_under_jit_and_vmap():
-    scans = [_scan(planes=[GROUND, WALL, SLAB], n_az=128, noise=0.02, seed=s) for s in range(3)]
-    n = min(len(p) for p, _ in scans)
-    P = np.stack([p[:n] for p, _ in scans])
-    R = np.stack([r[:n] for _, r in scans])
-    inten = np.stack([_affine_intensity(p) for p in P])
-
-    def fn(p, r, i):
-        img = ri.from_points(p, ring=r, rows=16, cols=128, intensity=i)
-        return ri.upsample(img, factor=4, method="robust").intensity
-
-    assert_jit_matches_eager(fn, P[0], R[0], inten[0], rtol=1e-6, atol=1e-6)
-    assert_vmap_matches_loop(fn, P, R, inten, rtol=1e-6, atol=1e-6)
-
 
 # --------------------------------------------------------------------------- JAX transforms
 
 
-def _pipeline(pts, ring, method, k=4):
-    img = ri.from_points(pts, ring=ring, rows=16, cols=128)
-    return ri.to_points(ri.upsample(img, factor=k, max_std=1.0, method=method))
+def _pipeline(pts, ring, method, k=4, intensity=None):
+    """Points and mask of the upsampled scan, and its intensity when given one."""
+    img = ri.from_points(pts, ring=ring, rows=16, cols=128, intensity=intensity)
+    up = ri.upsample(img, factor=k, max_std=1.0, method=method)
+    return (*ri.to_points(up), up.intensity)
 
 
 @pytest.mark.parametrize("method", ["paper", "robust"])   # the baselines share robust's code
 def test_jit_equals_eager(method):
     pts, ring = _scan(planes=[GROUND, WALL, SLAB], n_az=128, noise=0.01, seed=2)
-    assert_jit_matches_eager(lambda p, r: _pipeline(p, r, method), pts, ring, rtol=1e-6,
-                             atol=1e-5)
+    assert_jit_matches_eager(lambda p, r, i: _pipeline(p, r, method, intensity=i), pts, ring,
+                             _affine_intensity(pts), rtol=1e-6, atol=1e-5)
 
 
 def test_vmap_equals_loop():
@@ -448,8 +436,9 @@ def test_vmap_equals_loop():
     n = min(len(p) for p, _ in scans)
     P = np.stack([p[:n] for p, _ in scans])
     R = np.stack([r[:n] for _, r in scans])
-    assert_vmap_matches_loop(lambda p, r: _pipeline(p, r, "robust"), P, R, rtol=1e-6,
-                             atol=1e-5)
+    inten = np.stack([_affine_intensity(p) for p in P])
+    assert_vmap_matches_loop(lambda p, r, i: _pipeline(p, r, "robust", intensity=i), P, R,
+                             inten, rtol=1e-6, atol=1e-5)
 
 
 @pytest.mark.parametrize("method", ri.METHODS)
@@ -459,7 +448,7 @@ def test_gradients_finite(scene_scan, method):
     pts[0] = 0.0                                          # a point at the origin (ignored)
 
     def loss(p):
-        out, mask = _pipeline(p, ring, method)
+        out, mask, _ = _pipeline(p, ring, method)
         return jnp.sum(jnp.where(mask[:, None], out, 0.0) ** 2)
 
     g = jax.jit(jax.grad(loss))(jnp.asarray(pts))
