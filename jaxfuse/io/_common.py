@@ -19,6 +19,22 @@ def require_file(path, what: str) -> Path:
 _PNG = b"\x89PNG\r\n\x1a\n"
 
 
+def read_float32_rows(path, columns: int, what: str, layout: str, kind: str) -> np.ndarray:
+    """``(N, columns)`` little-endian float32 rows of a headerless file, every value finite;
+    the errors name it as ``what``, its row as ``layout`` and its format as ``kind``."""
+    path = require_file(path, what)
+    size = path.stat().st_size
+    if size == 0:
+        raise ValueError(f"{path}: empty {what}")
+    if size % (4 * columns):
+        raise ValueError(f"{path}: size {size} bytes is not a multiple of {4 * columns} "
+                         f"({layout}); the file is truncated or not a {kind}")
+    rows = np.fromfile(path, dtype="<f4").reshape(-1, columns)
+    if not np.isfinite(rows).all():
+        raise ValueError(f"{path}: contains NaN or infinite values")
+    return rows
+
+
 def cut_short(data: bytes) -> str | None:
     """Why the encoded PNG or JPEG ``data`` is incomplete (a file cut short), or None.
 

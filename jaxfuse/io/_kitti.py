@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import check_finite, check_principal_point, check_rotation, read_image, require_file
+from ._common import (check_finite, check_principal_point, check_rotation, read_float32_rows,
+                      read_image, require_file)
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
            "read_velodyne_bin", "recover_rings", "velo_to_cam", "write_kitti_calib"]
@@ -158,17 +159,7 @@ def velo_to_cam(calib: KittiCalib, T_cam_velo) -> np.ndarray:
 
 def read_velodyne_bin(path) -> np.ndarray:
     """Read a KITTI velodyne ``.bin`` as ``(N, 4)`` float32 (x, y, z, reflectance)."""
-    path = require_file(path, "velodyne scan")
-    size = path.stat().st_size
-    if size == 0:
-        raise ValueError(f"{path}: empty velodyne scan")
-    if size % 16:
-        raise ValueError(f"{path}: size {size} bytes is not a multiple of 16 "
-                         "(4 float32 per point); the file is truncated or not a KITTI .bin")
-    points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
-    if not np.isfinite(points).all():
-        raise ValueError(f"{path}: contains NaN or infinite values")
-    return points
+    return read_float32_rows(path, 4, "velodyne scan", "4 float32 per point", "KITTI .bin")
 
 
 def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:

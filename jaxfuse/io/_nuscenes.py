@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import require_file
+from ._common import read_float32_rows
 
 __all__ = ["is_nuscenes_bin", "read_nuscenes_bin"]
 
@@ -25,17 +25,8 @@ def is_nuscenes_bin(path) -> bool:
 def read_nuscenes_bin(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(points (N, 3) float32, ring (N,) int32, intensity (N,) float32)`` of a nuScenes
     ``.pcd.bin``."""
-    path = require_file(path, "nuScenes lidar file")
-    size = path.stat().st_size
-    if size == 0:
-        raise ValueError(f"{path}: empty lidar file")
-    if size % 20:
-        raise ValueError(f"{path}: size {size} bytes is not a multiple of 20 (5 float32 a "
-                         "point: x y z intensity ring); the file is truncated or not a "
-                         "nuScenes .pcd.bin")
-    rows = np.fromfile(path, dtype="<f4").reshape(-1, 5)
-    if not np.isfinite(rows).all():
-        raise ValueError(f"{path}: contains NaN or infinite values")
+    rows = read_float32_rows(path, 5, "nuScenes lidar file",
+                             "5 float32 a point: x y z intensity ring", "nuScenes .pcd.bin")
     ring = rows[:, 4]
     bad = (ring != np.round(ring)) | (ring < 0) | (ring > 1023)
     if bad.any():

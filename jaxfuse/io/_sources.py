@@ -274,6 +274,7 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
     elevations) or a capture of one full frame.
     """
     from ._kitti import read_velodyne_bin, recover_rings
+    from ._nuscenes import is_nuscenes_bin, read_nuscenes_bin
     from ._pcd import read_pcd
 
     path = Path(path)
@@ -286,8 +287,6 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
                              "for one FRAME.npz per frame")
         return _cloud_scan(frames[0], return_intensity)
     suffix = path.suffix.lower()
-    from ._nuscenes import is_nuscenes_bin, read_nuscenes_bin
-
     if is_nuscenes_bin(path):
         return _scan(*read_nuscenes_bin(path), return_intensity)
     if suffix == ".bin":
