@@ -87,9 +87,11 @@ def _prior(text: str) -> tuple[float, float] | None:
 
 def _frame_source(root: Path, text: str) -> tuple[Path, str]:
     """``(folder, id)`` of a ``--frame`` value: ``ID`` in ``root``, or ``DIR:ID``."""
+    from jaxfuse.io import is_kitti_raw_drive
+
     folder, sep, fid = text.rpartition(":")
     folder = Path(folder) if sep else root
-    if not ((folder / "calib").is_dir() or (folder / "image_02" / "data").is_dir()):
+    if not ((folder / "calib").is_dir() or is_kitti_raw_drive(folder)):
         raise CLIError(f"--frame {text}: {folder} is neither a KITTI folder (no calib/) nor "
                        "a raw drive (no image_02/data/)")
     return folder, f"{int(fid):06d}" if fid.isdigit() else fid

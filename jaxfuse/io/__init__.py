@@ -39,6 +39,7 @@ from ._kitti_planar import ring_nearest as ring_nearest
 from ._kitti_planar import ring_scan as ring_scan
 from ._kitti_raw import KittiRawDrive as KittiRawDrive
 from ._kitti_raw import KittiRawFrame as KittiRawFrame
+from ._kitti_raw import is_kitti_raw_drive as is_kitti_raw_drive
 from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib
 from ._kitti_raw import read_kitti_timestamps as read_kitti_timestamps
 from ._kitti_raw import write_kitti_raw_calib as write_kitti_raw_calib

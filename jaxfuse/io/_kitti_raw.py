@@ -22,8 +22,8 @@ from ._common import check_finite, check_rotation, read_image, require_file
 from ._kitti import (KittiCalib, KittiFrame, check_image_calib, complete_frames,
                      read_velodyne_bin, recover_rings, velo_to_cam)
 
-__all__ = ["KittiRawDrive", "KittiRawFrame", "read_kitti_raw_calib", "read_kitti_timestamps",
-           "write_kitti_raw_calib"]
+__all__ = ["KittiRawDrive", "KittiRawFrame", "is_kitti_raw_drive", "read_kitti_raw_calib",
+           "read_kitti_timestamps", "write_kitti_raw_calib"]
 
 _TEXT_KEYS = ("calib_time",)
 _STREAMS = {"left": "image_02", "right": "image_03", "velodyne": "velodyne_points"}
@@ -52,6 +52,11 @@ def _take(path: Path, values: dict, key: str, shape: tuple[int, int]) -> np.ndar
         raise ValueError(f"{path}: {key} has {values[key].size} values, expected "
                          f"{shape[0] * shape[1]}")
     return check_finite(values[key].reshape(shape), path, key)
+
+
+def is_kitti_raw_drive(path) -> bool:
+    """Whether ``path`` is laid out as a raw drive (``image_02/data/``)."""
+    return (Path(path) / _STREAMS["left"] / "data").is_dir()
 
 
 def read_kitti_raw_calib(cam_to_cam, velo_to_cam) -> KittiCalib:
@@ -139,9 +144,9 @@ class KittiRawDrive:
         if calib_dir is None:
             in_drive = (self.root / "calib_cam_to_cam.txt").is_file()
             calib_dir = self.root if in_drive else self.root.parent
-        self.calib_dir = Path(calib_dir)
-        self.calib = read_kitti_raw_calib(self.calib_dir / "calib_cam_to_cam.txt",
-                                          self.calib_dir / "calib_velo_to_cam.txt")
+        calib_dir = Path(calib_dir)
+        self.calib = read_kitti_raw_calib(calib_dir / "calib_cam_to_cam.txt",
+                                          calib_dir / "calib_velo_to_cam.txt")
         streams = ["left", "velodyne"] + (["right"] if need_right else [])
         ids: dict[str, set[str]] = {}  # by folder name, as the report names them
         for name in streams:

@@ -123,14 +123,14 @@ def open_kitti(path, *, need_right: bool = False):
     as a :class:`~jaxfuse.io.KittiRawDrive`: both give ``len()``, ``[i]`` -> a KITTI
     frame, ``frame_ids``, ``scan(i)`` and ``report``."""
     from ._kitti import KittiFolder
-    from ._kitti_raw import KittiRawDrive
+    from ._kitti_raw import KittiRawDrive, is_kitti_raw_drive
 
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"input folder not found: {path}")
     if (path / "image_2").is_dir():
         return KittiFolder(path, need_right=need_right)
-    if (path / "image_02" / "data").is_dir():
+    if is_kitti_raw_drive(path):
         return KittiRawDrive(path, need_right=need_right)
     raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
@@ -309,12 +309,14 @@ def lidar_camera_layout(path) -> str:
     for a KITTI raw drive (``image_02/data/`` and ``velodyne_points/data/``, calibration
     beside it or in its date folder), ``"opencalib"`` for an OpenCalib sample folder (a
     ``.pcd`` beside its image and JSON calibration)."""
+    from ._kitti_raw import is_kitti_raw_drive
+
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"folder not found: {path}")
     if (path / "calib").is_dir() and (path / "velodyne").is_dir():
         return "kitti"
-    if (path / "image_02" / "data").is_dir() and (path / "velodyne_points" / "data").is_dir():
+    if is_kitti_raw_drive(path) and (path / "velodyne_points" / "data").is_dir():
         return "kitti_raw"
     if any(path.glob("*.pcd")):
         return "opencalib"
@@ -327,10 +329,10 @@ def kitti_frame(path, frame_id: str, *, need_right: bool = False):
     """Frame ``frame_id`` (as int or string) of a KITTI object folder or raw drive (a
     :class:`~jaxfuse.io.KittiFrame`; ``need_right``: its right image is required)."""
     from ._kitti import load_kitti_frame
+    from ._kitti_raw import KittiRawDrive, is_kitti_raw_drive
 
-    if not (Path(path) / "image_02" / "data").is_dir():
+    if not is_kitti_raw_drive(path):
         return load_kitti_frame(path, frame_id, need_right=need_right)
-    from ._kitti_raw import KittiRawDrive
 
     frame_id = f"{int(frame_id):010d}" if str(frame_id).isdigit() else str(frame_id)
     drive = KittiRawDrive(path, need_right=need_right)
