@@ -1,8 +1,8 @@
 """``jaxfuse upsample`` on a whole sequence: a KITTI object folder, raw drive, ROS bag or
 packet capture (Velodyne, Ouster) in, one ``<frame>.npz`` per frame out (``points (M, 3)``
 float32, ``interpolated (M,)`` bool, ``ring (M,)`` uint16 and, where the scans have one,
-``intensity (M,)`` float32, as the single-scan command writes; or a binary ``<frame>.pcd`` with ``--format
-pcd``), batched over devices and resumable. Called by
+``intensity (M,)`` float32, as the single-scan command writes; or a binary ``<frame>.pcd``
+or KITTI ``<frame>.bin`` with ``--format``), batched over devices and resumable. Called by
 :mod:`jaxfuse.cli.upsample` when the input is a folder, a bag or a capture.
 
 Where the work runs: reading a scan, its ring ids (KITTI: from scan order), the
@@ -21,8 +21,8 @@ import numpy as np
 
 from . import _sequence
 
-__all__ = ["check_intensity", "finish_frame", "rows_where", "run_upsample_sequence",
-           "upsample_kernel"]
+__all__ = ["check_intensity", "densify_scan", "finish_frame", "rows_where",
+           "run_upsample_sequence", "upsample_kernel"]
 
 
 def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
@@ -41,6 +41,22 @@ def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
         return result if intensity is None else (*result, dense.intensity.reshape(-1))
 
     return kernel
+
+
+def densify_scan(points, ring, intensity, *, cols: int, factor: int, max_std, method: str,
+                 source: str):
+    """One scan through :func:`upsample_kernel` (the one-scan commands): its number of
+    rows, and the kernel's outputs as numpy. ``source`` names the scan in errors."""
+    import jax
+
+    import jaxfuse.range_image as ri
+
+    row, rows = ri.sort_rings(points, ring)
+    ri.check_scan(points, row, cols=cols, source=source)
+    kernel = jax.jit(upsample_kernel(rows=rows, cols=cols, factor=factor, max_std=max_std,
+                                     method=method))
+    valid = np.ones(len(points), bool)
+    return rows, [np.asarray(a) for a in kernel(points, row, valid, intensity)]
 
 
 def finish_frame(result, *, cols: int) -> dict:

@@ -89,18 +89,11 @@ def run(args) -> int:
 def _densified(args, points, ring, intensity):
     """The scan upsampled x ``args.factor``: every pixel's point, the mask of those that
     hold one, and their intensity (None without one)."""
-    import jax
+    from ._upsample_sequence import densify_scan
 
-    import jaxfuse.range_image as ri
-
-    from ._upsample_sequence import upsample_kernel
-
-    row, rows = ri.sort_rings(points, ring)
-    ri.check_scan(points, row, cols=args.cols, source=str(args.source))
-    kernel = jax.jit(upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
-                                     max_std=args.max_std, method=args.method))
-    valid = np.ones(len(points), bool)
-    out, mask, _, *dense = (np.asarray(a) for a in kernel(points, row, valid, intensity))
+    _, (out, mask, _, *dense) = densify_scan(
+        points, ring, intensity, cols=args.cols, factor=args.factor, max_std=args.max_std,
+        method=args.method, source=str(args.source))
     return out, mask, dense[0] if dense else None
 
 

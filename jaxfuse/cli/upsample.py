@@ -1,11 +1,9 @@
-"""``jaxfuse upsample INPUT --factor K --out OUT.npz|OUT.pcd``: densify a lidar scan
+"""``jaxfuse upsample INPUT --factor K --out OUT.npz|.pcd|.bin``: densify a lidar scan
 (a folder ``--out`` for a sequence: KITTI folder or drive, ROS bag, packet capture)."""
 
 from __future__ import annotations
 
 from pathlib import Path
-
-import numpy as np
 
 from . import CLIError
 from ._sequence import add_compress_argument, add_sequence_arguments
@@ -57,12 +55,9 @@ def run(args) -> int:
     if io.is_sequence(args.input) and not one_frame_capture:  # one .npz per frame
         from ._upsample_sequence import run_upsample_sequence
         return run_upsample_sequence(args)
-    import jax
-
-    import jaxfuse.range_image as ri
     from jaxfuse.batch import output_format
 
-    from ._upsample_sequence import check_intensity, finish_frame, upsample_kernel
+    from ._upsample_sequence import check_intensity, densify_scan, finish_frame
 
     out_suffix = args.out.suffix.lower()
     if out_suffix not in _SUFFIXES:
@@ -70,14 +65,11 @@ def run(args) -> int:
     output = output_format(out_suffix[1:], compress=args.compress)
     points, ring, intensity = io.read_scan(args.input, metadata=args.metadata,
                                            return_intensity=True)
-    row, rows = ri.sort_rings(points, ring)
-    ri.check_scan(points, row, cols=args.cols, source=str(args.input))
     check_intensity(output, intensity, str(args.input))
-    densify = jax.jit(upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
-                                      max_std=args.max_std, method=args.method))
-    valid = np.ones(len(points), bool)
-    stored = finish_frame([np.asarray(a) for a in densify(points, row, valid, intensity)],
-                          cols=args.cols)
+    rows, result = densify_scan(points, ring, intensity, cols=args.cols, factor=args.factor,
+                                max_std=args.max_std, method=args.method,
+                                source=str(args.input))
+    stored = finish_frame(result, cols=args.cols)
     output.write(args.out, stored)
     pts, interpolated = stored["points"], stored["interpolated"]
     print(f"{args.input.name}: {len(points)} points, {rows} rings -> {len(pts)} points "
