@@ -174,11 +174,13 @@ def test_cli_parsers_do_not_import_the_calibration_solver():
 # Everything else in the tests goes through public names (a new private import fails).
 WHITE_BOX = {
     "jaxfuse._fusion": "unit test of materialize, the kernels' compute-once identity",
+    "jaxfuse._program_store": "unit tests of the store of traced programs the CLIs turn on",
     "jaxfuse._atomic": "_resume_worker.py slows the atomic write to be killed mid-file",
     "jaxfuse.batch._host_memory": "libc faked away to test the keep_host_buffers refusal",
     "jaxfuse.calib._pipeline": "a spy on the terms calibrate hands its first solve",
     "jaxfuse.calib._refine": "unit tests of _mi_stddev (no zero sigma off a saddle) and of the "
-                             "solver's stop against the same solver without it",
+                             "solver's stop against the same solver without it, and the "
+                             "solve's arguments keyed for the store of traced programs",
     "jaxfuse.calib._spread": "per-window results injected to test the spread's status",
     "jaxfuse.calib._verdict": "the lens check's point model against geometry.distort",
     "jaxfuse.cli._progress": "the progress bar against tqdm's clock, faked",

@@ -20,6 +20,7 @@ import numpy as np
 
 from .._checks import check_metres
 from .._options import CALIB_OBJECTIVES
+from .._program_store import stored_jit
 from .._status import Status, status_message
 from ..colorize import project_points, visible
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
@@ -744,7 +745,7 @@ def _moved(T, rng, free, deg, cm):
     return np.asarray(T, np.float64)
 
 
-@eqx.filter_jit
+@stored_jit
 def _unhidden(T, points, mask, camera, radius: int):
     """``(frames, n)`` bool: the masked-in points not hidden at ``T`` behind a nearer
     one within ``radius`` pixels (nearer by more than 0.3 m and 5 %): the camera may

@@ -18,6 +18,7 @@ import lineax as lx
 import optimistix as optx
 
 from .._checks import check_shape
+from .._program_store import stored_jit
 from .._status import Status
 from ..geometry import PinholeCamera, se3_exp
 from ._losses import L2
@@ -123,7 +124,7 @@ def cost(T_cam_lidar: jax.Array, terms: Sequence[Term], camera: PinholeCamera):
 _UNITS = jnp.asarray([0.01] * 3 + [0.1 * jnp.pi / 180] * 3, jnp.float32)
 
 
-@eqx.filter_jit
+@stored_jit
 def _solve(T0, terms, camera, solver, free, max_steps, min_points, degenerate):
     def residuals(delta):
         return _all_residuals(T0 @ se3_exp(delta), terms, camera)[0]
@@ -154,7 +155,7 @@ def _solve(T0, terms, camera, solver, free, max_steps, min_points, degenerate):
     std = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
     held = jnp.diag((V * (1.0 - keep)) @ V.T) * (free > 0)
     status = _status(sol.result, finite & jnp.isfinite(c1), n, min_points)
-    return CalibResult(T, delta, c0, c1, n, cov, std, status, sol.stats["num_steps"], held)
+    return T, delta, c0, c1, n, cov, std, status, sol.stats["num_steps"], held
 
 
 class _StallingLevenbergMarquardt(optx.LevenbergMarquardt):
@@ -210,11 +211,11 @@ def refine(T0, terms: Sequence[Term], camera: PinholeCamera, *, free=None, solve
     if not terms:
         raise ValueError("refine needs at least one Term")
     solver = solver if solver is not None else default_solver()
-    return _solve(T0, tuple(terms), camera, solver, _free_mask(free), int(max_steps),
-                  int(min_points), jnp.float32(degenerate))
+    return CalibResult(*_solve(T0, tuple(terms), camera, solver, _free_mask(free),
+                               int(max_steps), int(min_points), jnp.float32(degenerate)))
 
 
-@eqx.filter_jit
+@stored_jit
 def _solve_mi(T0, data, camera, solver, free, max_steps, bins, bandwidth, min_points):
     free = free * _UNITS
 
@@ -236,8 +237,8 @@ def _solve_mi(T0, data, camera, solver, free, max_steps, bins, bandwidth, min_po
     cov = jnp.linalg.inv(H) * outer * (free[:, None] * free[None, :])
     std = _mi_stddev(cov, on)
     status = _status(sol.result, finite & jnp.isfinite(c1), n, min_points)
-    return CalibResult(T, y * free, c0, c1, n, cov, std, status, sol.stats["num_steps"],
-                       jnp.zeros(6, jnp.float32))
+    return (T, y * free, c0, c1, n, cov, std, status, sol.stats["num_steps"],
+            jnp.zeros(6, jnp.float32))
 
 
 def _mi_stddev(cov, on):
@@ -262,8 +263,8 @@ def refine_mutual_information(T0, data: MIData, camera: PinholeCamera, *, free=N
     T0 = jnp.asarray(T0, jnp.float32)
     check_shape(T0, (4, 4), "T0")
     solver = solver if solver is not None else optx.BFGS(rtol=1e-5, atol=1e-7)
-    return _solve_mi(T0, data, camera, solver, _free_mask(free), int(max_steps), int(bins),
-                     float(bandwidth), int(min_points))
+    return CalibResult(*_solve_mi(T0, data, camera, solver, _free_mask(free), int(max_steps),
+                                  int(bins), float(bandwidth), int(min_points)))
 
 
 def search_rotation(T0, score: Callable, *, span_deg: float = 3.0, step_deg: float = 0.75,
@@ -296,7 +297,7 @@ def search_rotation(T0, score: Callable, *, span_deg: float = 3.0, step_deg: flo
     return _search(jnp.asarray(T0, jnp.float32), score, jnp.asarray(grid, jnp.float32), size)
 
 
-@eqx.filter_jit
+@stored_jit
 def _search(T0, score, grid, chunk):
     def one(w):
         return score(T0 @ se3_exp(jnp.concatenate([jnp.zeros(3, w.dtype), w])))

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._program_store import stored_jit
 from ..geometry import PinholeCamera, distort, invert, project, transform_points
 from ._objectives import MIData, mutual_information
 from ._refine import AXES, _all_residuals, _term_residuals
@@ -84,7 +85,7 @@ class Verdict:
         return "untrusted" + held + ": " + "; ".join(self.reasons)
 
 
-@eqx.filter_jit
+@stored_jit
 def point_losses(T_cam_lidar, terms, camera: PinholeCamera):
     """Per-point robust loss of ``terms`` at ``T_cam_lidar`` (as :func:`cost` sums it:
     points out of view charged ``Term.outside``), their mask and the pixel each point
@@ -198,7 +199,7 @@ def _radially_moved(T, points, k1):
     return transform_points(invert(T), moved)
 
 
-@eqx.filter_jit
+@stored_jit
 def _lens_costs(T, terms, camera, k1s):
     """The summed loss of ``terms`` at ``T`` with their points moved as by each radial
     distortion of ``k1s`` ``(K,)``: ``(K,)``."""

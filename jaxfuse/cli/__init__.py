@@ -34,8 +34,8 @@ class CLIError(Exception):
 
 _EPILOG = """\
 compiled programs are kept on disk, so a second run of a command on inputs of the same
-shapes skips XLA's compilation: in $JAXFUSE_CACHE_DIR, by default
-$XDG_CACHE_HOME/jaxfuse/xla (~/.cache/jaxfuse/xla). Set JAXFUSE_CACHE_DIR to move it,
+shapes skips XLA's compilation (and, for calibrate's solver, JAX's tracing too):
+in $JAXFUSE_CACHE_DIR, by default $XDG_CACHE_HOME/jaxfuse/xla (~/.cache/jaxfuse/xla). Set JAXFUSE_CACHE_DIR to move it,
 or to an empty value to turn it off; delete the folder to clear it. A folder that
 cannot be written, or a disk that fills up, gives one warning line and the command runs
 without the cache."""
@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def use_compile_cache(environ=os.environ, *, stream=None) -> str | None:
-    """Keep XLA's compiled programs on disk, so a second run skips compilation.
+    """Keep XLA's compiled programs on disk, so a second run skips compilation, and
+    traced programs in its ``traced`` subfolder (:mod:`jaxfuse._program_store`).
 
     The folder is ``$JAXFUSE_CACHE_DIR``, by default ``$XDG_CACHE_HOME/jaxfuse/xla``
     (``~/.cache/jaxfuse/xla``); an empty ``JAXFUSE_CACHE_DIR`` turns it off. Delete the
@@ -89,6 +90,9 @@ def use_compile_cache(environ=os.environ, *, stream=None) -> str | None:
     # every program: the small eager ones add up to 6 of the 14 s saved above
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     _one_line_for_cache_errors(folder, stream)
+    from .._program_store import use_store
+
+    use_store(os.path.join(folder, "traced"))
     return folder
 
 
