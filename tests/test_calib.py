@@ -566,6 +566,9 @@ class TestEdges:
         rot, trans = _errors(fit.T_cam_lidar, T_ref)
         assert fit.objective == "edges" and rot < 0.2 and trans < 6.0, (rot, trans)
         assert fit.trusted, fit.reasons
+        # its PCD carries each point's time: the sweep's seam is checked, and closes
+        motion = {c.name: c for c in fit.verdict.checks}["motion"]
+        assert motion.passed and motion.value < 1.0, motion.message
 
 
 

@@ -14,6 +14,7 @@ from ._losses import CauchyOrGemanMcClure as CauchyOrGemanMcClure
 from ._losses import GemanMcClure as GemanMcClure
 from ._losses import Huber as Huber
 from ._losses import L2 as L2
+from ._motion import seam_gap as seam_gap
 from ._objectives import STEREO_BIAS as STEREO_BIAS
 from ._objectives import EdgeData as EdgeData
 from ._objectives import MIData as MIData

@@ -112,5 +112,5 @@ def from_opencalib(folder):
     image = cv2.undistort(frame.image, frame.K, frame.dist)
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
     cf = CalibFrame(points=frame.points, image=image, rings=rings,
-                    intensity=frame.intensity)
+                    intensity=frame.intensity, time=frame.time)
     return cf, camera, frame.T_cam_lidar, frame

@@ -26,6 +26,7 @@ from ..colorize import project_points, visible
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
 from ..stereo import to_grey
 from ._losses import CauchyOrGemanMcClure
+from ._motion import seam_gap
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)
 from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_edges,
@@ -51,7 +52,8 @@ class CalibFrame:
     undistorted pinhole camera; rings ``(N,)`` laser ids (needed for edges);
     intensity ``(N,)`` reflectance (needed for ``"mi"``); disparity ``(H, W)`` stereo
     disparity of ``image`` (pixels, NaN invalid) with ``focal_baseline`` = f·B, for
-    the stereo objective.
+    the stereo objective; time ``(N,)`` seconds of each point's return (for the
+    verdict's ``motion`` check), or None.
     """
 
     points: np.ndarray
@@ -60,6 +62,16 @@ class CalibFrame:
     intensity: np.ndarray | None = None
     disparity: np.ndarray | None = None
     focal_baseline: float | None = None
+    time: np.ndarray | None = None
+
+    def subset(self, keep) -> CalibFrame:
+        """This frame with the points ``keep`` (a boolean mask or indices) selects: their
+        rings, intensity and time alike."""
+        def pick(values):
+            return None if values is None else np.asarray(values)[keep]
+
+        return dataclasses.replace(self, points=pick(self.points), rings=pick(self.rings),
+                                   intensity=pick(self.intensity), time=pick(self.time))
 
 
 @dataclass(frozen=True)
@@ -119,6 +131,10 @@ class Checks:
         for the answer against the start and against each restart's start.
     prior: the drift expected from the start ``(deg, cm)``; a larger change is not
         trusted (default :data:`DEFAULT_PRIOR`, 6° / 40 cm; None: not checked).
+    motion: for frames whose points carry their time, the most the sensor may have
+        travelled during the sweep, as its seam shows it (:func:`seam_gap`, cm; None:
+        not checked): a scan recorded while moving and not deskewed biases the answer
+        (about 0.9 cm a m/s on KITTI) where no other check sees it.
     """
 
     restarts: int = 4
@@ -133,6 +149,7 @@ class Checks:
     lens_tolerance: float = 0.03
     min_z: float = 2.0
     prior: tuple[float, float] | None = DEFAULT_PRIOR
+    motion: float | None = 5.0
 
     def __post_init__(self):
         for name in ("restarts", "starts"):
@@ -405,8 +422,10 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     stage converged; the answer fits significantly better than ``T0``; restarts from
     around the answer come back to it from starts that fit worse; whole refinements
     from around ``T0`` land on it too; the left, centre and right parts of the scene,
-    refined alone from the answer, stay near it; and the change is within the
-    ``prior`` drift (the user's, else :data:`DEFAULT_PRIOR`).
+    refined alone from the answer, stay near it; the change is within the
+    ``prior`` drift (the user's, else :data:`DEFAULT_PRIOR`); and, for frames whose
+    points carry their time, the sweep closes at its seam (the lidar stood still or the
+    scan was deskewed).
     ``hold_undetermined``: the axes the restarts find undetermined (one plane of a
     planar lidar leaves some free) are held at ``T0`` and the others refined again,
     judged the same way; ``verdict.held`` names them. The restarts, the starts, the
@@ -465,7 +484,9 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
             result, fitted = run(stages)
             judge = _Judge(kind, camera, fitted, checks, fit, search_deg)
     verdict, ends = judge(T0, result)
-    verdict = dataclasses.replace(verdict, held=held)
+    motion = _motion_check(frames, checks.motion) if checks.motion is not None else None
+    verdict = dataclasses.replace(verdict, held=held,
+                                  checks=verdict.checks + ((motion,) if motion else ()))
     return Calibration(np.asarray(result.T_cam_lidar, np.float64), T0, kind, result, verdict,
                        ends)
 
@@ -517,6 +538,23 @@ def _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight, edge_a
     loss, mask, _ = point_losses(jnp.asarray(T0, jnp.float32), tuple(terms), camera)
     c0 = np.sum(np.asarray(loss), dtype=np.float64) / max(int(np.sum(np.asarray(mask))), 1)
     return _relative_to(result, T0, jnp.float32(c0)), fitted
+
+
+def _motion_check(frames, limit_cm: float) -> Check | None:
+    """The ``motion`` check (:class:`Checks`) over the frames whose points carry their
+    time and rings; None when none does or no seam can be measured."""
+    gaps = [seam_gap(f.points, f.rings, f.time) for f in frames
+            if f.time is not None and f.rings is not None]
+    gaps = [(abs(g), n) for g, n in gaps if np.isfinite(g)]
+    if not gaps:
+        return None
+    gap, pairs = max(gaps)
+    ok = 100 * gap <= limit_cm
+    return Check("motion", ok, 100 * gap, limit_cm,
+                 f"the sweep's start and end differ in range by {100 * gap:.1f} cm at its seam "
+                 f"({pairs} pairs; tolerance {limit_cm:g} cm)" + ("" if ok else
+                 ": the lidar moved during the sweep, and a scan not deskewed biases the "
+                 "extrinsic; deskew it, or use frames recorded standing still"))
 
 
 class _Judge:

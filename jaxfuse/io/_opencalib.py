@@ -124,7 +124,9 @@ class OpenCalibFrame:
 
     ``points`` ``(N, 3)`` float32 in the lidar frame; ``intensity``/``ring`` ``(N,)`` or
     None; ``image`` ``(H, W, 3)`` uint8 RGB; ``K`` ``(3, 3)``; ``dist`` ``(5,)`` OpenCV
-    order; ``image_size`` ``(width, height)``; ``T_cam_lidar`` ``(4, 4)``.
+    order; ``image_size`` ``(width, height)``; ``T_cam_lidar`` ``(4, 4)``; ``time``
+    ``(N,)`` float64 seconds of each point's return (a ``timestamp`` or ``time``
+    field), or None.
     """
 
     points: np.ndarray
@@ -139,6 +141,7 @@ class OpenCalibFrame:
     image_path: Path
     intrinsic_path: Path
     extrinsic_path: Path
+    time: np.ndarray | None = None
 
 
 def _one(folder: Path, pattern: str, what: str, suffixes=None) -> Path:
@@ -175,5 +178,7 @@ def load_opencalib(folder) -> OpenCalibFrame:
                       "(the principal point lies inside the image)", stacklevel=2)
         size = (w, h)
     cloud = read_pcd(pcd_path)
+    time = next((cloud.fields[k] for k in ("timestamp", "time") if k in cloud.fields), None)
     return OpenCalibFrame(cloud.points, cloud.intensity, cloud.ring, image, K, dist, size, T,
-                          pcd_path, image_path, intrinsic_path, extrinsic_path)
+                          pcd_path, image_path, intrinsic_path, extrinsic_path,
+                          time=None if time is None else np.asarray(time, np.float64).ravel())

@@ -1,0 +1,50 @@
+"""Whether a scan was recorded while its lidar moved: the sweep's seam.
+
+A spinning lidar's sweep ends where it began, one turn (about 0.1 s) later. Standing
+still, each laser sees the same surfaces at the start and at the end; moving at ``v``,
+the sensor has travelled ``v·T`` between them, and the ranges there differ by up to
+that much. A scan that is not deskewed holds every point where the sensor stood when it
+fired, which biases an extrinsic fitted to an image exposed at one instant (KITTI
+stereo, 10 m/s: 9 cm, `benchmarks/calib_eval.md`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["seam_gap"]
+
+
+def seam_gap(points, rings, time, *, edge: float = 0.05, max_deg: float = 0.25,
+             min_pairs: int = 20) -> tuple[float, int]:
+    """The sensor's travel between the start and the end of the sweep, as seen at its
+    seam: the median range difference (metres, end minus start) of the returns of one
+    laser in the first and the last ``edge`` of the sweep's time that lie within
+    ``max_deg`` of each other in azimuth, and the number of such pairs. NaN when fewer
+    than ``min_pairs`` (no overlap at the seam, a scan cropped there). Sees the part of
+    the travel along the seam's direction: motion across it moves the seam's points
+    sideways, not in range. ``points`` ``(N, 3)``, ``rings`` ``(N,)``, ``time`` ``(N,)``
+    seconds."""
+    points = np.asarray(points, np.float64)
+    time = np.asarray(time, np.float64)
+    span = time.max() - time.min()
+    phase = (time - time.min()) / max(span, 1e-12)
+    rng = np.linalg.norm(points, axis=1)
+    az = np.arctan2(points[:, 1], points[:, 0])
+    diffs = []
+    for ring in np.unique(rings):
+        on = np.asarray(rings) == ring
+        start, end = on & (phase < edge), on & (phase > 1 - edge)
+        if not start.any() or not end.any():
+            continue
+        order = np.argsort(az[end])
+        end_az, end_r = az[end][order], rng[end][order]
+        at = np.clip(np.searchsorted(end_az, az[start]), 1, len(end_az) - 1)
+        near = np.where(np.abs(end_az[at - 1] - az[start]) < np.abs(end_az[at] - az[start]),
+                        at - 1, at)
+        close = np.abs(end_az[near] - az[start]) < np.radians(max_deg)
+        diffs.append(end_r[near][close] - rng[start][close])
+    diffs = np.concatenate(diffs) if diffs else np.zeros(0)
+    if len(diffs) < min_pairs:
+        return float("nan"), len(diffs)
+    return float(np.median(diffs)), len(diffs)

@@ -1,0 +1,91 @@
+"""The verdict's ``motion`` check: a scan recorded while its lidar moved, seen at the
+sweep's seam (``calib.seam_gap``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from jaxfuse import calib
+from jaxfuse.calib._pipeline import _motion_check
+
+
+def _sweep(velocity=(0.0, 0.0), *, seam_deg=180.0, radius=12.0, rings=16, period=0.1,
+           firings=1800, extra=0.01, keep=None):
+    """A clockwise sweep (``period`` s, ``extra`` of a turn past the seam) inside a
+    vertical cylinder of ``radius`` m, by a lidar moving at ``velocity`` m/s: the points
+    where it stood when it fired (not deskewed), their rings and times."""
+    n = int(firings * (1 + extra))
+    t = np.arange(n) / firings * period
+    az = np.radians(seam_deg) - 2 * np.pi * t / period
+    points, ring, time = [], [], []
+    for k, elev in enumerate(np.radians(np.linspace(-15, 15, rings))):
+        c = np.stack([velocity[0] * t, velocity[1] * t], -1)  # the sensor at each firing
+        d = np.stack([np.cos(az), np.sin(az)], -1)
+        cd = np.sum(c * d, -1)
+        s = -cd + np.sqrt(cd ** 2 - np.sum(c * c, -1) + radius ** 2)  # range in the plane
+        points.append(np.stack([s * d[:, 0], s * d[:, 1], s * np.tan(elev)], -1))
+        ring.append(np.full(n, k))
+        time.append(t)
+    points, ring, time = (np.concatenate(a) for a in (points, ring, time))
+    if keep is not None:
+        on = keep(np.arctan2(points[:, 1], points[:, 0]))
+        points, ring, time = points[on], ring[on], time[on]
+    return points, ring, time + 1.6e9  # epoch seconds, as OpenCalib's field holds them
+
+
+def test_a_sweep_standing_still_closes_on_itself():
+    gap, pairs = calib.seam_gap(*_sweep())
+    assert abs(gap) < 1e-3 and pairs > 100
+
+
+@pytest.mark.parametrize("speed", [1.0, 5.0])
+def test_the_seam_shows_the_travel_along_its_direction(speed):
+    # seam behind the sensor, driving forward: the surface behind recedes by v T
+    gap, _ = calib.seam_gap(*_sweep((speed, 0.0)))
+    assert gap == pytest.approx(speed * 0.1, rel=0.05)
+
+
+def test_travel_across_the_seam_is_not_seen_and_no_overlap_is_unknown():
+    gap, _ = calib.seam_gap(*_sweep((0.0, 5.0)))  # sideways at the seam: only azimuths move
+    assert abs(gap) < 0.1 * 5.0 * 0.1  # under a tenth of the 50 cm travelled
+    front = _sweep((5.0, 0.0), keep=lambda az: np.abs(az) < np.radians(40))  # cropped scan
+    gap, pairs = calib.seam_gap(*front)
+    assert np.isnan(gap) and pairs == 0
+
+
+def _frame(points, ring, time):
+    return calib.CalibFrame(points=points.astype(np.float32), image=np.zeros((4, 4, 3), np.uint8),
+                            rings=ring, time=time)
+
+
+def test_the_check_refuses_a_moving_sweep_and_is_absent_without_times():
+    still, moving = _frame(*_sweep()), _frame(*_sweep((3.0, 0.0)))
+    ok = _motion_check([still], 5.0)
+    assert ok.passed and ok.name == "motion" and ok.value < 0.1
+    bad = _motion_check([still, moving], 5.0)
+    assert not bad.passed and bad.value == pytest.approx(30.0, rel=0.05)
+    assert "moved during the sweep" in bad.message and "deskew" in bad.message
+    assert _motion_check([dataclasses.replace(moving, time=None)], 5.0) is None
+    assert calib.Checks().motion == 5.0
+
+
+def test_subset_keeps_the_times_with_their_points():
+    frame = _frame(*_sweep())
+    part = frame.subset(frame.rings % 2 == 0)
+    assert len(part.time) == len(part.points) == len(part.rings)
+    np.testing.assert_array_equal(part.time, frame.time[frame.rings % 2 == 0])
+
+
+def test_opencalib_sample_stood_still_and_driving_it_is_seen(shared_path):
+    frame = calib.from_opencalib(shared_path("opencalib/auto_calib", "OpenCalib sample"))[0]
+    assert frame.time is not None and len(frame.time) == len(frame.points)
+    gap, pairs = calib.seam_gap(frame.points, frame.rings, frame.time)
+    assert abs(gap) < 0.01 and pairs >= 50  # 0.4 cm over 74 pairs
+    assert _motion_check([frame], 5.0).passed
+    # the same sweep from a lidar driving forward at 2 m/s, its points not deskewed
+    before = np.median(frame.time) - frame.time
+    moved = frame.points + (2.0 * before)[:, None] * np.array([1.0, 0.0, 0.0], np.float32)
+    assert not _motion_check([dataclasses.replace(frame, points=moved)], 5.0).passed
