@@ -209,9 +209,7 @@ def thin_rings(frame, step: int):
         return frame
     rings = np.asarray(frame.rings)
     keep = rings % step == 0
-    return dataclasses.replace(
-        frame, points=np.asarray(frame.points)[keep], rings=rings[keep] // step,
-        intensity=None if frame.intensity is None else np.asarray(frame.intensity)[keep])
+    return dataclasses.replace(frame.subset(keep), rings=rings[keep] // step)
 
 
 def views(frame, camera, windows: bool):
@@ -434,8 +432,11 @@ def main(argv=None):
                     help="also refine the failure cases built from each frame "
                          "(calib_failures.py: tiled, mirrored, blurred or distorted image, another "
                          "scene's image, 8 rings, ground only, a 20 deg sector, the camera's "
-                         "view only; other intrinsics: focal length, principal point, a "
+                         "view only, a scan skewed by driving at 10 m/s; other intrinsics: focal length, principal point, a "
                          "resized image), which a trusted result must not come from")
+    ap.add_argument("--cases", type=lambda text: text.split(","), metavar="NAME,...",
+                    help="with --failures, only these cases (their names as printed, e.g. "
+                         "'driving 10 m/s,8 rings')")
     ap.add_argument("--joint", action="store_true",
                     help="also refine the KITTI frames that share a calibration together "
                          "(one extrinsic from all of them: stereo where a frame has a right "
@@ -471,9 +472,13 @@ def main(argv=None):
                           and not np.array_equal(img, full.image)), None)
             for case, frame in failures.cases(full, full_camera, T_ref, other,
                                                scan_order=rig != "opencalib").items():
+                if args.cases and case not in args.cases:
+                    continue
                 name = f"{frame_name} [{case}]"
                 report[name] = evaluate(name, frame, full_camera, T_ref, args, basin=False)
             for case, (frame, camera) in failures.camera_cases(full, full_camera).items():
+                if args.cases and case not in args.cases:
+                    continue
                 name = f"{frame_name} [{case}]"
                 report[name] = evaluate(name, frame, camera, T_ref, args, basin=False)
     if args.joint:

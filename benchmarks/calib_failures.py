@@ -17,7 +17,13 @@ case still constrains the pose, land within the no-silent-failure bound):
 - ``sector``: the points within 10 deg of the camera's axis (a cropped cloud);
 - ``camera view``: the points the camera sees, in scan order, rings recovered again from
   that order where the frame's came from it (a KITTI scan as 3D-detection toolchains
-  store it, ``kitti/object_fov``); only for a scan that reaches beyond the image.
+  store it, ``kitti/object_fov``); only for a scan that reaches beyond the image;
+- ``driving 10 m/s``: the scan as a lidar spinning clockwise (seen from above, as
+  Velodyne, Ouster and Hesai sensors do) at 10 Hz records it while the rig drives at 10
+  m/s along the camera's axis, not deskewed (raw driver output, KITTI's unsynced
+  ``extract`` drives; its ``sync`` and object frames are compensated): a point at azimuth
+  ``a`` from the camera's axis (within 60 deg) is measured ``a / (2 pi) 0.1 s`` before the
+  camera's exposure, when the lidar stood ``v t`` further back.
 
 Stereo frames keep their disparity only where the case leaves the image as it was.
 
@@ -38,7 +44,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-__all__ = ["camera_cases", "camera_view", "cases", "distorted_image", "tiled_image"]
+__all__ = ["camera_cases", "camera_view", "cases", "distorted_image", "driving", "tiled_image"]
 
 
 def tiled_image(image: np.ndarray, *, period: int = 48, top: float = 0.7) -> np.ndarray:
@@ -54,15 +60,26 @@ def tiled_image(image: np.ndarray, *, period: int = 48, top: float = 0.7) -> np.
     return out
 
 
-def _keep(frame, keep):
-    return dataclasses.replace(
-        frame, points=np.asarray(frame.points)[keep],
-        rings=None if frame.rings is None else np.asarray(frame.rings)[keep],
-        intensity=None if frame.intensity is None else np.asarray(frame.intensity)[keep])
-
-
 def _mono(frame):
     return dataclasses.replace(frame, disparity=None, focal_baseline=None)
+
+
+def driving(frame, axis, speed: float, *, period: float = 0.1):
+    """``frame`` with its points as a clockwise-spinning lidar (``period`` s a turn)
+    measures them while moving at ``speed`` m/s along ``axis`` (lidar frame, its
+    horizontal part), exposure when the lidar faces ``axis``; not deskewed. A frame whose
+    points carry their time takes it from there (the sweep's seam then shows the motion)."""
+    points = np.asarray(frame.points, np.float64)
+    heading = np.arctan2(axis[1], axis[0])
+    az = np.angle(np.exp(1j * (np.arctan2(points[:, 1], points[:, 0]) - heading)))
+    if frame.time is not None:  # the exposure: when the lidar faced the camera's axis
+        time = np.asarray(frame.time, np.float64)
+        before = np.median(time[np.abs(az) < np.radians(1.0)]) - time
+    else:
+        before = np.clip(az, -np.pi / 3, np.pi / 3) / (2 * np.pi) * period
+    direction = np.array([np.cos(heading), np.sin(heading), 0.0])
+    moved = points + (speed * before)[:, None] * direction  # the lidar stood back by v t
+    return dataclasses.replace(frame, points=moved.astype(np.float32))
 
 
 def distorted_image(image: np.ndarray, camera, k1: float = -0.37) -> np.ndarray:
@@ -93,7 +110,7 @@ def camera_view(frame, camera, T_ref, *, scan_order: bool = False):
     u = float(camera.fx) * cam[:, 0] / z + float(camera.cx)
     v = float(camera.fy) * cam[:, 1] / z + float(camera.cy)
     seen = np.isfinite(z) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    out = _keep(frame, seen)
+    out = frame.subset(seen)
     if scan_order and frame.rings is not None:
         from jaxfuse.io import recover_rings
 
@@ -119,13 +136,14 @@ def cases(frame, camera, T_ref, other_image=None, *, scan_order: bool = False) -
         from jaxfuse.range_image import sort_rings
 
         row, _ = sort_rings(points, frame.rings)
-        thin = _keep(frame, row % 8 == 0)
+        thin = frame.subset(row % 8 == 0)
         out["8 rings"] = dataclasses.replace(thin, rings=row[row % 8 == 0] // 8)
     z = points[:, 2]
-    out["ground"] = _keep(frame, z < np.percentile(z, 10) + 0.3)
+    out["ground"] = frame.subset(z < np.percentile(z, 10) + 0.3)
     axis = np.linalg.solve(T_ref[:3, :3], [0.0, 0.0, 1.0])  # the camera's axis, lidar frame
     az = np.arctan2(points[:, 1], points[:, 0]) - np.arctan2(axis[1], axis[0])
-    out["sector"] = _keep(frame, np.abs(np.angle(np.exp(1j * az))) < np.radians(10.0))
+    out["sector"] = frame.subset(np.abs(np.angle(np.exp(1j * az))) < np.radians(10.0))
+    out["driving 10 m/s"] = driving(frame, axis, 10.0)
     view, share = camera_view(frame, camera, T_ref, scan_order=scan_order)
     if share < 0.95:  # a scan already cropped to the image is its own camera view
         out["camera view"] = view

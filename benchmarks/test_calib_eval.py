@@ -6,6 +6,7 @@ only jaxfuse's public names. No refinement runs here; the frames are empty files
 stand-ins."""
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -153,7 +154,7 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     camera = PinholeCamera(fx=40.0, fy=40.0, cx=40.0, cy=30.0, width=80, height=60)
     out = calib_failures.cases(frame, camera, T, other_image=image[::-1].copy())
     assert set(out) == {"tiled", "mirrored", "blurred", "distorted", "other image", "8 rings",
-                        "ground", "sector", "camera view"}
+                        "ground", "sector", "camera view", "driving 10 m/s"}
     for case in ("tiled", "mirrored", "blurred", "distorted", "other image"):  # image changed
         assert out[case].disparity is None and not np.array_equal(out[case].image, image)
     np.testing.assert_array_equal(out["mirrored"].image, image[:, ::-1])
@@ -169,6 +170,16 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     np.testing.assert_array_equal(out["camera view"].rings, rings[seen])
     # a scan already cropped to the image is its own camera view: no such case
     assert "camera view" not in calib_failures.cases(out["camera view"], camera, T)
+    # driving along the camera's axis (lidar x), spinning clockwise: a point 30 deg left
+    # was measured 1/12 of a turn (8.3 ms) before the exposure, from 8.3 cm further back
+    moved = out["driving 10 m/s"].points - pts
+    az = np.arctan2(pts[:, 1], pts[:, 0])
+    np.testing.assert_allclose(moved[:, 0], 10.0 * np.clip(az, -np.pi / 3, np.pi / 3)
+                               / (2 * np.pi) * 0.1, atol=2e-5)  # float32 points
+    np.testing.assert_allclose(moved[:, 1:], 0.0, atol=2e-5)
+    timed = dataclasses.replace(frame, time=0.1 * (np.pi - az) / (2 * np.pi))  # seam behind
+    moved = calib_failures.driving(timed, np.array([1.0, 0.0, 0.0]), 10.0).points - pts
+    np.testing.assert_allclose(moved[:, 0], 10.0 * (0.05 - timed.time), atol=2e-3)
     centred = PinholeCamera(fx=40.0, fy=40.0, cx=39.5, cy=29.5, width=80, height=60)
     other = calib_failures.camera_cases(frame, centred)
     assert set(other) == {"focal +3 %", "focal -3 %", "principal point +20 px",
