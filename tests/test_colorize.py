@@ -149,6 +149,7 @@ def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsy
     np.testing.assert_array_equal(cloud.intensity, [by_point[tuple(p)] for p in cloud.points])
     overlay = cv2.imread(str(tmp_path / "o.png"))
     assert overlay.shape == (1200, 1920, 3)
+    assert "warning" not in err  # its sweep closes at the seam (0.4 cm)
     code, err = run_cli(capsys, "colorize", kitti_root, "--factor", 2, "--out", tmp_path / "k.ply")
     assert code == 0, err
     blob = (tmp_path / "k.ply").read_bytes()
@@ -257,3 +258,28 @@ def test_paper_method_takes_the_nearest_pixel_and_colours_occluded_points():
     np.testing.assert_array_equal(np.asarray(paper.rgb)[valid], image[v, u][valid])
     with pytest.raises(ValueError, match="method must be"):
         cz.colorize(pts, image, T, CAM, method="nearest")
+
+
+def test_cli_colorize_warns_of_a_scan_taken_while_moving(data_root, tmp_path, capsys):
+    """The OpenCalib sample as a lidar driving forward at 3 m/s records it, not deskewed
+    (each point where the sensor stood when it fired): its sweep's seam no longer closes."""
+    from jaxfuse.io import read_pcd, write_pcd
+
+    folder = data_root / "opencalib" / "auto_calib"
+    moving = tmp_path / "moving"
+    moving.mkdir()
+    for path in folder.iterdir():
+        if path.suffix != ".pcd":
+            (moving / path.name).symlink_to(path)
+    cloud = read_pcd(folder / "calib.pcd")
+    time = cloud.fields["timestamp"].astype(np.float64)
+    points = cloud.points + (3.0 * (np.median(time) - time))[:, None] * np.array(
+        [1.0, 0.0, 0.0], np.float32)
+    write_pcd(moving / "calib.pcd", points, {"intensity": cloud.intensity,
+                                              "ring": cloud.ring.astype(np.uint16),
+                                              "timestamp": time})
+    code, err = run_cli(capsys, "colorize", moving, "--out", tmp_path / "c.pcd")
+    assert code == 0 and (tmp_path / "c.pcd").is_file()
+    line, = [ln for ln in err.splitlines() if "warning" in ln]
+    assert "moved during the sweep" in line and "deskew" in line
+

@@ -14,13 +14,13 @@ from ._losses import CauchyOrGemanMcClure as CauchyOrGemanMcClure
 from ._losses import GemanMcClure as GemanMcClure
 from ._losses import Huber as Huber
 from ._losses import L2 as L2
-from ._motion import seam_gap as seam_gap
 from ._objectives import STEREO_BIAS as STEREO_BIAS
 from ._objectives import EdgeData as EdgeData
 from ._objectives import MIData as MIData
 from ._objectives import StereoData as StereoData
 from ._objectives import edge_residuals as edge_residuals
 from ._objectives import mutual_information as mutual_information
+from ..io import seam_gap as seam_gap
 from ._objectives import stereo_bias as stereo_bias
 from ._objectives import stereo_residuals as stereo_residuals
 from ._prepare import edge_data as edge_data

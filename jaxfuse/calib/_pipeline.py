@@ -24,9 +24,9 @@ from .._program_store import stored_jit
 from .._status import Status, status_message
 from ..colorize import project_points, visible
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
+from ..io import seam_gap
 from ..stereo import to_grey
 from ._losses import CauchyOrGemanMcClure
-from ._motion import seam_gap
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
                           mutual_information, stereo_residuals)
 from ._prepare import (ORIENTATIONS, _canny, _oriented, fill_disparity, lidar_edges,

@@ -18,7 +18,7 @@ separate question. The checks here answer it from the data the last stage fitted
 - ``prior``: the change is within the drift the user expects (by default 6° / 40 cm,
   beyond the starts the refinement is measured to recover from);
 - ``motion`` (frames whose points carry their time): the sweep closes on itself at its
-  seam (:mod:`jaxfuse.calib._motion`): a lidar that moved during it, not deskewed,
+  seam (:func:`jaxfuse.io.seam_gap`): a lidar that moved during it, not deskewed,
   biases the answer.
 
 Significance is judged on per-point loss differences grouped into image tiles (a

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,9 @@ def add_arguments(parser) -> None:
                         help="z-buffer neighbourhood in pixels (default 1: 3x3)")
 
 
+_SEAM_GAP_M = 0.05  # the calibration verdict's motion tolerance (calib.Checks.motion)
+
+
 def run(args) -> int:
     import jax
 
@@ -41,7 +45,7 @@ def run(args) -> int:
     from jaxfuse._checks import check_metres
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import lidar_camera_layout, load_lidar_camera, open_kitti
+    from jaxfuse.io import lidar_camera_layout, load_lidar_camera, open_kitti, seam_gap
 
     suffix = args.out.suffix.lower()
     if suffix not in (".ply", ".pcd"):
@@ -64,6 +68,13 @@ def run(args) -> int:
     if len(points) == 0:
         raise CLIError(f"{args.source}: the scan holds no points")
     check_metres(points, str(args.source))
+    if frame.time is not None:
+        gap, _ = seam_gap(points, ring, frame.time)
+        if abs(gap) > _SEAM_GAP_M:  # NaN (no seam to measure) says nothing
+            print(f"jaxfuse colorize: warning: {frame.source}: the sweep's start and end differ "
+                  f"in range by {100 * abs(gap):.0f} cm at its seam: the lidar moved during the "
+                  "sweep, and points not deskewed take colours from where the camera saw "
+                  "something else; deskew the scan", file=sys.stderr)
     h, w = image.shape[:2]
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
     valid, intensity = np.ones(len(points), bool), frame.intensity

@@ -350,7 +350,8 @@ class LidarCameraFrame:
     points: ``(N, 3)`` float32, lidar frame. ring: ``(N,)`` laser ids (KITTI: from scan
     order; a cloud without a ring field: from its elevations). intensity: ``(N,)`` or
     None. image: ``(H, W, 3)`` uint8 RGB. K: ``(3, 3)``; dist: ``(5,)`` OpenCV
-    coefficients, or None for a rectified image. T_cam_lidar: ``(4, 4)``.
+    coefficients, or None for a rectified image. T_cam_lidar: ``(4, 4)``. time: ``(N,)``
+    seconds of each point's return where the file holds them (OpenCalib), else None.
     """
 
     points: np.ndarray
@@ -361,6 +362,7 @@ class LidarCameraFrame:
     dist: np.ndarray | None
     T_cam_lidar: np.ndarray
     source: str
+    time: np.ndarray | None = None
 
 
 def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
@@ -383,7 +385,8 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
 
     f = load_opencalib(path)
     return LidarCameraFrame(f.points, laser_ids(f.points, f.ring, source=str(f.pcd_path)),
-                            f.intensity, f.image, f.K, f.dist, f.T_cam_lidar, str(f.pcd_path))
+                            f.intensity, f.image, f.K, f.dist, f.T_cam_lidar, str(f.pcd_path),
+                            time=f.time)
 
 
 @dataclass(frozen=True)
