@@ -44,3 +44,16 @@ def finite_differences(f, x, directions, eps: float) -> np.ndarray:
     ``directions`` (arrays shaped like ``x``), step ``eps``."""
     return np.array([(float(f(x + eps * d)) - float(f(x - eps * d))) / (2 * eps)
                      for d in directions])
+
+
+def opencalib_with_cloud(folder, dest, points, fields: dict):
+    """The OpenCalib sample ``folder`` as ``dest`` with another cloud: its image and JSON
+    files linked, ``points`` and ``fields`` written as its ``calib.pcd``; returns ``dest``."""
+    from jaxfuse.io import write_pcd
+
+    dest.mkdir()
+    for path in folder.iterdir():
+        if path.suffix != ".pcd":
+            (dest / path.name).symlink_to(path)
+    write_pcd(dest / "calib.pcd", points, fields)
+    return dest

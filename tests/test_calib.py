@@ -13,7 +13,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from _checks import finite_differences
+from _checks import finite_differences, opencalib_with_cloud
 from jaxfuse import calib
 from jaxfuse.geometry import PinholeCamera, project, se3_exp, transform_points
 from jaxfuse.sampling import bilinear
@@ -837,18 +837,14 @@ class TestCli:
         objective takes laser ids from the elevations and finds the same edges as with
         the sensor's ring field; the CLI refines such a folder."""
         from jaxfuse.cli import main
-        from jaxfuse.io import read_opencalib_extrinsic, read_pcd, write_pcd
+        from jaxfuse.io import read_opencalib_extrinsic, read_pcd
 
         folder = data_root / "opencalib" / "auto_calib"
         if not folder.is_dir():
             pytest.skip("OpenCalib sample not found")
-        bare = tmp_path / "no_ring"
-        bare.mkdir()
-        for f in folder.iterdir():
-            if f.suffix != ".pcd":
-                (bare / f.name).symlink_to(f)
         cloud = read_pcd(folder / "calib.pcd")
-        write_pcd(bare / "calib.pcd", cloud.points, {"intensity": cloud.intensity})
+        bare = opencalib_with_cloud(folder, tmp_path / "no_ring", cloud.points,
+                                    {"intensity": cloud.intensity})
         with_ids, _, T_ref, _ = calib.from_opencalib(folder)
         without, _, _, frame = calib.from_opencalib(bare)
         assert frame.ring is None

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _checks import assert_jit_matches_eager, assert_vmap_matches_loop
+from _checks import assert_jit_matches_eager, assert_vmap_matches_loop, opencalib_with_cloud
 from _runs import kitti_frame, run_cli
 from jaxfuse import colorize as cz
 from jaxfuse.geometry import PinholeCamera
@@ -263,21 +263,15 @@ def test_paper_method_takes_the_nearest_pixel_and_colours_occluded_points():
 def test_cli_colorize_warns_of_a_scan_taken_while_moving(data_root, tmp_path, capsys):
     """The OpenCalib sample as a lidar driving forward at 3 m/s records it, not deskewed
     (each point where the sensor stood when it fired): its sweep's seam no longer closes."""
-    from jaxfuse.io import read_pcd, write_pcd
+    from jaxfuse.io import read_pcd
 
     folder = data_root / "opencalib" / "auto_calib"
-    moving = tmp_path / "moving"
-    moving.mkdir()
-    for path in folder.iterdir():
-        if path.suffix != ".pcd":
-            (moving / path.name).symlink_to(path)
     cloud = read_pcd(folder / "calib.pcd")
     time = cloud.fields["timestamp"].astype(np.float64)
     points = cloud.points + (3.0 * (np.median(time) - time))[:, None] * np.array(
         [1.0, 0.0, 0.0], np.float32)
-    write_pcd(moving / "calib.pcd", points, {"intensity": cloud.intensity,
-                                              "ring": cloud.ring.astype(np.uint16),
-                                              "timestamp": time})
+    moving = opencalib_with_cloud(folder, tmp_path / "moving", points, {
+        "intensity": cloud.intensity, "ring": cloud.ring.astype(np.uint16), "timestamp": time})
     code, err = run_cli(capsys, "colorize", moving, "--out", tmp_path / "c.pcd")
     assert code == 0 and (tmp_path / "c.pcd").is_file()
     line, = [ln for ln in err.splitlines() if "warning" in ln]
