@@ -24,7 +24,7 @@ from .._program_store import stored_jit
 from .._status import Status, status_message
 from ..colorize import project_points, visible
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
-from ..io import seam_gap
+from ..io import SEAM_TOLERANCE_CM, seam_gap
 from ..stereo import to_grey
 from ._losses import CauchyOrGemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
@@ -149,7 +149,7 @@ class Checks:
     lens_tolerance: float = 0.03
     min_z: float = 2.0
     prior: tuple[float, float] | None = DEFAULT_PRIOR
-    motion: float | None = 5.0
+    motion: float | None = SEAM_TOLERANCE_CM
 
     def __post_init__(self):
         for name in ("restarts", "starts"):

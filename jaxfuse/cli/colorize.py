@@ -35,9 +35,6 @@ def add_arguments(parser) -> None:
                         help="z-buffer neighbourhood in pixels (default 1: 3x3)")
 
 
-_SEAM_GAP_M = 0.05  # the calibration verdict's motion tolerance (calib.Checks.motion)
-
-
 def run(args) -> int:
     import jax
 
@@ -45,7 +42,8 @@ def run(args) -> int:
     from jaxfuse._checks import check_metres
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import lidar_camera_layout, load_lidar_camera, open_kitti, seam_gap
+    from jaxfuse.io import (SEAM_TOLERANCE_CM, lidar_camera_layout, load_lidar_camera,
+                            open_kitti, seam_gap)
 
     suffix = args.out.suffix.lower()
     if suffix not in (".ply", ".pcd"):
@@ -70,7 +68,7 @@ def run(args) -> int:
     check_metres(points, str(args.source))
     if frame.time is not None:
         gap, _ = seam_gap(points, ring, frame.time)
-        if abs(gap) > _SEAM_GAP_M:  # NaN (no seam to measure) says nothing
+        if 100 * abs(gap) > SEAM_TOLERANCE_CM:  # NaN (no seam to measure) says nothing
             print(f"jaxfuse colorize: warning: {frame.source}: the sweep's start and end differ "
                   f"in range by {100 * abs(gap):.0f} cm at its seam: the lidar moved during the "
                   "sweep, and points not deskewed take colours from where the camera saw "

@@ -13,7 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["seam_gap"]
+__all__ = ["SEAM_TOLERANCE_CM", "seam_gap"]
+
+SEAM_TOLERANCE_CM = 5.0
+"""The seam gap above which a scan is taken to have moved (the calibration verdict's
+``motion`` check, ``jaxfuse colorize``'s warning): 0.4 cm standing still on the shared
+OpenCalib frame, 4.3 cm there at 1 m/s."""
 
 
 def seam_gap(points, rings, time, *, edge: float = 0.05, max_deg: float = 0.25,
