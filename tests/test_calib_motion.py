@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from jaxfuse import calib
+from jaxfuse import calib, io
 from jaxfuse.calib._pipeline import _motion_check
 
 
@@ -89,3 +89,23 @@ def test_opencalib_sample_stood_still_and_driving_it_is_seen(shared_path):
     before = np.median(frame.time) - frame.time
     moved = frame.points + (2.0 * before)[:, None] * np.array([1.0, 0.0, 0.0], np.float32)
     assert not _motion_check([dataclasses.replace(frame, points=moved)], 5.0).passed
+
+
+@pytest.mark.parametrize("where", ["kitti/training/000000", "kitti/object_fov/testing/000002"])
+def test_kitti_scans_stood_still_and_driving_them_is_seen(shared_path, where):
+    """A KITTI scan's times come from its order (``io.sweep_time``): its seam lies
+    straight ahead, inside the camera's view, so a scan cropped to that view shows it
+    too. The shared frames close to 0.6 cm (full) and 1.1 cm (cropped)."""
+    folder, fid = where.rsplit("/", 1)
+    root = shared_path(folder, "KITTI frame")
+    frame = calib.from_kitti(root, fid)[0]
+    assert frame.time is not None and len(frame.time) == len(frame.points)
+    gap, pairs = calib.seam_gap(frame.points, frame.rings, frame.time)
+    assert abs(gap) < 0.02 and pairs >= 30
+    assert _motion_check([frame], 5.0).passed
+    # driving forward at 1 m/s, not deskewed: the sweep's end fired 0.1 s after its start
+    moved = frame.points - (1.0 * frame.time)[:, None] * np.array([1.0, 0.0, 0.0], np.float32)
+    bad = _motion_check([dataclasses.replace(frame, points=moved)], 5.0)
+    assert not bad.passed and bad.value == pytest.approx(10.0, abs=1.5)
+    lidar_camera = io.load_lidar_camera(root, frame_id=fid)
+    np.testing.assert_array_equal(lidar_camera.time, frame.time)

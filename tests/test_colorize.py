@@ -158,6 +158,7 @@ def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsy
     vertices = np.frombuffer(body, [("xyz", "<f4", 3), ("rgb", "u1", 3), ("i", "<f4")])
     assert f"element vertex {len(vertices)}".encode() in header
     assert 0 <= vertices["i"].min() and 0.1 < np.median(vertices["i"]) < 0.9  # reflectance
+    assert "warning" not in err  # its sweep, timed by its order, closes at 0.6 cm
 
 
 def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):
@@ -277,3 +278,22 @@ def test_cli_colorize_warns_of_a_scan_taken_while_moving(data_root, tmp_path, ca
     line, = [ln for ln in err.splitlines() if "warning" in ln]
     assert "moved during the sweep" in line and "deskew" in line
 
+
+
+def test_cli_colorize_warns_of_a_kitti_scan_taken_while_moving(kitti_root, tmp_path, capsys):
+    """A KITTI `.bin` has no point times; its order gives them (``io.sweep_time``): the
+    shared scan as a lidar driving forward at 2 m/s records it is warned of. Each range
+    shrinks by the travel along its ray (directions kept, so the scan keeps its order)."""
+    from jaxfuse.io import sweep_time
+
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "calib"))
+    (root / "velodyne").mkdir()
+    scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    r = np.linalg.norm(scan[:, :3], axis=1)
+    along = 2.0 * sweep_time(scan) * scan[:, 0] / np.hypot(scan[:, 0], scan[:, 1])
+    scan[:, :3] *= (np.maximum(r - along, 0.5 * r) / r)[:, None]  # 20 cm over the turn
+    scan.tofile(root / "velodyne" / "000000.bin")
+    code, err = run_cli(capsys, "colorize", root, "--out", tmp_path / "c.pcd")
+    assert code == 0 and (tmp_path / "c.pcd").is_file()
+    line, = [ln for ln in err.splitlines() if "warning" in ln]
+    assert "moved during the sweep" in line

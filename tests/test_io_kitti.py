@@ -8,7 +8,7 @@ import pytest
 from _runs import kitti_frame
 from jaxfuse import geometry
 from jaxfuse.io import (load_kitti_frame, read_image, read_kitti_calib, read_velodyne_bin,
-                        recover_rings)
+                        recover_rings, sweep_time)
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +104,22 @@ def test_recover_rings_of_a_cropped_scan_synthetic():
     rear = [np.c_[np.cos(back), np.sin(back), np.full_like(back, -0.02 * k)] for k in range(3)]
     np.testing.assert_array_equal(recover_rings(np.concatenate(rear), n_rings=3),
                                   np.repeat([0, 1, 2], 100))
+
+
+def test_sweep_time_is_the_turn_done_since_straight_ahead():
+    # two lasers, each from straight ahead round to straight ahead, at 10 Hz
+    az = np.linspace(0.01, 2 * np.pi - 0.01, 100)
+    scan = np.concatenate([np.c_[np.cos(az), np.sin(az), np.full_like(az, -0.01 * k)]
+                           for k in range(2)])
+    time = sweep_time(scan)
+    np.testing.assert_allclose(time, np.tile(az, 2) / (2 * np.pi) * 0.1, atol=1e-9)
+    assert np.all(np.diff(time[:100]) > 0) and time.min() >= 0 and time.max() < 0.1
+    # cropped to the camera's view: +40 deg fired a ninth of the turn after the start,
+    # -40 deg a ninth before its end; a 20 Hz lidar halves both
+    crop = np.radians([40.0, -40.0])
+    ahead = np.c_[np.cos(crop), np.sin(crop), np.zeros(2)]
+    np.testing.assert_allclose(sweep_time(ahead), [0.1 / 9, 0.8 / 9], rtol=1e-6)
+    np.testing.assert_allclose(sweep_time(ahead, period=0.05), [0.05 / 9, 0.4 / 9], rtol=1e-6)
 
 
 def test_recover_rings_refuses_what_is_not_in_laser_order(frame):

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from ..geometry import PinholeCamera
-from ..io import kitti_frame, load_opencalib, ring_nearest
+from ..io import kitti_frame, load_opencalib, ring_nearest, sweep_time
 from ..range_image import laser_ids
 from ..stereo import compute_disparity
 from ._pipeline import CalibFrame
@@ -41,7 +41,7 @@ def from_kitti(root, frame_id, *, stereo: bool | None = None,
         keep = frame.rings == ring_nearest(frame.velodyne[:, :3], frame.rings, scan_elevation)
     cf = CalibFrame(points=frame.velodyne[keep, :3], image=frame.left, rings=frame.rings[keep],
                     intensity=frame.velodyne[keep, 3], disparity=disparity,
-                    focal_baseline=focal_baseline)
+                    focal_baseline=focal_baseline, time=sweep_time(frame.velodyne[keep, :3]))
     return cf, camera, frame.calib.T_cam_velo(2), frame
 
 

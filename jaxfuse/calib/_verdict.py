@@ -17,7 +17,8 @@ separate question. The checks here answer it from the data the last stage fitted
   point, it does not see);
 - ``prior``: the change is within the drift the user expects (by default 6° / 40 cm,
   beyond the starts the refinement is measured to recover from);
-- ``motion`` (frames whose points carry their time): the sweep closes on itself at its
+- ``motion`` (frames whose points carry their time: a PCD's time field, or a KITTI
+  scan's order, :func:`jaxfuse.io.sweep_time`): the sweep closes on itself at its
   seam (:func:`jaxfuse.io.seam_gap`): a lidar that moved during it, not deskewed,
   biases the answer.
 

@@ -31,6 +31,7 @@ from ._kitti import load_kitti_frame as load_kitti_frame
 from ._kitti import read_kitti_calib as read_kitti_calib
 from ._kitti import read_velodyne_bin as read_velodyne_bin
 from ._kitti import recover_rings as recover_rings
+from ._kitti import sweep_time as sweep_time
 from ._kitti import write_kitti_calib as write_kitti_calib
 from ._kitti_planar import KittiPlanarInputs as KittiPlanarInputs
 from ._kitti_planar import kitti_planar_inputs as kitti_planar_inputs

@@ -15,7 +15,8 @@ from ._common import (check_finite, check_principal_point, check_rotation, read_
                       read_image, require_file)
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
-           "read_velodyne_bin", "recover_rings", "velo_to_cam", "write_kitti_calib"]
+           "read_velodyne_bin", "recover_rings", "sweep_time", "velo_to_cam",
+           "write_kitti_calib"]
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
                  "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
@@ -184,8 +185,7 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
         raise ValueError(f"points must have shape (N, 3+) with N > 0, got {points.shape}")
-    azimuth = np.arctan2(points[:, 1], points[:, 0])
-    phase = np.where(azimuth < 0, azimuth + np.asarray(2 * np.pi, azimuth.dtype), azimuth)
+    phase = _phase(points)
     bounds = np.flatnonzero(np.diff(phase) < -np.radians(1.0)) + 1  # each ring's first point
     n = len(bounds) + 1
     if n > n_rings:
@@ -208,6 +208,25 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
                          "the lasers; give a cloud with a ring field")
     lengths = np.diff(np.concatenate([[0], bounds, [len(points)]]))
     return np.repeat(np.arange(n, dtype=np.int32), lengths)
+
+
+def sweep_time(points: np.ndarray, *, period: float = 0.1) -> np.ndarray:
+    """When each point of a KITTI scan fired, in seconds from its laser's sweep start.
+
+    A KITTI ``.bin`` stores no point times, but its HDL-64E turns at a constant rate,
+    once every ``period`` s (10 Hz in KITTI), and each laser's sweep starts straight
+    ahead (:func:`recover_rings`), where the cameras are triggered: a point's phase,
+    its azimuth counted from straight ahead into ``[0, 2 pi)``, is the fraction of the
+    turn done when it fired. Valid for points in KITTI's own order, full or cropped to
+    the camera's view. Returns ``(N,)`` float64, in ``[0, period)``.
+    """
+    return _phase(np.asarray(points)).astype(np.float64) * (period / (2 * np.pi))
+
+
+def _phase(points: np.ndarray) -> np.ndarray:
+    """Each point's azimuth counted from straight ahead (+x) into ``[0, 2 pi)``."""
+    azimuth = np.arctan2(points[:, 1], points[:, 0])
+    return np.where(azimuth < 0, azimuth + np.asarray(2 * np.pi, azimuth.dtype), azimuth)
 
 
 def _lower_median(x: np.ndarray):

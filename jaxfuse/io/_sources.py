@@ -351,7 +351,8 @@ class LidarCameraFrame:
     order; a cloud without a ring field: from its elevations). intensity: ``(N,)`` or
     None. image: ``(H, W, 3)`` uint8 RGB. K: ``(3, 3)``; dist: ``(5,)`` OpenCV
     coefficients, or None for a rectified image. T_cam_lidar: ``(4, 4)``. time: ``(N,)``
-    seconds of each point's return where the file holds them (OpenCalib), else None.
+    seconds of each point's return where the file holds them (OpenCalib) or its scan
+    order tells them (KITTI: :func:`~jaxfuse.io.sweep_time`), else None.
     """
 
     points: np.ndarray
@@ -369,6 +370,7 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
     """The scan, image and calibration of a KITTI object folder's or raw drive's frame
     ``frame_id`` (the left colour camera) or of an OpenCalib sample folder (``frame_id``
     None)."""
+    from ._kitti import sweep_time
     from ._opencalib import load_opencalib
 
     layout = lidar_camera_layout(path)
@@ -376,9 +378,10 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
         if frame_id is None:
             raise ValueError(f"{path}: a KITTI folder needs a frame id")
         frame = kitti_frame(path, frame_id)
-        return LidarCameraFrame(np.ascontiguousarray(frame.velodyne[:, :3]), frame.rings,
-                                frame.velodyne[:, 3], frame.left, frame.calib.K, None,
-                                frame.calib.T_cam_velo(2), f"{path} frame {frame.frame_id}")
+        points = np.ascontiguousarray(frame.velodyne[:, :3])
+        return LidarCameraFrame(points, frame.rings, frame.velodyne[:, 3], frame.left,
+                                frame.calib.K, None, frame.calib.T_cam_velo(2),
+                                f"{path} frame {frame.frame_id}", time=sweep_time(points))
     if frame_id is not None:
         raise ValueError(f"{path}: an OpenCalib folder holds one frame; give no frame id")
     from ..range_image import laser_ids
