@@ -64,19 +64,22 @@ def _mono(frame):
     return dataclasses.replace(frame, disparity=None, focal_baseline=None)
 
 
-def driving(frame, axis, speed: float, *, period: float = 0.1):
-    """``frame`` with its points as a clockwise-spinning lidar (``period`` s a turn)
-    measures them while moving at ``speed`` m/s along ``axis`` (lidar frame, its
-    horizontal part), exposure when the lidar faces ``axis``; not deskewed. A frame whose
-    points carry their time takes it from there (the sweep's seam then shows the motion)."""
+def driving(frame, axis, speed: float):
+    """``frame`` with its points where a spinning lidar measures them while moving at
+    ``speed`` m/s along ``axis`` (lidar frame, its horizontal part), not deskewed: each
+    point moved by the travel between the exposure and its time (``frame.time``: a PCD's
+    field, or a KITTI scan's order). The exposure is when the lidar faced ``axis``; where
+    the sweep's seam lies there (KITTI's, straight ahead), the sweep's start, as KITTI
+    triggers its cameras."""
+    if frame.time is None:
+        raise ValueError("driving needs the points' times (frame.time)")
     points = np.asarray(frame.points, np.float64)
     heading = np.arctan2(axis[1], axis[0])
     az = np.angle(np.exp(1j * (np.arctan2(points[:, 1], points[:, 0]) - heading)))
-    if frame.time is not None:  # the exposure: when the lidar faced the camera's axis
-        time = np.asarray(frame.time, np.float64)
-        before = np.median(time[np.abs(az) < np.radians(1.0)]) - time
-    else:
-        before = np.clip(az, -np.pi / 3, np.pi / 3) / (2 * np.pi) * period
+    time = np.asarray(frame.time, np.float64)
+    facing = time[np.abs(az) < np.radians(1.0)]
+    seam_there = np.ptp(facing) > 0.5 * np.ptp(time)
+    before = (facing.min() if seam_there else np.median(facing)) - time
     direction = np.array([np.cos(heading), np.sin(heading), 0.0])
     moved = points + (speed * before)[:, None] * direction  # the lidar stood back by v t
     return dataclasses.replace(frame, points=moved.astype(np.float32))

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from benchmarks import calib_eval
+from jaxfuse import io
 from jaxfuse.geometry import PinholeCamera
 
 
@@ -148,7 +149,8 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     rings = rng.integers(0, 64, 2000)
     image = rng.integers(0, 255, (60, 80, 3)).astype(np.uint8)
     frame = calib.CalibFrame(points=pts, image=image, rings=rings,
-                             disparity=np.ones((60, 80), np.float32), focal_baseline=100.0)
+                             disparity=np.ones((60, 80), np.float32), focal_baseline=100.0,
+                             time=io.sweep_time(pts))  # a KITTI scan's: the seam ahead
     T = np.eye(4)
     T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # the camera looks along lidar x
     camera = PinholeCamera(fx=40.0, fy=40.0, cx=40.0, cy=30.0, width=80, height=60)
@@ -170,13 +172,16 @@ def test_failure_cases_keep_the_sensors_and_take_the_scene_away():
     np.testing.assert_array_equal(out["camera view"].rings, rings[seen])
     # a scan already cropped to the image is its own camera view: no such case
     assert "camera view" not in calib_failures.cases(out["camera view"], camera, T)
-    # driving along the camera's axis (lidar x), spinning clockwise: a point 30 deg left
-    # was measured 1/12 of a turn (8.3 ms) before the exposure, from 8.3 cm further back
+    # driving along the camera's axis (lidar x), KITTI's sweep starting straight ahead at
+    # the exposure: a point 30 deg left was measured 1/12 of a turn (8.3 ms) after it, so
+    # from 8.3 cm further on; one 30 deg right, 11/12 of a turn after (91.7 cm on)
     moved = out["driving 10 m/s"].points - pts
     az = np.arctan2(pts[:, 1], pts[:, 0])
-    np.testing.assert_allclose(moved[:, 0], 10.0 * np.clip(az, -np.pi / 3, np.pi / 3)
-                               / (2 * np.pi) * 0.1, atol=2e-5)  # float32 points
+    phase = np.mod(az, 2 * np.pi)
+    np.testing.assert_allclose(moved[:, 0], -10.0 * phase / (2 * np.pi) * 0.1, atol=3e-3)
     np.testing.assert_allclose(moved[:, 1:], 0.0, atol=2e-5)
+    with pytest.raises(ValueError, match="times"):
+        calib_failures.driving(dataclasses.replace(frame, time=None), T[2, :3], 10.0)
     timed = dataclasses.replace(frame, time=0.1 * (np.pi - az) / (2 * np.pi))  # seam behind
     moved = calib_failures.driving(timed, np.array([1.0, 0.0, 0.0]), 10.0).points - pts
     np.testing.assert_allclose(moved[:, 0], 10.0 * (0.05 - timed.time), atol=2e-3)
