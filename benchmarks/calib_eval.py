@@ -432,7 +432,8 @@ def main(argv=None):
                     help="also refine the failure cases built from each frame "
                          "(calib_failures.py: tiled, mirrored, blurred or distorted image, another "
                          "scene's image, 8 rings, ground only, a 20 deg sector, the camera's "
-                         "view only, a scan skewed by driving at 10 m/s; other intrinsics: focal length, principal point, a "
+                         "view only, a scan skewed by driving at 10 m/s (KITTI: its seam ahead or "
+                         "behind); other intrinsics: focal length, principal point, a "
                          "resized image), which a trusted result must not come from")
     ap.add_argument("--cases", type=lambda text: text.split(","), metavar="NAME,...",
                     help="with --failures, only these cases (their names as printed, e.g. "

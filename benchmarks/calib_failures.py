@@ -18,12 +18,15 @@ case still constrains the pose, land within the no-silent-failure bound):
 - ``camera view``: the points the camera sees, in scan order, rings recovered again from
   that order where the frame's came from it (a KITTI scan as 3D-detection toolchains
   store it, ``kitti/object_fov``); only for a scan that reaches beyond the image;
-- ``driving 10 m/s``: the scan as a lidar spinning clockwise (seen from above, as
-  Velodyne, Ouster and Hesai sensors do) at 10 Hz records it while the rig drives at 10
-  m/s along the camera's axis, not deskewed (raw driver output, KITTI's unsynced
-  ``extract`` drives; its ``sync`` and object frames are compensated): a point at azimuth
-  ``a`` from the camera's axis (within 60 deg) is measured ``a / (2 pi) 0.1 s`` before the
-  camera's exposure, when the lidar stood ``v t`` further back.
+- ``driving 10 m/s``: the scan as a lidar spinning at 10 Hz records it while the rig
+  drives at 10 m/s along the camera's axis, not deskewed (raw driver output; KITTI's raw
+  drives, by their devkit): each point moved by the travel between the camera's exposure
+  and the point's time (the frame's own; a KITTI scan's from its order, its sweep
+  starting straight ahead at the exposure);
+- ``driving 10 m/s (seam behind)`` (a KITTI scan): the same with the sweep starting
+  behind and the exposure halfway, facing forward: a KITTI ``.bin``'s order does not say
+  which half of the turn fired first. Both KITTI cases carry the times a reader infers
+  from the moved points (:func:`jaxfuse.io.sweep_time`).
 
 Stereo frames keep their disparity only where the case leaves the image as it was.
 
@@ -146,7 +149,16 @@ def cases(frame, camera, T_ref, other_image=None, *, scan_order: bool = False) -
     axis = np.linalg.solve(T_ref[:3, :3], [0.0, 0.0, 1.0])  # the camera's axis, lidar frame
     az = np.arctan2(points[:, 1], points[:, 0]) - np.arctan2(axis[1], axis[0])
     out["sector"] = frame.subset(np.abs(np.angle(np.exp(1j * az))) < np.radians(10.0))
-    out["driving 10 m/s"] = driving(frame, axis, 10.0)
+    if scan_order:  # times as a reader infers them from the moved points
+        from jaxfuse.io import sweep_time
+
+        ahead = dataclasses.replace(frame, time=sweep_time(points))
+        behind = dataclasses.replace(frame, time=np.mod(ahead.time + 0.05, 0.1))
+        for name, f in (("driving 10 m/s", ahead), ("driving 10 m/s (seam behind)", behind)):
+            moved = driving(f, axis, 10.0)
+            out[name] = dataclasses.replace(moved, time=sweep_time(moved.points, rings=moved.rings))
+    else:
+        out["driving 10 m/s"] = driving(frame, axis, 10.0)
     view, share = camera_view(frame, camera, T_ref, scan_order=scan_order)
     if share < 0.95:  # a scan already cropped to the image is its own camera view
         out["camera view"] = view

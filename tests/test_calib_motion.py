@@ -109,3 +109,21 @@ def test_kitti_scans_stood_still_and_driving_them_is_seen(shared_path, where):
     assert not bad.passed and bad.value == pytest.approx(10.0, abs=1.5)
     lidar_camera = io.load_lidar_camera(root, frame_id=fid)
     np.testing.assert_array_equal(lidar_camera.time, frame.time)
+
+
+def test_a_kitti_scan_whose_sweep_began_behind_is_seen_too(shared_path):
+    """A KITTI `.bin`'s order does not say which half of the turn fired first: driven
+    with the sweep starting behind (the exposure halfway, facing forward), the scan still
+    closes straight ahead, and ``io.sweep_time`` puts the seam behind, where it opens."""
+    root = shared_path("kitti/training", "KITTI frame")
+    frame = calib.from_kitti(root, "000000")[0]
+    ahead = io.sweep_time(frame.points)
+    behind = np.mod(ahead + 0.05, 0.1)
+    assert abs(calib.seam_gap(frame.points, frame.rings, behind)[0]) < 0.01  # standing still
+    moved = frame.points - (1.0 * (behind - 0.05))[:, None] * np.array([1.0, 0.0, 0.0],
+                                                                      np.float32)
+    assert abs(calib.seam_gap(moved, frame.rings, ahead)[0]) < 0.01  # ahead: blind to it
+    time = io.sweep_time(moved, rings=frame.rings)
+    np.testing.assert_allclose(time, np.mod(io.sweep_time(moved) + 0.05, 0.1))
+    bad = _motion_check([dataclasses.replace(frame, points=moved, time=time)], 5.0)
+    assert not bad.passed and bad.value == pytest.approx(10.0, abs=1.5)

@@ -120,6 +120,15 @@ def test_sweep_time_is_the_turn_done_since_straight_ahead():
     ahead = np.c_[np.cos(crop), np.sin(crop), np.zeros(2)]
     np.testing.assert_allclose(sweep_time(ahead), [0.1 / 9, 0.8 / 9], rtol=1e-6)
     np.testing.assert_allclose(sweep_time(ahead, period=0.05), [0.05 / 9, 0.4 / 9], rtol=1e-6)
+    # with rings, the seam goes where the scan opens: a 10 m cylinder swept from behind
+    # (the exposure halfway, facing forward) by a lidar driving forward at 2 m/s
+    az = np.linspace(0.0, 2 * np.pi, 1800, endpoint=False)
+    wall = np.concatenate([np.c_[10 * np.cos(az), 10 * np.sin(az), np.full_like(az, -0.1 * k)]
+                           for k in range(32)])  # one return a laser on each side of the seam
+    rings = np.repeat(np.arange(32), len(az))
+    behind = np.mod(sweep_time(wall) + 0.05, 0.1)
+    moved = wall - (2.0 * (behind - 0.05))[:, None] * [1.0, 0.0, 0.0]
+    np.testing.assert_allclose(sweep_time(moved, rings=rings), np.mod(sweep_time(moved) + 0.05, 0.1))
 
 
 def test_recover_rings_refuses_what_is_not_in_laser_order(frame):

@@ -41,7 +41,7 @@ def from_kitti(root, frame_id, *, stereo: bool | None = None,
         keep = frame.rings == ring_nearest(frame.velodyne[:, :3], frame.rings, scan_elevation)
     cf = CalibFrame(points=frame.velodyne[keep, :3], image=frame.left, rings=frame.rings[keep],
                     intensity=frame.velodyne[keep, 3], disparity=disparity,
-                    focal_baseline=focal_baseline, time=sweep_time(frame.velodyne[keep, :3]))
+                    focal_baseline=focal_baseline, time=sweep_time(frame.velodyne[keep, :3], rings=frame.rings[keep]))
     return cf, camera, frame.calib.T_cam_velo(2), frame
 
 

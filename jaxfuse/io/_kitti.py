@@ -13,6 +13,7 @@ import numpy as np
 
 from ._common import (check_finite, check_principal_point, check_rotation, read_float32_rows,
                       read_image, require_file)
+from ._sweep import seam_gap
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
            "read_velodyne_bin", "recover_rings", "sweep_time", "velo_to_cam",
@@ -210,17 +211,28 @@ def recover_rings(points: np.ndarray, *, n_rings: int = 64) -> np.ndarray:
     return np.repeat(np.arange(n, dtype=np.int32), lengths)
 
 
-def sweep_time(points: np.ndarray, *, period: float = 0.1) -> np.ndarray:
-    """When each point of a KITTI scan fired, in seconds from its laser's sweep start.
+def sweep_time(points: np.ndarray, *, rings: np.ndarray | None = None,
+               period: float = 0.1) -> np.ndarray:
+    """When each point of a KITTI scan fired, in seconds from the start of the sweep.
 
     A KITTI ``.bin`` stores no point times, but its HDL-64E turns at a constant rate,
-    once every ``period`` s (10 Hz in KITTI), and each laser's sweep starts straight
-    ahead (:func:`recover_rings`), where the cameras are triggered: a point's phase,
-    its azimuth counted from straight ahead into ``[0, 2 pi)``, is the fraction of the
-    turn done when it fired. Valid for points in KITTI's own order, full or cropped to
-    the camera's view. Returns ``(N,)`` float64, in ``[0, period)``.
+    once every ``period`` s (10 Hz in KITTI), and each laser's points run from straight
+    ahead round to straight ahead (:func:`recover_rings`): a point's azimuth tells when
+    it fired, up to which half of the turn came first. The file does not say where the
+    sweep began (KITTI triggers its cameras as the lidar faces forward), so with
+    ``rings`` the sweep's seam is put where the scan closes worse, straight ahead or
+    straight behind (:func:`~jaxfuse.io.seam_gap`; a scan standing still or deskewed
+    closes at both, and either choice then holds); without, straight ahead. Points in
+    KITTI's own order, full or cropped to the camera's view (which keeps only the seam
+    ahead). Returns ``(N,)`` float64 in ``[0, period)``.
     """
-    return _phase(np.asarray(points)).astype(np.float64) * (period / (2 * np.pi))
+    phase = _phase(np.asarray(points)).astype(np.float64)
+    ahead = phase * (period / (2 * np.pi))
+    if rings is None:
+        return ahead
+    behind = np.mod(phase + np.pi, 2 * np.pi) * (period / (2 * np.pi))
+    at_ahead, at_behind = (abs(seam_gap(points, rings, t)[0]) for t in (ahead, behind))
+    return behind if np.isfinite(at_behind) and not at_ahead >= at_behind else ahead
 
 
 def _phase(points: np.ndarray) -> np.ndarray:

@@ -43,12 +43,15 @@ def seam_gap(points, rings, time, *, edge: float = 0.05, max_deg: float = 0.25,
         start, end = on & (phase < edge), on & (phase > 1 - edge)
         if not start.any() or not end.any():
             continue
-        order = np.argsort(az[end])
-        end_az, end_r = az[end][order], rng[end][order]
-        at = np.clip(np.searchsorted(end_az, az[start]), 1, len(end_az) - 1)
-        near = np.where(np.abs(end_az[at - 1] - az[start]) < np.abs(end_az[at] - az[start]),
+        # azimuths from the seam's, so that a seam behind the sensor does not wrap at 180°
+        seam = np.angle(np.mean(np.exp(1j * az[start])))
+        start_az, end_az = (np.angle(np.exp(1j * (az[w] - seam))) for w in (start, end))
+        order = np.argsort(end_az)
+        end_az, end_r = end_az[order], rng[end][order]
+        at = np.clip(np.searchsorted(end_az, start_az), 1, len(end_az) - 1)
+        near = np.where(np.abs(end_az[at - 1] - start_az) < np.abs(end_az[at] - start_az),
                         at - 1, at)
-        close = np.abs(end_az[near] - az[start]) < np.radians(max_deg)
+        close = np.abs(end_az[near] - start_az) < np.radians(max_deg)
         diffs.append(end_r[near][close] - rng[start][close])
     diffs = np.concatenate(diffs) if diffs else np.zeros(0)
     if len(diffs) < min_pairs:
