@@ -128,7 +128,8 @@ def test_sweep_time_is_the_turn_done_since_straight_ahead():
     rings = np.repeat(np.arange(32), len(az))
     behind = np.mod(sweep_time(wall) + 0.05, 0.1)
     moved = wall - (2.0 * (behind - 0.05))[:, None] * [1.0, 0.0, 0.0]
-    np.testing.assert_allclose(sweep_time(moved, rings=rings), np.mod(sweep_time(moved) + 0.05, 0.1))
+    np.testing.assert_allclose(sweep_time(moved, rings=rings),
+                               np.mod(sweep_time(moved) + 0.05, 0.1))
 
 
 def test_recover_rings_refuses_what_is_not_in_laser_order(frame):

@@ -39,9 +39,10 @@ def from_kitti(root, frame_id, *, stereo: bool | None = None,
     keep = slice(None)
     if scan_elevation is not None:
         keep = frame.rings == ring_nearest(frame.velodyne[:, :3], frame.rings, scan_elevation)
-    cf = CalibFrame(points=frame.velodyne[keep, :3], image=frame.left, rings=frame.rings[keep],
+    points, rings = frame.velodyne[keep, :3], frame.rings[keep]
+    cf = CalibFrame(points=points, image=frame.left, rings=rings,
                     intensity=frame.velodyne[keep, 3], disparity=disparity,
-                    focal_baseline=focal_baseline, time=sweep_time(frame.velodyne[keep, :3], rings=frame.rings[keep]))
+                    focal_baseline=focal_baseline, time=sweep_time(points, rings=rings))
     return cf, camera, frame.calib.T_cam_velo(2), frame
 
 

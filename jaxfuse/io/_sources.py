@@ -381,7 +381,8 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
         points = np.ascontiguousarray(frame.velodyne[:, :3])
         return LidarCameraFrame(points, frame.rings, frame.velodyne[:, 3], frame.left,
                                 frame.calib.K, None, frame.calib.T_cam_velo(2),
-                                f"{path} frame {frame.frame_id}", time=sweep_time(points, rings=frame.rings))
+                                f"{path} frame {frame.frame_id}",
+                                time=sweep_time(points, rings=frame.rings))
     if frame_id is not None:
         raise ValueError(f"{path}: an OpenCalib folder holds one frame; give no frame id")
     from ..range_image import laser_ids
