@@ -440,6 +440,8 @@ def main(argv=None) -> int:
     commands = [c for c in args.commands.split(",") if c]
     lengths = [int(n) for n in args.memory.split(",") if n]
     report = {"load_start": load(), "cpus": os.cpu_count(), "argv": sys.argv[1:]}
+    if args.workdir is not None:
+        Path(args.workdir).mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="sequence_speed_", dir=args.workdir))
     try:
         drives = {n: raw_drive(args.data, work / f"drive_{n}", n)
