@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxfuse import calib, io
-from jaxfuse.calib._pipeline import _motion_check
+from jaxfuse.calib._pipeline import _motion_check as _check_and_notes
 
 
 def _sweep(velocity=(0.0, 0.0), *, seam_deg=180.0, radius=12.0, rings=16, period=0.1,
@@ -56,6 +56,10 @@ def test_travel_across_the_seam_is_not_seen_and_no_overlap_is_unknown():
     assert np.isnan(gap) and pairs == 0
 
 
+def _motion_check(frames, limit_cm):
+    return _check_and_notes(frames, limit_cm)[0]
+
+
 def _frame(points, ring, time):
     return calib.CalibFrame(points=points.astype(np.float32), image=np.zeros((4, 4, 3), np.uint8),
                             rings=ring, time=time)
@@ -68,8 +72,21 @@ def test_the_check_refuses_a_moving_sweep_and_is_absent_without_times():
     bad = _motion_check([still, moving], 5.0)
     assert not bad.passed and bad.value == pytest.approx(30.0, rel=0.05)
     assert "moved during the sweep" in bad.message and "deskew" in bad.message
-    assert _motion_check([dataclasses.replace(moving, time=None)], 5.0) is None
+    assert _check_and_notes([dataclasses.replace(moving, time=None)], 5.0) == (None, ())
     assert calib.Checks().motion == 5.0
+
+
+def test_a_seam_that_cannot_be_measured_is_said_not_passed():
+    """A sweep cut 2 degrees short of where it began (one of the shared VLP-16 bag's four
+    rotations) has no returns to pair at its seam: the check is absent from the verdict,
+    and a line says it was not measured, beside a frame whose seam was."""
+    short = _frame(*_sweep((3.0, 0.0), extra=-0.006))
+    check, notes = _check_and_notes([short], 5.0)
+    assert check is None and len(notes) == 1
+    assert notes[0].startswith("motion: ") and "1 of 1 frames could not be measured" in notes[0]
+    check, notes = _check_and_notes([_frame(*_sweep()), short], 5.0)
+    assert check.passed and "1 of 2 frames" in notes[0]
+    assert _check_and_notes([_frame(*_sweep())], 5.0)[1] == ()
 
 
 def test_subset_keeps_the_times_with_their_points():

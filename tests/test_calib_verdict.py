@@ -317,15 +317,19 @@ def test_kitti_left_trusted_and_its_checks_measured(kitti_root):
 # ----------------------------------------------------------------------------- CLI
 
 
-def _kitti_layout(kitti_root, tmp_path, image=None):
-    """A KITTI folder of frame 000000 (left image only), optionally under another image."""
+def _kitti_layout(kitti_root, tmp_path, image=None, scan=None):
+    """A KITTI folder of frame 000000 (left image only), optionally under another image
+    or with another scan ``(N, 4)``."""
     import cv2
 
     root = tmp_path / "kitti"
     for sub in ("image_2", "velodyne", "calib"):
         (root / sub).mkdir(parents=True)
-    for sub, ext in (("velodyne", ".bin"), ("calib", ".txt")):
-        (root / sub / f"000000{ext}").symlink_to(kitti_root / sub / f"000000{ext}")
+    (root / "calib" / "000000.txt").symlink_to(kitti_root / "calib" / "000000.txt")
+    if scan is None:
+        (root / "velodyne" / "000000.bin").symlink_to(kitti_root / "velodyne" / "000000.bin")
+    else:
+        np.asarray(scan, np.float32).tofile(root / "velodyne" / "000000.bin")
     if image is None:
         (root / "image_2" / "000000.png").symlink_to(kitti_root / "image_2" / "000000.png")
     else:
@@ -343,6 +347,7 @@ def test_cli_untrusted_exits_3_and_writes_out_only_when_asked(kitti_root, tmp_pa
     captured = capsys.readouterr()
     assert "check restarts: FAILED" in captured.out and "trusted; wrote" not in captured.out
     assert "check prior: ok" in captured.out, captured.out  # the default prior
+    assert "check motion: ok" in captured.out  # the seam, from the scan's order: 0.6 cm
     err = [ln for ln in captured.err.splitlines() if ln.startswith("jaxfuse calibrate:")]
     assert len(err) == 1 and "untrusted:" in err[0] and "not written" in err[0], err
     assert not out.exists()
@@ -355,13 +360,19 @@ def test_cli_untrusted_exits_3_and_writes_out_only_when_asked(kitti_root, tmp_pa
 def test_cli_prior_refuses_a_change_larger_than_expected(kitti_root, tmp_path, capsys):
     from jaxfuse.cli import main
 
-    root = _kitti_layout(kitti_root, tmp_path)
+    # the scan without its returns within 1 deg of straight ahead and behind: no seam
+    # is left to measure the lidar's motion at, and the verdict says so
+    scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    az = np.degrees(np.abs(np.arctan2(scan[:, 1], scan[:, 0])))
+    root = _kitti_layout(kitti_root, tmp_path, scan=scan[(az > 1.0) & (az < 179.0)])
     out = tmp_path / "calib.txt"
     # the given calibration is 6 cm from the edge objective's answer on this frame
     assert main(["calibrate", str(root), "--frame", "0", "--out", str(out),
                  "--prior", "0.1,1"]) == 3
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
+    err = captured.err
     assert "beyond the prior 0.1 deg / 1 cm" in err and not out.exists()
+    assert "check motion: not measured: the sweep's seam of 1 of 1 frames" in captured.out
     with pytest.raises(SystemExit) as e:  # argparse: usage, then one error line
         main(["calibrate", str(root), "--frame", "0", "--out", str(out), "--prior", "1,x"])
     assert e.value.code == 2 and "expected DEG,CM" in capsys.readouterr().err

@@ -484,8 +484,9 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
             result, fitted = run(stages)
             judge = _Judge(kind, camera, fitted, checks, fit, search_deg)
     verdict, ends = judge(T0, result)
-    motion = _motion_check(frames, checks.motion) if checks.motion is not None else None
-    verdict = dataclasses.replace(verdict, held=held,
+    motion, unmeasured = ((None, ()) if checks.motion is None
+                          else _motion_check(frames, checks.motion))
+    verdict = dataclasses.replace(verdict, held=held, unmeasured=unmeasured,
                                   checks=verdict.checks + ((motion,) if motion else ()))
     return Calibration(np.asarray(result.T_cam_lidar, np.float64), T0, kind, result, verdict,
                        ends)
@@ -540,21 +541,30 @@ def _calibrate_ls(T0, kind, frames, camera, sel, stages, px, edge_weight, edge_a
     return _relative_to(result, T0, jnp.float32(c0)), fitted
 
 
-def _motion_check(frames, limit_cm: float) -> Check | None:
+def _motion_check(frames, limit_cm: float) -> tuple[Check | None, tuple[str, ...]]:
     """The ``motion`` check (:class:`Checks`) over the frames whose points carry their
-    time and rings; None when none does or no seam can be measured."""
+    time and rings (None when none does or no seam can be measured), and a line for
+    :attr:`Verdict.unmeasured` when some such frame's seam cannot be measured."""
     gaps = [seam_gap(f.points, f.rings, f.time) for f in frames
             if f.time is not None and f.rings is not None]
-    gaps = [(abs(g), n) for g, n in gaps if np.isfinite(g)]
-    if not gaps:
-        return None
-    gap, pairs = max(gaps)
+    measured = [(abs(g), n) for g, n in gaps if np.isfinite(g)]
+    unmeasured = ()
+    if len(measured) < len(gaps):
+        pairs = max(n for g, n in gaps if not np.isfinite(g))
+        unmeasured = (f"motion: the sweep's seam of {len(gaps) - len(measured)} of {len(gaps)} "
+                      f"frames could not be measured (at most {pairs} pairs of returns there, "
+                      "20 needed: a sweep that ends short of where it began, or too few "
+                      "rings); a scan not deskewed would go unseen there",)
+    if not measured:
+        return None, unmeasured
+    gap, pairs = max(measured)
     ok = 100 * gap <= limit_cm
-    return Check("motion", ok, 100 * gap, limit_cm,
-                 f"the sweep's start and end differ in range by {100 * gap:.1f} cm at its seam "
-                 f"({pairs} pairs; tolerance {limit_cm:g} cm)" + ("" if ok else
-                 ": the lidar moved during the sweep, and a scan not deskewed biases the "
-                 "extrinsic; deskew it, or use frames recorded standing still"))
+    check = Check("motion", ok, 100 * gap, limit_cm,
+                  f"the sweep's start and end differ in range by {100 * gap:.1f} cm at its "
+                  f"seam ({pairs} pairs; tolerance {limit_cm:g} cm)" + ("" if ok else
+                  ": the lidar moved during the sweep, and a scan not deskewed biases the "
+                  "extrinsic; deskew it, or use frames recorded standing still"))
+    return check, unmeasured
 
 
 class _Judge:

@@ -66,11 +66,14 @@ class Verdict:
     """Whether a refinement is trusted, and why: ``checks`` in the order run (see the
     module docstring); ``undetermined`` names the tangent axes (:data:`AXES`) along
     which the restarts disagree beyond the tolerance; ``held`` those kept at the
-    start (not refined: by the stages, or as undetermined)."""
+    start (not refined: by the stages, or as undetermined); ``unmeasured``, one line a
+    check the data could not feed (``"motion: ..."``), which the verdict then does not
+    cover."""
 
     checks: tuple[Check, ...]
     undetermined: tuple[str, ...] = ()
     held: tuple[str, ...] = ()
+    unmeasured: tuple[str, ...] = ()
 
     @property
     def trusted(self) -> bool:

@@ -202,6 +202,9 @@ def run(args) -> int:
         _print_spread(fit, frames, camera, stages)
     for check in fit.verdict.checks:
         print(f"check {check.name}: {'ok' if check.passed else 'FAILED'}: {check.message}")
+    for line in fit.verdict.unmeasured:
+        name, _, why = line.partition(": ")
+        print(f"check {name}: not measured: {why}")
     if fit.verdict.held:
         print(f"held at the start (not refined): {'/'.join(fit.verdict.held)}")
     if fit.trusted or args.write_untrusted:
