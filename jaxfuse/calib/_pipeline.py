@@ -134,7 +134,7 @@ class Checks:
     motion: for frames whose points carry their time, the most the sensor may have
         travelled during the sweep, as its seam shows it (:func:`seam_gap`, cm; None:
         not checked): a scan recorded while moving and not deskewed biases the answer
-        (about 0.9 cm a m/s on KITTI) where no other check sees it.
+        (the KITTI stereo frame at 10 m/s: up to 44 cm) where no other check sees it.
     """
 
     restarts: int = 4

@@ -4,9 +4,9 @@ A spinning lidar's sweep ends where it began, one turn (about 0.1 s) later. Stan
 still, each laser sees the same surfaces at the start and at the end; moving at ``v``,
 the sensor has travelled ``v·T`` between them, and the ranges there differ by up to
 that much. A scan that is not deskewed holds every point where the sensor stood when it
-fired, which biases an extrinsic fitted to an image exposed at one instant (KITTI
-stereo, 10 m/s: 9 cm, ``benchmarks/calib_eval.md``) and colours points from where the
-camera saw something else.
+fired, which biases an extrinsic fitted to an image exposed at one instant (the KITTI
+stereo frame driven at 10 m/s: up to 44 cm off, ``benchmarks/calib_eval.md``) and
+colours points from where the camera saw something else.
 """
 
 from __future__ import annotations
