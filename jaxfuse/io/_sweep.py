@@ -31,15 +31,17 @@ def seam_gap(points, rings, time, *, edge: float = 0.05, max_deg: float = 0.25,
     the travel along the seam's direction: motion across it moves the seam's points
     sideways, not in range. ``points`` ``(N, 3)``, ``rings`` ``(N,)``, ``time`` ``(N,)``
     seconds."""
-    points = np.asarray(points, np.float64)
     time = np.asarray(time, np.float64)
     span = time.max() - time.min()
     phase = (time - time.min()) / max(span, 1e-12)
+    kept = (phase < edge) | (phase > 1 - edge)  # only these are compared: 10x faster
+    points = np.asarray(points, np.float64)[kept]
+    phase, rings = phase[kept], np.asarray(rings)[kept]
     rng = np.linalg.norm(points, axis=1)
     az = np.arctan2(points[:, 1], points[:, 0])
     diffs = []
     for ring in np.unique(rings):
-        on = np.asarray(rings) == ring
+        on = rings == ring
         start, end = on & (phase < edge), on & (phase > 1 - edge)
         if not start.any() or not end.any():
             continue
