@@ -120,6 +120,10 @@ def test_kitti_scans_stood_still_and_driving_them_is_seen(shared_path, where):
     gap, pairs = calib.seam_gap(frame.points, frame.rings, frame.time)
     assert abs(gap) < 0.02 and pairs >= 30
     assert _motion_check([frame], 5.0).passed
+    # 16 of its 64 lasers still pair enough returns at the seam (9-12) to be measured
+    thin = frame.rings % 4 == 0
+    gap, pairs = calib.seam_gap(frame.points[thin], frame.rings[thin], frame.time[thin])
+    assert abs(gap) < 0.03 and io.SEAM_MIN_PAIRS <= pairs < 20
     # driving forward at 1 m/s, not deskewed: the sweep's end fired 0.1 s after its start
     moved = frame.points - (1.0 * frame.time)[:, None] * np.array([1.0, 0.0, 0.0], np.float32)
     bad = _motion_check([dataclasses.replace(frame, points=moved)], 5.0)

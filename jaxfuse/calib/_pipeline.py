@@ -24,7 +24,7 @@ from .._program_store import stored_jit
 from .._status import Status, status_message
 from ..colorize import project_points, visible
 from ..geometry import PinholeCamera, invert, se3_exp, se3_log
-from ..io import SEAM_TOLERANCE_CM, seam_gap
+from ..io import SEAM_MIN_PAIRS, SEAM_TOLERANCE_CM, seam_gap
 from ..stereo import to_grey
 from ._losses import CauchyOrGemanMcClure
 from ._objectives import (STEREO_BIAS, EdgeData, MIData, StereoData, edge_residuals,
@@ -553,8 +553,8 @@ def _motion_check(frames, limit_cm: float) -> tuple[Check | None, tuple[str, ...
         pairs = max(n for g, n in gaps if not np.isfinite(g))
         unmeasured = (f"motion: the sweep's seam of {len(gaps) - len(measured)} of {len(gaps)} "
                       f"frames could not be measured (at most {pairs} pairs of returns there, "
-                      "20 needed: a sweep that ends short of where it began, or too few "
-                      "rings); a scan not deskewed would go unseen there",)
+                      f"{SEAM_MIN_PAIRS} needed: a sweep that ends short of where it began, or "
+                      "too few rings); a scan not deskewed would go unseen there",)
     if not measured:
         return None, unmeasured
     gap, pairs = max(measured)

@@ -51,6 +51,7 @@ from ._opencalib import load_opencalib as load_opencalib
 from ._opencalib import read_opencalib_extrinsic as read_opencalib_extrinsic
 from ._opencalib import read_opencalib_intrinsic as read_opencalib_intrinsic
 from ._opencalib import write_opencalib_extrinsic as write_opencalib_extrinsic
+from ._sweep import SEAM_MIN_PAIRS as SEAM_MIN_PAIRS
 from ._sweep import SEAM_TOLERANCE_CM as SEAM_TOLERANCE_CM
 from ._sweep import seam_gap as seam_gap
 from ._ouster import OusterFrames as OusterFrames

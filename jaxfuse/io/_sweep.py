@@ -13,7 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SEAM_TOLERANCE_CM", "seam_gap"]
+__all__ = ["SEAM_MIN_PAIRS", "SEAM_TOLERANCE_CM", "seam_gap"]
+
+SEAM_MIN_PAIRS = 8
+"""The fewest pairs of returns a seam gap is the median of (robust to three bad pairs):
+on every shared scan standing still, thinned to every 2nd, 4th or 8th ring too, a seam
+of 8 or more pairs measures within 2.2 cm (KITTI 32 beams, cropped: 17 pairs)."""
 
 SEAM_TOLERANCE_CM = 5.0
 """The seam gap above which a scan is taken to have moved (the calibration verdict's
@@ -22,7 +27,7 @@ OpenCalib frame, 4.3 cm there at 1 m/s."""
 
 
 def seam_gap(points, rings, time, *, edge: float = 0.05, max_deg: float = 0.25,
-             min_pairs: int = 20) -> tuple[float, int]:
+             min_pairs: int = SEAM_MIN_PAIRS) -> tuple[float, int]:
     """The sensor's travel between the start and the end of the sweep, as seen at its
     seam: the median range difference (metres, end minus start) of the returns of one
     laser in the first and the last ``edge`` of the sweep's time that lie within
