@@ -148,3 +148,44 @@ def test_a_kitti_scan_whose_sweep_began_behind_is_seen_too(shared_path):
     np.testing.assert_allclose(time, np.mod(io.sweep_time(moved) + 0.05, 0.1))
     bad = _motion_check([dataclasses.replace(frame, points=moved, time=time)], 5.0)
     assert not bad.passed and bad.value == pytest.approx(10.0, abs=1.5)
+
+
+def test_deskew_undoes_a_sensor_driving_and_turning():
+    """World points seen by a sensor moving on an arc (5 m/s forward, 1 m/s left,
+    0.5 rad/s of yaw), each from where it stood when it fired: deskewed to the pose at
+    t = 0.03 s, they are the world as that pose saw it."""
+    rng = np.random.default_rng(0)
+    world = rng.uniform(-20, 20, (500, 3))
+    t = rng.uniform(0.0, 0.1, 500)
+    v, w, at = np.array([5.0, 1.0, 0.2]), 0.5, 0.03
+
+    def pose(time):  # the sensor's yaw and position in the frame of its pose at `at`
+        d = time - at
+        a = w * d
+        along, across = np.sin(a) / w, (1 - np.cos(a)) / w
+        return a, np.stack([along * v[0] - across * v[1], across * v[0] + along * v[1],
+                            d * v[2]], -1)
+
+    a, c = pose(t)
+    rel = world - c
+    seen = np.stack([np.cos(a) * rel[:, 0] + np.sin(a) * rel[:, 1],
+                     -np.sin(a) * rel[:, 0] + np.cos(a) * rel[:, 1], rel[:, 2]], -1)
+    out = io.deskew(seen, t, velocity=v, yaw_rate=w, at=at)
+    np.testing.assert_allclose(out, world, atol=1e-4)
+    np.testing.assert_allclose(io.deskew(seen, t, velocity=v, yaw_rate=0.0, at=at)[:, 2],
+                               world[:, 2], atol=1e-4)  # yaw leaves heights alone
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        io.deskew(seen[:, :2], t, velocity=v, at=at)
+    with pytest.raises(ValueError, match="velocity must be 3"):
+        io.deskew(seen, t, velocity=[5.0, 1.0], at=at)
+
+
+def test_a_kitti_scan_driven_then_deskewed_closes_again(shared_path):
+    """The shared KITTI scan as a lidar driving at 10 m/s records it (the failure case
+    of benchmarks/calib_failures.py): deskewed with that motion, its seam closes."""
+    frame = calib.from_kitti(shared_path("kitti/training", "KITTI frame"), "000000")[0]
+    moved = frame.points - (10.0 * frame.time)[:, None] * np.array([1.0, 0.0, 0.0], np.float32)
+    assert abs(calib.seam_gap(moved, frame.rings, frame.time)[0]) > 0.9
+    back = io.deskew(moved, frame.time, velocity=[10.0, 0.0, 0.0], at=0.0)
+    np.testing.assert_allclose(back, frame.points, atol=1e-4)
+    assert abs(calib.seam_gap(back, frame.rings, frame.time)[0]) < 0.01

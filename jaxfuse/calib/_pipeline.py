@@ -563,7 +563,8 @@ def _motion_check(frames, limit_cm: float) -> tuple[Check | None, tuple[str, ...
                   f"the sweep's start and end differ in range by {100 * gap:.1f} cm at its "
                   f"seam ({pairs} pairs; tolerance {limit_cm:g} cm)" + ("" if ok else
                   ": the lidar moved during the sweep, and a scan not deskewed biases the "
-                  "extrinsic; deskew it, or use frames recorded standing still"))
+                  "extrinsic; deskew it (jaxfuse.io.deskew, with the rig's odometry), or "
+                  "use frames recorded standing still"))
     return check, unmeasured
 
 

@@ -72,7 +72,7 @@ def run(args) -> int:
             print(f"jaxfuse colorize: warning: {frame.source}: the sweep's start and end differ "
                   f"in range by {100 * abs(gap):.0f} cm at its seam: the lidar moved during the "
                   "sweep, and points not deskewed take colours from where the camera saw "
-                  "something else; deskew the scan", file=sys.stderr)
+                  "something else; deskew the scan (jaxfuse.io.deskew)", file=sys.stderr)
     h, w = image.shape[:2]
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
     valid, intensity = np.ones(len(points), bool), frame.intensity

@@ -53,6 +53,7 @@ from ._opencalib import read_opencalib_intrinsic as read_opencalib_intrinsic
 from ._opencalib import write_opencalib_extrinsic as write_opencalib_extrinsic
 from ._sweep import SEAM_MIN_PAIRS as SEAM_MIN_PAIRS
 from ._sweep import SEAM_TOLERANCE_CM as SEAM_TOLERANCE_CM
+from ._sweep import deskew as deskew
 from ._sweep import seam_gap as seam_gap
 from ._ouster import OusterFrames as OusterFrames
 from ._ouster import read_ouster_pcap as read_ouster_pcap

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SEAM_MIN_PAIRS", "SEAM_TOLERANCE_CM", "seam_gap"]
+__all__ = ["SEAM_MIN_PAIRS", "SEAM_TOLERANCE_CM", "deskew", "seam_gap"]
 
 SEAM_MIN_PAIRS = 8
 """The fewest pairs of returns a seam gap is the median of (robust to three bad pairs):
@@ -64,3 +64,36 @@ def seam_gap(points, rings, time, *, edge: float = 0.05, max_deg: float = 0.25,
     if len(diffs) < min_pairs:
         return float("nan"), len(diffs)
     return float(np.median(diffs)), len(diffs)
+
+
+def deskew(points, time, *, velocity, yaw_rate: float = 0.0, at: float) -> np.ndarray:
+    """``points`` as the lidar would have measured them all at time ``at``, for a sensor
+    moving at a constant ``velocity`` (``(3,)`` m/s, lidar frame) and turning at
+    ``yaw_rate`` (rad/s about its z axis) over the sweep: each point, fired at ``time``
+    ``(N,)`` s, is moved by the sensor's motion between ``at`` and then. ``at`` is the
+    instant to express the scan at, on the points' clock: the camera's exposure when the
+    scan is fused with an image (for KITTI, as the lidar faces forward: the middle of a
+    sweep whose seam lies behind, the start or the end of one whose seam lies ahead,
+    :func:`~jaxfuse.io.sweep_time`; a raw drive's velodyne and camera time stamps tell
+    which). A wrong ``at`` moves the whole scan by the travel between the two instants,
+    and the seam still closes. The motion comes from odometry (a KITTI raw drive's oxts,
+    a ROS odometry topic); :func:`seam_gap` of the result should close.
+    Returns ``(N, 3)`` float32."""
+    points = np.asarray(points, np.float64)
+    dt = np.asarray(time, np.float64) - float(at)
+    velocity = np.asarray(velocity, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or dt.shape != (len(points),):
+        raise ValueError(f"points must be (N, 3) with time (N,), got {points.shape} and "
+                         f"{dt.shape}")
+    if velocity.shape != (3,) or not np.isfinite(velocity).all():
+        raise ValueError(f"velocity must be 3 finite numbers (m/s, lidar frame), got "
+                         f"{velocity.tolist()}")
+    a = float(yaw_rate) * dt
+    c, s = np.cos(a), np.sin(a)
+    # where the sensor was at each point's time: v integrated along the arc it turned
+    along, across = dt * np.sinc(a / np.pi), dt * np.sin(a / 2) * np.sinc(a / (2 * np.pi))
+    vx, vy, vz = velocity
+    x, y, z = points.T
+    moved = np.stack([c * x - s * y + along * vx - across * vy,
+                      s * x + c * y + across * vx + along * vy, z + dt * vz], -1)
+    return moved.astype(np.float32)
