@@ -74,6 +74,8 @@ def driving(frame, axis, speed: float):
     field, or a KITTI scan's order). The exposure is when the lidar faced ``axis``; where
     the sweep's seam lies there (KITTI's, straight ahead), the sweep's start, as KITTI
     triggers its cameras."""
+    from jaxfuse.io import deskew
+
     if frame.time is None:
         raise ValueError("driving needs the points' times (frame.time)")
     points = np.asarray(frame.points, np.float64)
@@ -82,10 +84,11 @@ def driving(frame, axis, speed: float):
     time = np.asarray(frame.time, np.float64)
     facing = time[np.abs(az) < np.radians(1.0)]
     seam_there = np.ptp(facing) > 0.5 * np.ptp(time)
-    before = (facing.min() if seam_there else np.median(facing)) - time
+    exposure = facing.min() if seam_there else np.median(facing)
     direction = np.array([np.cos(heading), np.sin(heading), 0.0])
-    moved = points + (speed * before)[:, None] * direction  # the lidar stood back by v t
-    return dataclasses.replace(frame, points=moved.astype(np.float32))
+    # skewing is deskewing backwards: each point where the lidar stood when it fired
+    moved = deskew(points, time, velocity=-speed * direction, at=exposure)
+    return dataclasses.replace(frame, points=moved)
 
 
 def distorted_image(image: np.ndarray, camera, k1: float = -0.37) -> np.ndarray:
