@@ -245,7 +245,8 @@ def test_images_cut_short_are_refused_in_one_line(tmp_path, kitti_root):
     jpg = jpg.tobytes()
     cases = {"cut.png": (png[: len(png) // 2], "before its IEND chunk"),
              "cut_end.png": (png[:-2], "before its IEND chunk"),  # into its CRC
-             "cut.jpg": (jpg[: len(jpg) // 2], "no end marker")}
+             "cut.jpg": (jpg[: len(jpg) // 2], "no end marker"),
+             "empty.png": (b"", "0 bytes")}  # OpenCV 5 asserts on an empty buffer
     for name, (data, why) in cases.items():
         (tmp_path / name).write_bytes(data)
         with pytest.raises(ValueError) as e:

@@ -575,9 +575,12 @@ def test_detection_refuses_a_view_cut_short(board_dir, tmp_path):
     data = left[0].read_bytes()
     cut = tmp_path / "cut.jpg"
     cut.write_bytes(data[: len(data) * 2 // 3])
-    found = stereo.detect_chessboard_pairs([cut, left[0]], [right[0], right[0]], BOARD)
+    empty = tmp_path / "empty.jpg"
+    empty.write_bytes(b"")  # OpenCV 5's imdecode asserts on an empty buffer
+    found = stereo.detect_chessboard_pairs([cut, left[0], empty], [right[0]] * 3, BOARD)
     assert "left image unreadable (cut short or corrupt" in found[0].reason, found[0].reason
     assert not found[0].ok and found[1].ok
+    assert "0 bytes" in found[2].reason and not found[2].ok
 
 
 def test_too_few_boards(detections):

@@ -42,7 +42,9 @@ def cut_short(data: bytes) -> str | None:
     warns on stderr, and libpng's error goes to stderr besides the failure. A PNG must
     end with its ``IEND`` chunk, a JPEG's last scan must be followed by its end marker
     (``FF D9``; the scan data cannot hold one, its ``FF`` bytes are escaped). Other
-    formats: None (left to the decoder)."""
+    formats: None (left to the decoder). An empty file is cut short too."""
+    if len(data) == 0:
+        return "it is empty, 0 bytes"
     if data.startswith(_PNG):
         pos = len(_PNG)
         while pos + 12 <= len(data):  # chunks: length, type, data, CRC
@@ -56,6 +58,18 @@ def cut_short(data: bytes) -> str | None:
     return None
 
 
+def imdecode(data, flags: int):
+    """``cv2.imdecode`` of encoded bytes, or None where they do not decode (an empty buffer
+    too, which OpenCV 5 asserts on instead of returning None)."""
+    buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray)) else data
+    if buf.size == 0:
+        return None
+    try:
+        return cv2.imdecode(buf, flags)
+    except cv2.error:
+        return None
+
+
 def decode_image(data: bytes, where) -> np.ndarray:
     """Encoded image bytes (PNG, JPEG, ...) -> ``(H, W, 3)`` uint8 RGB (or ``(H, W)``); a
     one-line ``ValueError`` naming ``where`` when they are cut short or cannot be decoded."""
@@ -63,7 +77,7 @@ def decode_image(data: bytes, where) -> np.ndarray:
     if why is not None:
         raise ValueError(f"{where}: image cut short or corrupt ({why}); copy or extract it "
                          "again")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    image = imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ValueError(f"{where}: cannot decode image (corrupt or unsupported format)")
     if image.dtype != np.uint8:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ._common import as_rgb, cut_short
+from ._common import as_rgb, cut_short, imdecode
 from ._pcd import PointCloud
 
 __all__ = ["CameraInfo", "PlanarScan", "camera_info_to_numpy", "compressed_image_to_numpy",
@@ -135,7 +135,7 @@ def compressed_image_to_numpy(msg) -> np.ndarray:
     why = cut_short(data.tobytes())
     if why is not None:
         raise ValueError(f"CompressedImage ({msg.format!r}) is cut short or corrupt ({why})")
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    image = imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ValueError(f"CompressedImage ({msg.format!r}) cannot be decoded")
     return as_rgb(image)

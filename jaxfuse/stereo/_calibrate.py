@@ -155,13 +155,13 @@ def _load_grey(item, side: str, index: int) -> tuple[str, np.ndarray | None, str
         path = Path(item)
         if not path.is_file():
             return path.name, None, f"{side} image not found: {path}"
-        from ..io._common import cut_short
+        from ..io._common import cut_short, imdecode
 
         data = path.read_bytes()
         why = cut_short(data)
         if why is not None:
             return path.name, None, f"{side} image unreadable (cut short or corrupt: {why})"
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        image = imdecode(data, cv2.IMREAD_GRAYSCALE)
         if image is None:
             return path.name, None, f"{side} image unreadable (corrupt or not an image)"
         return path.name, image, ""
