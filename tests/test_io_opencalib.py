@@ -93,6 +93,12 @@ def test_intrinsic_synthetic_and_missing_keys(tmp_path):
     bad = tmp_path / "bad-intrinsic.json"
     bad.write_text("{not json")
     _error(read_opencalib_intrinsic, bad, "not valid JSON")
+    bad.write_text("[" * 100_000)  # nested past Python's recursion limit
+    _error(read_opencalib_intrinsic, bad, "not valid JSON")
+    doc = json.loads(_intrinsic(tmp_path).read_text())
+    doc["cam-intrinsic"]["param"]["img_dist_w"] = float("inf")  # json writes Infinity
+    bad.write_text(json.dumps(doc))
+    _error(read_opencalib_intrinsic, bad, "'param.img_dist_w' is not an integer")
     _error(read_opencalib_intrinsic, tmp_path / "gone.json", "not found", FileNotFoundError)
 
 

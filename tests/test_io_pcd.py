@@ -177,6 +177,12 @@ def test_bad_pcd_files(tmp_path):
     (tmp_path / "asc.pcd").write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
                                       "WIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n1 2 3\n4 5 6\n")
     _one_line_error(tmp_path / "asc.pcd", "truncated")
+    head = "FIELDS x y z ring\nSIZE 4 4 4 4\nTYPE F F F {}\nCOUNT 1 1 1 {}\nWIDTH 2\nHEIGHT 1\n" \
+           "POINTS 2\nDATA ascii\n"
+    (tmp_path / "count.pcd").write_text(head.format("U", 2) + "1 2 3 0 1\n4 5 6 1 2\n")
+    _one_line_error(tmp_path / "count.pcd", "field 'ring' has COUNT 2")
+    (tmp_path / "nan_ring.pcd").write_text(head.format("F", 1) + "1 2 3 nan\n4 5 6 1\n")
+    _one_line_error(tmp_path / "nan_ring.pcd", "NaN or infinite laser ids")
 
 
 def test_bad_compressed_pcd(tmp_path):

@@ -17,7 +17,7 @@ import numpy as np
 
 from .._atomic import atomic_path
 from ._common import check_finite, check_principal_point, read_image, require_file
-from ._pcd import read_pcd
+from ._pcd import per_point, read_pcd
 
 __all__ = ["OpenCalibFrame", "load_opencalib", "read_opencalib_extrinsic",
            "read_opencalib_intrinsic", "write_opencalib_extrinsic"]
@@ -30,7 +30,7 @@ def _load_param(path, what: str) -> tuple[dict, dict]:
     path = require_file(path, f"OpenCalib {what} file")
     try:
         doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
     if not isinstance(doc, dict) or len(doc) != 1:
         raise ValueError(f"{path}: expected one top-level key '<sensor>-{what}'")
@@ -79,7 +79,7 @@ def read_opencalib_intrinsic(path) -> tuple[np.ndarray, np.ndarray, tuple[int, i
             raise ValueError(f"{path}: missing required key 'param.{key}'")
         try:
             size.append(int(param[key]))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ValueError(f"{path}: 'param.{key}' is not an integer") from None
     if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise ValueError(f"{path}: cam_K is not a camera matrix (need fx, fy > 0 and K[2,2] = 1)")
@@ -178,7 +178,8 @@ def load_opencalib(folder) -> OpenCalibFrame:
                       "(the principal point lies inside the image)", stacklevel=2)
         size = (w, h)
     cloud = read_pcd(pcd_path)
-    time = next((cloud.fields[k] for k in ("timestamp", "time") if k in cloud.fields), None)
+    name = next((k for k in ("timestamp", "time") if k in cloud.fields), None)
+    time = per_point(pcd_path, cloud.fields, name)
     return OpenCalibFrame(cloud.points, cloud.intensity, cloud.ring, image, K, dist, size, T,
                           pcd_path, image_path, intrinsic_path, extrinsic_path,
-                          time=None if time is None else np.asarray(time, np.float64).ravel())
+                          time=None if time is None else time.astype(np.float64))

@@ -198,9 +198,26 @@ def read_pcd(path) -> PointCloud:
     fields = {name: np.ascontiguousarray(records[name][keep]) for name in dtype.names
               if not name.startswith("_pad")}
     ring_name = next((k for k in ("ring", "channel") if k in fields), None)
-    ring = fields[ring_name].astype(np.int32) if ring_name else None
-    intensity = fields["intensity"].astype(np.float32) if "intensity" in fields else None
+    ring = per_point(path, fields, ring_name)
+    if ring is not None:
+        if not np.isfinite(ring).all():
+            raise ValueError(f"{path}: field {ring_name!r} holds NaN or infinite laser ids")
+        ring = ring.astype(np.int32)
+    intensity = per_point(path, fields, "intensity")
+    intensity = None if intensity is None else intensity.astype(np.float32)
     return PointCloud(xyz[keep], fields, ring, intensity, index, shape)
+
+
+def per_point(path, fields: dict, name: str | None) -> np.ndarray | None:
+    """``fields[name]`` ``(N,)`` (None where absent), or a one-line ``ValueError`` naming
+    ``path`` when the field holds several values a point (``COUNT`` above 1)."""
+    if name is None or name not in fields:
+        return None
+    values = fields[name]
+    if values.ndim != 1:
+        raise ValueError(f"{path}: field {name!r} has COUNT {values.shape[1]}; one value a "
+                         "point expected")
+    return values
 
 
 def _pcd_type(dt: np.dtype) -> tuple[str, int]:
