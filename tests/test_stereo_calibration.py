@@ -450,6 +450,22 @@ def test_opencv_yaml_round_trip(tmp_path):
     assert loaded.ray_sigma is None  # not known for this rig, not written
 
 
+def test_yaml_with_bad_matrix_sizes_is_one_line(tmp_path):
+    path = tmp_path / "calib.yaml"
+    stereo.save_stereo_calibration(path, _synthetic_calibration())
+    text = path.read_text()
+    for entry, old, new, match in (
+            ("T", "rows: 3", "rows: .inf", "rows and cols must be whole numbers"),
+            ("M1", "cols: 3", "cols: 2.5", "rows and cols must be whole numbers"),
+            ("D1", "rows: 1", "rows: 0", "1 row (1x5) or 1 column (5x1)")):
+        at = text.index(f"\n{entry}: ")
+        path.write_text(text[:at] + text[at:].replace(old, new, 1))
+        with pytest.raises(ValueError) as e:
+            stereo.load_stereo_calibration(path)
+        message = str(e.value)
+        assert match in message and entry in message and "\n" not in message, message
+
+
 def test_ray_sigma_survives_the_yaml_file(calib, tmp_path):
     path = tmp_path / "calib.yaml"
     stereo.save_stereo_calibration(path, calib)

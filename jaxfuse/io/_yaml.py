@@ -103,6 +103,12 @@ def read_yaml(path, what: str) -> dict:
     return _numbers_as_float(doc)
 
 
+def _count(v) -> bool:
+    """A YAML number that is a whole, non-negative count (YAML numbers load as float)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) \
+        and v >= 0 and float(v).is_integer()
+
+
 def as_matrix(value, shape: tuple[int, int], *, name: str, where,
               finite: bool = True) -> np.ndarray:
     """A float64 matrix from a YAML value: ``{rows, cols, data}``, nested or flat list.
@@ -116,6 +122,9 @@ def as_matrix(value, shape: tuple[int, int], *, name: str, where,
         if "data" not in value:
             raise ValueError(f"{where}: {name} needs 'rows', 'cols' and 'data' entries")
         declared = (value.get("rows"), value.get("cols"))
+        if any(v is not None and not _count(v) for v in declared):
+            raise ValueError(f"{where}: {name}'s rows and cols must be whole numbers, got "
+                             f"{declared[0]!r} and {declared[1]!r}")
         if None not in declared and tuple(int(v) for v in declared) != tuple(shape):
             raise ValueError(f"{where}: {name} is {int(declared[0])}x{int(declared[1])}, "
                              f"expected {rows}x{cols}")

@@ -93,7 +93,11 @@ def _distortion(value, name: str, path) -> np.ndarray:
     if isinstance(data, list) and len(data) != 5:
         raise ValueError(f"{path}: {name} has {len(data)} coefficients; only OpenCV's "
                          f"5-coefficient model (k1 k2 p1 p2 k3, ROS plumb_bob) is supported")
-    rows = int(value.get("rows", 1)) if isinstance(value, dict) else 1
+    rows = value.get("rows", 1) if isinstance(value, dict) else 1
+    if rows not in (1, 5):  # a row or a column of the 5 coefficients
+        raise ValueError(f"{path}: {name} has rows {rows!r}; the 5 coefficients are 1 row "
+                         "(1x5) or 1 column (5x1)")
+    rows = int(rows)
     return as_matrix(value, (rows, 5 // rows), name=name, where=path).reshape(5)
 
 
