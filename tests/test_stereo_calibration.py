@@ -584,6 +584,14 @@ def test_detection_bad_input(tmp_path):
         stereo.find_chessboard(blank.astype(np.float32), BOARD)
 
 
+def test_a_corner_window_larger_than_the_image_is_refused(board_dir):
+    left, _ = _pairs(board_dir)
+    image = cv2.imread(str(left[0]), cv2.IMREAD_GRAYSCALE)  # 640x480
+    with pytest.raises(ValueError, match=r"238 px does not fit a 640x480 image \(at most 237\)"):
+        stereo.find_chessboard(image, BOARD, subpix_window=238)
+    assert stereo.find_chessboard(image, BOARD, subpix_window=237) is not None
+
+
 def test_detection_refuses_a_view_cut_short(board_dir, tmp_path):
     """OpenCV decodes a truncated JPEG with its missing rows grey: the view is refused
     as unreadable, not searched for a board in half an image."""

@@ -36,6 +36,16 @@ def test_disparity_at_the_top_of_the_search_is_invalid():
     assert np.isfinite(core).mean() > 0.9
 
 
+def test_a_search_wider_than_the_image_is_refused():
+    """SGBM asked for more disparities than the image has columns tried to allocate
+    2**64 bytes (an OpenCV traceback)."""
+    left, right = _textured_pair(w=200)
+    with pytest.raises(ValueError, match="no column to match in a 200 px wide image"):
+        stereo.compute_disparity(left, right, stereo.SGBMParams(num_disparities=208))
+    assert np.isfinite(stereo.compute_disparity(
+        left, right, stereo.SGBMParams(num_disparities=192))).any()
+
+
 def test_disparity_to_depth():
     disp = np.array([[10.0, np.nan, 0.0, 5.0]], dtype=np.float32)
     depth, valid = stereo.disparity_to_depth(disp, focal=700.0, baseline=0.5)

@@ -124,6 +124,11 @@ def find_chessboard(image: np.ndarray, board: Chessboard, *,
     else:
         raise ValueError(f"subpix_window must be a positive number of pixels, got "
                          f"{subpix_window}")
+    most = (min(grey.shape) - 5) // 2  # cv2.cornerSubPix's bound
+    if half > most:
+        raise ValueError(f"subpix_window {half} px does not fit a {grey.shape[1]}x"
+                         f"{grey.shape[0]} image (at most {most}); leave it unset to adapt "
+                         "it to the board")
     corners = cv2.cornerSubPix(grey, corners, (half, half), (-1, -1), _SUBPIX_CRITERIA)
     return corners.reshape(-1, 2).astype(np.float32)
 

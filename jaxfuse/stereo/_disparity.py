@@ -81,6 +81,10 @@ def compute_disparity(left: np.ndarray, right: np.ndarray,
     gl, gr = to_grey(left, "left image"), to_grey(right, "right image")
     if gl.shape != gr.shape:
         raise ValueError(f"left and right images differ in shape: {gl.shape} vs {gr.shape}")
+    reach = params.min_disparity + params.num_disparities
+    if reach >= gl.shape[1]:
+        raise ValueError(f"min_disparity + num_disparities = {reach} px leaves no column to "
+                         f"match in a {gl.shape[1]} px wide image; search fewer disparities")
     raw = params.create().compute(gl, gr).astype(np.float32) / 16.0
     top = params.min_disparity + params.num_disparities - 1
     raw[(raw <= params.min_disparity - 1 + 1e-3) | (raw >= top) | (raw <= 0)] = np.nan
