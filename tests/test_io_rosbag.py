@@ -278,7 +278,9 @@ def test_ros2_bag_with_metadata_cut_short_is_read_directly(tmp_path):
     bag = write_bag(tmp_path / "rec", False, _recording(False))
     text = (bag / "metadata.yaml").read_text()
     for cut, why in ((text[: len(text) // 2], "A metadata key is missing"),
-                     (text[: len(text) // 2] + "\n  [", "Could not load YAML")):
+                     (text[: len(text) // 2] + "\n  [", "Could not load YAML"),
+                     ("", "not the rosbag2_bagfile_information map"),  # TypeError before
+                     ("- a\n- b\n", "not the rosbag2_bagfile_information map")):
         (bag / "metadata.yaml").write_text(cut)
         with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
             problem = src.sync.problem

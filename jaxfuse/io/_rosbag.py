@@ -200,8 +200,10 @@ class _Bag:
         try:
             self._reader = highlevel.AnyReader([self.path], default_typestore=_typestore(False))
             self._reader.open()
-        except (highlevel.AnyReaderError, FileNotFoundError, sqlite3.DatabaseError) as err:
-            # (rosbags 0.9.23 lets sqlite's own error out of a damaged .db3)
+        except (highlevel.AnyReaderError, FileNotFoundError, sqlite3.DatabaseError,
+                TypeError, KeyError, AttributeError) as err:
+            # (rosbags 0.9.23 lets sqlite's own error out of a damaged .db3, and Python's
+            # out of a metadata.yaml that is YAML but not a bag's map)
             self._salvage = self._fallback(err)
             self.problem = self._salvage.problem
         if self._salvage is None:
@@ -235,6 +237,8 @@ class _Bag:
         folder = path if path.is_dir() else path.parent
         has_db3 = path.suffix == ".db3" or (path.is_dir() and any(path.glob("*.db3")))
         reason = " ".join(str(err).split())  # rosbags quotes YAML errors over lines
+        if isinstance(err, (TypeError, KeyError, AttributeError)):
+            reason = "YAML, but not the rosbag2_bagfile_information map a ROS 2 bag writes"
         if has_db3:
             why = (f"whose metadata.yaml cannot be read ({reason})"
                    if (folder / "metadata.yaml").exists() else "without metadata.yaml")
