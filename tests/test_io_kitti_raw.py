@@ -67,7 +67,9 @@ def _drive(tmp_path, raw_calib_dir, n=3, skip_velodyne=(), image=None, scan=None
 
 
 def test_synthetic_drive_layout(tmp_path, raw_calib_dir):
-    drive = KittiRawDrive(_drive(tmp_path, raw_calib_dir, n=4, skip_velodyne=(2,)))
+    root = _drive(tmp_path, raw_calib_dir, n=4, skip_velodyne=(2,))
+    (root / "velodyne_points" / "data" / "._0000000002.bin").write_bytes(b"\0" * 32)  # macOS
+    drive = KittiRawDrive(root)
     assert len(drive) == 3 and drive.frame_ids == ["0000000000", "0000000001", "0000000003"]
     assert len(drive.report) == 1 and "velodyne_points: 1 of 4 frames missing" in drive.report[0]
     frame = drive[2]

@@ -47,6 +47,16 @@ class TestKitti:
         assert folder.report == ["velodyne: 1 of 3 frames missing (first 000001); those "
                                  "frames are skipped"]
 
+    def test_hidden_files_are_not_frames(self, thinned_kitti):
+        """macOS writes an AppleDouble ``._<name>`` beside each file it copies to a foreign
+        disk; pathlib's glob matches them, and ``._000000`` was taken for a frame (then
+        refused as a frame key, the whole run with it)."""
+        for sub, suffix in (("velodyne", ".bin"), ("image_2", ".png"), ("calib", ".txt")):
+            (thinned_kitti / sub / f"._000000{suffix}").write_bytes(b"\0\5\26\7" * 8)
+        assert io.open_kitti(thinned_kitti).frame_ids == ["000000", "000002"]
+        assert io.open_scans(thinned_kitti).keys == ["000000", "000002"]
+        assert io.open_scans(thinned_kitti / "velodyne").keys == ["000000", "000002"]
+
     def test_raw_drive_and_unknown_layout(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="not found"):
             io.open_kitti(tmp_path / "nowhere")

@@ -8,6 +8,14 @@ import cv2
 import numpy as np
 
 
+def data_files(folder, pattern: str) -> list[Path]:
+    """The files of ``folder`` matching ``pattern`` (e.g. ``"*.bin"``), sorted, hidden ones
+    left out: pathlib's glob matches names starting with a dot, such as the AppleDouble
+    ``._000000.bin`` macOS writes beside each file it copies to a foreign disk."""
+    return sorted(p for p in Path(folder).glob(pattern)
+                  if not p.name.startswith(".") and p.is_file())
+
+
 def require_file(path, what: str) -> Path:
     """Return ``path`` as a ``Path``, or raise ``FileNotFoundError`` naming ``what``."""
     path = Path(path)

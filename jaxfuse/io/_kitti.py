@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import (check_finite, check_principal_point, check_rotation, read_float32_rows,
-                      read_image, require_file)
+from ._common import (check_finite, check_principal_point, check_rotation, data_files,
+                      read_float32_rows, read_image, require_file)
 from ._sweep import seam_gap
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
@@ -322,7 +322,7 @@ class KittiFolder:
         if need_right:
             streams["image_3"] = ".png"
         self.frame_ids, self.report, self.left_out = complete_frames(
-            {name: {p.stem for p in (self.root / name).glob(f"*{suffix}")}
+            {name: {p.stem for p in data_files(self.root / name, f"*{suffix}")}
              for name, suffix in streams.items()})
 
     def __len__(self) -> int:

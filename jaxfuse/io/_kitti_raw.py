@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import check_finite, check_rotation, read_image, require_file
+from ._common import check_finite, check_rotation, data_files, read_image, require_file
 from ._kitti import (KittiCalib, KittiFrame, check_image_calib, complete_frames,
                      read_velodyne_bin, recover_rings, velo_to_cam)
 
@@ -155,7 +155,7 @@ class KittiRawDrive:
                 raise FileNotFoundError(f"{self.root}: missing {_STREAMS[name]}/data "
                                         f"({name} stream)")
             suffix = ".bin" if name == "velodyne" else ".png"
-            found = {p.stem for p in folder.iterdir() if p.suffix == suffix}
+            found = {p.stem for p in data_files(folder, f"*{suffix}")}
             if name == "velodyne" and not found and any(folder.glob("*.txt")):
                 raise ValueError(f"{folder}: holds .txt scans (unsynced 'extract' data); "
                                  "use the '_sync' drive with .bin scans")

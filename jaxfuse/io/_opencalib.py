@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_path
-from ._common import check_finite, check_principal_point, read_image, require_file
+from ._common import (check_finite, check_principal_point, data_files, read_image,
+                      require_file)
 from ._pcd import per_point, read_pcd
 
 __all__ = ["OpenCalibFrame", "load_opencalib", "read_opencalib_extrinsic",
@@ -145,8 +146,8 @@ class OpenCalibFrame:
 
 
 def _one(folder: Path, pattern: str, what: str, suffixes=None) -> Path:
-    found = sorted(p for p in folder.glob(pattern)
-                   if p.is_file() and (suffixes is None or p.suffix.lower() in suffixes))
+    found = [p for p in data_files(folder, pattern)
+             if suffixes is None or p.suffix.lower() in suffixes]
     if len(found) != 1:
         names = ", ".join(p.name for p in found) or "none"
         raise ValueError(f"{folder}: expected exactly one {what}, found {len(found)} ({names})")

@@ -25,6 +25,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from ._common import data_files
+
 __all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame", "is_bag",
            "is_capture", "is_sequence", "kitti_frame", "lidar_camera_layout",
            "load_lidar_camera", "open_kitti", "open_scans", "open_stereo", "read_capture",
@@ -143,7 +145,7 @@ def _nuscenes_folder(path: Path) -> list[str] | None:
 
     if not path.is_dir():
         return None
-    names = sorted(p.name for p in path.glob("*.bin") if is_nuscenes_bin(p))
+    names = [p.name for p in data_files(path, "*.bin") if is_nuscenes_bin(p)]
     return [n[: -len(SUFFIX)] for n in names] or None
 
 
@@ -152,7 +154,7 @@ def _velodyne_folder(path: Path) -> Path | None:
     (an object folder, or its velodyne download alone); None otherwise (a raw drive
     keeps its scans in ``velodyne_points/data/``)."""
     for folder in (path / "velodyne", path):
-        if folder.is_dir() and any(folder.glob("*.bin")):
+        if folder.is_dir() and data_files(folder, "*.bin"):
             return folder
     return None
 
@@ -164,7 +166,7 @@ def _scans_missing(path: Path, ids: list[str]) -> tuple[list[str], list[str]]:
     from ._kitti import complete_frames
 
     others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
-              for f in (path / sub).glob(f"*{suffix}")}
+              for f in data_files(path / sub, f"*{suffix}")}
     _, report, missing = complete_frames({"velodyne": set(ids), "frames": others | set(ids)})
     return report, missing
 
@@ -231,7 +233,7 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
                 layout="nuscenes")
         scans = _velodyne_folder(path)
         if scans is not None:
-            ids = sorted(p.stem for p in scans.glob("*.bin"))
+            ids = [p.stem for p in data_files(scans, "*.bin")]
             report, missing = _scans_missing(path, ids) if scans != path else ([], [])
             return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
                                                         return_intensity=return_intensity),
@@ -318,7 +320,7 @@ def lidar_camera_layout(path) -> str:
         return "kitti"
     if is_kitti_raw_drive(path) and (path / "velodyne_points" / "data").is_dir():
         return "kitti_raw"
-    if any(path.glob("*.pcd")):
+    if data_files(path, "*.pcd"):
         return "opencalib"
     raise ValueError(f"{path}: neither a KITTI folder (calib/ and velodyne/), a KITTI raw "
                      "drive (image_02/data/ and velodyne_points/data/) nor an OpenCalib "
