@@ -3,6 +3,7 @@ uninterrupted run. Plus the RunFolder rules (refusals, damaged files, temporarie
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -192,6 +193,27 @@ def test_resume_with_other_settings_is_refused(tmp_path):
     RunFolder(tmp_path / "r", config={"method": "robust", "batch": 4})
     with pytest.raises(ValueError, match=r"other settings \(differs in: method\)"):
         RunFolder(tmp_path / "r", config={"method": "paper", "batch": 4}, resume=True)
+
+
+def test_a_damaged_manifest_is_one_line(tmp_path):
+    """Edited by hand or by another tool: JSON that is not a manifest gave AttributeError,
+    KeyError and TypeError tracebacks on resume."""
+    config = {"method": "robust"}
+    RunFolder(tmp_path / "r", config=config)
+    path = tmp_path / "r" / "manifest.json"
+    good = json.loads(path.read_text())
+    for text in ("{bad", "[]", json.dumps({**good, "done": []}),
+                 json.dumps({**good, "done": {"000000": 3}}),
+                 json.dumps({**good, "done": {"000000": {"bytes": 3}}}),
+                 json.dumps({**good, "failed": [["a", "b"]]}),
+                 json.dumps({**good, "config": None})):
+        path.write_text(text)
+        with pytest.raises(ValueError) as e:
+            RunFolder(tmp_path / "r", config=config, resume=True)
+        assert "manifest.json: not a manifest jaxfuse wrote" in str(e.value)
+        assert "\n" not in str(e.value)
+    path.write_text(json.dumps(good))
+    RunFolder(tmp_path / "r", config=config, resume=True)
 
 
 def test_non_empty_folder_without_manifest_is_refused(tmp_path):

@@ -35,6 +35,24 @@ def _normalise(config: dict) -> dict:
     return json.loads(json.dumps(config, sort_keys=True, default=str))
 
 
+def _read_manifest(path: Path) -> dict:
+    """A run's manifest as written by :class:`RunFolder`, or a one-line ``ValueError``
+    (it is written atomically, so damage is someone else's edit)."""
+    try:
+        stored = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        stored = err
+    ok = isinstance(stored, dict) and isinstance(stored.get("config", {}), dict) and all(
+        isinstance(stored.get(k, {}), dict) for k in ("done", "failed"))
+    ok = ok and all(isinstance(e, dict) and isinstance(e.get("file"), str)
+                    and isinstance(e.get("bytes"), int) for e in stored.get("done", {}).values())
+    if not ok:
+        why = f" ({stored})" if isinstance(stored, Exception) else ""
+        raise ValueError(f"{path}: not a manifest jaxfuse wrote{why}; restore it, or run "
+                         "again into a new output folder")
+    return stored
+
+
 class RunFolder:
     """An output folder holding one result file per finished frame (``<key>.npz`` or,
     with ``output=PcdOutput()``, ``<key>.pcd``).
@@ -73,7 +91,7 @@ class RunFolder:
             if not resume:
                 raise ValueError(f"{self.folder} already holds a run ({MANIFEST}); pass --resume "
                                  "to continue it, or choose a new output folder")
-            stored = json.loads(manifest_path.read_text())
+            stored = _read_manifest(manifest_path)
             if stored.get("config") != self.config:
                 changed = sorted(k for k in set(stored.get("config", {})) | set(self.config)
                                  if stored.get("config", {}).get(k) != self.config.get(k))
