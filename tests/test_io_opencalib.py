@@ -93,6 +93,11 @@ def test_intrinsic_synthetic_and_missing_keys(tmp_path):
     bad = tmp_path / "bad-intrinsic.json"
     bad.write_text("{not json")
     _error(read_opencalib_intrinsic, bad, "not valid JSON")
+    doc = json.loads(_intrinsic(tmp_path).read_text())
+    K = doc["cam-intrinsic"]["param"]["cam_K"]["data"]
+    doc["cam-intrinsic"]["param"]["cam_K"]["data"] = np.transpose(K).tolist()
+    bad.write_text(json.dumps(doc))  # ran 4 stages on 0-2 points before
+    _error(read_opencalib_intrinsic, bad, "cam_K is not a camera matrix")
     bad.write_text("[" * 100_000)  # nested past Python's recursion limit
     _error(read_opencalib_intrinsic, bad, "not valid JSON")
     doc = json.loads(_intrinsic(tmp_path).read_text())

@@ -137,6 +137,8 @@ def gain_z(T_from, T_to, terms, camera: PinholeCamera, *, tiles=TILES) -> tuple[
     n = np.bincount(tile, minlength=k).astype(np.float64)
     used = n > 0
     mean = float(s.sum() / n.sum())
+    if used.sum() < 2:  # one tile: nothing to leave out
+        return mean, 0.0
     left_out = (s.sum() - s[used]) / (n.sum() - n[used])
     return mean, _jackknife_z(mean, left_out)
 

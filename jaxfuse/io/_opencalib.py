@@ -82,8 +82,10 @@ def read_opencalib_intrinsic(path) -> tuple[np.ndarray, np.ndarray, tuple[int, i
             size.append(int(param[key]))
         except (TypeError, ValueError, OverflowError):
             raise ValueError(f"{path}: 'param.{key}' is not an integer") from None
-    if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"{path}: cam_K is not a camera matrix (need fx, fy > 0 and K[2,2] = 1)")
+    if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or K[2, 0] != 0 \
+            or K[2, 1] != 0:
+        raise ValueError(f"{path}: cam_K is not a camera matrix (need rows fx s cx, 0 fy cy, "
+                         "0 0 1 with fx, fy > 0; transposed?)")
     return K / K[2, 2], dist, (size[0], size[1])
 
 
