@@ -621,6 +621,12 @@ def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
     # a real, sparse scan still forms one: two rings that overlap in azimuth
     two = np.concatenate([cases["one ring"][0], cases["one ring"][0] + [0, 0, 0.3]])
     ri.check_scan(two, np.repeat([1, 0], 40), cols=2048)
+    # a ring field that numbers points, not lasers (it gave exit 0 and 7 % of a scan)
+    many = np.concatenate([two + [0, 0, 0.01 * k] for k in range(14)])
+    with pytest.raises(ValueError, match="1120 distinct laser ids for 1120 points"):
+        ri.check_scan(many, np.arange(len(many)), cols=2048)
+    with pytest.raises(ValueError, match="no two neighbouring rings"):  # 1024 ids pass
+        ri.check_scan(many, np.arange(len(many)) % 1024, cols=2048)       # the count
 
 
 def test_scans_not_in_metres_are_refused_by_every_command(tmp_path, kitti_root, capsys):

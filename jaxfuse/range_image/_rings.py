@@ -87,17 +87,19 @@ def laser_ids(points, ring=None, *, source: str = "scan") -> np.ndarray:
 
 
 _CHECK_SAMPLE = 8192  # points: a strided subset of about this many decides a normal scan
+MAX_RINGS = 1024  # laser ids a scan may hold: spinning lidars have up to 128 lasers
 
 
 def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
     """A one-line ``ValueError`` naming ``source`` when a scan cannot form a range image
     to upsample: ``points`` ``(N, 3)`` with ``row`` ``(N,)`` from :func:`sort_rings`.
-    Degenerate are fewer than two rings with points, all points on one azimuth column
-    (of ``cols`` over 360 degrees), and no two neighbouring rings with points at a
-    shared column (nothing to interpolate between, e.g. a handful of stray points).
+    Degenerate are more than :data:`MAX_RINGS` laser ids, fewer than two rings with
+    points, all points on one azimuth column (of ``cols`` over 360 degrees), and no two
+    neighbouring rings with points at a shared column (nothing to interpolate between,
+    e.g. a handful of stray points).
 
-    Each test can only pass more easily with more points, so a strided subset that
-    passes them clears the whole scan (0.3 against 4.2 ms on a KITTI scan); the whole
+    The ids are counted on the whole scan. Each other test can only pass more easily
+    with more points, so a strided subset that passes them clears the whole scan (0.3 against 4.2 ms on a KITTI scan); the whole
     scan is tested where the subset fails. A scan not in metres is refused too
     (:func:`jaxfuse._checks.check_metres`: the range filters are in metres)."""
     points = _floating(points)
@@ -106,6 +108,11 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
     if not np.isfinite(points).all():  # (the row test alone costs 3 ms on a KITTI scan)
         finite = np.isfinite(points).all(axis=1)
         points, row = points[finite], row[finite]
+    wide = row.size and int(row.max()) - int(row.min()) >= MAX_RINGS  # (cheap first)
+    if wide and (ids := len(_unique_ids(row)[0])) > MAX_RINGS:
+        raise ValueError(f"{source}: {ids} distinct laser ids for {len(points)} points, more "
+                         f"than the {MAX_RINGS} a scan may hold: its ring field does not "
+                         "number the lasers; drop it (ids then come from elevation) or fix it")
     step = len(points) // _CHECK_SAMPLE
     if step > 1 and _degenerate(points[::step], row[::step], cols, source) is None:
         return
