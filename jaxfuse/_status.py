@@ -36,13 +36,13 @@ class Status:
 
     _MESSAGES = {
         OK: "the result is what was asked for",
-        TOO_FEW_PAIRS: "fewer than min_pairs scan/stereo pairs: depth returned unchanged",
+        TOO_FEW_PAIRS: "fewer than min_pairs scan/stereo pairs: depth returned uncorrected",
         ILL_CONDITIONED: "the pairs do not determine even the reduced model: depth returned "
-                         "unchanged",
+                         "uncorrected",
         SCALE_FIXED: "the scale alpha is poorly determined by the pairs: fitted with alpha = 1",
         COLUMN_DROPPED: "the column term gamma is poorly determined: fitted with gamma = 0",
         OFFSET_ONLY: "only an offset is determined: 1/Z = 1/D + beta",
-        NO_GAIN: "the fit does not beat no correction on the pairs: depth returned unchanged",
+        NO_GAIN: "the fit does not beat no correction on the pairs: depth returned uncorrected",
         MAX_STEPS: "the solver stopped at max_steps",
         SOLVER_FAILED: "the solver failed (non-finite or singular)",
         TOO_FEW_POINTS: "too few points",

@@ -161,9 +161,11 @@ class TestFit:
                                     model=model, min_pairs=min_pairs)
             assert int(fit.status) == P.Status.TOO_FEW_PAIRS
             np.testing.assert_array_equal(np.asarray(fit.coeffs), np.asarray(model.identity()))
-            depth = jnp.asarray([[1.0, np.nan], [5.0, -1.0]])
+            depth = jnp.asarray([[1.0, np.nan], [5.0, -1.0], [999.0, 1000.0]])
             out = np.asarray(P.apply_correction(depth, fit))
-            np.testing.assert_array_equal(out, [[1.0, np.nan], [5.0, np.nan]])
+            np.testing.assert_array_equal(out, [[1.0, np.nan], [5.0, np.nan], [999.0, np.nan]])
+            out = np.asarray(P.apply_correction(depth, fit, max_depth=5.0))
+            np.testing.assert_array_equal(out, [[1.0, np.nan], [np.nan] * 2, [np.nan] * 2])
 
     def test_repeated_depth_fixes_the_scale(self):
         # one depth determines an offset, not a slope: alpha is held at 1

@@ -40,7 +40,7 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
 
 
 def test_a_frame_the_correction_cannot_fit_says_so(kitti_root, tmp_path, capsys):
-    """Black images: no stereo depth, no pairs. The stereo depth is written unchanged
+    """Black images: no stereo depth, no pairs. The stereo depth is written uncorrected
     with its status, and a warning line says the depth is not corrected (it said so only
     in the status)."""
     import cv2
@@ -55,10 +55,37 @@ def test_a_frame_the_correction_cannot_fit_says_so(kitti_root, tmp_path, capsys)
     assert main(["correct", str(root), "--frame", "000000", "--out", str(out)]) == 0
     last = capsys.readouterr().err.splitlines()[-1]
     assert last == ("warning: the depth is not corrected, status TOO_FEW_PAIRS (fewer than "
-                    "min_pairs scan/stereo pairs: depth returned unchanged)")
+                    "min_pairs scan/stereo pairs: depth returned uncorrected)")
     with np.load(out) as z:
         assert z["status"].tolist() == [1]
         np.testing.assert_array_equal(z["depth"], z["depth_stereo"])
+
+
+def test_an_uncorrected_depth_holds_nothing_beyond_max_depth(kitti_root, tmp_path, capsys):
+    """P3 with a 1,386 m baseline: stereo depths of up to 1.8e6 m, no pairs, and the
+    uncorrected depth was written with them (``--max-depth`` held only corrected pixels)."""
+    from _runs import kitti_frame
+
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ["image_2", "image_3", "velodyne"])
+    (root / "calib").mkdir()
+    lines = (kitti_root / "calib" / "000000.txt").read_text().splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith("P3:"):
+            values = line.split()[1:]
+            values[3] = "-1e6"
+            lines[i] = "P3: " + " ".join(values)
+    (root / "calib" / "000000.txt").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "c.npz"
+    assert main(["correct", str(root), "--frame", "000000", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "status TOO_FEW_PAIRS" in err, err
+    with np.load(out) as z:
+        depth, stereo = z["depth"], z["depth_stereo"]
+    assert np.nanmax(stereo) > 1e5 and not (depth >= 1000.0).any()
+    beyond = np.isfinite(stereo) & (stereo >= 1000.0)  # here every stereo pixel (>= 7.8 km)
+    assert beyond.any() and np.isnan(depth[beyond]).all()
+    np.testing.assert_array_equal(depth[~beyond], stereo[~beyond])
+    assert f"{beyond.sum()} pixels put beyond 1000 m (NaN)" in err, err
 
 
 def _truth(inp, max_depth=60.0):

@@ -24,12 +24,12 @@ class CorrectionResult(eqx.Module):
     """Result of :func:`correct_depth` (leading ``T`` axis from :func:`correct_sequence`).
 
     depth: ``(H, W)`` corrected depth (metres), NaN exactly where the input was invalid
-        or where the correction puts the pixel beyond range (see ``max_depth`` of
-        :func:`correct_depth`).
+        or where the pixel comes out beyond range, corrected or not (see ``max_depth``
+        of :func:`correct_depth`).
     model: the fitted :class:`DepthCorrection`.
     matched: ``(N,)`` bool, lidar points paired with a stereo depth by the matcher.
     matches: the :class:`Matches` (pairs used by the fit: ``matches.paired``).
-    beyond_range: int32, valid input pixels the correction put beyond range (returned NaN).
+    beyond_range: int32, valid input pixels that came out beyond range (returned NaN).
     status: ``model.status``, a :class:`~jaxfuse.Status` code.
     """
 
@@ -110,7 +110,8 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
         (see :func:`fit_depth_error`).
     max_depth: metres; a pixel the correction puts at or beyond it (corrected
         inverse depth at most ``1/max_depth``, including at infinity or behind the
-        camera) comes back NaN and is counted in ``result.beyond_range``. Default
+        camera), or that lies there uncorrected, comes back NaN and is counted in
+        ``result.beyond_range``. Default
         :data:`DEFAULT_MAX_DEPTH` (1000 m); ``f·B / d_min`` for a rig whose smallest
         trustworthy disparity is ``d_min`` pixels.
 

@@ -633,7 +633,9 @@ def apply_correction(depth: jax.Array, correction: DepthCorrection, *, camera=No
     Invalid entries stay NaN, and so do entries the correction puts beyond range: at or
     beyond ``max_depth`` metres, at infinity or behind the camera (corrected inverse
     depth at most ``1/max_depth``); nothing else valid is lost and no sentinel depth is
-    returned. Entries are returned unchanged unless ``Status.corrects(correction.status)``.
+    returned. Unless ``Status.corrects(correction.status)`` entries are returned as they
+    are, those at or beyond ``max_depth`` NaN as well (a stereo depth of kilometres
+    passes uncorrected no more than corrected).
     Models with ``uses_column`` need the entries' normalized image columns: from
     ``camera`` (the :class:`~jaxfuse.PinholeCamera` of an ``(H, W)`` depth map), or
     ``column`` (broadcast against ``depth``, e.g. ``0.0`` for the image centre).
@@ -651,5 +653,6 @@ def apply_correction(depth: jax.Array, correction: DepthCorrection, *, camera=No
         x = (jnp.arange(camera.width, dtype=d.dtype) - camera.cx) / camera.fx
     corrected = correction.form.predict(correction.coeffs, d, x, max_depth=max_depth,
                                         far_depth=correction.far_depth)
-    corrected = jnp.where(Status.corrects(correction.status), corrected, d)
+    kept = jnp.where(d < max_depth, d, jnp.nan)
+    corrected = jnp.where(Status.corrects(correction.status), corrected, kept)
     return jnp.where(valid, corrected, jnp.nan)
