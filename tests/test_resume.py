@@ -245,12 +245,14 @@ def test_damaged_or_unrecorded_results_are_recomputed(tmp_path):
     run.save({"000000": {"x": np.arange(5)}, "000001": {"x": np.arange(6)}})
     (tmp_path / "000001.npz").write_bytes(b"trunc")  # damaged after the fact
     (tmp_path / "000002.npz").write_bytes(b"never recorded")
-    (tmp_path / ".000003.npz.abc123.npz").write_bytes(b"temporary of a killed run")
+    (tmp_path / ".000003.npz.abc1_3de.npz").write_bytes(b"temporary of a killed run")
+    (tmp_path / ".my_notes.txt").write_text("the user's, not ours")  # resume deleted it
+    (tmp_path / ".000004.npz.txt").write_text("not our pattern either")
     again = RunFolder(tmp_path, config={"a": 1}, resume=True)
     assert again.pending(["000000", "000001", "000002", "000003"]) == \
         ["000001", "000002", "000003"]
     np.testing.assert_array_equal(again.load("000000")["x"], np.arange(5))
-    assert not list(tmp_path.glob(".*"))
+    assert sorted(p.name for p in tmp_path.glob(".*")) == [".000004.npz.txt", ".my_notes.txt"]
     with pytest.raises(FileNotFoundError, match="000001"):
         again.load("000001")
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
+import re
 import threading
 import time
 from pathlib import Path
@@ -28,6 +29,7 @@ from ._pipeline import pipeline
 __all__ = ["FrameWriter", "RunFolder", "run_sequence"]
 
 MANIFEST = "manifest.json"
+_TEMPORARY = re.compile(r"\.(?P<target>.+)\.[a-z0-9_]{8}(?P<suffix>\.[A-Za-z0-9]+)")
 _VERSION = 1
 
 
@@ -114,10 +116,12 @@ class RunFolder:
         return path.is_file() and path.stat().st_size == entry["bytes"]
 
     def _remove_stale_temporaries(self) -> None:
-        # _atomic writes ".<name>.<random><suffix>" beside the target; a killed run can
-        # leave one behind. Only hidden files are ours to clean, results are not.
+        # _atomic writes ".<name>.<8 random characters><suffix>" beside its target; a
+        # killed run can leave one behind. Only those are ours to clean: a user's own
+        # hidden files in the folder are not.
         for path in self.folder.glob(".*"):
-            if path.is_file():
+            m = _TEMPORARY.fullmatch(path.name)
+            if m and m["target"].endswith(m["suffix"]) and path.is_file():
                 path.unlink()
 
     def _write_manifest(self) -> None:
