@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MAX_MEDIAN_RANGE", "check_metres", "check_shape"]
+__all__ = ["MAX_MEDIAN_RANGE", "MAX_RANGE", "check_metres", "check_shape", "far_returns"]
 
 
 def check_shape(array, shape: tuple, name: str) -> None:
@@ -41,3 +41,22 @@ def check_metres(points, source: str) -> None:
         raise ValueError(f"{source}: the points lie at a median range of {np.median(r):,.0f} m "
                          f"from the sensor, beyond {MAX_MEDIAN_RANGE:g} m: give a scan in "
                          "the sensor's frame, in metres (is it in millimetres?)")
+
+
+MAX_RANGE = 1000.0
+"""Metres: beyond this a return is no measurement (the longest-range lidars reach a few
+hundred metres); the scan commands leave such returns out."""
+
+
+def far_returns(points, source: str) -> np.ndarray:
+    """``(N,)`` bool: the returns of ``points`` ``(N, 3)`` beyond :data:`MAX_RANGE`, with a
+    warning line on stderr naming ``source`` and their count when there are any."""
+    import sys
+
+    p = np.asarray(points, np.float64)
+    far = np.sum(p * p, axis=1) > MAX_RANGE ** 2  # NaN compares False
+    if far.any():
+        print(f"jaxfuse: warning: {source}: {int(far.sum())} of {len(p)} returns lie beyond "
+              f"{MAX_RANGE:g} m, further than a lidar measures (corrupt returns?); left out",
+              file=sys.stderr)
+    return far

@@ -228,6 +228,26 @@ def test_cli_colorize_refuses_a_scan_the_camera_does_not_see(kitti_root, tmp_pat
     assert not (tmp_path / "c.pcd").exists()
 
 
+@pytest.mark.parametrize("factor", [1, 2])
+def test_cli_colorize_leaves_out_returns_beyond_any_lidar(kitti_root, tmp_path, capsys, factor):
+    """Every 500th return of the shared scan pushed 1e5 times as far: they came out
+    coloured at up to 3.9e6 m (exit 0); now left out, with a warning that counts them."""
+    from jaxfuse.io import read_pcd
+
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "calib"))
+    (root / "velodyne").mkdir()
+    scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    scan[::500, :3] *= 1e5
+    scan.tofile(root / "velodyne" / "000000.bin")
+    code, err = run_cli(capsys, "colorize", root, "--factor", factor, "--out", tmp_path / "c.pcd")
+    assert code == 0, err
+    far = int((np.linalg.norm(scan[:, :3], axis=1) > 1000).sum())
+    line, = [ln for ln in err.splitlines() if "warning" in ln]
+    assert f"{far} of {len(scan)} returns lie beyond 1000 m" in line, line
+    r = np.linalg.norm(read_pcd(tmp_path / "c.pcd").points, axis=1)
+    assert r.max() < 100.0
+
+
 def test_cli_colorize_bad_input(tmp_path, capsys):
     for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.ply"],

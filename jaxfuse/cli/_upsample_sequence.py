@@ -31,10 +31,11 @@ def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
     upsampled image as points ``(R * cols, 3)``, its mask, which pixels were measured
     and, given an intensity, each pixel's."""
     import jaxfuse.range_image as ri
+    from jaxfuse._checks import MAX_RANGE
 
-    def kernel(points, row, valid, intensity=None):
+    def kernel(points, row, valid, intensity=None):  # (returns beyond MAX_RANGE: none)
         image = ri.from_points(points, ring=row, valid=valid, rows=rows, cols=cols,
-                               sorted_rings=True, intensity=intensity)
+                               sorted_rings=True, intensity=intensity, max_range=MAX_RANGE)
         dense = ri.upsample(image, factor=factor, max_std=max_std, method=method)
         out, mask = ri.to_points(dense)
         result = out, mask, dense.measured.reshape(-1)
@@ -51,11 +52,13 @@ def densify_scan(points, ring, intensity, *, cols: int, factor: int, max_std, me
 
     import jaxfuse.range_image as ri
 
+    from jaxfuse._checks import far_returns
+
     row, rows = ri.sort_rings(points, ring)
     ri.check_scan(points, row, cols=cols, source=source)
     kernel = jax.jit(upsample_kernel(rows=rows, cols=cols, factor=factor, max_std=max_std,
                                      method=method))
-    valid = np.ones(len(points), bool)
+    valid = ~far_returns(points, source)  # (the kernel leaves them out; this says so)
     return rows, [np.asarray(a) for a in kernel(points, row, valid, intensity)]
 
 

@@ -39,7 +39,7 @@ def run(args) -> int:
     import jax
 
     from jaxfuse._atomic import write_png
-    from jaxfuse._checks import check_metres
+    from jaxfuse._checks import check_metres, far_returns
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
     from jaxfuse.io import (SEAM_TOLERANCE_CM, lidar_camera_layout, load_lidar_camera,
@@ -75,9 +75,11 @@ def run(args) -> int:
                   "something else; deskew the scan (jaxfuse.io.deskew)", file=sys.stderr)
     h, w = image.shape[:2]
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
-    valid, intensity = np.ones(len(points), bool), frame.intensity
-    if args.factor > 1:
+    intensity = frame.intensity
+    if args.factor > 1:  # (densifying leaves out returns beyond MAX_RANGE too)
         points, valid, intensity = _densified(args, points, ring, intensity)
+    else:
+        valid = ~far_returns(points, str(args.source))
     colors = jax.jit(lambda p, m: colorize(p, image, T, camera, method=args.method, dist=dist,
                                            valid=m, radius=args.radius))(points, valid)
     mask = np.asarray(colors.mask)
