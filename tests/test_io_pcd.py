@@ -183,6 +183,11 @@ def test_bad_pcd_files(tmp_path):
     _one_line_error(tmp_path / "count.pcd", "field 'ring' has COUNT 2")
     (tmp_path / "nan_ring.pcd").write_text(head.format("F", 1) + "1 2 3 nan\n4 5 6 1\n")
     _one_line_error(tmp_path / "nan_ring.pcd", "NaN or infinite laser ids")
+    head = head.replace("ring", "intensity").replace("2", "3").format("F", 1)
+    (tmp_path / "inf_i.pcd").write_text(head + "1 2 3 inf\n4 5 6 1\n7 8 9 2\n")
+    _one_line_error(tmp_path / "inf_i.pcd", "'intensity' holds NaN or infinite values at 1")
+    (tmp_path / "hole.pcd").write_text(head + "nan nan nan nan\n4 5 6 1\n7 8 9 2\n")
+    np.testing.assert_array_equal(read_pcd(tmp_path / "hole.pcd").intensity, [1, 2])
 
 
 def test_bad_compressed_pcd(tmp_path):

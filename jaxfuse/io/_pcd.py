@@ -204,7 +204,12 @@ def read_pcd(path) -> PointCloud:
             raise ValueError(f"{path}: field {ring_name!r} holds NaN or infinite laser ids")
         ring = ring.astype(np.int32)
     intensity = per_point(path, fields, "intensity")
-    intensity = None if intensity is None else intensity.astype(np.float32)
+    if intensity is not None:
+        intensity = intensity.astype(np.float32)
+        if not np.isfinite(intensity).all():  # (of the points kept: finite x, y, z)
+            raise ValueError(f"{path}: field 'intensity' holds NaN or infinite values at "
+                             f"{int((~np.isfinite(intensity)).sum())} points with finite x, "
+                             "y, z")
     return PointCloud(xyz[keep], fields, ring, intensity, index, shape)
 
 
