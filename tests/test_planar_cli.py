@@ -188,6 +188,9 @@ def test_ring_selection(kitti_root):
     elev = np.degrees(np.arctan2(sel[:, 2], np.hypot(sel[:, 0], sel[:, 1])))
     assert abs(np.median(elev)) < 0.3
     assert ring_nearest(xyz, frame.rings, -2.0) > ring
+    for bad in (np.nan, np.inf, 91.0):  # NaN took ring 0 without a word
+        with pytest.raises(ValueError, match="finite degrees within"):
+            ring_nearest(xyz, frame.rings, bad)
     # the rings as a KITTI scan stores them (one run each) and shuffled: the same answer
     assert np.all(np.diff(frame.rings) >= 0)
     order = np.random.default_rng(0).permutation(len(xyz))

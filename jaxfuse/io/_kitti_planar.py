@@ -31,6 +31,9 @@ def ring_elevations(points: np.ndarray, rings: np.ndarray) -> tuple[np.ndarray, 
 
 def ring_nearest(points: np.ndarray, rings: np.ndarray, elevation_deg: float) -> int:
     """Ring id whose median elevation (degrees) is nearest ``elevation_deg``."""
+    if not (np.isfinite(elevation_deg) and abs(elevation_deg) <= 90):
+        raise ValueError(f"the scan elevation must be finite degrees within +-90, got "
+                         f"{elevation_deg}")
     ids, medians = ring_elevations(points, rings)
     return int(ids[np.argmin(np.abs(medians - elevation_deg))])
 
