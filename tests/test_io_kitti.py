@@ -218,6 +218,15 @@ def test_calib_missing_key(tmp_path, kitti_root):
     path.write_text("P0: 1 2 three\n")
     with pytest.raises(ValueError, match="non-numeric"):
         read_kitti_calib(path)
+    # a second Tr_velo_to_cam (appended by hand) silently replaced the first
+    path.write_text("\n".join(lines) + "\nTr_velo_to_cam: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(ValueError) as e:
+        read_kitti_calib(path)
+    assert "Tr_velo_to_cam is given twice (first on line 6)" in _one_line(e)
+    path.write_bytes((kitti_root / "image_2" / "000000.png").read_bytes())
+    with pytest.raises(ValueError) as e:  # a UnicodeDecodeError without the path before
+        read_kitti_calib(path)
+    assert "calib.txt: not a text file" in _one_line(e)
 
 
 def test_undecodable_image(tmp_path, kitti_root):

@@ -138,6 +138,9 @@ def test_raw_calib_missing_key(tmp_path, raw_calib_dir):
     velo.write_text("R: 1 0 0 0 1 0 0 0 1\n")
     with pytest.raises(ValueError, match="calib_velo_to_cam.txt: missing required key 'T'"):
         read_kitti_raw_calib(raw_calib_dir / "calib_cam_to_cam.txt", velo)
+    velo.write_text("R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\nT: 1 0 0\n")
+    with pytest.raises(ValueError, match="calib_velo_to_cam.txt:3: T is given twice"):
+        read_kitti_raw_calib(raw_calib_dir / "calib_cam_to_cam.txt", velo)
 
 
 def test_write_raw_calib_round_trips_and_copies_the_rest(tmp_path, raw_calib_dir):

@@ -24,6 +24,34 @@ def require_file(path, what: str) -> Path:
     return path
 
 
+def read_key_values(path: Path, *, text_keys=()) -> dict[str, np.ndarray]:
+    """A calibration file of ``KEY: v1 v2 ...`` lines (KITTI's) as float64 arrays by key;
+    keys in ``text_keys`` are skipped. One-line ``ValueError``s name the file and line of
+    a line without a colon, a value that is not a number, a key given twice (the last
+    would silently win) and a file that is not text."""
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file of 'KEY: numbers' lines") from None
+    values, seen = {}, {}
+    for lineno, line in enumerate(text.splitlines(), 1):
+        key, sep, rest = line.partition(":")
+        key = key.strip()
+        if not line.strip() or key in text_keys:
+            continue
+        if not sep:
+            raise ValueError(f"{path}:{lineno}: expected 'KEY: numbers', got {line[:40]!r}")
+        if key in seen:
+            raise ValueError(f"{path}:{lineno}: {key} is given twice (first on line "
+                             f"{seen[key]}); keep one")
+        seen[key] = lineno
+        try:
+            values[key] = np.array(rest.split(), dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: non-numeric value for {key}") from None
+    return values
+
+
 _PNG = b"\x89PNG\r\n\x1a\n"
 
 

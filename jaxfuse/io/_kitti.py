@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ._common import (check_finite, check_principal_point, check_rotation, data_files,
-                      read_float32_rows, read_image, require_file)
+                      read_float32_rows, read_image, read_key_values, require_file)
 from ._sweep import seam_gap
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
@@ -96,17 +96,7 @@ def read_kitti_calib(path) -> KittiCalib:
     names the file and the key otherwise.
     """
     path = require_file(path, "KITTI calib file")
-    values: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        key, sep, rest = line.partition(":")
-        if not sep:
-            raise ValueError(f"{path}:{lineno}: expected 'KEY: numbers', got {line[:40]!r}")
-        try:
-            values[key.strip()] = np.array(rest.split(), dtype=np.float64)
-        except ValueError:
-            raise ValueError(f"{path}:{lineno}: non-numeric value for {key.strip()}") from None
+    values = read_key_values(path)
     fields = {}
     for key, shape in _CALIB_SHAPES.items():
         if key not in values:

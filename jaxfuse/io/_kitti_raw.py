@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import check_finite, check_rotation, data_files, read_image, require_file
+from ._common import (check_finite, check_rotation, data_files, read_image, read_key_values,
+                      require_file)
 from ._kitti import (KittiCalib, KittiFrame, check_image_calib, complete_frames,
                      read_velodyne_bin, recover_rings, velo_to_cam)
 
@@ -27,22 +28,6 @@ __all__ = ["KittiRawDrive", "KittiRawFrame", "is_kitti_raw_drive", "read_kitti_r
 
 _TEXT_KEYS = ("calib_time",)
 _STREAMS = {"left": "image_02", "right": "image_03", "velodyne": "velodyne_points"}
-
-
-def _read_key_values(path: Path) -> dict[str, np.ndarray]:
-    values = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        key, sep, rest = line.partition(":")
-        key = key.strip()
-        if not line.strip() or key in _TEXT_KEYS:
-            continue
-        if not sep:
-            raise ValueError(f"{path}:{lineno}: expected 'KEY: numbers', got {line[:40]!r}")
-        try:
-            values[key] = np.array(rest.split(), dtype=np.float64)
-        except ValueError:
-            raise ValueError(f"{path}:{lineno}: non-numeric value for {key}") from None
-    return values
 
 
 def _take(path: Path, values: dict, key: str, shape: tuple[int, int]) -> np.ndarray:
@@ -68,7 +53,7 @@ def read_kitti_raw_calib(cam_to_cam, velo_to_cam) -> KittiCalib:
     """
     cam_path = require_file(cam_to_cam, "KITTI calib_cam_to_cam file")
     velo_path = require_file(velo_to_cam, "KITTI calib_velo_to_cam file")
-    cam, velo = _read_key_values(cam_path), _read_key_values(velo_path)
+    cam, velo = (read_key_values(p, text_keys=_TEXT_KEYS) for p in (cam_path, velo_path))
     fields = {f"P{i}": _take(cam_path, cam, f"P_rect_0{i}", (3, 4)) for i in range(4)}
     fields["R0_rect"] = check_rotation(_take(cam_path, cam, "R_rect_00", (3, 3)), cam_path,
                                        "R_rect_00")
