@@ -595,6 +595,12 @@ def test_cli_upsample_bad_input(tmp_path, capsys):
         assert code == 2, err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "o.npz").exists()
+    scan = tmp_path / "scan.bin"  # its own output: the scan was replaced, exit 0
+    scan.write_bytes(b"\1" * 64)
+    same = tmp_path / "." / "scan.bin"
+    code, err = run_cli(capsys, "upsample", scan, "--factor", 2, "--out", same)
+    assert code == 2 and "would overwrite the scan it is computed from" in err, err
+    assert scan.read_bytes() == b"\1" * 64
 
 
 def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):

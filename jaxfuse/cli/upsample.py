@@ -63,6 +63,9 @@ def run(args) -> int:
     if out_suffix not in _SUFFIXES:
         raise CLIError(f"--out must end in .npz, .pcd or .bin, got {args.out.name!r}")
     output = output_format(out_suffix[1:], compress=args.compress)
+    if args.out.exists() and args.out.resolve() == args.input.resolve():
+        raise CLIError(f"--out {args.out} would overwrite the scan it is computed from; "
+                       "choose another path")
     points, ring, intensity = io.read_scan(args.input, metadata=args.metadata,
                                            return_intensity=True)
     check_intensity(output, intensity, str(args.input))
