@@ -177,6 +177,10 @@ def test_bad_pcd_files(tmp_path):
     (tmp_path / "asc.pcd").write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
                                       "WIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n1 2 3\n4 5 6\n")
     _one_line_error(tmp_path / "asc.pcd", "truncated")
+    negative = good.replace(b"WIDTH 40", b"WIDTH -40").replace(b"POINTS 40", b"POINTS -40")
+    assert negative != good
+    (tmp_path / "neg.pcd").write_bytes(negative)  # numpy read a count of -40 as "all"
+    _one_line_error(tmp_path / "neg.pcd", "negative WIDTH/HEIGHT/POINTS")
     head = "FIELDS x y z ring\nSIZE 4 4 4 4\nTYPE F F F {}\nCOUNT 1 1 1 {}\nWIDTH 2\nHEIGHT 1\n" \
            "POINTS 2\nDATA ascii\n"
     (tmp_path / "count.pcd").write_text(head.format("U", 2) + "1 2 3 0 1\n4 5 6 1 2\n")

@@ -103,6 +103,9 @@ def _layout(path: Path, header: dict) -> tuple[np.dtype, int, tuple[int, int]]:
     except (ValueError, IndexError):
         raise ValueError(f"{path}: PCD header has a non-integer "
                          "WIDTH/HEIGHT/POINTS/SIZE/COUNT") from None
+    if min(width, height, n) < 0 or min(counts, default=1) < 1:
+        raise ValueError(f"{path}: PCD header has a negative WIDTH/HEIGHT/POINTS or a COUNT "
+                         "below 1")
     if width * height != n:
         raise ValueError(f"{path}: PCD header WIDTH x HEIGHT = {width * height} but POINTS = {n}")
     entries = []
