@@ -450,14 +450,16 @@ def test_opencv_yaml_round_trip(tmp_path):
     assert loaded.ray_sigma is None  # not known for this rig, not written
 
 
-def test_yaml_with_bad_matrix_sizes_is_one_line(tmp_path):
+def test_yaml_with_bad_matrices_is_one_line(tmp_path):
     path = tmp_path / "calib.yaml"
     stereo.save_stereo_calibration(path, _synthetic_calibration())
     text = path.read_text()
     for entry, old, new, match in (
             ("T", "rows: 3", "rows: .inf", "rows and cols must be whole numbers"),
             ("M1", "cols: 3", "cols: 2.5", "rows and cols must be whole numbers"),
-            ("D1", "rows: 1", "rows: 0", "1 row (1x5) or 1 column (5x1)")):
+            ("D1", "rows: 1", "rows: 0", "1 row (1x5) or 1 column (5x1)"),
+            ("M1", "data: [ 600.", "data: [ 0.", "not a camera matrix"),  # accepted before
+            ("R1", "data: [ ", "data: [ 4", "not a rotation")):  # its first entry 40.99
         at = text.index(f"\n{entry}: ")
         path.write_text(text[:at] + text[at:].replace(old, new, 1))
         with pytest.raises(ValueError) as e:

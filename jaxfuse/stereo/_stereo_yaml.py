@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from jaxfuse._atomic import atomic_path, write_text
+from jaxfuse.io._common import check_rotation
 from jaxfuse.io._yaml import as_matrix, read_yaml
 
 from ._calibrate import StereoCalibration
@@ -114,7 +115,14 @@ def load_stereo_calibration(path) -> StereoCalibration:
                          f"with jaxfuse.stereo.load_ros_camera_info(left, right)")
 
     def matrix(key, shape):
-        return as_matrix(_entry(entries, key, path), shape, name=key, where=path)
+        M = as_matrix(_entry(entries, key, path), shape, name=key, where=path)
+        if key in ("R", "R1", "R2"):
+            check_rotation(M, path, key)
+        elif key[0] in "MP" and not (M[0, 0] > 0 and M[1, 1] > 0 and M[1, 0] == 0
+                                     and np.array_equal(M[2, :3], [0, 0, 1])):
+            raise ValueError(f"{path}: {key} is not a camera matrix (rows fx s cx, 0 fy cy, "
+                             "0 0 1 with fx, fy > 0)")
+        return M
 
     def rms(key):
         value = entries.get(key, float("nan"))
