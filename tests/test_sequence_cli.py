@@ -144,6 +144,22 @@ def test_cli_correct_sequence_counts_the_frames_it_could_not_correct(capfd, kitt
     assert [int(results[k]["status"]) for k in sorted(results)] == [0, 1, 0]
 
 
+def test_cli_correct_sequence_whose_first_frame_is_damaged_goes_on(capfd, kitti_root,
+                                                                   tmp_path):
+    """The first frame's calibration without P2: it is reported and skipped and the other
+    frames are corrected, exit 1 (the run stopped at the first frame, exit 2: its image
+    set the canvas before any frame could be skipped)."""
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 2)
+    calib = seq / "calib" / "000000.txt"
+    text = calib.read_text()
+    calib.unlink()
+    calib.write_text("\n".join(ln for ln in text.splitlines() if not ln.startswith("P2:")))
+    code, err = run_cli(capfd, "correct", seq, "--out", tmp_path / "out")
+    assert code == 1, err[-2000:]
+    assert "frame 000000 skipped" in err and "'P2'" in err, err[-2000:]
+    assert sorted(read_results(tmp_path / "out")) == ["000001"]
+
+
 def test_cli_frames_missing_a_file_are_named_and_the_exit_status_says_so(capfd, data_root,
                                                                          tmp_path):
     """A raw drive whose frame 1 has no scan and frame 3 no right image: the other

@@ -66,6 +66,18 @@ def _selected_frames(args):
     return seq, keys
 
 
+def _first_canvas(seq, keys) -> tuple[str, tuple[int, int]]:
+    """The first frame that loads and the canvas its image sets (frames before it are
+    reported and skipped by the run, as any other frame that fails to load)."""
+    first_error = None
+    for key in keys:
+        try:
+            return key, _canvas(*seq.load(key).left.shape[:2])
+        except (ValueError, OSError) as err:
+            first_error = first_error or f"frame {key}: {err}"
+    raise ValueError(f"no frame of the {len(keys)} loads (the first: {first_error})")
+
+
 def _kernel_inputs(frame, canvas: tuple[int, int], first: str):
     """One frame's host stage (a loader thread): SGBM depth on the NaN-padded canvas,
     ``fx, fy, cx, cy``, the scan and its mask, the image size and the frame's note."""
@@ -96,7 +108,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     from ..planar import describe_uncorrected, error_model
 
     seq, keys = _selected_frames(args)
-    canvas = _canvas(*seq.load(keys[0]).left.shape[:2])
+    first, canvas = _first_canvas(seq, keys)
     mesh = _sequence.frame_mesh_for(args.devices)
     kernel = correct_kernel(canvas=canvas, method=args.method, model=error_model(args.model),
                             max_depth=args.max_depth)
@@ -126,7 +138,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     status = _sequence.run_frames(
         args, out=args.out, keys=keys, config=config, consume=consume, label="correct",
-        produce=lambda key: _kernel_inputs(seq.load(key), canvas, keys[0]),
+        produce=lambda key: _kernel_inputs(seq.load(key), canvas, first),
         left_out=() if args.frame else seq.left_out)
     if beyond:
         print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "
