@@ -715,3 +715,6 @@ def test_cli_mismatched_counts_and_globs(board_dir, tmp_path, capsys):
     code, _, err = _cli(capsys, "l/*.jpg", "r/*.jpg", "--board", "9x6", "--square", "1",
                         "--out", tmp_path / "calib.txt")
     _assert_one_line_error(code, err, "*.yaml", tmp_path / "calib.txt")
+    (tmp_path / "afile").write_text("")  # the calibration was written, then this failed
+    code, _, err = _cli(capsys, "l/*.jpg", "r/*.jpg", *common, "--ros-out", tmp_path / "afile")
+    _assert_one_line_error(code, err, "--ros-out", out_file)

@@ -72,6 +72,9 @@ def run(args) -> int:
     if args.out.suffix.lower() not in (".yaml", ".yml"):
         raise CLIError(f"--out {args.out}: the calibration is written as YAML; name it "
                        f"*.yaml or *.yml")
+    if args.ros_out is not None and args.ros_out.exists() and not args.ros_out.is_dir():
+        raise CLIError(f"--ros-out {args.ros_out} is a file; it names the folder for "
+                       "left.yaml and right.yaml")
     board = Chessboard.parse(args.board, square=args.square)
     lefts, rights = _expand(args.globs[0], "left"), _expand(args.globs[1], "right")
     if len(lefts) != len(rights):
