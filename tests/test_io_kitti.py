@@ -358,6 +358,10 @@ def test_calib_values_must_be_finite_and_rotations(tmp_path, kitti_root):
     with pytest.raises(ValueError, match="Tr_velo_to_cam's rotation is not a rotation"):
         read_kitti_calib(_calib_with(kitti_root, tmp_path,
                                      change={"Tr_velo_to_cam": tr.ravel().tolist()}))
+    p2 = full.P2.copy()
+    p2[2] = 0.0  # "Singular matrix" from deep inside before
+    with pytest.raises(ValueError, match=r"P2's third row starts \[0.0, 0.0, 0.0\], not 0 0 1"):
+        read_kitti_calib(_calib_with(kitti_root, tmp_path, change={"P2": p2.ravel().tolist()}))
 
 
 def test_cropped_image_under_the_full_calibration_is_refused(tmp_path, kitti_root):

@@ -114,6 +114,13 @@ def test_bad_drives(tmp_path, raw_calib_dir):
     drive = _drive(tmp_path, raw_calib_dir, n=2)
     with pytest.raises(FileNotFoundError, match="calib_cam_to_cam.txt"):
         KittiRawDrive(drive, calib_dir=tmp_path)
+    right = drive / "image_03" / "data"
+    right.mkdir(parents=True, exist_ok=True)
+    for p in right.iterdir():
+        p.unlink()  # the right images missing, which the message blamed on the others
+    with pytest.raises(ValueError, match="no frame has a file in each of image_02/data, "
+                                         "velodyne_points/data, image_03/data"):
+        KittiRawDrive(drive, need_right=True)
     (drive / "velodyne_points" / "timestamps.txt").write_text("2011-09-26 13:02:25.0\n")
     with pytest.raises(ValueError, match="1 timestamps, but frame 0000000001 exists"):
         KittiRawDrive(drive)

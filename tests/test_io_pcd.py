@@ -174,6 +174,12 @@ def test_bad_pcd_files(tmp_path):
     (tmp_path / "nox.pcd").write_text("FIELDS a y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
                                       "WIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n1 2 3\n")
     _one_line_error(tmp_path / "nox.pcd", "no 'x' field")
+    for name, fields, count, match in (("dup", "x y x", "1 1 1", "names field 'x' twice"),
+                                       ("wide", "x y z", "2 1 1", "'x' has COUNT above 1")):
+        (tmp_path / f"{name}.pcd").write_text(  # numpy's errors, without the file, before
+            f"FIELDS {fields}\nSIZE 4 4 4\nTYPE F F F\nCOUNT {count}\nWIDTH 1\nHEIGHT 1\n"
+            "POINTS 1\nDATA ascii\n1 2 3 4\n")
+        _one_line_error(tmp_path / f"{name}.pcd", match)
     (tmp_path / "asc.pcd").write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
                                       "WIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n1 2 3\n4 5 6\n")
     _one_line_error(tmp_path / "asc.pcd", "truncated")

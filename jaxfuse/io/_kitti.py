@@ -115,6 +115,9 @@ def read_kitti_calib(path) -> KittiCalib:
         if P is not None and (P[0, 0] <= 0 or P[1, 1] <= 0):
             raise ValueError(f"{path}: {key} has focal lengths {P[0, 0]:g}, {P[1, 1]:g}; "
                              "both must be > 0")
+        if P is not None and not np.allclose(P[2, :3], [0, 0, 1]):
+            raise ValueError(f"{path}: {key}'s third row starts {P[2, :3].tolist()}, not "
+                             "0 0 1: not a rectified camera's projection")
     extra = {k: v for k, v in values.items() if k not in _CALIB_SHAPES}
     return KittiCalib(**fields, extra=extra, source=str(path))
 

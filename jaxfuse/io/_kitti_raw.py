@@ -147,8 +147,9 @@ class KittiRawDrive:
             ids[_STREAMS[name]] = found
         self.frame_ids, self.report, self.left_out = complete_frames(ids)
         if not self.frame_ids:
-            raise ValueError(f"{self.root}: no frame has both an image_02 image and a "
-                             "velodyne scan")
+            raise ValueError(f"{self.root}: no frame has a file in each of "
+                             + ", ".join(f"{folder}/data" for folder in ids)
+                             + "; check the drive's data folders")
         self._stamps = {name: self._timestamps(name) for name in ("left", "velodyne")}
 
     def _timestamps(self, name: str) -> np.ndarray:

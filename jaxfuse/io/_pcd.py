@@ -108,6 +108,14 @@ def _layout(path: Path, header: dict) -> tuple[np.dtype, int, tuple[int, int]]:
                          "below 1")
     if width * height != n:
         raise ValueError(f"{path}: PCD header WIDTH x HEIGHT = {width * height} but POINTS = {n}")
+    dup = next((name for i, name in enumerate(names) if name != "_" and name in names[:i]),
+               None)
+    if dup is not None:
+        raise ValueError(f"{path}: PCD header names field {dup!r} twice")
+    wide = [name for name, count in zip(names, counts) if name in "xyz" and count != 1]
+    if wide:
+        raise ValueError(f"{path}: field {wide[0]!r} has COUNT above 1; x, y and z hold one "
+                         "value a point")
     entries = []
     for i, (name, size, kind, count) in enumerate(zip(names, sizes, types, counts)):
         dt = _field_dtype(path, name, size, kind)
