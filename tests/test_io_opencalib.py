@@ -145,9 +145,12 @@ def _sample_with_intrinsic(auto_calib, tmp_path, edit):
     return folder
 
 
-def test_stated_image_size_may_differ_where_k_fits_the_image(auto_calib, tmp_path):
+def test_stated_image_size_may_differ_where_k_fits_the_image(auto_calib, tmp_path, capsys):
     """OpenCalib's manual_calib sample states img_dist_w/h 1920x1080 for a 1920x1200
-    image; its tools use K and the distortion only: loaded, with one warning."""
+    image; its tools use K and the distortion only: loaded, with one warning (a command
+    prints it as one line, not Python's two with the source line)."""
+    from jaxfuse.cli import main
+
     def shorter(param):
         param["img_dist_h"] = 1080
 
@@ -156,6 +159,10 @@ def test_stated_image_size_may_differ_where_k_fits_the_image(auto_calib, tmp_pat
         frame = load_opencalib(folder)
     assert frame.image_size == (1920, 1200)
     np.testing.assert_array_equal(frame.K, load_opencalib(auto_calib).K)
+    assert main(["colorize", str(folder), "--out", str(tmp_path / "c.pcd")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxfuse colorize: warning: ") and \
+        "1920x1080 but calib.png is 1920x1200" in err[0], err
 
 
 def test_k_that_cannot_belong_to_the_image_is_refused(auto_calib, tmp_path):

@@ -12,6 +12,7 @@ import importlib
 import os
 import sys
 import tempfile
+import warnings
 
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
@@ -123,7 +124,10 @@ def main(argv=None) -> int:
     module = importlib.import_module(args._module)
     use_compile_cache()
     try:
-        return int(module.run(args) or 0)
+        with warnings.catch_warnings():  # a warning is one line, as errors are
+            warnings.showwarning = lambda message, *_, **__: print(
+                f"jaxfuse {args.command}: warning: {message}", file=sys.stderr)
+            return int(module.run(args) or 0)
     except (CLIError, ValueError, ImportError, OSError) as err:
         print(f"jaxfuse {args.command}: error: {err}", file=sys.stderr)
         return 2
