@@ -255,7 +255,9 @@ def test_images_cut_short_are_refused_in_one_line(tmp_path, kitti_root):
     cases = {"cut.png": (png[: len(png) // 2], "before its IEND chunk"),
              "cut_end.png": (png[:-2], "before its IEND chunk"),  # into its CRC
              "cut.jpg": (jpg[: len(jpg) // 2], "no end marker"),
-             "empty.png": (b"", "0 bytes")}  # OpenCV 5 asserts on an empty buffer
+             "empty.png": (b"", "0 bytes"),  # OpenCV 5 asserts on an empty buffer
+             # bytes zeroed inside the image data: libpng's own line on stderr, before
+             "damaged.png": (png[:5000] + bytes(300) + png[5300:], "IDAT chunk at byte")}
     for name, (data, why) in cases.items():
         (tmp_path / name).write_bytes(data)
         with pytest.raises(ValueError) as e:

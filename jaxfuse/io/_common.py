@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import cv2
@@ -77,15 +78,21 @@ def cut_short(data: bytes) -> str | None:
     Decoders do not say: libjpeg fills a truncated JPEG's missing rows with grey and only
     warns on stderr, and libpng's error goes to stderr besides the failure. A PNG must
     end with its ``IEND`` chunk, a JPEG's last scan must be followed by its end marker
-    (``FF D9``; the scan data cannot hold one, its ``FF`` bytes are escaped). Other
-    formats: None (left to the decoder). An empty file is cut short too."""
+    (``FF D9``; the scan data cannot hold one, its ``FF`` bytes are escaped), and each
+    PNG chunk match its CRC (damaged bytes in the middle). Other formats: None (left to
+    the decoder). An empty file is cut short too."""
     if len(data) == 0:
         return "it is empty, 0 bytes"
     if data.startswith(_PNG):
         pos = len(_PNG)
         while pos + 12 <= len(data):  # chunks: length, type, data, CRC
             length, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
-            pos += 12 + length
+            end = pos + 8 + length
+            if end + 4 > len(data):
+                break
+            if zlib.crc32(data[pos + 4:end]) != int.from_bytes(data[end:end + 4], "big"):
+                return f"its {kind.decode('latin-1')} chunk at byte {pos} fails its CRC"
+            pos = end + 4
             if kind == b"IEND":
                 return None
         return "it ends before its IEND chunk"
