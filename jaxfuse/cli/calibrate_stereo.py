@@ -58,13 +58,8 @@ def _expand(pattern: str, side: str) -> list[str]:
     return paths
 
 
-def run(args) -> int:
-    from jaxfuse import Status
-    from jaxfuse.stereo import (RAY_SIGMA_WARNING, Chessboard, calibrate_stereo,
-                                describe_ray_sigma, detect_chessboard_pairs,
-                                reject_unpaired_views, save_ros_camera_info,
-                                save_stereo_calibration)
-
+def _check_arguments(args) -> None:
+    """The globs and outputs, before any image is read or anything written."""
     if len(args.globs) != 2:
         raise CLIError(f"expected LEFT_GLOB RIGHT_GLOB, got {len(args.globs)} arguments; "
                        f"quote the patterns so the shell does not expand them: "
@@ -75,6 +70,16 @@ def run(args) -> int:
     if args.ros_out is not None and args.ros_out.exists() and not args.ros_out.is_dir():
         raise CLIError(f"--ros-out {args.ros_out} is a file; it names the folder for "
                        "left.yaml and right.yaml")
+
+
+def run(args) -> int:
+    from jaxfuse import Status
+    from jaxfuse.stereo import (RAY_SIGMA_WARNING, Chessboard, calibrate_stereo,
+                                describe_ray_sigma, detect_chessboard_pairs,
+                                reject_unpaired_views, save_ros_camera_info,
+                                save_stereo_calibration)
+
+    _check_arguments(args)
     board = Chessboard.parse(args.board, square=args.square)
     lefts, rights = _expand(args.globs[0], "left"), _expand(args.globs[1], "right")
     if len(lefts) != len(rights):
