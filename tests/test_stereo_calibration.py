@@ -508,6 +508,10 @@ def test_ros_camera_info_round_trip(tmp_path):
                                   stereo.rectify_pair(image, image, loaded)[1])
     with pytest.raises(ValueError, match="load_ros_camera_info"):
         stereo.load_stereo_calibration(left)
+    at = text.index("rectification_matrix:")  # its first entry 40.99: not a rotation
+    right.write_text(text[:at] + text[at:].replace("data: [", "data: [4", 1))
+    with pytest.raises(ValueError, match="rectification_matrix is not a rotation"):
+        stereo.load_ros_camera_info(left, right)
 
 
 def test_reads_ros_file_in_the_ros_tools_layout(tmp_path):

@@ -102,6 +102,18 @@ def _distortion(value, name: str, path) -> np.ndarray:
     return as_matrix(value, (rows, 5 // rows), name=name, where=path).reshape(5)
 
 
+def _checked(M: np.ndarray, key: str, path, *, rotation: bool) -> np.ndarray:
+    """``M`` unchanged: a rotation (``rotation``), else a camera or projection matrix
+    (rows ``fx s cx``, ``0 fy cy``, ``0 0 1`` with ``fx, fy > 0``); a one-line error naming
+    ``path`` and ``key`` otherwise."""
+    if rotation:
+        return check_rotation(M, path, key)
+    if not (M[0, 0] > 0 and M[1, 1] > 0 and M[1, 0] == 0 and np.array_equal(M[2, :3], [0, 0, 1])):
+        raise ValueError(f"{path}: {key} is not a camera matrix (rows fx s cx, 0 fy cy, 0 0 1 "
+                         "with fx, fy > 0)")
+    return M
+
+
 def load_stereo_calibration(path) -> StereoCalibration:
     """Read a file written by :func:`save_stereo_calibration` (or OpenCV's sample).
 
@@ -116,13 +128,7 @@ def load_stereo_calibration(path) -> StereoCalibration:
 
     def matrix(key, shape):
         M = as_matrix(_entry(entries, key, path), shape, name=key, where=path)
-        if key in ("R", "R1", "R2"):
-            check_rotation(M, path, key)
-        elif key[0] in "MP" and not (M[0, 0] > 0 and M[1, 1] > 0 and M[1, 0] == 0
-                                     and np.array_equal(M[2, :3], [0, 0, 1])):
-            raise ValueError(f"{path}: {key} is not a camera matrix (rows fx s cx, 0 fy cy, "
-                             "0 0 1 with fx, fy > 0)")
-        return M
+        return M if key == "T" else _checked(M, key, path, rotation=key[0] == "R")
 
     def rms(key):
         value = entries.get(key, float("nan"))
@@ -196,7 +202,8 @@ def _read_ros(path) -> dict:
     def matrix(key, shape):
         if key not in entries:
             raise ValueError(f"{path}: missing '{key}'; expected a ROS camera_info YAML file")
-        return as_matrix(entries[key], shape, name=key, where=path)
+        M = as_matrix(entries[key], shape, name=key, where=path)
+        return _checked(M, key, path, rotation=key == "rectification_matrix")
 
     return {"size": _size(entries, path), "K": matrix("camera_matrix", (3, 3)),
             "dist": _distortion(entries.get("distortion_coefficients", [0.0] * 5),
