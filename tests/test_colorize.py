@@ -251,10 +251,12 @@ def test_cli_colorize_leaves_out_returns_beyond_any_lidar(kitti_root, tmp_path, 
 def test_cli_colorize_bad_input(tmp_path, capsys):
     for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.ply"],
-                 [tmp_path, "--out", tmp_path / "c.txt"]):
+                 [tmp_path, "--out", tmp_path / "c.txt"],
+                 [tmp_path, "--max-std", -1, "--out", tmp_path / "c.ply"]):
         code, err = run_cli(capsys, "colorize", *args)
         assert code == 2, err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "--max-std must be >= 0 metres" in err  # max_std, the Python name, before
 
 
 def test_paper_method_takes_the_nearest_pixel_and_colours_occluded_points():

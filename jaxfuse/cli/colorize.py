@@ -52,6 +52,8 @@ def run(args) -> int:
         raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
     if args.factor < 1 or args.radius < 0 or args.cols < 8:
         raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
+    if args.max_std is not None and not args.max_std >= 0:
+        raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
     frame_id = args.frame
     if lidar_camera_layout(args.source) != "opencalib" and frame_id is None:
         ids = open_kitti(args.source).frame_ids

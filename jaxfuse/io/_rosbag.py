@@ -533,7 +533,8 @@ def read_velodyne_bag(path, *, topic: str | None = None, calibration=None,
             found = [t for t, m in bag.topics.items() if m == VELODYNE_SCAN]
             if len(found) != 1:
                 raise ValueError(f"{bag.path}: expected one {VELODYNE_SCAN} topic, found "
-                                 f"{len(found)} ({', '.join(found) or 'none'}); pass topic=")
+                                 f"{len(found)} ({', '.join(found) or 'none'}); pass topic= "
+                                 "(--topic on the command line)")
             topic = found[0]
         elif bag.topics.get(topic) != VELODYNE_SCAN:
             have = ", ".join(f"{t} ({m})" for t, m in sorted(bag.topics.items())) or "none"
