@@ -73,6 +73,9 @@ def test_scan_file_errors(tmp_path):
     np.savez(tmp_path / "keys.npz", angle=np.zeros(3), ranges=np.ones(3))
     with pytest.raises(ValueError, match="missing array.*angles.*found angle, ranges"):
         read_planar_scan(tmp_path / "keys.npz")
+    np.savez(tmp_path / "obj.npz", angles=np.array([0.0, "a"], object), ranges=np.ones(2))
+    with pytest.raises(ValueError, match=r"obj.npz: 'angles' and 'ranges' must be numeric"):
+        read_planar_scan(tmp_path / "obj.npz")  # numpy's pickle message, without the file
     np.savez(tmp_path / "len.npz", angles=np.zeros(3), ranges=np.ones(4))
     with pytest.raises(ValueError, match="differ in length"):
         read_planar_scan(tmp_path / "len.npz")

@@ -53,13 +53,18 @@ def _parse_text(path) -> tuple[np.ndarray, np.ndarray]:
 def _parse_npz(path) -> tuple[np.ndarray, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as archive:
-            missing = {"angles", "ranges"} - set(archive.files)
-            if missing:
-                raise ValueError(f"{path}: missing array(s) {', '.join(sorted(missing))} "
-                                 f"(found {', '.join(archive.files) or 'none'})")
-            angles, ranges = archive["angles"], archive["ranges"]
+            files = archive.files
+            arrays = {k: archive[k] for k in ("angles", "ranges") if k in files}
     except (zipfile.BadZipFile, OSError, EOFError):
         raise ValueError(f"{path}: not a readable .npz archive") from None
+    except ValueError as err:  # an object array (pickled), which is not read
+        raise ValueError(f"{path}: 'angles' and 'ranges' must be numeric arrays ({err})") \
+            from None
+    missing = {"angles", "ranges"} - set(arrays)
+    if missing:
+        raise ValueError(f"{path}: missing array(s) {', '.join(sorted(missing))} "
+                         f"(found {', '.join(files) or 'none'})")
+    angles, ranges = arrays["angles"], arrays["ranges"]
     for name, array in (("angles", angles), ("ranges", ranges)):
         if array.ndim != 1 or not np.issubdtype(array.dtype, np.number):
             raise ValueError(f"{path}: '{name}' must be a 1-D numeric array, got "
