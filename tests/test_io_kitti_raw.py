@@ -69,6 +69,7 @@ def _drive(tmp_path, raw_calib_dir, n=3, skip_velodyne=(), image=None, scan=None
 def test_synthetic_drive_layout(tmp_path, raw_calib_dir):
     root = _drive(tmp_path, raw_calib_dir, n=4, skip_velodyne=(2,))
     (root / "velodyne_points" / "data" / "._0000000002.bin").write_bytes(b"\0" * 32)  # macOS
+    (root / "image_02" / "data" / "frame_a.png").write_bytes(b"")  # int() failed on it
     drive = KittiRawDrive(root)
     assert len(drive) == 3 and drive.frame_ids == ["0000000000", "0000000001", "0000000003"]
     assert len(drive.report) == 1 and "velodyne_points: 1 of 4 frames missing" in drive.report[0]

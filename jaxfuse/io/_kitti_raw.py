@@ -140,7 +140,8 @@ class KittiRawDrive:
                 raise FileNotFoundError(f"{self.root}: missing {_STREAMS[name]}/data "
                                         f"({name} stream)")
             suffix = ".bin" if name == "velodyne" else ".png"
-            found = {p.stem for p in data_files(folder, f"*{suffix}")}
+            # frames are numbered (0000000000.png ...): other names are not frames
+            found = {p.stem for p in data_files(folder, f"*{suffix}") if p.stem.isdigit()}
             if name == "velodyne" and not found and any(folder.glob("*.txt")):
                 raise ValueError(f"{folder}: holds .txt scans (unsynced 'extract' data); "
                                  "use the '_sync' drive with .bin scans")
