@@ -446,14 +446,15 @@ def test_gradients_finite(scene_scan, method):
     pts, ring = scene_scan
     pts = pts.copy()
     pts[0] = 0.0                                          # a point at the origin (ignored)
+    pts[1] = np.nan                                       # padding rows as NaN (dropped)
 
     def loss(p):
         out, mask, _ = _pipeline(p, ring, method)
         return jnp.sum(jnp.where(mask[:, None], out, 0.0) ** 2)
 
     g = jax.jit(jax.grad(loss))(jnp.asarray(pts))
-    assert np.isfinite(np.asarray(g)).all()
-    assert np.abs(np.asarray(g)).sum() > 0
+    assert np.isfinite(np.asarray(g)).all()  # the NaN row's too: it was NaN
+    assert np.abs(np.asarray(g)).sum() > 0 and not np.asarray(g)[:2].any()
 
 
 def test_gradient_matches_finite_differences():
@@ -704,6 +705,10 @@ def test_check_scan_and_sort_rings_on_any_ids():
     points = np.concatenate([ring + [0, 0, 0.6], ring, ring + [0, 0, 0.3]])
     ids = np.repeat([900, 40000, 7], 40)  # above, below, middle
     assert ri.sort_rings(points, ids)[0].tolist() == np.repeat([0, 2, 1], 40).tolist()
+    points[0] = np.nan  # its ring's mean elevation was NaN, and the ring sorted last
+    assert ri.sort_rings(points, ids)[0].tolist() == np.repeat([0, 2, 1], 40).tolist()
+    points[:40] = np.nan  # a ring of NaN points only: last
+    assert ri.sort_rings(points, ids)[0].tolist() == np.repeat([2, 1, 0], 40).tolist()
 
 
 @pytest.mark.parametrize("scan, phase", [("KITTI cropped", 2), ("Ouster OS1-32", 1)])

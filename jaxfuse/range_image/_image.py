@@ -168,8 +168,9 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
         intensity = jnp.asarray(intensity)
         check_shape(intensity, (n,), "intensity")
         intensity = jax.lax.stop_gradient(intensity.astype(jnp.float32))
-    r = safe_norm(points)
     finite = functools.reduce(jnp.logical_and, [jnp.isfinite(points[:, i]) for i in range(3)])
+    points = jnp.where(finite[:, None], points, 0.0)  # (safe where: no NaN in gradients)
+    r = safe_norm(points)
     ok = finite & (r >= min_range) & (r <= max_range)
     if valid is not None:
         valid = jnp.asarray(valid)

@@ -27,7 +27,11 @@ def sort_rings(points, ring) -> tuple[np.ndarray, int]:
         raise ValueError(f"ring must hold integer laser ids, got dtype {ring.dtype}")
     ids, inverse = _unique_ids(ring)
     el = np.arctan2(points[:, 2], np.sqrt(points[:, 0] ** 2 + points[:, 1] ** 2))
-    mean_el = np.bincount(inverse, weights=el) / np.bincount(inverse)
+    finite = np.isfinite(el)  # a NaN point's ring is ranked by its other points
+    el = np.where(finite, el, 0.0)
+    with np.errstate(invalid="ignore"):  # a ring of NaN points only: ranked last
+        mean_el = np.bincount(inverse, weights=el) / np.bincount(inverse, weights=finite)
+    mean_el = np.where(np.isfinite(mean_el), mean_el, -np.inf)
     rank = np.empty(len(ids), np.int32)
     rank[np.argsort(-mean_el, kind="stable")] = np.arange(len(ids), dtype=np.int32)
     return rank[inverse], len(ids)
