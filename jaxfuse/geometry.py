@@ -275,6 +275,8 @@ def _rotation_coefficients(theta_sq: jax.Array):
 
 def so3_exp(w: jax.Array) -> jax.Array:
     """Rotation matrix ``(3, 3)`` from an axis-angle 3-vector (Rodrigues)."""
+    w = jnp.asarray(w)
+    check_shape(w, (3,), "w")
     W = _hat(w)
     a, b, _ = _rotation_coefficients(jnp.sum(w * w))
     return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
@@ -302,12 +304,15 @@ def se3_exp(tangent: jax.Array) -> jax.Array:
 def se3_log(T: jax.Array) -> jax.Array:
     """6-vector tangent ``(v, w)`` of a ``(4, 4)`` rigid transform (inverse of
     :func:`se3_exp` for rotation angles below pi)."""
+    T = jnp.asarray(T)
+    check_shape(T, (4, 4), "T")
     R, t = T[:3, :3], T[:3, 3]
     cos = jnp.clip((jnp.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = jnp.arccos(cos)
-    small = theta < 1e-3
+    small = cos > 1.0 - 5e-7  # theta < 1e-3
+    # safe where: arccos' is infinite at cos = 1, the identity (theta^2 ~ 2 (1 - cos))
+    theta = jnp.arccos(jnp.where(small, 0.0, cos))
     sin = jnp.where(small, 1.0, jnp.sin(theta))
-    scale = jnp.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * sin))
+    scale = jnp.where(small, 0.5 + (1.0 - cos) / 6.0, theta / (2.0 * sin))
     w = scale * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     W = _hat(w)
     theta_sq = jnp.sum(w * w)
@@ -319,12 +324,15 @@ def se3_log(T: jax.Array) -> jax.Array:
 
 
 def compose(T_c_b: jax.Array, T_b_a: jax.Array) -> jax.Array:
-    """``T_c_a = T_c_b @ T_b_a``."""
+    """``T_c_a = T_c_b @ T_b_a``, both ``(4, 4)``."""
+    check_shape(T_c_b, (4, 4), "T_c_b")
+    check_shape(T_b_a, (4, 4), "T_b_a")
     return T_c_b @ T_b_a
 
 
 def invert(T_b_a: jax.Array) -> jax.Array:
     """Inverse of a rigid ``(4, 4)`` transform, using ``R^T`` (no general inverse)."""
+    check_shape(T_b_a, (4, 4), "T_b_a")
     R, t = T_b_a[:3, :3], T_b_a[:3, 3]
     top = jnp.concatenate([R.T, (-R.T @ t)[:, None]], axis=1)
     return jnp.concatenate([top, T_b_a[3:4]], axis=0)
@@ -332,6 +340,7 @@ def invert(T_b_a: jax.Array) -> jax.Array:
 
 def transform_points(T_b_a: jax.Array, points_a: jax.Array) -> jax.Array:
     """Apply a ``(4, 4)`` transform to ``(N, 3)`` points."""
+    check_shape(T_b_a, (4, 4), "T_b_a")
     _check_points(points_a, "points_a")
     return points_a @ T_b_a[:3, :3].T + T_b_a[:3, 3]
 

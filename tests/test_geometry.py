@@ -179,6 +179,25 @@ class TestSE3:
         back = g.se3_log(g.se3_exp(jnp.asarray(xi)))
         np.testing.assert_allclose(np.asarray(back), xi, atol=1e-4)
 
+    @pytest.mark.parametrize("angle", [0.0, 1e-4, 0.3])
+    def test_log_jacobian_is_finite_at_the_identity(self, angle):
+        """arccos' is infinite at the identity: the jacobian there was NaN."""
+        xi = jnp.array([0.1, -0.2, 0.3, angle, 0.0, 0.0])
+        J = np.asarray(jax.jacobian(lambda x: g.se3_log(g.se3_exp(x)))(xi))
+        np.testing.assert_allclose(J, np.eye(6), atol=2e-3)  # log inverts exp
+        assert np.isfinite(np.asarray(jax.jacobian(g.se3_log)(g.se3_exp(xi)))).all()
+
+    def test_transforms_refuse_the_wrong_shapes(self):
+        """A 3x3 T was indexed past its end (JAX clamps): [2, 2, 4], no error."""
+        pts = jnp.zeros((2, 3))
+        for call, match in ((lambda: g.transform_points(jnp.eye(3), pts), r"T_b_a .* \(4, 4\)"),
+                            (lambda: g.so3_exp(jnp.array([0.1, 0.2])), r"w .* \(3,\)"),
+                            (lambda: g.se3_log(jnp.eye(3)), r"T .* \(4, 4\)"),
+                            (lambda: g.compose(jnp.eye(3), jnp.eye(4)), "T_c_b"),
+                            (lambda: g.invert(jnp.eye(3)), "T_b_a")):
+            with pytest.raises(ValueError, match=match):
+                call()
+
     def test_pure_translation(self):
         T = g.se3_exp(jnp.array([1.0, 2.0, 3.0, 0.0, 0.0, 0.0]))
         np.testing.assert_allclose(np.asarray(T[:3, 3]), [1, 2, 3])
