@@ -82,9 +82,14 @@ def visible(proj: Projection, camera: PinholeCamera, *, radius: int = 1,
     nearer surface where the lidar saw a farther one."""
     if not isinstance(radius, (int, np.integer)) or radius < 0:
         raise ValueError(f"radius must be a non-negative int (pixels), got {radius!r}")
+    for name, value in (("tolerance", tolerance), ("min_gap", min_gap)):
+        if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     depth, mask = depth_image(proj, camera)
     zbuf = jnp.where(mask, depth, jnp.inf)
-    size = 2 * radius + 1
+    # a window past the image's size sees what one of its size sees (10**6 px ran for
+    # minutes)
+    size = 2 * min(radius, max(camera.height, camera.width)) + 1
     nearest = jax.lax.reduce_window(zbuf, jnp.inf, jax.lax.min, (size, size), (1, 1), "SAME")
     row, col = _pixel_index(proj, camera)
     own = jax.lax.stop_gradient(proj.depth)

@@ -698,6 +698,21 @@ class TestRefinement:
         bad = dataclasses.replace(frame, intensity=np.full(len(frame.points), np.nan, np.float32))
         with pytest.raises(ValueError, match="frame 0: intensity must be"):
             calib.calibrate(T0, [bad], CAMERA)
+        # accepted before: a non-rigid start (a non-rigid answer came back), an all-NaN
+        # answer (edge_weight < 0, scale 0), deep errors (no stages, a dict, short times)
+        scaled = T0.copy()
+        scaled[:3, :3] *= 2
+        short = dataclasses.replace(frame, time=np.zeros(3))
+        for kwargs, match in (({"T0": scaled}, "T0 must be a rigid transform"),
+                              ({"edge_weight": -1.0}, "edge_weight must be >= 0"),
+                              ({"stages": ()}, "stages must be a non-empty"),
+                              ({"frames": [{}]}, "frame 0 must be a calib.CalibFrame"),
+                              ({"frames": [short]}, r"frame 0: time must be \(")):
+            args = {"T0": T0, "frames": [frame], **kwargs}
+            with pytest.raises(ValueError, match=match):
+                calib.calibrate(args.pop("T0"), args.pop("frames"), CAMERA, **args)
+        with pytest.raises(ValueError, match="Stage scale must be > 0"):
+            calib.Stage(smooth=1.0, scale=0.0)
 
     def test_degenerate_directions_are_held_at_the_start(self):
         frame, T = _synthetic_frame()

@@ -131,8 +131,15 @@ def test_bad_input():
         cz.project_points(pts, T_CAM_LIDAR, CAM, dist=np.zeros(3))
     with pytest.raises(ValueError, match="camera expects"):
         cz.colorize(pts, np.zeros((10, 10, 3), np.uint8), T_CAM_LIDAR, CAM)
+    proj = cz.project_points(pts, T_CAM_LIDAR, CAM)
     with pytest.raises(ValueError, match="radius"):
-        cz.visible(cz.project_points(pts, T_CAM_LIDAR, CAM), CAM, radius=-1)
+        cz.visible(proj, CAM, radius=-1)
+    for name in ("tolerance", "min_gap"):  # NaN coloured nothing, without a word
+        with pytest.raises(ValueError, match=f"{name} must be a finite number >= 0"):
+            cz.visible(proj, CAM, **{name: float("nan")})
+    # a window past the image's size is the image's size (10**6 px ran for minutes)
+    np.testing.assert_array_equal(cz.visible(proj, CAM, radius=10**6),
+                                  cz.visible(proj, CAM, radius=max(CAM.width, CAM.height)))
 
 
 def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsys):

@@ -94,6 +94,16 @@ class Stage:
     redescending: bool = False
     degenerate: float = 0.0
 
+    def __post_init__(self):
+        if not (np.isfinite(self.smooth) and self.smooth >= 0):
+            raise ValueError(f"Stage smooth must be >= 0 pixels, got {self.smooth}")
+        if not (np.isfinite(self.scale) and self.scale > 0):  # (0 gave an all-NaN answer)
+            raise ValueError(f"Stage scale must be > 0 pixels, got {self.scale}")
+        if int(self.max_steps) != self.max_steps or self.max_steps < 1:
+            raise ValueError(f"Stage max_steps must be a positive integer, got {self.max_steps}")
+        if not (np.isfinite(self.degenerate) and self.degenerate >= 0):
+            raise ValueError(f"Stage degenerate must be >= 0, got {self.degenerate}")
+
 
 DEFAULT_PRIOR = (6.0, 40.0)
 """The change from the start (deg, cm) trusted when no drift is stated: the starts the
@@ -300,6 +310,10 @@ def _check(frames, camera):
     if not frames:
         raise ValueError("calibrate needs at least one frame")
     for i, f in enumerate(frames):
+        if not isinstance(f, CalibFrame):
+            raise ValueError(f"frame {i} must be a calib.CalibFrame (calib.from_kitti, "
+                             f"from_opencalib or built), got {type(f).__name__}")
+        _check_optional(i, f, camera)
         pts = np.asarray(f.points)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
             raise ValueError(f"frame {i}: points must have shape (N, 3), N > 0, got {pts.shape}")
@@ -313,6 +327,41 @@ def _check(frames, camera):
         if f.image.shape[:2] != (camera.height, camera.width):
             raise ValueError(f"frame {i}: image is {f.image.shape[1]}x{f.image.shape[0]} but "
                              f"the camera is {camera.width}x{camera.height}")
+
+
+def _check_options(T0, stages, edge_weight, edge_angle_deg, stereo_points, checks) -> None:
+    """:func:`calibrate`'s start and options, before anything is computed."""
+    if T0.shape != (4, 4) or not np.isfinite(T0).all():
+        raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
+    R = T0[:3, :3]
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.linalg.det(R) > 0
+            and np.allclose(T0[3], [0, 0, 0, 1])):
+        raise ValueError("T0 must be a rigid transform (rotation block orthonormal within "
+                         "1e-3 with det +1, last row 0 0 0 1)")
+    if not stages or not all(isinstance(s, Stage) for s in stages):
+        raise ValueError("stages must be a non-empty sequence of calib.Stage")
+    if not (np.isfinite(edge_weight) and edge_weight >= 0):
+        raise ValueError(f"edge_weight must be >= 0, got {edge_weight}")
+    if not 0.0 <= edge_angle_deg <= 45.0:
+        raise ValueError(f"edge_angle_deg must be within [0, 45] degrees, got {edge_angle_deg}")
+    if int(stereo_points) != stereo_points or stereo_points < 1:
+        raise ValueError(f"stereo_points must be a positive integer, got {stereo_points}")
+    if not isinstance(checks, Checks):
+        raise ValueError(f"checks must be a calib.Checks, got {type(checks).__name__}")
+
+
+def _check_optional(i: int, f: CalibFrame, camera) -> None:
+    """A frame's time, disparity and focal_baseline, where given, fit its points and image."""
+    n = len(np.asarray(f.points))
+    if f.time is not None and np.shape(f.time) != (n,):
+        raise ValueError(f"frame {i}: time must be ({n},) seconds, one per point, got shape "
+                         f"{np.shape(f.time)}")
+    if f.disparity is not None and np.shape(f.disparity) != (camera.height, camera.width):
+        raise ValueError(f"frame {i}: disparity is {np.shape(f.disparity)}, the image "
+                         f"({camera.height}, {camera.width})")
+    fb = f.focal_baseline
+    if fb is not None and not (np.isfinite(fb) and fb > 0):
+        raise ValueError(f"frame {i}: focal_baseline must be f·B > 0 (pixel·metres), got {fb}")
 
 
 def _bias_mask(names) -> np.ndarray:
@@ -439,14 +488,7 @@ def calibrate(T0, frames, camera: PinholeCamera, *, objective: str = "auto",
     kind = resolve_objective(objective, frames)
     stages = default_stages(kind) if stages is None else tuple(stages)
     T0 = np.asarray(T0, np.float64)
-    if T0.shape != (4, 4) or not np.isfinite(T0).all():
-        raise ValueError(f"T0 must be a finite (4, 4) matrix, got shape {T0.shape}")
-    if not 0.0 <= edge_angle_deg <= 45.0:
-        raise ValueError(f"edge_angle_deg must be within [0, 45] degrees, got {edge_angle_deg}")
-    if int(stereo_points) != stereo_points or stereo_points < 1:
-        raise ValueError(f"stereo_points must be a positive integer, got {stereo_points}")
-    if not isinstance(checks, Checks):
-        raise ValueError(f"checks must be a calib.Checks, got {type(checks).__name__}")
+    _check_options(T0, stages, edge_weight, edge_angle_deg, stereo_points, checks)
     px = max(1.0, float(camera.fx) / 720.0)
     bias = _bias_mask(stereo_bias)
 

@@ -35,6 +35,18 @@ def add_arguments(parser) -> None:
                         help="z-buffer neighbourhood in pixels (default 1: 3x3)")
 
 
+def _check_options(args) -> None:
+    """The outputs' formats and the numeric options, before anything is read."""
+    if args.out.suffix.lower() not in (".ply", ".pcd"):
+        raise CLIError(f"--out must end in .ply or .pcd, got {args.out.name!r}")
+    if args.overlay is not None and args.overlay.suffix.lower() != ".png":
+        raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
+    if args.factor < 1 or args.radius < 0 or args.cols < 8:
+        raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
+    if args.max_std is not None and not args.max_std >= 0:
+        raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
+
+
 def run(args) -> int:
     import jax
 
@@ -45,15 +57,7 @@ def run(args) -> int:
     from jaxfuse.io import (SEAM_TOLERANCE_CM, lidar_camera_layout, load_lidar_camera,
                             open_kitti, seam_gap)
 
-    suffix = args.out.suffix.lower()
-    if suffix not in (".ply", ".pcd"):
-        raise CLIError(f"--out must end in .ply or .pcd, got {args.out.name!r}")
-    if args.overlay is not None and args.overlay.suffix.lower() != ".png":
-        raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
-    if args.factor < 1 or args.radius < 0 or args.cols < 8:
-        raise CLIError("--factor must be >= 1, --radius >= 0 and --cols >= 8")
-    if args.max_std is not None and not args.max_std >= 0:
-        raise CLIError(f"--max-std must be >= 0 metres, got {args.max_std}")
+    _check_options(args)
     frame_id = args.frame
     if lidar_camera_layout(args.source) != "opencalib" and frame_id is None:
         ids = open_kitti(args.source).frame_ids
