@@ -44,6 +44,10 @@ def test_a_search_wider_than_the_image_is_refused():
         stereo.compute_disparity(left, right, stereo.SGBMParams(num_disparities=208))
     assert np.isfinite(stereo.compute_disparity(
         left, right, stereo.SGBMParams(num_disparities=192))).any()
+    with pytest.raises(ValueError, match="no column to match"):  # OpenCV: 2**64 bytes too
+        stereo.compute_disparity(left, right, stereo.SGBMParams(min_disparity=-500))
+    with pytest.raises(ValueError, match="num_disparities must be an int"):
+        stereo.SGBMParams(num_disparities=16.0)
 
 
 def test_disparity_to_depth():

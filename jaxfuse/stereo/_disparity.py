@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -34,6 +35,10 @@ class SGBMParams:
     mode: int = cv2.STEREO_SGBM_MODE_SGBM_3WAY
 
     def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+                raise ValueError(f"SGBMParams.{field.name} must be an int, got {value!r}")
         if self.num_disparities <= 0 or self.num_disparities % 16:
             raise ValueError(f"num_disparities must be a positive multiple of 16, "
                              f"got {self.num_disparities}")
@@ -81,9 +86,9 @@ def compute_disparity(left: np.ndarray, right: np.ndarray,
     gl, gr = to_grey(left, "left image"), to_grey(right, "right image")
     if gl.shape != gr.shape:
         raise ValueError(f"left and right images differ in shape: {gl.shape} vs {gr.shape}")
-    reach = params.min_disparity + params.num_disparities
+    reach = abs(params.min_disparity) + params.num_disparities
     if reach >= gl.shape[1]:
-        raise ValueError(f"min_disparity + num_disparities = {reach} px leaves no column to "
+        raise ValueError(f"|min_disparity| + num_disparities = {reach} px leaves no column to "
                          f"match in a {gl.shape[1]} px wide image; search fewer disparities")
     raw = params.create().compute(gl, gr).astype(np.float32) / 16.0
     top = params.min_disparity + params.num_disparities - 1
