@@ -71,6 +71,10 @@ class PinholeCamera(eqx.Module):
         self.fy = jnp.asarray(fy, dtype=jnp.float32)
         self.cx = jnp.asarray(cx, dtype=jnp.float32)
         self.cy = jnp.asarray(cy, dtype=jnp.float32)
+        if not all(isinstance(n, (int, np.integer)) or (isinstance(n, float) and n.is_integer())
+                   for n in (width, height)):
+            raise ValueError(f"camera width and height must be whole pixels, got {width!r} x "
+                             f"{height!r}")
         self.width = int(width)
         self.height = int(height)
         if self.width < 1 or self.height < 1:
@@ -85,6 +89,10 @@ class PinholeCamera(eqx.Module):
             raise ValueError(f"K must have shape (3, 3), got {K.shape}")
         if abs(K[0, 1]) > 1e-9:
             raise ValueError("K has a non-zero skew term K[0, 1]; PinholeCamera assumes none")
+        if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0
+                and np.allclose(K[1:, 0], 0) and np.allclose(K[2], [0, 0, 1])):
+            raise ValueError(f"K must be finite with fx, fy > 0 and rows fx 0 cx, 0 fy cy, 0 0 1, "
+                             f"got {K.tolist()}")
         return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
 
     @classmethod
@@ -136,6 +144,9 @@ def project(points_cam: jax.Array, camera: PinholeCamera, *, min_depth: float = 
     coordinates; gradients stay finite everywhere.
     """
     _check_points(points_cam, "points_cam")
+    if isinstance(min_depth, (int, float)) and not min_depth > 0:  # may also be traced
+        raise ValueError(f"min_depth must be > 0 metres, got {min_depth!r} (points behind the "
+                         "camera would project mirrored)")
     x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
     front = z > min_depth
     z_safe = jnp.where(front, z, 1.0)

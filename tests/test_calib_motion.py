@@ -178,6 +178,9 @@ def test_deskew_undoes_a_sensor_driving_and_turning():
         io.deskew(seen[:, :2], t, velocity=v, at=at)
     with pytest.raises(ValueError, match="velocity must be 3"):
         io.deskew(seen, t, velocity=[5.0, 1.0], at=at)
+    for kwargs in ({"yaw_rate": np.nan}, {"at": np.inf}):  # NaN points came back
+        with pytest.raises(ValueError, match="yaw_rate, at and time must be finite"):
+            io.deskew(seen, t, velocity=v, **{"at": at, **kwargs})
 
 
 def test_a_kitti_scan_driven_then_deskewed_closes_again(shared_path):

@@ -42,6 +42,13 @@ class TestCamera:
             g.PinholeCamera.from_projection(np.eye(3), width=1, height=1)
         with pytest.raises(ValueError, match="width and height must be >= 1 pixel, got 0x10"):
             g.PinholeCamera.from_matrix(np.eye(3), width=0, height=10)
+        for K in (np.zeros((3, 3)), np.full((3, 3), np.nan), np.diag([-50.0, 1, 1])):
+            with pytest.raises(ValueError, match="fx, fy > 0"):  # accepted before
+                g.PinholeCamera.from_matrix(K, width=10, height=10)
+        with pytest.raises(ValueError, match="whole pixels"):  # 60.7 was cut to 60
+            g.PinholeCamera.from_matrix(np.eye(3), width=60.7, height=10)
+        with pytest.raises(ValueError, match="min_depth must be > 0"):  # z < 0 mirrored in
+            g.project(jnp.array([[0.0, 0.0, -0.5]]), CAM, min_depth=-1.0)
 
     def test_is_pytree_with_static_size(self):
         leaves = jax.tree_util.tree_leaves(CAM)

@@ -88,6 +88,9 @@ def deskew(points, time, *, velocity, yaw_rate: float = 0.0, at: float) -> np.nd
     if velocity.shape != (3,) or not np.isfinite(velocity).all():
         raise ValueError(f"velocity must be 3 finite numbers (m/s, lidar frame), got "
                          f"{velocity.tolist()}")
+    if not (np.isfinite(yaw_rate) and np.isfinite(at) and np.isfinite(dt).all()):
+        raise ValueError(f"yaw_rate, at and time must be finite, got yaw_rate {yaw_rate}, at "
+                         f"{at} and {int((~np.isfinite(dt)).sum())} non-finite times")
     a = float(yaw_rate) * dt
     c, s = np.cos(a), np.sin(a)
     # where the sensor was at each point's time: v integrated along the arc it turned
