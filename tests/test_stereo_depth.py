@@ -58,6 +58,9 @@ def test_disparity_to_depth():
     assert np.isnan(depth[0, 1]) and np.isnan(depth[0, 2])
     depth, valid = stereo.disparity_to_depth(disp, focal=700.0, baseline=0.5, max_depth=50)
     assert valid.tolist() == [[True, False, False, False]]
+    for kwargs in ({"focal": np.nan}, {"baseline": np.inf}, {"max_depth": -1.0}):
+        with pytest.raises(ValueError, match="must be"):  # NaN or inf depths came back
+            stereo.disparity_to_depth(disp, **{"focal": 700.0, "baseline": 0.5, **kwargs})
 
 
 def test_depth_to_points():

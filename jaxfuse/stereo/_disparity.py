@@ -99,8 +99,11 @@ def compute_disparity(left: np.ndarray, right: np.ndarray,
 def disparity_to_depth(disparity: np.ndarray, *, focal: float, baseline: float,
                        max_depth: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Depth ``f·B/d`` (metres) and its validity mask; invalid pixels are NaN."""
-    if focal <= 0 or baseline <= 0:
-        raise ValueError(f"focal and baseline must be positive, got {focal}, {baseline}")
+    if not (np.isfinite(focal) and np.isfinite(baseline) and focal > 0 and baseline > 0):
+        raise ValueError(f"focal and baseline must be finite and positive, got {focal}, "
+                         f"{baseline}")
+    if not max_depth > 0:
+        raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
     disparity = np.asarray(disparity, dtype=np.float32)
     valid = np.isfinite(disparity) & (disparity > 0)
     depth = np.full(disparity.shape, np.nan, dtype=np.float32)
