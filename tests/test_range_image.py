@@ -509,6 +509,10 @@ def test_bad_input(scene_scan):
         (lambda: ri.upsample(img, factor=2, max_std=-1.0), "max_std"),
         (lambda: ri.upsample(pts, factor=2), "RangeImage"),
         (lambda: ri.sort_rings(pts, ring[:3]), "ring must"),
+        (lambda: ri.from_points(pts[:0], ring=ring[:0], rows=16, cols=64), "points is empty"),
+        (lambda: ri.to_points(pts), "to_points takes one RangeImage"),
+        (lambda: ri.to_points(jax.vmap(lambda p: ri.from_points(p, ring=ring, rows=16, cols=64))(
+            np.stack([pts, pts]))), "batch with jax.vmap"),
     ]
     for call, match in cases:
         with pytest.raises(ValueError, match=match):

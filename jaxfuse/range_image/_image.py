@@ -164,6 +164,9 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
         raise ValueError("sorted_rings=True takes ring= (rows, highest first, as sort_rings "
                          "returns them) and no elevations=")
     n = points.shape[0]
+    if n == 0:
+        raise ValueError("points is empty (0, 3): give at least one point (a fixed-shape "
+                         "batch pads with valid=False instead)")
     if intensity is not None:
         intensity = jnp.asarray(intensity)
         check_shape(intensity, (n,), "intensity")
@@ -210,5 +213,8 @@ def to_points(image: RangeImage) -> tuple[jax.Array, jax.Array]:
     """Points of a range image: ``(rows * cols, 3)`` (row-major) and a ``(rows * cols,)``
     mask. Measured pixels return their measured coordinates unchanged; masked pixels
     are zeros. Batch with ``jax.vmap``."""
+    if not isinstance(image, RangeImage) or image.points.ndim != 3:
+        raise ValueError("to_points takes one RangeImage (from from_points or upsample); "
+                         "batch with jax.vmap")
     rows, cols = image.shape
     return image.points.reshape(rows * cols, 3), image.mask.reshape(rows * cols)
