@@ -314,6 +314,17 @@ class TestScan:
             P.scan_to_camera(jnp.ones((5, 3)), jnp.ones(5, bool), jnp.eye(3))
         with pytest.raises(ValueError, match="holds no points"):  # was XLA's "modulo by zero"
             P.correct_depth(depth, CAM, jnp.ones((0, 3)), jnp.ones(0, bool))
+        # accepted before: a bool depth (NaN came out), an int scan; a camera of the wrong
+        # type was an AttributeError
+        for call, match in (
+                (lambda: P.correct_depth(depth > 0, CAM, jnp.ones((5, 3)), jnp.ones(5, bool)),
+                 "depth must be a floating-point"),
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3), int), jnp.ones(5, bool)),
+                 "scan points must be a floating-point"),
+                (lambda: P.correct_depth(depth, "cam", jnp.ones((5, 3)), jnp.ones(5, bool)),
+                 "camera must be a jaxfuse.PinholeCamera")):
+            with pytest.raises(ValueError, match=match):
+                call()
 
 
 class TestMatch:

@@ -79,6 +79,11 @@ def _fit(matches: Matches, p: dict, reshape=lambda a: a) -> DepthCorrection:
 
 
 def _check_depth(depth, camera: PinholeCamera) -> None:
+    if not isinstance(camera, PinholeCamera):
+        raise ValueError(f"camera must be a jaxfuse.PinholeCamera, got {type(camera).__name__}")
+    if not hasattr(depth, "dtype") or not jnp.issubdtype(depth.dtype, jnp.floating):
+        raise ValueError(f"depth must be a floating-point array (metres), got "
+                         f"{getattr(depth, 'dtype', type(depth).__name__)}")
     if depth.ndim != 2 or depth.shape != (camera.height, camera.width):
         raise ValueError(f"depth must have shape ({camera.height}, {camera.width}) to match the "
                          f"camera, got {depth.shape}")

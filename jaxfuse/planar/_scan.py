@@ -100,6 +100,9 @@ def slice_cloud(points: jax.Array, valid: jax.Array, plane: LidarPlane, *, band:
 
 
 def _check_scan(points, valid) -> None:
+    if not hasattr(points, "dtype") or not jnp.issubdtype(points.dtype, jnp.floating):
+        raise ValueError(f"scan points must be a floating-point (N, 3) array (metres), got "
+                         f"{getattr(points, 'dtype', type(points).__name__)}")
     check_shape(points, (None, 3), "scan points")
     if points.shape[0] == 0:
         raise ValueError("the scan holds no points (shape (0, 3)); pad a frame without "
