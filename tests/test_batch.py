@@ -120,6 +120,10 @@ def test_map_chunked_bad_input():
         map_chunked(_kernel, {"points": jnp.zeros((2, 3, 3))}, jnp.ones(2), chunk_size=0)
     with pytest.raises(ValueError, match="same leading frame axis"):
         map_chunked(_kernel, {"points": jnp.zeros((2, 3, 3))}, jnp.ones(3), chunk_size=1)
+    with pytest.raises(ValueError, match="no frames"):  # a ZeroDivisionError before
+        map_chunked(_kernel, {"points": jnp.zeros((0, 3, 3))}, jnp.ones(0), chunk_size=1)
+    with pytest.raises(ValueError, match="whole number of frames"):  # 2.5 was cut to 2
+        map_chunked(_kernel, {"points": jnp.zeros((2, 3, 3))}, jnp.ones(2), chunk_size=2.5)
 
 
 def test_sharded_map_accepts_loops_with_constant_carries():

@@ -23,11 +23,16 @@ def frame_count(*args) -> int:
     if None in lengths or len(lengths) != 1:
         raise ValueError(f"every input leaf needs the same leading frame axis; got lengths "
                          f"{sorted(map(str, lengths))}")
-    return lengths.pop()
+    n = lengths.pop()
+    if n == 0:
+        raise ValueError("no frames: the inputs' leading frame axis has length 0")
+    return n
 
 
 def check_chunk_size(chunk_size) -> int:
-    """``chunk_size`` as an int, or a ValueError if it is below 1."""
+    """``chunk_size`` as an int, or a ValueError if it is below 1 or not whole."""
+    if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size:
+        raise ValueError(f"chunk_size must be a whole number of frames, got {chunk_size!r}")
     chunk_size = int(chunk_size)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")

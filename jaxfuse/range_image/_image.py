@@ -77,6 +77,7 @@ class RangeImage(eqx.Module):
 
 def column_azimuths(cols: int) -> np.ndarray:
     """``(cols,)`` azimuth of each column centre: ``pi - (c + 0.5) * 2pi / cols``."""
+    _check_shape_options(2, cols)
     return (math.pi - (np.arange(cols) + 0.5) * (2 * math.pi / cols)).astype(np.float32)
 
 
