@@ -51,6 +51,8 @@ def project_points(points, T_cam_lidar, camera: PinholeCamera, *, dist=None,
     check_shape(points, (None, 3), "points")
     T = jnp.asarray(T_cam_lidar)
     check_shape(T, (4, 4), "T_cam_lidar")
+    if not isinstance(T, jax.core.Tracer) and not np.isfinite(np.asarray(T)).all():
+        raise ValueError("T_cam_lidar holds NaN or infinite values")  # (nothing coloured)
     return project(transform_points(T.astype(points.dtype), points), camera,
                    min_depth=min_depth, dist=dist)
 

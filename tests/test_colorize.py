@@ -131,6 +131,8 @@ def test_bad_input():
         cz.project_points(pts, T_CAM_LIDAR, CAM, dist=np.zeros(3))
     with pytest.raises(ValueError, match="camera expects"):
         cz.colorize(pts, np.zeros((10, 10, 3), np.uint8), T_CAM_LIDAR, CAM)
+    with pytest.raises(ValueError, match="T_cam_lidar holds NaN"):  # coloured nothing
+        cz.project_points(pts, np.full((4, 4), np.nan), CAM)
     proj = cz.project_points(pts, T_CAM_LIDAR, CAM)
     with pytest.raises(ValueError, match="radius"):
         cz.visible(proj, CAM, radius=-1)

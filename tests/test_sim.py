@@ -342,6 +342,10 @@ def test_bad_input_is_rejected_with_a_message():
         sim.render_frame(sim.indoor_scene(0), np.eye(3))
     with pytest.raises(ValueError, match="num_frames"):
         sim.trajectory(0)
+    with pytest.raises(ValueError, match="num_frames must be an int"):  # numpy's message
+        sim.trajectory(2.5)
+    with pytest.raises(ValueError, match="into the default scene's walls"):  # frames of
+        sim.simulate(2, length=100.0)                                        # nothing
 
 
 # --------------------------------------------------------------------------- real sensors

@@ -170,8 +170,10 @@ def trajectory(num_frames: int, *, length: float = 1.5) -> np.ndarray:
     """``(T, 4, 4)`` rig poses ``T_world_rig``: from the origin ``length`` metres
     along +x, weaving up to 0.2 m sideways with up to 6 degrees of yaw. Stays clear
     of every object of :func:`indoor_scene` for ``length <= 2``."""
-    if num_frames < 1:
-        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    if not isinstance(num_frames, (int, np.integer)) or num_frames < 1:
+        raise ValueError(f"num_frames must be an int >= 1, got {num_frames!r}")
+    if not (np.isfinite(length) and length >= 0):
+        raise ValueError(f"length must be >= 0 metres, got {length}")
     s = np.linspace(0.0, 1.0, num_frames) if num_frames > 1 else np.zeros(1)
     poses = np.tile(np.eye(4), (num_frames, 1, 1))
     yaw = np.deg2rad(6.0) * np.sin(2 * np.pi * s)
@@ -213,7 +215,11 @@ def render_frame(scene: Scene, T_world_rig, *, rig: Rig = Rig(), errors: Errors 
 def simulate(num_frames: int = 1, *, seed: int = 0, scene: Scene | None = None,
              rig: Rig = Rig(), errors: Errors = Errors(), length: float = 1.5) -> list[Frame]:
     """A sequence of ``num_frames`` frames along :func:`trajectory` through
-    ``scene`` (default ``indoor_scene(seed)``); deterministic in ``seed``."""
+    ``scene`` (default ``indoor_scene(seed)``, whose objects the trajectory clears for
+    ``length <= 2`` metres); deterministic in ``seed``."""
+    if scene is None and length > 2:  # (at 100 m the last frames saw nothing)
+        raise ValueError(f"length {length} m drives the rig into the default scene's walls "
+                         "(at most 2 m); pass a scene= of your own for a longer drive")
     scene = indoor_scene(seed) if scene is None else scene
     return [render_frame(scene, T, rig=rig, errors=errors, seed=seed, index=i)
             for i, T in enumerate(trajectory(num_frames, length=length))]
