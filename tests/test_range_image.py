@@ -511,6 +511,10 @@ def test_bad_input(scene_scan):
         (lambda: ri.sort_rings(pts, ring[:3]), "ring must"),
         (lambda: ri.from_points(pts[:0], ring=ring[:0], rows=16, cols=64), "points is empty"),
         (lambda: ri.to_points(pts), "to_points takes one RangeImage"),
+        (lambda: ri.from_points(pts, elevations=np.full(16, np.nan), rows=16, cols=64),
+         "elevations holds NaN"),  # every point went to row 0
+        (lambda: ri.from_points(pts, ring=ring, rows=16, cols=64, max_range=float("nan")),
+         "min_range < max_range"),  # an empty image
         (lambda: ri.to_points(jax.vmap(lambda p: ri.from_points(p, ring=ring, rows=16, cols=64))(
             np.stack([pts, pts]))), "batch with jax.vmap"),
     ]

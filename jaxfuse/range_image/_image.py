@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 
 import equinox as eqx
 import jax
@@ -107,6 +108,7 @@ def _ring_rows(ring, el, valid, rows, elevations, sorted_rings):
         if table.shape != (rows,):
             raise ValueError(f"elevations must have shape ({rows},) (one angle per ring id, "
                              f"radians), got {table.shape}")
+        _check_finite_table(table)
     else:
         # Mean elevation of each ring from its own points; empty rings sort last.
         w = valid.astype(jnp.float32)
@@ -119,12 +121,19 @@ def _ring_rows(ring, el, valid, rows, elevations, sorted_rings):
     return row_of_ring[ring_safe], valid
 
 
+def _check_finite_table(table) -> None:
+    """A beam table given as numbers must be finite (NaN put every point in row 0)."""
+    if not isinstance(table, jax.core.Tracer) and not np.isfinite(np.asarray(table)).all():
+        raise ValueError("elevations holds NaN or infinite angles")
+
+
 def _table_rows(el, elevations, rows):
     """Row of each point: the nearest beam of a per-row elevation table."""
     table = jnp.asarray(elevations, dtype=jnp.float32)
     if table.shape != (rows,):
         raise ValueError(f"elevations must have shape ({rows},) (one angle per beam, radians) "
                          f"when ring is None, got {table.shape}")
+    _check_finite_table(table)
     table = jnp.sort(jax.lax.stop_gradient(table))[::-1]  # row 0 = highest beam
     return jnp.argmin(jnp.abs(jax.lax.stop_gradient(el)[:, None] - table[None, :]), axis=1)
 
@@ -154,6 +163,10 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     winning points' coordinates.
     """
     _check_shape_options(rows, cols)
+    if not (isinstance(min_range, numbers.Real) and isinstance(max_range, numbers.Real)
+            and 0 <= min_range < max_range):  # (a NaN max_range gave an empty image)
+        raise ValueError(f"need 0 <= min_range < max_range (metres), got {min_range!r} and "
+                         f"{max_range!r}")
     points = jnp.asarray(points)
     check_shape(points, (None, 3), "points")
     if not jnp.issubdtype(points.dtype, jnp.floating):
