@@ -24,7 +24,11 @@ os.umask(_UMASK)  # ... and put back at once, before any thread writes files
 def atomic_path(path, *, suffix: str | None = None):
     """Yield a temporary path in ``path``'s folder; rename it onto ``path`` on success."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise OSError(f"cannot write {path}: a file stands where its folder would be "
+                      "(choose another path)") from None
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.",
                                suffix=suffix if suffix is not None else path.suffix)
     os.close(fd)

@@ -75,7 +75,7 @@ def test_an_uncorrected_depth_holds_nothing_beyond_max_depth(kitti_root, tmp_pat
             values[3] = "-1e6"
             lines[i] = "P3: " + " ".join(values)
     (root / "calib" / "000000.txt").write_text("\n".join(lines) + "\n")
-    out = tmp_path / "c.npz"
+    out = tmp_path / "c.NPZ"  # (refused for its capitals before, as upsample never did)
     assert main(["correct", str(root), "--frame", "000000", "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "status TOO_FEW_PAIRS" in err, err

@@ -604,6 +604,15 @@ def test_cli_upsample_bad_input(tmp_path, capsys):
         assert code == 2, err
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "o.npz").exists()
+    az = np.radians(np.linspace(-30, 30, 40))
+    ring = np.c_[5 * np.cos(az), 5 * np.sin(az), np.zeros(40)]
+    two = tmp_path / "two.pcd"  # a scan that upsamples
+    write_pcd(two, np.concatenate([ring, ring + [0, 0, 0.3]]).astype(np.float32),
+              {"ring": np.repeat([1, 0], 40).astype(np.uint16)})
+    (tmp_path / "afile").write_text("")  # a folder that is a file: "[Errno 17] File exists"
+    code, err = run_cli(capsys, "upsample", two, "--factor", 2,
+                        "--out", tmp_path / "afile" / "o.npz")
+    assert code == 2 and "a file stands where its folder would be" in err, err
     scan = tmp_path / "scan.bin"  # its own output: the scan was replaced, exit 0
     scan.write_bytes(b"\1" * 64)
     same = tmp_path / "." / "scan.bin"

@@ -257,10 +257,20 @@ def test_damaged_or_unrecorded_results_are_recomputed(tmp_path):
         again.load("000001")
 
 
-@pytest.mark.parametrize("key", ["", "a/b", ".hidden", "manifest"])
+@pytest.mark.parametrize("key", ["", "a/b", ".hidden"])
 def test_bad_frame_keys(tmp_path, key):
     with pytest.raises(ValueError, match="cannot be a file name"):
         RunFolder(tmp_path, config={}).path(key)
+
+
+def test_a_frame_named_manifest_is_a_frame(tmp_path):
+    """A scan file manifest.bin stopped a whole folder run; its result is manifest.npz,
+    which the manifest (manifest.json) does not collide with."""
+    run = RunFolder(tmp_path, config={})
+    run.save({"manifest": {"x": np.arange(3)}})
+    again = RunFolder(tmp_path, config={}, resume=True)
+    assert again.is_done("manifest")
+    np.testing.assert_array_equal(again.load("manifest")["x"], np.arange(3))
 
 
 def test_failed_frames_are_skipped_recorded_and_retried(tmp_path):

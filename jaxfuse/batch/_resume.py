@@ -139,7 +139,7 @@ class RunFolder:
     @staticmethod
     def _key(key: Hashable) -> str:
         name = str(key)
-        if not name or "/" in name or name.startswith(".") or name == Path(MANIFEST).stem:
+        if not name or "/" in name or name.startswith("."):  # (a result is never .json)
             raise ValueError(f"frame key {name!r} cannot be a file name; use e.g. '000042'")
         return name
 

@@ -28,7 +28,7 @@ def run_correct_pair(args) -> int:
         raise CLIError(f"--stereo-calib needs {', '.join(missing)} as well")
     if args.root is not None:
         raise CLIError("give either a KITTI ROOT or --stereo-calib with --left/--right, not both")
-    if args.out.suffix != ".npz":
+    if args.out.suffix.lower() != ".npz":
         raise CLIError(f"--out must end in .npz for one pair, got {args.out}")
     calib = stereo.load_stereo_calibration(args.stereo_calib)
     undetermined = calib.undetermined_cameras()

@@ -68,7 +68,7 @@ def run(args) -> int:
     if args.out.is_dir() or not args.out.suffix:  # a folder: batched, resumable
         from ._correct_sequence import run_correct_sequence
         return run_correct_sequence(args)
-    if args.out.suffix != ".npz":
+    if args.out.suffix.lower() != ".npz":
         raise ValueError(f"--out must end in .npz (one file) or name a folder, got {args.out}")
     if not args.frame:
         from ..io import open_kitti
