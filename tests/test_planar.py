@@ -322,7 +322,13 @@ class TestScan:
                 (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3), int), jnp.ones(5, bool)),
                  "scan points must be a floating-point"),
                 (lambda: P.correct_depth(depth, "cam", jnp.ones((5, 3)), jnp.ones(5, bool)),
-                 "camera must be a jaxfuse.PinholeCamera")):
+                 "camera must be a jaxfuse.PinholeCamera"),
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
+                                         min_pairs=-5), "min_pairs must be an int >= 1"),
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
+                                         iterations=2.5), "iterations must be an int"),
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
+                                         loss="cauchy"), "loss must be a jaxfuse.planar")):
             with pytest.raises(ValueError, match=match):
                 call()
 

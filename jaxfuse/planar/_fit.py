@@ -21,6 +21,7 @@ Models and losses are small immutable pytrees: swap ``QuadraticDepth`` for
 from __future__ import annotations
 
 import functools
+import numbers
 
 import equinox as eqx
 import jax
@@ -498,6 +499,13 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     model = AffineInverseDepth() if model is None else model
     loss = Cauchy() if loss is None else loss
     _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations)
+    if not isinstance(min_pairs, numbers.Integral) or isinstance(min_pairs, bool) \
+            or min_pairs < 1:
+        raise ValueError(f"min_pairs must be an int >= 1, got {min_pairs!r}")
+    for name, part in (("model", model), ("loss", loss)):  # e.g. P.Cauchy(), not "cauchy"
+        if not isinstance(part, eqx.Module):
+            raise ValueError(f"{name} must be a jaxfuse.planar model or loss instance, got "
+                             f"{part!r}")
     mask = mask & jnp.isfinite(camera_depth) & jnp.isfinite(lidar_depth) \
         & (camera_depth > 0) & (lidar_depth > 0)
     if model.uses_column:
@@ -559,8 +567,9 @@ def _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations
             or mask.shape != camera_depth.shape:
         raise ValueError(f"camera_depth, lidar_depth and mask must be (N,) arrays of one shape; "
                          f"got {camera_depth.shape}, {lidar_depth.shape}, {mask.shape}")
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if not isinstance(iterations, numbers.Integral) or isinstance(iterations, bool) \
+            or iterations < 1:
+        raise ValueError(f"iterations must be an int >= 1 (static), got {iterations!r}")
     if model.uses_column and (column is None or column.shape != camera_depth.shape):
         raise ValueError(f"{type(model).__name__} needs column=, the (N,) normalized image "
                          f"column (u - cx)/fx of each pair")
