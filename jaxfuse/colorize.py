@@ -104,8 +104,9 @@ def _as_channels(image) -> jax.Array:
     img = jnp.asarray(image, dtype=jnp.float32)
     if img.ndim == 2:
         img = img[..., None]
-    if img.ndim != 3:
-        raise ValueError(f"image must have shape (H, W) or (H, W, C), got {img.shape}")
+    if img.ndim != 3 or min(img.shape) == 0:
+        raise ValueError(f"image must have shape (H, W) or (H, W, C), none of them 0, got "
+                         f"{img.shape}")
     return img
 
 
@@ -114,6 +115,8 @@ def sample_bilinear(image, uv) -> jax.Array:
     ``(N, 2)`` pixel coordinates (centres at integers; clamped at the border)."""
     img = _as_channels(image)
     h, w = img.shape[:2]
+    uv = jnp.asarray(uv)
+    check_shape(uv, (None, 2), "uv")
     uv = jnp.stack([jnp.clip(uv[:, 0], 0.0, w - 1.0), jnp.clip(uv[:, 1], 0.0, h - 1.0)], -1)
     return bilinear(img, uv)[0]
 
@@ -182,6 +185,9 @@ def render_overlay(image, uv, depth, mask, *, max_depth: float | None = None,
     if out.ndim == 2:
         out = np.repeat(out[..., None], 3, axis=2)
     mask = np.asarray(mask, bool)
+    if not (np.shape(uv) == (len(mask), 2) and np.shape(depth) == mask.shape):
+        raise ValueError(f"uv (N, 2), depth (N,) and mask (N,) must describe the same points, "
+                         f"got {np.shape(uv)}, {np.shape(depth)} and {mask.shape}")
     uv = np.round(np.asarray(uv)[mask]).astype(np.int64)
     d = np.asarray(depth, dtype=np.float32)[mask]
     if len(d) == 0:

@@ -131,6 +131,13 @@ def test_bad_input():
         cz.project_points(pts, T_CAM_LIDAR, CAM, dist=np.zeros(3))
     with pytest.raises(ValueError, match="camera expects"):
         cz.colorize(pts, np.zeros((10, 10, 3), np.uint8), T_CAM_LIDAR, CAM)
+    with pytest.raises(ValueError, match="none of them 0"):  # an (H, W, 0) image passed
+        cz.colorize(pts, np.zeros((CAM.height, CAM.width, 0), np.uint8), T_CAM_LIDAR, CAM)
+    with pytest.raises(ValueError, match=r"uv must have shape \(N, 2\)"):  # (N, 3) passed
+        cz.sample_bilinear(np.zeros((4, 4)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="must describe the same points"):  # IndexError
+        cz.render_overlay(np.zeros((4, 4, 3), np.uint8), np.zeros((3, 2)), np.ones(3),
+                          np.ones(5, bool))
     with pytest.raises(ValueError, match="T_cam_lidar holds NaN"):  # coloured nothing
         cz.project_points(pts, np.full((4, 4), np.nan), CAM)
     proj = cz.project_points(pts, T_CAM_LIDAR, CAM)

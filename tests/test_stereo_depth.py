@@ -69,6 +69,9 @@ def test_depth_to_points():
     points, valid = stereo.depth_to_points(depth, K)
     np.testing.assert_allclose(points[0, 0], [-0.02, 0.0, 2.0])
     assert valid.tolist() == [[True, False]] and np.isnan(points[0, 1]).all()
+    for bad_depth, bad_K in ((depth, np.eye(2)), (depth, np.zeros((3, 3))), (depth[0], K)):
+        with pytest.raises(ValueError, match="camera matrix with fx, fy > 0"):  # IndexError,
+            stereo.depth_to_points(bad_depth, bad_K)             # or inf points flagged valid
 
 
 def test_bad_input():

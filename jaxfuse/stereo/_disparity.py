@@ -117,6 +117,9 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.nd
     """Organized camera point cloud ``(H, W, 3)`` (NaN where invalid) and its mask."""
     depth = np.asarray(depth, dtype=np.float32)
     K = np.asarray(K, dtype=np.float64)
+    if depth.ndim != 2 or K.shape != (3, 3) or not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"depth must be (H, W) and K a (3, 3) camera matrix with fx, fy > 0, "
+                         f"got {depth.shape} and {K.shape}")
     h, w = depth.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     x = (u - K[0, 2]) / K[0, 0] * depth
