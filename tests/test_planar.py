@@ -699,6 +699,12 @@ class TestSequence:
         with pytest.raises(ValueError, match="scan_points_cam"):
             P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans[:2]),
                                jnp.asarray(valid[:2]))
+        with pytest.raises(ValueError, match="scan_valid must have shape"):  # vmap's error
+            P.correct_sequence(jnp.asarray(depth), CAM, jnp.asarray(scans),
+                               jnp.asarray(valid[:-1]))
+        with pytest.raises(ValueError, match="no frames"):  # an IndexError when pooled
+            P.correct_sequence(jnp.asarray(depth[:0]), CAM, jnp.asarray(scans[:0]),
+                               jnp.asarray(valid[:0]), pooled=True)
 
 
 class TestGradient:

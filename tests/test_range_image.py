@@ -521,6 +521,9 @@ def test_bad_input(scene_scan):
     for call, match in cases:
         with pytest.raises(ValueError, match=match):
             call()
+    # float16 points make a float32 image (a float16 one came out, ranges to 3 digits)
+    assert ri.from_points(pts.astype(np.float16), ring=ring, rows=16, cols=64).range.dtype \
+        == np.float32
     # out-of-range ring ids are ignored inside jit, not an error from XLA
     bad = ring.copy()
     bad[:10] = 99

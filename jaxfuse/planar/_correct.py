@@ -199,9 +199,14 @@ def correct_sequence(depths: jax.Array, camera: PinholeCamera, scan_points_cam: 
     if depths.ndim != 3 or depths.shape[1:] != (camera.height, camera.width):
         raise ValueError(f"depths must have shape (T, {camera.height}, {camera.width}), got "
                          f"{depths.shape}")
+    if depths.shape[0] == 0:
+        raise ValueError("depths holds no frames (T = 0)")
     if scan_points_cam.ndim != 3 or scan_points_cam.shape[0] != depths.shape[0]:
         raise ValueError(f"scan_points_cam must have shape ({depths.shape[0]}, N, 3), got "
                          f"{scan_points_cam.shape}")
+    if jnp.shape(scan_valid) != scan_points_cam.shape[:2]:
+        raise ValueError(f"scan_valid must have shape {scan_points_cam.shape[:2]}, got "
+                         f"{jnp.shape(scan_valid)}")
     options = dict(method=method, matcher=matcher, model=model, loss=loss,
                    iterations=iterations, min_pairs=min_pairs, fallback=fallback,
                    max_depth=max_depth)

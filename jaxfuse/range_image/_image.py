@@ -138,6 +138,22 @@ def _table_rows(el, elevations, rows):
     return jnp.argmin(jnp.abs(jax.lax.stop_gradient(el)[:, None] - table[None, :]), axis=1)
 
 
+def _checked_points(points, min_range, max_range) -> jax.Array:
+    """``points`` as a float32 (or wider) ``(N, 3)`` array, or a one-line error about them or
+    the range window."""
+    if not (isinstance(min_range, numbers.Real) and isinstance(max_range, numbers.Real)
+            and 0 <= min_range < max_range):  # (a NaN max_range gave an empty image)
+        raise ValueError(f"need 0 <= min_range < max_range (metres), got {min_range!r} and "
+                         f"{max_range!r}")
+    points = jnp.asarray(points)
+    check_shape(points, (None, 3), "points")
+    if not jnp.issubdtype(points.dtype, jnp.floating):
+        raise ValueError(f"points must be floating point, got dtype {points.dtype}")
+    if points.dtype.itemsize < 4:  # float16 / bfloat16: ranges in metres need float32
+        points = points.astype(jnp.float32)
+    return points
+
+
 def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
                 valid=None, min_range: float = 1e-3, max_range: float = math.inf,
                 sorted_rings: bool = False, intensity=None) -> RangeImage:
@@ -163,14 +179,7 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
     winning points' coordinates.
     """
     _check_shape_options(rows, cols)
-    if not (isinstance(min_range, numbers.Real) and isinstance(max_range, numbers.Real)
-            and 0 <= min_range < max_range):  # (a NaN max_range gave an empty image)
-        raise ValueError(f"need 0 <= min_range < max_range (metres), got {min_range!r} and "
-                         f"{max_range!r}")
-    points = jnp.asarray(points)
-    check_shape(points, (None, 3), "points")
-    if not jnp.issubdtype(points.dtype, jnp.floating):
-        raise ValueError(f"points must be floating point, got dtype {points.dtype}")
+    points = _checked_points(points, min_range, max_range)
     if ring is None and elevations is None:
         raise ValueError("give ring= (laser id per point) or elevations= (beam table, "
                          "radians) so that rows follow the beams")
