@@ -23,6 +23,7 @@ Robust colours are differentiable with respect to the points and the extrinsic
 
 from __future__ import annotations
 
+import numbers
 from typing import NamedTuple
 
 import jax
@@ -85,7 +86,7 @@ def visible(proj: Projection, camera: PinholeCamera, *, radius: int = 1,
     if not isinstance(radius, (int, np.integer)) or radius < 0:
         raise ValueError(f"radius must be a non-negative int (pixels), got {radius!r}")
     for name, value in (("tolerance", tolerance), ("min_gap", min_gap)):
-        if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+        if not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     depth, mask = depth_image(proj, camera)
     zbuf = jnp.where(mask, depth, jnp.inf)

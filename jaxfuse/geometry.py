@@ -14,6 +14,7 @@ Every function works on one item; batch with ``jax.vmap``.
 
 from __future__ import annotations
 
+import numbers
 from typing import NamedTuple
 
 import equinox as eqx
@@ -71,7 +72,7 @@ class PinholeCamera(eqx.Module):
         self.fy = jnp.asarray(fy, dtype=jnp.float32)
         self.cx = jnp.asarray(cx, dtype=jnp.float32)
         self.cy = jnp.asarray(cy, dtype=jnp.float32)
-        if not all(isinstance(n, (int, np.integer)) or (isinstance(n, float) and n.is_integer())
+        if not all(isinstance(n, numbers.Real) and float(n).is_integer()
                    for n in (width, height)):
             raise ValueError(f"camera width and height must be whole pixels, got {width!r} x "
                              f"{height!r}")

@@ -47,6 +47,8 @@ class TestCamera:
                 g.PinholeCamera.from_matrix(K, width=10, height=10)
         with pytest.raises(ValueError, match="whole pixels"):  # 60.7 was cut to 60
             g.PinholeCamera.from_matrix(np.eye(3), width=60.7, height=10)
+        assert g.PinholeCamera.from_matrix(np.eye(3), width=np.float32(60), height=np.int64(9)
+                                           ).width == 60  # numpy's numbers are numbers
         with pytest.raises(ValueError, match="min_depth must be > 0"):  # z < 0 mirrored in
             g.project(jnp.array([[0.0, 0.0, -0.5]]), CAM, min_depth=-1.0)
 
