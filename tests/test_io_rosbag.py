@@ -266,6 +266,7 @@ def test_organized_pointcloud2_drops_nan():
 def test_ros2_bag_without_metadata_is_read_directly(tmp_path):
     bag = write_bag(tmp_path / "rec", False, _recording(False))
     (bag / "metadata.yaml").unlink()  # what a killed recorder leaves behind
+    (bag / "._rec_0.db3").write_bytes(b"\0\5\26\7" * 8)  # macOS's AppleDouble copy
     with RosbagSource(bag, TOPICS, tolerance=0.03) as src:
         assert len(src) == 8 and "without metadata.yaml" in src.sync.problem
         np.testing.assert_array_equal(src[0]["png"], _rgb(100))

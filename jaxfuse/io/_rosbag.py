@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._common import data_files
 from ._pcd import PointCloud
 from ._rosmsg import (camera_info_to_numpy, compressed_image_to_numpy, image_to_numpy,
                       laserscan_to_numpy, pointcloud2_to_numpy)
@@ -163,7 +164,7 @@ class _Ros2Sqlite:
     be read (a recorder that was killed before closing the bag)."""
 
     def __init__(self, path: Path, why: str = "without metadata.yaml"):
-        files = [path] if path.is_file() else sorted(path.glob("*.db3"))
+        files = [path] if path.is_file() else data_files(path, "*.db3")
         self.connections: dict[str, tuple[str, str, str]] = {}
         self.messages: list[tuple[str, int, bytes]] = []
         for db in files:
@@ -235,7 +236,7 @@ class _Bag:
                                        f"{len(salvage.messages)} messages sequentially")
                     return salvage
         folder = path if path.is_dir() else path.parent
-        has_db3 = path.suffix == ".db3" or (path.is_dir() and any(path.glob("*.db3")))
+        has_db3 = path.suffix == ".db3" or (path.is_dir() and bool(data_files(path, "*.db3")))
         reason = " ".join(str(err).split())  # rosbags quotes YAML errors over lines
         if isinstance(err, (TypeError, KeyError, AttributeError)):
             reason = "YAML, but not the rosbag2_bagfile_information map a ROS 2 bag writes"

@@ -88,9 +88,9 @@ def is_capture(path) -> bool:
 def is_bag(path) -> bool:
     """A ROS 1 ``.bag`` file or a ROS 2 bag folder (``metadata.yaml``, ``.db3``, ``.mcap``)."""
     path = Path(path)
-    return (path.suffix == ".bag" and path.is_file()) or (path.is_dir() and (
-        (path / "metadata.yaml").is_file() or any(path.glob("*.db3"))
-        or any(path.glob("*.mcap"))))
+    return (path.suffix == ".bag" and path.is_file()) or (path.is_dir() and bool(
+        (path / "metadata.yaml").is_file() or data_files(path, "*.db3")
+        or data_files(path, "*.mcap")))
 
 
 def is_sequence(path) -> bool:
