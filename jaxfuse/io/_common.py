@@ -102,11 +102,10 @@ def cut_short(data: bytes) -> str | None:
 
 
 def imdecode(data, flags: int):
-    """``cv2.imdecode`` of encoded bytes, or None where they do not decode (an empty buffer
-    too, which OpenCV 5 asserts on instead of returning None)."""
+    """``cv2.imdecode`` of encoded bytes, or None where they do not decode (OpenCV 5 raises
+    on some, an empty buffer among them, instead of returning None; callers refuse empty
+    files first, with :func:`cut_short`)."""
     buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray)) else data
-    if buf.size == 0:
-        return None
     try:
         return cv2.imdecode(buf, flags)
     except cv2.error:

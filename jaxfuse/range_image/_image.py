@@ -147,6 +147,9 @@ def _checked_points(points, min_range, max_range) -> jax.Array:
                          f"{max_range!r}")
     points = jnp.asarray(points)
     check_shape(points, (None, 3), "points")
+    if points.shape[0] == 0:
+        raise ValueError("points is empty (0, 3): give at least one point (a fixed-shape "
+                         "batch pads with valid=False instead)")
     if not jnp.issubdtype(points.dtype, jnp.floating):
         raise ValueError(f"points must be floating point, got dtype {points.dtype}")
     if points.dtype.itemsize < 4:  # float16 / bfloat16: ranges in metres need float32
@@ -187,9 +190,6 @@ def from_points(points, *, ring=None, elevations=None, rows: int, cols: int,
         raise ValueError("sorted_rings=True takes ring= (rows, highest first, as sort_rings "
                          "returns them) and no elevations=")
     n = points.shape[0]
-    if n == 0:
-        raise ValueError("points is empty (0, 3): give at least one point (a fixed-shape "
-                         "batch pads with valid=False instead)")
     if intensity is not None:
         intensity = jnp.asarray(intensity)
         check_shape(intensity, (n,), "intensity")
