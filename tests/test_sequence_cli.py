@@ -202,6 +202,35 @@ def test_cli_upsample_reads_the_velodyne_folder_alone(capfd, kitti_root, tmp_pat
                                       single_scan_upsampled["points"])
 
 
+def test_cli_upsample_sequence_of_frames_with_other_ring_counts_and_sizes(
+        capfd, kitti_root, shared_path, tmp_path, single_scan_upsampled):
+    """A small scan with fewer rings first (the camera-view crop of another KITTI frame:
+    46 rings, 17,694 points), then full scans (64 rings, 120,000 points): every frame is
+    upsampled as the one-frame command does it. The first usable frame used to set the
+    run's ring count and point capacity, and every full frame after it was skipped."""
+    cropped = shared_path("kitti/object_fov/testing", "cropped KITTI scan") / "velodyne"
+    scans = tmp_path / "mixed"
+    scans.mkdir()
+    (scans / "000000.bin").symlink_to(cropped / "000002.bin")
+    for i in (1, 2):
+        (scans / f"{i:06d}.bin").symlink_to(kitti_root / "velodyne" / "000000.bin")
+    code, err = run_cli(capfd, "upsample", scans, "--out", tmp_path / "out", *UPSAMPLE,
+                        "--batch-size", "2")
+    assert code == 0 and "skipped" not in err, err[-2000:]
+    code, err = run_cli(capfd, "upsample", cropped / "000002.bin", "--out",
+                        tmp_path / "cropped.npz", *UPSAMPLE)
+    assert code == 0, err[-2000:]
+    results = read_results(tmp_path / "out")
+    with np.load(tmp_path / "cropped.npz") as ref:
+        for name in ("points", "ring", "interpolated"):
+            np.testing.assert_array_equal(results["000000"][name], ref[name], err_msg=name)
+    assert results["000000"]["ring"].max() + 1 < single_scan_upsampled["ring"].max() + 1
+    for key in ("000001", "000002"):
+        for name in ("points", "ring", "interpolated"):
+            np.testing.assert_array_equal(results[key][name], single_scan_upsampled[name],
+                                          err_msg=f"{key} {name}")
+
+
 @pytest.mark.parametrize("command, out", [("upsample", "dense.pcd"), ("correct", "depth.npz")])
 def test_cli_of_a_folder_without_frames_names_the_folder(capfd, tmp_path, command, out):
     """A folder of images given to `upsample` or `correct` with a file as --out: the error

@@ -90,22 +90,55 @@ def rows_where(values, mask):
 
 
 def _first_usable(scans, cols):
-    """``(key, points, rows, intensity)`` of the first frame that forms a range image: it
-    sets the run's rows, capacity and whether intensity is kept (frames before it are
-    reported and skipped by the run)."""
+    """``(key, intensity)`` of the first frame that forms a range image: it sets whether
+    intensity is kept (frames before it are reported and skipped by the run)."""
     import jaxfuse.range_image as ri
 
     first_error = None
     for i, key in enumerate(scans.keys):
         try:
             points, rings, intensity = scans[i]
-            row, rows = ri.sort_rings(points, rings)
+            row, _ = ri.sort_rings(points, rings)
             ri.check_scan(points, row, cols=cols, source=f"frame {key}")
-            return key, points, rows, intensity
+            return key, intensity
         except ValueError as err:
             first_error = first_error or err
     raise ValueError(f"no frame of the {len(scans)} forms a range image (the first: "
                      f"{first_error})")
+
+
+class _Steps:
+    """The JAX stage of a run whose frames may differ in ring count and size: one
+    compiled step per ring count (a laser that sees nothing in a frame, such as a
+    VLP-16's top laser under open sky, leaves one row fewer), all padded to one point
+    capacity that grows, in steps of 4096, when a larger frame comes (a recompilation;
+    it never shrinks, so a run compiles a few shapes at most)."""
+
+    def __init__(self, make_run):
+        self._make_run, self._runs, self.capacity = make_run, {}, 0
+
+    def __call__(self, frames):
+        """``[(rows, (points, row[, intensity])), ...]`` -> each frame's kernel outputs,
+        in order."""
+        from ..batch import choose_capacity, pad_points
+
+        largest = max(len(parts[0]) for _, parts in frames)
+        if largest > self.capacity:  # 25 % headroom, so that frames near it share it
+            self.capacity = choose_capacity([int(largest * 1.25)], multiple=4096)
+        results = [None] * len(frames)
+        for rows in sorted({rows for rows, _ in frames}):
+            index = [i for i, (n, _) in enumerate(frames) if n == rows]
+            if rows not in self._runs:
+                self._runs[rows] = self._make_run(rows)
+            padded = [pad_points(part, capacity=self.capacity)
+                      for part in zip(*(frames[i][1] for i in index))]
+            arrays = [padded[0].values, padded[1].values, padded[0].mask,
+                      *(p.values for p in padded[2:])]
+            outputs = [tuple(a[t] for a in step) for step in self._runs[rows].steps(*arrays)
+                       for t in range(len(step[0]))]
+            for i, out in zip(index, outputs):
+                results[i] = out
+        return results
 
 
 def _open_scans(args):
@@ -137,40 +170,26 @@ def run_upsample_sequence(args) -> int:
 
     import jaxfuse.range_image as ri
 
-    from ..batch import choose_capacity, pad_points, sharded_map
+    from ..batch import sharded_map
 
     scans = _open_scans(args)
     keys = scans.keys
-    first, first_points, rows, first_intensity = _first_usable(scans, args.cols)
+    first, first_intensity = _first_usable(scans, args.cols)
     with_intensity = first_intensity is not None  # kept when the first usable frame has one
     check_intensity(_sequence.output_for(args), first_intensity, f"frame {first}")
-    # one capacity for the whole run: the first usable scan's size with 25 % headroom
-    capacity = choose_capacity([int(len(first_points) * 1.25)], multiple=4096)
     mesh = _sequence.frame_mesh_for(args.devices)
-
-    kernel = upsample_kernel(rows=rows, cols=args.cols, factor=args.factor,
-                             max_std=args.max_std, method=args.method)
-    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=1), mesh=mesh)
+    chunk_size = _sequence.chunk_size_for(args, mesh, cpu=1)
+    consume = _Steps(lambda rows: sharded_map(
+        upsample_kernel(rows=rows, cols=args.cols, factor=args.factor, max_std=args.max_std,
+                        method=args.method), chunk_size=chunk_size, mesh=mesh))
 
     def produce(key):
         points, rings, intensity = scans.load(key)
         if with_intensity and intensity is None:
             raise ValueError(f"scan has no intensity, the first usable frame {first} has")
-        row, n = ri.sort_rings(points, rings)
+        row, rows = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
-        if n != rows:
-            raise ValueError(f"scan has {n} rings, the first usable frame {first} {rows}")
-        if len(points) > capacity:
-            raise ValueError(f"scan has {len(points)} points, more than the run's capacity "
-                             f"{capacity} (set from the first usable frame {first})")
-        return (points, row, intensity) if with_intensity else (points, row)
-
-    def consume(frames):
-        padded = [pad_points(part, capacity=capacity) for part in zip(*frames)]
-        arrays = [padded[0].values, padded[1].values, padded[0].mask,
-                  *(p.values for p in padded[2:])]
-        return [tuple(a[t] for a in step) for step in run.steps(*arrays)
-                for t in range(len(step[0]))]
+        return rows, ((points, row, intensity) if with_intensity else (points, row))
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
