@@ -304,6 +304,35 @@ def test_failed_frames_are_skipped_recorded_and_retried(tmp_path):
     np.testing.assert_array_equal(again.load("000002")["x"], [4, 4, 4])
 
 
+def test_a_run_stopped_before_its_first_frame_leaves_nothing_behind(tmp_path):
+    """An error in the first batch (or Ctrl-C while compiling) used to leave a manifest of
+    no frames, so the same command, run again, was refused ("pass --resume"). A folder
+    the run did not make stays; a run that holds frames, and a resumed one, keep theirs."""
+    from jaxfuse.batch import run_sequence
+
+    def broken(frames):
+        raise RuntimeError("out of memory")
+
+    keys = ["000000", "000001"]
+    (tmp_path / "kept").mkdir()
+    for out, made in ((tmp_path / "new", True), (tmp_path / "kept", False)):
+        with pytest.raises(RuntimeError, match="out of memory"):
+            run_sequence(RunFolder(out, config={}), keys, produce=lambda k: np.zeros(2),
+                         consume=broken, batch_size=2)
+        assert out.exists() != made and not (out / "manifest.json").exists()
+        assert run_sequence(RunFolder(out, config={}), keys[:1], produce=lambda k: np.zeros(2),
+                            consume=lambda frames: [{"x": f} for f in frames], batch_size=2) == 1
+        with pytest.raises(RuntimeError, match="out of memory"):  # frame 000001 on resume
+            run_sequence(RunFolder(out, config={}, resume=True), keys,
+                         produce=lambda k: np.zeros(2), consume=broken, batch_size=2)
+        assert RunFolder(out, config={}, resume=True).is_done("000000")
+    failed = RunFolder(tmp_path / "failed", config={})
+    with pytest.raises(RuntimeError):  # a frame recorded as failed is worth keeping
+        run_sequence(failed, ["a1", "a2", "a3"], produce=lambda k: 1 / 0 if k == "a1" else k,
+                     consume=broken, batch_size=1, skip_failed=True, workers=1)
+    assert RunFolder(tmp_path / "failed", config={}, resume=True).failed
+
+
 # --- the writer pool, in process ---------------------------------------------------------
 
 def test_writer_queue_bounds_the_frames_held(tmp_path):

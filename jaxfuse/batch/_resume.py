@@ -87,6 +87,8 @@ class RunFolder:
         self._flush_cost = 0.0
         self._due: threading.Timer | None = None  # the flush put off until it is due
         manifest_path = self.folder / MANIFEST
+        self._started_here = not manifest_path.exists()  # a new run, not a resumed one
+        self._made_folder = not self.folder.exists()
         if self.folder.exists() and not self.folder.is_dir():
             raise ValueError(f"{self.folder} exists and is not a folder; choose another output")
         if manifest_path.exists():
@@ -110,6 +112,20 @@ class RunFolder:
             self.failed: dict[str, str] = {}  # key -> why its host stage failed
         self._remove_stale_temporaries()
         self._write_manifest()
+
+    def discard_if_unused(self) -> bool:
+        """Remove what a new run wrote if it holds no frame, done or failed (it stopped
+        while starting: an error in its first batch, Ctrl-C while compiling): the
+        manifest, and the folder if this run made it. The same command can then run
+        again without ``--resume``. Returns whether anything was removed."""
+        with self._lock:
+            if not self._started_here or self._done or self.failed:
+                return False
+        with self._manifest_lock:
+            (self.folder / MANIFEST).unlink(missing_ok=True)
+        if self._made_folder and not any(self.folder.iterdir()):
+            self.folder.rmdir()
+        return True
 
     def _intact(self, entry: dict) -> bool:
         path = self.folder / entry["file"]
@@ -294,7 +310,8 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
     (:class:`FrameWriter`), which write while the next batch is computed. At most
     ``2 * writers`` frames wait for them. Ctrl-C (or any error) loses only the batch
     being computed: the frames handed to the writers are written and listed before it
-    propagates. A kill (SIGKILL) loses also the frames being written and those
+    propagates (a new run stopped before it holds any frame leaves no manifest behind:
+    :meth:`RunFolder.discard_if_unused`). A kill (SIGKILL) loses also the frames being written and those
     written in the last ``run.manifest_interval`` seconds (listed only once the
     manifest is rewritten; a resumed run computes them again), never a listed frame.
     ``on_batch(done, total)`` is called after each batch is handed to the writers (for
@@ -352,6 +369,7 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
                 on_batch(done, total)
     except BaseException:
         writer.close(raise_errors=False)  # the frames computed are still stored
+        run.discard_if_unused()
         raise
     writer.close()
     spent["waiting for writers"] = writer.waited
