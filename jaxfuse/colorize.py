@@ -156,6 +156,11 @@ def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, method: str =
     """
     if method not in ("robust", "paper"):
         raise ValueError(f"method must be 'robust' or 'paper', got {method!r}")
+    dtype = getattr(image, "dtype", None)
+    dtype = np.asarray(image).dtype if dtype is None else dtype  # (a list, a path)
+    if not (jnp.issubdtype(dtype, jnp.number) or dtype == bool):
+        raise ValueError("image must be an array of pixel values (H, W[, C]), such as "
+                         f"cv2.imread's, got {type(image).__name__} of dtype {dtype}")
     image = jnp.asarray(image)
     if image.shape[:2] != (camera.height, camera.width):
         raise ValueError(f"image has shape {image.shape[:2]}, camera expects "

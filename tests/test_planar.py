@@ -328,7 +328,20 @@ class TestScan:
                 (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
                                          iterations=2.5), "iterations must be an int"),
                 (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
-                                         loss="cauchy"), "loss must be a jaxfuse.planar")):
+                                         loss="cauchy"), "loss must be a jaxfuse.planar"),
+                # a model, matcher or plane given as a string (AttributeError, "'str' object
+                # is not callable", and a plane the robust matcher ignored)
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
+                                         model="quadratic"), "model must be a jaxfuse.planar"),
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
+                                         matcher="window"), "matcher must be a jaxfuse.planar"),
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
+                                         matcher=P.WindowMatcher), "matcher must be"),
+                (lambda: P.correct_depth(depth, CAM, jnp.ones((5, 3)), jnp.ones(5, bool),
+                                         plane="xy"), "plane must be a jaxfuse.planar.LidarPlane"),
+                (lambda: P.correct_sequence(depth[None], CAM, jnp.ones((1, 5, 3)),
+                                            jnp.ones((1, 5), bool), pooled=True,
+                                            matcher="window"), "matcher must be")):
             with pytest.raises(ValueError, match=match):
                 call()
 

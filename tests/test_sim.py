@@ -344,6 +344,11 @@ def test_bad_input_is_rejected_with_a_message():
         sim.trajectory(0)
     with pytest.raises(ValueError, match="num_frames must be an int"):  # numpy's message
         sim.trajectory(2.5)
+    for seed in (-1, 0.5):  # numpy's "expected non-negative integer" named no option
+        with pytest.raises(ValueError, match="seed must be an int >= 0"):
+            sim.simulate(1, seed=seed)
+    with pytest.raises(ValueError, match="index must be an int >= 0"):
+        sim.render_frame(sim.indoor_scene(0), np.eye(4), index=-2)
     with pytest.raises(ValueError, match="into the default scene's walls"):  # frames of
         sim.simulate(2, length=100.0)                                        # nothing
 

@@ -65,6 +65,9 @@ def method_parts(method: str) -> dict:
 def _parts(method, overrides):
     parts = method_parts(method)
     parts.update({k: v for k, v in overrides.items() if v is not None})
+    if not isinstance(parts["matcher"], eqx.Module):  # e.g. P.WindowMatcher(), not "window"
+        raise ValueError(f"matcher must be a jaxfuse.planar matcher instance, such as "
+                         f"WindowMatcher(), got {parts['matcher']!r}")
     return parts
 
 
@@ -127,6 +130,9 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
     """
     _check_depth(depth, camera)
     _check_scan(scan_points_cam, scan_valid)
+    if plane is not None and not isinstance(plane, LidarPlane):
+        raise ValueError(f"plane must be a jaxfuse.planar.LidarPlane (from fit_plane) or None, "
+                         f"got {plane!r}")
     p = _parts(method, dict(matcher=matcher, model=model, loss=loss, iterations=iterations,
                             min_pairs=min_pairs, fallback=fallback))
     matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane=plane)

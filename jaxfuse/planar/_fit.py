@@ -498,14 +498,14 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
     """
     model = AffineInverseDepth() if model is None else model
     loss = Cauchy() if loss is None else loss
-    _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations)
-    if not isinstance(min_pairs, numbers.Integral) or isinstance(min_pairs, bool) \
-            or min_pairs < 1:
-        raise ValueError(f"min_pairs must be an int >= 1, got {min_pairs!r}")
     for name, part in (("model", model), ("loss", loss)):  # e.g. P.Cauchy(), not "cauchy"
         if not isinstance(part, eqx.Module):
             raise ValueError(f"{name} must be a jaxfuse.planar model or loss instance, got "
                              f"{part!r}")
+    _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations)
+    if not isinstance(min_pairs, numbers.Integral) or isinstance(min_pairs, bool) \
+            or min_pairs < 1:
+        raise ValueError(f"min_pairs must be an int >= 1, got {min_pairs!r}")
     mask = mask & jnp.isfinite(camera_depth) & jnp.isfinite(lidar_depth) \
         & (camera_depth > 0) & (lidar_depth > 0)
     if model.uses_column:

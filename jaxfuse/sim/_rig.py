@@ -184,12 +184,19 @@ def trajectory(num_frames: int, *, length: float = 1.5) -> np.ndarray:
     return poses
 
 
+def _check_seed(**values) -> None:
+    for name, value in values.items():  # (numpy's own message names neither)
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
+            raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+
+
 def render_frame(scene: Scene, T_world_rig, *, rig: Rig = Rig(), errors: Errors = Errors(),
                  seed: int = 0, index: int = 0) -> Frame:
     """Render all sensors of ``rig`` at pose ``T_world_rig`` (``(4, 4)``).
 
     Noise is drawn from ``(seed, index)``, so a frame is reproducible on its own.
     """
+    _check_seed(seed=seed, index=index)
     T_world_rig = np.asarray(T_world_rig, dtype=np.float64)
     if T_world_rig.shape != (4, 4):
         raise ValueError(f"T_world_rig must be (4, 4), got {T_world_rig.shape}")
@@ -217,6 +224,7 @@ def simulate(num_frames: int = 1, *, seed: int = 0, scene: Scene | None = None,
     """A sequence of ``num_frames`` frames along :func:`trajectory` through
     ``scene`` (default ``indoor_scene(seed)``, whose objects the trajectory clears for
     ``length <= 2`` metres); deterministic in ``seed``."""
+    _check_seed(seed=seed)
     if scene is None and length > 2:  # (at 100 m the last frames saw nothing)
         raise ValueError(f"length {length} m drives the rig into the default scene's walls "
                          "(at most 2 m); pass a scene= of your own for a longer drive")
