@@ -98,6 +98,12 @@ def test_intrinsic_synthetic_and_missing_keys(tmp_path):
     doc["cam-intrinsic"]["param"]["cam_K"]["data"] = np.transpose(K).tolist()
     bad.write_text(json.dumps(doc))  # ran 4 stages on 0-2 points before
     _error(read_opencalib_intrinsic, bad, "cam_K is not a camera matrix")
+    doc["cam-intrinsic"]["param"]["cam_K"]["data"] = [[500, 2, 320], [0, 500, 240], [0, 0, 1]]
+    bad.write_text(json.dumps(doc))  # PinholeCamera's own message, without the file, came later
+    _error(read_opencalib_intrinsic, bad, "bad-intrinsic.json: cam_K has a skew term (2)")
+    doc["cam-intrinsic"]["param"]["cam_K"]["data"] = [[1000, 0, 640], [0, 1000, 480], [0, 0, 2]]
+    bad.write_text(json.dumps(doc))  # a K scaled as a whole is the same camera
+    np.testing.assert_array_equal(read_opencalib_intrinsic(bad)[0], K)
     bad.write_text("[" * 100_000)  # nested past Python's recursion limit
     _error(read_opencalib_intrinsic, bad, "not valid JSON")
     doc = json.loads(_intrinsic(tmp_path).read_text())
@@ -112,8 +118,13 @@ def test_extrinsic_bad_input(tmp_path):
     path.write_text(json.dumps({"l-to-c-extrinsic": {"param": {"time_lag": 0}}}))
     _error(read_opencalib_extrinsic, path, "sensor_calib")
     path.write_text(json.dumps({"l-to-c-extrinsic": {"param": {"sensor_calib": {
-        "data": (2 * np.eye(4)).tolist()}}}}))
-    _error(read_opencalib_extrinsic, path, "not a rigid transform")
+        "data": np.diag([2.0, 2.0, 2.0, 1.0]).tolist()}}}}))
+    _error(read_opencalib_extrinsic, path, "sensor_calib.data' is not a rotation")
+    bottom = np.eye(4)
+    bottom[3, 2] = 1.0
+    path.write_text(json.dumps({"l-to-c-extrinsic": {"param": {"sensor_calib": {
+        "data": bottom.tolist()}}}}))
+    _error(read_opencalib_extrinsic, path, "last row of 'param.sensor_calib.data'")
     path.write_text(json.dumps({"l-to-c-extrinsic": {"param": {"sensor_calib": {
         "data": np.eye(3).tolist()}}}}))
     _error(read_opencalib_extrinsic, path, "expected (4, 4)")

@@ -161,6 +161,32 @@ def check_rotation(R: np.ndarray, where, key: str, *, tol: float = 1e-3) -> np.n
     return R
 
 
+def check_rigid(T: np.ndarray, where, key: str, *, tol: float = 1e-3) -> np.ndarray:
+    """``T`` (``(4, 4)``) unchanged, or a ``ValueError`` when it is not a rigid transform:
+    the last row ``0 0 0 1`` and a rotation block (:func:`check_rotation`, ``tol``)."""
+    check_finite(T, where, key)
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{where}: the last row of {key} must be 0 0 0 1, got {T[3].tolist()}")
+    check_rotation(T[:3, :3], where, f"the rotation part of {key}", tol=tol)
+    return T
+
+
+def check_camera_matrix(M: np.ndarray, where, key: str, *, hint: str = "") -> np.ndarray:
+    """``M`` (a ``(3, 3)`` camera or ``(3, 4)`` projection matrix) unchanged, or a
+    ``ValueError`` naming ``where`` and ``key`` unless its rows are ``fx 0 cx``,
+    ``0 fy cy``, ``0 0 1`` with ``fx, fy > 0``: a pinhole without skew, as OpenCV
+    calibrates and as :class:`~jaxfuse.PinholeCamera` takes it. ``hint`` ends the
+    message (a likely cause)."""
+    check_finite(M, where, key)
+    if not (M[0, 0] > 0 and M[1, 1] > 0 and M[1, 0] == 0 and np.array_equal(M[2, :3], [0, 0, 1])):
+        raise ValueError(f"{where}: {key} is not a camera matrix (rows fx 0 cx, 0 fy cy, 0 0 1 "
+                         f"with fx, fy > 0{hint})")
+    if M[0, 1] != 0:
+        raise ValueError(f"{where}: {key} has a skew term ({M[0, 1]:g}); jaxfuse's pinhole "
+                         "camera takes none (calibrate with zero skew, as OpenCV does)")
+    return M
+
+
 def check_principal_point(K: np.ndarray, width: int, height: int, where, key: str) -> None:
     """A ``ValueError`` when the camera matrix ``K`` cannot belong to an image of
     ``width`` x ``height`` pixels: focal lengths not positive, or the principal point

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_path
-from ._common import (check_finite, check_principal_point, data_files, read_image,
+from ._common import (check_camera_matrix, check_finite, check_principal_point, check_rigid, data_files, read_image,
                       require_file)
 from ._pcd import per_point, read_pcd
 
@@ -82,11 +82,9 @@ def read_opencalib_intrinsic(path) -> tuple[np.ndarray, np.ndarray, tuple[int, i
             size.append(int(param[key]))
         except (TypeError, ValueError, OverflowError):
             raise ValueError(f"{path}: 'param.{key}' is not an integer") from None
-    if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or K[2, 0] != 0 \
-            or K[2, 1] != 0:
-        raise ValueError(f"{path}: cam_K is not a camera matrix (need rows fx s cx, 0 fy cy, "
-                         "0 0 1 with fx, fy > 0; transposed?)")
-    return K / K[2, 2], dist, (size[0], size[1])
+    if K[2, 2] > 0:  # (a K scaled as a whole is the same camera)
+        K = K / K[2, 2]
+    return check_camera_matrix(K, path, "cam_K", hint="; transposed?"), dist, tuple(size)
 
 
 def read_opencalib_extrinsic(path) -> np.ndarray:
@@ -95,13 +93,8 @@ def read_opencalib_extrinsic(path) -> np.ndarray:
     Checks that the rotation block is orthonormal (1e-3) and the last row ``0 0 0 1``.
     """
     _, param = _load_param(path, "extrinsic")
-    T = _matrix(path, param, "sensor_calib", (4, 4))
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-3) \
-            or np.linalg.det(R) < 0:
-        raise ValueError(f"{path}: 'param.sensor_calib.data' is not a rigid transform "
-                         "(rotation not orthonormal or last row not 0 0 0 1)")
-    return T
+    return check_rigid(_matrix(path, param, "sensor_calib", (4, 4)), path,
+                       "'param.sensor_calib.data'")
 
 
 def write_opencalib_extrinsic(path, T, template_path) -> None:

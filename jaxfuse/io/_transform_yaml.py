@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._common import check_rigid
 from ._yaml import as_matrix, read_yaml
 
 __all__ = ["read_transform_yaml"]
@@ -60,11 +61,4 @@ def read_transform_yaml(path, *, key: str = "T_cam_lidar") -> np.ndarray:
     matrix = as_matrix(value, shape, name=key, where=path)
     T = np.eye(4)
     T[: shape[0]] = matrix
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
-        raise ValueError(f"{path}: the last row of {key} must be 0 0 0 1, got {T[3].tolist()}")
-    R = T[:3, :3]
-    if (not np.allclose(R @ R.T, np.eye(3), atol=_ORTHONORMAL_TOL)
-            or np.linalg.det(R) < 0):
-        raise ValueError(f"{path}: the rotation part of {key} is not a rotation "
-                         f"(R·Rᵀ must be I, det(R) = +1); check the matrix and its units")
-    return T
+    return check_rigid(T, path, key, tol=_ORTHONORMAL_TOL)

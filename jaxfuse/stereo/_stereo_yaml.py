@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from jaxfuse._atomic import atomic_path, write_text
-from jaxfuse.io._common import check_rotation
+from jaxfuse.io._common import check_camera_matrix, check_rotation
 from jaxfuse.io._yaml import as_matrix, read_yaml
 
 from ._calibrate import StereoCalibration
@@ -104,14 +104,9 @@ def _distortion(value, name: str, path) -> np.ndarray:
 
 def _checked(M: np.ndarray, key: str, path, *, rotation: bool) -> np.ndarray:
     """``M`` unchanged: a rotation (``rotation``), else a camera or projection matrix
-    (rows ``fx s cx``, ``0 fy cy``, ``0 0 1`` with ``fx, fy > 0``); a one-line error naming
+    (rows ``fx 0 cx``, ``0 fy cy``, ``0 0 1`` with ``fx, fy > 0``); a one-line error naming
     ``path`` and ``key`` otherwise."""
-    if rotation:
-        return check_rotation(M, path, key)
-    if not (M[0, 0] > 0 and M[1, 1] > 0 and M[1, 0] == 0 and np.array_equal(M[2, :3], [0, 0, 1])):
-        raise ValueError(f"{path}: {key} is not a camera matrix (rows fx s cx, 0 fy cy, 0 0 1 "
-                         "with fx, fy > 0)")
-    return M
+    return check_rotation(M, path, key) if rotation else check_camera_matrix(M, path, key)
 
 
 def load_stereo_calibration(path) -> StereoCalibration:
