@@ -160,6 +160,27 @@ def test_cli_correct_sequence_whose_first_frame_is_damaged_goes_on(capfd, kitti_
     assert sorted(read_results(tmp_path / "out")) == ["000001"]
 
 
+def test_cli_correct_sequence_of_images_of_other_sizes(capfd, kitti_root, tmp_path):
+    """A first frame whose pair was cropped to 800x300 (its principal point still inside),
+    then full 1242x375 frames: each frame is corrected at its own size. The first frame
+    used to set the run's canvas, and every larger frame after it was skipped."""
+    import cv2
+
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 3)
+    for sub in ("image_2", "image_3"):
+        image = cv2.imread(str(seq / sub / "000000.png"))
+        (seq / sub / "000000.png").unlink()
+        cv2.imwrite(str(seq / sub / "000000.png"), image[:300, :800])
+    code, err = run_cli(capfd, "correct", seq, "--out", tmp_path / "out", "--batch-size", "3")
+    assert code == 0 and "skipped" not in err, err[-2000:]
+    results = read_results(tmp_path / "out")
+    assert results["000000"]["depth"].shape == (300, 800)  # (its status: the crop's fit)
+    assert np.isfinite(results["000000"]["depth"]).mean() > 0.5
+    for key in ("000001", "000002"):
+        assert results[key]["depth"].shape == (375, 1242) and int(results[key]["status"]) == 0
+    np.testing.assert_array_equal(results["000001"]["depth"], results["000002"]["depth"])
+
+
 def test_cli_frames_missing_a_file_are_named_and_the_exit_status_says_so(capfd, data_root,
                                                                          tmp_path):
     """A raw drive whose frame 1 has no scan and frame 3 no right image: the other

@@ -16,7 +16,7 @@ from . import _sequence
 __all__ = ["correct_kernel", "run_correct_sequence"]
 
 _CANVAS = 32  # depth maps are padded (NaN) to a multiple of this, so that slightly
-# different image sizes (KITTI object frames: 1224-1242 x 370-376) share one shape
+# different image sizes (KITTI object frames: 1224-1242 x 370-376) share one compiled shape
 
 
 def _canvas(h: int, w: int) -> tuple[int, int]:
@@ -66,35 +66,21 @@ def _selected_frames(args):
     return seq, keys
 
 
-def _first_canvas(seq, keys) -> tuple[str, tuple[int, int]]:
-    """The first frame that loads and the canvas its image sets (frames before it are
-    reported and skipped by the run, as any other frame that fails to load)."""
-    first_error = None
-    for key in keys:
-        try:
-            return key, _canvas(*seq.load(key).left.shape[:2])
-        except (ValueError, OSError) as err:
-            first_error = first_error or f"frame {key}: {err}"
-    raise ValueError(f"no frame of the {len(keys)} loads (the first: {first_error})")
-
-
-def _kernel_inputs(frame, canvas: tuple[int, int], first: str):
-    """One frame's host stage (a loader thread): SGBM depth on the NaN-padded canvas,
-    ``fx, fy, cx, cy``, the scan and its mask, the image size and the frame's note."""
+def _kernel_inputs(frame):
+    """One frame's host stage (a loader thread): its canvas, and SGBM depth on that
+    NaN-padded canvas, ``fx, fy, cx, cy``, the scan and its mask, the image size and the
+    frame's note."""
     from ..stereo import compute_disparity, disparity_to_depth
 
-    canvas_h, canvas_w = canvas
     h, w = frame.left.shape[:2]
-    if h > canvas_h or w > canvas_w:
-        raise ValueError(f"image is {w}x{h}, larger than the {canvas_w}x{canvas_h} "
-                         f"canvas set by the first frame {first}")
+    canvas = _canvas(h, w)
     K = frame.K
     depth, _ = disparity_to_depth(compute_disparity(frame.left, frame.right),
                                   focal=float(K[0, 0]), baseline=frame.baseline)
     padded = np.full(canvas, np.nan, np.float32)
     padded[:h, :w] = depth
     intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
-    return padded, intrinsics, frame.scan_cam, frame.scan_valid, (h, w), frame.note
+    return canvas, (padded, intrinsics, frame.scan_cam, frame.scan_valid, (h, w), frame.note)
 
 
 def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
@@ -108,26 +94,33 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     from ..planar import describe_uncorrected, error_model
 
     seq, keys = _selected_frames(args)
-    first, canvas = _first_canvas(seq, keys)
     mesh = _sequence.frame_mesh_for(args.devices)
-    kernel = correct_kernel(canvas=canvas, method=args.method, model=error_model(args.model),
-                            max_depth=args.max_depth)
-    run = sharded_map(kernel, chunk_size=_sequence.chunk_size_for(args, mesh, cpu=4), mesh=mesh)
+    chunk_size = _sequence.chunk_size_for(args, mesh, cpu=4)
+    runs = {}  # canvas -> its compiled step (frames of other sizes need no first frame's)
     beyond, statuses = [], []  # per frame computed in this run
 
-    def consume(frames):
+    def compute(canvas, frames):
+        if canvas not in runs:
+            runs[canvas] = sharded_map(correct_kernel(
+                canvas=canvas, method=args.method, model=error_model(args.model),
+                max_depth=args.max_depth), chunk_size=chunk_size, mesh=mesh)
         depth, intrinsics, scans, valids, sizes, notes = zip(*frames)
         scan = pad_points(scans, capacity=scan_capacity, overflow="truncate")
         valid = pad_points(valids, capacity=scan_capacity, overflow="truncate").values
-        steps = run.steps(np.stack(depth), np.stack(intrinsics), scan.values, scan.mask & valid)
+        steps = runs[canvas].steps(np.stack(depth), np.stack(intrinsics), scan.values,
+                                   scan.mask & valid)
         outputs = [frame for step in steps for frame in zip(*step)]  # one tuple per frame
-        beyond.extend(int(out[-1]) for out in outputs)
-        statuses.extend(int(out[3]) for out in outputs)
         return [{"depth": d[:h, :w], "coeffs": coeffs, "far_depth": far, "status": status,
                  "n_pairs": n_pairs, "beyond_range": n_beyond, "scan": np.array(note),
                  "scan_dropped": np.int64(dropped), "method": np.array(args.method)}
                 for (d, coeffs, far, status, n_pairs, n_beyond), (h, w), note, dropped
                 in zip(outputs, sizes, notes, scan.dropped)]
+
+    def consume(frames):
+        results = _sequence.by_shape(frames, compute)
+        beyond.extend(int(r["beyond_range"]) for r in results)
+        statuses.extend(int(r["status"]) for r in results)
+        return results
 
     config = {"command": "correct", "input": str(Path(args.root).resolve()),
               "method": args.method, "scan_elevation": args.scan_elevation,
@@ -138,7 +131,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     status = _sequence.run_frames(
         args, out=args.out, keys=keys, config=config, consume=consume, label="correct",
-        produce=lambda key: _kernel_inputs(seq.load(key), canvas, first),
+        produce=lambda key: _kernel_inputs(seq.load(key)),
         left_out=() if args.frame else seq.left_out)
     if beyond:
         print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "

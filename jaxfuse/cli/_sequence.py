@@ -11,7 +11,7 @@ from typing import Callable, Hashable, Sequence
 
 from ._progress import Progress
 
-__all__ = ["add_compress_argument", "add_sequence_arguments", "frame_mesh_for",
+__all__ = ["add_compress_argument", "add_sequence_arguments", "by_shape", "frame_mesh_for",
            "output_for", "parse_topics", "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
@@ -130,6 +130,18 @@ def add_compress_argument(parser) -> None:
                         help="compress the output (npz: deflate, pcd: binary_compressed); "
                              "off by default: a lidar cloud shrinks by 1-18 %% for 3-25x "
                              "the write time")
+
+
+def by_shape(frames, compute) -> list:
+    """Each frame's result, in order, for a batch whose frames need not share one compiled
+    shape: ``frames`` is ``[(shape, frame), ...]`` and ``compute(shape, [frame, ...])``
+    returns the results of that shape's frames (one call per shape in the batch)."""
+    results = [None] * len(frames)
+    for shape in dict.fromkeys(shape for shape, _ in frames):
+        index = [i for i, (s, _) in enumerate(frames) if s == shape]
+        for i, result in zip(index, compute(shape, [frames[i][1] for i in index])):
+            results[i] = result
+    return results
 
 
 def _check_batch_flags(args) -> None:

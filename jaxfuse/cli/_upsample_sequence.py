@@ -125,20 +125,17 @@ class _Steps:
         largest = max(len(parts[0]) for _, parts in frames)
         if largest > self.capacity:  # 25 % headroom, so that frames near it share it
             self.capacity = choose_capacity([int(largest * 1.25)], multiple=4096)
-        results = [None] * len(frames)
-        for rows in sorted({rows for rows, _ in frames}):
-            index = [i for i, (n, _) in enumerate(frames) if n == rows]
+
+        def compute(rows, group):
             if rows not in self._runs:
                 self._runs[rows] = self._make_run(rows)
-            padded = [pad_points(part, capacity=self.capacity)
-                      for part in zip(*(frames[i][1] for i in index))]
+            padded = [pad_points(part, capacity=self.capacity) for part in zip(*group)]
             arrays = [padded[0].values, padded[1].values, padded[0].mask,
                       *(p.values for p in padded[2:])]
-            outputs = [tuple(a[t] for a in step) for step in self._runs[rows].steps(*arrays)
-                       for t in range(len(step[0]))]
-            for i, out in zip(index, outputs):
-                results[i] = out
-        return results
+            return [tuple(a[t] for a in step) for step in self._runs[rows].steps(*arrays)
+                    for t in range(len(step[0]))]
+
+        return _sequence.by_shape(frames, compute)
 
 
 def _open_scans(args):
