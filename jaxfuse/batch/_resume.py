@@ -311,11 +311,11 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
     ``2 * writers`` frames wait for them. Ctrl-C (or any error) loses only the batch
     being computed: the frames handed to the writers are written and listed before it
     propagates (a new run stopped before it holds any frame leaves no manifest behind:
-    :meth:`RunFolder.discard_if_unused`). A kill (SIGKILL) loses also the frames being written and those
-    written in the last ``run.manifest_interval`` seconds (listed only once the
-    manifest is rewritten; a resumed run computes them again), never a listed frame.
-    ``on_batch(done, total)`` is called after each batch is handed to the writers (for
-    a progress line).
+    :meth:`RunFolder.discard_if_unused`). A kill (SIGKILL) loses also the frames being
+    written and those written in the last ``run.manifest_interval`` seconds (listed
+    only once the manifest is rewritten; a resumed run computes them again), never a
+    listed frame. ``on_batch(done, total)`` is called after each batch is handed to the
+    writers (for a progress line).
 
     A ``produce`` error stops the run with a :class:`FrameError` naming the frame,
     unless ``skip_failed``: then the frame is recorded in ``run.failed`` (and passed

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_path
-from ._common import (check_camera_matrix, check_finite, check_principal_point, check_rigid, data_files, read_image,
-                      require_file)
+from ._common import (check_camera_matrix, check_finite, check_principal_point, check_rigid,
+                      data_files, read_image, require_file)
 from ._pcd import per_point, read_pcd
 
 __all__ = ["OpenCalibFrame", "load_opencalib", "read_opencalib_extrinsic",

@@ -104,8 +104,9 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
 
     The ids are counted on the whole scan. Each other test can only pass more easily
     with more points, so a strided subset that passes them clears the whole scan (0.3
-    against 4.2 ms on a KITTI scan); the whole scan is tested where the subset fails. A scan not in metres is refused too
-    (:func:`jaxfuse._checks.check_metres`: the range filters are in metres)."""
+    against 4.2 ms on a KITTI scan); the whole scan is tested where the subset fails. A
+    scan not in metres is refused too (:func:`jaxfuse._checks.check_metres`: the range
+    filters are in metres)."""
     points = _floating(points)
     row = np.asarray(row)
     check_metres(points, source)
