@@ -366,23 +366,53 @@ def test_calib_values_must_be_finite_and_rotations(tmp_path, kitti_root):
         read_kitti_calib(_calib_with(kitti_root, tmp_path, change={"P2": p2.ravel().tolist()}))
 
 
-def test_cropped_image_under_the_full_calibration_is_refused(tmp_path, kitti_root):
-    """An image cut to 400x150 with P2 still putting the principal point at (609, 172):
-    the calibration cannot belong to it, whatever command reads the frame."""
+def _frame_with_left_image(kitti_root, root, edit):
+    """A copy of the shared frame (links) whose left image is ``edit(image)``."""
     import cv2
 
-    root = tmp_path / "kitti"
     for sub in ("image_2", "velodyne", "calib"):
         (root / sub).mkdir(parents=True)
     for sub, ext in (("velodyne", ".bin"), ("calib", ".txt")):
         (root / sub / f"000000{ext}").symlink_to(kitti_root / sub / f"000000{ext}")
     left = cv2.imread(str(kitti_root / "image_2" / "000000.png"))
-    cv2.imwrite(str(root / "image_2" / "000000.png"), left[:150, :400])
+    cv2.imwrite(str(root / "image_2" / "000000.png"), edit(left))
+    return root
+
+
+def test_cropped_image_under_the_full_calibration_is_refused(tmp_path, kitti_root):
+    """An image cut to 400x150 with P2 still putting the principal point at (609, 172):
+    the calibration cannot belong to it, whatever command reads the frame."""
+    root = _frame_with_left_image(kitti_root, tmp_path / "kitti", lambda im: im[:150, :400])
     with pytest.raises(ValueError) as e:
         load_kitti_frame(root, 0)
     message = _one_line(e)
     assert "principal point at (610, 173)" in message or "principal point at (609, 172)" in message
     assert "400x150" in message
+
+
+def test_halved_image_under_the_full_calibration_is_said(tmp_path, kitti_root, capsys):
+    """An image halved (621x188) under the full image's P2: the principal point still
+    lies inside it, at 98 % across, so the frame loads, with one warning naming what is
+    wrong (before, `correct` and `colorize` ran silently). Shared frames load without."""
+    import warnings
+
+    import cv2
+
+    from jaxfuse.cli import main
+
+    def halve(image):
+        return cv2.resize(image, (image.shape[1] // 2, image.shape[0] // 2))
+
+    root = _frame_with_left_image(kitti_root, tmp_path / "kitti", halve)
+    with pytest.warns(UserWarning, match=r"P2 puts the principal point at \(610, 173\), 98% "
+                      r"across and 92% down the 621x187 image.*scale or shift P2"):
+        load_kitti_frame(root, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the shared frame: no warning
+        load_kitti_frame(kitti_root, 0)
+    assert main(["colorize", str(root), "--out", str(tmp_path / "c.pcd")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxfuse colorize: warning: P2 puts"), err
 
 
 def test_write_kitti_calib_round_trips_and_keeps_the_other_lines(tmp_path, kitti_root):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 import zlib
 from pathlib import Path
 
@@ -190,7 +191,11 @@ def check_camera_matrix(M: np.ndarray, where, key: str, *, hint: str = "") -> np
 def check_principal_point(K: np.ndarray, width: int, height: int, where, key: str) -> None:
     """A ``ValueError`` when the camera matrix ``K`` cannot belong to an image of
     ``width`` x ``height`` pixels: focal lengths not positive, or the principal point
-    outside the image (a cropped or resized image under the full image's calibration)."""
+    outside the image (a cropped or resized image under the full image's calibration).
+    A warning when it lies outside the image's middle half: a lens's principal point is
+    near the centre, so the image was likely resized or cropped after calibration (a
+    crop from the corner is a valid use of the same ``K``, so it is not refused). The
+    warning names no file, so a sequence of such frames prints it once."""
     check_finite(K, where, key)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     if fx <= 0 or fy <= 0:
@@ -199,3 +204,10 @@ def check_principal_point(K: np.ndarray, width: int, height: int, where, key: st
         raise ValueError(f"{where}: {key} puts the principal point at ({cx:.0f}, {cy:.0f}), "
                          f"outside the {width}x{height} image: the calibration does not belong "
                          "to this image (cropped or resized?)")
+    across, down = cx / width, cy / height
+    if max(abs(across - 0.5), abs(down - 0.5)) > 0.25:
+        warnings.warn(f"{key} puts the principal point at ({cx:.0f}, {cy:.0f}), {across:.0%} "
+                      f"across and {down:.0%} down the {width}x{height} image, where a lens's "
+                      "lies near the centre: if the image was resized or cropped after "
+                      f"calibration, scale or shift {key} to match it, or the results are "
+                      "wrong", stacklevel=3)
