@@ -497,10 +497,11 @@ def test_cli_sequence_bad_chunk_size_is_one_line(capfd, tmp_path):
 
 def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_root, tmp_path,
                                                        single_scan_upsampled):
-    """A raw drive whose images cannot be decoded (upsampling reads only the scans) to
-    npz (stored, not deflated, by default), npz --compress (deflated), --format pcd
-    (binary PCD, --compress: binary_compressed) and --format bin (KITTI velodyne): every
-    frame holds the single-scan command's points and intensity, and the last line says
+    """A raw drive whose images cannot be decoded, without its calibration files (KITTI
+    serves them as a download of their own; upsampling reads only the scans, and was
+    refused for the missing calib_cam_to_cam.txt) to npz (stored, not deflated, by
+    default), npz --compress (deflated), --format pcd (binary PCD, --compress:
+    binary_compressed) and --format bin (KITTI velodyne): every frame holds the single-scan command's points and intensity, and the last line says
     where the main thread's time went."""
     import zipfile
 
@@ -510,6 +511,8 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
     for image in drive.glob("image_0*/data/*.png"):
         image.unlink()
         image.write_bytes(b"not a png")
+    for calib in drive.parent.glob("calib_*.txt"):
+        calib.unlink()
     ref = single_scan_upsampled
     runs = {"npz": [], "deflated": ["--compress"], "pcd": ["--format", "pcd"],
             "pcd_lzf": ["--format", "pcd", "--compress"], "bin": ["--format", "bin"]}

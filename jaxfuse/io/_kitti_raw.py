@@ -44,6 +44,21 @@ def is_kitti_raw_drive(path) -> bool:
     return (Path(path) / _STREAMS["left"] / "data").is_dir()
 
 
+def stream_ids(drive: Path, name: str) -> set[str]:
+    """The frame ids (numbered file names) of one stream of a raw drive: ``name`` is
+    ``"left"``, ``"right"`` or ``"velodyne"``."""
+    folder = drive / _STREAMS[name] / "data"
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{drive}: missing {_STREAMS[name]}/data ({name} stream)")
+    suffix = ".bin" if name == "velodyne" else ".png"
+    # frames are numbered (0000000000.png ...): other names are not frames
+    found = {p.stem for p in data_files(folder, f"*{suffix}") if p.stem.isdigit()}
+    if name == "velodyne" and not found and any(folder.glob("*.txt")):
+        raise ValueError(f"{folder}: holds .txt scans (unsynced 'extract' data); "
+                         "use the '_sync' drive with .bin scans")
+    return found
+
+
 def read_kitti_raw_calib(cam_to_cam, velo_to_cam) -> KittiCalib:
     """Read a raw drive's ``calib_cam_to_cam.txt`` and ``calib_velo_to_cam.txt``.
 
@@ -133,19 +148,8 @@ class KittiRawDrive:
         self.calib = read_kitti_raw_calib(calib_dir / "calib_cam_to_cam.txt",
                                           calib_dir / "calib_velo_to_cam.txt")
         streams = ["left", "velodyne"] + (["right"] if need_right else [])
-        ids: dict[str, set[str]] = {}  # by folder name, as the report names them
-        for name in streams:
-            folder = self.root / _STREAMS[name] / "data"
-            if not folder.is_dir():
-                raise FileNotFoundError(f"{self.root}: missing {_STREAMS[name]}/data "
-                                        f"({name} stream)")
-            suffix = ".bin" if name == "velodyne" else ".png"
-            # frames are numbered (0000000000.png ...): other names are not frames
-            found = {p.stem for p in data_files(folder, f"*{suffix}") if p.stem.isdigit()}
-            if name == "velodyne" and not found and any(folder.glob("*.txt")):
-                raise ValueError(f"{folder}: holds .txt scans (unsynced 'extract' data); "
-                                 "use the '_sync' drive with .bin scans")
-            ids[_STREAMS[name]] = found
+        # by folder name, as the report names them
+        ids = {_STREAMS[name]: stream_ids(self.root, name) for name in streams}
         self.frame_ids, self.report, self.left_out = complete_frames(ids)
         if not self.frame_ids:
             raise ValueError(f"{self.root}: no frame has a file in each of "

@@ -159,16 +159,29 @@ def _velodyne_folder(path: Path) -> Path | None:
     return None
 
 
-def _scans_missing(path: Path, ids: list[str]) -> tuple[list[str], list[str]]:
-    """An object folder's report line naming the frames that have an image or a
-    calibration file but no scan, and those frames (``left_out``); the scans alone need
-    neither, so the second stream holds every frame."""
+def _scans_missing(stream: str, ids: list[str], others: set[str]) -> tuple[list, list]:
+    """The report line naming the frames of ``others`` (the ids of the recording's
+    images or calibration files) that have no scan in ``stream``, and those frames
+    (``left_out``); the scans alone need neither, so the second stream holds every frame."""
     from ._kitti import complete_frames
 
-    others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
-              for f in data_files(path / sub, f"*{suffix}")}
-    _, report, missing = complete_frames({"velodyne": set(ids), "frames": others | set(ids)})
+    _, report, missing = complete_frames({stream: set(ids), "frames": others | set(ids)})
     return report, missing
+
+
+def _raw_drive_scans(path: Path, return_intensity: bool) -> FrameSource:
+    """A raw drive's scans (``velodyne_points/data``) alone: upsampling reads neither the
+    images nor the calibration files (a drive's download comes without the latter)."""
+    from ._kitti_raw import stream_ids
+
+    ids = sorted(stream_ids(path, "velodyne"))
+    if not ids:
+        raise ValueError(f"{path}: velodyne_points/data holds no .bin scans")
+    report, missing = _scans_missing("velodyne_points", ids, stream_ids(path, "left"))
+    scans = path / "velodyne_points" / "data"
+    return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
+                                                return_intensity=return_intensity),
+                       layout="raw", report=report, left_out=missing)
 
 
 def _layout(kitti) -> str:
@@ -234,17 +247,19 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
         scans = _velodyne_folder(path)
         if scans is not None:
             ids = [p.stem for p in data_files(scans, "*.bin")]
-            report, missing = _scans_missing(path, ids) if scans != path else ([], [])
+            others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
+                      for f in data_files(path / sub, f"*{suffix}")}
+            report, missing = (_scans_missing("velodyne", ids, others) if scans != path
+                               else ([], []))
             return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
                                                         return_intensity=return_intensity),
                                layout="object", report=report, left_out=missing)
-        kitti = open_kitti(path)
+        from ._kitti_raw import is_kitti_raw_drive
 
-        def load_kitti(i):  # the scan alone: upsampling needs no image
-            return _bin_scan(*kitti.scan(i), return_intensity)
-
-        return FrameSource(kitti.frame_ids, load_kitti, layout=_layout(kitti),
-                           report=kitti.report, left_out=kitti.left_out)
+        if is_kitti_raw_drive(path):
+            return _raw_drive_scans(path, return_intensity)
+        open_kitti(path)  # names what a folder that is no KITTI layout lacks
+        raise ValueError(f"{path}: holds no KITTI scans (velodyne/*.bin)")
     from ._rosbag import RosbagSource, read_velodyne_bag
 
     if topic is None:
