@@ -13,6 +13,7 @@ def raw_drive(data: Path, folder: Path, frames: int) -> Path:
     """``folder/2011_09_26/2011_09_26_drive_0001_sync`` holding ``frames`` frames, each a
     symlink to the shared object-benchmark frame ``kitti/training/000000``, beside the
     real raw calibration files of that day; returns the drive folder."""
+    data = Path(data).resolve()  # the links must not depend on the working directory
     kitti = data / "kitti" / "training"
     date = folder / "2011_09_26"
     drive = date / "2011_09_26_drive_0001_sync"
