@@ -135,6 +135,61 @@ class TestScans:
         with pytest.raises(ValueError, match="fifth column holds 0.5, not a ring index"):
             io.read_scan(folder / "odd.pcd.bin")
 
+    def test_kitti_scans_without_ring_ids(self, kitti_root, tmp_path, capsys):
+        """The shared KITTI scan stored without ring ids, in its own order: a PCD of x y z
+        intensity, and a ROS 1 bag of PointCloud2 messages as kitti2bag writes them
+        (topic /kitti/velo/pointcloud, the same fields). Its lasers cannot be told apart
+        by elevation, so both were refused; the rings now come from the scan order and
+        upsampling gives what the .bin gives. A shuffled cloud is still refused."""
+        from _runs import read_results, run_cli
+
+        pytest.importorskip("rosbags")
+        from rosbags.rosbag1 import Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        kitti_bin = kitti_root / "velodyne" / "000000.bin"
+        scan = io.read_velodyne_bin(kitti_bin)
+        io.write_pcd(tmp_path / "scan.pcd", scan[:, :3], fields={"intensity": scan[:, 3]})
+        points, ring, intensity = io.read_scan(tmp_path / "scan.pcd", return_intensity=True)
+        np.testing.assert_array_equal(ring, io.recover_rings(scan))
+        np.testing.assert_array_equal(intensity, scan[:, 3])
+        shuffled = scan[np.random.default_rng(0).permutation(len(scan)), :3]
+        io.write_pcd(tmp_path / "shuffled.pcd", shuffled)
+        with pytest.raises(ValueError, match=r"shuffled.pcd: no ring field, and neither the "
+                           r"elevations nor the order of its points tell the lasers apart"):
+            io.read_scan(tmp_path / "shuffled.pcd")
+
+        store = get_typestore(Stores.ROS1_NOETIC)
+        t = store.types
+        fields = [t["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=7, count=1)
+                  for i, n in enumerate(("x", "y", "z", "intensity"))]
+        bag = tmp_path / "kitti.bag"
+        with Writer(bag) as writer:
+            topic = writer.add_connection("/kitti/velo/pointcloud",
+                                          "sensor_msgs/msg/PointCloud2", typestore=store)
+            for i in range(2):
+                stamp = t["builtin_interfaces/msg/Time"](sec=1317000000 + i, nanosec=0)
+                header = t["std_msgs/msg/Header"](seq=i, stamp=stamp, frame_id="velo_link")
+                msg = t["sensor_msgs/msg/PointCloud2"](
+                    header=header, height=1, width=len(scan), fields=fields,
+                    is_bigendian=False, point_step=16, row_step=16 * len(scan),
+                    data=np.ascontiguousarray(scan).view(np.uint8).reshape(-1), is_dense=True)
+                writer.write(topic, (1317000000 + i) * 10**9,
+                             store.serialize_ros1(msg, msg.__msgtype__))
+        scans = io.open_scans(bag, topic="/kitti/velo/pointcloud")
+        assert len(scans) == 2
+        np.testing.assert_array_equal(scans[1][1], io.recover_rings(scan))
+        for name, source in (("bag", bag), ("pcd", tmp_path / "scan.pcd"), ("bin", kitti_bin)):
+            extra = ["--topic", "/kitti/velo/pointcloud"] if name == "bag" else []
+            out = tmp_path / (name if name == "bag" else f"{name}.npz")
+            code, err = run_cli(capsys, "upsample", source, "--factor", 2, "--out", out, *extra)
+            assert code == 0, err
+        with np.load(tmp_path / "bin.npz") as ref:
+            for result in (*read_results(tmp_path / "bag").values(),
+                           dict(np.load(tmp_path / "pcd.npz"))):
+                for key in ("points", "ring", "intensity"):
+                    np.testing.assert_array_equal(result[key], ref[key], err_msg=key)
+
     def test_options_for_the_wrong_input(self, kitti_root, tmp_path):
         with pytest.raises(ValueError, match="--topic is for bag input.*not a ROS bag"):
             io.open_scans(kitti_root, topic="/points")

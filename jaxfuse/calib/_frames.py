@@ -8,8 +8,7 @@ import cv2
 import numpy as np
 
 from ..geometry import PinholeCamera
-from ..io import kitti_frame, load_opencalib, ring_nearest, sweep_time
-from ..range_image import laser_ids
+from ..io import cloud_laser_ids, kitti_frame, load_opencalib, ring_nearest, sweep_time
 from ..stereo import compute_disparity
 from ._pipeline import CalibFrame
 
@@ -108,7 +107,7 @@ def from_opencalib(folder):
     angles (:func:`jaxfuse.range_image.rings_from_elevation`).
     """
     frame = load_opencalib(folder)
-    rings = laser_ids(frame.points, frame.ring, source=str(frame.pcd_path))
+    rings = cloud_laser_ids(frame.points, frame.ring, source=str(frame.pcd_path))
     w, h = frame.image_size
     image = cv2.undistort(frame.image, frame.K, frame.dist)
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)

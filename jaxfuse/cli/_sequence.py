@@ -25,7 +25,7 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
     group = parser.add_argument_group("sequences")
     if bags == "scan":
         group.add_argument("--topic", default=None,
-                           help="bag input: the PointCloud2 (with a ring/channel field) or "
+                           help="bag input: the PointCloud2 (laser ids as for a .pcd) or "
                                 "velodyne_msgs/VelodyneScan topic (default: the bag's only "
                                 "VelodyneScan topic, any Velodyne model, cut into full "
                                 "rotations)")

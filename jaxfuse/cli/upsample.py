@@ -14,7 +14,8 @@ _SUFFIXES = (".npz", ".pcd", ".bin")
 def add_arguments(parser) -> None:
     parser.add_argument("input", type=Path,
                         help="KITTI velodyne .bin (rings from scan order), a nuScenes "
-                             ".pcd.bin, a .pcd with a 'ring' or 'channel' field, or a .pcap "
+                             ".pcd.bin, a .pcd (laser ids from its 'ring' or 'channel' "
+                             "field, else its elevations or KITTI's scan order), or a .pcap "
                              "of one frame (Velodyne, or Ouster with its metadata JSON); or "
                              "a KITTI object folder (velodyne/ alone will do) / folder of "
                              ".bin scans / raw drive / nuScenes LIDAR_TOP folder / ROS bag / "

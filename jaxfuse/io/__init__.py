@@ -78,6 +78,7 @@ from ._sources import STEREO_TOPICS as STEREO_TOPICS
 from ._sources import FrameSource as FrameSource
 from ._sources import LidarCameraFrame as LidarCameraFrame
 from ._sources import StereoFrame as StereoFrame
+from ._sources import cloud_laser_ids as cloud_laser_ids
 from ._sources import is_bag as is_bag
 from ._sources import is_capture as is_capture
 from ._sources import is_sequence as is_sequence

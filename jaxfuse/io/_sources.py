@@ -27,7 +27,8 @@ import numpy as np
 
 from ._common import data_files
 
-__all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame", "is_bag",
+__all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame",
+           "cloud_laser_ids", "is_bag",
            "is_capture", "is_sequence", "kitti_frame", "lidar_camera_layout",
            "load_lidar_camera", "open_kitti", "open_scans", "open_stereo", "read_capture",
            "read_scan"]
@@ -270,15 +271,36 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
     source = RosbagSource(path, {"cloud": topic})
 
     def load_message(i):
-        from ..range_image import laser_ids
-
         cloud = source[i]["cloud"]
         points = cloud.points.astype(np.float32)
-        return _scan(points, laser_ids(points, cloud.ring, source=f"topic {topic}"),
+        return _scan(points, cloud_laser_ids(points, cloud.ring, source=f"topic {topic}"),
                      cloud.intensity, return_intensity)
 
     return FrameSource(_numbered(len(source)), load_message, layout="bag",
                        report=source.report, serial=True)
+
+
+def cloud_laser_ids(points, ring, *, source: str = "scan") -> np.ndarray:
+    """``(N,)`` laser ids of a cloud read from a file or a bag: its ``ring`` field as
+    given; without one (``ring=None``), from its elevations (:func:`jaxfuse.range_image.laser_ids`),
+    else from its order, for a KITTI scan stored without ids (a ``.bin`` converted to
+    PCD, or kitti2bag's PointCloud2 of x y z intensity; :func:`recover_rings` refuses
+    any other order). The error names ``source``."""
+    from ..range_image import laser_ids
+    from ._kitti import recover_rings
+
+    if ring is None and len(points) == 0:
+        raise ValueError(f"{source}: holds no points")
+    try:
+        return laser_ids(points, ring, source=source)
+    except ValueError:
+        try:
+            return recover_rings(np.asarray(points))
+        except ValueError:
+            raise ValueError(f"{source}: no ring field, and neither the elevations nor the "
+                             "order of its points tell the lasers apart (it is no KITTI scan "
+                             "in laser-by-laser order either): give a cloud with a ring "
+                             "(laser id) field") from None
 
 
 def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
@@ -310,13 +332,11 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
         scan = read_velodyne_bin(path)
         return _bin_scan(scan, recover_rings(scan), return_intensity)
     if suffix == ".pcd":
-        from ..range_image import laser_ids
-
         cloud = read_pcd(path)
         if len(cloud) == 0:
             raise ValueError(f"{path}: the PCD holds no finite points")
-        return _scan(cloud.points, laser_ids(cloud.points, cloud.ring, source=str(path)),
-                     cloud.intensity, return_intensity)
+        rings = cloud_laser_ids(cloud.points, cloud.ring, source=str(path))
+        return _scan(cloud.points, rings, cloud.intensity, return_intensity)
     raise ValueError(f"{path}: unsupported input {suffix!r}; give a KITTI .bin, a .pcd or a "
                      ".pcap")
 
@@ -402,12 +422,10 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
                                 time=sweep_time(points, rings=frame.rings))
     if frame_id is not None:
         raise ValueError(f"{path}: an OpenCalib folder holds one frame; give no frame id")
-    from ..range_image import laser_ids
-
     f = load_opencalib(path)
-    return LidarCameraFrame(f.points, laser_ids(f.points, f.ring, source=str(f.pcd_path)),
-                            f.intensity, f.image, f.K, f.dist, f.T_cam_lidar, str(f.pcd_path),
-                            time=f.time)
+    rings = cloud_laser_ids(f.points, f.ring, source=str(f.pcd_path))
+    return LidarCameraFrame(f.points, rings, f.intensity, f.image, f.K, f.dist, f.T_cam_lidar,
+                            str(f.pcd_path), time=f.time)
 
 
 @dataclass(frozen=True)
