@@ -219,7 +219,7 @@ def test_cli_colorize_takes_the_folders_first_frame(kitti_root, tmp_path, capsys
     for sub in ("image_2", "velodyne", "calib"):
         (tmp_path / "empty_kitti" / sub).mkdir(parents=True)
     code, err = run_cli(capsys, "colorize", tmp_path / "empty_kitti", "--out", tmp_path / "e.ply")
-    assert code == 2 and "no frame has all of velodyne/, image_2/ and calib/" in err, err
+    assert code == 2 and "no frame has both a velodyne/ scan and an image_2/ image" in err, err
 
 
 def test_cli_colorize_a_raw_drive(data_root, tmp_path, capsys):

@@ -432,3 +432,56 @@ def test_write_kitti_calib_round_trips_and_keeps_the_other_lines(tmp_path, kitti
         write_kitti_calib(template, T_new, template)
     with pytest.raises(ValueError, match="finite"):
         write_kitti_calib(out, np.full((4, 4), np.nan), template)
+
+
+def _odometry_sequence(kitti_root, seq, frames=2):
+    """A KITTI odometry sequence (``sequences/NN``: image_2/, image_3/, velodyne/, one
+    calib.txt of P0-P3 and ``Tr``, velodyne -> rectified camera 0, and times.txt) whose
+    frames are links to the shared object frame, its calibration rewritten so."""
+    calib = read_kitti_calib(kitti_root / "calib" / "000000.txt")
+    for sub, ext in (("image_2", "png"), ("image_3", "png"), ("velodyne", "bin")):
+        (seq / sub).mkdir(parents=True)
+        for i in range(frames):
+            (seq / sub / f"{i:06d}.{ext}").symlink_to(kitti_root / sub / f"000000.{ext}")
+    rect = np.eye(4)
+    rect[:3, :3] = calib.R0_rect
+    Tr = (rect @ np.vstack([calib.Tr_velo_to_cam, [0, 0, 0, 1]]))[:3]
+    rows = [(f"P{k}", calib.projection(k)) for k in range(4)] + [("Tr", Tr)]
+    (seq / "calib.txt").write_text("".join(
+        f"{key}: {' '.join(f'{v:.12e}' for v in M.ravel())}\n" for key, M in rows))
+    (seq / "times.txt").write_text("".join(f"{0.1 * i:e}\n" for i in range(frames)))
+    return seq
+
+
+def test_odometry_sequence_reads_as_the_object_frame(tmp_path, kitti_root, capsys):
+    """An odometry sequence (SemanticKITTI's layout too) holding the shared frame: its
+    frames, calibration and `colorize` output equal the object folder's, and a refined
+    extrinsic is written back into calib.txt's Tr, the other lines kept (the layout was
+    refused as "neither a KITTI object folder nor a raw drive")."""
+    from jaxfuse import io
+    from jaxfuse.cli import main
+    from jaxfuse.io import write_kitti_calib
+
+    seq = _odometry_sequence(kitti_root, tmp_path / "sequences" / "00")
+    assert io.lidar_camera_layout(seq) == "kitti"
+    folder = io.open_kitti(seq, need_right=True)
+    assert folder.frame_ids == ["000000", "000001"] and not folder.report
+    frame, alone = folder[1], load_kitti_frame(kitti_root, 0)
+    np.testing.assert_array_equal(frame.velodyne, alone.velodyne)
+    np.testing.assert_array_equal(frame.right, alone.right)
+    for camera in (2, 3):
+        np.testing.assert_allclose(frame.calib.T_cam_velo(camera),
+                                   alone.calib.T_cam_velo(camera), atol=1e-9)
+    assert frame.calib.baseline == pytest.approx(alone.calib.baseline, abs=1e-12)
+    for name, source in (("seq", seq), ("object", kitti_root)):
+        assert main(["colorize", str(source), "--out", str(tmp_path / f"{name}.ply")]) == 0
+    assert (tmp_path / "seq.ply").read_bytes() == (tmp_path / "object.ply").read_bytes()
+
+    T = np.asarray(geometry.se3_exp(np.array([0.05, -0.02, 0.01, 0.01, -0.02, 0.015],
+                                             np.float32)), np.float64) @ frame.calib.T_cam_velo()
+    write_kitti_calib(tmp_path / "refined.txt", T, seq / "calib.txt")
+    np.testing.assert_allclose(read_kitti_calib(tmp_path / "refined.txt").T_cam_velo(), T,
+                               atol=1e-9)
+    old = (seq / "calib.txt").read_text().splitlines()
+    new = (tmp_path / "refined.txt").read_text().splitlines()
+    assert [a.split(":")[0] for a, b in zip(old, new, strict=True) if a != b] == ["Tr"]

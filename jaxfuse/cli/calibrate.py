@@ -25,7 +25,8 @@ from . import CLIError
 def add_arguments(parser) -> None:
     parser.add_argument("root", type=Path,
                         help="KITTI object-layout folder (calib/, velodyne/, image_2/, "
-                             "optional image_3/), KITTI raw drive (*_sync: image_02/data/, "
+                             "optional image_3/) or odometry sequence (calib.txt in place of "
+                             "calib/), KITTI raw drive (*_sync: image_02/data/, "
                              "velodyne_points/data/, optional image_03/data/; calibration "
                              "files beside it or in its date folder) or an OpenCalib folder "
                              "(.pcd, image, *-intrinsic.json, *-extrinsic.json)")
@@ -91,9 +92,10 @@ def _frame_source(root: Path, text: str) -> tuple[Path, str]:
 
     folder, sep, fid = text.rpartition(":")
     folder = Path(folder) if sep else root
-    if not ((folder / "calib").is_dir() or is_kitti_raw_drive(folder)):
-        raise CLIError(f"--frame {text}: {folder} is neither a KITTI folder (no calib/) nor "
-                       "a raw drive (no image_02/data/)")
+    kitti = (folder / "calib").is_dir() or (folder / "calib.txt").is_file()
+    if not (kitti or is_kitti_raw_drive(folder)):
+        raise CLIError(f"--frame {text}: {folder} is neither a KITTI folder (no calib/, nor "
+                       "an odometry sequence's calib.txt) nor a raw drive (no image_02/data/)")
     return folder, f"{int(fid):06d}" if fid.isdigit() else fid
 
 
@@ -221,9 +223,8 @@ def run(args) -> int:
 def _write(args, layout, first, T1) -> None:
     from jaxfuse.io import write_kitti_calib, write_kitti_raw_calib, write_opencalib_extrinsic
 
-    if layout == "kitti":
-        folder, frame = first
-        write_kitti_calib(args.out, T1, folder / "calib" / f"{frame.frame_id}.txt")
+    if layout == "kitti":  # the frame's calib/ID.txt, or an odometry sequence's calib.txt
+        write_kitti_calib(args.out, T1, Path(first[1].calib.source))
     elif layout == "kitti_raw":  # both raw calibration files lie in one folder
         cam_to_cam = Path(first[1].calib.source)
         write_kitti_raw_calib(args.out, T1, cam_to_cam,

@@ -12,7 +12,8 @@ from . import CLIError
 
 def add_arguments(parser) -> None:
     parser.add_argument("source", type=Path,
-                        help="a KITTI object-layout folder (velodyne/, image_2/, calib/), "
+                        help="a KITTI object-layout folder (velodyne/, image_2/, calib/) or "
+                             "odometry sequence (calib.txt in place of calib/), "
                              "a KITTI raw drive (image_02/data/, velodyne_points/data/) or "
                              "an OpenCalib sample folder (.pcd, image, two JSON files)")
     parser.add_argument("--frame", default=None,
@@ -62,7 +63,8 @@ def run(args) -> int:
     if lidar_camera_layout(args.source) != "opencalib" and frame_id is None:
         ids = open_kitti(args.source).frame_ids
         if not ids:
-            raise CLIError(f"{args.source}: no frame has all of velodyne/, image_2/ and calib/")
+            raise CLIError(f"{args.source}: no frame has both a velodyne/ scan and an image_2/ "
+                           "image (and a calib/ file where the folder has calib/)")
         frame_id = ids[0]
     frame = load_lidar_camera(args.source, frame_id=frame_id)
     points, ring, image, dist, T = (frame.points, frame.ring, frame.image, frame.dist,

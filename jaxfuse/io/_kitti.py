@@ -1,7 +1,10 @@
 """KITTI object-benchmark layout: calibration, images, velodyne scans, ring ids.
 
 Layout: ``ROOT/image_2/ID.png`` (left colour), ``ROOT/image_3/ID.png`` (right),
-``ROOT/velodyne/ID.bin`` (float32 x, y, z, reflectance), ``ROOT/calib/ID.txt``.
+``ROOT/velodyne/ID.bin`` (float32 x, y, z, reflectance), ``ROOT/calib/ID.txt``. A KITTI
+odometry sequence (``sequences/NN/``, as SemanticKITTI uses it too) has the same streams
+and one ``ROOT/calib.txt`` for every frame, whose ``Tr`` maps velodyne straight into the
+rectified camera 0 (no ``R0_rect``).
 """
 
 from __future__ import annotations
@@ -15,9 +18,9 @@ from ._common import (check_finite, check_principal_point, check_rotation, data_
                       read_float32_rows, read_image, read_key_values, require_file)
 from ._sweep import seam_gap
 
-__all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "load_kitti_frame", "read_kitti_calib",
-           "read_velodyne_bin", "recover_rings", "sweep_time", "velo_to_cam",
-           "write_kitti_calib"]
+__all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "kitti_calib_path", "load_kitti_frame",
+           "read_kitti_calib", "read_velodyne_bin", "recover_rings", "sweep_time",
+           "velo_to_cam", "write_kitti_calib"]
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
                  "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
@@ -93,10 +96,15 @@ def read_kitti_calib(path) -> KittiCalib:
     Needs ``P2``, ``R0_rect`` and ``Tr_velo_to_cam`` (``P0``, ``P1``, ``P3`` are read
     when present); every matrix must be finite, ``R0_rect`` and the rotation of
     ``Tr_velo_to_cam`` rotations, ``P2``'s focal lengths positive. A ``ValueError``
-    names the file and the key otherwise.
+    names the file and the key otherwise. An odometry sequence's ``calib.txt`` (``Tr``
+    in place of both: velodyne -> rectified camera 0) reads with ``R0_rect`` the
+    identity and ``Tr_velo_to_cam`` its ``Tr``.
     """
     path = require_file(path, "KITTI calib file")
     values = read_key_values(path)
+    if _transform_key(values) == "Tr":
+        values = {**values, "R0_rect": np.eye(3).ravel(), "Tr_velo_to_cam": values["Tr"]}
+        del values["Tr"]
     fields = {}
     for key, shape in _CALIB_SHAPES.items():
         if key not in values:
@@ -122,11 +130,20 @@ def read_kitti_calib(path) -> KittiCalib:
     return KittiCalib(**fields, extra=extra, source=str(path))
 
 
+def _transform_key(values: dict) -> str:
+    """The key of a calib file's velodyne transform: ``Tr_velo_to_cam``, or the odometry
+    benchmark's ``Tr`` where the file has that and neither ``R0_rect`` nor the other."""
+    if "Tr" in values and "R0_rect" not in values and "Tr_velo_to_cam" not in values:
+        return "Tr"
+    return "Tr_velo_to_cam"
+
+
 def write_kitti_calib(path, T_cam_velo, template_path) -> None:
-    """Write ``template_path`` (a KITTI calib file) to ``path`` with ``Tr_velo_to_cam``
-    replaced so that its :meth:`KittiCalib.T_cam_velo` (camera 2) equals ``T_cam_velo``
-    (``(4, 4)`` velodyne -> rectified left camera); every other line is copied as it is.
-    Atomic. ``path`` must not be the template."""
+    """Write ``template_path`` (a KITTI calib file, or an odometry sequence's
+    ``calib.txt``) to ``path`` with ``Tr_velo_to_cam`` (``Tr``) replaced so that its
+    :meth:`KittiCalib.T_cam_velo` (camera 2) equals ``T_cam_velo`` (``(4, 4)`` velodyne
+    -> rectified left camera); every other line is copied as it is. Atomic. ``path``
+    must not be the template."""
     from .._atomic import write_text
 
     template = require_file(template_path, "KITTI calib file")
@@ -135,7 +152,8 @@ def write_kitti_calib(path, T_cam_velo, template_path) -> None:
                          "choose another path")
     Tr = velo_to_cam(read_kitti_calib(template), T_cam_velo)
     value = " ".join(f"{v:.12e}" for v in Tr.ravel())
-    lines = [f"Tr_velo_to_cam: {value}\n" if ln.split(":", 1)[0].strip() == "Tr_velo_to_cam"
+    key = _transform_key(read_key_values(template))
+    lines = [f"{key}: {value}\n" if ln.split(":", 1)[0].strip() == key
              else ln for ln in template.read_text().splitlines(keepends=True)]
     write_text(path, "".join(lines))
 
@@ -261,13 +279,22 @@ def check_image_calib(calib: KittiCalib, left: np.ndarray, image_path) -> None:
     check_principal_point(calib.K, w, h, f"{calib.source} (P2) for {image_path}", "P2")
 
 
+def kitti_calib_path(root, frame_id: str) -> Path:
+    """Frame ``frame_id``'s calib file in a KITTI folder: ``calib/ID.txt``, or an
+    odometry sequence's one ``calib.txt`` where the folder has no ``calib/``."""
+    root = Path(root)
+    if not (root / "calib").is_dir() and (root / "calib.txt").is_file():
+        return root / "calib.txt"
+    return root / "calib" / f"{frame_id}.txt"
+
+
 def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     """Load one frame of a KITTI object-layout folder. ``frame_id`` as int or ``'000000'``."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {root}")
     fid = f"{int(frame_id):06d}" if str(frame_id).isdigit() else str(frame_id)
-    calib = read_kitti_calib(root / "calib" / f"{fid}.txt")
+    calib = read_kitti_calib(kitti_calib_path(root, fid))
     left = read_image(root / "image_2" / f"{fid}.png")
     check_image_calib(calib, left, root / "image_2" / f"{fid}.png")
     right_path = root / "image_3" / f"{fid}.png"
@@ -302,7 +329,8 @@ class KittiFolder:
     naming the frames missing from a stream) and ``left_out`` (those frames' ids).
 
     Args:
-        root: the folder with ``image_2/``, ``velodyne/`` and ``calib/``.
+        root: the folder with ``image_2/``, ``velodyne/`` and ``calib/``, or an
+            odometry sequence's ``calib.txt`` in place of ``calib/``.
         need_right: require ``image_3/`` for every frame.
     """
 
@@ -312,6 +340,8 @@ class KittiFolder:
             raise FileNotFoundError(f"KITTI object folder not found: {self.root} (no image_2/)")
         self.need_right = need_right
         streams = {"image_2": ".png", "velodyne": ".bin", "calib": ".txt"}
+        if kitti_calib_path(self.root, "").name == "calib.txt":  # an odometry sequence
+            del streams["calib"]
         if need_right:
             streams["image_3"] = ".png"
         self.frame_ids, self.report, self.left_out = complete_frames(

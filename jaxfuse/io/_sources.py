@@ -342,7 +342,8 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
 
 
 def lidar_camera_layout(path) -> str:
-    """``"kitti"`` for a KITTI object folder (``calib/`` and ``velodyne/``), ``"kitti_raw"``
+    """``"kitti"`` for a KITTI object folder (``calib/`` and ``velodyne/``) or odometry
+    sequence (``calib.txt`` and ``velodyne/``), ``"kitti_raw"``
     for a KITTI raw drive (``image_02/data/`` and ``velodyne_points/data/``, calibration
     beside it or in its date folder), ``"opencalib"`` for an OpenCalib sample folder (a
     ``.pcd`` beside its image and JSON calibration)."""
@@ -351,7 +352,8 @@ def lidar_camera_layout(path) -> str:
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"folder not found: {path}")
-    if (path / "calib").is_dir() and (path / "velodyne").is_dir():
+    has_calib = (path / "calib").is_dir() or (path / "calib.txt").is_file()
+    if has_calib and (path / "velodyne").is_dir():  # an object folder or odometry sequence
         return "kitti"
     if is_kitti_raw_drive(path) and (path / "velodyne_points" / "data").is_dir():
         return "kitti_raw"
