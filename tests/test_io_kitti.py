@@ -485,3 +485,7 @@ def test_odometry_sequence_reads_as_the_object_frame(tmp_path, kitti_root, capsy
     old = (seq / "calib.txt").read_text().splitlines()
     new = (tmp_path / "refined.txt").read_text().splitlines()
     assert [a.split(":")[0] for a, b in zip(old, new, strict=True) if a != b] == ["Tr"]
+    for camera in ("image_2", "image_3"):  # the grey download alone: named
+        (seq / camera).rename(seq / camera.replace("_2", "_0").replace("_3", "_1"))
+    with pytest.raises(ValueError, match="odometry sequence with the grey cameras only"):
+        io.open_kitti(seq)

@@ -135,6 +135,10 @@ def open_kitti(path, *, need_right: bool = False):
         return KittiFolder(path, need_right=need_right)
     if is_kitti_raw_drive(path):
         return KittiRawDrive(path, need_right=need_right)
+    if (path / "calib.txt").is_file() and (path / "image_0").is_dir():
+        raise ValueError(f"{path}: an odometry sequence with the grey cameras only (image_0/, "
+                         "image_1/); jaxfuse reads the colour ones, image_2/ and image_3/ "
+                         "(KITTI's odometry colour download)")
     raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
 
