@@ -457,7 +457,8 @@ def test_odometry_sequence_reads_as_the_object_frame(tmp_path, kitti_root, capsy
     """An odometry sequence (SemanticKITTI's layout too) holding the shared frame: its
     frames, calibration and `colorize` output equal the object folder's, and a refined
     extrinsic is written back into calib.txt's Tr, the other lines kept (the layout was
-    refused as "neither a KITTI object folder nor a raw drive")."""
+    refused as "neither a KITTI object folder nor a raw drive"). With the grey cameras
+    alone, they are the pair."""
     from jaxfuse import io
     from jaxfuse.cli import main
     from jaxfuse.io import write_kitti_calib
@@ -485,7 +486,18 @@ def test_odometry_sequence_reads_as_the_object_frame(tmp_path, kitti_root, capsy
     old = (seq / "calib.txt").read_text().splitlines()
     new = (tmp_path / "refined.txt").read_text().splitlines()
     assert [a.split(":")[0] for a, b in zip(old, new, strict=True) if a != b] == ["Tr"]
-    for camera in ("image_2", "image_3"):  # the grey download alone: named
+
+    # the grey download alone (image_0/, image_1/, the images here stand in for it):
+    # cameras 0 and 1 are the pair, P0 and P1 their projections
+    for camera in ("image_2", "image_3"):
         (seq / camera).rename(seq / camera.replace("_2", "_0").replace("_3", "_1"))
-    with pytest.raises(ValueError, match="odometry sequence with the grey cameras only"):
-        io.open_kitti(seq)
+    grey = io.open_kitti(seq, need_right=True)[0]
+    assert grey.calib.left == 0 and grey.right is not None
+    np.testing.assert_allclose(grey.calib.K, alone.calib.P0[:, :3])
+    np.testing.assert_allclose(grey.calib.T_cam_velo(), alone.calib.T_cam_velo(0), atol=1e-9)
+    assert grey.calib.baseline == pytest.approx(
+        -alone.calib.P1[0, 3] / alone.calib.P1[0, 0], abs=1e-12)  # 0.54 m, not 2-3's 0.53
+    write_kitti_calib(tmp_path / "grey.txt", T, seq / "calib.txt", left=0)
+    back = read_kitti_calib(tmp_path / "grey.txt")
+    np.testing.assert_allclose(back.T_cam_velo(0), T, atol=1e-9)
+    assert main(["colorize", str(seq), "--out", str(tmp_path / "grey.ply")]) == 0

@@ -21,7 +21,7 @@ def from_kitti(root, frame_id, *, stereo: bool | None = None,
     frame)``.
 
     The camera is the left colour camera (rectified, pinhole); the extrinsic is
-    velodyne -> rectified left camera (``KittiCalib.T_cam_velo(2)``). ``stereo=None``
+    velodyne -> rectified left camera (``KittiCalib.T_cam_velo()``). ``stereo=None``
     uses the right image when the frame has one; ``True`` requires it.
     ``scan_elevation`` (degrees): keep only the ring nearest it, a stand-in for a
     planar 2D lidar at the velodyne (as ``jaxfuse correct`` takes its scan).
@@ -42,7 +42,7 @@ def from_kitti(root, frame_id, *, stereo: bool | None = None,
     cf = CalibFrame(points=points, image=frame.left, rings=rings,
                     intensity=frame.velodyne[keep, 3], disparity=disparity,
                     focal_baseline=focal_baseline, time=sweep_time(points, rings=rings))
-    return cf, camera, frame.calib.T_cam_velo(2), frame
+    return cf, camera, frame.calib.T_cam_velo(), frame
 
 
 def from_kitti_frames(sources, *, stereo: bool | None = None,

@@ -224,7 +224,8 @@ def _write(args, layout, first, T1) -> None:
     from jaxfuse.io import write_kitti_calib, write_kitti_raw_calib, write_opencalib_extrinsic
 
     if layout == "kitti":  # the frame's calib/ID.txt, or an odometry sequence's calib.txt
-        write_kitti_calib(args.out, T1, Path(first[1].calib.source))
+        calib = first[1].calib
+        write_kitti_calib(args.out, T1, Path(calib.source), left=calib.left)
     elif layout == "kitti_raw":  # both raw calibration files lie in one folder
         cam_to_cam = Path(first[1].calib.source)
         write_kitti_raw_calib(args.out, T1, cam_to_cam,

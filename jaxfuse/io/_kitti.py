@@ -4,12 +4,13 @@ Layout: ``ROOT/image_2/ID.png`` (left colour), ``ROOT/image_3/ID.png`` (right),
 ``ROOT/velodyne/ID.bin`` (float32 x, y, z, reflectance), ``ROOT/calib/ID.txt``. A KITTI
 odometry sequence (``sequences/NN/``, as SemanticKITTI uses it too) has the same streams
 and one ``ROOT/calib.txt`` for every frame, whose ``Tr`` maps velodyne straight into the
-rectified camera 0 (no ``R0_rect``).
+rectified camera 0 (no ``R0_rect``); a sequence with the grey cameras alone (``image_0/``,
+``image_1/``) is read with those as its left and right cameras.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,8 @@ from ._common import (check_finite, check_principal_point, check_rotation, data_
                       read_float32_rows, read_image, read_key_values, require_file)
 from ._sweep import seam_gap
 
-__all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "kitti_calib_path", "load_kitti_frame",
+__all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "kitti_calib_path", "kitti_cameras",
+           "load_kitti_frame",
            "read_kitti_calib", "read_velodyne_bin", "recover_rings", "sweep_time",
            "velo_to_cam", "write_kitti_calib"]
 
@@ -40,7 +42,9 @@ class KittiCalib:
     ``P2``/``P3`` project rectified-camera-0 coordinates into the left/right colour
     images; ``Tr_velo_to_cam`` maps velodyne into (unrectified) camera 0. ``P0``, ``P1``
     and ``P3`` are None where the file has no such line (calibrations converted from raw
-    drives often carry only what the colour cameras need).
+    drives often carry only what the colour cameras need). ``left``: the camera whose
+    image is the frame's left one (2; 0 for an odometry sequence of grey images, whose
+    right camera is then 1).
     """
 
     P0: np.ndarray | None
@@ -51,6 +55,7 @@ class KittiCalib:
     Tr_velo_to_cam: np.ndarray
     extra: dict
     source: str = "KITTI calibration"
+    left: int = 2
 
     def projection(self, camera: int) -> np.ndarray:
         """``(3, 4)`` ``P{camera}``, or a ``ValueError`` naming the missing key."""
@@ -62,16 +67,17 @@ class KittiCalib:
 
     @property
     def K(self) -> np.ndarray:
-        """``(3, 3)`` intrinsics of the left colour camera (camera 2)."""
-        return self.P2[:, :3].copy()
+        """``(3, 3)`` intrinsics of the left camera (camera 2, the left colour one)."""
+        return self.projection(self.left)[:, :3].copy()
 
-    def T_cam_velo(self, camera: int = 2) -> np.ndarray:
-        """``(4, 4)`` velodyne -> rectified camera ``camera`` (2 = left, 3 = right).
+    def T_cam_velo(self, camera: int | None = None) -> np.ndarray:
+        """``(4, 4)`` velodyne -> rectified camera ``camera`` (default: the left one, 2;
+        3 is the right colour camera).
 
         Includes the camera's offset from camera 0 (``K^-1 P[:, 3]``), so that
         ``K @ (T_cam_velo @ X)[:3]`` equals KITTI's ``P @ R0_rect @ Tr_velo_to_cam @ X``.
         """
-        P = self.projection(camera)
+        P = self.projection(self.left if camera is None else camera)
         offset = np.linalg.solve(P[:, :3], P[:, 3])
         T_camk_rect = np.eye(4)
         T_camk_rect[:3, 3] = offset
@@ -79,14 +85,17 @@ class KittiCalib:
 
     @property
     def baseline(self) -> float:
-        """Left-right stereo baseline in metres, ``(P2[0,3] - P3[0,3]) / P2[0,0]``; a
-        ``ValueError`` naming the file when it is not positive (``P3`` a copy of ``P2``,
-        or the two swapped): no depth can come from such a pair."""
-        baseline = float((self.P2[0, 3] - self.projection(3)[0, 3]) / self.P2[0, 0])
+        """Left-right stereo baseline in metres, ``(P2[0,3] - P3[0,3]) / P2[0,0]`` (``P0``
+        and ``P1`` for grey cameras); a ``ValueError`` naming the file when it is not
+        positive (``P3`` a copy of ``P2``, or the two swapped): no depth can come from
+        such a pair."""
+        lp, rp = f"P{self.left}", f"P{self.left + 1}"
+        left, right = self.projection(self.left), self.projection(self.left + 1)
+        baseline = float((left[0, 3] - right[0, 3]) / left[0, 0])
         if not baseline > 0:
-            raise ValueError(f"{self.source}: P2 and P3 give a stereo baseline of "
-                             f"{baseline:g} m; the right camera's P3[0,3] must be below "
-                             "P2[0,3] (is P3 a copy of P2, or are the two swapped?)")
+            raise ValueError(f"{self.source}: {lp} and {rp} give a stereo baseline of "
+                             f"{baseline:g} m; the right camera's {rp}[0,3] must be below "
+                             f"{lp}[0,3] (is {rp} a copy of {lp}, or are the two swapped?)")
         return baseline
 
 
@@ -138,19 +147,19 @@ def _transform_key(values: dict) -> str:
     return "Tr_velo_to_cam"
 
 
-def write_kitti_calib(path, T_cam_velo, template_path) -> None:
+def write_kitti_calib(path, T_cam_velo, template_path, *, left: int = 2) -> None:
     """Write ``template_path`` (a KITTI calib file, or an odometry sequence's
     ``calib.txt``) to ``path`` with ``Tr_velo_to_cam`` (``Tr``) replaced so that its
-    :meth:`KittiCalib.T_cam_velo` (camera 2) equals ``T_cam_velo`` (``(4, 4)`` velodyne
-    -> rectified left camera); every other line is copied as it is. Atomic. ``path``
-    must not be the template."""
+    :meth:`KittiCalib.T_cam_velo` for camera ``left`` (0 for an odometry sequence of
+    grey images) equals ``T_cam_velo`` (``(4, 4)`` velodyne -> rectified left camera);
+    every other line is copied as it is. Atomic. ``path`` must not be the template."""
     from .._atomic import write_text
 
     template = require_file(template_path, "KITTI calib file")
     if Path(path).resolve() == template.resolve():
         raise ValueError(f"{path} would overwrite the calibration it is written from; "
                          "choose another path")
-    Tr = velo_to_cam(read_kitti_calib(template), T_cam_velo)
+    Tr = velo_to_cam(replace(read_kitti_calib(template), left=left), T_cam_velo)
     value = " ".join(f"{v:.12e}" for v in Tr.ravel())
     key = _transform_key(read_key_values(template))
     lines = [f"{key}: {value}\n" if ln.split(":", 1)[0].strip() == key
@@ -160,8 +169,8 @@ def write_kitti_calib(path, T_cam_velo, template_path) -> None:
 
 def velo_to_cam(calib: KittiCalib, T_cam_velo) -> np.ndarray:
     """``(3, 4)`` ``Tr_velo_to_cam`` (velodyne -> unrectified camera 0) that makes
-    ``calib.T_cam_velo(2)`` equal ``T_cam_velo`` (``(4, 4)``, velodyne -> rectified left
-    camera), ``calib``'s ``P2`` and ``R0_rect`` kept."""
+    ``calib.T_cam_velo()`` equal ``T_cam_velo`` (``(4, 4)``, velodyne -> rectified left
+    camera), ``calib``'s projections and ``R0_rect`` kept."""
     T = np.asarray(T_cam_velo, np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ValueError(f"T_cam_velo must be a finite (4, 4) matrix, got shape {T.shape}")
@@ -276,7 +285,8 @@ def check_image_calib(calib: KittiCalib, left: np.ndarray, image_path) -> None:
     principal point outside it: an image cropped or resized under the full image's
     calibration)."""
     h, w = left.shape[:2]
-    check_principal_point(calib.K, w, h, f"{calib.source} (P2) for {image_path}", "P2")
+    key = f"P{calib.left}"
+    check_principal_point(calib.K, w, h, f"{calib.source} ({key}) for {image_path}", key)
 
 
 def kitti_calib_path(root, frame_id: str) -> Path:
@@ -288,22 +298,34 @@ def kitti_calib_path(root, frame_id: str) -> Path:
     return root / "calib" / f"{frame_id}.txt"
 
 
+def kitti_cameras(root) -> tuple[str, str, int]:
+    """The image folders of a KITTI folder's left and right cameras, and the left one's
+    number: ``image_2/``, ``image_3/``, 2 (colour); for an odometry sequence with the
+    grey cameras alone, ``image_0/``, ``image_1/``, 0."""
+    root = Path(root)
+    grey = not (root / "image_2").is_dir() and (root / "image_0").is_dir()
+    if grey and kitti_calib_path(root, "").name == "calib.txt":
+        return "image_0", "image_1", 0
+    return "image_2", "image_3", 2
+
+
 def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     """Load one frame of a KITTI object-layout folder. ``frame_id`` as int or ``'000000'``."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {root}")
     fid = f"{int(frame_id):06d}" if str(frame_id).isdigit() else str(frame_id)
-    calib = read_kitti_calib(kitti_calib_path(root, fid))
-    left = read_image(root / "image_2" / f"{fid}.png")
-    check_image_calib(calib, left, root / "image_2" / f"{fid}.png")
-    right_path = root / "image_3" / f"{fid}.png"
+    left_dir, right_dir, camera = kitti_cameras(root)
+    calib = replace(read_kitti_calib(kitti_calib_path(root, fid)), left=camera)
+    left = read_image(root / left_dir / f"{fid}.png")
+    check_image_calib(calib, left, root / left_dir / f"{fid}.png")
+    right_path = root / right_dir / f"{fid}.png"
     if need_right or right_path.exists():
         right = read_image(right_path)
         if right.shape != left.shape:
             raise ValueError(f"{right_path}: shape {right.shape} differs from the left image "
                              f"{left.shape}")
-        calib.projection(3)
+        calib.projection(camera + 1)
     else:
         right = None
     velodyne = read_velodyne_bin(root / "velodyne" / f"{fid}.bin")
@@ -330,20 +352,22 @@ class KittiFolder:
 
     Args:
         root: the folder with ``image_2/``, ``velodyne/`` and ``calib/``, or an
-            odometry sequence's ``calib.txt`` in place of ``calib/``.
-        need_right: require ``image_3/`` for every frame.
+            odometry sequence's ``calib.txt`` in place of ``calib/`` (and, without
+            ``image_2/``, ``image_0/`` as the left camera: :func:`kitti_cameras`).
+        need_right: require the right camera's images (``image_3/``) for every frame.
     """
 
     def __init__(self, root, *, need_right: bool = False):
         self.root = Path(root)
-        if not (self.root / "image_2").is_dir():
-            raise FileNotFoundError(f"KITTI object folder not found: {self.root} (no image_2/)")
+        left, right, _ = kitti_cameras(self.root)
+        if not (self.root / left).is_dir():
+            raise FileNotFoundError(f"KITTI object folder not found: {self.root} (no {left}/)")
         self.need_right = need_right
-        streams = {"image_2": ".png", "velodyne": ".bin", "calib": ".txt"}
+        streams = {left: ".png", "velodyne": ".bin", "calib": ".txt"}
         if kitti_calib_path(self.root, "").name == "calib.txt":  # an odometry sequence
             del streams["calib"]
         if need_right:
-            streams["image_3"] = ".png"
+            streams[right] = ".png"
         self.frame_ids, self.report, self.left_out = complete_frames(
             {name: {p.stem for p in data_files(self.root / name, f"*{suffix}")}
              for name, suffix in streams.items()})

@@ -125,20 +125,16 @@ def open_kitti(path, *, need_right: bool = False):
     :class:`~jaxfuse.io.KittiFolder`, or a raw ``*_sync`` drive (``image_02/data/``, ...)
     as a :class:`~jaxfuse.io.KittiRawDrive`: both give ``len()``, ``[i]`` -> a KITTI
     frame, ``frame_ids``, ``scan(i)`` and ``report``."""
-    from ._kitti import KittiFolder
+    from ._kitti import KittiFolder, kitti_cameras
     from ._kitti_raw import KittiRawDrive, is_kitti_raw_drive
 
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"input folder not found: {path}")
-    if (path / "image_2").is_dir():
+    if (path / kitti_cameras(path)[0]).is_dir():
         return KittiFolder(path, need_right=need_right)
     if is_kitti_raw_drive(path):
         return KittiRawDrive(path, need_right=need_right)
-    if (path / "calib.txt").is_file() and (path / "image_0").is_dir():
-        raise ValueError(f"{path}: an odometry sequence with the grey cameras only (image_0/, "
-                         "image_1/); jaxfuse reads the colour ones, image_2/ and image_3/ "
-                         "(KITTI's odometry colour download)")
     raise ValueError(f"{path} is neither a KITTI object folder (image_2/, velodyne/, calib/) "
                      "nor a raw drive (image_02/data/, velodyne_points/data/)")
 
@@ -423,7 +419,7 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
         frame = kitti_frame(path, frame_id)
         points = np.ascontiguousarray(frame.velodyne[:, :3])
         return LidarCameraFrame(points, frame.rings, frame.velodyne[:, 3], frame.left,
-                                frame.calib.K, None, frame.calib.T_cam_velo(2),
+                                frame.calib.K, None, frame.calib.T_cam_velo(),
                                 f"{path} frame {frame.frame_id}",
                                 time=sweep_time(points, rings=frame.rings))
     if frame_id is not None:
