@@ -501,3 +501,7 @@ def test_odometry_sequence_reads_as_the_object_frame(tmp_path, kitti_root, capsy
     back = read_kitti_calib(tmp_path / "grey.txt")
     np.testing.assert_allclose(back.T_cam_velo(0), T, atol=1e-9)
     assert main(["colorize", str(seq), "--out", str(tmp_path / "grey.ply")]) == 0
+    lines = (seq / "calib.txt").read_text().splitlines()  # errors name the file's own key
+    (seq / "calib.txt").write_text("\n".join(lines[:4] + [lines[4].rsplit(" ", 3)[0]]))
+    with pytest.raises(ValueError, match=r"calib.txt: Tr has 9 values, expected 12"):
+        io.open_kitti(seq)[0]

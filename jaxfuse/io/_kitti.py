@@ -111,22 +111,24 @@ def read_kitti_calib(path) -> KittiCalib:
     """
     path = require_file(path, "KITTI calib file")
     values = read_key_values(path)
-    if _transform_key(values) == "Tr":
+    transform = _transform_key(values)  # the name the file gives it, for the messages
+    if transform == "Tr":
         values = {**values, "R0_rect": np.eye(3).ravel(), "Tr_velo_to_cam": values["Tr"]}
         del values["Tr"]
     fields = {}
     for key, shape in _CALIB_SHAPES.items():
+        name = transform if key == "Tr_velo_to_cam" else key
         if key not in values:
             if key in _REQUIRED:
-                raise ValueError(f"{path}: missing required key {key!r} in KITTI calib file")
+                raise ValueError(f"{path}: missing required key {name!r} in KITTI calib file")
             fields[key] = None
             continue
         if values[key].size != shape[0] * shape[1]:
-            raise ValueError(f"{path}: {key} has {values[key].size} values, expected "
+            raise ValueError(f"{path}: {name} has {values[key].size} values, expected "
                              f"{shape[0] * shape[1]}")
-        fields[key] = check_finite(values[key].reshape(shape), path, key)
+        fields[key] = check_finite(values[key].reshape(shape), path, name)
     check_rotation(fields["R0_rect"], path, "R0_rect")
-    check_rotation(fields["Tr_velo_to_cam"][:, :3], path, "Tr_velo_to_cam's rotation")
+    check_rotation(fields["Tr_velo_to_cam"][:, :3], path, f"{transform}'s rotation")
     for key in ("P0", "P1", "P2", "P3"):
         P = fields[key]
         if P is not None and (P[0, 0] <= 0 or P[1, 1] <= 0):
