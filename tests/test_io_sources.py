@@ -190,6 +190,38 @@ class TestScans:
                 for key in ("points", "ring", "intensity"):
                     np.testing.assert_array_equal(result[key], ref[key], err_msg=key)
 
+    def test_folder_of_pcd_scans(self, data_root, tmp_path, capsys):
+        """A folder of PCD scans, one per frame (as pcl_ros's bag_to_pcd writes a bag):
+        frames in the order their numbers run, each the file's read_scan, upsampled
+        as the one-file command does (it was "neither a KITTI object folder nor a raw
+        drive"). A folder holding a capture names the file to give instead."""
+        from _runs import read_results, run_cli
+
+        pcd = data_root / "velodyne_vlp16" / "1673400472138016708.pcd"
+        folder = tmp_path / "pcds"
+        folder.mkdir()
+        for name in ("scan_2", "scan_10", "scan_1"):
+            (folder / f"{name}.pcd").symlink_to(pcd)
+        scans = io.open_scans(folder, return_intensity=True)
+        assert scans.layout == "pcd" and scans.keys == ["scan_1", "scan_2", "scan_10"]
+        for got, want in zip(scans[2], io.read_scan(pcd, return_intensity=True), strict=True):
+            np.testing.assert_array_equal(got, want)
+        options = ["--factor", 2, "--cols", 1800]
+        for source, out in ((folder, tmp_path / "out"), (pcd, tmp_path / "one.npz")):
+            code, err = run_cli(capsys, "upsample", source, "--out", out, *options)
+            assert code == 0, err
+        results = read_results(tmp_path / "out")
+        assert sorted(results) == ["scan_1", "scan_10", "scan_2"]
+        with np.load(tmp_path / "one.npz") as one:
+            for key in ("points", "ring", "intensity", "interpolated"):
+                np.testing.assert_array_equal(results["scan_10"][key], one[key], err_msg=key)
+        capture = tmp_path / "capture"
+        capture.mkdir()
+        (capture / "drive.pcap").write_bytes(b"")
+        with pytest.raises(ValueError, match=r"capture: a folder holding drive.pcap: give the "
+                           "capture itself as the input"):
+            io.open_scans(capture)
+
     def test_options_for_the_wrong_input(self, kitti_root, tmp_path):
         with pytest.raises(ValueError, match="--topic is for bag input.*not a ROS bag"):
             io.open_scans(kitti_root, topic="/points")

@@ -18,8 +18,8 @@ def add_arguments(parser) -> None:
                              "field, else its elevations or KITTI's scan order), or a .pcap "
                              "of one frame (Velodyne, or Ouster with its metadata JSON); or "
                              "a KITTI object folder (velodyne/ alone will do) / folder of "
-                             ".bin scans / raw drive / nuScenes LIDAR_TOP folder / ROS bag / "
-                             ".pcap for every scan in it")
+                             ".bin or .pcd scans / raw drive / nuScenes LIDAR_TOP folder / "
+                             "ROS bag / .pcap for every scan in it")
     parser.add_argument("--factor", type=int, required=True,
                         help="new rows per ring gap: (rings - 1) * K + 1 rows out")
     parser.add_argument("--out", type=Path, required=True,

@@ -46,7 +46,7 @@ class FrameSource:
     ``report``: lines about frames left out or damaged; ``left_out``: the ids of frames
     the recording has but that miss a file a frame needs (KITTI layouts; a capture's or
     bag's partial first and last rotations are not counted); ``layout``: ``"object"``,
-    ``"raw"``, ``"nuscenes"``, ``"pcap"`` or ``"bag"``.
+    ``"raw"``, ``"nuscenes"``, ``"pcd"``, ``"pcap"`` or ``"bag"``.
     """
 
     def __init__(self, keys: Sequence[str], load: Callable, *, layout: str,
@@ -160,6 +160,19 @@ def _velodyne_folder(path: Path) -> Path | None:
     return None
 
 
+def _pcd_folder(path: Path) -> list[str] | None:
+    """The frame ids (names less ``.pcd``) of a folder of PCD scans, one per frame (as
+    ``pcl_ros``'s ``bag_to_pcd`` writes them), in the order their numbers run
+    (``scan_2`` before ``scan_10``); None when ``path`` holds none."""
+    import re
+
+    def natural(name):
+        return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
+
+    names = [p.stem for p in data_files(path, "*.pcd")]
+    return sorted(names, key=natural) or None
+
+
 def _scans_missing(stream: str, ids: list[str], others: set[str]) -> tuple[list, list]:
     """The report line naming the frames of ``others`` (the ids of the recording's
     images or calibration files) that have no scan in ``stream``, and those frames
@@ -222,6 +235,8 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
       (an object folder's frames with an image but no scan are named, ``left_out``).
     * A folder of nuScenes lidar files (``samples/LIDAR_TOP``, ``*.pcd.bin``): their ring
       index and intensity columns.
+    * A folder of PCD scans, one per frame (``bag_to_pcd``'s output): each read as
+      :func:`read_scan` reads it, frames in the order their names' numbers run.
     * Packet capture (:func:`read_capture`): Velodyne rotations, or Ouster frames
       (``metadata``: the sensor's JSON).
     * ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full rotations
@@ -259,6 +274,16 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
 
         if is_kitti_raw_drive(path):
             return _raw_drive_scans(path, return_intensity)
+        pcds = _pcd_folder(path)
+        if pcds is not None:
+            return FrameSource(pcds, lambda i: read_scan(path / f"{pcds[i]}.pcd",
+                                                         return_intensity=return_intensity),
+                               layout="pcd")
+        captures = data_files(path, "*.pcap")
+        if captures:
+            raise ValueError(f"{path}: a folder holding {captures[0].name}"
+                             + (f" and {len(captures) - 1} more" if len(captures) > 1 else "")
+                             + ": give the capture itself as the input")
         open_kitti(path)  # names what a folder that is no KITTI layout lacks
         raise ValueError(f"{path}: holds no KITTI scans (velodyne/*.bin)")
     from ._rosbag import RosbagSource, read_velodyne_bag
