@@ -252,6 +252,40 @@ def test_cli_upsample_sequence_of_frames_with_other_ring_counts_and_sizes(
                                           err_msg=f"{key} {name}")
 
 
+def test_cli_upsample_sequence_keeps_each_frames_intensity(capfd, shared_path, tmp_path):
+    """A folder of PCD scans, the first without an intensity field and the second with
+    one: each frame's file holds what the one-file command writes for it. The first
+    usable frame used to decide for the run, and the second lost its intensity without
+    a word. A KITTI .bin output skips, and names, the frame without intensity."""
+    from jaxfuse.io import read_pcd, write_pcd
+
+    pcd = shared_path("velodyne_vlp16", "VLP-16 scan") / "1673400472138016708.pcd"
+    cloud = read_pcd(pcd)
+    folder = tmp_path / "pcds"
+    folder.mkdir()
+    write_pcd(folder / "0.pcd", cloud.points, fields={"ring": cloud.ring})
+    (folder / "1.pcd").symlink_to(pcd)
+    options = ["--factor", "2", "--cols", "1800"]
+    code, err = run_cli(capfd, "upsample", folder, "--out", tmp_path / "out", *options)
+    assert code == 0, err[-2000:]
+    results = read_results(tmp_path / "out")
+    for key in ("0", "1"):
+        code, err = run_cli(capfd, "upsample", folder / f"{key}.pcd", "--out",
+                            tmp_path / f"{key}.npz", *options)
+        assert code == 0, err[-2000:]
+        with np.load(tmp_path / f"{key}.npz") as one:
+            assert sorted(results[key]) == sorted(one.files), key
+            for name in one.files:
+                np.testing.assert_array_equal(results[key][name], one[name], err_msg=name)
+    assert "intensity" in results["1"] and "intensity" not in results["0"]
+    code, err = run_cli(capfd, "upsample", folder, "--out", tmp_path / "bins", *options,
+                        "--format", "bin")
+    assert code == 1, err[-2000:]
+    assert "frame 0 skipped: ValueError: the scan has no intensity, which a KITTI .bin " \
+        "output needs" in err, err[-2000:]
+    assert sorted(p.name for p in (tmp_path / "bins").glob("*.bin")) == ["1.bin"]
+
+
 @pytest.mark.parametrize("command, out", [("upsample", "dense.pcd"), ("correct", "depth.npz")])
 def test_cli_of_a_folder_without_frames_names_the_folder(capfd, tmp_path, command, out):
     """A folder of images given to `upsample` or `correct` with a file as --out: the error

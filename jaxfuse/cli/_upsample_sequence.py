@@ -89,50 +89,33 @@ def rows_where(values, mask):
     return rows[:, 0][mask].view(values.dtype).reshape(-1, values.shape[1])
 
 
-def _first_usable(scans, cols):
-    """``(key, intensity)`` of the first frame that forms a range image: it sets whether
-    intensity is kept (frames before it are reported and skipped by the run)."""
-    import jaxfuse.range_image as ri
-
-    first_error = None
-    for i, key in enumerate(scans.keys):
-        try:
-            points, rings, intensity = scans[i]
-            row, _ = ri.sort_rings(points, rings)
-            ri.check_scan(points, row, cols=cols, source=f"frame {key}")
-            return key, intensity
-        except ValueError as err:
-            first_error = first_error or err
-    raise ValueError(f"no frame of the {len(scans)} forms a range image (the first: "
-                     f"{first_error})")
-
-
 class _Steps:
-    """The JAX stage of a run whose frames may differ in ring count and size: one
-    compiled step per ring count (a laser that sees nothing in a frame, such as a
-    VLP-16's top laser under open sky, leaves one row fewer), all padded to one point
-    capacity that grows, in steps of 4096, when a larger frame comes (a recompilation;
-    it never shrinks, so a run compiles a few shapes at most)."""
+    """The JAX stage of a run whose frames may differ in ring count, size and whether
+    they carry an intensity: one compiled step per ring count (a laser that sees nothing
+    in a frame, such as a VLP-16's top laser under open sky, leaves one row fewer) and
+    intensity, all padded to one point capacity that grows, in steps of 4096, when a
+    larger frame comes (a recompilation; it never shrinks, so a run compiles a few
+    shapes at most)."""
 
     def __init__(self, make_run):
         self._make_run, self._runs, self.capacity = make_run, {}, 0
 
     def __call__(self, frames):
-        """``[(rows, (points, row[, intensity])), ...]`` -> each frame's kernel outputs,
-        in order."""
+        """``[((rows, with_intensity), (points, row[, intensity])), ...]`` -> each frame's
+        kernel outputs, in order."""
         from ..batch import choose_capacity, pad_points
 
         largest = max(len(parts[0]) for _, parts in frames)
         if largest > self.capacity:  # 25 % headroom, so that frames near it share it
             self.capacity = choose_capacity([int(largest * 1.25)], multiple=4096)
 
-        def compute(rows, group):
-            if rows not in self._runs:
-                self._runs[rows] = self._make_run(rows)
+        def compute(shape, group):
+            if shape not in self._runs:
+                self._runs[shape] = self._make_run(shape[0])
             padded = [pad_points(part, capacity=self.capacity) for part in zip(*group)]
             arrays = [padded[0].values, padded[1].values, padded[0].mask,
                       *(p.values for p in padded[2:])]
-            return [tuple(a[t] for a in step) for step in self._runs[rows].steps(*arrays)
+            return [tuple(a[t] for a in step) for step in self._runs[shape].steps(*arrays)
                     for t in range(len(step[0]))]
 
         return _sequence.by_shape(frames, compute)
@@ -171,27 +154,25 @@ def run_upsample_sequence(args) -> int:
 
     scans = _open_scans(args)
     keys = scans.keys
-    first, first_intensity = _first_usable(scans, args.cols)
-    with_intensity = first_intensity is not None  # kept when the first usable frame has one
-    check_intensity(_sequence.output_for(args), first_intensity, f"frame {first}")
+    output = _sequence.output_for(args)
     mesh = _sequence.frame_mesh_for(args.devices)
     chunk_size = _sequence.chunk_size_for(args, mesh, cpu=1)
     consume = _Steps(lambda rows: sharded_map(
         upsample_kernel(rows=rows, cols=args.cols, factor=args.factor, max_std=args.max_std,
                         method=args.method), chunk_size=chunk_size, mesh=mesh))
 
-    def produce(key):
+    def produce(key):  # each frame keeps its intensity where it has one
         points, rings, intensity = scans.load(key)
-        if with_intensity and intensity is None:
-            raise ValueError(f"scan has no intensity, the first usable frame {first} has")
+        check_intensity(output, intensity, "the scan")
         row, rows = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
-        return rows, ((points, row, intensity) if with_intensity else (points, row))
+        parts = (points, row) if intensity is None else (points, row, intensity)
+        return (rows, intensity is not None), parts
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
               "cols": args.cols, "topic": args.topic, "frames": keys,
-              "arrays": ["points", "interpolated", "ring"] + ["intensity"] * with_intensity,
+              "arrays": ["points", "interpolated", "ring", "intensity where the scan has one"],
               "metadata": None if args.metadata is None else str(Path(args.metadata).resolve())}
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
