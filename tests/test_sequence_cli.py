@@ -138,7 +138,6 @@ def test_cli_correct_sequence_counts_the_frames_it_could_not_correct(capfd, kitt
         cv2.imwrite(str(seq / sub / "000001.png"), np.zeros((375, 1242, 3), np.uint8))
     code, err = run_cli(capfd, "correct", seq, "--out", tmp_path / "out")
     assert code == 0, err[-2000:]
-    assert "batches of 8" in err  # the default on a CPU
     assert err.splitlines()[-1] == ("warning: the depth is not corrected in 1 of 3 frames "
                                     "(1 TOO_FEW_PAIRS); each frame's status says why")
     results = read_results(tmp_path / "out")
@@ -214,13 +213,10 @@ def test_cli_upsample_reads_the_velodyne_folder_alone(capfd, kitti_root, tmp_pat
     scans.mkdir(parents=True)
     for i in range(2):
         (scans / f"{i:06d}.bin").symlink_to(kitti_root / "velodyne" / "000000.bin")
-    for name, source, extra, batch in (("folder", scans.parent, [], 1),
-                                       ("bins", scans, ["--chunk-size", "2"], 2)):
+    for name, source in (("folder", scans.parent), ("bins", scans)):
         code, err = run_cli(capfd, "upsample", source, "--out", tmp_path / f"out_{name}",
-                            *UPSAMPLE, *extra)
+                            *UPSAMPLE)
         assert code == 0, (name, err[-2000:])
-        # on a CPU a batch is one step's frames: more would only wait for the writers
-        assert f"batches of {batch}," in err, err
         results = read_results(tmp_path / f"out_{name}")
         assert sorted(results) == ["000000", "000001"], name
         np.testing.assert_array_equal(results["000001"]["points"],

@@ -95,7 +95,6 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
 
     seq, keys = _selected_frames(args)
     mesh = _sequence.frame_mesh_for(args.devices)
-    _sequence.default_batch_size(args, mesh)
     chunk_size = _sequence.chunk_size_for(args, mesh, cpu=4)
     runs = {}  # canvas -> its compiled step (frames of other sizes need no first frame's)
     beyond, statuses = [], []  # per frame computed in this run

@@ -11,8 +11,7 @@ from typing import Callable, Hashable, Sequence
 
 from ._progress import Progress
 
-__all__ = ["add_compress_argument", "add_sequence_arguments", "by_shape", "default_batch_size",
-           "frame_mesh_for",
+__all__ = ["add_compress_argument", "add_sequence_arguments", "by_shape", "frame_mesh_for",
            "output_for", "parse_topics", "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
@@ -39,10 +38,8 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
         group.add_argument("--lidar-to-camera", type=Path, default=None, metavar="YAML",
                            help="T_cam_lidar as a YAML matrix: planar scanner -> left "
                                 "camera (rectified for bag input, raw with --stereo-calib)")
-    group.add_argument("--batch-size", type=int, default=None, metavar="N",
-                       help="frames per batched JAX call (default 8; upsample on a CPU: "
-                            "the frames of one compiled step, --chunk-size x --devices, as "
-                            "more would only wait in memory for the writers)")
+    group.add_argument("--batch-size", type=int, default=8, metavar="N",
+                       help="frames per batched JAX call (default 8)")
     group.add_argument("--chunk-size", type=int, default=None, metavar="N",
                        help="frames per device in one compiled step (default on a CPU: "
                             "the fastest measured, 4 for correct and 1 for upsample; "
@@ -95,21 +92,6 @@ def frame_mesh_for(count: int | None):
         raise ValueError(f"--devices {count} asked for, but JAX sees {len(devices)} "
                          f"({devices[0].platform}); use --devices {len(devices)} or fewer")
     return frame_mesh(devices=devices[:count])
-
-
-def default_batch_size(args, mesh, *, cpu_chunk: int | None = None) -> None:
-    """Set ``--batch-size`` where it was not given: 8, or, for a command that passes
-    ``cpu_chunk`` (its default ``--chunk-size`` on a CPU), on a CPU the frames of one
-    compiled step over all devices. There a batch's frames are computed one step after
-    another and handed to the writers together, so a larger batch only holds more
-    results in memory: upsampling x10 (23 MB a 64-beam frame) peaked at about 900 MiB
-    with 8 and 600 MiB with 1 or 2, at the same speed (``benchmarks/range_speed.md``)."""
-    if args.batch_size is not None:
-        return
-    args.batch_size = 8
-    if cpu_chunk is not None and mesh.devices.flat[0].platform == "cpu":
-        chunk = args.chunk_size if args.chunk_size is not None else cpu_chunk
-        args.batch_size = chunk * mesh.devices.size
 
 
 def chunk_size_for(args, mesh, *, cpu: int) -> int:

@@ -156,7 +156,6 @@ def run_upsample_sequence(args) -> int:
     keys = scans.keys
     output = _sequence.output_for(args)
     mesh = _sequence.frame_mesh_for(args.devices)
-    _sequence.default_batch_size(args, mesh, cpu_chunk=1)
     chunk_size = _sequence.chunk_size_for(args, mesh, cpu=1)
     consume = _Steps(lambda rows: sharded_map(
         upsample_kernel(rows=rows, cols=args.cols, factor=args.factor, max_std=args.max_std,
