@@ -26,7 +26,7 @@ images and a real scan, read from disk every frame as a real drive would be.
   and writing one result (npz, npz deflated, PCD). And the reference for ``upsample``:
   the disk, as ``open().write()`` of the same bytes per frame into files of the same
   folder, without and with ``fsync`` (the page cache, then the device).
-* **Memory**: each command's peak RSS (``wait4``) on drives of ``--memory`` frames, and
+* **Memory**: each command's peak RSS (its last ``VmHWM``) on drives of ``--memory`` frames, and
   its RSS over the second half of the run (sampled from ``/proc`` every 0.2 s, the
   median): the level a long drive holds, which a brief peak does not move.
 
@@ -154,14 +154,18 @@ def run_cli(command: str, drive: Path, out: Path, extra=()) -> dict:
         "seconds": float(match[2]), "frames": int(match[3]),
         "waiting for frames": float(match[4]), "jax stage": float(match[5]),
         "waiting for writers": float(match[6])}
-    return {"wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024, "summary": summary,
+    peak = rss[-1][1] if rss else usage.ru_maxrss / 1024  # (the child's own: _sample_rss)
+    return {"wall_s": wall, "peak_rss_mib": peak, "summary": summary,
             "user_s": usage.ru_utime, "sys_s": usage.ru_stime, "load": before,
             "steady_rss_mib": _steady_rss(rss)}
 
 
 def _sample_rss(pid: int, every_s: float = 0.2) -> list:
-    """RSS (MiB) of process ``pid`` every ``every_s`` seconds until it exits, sampled by a
-    thread (``/proc``; an empty list elsewhere). Filled in while the caller waits."""
+    """``(RSS, peak RSS)`` (MiB: ``VmRSS``, ``VmHWM``) of process ``pid`` every ``every_s``
+    seconds until it exits, sampled by a thread (``/proc``; an empty list elsewhere).
+    Filled in while the caller waits. The last ``VmHWM`` is the program's own peak;
+    ``wait4``'s ``ru_maxrss`` also counts the RSS this process had when it forked the
+    child, which with the stages measured here (about 850 MiB) hid every child's."""
     samples = []
 
     def poll():
@@ -171,11 +175,11 @@ def _sample_rss(pid: int, every_s: float = 0.2) -> list:
                 text = path.read_text()
             except OSError:
                 return
-            kib = next((line.split()[1] for line in text.splitlines()
-                        if line.startswith("VmRSS:")), None)
-            if kib is None:  # a zombie: exited, not yet waited for
+            kib = {line.split(":")[0]: int(line.split()[1]) for line in text.splitlines()
+                   if line.startswith(("VmRSS:", "VmHWM:"))}
+            if "VmRSS" not in kib:  # a zombie: exited, not yet waited for
                 return
-            samples.append(int(kib) / 1024)
+            samples.append((kib["VmRSS"] / 1024, kib.get("VmHWM", 0) / 1024))
             time.sleep(every_s)
 
     threading.Thread(target=poll, daemon=True).start()
@@ -185,7 +189,7 @@ def _sample_rss(pid: int, every_s: float = 0.2) -> list:
 def _steady_rss(samples) -> float | None:
     """Median RSS over the second half of a run's samples: the level a long drive holds,
     which a brief peak (the writer queue filling while the disk stalls) does not move."""
-    half = samples[len(samples) // 2:]
+    half = [rss for rss, _ in samples[len(samples) // 2:]]
     return statistics.median(half) if half else None
 
 
