@@ -57,8 +57,10 @@ def use_one_arena() -> bool:
     so the process's memory kept rising for the first few hundred frames. x10
     upsampling of a 500-frame KITTI drive held 880-915 MiB (100 frames: 826-924), and
     with one arena 772-774 MiB (100 frames: 778-782) in the same time
-    (``benchmarks/range_speed.md``). Call it before the threads start. Returns
-    ``False`` (and changes nothing) where the C library is not glibc.
+    (``benchmarks/range_speed.md``). The upsampling CLI uses it; the correction CLI does
+    not (its memory stays flat anyway, and its two SGBM threads ran 8-11 % more CPU a
+    frame on one heap). Call it before the threads start. Returns ``False`` (and
+    changes nothing) where the C library is not glibc.
     """
     if platform.libc_ver()[0] != "glibc":
         return False

@@ -87,11 +87,10 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
     """Correct every frame of ``args.root`` (frames ``args.frame`` if given) into the
     folder ``args.out``; uses ``args.method``, ``args.scan_elevation`` and the
     sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
-    from ..batch import pad_points, sharded_map, use_one_arena
-
-    use_one_arena()  # before any thread: memory then stays flat over a long drive
     _sequence.request_devices(args.devices)
     import jax
+
+    from ..batch import pad_points, sharded_map
     from ..planar import describe_uncorrected, error_model
 
     seq, keys = _selected_frames(args)
