@@ -327,38 +327,6 @@ def test_keep_host_buffers_stops_page_faults_on_repeated_large_arrays():
     assert faults("keep") < 10
 
 
-_ARENAS = """
-import ctypes, ctypes.util, sys, threading
-if sys.argv[1] == "one":
-    from jaxfuse.batch import use_one_arena
-    assert use_one_arena(), "mallopt refused"
-libc = ctypes.CDLL(ctypes.util.find_library("c"))
-libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_void_p]
-barrier = threading.Barrier(4)
-def churn():
-    barrier.wait()
-    for _ in range(2000):  # glibc gives each new thread an arena of its own (8 a core)
-        libc.free(libc.malloc(4096))
-threads = [threading.Thread(target=churn) for _ in range(4)]
-for t in threads:
-    t.start()
-for t in threads:
-    t.join()
-libc.malloc_stats()  # one "Arena N:" block per arena, on stderr
-"""
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator only")
-def test_use_one_arena_keeps_every_thread_on_one_heap():
-    def arenas(mode):
-        out = subprocess.run([sys.executable, "-c", _ARENAS, mode], cwd=REPO,
-                             capture_output=True, text=True, check=True)
-        return out.stderr.count("Arena ")
-
-    assert arenas("default") > 1
-    assert arenas("one") == 1
-
-
 def test_keep_host_buffers_bad_input_and_other_libc(monkeypatch):
     from jaxfuse.batch import _host_memory, keep_host_buffers
 
@@ -368,4 +336,3 @@ def test_keep_host_buffers_bad_input_and_other_libc(monkeypatch):
         keep_host_buffers(max_bytes=2 << 30)
     monkeypatch.setattr(_host_memory.platform, "libc_ver", lambda: ("", ""))
     assert keep_host_buffers() is False
-    assert _host_memory.use_one_arena() is False

@@ -11,12 +11,11 @@ Kernels in jaxfuse take one frame; this module runs them over many::
         ...
 
 See :mod:`jaxfuse.batch._sharding` for running the same code on many hosts, and
-:func:`keep_host_buffers` and :func:`use_one_arena` for large batched outputs on Linux.
+:func:`keep_host_buffers` for large batched outputs on Linux.
 """
 
 from ._chunked import map_chunked as map_chunked
 from ._host_memory import keep_host_buffers as keep_host_buffers
-from ._host_memory import use_one_arena as use_one_arena
 from ._padding import Padded as Padded
 from ._padding import choose_capacity as choose_capacity
 from ._padding import pad_points as pad_points

@@ -1,4 +1,4 @@
-"""Host allocator settings for large batched outputs on Linux (glibc).
+"""Host allocator setting for large batched outputs on Linux (glibc).
 
 XLA on the CPU allocates its output arrays with ``malloc``. glibc serves any request
 above its mmap threshold (at most 32 MiB when left to adjust itself) with a fresh
@@ -14,11 +14,10 @@ import ctypes
 import ctypes.util
 import platform
 
-__all__ = ["keep_host_buffers", "use_one_arena"]
+__all__ = ["keep_host_buffers"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-_M_ARENA_MAX = -8
 _INT_MAX = 2**31 - 1
 _MAX_BYTES = 1 << 30
 
@@ -46,23 +45,3 @@ def keep_host_buffers(*, max_bytes: int = 1 << 30) -> bool:
     ok_trim = libc.mallopt(_M_TRIM_THRESHOLD, min(2 * max_bytes, _INT_MAX))
     ok_mmap = libc.mallopt(_M_MMAP_THRESHOLD, max_bytes)
     return bool(ok_trim and ok_mmap)
-
-
-def use_one_arena() -> bool:
-    """Let every thread created from now on allocate from glibc's main heap (its
-    ``M_ARENA_MAX`` set to 1) instead of an arena of its own.
-
-    A sequence run's loader, writer and XLA threads each allocate and free frames of
-    tens of MB; with an arena per thread each heap grows to its own high-water mark,
-    so the process's memory kept rising for the first few hundred frames. x10
-    upsampling of a 500-frame KITTI drive held 880-915 MiB (100 frames: 826-924), and
-    with one arena 772-774 MiB (100 frames: 778-782) in the same time
-    (``benchmarks/range_speed.md``). The upsampling CLI uses it; the correction CLI does
-    not (its memory stays flat anyway, and its two SGBM threads ran 8-11 % more CPU a
-    frame on one heap). Call it before the threads start. Returns ``False`` (and
-    changes nothing) where the C library is not glibc.
-    """
-    if platform.libc_ver()[0] != "glibc":
-        return False
-    libc = ctypes.CDLL(ctypes.util.find_library("c"))
-    return bool(libc.mallopt(_M_ARENA_MAX, 1))

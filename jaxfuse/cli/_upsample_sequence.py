@@ -145,13 +145,12 @@ def run_upsample_sequence(args) -> int:
     uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``, ``args.topic``,
     ``args.metadata`` and the
     sequence flags of :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
-    from ..batch import sharded_map, use_one_arena
-
-    use_one_arena()  # before any thread: memory then stays flat over a long drive
     _sequence.request_devices(args.devices)
     import jax
 
     import jaxfuse.range_image as ri
+
+    from ..batch import sharded_map
 
     scans = _open_scans(args)
     keys = scans.keys
