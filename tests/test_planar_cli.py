@@ -215,6 +215,19 @@ def test_bad_input(tmp_path, args, message, capsys, request):
     assert not out.exists()
 
 
+def test_a_frame_without_its_right_image_names_what_correct_needs(shared_path, tmp_path,
+                                                                   capsys):
+    """The cropped left-only KITTI frame: one line saying the right camera is needed (it
+    was "image not found" with the path alone), and nothing written."""
+    root = shared_path("kitti/object_fov/testing", "cropped KITTI frame")
+    out = tmp_path / "c.npz"
+    assert main(["correct", str(root), "--frame", "000002", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "right image not found" in err[0] and \
+        "stereo depth needs the right camera, image_3/" in err[0], err
+    assert not out.exists()
+
+
 def test_bad_method_is_argparse_error(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "jaxfuse.cli", "correct", str(tmp_path),
                            "--frame", "0", "--out", str(tmp_path / "c.npz"), "--method", "x"],

@@ -322,6 +322,9 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     left = read_image(root / left_dir / f"{fid}.png")
     check_image_calib(calib, left, root / left_dir / f"{fid}.png")
     right_path = root / right_dir / f"{fid}.png"
+    if need_right and not right_path.is_file():
+        raise FileNotFoundError(f"right image not found: {right_path} (stereo depth needs "
+                                f"the right camera, {right_dir}/, for this frame)")
     if need_right or right_path.exists():
         right = read_image(right_path)
         if right.shape != left.shape:
