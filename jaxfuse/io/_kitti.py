@@ -20,9 +20,8 @@ from ._common import (check_finite, check_principal_point, check_rotation, data_
 from ._sweep import seam_gap
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "kitti_calib_path", "kitti_cameras",
-           "load_kitti_frame",
-           "read_kitti_calib", "read_velodyne_bin", "recover_rings", "sweep_time",
-           "velo_to_cam", "write_kitti_calib"]
+           "load_kitti_frame", "read_kitti_calib", "read_velodyne_bin", "recover_rings",
+           "sweep_time", "velo_to_cam", "write_kitti_calib"]
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4),
                  "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
@@ -67,12 +66,13 @@ class KittiCalib:
 
     @property
     def K(self) -> np.ndarray:
-        """``(3, 3)`` intrinsics of the left camera (camera 2, the left colour one)."""
+        """``(3, 3)`` intrinsics of the left camera, ``left`` (camera 2, the left colour one;
+        0 for an odometry sequence of grey images)."""
         return self.projection(self.left)[:, :3].copy()
 
     def T_cam_velo(self, camera: int | None = None) -> np.ndarray:
-        """``(4, 4)`` velodyne -> rectified camera ``camera`` (default: the left one, 2;
-        3 is the right colour camera).
+        """``(4, 4)`` velodyne -> rectified camera ``camera`` (default: the left one,
+        ``left``; 3 is the right colour camera).
 
         Includes the camera's offset from camera 0 (``K^-1 P[:, 3]``), so that
         ``K @ (T_cam_velo @ X)[:3]`` equals KITTI's ``P @ R0_rect @ Tr_velo_to_cam @ X``.

@@ -18,6 +18,7 @@ Sources are safe to index from several threads: readers that hold one file handl
 
 from __future__ import annotations
 
+import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +29,9 @@ import numpy as np
 from ._common import data_files
 
 __all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame",
-           "cloud_laser_ids", "is_bag",
-           "is_capture", "is_sequence", "kitti_frame", "lidar_camera_layout",
-           "load_lidar_camera", "open_kitti", "open_scans", "open_stereo", "read_capture",
-           "read_scan"]
+           "cloud_laser_ids", "is_bag", "is_capture", "is_sequence", "kitti_frame",
+           "lidar_camera_layout", "load_lidar_camera", "open_kitti", "open_scans",
+           "open_stereo", "read_capture", "read_scan"]
 
 STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
 
@@ -164,8 +164,6 @@ def _pcd_folder(path: Path) -> list[str] | None:
     """The frame ids (names less ``.pcd``) of a folder of PCD scans, one per frame (as
     ``pcl_ros``'s ``bag_to_pcd`` writes them), in the order their numbers run
     (``scan_2`` before ``scan_10``); None when ``path`` holds none."""
-    import re
-
     def natural(name):
         return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
@@ -307,10 +305,11 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
 
 def cloud_laser_ids(points, ring, *, source: str = "scan") -> np.ndarray:
     """``(N,)`` laser ids of a cloud read from a file or a bag: its ``ring`` field as
-    given; without one (``ring=None``), from its elevations (:func:`jaxfuse.range_image.laser_ids`),
-    else from its order, for a KITTI scan stored without ids (a ``.bin`` converted to
-    PCD, or kitti2bag's PointCloud2 of x y z intensity; :func:`recover_rings` refuses
-    any other order). The error names ``source``."""
+    given; without one (``ring=None``), from its elevations
+    (:func:`jaxfuse.range_image.laser_ids`), else from its order, for a KITTI scan stored
+    without ids (a ``.bin`` converted to PCD, or kitti2bag's PointCloud2 of x y z
+    intensity; :func:`recover_rings` refuses any other order). The error names
+    ``source``."""
     from ..range_image import laser_ids
     from ._kitti import recover_rings
 
