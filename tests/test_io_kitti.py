@@ -505,3 +505,65 @@ def test_odometry_sequence_reads_as_the_object_frame(tmp_path, kitti_root, capsy
     (seq / "calib.txt").write_text("\n".join(lines[:4] + [lines[4].rsplit(" ", 3)[0]]))
     with pytest.raises(ValueError, match=r"calib.txt: Tr has 9 values, expected 12"):
         io.open_kitti(seq)[0]
+
+
+def _tracking_folder(kitti_root, root, seq="0003", frames=2):
+    """KITTI's tracking layout (image_02/SEQ/, image_03/SEQ/, velodyne/SEQ/ and
+    calib/SEQ.txt, whose R_rect, Tr_velo_cam and Tr_imu_velo lines carry no colon) with
+    links to the shared object frame, its calibration rewritten so."""
+    calib = read_kitti_calib(kitti_root / "calib" / "000000.txt")
+    for sub, ext, source in (("image_02", "png", "image_2"), ("image_03", "png", "image_3"),
+                             ("velodyne", "bin", "velodyne")):
+        (root / sub / seq).mkdir(parents=True)
+        for i in range(frames):
+            (root / sub / seq / f"{i:06d}.{ext}").symlink_to(
+                kitti_root / source / f"000000.{ext}")
+    (root / "calib").mkdir()
+    rows = [(f"P{k}:", calib.projection(k)) for k in range(4)]
+    rows += [("R_rect", calib.R0_rect), ("Tr_velo_cam", calib.Tr_velo_to_cam),
+             ("Tr_imu_velo", calib.extra["Tr_imu_to_velo"])]
+    (root / "calib" / f"{seq}.txt").write_text("".join(
+        f"{key} {' '.join(f'{v:.12e}' for v in np.ravel(M))}\n" for key, M in rows))
+    return root
+
+
+def test_tracking_benchmark_folder_reads_as_the_object_frame(tmp_path, kitti_root, capsys):
+    """KITTI's tracking layout holding the shared frame as sequence 0003: its frames are
+    named SEQ_FRAME, their calibration, `colorize` and `correct` outputs equal the object
+    folder's, and a refined extrinsic is written back into Tr_velo_cam's line, still
+    without a colon (the layout was refused, its calib lines "expected 'KEY: numbers'")."""
+    from jaxfuse import io
+    from jaxfuse.cli import main
+    from jaxfuse.io import write_kitti_calib
+
+    root = _tracking_folder(kitti_root, tmp_path / "training")
+    folder = io.open_kitti(root, need_right=True)
+    assert folder.frame_ids == ["0003_000000", "0003_000001"] and not folder.report
+    assert io.open_scans(root).layout == "tracking"
+    frame, alone = folder[1], load_kitti_frame(kitti_root, 0)
+    np.testing.assert_array_equal(frame.velodyne, alone.velodyne)
+    for camera in (2, 3):
+        np.testing.assert_allclose(frame.calib.T_cam_velo(camera),
+                                   alone.calib.T_cam_velo(camera), atol=1e-9)
+    for name, source, fid in (("tracking", root, "0003_000001"), ("object", kitti_root, "0")):
+        for command, out in (("colorize", f"{name}.ply"), ("correct", f"{name}.npz")):
+            assert main([command, str(source), "--frame", fid, "--out",
+                         str(tmp_path / out)]) == 0, command
+    assert (tmp_path / "tracking.ply").read_bytes() == (tmp_path / "object.ply").read_bytes()
+    with np.load(tmp_path / "tracking.npz") as ours, np.load(tmp_path / "object.npz") as ref:
+        np.testing.assert_array_equal(ours["depth"], ref["depth"])
+
+    T = np.asarray(geometry.se3_exp(np.array([0.05, -0.02, 0.01, 0.01, -0.02, 0.015],
+                                             np.float32)), np.float64) @ frame.calib.T_cam_velo()
+    write_kitti_calib(tmp_path / "refined.txt", T, root / "calib" / "0003.txt")
+    np.testing.assert_allclose(read_kitti_calib(tmp_path / "refined.txt").T_cam_velo(), T,
+                               atol=1e-9)
+    old = (root / "calib" / "0003.txt").read_text().splitlines()
+    new = (tmp_path / "refined.txt").read_text().splitlines()
+    changed = [b for a, b in zip(old, new, strict=True) if a != b]
+    assert len(changed) == 1 and changed[0].startswith("Tr_velo_cam ") and ":" not in changed[0]
+    with pytest.raises(ValueError, match="a KITTI tracking frame is named SEQUENCE_FRAME"):
+        load_kitti_frame(root, "000001")
+    (root / "calib" / "0003.txt").write_text("\n".join(old[:5]) + "\nTr_velo_cam 1 0 0\n")
+    with pytest.raises(ValueError, match=r"0003.txt: Tr_velo_cam has 3 values, expected 12"):
+        folder[0]

@@ -25,9 +25,10 @@ from . import CLIError
 def add_arguments(parser) -> None:
     parser.add_argument("root", type=Path,
                         help="KITTI object-layout folder (calib/, velodyne/, image_2/, "
-                             "optional image_3/) or odometry sequence (calib.txt in place of "
-                             "calib/), KITTI raw drive (*_sync: image_02/data/, "
-                             "velodyne_points/data/, optional image_03/data/; calibration "
+                             "optional image_3/), odometry sequence (calib.txt in place of "
+                             "calib/) or tracking folder (frames SEQ_FRAME), KITTI raw drive "
+                             "(*_sync: image_02/data/, velodyne_points/data/, optional "
+                             "image_03/data/; calibration "
                              "files beside it or in its date folder) or an OpenCalib folder "
                              "(.pcd, image, *-intrinsic.json, *-extrinsic.json)")
     parser.add_argument("--frame", action="append", default=[], metavar="[DIR:]ID",

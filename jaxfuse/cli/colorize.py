@@ -12,8 +12,9 @@ from . import CLIError
 
 def add_arguments(parser) -> None:
     parser.add_argument("source", type=Path,
-                        help="a KITTI object-layout folder (velodyne/, image_2/, calib/) or "
-                             "odometry sequence (calib.txt in place of calib/), "
+                        help="a KITTI object-layout folder (velodyne/, image_2/, calib/), "
+                             "odometry sequence (calib.txt in place of calib/) or tracking "
+                             "folder (image_02/SEQ/, frames SEQ_FRAME such as 0003_000010), "
                              "a KITTI raw drive (image_02/data/, velodyne_points/data/) or "
                              "an OpenCalib sample folder (.pcd, image, two JSON files)")
     parser.add_argument("--frame", default=None,

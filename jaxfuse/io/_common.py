@@ -26,11 +26,13 @@ def require_file(path, what: str) -> Path:
     return path
 
 
-def read_key_values(path: Path, *, text_keys=()) -> dict[str, np.ndarray]:
+def read_key_values(path: Path, *, text_keys=(), bare_keys=()) -> dict[str, np.ndarray]:
     """A calibration file of ``KEY: v1 v2 ...`` lines (KITTI's) as float64 arrays by key;
-    keys in ``text_keys`` are skipped. One-line ``ValueError``s name the file and line of
-    a line without a colon, a value that is not a number, a key given twice (the last
-    would silently win) and a file that is not text."""
+    keys in ``text_keys`` are skipped, keys in ``bare_keys`` may come without the colon
+    (``KEY v1 v2 ...``, as KITTI's tracking benchmark writes ``R_rect``). One-line
+    ``ValueError``s name the file and line of a line without a colon, a value that is
+    not a number, a key given twice (the last would silently win) and a file that is
+    not text."""
     try:
         text = path.read_text()
     except UnicodeDecodeError:
@@ -38,6 +40,8 @@ def read_key_values(path: Path, *, text_keys=()) -> dict[str, np.ndarray]:
     values, seen = {}, {}
     for lineno, line in enumerate(text.splitlines(), 1):
         key, sep, rest = line.partition(":")
+        if not sep and line.split(maxsplit=1)[:1] and line.split()[0] in bare_keys:
+            key, sep, rest = line.strip().partition(" ")
         key = key.strip()
         if not line.strip() or key in text_keys:
             continue

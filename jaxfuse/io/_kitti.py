@@ -5,11 +5,13 @@ Layout: ``ROOT/image_2/ID.png`` (left colour), ``ROOT/image_3/ID.png`` (right),
 odometry sequence (``sequences/NN/``, as SemanticKITTI uses it too) has the same streams
 and one ``ROOT/calib.txt`` for every frame, whose ``Tr`` maps velodyne straight into the
 rectified camera 0 (no ``R0_rect``); a sequence with the grey cameras alone (``image_0/``,
-``image_1/``) is read with those as its left and right cameras.
+``image_1/``) is read with those as its left and right cameras. The tracking benchmark's
+layout (:mod:`jaxfuse.io._kitti_tracking`) reads as one folder of ``SEQ_FRAME`` frames.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -17,6 +19,7 @@ import numpy as np
 
 from ._common import (check_finite, check_principal_point, check_rotation, data_files,
                       read_float32_rows, read_image, read_key_values, require_file)
+from ._kitti_tracking import TRACKING_KEYS, is_kitti_tracking, tracking_paths, tracking_streams
 from ._sweep import seam_gap
 
 __all__ = ["KittiCalib", "KittiFolder", "KittiFrame", "kitti_calib_path", "kitti_cameras",
@@ -107,17 +110,20 @@ def read_kitti_calib(path) -> KittiCalib:
     ``Tr_velo_to_cam`` rotations, ``P2``'s focal lengths positive. A ``ValueError``
     names the file and the key otherwise. An odometry sequence's ``calib.txt`` (``Tr``
     in place of both: velodyne -> rectified camera 0) reads with ``R0_rect`` the
-    identity and ``Tr_velo_to_cam`` its ``Tr``.
+    identity and ``Tr_velo_to_cam`` its ``Tr``; a tracking sequence's file with its own
+    names, ``R_rect`` and ``Tr_velo_cam`` (lines without a colon).
     """
     path = require_file(path, "KITTI calib file")
-    values = read_key_values(path)
-    transform = _transform_key(values)  # the name the file gives it, for the messages
-    if transform == "Tr":
+    values = read_key_values(path, bare_keys=tuple(TRACKING_KEYS))
+    names = {ours: theirs for theirs, ours in TRACKING_KEYS.items() if theirs in values}
+    values = {TRACKING_KEYS.get(k, k): v for k, v in values.items()}
+    if _transform_key(values) == "Tr":
+        names["Tr_velo_to_cam"] = "Tr"
         values = {**values, "R0_rect": np.eye(3).ravel(), "Tr_velo_to_cam": values["Tr"]}
         del values["Tr"]
     fields = {}
     for key, shape in _CALIB_SHAPES.items():
-        name = transform if key == "Tr_velo_to_cam" else key
+        name = names.get(key, key)  # the name the file gives it, for the messages
         if key not in values:
             if key in _REQUIRED:
                 raise ValueError(f"{path}: missing required key {name!r} in KITTI calib file")
@@ -127,8 +133,9 @@ def read_kitti_calib(path) -> KittiCalib:
             raise ValueError(f"{path}: {name} has {values[key].size} values, expected "
                              f"{shape[0] * shape[1]}")
         fields[key] = check_finite(values[key].reshape(shape), path, name)
-    check_rotation(fields["R0_rect"], path, "R0_rect")
-    check_rotation(fields["Tr_velo_to_cam"][:, :3], path, f"{transform}'s rotation")
+    check_rotation(fields["R0_rect"], path, names.get("R0_rect", "R0_rect"))
+    check_rotation(fields["Tr_velo_to_cam"][:, :3], path,
+                   f"{names.get('Tr_velo_to_cam', 'Tr_velo_to_cam')}'s rotation")
     for key in ("P0", "P1", "P2", "P3"):
         P = fields[key]
         if P is not None and (P[0, 0] <= 0 or P[1, 1] <= 0):
@@ -142,8 +149,11 @@ def read_kitti_calib(path) -> KittiCalib:
 
 
 def _transform_key(values: dict) -> str:
-    """The key of a calib file's velodyne transform: ``Tr_velo_to_cam``, or the odometry
-    benchmark's ``Tr`` where the file has that and neither ``R0_rect`` nor the other."""
+    """The key of a calib file's velodyne transform: ``Tr_velo_to_cam``, the tracking
+    benchmark's ``Tr_velo_cam``, or the odometry benchmark's ``Tr`` where the file has
+    that and neither ``R0_rect`` nor the others."""
+    if "Tr_velo_cam" in values and "Tr_velo_to_cam" not in values:
+        return "Tr_velo_cam"
     if "Tr" in values and "R0_rect" not in values and "Tr_velo_to_cam" not in values:
         return "Tr"
     return "Tr_velo_to_cam"
@@ -163,9 +173,14 @@ def write_kitti_calib(path, T_cam_velo, template_path, *, left: int = 2) -> None
                          "choose another path")
     Tr = velo_to_cam(replace(read_kitti_calib(template), left=left), T_cam_velo)
     value = " ".join(f"{v:.12e}" for v in Tr.ravel())
-    key = _transform_key(read_key_values(template))
-    lines = [f"{key}: {value}\n" if ln.split(":", 1)[0].strip() == key
-             else ln for ln in template.read_text().splitlines(keepends=True)]
+    key = _transform_key(read_key_values(template, bare_keys=tuple(TRACKING_KEYS)))
+
+    def written(line):  # the transform's line in the template's own form (colon or not)
+        if re.split(r"[:\s]", line.strip(), maxsplit=1)[0] != key:
+            return line
+        return f"{key}{':' if line.strip().startswith(key + ':') else ''} {value}\n"
+
+    lines = [written(ln) for ln in template.read_text().splitlines(keepends=True)]
     write_text(path, "".join(lines))
 
 
@@ -303,28 +318,43 @@ def kitti_calib_path(root, frame_id: str) -> Path:
 def kitti_cameras(root) -> tuple[str, str, int]:
     """The image folders of a KITTI folder's left and right cameras, and the left one's
     number: ``image_2/``, ``image_3/``, 2 (colour); for an odometry sequence with the
-    grey cameras alone, ``image_0/``, ``image_1/``, 0."""
+    grey cameras alone, ``image_0/``, ``image_1/``, 0; for the tracking benchmark,
+    ``image_02/``, ``image_03/``, 2."""
     root = Path(root)
+    if is_kitti_tracking(root):
+        return "image_02", "image_03", 2
     grey = not (root / "image_2").is_dir() and (root / "image_0").is_dir()
     if grey and kitti_calib_path(root, "").name == "calib.txt":
         return "image_0", "image_1", 0
     return "image_2", "image_3", 2
 
 
+def _frame_paths(root: Path, fid: str) -> tuple[Path, Path, Path, Path]:
+    """``(calib, left image, right image, scan)`` of frame ``fid`` of a KITTI folder."""
+    if is_kitti_tracking(root):
+        return tracking_paths(root, fid)
+    left_dir, right_dir, _ = kitti_cameras(root)
+    return (kitti_calib_path(root, fid), root / left_dir / f"{fid}.png",
+            root / right_dir / f"{fid}.png", root / "velodyne" / f"{fid}.bin")
+
+
 def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
-    """Load one frame of a KITTI object-layout folder. ``frame_id`` as int or ``'000000'``."""
+    """Load one frame of a KITTI object-layout folder (or odometry or tracking one:
+    :class:`KittiFolder`). ``frame_id`` as int or ``'000000'`` (tracking:
+    ``'0003_000010'``)."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {root}")
     fid = f"{int(frame_id):06d}" if str(frame_id).isdigit() else str(frame_id)
-    left_dir, right_dir, camera = kitti_cameras(root)
-    calib = replace(read_kitti_calib(kitti_calib_path(root, fid)), left=camera)
-    left = read_image(root / left_dir / f"{fid}.png")
-    check_image_calib(calib, left, root / left_dir / f"{fid}.png")
-    right_path = root / right_dir / f"{fid}.png"
+    calib_path, left_path, right_path, scan_path = _frame_paths(root, fid)
+    camera = kitti_cameras(root)[2]
+    calib = replace(read_kitti_calib(calib_path), left=camera)
+    left = read_image(left_path)
+    check_image_calib(calib, left, left_path)
     if need_right and not right_path.is_file():
         raise FileNotFoundError(f"right image not found: {right_path} (stereo depth needs "
-                                f"the right camera, {right_dir}/, for this frame)")
+                                f"the right camera, {right_path.parent.relative_to(root)}/, "
+                                "for this frame)")
     if need_right or right_path.exists():
         right = read_image(right_path)
         if right.shape != left.shape:
@@ -333,7 +363,7 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
         calib.projection(camera + 1)
     else:
         right = None
-    velodyne = read_velodyne_bin(root / "velodyne" / f"{fid}.bin")
+    velodyne = read_velodyne_bin(scan_path)
     return KittiFrame(fid, left, right, velodyne, recover_rings(velodyne), calib)
 
 
@@ -358,7 +388,9 @@ class KittiFolder:
     Args:
         root: the folder with ``image_2/``, ``velodyne/`` and ``calib/``, or an
             odometry sequence's ``calib.txt`` in place of ``calib/`` (and, without
-            ``image_2/``, ``image_0/`` as the left camera: :func:`kitti_cameras`).
+            ``image_2/``, ``image_0/`` as the left camera: :func:`kitti_cameras`), or
+            the tracking benchmark's ``training/`` or ``testing/`` (every sequence's
+            frames, named ``SEQ_FRAME``).
         need_right: require the right camera's images (``image_3/``) for every frame.
     """
 
@@ -368,14 +400,18 @@ class KittiFolder:
         if not (self.root / left).is_dir():
             raise FileNotFoundError(f"KITTI object folder not found: {self.root} (no {left}/)")
         self.need_right = need_right
+        self.frame_ids, self.report, self.left_out = complete_frames(
+            tracking_streams(self.root, need_right) if is_kitti_tracking(self.root)
+            else self._streams(left, right))
+
+    def _streams(self, left: str, right: str) -> dict[str, set[str]]:
         streams = {left: ".png", "velodyne": ".bin", "calib": ".txt"}
         if kitti_calib_path(self.root, "").name == "calib.txt":  # an odometry sequence
             del streams["calib"]
-        if need_right:
+        if self.need_right:
             streams[right] = ".png"
-        self.frame_ids, self.report, self.left_out = complete_frames(
-            {name: {p.stem for p in data_files(self.root / name, f"*{suffix}")}
-             for name, suffix in streams.items()})
+        return {name: {p.stem for p in data_files(self.root / name, f"*{suffix}")}
+                for name, suffix in streams.items()}
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -388,7 +424,7 @@ class KittiFolder:
     def scan(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``i``'s velodyne scan alone, without reading its images: ``(N, 4)``
         float32 (x, y, z, reflectance) and its ``(N,)`` ring ids (``recover_rings``)."""
-        velodyne = read_velodyne_bin(self.root / "velodyne" / f"{self._frame_id(i)}.bin")
+        velodyne = read_velodyne_bin(_frame_paths(self.root, self._frame_id(i))[3])
         return velodyne, recover_rings(velodyne)
 
     def __getitem__(self, i: int) -> KittiFrame:

@@ -46,7 +46,7 @@ class FrameSource:
     ``report``: lines about frames left out or damaged; ``left_out``: the ids of frames
     the recording has but that miss a file a frame needs (KITTI layouts; a capture's or
     bag's partial first and last rotations are not counted); ``layout``: ``"object"``,
-    ``"raw"``, ``"nuscenes"``, ``"pcd"``, ``"pcap"`` or ``"bag"``.
+    ``"raw"``, ``"tracking"``, ``"nuscenes"``, ``"pcd"``, ``"pcap"`` or ``"bag"``.
     """
 
     def __init__(self, keys: Sequence[str], load: Callable, *, layout: str,
@@ -198,8 +198,11 @@ def _raw_drive_scans(path: Path, return_intensity: bool) -> FrameSource:
 
 def _layout(kitti) -> str:
     from ._kitti import KittiFolder
+    from ._kitti_tracking import is_kitti_tracking
 
-    return "object" if isinstance(kitti, KittiFolder) else "raw"
+    if isinstance(kitti, KittiFolder):
+        return "tracking" if is_kitti_tracking(kitti.root) else "object"
+    return "raw"
 
 
 def _numbered(n: int) -> list[str]:
@@ -227,8 +230,9 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
     ring (N,) int)``, and with ``return_intensity`` a third entry, the ``(N,)`` float32
     intensity (KITTI: reflectance), or None where the recording has none.
 
-    * KITTI object folder or raw drive, or a folder of KITTI ``.bin`` scans alone (as
-      ``velodyne/`` or itself): the velodyne scans, rings from scan order
+    * KITTI object folder, odometry sequence, tracking folder or raw drive, or a folder
+      of KITTI ``.bin`` scans alone (as ``velodyne/`` or itself): the velodyne scans,
+      rings from scan order
       (:func:`~jaxfuse.io.recover_rings`); no image or calibration is read or needed
       (an object folder's frames with an image but no scan are named, ``left_out``).
     * A folder of nuScenes lidar files (``samples/LIDAR_TOP``, ``*.pcd.bin``): their ring
@@ -238,8 +242,8 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
     * Packet capture (:func:`read_capture`): Velodyne rotations, or Ouster frames
       (``metadata``: the sensor's JSON).
     * ROS bag: ``topic=None`` decodes the bag's VelodyneScan packets into full rotations
-      (any Velodyne model); a named topic is read per message (PointCloud2 with ``ring``
-      or ``channel``, else laser ids from elevation; or VelodyneScan).
+      (any Velodyne model); a named topic is read per message (PointCloud2, laser ids
+      as :func:`cloud_laser_ids` finds them; or VelodyneScan).
     """
     path = Path(path)
     if metadata is not None and not is_capture(path):
@@ -253,37 +257,51 @@ def open_scans(path, *, topic: str | None = None, metadata=None,
                            lambda i: _cloud_scan(frames[i], return_intensity),
                            layout="pcap", report=frames.report, serial=True)
     if not is_bag(path):
-        nuscenes = _nuscenes_folder(path)
-        if nuscenes is not None:
-            return FrameSource(nuscenes, lambda i: read_scan(
-                path / f"{nuscenes[i]}.pcd.bin", return_intensity=return_intensity),
-                layout="nuscenes")
-        scans = _velodyne_folder(path)
-        if scans is not None:
-            ids = [p.stem for p in data_files(scans, "*.bin")]
-            others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
-                      for f in data_files(path / sub, f"*{suffix}")}
-            report, missing = (_scans_missing("velodyne", ids, others) if scans != path
-                               else ([], []))
-            return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
-                                                        return_intensity=return_intensity),
-                               layout="object", report=report, left_out=missing)
-        from ._kitti_raw import is_kitti_raw_drive
+        return _folder_scans(path, return_intensity)
+    return _bag_scans(path, topic, return_intensity)
 
-        if is_kitti_raw_drive(path):
-            return _raw_drive_scans(path, return_intensity)
-        pcds = _pcd_folder(path)
-        if pcds is not None:
-            return FrameSource(pcds, lambda i: read_scan(path / f"{pcds[i]}.pcd",
-                                                         return_intensity=return_intensity),
-                               layout="pcd")
-        captures = data_files(path, "*.pcap")
-        if captures:
-            raise ValueError(f"{path}: a folder holding {captures[0].name}"
-                             + (f" and {len(captures) - 1} more" if len(captures) > 1 else "")
-                             + ": give the capture itself as the input")
-        open_kitti(path)  # names what a folder that is no KITTI layout lacks
+
+def _folder_scans(path: Path, return_intensity: bool) -> FrameSource:
+    """:func:`open_scans` of a folder: nuScenes lidar files, KITTI scans (a folder of
+    them, an object folder, a raw drive, a tracking folder) or PCD scans."""
+    nuscenes = _nuscenes_folder(path)
+    if nuscenes is not None:
+        return FrameSource(nuscenes, lambda i: read_scan(
+            path / f"{nuscenes[i]}.pcd.bin", return_intensity=return_intensity),
+            layout="nuscenes")
+    scans = _velodyne_folder(path)
+    if scans is not None:
+        ids = [p.stem for p in data_files(scans, "*.bin")]
+        others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
+                  for f in data_files(path / sub, f"*{suffix}")}
+        report, missing = (_scans_missing("velodyne", ids, others) if scans != path
+                           else ([], []))
+        return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
+                                                    return_intensity=return_intensity),
+                           layout="object", report=report, left_out=missing)
+    from ._kitti_raw import is_kitti_raw_drive
+
+    if is_kitti_raw_drive(path):
+        return _raw_drive_scans(path, return_intensity)
+    pcds = _pcd_folder(path)
+    if pcds is not None:
+        return FrameSource(pcds, lambda i: read_scan(path / f"{pcds[i]}.pcd",
+                                                     return_intensity=return_intensity),
+                           layout="pcd")
+    captures = data_files(path, "*.pcap")
+    if captures:
+        raise ValueError(f"{path}: a folder holding {captures[0].name}"
+                         + (f" and {len(captures) - 1} more" if len(captures) > 1 else "")
+                         + ": give the capture itself as the input")
+    kitti = open_kitti(path)  # names what a folder that is no KITTI layout lacks
+    if _layout(kitti) != "tracking":
         raise ValueError(f"{path}: holds no KITTI scans (velodyne/*.bin)")
+    return FrameSource(kitti.frame_ids, lambda i: _bin_scan(*kitti.scan(i), return_intensity),
+                       layout="tracking", report=kitti.report, left_out=kitti.left_out)
+
+
+def _bag_scans(path: Path, topic: str | None, return_intensity: bool) -> FrameSource:
+    """:func:`open_scans` of a ROS bag: full Velodyne rotations, or a topic's clouds."""
     from ._rosbag import RosbagSource, read_velodyne_bag
 
     if topic is None:
@@ -366,8 +384,8 @@ def read_scan(path, *, metadata=None, return_intensity: bool = False) -> tuple:
 
 
 def lidar_camera_layout(path) -> str:
-    """``"kitti"`` for a KITTI object folder (``calib/`` and ``velodyne/``) or odometry
-    sequence (``calib.txt`` and ``velodyne/``), ``"kitti_raw"``
+    """``"kitti"`` for a KITTI object folder (``calib/`` and ``velodyne/``), odometry
+    sequence (``calib.txt`` and ``velodyne/``) or tracking folder, ``"kitti_raw"``
     for a KITTI raw drive (``image_02/data/`` and ``velodyne_points/data/``, calibration
     beside it or in its date folder), ``"opencalib"`` for an OpenCalib sample folder (a
     ``.pcd`` beside its image and JSON calibration)."""
