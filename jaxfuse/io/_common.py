@@ -40,8 +40,9 @@ def read_key_values(path: Path, *, text_keys=(), bare_keys=()) -> dict[str, np.n
     values, seen = {}, {}
     for lineno, line in enumerate(text.splitlines(), 1):
         key, sep, rest = line.partition(":")
-        if not sep and line.split(maxsplit=1)[:1] and line.split()[0] in bare_keys:
-            key, sep, rest = line.strip().partition(" ")
+        words = line.split(maxsplit=1)
+        if not sep and words and words[0] in bare_keys:  # "KEY v1 v2 ...", no colon
+            key, sep, rest = words[0], " ", words[1] if len(words) > 1 else ""
         key = key.strip()
         if not line.strip() or key in text_keys:
             continue

@@ -306,13 +306,16 @@ def check_image_calib(calib: KittiCalib, left: np.ndarray, image_path) -> None:
     check_principal_point(calib.K, w, h, f"{calib.source} ({key}) for {image_path}", key)
 
 
+def _is_odometry(root: Path) -> bool:
+    """Whether ``root`` is an odometry sequence: one ``calib.txt`` and no ``calib/``."""
+    return not (root / "calib").is_dir() and (root / "calib.txt").is_file()
+
+
 def kitti_calib_path(root, frame_id: str) -> Path:
     """Frame ``frame_id``'s calib file in a KITTI folder: ``calib/ID.txt``, or an
     odometry sequence's one ``calib.txt`` where the folder has no ``calib/``."""
     root = Path(root)
-    if not (root / "calib").is_dir() and (root / "calib.txt").is_file():
-        return root / "calib.txt"
-    return root / "calib" / f"{frame_id}.txt"
+    return root / "calib.txt" if _is_odometry(root) else root / "calib" / f"{frame_id}.txt"
 
 
 def kitti_cameras(root) -> tuple[str, str, int]:
@@ -324,18 +327,19 @@ def kitti_cameras(root) -> tuple[str, str, int]:
     if is_kitti_tracking(root):
         return "image_02", "image_03", 2
     grey = not (root / "image_2").is_dir() and (root / "image_0").is_dir()
-    if grey and kitti_calib_path(root, "").name == "calib.txt":
+    if grey and _is_odometry(root):
         return "image_0", "image_1", 0
     return "image_2", "image_3", 2
 
 
-def _frame_paths(root: Path, fid: str) -> tuple[Path, Path, Path, Path]:
-    """``(calib, left image, right image, scan)`` of frame ``fid`` of a KITTI folder."""
+def _frame_paths(root: Path, fid: str) -> tuple[Path, Path, Path, Path, int]:
+    """``(calib, left image, right image, scan)`` of frame ``fid`` of a KITTI folder, and
+    the left camera's number (:func:`kitti_cameras`)."""
+    left_dir, right_dir, camera = kitti_cameras(root)
     if is_kitti_tracking(root):
-        return tracking_paths(root, fid)
-    left_dir, right_dir, _ = kitti_cameras(root)
+        return (*tracking_paths(root, fid), camera)
     return (kitti_calib_path(root, fid), root / left_dir / f"{fid}.png",
-            root / right_dir / f"{fid}.png", root / "velodyne" / f"{fid}.bin")
+            root / right_dir / f"{fid}.png", root / "velodyne" / f"{fid}.bin", camera)
 
 
 def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
@@ -346,8 +350,7 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
     if not root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {root}")
     fid = f"{int(frame_id):06d}" if str(frame_id).isdigit() else str(frame_id)
-    calib_path, left_path, right_path, scan_path = _frame_paths(root, fid)
-    camera = kitti_cameras(root)[2]
+    calib_path, left_path, right_path, scan_path, camera = _frame_paths(root, fid)
     calib = replace(read_kitti_calib(calib_path), left=camera)
     left = read_image(left_path)
     check_image_calib(calib, left, left_path)
@@ -406,7 +409,7 @@ class KittiFolder:
 
     def _streams(self, left: str, right: str) -> dict[str, set[str]]:
         streams = {left: ".png", "velodyne": ".bin", "calib": ".txt"}
-        if kitti_calib_path(self.root, "").name == "calib.txt":  # an odometry sequence
+        if _is_odometry(self.root):  # one calib.txt for every frame
             del streams["calib"]
         if self.need_right:
             streams[right] = ".png"
