@@ -181,6 +181,14 @@ def _scans_missing(stream: str, ids: list[str], others: set[str]) -> tuple[list,
     return report, missing
 
 
+def _bin_scans(folder: Path, ids: list[str], return_intensity: bool, *, layout: str,
+               report=(), left_out=()) -> FrameSource:
+    """The KITTI ``.bin`` scans ``folder/ID.bin`` as a :class:`FrameSource`."""
+    return FrameSource(ids, lambda i: read_scan(folder / f"{ids[i]}.bin",
+                                                return_intensity=return_intensity),
+                       layout=layout, report=report, left_out=left_out)
+
+
 def _raw_drive_scans(path: Path, return_intensity: bool) -> FrameSource:
     """A raw drive's scans (``velodyne_points/data``) alone: upsampling reads neither the
     images nor the calibration files (a drive's download comes without the latter)."""
@@ -190,10 +198,8 @@ def _raw_drive_scans(path: Path, return_intensity: bool) -> FrameSource:
     if not ids:
         raise ValueError(f"{path}: velodyne_points/data holds no .bin scans")
     report, missing = _scans_missing("velodyne_points", ids, stream_ids(path, "left"))
-    scans = path / "velodyne_points" / "data"
-    return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
-                                                return_intensity=return_intensity),
-                       layout="raw", report=report, left_out=missing)
+    return _bin_scans(path / "velodyne_points" / "data", ids, return_intensity, layout="raw",
+                      report=report, left_out=missing)
 
 
 def _layout(kitti) -> str:
@@ -276,9 +282,8 @@ def _folder_scans(path: Path, return_intensity: bool) -> FrameSource:
                   for f in data_files(path / sub, f"*{suffix}")}
         report, missing = (_scans_missing("velodyne", ids, others) if scans != path
                            else ([], []))
-        return FrameSource(ids, lambda i: read_scan(scans / f"{ids[i]}.bin",
-                                                    return_intensity=return_intensity),
-                           layout="object", report=report, left_out=missing)
+        return _bin_scans(scans, ids, return_intensity, layout="object", report=report,
+                          left_out=missing)
     from ._kitti_raw import is_kitti_raw_drive
 
     if is_kitti_raw_drive(path):
