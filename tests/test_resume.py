@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -455,3 +456,36 @@ def test_npz_output_holds_what_numpy_savez_writes(tmp_path):
     with pytest.raises(ValueError, match="object arrays"):
         NpzOutput().write(tmp_path / "bad.npz", {"x": np.array([None, 1])})
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_lazy_results_go_to_the_writers_before_the_batch_ends(tmp_path):
+    from jaxfuse.batch import run_sequence
+
+    written = {key: threading.Event() for key in "abcd"}
+
+    def store(result):
+        written[result["key"]].set()
+        return {"x": np.zeros(1)}
+
+    def consume(frames):  # frame i is computed only once frame i - 1 was handed over
+        for i, key in enumerate(frames):
+            assert i == 0 or written[frames[i - 1]].wait(timeout=10), "the batch was held"
+            yield {"key": key}
+
+    run = RunFolder(tmp_path, config={})
+    assert run_sequence(run, list("abcd"), produce=lambda k: k, consume=consume,
+                        finish=store, batch_size=4) == 4
+    assert run.pending(list("abcd")) == []
+
+
+@pytest.mark.parametrize("count, said", [(1, "returned 1 results for 2"),
+                                         (3, "returned more than 2 results for 2")])
+def test_a_lazy_consume_with_the_wrong_number_of_results(tmp_path, count, said):
+    from jaxfuse.batch import run_sequence
+
+    def consume(frames):
+        yield from ({"x": np.zeros(1)} for _ in range(count))
+
+    with pytest.raises(ValueError, match=said):
+        run_sequence(RunFolder(tmp_path, config={}), ["a", "b"], produce=lambda k: k,
+                     consume=consume, batch_size=2)

@@ -20,7 +20,7 @@ import re
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Hashable, Iterable, Sequence
+from typing import Callable, Hashable, Iterable, Iterator, Sequence
 
 from .. import _atomic
 from ._output import NpzOutput
@@ -31,6 +31,7 @@ __all__ = ["FrameWriter", "RunFolder", "run_sequence"]
 MANIFEST = "manifest.json"
 _TEMPORARY = re.compile(r"\.(?P<target>.+)\.[a-z0-9_]{8}(?P<suffix>\.[A-Za-z0-9]+)")
 _VERSION = 1
+_END = object()  # a consume that returned fewer results than frames
 
 
 def _normalise(config: dict) -> dict:
@@ -308,7 +309,9 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
     and returns one result per frame; ``finish(result)`` (default: the result itself)
     makes the ``{name: array}`` to store, in one of ``writers`` writer threads
     (:class:`FrameWriter`), which write while the next batch is computed. At most
-    ``2 * writers`` frames wait for them. Ctrl-C (or any error) loses only the batch
+    ``2 * writers`` frames wait for them. ``consume`` may return its results lazily (a
+    generator): each is then handed to the writers as soon as it is computed, so a
+    batch's outputs need not all be held at once. Ctrl-C (or any error) loses only the batch
     being computed: the frames handed to the writers are written and listed before it
     propagates (a new run stopped before it holds any frame leaves no manifest behind:
     :meth:`RunFolder.discard_if_unused`). A kill (SIGKILL) loses also the frames being
@@ -345,23 +348,21 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
         start = time.perf_counter()
         good = [(k, frame) for k, frame, why in batch if why is None]
         failed = {k: why for k, _, why in batch if why is not None}
-        results = consume([frame for _, frame in good]) if good else []
-        if len(results) != len(good):
-            raise ValueError(f"consume returned {len(results)} results for {len(good)} frames")
+        results = iter(consume([frame for _, frame in good]) if good else ())
         spent["jax stage"] += time.perf_counter() - start
-        if good and "first batch" not in spent:  # compiles the JAX stage
-            spent["first batch"] = time.perf_counter() - started
-            spent["first batch frames"] = len(good)
-        return list(zip((k for k, _ in good), results)), failed
+        return [k for k, _ in good], results, failed
 
     writer = FrameWriter(run, threads=writers, finish=finish)
     try:
-        for stored, failed in pipeline(produce_keyed, consume_keyed, todo,
-                                       batch_size=batch_size, workers=workers):
-            for key, result in stored:
+        for good, results, failed in pipeline(produce_keyed, consume_keyed, todo,
+                                              batch_size=batch_size, workers=workers):
+            for key, result in _computed(good, results, spent):
                 writer.submit(key, result)
+            if good and "first batch" not in spent:  # compiles the JAX stage
+                spent["first batch"] = time.perf_counter() - started
+                spent["first batch frames"] = len(good)
             run.record_failed(failed)
-            done += len(stored)
+            done += len(good)
             for key, why in failed.items():
                 if on_failure is not None:
                     on_failure(key, why)
@@ -379,3 +380,17 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
     if timings is not None:
         timings.update(spent)
     return writer.written
+
+
+def _computed(keys: list, results: Iterator, spent: dict) -> Iterator:
+    """``(key, result)`` for each of ``keys`` as ``results`` computes it, the time taken
+    added to ``spent["jax stage"]``; refuses a count of results other than of keys."""
+    for i, key in enumerate(keys + [None]):
+        start = time.perf_counter()
+        result = next(results, _END)
+        spent["jax stage"] += time.perf_counter() - start
+        if (result is _END) != (key is None):
+            got = i if result is _END else f"more than {len(keys)}"
+            raise ValueError(f"consume returned {got} results for {len(keys)} frames")
+        if key is not None:
+            yield key, result

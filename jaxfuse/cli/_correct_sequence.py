@@ -117,7 +117,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
                 in zip(outputs, sizes, notes, scan.dropped)]
 
     def consume(frames):
-        results = _sequence.by_shape(frames, compute)
+        results = list(_sequence.by_shape(frames, compute))
         beyond.extend(int(r["beyond_range"]) for r in results)
         statuses.extend(int(r["status"]) for r in results)
         return results

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Callable, Hashable, Sequence
+from typing import Callable, Hashable, Iterator, Sequence
 
 from ._progress import Progress
 
@@ -132,16 +132,20 @@ def add_compress_argument(parser) -> None:
                              "the write time")
 
 
-def by_shape(frames, compute) -> list:
+def by_shape(frames, compute) -> Iterator:
     """Each frame's result, in order, for a batch whose frames need not share one compiled
     shape: ``frames`` is ``[(shape, frame), ...]`` and ``compute(shape, [frame, ...])``
-    returns the results of that shape's frames (one call per shape in the batch)."""
-    results = [None] * len(frames)
+    returns (or yields) the results of that shape's frames (one call per shape in the
+    batch). A result is yielded as soon as it and those of the frames before it are
+    computed: a batch of one shape streams through, frame by frame."""
+    waiting, next_index = {}, 0
     for shape in dict.fromkeys(shape for shape, _ in frames):
         index = [i for i, (s, _) in enumerate(frames) if s == shape]
         for i, result in zip(index, compute(shape, [frames[i][1] for i in index])):
-            results[i] = result
-    return results
+            waiting[i] = result
+            while next_index in waiting:
+                yield waiting.pop(next_index)
+                next_index += 1
 
 
 def _check_batch_flags(args) -> None:

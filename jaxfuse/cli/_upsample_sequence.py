@@ -102,7 +102,9 @@ class _Steps:
 
     def __call__(self, frames):
         """``[((rows, with_intensity), (points, row[, intensity])), ...]`` -> each frame's
-        kernel outputs, in order."""
+        kernel outputs, in order, yielded as each step ends: a frame goes to the writers
+        without waiting for the rest of its batch (over a 500-frame drive, 50-100 MiB
+        less peak memory than handing the batch over whole; ``benchmarks/range_speed.md``)."""
         from ..batch import choose_capacity, pad_points
 
         largest = max(len(parts[0]) for _, parts in frames)
@@ -115,8 +117,8 @@ class _Steps:
             padded = [pad_points(part, capacity=self.capacity) for part in zip(*group)]
             arrays = [padded[0].values, padded[1].values, padded[0].mask,
                       *(p.values for p in padded[2:])]
-            return [tuple(a[t] for a in step) for step in self._runs[shape].steps(*arrays)
-                    for t in range(len(step[0]))]
+            for step in self._runs[shape].steps(*arrays):
+                yield from (tuple(a[t] for a in step) for t in range(len(step[0])))
 
         return _sequence.by_shape(frames, compute)
 
