@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxfuse.io import PointCloud, read_pcd, write_pcd, write_ply
+from jaxfuse.io import PointCloud, read_pcd, read_ply, write_pcd, write_ply
 
 pypcd4 = pytest.importorskip("pypcd4")
 
@@ -238,3 +238,31 @@ def test_missing_lzf_is_a_one_line_install_hint(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "lzf", None)
     with pytest.raises(ImportError, match=r'c\.pcd: .*pip install "jaxfuse\[io\]"'):
         read_pcd(path)
+
+
+def test_read_ply_gives_back_what_write_ply_wrote(tmp_path):
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(50, 3)).astype(np.float32)
+    colors = rng.integers(0, 256, size=(50, 3)).astype(np.uint8)
+    inten = rng.random(50).astype(np.float32)
+    write_ply(tmp_path / "c.ply", xyz, colors, intensity=inten)
+    v = read_ply(tmp_path / "c.ply")
+    assert list(v) == ["x", "y", "z", "red", "green", "blue", "intensity"]
+    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], axis=1), xyz)
+    np.testing.assert_array_equal(np.stack([v["red"], v["green"], v["blue"]], axis=1), colors)
+    np.testing.assert_array_equal(v["intensity"], inten)
+
+
+@pytest.mark.parametrize("text, said", [
+    (b"not a ply", "not a PLY file"),
+    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1.0\n",
+     "only binary little-endian"),
+    (b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\n"
+     b"end_header\n\0\0\0\0", "4 bytes of vertices, expected 2 x 4"),
+    (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\n"
+     b"element face 0\nproperty list uchar int vertex_indices\nend_header\n\0\0\0\0",
+     "expected one 'element vertex'")])
+def test_read_ply_refuses_what_it_cannot_read_in_one_line(tmp_path, text, said):
+    (tmp_path / "bad.ply").write_bytes(text)
+    with pytest.raises(ValueError, match=said):
+        read_ply(tmp_path / "bad.ply")

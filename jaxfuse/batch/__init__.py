@@ -1,6 +1,6 @@
 """Whole sequences: padding ragged frames, chunked vmap, device sharding, pipelining,
-and resumable output folders written by a pool of writer threads (``.npz``, PCD or a
-KITTI velodyne ``.bin``).
+and resumable output folders written by a pool of writer threads (``.npz``, PCD, PLY or
+a KITTI velodyne ``.bin``).
 
 Kernels in jaxfuse take one frame; this module runs them over many::
 
@@ -25,6 +25,7 @@ from ._pipeline import prefetch as prefetch
 from ._output import BinOutput as BinOutput
 from ._output import NpzOutput as NpzOutput
 from ._output import PcdOutput as PcdOutput
+from ._output import PlyOutput as PlyOutput
 from ._output import output_format as output_format
 from ._resume import FrameWriter as FrameWriter
 from ._resume import RunFolder as RunFolder

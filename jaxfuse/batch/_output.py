@@ -1,6 +1,6 @@
 """File formats of a run folder's per-frame results: ``.npz`` (any arrays), binary PCD
-(a point cloud: ``points`` plus per-point fields) or a KITTI velodyne ``.bin`` (points and
-intensity)."""
+(a point cloud: ``points`` plus per-point fields), binary PLY (points, colours and
+intensity) or a KITTI velodyne ``.bin`` (points and intensity)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BinOutput", "NpzOutput", "PcdOutput", "output_format"]
+__all__ = ["BinOutput", "NpzOutput", "PcdOutput", "PlyOutput", "output_format"]
 
 
 @dataclass(frozen=True)
@@ -98,11 +98,45 @@ class BinOutput:
         return {"points": scan[:, :3], "intensity": scan[:, 3]}
 
 
-_FORMATS = {"npz": NpzOutput, "pcd": PcdOutput, "bin": BinOutput}
+@dataclass(frozen=True)
+class PlyOutput:
+    """One binary PLY per frame (Open3D, CloudCompare, MeshLab): the result's ``points``
+    ``(N, 3)``, its colours ``r``, ``g``, ``b`` ``(N,)`` uint8 and, where it has one, its
+    ``intensity`` ``(N,)``; other arrays have no place in it. Not compressed."""
+
+    compress: bool = False
+    suffix = ".ply"
+
+    def __post_init__(self):
+        if self.compress:
+            raise ValueError("a PLY cannot be compressed; drop --compress or choose pcd")
+
+    def describe(self) -> dict:
+        return {"format": "ply"}
+
+    def write(self, path, arrays: dict) -> None:
+        from ..io import write_ply
+
+        missing = [n for n in ("points", "r", "g", "b") if n not in arrays]
+        if missing:
+            raise ValueError(f"a PLY output needs {', '.join(missing)}; got {', '.join(arrays)}")
+        colors = np.stack([arrays[c] for c in "rgb"], axis=1)
+        write_ply(path, arrays["points"], colors, intensity=arrays.get("intensity"))
+
+    def read(self, path) -> dict:
+        from ..io import read_ply
+
+        v = read_ply(path)
+        return {"points": np.stack([v["x"], v["y"], v["z"]], axis=1), "r": v["red"],
+                "g": v["green"], "b": v["blue"],
+                **({"intensity": v["intensity"]} if "intensity" in v else {})}
+
+
+_FORMATS = {"npz": NpzOutput, "pcd": PcdOutput, "ply": PlyOutput, "bin": BinOutput}
 
 
 def output_format(name: str = "npz", *, compress: bool = False):
-    """The output format called ``name`` (``"npz"``, ``"pcd"`` or ``"bin"``)."""
+    """The output format called ``name`` (``"npz"``, ``"pcd"``, ``"ply"`` or ``"bin"``)."""
     if name not in _FORMATS:
         raise ValueError(f"unknown output format {name!r}; choose one of {', '.join(_FORMATS)}")
     return _FORMATS[name](compress=compress)

@@ -6,9 +6,11 @@
   planar-correction input, stereo depth + one ring (:func:`kitti_planar_inputs`,
   :func:`ring_scan`).
 * Any recording as a source of frames (``len()``, ``[i]``, ``keys``): scans
-  (:func:`open_scans`), stereo pairs with a planar scan (:func:`open_stereo`), KITTI
-  frames (:func:`open_kitti`); one scan from a file (:func:`read_scan`).
-* PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`),
+  (:func:`open_scans`), stereo pairs with a planar scan (:func:`open_stereo`), scans
+  with their camera image (:func:`open_lidar_camera`), KITTI frames
+  (:func:`open_kitti`); one scan from a file (:func:`read_scan`).
+* PCD in all encodings (:func:`read_pcd`, :func:`write_pcd`), binary PLY (:func:`write_ply`,
+  :func:`read_ply`),
   nuScenes lidar files (:func:`read_nuscenes_bin`).
 * OpenCalib calibration JSON and sample folders (:func:`load_opencalib`).
 * Planar scans from text/npz files (:func:`read_planar_scan`), lidar-to-camera
@@ -60,6 +62,7 @@ from ._ouster import read_ouster_pcap as read_ouster_pcap
 from ._pcd import PointCloud as PointCloud
 from ._pcd import read_pcd as read_pcd
 from ._pcd import write_pcd as write_pcd
+from ._pcd import read_ply as read_ply
 from ._pcd import write_ply as write_ply
 from ._planar_scan import read_planar_scan as read_planar_scan
 from ._rosbag import BagFrame as BagFrame
@@ -86,6 +89,7 @@ from ._sources import kitti_frame as kitti_frame
 from ._sources import lidar_camera_layout as lidar_camera_layout
 from ._sources import load_lidar_camera as load_lidar_camera
 from ._sources import open_kitti as open_kitti
+from ._sources import open_lidar_camera as open_lidar_camera
 from ._sources import open_scans as open_scans
 from ._sources import open_stereo as open_stereo
 from ._sources import read_capture as read_capture

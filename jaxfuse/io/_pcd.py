@@ -19,7 +19,7 @@ from .._checks import check_shape
 from .._atomic import atomic_path
 from ._common import require_file
 
-__all__ = ["PointCloud", "read_pcd", "write_pcd", "write_ply"]
+__all__ = ["PointCloud", "read_pcd", "read_ply", "write_pcd", "write_ply"]
 
 _HEADER_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT",
                 "VIEWPOINT", "POINTS", "DATA")
@@ -350,3 +350,38 @@ def write_ply(path, points, colors=None, *, intensity=None) -> None:
               f"{props}end_header\n")
     with atomic_path(path) as tmp:
         tmp.write_bytes(header.encode("ascii") + records.tobytes())
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2",
+              "int16": "<i2", "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4",
+              "uint": "<u4", "uint32": "<u4", "float": "<f4", "float32": "<f4",
+              "double": "<f8", "float64": "<f8"}
+
+
+def read_ply(path) -> dict:
+    """The vertices of a binary little-endian PLY (as :func:`write_ply` writes, and Open3D
+    and CloudCompare): ``{property: (N,) array}``, such as ``x``, ``y``, ``z``, ``red``.
+    Refuses ASCII or big-endian files and files with other elements (faces) in one line."""
+    path = Path(path)
+    data = path.read_bytes()
+    end = data.find(b"end_header\n")
+    lines = data[:max(end, 0)].decode("ascii", "replace").splitlines()
+    if end < 0 or not lines or lines[0] != "ply":
+        raise ValueError(f"{path}: not a PLY file (no 'ply' ... 'end_header' header)")
+    if "format binary_little_endian 1.0" not in lines:
+        raise ValueError(f"{path}: only binary little-endian PLY is read; convert it (e.g. "
+                         "Open3D's write_point_cloud)")
+    elements = [line.split() for line in lines if line.startswith("element ")]
+    if len(elements) != 1 or elements[0][1] != "vertex":
+        raise ValueError(f"{path}: expected one 'element vertex', got "
+                         f"{[e[1] for e in elements]}")
+    props = [line.split() for line in lines if line.startswith("property ")]
+    if not props or any(len(p) != 3 or p[1] not in _PLY_TYPES for p in props):
+        raise ValueError(f"{path}: vertex properties must be scalars of PLY's types")
+    dtype = np.dtype([(p[2], _PLY_TYPES[p[1]]) for p in props])
+    count, body = int(elements[0][2]), data[end + len(b"end_header\n"):]
+    if len(body) != count * dtype.itemsize:
+        raise ValueError(f"{path}: {len(body)} bytes of vertices, expected {count} x "
+                         f"{dtype.itemsize} (truncated?)")
+    records = np.frombuffer(body, dtype=dtype)
+    return {name: records[name].copy() for name in dtype.names}

@@ -30,8 +30,8 @@ from ._common import data_files
 
 __all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame",
            "cloud_laser_ids", "is_bag", "is_capture", "is_sequence", "kitti_frame",
-           "lidar_camera_layout", "load_lidar_camera", "open_kitti", "open_scans",
-           "open_stereo", "read_capture", "read_scan"]
+           "lidar_camera_layout", "load_lidar_camera", "open_kitti", "open_lidar_camera",
+           "open_scans", "open_stereo", "read_capture", "read_scan"]
 
 STEREO_TOPICS = ("left", "right", "left_info", "right_info", "scan")
 
@@ -456,25 +456,43 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
     """The scan, image and calibration of a KITTI object folder's or raw drive's frame
     ``frame_id`` (the left colour camera) or of an OpenCalib sample folder (``frame_id``
     None)."""
-    from ._kitti import sweep_time
     from ._opencalib import load_opencalib
 
     layout = lidar_camera_layout(path)
     if layout in ("kitti", "kitti_raw"):
         if frame_id is None:
             raise ValueError(f"{path}: a KITTI folder needs a frame id")
-        frame = kitti_frame(path, frame_id)
-        points = np.ascontiguousarray(frame.velodyne[:, :3])
-        return LidarCameraFrame(points, frame.rings, frame.velodyne[:, 3], frame.left,
-                                frame.calib.K, None, frame.calib.T_cam_velo(),
-                                f"{path} frame {frame.frame_id}",
-                                time=sweep_time(points, rings=frame.rings))
+        return _kitti_lidar_camera(kitti_frame(path, frame_id), path)
     if frame_id is not None:
         raise ValueError(f"{path}: an OpenCalib folder holds one frame; give no frame id")
     f = load_opencalib(path)
     rings = cloud_laser_ids(f.points, f.ring, source=str(f.pcd_path))
     return LidarCameraFrame(f.points, rings, f.intensity, f.image, f.K, f.dist, f.T_cam_lidar,
                             str(f.pcd_path), time=f.time)
+
+
+def _kitti_lidar_camera(frame, path) -> LidarCameraFrame:
+    """A KITTI frame's scan, left image and calibration as a :class:`LidarCameraFrame`."""
+    from ._kitti import sweep_time
+
+    points = np.ascontiguousarray(frame.velodyne[:, :3])
+    return LidarCameraFrame(points, frame.rings, frame.velodyne[:, 3], frame.left,
+                            frame.calib.K, None, frame.calib.T_cam_velo(),
+                            f"{path} frame {frame.frame_id}",
+                            time=sweep_time(points, rings=frame.rings))
+
+
+def open_lidar_camera(path) -> FrameSource:
+    """Every frame of a KITTI folder (object, odometry or tracking layout) or raw drive
+    that has a scan, a left image and calibration; ``source[i] ->``
+    :class:`LidarCameraFrame`. An OpenCalib folder holds one frame: use
+    :func:`load_lidar_camera`."""
+    if lidar_camera_layout(path) == "opencalib":
+        raise ValueError(f"{path} is an OpenCalib folder, which holds one frame; give --out "
+                         "a .ply or .pcd file")
+    kitti = open_kitti(path)
+    return FrameSource(kitti.frame_ids, lambda i: _kitti_lidar_camera(kitti[i], path),
+                       layout=_layout(kitti), report=kitti.report, left_out=kitti.left_out)
 
 
 @dataclass(frozen=True)
