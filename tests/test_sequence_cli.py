@@ -600,3 +600,69 @@ def test_cli_upsample_sequence_formats_and_compression(capfd, kitti_root, data_r
     code, err = run_cli(capfd, "upsample", drive, "--out", tmp_path / "npz", *UPSAMPLE,
                         "--resume")
     assert code == 2 and "differs in: arrays" in err, err[-2000:]
+
+
+def test_cli_colorize_sequence_matches_the_one_frame_command(capfd, data_root, tmp_path):
+    """`jaxfuse colorize DRIVE --out DIR`: one coloured cloud per frame, byte for byte the
+    one-frame command's (upsampled first here); a damaged frame is named and skipped, the
+    run exits 1, and --resume retries only it. The command took one frame only."""
+    from jaxfuse.io import read_pcd, read_ply
+
+    drive = raw_drive(data_root, tmp_path / "raw", 3)
+    scan = drive / "velodyne_points" / "data" / "0000000001.bin"
+    scan.unlink()
+    scan.write_bytes(b"")
+    args = ["--factor", "2", "--cols", "1024"]
+    code, err = run_cli(capfd, "colorize", drive, "--out", tmp_path / "out", *args)
+    assert code == 1 and "frame 0000000001 skipped" in err, err[-2000:]
+    assert sorted(p.name for p in (tmp_path / "out").glob("*.ply")) == ["0000000000.ply",
+                                                                        "0000000002.ply"]
+    code, err = run_cli(capfd, "colorize", drive, "--frame", "0000000002", "--out",
+                        tmp_path / "one.ply", *args)
+    assert code == 0, err[-2000:]
+    one = (tmp_path / "one.ply").read_bytes()
+    assert (tmp_path / "out" / "0000000002.ply").read_bytes() == one
+    assert (tmp_path / "out" / "0000000000.ply").read_bytes() == one  # (the same frame)
+    code, err = run_cli(capfd, "colorize", drive, "--out", tmp_path / "out", "--resume", *args)
+    assert code == 1 and "(0 computed now)" in err, err[-2000:]  # the damaged one again
+    code, err = run_cli(capfd, "colorize", drive, "--out", tmp_path / "pcd", "--format", "pcd",
+                        *args)
+    assert code == 1, err[-2000:]
+    ply, pcd = read_ply(tmp_path / "one.ply"), read_pcd(tmp_path / "pcd" / "0000000002.pcd")
+    for a, b in (("x", "x"), ("red", "r"), ("blue", "b"), ("intensity", "intensity")):
+        np.testing.assert_array_equal(ply[a], pcd.fields[b])
+    assert len(ply["x"]) > 10_000
+
+
+@pytest.mark.parametrize("extra, said", [
+    (["--overlay", "o.png"], "--overlay is for one frame"),
+    (["--frame", "000000"], "--frame is for one frame")])
+def test_cli_colorize_sequence_refuses_one_frame_options(capfd, kitti_root, tmp_path, extra,
+                                                         said):
+    code, err = run_cli(capfd, "colorize", kitti_root, "--out", tmp_path / "out", *extra)
+    assert code == 2 and said in err and not (tmp_path / "out").exists(), err
+
+
+def test_cli_colorize_of_an_opencalib_folder_into_a_folder(capfd, data_root, tmp_path):
+    code, err = run_cli(capfd, "colorize", data_root / "opencalib" / "auto_calib", "--out",
+                        tmp_path / "out")
+    assert code == 2 and "holds one frame; give --out a .ply or .pcd" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_colorize_sequence_says_when_the_camera_sees_no_point(capfd, kitti_root,
+                                                                  tmp_path):
+    """A calibration that puts the camera 500 m ahead of the lidar (every point behind
+    it): every cloud is empty, and the run says so and exits 1 instead of 0."""
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 2)
+    lines = (kitti_root / "calib" / "000000.txt").read_text().splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith("Tr_velo_to_cam:"):
+            T = np.array(line.split()[1:], float).reshape(3, 4)
+            T[2, 3] -= 500.0
+            lines[i] = "Tr_velo_to_cam: " + " ".join(f"{v:.12e}" for v in T.ravel())
+    for i in range(2):
+        (seq / "calib" / f"{i:06d}.txt").unlink()
+        (seq / "calib" / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
+    code, err = run_cli(capfd, "colorize", seq, "--out", tmp_path / "out")
+    assert code == 1 and "in 2 frames the camera sees none of the points" in err, err[-2000:]

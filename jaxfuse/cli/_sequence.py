@@ -18,10 +18,11 @@ _FORCE_CPU = "--xla_force_host_platform_device_count"
 
 
 def add_sequence_arguments(parser, *, bags: str | None = None,
-                           formats: Sequence[str] = ("npz",)) -> None:
+                           formats: Sequence[str] = ("npz",), devices: bool = True) -> None:
     """The batch and output flags, plus the bag-input flags for ``bags="scan"``
     (``--topic``, a multi-beam cloud) or ``bags="stereo"`` (``--topics``,
-    ``--lidar-to-camera``); ``--format`` where ``formats`` offers more than npz."""
+    ``--lidar-to-camera``); ``--format`` where ``formats`` offers more than one;
+    ``--chunk-size`` and ``--devices`` where ``devices``."""
     group = parser.add_argument_group("sequences")
     if bags == "scan":
         group.add_argument("--topic", default=None,
@@ -40,13 +41,14 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
                                 "camera (rectified for bag input, raw with --stereo-calib)")
     group.add_argument("--batch-size", type=int, default=8, metavar="N",
                        help="frames per batched JAX call (default 8)")
-    group.add_argument("--chunk-size", type=int, default=None, metavar="N",
-                       help="frames per device in one compiled step (default on a CPU: "
-                            "the fastest measured, 4 for correct and 1 for upsample; "
-                            "elsewhere a batch's share of each device)")
-    group.add_argument("--devices", type=int, default=None, metavar="N",
-                       help="split batches over N devices (default: all); on a CPU-only "
-                            "machine the host is split into N XLA devices")
+    if devices:
+        group.add_argument("--chunk-size", type=int, default=None, metavar="N",
+                           help="frames per device in one compiled step (default on a CPU: "
+                                "the fastest measured, 4 for correct and 1 for upsample; "
+                                "elsewhere a batch's share of each device)")
+        group.add_argument("--devices", type=int, default=None, metavar="N",
+                           help="split batches over N devices (default: all); on a "
+                                "CPU-only machine the host is split into N XLA devices")
     group.add_argument("--workers", type=int, default=2, metavar="N",
                        help="threads loading frames and running stereo ahead of the JAX "
                             "stage (default 2)")
@@ -58,8 +60,10 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
                             "skipping finished frames")
     if len(formats) > 1:
         kinds = {"npz": "npz (every array)", "pcd": "pcd (binary PCD: x y z and the other "
-                 "arrays as fields, for PCL, Open3D and ROS tools)", "bin": "bin (KITTI "
-                 "velodyne: float32 x y z intensity, for KITTI's 3D-detection toolchains)"}
+                 "arrays as fields, for PCL, Open3D and ROS tools)", "ply": "ply (binary PLY: "
+                 "x y z red green blue intensity, for Open3D, CloudCompare and MeshLab)",
+                 "bin": "bin (KITTI velodyne: float32 x y z intensity, for KITTI's "
+                 "3D-detection toolchains)"}
         group.add_argument("--format", choices=tuple(formats), default=formats[0],
                            help=f"one file per frame: {', '.join(kinds[f] for f in formats)}; "
                                 f"default {formats[0]}")

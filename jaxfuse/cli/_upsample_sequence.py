@@ -21,7 +21,7 @@ import numpy as np
 
 from . import _sequence
 
-__all__ = ["check_intensity", "densify_scan", "finish_frame", "rows_where",
+__all__ = ["PaddedSteps", "check_intensity", "densify_scan", "finish_frame", "rows_where",
            "run_upsample_sequence", "upsample_kernel"]
 
 
@@ -89,34 +89,37 @@ def rows_where(values, mask):
     return rows[:, 0][mask].view(values.dtype).reshape(-1, values.shape[1])
 
 
-class _Steps:
+class PaddedSteps:
     """The JAX stage of a run whose frames may differ in ring count, size and whether
-    they carry an intensity: one compiled step per ring count (a laser that sees nothing
-    in a frame, such as a VLP-16's top laser under open sky, leaves one row fewer) and
-    intensity, all padded to one point capacity that grows, in steps of 4096, when a
-    larger frame comes (a recompilation; it never shrinks, so a run compiles a few
-    shapes at most)."""
+    they carry an intensity: one compiled step per frame shape (``make_run(shape)``;
+    for upsampling the ring count, as a laser that sees nothing in a frame, such as a
+    VLP-16's top laser under open sky, leaves one row fewer, and the intensity), all
+    padded to one point capacity that grows, in steps of 4096, when a larger frame comes
+    (a recompilation; it never shrinks, so a run compiles a few shapes at most)."""
 
     def __init__(self, make_run):
         self._make_run, self._runs, self.capacity = make_run, {}, 0
 
     def __call__(self, frames):
-        """``[((rows, with_intensity), (points, row[, intensity])), ...]`` -> each frame's
-        kernel outputs, in order, yielded as each step ends: a frame goes to the writers
-        without waiting for the rest of its batch (over a 500-frame drive, 50-100 MiB
-        less peak memory than handing the batch over whole; ``benchmarks/range_speed.md``)."""
+        """``[(shape, ((points, row[, intensity]), extra)), ...]`` -> each frame's kernel
+        outputs, in order; ``extra`` holds arrays of one shape in every frame of that
+        ``shape`` (stacked, passed after the padded ones). Yielded as each step ends: a
+        frame goes to the writers without waiting for the rest of its batch (over a
+        500-frame drive, 50-100 MiB less peak memory than handing the batch over whole;
+        ``benchmarks/range_speed.md``)."""
         from ..batch import choose_capacity, pad_points
 
-        largest = max(len(parts[0]) for _, parts in frames)
+        largest = max(len(parts[0]) for _, (parts, _) in frames)
         if largest > self.capacity:  # 25 % headroom, so that frames near it share it
             self.capacity = choose_capacity([int(largest * 1.25)], multiple=4096)
 
         def compute(shape, group):
             if shape not in self._runs:
-                self._runs[shape] = self._make_run(shape[0])
-            padded = [pad_points(part, capacity=self.capacity) for part in zip(*group)]
+                self._runs[shape] = self._make_run(shape)
+            parts, extra = zip(*group)
+            padded = [pad_points(part, capacity=self.capacity) for part in zip(*parts)]
             arrays = [padded[0].values, padded[1].values, padded[0].mask,
-                      *(p.values for p in padded[2:])]
+                      *(p.values for p in padded[2:]), *(np.stack(e) for e in zip(*extra))]
             for step in self._runs[shape].steps(*arrays):
                 yield from (tuple(a[t] for a in step) for t in range(len(step[0])))
 
@@ -159,8 +162,8 @@ def run_upsample_sequence(args) -> int:
     output = _sequence.output_for(args)
     mesh = _sequence.frame_mesh_for(args.devices)
     chunk_size = _sequence.chunk_size_for(args, mesh, cpu=1)
-    consume = _Steps(lambda rows: sharded_map(
-        upsample_kernel(rows=rows, cols=args.cols, factor=args.factor, max_std=args.max_std,
+    consume = PaddedSteps(lambda shape: sharded_map(
+        upsample_kernel(rows=shape[0], cols=args.cols, factor=args.factor, max_std=args.max_std,
                         method=args.method), chunk_size=chunk_size, mesh=mesh))
 
     def produce(key):  # each frame keeps its intensity where it has one
@@ -169,7 +172,7 @@ def run_upsample_sequence(args) -> int:
         row, rows = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
         parts = (points, row) if intensity is None else (points, row, intensity)
-        return (rows, intensity is not None), parts
+        return (rows, intensity is not None), (parts, ())
 
     config = {"command": "upsample", "input": str(Path(args.input).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,

@@ -1,4 +1,5 @@
-"""``jaxfuse colorize SOURCE --out CLOUD.ply|.pcd [--overlay OVERLAY.png]``: colour a scan."""
+"""``jaxfuse colorize SOURCE --out CLOUD.ply|.pcd [--overlay OVERLAY.png]``: colour a scan
+(a folder ``--out`` for every frame of a KITTI folder or drive)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import CLIError
+from ._sequence import add_sequence_arguments
 
 
 def add_arguments(parser) -> None:
@@ -21,7 +23,8 @@ def add_arguments(parser) -> None:
                         help="KITTI frame id (default: the folder's first complete frame)")
     parser.add_argument("--out", type=Path, required=True,
                         help="coloured cloud: .ply (binary, RGB) or .pcd (x y z r g b), with "
-                             "the scan's intensity where it has one")
+                             "the scan's intensity where it has one; a folder (no suffix) "
+                             "for every frame of a KITTI folder or drive, FRAME.ply each")
     parser.add_argument("--overlay", type=Path, default=None,
                         help="PNG of the coloured points on the image, coloured by depth")
     parser.add_argument("--factor", type=int, default=1,
@@ -35,11 +38,24 @@ def add_arguments(parser) -> None:
     parser.add_argument("--cols", type=int, default=2048, help="range-image columns")
     parser.add_argument("--radius", type=int, default=1,
                         help="z-buffer neighbourhood in pixels (default 1: 3x3)")
+    add_sequence_arguments(parser, formats=("ply", "pcd"), devices=False)  # --resume, ...
+
+
+def _is_sequence(args) -> bool:
+    """A folder ``--out`` (no suffix, or an existing folder): every frame of the source;
+    ``--frame`` and ``--overlay`` are for one frame."""
+    if args.out.suffix and not args.out.is_dir():
+        return False
+    for flag in ("frame", "overlay"):
+        if getattr(args, flag) is not None:
+            raise CLIError(f"--{flag} is for one frame; give --out a .ply or .pcd file, or "
+                           f"leave --{flag} out to colour every frame into {args.out}/")
+    return True
 
 
 def _check_options(args) -> None:
     """The outputs' formats and the numeric options, before anything is read."""
-    if args.out.suffix.lower() not in (".ply", ".pcd"):
+    if args.out.suffix.lower() not in (".ply", ".pcd") and not _is_sequence(args):
         raise CLIError(f"--out must end in .ply or .pcd, got {args.out.name!r}")
     if args.overlay is not None and args.overlay.suffix.lower() != ".png":
         raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
@@ -60,6 +76,10 @@ def run(args) -> int:
                             open_kitti, seam_gap)
 
     _check_options(args)
+    if _is_sequence(args):
+        from ._colorize_sequence import run_colorize_sequence
+
+        return run_colorize_sequence(args)
     frame_id = args.frame
     if lidar_camera_layout(args.source) != "opencalib" and frame_id is None:
         ids = open_kitti(args.source).frame_ids

@@ -1,0 +1,151 @@
+"""``jaxfuse colorize`` on a whole KITTI folder or raw drive: one coloured cloud per frame
+(``<frame>.ply``: x y z, red green blue and the scan's intensity; or ``<frame>.pcd`` with
+``--format pcd``), batched and resumable as the other sequence commands. Called by
+:mod:`jaxfuse.cli.colorize` when ``--out`` is a folder.
+
+Where the work runs: reading a frame, its rings' rows and the scan checks in the
+``--workers`` loader threads; the upsampling (``--factor``) and the colouring in the JAX
+stage (this thread); keeping the points the camera sees and writing in the ``--writers``
+threads.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import _sequence
+
+__all__ = ["colorize_kernel", "run_colorize_sequence"]
+
+
+def colorize_kernel(*, rows: int, width: int, height: int, with_intensity: bool, cols: int,
+                    factor: int, max_std, method: str, radius: int):
+    """One frame's JAX kernel: padded points ``(C, 3)``, their rows ``(C,)``, padding mask,
+    optionally intensity ``(C,)``, then the ``(height, width, 3)`` image, ``T_cam_lidar``
+    ``(4, 4)`` and ``fx, fy, cx, cy`` -> points (upsampled x ``factor`` first when it is
+    above 1), the mask of those the camera sees, their RGB (0-255 floats) and, given
+    one, their intensity. Returns beyond :data:`~jaxfuse._checks.MAX_RANGE` are left out."""
+    import jax.numpy as jnp
+
+    from jaxfuse._checks import MAX_RANGE
+    from jaxfuse.colorize import colorize
+    from jaxfuse.geometry import PinholeCamera
+
+    from ._upsample_sequence import upsample_kernel
+
+    densify = (upsample_kernel(rows=rows, cols=cols, factor=factor, max_std=max_std,
+                               method=method) if factor > 1 else None)
+
+    def kernel(points, row, valid, *rest):
+        intensity, (image, T, intrinsics) = ((rest[0], rest[1:]) if with_intensity
+                                             else (None, rest))
+        valid = valid & (jnp.sum(points * points, axis=1) <= MAX_RANGE ** 2)
+        if densify is not None:
+            points, valid, _, *dense = densify(points, row, valid, intensity)
+            intensity = dense[0] if dense else None
+        fx, fy, cx, cy = intrinsics
+        camera = PinholeCamera(fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height)
+        colors = colorize(points, image, T, camera, method=method, valid=valid, radius=radius)
+        out = (points, colors.mask, colors.rgb)
+        return out if intensity is None else (*out, intensity)
+
+    return kernel
+
+
+def _finish(result) -> dict:
+    """What is stored of one frame (a writer thread): the points the camera sees, their
+    colour as ``r``, ``g``, ``b`` uint8 and their intensity."""
+    from ._upsample_sequence import rows_where
+
+    points, mask, rgb, *intensity = result
+    rgb = np.clip(np.round(rows_where(rgb, mask)), 0, 255).astype(np.uint8)
+    stored = {"points": rows_where(points, mask), "r": rgb[:, 0], "g": rgb[:, 1],
+              "b": rgb[:, 2]}
+    if intensity:
+        stored["intensity"] = intensity[0][mask]
+    return stored
+
+
+def _produce(frame, *, cols: int, factor: int, moved: list):
+    """One frame's host stage (a loader thread): its shape key and the kernel's inputs."""
+    import jaxfuse.range_image as ri
+    from jaxfuse._checks import check_metres
+    from jaxfuse.geometry import PinholeCamera
+    from jaxfuse.io import SEAM_TOLERANCE_CM, seam_gap
+
+    points, image = frame.points, frame.image
+    if len(points) == 0:
+        raise ValueError("the scan holds no points")
+    check_metres(points, frame.source)
+    if frame.time is not None and 100 * abs(seam_gap(points, frame.ring, frame.time)[0]) \
+            > SEAM_TOLERANCE_CM:
+        moved.append(frame.source)
+    if image.ndim == 2:  # a grey camera: its level in r, g and b
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    h, w = image.shape[:2]
+    cam = PinholeCamera.from_matrix(frame.K, width=w, height=h)  # (checks K)
+    rows = 0
+    row = np.zeros(len(points), np.int32)
+    if factor > 1:
+        row, rows = ri.sort_rings(points, frame.ring)
+        ri.check_scan(points, row, cols=cols, source="scan")
+    intensity = frame.intensity
+    parts = (points, row) if intensity is None else (points, row, intensity)
+    extra = (image, np.asarray(frame.T_cam_lidar, np.float32),
+             np.array([cam.fx, cam.fy, cam.cx, cam.cy], np.float32))
+    return (rows, h, w, intensity is not None), (parts, extra)
+
+
+def run_colorize_sequence(args) -> int:
+    """Colour every frame of the KITTI folder or drive ``args.source`` into the folder
+    ``args.out``; uses ``args.factor``, ``args.method``, ``args.max_std``, ``args.cols``,
+    ``args.radius`` and the sequence flags of
+    :func:`jaxfuse.cli._sequence.add_sequence_arguments`."""
+    import functools
+
+    import jax
+
+    from .. import io
+    from ..batch import frame_mesh, sharded_map
+    from ._upsample_sequence import PaddedSteps
+
+    source = io.open_lidar_camera(args.source)
+    for line in source.report:
+        print(f"jaxfuse colorize: {line}", file=sys.stderr)
+    if not source.keys:
+        raise ValueError(f"{args.source}: no frame has a scan, an image_2/ image and "
+                         "calibration")
+    mesh = frame_mesh(devices=jax.devices()[:1])
+    steps = PaddedSteps(lambda shape: sharded_map(colorize_kernel(
+        rows=shape[0], height=shape[1], width=shape[2], with_intensity=shape[3],
+        cols=args.cols, factor=args.factor, max_std=args.max_std, method=args.method,
+        radius=args.radius), chunk_size=1, mesh=mesh))
+    unseen, moved = [], []
+
+    def consume(frames):
+        for result in steps(frames):
+            if not result[1].any():
+                unseen.append(None)
+            yield result
+
+    config = {"command": "colorize", "input": str(Path(args.source).resolve()),
+              "factor": args.factor, "method": args.method, "max_std": args.max_std,
+              "cols": args.cols, "radius": args.radius, "frames": source.keys}
+    produce = functools.partial(_produce, cols=args.cols, factor=args.factor, moved=moved)
+    status = _sequence.run_frames(args, out=args.out, keys=source.keys, config=config,
+                                  produce=lambda key: produce(source.load(key)),
+                                  consume=consume, finish=_finish, label="colorize",
+                                  left_out=source.left_out)
+    if moved:
+        print(f"jaxfuse colorize: warning: {len(moved)} frames' sweeps differ in range at "
+              f"their seam by more than {io.SEAM_TOLERANCE_CM} cm (first {moved[0]}): the "
+              "lidar moved during the sweep; deskew the scans (jaxfuse.io.deskew)",
+              file=sys.stderr)
+    if unseen:
+        print(f"colorize: in {len(unseen)} frames the camera sees none of the points (their "
+              "clouds are empty); check the scans and the extrinsic", file=sys.stderr)
+        return 1
+    return status
