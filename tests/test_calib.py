@@ -884,6 +884,14 @@ class TestCli:
         (tmp_path / "velodyne").mkdir()
         assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "o.txt")]) == 2
         assert "--frame" in capsys.readouterr().err
+        (tmp_path / "other").mkdir()
+        (tmp_path / "other" / "scan.pcd").write_text("")  # the layout of an OpenCalib folder
+        for where, said in (("missing", "folder not found"), ("other", "an OpenCalib folder")):
+            frame = f"{tmp_path / where}:000000"
+            assert main(["calibrate", str(tmp_path), "--frame", frame, "--out",
+                         str(tmp_path / "o.txt")]) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and f"--frame {frame}: " in err[0] and said in err[0], err
         assert main(["calibrate", str(tmp_path), "--frame", "3", "--out", str(tmp_path / "o.txt")]) == 2
         err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
         assert len(err) == 1 and "not found" in err[0]

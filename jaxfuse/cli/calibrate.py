@@ -89,14 +89,17 @@ def _prior(text: str) -> tuple[float, float] | None:
 
 def _frame_source(root: Path, text: str) -> tuple[Path, str]:
     """``(folder, id)`` of a ``--frame`` value: ``ID`` in ``root``, or ``DIR:ID``."""
-    from jaxfuse.io import is_kitti_raw_drive
+    from jaxfuse.io import lidar_camera_layout
 
     folder, sep, fid = text.rpartition(":")
     folder = Path(folder) if sep else root
-    kitti = (folder / "calib").is_dir() or (folder / "calib.txt").is_file()
-    if not (kitti or is_kitti_raw_drive(folder)):
-        raise CLIError(f"--frame {text}: {folder} is neither a KITTI folder (no calib/, nor "
-                       "an odometry sequence's calib.txt) nor a raw drive (no image_02/data/)")
+    try:
+        layout = lidar_camera_layout(folder)
+    except (OSError, ValueError) as err:
+        raise CLIError(f"--frame {text}: {err}") from None
+    if layout == "opencalib":
+        raise CLIError(f"--frame {text}: {folder} is an OpenCalib folder, which holds one "
+                       "frame; calibrate it without --frame")
     return folder, f"{int(fid):06d}" if fid.isdigit() else fid
 
 
