@@ -338,3 +338,7 @@ def test_cli_colorize_warns_of_a_kitti_scan_taken_while_moving(kitti_root, tmp_p
     assert code == 0 and (tmp_path / "c.pcd").is_file()
     line, = [ln for ln in err.splitlines() if "warning" in ln]
     assert "moved during the sweep" in line
+    code, err = run_cli(capsys, "colorize", root, "--out", tmp_path / "all")  # a sequence
+    assert code == 0 and (tmp_path / "all" / "000000.ply").is_file()
+    line, = [ln for ln in err.splitlines() if "warning" in ln]
+    assert "1 frames' sweeps differ" in line and "moved during the sweep" in line

@@ -1,7 +1,8 @@
 """``jaxfuse colorize`` on a whole KITTI folder or raw drive: one coloured cloud per frame
 (``<frame>.ply``: x y z, red green blue and the scan's intensity; or ``<frame>.pcd`` with
 ``--format pcd``), batched and resumable as the other sequence commands. Called by
-:mod:`jaxfuse.cli.colorize` when ``--out`` is a folder.
+:mod:`jaxfuse.cli.colorize` when ``--out`` is a folder; its checks of a frame
+(:func:`checked_view`) are the one-frame command's too.
 
 Where the work runs: reading a frame, its rings' rows and the scan checks in the
 ``--workers`` loader threads; the upsampling (``--factor``) and the colouring in the JAX
@@ -18,7 +19,29 @@ import numpy as np
 
 from . import _sequence
 
-__all__ = ["colorize_kernel", "run_colorize_sequence"]
+__all__ = ["checked_view", "colorize_kernel", "run_colorize_sequence"]
+
+
+def checked_view(frame, source: str):
+    """A frame's image as RGB (a grey camera's level in r, g and b) and its seam gap in
+    cm where it is above :data:`~jaxfuse.io.SEAM_TOLERANCE_CM` (else None: no motion
+    seen, or no seam to measure); refuses an empty scan and one not in metres, naming
+    ``source``."""
+    from jaxfuse._checks import check_metres
+    from jaxfuse.io import SEAM_TOLERANCE_CM, seam_gap
+
+    if len(frame.points) == 0:
+        raise ValueError(f"{source}: the scan holds no points")
+    check_metres(frame.points, source)
+    gap = None
+    if frame.time is not None:
+        gap_m, _ = seam_gap(frame.points, frame.ring, frame.time)
+        if 100 * abs(gap_m) > SEAM_TOLERANCE_CM:  # NaN (no seam to measure) says nothing
+            gap = 100 * abs(gap_m)
+    image = frame.image
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    return image, gap
 
 
 def colorize_kernel(*, rows: int, width: int, height: int, with_intensity: bool, cols: int,
@@ -72,19 +95,12 @@ def _finish(result) -> dict:
 def _produce(frame, *, cols: int, factor: int, moved: list):
     """One frame's host stage (a loader thread): its shape key and the kernel's inputs."""
     import jaxfuse.range_image as ri
-    from jaxfuse._checks import check_metres
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import SEAM_TOLERANCE_CM, seam_gap
 
-    points, image = frame.points, frame.image
-    if len(points) == 0:
-        raise ValueError("the scan holds no points")
-    check_metres(points, frame.source)
-    if frame.time is not None and 100 * abs(seam_gap(points, frame.ring, frame.time)[0]) \
-            > SEAM_TOLERANCE_CM:
+    points = frame.points
+    image, gap = checked_view(frame, frame.source)
+    if gap is not None:
         moved.append(frame.source)
-    if image.ndim == 2:  # a grey camera: its level in r, g and b
-        image = np.repeat(image[:, :, None], 3, axis=2)
     h, w = image.shape[:2]
     cam = PinholeCamera.from_matrix(frame.K, width=w, height=h)  # (checks K)
     rows = 0
@@ -123,12 +139,12 @@ def run_colorize_sequence(args) -> int:
         rows=shape[0], height=shape[1], width=shape[2], with_intensity=shape[3],
         cols=args.cols, factor=args.factor, max_std=args.max_std, method=args.method,
         radius=args.radius), chunk_size=1, mesh=mesh))
-    unseen, moved = [], []
+    unseen, moved = 0, []
 
     def consume(frames):
+        nonlocal unseen
         for result in steps(frames):
-            if not result[1].any():
-                unseen.append(None)
+            unseen += not result[1].any()
             yield result
 
     config = {"command": "colorize", "input": str(Path(args.source).resolve()),
@@ -145,7 +161,7 @@ def run_colorize_sequence(args) -> int:
               "lidar moved during the sweep; deskew the scans (jaxfuse.io.deskew)",
               file=sys.stderr)
     if unseen:
-        print(f"colorize: in {len(unseen)} frames the camera sees none of the points (their "
+        print(f"colorize: in {unseen} frames the camera sees none of the points (their "
               "clouds are empty); check the scans and the extrinsic", file=sys.stderr)
         return 1
     return status

@@ -53,9 +53,9 @@ def _is_sequence(args) -> bool:
     return True
 
 
-def _check_options(args) -> None:
+def _check_options(args, *, sequence: bool) -> None:
     """The outputs' formats and the numeric options, before anything is read."""
-    if args.out.suffix.lower() not in (".ply", ".pcd") and not _is_sequence(args):
+    if args.out.suffix.lower() not in (".ply", ".pcd") and not sequence:
         raise CLIError(f"--out must end in .ply or .pcd, got {args.out.name!r}")
     if args.overlay is not None and args.overlay.suffix.lower() != ".png":
         raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
@@ -69,14 +69,16 @@ def run(args) -> int:
     import jax
 
     from jaxfuse._atomic import write_png
-    from jaxfuse._checks import check_metres, far_returns
+    from jaxfuse._checks import far_returns
     from jaxfuse.colorize import colorize, render_overlay
     from jaxfuse.geometry import PinholeCamera
-    from jaxfuse.io import (SEAM_TOLERANCE_CM, lidar_camera_layout, load_lidar_camera,
-                            open_kitti, seam_gap)
+    from jaxfuse.io import lidar_camera_layout, load_lidar_camera, open_kitti
 
-    _check_options(args)
-    if _is_sequence(args):
+    from ._colorize_sequence import checked_view
+
+    sequence = _is_sequence(args)
+    _check_options(args, sequence=sequence)
+    if sequence:
         from ._colorize_sequence import run_colorize_sequence
 
         return run_colorize_sequence(args)
@@ -88,20 +90,13 @@ def run(args) -> int:
                            "image (and a calib/ file where the folder has calib/)")
         frame_id = ids[0]
     frame = load_lidar_camera(args.source, frame_id=frame_id)
-    points, ring, image, dist, T = (frame.points, frame.ring, frame.image, frame.dist,
-                                    frame.T_cam_lidar)
-    if image.ndim == 2:  # a grey camera: its level in r, g and b
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if len(points) == 0:
-        raise CLIError(f"{args.source}: the scan holds no points")
-    check_metres(points, str(args.source))
-    if frame.time is not None:
-        gap, _ = seam_gap(points, ring, frame.time)
-        if 100 * abs(gap) > SEAM_TOLERANCE_CM:  # NaN (no seam to measure) says nothing
-            print(f"jaxfuse colorize: warning: {frame.source}: the sweep's start and end differ "
-                  f"in range by {100 * abs(gap):.0f} cm at its seam: the lidar moved during the "
-                  "sweep, and points not deskewed take colours from where the camera saw "
-                  "something else; deskew the scan (jaxfuse.io.deskew)", file=sys.stderr)
+    points, ring, dist, T = frame.points, frame.ring, frame.dist, frame.T_cam_lidar
+    image, gap = checked_view(frame, str(args.source))
+    if gap is not None:
+        print(f"jaxfuse colorize: warning: {frame.source}: the sweep's start and end differ "
+              f"in range by {gap:.0f} cm at its seam: the lidar moved during the sweep, and "
+              "points not deskewed take colours from where the camera saw something else; "
+              "deskew the scan (jaxfuse.io.deskew)", file=sys.stderr)
     h, w = image.shape[:2]
     camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
     intensity = frame.intensity
