@@ -162,7 +162,8 @@ def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsy
                      "--overlay", tmp_path / "o.png")
     assert code == 0, err
     cloud = read_pcd(tmp_path / "c.pcd")
-    assert len(cloud) > 5000 and {"r", "g", "b", "intensity"} <= set(cloud.fields)
+    assert len(cloud) > 5000 and {"rgb", "intensity"} <= set(cloud.fields)
+    assert cloud.colors.shape == (len(cloud), 3) and cloud.colors.std() > 10
     source = read_pcd(folder / "calib.pcd")  # each coloured return keeps its intensity
     by_point = dict(zip(map(tuple, source.points), source.intensity))
     np.testing.assert_array_equal(cloud.intensity, [by_point[tuple(p)] for p in cloud.points])
@@ -194,7 +195,7 @@ def test_cli_colorize_from_a_grey_camera(kitti_root, tmp_path, capsys):
                         "--overlay", tmp_path / "o.png")
     assert code == 0, err
     cloud = read_pcd(tmp_path / "g.pcd")
-    r, g, b = (np.asarray(cloud.fields[c]) for c in "rgb")
+    r, g, b = cloud.colors.T
     assert len(r) > 10_000 and np.array_equal(r, g) and np.array_equal(g, b)
     assert 40 < r.mean() < 200  # the scene's levels, not zeros
     assert cv2.imread(str(tmp_path / "o.png")).shape == colour.shape

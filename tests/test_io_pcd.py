@@ -93,6 +93,36 @@ def test_organized_cloud_drops_nan_points(tmp_path):
     assert pc.ring is None and pc.intensity is None
 
 
+def test_pcd_colour_is_pcls_packed_rgb_both_ways(tmp_path):
+    """Colours go in one packed ``rgb`` float (bytes blue, green, red, 0), the field PCL,
+    Open3D and RViz read: pypcd4 decodes ours, and we decode a file pypcd4 wrote with
+    its own packing; separate r, g, b fields are shown by none of those tools."""
+    xyz, intensity, _ = _cloud(seed=5)
+    colors = np.random.default_rng(6).integers(0, 256, (len(xyz), 3)).astype(np.uint8)
+    colors[0] = (1, 2, 3)
+    path = tmp_path / "rgb.pcd"
+    write_pcd(path, xyz, fields={"intensity": intensity}, colors=colors)
+    assert b"FIELDS x y z rgb intensity\nSIZE 4 4 4 4 4\nTYPE F F F F F\n" in path.read_bytes()
+    ref = pypcd4.PointCloud.from_path(path).pc_data
+    np.testing.assert_array_equal(pypcd4.PointCloud.decode_rgb(ref["rgb"]), colors)
+    assert ref["rgb"][:1].view(np.uint8).tolist() == [3, 2, 1, 0]
+    pc = read_pcd(path)
+    np.testing.assert_array_equal(pc.colors, colors)
+    np.testing.assert_array_equal(pc.intensity, intensity)
+    theirs = tmp_path / "theirs.pcd"
+    pypcd4.PointCloud.from_xyzrgb_points(
+        np.c_[xyz, pypcd4.PointCloud.encode_rgb(colors)]).save(theirs)
+    np.testing.assert_array_equal(read_pcd(theirs).colors, colors)
+    write_pcd(path, xyz, colors=colors / 255.0)  # floats in [0, 1], as for PLY
+    np.testing.assert_array_equal(read_pcd(path).colors, colors)
+    assert read_pcd(theirs).intensity is None and read_pcd(tmp_path / "rgb.pcd").ring is None
+    with pytest.raises(ValueError, match=r"colors must have shape \(40, 3\)"):
+        write_pcd(path, xyz, colors=colors[:5])
+    write_pcd(path, xyz, fields={"rgb": np.zeros(len(xyz), np.uint16)})
+    with pytest.raises(ValueError, match="field 'rgb' has 2 bytes a point; a packed colour"):
+        read_pcd(path)
+
+
 def test_write_ply_binary_little_endian(tmp_path):
     xyz, _, _ = _cloud(seed=3)
     colors = np.random.default_rng(4).integers(0, 256, (len(xyz), 3)).astype(np.uint8)

@@ -432,6 +432,26 @@ def test_pcd_output_and_the_format_in_the_manifest(tmp_path):
         run.save({"000001": {"depth": np.zeros((2, 2))}})
 
 
+def test_a_coloured_result_reads_back_the_same_from_ply_and_pcd(tmp_path):
+    """A result's ``rgb`` ``(N, 3)`` uint8 is PLY's red green blue and PCD's packed
+    ``rgb`` field, and each format gives the same arrays back."""
+    from jaxfuse.batch import PcdOutput, PlyOutput
+
+    rng = np.random.default_rng(3)
+    result = {"points": rng.normal(size=(50, 3)).astype(np.float32),
+              "rgb": rng.integers(0, 256, (50, 3)).astype(np.uint8),
+              "intensity": rng.random(50).astype(np.float32)}
+    for output in (PlyOutput(), PcdOutput()):
+        RunFolder(tmp_path / output.suffix[1:], config={}, output=output).save({"0": result})
+        back = RunFolder(tmp_path / output.suffix[1:], config={}, output=output,
+                         resume=True).load("0")
+        assert sorted(back) == ["intensity", "points", "rgb"], output
+        for name, values in result.items():
+            np.testing.assert_array_equal(back[name], values)
+    with pytest.raises(ValueError, match="a PLY output needs rgb"):
+        PlyOutput().write(tmp_path / "x.ply", {"points": result["points"]})
+
+
 def test_npz_output_holds_what_numpy_savez_writes(tmp_path):
     import zipfile
 

@@ -629,8 +629,9 @@ def test_cli_colorize_sequence_matches_the_one_frame_command(capfd, data_root, t
                         *args)
     assert code == 1, err[-2000:]
     ply, pcd = read_ply(tmp_path / "one.ply"), read_pcd(tmp_path / "pcd" / "0000000002.pcd")
-    for a, b in (("x", "x"), ("red", "r"), ("blue", "b"), ("intensity", "intensity")):
+    for a, b in (("x", "x"), ("intensity", "intensity")):
         np.testing.assert_array_equal(ply[a], pcd.fields[b])
+    np.testing.assert_array_equal(np.c_[ply["red"], ply["green"], ply["blue"]], pcd.colors)
     assert len(ply["x"]) > 10_000
 
 

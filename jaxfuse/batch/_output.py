@@ -36,8 +36,9 @@ class NpzOutput:
 @dataclass(frozen=True)
 class PcdOutput:
     """One binary PCD per frame (PCL, Open3D and ROS tools read it): the result's
-    ``points`` ``(N, 3)`` are x y z, every other array ``(N,)`` or ``(N, k)`` a field
-    of its own (bool stored as uint8). ``compress``: ``binary_compressed`` (LZF)."""
+    ``points`` ``(N, 3)`` are x y z, an ``rgb`` ``(N, 3)`` uint8 colour is PCL's packed
+    ``rgb`` field, every other array ``(N,)`` or ``(N, k)`` a field of its own (bool
+    stored as uint8). ``compress``: ``binary_compressed`` (LZF)."""
 
     compress: bool = False
     suffix = ".pcd"
@@ -50,15 +51,17 @@ class PcdOutput:
 
         if "points" not in arrays:
             raise ValueError(f"a PCD output needs a 'points' array, got {', '.join(arrays)}")
-        fields = {n: a for n, a in arrays.items() if n != "points"}
-        write_pcd(path, arrays["points"], fields=fields, compress=self.compress)
+        fields = {n: a for n, a in arrays.items() if n not in ("points", "rgb")}
+        write_pcd(path, arrays["points"], fields=fields, colors=arrays.get("rgb"),
+                  compress=self.compress)
 
     def read(self, path) -> dict:
         from ..io import read_pcd
 
         cloud = read_pcd(path)
-        return {"points": cloud.points,
-                **{n: a for n, a in cloud.fields.items() if n not in ("x", "y", "z")}}
+        colors = {} if cloud.colors is None else {"rgb": cloud.colors}
+        return {"points": cloud.points, **colors,
+                **{n: a for n, a in cloud.fields.items() if n not in ("x", "y", "z", "rgb")}}
 
 
 @dataclass(frozen=True)
@@ -117,18 +120,17 @@ class PlyOutput:
     def write(self, path, arrays: dict) -> None:
         from ..io import write_ply
 
-        missing = [n for n in ("points", "r", "g", "b") if n not in arrays]
+        missing = [n for n in ("points", "rgb") if n not in arrays]
         if missing:
             raise ValueError(f"a PLY output needs {', '.join(missing)}; got {', '.join(arrays)}")
-        colors = np.stack([arrays[c] for c in "rgb"], axis=1)
-        write_ply(path, arrays["points"], colors, intensity=arrays.get("intensity"))
+        write_ply(path, arrays["points"], arrays["rgb"], intensity=arrays.get("intensity"))
 
     def read(self, path) -> dict:
         from ..io import read_ply
 
         v = read_ply(path)
-        return {"points": np.stack([v["x"], v["y"], v["z"]], axis=1), "r": v["red"],
-                "g": v["green"], "b": v["blue"],
+        return {"points": np.stack([v["x"], v["y"], v["z"]], axis=1),
+                "rgb": np.stack([v["red"], v["green"], v["blue"]], axis=1),
                 **({"intensity": v["intensity"]} if "intensity" in v else {})}
 
 

@@ -80,13 +80,12 @@ def colorize_kernel(*, rows: int, width: int, height: int, with_intensity: bool,
 
 def _finish(result) -> dict:
     """What is stored of one frame (a writer thread): the points the camera sees, their
-    colour as ``r``, ``g``, ``b`` uint8 and their intensity."""
+    colour as ``rgb`` ``(N, 3)`` uint8 and their intensity."""
     from ._upsample_sequence import rows_where
 
     points, mask, rgb, *intensity = result
     rgb = np.clip(np.round(rows_where(rgb, mask)), 0, 255).astype(np.uint8)
-    stored = {"points": rows_where(points, mask), "r": rgb[:, 0], "g": rgb[:, 1],
-              "b": rgb[:, 2]}
+    stored = {"points": rows_where(points, mask), "rgb": rgb}
     if intensity:
         stored["intensity"] = intensity[0][mask]
     return stored

@@ -22,9 +22,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frame", default=None,
                         help="KITTI frame id (default: the folder's first complete frame)")
     parser.add_argument("--out", type=Path, required=True,
-                        help="coloured cloud: .ply (binary, RGB) or .pcd (x y z r g b), with "
-                             "the scan's intensity where it has one; a folder (no suffix) "
-                             "for every frame of a KITTI folder or drive, FRAME.ply each")
+                        help="coloured cloud: .ply (binary, RGB) or .pcd (x y z and PCL's "
+                             "packed rgb), with the scan's intensity where it has one; a "
+                             "folder (no suffix) for every frame of a KITTI folder or "
+                             "drive, FRAME.ply each")
     parser.add_argument("--overlay", type=Path, default=None,
                         help="PNG of the coloured points on the image, coloured by depth")
     parser.add_argument("--factor", type=int, default=1,
@@ -133,14 +134,12 @@ def _densified(args, points, ring, intensity):
 
 
 def _write_cloud(path, points, rgb, intensity) -> None:
-    """``.ply`` or ``.pcd`` by the suffix: x y z, r g b and, if given, the intensity."""
+    """``.ply`` or ``.pcd`` by the suffix: x y z, the colour and, if given, the intensity."""
     from jaxfuse.io import write_pcd, write_ply
 
     intensity = None if intensity is None else np.asarray(intensity, np.float32)
     if path.suffix.lower() == ".ply":
         write_ply(path, points, rgb, intensity=intensity)
         return
-    fields = {"r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2]}
-    if intensity is not None:
-        fields["intensity"] = intensity
-    write_pcd(path, points, fields=fields)
+    fields = {} if intensity is None else {"intensity": intensity}
+    write_pcd(path, points, fields=fields, colors=rgb)

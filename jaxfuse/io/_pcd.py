@@ -41,6 +41,8 @@ class PointCloud:
             ``(height, width)`` grid, so organized clouds can be rebuilt
             (default ``arange(N)``).
         shape: ``(height, width)`` as stored in the file (default ``(1, N)``).
+        colors: ``(N, 3)`` uint8 RGB from a packed ``rgb`` or ``rgba`` field (4 bytes a
+            point, blue first, as PCL's ``PointXYZRGB`` and Open3D store colour), else None.
     """
 
     points: np.ndarray
@@ -49,6 +51,7 @@ class PointCloud:
     intensity: np.ndarray | None = None
     index: np.ndarray | None = None
     shape: tuple[int, int] | None = None
+    colors: np.ndarray | None = None
 
     def __post_init__(self):
         if self.index is None:
@@ -221,7 +224,39 @@ def read_pcd(path) -> PointCloud:
             raise ValueError(f"{path}: field 'intensity' holds NaN or infinite values at "
                              f"{int((~np.isfinite(intensity)).sum())} points with finite x, "
                              "y, z")
-    return PointCloud(xyz[keep], fields, ring, intensity, index, shape)
+    return PointCloud(xyz[keep], fields, ring, intensity, index, shape,
+                      _unpack_rgb(path, fields))
+
+
+def _colors_u8(colors, points: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` colours as uint8 RGB (floats in [0, 1] scaled by 255), checked against
+    the ``(N, 3)`` points."""
+    colors = np.asarray(colors)
+    if colors.shape != points.shape:
+        raise ValueError(f"colors must have shape {points.shape}, got {colors.shape}")
+    if colors.dtype.kind == "f":
+        colors = np.round(np.clip(colors, 0.0, 1.0) * 255.0)
+    return colors.astype(np.uint8)
+
+
+def _pack_rgb(colors: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` uint8 RGB -> ``(N,)`` float32 whose four bytes are blue, green, red and
+    0: the packed ``rgb`` field PCL, Open3D and RViz read colour from."""
+    packed = np.zeros((len(colors), 4), np.uint8)
+    packed[:, :3] = colors[:, ::-1]
+    return packed.view("<f4")[:, 0]
+
+
+def _unpack_rgb(path, fields: dict) -> np.ndarray | None:
+    """The ``(N, 3)`` uint8 RGB of a packed ``rgb`` (or ``rgba``) field, None without one."""
+    name = next((k for k in ("rgb", "rgba") if k in fields), None)
+    values = per_point(path, fields, name)
+    if values is None:
+        return None
+    if values.dtype.itemsize != 4:
+        raise ValueError(f"{path}: field {name!r} has {values.dtype.itemsize} bytes a point; "
+                         "a packed colour has 4")
+    return np.ascontiguousarray(values).view(np.uint8).reshape(-1, 4)[:, 2::-1].copy()
 
 
 def per_point(path, fields: dict, name: str | None) -> np.ndarray | None:
@@ -243,7 +278,8 @@ def _pcd_type(dt: np.dtype) -> tuple[str, int]:
     return kind, dt.itemsize
 
 
-def write_pcd(path, points, fields: dict | None = None, *, compress: bool = False) -> None:
+def write_pcd(path, points, fields: dict | None = None, *, colors=None,
+              compress: bool = False) -> None:
     """Write a binary PCD atomically (PCL, Open3D and ROS tools read it).
 
     Args:
@@ -252,6 +288,9 @@ def write_pcd(path, points, fields: dict | None = None, *, compress: bool = Fals
         fields: optional extra per-point arrays by name, ``(N,)`` or ``(N, count)``,
             stored in their own dtype (e.g. ``{"intensity": f32, "ring": u16}``; bool
             as uint8).
+        colors: optional ``(N, 3)`` uint8 RGB (floats in [0, 1] are scaled by 255), one
+            packed float ``rgb`` field after x, y, z: PCL's ``PointXYZRGB`` layout, whose
+            colours Open3D and RViz show.
         compress: ``DATA binary_compressed`` (PCL's LZF of each field's column; needs
             the ``lzf`` module, ``pip install "jaxfuse[io]"``) instead of ``binary``.
             On float coordinates LZF saves about 1 %, so it is rarely worth it.
@@ -260,6 +299,8 @@ def write_pcd(path, points, fields: dict | None = None, *, compress: bool = Fals
     check_shape(points, (None, 3), "points")
     columns = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
     columns = {k: v.astype(np.float32, copy=False) for k, v in columns.items()}
+    if colors is not None:
+        columns["rgb"] = _pack_rgb(_colors_u8(colors, points))
     for name, values in (fields or {}).items():
         values = np.asarray(values)
         if name in columns or not name.isidentifier():
@@ -325,12 +366,7 @@ def write_ply(path, points, colors=None, *, intensity=None) -> None:
     entries = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     props = "property float x\nproperty float y\nproperty float z\n"
     if colors is not None:
-        colors = np.asarray(colors)
-        if colors.shape != points.shape:
-            raise ValueError(f"colors must have shape {points.shape}, got {colors.shape}")
-        if colors.dtype.kind == "f":
-            colors = np.round(np.clip(colors, 0.0, 1.0) * 255.0)
-        colors = colors.astype(np.uint8)
+        colors = _colors_u8(colors, points)
         entries += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
         props += "property uchar red\nproperty uchar green\nproperty uchar blue\n"
     if intensity is not None:
