@@ -66,7 +66,8 @@ def finish_frame(result, *, cols: int) -> dict:
     """What is stored of one frame (in a writer thread): the pixels that hold a point,
     with the row of the upsampled image each lies in (``ring``, 0 = the top row)."""
     out, mask, measured, *intensity = result
-    ring = (np.flatnonzero(mask) // cols).astype(np.uint16)
+    per_row = np.count_nonzero(mask.reshape(-1, cols), axis=1)  # (no int64 index array)
+    ring = np.repeat(np.arange(len(per_row), dtype=np.uint16), per_row)
     stored = {"points": rows_where(out, mask), "interpolated": ~measured[mask], "ring": ring}
     if intensity:
         stored["intensity"] = intensity[0][mask]
