@@ -306,6 +306,8 @@ class TestLidarCamera:
         np.testing.assert_array_equal(frame.dist, raw.dist)
         with pytest.raises(ValueError, match="holds one frame"):
             io.load_lidar_camera(folder, frame_id="000000")
+        with pytest.raises(ValueError, match="holds one frame; read it with io.load_lidar_c"):
+            io.open_lidar_camera(folder)
 
     def test_neither_layout(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="folder not found"):

@@ -127,6 +127,9 @@ def run_colorize_sequence(args) -> int:
     from ..batch import frame_mesh, sharded_map
     from ._upsample_sequence import PaddedSteps
 
+    if io.lidar_camera_layout(args.source) == "opencalib":
+        raise ValueError(f"{args.source} is an OpenCalib folder, which holds one frame; give "
+                         "--out a .ply or .pcd file")
     source = io.open_lidar_camera(args.source)
     for line in source.report:
         print(f"jaxfuse colorize: {line}", file=sys.stderr)

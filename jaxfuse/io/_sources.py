@@ -488,8 +488,8 @@ def open_lidar_camera(path) -> FrameSource:
     :class:`LidarCameraFrame`. An OpenCalib folder holds one frame: use
     :func:`load_lidar_camera`."""
     if lidar_camera_layout(path) == "opencalib":
-        raise ValueError(f"{path} is an OpenCalib folder, which holds one frame; give --out "
-                         "a .ply or .pcd file")
+        raise ValueError(f"{path} is an OpenCalib folder, which holds one frame; read it "
+                         "with io.load_lidar_camera")
     kitti = open_kitti(path)
     return FrameSource(kitti.frame_ids, lambda i: _kitti_lidar_camera(kitti[i], path),
                        layout=_layout(kitti), report=kitti.report, left_out=kitti.left_out)
