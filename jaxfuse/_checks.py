@@ -48,14 +48,15 @@ MAX_RANGE = 1000.0
 hundred metres); the scan commands leave such returns out."""
 
 
-def far_returns(points, source: str) -> np.ndarray:
+def far_returns(points, source: str, *, warn: bool = True) -> np.ndarray:
     """``(N,)`` bool: the returns of ``points`` ``(N, 3)`` beyond :data:`MAX_RANGE`, with a
-    warning line on stderr naming ``source`` and their count when there are any."""
+    warning line on stderr naming ``source`` and their count when there are any (and
+    ``warn``)."""
     import sys
 
     p = np.asarray(points, np.float64)
     far = np.sum(p * p, axis=1) > MAX_RANGE ** 2  # NaN compares False
-    if far.any():
+    if warn and far.any():
         print(f"jaxfuse: warning: {source}: {int(far.sum())} of {len(p)} returns lie beyond "
               f"{MAX_RANGE:g} m, further than a lidar measures (corrupt returns?); left out",
               file=sys.stderr)

@@ -651,6 +651,28 @@ def test_cli_colorize_of_an_opencalib_folder_into_a_folder(capfd, data_root, tmp
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("command, args", [("colorize", ["--format", "pcd"]),
+                                           ("upsample", [*UPSAMPLE, "--format", "pcd"])])
+def test_sequences_warn_of_returns_beyond_any_lidar(capfd, kitti_root, tmp_path, command,
+                                                    args):
+    """Every 500th return of one frame's scan pushed 1e5 times as far: the kernels leave
+    them out, as the one-frame commands do, but the sequences said nothing of it; now one
+    line at the end counts them and names the first frame."""
+    from jaxfuse.io import read_pcd
+
+    seq = _kitti_sequence(kitti_root, tmp_path / "seq", 3)
+    scan = np.fromfile(kitti_root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    scan[::500, :3] *= 1e5
+    (seq / "velodyne" / "000001.bin").unlink()
+    scan.tofile(seq / "velodyne" / "000001.bin")
+    code, err = run_cli(capfd, command, seq, "--out", tmp_path / "out", *args)
+    assert code == 0, err[-2000:]
+    far = int((np.linalg.norm(scan[:, :3], axis=1) > 1000).sum())
+    line, = [ln for ln in err.splitlines() if "beyond 1000 m" in ln]
+    assert f"in 1 of the frames ({far} in all, first " in line and "000001" in line, line
+    assert np.linalg.norm(read_pcd(tmp_path / "out" / "000001.pcd").points, axis=1).max() < 200
+
+
 def test_cli_colorize_sequence_says_when_the_camera_sees_no_point(capfd, kitti_root,
                                                                   tmp_path):
     """A calibration that puts the camera 500 m ahead of the lidar (every point behind

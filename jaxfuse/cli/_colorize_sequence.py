@@ -91,7 +91,7 @@ def _finish(result) -> dict:
     return stored
 
 
-def _produce(frame, *, cols: int, factor: int, moved: list):
+def _produce(frame, *, cols: int, factor: int, moved: list, far):
     """One frame's host stage (a loader thread): its shape key and the kernel's inputs."""
     import jaxfuse.range_image as ri
     from jaxfuse.geometry import PinholeCamera
@@ -100,6 +100,7 @@ def _produce(frame, *, cols: int, factor: int, moved: list):
     image, gap = checked_view(frame, frame.source)
     if gap is not None:
         moved.append(frame.source)
+    far.check(points, frame.source)
     h, w = image.shape[:2]
     cam = PinholeCamera.from_matrix(frame.K, width=w, height=h)  # (checks K)
     rows = 0
@@ -141,7 +142,7 @@ def run_colorize_sequence(args) -> int:
         rows=shape[0], height=shape[1], width=shape[2], with_intensity=shape[3],
         cols=args.cols, factor=args.factor, max_std=args.max_std, method=args.method,
         radius=args.radius), chunk_size=1, mesh=mesh))
-    unseen, moved = 0, []
+    unseen, moved, far = 0, [], _sequence.FarReturns()
 
     def consume(frames):
         nonlocal unseen
@@ -152,11 +153,13 @@ def run_colorize_sequence(args) -> int:
     config = {"command": "colorize", "input": str(Path(args.source).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
               "cols": args.cols, "radius": args.radius, "frames": source.keys}
-    produce = functools.partial(_produce, cols=args.cols, factor=args.factor, moved=moved)
+    produce = functools.partial(_produce, cols=args.cols, factor=args.factor, moved=moved,
+                                far=far)
     status = _sequence.run_frames(args, out=args.out, keys=source.keys, config=config,
                                   produce=lambda key: produce(source.load(key)),
                                   consume=consume, finish=_finish, label="colorize",
                                   left_out=source.left_out)
+    far.report("colorize")
     if moved:
         print(f"jaxfuse colorize: warning: {len(moved)} frames' sweeps differ in range at "
               f"their seam by more than {io.SEAM_TOLERANCE_CM} cm (first {moved[0]}): the "

@@ -6,13 +6,14 @@ frame) and ``consume`` (the batched JAX stage) and calls :func:`run_frames`."""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Callable, Hashable, Iterator, Sequence
 
 from ._progress import Progress
 
-__all__ = ["add_compress_argument", "add_sequence_arguments", "by_shape", "frame_mesh_for",
-           "output_for", "parse_topics", "request_devices", "run_frames"]
+__all__ = ["FarReturns", "add_compress_argument", "add_sequence_arguments", "by_shape",
+           "frame_mesh_for", "output_for", "parse_topics", "request_devices", "run_frames"]
 
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
@@ -67,6 +68,31 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
         group.add_argument("--format", choices=tuple(formats), default=formats[0],
                            help=f"one file per frame: {', '.join(kinds[f] for f in formats)}; "
                                 f"default {formats[0]}")
+
+
+class FarReturns:
+    """The frames whose scans hold returns beyond :data:`~jaxfuse._checks.MAX_RANGE`
+    (which the kernels leave out), counted in the loader threads and reported in one
+    line at the end of a run, as the one-frame commands warn of them."""
+
+    def __init__(self):
+        self.frames = []  # (source, count); list.append is atomic across threads
+
+    def check(self, points, source: str) -> None:
+        from .._checks import far_returns
+
+        count = int(far_returns(points, source, warn=False).sum())
+        if count:
+            self.frames.append((source, count))
+
+    def report(self, label: str) -> None:
+        from .._checks import MAX_RANGE
+
+        if self.frames:
+            print(f"jaxfuse {label}: warning: returns beyond {MAX_RANGE:g} m, further than a "
+                  f"lidar measures (corrupt returns?), in {len(self.frames)} of the frames "
+                  f"({sum(n for _, n in self.frames)} in all, first {self.frames[0][0]}); "
+                  "left out", file=sys.stderr)
 
 
 def request_devices(count: int | None) -> None:

@@ -167,9 +167,12 @@ def run_upsample_sequence(args) -> int:
         upsample_kernel(rows=shape[0], cols=args.cols, factor=args.factor, max_std=args.max_std,
                         method=args.method), chunk_size=chunk_size, mesh=mesh))
 
+    far = _sequence.FarReturns()
+
     def produce(key):  # each frame keeps its intensity where it has one
         points, rings, intensity = scans.load(key)
         check_intensity(output, intensity, "the scan")
+        far.check(points, f"frame {key}")
         row, rows = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
         parts = (points, row) if intensity is None else (points, row, intensity)
@@ -183,6 +186,8 @@ def run_upsample_sequence(args) -> int:
     print(f"upsample: {mesh.devices.size} {jax.devices()[0].platform} device(s), batches of "
           f"{args.batch_size}, {args.workers} host thread(s)", file=sys.stderr)
     finish = functools.partial(finish_frame, cols=args.cols)
-    return _sequence.run_frames(args, out=args.out, keys=keys, config=config, produce=produce,
-                                consume=consume, finish=finish, label="upsample",
-                                left_out=scans.left_out)
+    status = _sequence.run_frames(args, out=args.out, keys=keys, config=config,
+                                  produce=produce, consume=consume, finish=finish,
+                                  label="upsample", left_out=scans.left_out)
+    far.report("upsample")
+    return status
