@@ -2,7 +2,7 @@
 drive, files in and files out.
 
     python benchmarks/sequence_speed.py [--data ../shared/data] [--short 24] [--long 120]
-        [--repeat 3] [--commands upsample,correct] [--memory 100,500] [--no-stages]
+        [--repeat 3] [--commands upsample,correct,colorize] [--memory 100,500] [--no-stages]
         [--workdir /tmp] [--json results.json]
 
 The drive is a KITTI raw-drive layout (``2011_09_26/2011_09_26_drive_0001_sync`` with
@@ -10,8 +10,9 @@ the real raw calibration files) whose frames are the shared KITTI frame
 (``kitti/training`` 000000: stereo pair + 64-beam scan), linked once per frame: real
 images and a real scan, read from disk every frame as a real drive would be.
 
-* **End to end**: ``jaxfuse upsample DRIVE --factor 10 --out DIR`` and ``jaxfuse correct
-  DRIVE --out DIR``, each a subprocess with default options, on a short and a long
+* **End to end**: ``jaxfuse upsample DRIVE --factor 10 --out DIR``, ``jaxfuse correct
+  DRIVE --out DIR`` and ``jaxfuse colorize DRIVE --out DIR``, each a subprocess with
+  default options, on a short and a long
   drive, ``--repeat`` times, short and long in turn. Frames/s *marginal* is
   ``(long - short) / (t_long - t_short)``: start-up, imports and compilation cancel
   out (the runs use no compile cache: ``JAXFUSE_CACHE_DIR=''``). Also the marginal CPU
@@ -25,7 +26,10 @@ images and a real scan, read from disk every frame as a real drive would be.
   loaders run), the JAX stage (the CLI's kernel, batches of 8), dropping empty pixels
   and writing one result (npz, npz deflated, PCD). And the reference for ``upsample``:
   the disk, as ``open().write()`` of the same bytes per frame into files of the same
-  folder, without and with ``fsync`` (the page cache, then the device).
+  folder, without and with ``fsync`` (the page cache, then the device). The reference
+  for ``colorize``: the same job as a plain numpy/OpenCV loop in one thread
+  (``reference/colorize_numpy.py``: read the scan and the PNG, project, z-buffer,
+  colour, write the same PLY), over the same frames, beside each CLI pair.
 * **Memory**: each command's peak RSS (its last ``VmHWM``) on drives of ``--memory`` frames, and
   its RSS over the second half of the run (sampled from ``/proc`` every 0.2 s, the
   median): the level a long drive holds, which a brief peak does not move.
@@ -56,7 +60,7 @@ sys.path.insert(0, str(REPO))  # run from a checkout without installing jaxfuse
 
 from reference.kitti_drive import raw_drive  # noqa: E402
 
-COMMANDS = {"upsample": ["--factor", "10"], "correct": []}
+COMMANDS = {"upsample": ["--factor", "10"], "correct": [], "colorize": []}
 FRAME_BYTES = 16_840_000  # an upsample frame of the shared scan: x y z, interpolated, ring,
 #                           intensity
 _SUMMARY = re.compile(r"(\w+): ([\d.]+) s for (\d+) frames.*; the main thread waiting for "
@@ -73,7 +77,14 @@ def load() -> str:
 def reference_main(kind: str, data: Path, frames: int, out: Path) -> None:
     """``sgbm``: SGBM + depth on the shared pair ``frames`` times (the images read once);
     ``disk``: ``frames`` files of one upsample frame's bytes written into ``out``, then
-    the same with ``fsync``. Prints one JSON line: seconds, and for disk the MB."""
+    the same with ``fsync``; ``colorize``: the first ``frames`` frames of the drive
+    ``data`` coloured into PLY files in ``out`` (:func:`colorize_loop`). Prints one JSON
+    line: seconds, and for disk the MB; for the other two the CPU seconds of the loop
+    alone (not the imports)."""
+    if kind == "colorize":
+        print(json.dumps(_timed(lambda: colorize_loop(data, frames, out))))
+        shutil.rmtree(out)
+        return
     if kind == "sgbm":
         from jaxfuse import io
         from jaxfuse.stereo import compute_disparity, disparity_to_depth
@@ -84,11 +95,13 @@ def reference_main(kind: str, data: Path, frames: int, out: Path) -> None:
         calib = io.read_kitti_calib(root / "calib" / "000000.txt")
         disparity_to_depth(compute_disparity(left, right), focal=float(calib.K[0, 0]),
                            baseline=calib.baseline)  # warm
-        start = time.perf_counter()
-        for _ in range(frames):
-            disparity_to_depth(compute_disparity(left, right), focal=float(calib.K[0, 0]),
-                               baseline=calib.baseline)
-        print(json.dumps({"seconds": time.perf_counter() - start}))
+
+        def loop():
+            for _ in range(frames):
+                disparity_to_depth(compute_disparity(left, right), focal=float(calib.K[0, 0]),
+                                   baseline=calib.baseline)
+
+        print(json.dumps(_timed(loop)))
         return
     blob = np.random.default_rng(0).integers(0, 255, FRAME_BYTES, np.uint8)
     out.mkdir(parents=True, exist_ok=True)
@@ -98,6 +111,49 @@ def reference_main(kind: str, data: Path, frames: int, out: Path) -> None:
                                                                      sync=sync)
     shutil.rmtree(out)
     print(json.dumps(result))
+
+
+def _timed(fn) -> dict:
+    """Wall and CPU seconds (every thread of this process) of ``fn()``."""
+    start, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return {"seconds": time.perf_counter() - start, "cpu_s": time.process_time() - cpu}
+
+
+def colorize_loop(drive: Path, frames: int, out: Path) -> None:
+    """Colour the first ``frames`` frames of a raw drive into ``out`` as a numpy/OpenCV loop
+    would: read the scan (``np.fromfile``) and the left PNG (``cv2.imread``), colour
+    (``reference.colorize_numpy``), write a binary PLY of the points seen (x y z, red
+    green blue, intensity, as ``jaxfuse colorize`` writes). The calibration is read once."""
+    import cv2
+
+    from jaxfuse.io import read_kitti_raw_calib
+    from reference.colorize_numpy import colorize_frame
+
+    calib = read_kitti_raw_calib(drive.parent / "calib_cam_to_cam.txt",
+                                 drive.parent / "calib_velo_to_cam.txt")
+    K, T = calib.K, calib.T_cam_velo()
+    layout = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
+              ("blue", "u1"), ("intensity", "<f4")]
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex {}\n" + "".join(
+        f"property {'float' if t == '<f4' else 'uchar'} {n}\n" for n, t in layout) + \
+        "end_header\n"
+    out.mkdir(parents=True, exist_ok=True)
+    for i in range(frames):
+        scan = np.fromfile(drive / "velodyne_points" / "data" / f"{i:010d}.bin",
+                           np.float32).reshape(-1, 4)
+        image = cv2.cvtColor(cv2.imread(str(drive / "image_02" / "data" / f"{i:010d}.png")),
+                             cv2.COLOR_BGR2RGB)
+        mask, rgb = colorize_frame(scan[:, :3], image, T, K)
+        records = np.empty(int(mask.sum()), layout)
+        for axis, name in enumerate("xyz"):
+            records[name] = scan[mask, axis]
+        for channel, name in enumerate(("red", "green", "blue")):
+            records[name] = np.clip(np.round(rgb[mask, channel]), 0, 255)
+        records["intensity"] = scan[mask, 3]
+        with open(out / f"{i:010d}.ply", "wb") as f:
+            f.write(header.format(len(records)).encode("ascii"))
+            records.tofile(f)
 
 
 def write_files(folder: Path, blob: np.ndarray, n: int, *, sync: bool) -> float:
@@ -124,7 +180,8 @@ def run_reference(kind: str, data: Path, frames: int, work: Path) -> dict:
     if os.waitstatus_to_exitcode(status) != 0:
         raise RuntimeError(f"the {kind} reference failed")
     result = json.loads(text.strip().splitlines()[-1])
-    result.update(load=before, cpu_s=usage.ru_utime + usage.ru_stime)
+    result.setdefault("cpu_s", usage.ru_utime + usage.ru_stime)  # (disk: the process's)
+    result["load"] = before
     return result
 
 
@@ -201,7 +258,8 @@ def end_to_end(command: str, drives: dict, work: Path, data: Path, *, short: int
                repeat: int) -> dict:
     """Marginal frames/s and CPU ms a frame of ``command``, and in each repetition, right
     after the CLI pair, its reference on the same number of frames (``correct``: SGBM
-    alone; ``upsample``: the disk) as a ratio, so both see the same load."""
+    alone; ``upsample``: the disk; ``colorize``: the numpy/OpenCV loop) as a ratio, so
+    both see the same load."""
     runs = []
     frames = long - short
     for i in range(repeat):
@@ -215,13 +273,17 @@ def end_to_end(command: str, drives: dict, work: Path, data: Path, *, short: int
         cpu_ms = 1e3 * (cpu[long] - cpu[short]) / frames
         row = {"short": pair[short], "long": pair[long], "marginal_fps": marginal,
                "marginal_cpu_ms": cpu_ms}
-        if command == "correct":
-            ref = run_reference("sgbm", data, frames, work)
-            row.update(sgbm=ref, sgbm_fps=frames / ref["seconds"],
-                       sgbm_cpu_ms=1e3 * ref["cpu_s"] / frames)
-            row["ratio"] = row["sgbm_fps"] / marginal
-            note = (f"; SGBM alone {row['sgbm_fps']:.1f} frames/s, {row['sgbm_cpu_ms']:.0f} "
-                    f"ms of CPU a frame: {row['ratio']:.2f}x (load {ref['load']})")
+        if command in ("correct", "colorize"):
+            kind, what = ("sgbm", "SGBM alone") if command == "correct" else \
+                ("colorize", "the numpy/OpenCV loop")
+            ref = (run_reference(kind, data, frames, work) if kind == "sgbm" else
+                   run_reference(kind, drives[long], frames, work / "reference"))
+            row.update(reference=ref, reference_fps=frames / ref["seconds"],
+                       reference_cpu_ms=1e3 * ref["cpu_s"] / frames)
+            row["ratio"] = row["reference_fps"] / marginal
+            note = (f"; {what} {row['reference_fps']:.1f} frames/s, "
+                    f"{row['reference_cpu_ms']:.0f} ms of CPU a frame: {row['ratio']:.2f}x "
+                    f"(load {ref['load']})")
         else:
             ref = run_reference("disk", data, frames, work / "disk")
             row.update(disk=ref, disk_fps={k: frames / ref[f"{k}_s"]
@@ -235,10 +297,11 @@ def end_to_end(command: str, drives: dict, work: Path, data: Path, *, short: int
               f"{pair[long]['load']}){note}", flush=True)
     result = {"runs": runs, "marginal_fps": _spread([r["marginal_fps"] for r in runs]),
               "marginal_cpu_ms": _spread([r["marginal_cpu_ms"] for r in runs])}
-    if command == "correct":
-        result["sgbm_fps"] = _spread([r["sgbm_fps"] for r in runs])
+    if command in ("correct", "colorize"):
+        result["reference_fps"] = _spread([r["reference_fps"] for r in runs])
         result["ratio"] = _spread([r["ratio"] for r in runs])
-        result["cpu_ratio"] = _spread([r["marginal_cpu_ms"] / r["sgbm_cpu_ms"] for r in runs])
+        result["cpu_ratio"] = _spread([r["marginal_cpu_ms"] / r["reference_cpu_ms"]
+                                       for r in runs])
     else:
         result["disk_fps"] = {k: _spread([r["disk_fps"][k] for r in runs])
                               for k in ("page_cache", "fsync")}
@@ -427,13 +490,14 @@ def main(argv=None) -> int:
     parser.add_argument("--short", type=int, default=24)
     parser.add_argument("--long", type=int, default=120)
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--commands", default="upsample,correct")
+    parser.add_argument("--commands", default="upsample,correct,colorize")
     parser.add_argument("--memory", default="100,500",
                         help="drive lengths for peak RSS ('' to skip)")
     parser.add_argument("--no-stages", action="store_true")
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--reference", choices=("sgbm", "disk"), help=argparse.SUPPRESS)
+    parser.add_argument("--reference", choices=("sgbm", "disk", "colorize"),
+                        help=argparse.SUPPRESS)
     parser.add_argument("--frames", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.reference:
@@ -473,10 +537,11 @@ def main(argv=None) -> int:
                   f"{fps['median']:.1f}); {cpu['min']:.0f}-{cpu['max']:.0f} ms of CPU a frame: "
                   f"at most {report['cpus'] * 1e3 / cpu['median']:.0f} frames/s on "
                   f"{report['cpus']} idle cores")
-            if command == "correct":
-                print(f"correct: SGBM alone {res['sgbm_fps']['min']:.1f}-"
-                      f"{res['sgbm_fps']['max']:.1f} frames/s beside it; the CLI "
-                      f"{res['ratio']['min']:.2f}-{res['ratio']['max']:.2f}x slower, "
+            if command in ("correct", "colorize"):
+                what = "SGBM alone" if command == "correct" else "the numpy/OpenCV loop"
+                print(f"{command}: {what} {res['reference_fps']['min']:.1f}-"
+                      f"{res['reference_fps']['max']:.1f} frames/s beside it; the CLI "
+                      f"takes {res['ratio']['min']:.2f}-{res['ratio']['max']:.2f}x its time, "
                       f"{res['cpu_ratio']['min']:.2f}-{res['cpu_ratio']['max']:.2f}x its CPU "
                       "a frame")
             else:

@@ -154,6 +154,24 @@ def test_bad_input():
                                   cz.visible(proj, CAM, radius=max(CAM.width, CAM.height)))
 
 
+@pytest.mark.parametrize("folder", ["kitti/training", "kitti/object_fov/testing"])
+def test_colorize_matches_a_numpy_opencv_reference_on_real_frames(shared_path, folder):
+    """The robust kernel against ``reference/colorize_numpy.py`` (np.minimum.at z-buffer,
+    cv2.erode window, numpy bilinear), written apart from it: the same points seen on
+    the full and the cropped KITTI scan, the same colours to 0.05 of a grey level."""
+    from jaxfuse import io
+    from reference.colorize_numpy import colorize_frame
+
+    frame = io.open_lidar_camera(shared_path(folder, "a KITTI folder"))[0]
+    h, w = frame.image.shape[:2]
+    camera = PinholeCamera.from_matrix(frame.K, width=w, height=h)
+    ours = _colorize(frame.points, frame.image, frame.T_cam_lidar, camera)
+    mask, rgb = colorize_frame(frame.points, frame.image, frame.T_cam_lidar, frame.K)
+    assert mask.sum() > 10_000
+    np.testing.assert_array_equal(np.asarray(ours.mask), mask)
+    np.testing.assert_allclose(np.asarray(ours.rgb), rgb, atol=0.05)
+
+
 def test_cli_colorize_opencalib_and_kitti(data_root, kitti_root, tmp_path, capsys):
     from jaxfuse.io import read_pcd
 
