@@ -281,6 +281,8 @@ def test_read_ply_gives_back_what_write_ply_wrote(tmp_path):
     np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], axis=1), xyz)
     np.testing.assert_array_equal(np.stack([v["red"], v["green"], v["blue"]], axis=1), colors)
     np.testing.assert_array_equal(v["intensity"], inten)
+    with pytest.raises(FileNotFoundError, match="PLY file not found: .*nowhere.ply"):
+        read_ply(tmp_path / "nowhere.ply")  # (as read_pcd: named, not a bare OSError)
 
 
 @pytest.mark.parametrize("text, said", [

@@ -104,7 +104,7 @@ class BinOutput:
 @dataclass(frozen=True)
 class PlyOutput:
     """One binary PLY per frame (Open3D, CloudCompare, MeshLab): the result's ``points``
-    ``(N, 3)``, its colours ``r``, ``g``, ``b`` ``(N,)`` uint8 and, where it has one, its
+    ``(N, 3)``, its colours ``rgb`` ``(N, 3)`` uint8 and, where it has one, its
     ``intensity`` ``(N,)``; other arrays have no place in it. Not compressed."""
 
     compress: bool = False

@@ -398,7 +398,7 @@ def read_ply(path) -> dict:
     """The vertices of a binary little-endian PLY (as :func:`write_ply` writes, and Open3D
     and CloudCompare): ``{property: (N,) array}``, such as ``x``, ``y``, ``z``, ``red``.
     Refuses ASCII or big-endian files and files with other elements (faces) in one line."""
-    path = Path(path)
+    path = require_file(path, "PLY file")
     data = path.read_bytes()
     end = data.find(b"end_header\n")
     lines = data[:max(end, 0)].decode("ascii", "replace").splitlines()
