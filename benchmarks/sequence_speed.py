@@ -61,6 +61,8 @@ sys.path.insert(0, str(REPO))  # run from a checkout without installing jaxfuse
 from reference.kitti_drive import raw_drive  # noqa: E402
 
 COMMANDS = {"upsample": ["--factor", "10"], "correct": [], "colorize": []}
+# what each command is timed against beside it (upsample: the disk)
+REFERENCES = {"correct": "SGBM alone", "colorize": "the numpy/OpenCV loop"}
 FRAME_BYTES = 16_840_000  # an upsample frame of the shared scan: x y z, interpolated, ring,
 #                           intensity
 _SUMMARY = re.compile(r"(\w+): ([\d.]+) s for (\d+) frames.*; the main thread waiting for "
@@ -123,21 +125,17 @@ def _timed(fn) -> dict:
 def colorize_loop(drive: Path, frames: int, out: Path) -> None:
     """Colour the first ``frames`` frames of a raw drive into ``out`` as a numpy/OpenCV loop
     would: read the scan (``np.fromfile``) and the left PNG (``cv2.imread``), colour
-    (``reference.colorize_numpy``), write a binary PLY of the points seen (x y z, red
-    green blue, intensity, as ``jaxfuse colorize`` writes). The calibration is read once."""
+    (``reference.colorize_numpy``), write a binary PLY of the points seen with
+    ``io.write_ply`` (numpy records, as ``jaxfuse colorize`` writes them). The
+    calibration is read once."""
     import cv2
 
-    from jaxfuse.io import read_kitti_raw_calib
+    from jaxfuse.io import read_kitti_raw_calib, write_ply
     from reference.colorize_numpy import colorize_frame
 
     calib = read_kitti_raw_calib(drive.parent / "calib_cam_to_cam.txt",
                                  drive.parent / "calib_velo_to_cam.txt")
     K, T = calib.K, calib.T_cam_velo()
-    layout = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
-              ("blue", "u1"), ("intensity", "<f4")]
-    header = "ply\nformat binary_little_endian 1.0\nelement vertex {}\n" + "".join(
-        f"property {'float' if t == '<f4' else 'uchar'} {n}\n" for n, t in layout) + \
-        "end_header\n"
     out.mkdir(parents=True, exist_ok=True)
     for i in range(frames):
         scan = np.fromfile(drive / "velodyne_points" / "data" / f"{i:010d}.bin",
@@ -145,15 +143,9 @@ def colorize_loop(drive: Path, frames: int, out: Path) -> None:
         image = cv2.cvtColor(cv2.imread(str(drive / "image_02" / "data" / f"{i:010d}.png")),
                              cv2.COLOR_BGR2RGB)
         mask, rgb = colorize_frame(scan[:, :3], image, T, K)
-        records = np.empty(int(mask.sum()), layout)
-        for axis, name in enumerate("xyz"):
-            records[name] = scan[mask, axis]
-        for channel, name in enumerate(("red", "green", "blue")):
-            records[name] = np.clip(np.round(rgb[mask, channel]), 0, 255)
-        records["intensity"] = scan[mask, 3]
-        with open(out / f"{i:010d}.ply", "wb") as f:
-            f.write(header.format(len(records)).encode("ascii"))
-            records.tofile(f)
+        write_ply(out / f"{i:010d}.ply", scan[mask, :3],
+                  np.clip(np.round(rgb[mask]), 0, 255).astype(np.uint8),
+                  intensity=scan[mask, 3])
 
 
 def write_files(folder: Path, blob: np.ndarray, n: int, *, sync: bool) -> float:
@@ -273,15 +265,13 @@ def end_to_end(command: str, drives: dict, work: Path, data: Path, *, short: int
         cpu_ms = 1e3 * (cpu[long] - cpu[short]) / frames
         row = {"short": pair[short], "long": pair[long], "marginal_fps": marginal,
                "marginal_cpu_ms": cpu_ms}
-        if command in ("correct", "colorize"):
-            kind, what = ("sgbm", "SGBM alone") if command == "correct" else \
-                ("colorize", "the numpy/OpenCV loop")
-            ref = (run_reference(kind, data, frames, work) if kind == "sgbm" else
-                   run_reference(kind, drives[long], frames, work / "reference"))
+        if command in REFERENCES:
+            ref = (run_reference("sgbm", data, frames, work) if command == "correct" else
+                   run_reference("colorize", drives[long], frames, work / "reference"))
             row.update(reference=ref, reference_fps=frames / ref["seconds"],
                        reference_cpu_ms=1e3 * ref["cpu_s"] / frames)
             row["ratio"] = row["reference_fps"] / marginal
-            note = (f"; {what} {row['reference_fps']:.1f} frames/s, "
+            note = (f"; {REFERENCES[command]} {row['reference_fps']:.1f} frames/s, "
                     f"{row['reference_cpu_ms']:.0f} ms of CPU a frame: {row['ratio']:.2f}x "
                     f"(load {ref['load']})")
         else:
@@ -297,7 +287,7 @@ def end_to_end(command: str, drives: dict, work: Path, data: Path, *, short: int
               f"{pair[long]['load']}){note}", flush=True)
     result = {"runs": runs, "marginal_fps": _spread([r["marginal_fps"] for r in runs]),
               "marginal_cpu_ms": _spread([r["marginal_cpu_ms"] for r in runs])}
-    if command in ("correct", "colorize"):
+    if command in REFERENCES:
         result["reference_fps"] = _spread([r["reference_fps"] for r in runs])
         result["ratio"] = _spread([r["ratio"] for r in runs])
         result["cpu_ratio"] = _spread([r["marginal_cpu_ms"] / r["reference_cpu_ms"]
@@ -537,9 +527,8 @@ def main(argv=None) -> int:
                   f"{fps['median']:.1f}); {cpu['min']:.0f}-{cpu['max']:.0f} ms of CPU a frame: "
                   f"at most {report['cpus'] * 1e3 / cpu['median']:.0f} frames/s on "
                   f"{report['cpus']} idle cores")
-            if command in ("correct", "colorize"):
-                what = "SGBM alone" if command == "correct" else "the numpy/OpenCV loop"
-                print(f"{command}: {what} {res['reference_fps']['min']:.1f}-"
+            if command in REFERENCES:
+                print(f"{command}: {REFERENCES[command]} {res['reference_fps']['min']:.1f}-"
                       f"{res['reference_fps']['max']:.1f} frames/s beside it; the CLI "
                       f"takes {res['ratio']['min']:.2f}-{res['ratio']['max']:.2f}x its time, "
                       f"{res['cpu_ratio']['min']:.2f}-{res['cpu_ratio']['max']:.2f}x its CPU "
