@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import socket
 import subprocess
 import sys
@@ -327,8 +328,48 @@ def test_keep_host_buffers_stops_page_faults_on_repeated_large_arrays():
     assert faults("keep") < 10
 
 
+_ARENAS_AFTER_THE_CLI = """
+import ctypes, ctypes.util, os, sys, tempfile, threading
+import numpy as np
+from jaxfuse.cli import main
+if sys.argv[1] == "cli":  # any command limits them first; this one then fails on its input
+    assert main(["upsample", "missing.pcd", "--factor", "2", "--out", "x.npz"]) == 2
+import jax
+jax.jit(lambda x: 2 * x)(np.ones(8))  # XLA's CPU backend starts its threads
+start = threading.Barrier(6)
+held = []
+def allocate():  # six threads allocating at once, each in an arena glibc gives it
+    held.append(np.ones(1000))
+    start.wait()
+threads = [threading.Thread(target=allocate) for _ in range(6)]
+[t.start() for t in threads]
+[t.join() for t in threads]
+libc = ctypes.CDLL(ctypes.util.find_library("c"))
+libc.fopen.restype = ctypes.c_void_p
+fd, path = tempfile.mkstemp()
+os.close(fd)
+report = libc.fopen(path.encode(), b"w")
+libc.malloc_info(0, ctypes.c_void_p(report))
+libc.fclose(ctypes.c_void_p(report))
+print(open(path).read().count("<heap nr="))
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc arenas")
+def test_the_cli_runs_with_two_malloc_arenas():
+    def arenas(mode):
+        out = subprocess.run([sys.executable, "-c", _ARENAS_AFTER_THE_CLI, mode], cwd=REPO,
+                             capture_output=True, text=True, check=True,
+                             env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO)))
+        return int(out.stdout.split()[-1])
+
+    assert arenas("library") > 2  # glibc's default: one per thread, up to 8 per core
+    assert arenas("cli") == 2
+
+
 def test_keep_host_buffers_bad_input_and_other_libc(monkeypatch):
-    from jaxfuse.batch import _host_memory, keep_host_buffers
+    from jaxfuse import _host_memory
+    from jaxfuse.batch import keep_host_buffers, limit_malloc_arenas
 
     with pytest.raises(ValueError, match="max_bytes"):
         keep_host_buffers(max_bytes=0)
@@ -336,3 +377,6 @@ def test_keep_host_buffers_bad_input_and_other_libc(monkeypatch):
         keep_host_buffers(max_bytes=2 << 30)
     monkeypatch.setattr(_host_memory.platform, "libc_ver", lambda: ("", ""))
     assert keep_host_buffers() is False
+    assert limit_malloc_arenas() is False
+    with pytest.raises(ValueError, match="count"):
+        limit_malloc_arenas(count=0)

@@ -11,11 +11,13 @@ Kernels in jaxfuse take one frame; this module runs them over many::
         ...
 
 See :mod:`jaxfuse.batch._sharding` for running the same code on many hosts, and
-:func:`keep_host_buffers` for large batched outputs on Linux.
+:func:`keep_host_buffers` for large batched outputs on Linux, :func:`limit_malloc_arenas`
+for a process that runs sequences from several threads.
 """
 
 from ._chunked import map_chunked as map_chunked
-from ._host_memory import keep_host_buffers as keep_host_buffers
+from .._host_memory import keep_host_buffers as keep_host_buffers
+from .._host_memory import limit_malloc_arenas as limit_malloc_arenas
 from ._padding import Padded as Padded
 from ._padding import choose_capacity as choose_capacity
 from ._padding import pad_points as pad_points

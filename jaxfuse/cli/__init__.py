@@ -14,6 +14,8 @@ import sys
 import tempfile
 import warnings
 
+from .._host_memory import limit_malloc_arenas
+
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS = {
     "demo": ("jaxfuse.cli.demo", "run the built-in synthetic demo and write figures + metrics"),
@@ -121,6 +123,7 @@ def _one_line_for_cache_errors(folder: str, stream) -> None:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    limit_malloc_arenas()  # before JAX's backend starts its threads (see its docstring)
     module = importlib.import_module(args._module)
     use_compile_cache()
     try:

@@ -1,4 +1,5 @@
-"""Host allocator setting for large batched outputs on Linux (glibc).
+"""Host allocator settings on Linux (glibc): for large batched outputs, and for the
+threads of a sequence run.
 
 XLA on the CPU allocates its output arrays with ``malloc``. glibc serves any request
 above its mmap threshold (at most 32 MiB when left to adjust itself) with a fresh
@@ -14,10 +15,11 @@ import ctypes
 import ctypes.util
 import platform
 
-__all__ = ["keep_host_buffers"]
+__all__ = ["keep_host_buffers", "limit_malloc_arenas"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
+_M_ARENA_MAX = -8
 _INT_MAX = 2**31 - 1
 _MAX_BYTES = 1 << 30
 
@@ -39,9 +41,35 @@ def keep_host_buffers(*, max_bytes: int = 1 << 30) -> bool:
     """
     if not 0 < max_bytes <= _MAX_BYTES:
         raise ValueError(f"max_bytes must be between 1 and {_MAX_BYTES} (1 GiB), got {max_bytes}")
-    if platform.libc_ver()[0] != "glibc":
+    libc = _glibc()
+    if libc is None:
         return False
-    libc = ctypes.CDLL(ctypes.util.find_library("c"))
     ok_trim = libc.mallopt(_M_TRIM_THRESHOLD, min(2 * max_bytes, _INT_MAX))
     ok_mmap = libc.mallopt(_M_MMAP_THRESHOLD, max_bytes)
     return bool(ok_trim and ok_mmap)
+
+
+def limit_malloc_arenas(*, count: int = 2) -> bool:
+    """Let the threads started from now on share ``count`` glibc malloc arenas.
+
+    glibc gives a thread that starts allocating its own arena while there are fewer
+    than 8 per core; XLA's CPU backend alone starts 15 such threads. Each arena keeps
+    the memory its frames were allocated in, so a sequence run whose loader, writer
+    and XLA threads pass frame-sized arrays between them holds more as it runs, and
+    its peak grows with the drive's length. With two arenas, ``jaxfuse upsample
+    DRIVE --factor 10``'s peak fell from 730-767 to 543-568 MiB over 500 frames, flat
+    against 100 frames, at the same CPU a frame (``benchmarks/range_speed.md``).
+    The CLI calls it before JAX starts its backend. Returns ``False`` (and changes
+    nothing) where the C library is not glibc.
+    """
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    libc = _glibc()
+    return libc is not None and bool(libc.mallopt(_M_ARENA_MAX, count))
+
+
+def _glibc():
+    """The C library, where it is glibc (``mallopt``'s options are glibc's); else None."""
+    if platform.libc_ver()[0] != "glibc":
+        return None
+    return ctypes.CDLL(ctypes.util.find_library("c"))
