@@ -688,4 +688,5 @@ def test_cli_colorize_sequence_says_when_the_camera_sees_no_point(capfd, kitti_r
         (seq / "calib" / f"{i:06d}.txt").unlink()
         (seq / "calib" / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
     code, err = run_cli(capfd, "colorize", seq, "--out", tmp_path / "out")
-    assert code == 1 and "in 2 frames the camera sees none of the points" in err, err[-2000:]
+    assert code == 1 and ("in 2 frames (first 000000) the camera sees none of the points"
+                          in err), err[-2000:]

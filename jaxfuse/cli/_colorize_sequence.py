@@ -142,12 +142,13 @@ def run_colorize_sequence(args) -> int:
         rows=shape[0], height=shape[1], width=shape[2], with_intensity=shape[3],
         cols=args.cols, factor=args.factor, max_std=args.max_std, method=args.method,
         radius=args.radius), chunk_size=1, mesh=mesh))
-    unseen, moved, far = 0, [], _sequence.FarReturns()
+    unseen, moved, far = [], [], _sequence.FarReturns()
 
-    def consume(frames):
-        nonlocal unseen
-        for result in steps(frames):
-            unseen += not result[1].any()
+    def consume(keyed):  # [(key, frame), ...]: the key names a frame that sees no point
+        keys, frames = zip(*keyed)
+        for key, result in zip(keys, steps(list(frames))):
+            if not result[1].any():
+                unseen.append(key)
             yield result
 
     config = {"command": "colorize", "input": str(Path(args.source).resolve()),
@@ -156,7 +157,7 @@ def run_colorize_sequence(args) -> int:
     produce = functools.partial(_produce, cols=args.cols, factor=args.factor, moved=moved,
                                 far=far)
     status = _sequence.run_frames(args, out=args.out, keys=source.keys, config=config,
-                                  produce=lambda key: produce(source.load(key)),
+                                  produce=lambda key: (key, produce(source.load(key))),
                                   consume=consume, finish=_finish, label="colorize",
                                   left_out=source.left_out)
     far.report("colorize")
@@ -166,7 +167,8 @@ def run_colorize_sequence(args) -> int:
               "lidar moved during the sweep; deskew the scans (jaxfuse.io.deskew)",
               file=sys.stderr)
     if unseen:
-        print(f"colorize: in {unseen} frames the camera sees none of the points (their "
-              "clouds are empty); check the scans and the extrinsic", file=sys.stderr)
+        print(f"colorize: in {len(unseen)} frames (first {unseen[0]}) the camera sees none "
+              "of the points (their clouds are empty); check the scans and the extrinsic",
+              file=sys.stderr)
         return 1
     return status
