@@ -337,7 +337,7 @@ def test_a_run_stopped_before_its_first_frame_leaves_nothing_behind(tmp_path):
 # --- the writer pool, in process ---------------------------------------------------------
 
 def test_writer_queue_bounds_the_frames_held(tmp_path):
-    """With the writers stalled, submit returns at once for 2 * threads frames and then
+    """With the writers stalled, submit returns at once for threads + 1 frames and then
     waits for a slot: at most that many results are held, however fast they come."""
     import threading
 
@@ -362,7 +362,7 @@ def test_writer_queue_bounds_the_frames_held(tmp_path):
     feeder = threading.Thread(target=feed)
     feeder.start()
     time.sleep(0.5)
-    assert submitted == [0, 1, 2, 3] and len(held) == 2  # 2 being written, 2 queued
+    assert submitted == [0, 1, 2] and len(held) == 2  # 2 being written, 1 queued
     release.set()
     feeder.join(10)
     writer.close()
@@ -370,6 +370,39 @@ def test_writer_queue_bounds_the_frames_held(tmp_path):
     again = RunFolder(tmp_path, config={}, resume=True)
     assert again.pending([f"{i:06d}" for i in range(6)]) == []
     np.testing.assert_array_equal(again.load("000005")["x"], [5, 5, 5])
+
+
+def test_a_frame_being_written_no_longer_holds_its_result(tmp_path):
+    """What ``finish`` drops (the JAX stage's full-size outputs) is freed before the
+    frame is stored, not once its file is written."""
+    import weakref
+
+    from jaxfuse.batch import FrameWriter
+
+    class Result:  # a stand-in for the JAX stage's outputs (weakly referable)
+        def __init__(self, i):
+            self.points = np.full(3, i)
+
+    finished, alive_while_stored, submitted = [], [], threading.Event()
+
+    class Run(RunFolder):
+        def store(self, key, arrays):
+            alive_while_stored.append(finished[-1]() is not None)
+            super().store(key, arrays)
+
+    def finish(result):
+        submitted.wait(10)  # (until submit has returned and let go of it too)
+        finished.append(weakref.ref(result))
+        return {"x": result.points}
+
+    writer = FrameWriter(Run(tmp_path, config={}), threads=1, max_pending=3, finish=finish)
+    for i in range(3):
+        writer.submit(f"{i:06d}", Result(i))
+    submitted.set()
+    writer.close()
+    assert writer.written == 3 and alive_while_stored == [False] * 3
+    np.testing.assert_array_equal(RunFolder(tmp_path, config={}, resume=True)
+                                  .load("000002")["x"], [2, 2, 2])
 
 
 def test_a_writer_error_stops_the_run_and_keeps_what_was_written(tmp_path):

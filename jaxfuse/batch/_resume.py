@@ -231,10 +231,13 @@ class FrameWriter:
     """Store results into a :class:`RunFolder` from ``threads`` writer threads.
 
     :meth:`submit` hands one frame's result over and returns at once, unless
-    ``max_pending`` frames (default ``2 * threads``) are already queued or being
-    written: then it waits for a slot, so memory stays bounded. ``finish(result)``,
+    ``max_pending`` frames (default ``threads + 1``) are already queued or being
+    written: then it waits for a slot, so memory stays bounded (with ``2 * threads``,
+    frames queued while the host was busy raised a 500-frame upsampling run's peak by
+    10-15 %, at no gain in speed: ``benchmarks/range_speed.md``). ``finish(result)``,
     when given, turns a result into the ``{name: array}`` to store, in the writer
-    thread (host work after the JAX stage, e.g. dropping masked points). The first
+    thread (host work after the JAX stage, e.g. dropping masked points); the result is
+    let go of once finished, so a frame being written holds only what is stored. The first
     error of a writer is raised by the next :meth:`submit` or by :meth:`close`.
     ``waited`` counts the seconds :meth:`submit` and :meth:`close` spent waiting.
     """
@@ -243,7 +246,7 @@ class FrameWriter:
                  finish: Callable | None = None):
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
-        max_pending = 2 * threads if max_pending is None else int(max_pending)
+        max_pending = threads + 1 if max_pending is None else int(max_pending)
         if max_pending < 1:
             raise ValueError(f"max_pending must be >= 1, got {max_pending}")
         self.run, self.finish = run, finish
@@ -254,9 +257,12 @@ class FrameWriter:
         self._errors: list[BaseException] = []
         self._count = threading.Lock()
 
-    def _write(self, key, result) -> None:
+    def _write(self, key, handed: list) -> None:
         try:
-            self.run.store(key, result if self.finish is None else self.finish(result))
+            arrays = handed.pop()  # the only reference: what finish drops is freed at once
+            if self.finish is not None:
+                arrays = self.finish(arrays)
+            self.run.store(key, arrays)
             self.run.flush()
         except BaseException as err:
             self._errors.append(err)
@@ -277,7 +283,7 @@ class FrameWriter:
         self._slots.acquire()
         self.waited += time.perf_counter() - start
         try:
-            self._pool.submit(self._write, key, result)
+            self._pool.submit(self._write, key, [result])
         except BaseException:
             self._slots.release()
             raise
@@ -309,7 +315,7 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
     and returns one result per frame; ``finish(result)`` (default: the result itself)
     makes the ``{name: array}`` to store, in one of ``writers`` writer threads
     (:class:`FrameWriter`), which write while the next batch is computed. At most
-    ``2 * writers`` frames wait for them. ``consume`` may return its results lazily (a
+    ``writers + 1`` frames wait for them. ``consume`` may return its results lazily (a
     generator): each is then handed to the writers as soon as it is computed, so a
     batch's outputs need not all be held at once. Ctrl-C (or any error) loses only the batch
     being computed: the frames handed to the writers are written and listed before it
@@ -358,6 +364,7 @@ def run_sequence(run: RunFolder, keys: Sequence[Hashable], *, produce: Callable,
                                               batch_size=batch_size, workers=workers):
             for key, result in _computed(good, results, spent):
                 writer.submit(key, result)
+                del result  # (not held while the next frame is computed)
             if good and "first batch" not in spent:  # compiles the JAX stage
                 spent["first batch"] = time.perf_counter() - started
                 spent["first batch frames"] = len(good)
@@ -394,3 +401,4 @@ def _computed(keys: list, results: Iterator, spent: dict) -> Iterator:
             raise ValueError(f"consume returned {got} results for {len(keys)} frames")
         if key is not None:
             yield key, result
+            del result

@@ -55,7 +55,7 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
                             "stage (default 2)")
     group.add_argument("--writers", type=int, default=2, metavar="N",
                        help="threads writing results while the next batch is computed "
-                            "(default 2; at most 2N frames wait for them)")
+                            "(default 2; at most N + 1 frames wait for them)")
     group.add_argument("--resume", action="store_true",
                        help="continue an interrupted run in the same output folder, "
                             "skipping finished frames")
@@ -173,6 +173,7 @@ def by_shape(frames, compute) -> Iterator:
         index = [i for i, (s, _) in enumerate(frames) if s == shape]
         for i, result in zip(index, compute(shape, [frames[i][1] for i in index])):
             waiting[i] = result
+            del result  # (not held while the next one is computed)
             while next_index in waiting:
                 yield waiting.pop(next_index)
                 next_index += 1

@@ -123,6 +123,7 @@ class PaddedSteps:
                       *(p.values for p in padded[2:]), *(np.stack(e) for e in zip(*extra))]
             for step in self._runs[shape].steps(*arrays):
                 yield from (tuple(a[t] for a in step) for t in range(len(step[0])))
+                del step  # (not held while the next step is computed)
 
         return _sequence.by_shape(frames, compute)
 
