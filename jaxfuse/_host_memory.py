@@ -56,9 +56,11 @@ def limit_malloc_arenas(*, count: int = 2) -> bool:
     than 8 per core; XLA's CPU backend alone starts 15 such threads. Each arena keeps
     the memory its frames were allocated in, so a sequence run whose loader, writer
     and XLA threads pass frame-sized arrays between them holds more as it runs, and
-    its peak grows with the drive's length. With two arenas, ``jaxfuse upsample
-    DRIVE --factor 10``'s peak fell from 730-767 to 543-568 MiB over 500 frames, flat
-    against 100 frames, at the same CPU a frame (``benchmarks/range_speed.md``).
+    its peak grows with the drive's length. With two arenas, the peak of ``jaxfuse
+    upsample DRIVE --factor 10`` over 500 frames fell from 730-767 to 543-664 MiB, at
+    the same CPU a frame (``benchmarks/range_speed.md``; the upper end is frames queued
+    for the writers while the host was busy, which :class:`~jaxfuse.batch.FrameWriter`
+    now bounds more tightly).
     The CLI calls it before JAX starts its backend. Returns ``False`` (and changes
     nothing) where the C library is not glibc.
     """
