@@ -356,15 +356,19 @@ print(open(path).read().count("<heap nr="))
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc arenas")
-def test_the_cli_runs_with_two_malloc_arenas():
-    def arenas(mode):
+def test_the_cli_runs_with_two_malloc_arenas_unless_the_user_set_them():
+    def arenas(mode, **environ):
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("MALLOC_ARENA_MAX", "GLIBC_TUNABLES")}
         out = subprocess.run([sys.executable, "-c", _ARENAS_AFTER_THE_CLI, mode], cwd=REPO,
                              capture_output=True, text=True, check=True,
-                             env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO)))
+                             env=dict(env, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO), **environ))
         return int(out.stdout.split()[-1])
 
-    assert arenas("library") > 2  # glibc's default: one per thread, up to 8 per core
+    assert arenas("library") > 4  # glibc's default: one per thread, up to 8 per core
     assert arenas("cli") == 2
+    assert arenas("cli", MALLOC_ARENA_MAX="4") == 4  # the user's own setting stands
+    assert arenas("cli", GLIBC_TUNABLES="glibc.malloc.arena_max=3") == 3
 
 
 def test_keep_host_buffers_bad_input_and_other_libc(monkeypatch):

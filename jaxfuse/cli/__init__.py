@@ -121,9 +121,19 @@ def _one_line_for_cache_errors(folder: str, stream) -> None:
     warnings.showwarning = show
 
 
+def _limit_arenas() -> None:
+    """Two glibc malloc arenas for this process, before JAX's backend starts its threads
+    (:func:`jaxfuse.batch.limit_malloc_arenas`), unless the user set glibc's own count
+    (``MALLOC_ARENA_MAX``, or ``arena_max`` in ``GLIBC_TUNABLES``)."""
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    if "MALLOC_ARENA_MAX" in os.environ or "arena_max" in tunables:
+        return
+    limit_malloc_arenas()
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    limit_malloc_arenas()  # before JAX's backend starts its threads (see its docstring)
+    _limit_arenas()
     module = importlib.import_module(args._module)
     use_compile_cache()
     try:
