@@ -12,7 +12,6 @@ then runs at about half speed (``benchmarks/range_speed.py`` counts the faults).
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import platform
 
 __all__ = ["keep_host_buffers", "limit_malloc_arenas"]
@@ -71,7 +70,9 @@ def limit_malloc_arenas(*, count: int = 2) -> bool:
 
 
 def _glibc():
-    """The C library, where it is glibc (``mallopt``'s options are glibc's); else None."""
+    """The C library this process runs on, where it is glibc (``mallopt``'s options are
+    glibc's); else None. (The process's own symbols: ``ctypes.util.find_library`` would
+    cost 1.5 ms of every CLI start.)"""
     if platform.libc_ver()[0] != "glibc":
         return None
-    return ctypes.CDLL(ctypes.util.find_library("c"))
+    return ctypes.CDLL(None)
