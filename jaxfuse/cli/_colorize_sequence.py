@@ -150,6 +150,7 @@ def run_colorize_sequence(args) -> int:
             if not result[1].any():
                 unseen.append(key)
             yield result
+            del result  # (not held while the next frame is computed)
 
     config = {"command": "colorize", "input": str(Path(args.source).resolve()),
               "factor": args.factor, "method": args.method, "max_std": args.max_std,
