@@ -360,4 +360,4 @@ def test_cli_colorize_warns_of_a_kitti_scan_taken_while_moving(kitti_root, tmp_p
     code, err = run_cli(capsys, "colorize", root, "--out", tmp_path / "all")  # a sequence
     assert code == 0 and (tmp_path / "all" / "000000.ply").is_file()
     line, = [ln for ln in err.splitlines() if "warning" in ln]
-    assert "1 frames' sweeps differ" in line and "moved during the sweep" in line
+    assert "the sweeps of 1 frame differ" in line and "moved during the sweep" in line

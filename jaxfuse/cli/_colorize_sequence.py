@@ -78,14 +78,18 @@ def colorize_kernel(*, rows: int, width: int, height: int, with_intensity: bool,
     return kernel
 
 
+def rgb_bytes(rgb) -> np.ndarray:
+    """``(N, 3)`` colours in 0-255 (``Colors.rgb`` of a uint8 image) as uint8, rounded."""
+    return np.clip(np.round(np.asarray(rgb)), 0, 255).astype(np.uint8)
+
+
 def _finish(result) -> dict:
     """What is stored of one frame (a writer thread): the points the camera sees, their
     colour as ``rgb`` ``(N, 3)`` uint8 and their intensity."""
     from ._upsample_sequence import rows_where
 
     points, mask, rgb, *intensity = result
-    rgb = np.clip(np.round(rows_where(rgb, mask)), 0, 255).astype(np.uint8)
-    stored = {"points": rows_where(points, mask), "rgb": rgb}
+    stored = {"points": rows_where(points, mask), "rgb": rgb_bytes(rows_where(rgb, mask))}
     if intensity:
         stored["intensity"] = intensity[0][mask]
     return stored
@@ -163,12 +167,12 @@ def run_colorize_sequence(args) -> int:
                                   left_out=source.left_out)
     far.report("colorize")
     if moved:
-        print(f"jaxfuse colorize: warning: {len(moved)} frames' sweeps differ in range at "
+        print(f"jaxfuse colorize: warning: the sweeps of {_sequence.frames(len(moved))} differ in range at "
               f"their seam by more than {io.SEAM_TOLERANCE_CM} cm (first {moved[0]}): the "
               "lidar moved during the sweep; deskew the scans (jaxfuse.io.deskew)",
               file=sys.stderr)
     if unseen:
-        print(f"colorize: in {len(unseen)} frames (first {unseen[0]}) the camera sees none "
+        print(f"colorize: in {_sequence.frames(len(unseen))} (first {unseen[0]}) the camera sees none "
               "of the points (their clouds are empty); check the scans and the extrinsic",
               file=sys.stderr)
         return 1

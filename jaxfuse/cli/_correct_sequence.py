@@ -135,7 +135,7 @@ def run_correct_sequence(args, *, scan_capacity: int = 4096) -> int:
         left_out=() if args.frame else seq.left_out)
     if beyond:
         print(f"correct: {sum(beyond)} pixels put beyond {args.max_depth:g} m (NaN) over "
-              f"{len(beyond)} frames (each frame's count: beyond_range in its .npz)",
+              f"{_sequence.frames(len(beyond))} (each frame's count: beyond_range in its .npz)",
               file=sys.stderr)
     uncorrected = describe_uncorrected(statuses) if statuses else None
     if uncorrected:

@@ -70,6 +70,11 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
                                 f"default {formats[0]}")
 
 
+def frames(count: int) -> str:
+    """``"1 frame"``, ``"3 frames"``: a count of frames for a message."""
+    return f"{count} frame" + ("" if count == 1 else "s")
+
+
 class FarReturns:
     """The frames whose scans hold returns beyond :data:`~jaxfuse._checks.MAX_RANGE`
     (which the kernels leave out), counted in the loader threads and reported in one

@@ -75,7 +75,7 @@ def run(args) -> int:
     from jaxfuse.geometry import PinholeCamera
     from jaxfuse.io import lidar_camera_layout, load_lidar_camera, open_kitti
 
-    from ._colorize_sequence import checked_view
+    from ._colorize_sequence import checked_view, rgb_bytes
 
     sequence = _is_sequence(args)
     _check_options(args, sequence=sequence)
@@ -113,7 +113,7 @@ def run(args) -> int:
                        "camera (in front of it, inside the image, not hidden); check the "
                        "scan and the extrinsic")
     pts = points[mask]
-    rgb = np.clip(np.round(np.asarray(colors.rgb)[mask]), 0, 255).astype(np.uint8)
+    rgb = rgb_bytes(np.asarray(colors.rgb)[mask])
     _write_cloud(args.out, pts, rgb, None if intensity is None else intensity[mask])
     if args.overlay is not None:
         write_png(args.overlay, render_overlay(image, colors.uv, colors.depth, mask))
