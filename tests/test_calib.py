@@ -825,6 +825,12 @@ class TestCli:
         assert rot < 0.2 and trans < 7.0, (rot, trans)  # as the object folder's frame
         assert main(["calibrate", str(drive), "--frame", "3", "--out", str(out)]) == 2
         assert "no frame 0000000003" in capsys.readouterr().err
+        for where, said in ((velo, "would overwrite the input"),  # refused before the solve
+                            (drive / "calib.txt", "lies inside the input folder")):
+            assert main(["calibrate", str(drive), "--frame", "0", "--out", str(where)]) == 2
+            captured = capsys.readouterr()
+            assert said in captured.err and "stage 1" not in captured.err, captured.err
+        assert velo.read_text().splitlines() == src and not (drive / "calib.txt").exists()
 
     def test_cli_refines_opencalib_folder(self, data_root, tmp_path, capsys):
         """Mutual information from the given calibration: it barely moves (the start is as

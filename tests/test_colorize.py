@@ -286,6 +286,27 @@ def test_cli_colorize_leaves_out_returns_beyond_any_lidar(kitti_root, tmp_path, 
     assert r.max() < 100.0
 
 
+def test_cli_colorize_never_writes_into_its_input_folder(kitti_root, tmp_path, capsys):
+    """``--overlay`` naming the frame's own image replaced the image with the overlay, exit
+    0; an ``--out`` cloud inside the folder is refused too (beside an OpenCalib folder's
+    scan it would be read as a second one)."""
+    import shutil
+
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("velodyne", "calib"))
+    (root / "image_2").mkdir()
+    image = root / "image_2" / "000000.png"
+    shutil.copy(kitti_root / "image_2" / "000000.png", image)
+    kept = image.read_bytes()
+    for outputs, flag in ((["--out", tmp_path / "c.ply", "--overlay", image], "--overlay"),
+                          (["--out", root / "velodyne" / "c.pcd"], "--out")):
+        code, err = run_cli(capsys, "colorize", root, *outputs)
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert f"{flag} " in err and f"lies inside the input folder {root}" in err, err
+    assert image.read_bytes() == kept and not (tmp_path / "c.ply").exists()
+    assert sorted(p.name for p in root.rglob("*")) == sorted(
+        ["image_2", "velodyne", "calib", "000000.png", "000000.bin", "000000.txt"])
+
+
 def test_cli_colorize_bad_input(tmp_path, capsys):
     for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.ply"],

@@ -122,3 +122,19 @@ def test_image_size_must_match_calibration(rig_files, tmp_path, capsys):
     _write_png(small, frame.left[::2, ::2])
     assert main(_argv(d, tmp_path / "x.npz", **{"--left": small})) == 2
     assert "calibration is for" in capsys.readouterr().err
+
+
+def test_out_that_names_an_input_is_refused(rig_files, tmp_path, capsys):
+    """``--out`` naming the ``--scan`` .npz replaced the scan with the result, exit 0."""
+    from jaxfuse.io import read_planar_scan
+
+    d, _ = rig_files
+    angles, ranges = read_planar_scan(d / "scan.txt")
+    scan = tmp_path / "scan.npz"
+    np.savez(scan, angles=angles, ranges=ranges)
+    kept = scan.read_bytes()
+    capsys.readouterr()
+    assert main(_argv(d, scan, **{"--scan": scan})) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--out {scan} would overwrite the input" in err[0], err
+    assert scan.read_bytes() == kept

@@ -620,7 +620,7 @@ def test_cli_upsample_bad_input(tmp_path, capsys):
     scan.write_bytes(b"\1" * 64)
     same = tmp_path / "." / "scan.bin"
     code, err = run_cli(capsys, "upsample", scan, "--factor", 2, "--out", same)
-    assert code == 2 and "would overwrite the scan it is computed from" in err, err
+    assert code == 2 and f"would overwrite the input {scan.resolve()}" in err, err
     assert scan.read_bytes() == b"\1" * 64
 
 

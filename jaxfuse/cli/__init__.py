@@ -13,6 +13,7 @@ import os
 import sys
 import tempfile
 import warnings
+from pathlib import Path
 
 from .._host_memory import limit_malloc_arenas
 
@@ -33,6 +34,27 @@ _DESCRIPTION = ("lidar-camera fusion: planar lidar + stereo depth correction, ra
 
 class CLIError(Exception):
     """An error to report to the user as one line, exit status 2."""
+
+
+def check_outputs_apart(outputs: dict, inputs) -> None:
+    """A :class:`CLIError` when an output file would land on the data it is computed from:
+    on an input file, or inside an input folder (where it would replace a file, or be read
+    as one more frame). Paths are compared as given and with links resolved (a folder of
+    links to the data). outputs: ``{flag: path or None}``; inputs: paths or None."""
+    def forms(path):
+        return {Path(os.path.abspath(path)), Path(path).resolve()}
+
+    inputs = sorted((Path(p) for p in inputs if p is not None), key=Path.is_dir)
+    for flag, out in outputs.items():
+        if out is None:
+            continue
+        for inp in inputs:  # files first: theirs is the more precise line
+            if forms(out) & forms(inp):
+                raise CLIError(f"{flag} {out} would overwrite the input {inp}; choose another "
+                               "path")
+            if inp.is_dir() and any(o.is_relative_to(i) for o in forms(out) for i in forms(inp)):
+                raise CLIError(f"{flag} {out} lies inside the input folder {inp}; write it "
+                               "outside the data it is computed from")
 
 
 _EPILOG = """\

@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from . import CLIError
+from . import CLIError, check_outputs_apart
 
 _REQUIRED = ("left", "right", "scan", "lidar_to_camera")
 
@@ -30,6 +30,8 @@ def run_correct_pair(args) -> int:
         raise CLIError("give either a KITTI ROOT or --stereo-calib with --left/--right, not both")
     if args.out.suffix.lower() != ".npz":
         raise CLIError(f"--out must end in .npz for one pair, got {args.out}")
+    check_outputs_apart({"--out": args.out}, [args.stereo_calib, args.left, args.right,
+                                              args.scan, args.lidar_to_camera])
     calib = stereo.load_stereo_calibration(args.stereo_calib)
     undetermined = calib.undetermined_cameras()
     if undetermined:  # the worse camera

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .._options import CALIB_OBJECTIVES
-from . import CLIError
+from . import CLIError, check_outputs_apart
 
 
 def add_arguments(parser) -> None:
@@ -138,9 +138,6 @@ def _frames(args, layout: str):
         raise CLIError(f"objective {args.objective!r} needs a stereo pair; an OpenCalib "
                        "folder has one camera: use auto, edges or mi")
     cf, camera, T0, first = calib.from_opencalib(args.root)
-    if args.out.resolve() == first.extrinsic_path.resolve():
-        raise CLIError(f"--out {args.out} would overwrite the input extrinsic; choose "
-                       "another path")
     return [cf], camera, T0, first
 
 
@@ -181,6 +178,9 @@ def run(args) -> int:
     start = time.perf_counter()
     layout = io.lidar_camera_layout(args.root)
     frames, camera, T0, first = _frames(args, layout)
+    folders = [text.rpartition(":")[0] or None for text in args.frame]
+    check_outputs_apart({"--out": args.out},  # before the solve, not after it
+                        [_template(layout, first), args.root, *folders])
 
     def progress(i, r):
         print(f"stage {i + 1}: cost {float(r.cost):.4f}, {int(r.num_points)} points, "
@@ -224,15 +224,24 @@ def run(args) -> int:
     return 0
 
 
+def _template(layout, first) -> Path:
+    """The calibration file the result is written in the form of: a KITTI frame's
+    calib/ID.txt (or an odometry sequence's calib.txt), a raw drive's
+    calib_velo_to_cam.txt (beside its calib_cam_to_cam.txt), an OpenCalib extrinsic."""
+    if layout == "kitti":
+        return Path(first[1].calib.source)
+    if layout == "kitti_raw":
+        return Path(first[1].calib.source).parent / "calib_velo_to_cam.txt"
+    return first.extrinsic_path
+
+
 def _write(args, layout, first, T1) -> None:
     from jaxfuse.io import write_kitti_calib, write_kitti_raw_calib, write_opencalib_extrinsic
 
-    if layout == "kitti":  # the frame's calib/ID.txt, or an odometry sequence's calib.txt
-        calib = first[1].calib
-        write_kitti_calib(args.out, T1, Path(calib.source), left=calib.left)
-    elif layout == "kitti_raw":  # both raw calibration files lie in one folder
-        cam_to_cam = Path(first[1].calib.source)
-        write_kitti_raw_calib(args.out, T1, cam_to_cam,
-                              cam_to_cam.parent / "calib_velo_to_cam.txt")
+    template = _template(layout, first)
+    if layout == "kitti":
+        write_kitti_calib(args.out, T1, template, left=first[1].calib.left)
+    elif layout == "kitti_raw":
+        write_kitti_raw_calib(args.out, T1, Path(first[1].calib.source), template)
     else:
-        write_opencalib_extrinsic(args.out, T1, first.extrinsic_path)
+        write_opencalib_extrinsic(args.out, T1, template)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import CLIError
+from . import CLIError, check_outputs_apart
 from ._sequence import add_sequence_arguments
 
 
@@ -83,6 +83,7 @@ def run(args) -> int:
         from ._colorize_sequence import run_colorize_sequence
 
         return run_colorize_sequence(args)
+    check_outputs_apart({"--out": args.out, "--overlay": args.overlay}, [args.source])
     frame_id = args.frame
     if lidar_camera_layout(args.source) != "opencalib" and frame_id is None:
         ids = open_kitti(args.source).frame_ids

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..planar import ERROR_MODELS
+from . import CLIError, check_outputs_apart
 from ._sequence import add_compress_argument, add_sequence_arguments
 
 __all__ = ["add_arguments", "run"]
@@ -71,6 +72,7 @@ def run(args) -> int:
         return run_correct_sequence(args)
     if args.out.suffix.lower() != ".npz":
         raise ValueError(f"--out must end in .npz (one file) or name a folder, got {args.out}")
+    check_outputs_apart({"--out": args.out}, [args.root])
     if not args.frame:
         from ..io import open_kitti
 
@@ -82,7 +84,6 @@ def run(args) -> int:
     from .. import PinholeCamera, planar
     from .._atomic import write_npz
     from ..io import kitti_planar_inputs
-    from . import CLIError
 
     if not args.root.is_dir():
         raise FileNotFoundError(f"KITTI folder not found: {args.root}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from . import CLIError
+from . import CLIError, check_outputs_apart
 from ._sequence import add_compress_argument, add_sequence_arguments
 
 _SUFFIXES = (".npz", ".pcd", ".bin")
@@ -64,9 +64,7 @@ def run(args) -> int:
     if out_suffix not in _SUFFIXES:
         raise CLIError(f"--out must end in .npz, .pcd or .bin, got {args.out.name!r}")
     output = output_format(out_suffix[1:], compress=args.compress)
-    if args.out.exists() and args.out.resolve() == args.input.resolve():
-        raise CLIError(f"--out {args.out} would overwrite the scan it is computed from; "
-                       "choose another path")
+    check_outputs_apart({"--out": args.out}, [args.input, args.metadata])
     points, ring, intensity = io.read_scan(args.input, metadata=args.metadata,
                                            return_intensity=True)
     check_intensity(output, intensity, str(args.input))
