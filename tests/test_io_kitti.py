@@ -318,6 +318,26 @@ def test_calib_needs_only_the_keys_a_command_uses(tmp_path, kitti_root):
         no_right.baseline
 
 
+def test_a_frame_whose_calib_has_no_p3_loads_without_its_right_image(tmp_path, kitti_root,
+                                                                     capsys):
+    """A folder with image_3/ and a calib file without P3: the left camera's commands
+    (colorize, calibrate on edges) refused the frame ("no P3"), though they never use the
+    right image; a command that needs it still names the key."""
+    from _runs import run_cli
+
+    root = kitti_frame(kitti_root, tmp_path / "kitti", ("image_2", "image_3", "velodyne"))
+    (root / "calib").mkdir()
+    _calib_with(kitti_root, tmp_path, drop=("P3",)).rename(root / "calib" / "000000.txt")
+    frame = load_kitti_frame(root, 0)
+    assert frame.right is None and frame.left.shape == (375, 1242, 3)
+    with pytest.raises(ValueError, match="no P3"):
+        load_kitti_frame(root, 0, need_right=True)
+    code, err = run_cli(capsys, "colorize", root, "--out", tmp_path / "c.ply")
+    assert code == 0 and (tmp_path / "c.ply").is_file(), err
+    code, err = run_cli(capsys, "correct", root, "--frame", "0", "--out", tmp_path / "d.npz")
+    assert code == 2 and "no P3 (camera 3's projection)" in err, err
+
+
 def test_a_baseline_that_is_not_positive_is_refused_naming_the_file(tmp_path, kitti_root,
                                                                    capfd):
     """P3 copied from P2 (or the two swapped) gives no depth: before, ``correct`` said

@@ -358,14 +358,13 @@ def load_kitti_frame(root, frame_id, *, need_right: bool = False) -> KittiFrame:
         raise FileNotFoundError(f"right image not found: {right_path} (stereo depth needs "
                                 f"the right camera, {right_path.parent.relative_to(root)}/, "
                                 "for this frame)")
-    if need_right or right_path.exists():
+    right = None  # a right image without its P3 is only read where it is needed
+    if need_right or (right_path.exists() and getattr(calib, f"P{camera + 1}") is not None):
+        calib.projection(camera + 1)  # names the missing key
         right = read_image(right_path)
         if right.shape != left.shape:
             raise ValueError(f"{right_path}: shape {right.shape} differs from the left image "
                              f"{left.shape}")
-        calib.projection(camera + 1)
-    else:
-        right = None
     velodyne = read_velodyne_bin(scan_path)
     return KittiFrame(fid, left, right, velodyne, recover_rings(velodyne), calib)
 
