@@ -221,6 +221,10 @@ class TestScans:
         with pytest.raises(ValueError, match=r"capture: a folder holding drive.pcap: give the "
                            "capture itself as the input"):
             io.open_scans(capture)
+        (folder / "000000.bin").write_bytes(b"\0" * 64)  # the .pcd scans were dropped, exit 0
+        code, err = run_cli(capsys, "upsample", folder, "--out", tmp_path / "mixed", *options)
+        assert code == 2 and "holds both KITTI .bin scans (1) and .pcd scans (3); put each" in err
+        assert not (tmp_path / "mixed").exists()
 
     def test_options_for_the_wrong_input(self, kitti_root, tmp_path):
         with pytest.raises(ValueError, match="--topic is for bag input.*not a ROS bag"):

@@ -278,6 +278,10 @@ def _folder_scans(path: Path, return_intensity: bool) -> FrameSource:
     scans = _velodyne_folder(path)
     if scans is not None:
         ids = [p.stem for p in data_files(scans, "*.bin")]
+        pcds = data_files(scans, "*.pcd")
+        if pcds:  # one kind a folder: which frames were meant is not ours to guess
+            raise ValueError(f"{scans}: holds both KITTI .bin scans ({len(ids)}) and .pcd "
+                             f"scans ({len(pcds)}); put each kind in a folder of its own")
         others = {f.stem for sub, suffix in (("image_2", ".png"), ("calib", ".txt"))
                   for f in data_files(path / sub, f"*{suffix}")}
         report, missing = (_scans_missing("velodyne", ids, others) if scans != path
