@@ -1,5 +1,5 @@
-"""Host allocator settings on Linux (glibc): for large batched outputs, and for the
-threads of a sequence run.
+"""Host memory: the memory free for a job, and allocator settings on Linux (glibc) for
+large batched outputs and for the threads of a sequence run.
 
 XLA on the CPU allocates its output arrays with ``malloc``. glibc serves any request
 above its mmap threshold (at most 32 MiB when left to adjust itself) with a fresh
@@ -13,14 +13,32 @@ from __future__ import annotations
 
 import ctypes
 import platform
+import resource
 
-__all__ = ["keep_host_buffers", "limit_malloc_arenas"]
+__all__ = ["available_memory", "keep_host_buffers", "limit_malloc_arenas"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 _M_ARENA_MAX = -8
 _INT_MAX = 2**31 - 1
 _MAX_BYTES = 1 << 30
+
+
+def available_memory() -> int | None:
+    """Bytes this process can still allocate, about: the system's ``MemAvailable``
+    (Linux), or the address-space limit (``ulimit -v``) where that is smaller. None
+    where neither is known."""
+    limits = []
+    try:
+        with open("/proc/meminfo") as f:
+            limits += [int(line.split()[1]) * 1024 for line in f
+                       if line.startswith("MemAvailable:")]
+    except OSError:
+        pass
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        limits.append(soft)
+    return min(limits) if limits else None
 
 
 def keep_host_buffers(*, max_bytes: int = 1 << 30) -> bool:

@@ -624,6 +624,29 @@ def test_cli_upsample_bad_input(tmp_path, capsys):
     assert scan.read_bytes() == b"\1" * 64
 
 
+def test_a_factor_the_outputs_cannot_hold_is_refused(kitti_root, tmp_path, capsys,
+                                                      monkeypatch):
+    """--factor 100000 aborted inside XLA with a C++ stack trace (rc 134), and at x1100 a
+    64-beam scan's 69,301 rows overflowed the outputs' uint16 ring ids without a word.
+    Both are refused in one line, as is an image larger than the free memory."""
+    from jaxfuse import _host_memory
+
+    scan = kitti_root / "velodyne" / "000000.bin"
+    assert _host_memory.available_memory() > 1 << 28  # this machine's, read from /proc
+    for factor, said in ((100000, "makes 6300001 rows of 64 rings, more than the 65535"),
+                         (1100, "use --factor 1040 or less")):
+        code, err = run_cli(capsys, "upsample", scan, "--factor", factor,
+                            "--out", tmp_path / "o.npz")
+        assert code == 2 and said in err and len(err.strip().splitlines()) == 1, err
+    monkeypatch.setattr(_host_memory, "available_memory", lambda: 100 << 20)
+    code, err = run_cli(capsys, "upsample", scan, "--factor", 40, "--out", tmp_path / "o.npz")
+    assert code == 2 and "makes a 2521 x 2048 range image: about 0.2 GiB, more than the " \
+        "0.1 GiB free; use a smaller --factor or --cols" in err, err
+    assert not (tmp_path / "o.npz").exists()
+    code, err = run_cli(capsys, "upsample", scan, "--factor", 2, "--out", tmp_path / "o.npz")
+    assert code == 0, err  # 127 x 2048 pixels: 8 MiB
+
+
 def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
     """Two points, one ring, one azimuth: each gets one line, exit 2 and no output (a
     2-point PCD without a ring field used to give exit 0 and an empty cloud)."""

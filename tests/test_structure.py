@@ -176,7 +176,8 @@ WHITE_BOX = {
     "jaxfuse._fusion": "unit test of materialize, the kernels' compute-once identity",
     "jaxfuse._program_store": "unit tests of the store of traced programs the CLIs turn on",
     "jaxfuse._atomic": "_resume_worker.py slows the atomic write to be killed mid-file",
-    "jaxfuse._host_memory": "libc faked away to test the keep_host_buffers refusal",
+    "jaxfuse._host_memory": "libc faked away to test the keep_host_buffers refusal, and the "
+                            "free memory to test upsample's refusal of a too large image",
     "jaxfuse.calib._pipeline": "a spy on the terms calibrate hands its first solve; the "
                                "motion check on frames that no refinement needs",
     "jaxfuse.calib._refine": "unit tests of _mi_stddev (no zero sigma off a saddle) and of the "

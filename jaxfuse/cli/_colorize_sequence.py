@@ -100,6 +100,8 @@ def _produce(frame, *, cols: int, factor: int, moved: list, far):
     import jaxfuse.range_image as ri
     from jaxfuse.geometry import PinholeCamera
 
+    from ._upsample_sequence import check_dense_size
+
     points = frame.points
     image, gap = checked_view(frame, frame.source)
     if gap is not None:
@@ -112,6 +114,7 @@ def _produce(frame, *, cols: int, factor: int, moved: list, far):
     if factor > 1:
         row, rows = ri.sort_rings(points, frame.ring)
         ri.check_scan(points, row, cols=cols, source="scan")
+        check_dense_size(rows=rows, cols=cols, factor=factor)
     intensity = frame.intensity
     parts = (points, row) if intensity is None else (points, row, intensity)
     extra = (image, np.asarray(frame.T_cam_lidar, np.float32),

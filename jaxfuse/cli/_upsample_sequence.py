@@ -25,6 +25,31 @@ __all__ = ["PaddedSteps", "check_intensity", "densify_scan", "finish_frame", "ro
            "run_upsample_sequence", "upsample_kernel"]
 
 
+_BYTES_A_PIXEL = 32  # peak memory a dense pixel adds to `jaxfuse upsample`: 30-31 measured
+#                      (KITTI, x10 -> x40 -> x80: 351 -> 468 -> 615 MiB)
+_MAX_ROWS = 65535     # the outputs' ring field is uint16
+
+
+def check_dense_size(*, rows: int, cols: int, factor: int, frames: int = 1) -> None:
+    """A ``ValueError`` naming the fix where ``rows`` rings x ``factor`` cannot be made:
+    more rows than the outputs' uint16 ``ring`` holds, or more memory than is free for
+    ``frames`` dense images at once (:func:`~jaxfuse._host_memory.available_memory`)."""
+    from .._host_memory import available_memory
+
+    dense = (rows - 1) * factor + 1
+    if dense > _MAX_ROWS:
+        raise ValueError(f"--factor {factor} makes {dense} rows of {rows} rings, more than "
+                         f"the {_MAX_ROWS} the outputs' ring field holds; use --factor "
+                         f"{(_MAX_ROWS - 1) // max(rows - 1, 1)} or less")
+    need, free = dense * cols * _BYTES_A_PIXEL * frames, available_memory()
+    if free is not None and need > free:
+        batch = f" each, {frames} at once" if frames > 1 else ""
+        raise ValueError(f"--factor {factor} makes a {dense} x {cols} range image{batch}: "
+                         f"about {need / 2**30:.1f} GiB, more than the {free / 2**30:.1f} GiB "
+                         "free; use a smaller --factor or --cols"
+                         + (" or --batch-size" if frames > 1 else ""))
+
+
 def upsample_kernel(*, rows: int, cols: int, factor: int, max_std, method: str):
     """The sequence's one-frame JAX kernel: padded points ``(C, 3)``, their rows
     ``(C,)``, padding mask and optionally intensity ``(C,)`` -> every pixel of the
@@ -56,6 +81,7 @@ def densify_scan(points, ring, intensity, *, cols: int, factor: int, max_std, me
 
     row, rows = ri.sort_rings(points, ring)
     ri.check_scan(points, row, cols=cols, source=source)
+    check_dense_size(rows=rows, cols=cols, factor=factor)
     kernel = jax.jit(upsample_kernel(rows=rows, cols=cols, factor=factor, max_std=max_std,
                                      method=method))
     valid = ~far_returns(points, source)  # (the kernel leaves them out; this says so)
@@ -176,6 +202,8 @@ def run_upsample_sequence(args) -> int:
         far.check(points, f"frame {key}")
         row, rows = ri.sort_rings(points, rings)
         ri.check_scan(points, row, cols=args.cols, source="scan")
+        check_dense_size(rows=rows, cols=args.cols, factor=args.factor,
+                         frames=args.batch_size)
         parts = (points, row) if intensity is None else (points, row, intensity)
         return (rows, intensity is not None), (parts, ())
 
