@@ -647,6 +647,26 @@ def test_a_factor_the_outputs_cannot_hold_is_refused(kitti_root, tmp_path, capsy
     assert code == 0, err  # 127 x 2048 pixels: 8 MiB
 
 
+def test_a_ring_field_that_mixes_lasers_is_refused(data_root, tmp_path, capsys):
+    """A VLP-16 scan with every 7th point's ring id corrupted to 60000 ran with exit 0: the
+    fake ring, spread over the whole field, was interpolated against its neighbours."""
+    from jaxfuse.io import read_pcd, write_pcd
+
+    cloud = read_pcd(data_root / "velodyne_vlp16" / "1673400472138016708.pcd")
+    ring = cloud.ring.astype(np.uint16)
+    write_pcd(tmp_path / "ok.pcd", cloud.points, {"ring": ring})
+    ring[::7] = 60000
+    write_pcd(tmp_path / "bad.pcd", cloud.points, {"ring": ring})
+    code, err = run_cli(capsys, "upsample", tmp_path / "ok.pcd", "--factor", 2,
+                        "--out", tmp_path / "ok.npz")
+    assert code == 0, err
+    code, err = run_cli(capsys, "upsample", tmp_path / "bad.pcd", "--factor", 2,
+                        "--out", tmp_path / "bad.npz")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "one laser id holds points spread over" in err and "84% of the scan's" in err, err
+    assert not (tmp_path / "bad.npz").exists()
+
+
 def test_scans_that_form_no_range_image_are_refused(tmp_path, capsys):
     """Two points, one ring, one azimuth: each gets one line, exit 2 and no output (a
     2-point PCD without a ring field used to give exit 0 and an empty cloud)."""

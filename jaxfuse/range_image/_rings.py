@@ -97,14 +97,16 @@ MAX_RINGS = 1024  # laser ids a scan may hold: spinning lidars have up to 128 la
 def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
     """A one-line ``ValueError`` naming ``source`` when a scan cannot form a range image
     to upsample: ``points`` ``(N, 3)`` with ``row`` ``(N,)`` from :func:`sort_rings`.
-    Degenerate are more than :data:`MAX_RINGS` laser ids, fewer than two rings with
+    Degenerate are more than :data:`MAX_RINGS` laser ids, an id that holds several
+    lasers' returns (a ring field that does not number them), fewer than two rings with
     points, all points on one azimuth column (of ``cols`` over 360 degrees), and no two
     neighbouring rings with points at a shared column (nothing to interpolate between,
     e.g. a handful of stray points).
 
-    The ids are counted on the whole scan. Each other test can only pass more easily
-    with more points, so a strided subset that passes them clears the whole scan (0.3
-    against 4.2 ms on a KITTI scan); the whole scan is tested where the subset fails. A
+    The ids are counted on the whole scan, and the lasers' mixing is judged on a strided
+    subset of about 8,192 points. Each other test can only pass more easily with more
+    points, so the subset passing them clears the whole scan (0.3 against 4.2 ms on a
+    KITTI scan); the whole scan is tested where the subset fails. A
     scan not in metres is refused too (:func:`jaxfuse._checks.check_metres`: the range
     filters are in metres)."""
     points = _floating(points)
@@ -118,12 +120,44 @@ def check_scan(points, row, *, cols: int, source: str = "scan") -> None:
         raise ValueError(f"{source}: {ids} distinct laser ids for {len(points)} points, more "
                          f"than the {MAX_RINGS} a scan may hold: its ring field does not "
                          "number the lasers; drop it (ids then come from elevation) or fix it")
-    step = len(points) // _CHECK_SAMPLE
-    if step > 1 and _degenerate(points[::step], row[::step], cols, source) is None:
-        return
-    why = _degenerate(points, row, cols, source)
+    step = max(len(points) // _CHECK_SAMPLE, 1)
+    if step == 1 or _degenerate(points[::step], row[::step], cols, source) is not None:
+        why = _degenerate(points, row, cols, source)
+        if why is not None:
+            raise ValueError(why)
+    why = _mixed_ring(points[::step], row[::step], source)
     if why is not None:
         raise ValueError(why)
+
+
+_MIXED_SHARE = 0.25  # a laser id spread over a quarter of the scan's field is no laser
+
+
+def _mixed_ring(points, row, source: str) -> str | None:
+    """Why ``row`` does not number the lasers, or None: a ring whose points spread in
+    elevation (4x their mean absolute deviation, the width of a uniform spread) over more
+    than :data:`_MIXED_SHARE` of the scan's field (its rings' mean elevations) holds
+    several lasers' returns. One laser spreads over 0-5 % of the field on the
+    shared OpenCalib, Ouster and VLP-16 scans and 9-11 % on KITTI's HDL-64, whose lasers
+    sit off its axis; a corrupt or foreign field (a return number, say) mixes the whole
+    field into an id (84 % on the VLP-16 scan with every 7th or 50th id replaced)."""
+    el = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    _, index = _unique_ids(row)
+    count = np.bincount(index)
+    mean = np.bincount(index, weights=el) / np.maximum(count, 1)
+    judged = count >= 10
+    if np.count_nonzero(judged) < 2:
+        return None
+    dev = np.bincount(index, weights=np.abs(el - mean[index])) / np.maximum(count, 1)
+    spread = np.where(judged, 4.0 * dev, 0.0)
+    field = np.ptp(mean[judged])
+    worst = int(np.argmax(spread))
+    if spread[worst] <= max(_MIXED_SHARE * field, 1.0):
+        return None
+    return (f"{source}: one laser id holds points spread over {spread[worst]:.1f} deg of "
+            f"elevation around {mean[worst]:.1f} deg, {spread[worst] / field:.0%} of the "
+            f"scan's {field:.1f} deg: its ring field does not number the lasers; drop it "
+            "(ids then come from elevation) or fix it")
 
 
 def _degenerate(points, row, cols: int, source: str) -> str | None:
