@@ -39,6 +39,23 @@ def test_correct_real_frame(kitti_root, tmp_path, capsys):
         assert abs(alpha - 1) < 0.05 and abs(beta) < 0.01 and abs(gamma) < 0.02
 
 
+def test_correct_one_frame_of_a_raw_drive(data_root, tmp_path, capsys):
+    """A raw drive's frame by its 10-digit id (or its number), as the object folder's: it
+    was cut to 6 digits and looked for in calib/ ("calib file not found")."""
+    from reference.kitti_drive import raw_drive
+
+    drive = raw_drive(data_root, tmp_path, 2)
+    for frame in ("0000000001", "1"):
+        out = tmp_path / f"{frame}.npz"
+        assert main(["correct", str(drive), "--frame", frame, "--out", str(out)]) == 0
+        assert "[1/1] frame 0000000001: ring" in capsys.readouterr().err
+        with np.load(out) as z:
+            assert z["frames"].tolist() == ["0000000001"] and z["status"].tolist() == [0]
+            assert np.isfinite(z["depth"]).mean() > 0.5
+    assert main(["correct", str(drive), "--frame", "7", "--out", str(tmp_path / "x.npz")]) == 2
+    assert "no frame 0000000007" in capsys.readouterr().err
+
+
 def test_a_frame_the_correction_cannot_fit_says_so(kitti_root, tmp_path, capsys):
     """Black images: no stereo depth, no pairs. The stereo depth is written uncorrected
     with its status, and a warning line says the depth is not corrected (it said so only

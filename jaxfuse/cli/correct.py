@@ -21,12 +21,12 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(parser) -> None:
     parser.add_argument("root", type=Path, nargs="?", help="KITTI object-layout folder (e.g. "
-                        "../shared/data/kitti/training), odometry sequence or tracking "
-                        "folder (frames SEQ_FRAME); with a folder --out also a KITTI raw "
-                        "drive or a ROS bag; omit it with --stereo-calib")
+                        "../shared/data/kitti/training), odometry sequence, tracking "
+                        "folder (frames SEQ_FRAME) or raw drive; with a folder --out also "
+                        "a ROS bag; omit it with --stereo-calib")
     parser.add_argument("--frame", action="append", metavar="ID",
-                        help="frame id (repeatable), e.g. 000000; with a folder --out the "
-                             "default is every frame")
+                        help="frame id (repeatable), e.g. 000000 (a raw drive's 0000000000, "
+                             "or 0); with a folder --out the default is every frame")
     parser.add_argument("--out", type=Path, required=True,
                         help="output .npz, or a folder for one FRAME.npz per frame")
     add_compress_argument(parser)

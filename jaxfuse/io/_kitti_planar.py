@@ -8,7 +8,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._checks import check_metres
-from ._kitti import load_kitti_frame
 
 __all__ = ["KittiPlanarInputs", "kitti_planar_inputs", "ring_elevations", "ring_nearest",
            "ring_scan", "to_camera"]
@@ -80,16 +79,18 @@ class KittiPlanarInputs:
 def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
                         right_shift_px: float = 0.0, baseline_scale: float = 1.0
                         ) -> KittiPlanarInputs:
-    """Load a KITTI object-layout frame; stereo depth from ``image_2``/``image_3``
-    (default :class:`~jaxfuse.stereo.SGBMParams`), the scan = the ring whose median
+    """Load a frame of a KITTI object-layout folder or raw drive; stereo depth from the
+    colour pair (``image_2``/``image_3``, a drive's ``image_02``/``image_03``; default
+    :class:`~jaxfuse.stereo.SGBMParams`), the scan = the ring whose median
     elevation is nearest ``scan_elevation`` degrees. Injected errors for evaluation:
     ``right_shift_px`` shifts the right image horizontally (a disparity offset),
     ``baseline_scale`` scales the calibrated baseline used for depth."""
     import cv2
 
     from ..stereo import compute_disparity, disparity_to_depth
+    from ._sources import kitti_frame
 
-    frame = load_kitti_frame(root, frame_id, need_right=True)
+    frame = kitti_frame(root, frame_id, need_right=True)
     right = frame.right
     if right_shift_px:
         M = np.float32([[1, 0, right_shift_px], [0, 1, 0]])
