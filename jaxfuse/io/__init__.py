@@ -43,6 +43,7 @@ from ._kitti_planar import ring_scan as ring_scan
 from ._kitti_raw import KittiRawDrive as KittiRawDrive
 from ._kitti_raw import KittiRawFrame as KittiRawFrame
 from ._kitti_raw import is_kitti_raw_drive as is_kitti_raw_drive
+from ._kitti_raw import kitti_frame as kitti_frame
 from ._kitti_raw import read_kitti_raw_calib as read_kitti_raw_calib
 from ._kitti_raw import read_kitti_timestamps as read_kitti_timestamps
 from ._kitti_raw import write_kitti_raw_calib as write_kitti_raw_calib
@@ -85,7 +86,6 @@ from ._sources import cloud_laser_ids as cloud_laser_ids
 from ._sources import is_bag as is_bag
 from ._sources import is_capture as is_capture
 from ._sources import is_sequence as is_sequence
-from ._sources import kitti_frame as kitti_frame
 from ._sources import lidar_camera_layout as lidar_camera_layout
 from ._sources import load_lidar_camera as load_lidar_camera
 from ._sources import open_kitti as open_kitti

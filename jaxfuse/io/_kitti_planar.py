@@ -88,7 +88,7 @@ def kitti_planar_inputs(root, frame_id, *, scan_elevation: float = 0.0,
     import cv2
 
     from ..stereo import compute_disparity, disparity_to_depth
-    from ._sources import kitti_frame
+    from ._kitti_raw import kitti_frame
 
     frame = kitti_frame(root, frame_id, need_right=True)
     right = frame.right

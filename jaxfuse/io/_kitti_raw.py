@@ -21,10 +21,10 @@ import numpy as np
 from ._common import (check_finite, check_rotation, data_files, read_image, read_key_values,
                       require_file)
 from ._kitti import (KittiCalib, KittiFrame, check_image_calib, complete_frames,
-                     read_velodyne_bin, recover_rings, velo_to_cam)
+                     load_kitti_frame, read_velodyne_bin, recover_rings, velo_to_cam)
 
-__all__ = ["KittiRawDrive", "KittiRawFrame", "is_kitti_raw_drive", "read_kitti_raw_calib",
-           "read_kitti_timestamps", "write_kitti_raw_calib"]
+__all__ = ["KittiRawDrive", "KittiRawFrame", "is_kitti_raw_drive", "kitti_frame",
+           "read_kitti_raw_calib", "read_kitti_timestamps", "write_kitti_raw_calib"]
 
 _TEXT_KEYS = ("calib_time",)
 _STREAMS = {"left": "image_02", "right": "image_03", "velodyne": "velodyne_points"}
@@ -194,3 +194,18 @@ class KittiRawDrive:
         return KittiRawFrame(fid, left, right, velodyne, recover_rings(velodyne), self.calib,
                              i, int(self._stamps["left"][int(fid)]),
                              int(self._stamps["velodyne"][int(fid)]))
+
+
+def kitti_frame(path, frame_id: str, *, need_right: bool = False):
+    """Frame ``frame_id`` (as int or string) of a KITTI object folder or raw drive (a
+    :class:`~jaxfuse.io.KittiFrame`; ``need_right``: its right image is required)."""
+    if not is_kitti_raw_drive(path):
+        return load_kitti_frame(path, frame_id, need_right=need_right)
+
+    frame_id = f"{int(frame_id):010d}" if str(frame_id).isdigit() else str(frame_id)
+    drive = KittiRawDrive(path, need_right=need_right)
+    if frame_id not in drive.frame_ids:
+        raise ValueError(f"{path}: no frame {frame_id} with an image_02 image and a velodyne "
+                         f"scan{' and an image_03 image' if need_right else ''} (the drive "
+                         f"has {drive.frame_ids[0]} to {drive.frame_ids[-1]})")
+    return drive[drive.frame_ids.index(frame_id)]

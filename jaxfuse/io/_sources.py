@@ -29,7 +29,7 @@ import numpy as np
 from ._common import data_files
 
 __all__ = ["FrameSource", "LidarCameraFrame", "STEREO_TOPICS", "StereoFrame",
-           "cloud_laser_ids", "is_bag", "is_capture", "is_sequence", "kitti_frame",
+           "cloud_laser_ids", "is_bag", "is_capture", "is_sequence",
            "lidar_camera_layout", "load_lidar_camera", "open_kitti", "open_lidar_camera",
            "open_scans", "open_stereo", "read_capture", "read_scan"]
 
@@ -415,24 +415,6 @@ def lidar_camera_layout(path) -> str:
                      "folder (a .pcd with image and JSON calibration)")
 
 
-def kitti_frame(path, frame_id: str, *, need_right: bool = False):
-    """Frame ``frame_id`` (as int or string) of a KITTI object folder or raw drive (a
-    :class:`~jaxfuse.io.KittiFrame`; ``need_right``: its right image is required)."""
-    from ._kitti import load_kitti_frame
-    from ._kitti_raw import KittiRawDrive, is_kitti_raw_drive
-
-    if not is_kitti_raw_drive(path):
-        return load_kitti_frame(path, frame_id, need_right=need_right)
-
-    frame_id = f"{int(frame_id):010d}" if str(frame_id).isdigit() else str(frame_id)
-    drive = KittiRawDrive(path, need_right=need_right)
-    if frame_id not in drive.frame_ids:
-        raise ValueError(f"{path}: no frame {frame_id} with an image_02 image and a velodyne "
-                         f"scan{' and an image_03 image' if need_right else ''} (the drive "
-                         f"has {drive.frame_ids[0]} to {drive.frame_ids[-1]})")
-    return drive[drive.frame_ids.index(frame_id)]
-
-
 @dataclass(frozen=True)
 class LidarCameraFrame:
     """One lidar scan and the camera image it was calibrated to (numpy).
@@ -466,6 +448,8 @@ def load_lidar_camera(path, *, frame_id=None) -> LidarCameraFrame:
     if layout in ("kitti", "kitti_raw"):
         if frame_id is None:
             raise ValueError(f"{path}: a KITTI folder needs a frame id")
+        from ._kitti_raw import kitti_frame
+
         return _kitti_lidar_camera(kitti_frame(path, frame_id), path)
     if frame_id is not None:
         raise ValueError(f"{path}: an OpenCalib folder holds one frame; give no frame id")
