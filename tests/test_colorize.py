@@ -307,6 +307,21 @@ def test_cli_colorize_never_writes_into_its_input_folder(kitti_root, tmp_path, c
         ["image_2", "velodyne", "calib", "000000.png", "000000.bin", "000000.txt"])
 
 
+def test_a_format_for_sequences_on_one_file_is_an_error(kitti_root, tmp_path, capsys):
+    """``--format pcd`` with a one-file ``--out c.ply`` (or upsample's ``o.npz``) was
+    ignored: the file came out as its suffix says, exit 0. Its own suffix is accepted."""
+    scan = kitti_root / "velodyne" / "000000.bin"
+    for command, args in (("colorize", [kitti_root, "--out", tmp_path / "c.ply"]),
+                          ("upsample", [scan, "--factor", 2, "--out", tmp_path / "c.npz"])):
+        code, err = run_cli(capsys, command, *args, "--format", "pcd")
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert "--format pcd is for a folder --out (one file per frame)" in err, err
+    assert not any(tmp_path.iterdir())
+    code, err = run_cli(capsys, "colorize", kitti_root, "--out", tmp_path / "c.ply",
+                        "--format", "ply")
+    assert code == 0, err
+
+
 def test_cli_colorize_bad_input(tmp_path, capsys):
     for args in ([tmp_path / "nowhere", "--out", tmp_path / "c.ply"],
                  [tmp_path, "--out", tmp_path / "c.ply"],

@@ -65,9 +65,19 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
                  "x y z red green blue intensity, for Open3D, CloudCompare and MeshLab)",
                  "bin": "bin (KITTI velodyne: float32 x y z intensity, for KITTI's "
                  "3D-detection toolchains)"}
-        group.add_argument("--format", choices=tuple(formats), default=formats[0],
+        group.add_argument("--format", choices=tuple(formats), default=None,
                            help=f"one file per frame: {', '.join(kinds[f] for f in formats)}; "
                                 f"default {formats[0]}")
+        parser.set_defaults(_default_format=formats[0])
+
+
+def check_one_file_format(args, suffix: str) -> None:
+    """A ``--format`` other than a one-file ``--out``'s own ``suffix`` (``"ply"``) is an
+    error, not ignored: the file's name sets its format."""
+    given = getattr(args, "format", None)
+    if given is not None and given != suffix:
+        raise ValueError(f"--format {given} is for a folder --out (one file per frame); "
+                         f"--out {args.out} is one .{suffix} file, whose name sets its format")
 
 
 def frames(count: int) -> str:
@@ -195,8 +205,8 @@ def output_for(args):
     """The run folder's output format from ``--format`` and ``--compress``."""
     from ..batch import output_format
 
-    return output_format(getattr(args, "format", "npz"),
-                         compress=getattr(args, "compress", False))
+    name = getattr(args, "format", None) or getattr(args, "_default_format", "npz")
+    return output_format(name, compress=getattr(args, "compress", False))
 
 
 def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
