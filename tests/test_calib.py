@@ -890,6 +890,12 @@ class TestCli:
         (tmp_path / "velodyne").mkdir()
         assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "o.txt")]) == 2
         assert "--frame" in capsys.readouterr().err
+        assert main(["calibrate", str(tmp_path), "--out", str(tmp_path / "o.json")]) == 2
+        assert "--out must end in .txt: the result is written as the input's own KITTI " \
+            "calib text, got 'o.json'" in capsys.readouterr().err  # (it wrote KITTI text)
+        assert main(["calibrate", str(tmp_path), "--scan-elevation", "0", "--objective",
+                     "edges", "--out", str(tmp_path / "o.txt")]) == 2  # (it ran on edges)
+        assert "objective edges does not use it" in capsys.readouterr().err
         (tmp_path / "other").mkdir()
         (tmp_path / "other" / "scan.pcd").write_text("")  # the layout of an OpenCalib folder
         for where, said in (("missing", "folder not found"), ("other", "an OpenCalib folder")):

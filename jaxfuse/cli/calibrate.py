@@ -177,6 +177,14 @@ def run(args) -> int:
 
     start = time.perf_counter()
     layout = io.lidar_camera_layout(args.root)
+    if args.scan_elevation is not None and args.objective in ("edges", "mi"):
+        raise CLIError(f"--scan-elevation refines a planar lidar against the stereo depth; "
+                       f"objective {args.objective} does not use it (give auto or stereo)")
+    suffix = ".json" if layout == "opencalib" else ".txt"
+    if args.out.suffix.lower() != suffix:
+        raise CLIError(f"--out must end in {suffix}: the result is written as the input's own "
+                       f"{'OpenCalib extrinsic JSON' if suffix == '.json' else 'KITTI calib text'}"
+                       f", got {args.out.name!r}")
     frames, camera, T0, first = _frames(args, layout)
     folders = [text.rpartition(":")[0] or None for text in args.frame]
     check_outputs_apart({"--out": args.out},  # before the solve, not after it
