@@ -1,6 +1,7 @@
 """PCD reader/writer and PLY writer: encodings, round trips, real files, bad input."""
 
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -228,6 +229,21 @@ def test_bad_pcd_files(tmp_path):
     _one_line_error(tmp_path / "inf_i.pcd", "'intensity' holds NaN or infinite values at 1")
     (tmp_path / "hole.pcd").write_text(head + "nan nan nan nan\n4 5 6 1\n7 8 9 2\n")
     np.testing.assert_array_equal(read_pcd(tmp_path / "hole.pcd").intensity, [1, 2])
+
+
+def test_a_header_that_undercounts_its_points_is_read_with_a_warning(tmp_path):
+    """POINTS/WIDTH smaller than the binary data holds: its first POINTS points were read
+    without a word; now with a warning that counts the rest. A newline after the data is
+    no point and says nothing."""
+    good = _binary_pcd(tmp_path)
+    less = good.replace(b"WIDTH 40", b"WIDTH 30").replace(b"POINTS 40", b"POINTS 30")
+    (tmp_path / "less.pcd").write_bytes(less)
+    with pytest.warns(UserWarning, match="holds 10 points more than its header's 30; read 30"):
+        assert len(read_pcd(tmp_path / "less.pcd")) == 30
+    (tmp_path / "newline.pcd").write_bytes(good + b"\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(read_pcd(tmp_path / "newline.pcd")) == 40
 
 
 def test_bad_compressed_pcd(tmp_path):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import struct
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,6 +147,10 @@ def _read_binary(path, body: bytes, dtype: np.dtype, n: int) -> np.ndarray:
     if len(body) < need:
         raise ValueError(f"{path}: binary PCD data has {len(body)} bytes, expected {need} "
                          f"for {n} points (truncated file)")
+    extra = (len(body) - need) // dtype.itemsize
+    if extra:  # (less than a point beyond is padding, a newline)
+        warnings.warn(f"{path}: binary PCD data holds {extra} points more than its header's "
+                      f"{n}; read {n}, as POINTS says (fix the header to read them all)")
     return np.frombuffer(body, dtype=dtype, count=n).copy()
 
 
