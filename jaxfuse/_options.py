@@ -4,3 +4,6 @@ calibration code behind them."""
 
 CALIB_OBJECTIVES = ("auto", "stereo", "edges", "stereo+edges", "mi")
 """``calib.calibrate(objective=...)`` and ``jaxfuse calibrate --objective``."""
+
+ERROR_MODEL_NAMES = ("affine-inverse-column", "affine-inverse", "offset", "quadratic")
+"""The names of ``planar.ERROR_MODELS``, which ``jaxfuse correct --model`` takes."""

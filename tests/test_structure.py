@@ -106,6 +106,40 @@ def test_cli_model_choices_are_the_planar_names():
     assert tuple(action.choices) == tuple(planar.ERROR_MODELS)
 
 
+def test_the_cli_parser_loads_without_jax():
+    """``jaxfuse --help`` took a second, loading JAX for nothing (``import jaxfuse`` did,
+    and ``correct``'s choices came from ``jaxfuse.planar``): an interrupt in that second
+    was a traceback from the imports."""
+    import subprocess
+    import sys
+
+    probe = ("import sys, jaxfuse; from jaxfuse.cli import build_parser; build_parser(); "
+             "jaxfuse.__version__; print(sorted(m for m in sys.modules if m.split('.')[0] in "
+             "('jax', 'equinox', 'optimistix')))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]", out
+    import jaxfuse
+
+    assert {"PinholeCamera", "Status", "status_message"} <= set(dir(jaxfuse))
+    assert jaxfuse.Status.OK == 0
+    with pytest.raises(AttributeError, match="no attribute 'Camera'"):
+        jaxfuse.Camera
+
+
+def test_an_interrupt_while_a_command_starts_is_one_line(monkeypatch, capsys, tmp_path):
+    """Ctrl-C while the command's module and JAX load gave a traceback and no exit 130."""
+    import jaxfuse.cli as cli
+
+    def interrupted(*_, **__):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "use_compile_cache", interrupted)
+    assert cli.main(["upsample", str(tmp_path / "s.bin"), "--factor", "2",
+                     "--out", str(tmp_path / "o.npz")]) == 130
+    assert capsys.readouterr().err == "jaxfuse upsample: interrupted\n"
+
+
 PUBLIC = ("jaxfuse.planar", "jaxfuse.range_image", "jaxfuse.colorize", "jaxfuse.calib",
           "jaxfuse.geometry", "jaxfuse.stereo", "jaxfuse.io", "jaxfuse.batch", "jaxfuse.sim")
 

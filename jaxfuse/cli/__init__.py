@@ -154,20 +154,22 @@ def _limit_arenas() -> None:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    _limit_arenas()
-    module = importlib.import_module(args._module)
-    use_compile_cache()
+    name = "jaxfuse"
     try:
+        args = build_parser().parse_args(argv)
+        name = f"jaxfuse {args.command}"
+        _limit_arenas()
+        module = importlib.import_module(args._module)  # (JAX loads here or in run)
+        use_compile_cache()
         with warnings.catch_warnings():  # a warning is one line, as errors are
             warnings.showwarning = lambda message, *_, **__: print(
-                f"jaxfuse {args.command}: warning: {message}", file=sys.stderr)
+                f"{name}: warning: {message}", file=sys.stderr)
             return int(module.run(args) or 0)
     except (CLIError, ValueError, ImportError, OSError) as err:
-        print(f"jaxfuse {args.command}: error: {err}", file=sys.stderr)
+        print(f"{name}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"jaxfuse {args.command}: interrupted", file=sys.stderr)
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..planar import ERROR_MODELS
+from .._options import ERROR_MODEL_NAMES
 from . import CLIError, check_outputs_apart
 from ._sequence import add_compress_argument, add_sequence_arguments
 
@@ -31,7 +31,7 @@ def add_arguments(parser) -> None:
                         help="output .npz, or a folder for one FRAME.npz per frame")
     add_compress_argument(parser)
     parser.add_argument("--method", choices=("robust", "paper"), default="robust")
-    parser.add_argument("--model", choices=tuple(ERROR_MODELS), default=None,
+    parser.add_argument("--model", choices=ERROR_MODEL_NAMES, default=None,
                         help="error model (default: the method's own: affine-inverse-column "
                         "for robust, quadratic for paper); affine-inverse drops the column "
                         "term, offset = disparity offset only")
