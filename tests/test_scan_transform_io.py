@@ -33,6 +33,16 @@ def test_text_scan(tmp_path):
     np.testing.assert_allclose(ranges[[0, 1, 6]], [3.215, 3.198, 25.0], rtol=1e-6)
 
 
+def test_ranges_beyond_any_lidar_are_left_out_with_a_warning(tmp_path):
+    """A range of 1e6 m was a valid return (the correction then found too few pairs, with
+    no word about why); now it is NaN, as no return, and counted."""
+    path = tmp_path / "scan.txt"
+    path.write_text("-0.1 3.2\n0.0 1e6\n0.1 999\n0.2 1000.5\n")
+    with pytest.warns(UserWarning, match="2 of 4 ranges lie beyond 1000 m"):
+        _, ranges = read_planar_scan(path)
+    assert np.isfinite(ranges).tolist() == [True, False, True, False]
+
+
 def test_npz_scan_matches_text(tmp_path):
     rng = np.random.default_rng(0)
     angles = np.sort(rng.uniform(-np.pi, np.pi, 50))

@@ -19,10 +19,12 @@ in the lidar frame. Ranges are metres; a missing return is written as ``nan``,
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 
 import numpy as np
 
+from .._checks import MAX_RANGE
 from ._common import require_file
 
 __all__ = ["read_planar_scan"]
@@ -78,8 +80,9 @@ def _parse_npz(path) -> tuple[np.ndarray, np.ndarray]:
 def read_planar_scan(path) -> tuple[np.ndarray, np.ndarray]:
     """Angles (radians) and ranges (metres) of one planar scan, ``(N,)`` float32 each.
 
-    Ranges without a return are NaN, so the validity mask is ``np.isfinite(ranges)``.
-    Raises ``FileNotFoundError``, or a one-line ``ValueError`` naming the file (and
+    Ranges without a return are NaN, so the validity mask is ``np.isfinite(ranges)``;
+    so are ranges beyond :data:`~jaxfuse._checks.MAX_RANGE` (1000 m, further than a lidar
+    measures: corrupt returns), with a warning that counts them. Raises ``FileNotFoundError``, or a one-line ``ValueError`` naming the file (and
     line) for malformed content, an empty scan, or angles that are not finite or
     exceed 2π (degrees by mistake).
     """
@@ -93,5 +96,10 @@ def read_planar_scan(path) -> tuple[np.ndarray, np.ndarray]:
     if np.max(np.abs(angles)) > 2 * np.pi + 1e-3:
         raise ValueError(f"{path}: angles up to {np.max(np.abs(angles)):.1f} look like degrees; "
                          f"write them in radians")
-    ranges = np.where(np.isfinite(ranges) & (ranges > 0), ranges, np.nan)
+    far = np.isfinite(ranges) & (ranges > MAX_RANGE)
+    if far.any():
+        warnings.warn(f"{path}: {int(far.sum())} of {ranges.size} ranges lie beyond "
+                      f"{MAX_RANGE:g} m, further than a lidar measures (corrupt returns?); "
+                      "left out")
+    ranges = np.where(np.isfinite(ranges) & (ranges > 0) & ~far, ranges, np.nan)
     return angles.astype(np.float32), ranges.astype(np.float32)
