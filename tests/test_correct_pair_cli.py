@@ -124,6 +124,19 @@ def test_image_size_must_match_calibration(rig_files, tmp_path, capsys):
     assert "calibration is for" in capsys.readouterr().err
 
 
+def test_a_swapped_pair_is_refused(rig_files, tmp_path, capsys):
+    """--left and --right exchanged gave exit 0 with a garbage depth map (11 % of the
+    pixels, 0.7-81 m) and only the 'not corrected' warning."""
+    d, _ = rig_files
+    out = tmp_path / "x.npz"
+    capsys.readouterr()
+    assert main(_argv(d, out, **{"--left": d / "right.png", "--right": d / "left.png"})) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "look swapped: 11% of the pixels get a stereo depth as given, " \
+        "89% with the two exchanged; swap them" in err[0], err
+    assert not out.exists()
+
+
 def test_out_that_names_an_input_is_refused(rig_files, tmp_path, capsys):
     """``--out`` naming the ``--scan`` .npz replaced the scan with the result, exit 0."""
     from jaxfuse.io import read_planar_scan
