@@ -25,15 +25,19 @@ _MAX_BYTES = 1 << 30
 
 
 def available_memory() -> int | None:
-    """Bytes this process can still allocate, about: the system's ``MemAvailable``
-    (Linux), or the address-space limit (``ulimit -v``) where that is smaller. None
-    where neither is known."""
+    """Bytes this process can hold in all, about: what it holds (its resident set, which
+    it reuses) and the system's ``MemAvailable`` (Linux), or the address-space limit
+    (``ulimit -v``) where that is smaller. A run's own buffers thus do not count against
+    its later frames. None where neither is known."""
     limits = []
     try:
         with open("/proc/meminfo") as f:
-            limits += [int(line.split()[1]) * 1024 for line in f
-                       if line.startswith("MemAvailable:")]
-    except OSError:
+            free = [int(line.split()[1]) * 1024 for line in f
+                    if line.startswith("MemAvailable:")]
+        with open("/proc/self/statm") as f:
+            held = int(f.read().split()[1]) * resource.getpagesize()
+        limits += [free[0] + held] if free else []
+    except (OSError, ValueError, IndexError):
         pass
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     if soft != resource.RLIM_INFINITY:

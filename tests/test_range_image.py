@@ -628,7 +628,7 @@ def test_a_factor_the_outputs_cannot_hold_is_refused(kitti_root, tmp_path, capsy
                                                       monkeypatch):
     """--factor 100000 aborted inside XLA with a C++ stack trace (rc 134), and at x1100 a
     64-beam scan's 69,301 rows overflowed the outputs' uint16 ring ids without a word.
-    Both are refused in one line, as is an image larger than the free memory."""
+    Both are refused in one line, as is an image larger than the memory available."""
     from jaxfuse import _host_memory
 
     scan = kitti_root / "velodyne" / "000000.bin"
@@ -641,7 +641,7 @@ def test_a_factor_the_outputs_cannot_hold_is_refused(kitti_root, tmp_path, capsy
     monkeypatch.setattr(_host_memory, "available_memory", lambda: 100 << 20)
     code, err = run_cli(capsys, "upsample", scan, "--factor", 40, "--out", tmp_path / "o.npz")
     assert code == 2 and "makes a 2521 x 2048 range image: about 0.2 GiB, more than the " \
-        "0.1 GiB free; use a smaller --factor or --cols" in err, err
+        "0.1 GiB available; use a smaller --factor or --cols" in err, err
     assert not (tmp_path / "o.npz").exists()
     code, err = run_cli(capsys, "upsample", scan, "--factor", 2, "--out", tmp_path / "o.npz")
     assert code == 0, err  # 127 x 2048 pixels: 8 MiB

@@ -32,7 +32,7 @@ _MAX_ROWS = 65535     # the outputs' ring field is uint16
 
 def check_dense_size(*, rows: int, cols: int, factor: int, frames: int = 1) -> None:
     """A ``ValueError`` naming the fix where ``rows`` rings x ``factor`` cannot be made:
-    more rows than the outputs' uint16 ``ring`` holds, or more memory than is free for
+    more rows than the outputs' uint16 ``ring`` holds, or more memory than is available for
     ``frames`` dense images at once (:func:`~jaxfuse._host_memory.available_memory`)."""
     from .._host_memory import available_memory
 
@@ -46,7 +46,7 @@ def check_dense_size(*, rows: int, cols: int, factor: int, frames: int = 1) -> N
         batch = f" each, {frames} at once" if frames > 1 else ""
         raise ValueError(f"--factor {factor} makes a {dense} x {cols} range image{batch}: "
                          f"about {need / 2**30:.1f} GiB, more than the {free / 2**30:.1f} GiB "
-                         "free; use a smaller --factor or --cols"
+                         "available; use a smaller --factor or --cols"
                          + (" or --batch-size" if frames > 1 else ""))
 
 
