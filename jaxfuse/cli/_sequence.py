@@ -249,7 +249,7 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
     finally:
         progress.close()
     failed = [k for k in keys if str(k) in run.failed]
-    print(f"{label}: {len(keys) - len(run.pending(keys))} of {len(keys)} frames in {out}/ "
+    print(f"{label}: {len(keys) - len(run.pending(keys))} of {frames(len(keys))} in {out}/ "
           f"({computed} computed now)"
           + (f"; {len(failed)} failed (first {failed[0]}), see {out}/manifest.json, retry "
              "with --resume" if failed else "")
@@ -260,7 +260,7 @@ def run_frames(args, *, out: Path, keys: Sequence[Hashable], config: dict,
         rate = (f", {after / max(timings['total'] - timings['first batch'], 1e-9):.1f} "
                 f"frames/s after the first batch ({timings['first batch']:.1f} s, compiling)"
                 if after > 0 else "")
-        print(f"{label}: {timings['total']:.1f} s for {computed} frames{rate}; the main "
+        print(f"{label}: {timings['total']:.1f} s for {frames(computed)}{rate}; the main "
               "thread " + ", ".join(f"{name} {timings[name]:.1f} s" for name in
                                     ("waiting for frames", "jax stage",
                                      "waiting for writers")), file=stream, flush=True)
