@@ -50,11 +50,16 @@ def project_points(points, T_cam_lidar, camera: PinholeCamera, *, dist=None,
     """
     points = jnp.asarray(points)
     check_shape(points, (None, 3), "points")
+    if not jnp.issubdtype(points.dtype, jnp.floating):  # (int points got an int rotation)
+        raise ValueError(f"points must be floating point, got dtype {points.dtype}")
+    dtype = jnp.promote_types(points.dtype, jnp.float32)  # (float16 as float32)
     T = jnp.asarray(T_cam_lidar)
     check_shape(T, (4, 4), "T_cam_lidar")
-    if not isinstance(T, jax.core.Tracer) and not np.isfinite(np.asarray(T)).all():
-        raise ValueError("T_cam_lidar holds NaN or infinite values")  # (nothing coloured)
-    return project(transform_points(T.astype(points.dtype), points), camera,
+    for name, value in (("T_cam_lidar", T), ("dist", dist)):
+        if value is not None and not isinstance(value, jax.core.Tracer) \
+                and not np.isfinite(np.asarray(value)).all():
+            raise ValueError(f"{name} holds NaN or infinite values")  # (nothing coloured)
+    return project(transform_points(T.astype(dtype), points.astype(dtype)), camera,
                    min_depth=min_depth, dist=dist)
 
 

@@ -143,6 +143,16 @@ def test_bad_input():
                           np.ones(5, bool))
     with pytest.raises(ValueError, match="T_cam_lidar holds NaN"):  # coloured nothing
         cz.project_points(pts, np.full((4, 4), np.nan), CAM)
+    with pytest.raises(ValueError, match="dist holds NaN"):  # coloured nothing
+        cz.project_points(pts, T_CAM_LIDAR, CAM, dist=np.full(5, np.nan))
+    # int points took an int-rounded T_cam_lidar and coloured nothing; float16 a float16 T
+    with pytest.raises(ValueError, match="points must be floating point, got dtype int32"):
+        cz.project_points(pts.astype(np.int32), T_CAM_LIDAR, CAM)
+    near = np.array([[10.0, 1.0, 0.5], [20.0, -2.0, 1.0]])
+    half, full = (cz.project_points(near.astype(t), T_CAM_LIDAR, CAM) for t in (np.float16,
+                                                                                np.float32))
+    assert half.uv.dtype == jnp.float32
+    np.testing.assert_allclose(half.uv, full.uv, atol=0.05)
     proj = cz.project_points(pts, T_CAM_LIDAR, CAM)
     with pytest.raises(ValueError, match="radius"):
         cz.visible(proj, CAM, radius=-1)
