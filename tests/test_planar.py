@@ -548,6 +548,27 @@ class TestCorrectDepth:
             assert int(res.model.status) == P.Status.TOO_FEW_PAIRS
             np.testing.assert_array_equal(np.asarray(res.depth), stereo)
 
+    @pytest.mark.parametrize("method", ["robust", "paper"])
+    def test_nan_points_are_invalid_masked_or_not(self, method):
+        """NaN pad points turned the paper method's plane NaN (its fit multiplied them by
+        the 0/1 mask): nothing paired (TOO_FEW_PAIRS) and the scan's gradient held NaN."""
+        _, stereo, scan = scene(disparity_offset=0.5, n_scan=800)
+        nan = np.full((16, 3), np.nan, np.float32)
+        padded = jnp.asarray(np.concatenate([scan, nan, nan]))
+        valid = jnp.asarray(np.r_[np.ones(len(scan) + 16, bool), np.zeros(16, bool)])
+        plain = _correct(jnp.asarray(stereo), CAM, jnp.asarray(scan),
+                         jnp.ones(len(scan), bool), method=method)
+        res = _correct(jnp.asarray(stereo), CAM, padded, valid, method=method)
+        assert int(res.model.status) == int(plain.model.status) == P.Status.OK
+        # (float32 sums over 832 against 800 points: the same fit to 2e-5 relative)
+        np.testing.assert_allclose(res.model.coeffs, plain.model.coeffs, rtol=1e-4, atol=1e-4)
+        grad = jax.grad(lambda s: jnp.nansum(P.correct_depth(
+            jnp.asarray(stereo), CAM, s, valid, method=method).depth))(padded)
+        assert np.isfinite(grad).all()
+        plane = P.fit_plane(padded, valid)
+        np.testing.assert_allclose(plane.normal, P.fit_plane(jnp.asarray(scan), jnp.ones(
+            len(scan), bool)).normal, atol=1e-6)
+
     def test_all_invalid_scan(self):
         _, stereo, scan = scene()
         res = _correct(jnp.asarray(stereo), CAM, jnp.asarray(scan),

@@ -14,7 +14,7 @@ from ..geometry import PinholeCamera
 from ._fit import (DEFAULT_MAX_DEPTH, AffineInverseDepthColumn, Cauchy, DepthCorrection,
                    LeastSquares, QuadraticDepth, apply_correction, fit_depth_error)
 from ._match import Matches, ProjectionMatcher, WindowMatcher
-from ._scan import LidarPlane, _check_scan, scan_to_camera
+from ._scan import LidarPlane, _check_scan, finite_scan, scan_to_camera
 
 __all__ = ["CorrectionResult", "correct_depth", "correct_depth_from_lidar",
            "correct_sequence", "describe", "describe_uncorrected", "method_parts"]
@@ -135,6 +135,7 @@ def correct_depth(depth: jax.Array, camera: PinholeCamera, scan_points_cam: jax.
                          f"got {plane!r}")
     p = _parts(method, dict(matcher=matcher, model=model, loss=loss, iterations=iterations,
                             min_pairs=min_pairs, fallback=fallback))
+    scan_points_cam, scan_valid = finite_scan(scan_points_cam, scan_valid)
     matches = p["matcher"](depth, camera, scan_points_cam, scan_valid, plane=plane)
     fit = _fit(matches, p)
     corrected = apply_correction(depth, fit, camera=camera, max_depth=max_depth)

@@ -79,7 +79,7 @@ def fit_plane(points: jax.Array, valid: jax.Array) -> LidarPlane:
     """Least-squares plane through the valid ``(N, 3)`` points (no gradient: it only
     selects which camera points form the slice)."""
     _check_scan(points, valid)
-    points, valid = jax.lax.stop_gradient(points), jax.lax.stop_gradient(valid)
+    points, valid = finite_scan(jax.lax.stop_gradient(points), jax.lax.stop_gradient(valid))
     w = valid.astype(points.dtype)
     n = jnp.maximum(jnp.sum(w), 1.0)
     centroid = jnp.sum(points * w[:, None], axis=0) / n
@@ -97,6 +97,14 @@ def slice_cloud(points: jax.Array, valid: jax.Array, plane: LidarPlane, *, band:
     Returns ``(H, W)`` bool.
     """
     return valid & (jnp.abs(points @ plane.normal - plane.offset) <= band)
+
+
+def finite_scan(points: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(points, valid)`` with non-finite points invalid and every invalid point at the
+    origin: a NaN pad point (masked or not) made the paper method's plane NaN, which
+    then paired nothing."""
+    valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
+    return jnp.where(valid[..., None], points, 0.0), valid
 
 
 def _check_scan(points, valid) -> None:
