@@ -53,6 +53,19 @@ def safe_norm(x: jax.Array, *, axis: int = -1, eps: float = 1e-12) -> jax.Array:
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
+def _check_intrinsics(**values) -> None:
+    """A ``ValueError`` for intrinsics known now (not traced) that are not finite, or a
+    focal length that is not positive: fx = 0 gave NaN everywhere under a correcting
+    status, a negative one a mirrored image."""
+    for name, value in values.items():
+        if isinstance(value, jax.core.Tracer):
+            continue
+        v = np.asarray(value)
+        if not np.isfinite(v).all() or (name in ("fx", "fy") and not (v > 0).all()):
+            need = "finite and > 0" if name in ("fx", "fy") else "finite"
+            raise ValueError(f"camera {name} must be {need} (pixels), got {v.tolist()}")
+
+
 class PinholeCamera(eqx.Module):
     """An undistorted pinhole camera.
 
@@ -72,6 +85,7 @@ class PinholeCamera(eqx.Module):
         self.fy = jnp.asarray(fy, dtype=jnp.float32)
         self.cx = jnp.asarray(cx, dtype=jnp.float32)
         self.cy = jnp.asarray(cy, dtype=jnp.float32)
+        _check_intrinsics(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy)
         if not all(isinstance(n, numbers.Real) and float(n).is_integer()
                    for n in (width, height)):
             raise ValueError(f"camera width and height must be whole pixels, got {width!r} x "

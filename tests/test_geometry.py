@@ -47,6 +47,18 @@ class TestCamera:
                 g.PinholeCamera.from_matrix(K, width=10, height=10)
         with pytest.raises(ValueError, match="whole pixels"):  # 60.7 was cut to 60
             g.PinholeCamera.from_matrix(np.eye(3), width=60.7, height=10)
+        # the constructor took them (fx = 0: NaN depth everywhere under a correcting status)
+        for bad, said in (({"fx": 0.0}, "fx must be finite and > 0"),
+                          ({"fy": -5.0}, "fy must be finite and > 0"),
+                          ({"cx": np.nan}, r"cx must be finite \(pixels\), got nan"),
+                          ({"fx": [500.0, np.inf]}, r"fx must be finite and > 0 \(pixels\), "
+                                                    r"got \[500.0, inf\]")):
+            with pytest.raises(ValueError, match=said):
+                g.PinholeCamera(**{"fx": 5.0, "fy": 5.0, "cx": 1.0, "cy": 1.0, **bad},
+                                width=4, height=4)
+        traced = jax.jit(lambda f: g.PinholeCamera(fx=f, fy=f, cx=1.0, cy=1.0, width=4,
+                                                   height=4).fx)  # (checked only when known)
+        assert float(traced(2.0)) == 2.0
         assert g.PinholeCamera.from_matrix(np.eye(3), width=np.float32(60), height=np.int64(9)
                                            ).width == 60  # numpy's numbers are numbers
         with pytest.raises(ValueError, match="min_depth must be > 0"):  # z < 0 mirrored in
