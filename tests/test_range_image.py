@@ -513,6 +513,13 @@ def test_bad_input(scene_scan):
         (lambda: ri.to_points(pts), "to_points takes one RangeImage"),
         (lambda: ri.from_points(pts, elevations=np.full(16, np.nan), rows=16, cols=64),
          "elevations holds NaN"),  # every point went to row 0
+        # upsample's target table: NaN, empty or in degrees made no points; 2-D, JAX's error
+        (lambda: ri.upsample(img, elevations=np.r_[0.1, np.nan]), "elevations holds NaN"),
+        (lambda: ri.upsample(img, elevations=np.zeros(0)), r"1-D table .* shape \(0,\)"),
+        (lambda: ri.upsample(img, elevations=np.zeros((4, 8))), r"shape \(4, 8\)"),
+        (lambda: ri.upsample(img, elevations=np.array(VLP16_DEG)), "give them in radians"),
+        (lambda: ri.from_points(pts, elevations=np.array(VLP16_DEG), rows=16, cols=64),
+         "give them in radians"),
         (lambda: ri.from_points(pts, ring=ring, rows=16, cols=64, max_range=float("nan")),
          "min_range < max_range"),  # an empty image
         (lambda: ri.to_points(jax.vmap(lambda p: ri.from_points(p, ring=ring, rows=16, cols=64))(

@@ -122,9 +122,16 @@ def _ring_rows(ring, el, valid, rows, elevations, sorted_rings):
 
 
 def _check_finite_table(table) -> None:
-    """A beam table given as numbers must be finite (NaN put every point in row 0)."""
-    if not isinstance(table, jax.core.Tracer) and not np.isfinite(np.asarray(table)).all():
+    """A beam table given as numbers must be finite (NaN put every point in row 0) and
+    within +-90 degrees (one in degrees matched no beam)."""
+    if isinstance(table, jax.core.Tracer):
+        return
+    table = np.asarray(table)
+    if not np.isfinite(table).all():
         raise ValueError("elevations holds NaN or infinite angles")
+    if table.size and np.abs(table).max() > np.pi / 2 + 1e-6:
+        raise ValueError(f"elevations up to {np.abs(table).max():.1f} rad: beyond 90 degrees; "
+                         "give them in radians")
 
 
 def _table_rows(el, elevations, rows):

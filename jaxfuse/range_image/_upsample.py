@@ -75,7 +75,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._fusion import materialize, sum_small_axis
-from ._image import RangeImage, column_azimuths
+from ._image import RangeImage, _check_finite_table, column_azimuths
 
 __all__ = ["upsample"]
 
@@ -210,6 +210,11 @@ def _check_options(image, factor, elevations, max_std, method, planar_tol):
     if elevations is not None and method == "paper":
         raise ValueError("method='paper' is defined for a uniform factor only; use "
                          "factor= or method='robust' for a target beam table")
+    if elevations is not None:  # (an empty, 2-D or NaN table made no points, or JAX's error)
+        if jnp.ndim(elevations) != 1 or jnp.size(elevations) == 0:
+            raise ValueError(f"elevations must be a 1-D table of at least one beam angle "
+                             f"(radians), got shape {jnp.shape(elevations)}")
+        _check_finite_table(elevations)
     if max_std is not None and not (isinstance(max_std, (int, float)) and max_std >= 0):
         raise ValueError(f"max_std must be a non-negative number of metres or None, "
                          f"got {max_std!r}")
