@@ -703,7 +703,10 @@ class TestRefinement:
         scaled = T0.copy()
         scaled[:3, :3] *= 2
         short = dataclasses.replace(frame, time=np.zeros(3))
-        for kwargs, match in (({"T0": scaled}, "T0 must be a rigid transform"),
+        untimed = dataclasses.replace(frame, time=np.full(len(frame.points), np.nan))
+        for kwargs, match in (({"frames": [untimed]}, "frame 0: time holds "  # trusted before
+                               f"{len(frame.points)} non-finite values"),
+                              ({"T0": scaled}, "T0 must be a rigid transform"),
                               ({"edge_weight": -1.0}, "edge_weight must be >= 0"),
                               ({"stages": ()}, "stages must be a non-empty"),
                               ({"frames": [{}]}, "frame 0 must be a calib.CalibFrame"),

@@ -356,9 +356,12 @@ def _check_optional(i: int, f: CalibFrame, camera) -> None:
     if f.time is not None and np.shape(f.time) != (n,):
         raise ValueError(f"frame {i}: time must be ({n},) seconds, one per point, got shape "
                          f"{np.shape(f.time)}")
+    if f.time is not None and not np.isfinite(f.time).all():  # (motion: "not measured")
+        raise ValueError(f"frame {i}: time holds {int((~np.isfinite(f.time)).sum())} "
+                         "non-finite values; give every point's time, or time=None")
     if f.disparity is not None and np.shape(f.disparity) != (camera.height, camera.width):
-        raise ValueError(f"frame {i}: disparity is {np.shape(f.disparity)}, the image "
-                         f"({camera.height}, {camera.width})")
+        raise ValueError(f"frame {i}: disparity is {np.shape(f.disparity)}, the camera's "
+                         f"image ({camera.height}, {camera.width})")
     fb = f.focal_baseline
     if fb is not None and not (np.isfinite(fb) and fb > 0):
         raise ValueError(f"frame {i}: focal_baseline must be f·B > 0 (pixel·metres), got {fb}")
