@@ -161,6 +161,8 @@ def colorize(points, image, T_cam_lidar, camera: PinholeCamera, *, method: str =
     """
     if method not in ("robust", "paper"):
         raise ValueError(f"method must be 'robust' or 'paper', got {method!r}")
+    if not isinstance(camera, PinholeCamera):
+        raise ValueError(f"camera must be a jaxfuse.PinholeCamera, got {type(camera).__name__}")
     dtype = getattr(image, "dtype", None)
     dtype = np.asarray(image).dtype if dtype is None else dtype  # (a list, a path)
     if not (jnp.issubdtype(dtype, jnp.number) or dtype == bool):

@@ -217,6 +217,7 @@ def unproject(depth: jax.Array, camera: PinholeCamera) -> tuple[jax.Array, jax.A
     Returns ``(H, W, 3)`` camera-frame points and an ``(H, W)`` mask of pixels with a
     finite, positive depth. Invalid pixels hold zeros.
     """
+    depth = jnp.asarray(depth)
     if depth.shape != (camera.height, camera.width):
         raise ValueError(
             f"depth has shape {depth.shape}, camera expects ({camera.height}, {camera.width})"

@@ -131,6 +131,9 @@ def test_bad_input():
         cz.project_points(pts, T_CAM_LIDAR, CAM, dist=np.zeros(3))
     with pytest.raises(ValueError, match="camera expects"):
         cz.colorize(pts, np.zeros((10, 10, 3), np.uint8), T_CAM_LIDAR, CAM)
+    with pytest.raises(ValueError, match="camera must be a jaxfuse.PinholeCamera, got "
+                                         "NoneType"):  # AttributeError before
+        cz.colorize(pts, np.zeros((10, 10, 3), np.uint8), T_CAM_LIDAR, None)
     for image in ("left.png", None):  # a path instead of the pixels: JAX's message, not ours
         with pytest.raises(ValueError, match="image must be an array of pixel values"):
             cz.colorize(pts, image, T_CAM_LIDAR, CAM)

@@ -136,6 +136,8 @@ class TestUnproject:
     def test_shape_mismatch(self):
         with pytest.raises(ValueError, match="camera expects"):
             g.unproject(jnp.zeros((10, 10)), CAM)
+        with pytest.raises(ValueError, match="camera expects"):  # a list: AttributeError
+            g.unproject(np.zeros((10, 10)).tolist(), CAM)
 
 
 class TestAngles:

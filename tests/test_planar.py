@@ -142,6 +142,11 @@ class TestFit:
         with pytest.raises(ValueError, match="column="):
             P.fit_depth_error(jnp.asarray(d), jnp.asarray(z), jnp.ones(len(d), bool),
                               model=P.AffineInverseDepthColumn())
+        with pytest.raises(ValueError, match=r"no pairs to fit \(N = 0\)"):  # numpy's words
+            P.fit_depth_error(jnp.zeros(0), jnp.zeros(0), jnp.zeros(0, bool))
+        lists = P.fit_depth_error(d.tolist(), z.tolist(), [True] * len(d))  # AttributeError
+        np.testing.assert_allclose(lists.coeffs, P.fit_depth_error(
+            jnp.asarray(d), jnp.asarray(z), jnp.ones(len(d), bool)).coeffs)
         with pytest.raises(ValueError, match="camera"):
             P.apply_correction(jnp.ones((H, W)), fit)
         # the column term is applied per image column (from the camera, or column=)

@@ -84,6 +84,8 @@ def test_bad_input():
         stereo.SGBMParams(num_disparities=100)
     with pytest.raises(ValueError, match="positive"):
         stereo.disparity_to_depth(np.ones((2, 2)), focal=700.0, baseline=0.0)
+    with pytest.raises(ValueError, match=r"left image is empty, shape \(0, 64\)"):  # cv2.error
+        stereo.compute_disparity(np.zeros((0, 64), np.uint8), np.zeros((0, 64), np.uint8))
 
 
 def test_kitti_sgbm_depth_against_lidar(kitti_root):

@@ -502,6 +502,8 @@ def fit_depth_error(camera_depth: jax.Array, lidar_depth: jax.Array, mask: jax.A
         if not isinstance(part, eqx.Module):
             raise ValueError(f"{name} must be a jaxfuse.planar model or loss instance, got "
                              f"{part!r}")
+    camera_depth, lidar_depth, mask = (jnp.asarray(a) for a in (camera_depth, lidar_depth, mask))
+    column = None if column is None else jnp.asarray(column)
     _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations)
     if not isinstance(min_pairs, numbers.Integral) or isinstance(min_pairs, bool) \
             or min_pairs < 1:
@@ -567,6 +569,8 @@ def _check_fit_inputs(camera_depth, lidar_depth, mask, column, model, iterations
             or mask.shape != camera_depth.shape:
         raise ValueError(f"camera_depth, lidar_depth and mask must be (N,) arrays of one shape; "
                          f"got {camera_depth.shape}, {lidar_depth.shape}, {mask.shape}")
+    if camera_depth.size == 0:  # (numpy's "zero-size array to reduction operation max")
+        raise ValueError("no pairs to fit (N = 0); pad with mask False to a fixed length")
     if not isinstance(iterations, numbers.Integral) or isinstance(iterations, bool) \
             or iterations < 1:
         raise ValueError(f"iterations must be an int >= 1 (static), got {iterations!r}")

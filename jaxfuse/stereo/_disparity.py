@@ -66,6 +66,8 @@ def to_grey(image: np.ndarray, name: str) -> np.ndarray:
     image = np.asarray(image)
     if image.dtype != np.uint8:
         raise ValueError(f"{name} must be uint8, got {image.dtype}")
+    if image.ndim in (2, 3) and 0 in image.shape[:2]:  # (OpenCV's assertion, before)
+        raise ValueError(f"{name} is empty, shape {image.shape}")
     if image.ndim == 3 and image.shape[2] == 3:
         return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     if image.ndim == 2:
