@@ -39,6 +39,9 @@ def test_pad_points_values_and_masks():
         assert (values[t, n:] == -1.0).all()
         np.testing.assert_array_equal(mask[t], np.arange(12) < n)
     np.testing.assert_array_equal(dropped, 0)
+    mixed = [scans[0], scans[2].astype(np.float64)]  # promoted, as the docstring says
+    assert pad_points(mixed).values.dtype == np.float64
+    assert pad_points(mixed, dtype=np.float32).values.dtype == np.float32
 
 
 def test_capacity_chosen_once_rounded_up():

@@ -46,8 +46,9 @@ def pad_points(frames: Sequence[np.ndarray], *, capacity: int | None = None,
     ``capacity=None`` takes :func:`choose_capacity` of the frame sizes (rounded up
     to ``multiple``). A frame longer than a given capacity raises ``ValueError``
     unless ``overflow="truncate"``, which keeps its first ``capacity`` rows (scan
-    order) and reports the number cut in ``Padded.dropped``. The feature shape and
-    dtype must agree across frames; ``dtype`` casts (e.g. ``np.float32``).
+    order) and reports the number cut in ``Padded.dropped``. The feature shape must
+    agree across frames; their dtypes are promoted to a common one (float32 with float64
+    frames: float64) unless ``dtype`` casts them (e.g. ``np.float32``).
     """
     if overflow not in ("raise", "truncate"):
         raise ValueError(f"overflow must be 'raise' or 'truncate', got {overflow!r}")
