@@ -333,6 +333,11 @@ def test_a_format_for_sequences_on_one_file_is_an_error(kitti_root, tmp_path, ca
     code, err = run_cli(capsys, "colorize", kitti_root, "--out", tmp_path / "c.ply",
                         "--format", "ply")
     assert code == 0, err
+    # the other sequence flags are ignored for one file, and now said to be (silent before)
+    code, err = run_cli(capsys, "upsample", scan, "--factor", 2, "--out", tmp_path / "u.npz",
+                        "--resume", "--batch-size", 4)
+    assert code == 0 and "jaxfuse upsample: warning: --batch-size, --resume are for a folder " \
+        "--out (one file per frame); ignored for one file" in err, err
 
 
 def test_cli_colorize_bad_input(tmp_path, capsys):

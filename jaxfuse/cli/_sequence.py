@@ -18,6 +18,22 @@ __all__ = ["FarReturns", "add_compress_argument", "add_sequence_arguments", "by_
 _FORCE_CPU = "--xla_force_host_platform_device_count"
 
 
+# the sequence flags' defaults; a one-file run names those given otherwise (ignored there)
+_DEFAULTS = {"batch_size": 8, "chunk_size": None, "devices": None, "workers": 2, "writers": 2,
+             "resume": False}
+
+
+def warn_sequence_flags(args) -> None:
+    """One warning line naming the sequence flags given to a one-file run, which ignores
+    them (``--resume`` there resumed nothing, without a word)."""
+    given = [f"--{name.replace('_', '-')}" for name, default in _DEFAULTS.items()
+             if getattr(args, name, default) != default]
+    if given:
+        print(f"jaxfuse {args.command}: warning: {', '.join(given)} "
+              f"{'is' if len(given) == 1 else 'are'} for a folder --out (one file per frame); "
+              "ignored for one file", file=sys.stderr)
+
+
 def add_sequence_arguments(parser, *, bags: str | None = None,
                            formats: Sequence[str] = ("npz",), devices: bool = True) -> None:
     """The batch and output flags, plus the bag-input flags for ``bags="scan"``
@@ -40,7 +56,7 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
         group.add_argument("--lidar-to-camera", type=Path, default=None, metavar="YAML",
                            help="T_cam_lidar as a YAML matrix: planar scanner -> left "
                                 "camera (rectified for bag input, raw with --stereo-calib)")
-    group.add_argument("--batch-size", type=int, default=8, metavar="N",
+    group.add_argument("--batch-size", type=int, default=_DEFAULTS["batch_size"], metavar="N",
                        help="frames per batched JAX call (default 8)")
     if devices:
         group.add_argument("--chunk-size", type=int, default=None, metavar="N",
@@ -50,10 +66,10 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
         group.add_argument("--devices", type=int, default=None, metavar="N",
                            help="split batches over N devices (default: all); on a "
                                 "CPU-only machine the host is split into N XLA devices")
-    group.add_argument("--workers", type=int, default=2, metavar="N",
+    group.add_argument("--workers", type=int, default=_DEFAULTS["workers"], metavar="N",
                        help="threads loading frames and running stereo ahead of the JAX "
                             "stage (default 2)")
-    group.add_argument("--writers", type=int, default=2, metavar="N",
+    group.add_argument("--writers", type=int, default=_DEFAULTS["writers"], metavar="N",
                        help="threads writing results while the next batch is computed "
                             "(default 2; at most N + 1 frames wait for them)")
     group.add_argument("--resume", action="store_true",
