@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 from . import CLIError, check_outputs_apart
-from ._sequence import warn_sequence_flags
+from ._sequence import check_one_file_run
 
 _REQUIRED = ("left", "right", "scan", "lidar_to_camera")
 
@@ -47,7 +47,7 @@ def run_correct_pair(args) -> int:
         raise CLIError(f"--out must end in .npz for one pair, got {args.out}")
     check_outputs_apart({"--out": args.out}, [args.stereo_calib, args.left, args.right,
                                               args.scan, args.lidar_to_camera])
-    warn_sequence_flags(args)
+    check_one_file_run(args)
     calib = stereo.load_stereo_calibration(args.stereo_calib)
     undetermined = calib.undetermined_cameras()
     if undetermined:  # the worse camera

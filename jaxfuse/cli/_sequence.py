@@ -23,17 +23,6 @@ _DEFAULTS = {"batch_size": 8, "chunk_size": None, "devices": None, "workers": 2,
              "resume": False}
 
 
-def warn_sequence_flags(args) -> None:
-    """One warning line naming the sequence flags given to a one-file run, which ignores
-    them (``--resume`` there resumed nothing, without a word)."""
-    given = [f"--{name.replace('_', '-')}" for name, default in _DEFAULTS.items()
-             if getattr(args, name, default) != default]
-    if given:
-        print(f"jaxfuse {args.command}: warning: {', '.join(given)} "
-              f"{'is' if len(given) == 1 else 'are'} for a folder --out (one file per frame); "
-              "ignored for one file", file=sys.stderr)
-
-
 def add_sequence_arguments(parser, *, bags: str | None = None,
                            formats: Sequence[str] = ("npz",), devices: bool = True) -> None:
     """The batch and output flags, plus the bag-input flags for ``bags="scan"``
@@ -59,11 +48,12 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
     group.add_argument("--batch-size", type=int, default=_DEFAULTS["batch_size"], metavar="N",
                        help="frames per batched JAX call (default 8)")
     if devices:
-        group.add_argument("--chunk-size", type=int, default=None, metavar="N",
+        group.add_argument("--chunk-size", type=int, default=_DEFAULTS["chunk_size"],
+                           metavar="N",
                            help="frames per device in one compiled step (default on a CPU: "
                                 "the fastest measured, 4 for correct and 1 for upsample; "
                                 "elsewhere a batch's share of each device)")
-        group.add_argument("--devices", type=int, default=None, metavar="N",
+        group.add_argument("--devices", type=int, default=_DEFAULTS["devices"], metavar="N",
                            help="split batches over N devices (default: all); on a "
                                 "CPU-only machine the host is split into N XLA devices")
     group.add_argument("--workers", type=int, default=_DEFAULTS["workers"], metavar="N",
@@ -87,13 +77,21 @@ def add_sequence_arguments(parser, *, bags: str | None = None,
         parser.set_defaults(_default_format=formats[0])
 
 
-def check_one_file_format(args, suffix: str) -> None:
-    """A ``--format`` other than a one-file ``--out``'s own ``suffix`` (``"ply"``) is an
-    error, not ignored: the file's name sets its format."""
-    given = getattr(args, "format", None)
+def check_one_file_run(args) -> None:
+    """The sequence flags given to a run whose ``--out`` is one file: a ``--format`` other
+    than the file's own suffix is an error (the name sets the format; it was ignored), and
+    the other flags, which such a run ignores, are named in one warning line (``--resume``
+    there resumed nothing, without a word)."""
+    given, suffix = getattr(args, "format", None), args.out.suffix.lower()[1:]
     if given is not None and given != suffix:
         raise ValueError(f"--format {given} is for a folder --out (one file per frame); "
                          f"--out {args.out} is one .{suffix} file, whose name sets its format")
+    ignored = [f"--{name.replace('_', '-')}" for name, default in _DEFAULTS.items()
+               if getattr(args, name, default) != default]
+    if ignored:
+        print(f"jaxfuse {args.command}: warning: {', '.join(ignored)} "
+              f"{'is' if len(ignored) == 1 else 'are'} for a folder --out (one file per "
+              "frame); ignored for one file", file=sys.stderr)
 
 
 def frames(count: int) -> str:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import CLIError, check_outputs_apart
-from ._sequence import add_sequence_arguments, check_one_file_format, warn_sequence_flags
+from ._sequence import add_sequence_arguments, check_one_file_run
 
 
 def add_arguments(parser) -> None:
@@ -59,8 +59,7 @@ def _check_options(args, *, sequence: bool) -> None:
     if args.out.suffix.lower() not in (".ply", ".pcd") and not sequence:
         raise CLIError(f"--out must end in .ply or .pcd, got {args.out.name!r}")
     if not sequence:
-        check_one_file_format(args, args.out.suffix.lower()[1:])
-        warn_sequence_flags(args)
+        check_one_file_run(args)
     if args.overlay is not None and args.overlay.suffix.lower() != ".png":
         raise CLIError(f"--overlay must end in .png, got {args.overlay.name!r}")
     if args.factor < 1 or args.radius < 0 or args.cols < 8:

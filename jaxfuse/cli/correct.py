@@ -14,7 +14,7 @@ import numpy as np
 
 from .._options import ERROR_MODEL_NAMES
 from . import CLIError, check_outputs_apart
-from ._sequence import add_compress_argument, add_sequence_arguments, warn_sequence_flags
+from ._sequence import add_compress_argument, add_sequence_arguments, check_one_file_run
 
 __all__ = ["add_arguments", "run"]
 
@@ -73,7 +73,7 @@ def run(args) -> int:
     if args.out.suffix.lower() != ".npz":
         raise ValueError(f"--out must end in .npz (one file) or name a folder, got {args.out}")
     check_outputs_apart({"--out": args.out}, [args.root])
-    warn_sequence_flags(args)
+    check_one_file_run(args)
     if not args.frame:
         from ..io import open_kitti
 

@@ -6,8 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from . import CLIError, check_outputs_apart
-from ._sequence import (add_compress_argument, add_sequence_arguments, check_one_file_format,
-                        warn_sequence_flags)
+from ._sequence import add_compress_argument, add_sequence_arguments, check_one_file_run
 
 _SUFFIXES = (".npz", ".pcd", ".bin")
 
@@ -65,8 +64,7 @@ def run(args) -> int:
     if out_suffix not in _SUFFIXES:
         raise CLIError(f"--out must end in .npz, .pcd or .bin, got {args.out.name!r}")
     output = output_format(out_suffix[1:], compress=args.compress)
-    check_one_file_format(args, out_suffix[1:])
-    warn_sequence_flags(args)
+    check_one_file_run(args)
     check_outputs_apart({"--out": args.out}, [args.input, args.metadata])
     points, ring, intensity = io.read_scan(args.input, metadata=args.metadata,
                                            return_intensity=True)
