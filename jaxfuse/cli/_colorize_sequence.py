@@ -170,13 +170,14 @@ def run_colorize_sequence(args) -> int:
                                   left_out=source.left_out)
     far.report("colorize")
     if moved:
-        print(f"jaxfuse colorize: warning: the sweeps of {_sequence.frames(len(moved))} differ in range at "
-              f"their seam by more than {io.SEAM_TOLERANCE_CM} cm (first {moved[0]}): the "
-              "lidar moved during the sweep; deskew the scans (jaxfuse.io.deskew)",
+        print(f"jaxfuse colorize: warning: the sweeps of {_sequence.frames(len(moved))} differ "
+              f"in range at their seam by more than {io.SEAM_TOLERANCE_CM} cm (first "
+              f"{moved[0]}): the lidar moved during the sweep; deskew the scans "
+              "(jaxfuse.io.deskew)",
               file=sys.stderr)
     if unseen:
-        print(f"colorize: in {_sequence.frames(len(unseen))} (first {unseen[0]}) the camera sees none "
-              "of the points (their clouds are empty); check the scans and the extrinsic",
+        print(f"colorize: in {_sequence.frames(len(unseen))} (first {unseen[0]}) the camera sees "
+              "none of the points (their clouds are empty); check the scans and the extrinsic",
               file=sys.stderr)
         return 1
     return status

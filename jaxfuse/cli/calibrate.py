@@ -186,7 +186,7 @@ def run(args) -> int:
                        f"{'OpenCalib extrinsic JSON' if suffix == '.json' else 'KITTI calib text'}"
                        f", got {args.out.name!r}")
     frames, camera, T0, first = _frames(args, layout)
-    folders = [text.rpartition(":")[0] or None for text in args.frame]
+    folders = [_frame_source(args.root, text)[0] for text in args.frame]
     check_outputs_apart({"--out": args.out},  # before the solve, not after it
                         [_template(layout, first), args.root, *folders])
 

@@ -82,8 +82,9 @@ def read_planar_scan(path) -> tuple[np.ndarray, np.ndarray]:
 
     Ranges without a return are NaN, so the validity mask is ``np.isfinite(ranges)``;
     so are ranges beyond :data:`~jaxfuse._checks.MAX_RANGE` (1000 m, further than a lidar
-    measures: corrupt returns), with a warning that counts them. Raises ``FileNotFoundError``, or a one-line ``ValueError`` naming the file (and
-    line) for malformed content, an empty scan, or angles that are not finite or
+    measures: corrupt returns), with a warning that counts them. Raises
+    ``FileNotFoundError``, or a one-line ``ValueError`` naming the file (and line) for
+    malformed content, an empty scan, or angles that are not finite or
     exceed 2π (degrees by mistake).
     """
     path = require_file(path, "planar scan file")
